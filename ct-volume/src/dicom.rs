@@ -1,0 +1,374 @@
+//! DICOM CT series (a folder of files) through the dicom-rs crates.
+//!
+//! Slices are ordered by their position along the slice normal (ImagePositionPatient
+//! projected on ImageOrientationPatient's row x column), never by file name or
+//! InstanceNumber. Geometry rules, so no slice is ever silently mis-placed:
+//! - every slice must share rows, columns, orientation and pixel spacing;
+//! - a gantry-tilted series (slice positions sheared against the normal) is refused;
+//! - two slices at the same position are refused;
+//! - uneven gaps within 2x the typical gap are resampled onto a regular grid at the
+//!   typical (median) gap by linear interpolation along the normal, with a note; a gap
+//!   beyond that means slices are missing and is refused.
+//!
+//! DICOM's patient frame is LPS; ours is RAS (as NIfTI), so x and y change sign.
+//! Pixel data must be native (uncompressed) little-endian; compressed transfer syntaxes
+//! are refused by name.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use dicom_dictionary_std::tags;
+use dicom_object::{open_file, DefaultDicomObject};
+
+use crate::nifti_io::{canonical, check_size, validate_affine};
+use crate::volume::{Affine, Volume};
+use crate::{CtScan, LoadReport, ScanError};
+
+/// Transfer syntaxes whose pixel data we read directly.
+const NATIVE_SYNTAXES: [&str; 3] = ["1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.1.99"];
+
+/// Largest tolerated tilt of the slice stack against its normal, degrees.
+const MAX_TILT_DEGREES: f64 = 0.05;
+/// Relative gap deviation below which a series counts as evenly spaced.
+const EVEN_GAP_TOLERANCE: f64 = 0.01;
+/// Gaps beyond this multiple of the typical one mean missing slices.
+const MAX_GAP_RATIO: f64 = 2.0;
+
+/// One slice's header values and pixels.
+struct Slice {
+    path: PathBuf,
+    series_uid: String,
+    series_description: String,
+    rows: usize,
+    columns: usize,
+    /// Row direction (along increasing column index) and column direction, LPS.
+    orientation: [f64; 6],
+    /// Spacing between rows, then between columns, millimetres.
+    pixel_spacing: [f64; 2],
+    /// ImagePositionPatient, millimetres, LPS.
+    position: [f64; 3],
+    /// Hounsfield units, row-major (column index fastest).
+    hu: Vec<f32>,
+}
+
+/// Reads the CT series in `dir`. With several series present, `series_uid` picks one;
+/// without it the reader refuses and lists what it found.
+pub fn read_series(dir: &Path, series_uid: Option<&str>) -> Result<(CtScan, LoadReport), ScanError> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| ScanError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .collect();
+    entries.sort();
+    // Every regular file must be DICOM, except obvious side files.
+    let candidates: Vec<PathBuf> = entries
+        .into_iter()
+        .filter(|p| {
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            !(name.starts_with('.')
+                || name.eq_ignore_ascii_case("DICOMDIR")
+                || name.ends_with(".txt")
+                || name.ends_with(".md"))
+        })
+        .collect();
+    if candidates.is_empty() {
+        return Err(ScanError::NoFiles { path: dir.to_owned() });
+    }
+    let mut slices = Vec::with_capacity(candidates.len());
+    for path in &candidates {
+        slices.push(read_slice(path)?);
+    }
+
+    // Group by series.
+    let mut by_series: BTreeMap<String, Vec<Slice>> = BTreeMap::new();
+    for s in slices {
+        by_series.entry(s.series_uid.clone()).or_default().push(s);
+    }
+    let summary = |m: &BTreeMap<String, Vec<Slice>>| -> Vec<String> {
+        m.iter().map(|(uid, s)| format!("{uid} ({} files, {:?})", s.len(), s[0].series_description)).collect()
+    };
+    let slices = match series_uid {
+        Some(uid) => {
+            let found = summary(&by_series);
+            by_series.remove(uid).ok_or_else(|| ScanError::SeriesNotFound {
+                path: dir.to_owned(),
+                uid: uid.to_owned(),
+                found,
+            })?
+        }
+        None if by_series.len() == 1 => by_series.into_values().next().unwrap_or_default(),
+        None => return Err(ScanError::MixedSeries { path: dir.to_owned(), series: summary(&by_series) }),
+    };
+    assemble(dir, slices)
+}
+
+fn dicom_error(path: &Path, detail: impl ToString) -> ScanError {
+    ScanError::Dicom { path: path.to_owned(), detail: detail.to_string() }
+}
+
+fn text(obj: &DefaultDicomObject, path: &Path, tag: dicom_core::Tag, name: &'static str) -> Result<String, ScanError> {
+    let element = obj.element(tag).map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: name })?;
+    let value =
+        element.to_str().map_err(|e| ScanError::BadTag { path: path.to_owned(), tag: name, detail: e.to_string() })?;
+    Ok(value.trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_owned())
+}
+
+fn floats<const N: usize>(
+    obj: &DefaultDicomObject,
+    path: &Path,
+    tag: dicom_core::Tag,
+    name: &'static str,
+) -> Result<[f64; N], ScanError> {
+    let element = obj.element(tag).map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: name })?;
+    let bad = |detail: String| ScanError::BadTag { path: path.to_owned(), tag: name, detail };
+    let values = element.to_multi_float64().map_err(|e| bad(e.to_string()))?;
+    if values.len() != N || !values.iter().all(|v| v.is_finite()) {
+        return Err(bad(format!("expected {N} finite numbers, found {values:?}")));
+    }
+    let mut out = [0.0; N];
+    out.copy_from_slice(&values);
+    Ok(out)
+}
+
+fn optional_float(
+    obj: &DefaultDicomObject,
+    path: &Path,
+    tag: dicom_core::Tag,
+    name: &'static str,
+    default: f64,
+) -> Result<f64, ScanError> {
+    match obj.element(tag) {
+        Err(_) => Ok(default),
+        Ok(element) => {
+            let v = element.to_float64().map_err(|e| ScanError::BadTag {
+                path: path.to_owned(),
+                tag: name,
+                detail: e.to_string(),
+            })?;
+            if v.is_finite() {
+                Ok(v)
+            } else {
+                Err(ScanError::BadTag { path: path.to_owned(), tag: name, detail: format!("{v} is not finite") })
+            }
+        }
+    }
+}
+
+fn int(obj: &DefaultDicomObject, path: &Path, tag: dicom_core::Tag, name: &'static str) -> Result<i64, ScanError> {
+    let element = obj.element(tag).map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: name })?;
+    element.to_int::<i64>().map_err(|e| ScanError::BadTag { path: path.to_owned(), tag: name, detail: e.to_string() })
+}
+
+fn read_slice(path: &Path) -> Result<Slice, ScanError> {
+    let obj = open_file(path).map_err(|e| dicom_error(path, e))?;
+    let syntax = obj.meta().transfer_syntax().trim_end_matches('\0').to_owned();
+    if !NATIVE_SYNTAXES.contains(&syntax.as_str()) {
+        return Err(ScanError::Unsupported {
+            path: path.to_owned(),
+            detail: format!(
+                "transfer syntax {syntax} (compressed or big-endian pixel data); decompress the series first"
+            ),
+        });
+    }
+    let modality = text(&obj, path, tags::MODALITY, "Modality (0008,0060)")?;
+    if modality != "CT" {
+        return Err(ScanError::WrongModality { path: path.to_owned(), modality });
+    }
+    let series_uid = text(&obj, path, tags::SERIES_INSTANCE_UID, "SeriesInstanceUID (0020,000E)")?;
+    let series_description = text(&obj, path, tags::SERIES_DESCRIPTION, "SeriesDescription").unwrap_or_default();
+    let rows = int(&obj, path, tags::ROWS, "Rows (0028,0010)")?;
+    let columns = int(&obj, path, tags::COLUMNS, "Columns (0028,0011)")?;
+    let samples = int(&obj, path, tags::SAMPLES_PER_PIXEL, "SamplesPerPixel (0028,0002)").unwrap_or(1);
+    let bits = int(&obj, path, tags::BITS_ALLOCATED, "BitsAllocated (0028,0100)")?;
+    let signed = int(&obj, path, tags::PIXEL_REPRESENTATION, "PixelRepresentation (0028,0103)")? == 1;
+    let bad_tag = |tag, detail: String| ScanError::BadTag { path: path.to_owned(), tag, detail };
+    if !(1..=crate::nifti_io::MAX_AXIS as i64).contains(&rows)
+        || !(1..=crate::nifti_io::MAX_AXIS as i64).contains(&columns)
+    {
+        return Err(bad_tag("Rows/Columns", format!("{rows} x {columns} is not a plausible image size")));
+    }
+    if samples != 1 {
+        return Err(bad_tag("SamplesPerPixel (0028,0002)", format!("{samples}; CT is single-channel")));
+    }
+    if bits != 8 && bits != 16 {
+        return Err(bad_tag("BitsAllocated (0028,0100)", format!("{bits}; only 8 and 16 are supported")));
+    }
+    let orientation = floats::<6>(&obj, path, tags::IMAGE_ORIENTATION_PATIENT, "ImageOrientationPatient (0020,0037)")?;
+    let position = floats::<3>(&obj, path, tags::IMAGE_POSITION_PATIENT, "ImagePositionPatient (0020,0032)")?;
+    let pixel_spacing = floats::<2>(&obj, path, tags::PIXEL_SPACING, "PixelSpacing (0028,0030)")?;
+    if pixel_spacing.iter().any(|&s| !(1e-3..=100.0).contains(&s)) {
+        return Err(bad_tag("PixelSpacing (0028,0030)", format!("{pixel_spacing:?} mm is not plausible")));
+    }
+    let slope = optional_float(&obj, path, tags::RESCALE_SLOPE, "RescaleSlope (0028,1053)", 1.0)?;
+    let intercept = optional_float(&obj, path, tags::RESCALE_INTERCEPT, "RescaleIntercept (0028,1052)", 0.0)?;
+    if slope == 0.0 {
+        return Err(bad_tag("RescaleSlope (0028,1053)", "0 maps every pixel to one value".into()));
+    }
+    let pixels = obj
+        .element(tags::PIXEL_DATA)
+        .map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: "PixelData (7FE0,0010)" })?
+        .to_bytes()
+        .map_err(|e| bad_tag("PixelData (7FE0,0010)", e.to_string()))?;
+    let count = (rows * columns) as usize;
+    let bytes_per = (bits / 8) as usize;
+    if pixels.len() < count * bytes_per {
+        return Err(bad_tag(
+            "PixelData (7FE0,0010)",
+            format!("{} bytes, {} expected (truncated file?)", pixels.len(), count * bytes_per),
+        ));
+    }
+    let raw = |i: usize| -> f64 {
+        match (bytes_per, signed) {
+            (1, false) => pixels[i] as f64,
+            (1, true) => pixels[i] as i8 as f64,
+            (_, false) => u16::from_le_bytes([pixels[2 * i], pixels[2 * i + 1]]) as f64,
+            (_, true) => i16::from_le_bytes([pixels[2 * i], pixels[2 * i + 1]]) as f64,
+        }
+    };
+    let hu = (0..count).map(|i| (raw(i) * slope + intercept) as f32).collect();
+    Ok(Slice {
+        path: path.to_owned(),
+        series_uid,
+        series_description,
+        rows: rows as usize,
+        columns: columns as usize,
+        orientation,
+        pixel_spacing,
+        position,
+        hu,
+    })
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+fn normalised(a: [f64; 3]) -> [f64; 3] {
+    let n = dot(a, a).sqrt();
+    a.map(|v| v / n)
+}
+
+/// Orders, checks and stacks one series' slices into a volume.
+fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), ScanError> {
+    let first = &slices[0];
+    let (rows, columns, orientation, spacing) = (first.rows, first.columns, first.orientation, first.pixel_spacing);
+    for s in &slices {
+        let detail = if (s.rows, s.columns) != (rows, columns) {
+            Some(format!("{} is {}x{}, the series is {}x{}", s.path.display(), s.columns, s.rows, columns, rows))
+        } else if s.orientation.iter().zip(&orientation).any(|(a, b)| (a - b).abs() > 1e-4) {
+            Some(format!("{} has orientation {:?}, the series {:?}", s.path.display(), s.orientation, orientation))
+        } else if s.pixel_spacing.iter().zip(&spacing).any(|(a, b)| (a - b).abs() > 1e-4 * b) {
+            Some(format!("{} has pixel spacing {:?}, the series {:?}", s.path.display(), s.pixel_spacing, spacing))
+        } else {
+            None
+        };
+        if let Some(detail) = detail {
+            return Err(ScanError::InconsistentSlices { path: dir.to_owned(), detail });
+        }
+    }
+    let row_dir = normalised([orientation[0], orientation[1], orientation[2]]);
+    let col_dir = normalised([orientation[3], orientation[4], orientation[5]]);
+    if dot(row_dir, col_dir).abs() > 1e-3 {
+        return Err(ScanError::BadGeometry {
+            path: dir.to_owned(),
+            detail: "ImageOrientationPatient rows and columns are not orthogonal".into(),
+        });
+    }
+    let normal = cross(row_dir, col_dir);
+    slices.sort_by(|a, b| dot(a.position, normal).total_cmp(&dot(b.position, normal)));
+    let along: Vec<f64> = slices.iter().map(|s| dot(s.position, normal)).collect();
+
+    let mut report = LoadReport { source: dir.display().to_string(), files: slices.len(), notes: Vec::new() };
+    let slice_vector = if slices.len() == 1 {
+        report.notes.push("single slice: slice thickness taken as the pixel spacing".into());
+        normal.map(|v| v * spacing[0])
+    } else {
+        let gaps: Vec<f64> = along.windows(2).map(|w| w[1] - w[0]).collect();
+        if let Some(i) = gaps.iter().position(|&g| g < 1e-3) {
+            return Err(ScanError::DuplicateSlices { path: dir.to_owned(), position_mm: along[i] });
+        }
+        // Tilt: the stack's displacement that is not along the normal.
+        for w in slices.windows(2) {
+            let d = [0, 1, 2].map(|c| w[1].position[c] - w[0].position[c]);
+            let normal_part = dot(d, normal);
+            let shear = [0, 1, 2].map(|c| d[c] - normal_part * normal[c]);
+            let degrees = dot(shear, shear).sqrt().atan2(normal_part).to_degrees();
+            if degrees > MAX_TILT_DEGREES {
+                return Err(ScanError::GantryTilt { path: dir.to_owned(), degrees });
+            }
+        }
+        let mut sorted = gaps.clone();
+        sorted.sort_by(f64::total_cmp);
+        let typical = sorted[sorted.len() / 2];
+        for (i, &g) in gaps.iter().enumerate() {
+            if g > MAX_GAP_RATIO * typical {
+                return Err(ScanError::MissingSlices {
+                    path: dir.to_owned(),
+                    gap_mm: g,
+                    from_mm: along[i],
+                    to_mm: along[i + 1],
+                    typical_mm: typical,
+                });
+            }
+        }
+        let uneven = gaps.iter().any(|&g| (g - typical).abs() > EVEN_GAP_TOLERANCE * typical);
+        if uneven {
+            let (min, max) = (sorted[0], sorted[sorted.len() - 1]);
+            report.notes.push(format!(
+                "uneven slice gaps ({min:.3} to {max:.3} mm): resampled along the normal onto a regular {typical:.3} mm grid by linear interpolation"
+            ));
+            slices = resample(slices, &along, typical);
+            normal.map(|v| v * typical)
+        } else {
+            let n = (slices.len() - 1) as f64;
+            [0, 1, 2].map(|c| (slices[slices.len() - 1].position[c] - slices[0].position[c]) / n)
+        }
+    };
+
+    let dims = [columns, rows, slices.len()];
+    check_size(dir, dims)?;
+    // LPS millimetres to RAS metres: x and y change sign.
+    let ras = |v: [f64; 3]| [-v[0] * 1e-3, -v[1] * 1e-3, v[2] * 1e-3];
+    let affine = Affine {
+        origin: ras(slices[0].position),
+        axes: [ras(row_dir.map(|v| v * spacing[1])), ras(col_dir.map(|v| v * spacing[0])), ras(slice_vector)],
+    };
+    validate_affine(&affine).map_err(|detail| ScanError::BadGeometry { path: dir.to_owned(), detail })?;
+    let mut data = Vec::with_capacity(dims.iter().product());
+    for s in &slices {
+        data.extend_from_slice(&s.hu);
+    }
+    canonical(Volume { dims, data, affine }, dir, &mut report)
+}
+
+/// Linear interpolation of the slice stack onto a regular grid of `step` millimetres
+/// along the normal, from the first slice to the last.
+fn resample(slices: Vec<Slice>, along: &[f64], step: f64) -> Vec<Slice> {
+    let span = along[along.len() - 1] - along[0];
+    let count = (span / step).round() as usize + 1;
+    let mut out = Vec::with_capacity(count);
+    let mut upper = 1;
+    for n in 0..count {
+        let t = along[0] + n as f64 * step;
+        while upper < along.len() - 1 && along[upper] < t {
+            upper += 1;
+        }
+        let (a, b) = (&slices[upper - 1], &slices[upper]);
+        let w = ((t - along[upper - 1]) / (along[upper] - along[upper - 1])).clamp(0.0, 1.0);
+        let hu = a.hu.iter().zip(&b.hu).map(|(&x, &y)| x + (y - x) * w as f32).collect();
+        let position = [0, 1, 2].map(|c| a.position[c] + (b.position[c] - a.position[c]) * w);
+        out.push(Slice {
+            hu,
+            position,
+            path: a.path.clone(),
+            series_uid: a.series_uid.clone(),
+            series_description: a.series_description.clone(),
+            ..*a
+        });
+    }
+    out
+}

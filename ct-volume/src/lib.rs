@@ -1,0 +1,50 @@
+//! CT volumes for Telefield: reading real scans (NIfTI-1 and DICOM CT series) into
+//! Hounsfield units on a regular grid in the `patient` frame (metres), separating air
+//! from tissue, and a procedural head-and-neck phantom so the system runs with no data.
+//!
+//! Every reader returns a [`Volume`] in canonical orientation (voxel axes i, j, k run
+//! along +x, +y, +z of the patient frame, RAS as in NIfTI), so the same scan stored as
+//! NIfTI or as DICOM loads to the identical array and geometry.
+
+pub mod dicom;
+pub mod error;
+pub mod mask;
+pub mod nifti_io;
+pub mod phantom;
+pub mod sample_data;
+pub mod volume;
+
+use std::path::Path;
+
+pub use error::ScanError;
+pub use volume::{Affine, Volume};
+
+/// A CT scan: Hounsfield units on a grid with its voxel-to-patient transform.
+pub type CtScan = Volume<f32>;
+
+/// What a reader did, for the user to check.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct LoadReport {
+    /// The file or folder read.
+    pub source: String,
+    /// How many files contributed (1 for NIfTI).
+    pub files: usize,
+    /// Anything a person should know: resampling, axis flips, defaults applied.
+    pub notes: Vec<String>,
+}
+
+/// Reads a scan: a `.nii` / `.nii.gz` file, or a folder holding one DICOM CT series.
+pub fn load_scan(path: &Path) -> Result<(CtScan, LoadReport), ScanError> {
+    if path.is_dir() {
+        dicom::read_series(path, None)
+    } else {
+        nifti_io::read_nifti(path)
+    }
+}
+
+/// Lower-case hex sha256 of a scan's source (the file, or the DICOM files in slice
+/// order), recorded in field manifests to tie a field to the scan it came from.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}

@@ -1,0 +1,5 @@
+//! The field store: versioned patient field models and the scan-to-field pipeline.
+//! So far it holds the first stages of that pipeline: scan -> air mask -> signed
+//! distance, and the built-in phantom.
+
+pub mod sdf;

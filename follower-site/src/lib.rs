@@ -1,0 +1,4 @@
+//! The follower site: the service that runs beside the UR5e. So far it holds the
+//! command monitor, a diagnostic that shows exactly what the follower would accept.
+
+pub mod monitor;

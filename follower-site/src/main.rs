@@ -1,0 +1,40 @@
+//! `follower-site`: command-line entry point; parsing and logging only, the work is in
+//! the library.
+
+use clap::{Parser, Subcommand};
+use proto::net::ZenohArgs;
+
+#[derive(Parser)]
+#[command(version, about = "Telefield follower site: guided control next to the UR5e")]
+struct Cli {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print one robot's incoming commands as the follower validates them (JSON lines).
+    Monitor(proto::net::MonitorArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Monitor(args) => {
+            follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,315 @@
+//! Every message that crosses the network, as plain serde types in SI units and the
+//! frames of `shared/DESIGN.md`.
+//!
+//! Field names are part of the wire format (the codec writes them, so other languages
+//! decode a message into a named map); renaming one is a format change and bumps
+//! [`crate::codec::FORMAT_VERSION`].
+
+use std::collections::BTreeMap;
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::{Aabb, Pose, Vector3};
+
+/// The surgeon's command for one robot: the absolute target pose of the tool flange
+/// (`tool0`) in the `base` frame. Self-contained, so that a lost command costs nothing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LeaderCommand {
+    /// The robot this command is for; must match the key it was published on.
+    pub robot_id: String,
+    /// Per-stream sequence number, starting at 1; the follower drops any command not
+    /// newer than the last one it applied (S3).
+    pub seq: u64,
+    /// Sender's wall clock, nanoseconds since the UNIX epoch. Informational only: the
+    /// follower's watchdog uses its own monotonic clock (clocks across sites disagree).
+    pub stamp_ns: u64,
+    /// Target pose of the flange in `base`.
+    pub target: Pose,
+    /// Gripper opening angle in radians, `0` closed.
+    pub gripper_rad: f64,
+    pub buttons: Buttons,
+    /// The leader's current estimate of the link round-trip time in seconds, `None` until
+    /// it has measured one.
+    pub link_rtt_s: Option<f64>,
+}
+
+/// The operator's buttons as the leader read them when it sent the command.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Buttons {
+    /// The engage button is held (engaging itself goes through an [`EngageRequest`]).
+    pub engage: bool,
+    /// The clutch (indexing) is released: the leader is not moving the target.
+    pub clutch: bool,
+    /// The dead-man switch is pressed; without it the follower holds.
+    pub dead_man: bool,
+}
+
+/// What the operator asks of the follower's motion authority.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum EngageAction {
+    /// Start following commands, guided by exactly this field (S1, S4).
+    Engage { field: FieldRef },
+    /// Stop following and hold.
+    Disengage,
+}
+
+/// An operator's engage or disengage request, sent as a Zenoh query to the follower.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EngageRequest {
+    pub robot_id: String,
+    /// Chosen by the leader, echoed in the reply.
+    pub request_id: u64,
+    pub stamp_ns: u64,
+    pub action: EngageAction,
+}
+
+/// Why the follower refused an engage request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefusalReason {
+    /// No field is loaded, or the loaded one failed verification (S4).
+    FieldNotVerified,
+    /// The loaded field is not the one the request names (patient, field or version).
+    FieldMismatch,
+    /// The dead-man switch is not pressed in the newest command.
+    DeadManReleased,
+    /// No valid command arrived within the watchdog timeout (S2).
+    NoFreshCommand,
+    /// The follower is in a fault that needs attention at the robot.
+    Faulted,
+    /// The request was malformed or for another robot.
+    InvalidRequest,
+}
+
+/// The outcome of an [`EngageRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum EngageOutcome {
+    Engaged,
+    Disengaged,
+    Refused { reason: RefusalReason, detail: String },
+}
+
+/// The follower's answer to an [`EngageRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EngageReply {
+    pub robot_id: String,
+    /// The `request_id` of the request answered.
+    pub request_id: u64,
+    pub stamp_ns: u64,
+    pub outcome: EngageOutcome,
+}
+
+/// Why the follower is holding still.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HoldReason {
+    /// Just started; waiting for an engage (S1).
+    Startup,
+    /// The operator disengaged.
+    OperatorRequest,
+    /// No valid command within the watchdog timeout (S2).
+    StaleCommands,
+    /// The dead-man switch was released.
+    DeadManReleased,
+    /// The guidance QP failed or was infeasible (S6).
+    SolverFailure,
+    /// Switching to a new field version (only done while holding).
+    FieldSwitch,
+}
+
+/// The follower's motion mode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Mode {
+    /// Zero velocity, and why.
+    Hold { reason: HoldReason },
+    /// Following commands; no constraint is active this cycle.
+    Engaged,
+    /// Following commands with the guidance correcting them.
+    Guided { active_constraints: u32 },
+    /// Stopped by a fault that needs attention; never leaves by itself.
+    Fault { reason: String },
+}
+
+/// Compute time of each stage of the last control cycle, in seconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CycleTimings {
+    pub field_query_s: f64,
+    pub qp_s: f64,
+    pub ik_s: f64,
+    pub total_s: f64,
+}
+
+/// Running totals since the follower started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FollowerCounters {
+    /// Commands that decoded and validated.
+    pub commands_accepted: u64,
+    /// Commands dropped for a sequence number not newer than the last applied (S3).
+    pub commands_out_of_order: u64,
+    /// Commands that failed to decode or validate.
+    pub commands_invalid: u64,
+    /// Times the watchdog found the command stream stale (S2).
+    pub stale_events: u64,
+    /// Control cycles that overran their period.
+    pub cycle_overruns: u64,
+}
+
+/// The follower's state, published at a steady rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FollowerState {
+    pub robot_id: String,
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub mode: Mode,
+    /// Sequence number of the last command applied, `None` before the first.
+    pub last_applied_seq: Option<u64>,
+    /// The flange pose the newest command asked for, in `base`.
+    pub commanded: Option<Pose>,
+    /// The flange pose after guidance, in `base`.
+    pub corrected: Option<Pose>,
+    /// The measured flange pose, in `base`.
+    pub actual: Pose,
+    /// Smallest field distance over the tool's sample points minus the tool radius, in
+    /// metres; `None` while no field is loaded.
+    pub min_clearance_m: Option<f64>,
+    /// The field in use, `None` while none is loaded and verified.
+    pub field: Option<FieldRef>,
+    pub timings: CycleTimings,
+    pub counters: FollowerCounters,
+}
+
+/// The force and torque for the leader to render, in the `base` frame: the correction
+/// the guidance applied, capped to what the haptic device renders.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HapticFeedback {
+    pub robot_id: String,
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub force_n: Vector3,
+    pub torque_nm: Vector3,
+}
+
+/// Names one immutable version of one patient's field.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldRef {
+    pub patient_id: String,
+    pub field_id: String,
+    /// Versions are numbered from 1 per (patient, field) and never reused.
+    pub version: u64,
+}
+
+impl fmt::Display for FieldRef {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}/{}/v{}", self.patient_id, self.field_id, self.version)
+    }
+}
+
+/// The kind of model a field holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// Multiresolution feature grids with a small MLP head (the default).
+    Fast,
+    /// The source method's coordinate MLP (reference).
+    Mlp,
+    /// Interpolation of the distance volume itself (reference).
+    Grid,
+}
+
+/// A model's kind and its numeric hyper-parameters (layer sizes, levels, ...).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    pub kind: ModelKind,
+    pub hyper_parameters: BTreeMap<String, f64>,
+}
+
+/// Measured accuracy of a field against the scan's exact distance volume, in the
+/// evaluation band (air within `band_m` of the wall).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldAccuracy {
+    pub band_m: f64,
+    pub voxel_size_m: f64,
+    pub distance_mean_m: f64,
+    pub distance_p99_m: f64,
+    pub distance_max_m: f64,
+    /// Norm of the difference to the distance volume's gradient (dimensionless).
+    pub gradient_mean: f64,
+    pub gradient_max: f64,
+    pub points_evaluated: u64,
+}
+
+/// One payload file of a field and its digest.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PayloadDigest {
+    /// File name inside the model folder, e.g. `weights.safetensors`.
+    pub name: String,
+    /// Lower-case hex sha256 of the file's bytes.
+    pub sha256: String,
+    pub size_bytes: u64,
+}
+
+/// The signature over a manifest (computed with `signature` absent).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ManifestSignature {
+    /// Identifies the signing key among the follower's trusted keys.
+    pub key_id: String,
+    /// Lower-case hex Ed25519 signature (64 bytes).
+    pub ed25519_hex: String,
+}
+
+/// A field model's `manifest.json` (DESIGN.md "Model artifacts").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldManifest {
+    pub schema_version: u32,
+    pub field: FieldRef,
+    /// Lower-case hex sha256 of the scan the field was built from.
+    pub source_scan_sha256: String,
+    /// The frame the model is defined in; always `patient`.
+    pub frame: String,
+    /// Where the model answers; outside it answers conservatively.
+    pub bounds: Aabb,
+    pub model: ModelSpec,
+    /// `None` until the model has been evaluated.
+    pub accuracy: Option<FieldAccuracy>,
+    pub payloads: Vec<PayloadDigest>,
+    pub created_ns: u64,
+    /// `None` until signed.
+    pub signature: Option<ManifestSignature>,
+}
+
+/// What happened to a field version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldEvent {
+    Added,
+    Activated,
+}
+
+/// Published by a field store when a version is added or activated.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldAnnouncement {
+    pub field: FieldRef,
+    pub event: FieldEvent,
+    pub stamp_ns: u64,
+    /// Lower-case hex sha256 of the signed manifest's bytes.
+    pub manifest_sha256: String,
+}

@@ -1,0 +1,108 @@
+//! Support for the cross-process integration tests in `tests/tests/`: locating and
+//! starting the workspace's real binaries, picking free loopback ports, and opening
+//! Zenoh sessions that connect only to what a test started.
+//!
+//! Map of the tests:
+//! - `monitor.rs`: a command published over a real Zenoh session reaches a separate
+//!   `follower-site monitor` process, which validates it exactly as the follower will.
+
+use std::io::{BufRead, BufReader};
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use zenoh::Wait;
+
+/// Path of a workspace binary. `cargo test --workspace` builds every binary before the
+/// tests run; when a test runs on its own (`cargo test -p tests`) and the binary is
+/// missing, it is built here with the workspace's feature set.
+pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
+    // Test executables live in `<target>/<profile>/deps/`; binaries one level up.
+    let exe = std::env::current_exe()?;
+    let profile_dir = exe.parent().and_then(|deps| deps.parent()).context("unexpected test executable location")?;
+    let path = profile_dir.join(name);
+    if path.exists() {
+        return Ok(path);
+    }
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let status = Command::new(cargo)
+        .args(["build", "--quiet", "--workspace", "--bins"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .status()
+        .with_context(|| format!("cannot run cargo to build {name}"))?;
+    if !status.success() || !path.exists() {
+        bail!("building {name} failed ({status})");
+    }
+    Ok(path)
+}
+
+/// A loopback TCP port that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("loopback is available")
+}
+
+/// A Zenoh peer session that connects to `endpoint` and nothing else.
+pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
+    let args = proto::net::ZenohArgs {
+        connect: vec![endpoint.to_owned()],
+        mode: Some(proto::net::ZenohMode::Peer),
+        ..Default::default()
+    };
+    let config = args.zenoh_config()?;
+    zenoh::open(config).wait().map_err(|e| anyhow::anyhow!("cannot open session: {e}"))
+}
+
+/// A child process whose stdout lines arrive on a channel; killed when dropped.
+pub struct Process {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+}
+
+impl Process {
+    /// Starts `binary` with `args`, capturing stdout line by line.
+    pub fn start(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
+        let mut child = Command::new(binary)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("cannot start {}", binary.display()))?;
+        let stdout = child.stdout.take().context("no stdout")?;
+        let (sender, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if sender.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Self { child, lines })
+    }
+
+    /// The next stdout line, or an error after `timeout`.
+    pub fn next_line(&self, timeout: Duration) -> anyhow::Result<String> {
+        self.lines.recv_timeout(timeout).context("no output line in time")
+    }
+
+    /// Waits up to `timeout` for the process to exit by itself.
+    pub fn wait_exit(&mut self, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
+        let deadline = std::time::Instant::now() + timeout;
+        while std::time::Instant::now() < deadline {
+            if let Some(status) = self.child.try_wait()? {
+                return Ok(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        bail!("process did not exit within {timeout:?}")
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
