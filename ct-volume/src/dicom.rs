@@ -6,7 +6,7 @@
 //! - every slice must share rows, columns, orientation and pixel spacing;
 //! - a gantry-tilted series (slice positions sheared against the normal) is refused;
 //! - two slices at the same position are refused;
-//! - uneven gaps within 2x the typical gap are resampled onto a regular grid at the
+//! - uneven gaps within 1.5x the typical gap are resampled onto a regular grid at the
 //!   typical (median) gap by linear interpolation along the normal, with a note; a gap
 //!   beyond that means slices are missing and is refused.
 //!
@@ -32,7 +32,7 @@ const MAX_TILT_DEGREES: f64 = 0.05;
 /// Relative gap deviation below which a series counts as evenly spaced.
 const EVEN_GAP_TOLERANCE: f64 = 0.01;
 /// Gaps beyond this multiple of the typical one mean missing slices.
-const MAX_GAP_RATIO: f64 = 2.0;
+const MAX_GAP_RATIO: f64 = 1.5;
 
 /// One slice's header values and pixels.
 struct Slice {

@@ -191,7 +191,7 @@ impl Cost {
                 // Left of i: s²(u−i)(2x − i − u + 1) + g >= 0.
                 if i > 0 {
                     let x = first_int_at_least((i + u - 1) as f64 / 2.0 - g / (2.0 * s2 * du)).max(0);
-                    if x <= i - 1 {
+                    if x < i {
                         return x;
                     }
                 }
@@ -202,7 +202,7 @@ impl Cost {
                 // Strictly between: s²(2x − i − u)(u − i − 1) + g >= 0.
                 if u - i >= 2 {
                     let x = first_int_at_least((i + u) as f64 / 2.0 - g / (2.0 * s2 * (du - 1.0))).max(i + 1);
-                    if x <= u - 1 {
+                    if x < u {
                         return x;
                     }
                 }
