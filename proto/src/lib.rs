@@ -9,8 +9,10 @@
 
 pub mod codec;
 pub mod geometry;
+#[cfg(feature = "zenoh")]
 pub mod keys;
 pub mod messages;
+#[cfg(feature = "zenoh")]
 pub mod net;
 pub mod validate;
 

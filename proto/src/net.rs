@@ -269,3 +269,23 @@ pub enum MonitorError {
     #[error("cannot write monitor output: {0}")]
     Output(#[from] std::io::Error),
 }
+
+#[cfg(test)]
+mod deploy_configs {
+    use super::*;
+
+    #[test]
+    fn every_shipped_zenoh_config_loads() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh");
+        let mut loaded = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "json5") {
+                let args = ZenohArgs { config: Some(path.clone()), ..Default::default() };
+                args.zenoh_config().unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                loaded += 1;
+            }
+        }
+        assert!(loaded >= 1, "no configs in {}", dir.display());
+    }
+}
