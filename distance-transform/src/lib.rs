@@ -101,37 +101,49 @@ fn check(len: usize, dims: Dims, spacing: [f64; 3]) -> Result<(), EdtError> {
 /// on outside voxels, so at every voxel only the other class's field needs storing, and
 /// each pass reconstructs both fields of a line from the buffer and the mask.
 fn squared_to_other_class(inside: &[bool], dims: Dims, spacing: [f64; 3], metric: Metric, buf: &mut [f32]) {
+    match metric {
+        Metric::Centre => transform_all::<CentreCost>(inside, dims, spacing, buf),
+        Metric::Boundary => transform_all::<BoundaryCost>(inside, dims, spacing, buf),
+    }
+}
+
+/// Lines are processed in tiles of this many neighbouring lines, gathered into
+/// contiguous scratch, so the strided passes read whole cache lines.
+const TILE: usize = 16;
+
+fn transform_all<C: Cost>(inside: &[bool], dims: Dims, spacing: [f64; 3], buf: &mut [f32]) {
     let [nx, ny, nz] = dims;
     if buf.is_empty() {
         return;
     }
-    let cost = [Cost::new(metric, spacing[0]), Cost::new(metric, spacing[1]), Cost::new(metric, spacing[2])];
+    let cost = [C::new(spacing[0]), C::new(spacing[1]), C::new(spacing[2])];
 
     // Pass 1, along x: rows are contiguous; distance to the nearest other-class voxel
     // along the row, by two sweeps.
     buf.par_chunks_mut(nx).zip(inside.par_chunks(nx)).for_each(|(row, mask)| first_pass(mask, &cost[0], row));
 
-    // Pass 2, along y: within each z-slab, lines are strided by nx; gather a line into
-    // scratch, transform, scatter back. Slabs are independent.
+    // Pass 2, along y: within each z-slab, lines are strided by nx. Slabs are independent.
     let slab = nx * ny;
-    buf.par_chunks_mut(slab).zip(inside.par_chunks(slab)).for_each(|(slab_buf, slab_mask)| {
-        let mut line = LineScratch::new(ny);
-        for x in 0..nx {
-            line.transform(ny, |y| x + nx * y, slab_buf, slab_mask, &cost[1]);
-        }
-    });
+    if ny > 1 {
+        buf.par_chunks_mut(slab).zip(inside.par_chunks(slab)).for_each(|(slab_buf, slab_mask)| {
+            let mut tile = Tile::new(ny);
+            for x0 in (0..nx).step_by(TILE) {
+                tile.run(x0, (x0 + TILE).min(nx), 0, nx, slab_buf, slab_mask, &cost[1]);
+            }
+        });
+    }
 
     // Pass 3, along z: lines are strided by nx*ny. Parallel over y rows; each task owns
     // the voxels (x, y, *) for its y, which are disjoint across tasks.
     if nz > 1 {
         let shared = SharedBuf(buf.as_mut_ptr(), buf.len());
         (0..ny).into_par_iter().for_each(|y| {
-            let mut line = LineScratch::new(nz);
+            let mut tile = Tile::new(nz);
             // SAFETY: the task for row `y` reads and writes only indices x + nx*(y + ny*z)
             // for its own y, so no two tasks touch the same element.
             let all = unsafe { shared.slice() };
-            for x in 0..nx {
-                line.transform(nz, |z| x + nx * (y + ny * z), all, inside, &cost[2]);
+            for x0 in (0..nx).step_by(TILE) {
+                tile.run(x0, (x0 + TILE).min(nx), nx * y, slab, all, inside, &cost[2]);
             }
         });
     }
@@ -148,73 +160,136 @@ impl SharedBuf {
     }
 }
 
-/// The per-axis cost of an index difference, and the crossing point of two candidates.
-#[derive(Debug, Clone, Copy)]
-struct Cost {
-    metric: Metric,
-    s2: f64,
+/// A tile of up to [`TILE`] neighbouring lines of length `n`, gathered column-wise.
+struct Tile {
+    n: usize,
+    values: Vec<f32>,
+    mask: Vec<bool>,
+    line: LineScratch,
 }
 
-impl Cost {
-    fn new(metric: Metric, spacing: f64) -> Self {
-        Self { metric, s2: spacing * spacing }
+impl Tile {
+    fn new(n: usize) -> Self {
+        Self { n, values: vec![0.0; n * TILE], mask: vec![false; n * TILE], line: LineScratch::new(n) }
     }
 
-    /// Cost of an index difference `delta >= 0`.
-    #[inline]
-    fn of(&self, delta: i64) -> f64 {
-        let d = delta.unsigned_abs() as f64;
-        match self.metric {
-            Metric::Centre => self.s2 * d * d,
-            Metric::Boundary => {
-                let e = (d - 0.5).max(0.0);
-                self.s2 * e * e
+    /// Transforms the lines starting at `offset + x` for x in `x0..x1`, whose elements
+    /// are `stride` apart, in place in `buf`.
+    #[allow(clippy::too_many_arguments)]
+    fn run<C: Cost>(
+        &mut self,
+        x0: usize,
+        x1: usize,
+        offset: usize,
+        stride: usize,
+        buf: &mut [f32],
+        mask: &[bool],
+        cost: &C,
+    ) {
+        let (n, width) = (self.n, x1 - x0);
+        for q in 0..n {
+            let base = offset + x0 + stride * q;
+            for w in 0..width {
+                self.values[w * n + q] = buf[base + w];
+                self.mask[w * n + q] = mask[base + w];
+            }
+        }
+        for w in 0..width {
+            let range = w * n..(w + 1) * n;
+            self.line.transform(&mut self.values[range.clone()], &self.mask[range], cost);
+        }
+        for q in 0..n {
+            let base = offset + x0 + stride * q;
+            for w in 0..width {
+                buf[base + w] = self.values[w * n + q];
             }
         }
     }
+}
 
+/// The per-axis cost of an index difference, and the crossing point of two candidates;
+/// one type per metric so the hot loops are compiled for each.
+trait Cost: Sync {
+    fn new(spacing: f64) -> Self;
+    /// Cost of an index difference.
+    fn of(&self, delta: i64) -> f64;
     /// The smallest integer x in `[0, n)` at which candidate `u` (with value `gu`) is at
     /// least as good as candidate `i < u` (value `gi`), or `n` if there is none. The
     /// difference `h_i(x) − h_u(x)` is non-decreasing in x (the costs are convex), and
     /// linear on each region between the candidates, so each region has a closed form.
+    fn sep(&self, i: i64, u: i64, gi: f64, gu: f64, n: i64) -> i64;
+}
+
+/// `s²Δ²`: distance between voxel centres.
+struct CentreCost {
+    s2: f64,
+}
+
+impl Cost for CentreCost {
+    fn new(spacing: f64) -> Self {
+        Self { s2: spacing * spacing }
+    }
+
+    #[inline]
+    fn of(&self, delta: i64) -> f64 {
+        let d = delta as f64;
+        self.s2 * d * d
+    }
+
+    #[inline]
+    fn sep(&self, i: i64, u: i64, gi: f64, gu: f64, n: i64) -> i64 {
+        // h_i − h_u = s²(u−i)(2x − i − u) + g >= 0
+        let x = (i + u) as f64 / 2.0 - (gi - gu) / (2.0 * self.s2 * (u - i) as f64);
+        first_int_at_least(x).clamp(0, n)
+    }
+}
+
+/// `s²·max(|Δ|−½, 0)²`: distance from a voxel centre to another voxel's box.
+struct BoundaryCost {
+    s2: f64,
+}
+
+impl Cost for BoundaryCost {
+    fn new(spacing: f64) -> Self {
+        Self { s2: spacing * spacing }
+    }
+
+    #[inline]
+    fn of(&self, delta: i64) -> f64 {
+        let e = (delta.unsigned_abs() as f64 - 0.5).max(0.0);
+        self.s2 * e * e
+    }
+
+    #[inline]
     fn sep(&self, i: i64, u: i64, gi: f64, gu: f64, n: i64) -> i64 {
         let s2 = self.s2;
         let g = gi - gu;
-        match self.metric {
-            Metric::Centre => {
-                // h_i − h_u = s²(2x(u−i) − (u²−i²)) + g  >= 0
-                let x = ((u * u - i * i) as f64 * s2 - g) / (2.0 * s2 * (u - i) as f64);
-                first_int_at_least(x).clamp(0, n)
+        let du = (u - i) as f64;
+        let edge = s2 * (du - 0.5) * (du - 0.5);
+        // D(x) = h_i(x) − h_u(x) is non-decreasing; test it at u and at i first (no
+        // division), then solve only the one region that holds the crossing.
+        if g + edge < 0.0 {
+            // D(u) < 0: right of u, where D = s²(u−i)(2x − i − u − 1) + g.
+            let x = first_int_at_least((i + u + 1) as f64 / 2.0 - g / (2.0 * s2 * du)).max(u + 1);
+            return x.min(n);
+        }
+        if g - edge >= 0.0 {
+            // D(i) >= 0: at i or left of it, where D = s²(u−i)(2x − i − u + 1) + g.
+            if i == 0 {
+                return 0;
             }
-            Metric::Boundary => {
-                let du = (u - i) as f64;
-                // Left of i: s²(u−i)(2x − i − u + 1) + g >= 0.
-                if i > 0 {
-                    let x = first_int_at_least((i + u - 1) as f64 / 2.0 - g / (2.0 * s2 * du)).max(0);
-                    if x < i {
-                        return x;
-                    }
-                }
-                // At i: g − s²(u−i−½)² >= 0.
-                if g - s2 * (du - 0.5) * (du - 0.5) >= 0.0 {
-                    return i;
-                }
-                // Strictly between: s²(2x − i − u)(u − i − 1) + g >= 0.
-                if u - i >= 2 {
-                    let x = first_int_at_least((i + u) as f64 / 2.0 - g / (2.0 * s2 * (du - 1.0))).max(i + 1);
-                    if x < u {
-                        return x;
-                    }
-                }
-                // At u: g + s²(u−i−½)² >= 0.
-                if g + s2 * (du - 0.5) * (du - 0.5) >= 0.0 {
-                    return u;
-                }
-                // Right of u: s²(u−i)(2x − i − u − 1) + g >= 0.
-                let x = first_int_at_least((i + u + 1) as f64 / 2.0 - g / (2.0 * s2 * du)).max(u + 1);
-                x.min(n)
+            let x = first_int_at_least((i + u - 1) as f64 / 2.0 - g / (2.0 * s2 * du)).max(0);
+            return x.min(i);
+        }
+        // D(i) < 0 <= D(u): strictly between, where D = s²(2x − i − u)(u − i − 1) + g,
+        // or at u itself.
+        if u - i >= 2 {
+            let x = first_int_at_least((i + u) as f64 / 2.0 - g / (2.0 * s2 * (du - 1.0))).max(i + 1);
+            if x < u {
+                return x;
             }
         }
+        u
     }
 }
 
@@ -229,7 +304,7 @@ fn first_int_at_least(x: f64) -> i64 {
 /// Pass 1 on one row: the cost to the nearest voxel of the other class along x. Runs
 /// of one class alternate, so the nearest other-class voxel on the left of `x` is the
 /// voxel just before `x`'s run, and on the right the voxel just after it.
-fn first_pass(mask: &[bool], cost: &Cost, out: &mut [f32]) {
+fn first_pass<C: Cost>(mask: &[bool], cost: &C, out: &mut [f32]) {
     let n = mask.len();
     // Forward: index difference to the left neighbour run, stored exactly in f32.
     let mut run_start = 0;
@@ -252,74 +327,80 @@ fn first_pass(mask: &[bool], cost: &Cost, out: &mut [f32]) {
 
 /// Scratch for the lower-envelope passes, reused across the lines of one task.
 struct LineScratch {
-    g: Vec<f64>,
-    s: Vec<i64>,
+    /// Candidate positions and values of the current envelope.
+    cand_q: Vec<i64>,
+    cand_g: Vec<f64>,
+    /// The envelope: candidate index `s[k]` wins from position `t[k]` on.
+    s: Vec<usize>,
     t: Vec<i64>,
-    result: Vec<f32>,
+    /// Number of envelope pieces after [`LineScratch::envelope`].
+    top: usize,
 }
 
 impl LineScratch {
     fn new(n: usize) -> Self {
-        Self { g: vec![0.0; n], s: vec![0; n], t: vec![0; n], result: vec![0.0; n] }
+        Self { cand_q: Vec::with_capacity(n), cand_g: Vec::with_capacity(n), s: vec![0; n], t: vec![0; n], top: 0 }
     }
 
-    /// Transforms one line (indices `index(0..n)` into `buf`/`mask`) for both classes.
-    fn transform(&mut self, n: usize, index: impl Fn(usize) -> usize, buf: &mut [f32], mask: &[bool], cost: &Cost) {
+    /// Transforms one contiguous line in place, for both classes.
+    ///
+    /// For class c, the field "distance to !c" is the stored value on c voxels and zero
+    /// on !c voxels. Inside a run of !c voxels only the run's ends can be nearest to a
+    /// c voxel (equal values, cost growing with distance), so the interior of each run
+    /// is left out of the envelope: each envelope then holds about as many candidates
+    /// as its class has voxels on the line, not the whole line.
+    fn transform<C: Cost>(&mut self, line: &mut [f32], mask: &[bool], cost: &C) {
+        let n = line.len();
         for class in [true, false] {
-            // The field "distance to `!class`" along this line: zero on `!class` voxels,
-            // the stored value on `class` voxels.
-            let mut any_finite = false;
+            self.cand_q.clear();
+            self.cand_g.clear();
             let mut any_class = false;
             for q in 0..n {
-                let i = index(q);
-                self.g[q] = if mask[i] == class {
+                if mask[q] == class {
                     any_class = true;
-                    buf[i] as f64
-                } else {
-                    0.0
-                };
-                any_finite |= self.g[q].is_finite();
-            }
-            if !any_class {
-                continue;
-            }
-            if !any_finite {
-                for q in 0..n {
-                    let i = index(q);
-                    if mask[i] == class {
-                        buf[i] = f32::INFINITY;
+                    let g = line[q];
+                    if g.is_finite() {
+                        self.cand_q.push(q as i64);
+                        self.cand_g.push(g as f64);
                     }
+                } else if (q > 0 && mask[q - 1] == class) || (q + 1 < n && mask[q + 1] == class) {
+                    self.cand_q.push(q as i64);
+                    self.cand_g.push(0.0);
                 }
+            }
+            if !any_class || self.cand_q.is_empty() {
+                // Nothing of this class here, or no finite distance on the line yet:
+                // the values stay as they are (infinite).
                 continue;
             }
-            self.envelope(n, cost);
-            for q in 0..n {
-                let i = index(q);
-                if mask[i] == class {
-                    buf[i] = self.result[q];
+            self.envelope(n as i64, cost);
+            let (q, g, s, t) = (&self.cand_q, &self.cand_g, &self.s, &self.t);
+            let mut k = 0;
+            for (x, value) in line.iter_mut().enumerate() {
+                let xi = x as i64;
+                while k + 1 < self.top && t[k + 1] <= xi {
+                    k += 1;
+                }
+                if mask[x] == class {
+                    let c = s[k];
+                    *value = (g[c] + cost.of(xi - q[c])) as f32;
                 }
             }
         }
     }
+}
 
-    /// Meijster's lower envelope: result[x] = min_q g[q] + cost(x − q).
-    fn envelope(&mut self, n: usize, cost: &Cost) {
-        let n_i = n as i64;
-        let (g, s, t) = (&self.g, &mut self.s, &mut self.t);
-        let f = |x: i64, q: i64| g[q as usize] + cost.of(x - q);
-        let mut top: usize = 0;
-        // Start with the first candidate whose value is finite.
-        let mut q0 = 0;
-        while !g[q0].is_finite() {
-            q0 += 1;
-        }
-        s[0] = q0 as i64;
+impl LineScratch {
+    /// Meijster's lower envelope of the candidates over positions `0..n`: fills `s` and
+    /// `t`, and sets `self.top` to the number of envelope pieces.
+    fn envelope<C: Cost>(&mut self, n: i64, cost: &C) {
+        let (q, g) = (&self.cand_q, &self.cand_g);
+        let (s, t) = (&mut self.s, &mut self.t);
+        let f = |x: i64, c: usize| g[c] + cost.of(x - q[c]);
+        let mut top = 0usize;
+        s[0] = 0;
         t[0] = 0;
-        for u in (q0 + 1)..n {
-            if !g[u].is_finite() {
-                continue;
-            }
-            let u = u as i64;
+        for u in 1..q.len() {
             loop {
                 let st = s[top];
                 if f(t[top], st) > f(t[top], u) {
@@ -331,8 +412,8 @@ impl LineScratch {
                     top -= 1;
                 } else {
                     // Ties at t[top] keep the incumbent, so u starts no earlier than t[top]+1.
-                    let w = cost.sep(st, u, g[st as usize], g[u as usize], n_i).max(t[top] + 1);
-                    if w < n_i {
+                    let w = cost.sep(q[st], q[u], g[st], g[u], n).max(t[top] + 1);
+                    if w < n {
                         top += 1;
                         s[top] = u;
                         t[top] = w;
@@ -341,14 +422,7 @@ impl LineScratch {
                 }
             }
         }
-        let mut k = top;
-        for x in (0..n).rev() {
-            let xi = x as i64;
-            while k > 0 && xi < t[k] {
-                k -= 1;
-            }
-            self.result[x] = f(xi, s[k]) as f32;
-        }
+        self.top = top + 1;
     }
 }
 

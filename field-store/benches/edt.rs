@@ -47,7 +47,10 @@ fn mib(bytes: usize) -> f64 {
 }
 
 fn write_npy(path: &Path, descr: &str, shape: [usize; 3], bytes: &[u8]) -> std::io::Result<()> {
-    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({}, {}, {}), }}", shape[0], shape[1], shape[2]);
+    let mut header = format!(
+        "{{'descr': '{descr}', 'fortran_order': False, 'shape': ({}, {}, {}), }}",
+        shape[0], shape[1], shape[2]
+    );
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
     }

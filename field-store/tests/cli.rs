@@ -19,7 +19,9 @@ fn phantom_then_sdf_writes_millimetres_with_the_scans_affine_and_pictures() {
     let head_s = head.to_str().unwrap();
     field_store(&["phantom", "--out", head_s, "--dims", "40,52,40"]);
     let report = field_store(&["sdf", "--ct", head_s, "--out", sdf.to_str().unwrap(), "--png"]);
-    for expected in ["40 x 52 x 40 voxels", "threshold -400 HU", "mL of air", "enclosed air voxels", "signed EDT", "total"] {
+    for expected in
+        ["40 x 52 x 40 voxels", "threshold -400 HU", "mL of air", "enclosed air voxels", "signed EDT", "total"]
+    {
         assert!(report.contains(expected), "report lacks {expected:?}:\n{report}");
     }
     let (scan, _) = read_nifti(&head).unwrap();
