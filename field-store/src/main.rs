@@ -52,7 +52,7 @@ struct SdfArgs {
     #[arg(long, default_value_t = 0)]
     close_voxels: usize,
     /// Crop to a box in the patient frame, millimetres: xmin,ymin,zmin,xmax,ymax,zmax.
-    #[arg(long, value_delimiter = ',', num_args = 6, allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     roi_mm: Option<Vec<f64>>,
     /// Use the stochastic distance transform with this many realisations.
     #[arg(long)]
@@ -71,7 +71,7 @@ struct PhantomArgs {
     #[arg(long)]
     out: PathBuf,
     /// Voxels along x, y, z (default: the small phantom, 100,130,100).
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',')]
     dims: Option<Vec<usize>>,
     /// Noise standard deviation, HU.
     #[arg(long, default_value_t = 12.0)]
@@ -114,6 +114,9 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
     );
     for note in &report.notes {
         println!("         note: {note}");
+    }
+    if let Some(v) = &args.roi_mm {
+        anyhow::ensure!(v.len() == 6, "--roi-mm takes 6 numbers (xmin,ymin,zmin,xmax,ymax,zmax), got {}", v.len());
     }
     let roi = args.roi_mm.map(|v| RegionOfInterest {
         min: [v[0] * 1e-3, v[1] * 1e-3, v[2] * 1e-3],
@@ -168,7 +171,8 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
 
 fn phantom(args: PhantomArgs) -> anyhow::Result<()> {
     let dims = match args.dims {
-        Some(d) => [d[0], d[1], d[2]],
+        Some(d) if d.len() == 3 => [d[0], d[1], d[2]],
+        Some(d) => anyhow::bail!("--dims takes 3 numbers (x,y,z), got {}", d.len()),
         None => PhantomSettings::small().dims,
     };
     anyhow::ensure!(dims.iter().all(|&d| (8..=1024).contains(&d)), "--dims must be between 8 and 1024 per axis");
