@@ -10,7 +10,7 @@ use ct_volume::{CtScan, Volume};
 /// Which slice to draw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Plane {
-    /// Constant z: rows run posterior to anterior... drawn anterior at the top.
+    /// Constant z: drawn anterior at the top, the patient's right on the right.
     Axial,
     /// Constant x: drawn superior at the top, anterior to the right.
     Sagittal,
