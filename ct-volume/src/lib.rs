@@ -31,6 +31,8 @@ pub struct LoadReport {
     pub files: usize,
     /// Anything a person should know: resampling, axis flips, defaults applied.
     pub notes: Vec<String>,
+    /// The file's own description (NIfTI `descrip`), empty when it has none.
+    pub description: String,
 }
 
 /// Reads a scan: a `.nii` / `.nii.gz` file, or a folder holding one DICOM CT series.

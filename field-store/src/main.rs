@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -11,7 +11,14 @@ use ct_volume::mask::{MaskSettings, RegionOfInterest, DEFAULT_AIR_THRESHOLD_HU};
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use distance_transform::stochastic::StochasticParams;
 use field_store::picture::{most_interior_air_slice, write_slice_png, Plane};
+use field_store::model::{read_points, read_sdf, scan_source_sha256, write_answers};
 use field_store::sdf::{scan_to_sdf, SdfSettings};
+use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::fast::FastConfig;
+use neural_field::reference::MlpConfig;
+use neural_field::sdf_volume::SOURCE_HASH_PREFIX;
+use neural_field::train::{AccuracyTarget, ModelChoice, StopReason, TrainSettings};
+use neural_field::SdfVolume;
 
 #[derive(Parser)]
 #[command(version, about = "Telefield field store: patient field models and the scan-to-field pipeline")]
@@ -26,6 +33,90 @@ enum Command {
     Sdf(SdfArgs),
     /// Write the built-in head-and-neck CT phantom as NIfTI (int16 HU).
     Phantom(PhantomArgs),
+    /// Fit a field model to a distance volume (or to a scan, running `sdf` first).
+    Train(TrainArgs),
+    /// Measure a model against a distance volume (Table I), as text and JSON.
+    Eval(EvalArgs),
+    /// Answer distance and gradient for the points of a CSV file.
+    Query(QueryArgs),
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum ModelArg {
+    /// Multiresolution feature grids with a small MLP head (default).
+    Fast,
+    /// The source method's 4 x 512 coordinate MLP (slow reference).
+    Mlp,
+    /// Trilinear interpolation of the distance volume (reference).
+    Grid,
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Distance volume written by `field-store sdf` (NIfTI, millimetres).
+    #[arg(long, conflicts_with = "ct", required_unless_present = "ct")]
+    sdf: Option<PathBuf>,
+    /// A scan (.nii / .nii.gz or DICOM folder): run the default `sdf` pipeline first.
+    #[arg(long)]
+    ct: Option<PathBuf>,
+    /// Model folder to write (weights.safetensors, manifest.json, eval.json).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = ModelArg::Fast)]
+    model: ModelArg,
+    /// Training time at most: seconds, or with a unit (90s, 2m).
+    #[arg(long, default_value = "60s", value_parser = parse_duration)]
+    budget: Duration,
+    /// Train for the whole budget instead of stopping at the accuracy target
+    /// (0.1 voxel mean, 0.5 voxel max, gradient 0.05 mean on validation voxels).
+    #[arg(long)]
+    no_target: bool,
+    /// The band (air within this distance of the wall, mm) where samples concentrate
+    /// and accuracy is measured.
+    #[arg(long, default_value_t = 20.0)]
+    band_mm: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Patient id recorded in the manifest.
+    #[arg(long, default_value = "unassigned")]
+    patient: String,
+    /// Field id recorded in the manifest.
+    #[arg(long, default_value = "airway")]
+    field: String,
+    /// Version recorded in the manifest (a store renumbers on publish).
+    #[arg(long, default_value_t = 1)]
+    version: u64,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Model folder.
+    #[arg(long)]
+    model: PathBuf,
+    /// Distance volume to measure against (NIfTI from `field-store sdf`).
+    #[arg(long)]
+    sdf: PathBuf,
+    #[arg(long, default_value_t = 20.0)]
+    band_mm: f64,
+    /// Random off-grid points to evaluate besides every band voxel.
+    #[arg(long, default_value_t = 200_000)]
+    off_grid: usize,
+    /// Where to write the table as JSON (default: <model>/eval.json).
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct QueryArgs {
+    /// Model folder.
+    #[arg(long)]
+    model: PathBuf,
+    /// CSV of x,y,z rows in metres (patient frame); `-` reads stdin.
+    #[arg(long)]
+    points: PathBuf,
+    /// Output CSV of x,y,z,d,gx,gy,gz rows (default stdout).
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -88,6 +179,9 @@ fn main() -> ExitCode {
     let result = match Cli::parse().command {
         Command::Sdf(args) => sdf(args),
         Command::Phantom(args) => phantom(args),
+        Command::Train(args) => train(args),
+        Command::Eval(args) => eval(args),
+        Command::Query(args) => query(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -149,7 +243,8 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
     let (min, max) = result.sdf.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &d| (a.min(d), b.max(d)));
     println!("distance {kind} signed EDT, {:.1} to {:.1} mm ({:.2} s)", min * 1e3, max * 1e3, result.distance_seconds);
     let start = Instant::now();
-    ct_volume::nifti_io::write_nifti_f32(&args.out, &result.sdf, 1e3, "telefield signed distance, mm, + in air")?;
+    let description = format!("{SOURCE_HASH_PREFIX}{}", scan_source_sha256(&args.ct)?);
+    ct_volume::nifti_io::write_nifti_f32(&args.out, &result.sdf, 1e3, &description)?;
     println!("wrote    {} (float32, millimetres) in {:.2} s", args.out.display(), start.elapsed().as_secs_f64());
     if args.png {
         let stem = args.out.to_string_lossy().trim_end_matches(".gz").trim_end_matches(".nii").to_owned();
@@ -194,4 +289,152 @@ fn phantom(args: PhantomArgs) -> anyhow::Result<()> {
         start.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// Parses `60`, `60s`, `1.5m`, `500ms`.
+fn parse_duration(text: &str) -> Result<Duration, String> {
+    let t = text.trim();
+    let (number, scale) = if let Some(v) = t.strip_suffix("ms") {
+        (v, 1e-3)
+    } else if let Some(v) = t.strip_suffix('s') {
+        (v, 1.0)
+    } else if let Some(v) = t.strip_suffix('m') {
+        (v, 60.0)
+    } else if let Some(v) = t.strip_suffix('h') {
+        (v, 3600.0)
+    } else {
+        (t, 1.0)
+    };
+    let value: f64 = number.trim().parse().map_err(|_| format!("{text:?} is not a duration (e.g. 60s, 2m)"))?;
+    if !(value.is_finite() && value > 0.0 && value * scale <= 7.0 * 86400.0) {
+        return Err(format!("{text:?} must be more than zero and at most a week"));
+    }
+    Ok(Duration::from_secs_f64(value * scale))
+}
+
+fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let volume = match (&args.sdf, &args.ct) {
+        (Some(path), _) => read_sdf(path)?,
+        (None, Some(ct)) => {
+            let (scan, _) = ct_volume::load_scan(ct)?;
+            let result = scan_to_sdf(&scan, &SdfSettings::default())?;
+            SdfVolume::new(result.sdf, Some(scan_source_sha256(ct)?))?
+        }
+        (None, None) => unreachable!("clap requires --sdf or --ct"),
+    };
+    anyhow::ensure!(
+        args.band_mm.is_finite() && args.band_mm > 0.0,
+        "--band-mm must be a positive number of millimetres, got {}",
+        args.band_mm
+    );
+    let source_scan_sha256 = volume.source_scan_sha256.clone().ok_or_else(|| {
+        anyhow::anyhow!(
+            "the distance volume does not name its source scan (its NIfTI description lacks `{SOURCE_HASH_PREFIX}`); \
+             make it with `field-store sdf` or train with --ct"
+        )
+    })?;
+    let field_ref = proto::FieldRef { patient_id: args.patient.clone(), field_id: args.field.clone(), version: args.version };
+    let [nx, ny, nz] = volume.dims;
+    println!(
+        "volume   {nx} x {ny} x {nz} voxels, {} band voxels (air within {} mm) ({:.2} s)",
+        volume.band_voxels(args.band_mm * 1e-3).len(),
+        args.band_mm,
+        start.elapsed().as_secs_f64()
+    );
+    let model = match args.model {
+        ModelArg::Fast => ModelChoice::Fast(FastConfig::default()),
+        ModelArg::Mlp => ModelChoice::Mlp(MlpConfig::default()),
+        ModelArg::Grid => ModelChoice::Grid,
+    };
+    let settings = TrainSettings {
+        band_m: args.band_mm * 1e-3,
+        budget: args.budget,
+        target: (!args.no_target).then(AccuracyTarget::default),
+        seed: args.seed,
+        batch: if args.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
+        ..Default::default()
+    };
+    let bar = indicatif::ProgressBar::new(args.budget.as_millis() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("train    [{bar:30}] {elapsed:>4} / budget {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let (field, summary) = neural_field::train::train(&volume, &model, &settings, |p| {
+        bar.set_position(p.elapsed.as_millis() as u64);
+        let v = p.validation;
+        bar.set_message(format!(
+            "step {} loss {:.4} mm^2, validation {:.3} / {:.3} voxel mean / max, gradient {:.4}",
+            p.step, p.loss_mm2, v.distance_mean_voxels, v.distance_max_voxels, v.gradient_mean
+        ));
+    })?;
+    bar.finish_and_clear();
+    let why = match summary.stop {
+        StopReason::TargetReached => "accuracy target reached",
+        StopReason::Budget => "budget spent",
+        StopReason::NothingToTrain => "nothing to train",
+    };
+    println!(
+        "trained  {:?} model: {why} after {:.1} s, {} steps, {:.1} M samples, {} threads",
+        field.kind(),
+        summary.seconds,
+        summary.steps,
+        summary.samples as f64 / 1e6,
+        summary.threads
+    );
+    let report = evaluate(&field, &volume, &EvalSettings { band_m: settings.band_m, ..Default::default() });
+    print!("{}", report.table());
+    let info = neural_field::artifact::ModelInfo {
+        field: field_ref,
+        source_scan_sha256,
+        accuracy: Some(report.accuracy()),
+    };
+    let manifest = neural_field::save_model(&args.out, &field, &info)?;
+    let eval_path = args.out.join("eval.json");
+    std::fs::write(&eval_path, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("cannot write {}", eval_path.display()))?;
+    println!(
+        "wrote    {} ({} for {}, weights {:.2} MB, sha256 {})",
+        args.out.display(),
+        neural_field::artifact::MANIFEST_FILE,
+        manifest.field,
+        manifest.payloads[0].size_bytes as f64 / 1e6,
+        &manifest.payloads[0].sha256[..16]
+    );
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let (field, manifest) = neural_field::load_model(&args.model)?;
+    let volume = read_sdf(&args.sdf)?;
+    if let Some(hash) = &volume.source_scan_sha256 {
+        if *hash != manifest.source_scan_sha256 {
+            println!("note     the model was built from scan {} but the volume comes from scan {}", &manifest.source_scan_sha256[..16], &hash[..16]);
+        }
+    }
+    anyhow::ensure!(args.band_mm.is_finite() && args.band_mm > 0.0, "--band-mm must be positive, got {}", args.band_mm);
+    let report = evaluate(&field, &volume, &EvalSettings { band_m: args.band_mm * 1e-3, off_grid_points: args.off_grid, seed: 7 });
+    print!("{}", report.table());
+    let path = args.json.unwrap_or_else(|| args.model.join("eval.json"));
+    std::fs::write(&path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    println!("wrote    {} ({:.1} s)", path.display(), report.seconds);
+    Ok(())
+}
+
+fn query(args: QueryArgs) -> anyhow::Result<()> {
+    let (field, _) = neural_field::load_model(&args.model)?;
+    let points = if args.points.as_os_str() == "-" {
+        read_points(std::io::stdin().lock(), "stdin")?
+    } else {
+        let file = std::fs::File::open(&args.points).with_context(|| format!("cannot open {}", args.points.display()))?;
+        read_points(std::io::BufReader::new(file), &args.points.display().to_string())?
+    };
+    match &args.out {
+        Some(path) => {
+            let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+            write_answers(&field, &points, std::io::BufWriter::new(file))
+        }
+        None => write_answers(&field, &points, std::io::stdout().lock()),
+    }
 }

@@ -1,0 +1,149 @@
+//! Field benchmark: training time to the accuracy target, model size, Table I and the
+//! 32-point query latency, for the fast model, the reference MLP (same wall-clock
+//! budget) and the grid field, on CThead and on the large phantom.
+//!
+//! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp]`
+//! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
+//! `TF_FINE_MM`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use ct_volume::Volume;
+use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::fast::FastConfig;
+use neural_field::reference::MlpConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::{AnyField, DistanceField, SdfVolume};
+
+fn env<T: std::str::FromStr>(name: &str) -> Option<T> {
+    std::env::var(name).ok().and_then(|v| v.parse().ok())
+}
+
+fn load(which: &str) -> SdfVolume {
+    let scan = match which {
+        "phantom" => head_phantom(&PhantomSettings::large()),
+        "cthead" => {
+            let path = ct_volume::sample_data::require("cthead.nii.gz").expect("cthead.nii.gz is needed");
+            ct_volume::load_scan(&path).unwrap().0
+        }
+        file => ct_volume::load_scan(&PathBuf::from(file)).unwrap().0,
+    };
+    let (mask, _) = air_mask(&scan, &MaskSettings::default());
+    let spacing = scan.affine.spacing();
+    let data = distance_transform::signed_distance(&mask.data, mask.dims, spacing, distance_transform::Metric::Boundary)
+        .unwrap();
+    SdfVolume::new(Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+}
+
+fn fast_config() -> FastConfig {
+    let mut c = FastConfig::default();
+    if let Some(v) = env("TF_LEVELS") {
+        c.encoding.levels = v;
+    }
+    if let Some(v) = env("TF_FEATURES") {
+        c.encoding.features_per_level = v;
+    }
+    if let Some(v) = env("TF_LOG2T") {
+        c.encoding.log2_table_size = v;
+    }
+    if let Some(v) = env::<f64>("TF_COARSE_MM") {
+        c.encoding.coarsest_cell_m = v * 1e-3;
+    }
+    if let Some(v) = env::<f64>("TF_FINE_MM") {
+        c.encoding.finest_cell_m = v * 1e-3;
+    }
+    if let Some(v) = env("TF_HIDDEN") {
+        c.hidden_width = v;
+    }
+    if let Some(v) = env("TF_LAYERS") {
+        c.hidden_layers = v;
+    }
+    c
+}
+
+/// 32 points along a 10 cm stick through the band, as the follower queries them.
+fn stick_points(volume: &SdfVolume) -> Vec<[f64; 3]> {
+    let band = volume.band_voxels(0.01);
+    let centre = volume.voxel_of(band[band.len() / 2] as usize);
+    let c = volume.position(centre.map(|v| v as f64));
+    (0..32).map(|i| [c[0], c[1], c[2] + (i as f64 / 31.0 - 0.5) * 0.1]).collect()
+}
+
+fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64, f64) {
+    let mut d = vec![0.0; points.len()];
+    let mut g = vec![[0.0; 3]; points.len()];
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats / 10 {
+        field.query(points, &mut d, &mut g).unwrap();
+    }
+    for _ in 0..repeats {
+        let t = Instant::now();
+        field.query(points, &mut d, &mut g).unwrap();
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+        std::hint::black_box(&d);
+    }
+    times.sort_by(f64::total_cmp);
+    (times[times.len() / 2], times[(times.len() * 99) / 100])
+}
+
+fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeats: usize) {
+    let eval = evaluate(field, volume, &EvalSettings::default());
+    let (median, p99) = query_latency(field, &stick_points(volume), repeats);
+    println!("--- {name}: trained {train_s:.1} s; query 32 points median {median:.2} us, p99 {p99:.2} us");
+    print!("{}", eval.table());
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let which = args.iter().find(|a| !a.starts_with("--") && a.parse::<f64>().is_err()).cloned().unwrap_or("cthead".into());
+    let budget = args
+        .iter()
+        .position(|a| a == "--budget")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(60.0);
+    let skip_mlp = args.iter().any(|a| a == "--skip-mlp");
+    let start = Instant::now();
+    let volume = load(&which);
+    let band = volume.band_voxels(0.02).len();
+    println!(
+        "{which}: {:?} voxels, spacing {:?} mm, {band} band voxels (air within 20 mm); prepared in {:.1} s; {} threads",
+        volume.dims,
+        volume.spacing.map(|s| s * 1e3),
+        start.elapsed().as_secs_f64(),
+        rayon::current_num_threads()
+    );
+    let mut settings = TrainSettings { budget: Duration::from_secs_f64(budget), ..Default::default() };
+    if let Some(b) = env("TF_BATCH") {
+        settings.batch = b;
+    }
+    settings.learning_rate = env("TF_LR");
+    let config = fast_config();
+    println!("fast model: {config:?}");
+    let mut last = 0.0;
+    let (fast, summary) = train(&volume, &ModelChoice::Fast(config), &settings, |p| {
+        let t = p.elapsed.as_secs_f64();
+        if t - last >= 5.0 {
+            last = t;
+            let v = p.validation;
+            println!(
+                "  {t:5.1} s step {:6} loss {:.4} mm^2  validation mean {:.3} max {:.3} voxel, gradient {:.4}",
+                p.step, p.loss_mm2, v.distance_mean_voxels, v.distance_max_voxels, v.gradient_mean
+            );
+        }
+    })
+    .unwrap();
+    println!("fast model stopped: {:?} after {:.1} s, {} steps, {} samples", summary.stop, summary.seconds, summary.steps, summary.samples);
+    report("fast", &fast, &volume, summary.seconds, 20_000);
+    if !skip_mlp {
+        let mlp_settings = TrainSettings { batch: 4096, learning_rate: None, ..settings.clone() };
+        let (mlp, s) = train(&volume, &ModelChoice::Mlp(MlpConfig::default()), &mlp_settings, |_| {}).unwrap();
+        println!("reference MLP: {} steps, {} samples in {:.1} s", s.steps, s.samples, s.seconds);
+        report("mlp 4x512", &mlp, &volume, s.seconds, 200);
+    }
+    let (grid, _) = train(&volume, &ModelChoice::Grid, &settings, |_| {}).unwrap();
+    report("grid", &grid, &volume, 0.0, 20_000);
+}

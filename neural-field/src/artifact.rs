@@ -1,0 +1,417 @@
+//! Model artifacts: `weights.safetensors` beside `manifest.json` (DESIGN.md), and the
+//! one type that holds whichever model a folder contains.
+//!
+//! Tensor names (all `F32`, row-major, PyTorch's layouts; a model trained elsewhere
+//! with these names and the manifest's hyper-parameters loads unchanged):
+//! - fast: `encoding.level{l}` `[entries, features_per_level]` for each level `l`
+//!   (dense levels index vertex `i + (cx+1) (j + (cy+1) k)`, hashed ones
+//!   `(i ^ j*2654435761 ^ k*805459861) mod entries`, see [`crate::encoding`]), and
+//!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for the head's linear
+//!   layers `n = 0, 1, ..` (ReLU between them). The input is `(p - min) / (max - min)`.
+//! - mlp: `mlp.{n}.weight`, `mlp.{n}.bias`; the input is `2 (p - min) / (max - min) - 1`.
+//! - grid: `grid.distance` `[nz, ny, nx]`, metres.
+//!
+//! Every model's output times `output_scale_m` is the distance in metres.
+//! Loading checks every payload's size and sha256 against the manifest before parsing
+//! it; the signature is the field store's to check.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use proto::{FieldAccuracy, FieldManifest, FieldRef, ModelKind, ModelSpec, PayloadDigest, Validate, ValidationContext};
+use safetensors::{tensor::TensorView, Dtype, SafeTensors};
+
+use crate::encoding::EncodingConfig;
+use crate::fast::{FastConfig, FastField};
+use crate::mlp::Mlp;
+use crate::reference::{MlpConfig, MlpField};
+use crate::{Bounds, DistanceField, GridField, SdfVolume};
+
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// Any of the three models.
+#[derive(Debug, Clone)]
+pub enum AnyField {
+    Fast(FastField),
+    Mlp(MlpField),
+    Grid(GridField),
+}
+
+impl AnyField {
+    pub fn kind(&self) -> ModelKind {
+        match self {
+            AnyField::Fast(_) => ModelKind::Fast,
+            AnyField::Mlp(_) => ModelKind::Mlp,
+            AnyField::Grid(_) => ModelKind::Grid,
+        }
+    }
+
+    /// Bytes of parameters in memory (f32).
+    pub fn parameter_bytes(&self) -> usize {
+        match self {
+            AnyField::Fast(f) => f.parameter_bytes(),
+            AnyField::Mlp(f) => f.parameter_bytes(),
+            AnyField::Grid(f) => f.parameter_bytes(),
+        }
+    }
+
+    /// The manifest's model description.
+    pub fn spec(&self) -> ModelSpec {
+        let mut p = BTreeMap::new();
+        match self {
+            AnyField::Fast(f) => {
+                let e = f.config.encoding;
+                p.insert("levels".into(), e.levels as f64);
+                p.insert("features_per_level".into(), e.features_per_level as f64);
+                p.insert("log2_table_size".into(), e.log2_table_size as f64);
+                p.insert("coarsest_cell_m".into(), e.coarsest_cell_m);
+                p.insert("finest_cell_m".into(), e.finest_cell_m);
+                p.insert("hidden_width".into(), f.config.hidden_width as f64);
+                p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
+                p.insert("output_scale_m".into(), f.config.output_scale_m);
+            }
+            AnyField::Mlp(f) => {
+                p.insert("hidden_width".into(), f.config.hidden_width as f64);
+                p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
+                p.insert("output_scale_m".into(), f.config.output_scale_m);
+            }
+            AnyField::Grid(f) => {
+                for (a, name) in ["nx", "ny", "nz"].into_iter().enumerate() {
+                    p.insert(name.into(), f.volume.dims[a] as f64);
+                }
+            }
+        }
+        ModelSpec { kind: self.kind(), hyper_parameters: p }
+    }
+
+    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        fn mlp_tensors<'a>(out: &mut Vec<(String, Vec<usize>, &'a [f32])>, prefix: &str, mlp: &'a Mlp) {
+            for l in 0..mlp.layers() {
+                let (w, b) = mlp.offsets(l);
+                let (n_in, n_out) = (mlp.sizes[l], mlp.sizes[l + 1]);
+                out.push((format!("{prefix}.{l}.weight"), vec![n_out, n_in], &mlp.params[w..b]));
+                out.push((format!("{prefix}.{l}.bias"), vec![n_out], &mlp.params[b..b + n_out]));
+            }
+        }
+        let mut out = Vec::new();
+        match self {
+            AnyField::Fast(f) => {
+                let per = f.config.encoding.features_per_level;
+                for (l, level) in f.encoding.levels.iter().enumerate() {
+                    out.push((format!("encoding.level{l}"), vec![level.entries as usize, per], f.encoding.level_params(l)));
+                }
+                mlp_tensors(&mut out, "head", &f.head);
+            }
+            AnyField::Mlp(f) => mlp_tensors(&mut out, "mlp", &f.mlp),
+            AnyField::Grid(f) => {
+                let [nx, ny, nz] = f.volume.dims;
+                out.push(("grid.distance".into(), vec![nz, ny, nx], &f.volume.data[..]));
+            }
+        }
+        out
+    }
+}
+
+impl DistanceField for AnyField {
+    fn bounds(&self) -> Bounds {
+        match self {
+            AnyField::Fast(f) => f.bounds(),
+            AnyField::Mlp(f) => f.bounds(),
+            AnyField::Grid(f) => f.bounds(),
+        }
+    }
+
+    #[inline]
+    fn eval_inside(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
+        match self {
+            AnyField::Fast(f) => f.eval_inside(p),
+            AnyField::Mlp(f) => f.eval_inside(p),
+            AnyField::Grid(f) => f.eval_inside(p),
+        }
+    }
+}
+
+/// Why a model folder cannot be written or used.
+#[derive(Debug, thiserror::Error)]
+pub enum ArtifactError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a field manifest: {detail}")]
+    Manifest { path: PathBuf, detail: String },
+    #[error("{path}: the manifest lists no payload named {WEIGHTS_FILE}")]
+    NoWeights { path: PathBuf },
+    #[error("{path}: {found} bytes with sha256 {found_sha256}, but the manifest says {expected} bytes with sha256 {expected_sha256}")]
+    Digest { path: PathBuf, found: u64, found_sha256: String, expected: u64, expected_sha256: String },
+    #[error("{path}: {detail}")]
+    Weights { path: PathBuf, detail: String },
+}
+
+/// What a manifest says besides the model itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    pub field: FieldRef,
+    pub source_scan_sha256: String,
+    pub accuracy: Option<FieldAccuracy>,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ArtifactError + '_ {
+    move |source| ArtifactError::Io { path: path.to_owned(), source }
+}
+
+/// Writes `weights.safetensors` and `manifest.json` (unsigned) into `dir`, creating it.
+/// The manifest is written last, through a temporary file and a rename, so a folder
+/// with a manifest always has the weights it describes.
+pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<FieldManifest, ArtifactError> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let weights_path = dir.join(WEIGHTS_FILE);
+    let tensors = field.tensors();
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .map(|(name, shape, data)| {
+            let view = TensorView::new(Dtype::F32, shape.clone(), bytemuck_f32(data)).expect("shape matches data");
+            (name.clone(), view)
+        })
+        .collect();
+    let bytes = safetensors::serialize(views, None)
+        .map_err(|e| ArtifactError::Weights { path: weights_path.clone(), detail: e.to_string() })?;
+    write_atomically(&weights_path, &bytes)?;
+    let manifest = FieldManifest {
+        schema_version: proto::validate::MANIFEST_SCHEMA_VERSION,
+        field: info.field.clone(),
+        source_scan_sha256: info.source_scan_sha256.clone(),
+        frame: "patient".into(),
+        bounds: field.bounds().to_aabb(),
+        model: field.spec(),
+        accuracy: info.accuracy,
+        payloads: vec![PayloadDigest { name: WEIGHTS_FILE.into(), sha256: sha256_hex(&bytes), size_bytes: bytes.len() as u64 }],
+        created_ns: proto::validate::wall_clock_ns(),
+        signature: None,
+    };
+    write_manifest(dir, &manifest)?;
+    Ok(manifest)
+}
+
+/// Writes `manifest.json` into `dir` (pretty JSON, through a rename).
+pub fn write_manifest(dir: &Path, manifest: &FieldManifest) -> Result<(), ArtifactError> {
+    let path = dir.join(MANIFEST_FILE);
+    let mut json = serde_json::to_vec_pretty(manifest).expect("manifests serialise");
+    json.push(b'\n');
+    write_atomically(&path, &json)
+}
+
+fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), ArtifactError> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// Reads and validates `dir/manifest.json`.
+pub fn read_manifest(dir: &Path) -> Result<FieldManifest, ArtifactError> {
+    let path = dir.join(MANIFEST_FILE);
+    let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+    let manifest: FieldManifest = serde_json::from_slice(&bytes)
+        .map_err(|e| ArtifactError::Manifest { path: path.clone(), detail: e.to_string() })?;
+    let ctx = ValidationContext { limits: Default::default(), now_ns: proto::validate::wall_clock_ns() };
+    manifest.validate(&ctx).map_err(|e| ArtifactError::Manifest { path, detail: e.to_string() })
+}
+
+/// Loads the model in `dir`, checking the weights against the manifest's digest.
+pub fn load_model(dir: &Path) -> Result<(AnyField, FieldManifest), ArtifactError> {
+    let manifest = read_manifest(dir)?;
+    let path = dir.join(WEIGHTS_FILE);
+    let digest = manifest
+        .payloads
+        .iter()
+        .find(|p| p.name == WEIGHTS_FILE)
+        .ok_or_else(|| ArtifactError::NoWeights { path: dir.join(MANIFEST_FILE) })?;
+    let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+    let found_sha256 = sha256_hex(&bytes);
+    if bytes.len() as u64 != digest.size_bytes || found_sha256 != digest.sha256 {
+        return Err(ArtifactError::Digest {
+            path,
+            found: bytes.len() as u64,
+            found_sha256,
+            expected: digest.size_bytes,
+            expected_sha256: digest.sha256.clone(),
+        });
+    }
+    let field = field_from_weights(&manifest, &bytes).map_err(|detail| ArtifactError::Weights { path, detail })?;
+    Ok((field, manifest))
+}
+
+/// Builds a model from its manifest and the bytes of its safetensors file.
+pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyField, String> {
+    let tensors = SafeTensors::deserialize(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
+    let bounds = Bounds::from_aabb(&manifest.bounds);
+    let params = &manifest.model.hyper_parameters;
+    let number = |name: &str| params.get(name).copied().ok_or_else(|| format!("hyper-parameter `{name}` is missing"));
+    let count = |name: &str| {
+        let v = number(name)?;
+        if v.fract() == 0.0 && (0.0..=1e9).contains(&v) {
+            Ok(v as usize)
+        } else {
+            Err(format!("hyper-parameter `{name}` must be a whole number, got {v}"))
+        }
+    };
+    let tensor = |name: &str, shape: &[usize]| -> Result<Vec<f32>, String> {
+        let t = tensors.tensor(name).map_err(|_| format!("tensor `{name}` is missing"))?;
+        if t.dtype() != Dtype::F32 {
+            return Err(format!("tensor `{name}` is {:?}, expected F32", t.dtype()));
+        }
+        if t.shape() != shape {
+            return Err(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape()));
+        }
+        let values: Vec<f32> =
+            t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(format!("tensor `{name}` holds a non-finite value at element {i}"));
+        }
+        Ok(values)
+    };
+    let read_mlp = |prefix: &str, mlp: &mut Mlp| -> Result<(), String> {
+        for l in 0..mlp.layers() {
+            let (n_in, n_out) = (mlp.sizes[l], mlp.sizes[l + 1]);
+            let (w, b) = mlp.offsets(l);
+            mlp.params[w..b].copy_from_slice(&tensor(&format!("{prefix}.{l}.weight"), &[n_out, n_in])?);
+            mlp.params[b..b + n_out].copy_from_slice(&tensor(&format!("{prefix}.{l}.bias"), &[n_out])?);
+        }
+        Ok(())
+    };
+    match manifest.model.kind {
+        ModelKind::Fast => {
+            let config = FastConfig {
+                encoding: EncodingConfig {
+                    levels: count("levels")?,
+                    features_per_level: count("features_per_level")?,
+                    log2_table_size: count("log2_table_size")? as u32,
+                    coarsest_cell_m: number("coarsest_cell_m")?,
+                    finest_cell_m: number("finest_cell_m")?,
+                },
+                hidden_width: count("hidden_width")?,
+                hidden_layers: count("hidden_layers")?,
+                output_scale_m: number("output_scale_m")?,
+            };
+            config.validate()?;
+            let mut field = FastField::new(config, bounds);
+            let per = config.encoding.features_per_level;
+            for l in 0..field.encoding.levels.len() {
+                let level = field.encoding.levels[l];
+                let values = tensor(&format!("encoding.level{l}"), &[level.entries as usize, per])?;
+                field.encoding.params[level.offset..level.offset + values.len()].copy_from_slice(&values);
+            }
+            read_mlp("head", &mut field.head)?;
+            Ok(AnyField::Fast(field))
+        }
+        ModelKind::Mlp => {
+            let config = MlpConfig {
+                hidden_width: count("hidden_width")?,
+                hidden_layers: count("hidden_layers")?,
+                output_scale_m: number("output_scale_m")?,
+            };
+            config.validate()?;
+            let mut field = MlpField::new(config, bounds);
+            read_mlp("mlp", &mut field.mlp)?;
+            Ok(AnyField::Mlp(field))
+        }
+        ModelKind::Grid => {
+            let dims = [count("nx")?, count("ny")?, count("nz")?];
+            if dims.iter().any(|&n| !(2..=ct_volume::nifti_io::MAX_AXIS).contains(&n)) {
+                return Err(format!("grid dimensions {dims:?} must be 2..={} per axis", ct_volume::nifti_io::MAX_AXIS));
+            }
+            let data = tensor("grid.distance", &[dims[2], dims[1], dims[0]])?;
+            let extent = bounds.extent();
+            let spacing = [0, 1, 2].map(|a| extent[a] / (dims[a] - 1) as f64);
+            let volume = ct_volume::Volume { dims, data, affine: ct_volume::Affine::diagonal(spacing, bounds.min) };
+            let volume = SdfVolume::new(volume, Some(manifest.source_scan_sha256.clone())).map_err(|e| e.to_string())?;
+            Ok(AnyField::Grid(GridField::new(volume)))
+        }
+    }
+}
+
+fn bytemuck_f32(data: &[f32]) -> &[u8] {
+    // SAFETY: f32 has no padding and every bit pattern is a valid u8; the slice covers
+    // exactly the same memory. safetensors stores little-endian, as every target we
+    // build for is.
+    unsafe { std::slice::from_raw_parts(data.as_ptr().cast::<u8>(), std::mem::size_of_val(data)) }
+}
+
+/// Lower-case hex sha256.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    ct_volume::sha256_hex(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sdf_volume::tests::sphere;
+    use rand::SeedableRng;
+
+    fn info() -> ModelInfo {
+        ModelInfo {
+            field: FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 1 },
+            source_scan_sha256: "ab".repeat(32),
+            accuracy: None,
+        }
+    }
+
+    fn fast_field() -> AnyField {
+        let v = sphere(10, 0.002, 0.006);
+        let config = FastConfig {
+            encoding: EncodingConfig {
+                levels: 3,
+                features_per_level: 2,
+                log2_table_size: 10,
+                coarsest_cell_m: 0.01,
+                finest_cell_m: 0.001,
+            },
+            hidden_width: 8,
+            hidden_layers: 1,
+            output_scale_m: 0.02,
+        };
+        let mut f = FastField::new(config, v.bounds());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        f.encoding.initialise(&mut rng);
+        f.head.initialise(&mut rng);
+        AnyField::Fast(f)
+    }
+
+    #[test]
+    fn every_model_kind_round_trips_through_its_folder() {
+        let mut mlp = MlpField::new(MlpConfig { hidden_width: 16, hidden_layers: 2, output_scale_m: 0.02 }, sphere(8, 0.002, 0.005).bounds());
+        mlp.mlp.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        let grid = AnyField::Grid(GridField::new(sphere(9, 0.002, 0.005)));
+        for field in [fast_field(), AnyField::Mlp(mlp), grid] {
+            let dir = tempfile::tempdir().unwrap();
+            let written = save_model(dir.path(), &field, &info()).unwrap();
+            let (loaded, manifest) = load_model(dir.path()).unwrap();
+            assert_eq!(manifest, written);
+            let p = [0.001, -0.002, 0.0015];
+            assert_eq!(loaded.eval_inside(p), field.eval_inside(p), "{:?}", field.kind());
+        }
+    }
+
+    #[test]
+    fn a_tampered_payload_is_refused_with_both_digests() {
+        let dir = tempfile::tempdir().unwrap();
+        save_model(dir.path(), &fast_field(), &info()).unwrap();
+        let path = dir.path().join(WEIGHTS_FILE);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 1;
+        std::fs::write(&path, bytes).unwrap();
+        let err = load_model(dir.path()).unwrap_err();
+        assert!(matches!(err, ArtifactError::Digest { .. }), "{err}");
+        assert!(err.to_string().contains("but the manifest says"), "{err}");
+    }
+
+    #[test]
+    fn weights_with_the_wrong_shape_name_the_tensor() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut manifest = save_model(dir.path(), &fast_field(), &info()).unwrap();
+        manifest.model.hyper_parameters.insert("hidden_width".into(), 9.0);
+        let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE)).unwrap();
+        let err = field_from_weights(&manifest, &bytes).unwrap_err();
+        assert!(err.contains("head.0.weight") && err.contains("[9,"), "{err}");
+    }
+}

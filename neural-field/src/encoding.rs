@@ -1,0 +1,349 @@
+//! The multiresolution feature-grid encoding of the fast model: `L` levels of feature
+//! vectors on the vertices of regular grids from coarse to fine, trilinearly
+//! interpolated. A level whose vertices fit its table is stored densely (every vertex
+//! its own entry); finer levels share a table of `2^log2_table_size` entries through a
+//! spatial hash (Instant-NGP's). Cells are cubes in metres, so anisotropic scans get
+//! the same resolution along every axis.
+//!
+//! Hand-written: no Rust tensor crate has a hash-grid encoding, and expressing the
+//! gather of 8 corners x L levels as generic tensor ops costs more than the whole
+//! query budget (the issue measured >= 1.6 ms per 32-point query in burn and candle
+//! for a plain MLP). Here a point's encoding and its Jacobian are a few hundred
+//! multiply-adds on data that stays in cache.
+
+/// Shape of the encoding.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EncodingConfig {
+    /// Number of resolution levels (1..=32).
+    pub levels: usize,
+    /// Features stored per vertex and level (1..=8).
+    pub features_per_level: usize,
+    /// Entries per level table are at most `2^log2_table_size` (10..=24).
+    pub log2_table_size: u32,
+    /// Edge of a cell of the coarsest level, metres.
+    pub coarsest_cell_m: f64,
+    /// Edge of a cell of the finest level, metres.
+    pub finest_cell_m: f64,
+}
+
+/// Largest number of encoded features (levels x features per level).
+pub const MAX_FEATURES: usize = 64;
+
+impl EncodingConfig {
+    pub fn features(&self) -> usize {
+        self.levels * self.features_per_level
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=32).contains(&self.levels) {
+            return Err(format!("levels must be 1..=32, got {}", self.levels));
+        }
+        if !(1..=8).contains(&self.features_per_level) {
+            return Err(format!("features per level must be 1..=8, got {}", self.features_per_level));
+        }
+        if self.features() > MAX_FEATURES {
+            return Err(format!("levels x features per level must be at most {MAX_FEATURES}, got {}", self.features()));
+        }
+        if !(10..=24).contains(&self.log2_table_size) {
+            return Err(format!("log2 table size must be 10..=24, got {}", self.log2_table_size));
+        }
+        let ok = |v: f64| v.is_finite() && v > 0.0;
+        if !ok(self.coarsest_cell_m) || !ok(self.finest_cell_m) || self.finest_cell_m > self.coarsest_cell_m {
+            return Err(format!(
+                "cell sizes must be positive with finest <= coarsest, got {} m and {} m",
+                self.finest_cell_m, self.coarsest_cell_m
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One resolution level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Level {
+    /// Cells along each axis of the bounds.
+    pub cells: [u32; 3],
+    /// Table entries (vertices when dense).
+    pub entries: u32,
+    pub dense: bool,
+    /// Offset of the level's first feature in [`Encoding::params`].
+    pub offset: usize,
+}
+
+/// The encoding's levels and their feature tables.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Encoding {
+    pub config: EncodingConfig,
+    pub levels: Vec<Level>,
+    /// Every level's table, `entries x features_per_level`, level after level.
+    pub params: Vec<f32>,
+}
+
+/// The cell of a point on one level: its lower vertex and the position inside it.
+#[derive(Clone, Copy)]
+struct Cell {
+    base: [u32; 3],
+    t: [f32; 3],
+}
+
+impl Level {
+    #[inline(always)]
+    fn cell(&self, u: [f64; 3]) -> Cell {
+        let mut base = [0u32; 3];
+        let mut t = [0f32; 3];
+        for a in 0..3 {
+            let n = self.cells[a];
+            let x = (u[a] * n as f64).clamp(0.0, n as f64);
+            // x >= 0, so truncation is floor (and avoids a libm call on baseline x86-64).
+            let f = (x as u32).min(n - 1);
+            base[a] = f;
+            t[a] = (x - f as f64) as f32;
+        }
+        Cell { base, t }
+    }
+
+    /// Table row of corner `c` (bit a set: upper vertex along axis a) of `cell`.
+    #[inline(always)]
+    fn row(&self, cell: &Cell, c: usize) -> usize {
+        let i = cell.base[0] + (c & 1) as u32;
+        let j = cell.base[1] + ((c >> 1) & 1) as u32;
+        let k = cell.base[2] + ((c >> 2) & 1) as u32;
+        let row = if self.dense {
+            i + (self.cells[0] + 1) * (j + (self.cells[1] + 1) * k)
+        } else {
+            (i ^ j.wrapping_mul(2_654_435_761) ^ k.wrapping_mul(805_459_861)) & (self.entries - 1)
+        };
+        row as usize
+    }
+}
+
+impl Encoding {
+    /// Levels laid out for a box of `extent` metres; features start at zero.
+    pub fn new(config: EncodingConfig, extent: [f64; 3]) -> Self {
+        let table = 1u64 << config.log2_table_size;
+        let mut levels = Vec::with_capacity(config.levels);
+        let mut offset = 0;
+        for l in 0..config.levels {
+            let fraction = if config.levels == 1 { 1.0 } else { l as f64 / (config.levels - 1) as f64 };
+            let cell = config.coarsest_cell_m * (config.finest_cell_m / config.coarsest_cell_m).powf(fraction);
+            let cells = extent.map(|e| ((e / cell).ceil() as u32).max(1));
+            let vertices: u64 = cells.iter().map(|&c| c as u64 + 1).product();
+            let dense = vertices <= table;
+            let entries = vertices.min(table) as u32;
+            levels.push(Level { cells, entries, dense, offset });
+            offset += entries as usize * config.features_per_level;
+        }
+        Self { config, levels, params: vec![0.0; offset] }
+    }
+
+    /// Encoding with the given tables (from an artifact); `None` if the sizes disagree.
+    pub fn with_params(config: EncodingConfig, extent: [f64; 3], params: Vec<f32>) -> Option<Self> {
+        let mut e = Self::new(config, extent);
+        (e.params.len() == params.len()).then(|| {
+            e.params = params;
+            e
+        })
+    }
+
+    /// Small uniform features, as Instant-NGP initialises them.
+    pub fn initialise(&mut self, rng: &mut impl rand::Rng) {
+        for p in &mut self.params {
+            *p = rng.random_range(-1e-4..1e-4);
+        }
+    }
+
+    /// The table of level `l`, `entries x features_per_level`.
+    pub fn level_params(&self, l: usize) -> &[f32] {
+        let level = &self.levels[l];
+        &self.params[level.offset..level.offset + level.entries as usize * self.config.features_per_level]
+    }
+
+    /// Features at normalised coordinates `u` (0..1 per axis of the bounds).
+    #[inline]
+    pub fn encode(&self, u: [f64; 3], features: &mut [f32]) {
+        match self.config.features_per_level {
+            1 => self.encode_f::<1, false>(u, features, &mut []),
+            2 => self.encode_f::<2, false>(u, features, &mut []),
+            4 => self.encode_f::<4, false>(u, features, &mut []),
+            f => self.encode_any::<false>(f, u, features, &mut []),
+        }
+    }
+
+    /// Features and their Jacobian with respect to `u` (row per feature).
+    #[inline]
+    pub fn encode_with_jacobian(&self, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
+        match self.config.features_per_level {
+            1 => self.encode_f::<1, true>(u, features, jacobian),
+            2 => self.encode_f::<2, true>(u, features, jacobian),
+            4 => self.encode_f::<4, true>(u, features, jacobian),
+            f => self.encode_any::<true>(f, u, features, jacobian),
+        }
+    }
+
+    /// The encoding for a fixed number of features per level, so the inner loops unroll.
+    #[inline(always)]
+    fn encode_f<const F: usize, const JACOBIAN: bool>(&self, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
+        for (l, level) in self.levels.iter().enumerate() {
+            let cell = level.cell(u);
+            let table = &self.params[level.offset..level.offset + level.entries as usize * F];
+            let [tx, ty, tz] = cell.t;
+            let wx = [1.0 - tx, tx];
+            let wy = [1.0 - ty, ty];
+            let wz = [1.0 - tz, tz];
+            let s = level.cells.map(|n| n as f32);
+            let mut f = [0f32; F];
+            let mut jac = [[0f32; 3]; F];
+            for c in 0..8 {
+                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
+                let row = level.row(&cell, c);
+                let values: &[f32; F] = table[row * F..row * F + F].try_into().expect("F values per row");
+                let w = wx[x] * wy[y] * wz[z];
+                for j in 0..F {
+                    f[j] += w * values[j];
+                }
+                if JACOBIAN {
+                    let sign = |b: usize, n: f32| if b == 1 { n } else { -n };
+                    let dw = [sign(x, s[0]) * wy[y] * wz[z], wx[x] * sign(y, s[1]) * wz[z], wx[x] * wy[y] * sign(z, s[2])];
+                    for j in 0..F {
+                        for a in 0..3 {
+                            jac[j][a] += dw[a] * values[j];
+                        }
+                    }
+                }
+            }
+            features[l * F..l * F + F].copy_from_slice(&f);
+            if JACOBIAN {
+                jacobian[l * F..l * F + F].copy_from_slice(&jac);
+            }
+        }
+    }
+
+    fn encode_any<const JACOBIAN: bool>(&self, f: usize, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
+        for (l, level) in self.levels.iter().enumerate() {
+            let cell = level.cell(u);
+            let table = &self.params[level.offset..level.offset + level.entries as usize * f];
+            let [tx, ty, tz] = cell.t;
+            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
+            let s = level.cells.map(|n| n as f32);
+            features[l * f..l * f + f].fill(0.0);
+            if JACOBIAN {
+                jacobian[l * f..l * f + f].fill([0.0; 3]);
+            }
+            for c in 0..8 {
+                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
+                let row = level.row(&cell, c);
+                let w = wx[x] * wy[y] * wz[z];
+                let sign = |b: usize, n: f32| if b == 1 { n } else { -n };
+                let dw = [sign(x, s[0]) * wy[y] * wz[z], wx[x] * sign(y, s[1]) * wz[z], wx[x] * wy[y] * sign(z, s[2])];
+                for j in 0..f {
+                    let v = table[row * f + j];
+                    features[l * f + j] += w * v;
+                    if JACOBIAN {
+                        for a in 0..3 {
+                            jacobian[l * f + j][a] += dw[a] * v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds d loss / d params for one point, given d loss / d features.
+    #[inline]
+    pub fn backward(&self, u: [f64; 3], d_features: &[f32], d_params: &mut [f32]) {
+        let f = self.config.features_per_level;
+        for (l, level) in self.levels.iter().enumerate() {
+            let cell = level.cell(u);
+            let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
+            let [tx, ty, tz] = cell.t;
+            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
+            let df = &d_features[l * f..(l + 1) * f];
+            for c in 0..8 {
+                let row = level.row(&cell, c);
+                let w = wx[c & 1] * wy[(c >> 1) & 1] * wz[c >> 2];
+                for (g, d) in table[row * f..row * f + f].iter_mut().zip(df) {
+                    *g += w * d;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn config() -> EncodingConfig {
+        EncodingConfig {
+            levels: 4,
+            features_per_level: 2,
+            log2_table_size: 10,
+            coarsest_cell_m: 0.02,
+            finest_cell_m: 0.002,
+        }
+    }
+
+    #[test]
+    fn coarse_levels_are_dense_and_fine_levels_hashed() {
+        let e = Encoding::new(config(), [0.1, 0.12, 0.08]);
+        assert!(e.levels[0].dense);
+        assert_eq!(e.levels[0].cells, [5, 6, 4]);
+        assert!(!e.levels[3].dense);
+        assert_eq!(e.levels[3].entries, 1024);
+        assert_eq!(e.params.len(), e.levels.iter().map(|l| l.entries as usize * 2).sum::<usize>());
+    }
+
+    #[test]
+    fn the_jacobian_matches_finite_differences() {
+        let mut e = Encoding::new(config(), [0.1, 0.12, 0.08]);
+        e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
+        for p in &mut e.params {
+            *p *= 1e4;
+        }
+        let u = [0.313, 0.577, 0.421];
+        let n = e.config.features();
+        let mut f = vec![0.0; n];
+        let mut jac = vec![[0.0; 3]; n];
+        e.encode_with_jacobian(u, &mut f, &mut jac);
+        let mut plain = vec![0.0; n];
+        e.encode(u, &mut plain);
+        assert_eq!(f, plain);
+        let h = 1e-5;
+        for a in 0..3 {
+            let (mut hi, mut lo) = (u, u);
+            hi[a] += h;
+            lo[a] -= h;
+            let (mut fh, mut fl) = (vec![0.0; n], vec![0.0; n]);
+            e.encode(hi, &mut fh);
+            e.encode(lo, &mut fl);
+            for j in 0..n {
+                let fd = (fh[j] - fl[j]) as f64 / (2.0 * h);
+                assert!((fd - jac[j][a] as f64).abs() < 1e-2 * (1.0 + fd.abs()), "feature {j} axis {a}: {fd} vs {}", jac[j][a]);
+            }
+        }
+    }
+
+    #[test]
+    fn backward_is_the_transpose_of_encode() {
+        let mut e = Encoding::new(config(), [0.1, 0.12, 0.08]);
+        e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(4));
+        let u = [0.7, 0.2, 0.9];
+        let n = e.config.features();
+        let d_features: Vec<f32> = (0..n).map(|j| j as f32 - 3.0).collect();
+        let mut d_params = vec![0.0; e.params.len()];
+        e.backward(u, &d_features, &mut d_params);
+        // <d_features, J_params * delta> == <backward(d_features), delta> for a random delta.
+        let delta: Vec<f32> = (0..e.params.len()).map(|i| ((i * 7919) % 13) as f32 - 6.0).collect();
+        let mut shifted = e.clone();
+        for (p, d) in shifted.params.iter_mut().zip(&delta) {
+            *p += d;
+        }
+        let (mut f0, mut f1) = (vec![0.0; n], vec![0.0; n]);
+        e.encode(u, &mut f0);
+        shifted.encode(u, &mut f1);
+        let lhs: f64 = (0..n).map(|j| (d_features[j] * (f1[j] - f0[j])) as f64).sum();
+        let rhs: f64 = d_params.iter().zip(&delta).map(|(g, d)| (g * d) as f64).sum();
+        assert!((lhs - rhs).abs() < 1e-3 * (1.0 + lhs.abs()), "{lhs} vs {rhs}");
+    }
+}

@@ -1,0 +1,233 @@
+//! Honest accuracy of a field against the exact distance volume (the source method's
+//! Table I): distance error (mean, p99, max; voxels and millimetres) and gradient error
+//! (norm of the difference to the volume's own gradient) on every air voxel of the
+//! evaluation band and on random off-grid points in it. Every value goes through the
+//! field's public query path.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::{AnyField, DistanceField, SdfVolume};
+
+/// What to evaluate on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalSettings {
+    /// The band: air voxels with `0 < d <= band_m`, metres.
+    pub band_m: f64,
+    /// Random points jittered off the band's voxels.
+    pub off_grid_points: usize,
+    pub seed: u64,
+}
+
+impl Default for EvalSettings {
+    fn default() -> Self {
+        Self { band_m: 0.02, off_grid_points: 200_000, seed: 7 }
+    }
+}
+
+/// Errors over one set of points.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ErrorStats {
+    pub points: u64,
+    pub distance_mean_m: f64,
+    pub distance_p99_m: f64,
+    pub distance_max_m: f64,
+    pub distance_mean_voxels: f64,
+    pub distance_p99_voxels: f64,
+    pub distance_max_voxels: f64,
+    pub gradient_mean: f64,
+    pub gradient_max: f64,
+}
+
+/// The evaluation table of one model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub model: proto::ModelKind,
+    pub parameter_bytes: u64,
+    /// Bytes of the distance volume as float32, for comparison.
+    pub volume_bytes: u64,
+    pub band_m: f64,
+    /// The voxel unit: the smallest voxel step, metres.
+    pub voxel_size_m: f64,
+    pub on_voxels: ErrorStats,
+    pub off_grid: ErrorStats,
+    pub seconds: f64,
+}
+
+impl EvalReport {
+    /// The manifest's accuracy record (the on-voxel figures).
+    pub fn accuracy(&self) -> proto::FieldAccuracy {
+        let s = &self.on_voxels;
+        proto::FieldAccuracy {
+            band_m: self.band_m,
+            voxel_size_m: self.voxel_size_m,
+            distance_mean_m: s.distance_mean_m,
+            distance_p99_m: s.distance_p99_m,
+            distance_max_m: s.distance_max_m,
+            gradient_mean: s.gradient_mean,
+            gradient_max: s.gradient_max,
+            points_evaluated: s.points,
+        }
+    }
+
+    /// The table as a person reads it.
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "model {:?}: {:.2} MB of parameters (distance volume {:.2} MB); band: air within {:.1} mm of the wall; 1 voxel = {:.3} mm\n",
+            self.model,
+            self.parameter_bytes as f64 / 1e6,
+            self.volume_bytes as f64 / 1e6,
+            self.band_m * 1e3,
+            self.voxel_size_m * 1e3
+        );
+        out += "points         count    distance mean / p99 / max (voxel)   (mm)                    gradient mean / max\n";
+        for (name, s) in [("band voxels", &self.on_voxels), ("off-grid", &self.off_grid)] {
+            out += &format!(
+                "{name:<12} {:>9}    {:.3} / {:.3} / {:.3}               {:.3} / {:.3} / {:.3}     {:.3} / {:.3}\n",
+                s.points,
+                s.distance_mean_voxels,
+                s.distance_p99_voxels,
+                s.distance_max_voxels,
+                s.distance_mean_m * 1e3,
+                s.distance_p99_m * 1e3,
+                s.distance_max_m * 1e3,
+                s.gradient_mean,
+                s.gradient_max
+            );
+        }
+        out
+    }
+}
+
+/// Evaluates `field` against `volume`.
+pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -> EvalReport {
+    let start = std::time::Instant::now();
+    let band = volume.band_voxels(settings.band_m);
+    let voxel = volume.voxel_size();
+    let on_voxels = stats(
+        &band,
+        |&index| {
+            let [i, j, k] = volume.voxel_of(index as usize);
+            let ijk = [i as f64, j as f64, k as f64];
+            (ijk, volume.data[index as usize] as f64, volume.voxel_gradient(i, j, k))
+        },
+        field,
+        volume,
+        voxel,
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let max = volume.dims.map(|n| (n - 1) as f64);
+    let off: Vec<[f64; 3]> = if band.is_empty() {
+        Vec::new()
+    } else {
+        (0..settings.off_grid_points)
+            .map(|_| {
+                let v = volume.voxel_of(band[rng.random_range(0..band.len())] as usize);
+                [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
+            })
+            .collect()
+    };
+    let off_grid = stats(
+        &off,
+        |&ijk| (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)),
+        field,
+        volume,
+        voxel,
+    );
+    EvalReport {
+        model: field.kind(),
+        parameter_bytes: field.parameter_bytes() as u64,
+        volume_bytes: (volume.data.len() * 4) as u64,
+        band_m: settings.band_m,
+        voxel_size_m: voxel,
+        on_voxels,
+        off_grid,
+        seconds: start.elapsed().as_secs_f64(),
+    }
+}
+
+fn stats<T: Sync>(
+    points: &[T],
+    truth: impl Fn(&T) -> ([f64; 3], f64, [f64; 3]) + Sync,
+    field: &AnyField,
+    volume: &SdfVolume,
+    voxel: f64,
+) -> ErrorStats {
+    let errors: Vec<(f32, f32)> = points
+        .par_chunks(512)
+        .flat_map_iter(|chunk| {
+            let mut p = [[0.0; 3]; 512];
+            let mut d = [0.0; 512];
+            let mut g = [[0.0; 3]; 512];
+            let mut want = [(0.0, [0.0; 3]); 512];
+            for (n, item) in chunk.iter().enumerate() {
+                let (ijk, dt, gt) = truth(item);
+                p[n] = volume.position(ijk);
+                want[n] = (dt, gt);
+            }
+            let n = chunk.len();
+            field.query(&p[..n], &mut d[..n], &mut g[..n]).expect("band points are finite");
+            (0..n)
+                .map(|i| {
+                    let (dt, gt) = want[i];
+                    let ge = ((g[i][0] - gt[0]).powi(2) + (g[i][1] - gt[1]).powi(2) + (g[i][2] - gt[2]).powi(2)).sqrt();
+                    ((d[i] - dt).abs() as f32, ge as f32)
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let n = errors.len();
+    if n == 0 {
+        return ErrorStats {
+            points: 0,
+            distance_mean_m: 0.0,
+            distance_p99_m: 0.0,
+            distance_max_m: 0.0,
+            distance_mean_voxels: 0.0,
+            distance_p99_voxels: 0.0,
+            distance_max_voxels: 0.0,
+            gradient_mean: 0.0,
+            gradient_max: 0.0,
+        };
+    }
+    let mean = errors.iter().map(|e| e.0 as f64).sum::<f64>() / n as f64;
+    let max = errors.iter().map(|e| e.0 as f64).fold(0.0, f64::max);
+    let g_mean = errors.iter().map(|e| e.1 as f64).sum::<f64>() / n as f64;
+    let g_max = errors.iter().map(|e| e.1 as f64).fold(0.0, f64::max);
+    let mut distances: Vec<f32> = errors.iter().map(|e| e.0).collect();
+    let rank = ((n as f64 * 0.99).ceil() as usize).clamp(1, n) - 1;
+    let (_, p99, _) = distances.select_nth_unstable_by(rank, f32::total_cmp);
+    let p99 = *p99 as f64;
+    ErrorStats {
+        points: n as u64,
+        distance_mean_m: mean,
+        distance_p99_m: p99,
+        distance_max_m: max,
+        distance_mean_voxels: mean / voxel,
+        distance_p99_voxels: p99 / voxel,
+        distance_max_voxels: max / voxel,
+        gradient_mean: g_mean,
+        gradient_max: g_max,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sdf_volume::tests::sphere;
+    use crate::GridField;
+
+    #[test]
+    fn the_grid_field_is_exact_on_the_band_voxels() {
+        let v = sphere(24, 0.002, 0.018);
+        let field = AnyField::Grid(GridField::new(v.clone()));
+        let report = evaluate(&field, &v, &EvalSettings { band_m: 0.01, off_grid_points: 1000, seed: 1 });
+        assert!(report.on_voxels.points > 100);
+        assert!(report.on_voxels.distance_max_m < 1e-7, "{:?}", report.on_voxels);
+        assert_eq!(report.off_grid.points, 1000);
+        assert!(report.off_grid.distance_max_m < 1e-7);
+        assert!(report.table().contains("band voxels"));
+    }
+}

@@ -1,0 +1,145 @@
+//! The fast model, Telefield's default field: the multiresolution feature-grid encoding
+//! of the normalised point followed by a small ReLU head. Distance and gradient come
+//! from one forward pass and one analytic backward pass through the head and the
+//! encoding's Jacobian, all on the stack.
+
+use crate::encoding::{Encoding, EncodingConfig, MAX_FEATURES};
+use crate::mlp::Mlp;
+use crate::{Bounds, DistanceField};
+
+/// Shape of the fast model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FastConfig {
+    pub encoding: EncodingConfig,
+    /// Width of each hidden layer of the head (1..=64).
+    pub hidden_width: usize,
+    /// Hidden layers of the head (0..=3; 0 is a linear read-out of the features).
+    pub hidden_layers: usize,
+    /// The head's output is distance divided by this, metres.
+    pub output_scale_m: f64,
+}
+
+impl Default for FastConfig {
+    fn default() -> Self {
+        Self {
+            encoding: EncodingConfig {
+                levels: 16,
+                features_per_level: 2,
+                log2_table_size: 15,
+                coarsest_cell_m: 0.032,
+                finest_cell_m: 0.001,
+            },
+            hidden_width: 32,
+            hidden_layers: 1,
+            output_scale_m: 0.02,
+        }
+    }
+}
+
+impl FastConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        self.encoding.validate()?;
+        if !(1..=64).contains(&self.hidden_width) || self.hidden_layers > 3 {
+            return Err(format!(
+                "the head takes 0..=3 hidden layers of 1..=64 units, got {} x {}",
+                self.hidden_layers, self.hidden_width
+            ));
+        }
+        if !(self.output_scale_m.is_finite() && self.output_scale_m > 0.0) {
+            return Err(format!("output scale must be positive, got {} m", self.output_scale_m));
+        }
+        Ok(())
+    }
+}
+
+/// A trained (or loaded) fast model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FastField {
+    pub config: FastConfig,
+    pub bounds: Bounds,
+    pub encoding: Encoding,
+    pub head: Mlp,
+}
+
+impl FastField {
+    /// Untrained model over `bounds` (features and weights zero).
+    pub fn new(config: FastConfig, bounds: Bounds) -> Self {
+        let encoding = Encoding::new(config.encoding, bounds.extent());
+        let head = Mlp::new(config.encoding.features(), config.hidden_width, config.hidden_layers);
+        Self { config, bounds, encoding, head }
+    }
+
+    /// Bytes of model parameters (f32 feature tables and head).
+    pub fn parameter_bytes(&self) -> usize {
+        (self.encoding.params.len() + self.head.params.len()) * std::mem::size_of::<f32>()
+    }
+}
+
+impl DistanceField for FastField {
+    fn bounds(&self) -> Bounds {
+        self.bounds
+    }
+
+    #[inline]
+    fn eval_inside(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
+        let n = self.config.encoding.features();
+        let u = self.bounds.normalise(p);
+        let mut features = [0f32; MAX_FEATURES];
+        let mut jacobian = [[0f32; 3]; MAX_FEATURES];
+        self.encoding.encode_with_jacobian(u, &mut features[..n], &mut jacobian[..n]);
+        let mut d_features = [0f32; MAX_FEATURES];
+        let y = self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]);
+        let mut du = [0f64; 3];
+        for j in 0..n {
+            for a in 0..3 {
+                du[a] += (d_features[j] * jacobian[j][a]) as f64;
+            }
+        }
+        let scale = self.config.output_scale_m;
+        let extent = self.bounds.extent();
+        (y as f64 * scale, [0, 1, 2].map(|a| du[a] * scale / extent[a]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    pub(crate) fn small_config() -> FastConfig {
+        FastConfig {
+            encoding: EncodingConfig {
+                levels: 6,
+                features_per_level: 2,
+                log2_table_size: 12,
+                coarsest_cell_m: 0.02,
+                finest_cell_m: 0.002,
+            },
+            hidden_width: 16,
+            hidden_layers: 1,
+            output_scale_m: 0.02,
+        }
+    }
+
+    #[test]
+    fn the_analytic_gradient_matches_finite_differences() {
+        let bounds = Bounds { min: [-0.05, -0.04, -0.03], max: [0.05, 0.06, 0.04] };
+        let mut field = FastField::new(small_config(), bounds);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        field.encoding.initialise(&mut rng);
+        for p in &mut field.encoding.params {
+            *p *= 3e3;
+        }
+        field.head.initialise(&mut rng);
+        let p = [0.0123, 0.0211, -0.0047];
+        let (_, g) = field.eval_inside(p);
+        let h = 1e-7;
+        for a in 0..3 {
+            let (mut hi, mut lo) = (p, p);
+            hi[a] += h;
+            lo[a] -= h;
+            let fd = (field.eval_inside(hi).0 - field.eval_inside(lo).0) / (2.0 * h);
+            assert!((fd - g[a]).abs() < 2e-2 * (1.0 + fd.abs()), "axis {a}: {fd} vs {}", g[a]);
+        }
+    }
+}

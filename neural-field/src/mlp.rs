@@ -1,0 +1,351 @@
+//! A fully connected ReLU network with one linear output: the head of the fast model and
+//! the whole of the reference model. Batched forward/backward for training through
+//! `matrixmultiply`'s sgemm (the maintained GEMM kernel `ndarray` uses); a per-point
+//! forward with the input gradient for queries, on stack buffers, allocation-free.
+//!
+//! Weights follow PyTorch's `nn.Linear` layout (`[out, in]`, row-major) so a model
+//! trained there loads unchanged.
+
+use rand::Rng;
+
+/// Widest layer a query can evaluate on its stack buffers.
+pub const MAX_WIDTH: usize = 512;
+/// Most layers (hidden + output) a query can evaluate.
+pub const MAX_LAYERS: usize = 8;
+
+/// Layer sizes and all weights and biases in one flat vector (for the optimiser).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mlp {
+    /// `[inputs, hidden..., 1]`.
+    pub sizes: Vec<usize>,
+    /// Layer after layer: weight `[out, in]`, then bias `[out]`.
+    pub params: Vec<f32>,
+}
+
+impl Mlp {
+    /// `inputs -> hidden_layers x hidden_width -> 1`, zero parameters.
+    pub fn new(inputs: usize, hidden_width: usize, hidden_layers: usize) -> Self {
+        let mut sizes = vec![inputs];
+        sizes.extend(std::iter::repeat_n(hidden_width, hidden_layers));
+        sizes.push(1);
+        let count = sizes.windows(2).map(|w| w[1] * w[0] + w[1]).sum();
+        Self { sizes, params: vec![0.0; count] }
+    }
+
+    pub fn validate_shape(inputs: usize, hidden_width: usize, hidden_layers: usize) -> Result<(), String> {
+        if !(1..=MAX_WIDTH).contains(&inputs) || !(1..=MAX_WIDTH).contains(&hidden_width) {
+            return Err(format!("layer widths must be 1..={MAX_WIDTH}, got {inputs} inputs and {hidden_width} hidden"));
+        }
+        if hidden_layers + 1 > MAX_LAYERS {
+            return Err(format!("at most {} hidden layers, got {hidden_layers}", MAX_LAYERS - 1));
+        }
+        Ok(())
+    }
+
+    pub fn layers(&self) -> usize {
+        self.sizes.len() - 1
+    }
+
+    /// Offsets of layer `l`'s weight and bias in [`Self::params`].
+    pub fn offsets(&self, l: usize) -> (usize, usize) {
+        let mut at = 0;
+        for w in self.sizes.windows(2).take(l) {
+            at += w[1] * w[0] + w[1];
+        }
+        (at, at + self.sizes[l + 1] * self.sizes[l])
+    }
+
+    pub fn weight(&self, l: usize) -> &[f32] {
+        let (w, b) = self.offsets(l);
+        &self.params[w..b]
+    }
+
+    pub fn bias(&self, l: usize) -> &[f32] {
+        let (_, b) = self.offsets(l);
+        &self.params[b..b + self.sizes[l + 1]]
+    }
+
+    /// PyTorch's default `nn.Linear` initialisation: uniform in +-1/sqrt(fan_in).
+    pub fn initialise(&mut self, rng: &mut impl Rng) {
+        for l in 0..self.layers() {
+            let bound = 1.0 / (self.sizes[l] as f32).sqrt();
+            let (w, _) = self.offsets(l);
+            let n = self.sizes[l + 1] * (self.sizes[l] + 1);
+            for p in &mut self.params[w..w + n] {
+                *p = rng.random_range(-bound..bound);
+            }
+        }
+    }
+
+    /// Output and d output / d input for one input vector, allocation-free.
+    #[inline]
+    pub fn eval_with_input_gradient(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
+        // Stack buffers sized for small heads keep their zeroing cheap.
+        if self.sizes.iter().all(|&w| w <= 64) {
+            self.eval_sized::<64>(input, d_input)
+        } else {
+            self.eval_sized::<MAX_WIDTH>(input, d_input)
+        }
+    }
+
+    #[inline]
+    fn eval_sized<const W: usize>(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
+        let layers = self.layers();
+        // Post-activation values of every hidden layer, kept for the backward pass.
+        let mut acts = [[0f32; W]; MAX_LAYERS];
+        let mut at = 0;
+        for l in 0..layers {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let w = &self.params[at..at + n_in * n_out];
+            let b = &self.params[at + n_in * n_out..at + n_in * n_out + n_out];
+            at += n_in * n_out + n_out;
+            let (before, after) = acts.split_at_mut(l);
+            let x: &[f32] = if l == 0 { input } else { &before[l - 1][..n_in] };
+            let out = &mut after[0][..n_out];
+            for o in 0..n_out {
+                let z = b[o] + dot(&w[o * n_in..(o + 1) * n_in], x);
+                out[o] = if l + 1 < layers { z.max(0.0) } else { z };
+            }
+        }
+        let y = acts[layers - 1][0];
+        // Backward: g holds d y / d (pre-activation) of the layer above.
+        let mut g = [0f32; W];
+        let mut g_in = [0f32; W];
+        g[0] = 1.0;
+        for l in (0..layers).rev() {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let (w_at, _) = self.offsets(l);
+            let w = &self.params[w_at..w_at + n_in * n_out];
+            g_in[..n_in].fill(0.0);
+            for o in 0..n_out {
+                if g[o] != 0.0 {
+                    axpy(g[o], &w[o * n_in..(o + 1) * n_in], &mut g_in[..n_in]);
+                }
+            }
+            if l == 0 {
+                d_input.copy_from_slice(&g_in[..n_in]);
+            } else {
+                for i in 0..n_in {
+                    g[i] = if acts[l - 1][i] > 0.0 { g_in[i] } else { 0.0 };
+                }
+            }
+        }
+        y
+    }
+}
+
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight independent accumulators let the compiler keep a vector register busy.
+    let mut acc = [0f32; 8];
+    let chunks = a.len() / 8;
+    for c in 0..chunks {
+        for lane in 0..8 {
+            acc[lane] += a[c * 8 + lane] * b[c * 8 + lane];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for i in chunks * 8..a.len() {
+        s += a[i] * b[i];
+    }
+    s
+}
+
+#[inline(always)]
+fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
+
+/// Buffers for batched training of one [`Mlp`] on batches of up to `rows` inputs.
+pub struct BatchScratch {
+    rows: usize,
+    /// Post-activation output of each layer, `rows x width`.
+    acts: Vec<Vec<f32>>,
+    delta: Vec<f32>,
+    delta_below: Vec<f32>,
+}
+
+impl BatchScratch {
+    pub fn new(mlp: &Mlp, rows: usize) -> Self {
+        let widest = *mlp.sizes.iter().max().unwrap_or(&1);
+        Self {
+            rows,
+            acts: mlp.sizes[1..].iter().map(|&w| vec![0.0; rows * w]).collect(),
+            delta: vec![0.0; rows * widest],
+            delta_below: vec![0.0; rows * widest],
+        }
+    }
+
+    /// The network's outputs of the last [`Mlp::forward_batch`].
+    pub fn outputs(&self, rows: usize) -> &[f32] {
+        &self.acts[self.acts.len() - 1][..rows]
+    }
+}
+
+/// `c (m x n) = a (m x k) * b (k x n) + beta * c`, with explicit strides.
+#[allow(clippy::too_many_arguments)]
+fn gemm(m: usize, k: usize, n: usize, a: &[f32], a_strides: (isize, isize), b: &[f32], b_strides: (isize, isize), beta: f32, c: &mut [f32]) {
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    // SAFETY: the asserts above bound every element sgemm touches for these
+    // strides (a, b, c are dense row- or column-major views of those sizes).
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            a_strides.0,
+            a_strides.1,
+            b.as_ptr(),
+            b_strides.0,
+            b_strides.1,
+            beta,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+impl Mlp {
+    /// Forward pass of `rows` inputs (`rows x sizes[0]`, row-major) into `scratch`.
+    pub fn forward_batch(&self, input: &[f32], rows: usize, scratch: &mut BatchScratch) {
+        assert!(rows <= scratch.rows);
+        let layers = self.layers();
+        for l in 0..layers {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let (w_at, b_at) = self.offsets(l);
+            let (below, here) = scratch.acts.split_at_mut(l);
+            let x: &[f32] = if l == 0 { input } else { &below[l - 1] };
+            let out = &mut here[0];
+            // out = x * W^T: W is [out, in] row-major, so W^T has strides (1, in).
+            gemm(rows, n_in, n_out, x, (n_in as isize, 1), &self.params[w_at..b_at], (1, n_in as isize), 0.0, out);
+            let bias = &self.params[b_at..b_at + n_out];
+            for r in 0..rows {
+                let row = &mut out[r * n_out..(r + 1) * n_out];
+                for (v, b) in row.iter_mut().zip(bias) {
+                    *v += b;
+                    if l + 1 < layers {
+                        *v = v.max(0.0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Backward pass after [`Self::forward_batch`]: adds d loss / d params to `grads`
+    /// (same layout as [`Self::params`]) and, if asked, writes d loss / d input.
+    pub fn backward_batch(
+        &self,
+        input: &[f32],
+        rows: usize,
+        d_output: &[f32],
+        scratch: &mut BatchScratch,
+        grads: &mut [f32],
+        d_input: Option<&mut [f32]>,
+    ) {
+        let layers = self.layers();
+        scratch.delta[..rows].copy_from_slice(&d_output[..rows]);
+        let mut d_input = d_input;
+        for l in (0..layers).rev() {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let (w_at, b_at) = self.offsets(l);
+            let x: &[f32] = if l == 0 { input } else { &scratch.acts[l - 1] };
+            let delta = &scratch.delta[..rows * n_out];
+            // dW += delta^T (out x rows) * x (rows x in).
+            gemm(n_out, rows, n_in, delta, (1, n_out as isize), x, (n_in as isize, 1), 1.0, &mut grads[w_at..b_at]);
+            let db = &mut grads[b_at..b_at + n_out];
+            for r in 0..rows {
+                for (g, d) in db.iter_mut().zip(&delta[r * n_out..(r + 1) * n_out]) {
+                    *g += d;
+                }
+            }
+            if l == 0 && d_input.is_none() {
+                break;
+            }
+            // d x = delta (rows x out) * W (out x in).
+            let below = &mut scratch.delta_below[..rows * n_in];
+            gemm(rows, n_out, n_in, delta, (n_out as isize, 1), &self.params[w_at..b_at], (n_in as isize, 1), 0.0, below);
+            if l == 0 {
+                if let Some(d) = d_input.take() {
+                    d[..rows * n_in].copy_from_slice(below);
+                }
+                break;
+            }
+            let act = &scratch.acts[l - 1];
+            for (d, a) in below.iter_mut().zip(act) {
+                if *a <= 0.0 {
+                    *d = 0.0;
+                }
+            }
+            std::mem::swap(&mut scratch.delta, &mut scratch.delta_below);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn net() -> Mlp {
+        let mut m = Mlp::new(5, 16, 2);
+        m.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
+        m
+    }
+
+    #[test]
+    fn the_input_gradient_matches_finite_differences() {
+        let m = net();
+        let x = [0.3f32, -0.2, 0.5, 0.1, -0.7];
+        let mut g = [0.0; 5];
+        let y = m.eval_with_input_gradient(&x, &mut g);
+        for i in 0..5 {
+            let (mut hi, mut lo) = (x, x);
+            hi[i] += 1e-3;
+            lo[i] -= 1e-3;
+            let mut scratch = [0.0; 5];
+            let fd = (m.eval_with_input_gradient(&hi, &mut scratch) - m.eval_with_input_gradient(&lo, &mut scratch)) / 2e-3;
+            assert!((fd - g[i]).abs() < 1e-3, "input {i}: {fd} vs {}", g[i]);
+        }
+        assert!(y.is_finite());
+    }
+
+    #[test]
+    fn batched_and_per_point_passes_agree() {
+        let m = net();
+        let rows = 7;
+        let input: Vec<f32> = (0..rows * 5).map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0).collect();
+        let mut scratch = BatchScratch::new(&m, rows);
+        m.forward_batch(&input, rows, &mut scratch);
+        let ones = vec![1.0; rows];
+        let mut grads = vec![0.0; m.params.len()];
+        let mut d_input = vec![0.0; rows * 5];
+        m.backward_batch(&input, rows, &ones, &mut scratch, &mut grads, Some(&mut d_input));
+        for r in 0..rows {
+            let mut g = [0.0; 5];
+            let y = m.eval_with_input_gradient(&input[r * 5..(r + 1) * 5], &mut g);
+            assert!((y - scratch.outputs(rows)[r]).abs() < 1e-5);
+            for i in 0..5 {
+                assert!((g[i] - d_input[r * 5 + i]).abs() < 1e-5);
+            }
+        }
+        // The parameter gradient of the summed output, against a finite difference.
+        for &p in &[0usize, 40, 100, m.params.len() - 1] {
+            let mut plus = m.clone();
+            plus.params[p] += 1e-2;
+            let mut minus = m.clone();
+            minus.params[p] -= 1e-2;
+            let total = |net: &Mlp| {
+                let mut s = BatchScratch::new(net, rows);
+                net.forward_batch(&input, rows, &mut s);
+                s.outputs(rows).iter().map(|&v| v as f64).sum::<f64>()
+            };
+            let fd = (total(&plus) - total(&minus)) / 2e-2;
+            assert!((fd - grads[p] as f64).abs() < 1e-2 * (1.0 + fd.abs()), "param {p}: {fd} vs {}", grads[p]);
+        }
+    }
+}

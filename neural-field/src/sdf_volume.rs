@@ -1,0 +1,267 @@
+//! The exact signed distance volume a field is learned from and measured against:
+//! trilinear values and gradients off the grid, central-difference gradients on it, the
+//! evaluation band, and the NIfTI file the `field-store sdf` command writes.
+
+use std::path::Path;
+
+use ct_volume::{ScanError, Volume};
+
+use crate::Bounds;
+
+/// NIfTI description prefix that carries the source scan's hash: `field-store sdf`
+/// writes `sdf-mm sha256:<64 hex>` (the NIfTI `descrip` field holds 79 bytes).
+pub const SOURCE_HASH_PREFIX: &str = "sdf-mm sha256:";
+
+/// A signed distance volume in metres (positive in air) on an axis-aligned grid.
+#[derive(Debug, Clone)]
+pub struct SdfVolume {
+    pub dims: [usize; 3],
+    /// Metres, i fastest.
+    pub data: Vec<f32>,
+    /// Patient position of voxel (0, 0, 0), metres.
+    pub origin: [f64; 3],
+    /// Voxel step along each patient axis, metres.
+    pub spacing: [f64; 3],
+    /// sha256 of the scan the distances were computed from, when known.
+    pub source_scan_sha256: Option<String>,
+}
+
+/// Why a distance volume cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum SdfVolumeError {
+    #[error(transparent)]
+    Scan(#[from] ScanError),
+    #[error("the distance volume is {0:?} voxels; every axis needs at least 2")]
+    TooSmall([usize; 3]),
+    #[error("the distance volume's axes are not aligned with the patient axes")]
+    Oblique,
+    #[error("the distance volume holds a non-finite value at voxel {0:?}")]
+    NonFinite([usize; 3]),
+    #[error("the distance volume has no air voxel or no tissue voxel, so it has no wall")]
+    NoWall,
+}
+
+impl SdfVolume {
+    /// Takes a volume in metres on a canonical (axis-aligned, positive) grid.
+    pub fn new(volume: Volume<f32>, source_scan_sha256: Option<String>) -> Result<Self, SdfVolumeError> {
+        if volume.dims.iter().any(|&n| n < 2) {
+            return Err(SdfVolumeError::TooSmall(volume.dims));
+        }
+        if !volume.affine.is_canonical() {
+            return Err(SdfVolumeError::Oblique);
+        }
+        let v = Self {
+            dims: volume.dims,
+            origin: volume.affine.origin,
+            spacing: [0, 1, 2].map(|a| volume.affine.axes[a][a]),
+            data: volume.data,
+            source_scan_sha256,
+        };
+        if let Some(at) = v.data.iter().position(|d| !d.is_finite()) {
+            return Err(SdfVolumeError::NonFinite(v.voxel_of(at)));
+        }
+        if !v.data.iter().any(|&d| d > 0.0) || !v.data.iter().any(|&d| d <= 0.0) {
+            return Err(SdfVolumeError::NoWall);
+        }
+        Ok(v)
+    }
+
+    /// Reads the NIfTI written by `field-store sdf` (values in millimetres).
+    pub fn read_nifti_mm(path: &Path) -> Result<Self, SdfVolumeError> {
+        let (volume, report) = ct_volume::nifti_io::read_nifti(path)?;
+        let hash = report
+            .description
+            .strip_prefix(SOURCE_HASH_PREFIX)
+            .filter(|h| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()))
+            .map(str::to_owned);
+        Self::new(volume.map(|mm| mm * 1e-3), hash)
+    }
+
+    pub fn to_volume(&self) -> Volume<f32> {
+        Volume {
+            dims: self.dims,
+            data: self.data.clone(),
+            affine: ct_volume::Affine::diagonal(self.spacing, self.origin),
+        }
+    }
+
+    /// The box spanned by the voxel centres.
+    pub fn bounds(&self) -> Bounds {
+        Bounds {
+            min: self.origin,
+            max: [0, 1, 2].map(|a| self.origin[a] + self.spacing[a] * (self.dims[a] - 1) as f64),
+        }
+    }
+
+    /// The unit distance errors are reported in: the smallest voxel step, metres.
+    pub fn voxel_size(&self) -> f64 {
+        self.spacing.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+
+    pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.dims[0] * (j + self.dims[1] * k)
+    }
+
+    pub fn voxel_of(&self, index: usize) -> [usize; 3] {
+        let i = index % self.dims[0];
+        let j = (index / self.dims[0]) % self.dims[1];
+        [i, j, index / (self.dims[0] * self.dims[1])]
+    }
+
+    pub fn get(&self, i: usize, j: usize, k: usize) -> f32 {
+        self.data[self.index(i, j, k)]
+    }
+
+    /// Patient position of a (fractional) voxel index.
+    pub fn position(&self, ijk: [f64; 3]) -> [f64; 3] {
+        [0, 1, 2].map(|a| self.origin[a] + ijk[a] * self.spacing[a])
+    }
+
+    /// Fractional voxel index of a patient point, clamped into the grid.
+    pub fn voxel_index(&self, p: [f64; 3]) -> [f64; 3] {
+        [0, 1, 2].map(|a| ((p[a] - self.origin[a]) / self.spacing[a]).clamp(0.0, (self.dims[a] - 1) as f64))
+    }
+
+    /// Trilinear distance (metres) and its gradient (per metre) at a fractional index
+    /// inside the grid.
+    pub fn trilinear(&self, ijk: [f64; 3]) -> (f64, [f64; 3]) {
+        let mut base = [0usize; 3];
+        let mut t = [0.0; 3];
+        for a in 0..3 {
+            let hi = self.dims[a] - 2;
+            let f = ijk[a].floor().clamp(0.0, hi as f64);
+            base[a] = f as usize;
+            t[a] = ijk[a] - f;
+        }
+        let [i, j, k] = base;
+        let sx = 1;
+        let sy = self.dims[0];
+        let sz = self.dims[0] * self.dims[1];
+        let o = self.index(i, j, k);
+        let c = |off: usize| self.data[o + off] as f64;
+        let (c000, c100, c010, c110) = (c(0), c(sx), c(sy), c(sx + sy));
+        let (c001, c101, c011, c111) = (c(sz), c(sx + sz), c(sy + sz), c(sx + sy + sz));
+        let [x, y, z] = t;
+        let c00 = c000 + (c100 - c000) * x;
+        let c10 = c010 + (c110 - c010) * x;
+        let c01 = c001 + (c101 - c001) * x;
+        let c11 = c011 + (c111 - c011) * x;
+        let c0 = c00 + (c10 - c00) * y;
+        let c1 = c01 + (c11 - c01) * y;
+        let value = c0 + (c1 - c0) * z;
+        let dx0 = (c100 - c000) + ((c110 - c010) - (c100 - c000)) * y;
+        let dx1 = (c101 - c001) + ((c111 - c011) - (c101 - c001)) * y;
+        let dx = dx0 + (dx1 - dx0) * z;
+        let dy = (c10 - c00) + ((c11 - c01) - (c10 - c00)) * z;
+        let dz = c1 - c0;
+        (value, [dx / self.spacing[0], dy / self.spacing[1], dz / self.spacing[2]])
+    }
+
+    /// The distance volume's own gradient at a voxel (per metre): central differences,
+    /// one-sided at the faces of the grid. This is the reference gradient of Table I.
+    pub fn voxel_gradient(&self, i: usize, j: usize, k: usize) -> [f64; 3] {
+        let at = [i, j, k];
+        [0, 1, 2].map(|a| {
+            let lo = at[a].saturating_sub(1);
+            let hi = (at[a] + 1).min(self.dims[a] - 1);
+            let mut l = at;
+            l[a] = lo;
+            let mut h = at;
+            h[a] = hi;
+            let diff = self.get(h[0], h[1], h[2]) as f64 - self.get(l[0], l[1], l[2]) as f64;
+            diff / ((hi - lo) as f64 * self.spacing[a])
+        })
+    }
+
+    /// The reference gradient off the grid: trilinear interpolation of
+    /// [`Self::voxel_gradient`].
+    pub fn interpolated_gradient(&self, ijk: [f64; 3]) -> [f64; 3] {
+        let mut out = [0.0; 3];
+        let base = [0, 1, 2].map(|a| ijk[a].floor().clamp(0.0, (self.dims[a] - 2) as f64) as usize);
+        for corner in 0..8 {
+            let mut w = 1.0;
+            let mut v = [0usize; 3];
+            for a in 0..3 {
+                let up = (corner >> a) & 1;
+                let t = ijk[a] - base[a] as f64;
+                w *= if up == 1 { t } else { 1.0 - t };
+                v[a] = base[a] + up;
+            }
+            let g = self.voxel_gradient(v[0], v[1], v[2]);
+            for a in 0..3 {
+                out[a] += w * g[a];
+            }
+        }
+        out
+    }
+
+    /// Linear indices of the air voxels within `band` metres of the wall (`0 < d <= band`):
+    /// where guidance acts, and where Table I is measured.
+    pub fn band_voxels(&self, band: f64) -> Vec<u32> {
+        self.voxels_between(0.0, band, false)
+    }
+
+    /// Linear indices of voxels with `lo < d <= hi` (`lo <= d <= hi` when `inclusive`).
+    pub fn voxels_between(&self, lo: f64, hi: f64, inclusive: bool) -> Vec<u32> {
+        let (lo, hi) = (lo as f32, hi as f32);
+        self.data
+            .iter()
+            .enumerate()
+            .filter(|&(_, &d)| (d > lo || (inclusive && d == lo)) && d <= hi)
+            .map(|(i, _)| i as u32)
+            .collect()
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A sphere of air of radius `r` metres centred in a cube of `n` voxels of `h` metres:
+    /// the exact signed distance is `r - |p - c|`.
+    pub(crate) fn sphere(n: usize, h: f64, r: f64) -> SdfVolume {
+        let c = (n - 1) as f64 * h / 2.0;
+        let mut data = Vec::with_capacity(n * n * n);
+        for k in 0..n {
+            for j in 0..n {
+                for i in 0..n {
+                    let p = [i, j, k].map(|v| v as f64 * h - c);
+                    data.push((r - (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()) as f32);
+                }
+            }
+        }
+        let volume = Volume { dims: [n; 3], data, affine: ct_volume::Affine::diagonal([h; 3], [-c; 3]) };
+        SdfVolume::new(volume, None).unwrap()
+    }
+
+    #[test]
+    fn trilinear_is_exact_on_the_grid_and_its_gradient_matches_differences() {
+        let v = sphere(12, 0.002, 0.008);
+        let (d, _) = v.trilinear([3.0, 4.0, 5.0]);
+        assert_eq!(d, v.get(3, 4, 5) as f64);
+        let p = [3.3, 4.6, 5.1];
+        let (_, g) = v.trilinear(p);
+        for a in 0..3 {
+            let mut hi = p;
+            hi[a] += 1e-4;
+            let mut lo = p;
+            lo[a] -= 1e-4;
+            let fd = (v.trilinear(hi).0 - v.trilinear(lo).0) / (2e-4 * v.spacing[a]);
+            assert!((fd - g[a]).abs() < 1e-6, "axis {a}: {fd} vs {}", g[a]);
+        }
+    }
+
+    #[test]
+    fn the_band_holds_air_near_the_wall_only() {
+        let v = sphere(20, 0.002, 0.015);
+        let band = v.band_voxels(0.004);
+        assert!(!band.is_empty());
+        assert!(band.iter().all(|&i| (0.0..=0.004).contains(&v.data[i as usize]) && v.data[i as usize] > 0.0));
+    }
+
+    #[test]
+    fn a_volume_without_a_wall_is_refused() {
+        let volume = Volume { dims: [3; 3], data: vec![1.0; 27], affine: ct_volume::Affine::diagonal([1e-3; 3], [0.0; 3]) };
+        assert!(matches!(SdfVolume::new(volume, None), Err(SdfVolumeError::NoWall)));
+    }
+}

@@ -1,0 +1,535 @@
+//! Training a field on a distance volume: band-weighted, jittered samples with
+//! interpolated targets, mini-batch Adam on every core, a time budget and an accuracy
+//! target to stop at, and progress reports for a progress bar.
+//!
+//! Deterministic: the samples of step `s` on worker `w` come from a ChaCha8 stream
+//! seeded by `(seed, s, w)`, so a run is repeated exactly for the same seed and thread
+//! count (the sum of the workers' gradients is taken in a fixed order).
+
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::fast::{FastConfig, FastField};
+use crate::mlp::BatchScratch;
+use crate::reference::{MlpConfig, MlpField};
+use crate::{AnyField, DistanceField, GridField, SdfVolume};
+
+/// Which model to fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ModelChoice {
+    Fast(FastConfig),
+    Mlp(MlpConfig),
+    Grid,
+}
+
+/// Accuracy to stop at, measured on the validation voxels of the band.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AccuracyTarget {
+    pub distance_mean_voxels: f64,
+    pub distance_max_voxels: f64,
+    pub gradient_mean: f64,
+}
+
+impl Default for AccuracyTarget {
+    /// The targets: 0.1 voxel mean, 0.5 voxel max, gradient 0.05 mean.
+    fn default() -> Self {
+        Self { distance_mean_voxels: 0.1, distance_max_voxels: 0.5, gradient_mean: 0.05 }
+    }
+}
+
+/// How to train.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainSettings {
+    /// Air within this distance of the wall is the band, metres: where guidance acts,
+    /// where most samples go and where accuracy is measured.
+    pub band_m: f64,
+    /// Tissue within this depth of the wall is sampled like the band, metres.
+    pub tissue_band_m: f64,
+    /// Fraction of samples drawn near the wall; the rest are uniform in the bounds.
+    pub band_fraction: f64,
+    /// Samples per optimiser step.
+    pub batch: usize,
+    /// Adam step size; `None` takes the model's default (1e-2 fast, 1e-3 MLP).
+    pub learning_rate: Option<f64>,
+    /// Wall-clock training time at most.
+    pub budget: Duration,
+    /// Stop early once the validation voxels meet this.
+    pub target: Option<AccuracyTarget>,
+    pub seed: u64,
+    /// Worker threads (0: one per core).
+    pub threads: usize,
+    /// Band voxels in the validation set the progress reports use.
+    pub validation_voxels: usize,
+    /// Validate (and report progress) at least this often.
+    pub report_every: Duration,
+}
+
+impl Default for TrainSettings {
+    fn default() -> Self {
+        Self {
+            band_m: 0.02,
+            tissue_band_m: 0.005,
+            band_fraction: 0.9,
+            batch: 1 << 14,
+            learning_rate: None,
+            budget: Duration::from_secs(60),
+            target: Some(AccuracyTarget::default()),
+            seed: 1,
+            threads: 0,
+            validation_voxels: 1 << 16,
+            report_every: Duration::from_secs(1),
+        }
+    }
+}
+
+impl TrainSettings {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.band_m) || !(self.tissue_band_m.is_finite() && self.tissue_band_m >= 0.0) {
+            return Err(format!("band widths must be positive, got {} m and {} m", self.band_m, self.tissue_band_m));
+        }
+        if !(0.0..=1.0).contains(&self.band_fraction) {
+            return Err(format!("band fraction must be 0..=1, got {}", self.band_fraction));
+        }
+        if !(64..=1 << 20).contains(&self.batch) {
+            return Err(format!("batch must be 64..=1048576 samples, got {}", self.batch));
+        }
+        if let Some(lr) = self.learning_rate {
+            if !positive(lr) || lr > 1.0 {
+                return Err(format!("learning rate must be in (0, 1], got {lr}"));
+            }
+        }
+        if self.budget.is_zero() {
+            return Err("the training budget must be more than zero".into());
+        }
+        if self.validation_voxels == 0 {
+            return Err("at least one validation voxel is needed".into());
+        }
+        Ok(())
+    }
+}
+
+/// Accuracy on the validation voxels (a subset of the band; the full table is
+/// [`crate::eval::evaluate`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct QuickAccuracy {
+    pub distance_mean_voxels: f64,
+    pub distance_max_voxels: f64,
+    pub gradient_mean: f64,
+}
+
+impl QuickAccuracy {
+    pub fn meets(&self, t: &AccuracyTarget) -> bool {
+        self.distance_mean_voxels <= t.distance_mean_voxels
+            && self.distance_max_voxels <= t.distance_max_voxels
+            && self.gradient_mean <= t.gradient_mean
+    }
+}
+
+/// A progress report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    pub step: u64,
+    pub samples: u64,
+    pub elapsed: Duration,
+    pub budget: Duration,
+    /// Mean squared error of the last step, in mm^2.
+    pub loss_mm2: f64,
+    pub validation: QuickAccuracy,
+}
+
+/// Why training stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    TargetReached,
+    Budget,
+    /// The grid field needs no training.
+    NothingToTrain,
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainSummary {
+    pub steps: u64,
+    pub samples: u64,
+    pub seconds: f64,
+    pub stop: StopReason,
+    pub validation: QuickAccuracy,
+    pub threads: usize,
+}
+
+/// Errors before training starts.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("invalid training settings: {0}")]
+    Settings(String),
+    #[error("invalid model: {0}")]
+    Model(String),
+    #[error("the band (air within {band_m} m of the wall) holds no voxel")]
+    EmptyBand { band_m: f64 },
+}
+
+/// One training sample: normalised position in the bounds and distance / output scale.
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    u: [f64; 3],
+    target: f32,
+}
+
+struct Sampler<'a> {
+    volume: &'a SdfVolume,
+    near_wall: Vec<u32>,
+    band_fraction: f64,
+    inverse_scale: f64,
+}
+
+impl Sampler<'_> {
+    fn draw(&self, rng: &mut ChaCha8Rng, out: &mut [Sample]) {
+        let max = self.volume.dims.map(|n| (n - 1) as f64);
+        for s in out {
+            let ijk = if rng.random_bool(self.band_fraction) {
+                let v = self.volume.voxel_of(self.near_wall[rng.random_range(0..self.near_wall.len())] as usize);
+                [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
+            } else {
+                [0, 1, 2].map(|a| rng.random_range(0.0..=max[a]))
+            };
+            let (d, _) = self.volume.trilinear(ijk);
+            *s = Sample { u: [0, 1, 2].map(|a| ijk[a] / max[a]), target: (d * self.inverse_scale) as f32 };
+        }
+    }
+}
+
+/// What the training loop needs of a model: per-worker scratch and the gradient of
+/// the squared error of a chunk of samples, per parameter group.
+trait Learner: DistanceField + Sized {
+    type Scratch: Send;
+    fn scratch(&self, rows: usize) -> Self::Scratch;
+    /// Parameter groups; group 0 of the fast model (the feature tables) is sparse.
+    fn groups(&mut self) -> Vec<&mut Vec<f32>>;
+    fn group_sizes(&self) -> Vec<usize>;
+    /// Adds d (sum of squared errors * `weight`) / d params, returns the sum of squared errors.
+    fn accumulate(&self, samples: &[Sample], weight: f32, scratch: &mut Self::Scratch, grads: &mut [Vec<f32>]) -> f64;
+    fn sparse_group(&self) -> Option<usize>;
+}
+
+struct FastScratch {
+    head: BatchScratch,
+    features: Vec<f32>,
+    d_features: Vec<f32>,
+    d_output: Vec<f32>,
+}
+
+impl Learner for FastField {
+    type Scratch = FastScratch;
+
+    fn scratch(&self, rows: usize) -> FastScratch {
+        let n = self.config.encoding.features();
+        FastScratch {
+            head: BatchScratch::new(&self.head, rows),
+            features: vec![0.0; rows * n],
+            d_features: vec![0.0; rows * n],
+            d_output: vec![0.0; rows],
+        }
+    }
+
+    fn groups(&mut self) -> Vec<&mut Vec<f32>> {
+        vec![&mut self.encoding.params, &mut self.head.params]
+    }
+
+    fn group_sizes(&self) -> Vec<usize> {
+        vec![self.encoding.params.len(), self.head.params.len()]
+    }
+
+    fn sparse_group(&self) -> Option<usize> {
+        Some(0)
+    }
+
+    fn accumulate(&self, samples: &[Sample], weight: f32, s: &mut FastScratch, grads: &mut [Vec<f32>]) -> f64 {
+        let n = self.config.encoding.features();
+        let rows = samples.len();
+        for (r, sample) in samples.iter().enumerate() {
+            self.encoding.encode(sample.u, &mut s.features[r * n..(r + 1) * n]);
+        }
+        self.head.forward_batch(&s.features, rows, &mut s.head);
+        let mut sse = 0.0;
+        for (r, sample) in samples.iter().enumerate() {
+            let e = s.head.outputs(rows)[r] - sample.target;
+            sse += (e * e) as f64;
+            s.d_output[r] = 2.0 * e * weight;
+        }
+        let (tables, rest) = grads.split_at_mut(1);
+        self.head.backward_batch(&s.features, rows, &s.d_output, &mut s.head, &mut rest[0], Some(&mut s.d_features));
+        for (r, sample) in samples.iter().enumerate() {
+            self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
+        }
+        sse
+    }
+}
+
+struct MlpScratch {
+    net: BatchScratch,
+    input: Vec<f32>,
+    d_output: Vec<f32>,
+}
+
+impl Learner for MlpField {
+    type Scratch = MlpScratch;
+
+    fn scratch(&self, rows: usize) -> MlpScratch {
+        MlpScratch { net: BatchScratch::new(&self.mlp, rows), input: vec![0.0; rows * 3], d_output: vec![0.0; rows] }
+    }
+
+    fn groups(&mut self) -> Vec<&mut Vec<f32>> {
+        vec![&mut self.mlp.params]
+    }
+
+    fn group_sizes(&self) -> Vec<usize> {
+        vec![self.mlp.params.len()]
+    }
+
+    fn sparse_group(&self) -> Option<usize> {
+        None
+    }
+
+    fn accumulate(&self, samples: &[Sample], weight: f32, s: &mut MlpScratch, grads: &mut [Vec<f32>]) -> f64 {
+        let rows = samples.len();
+        for (r, sample) in samples.iter().enumerate() {
+            for a in 0..3 {
+                s.input[r * 3 + a] = (2.0 * sample.u[a] - 1.0) as f32;
+            }
+        }
+        self.mlp.forward_batch(&s.input, rows, &mut s.net);
+        let mut sse = 0.0;
+        for (r, sample) in samples.iter().enumerate() {
+            let e = s.net.outputs(rows)[r] - sample.target;
+            sse += (e * e) as f64;
+            s.d_output[r] = 2.0 * e * weight;
+        }
+        self.mlp.backward_batch(&s.input, rows, &s.d_output, &mut s.net, &mut grads[0], None);
+        sse
+    }
+}
+
+/// Adam's moments for one parameter group.
+struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    beta1: f32,
+    beta2: f32,
+    epsilon: f32,
+}
+
+impl Adam {
+    fn new(len: usize, beta2: f32, epsilon: f32) -> Self {
+        Self { m: vec![0.0; len], v: vec![0.0; len], beta1: 0.9, beta2, epsilon }
+    }
+
+    /// One step; `sparse` leaves parameters without gradient (and their moments)
+    /// untouched, as hash-grid training does, so unvisited entries do not drift.
+    fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32, t: u64, sparse: bool) {
+        let c1 = 1.0 - self.beta1.powi(t as i32);
+        let c2 = 1.0 - self.beta2.powi(t as i32);
+        let step = lr * c2.sqrt() / c1;
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.epsilon);
+        params.par_iter_mut().zip(grads.par_iter()).zip(self.m.par_iter_mut().zip(self.v.par_iter_mut())).for_each(
+            |((p, &g), (m, v))| {
+                if sparse && g == 0.0 {
+                    return;
+                }
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= step * *m / (v.sqrt() + eps);
+            },
+        );
+    }
+}
+
+/// Accuracy of `field` on the validation voxels.
+fn validate_on(field: &(impl DistanceField + ?Sized), volume: &SdfVolume, voxels: &[u32]) -> QuickAccuracy {
+    let voxel = volume.voxel_size();
+    let (sum, max, grad) = voxels
+        .par_chunks(1024)
+        .map(|chunk| {
+            let mut acc = (0.0f64, 0.0f64, 0.0f64);
+            for &index in chunk {
+                let [i, j, k] = volume.voxel_of(index as usize);
+                let (d, g) = field.eval_inside(volume.position([i as f64, j as f64, k as f64]));
+                let e = (d - volume.data[index as usize] as f64).abs();
+                let r = volume.voxel_gradient(i, j, k);
+                acc.0 += e;
+                acc.1 = acc.1.max(e);
+                acc.2 += ((g[0] - r[0]).powi(2) + (g[1] - r[1]).powi(2) + (g[2] - r[2]).powi(2)).sqrt();
+            }
+            acc
+        })
+        .reduce(|| (0.0, 0.0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1), a.2 + b.2));
+    let n = voxels.len().max(1) as f64;
+    QuickAccuracy { distance_mean_voxels: sum / n / voxel, distance_max_voxels: max / voxel, gradient_mean: grad / n }
+}
+
+/// Trains the chosen model on `volume`, calling `progress` after each validation.
+pub fn train(
+    volume: &SdfVolume,
+    model: &ModelChoice,
+    settings: &TrainSettings,
+    mut progress: impl FnMut(&Progress),
+) -> Result<(AnyField, TrainSummary), TrainError> {
+    settings.validate().map_err(TrainError::Settings)?;
+    let bounds = volume.bounds();
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let threads = if settings.threads == 0 { rayon::current_num_threads() } else { settings.threads };
+    match model {
+        ModelChoice::Grid => {
+            let field = GridField::new(volume.clone());
+            let voxels = validation_voxels(volume, settings, &mut rng)?;
+            let validation = validate_on(&field, volume, &voxels);
+            let summary = TrainSummary {
+                steps: 0,
+                samples: 0,
+                seconds: 0.0,
+                stop: StopReason::NothingToTrain,
+                validation,
+                threads,
+            };
+            Ok((AnyField::Grid(field), summary))
+        }
+        ModelChoice::Fast(config) => {
+            config.validate().map_err(TrainError::Model)?;
+            let mut field = FastField::new(*config, bounds);
+            field.encoding.initialise(&mut rng);
+            field.head.initialise(&mut rng);
+            let scale = config.output_scale_m;
+            let lr = settings.learning_rate.unwrap_or(1e-2);
+            let summary = run(&mut field, volume, settings, scale, lr, (0.99, 1e-15), true, threads, &mut rng, &mut progress)?;
+            Ok((AnyField::Fast(field), summary))
+        }
+        ModelChoice::Mlp(config) => {
+            config.validate().map_err(TrainError::Model)?;
+            let mut field = MlpField::new(*config, bounds);
+            field.mlp.initialise(&mut rng);
+            let scale = config.output_scale_m;
+            let lr = settings.learning_rate.unwrap_or(1e-3);
+            let summary = run(&mut field, volume, settings, scale, lr, (0.999, 1e-8), false, threads, &mut rng, &mut progress)?;
+            Ok((AnyField::Mlp(field), summary))
+        }
+    }
+}
+
+fn validation_voxels(volume: &SdfVolume, settings: &TrainSettings, rng: &mut ChaCha8Rng) -> Result<Vec<u32>, TrainError> {
+    let band = volume.band_voxels(settings.band_m);
+    if band.is_empty() {
+        return Err(TrainError::EmptyBand { band_m: settings.band_m });
+    }
+    if band.len() <= settings.validation_voxels {
+        return Ok(band);
+    }
+    Ok((0..settings.validation_voxels).map(|_| band[rng.random_range(0..band.len())]).collect())
+}
+
+/// The training loop shared by the learned models.
+#[allow(clippy::too_many_arguments)]
+fn run<L: Learner>(
+    field: &mut L,
+    volume: &SdfVolume,
+    settings: &TrainSettings,
+    output_scale: f64,
+    lr0: f64,
+    (beta2, epsilon): (f32, f32),
+    decay: bool,
+    threads: usize,
+    rng: &mut ChaCha8Rng,
+    progress: &mut impl FnMut(&Progress),
+) -> Result<TrainSummary, TrainError> {
+    let validation = validation_voxels(volume, settings, rng)?;
+    let sampler = Sampler {
+        volume,
+        near_wall: volume.voxels_between(-settings.tissue_band_m, settings.band_m, true),
+        band_fraction: settings.band_fraction,
+        inverse_scale: 1.0 / output_scale,
+    };
+    const CHUNK: usize = 1024;
+    let per_worker = settings.batch.div_ceil(threads);
+    let sizes = field.group_sizes();
+    let sparse = field.sparse_group();
+    let mut workers: Vec<(L::Scratch, Vec<Vec<f32>>, Vec<Sample>)> = (0..threads)
+        .map(|_| {
+            let samples = vec![Sample { u: [0.0; 3], target: 0.0 }; per_worker];
+            (field.scratch(CHUNK), sizes.iter().map(|&n| vec![0.0; n]).collect(), samples)
+        })
+        .collect();
+    let mut adams: Vec<Adam> = sizes.iter().map(|&n| Adam::new(n, beta2, epsilon)).collect();
+    let start = Instant::now();
+    let mut last_report = start;
+    let mut step = 0u64;
+    let mut samples_seen = 0u64;
+    let weight = 1.0 / (per_worker * threads) as f32;
+    let mm2 = output_scale * output_scale * 1e6;
+    let mut accuracy;
+    let stop = loop {
+        step += 1;
+        let model: &L = field;
+        let sse: f64 = std::thread::scope(|scope| {
+            let handles: Vec<_> = workers
+                .iter_mut()
+                .enumerate()
+                .map(|(w, (scratch, grads, samples))| {
+                    let sampler = &sampler;
+                    scope.spawn(move || {
+                        let mut rng = ChaCha8Rng::seed_from_u64(
+                            settings.seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((w as u64) << 56),
+                        );
+                        sampler.draw(&mut rng, samples);
+                        grads.iter_mut().for_each(|g| g.fill(0.0));
+                        samples.chunks(CHUNK).map(|chunk| model.accumulate(chunk, weight, scratch, grads)).sum::<f64>()
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a training worker panicked")).sum()
+        });
+        samples_seen += (per_worker * threads) as u64;
+        // Sum the workers' gradients into worker 0's, in worker order.
+        let (first, rest) = workers.split_at_mut(1);
+        for (_, grads, _) in rest.iter() {
+            for (total, g) in first[0].1.iter_mut().zip(grads) {
+                total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
+            }
+        }
+        let fraction = start.elapsed().as_secs_f64() / settings.budget.as_secs_f64();
+        let lr = if decay { lr0 * 0.1f64.powf(((fraction - 0.3) / 0.7).clamp(0.0, 1.0)) } else { lr0 };
+        for (g, (params, adam)) in field.groups().into_iter().zip(adams.iter_mut()).enumerate() {
+            adam.step(params, &first[0].1[g], lr as f32, step, sparse == Some(g));
+        }
+        let loss_mm2 = sse / (per_worker * threads) as f64 * mm2;
+        let now = Instant::now();
+        let over = now.duration_since(start) >= settings.budget;
+        if now.duration_since(last_report) >= settings.report_every || over {
+            last_report = now;
+            accuracy = validate_on(&*field, volume, &validation);
+            progress(&Progress {
+                step,
+                samples: samples_seen,
+                elapsed: now.duration_since(start),
+                budget: settings.budget,
+                loss_mm2,
+                validation: accuracy,
+            });
+            if settings.target.is_some_and(|t| accuracy.meets(&t)) {
+                break StopReason::TargetReached;
+            }
+            if over {
+                break StopReason::Budget;
+            }
+        }
+    };
+    Ok(TrainSummary {
+        steps: step,
+        samples: samples_seen,
+        seconds: start.elapsed().as_secs_f64(),
+        stop,
+        validation: accuracy,
+        threads,
+    })
+}
