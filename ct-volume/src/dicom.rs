@@ -282,7 +282,12 @@ fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), 
     slices.sort_by(|a, b| dot(a.position, normal).total_cmp(&dot(b.position, normal)));
     let along: Vec<f64> = slices.iter().map(|s| dot(s.position, normal)).collect();
 
-    let mut report = LoadReport { source: dir.display().to_string(), files: slices.len(), notes: Vec::new(), description: String::new() };
+    let mut report = LoadReport {
+        source: dir.display().to_string(),
+        files: slices.len(),
+        notes: Vec::new(),
+        description: String::new(),
+    };
     let slice_vector = if slices.len() == 1 {
         report.notes.push("single slice: slice thickness taken as the pixel spacing".into());
         normal.map(|v| v * spacing[0])

@@ -10,8 +10,8 @@ use clap::{Parser, Subcommand};
 use ct_volume::mask::{MaskSettings, RegionOfInterest, DEFAULT_AIR_THRESHOLD_HU};
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use distance_transform::stochastic::StochasticParams;
-use field_store::picture::{most_interior_air_slice, write_slice_png, Plane};
 use field_store::model::{read_points, read_sdf, scan_source_sha256, write_answers};
+use field_store::picture::{most_interior_air_slice, write_slice_png, Plane};
 use field_store::sdf::{scan_to_sdf, SdfSettings};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
@@ -334,7 +334,8 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
              make it with `field-store sdf` or train with --ct"
         )
     })?;
-    let field_ref = proto::FieldRef { patient_id: args.patient.clone(), field_id: args.field.clone(), version: args.version };
+    let field_ref =
+        proto::FieldRef { patient_id: args.patient.clone(), field_id: args.field.clone(), version: args.version };
     let [nx, ny, nz] = volume.dims;
     println!(
         "volume   {nx} x {ny} x {nz} voxels, {} band voxels (air within {} mm) ({:.2} s)",
@@ -385,11 +386,8 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     );
     let report = evaluate(&field, &volume, &EvalSettings { band_m: settings.band_m, ..Default::default() });
     print!("{}", report.table());
-    let info = neural_field::artifact::ModelInfo {
-        field: field_ref,
-        source_scan_sha256,
-        accuracy: Some(report.accuracy()),
-    };
+    let info =
+        neural_field::artifact::ModelInfo { field: field_ref, source_scan_sha256, accuracy: Some(report.accuracy()) };
     let manifest = neural_field::save_model(&args.out, &field, &info)?;
     let eval_path = args.out.join("eval.json");
     std::fs::write(&eval_path, serde_json::to_vec_pretty(&report)?)
@@ -410,14 +408,23 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let volume = read_sdf(&args.sdf)?;
     if let Some(hash) = &volume.source_scan_sha256 {
         if *hash != manifest.source_scan_sha256 {
-            println!("note     the model was built from scan {} but the volume comes from scan {}", &manifest.source_scan_sha256[..16], &hash[..16]);
+            println!(
+                "note     the model was built from scan {} but the volume comes from scan {}",
+                &manifest.source_scan_sha256[..16],
+                &hash[..16]
+            );
         }
     }
     anyhow::ensure!(args.band_mm.is_finite() && args.band_mm > 0.0, "--band-mm must be positive, got {}", args.band_mm);
-    let report = evaluate(&field, &volume, &EvalSettings { band_m: args.band_mm * 1e-3, off_grid_points: args.off_grid, seed: 7 });
+    let report = evaluate(
+        &field,
+        &volume,
+        &EvalSettings { band_m: args.band_mm * 1e-3, off_grid_points: args.off_grid, seed: 7 },
+    );
     print!("{}", report.table());
     let path = args.json.unwrap_or_else(|| args.model.join("eval.json"));
-    std::fs::write(&path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
     println!("wrote    {} ({:.1} s)", path.display(), report.seconds);
     Ok(())
 }
@@ -427,7 +434,8 @@ fn query(args: QueryArgs) -> anyhow::Result<()> {
     let points = if args.points.as_os_str() == "-" {
         read_points(std::io::stdin().lock(), "stdin")?
     } else {
-        let file = std::fs::File::open(&args.points).with_context(|| format!("cannot open {}", args.points.display()))?;
+        let file =
+            std::fs::File::open(&args.points).with_context(|| format!("cannot open {}", args.points.display()))?;
         read_points(std::io::BufReader::new(file), &args.points.display().to_string())?
     };
     match &args.out {

@@ -47,3 +47,71 @@ fn a_bad_scan_path_fails_with_the_path_in_the_message() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("/nonexistent/scan.nii.gz"), "{stderr}");
 }
+
+#[test]
+fn train_eval_and_query_a_model_from_the_phantom() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
+    field_store(&["sdf", "--ct", &path("head.nii.gz"), "--out", &path("sdf.nii.gz")]);
+    let report = field_store(&[
+        "train",
+        "--sdf",
+        &path("sdf.nii.gz"),
+        "--out",
+        &path("model"),
+        "--budget",
+        "3s",
+        "--patient",
+        "p-007",
+    ]);
+    for expected in ["trained  Fast model", "band voxels", "off-grid", "wrote"] {
+        assert!(report.contains(expected), "report lacks {expected:?}:\n{report}");
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("model/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["field"]["patient_id"], "p-007");
+    assert_eq!(manifest["model"]["kind"], "fast");
+    assert_eq!(manifest["frame"], "patient");
+    assert!(manifest["accuracy"]["distance_mean_m"].as_f64().unwrap() < 0.005, "{manifest}");
+    // The manifest names the scan the distance volume came from.
+    let scan_hash = ct_volume::sha256_hex(&std::fs::read(dir.path().join("head.nii.gz")).unwrap());
+    assert_eq!(manifest["source_scan_sha256"], scan_hash.as_str());
+
+    let table = field_store(&["eval", "--model", &path("model"), "--sdf", &path("sdf.nii.gz"), "--off-grid", "5000"]);
+    assert!(table.contains("band voxels") && table.contains("eval.json"), "{table}");
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("model/eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["off_grid"]["points"], 5000);
+
+    // The oral cavity is air; a point 1 m away is outside the bounds and so tissue.
+    std::fs::write(dir.path().join("points.csv"), "x,y,z\n0.0,0.045,-0.045\n1.0,0.0,0.0\n").unwrap();
+    let answers = field_store(&["query", "--model", &path("model"), "--points", &path("points.csv")]);
+    let rows: Vec<Vec<f64>> =
+        answers.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(answers.lines().next(), Some("x,y,z,d,gx,gy,gz"));
+    assert_eq!(rows.len(), 2);
+    assert!(rows[0][3] > 0.0, "the oral cavity is air: {answers}");
+    assert!(rows[1][3] < -0.5, "outside the bounds is tissue: {answers}");
+}
+
+#[test]
+fn a_tampered_model_is_refused_by_query_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
+    field_store(&["train", "--ct", &path("head.nii.gz"), "--out", &path("model"), "--model", "grid"]);
+    let weights = dir.path().join("model/weights.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let n = bytes.len();
+    bytes[n - 5] ^= 0x40;
+    std::fs::write(&weights, bytes).unwrap();
+    std::fs::write(dir.path().join("points.csv"), "0,0,0\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_field-store"))
+        .args(["query", "--model", &path("model"), "--points", &path("points.csv")])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("weights.safetensors") && stderr.contains("sha256"), "{stderr}");
+}

@@ -33,8 +33,9 @@ fn load(which: &str) -> SdfVolume {
     };
     let (mask, _) = air_mask(&scan, &MaskSettings::default());
     let spacing = scan.affine.spacing();
-    let data = distance_transform::signed_distance(&mask.data, mask.dims, spacing, distance_transform::Metric::Boundary)
-        .unwrap();
+    let data =
+        distance_transform::signed_distance(&mask.data, mask.dims, spacing, distance_transform::Metric::Boundary)
+            .unwrap();
     SdfVolume::new(Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
 }
 
@@ -98,7 +99,8 @@ fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeat
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
-    let which = args.iter().find(|a| !a.starts_with("--") && a.parse::<f64>().is_err()).cloned().unwrap_or("cthead".into());
+    let which =
+        args.iter().find(|a| !a.starts_with("--") && a.parse::<f64>().is_err()).cloned().unwrap_or("cthead".into());
     let budget = args
         .iter()
         .position(|a| a == "--budget")
@@ -136,7 +138,33 @@ fn main() {
         }
     })
     .unwrap();
-    println!("fast model stopped: {:?} after {:.1} s, {} steps, {} samples", summary.stop, summary.seconds, summary.steps, summary.samples);
+    println!(
+        "fast model stopped: {:?} after {:.1} s, {} steps, {} samples",
+        summary.stop, summary.seconds, summary.steps, summary.samples
+    );
+    if std::env::var_os("TF_TRAIN_ONLY").is_some() {
+        return;
+    }
+    if let AnyField::Fast(f) = &fast {
+        let points = stick_points(&volume);
+        let n = f.config.encoding.features();
+        let mut feats = vec![0f32; n];
+        let mut jac = vec![[0f32; 3]; n];
+        let t = Instant::now();
+        for r in 0..10_000 {
+            let u = f.bounds.normalise(points[r % 32]);
+            f.encoding.encode_with_jacobian(u, &mut feats, &mut jac);
+            std::hint::black_box(&feats);
+        }
+        let enc = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
+        let mut dfe = vec![0f32; n];
+        let t = Instant::now();
+        for _ in 0..10_000 {
+            std::hint::black_box(f.head.eval_with_input_gradient(std::hint::black_box(&feats), &mut dfe));
+        }
+        let head = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
+        println!("per point: encoding + jacobian {enc:.3} us, head + input gradient {head:.3} us");
+    }
     report("fast", &fast, &volume, summary.seconds, 20_000);
     if !skip_mlp {
         let mlp_settings = TrainSettings { batch: 4096, learning_rate: None, ..settings.clone() };

@@ -99,7 +99,11 @@ impl AnyField {
             AnyField::Fast(f) => {
                 let per = f.config.encoding.features_per_level;
                 for (l, level) in f.encoding.levels.iter().enumerate() {
-                    out.push((format!("encoding.level{l}"), vec![level.entries as usize, per], f.encoding.level_params(l)));
+                    out.push((
+                        format!("encoding.level{l}"),
+                        vec![level.entries as usize, per],
+                        f.encoding.level_params(l),
+                    ));
                 }
                 mlp_tensors(&mut out, "head", &f.head);
             }
@@ -184,7 +188,11 @@ pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<Fiel
         bounds: field.bounds().to_aabb(),
         model: field.spec(),
         accuracy: info.accuracy,
-        payloads: vec![PayloadDigest { name: WEIGHTS_FILE.into(), sha256: sha256_hex(&bytes), size_bytes: bytes.len() as u64 }],
+        payloads: vec![PayloadDigest {
+            name: WEIGHTS_FILE.into(),
+            sha256: sha256_hex(&bytes),
+            size_bytes: bytes.len() as u64,
+        }],
         created_ns: proto::validate::wall_clock_ns(),
         signature: None,
     };
@@ -262,8 +270,7 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
         if t.shape() != shape {
             return Err(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape()));
         }
-        let values: Vec<f32> =
-            t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let values: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(format!("tensor `{name}` holds a non-finite value at element {i}"));
         }
@@ -323,7 +330,8 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
             let extent = bounds.extent();
             let spacing = [0, 1, 2].map(|a| extent[a] / (dims[a] - 1) as f64);
             let volume = ct_volume::Volume { dims, data, affine: ct_volume::Affine::diagonal(spacing, bounds.min) };
-            let volume = SdfVolume::new(volume, Some(manifest.source_scan_sha256.clone())).map_err(|e| e.to_string())?;
+            let volume =
+                SdfVolume::new(volume, Some(manifest.source_scan_sha256.clone())).map_err(|e| e.to_string())?;
             Ok(AnyField::Grid(GridField::new(volume)))
         }
     }
@@ -378,7 +386,10 @@ mod tests {
 
     #[test]
     fn every_model_kind_round_trips_through_its_folder() {
-        let mut mlp = MlpField::new(MlpConfig { hidden_width: 16, hidden_layers: 2, output_scale_m: 0.02 }, sphere(8, 0.002, 0.005).bounds());
+        let mut mlp = MlpField::new(
+            MlpConfig { hidden_width: 16, hidden_layers: 2, output_scale_m: 0.02 },
+            sphere(8, 0.002, 0.005).bounds(),
+        );
         mlp.mlp.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
         let grid = AnyField::Grid(GridField::new(sphere(9, 0.002, 0.005)));
         for field in [fast_field(), AnyField::Mlp(mlp), grid] {

@@ -170,7 +170,7 @@ impl Encoding {
     }
 
     /// Features and their Jacobian with respect to `u` (row per feature).
-    #[inline]
+    #[inline(always)]
     pub fn encode_with_jacobian(&self, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
         match self.config.features_per_level {
             1 => self.encode_f::<1, true>(u, features, jacobian),
@@ -181,39 +181,41 @@ impl Encoding {
     }
 
     /// The encoding for a fixed number of features per level, so the inner loops unroll.
+    /// Trilinear interpolation is factored into lerps along x, then y, then z, which
+    /// also yields the three partial derivatives for a few more lerps.
     #[inline(always)]
-    fn encode_f<const F: usize, const JACOBIAN: bool>(&self, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
+    fn encode_f<const F: usize, const JACOBIAN: bool>(
+        &self,
+        u: [f64; 3],
+        features: &mut [f32],
+        jacobian: &mut [[f32; 3]],
+    ) {
         for (l, level) in self.levels.iter().enumerate() {
             let cell = level.cell(u);
             let table = &self.params[level.offset..level.offset + level.entries as usize * F];
-            let [tx, ty, tz] = cell.t;
-            let wx = [1.0 - tx, tx];
-            let wy = [1.0 - ty, ty];
-            let wz = [1.0 - tz, tz];
-            let s = level.cells.map(|n| n as f32);
-            let mut f = [0f32; F];
-            let mut jac = [[0f32; 3]; F];
-            for c in 0..8 {
-                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
-                let row = level.row(&cell, c);
-                let values: &[f32; F] = table[row * F..row * F + F].try_into().expect("F values per row");
-                let w = wx[x] * wy[y] * wz[z];
-                for j in 0..F {
-                    f[j] += w * values[j];
-                }
-                if JACOBIAN {
-                    let sign = |b: usize, n: f32| if b == 1 { n } else { -n };
-                    let dw = [sign(x, s[0]) * wy[y] * wz[z], wx[x] * sign(y, s[1]) * wz[z], wx[x] * wy[y] * sign(z, s[2])];
-                    for j in 0..F {
-                        for a in 0..3 {
-                            jac[j][a] += dw[a] * values[j];
-                        }
-                    }
-                }
+            let mut c = [[0f32; F]; 8];
+            for (k, corner) in c.iter_mut().enumerate() {
+                let row = level.row(&cell, k);
+                *corner = table[row * F..row * F + F].try_into().expect("F values per row");
             }
-            features[l * F..l * F + F].copy_from_slice(&f);
-            if JACOBIAN {
-                jacobian[l * F..l * F + F].copy_from_slice(&jac);
+            let [tx, ty, tz] = cell.t;
+            let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+            for j in 0..F {
+                let c00 = lerp(c[0][j], c[1][j], tx);
+                let c10 = lerp(c[2][j], c[3][j], tx);
+                let c01 = lerp(c[4][j], c[5][j], tx);
+                let c11 = lerp(c[6][j], c[7][j], tx);
+                let c0 = lerp(c00, c10, ty);
+                let c1 = lerp(c01, c11, ty);
+                features[l * F + j] = lerp(c0, c1, tz);
+                if JACOBIAN {
+                    let e0 = lerp(c[1][j] - c[0][j], c[3][j] - c[2][j], ty);
+                    let e1 = lerp(c[5][j] - c[4][j], c[7][j] - c[6][j], ty);
+                    let dx = lerp(e0, e1, tz) * level.cells[0] as f32;
+                    let dy = lerp(c10 - c00, c11 - c01, tz) * level.cells[1] as f32;
+                    let dz = (c1 - c0) * level.cells[2] as f32;
+                    jacobian[l * F + j] = [dx, dy, dz];
+                }
             }
         }
     }
@@ -319,7 +321,11 @@ mod tests {
             e.encode(lo, &mut fl);
             for j in 0..n {
                 let fd = (fh[j] - fl[j]) as f64 / (2.0 * h);
-                assert!((fd - jac[j][a] as f64).abs() < 1e-2 * (1.0 + fd.abs()), "feature {j} axis {a}: {fd} vs {}", jac[j][a]);
+                assert!(
+                    (fd - jac[j][a] as f64).abs() < 1e-2 * (1.0 + fd.abs()),
+                    "feature {j} axis {a}: {fd} vs {}",
+                    jac[j][a]
+                );
             }
         }
     }

@@ -82,7 +82,8 @@ impl EvalReport {
             self.band_m * 1e3,
             self.voxel_size_m * 1e3
         );
-        out += "points         count    distance mean / p99 / max (voxel)   (mm)                    gradient mean / max\n";
+        out +=
+            "points         count    distance mean / p99 / max (voxel)   (mm)                    gradient mean / max\n";
         for (name, s) in [("band voxels", &self.on_voxels), ("off-grid", &self.off_grid)] {
             out += &format!(
                 "{name:<12} {:>9}    {:.3} / {:.3} / {:.3}               {:.3} / {:.3} / {:.3}     {:.3} / {:.3}\n",
@@ -129,13 +130,8 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
             })
             .collect()
     };
-    let off_grid = stats(
-        &off,
-        |&ijk| (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)),
-        field,
-        volume,
-        voxel,
-    );
+    let off_grid =
+        stats(&off, |&ijk| (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)), field, volume, voxel);
     EvalReport {
         model: field.kind(),
         parameter_bytes: field.parameter_bytes() as u64,

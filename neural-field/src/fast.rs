@@ -20,16 +20,21 @@ pub struct FastConfig {
 }
 
 impl Default for FastConfig {
+    /// Chosen by measurement on CThead (2 cores, 60 s; see the crate's bench): 8 levels
+    /// of 4 features from 16 mm to 1 mm cells, tables of 2^15 rows (3.4 MB in all), a
+    /// 16-unit head. Against 16 levels x 2 features it trains 2.7x more steps in the
+    /// same time (half the random memory accesses per sample) and ends more accurate;
+    /// 2^16-row tables exceed the 4 MB size target.
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
-                levels: 16,
-                features_per_level: 2,
+                levels: 8,
+                features_per_level: 4,
                 log2_table_size: 15,
-                coarsest_cell_m: 0.032,
+                coarsest_cell_m: 0.016,
                 finest_cell_m: 0.001,
             },
-            hidden_width: 32,
+            hidden_width: 16,
             hidden_layers: 1,
             output_scale_m: 0.02,
         }
@@ -82,6 +87,27 @@ impl DistanceField for FastField {
 
     #[inline]
     fn eval_inside(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has just been seen to support AVX2 and FMA.
+            return unsafe { self.eval_avx2(p) };
+        }
+        self.eval_portable(p)
+    }
+}
+
+impl FastField {
+    /// The same code compiled for AVX2 + FMA: the builds target baseline x86-64, and
+    /// the head's dot products and the encoding's lerps run about twice as fast with
+    /// 8-wide fused multiply-adds.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn eval_avx2(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
+        self.eval_portable(p)
+    }
+
+    #[inline(always)]
+    fn eval_portable(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
         let n = self.config.encoding.features();
         let u = self.bounds.normalise(p);
         let mut features = [0f32; MAX_FEATURES];

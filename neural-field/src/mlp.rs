@@ -78,7 +78,7 @@ impl Mlp {
     }
 
     /// Output and d output / d input for one input vector, allocation-free.
-    #[inline]
+    #[inline(always)]
     pub fn eval_with_input_gradient(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
         // Stack buffers sized for small heads keep their zeroing cheap.
         if self.sizes.iter().all(|&w| w <= 64) {
@@ -88,7 +88,7 @@ impl Mlp {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn eval_sized<const W: usize>(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
         let layers = self.layers();
         // Post-activation values of every hidden layer, kept for the backward pass.
@@ -136,19 +136,17 @@ impl Mlp {
 
 #[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight independent accumulators let the compiler keep a vector register busy.
+    // Eight independent accumulators over exact chunks let the compiler keep vector
+    // registers busy without bounds checks.
     let mut acc = [0f32; 8];
-    let chunks = a.len() / 8;
-    for c in 0..chunks {
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
         for lane in 0..8 {
-            acc[lane] += a[c * 8 + lane] * b[c * 8 + lane];
+            acc[lane] += x[lane] * y[lane];
         }
     }
-    let mut s: f32 = acc.iter().sum();
-    for i in chunks * 8..a.len() {
-        s += a[i] * b[i];
-    }
-    s
+    acc.iter().sum::<f32>() + tail
 }
 
 #[inline(always)]
@@ -186,7 +184,17 @@ impl BatchScratch {
 
 /// `c (m x n) = a (m x k) * b (k x n) + beta * c`, with explicit strides.
 #[allow(clippy::too_many_arguments)]
-fn gemm(m: usize, k: usize, n: usize, a: &[f32], a_strides: (isize, isize), b: &[f32], b_strides: (isize, isize), beta: f32, c: &mut [f32]) {
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_strides: (isize, isize),
+    b: &[f32],
+    b_strides: (isize, isize),
+    beta: f32,
+    c: &mut [f32],
+) {
     assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
     // SAFETY: the asserts above bound every element sgemm touches for these
     // strides (a, b, c are dense row- or column-major views of those sizes).
@@ -268,7 +276,17 @@ impl Mlp {
             }
             // d x = delta (rows x out) * W (out x in).
             let below = &mut scratch.delta_below[..rows * n_in];
-            gemm(rows, n_out, n_in, delta, (n_out as isize, 1), &self.params[w_at..b_at], (n_in as isize, 1), 0.0, below);
+            gemm(
+                rows,
+                n_out,
+                n_in,
+                delta,
+                (n_out as isize, 1),
+                &self.params[w_at..b_at],
+                (n_in as isize, 1),
+                0.0,
+                below,
+            );
             if l == 0 {
                 if let Some(d) = d_input.take() {
                     d[..rows * n_in].copy_from_slice(below);
@@ -308,7 +326,8 @@ mod tests {
             hi[i] += 1e-3;
             lo[i] -= 1e-3;
             let mut scratch = [0.0; 5];
-            let fd = (m.eval_with_input_gradient(&hi, &mut scratch) - m.eval_with_input_gradient(&lo, &mut scratch)) / 2e-3;
+            let fd =
+                (m.eval_with_input_gradient(&hi, &mut scratch) - m.eval_with_input_gradient(&lo, &mut scratch)) / 2e-3;
             assert!((fd - g[i]).abs() < 1e-3, "input {i}: {fd} vs {}", g[i]);
         }
         assert!(y.is_finite());

@@ -261,7 +261,8 @@ pub(crate) mod tests {
 
     #[test]
     fn a_volume_without_a_wall_is_refused() {
-        let volume = Volume { dims: [3; 3], data: vec![1.0; 27], affine: ct_volume::Affine::diagonal([1e-3; 3], [0.0; 3]) };
+        let volume =
+            Volume { dims: [3; 3], data: vec![1.0; 27], affine: ct_volume::Affine::diagonal([1e-3; 3], [0.0; 3]) };
         assert!(matches!(SdfVolume::new(volume, None), Err(SdfVolumeError::NoWall)));
     }
 }

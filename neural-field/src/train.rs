@@ -56,6 +56,8 @@ pub struct TrainSettings {
     pub learning_rate: Option<f64>,
     /// Wall-clock training time at most.
     pub budget: Duration,
+    /// Optimiser steps at most (tests use this to be independent of machine speed).
+    pub max_steps: Option<u64>,
     /// Stop early once the validation voxels meet this.
     pub target: Option<AccuracyTarget>,
     pub seed: u64,
@@ -73,9 +75,10 @@ impl Default for TrainSettings {
             band_m: 0.02,
             tissue_band_m: 0.005,
             band_fraction: 0.9,
-            batch: 1 << 14,
+            batch: 1 << 13,
             learning_rate: None,
             budget: Duration::from_secs(60),
+            max_steps: None,
             target: Some(AccuracyTarget::default()),
             seed: 1,
             threads: 0,
@@ -403,7 +406,8 @@ pub fn train(
             field.head.initialise(&mut rng);
             let scale = config.output_scale_m;
             let lr = settings.learning_rate.unwrap_or(1e-2);
-            let summary = run(&mut field, volume, settings, scale, lr, (0.99, 1e-15), true, threads, &mut rng, &mut progress)?;
+            let summary =
+                run(&mut field, volume, settings, scale, lr, (0.99, 1e-15), true, threads, &mut rng, &mut progress)?;
             Ok((AnyField::Fast(field), summary))
         }
         ModelChoice::Mlp(config) => {
@@ -412,13 +416,18 @@ pub fn train(
             field.mlp.initialise(&mut rng);
             let scale = config.output_scale_m;
             let lr = settings.learning_rate.unwrap_or(1e-3);
-            let summary = run(&mut field, volume, settings, scale, lr, (0.999, 1e-8), false, threads, &mut rng, &mut progress)?;
+            let summary =
+                run(&mut field, volume, settings, scale, lr, (0.999, 1e-8), false, threads, &mut rng, &mut progress)?;
             Ok((AnyField::Mlp(field), summary))
         }
     }
 }
 
-fn validation_voxels(volume: &SdfVolume, settings: &TrainSettings, rng: &mut ChaCha8Rng) -> Result<Vec<u32>, TrainError> {
+fn validation_voxels(
+    volume: &SdfVolume,
+    settings: &TrainSettings,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<u32>, TrainError> {
     let band = volume.band_voxels(settings.band_m);
     if band.is_empty() {
         return Err(TrainError::EmptyBand { band_m: settings.band_m });
@@ -497,14 +506,15 @@ fn run<L: Learner>(
                 total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
             }
         }
-        let fraction = start.elapsed().as_secs_f64() / settings.budget.as_secs_f64();
+        let by_time = start.elapsed().as_secs_f64() / settings.budget.as_secs_f64();
+        let fraction = settings.max_steps.map_or(by_time, |m| by_time.max(step as f64 / m as f64));
         let lr = if decay { lr0 * 0.1f64.powf(((fraction - 0.3) / 0.7).clamp(0.0, 1.0)) } else { lr0 };
         for (g, (params, adam)) in field.groups().into_iter().zip(adams.iter_mut()).enumerate() {
             adam.step(params, &first[0].1[g], lr as f32, step, sparse == Some(g));
         }
         let loss_mm2 = sse / (per_worker * threads) as f64 * mm2;
         let now = Instant::now();
-        let over = now.duration_since(start) >= settings.budget;
+        let over = now.duration_since(start) >= settings.budget || settings.max_steps.is_some_and(|m| step >= m);
         if now.duration_since(last_report) >= settings.report_every || over {
             last_report = now;
             accuracy = validate_on(&*field, volume, &validation);

@@ -1,0 +1,101 @@
+//! Training as a user relies on it: a fast model fitted to a small phantom within a
+//! fixed number of steps meets a stated error, beats the reference MLP given the same
+//! steps, is reproducible from its seed, and answers tissue outside its bounds.
+
+use std::time::Duration;
+
+use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use neural_field::encoding::EncodingConfig;
+use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::fast::FastConfig;
+use neural_field::reference::MlpConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::{DistanceField, SdfVolume};
+
+fn phantom_sdf() -> SdfVolume {
+    let scan = head_phantom(&PhantomSettings::tiny());
+    let (mask, _) = air_mask(&scan, &MaskSettings::default());
+    let data = distance_transform::signed_distance(
+        &mask.data,
+        mask.dims,
+        scan.affine.spacing(),
+        distance_transform::Metric::Boundary,
+    )
+    .unwrap();
+    SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+}
+
+fn small_fast() -> FastConfig {
+    FastConfig {
+        encoding: EncodingConfig {
+            levels: 6,
+            features_per_level: 4,
+            log2_table_size: 14,
+            coarsest_cell_m: 0.04,
+            finest_cell_m: 0.005,
+        },
+        hidden_width: 16,
+        hidden_layers: 1,
+        output_scale_m: 0.02,
+    }
+}
+
+fn steps(n: u64) -> TrainSettings {
+    TrainSettings {
+        budget: Duration::from_secs(600),
+        max_steps: Some(n),
+        target: None,
+        batch: 4096,
+        threads: 2,
+        report_every: Duration::from_secs(3600),
+        ..Default::default()
+    }
+}
+
+#[test]
+fn a_fast_model_fits_the_phantom_band_to_a_fraction_of_a_voxel_in_300_steps() {
+    let volume = phantom_sdf();
+    let (field, summary) = train(&volume, &ModelChoice::Fast(small_fast()), &steps(300), |_| {}).unwrap();
+    assert_eq!(summary.steps, 300);
+    let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 20_000, ..Default::default() });
+    let s = report.on_voxels;
+    println!("{}", report.table());
+    assert!(s.points > 1000, "the band holds {} voxels", s.points);
+    // Stated accuracy for this small budget (1 voxel = 5 mm): mean under 0.1 voxel,
+    // max under 1 voxel, on the voxels and off the grid.
+    assert!(s.distance_mean_voxels < 0.1 && s.distance_max_voxels < 1.0, "{}", report.table());
+    assert!(report.off_grid.distance_mean_voxels < 0.1, "{}", report.table());
+    assert!(s.gradient_mean < 0.25, "{}", report.table());
+}
+
+#[test]
+fn the_same_seed_gives_the_same_model_and_the_reference_mlp_lags_behind() {
+    let volume = phantom_sdf();
+    let a = train(&volume, &ModelChoice::Fast(small_fast()), &steps(40), |_| {}).unwrap().0;
+    let b = train(&volume, &ModelChoice::Fast(small_fast()), &steps(40), |_| {}).unwrap().0;
+    let p = volume.position([10.3, 20.7, 15.2]);
+    assert_eq!(a.eval_inside(p), b.eval_inside(p));
+
+    let mlp = MlpConfig { hidden_width: 64, hidden_layers: 4, output_scale_m: 0.02 };
+    let reference = train(&volume, &ModelChoice::Mlp(mlp), &steps(40), |_| {}).unwrap().0;
+    let settings = EvalSettings { off_grid_points: 1000, ..Default::default() };
+    let fast_err = evaluate(&a, &volume, &settings).on_voxels.distance_mean_m;
+    let mlp_err = evaluate(&reference, &volume, &settings).on_voxels.distance_mean_m;
+    assert!(fast_err < mlp_err, "fast {fast_err} m vs reference {mlp_err} m after 40 steps each");
+}
+
+#[test]
+fn outside_its_bounds_a_trained_model_answers_tissue() {
+    let volume = phantom_sdf();
+    let (field, _) = train(&volume, &ModelChoice::Fast(small_fast()), &steps(20), |_| {}).unwrap();
+    let b = field.bounds();
+    // Below the neck opening (air at the bound) and far to the side.
+    let points = [[0.0, 0.0, b.min[2] - 0.01], [b.max[0] + 0.05, 0.0, 0.0]];
+    let mut d = [0.0; 2];
+    let mut g = [[0.0; 3]; 2];
+    field.query(&points, &mut d, &mut g).unwrap();
+    assert!(d[0] <= -0.01 + 1e-12, "{}", d[0]);
+    assert!(d[1] <= -0.05 + 1e-12, "{}", d[1]);
+    assert!(g[0][2] > 0.99 && g[1][0] < -0.99);
+}
