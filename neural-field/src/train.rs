@@ -91,7 +91,7 @@ impl Default for TrainSettings {
 impl TrainSettings {
     pub fn validate(&self) -> Result<(), String> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        if !positive(self.band_m) || !(self.tissue_band_m.is_finite() && self.tissue_band_m >= 0.0) {
+        if !(positive(self.band_m) && self.tissue_band_m.is_finite() && self.tissue_band_m >= 0.0) {
             return Err(format!("band widths must be positive, got {} m and {} m", self.band_m, self.tissue_band_m));
         }
         if !(0.0..=1.0).contains(&self.band_fraction) {
@@ -463,7 +463,9 @@ fn run<L: Learner>(
     let per_worker = settings.batch.div_ceil(threads);
     let sizes = field.group_sizes();
     let sparse = field.sparse_group();
-    let mut workers: Vec<(L::Scratch, Vec<Vec<f32>>, Vec<Sample>)> = (0..threads)
+    // Per worker: its scratch, its gradient per parameter group, its samples.
+    type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>);
+    let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
             let samples = vec![Sample { u: [0.0; 3], target: 0.0 }; per_worker];
             (field.scratch(CHUNK), sizes.iter().map(|&n| vec![0.0; n]).collect(), samples)
