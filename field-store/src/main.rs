@@ -419,7 +419,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let report = evaluate(
         &field,
         &volume,
-        &EvalSettings { band_m: args.band_mm * 1e-3, off_grid_points: args.off_grid, seed: 7 },
+        &EvalSettings { band_m: args.band_mm * 1e-3, off_grid_points: args.off_grid, ..Default::default() },
     );
     print!("{}", report.table());
     let path = args.json.unwrap_or_else(|| args.model.join("eval.json"));

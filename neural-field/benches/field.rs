@@ -2,7 +2,7 @@
 //! 32-point query latency, for the fast model, the reference MLP (same wall-clock
 //! budget) and the grid field, on CThead and on the large phantom.
 //!
-//! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp]`
+//! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
 //! `TF_FINE_MM`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`.
 
@@ -90,8 +90,10 @@ fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64,
     (times[times.len() / 2], times[(times.len() * 99) / 100])
 }
 
-fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeats: usize) {
-    let eval = evaluate(field, volume, &EvalSettings::default());
+fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeats: usize, subset: Option<usize>) {
+    let settings =
+        EvalSettings { max_band_voxels: subset, off_grid_points: subset.unwrap_or(200_000), ..Default::default() };
+    let eval = evaluate(field, volume, &settings);
     let (median, p99) = query_latency(field, &stick_points(volume), repeats);
     println!("--- {name}: trained {train_s:.1} s; query 32 points median {median:.2} us, p99 {p99:.2} us");
     print!("{}", eval.table());
@@ -108,6 +110,7 @@ fn main() {
         .and_then(|v| v.parse::<f64>().ok())
         .unwrap_or(60.0);
     let skip_mlp = args.iter().any(|a| a == "--skip-mlp");
+    let skip_fast = args.iter().any(|a| a == "--skip-fast");
     let start = Instant::now();
     let volume = load(&which);
     let band = volume.band_voxels(0.02).len();
@@ -126,18 +129,20 @@ fn main() {
     let config = fast_config();
     println!("fast model: {config:?}");
     let mut last = 0.0;
-    let (fast, summary) = train(&volume, &ModelChoice::Fast(config), &settings, |p| {
-        let t = p.elapsed.as_secs_f64();
-        if t - last >= 5.0 {
-            last = t;
-            let v = p.validation;
-            println!(
-                "  {t:5.1} s step {:6} loss {:.4} mm^2  validation mean {:.3} max {:.3} voxel, gradient {:.4}",
-                p.step, p.loss_mm2, v.distance_mean_voxels, v.distance_max_voxels, v.gradient_mean
-            );
-        }
-    })
-    .unwrap();
+    let fast_budget = if skip_fast { Duration::from_millis(1) } else { settings.budget };
+    let (fast, summary) =
+        train(&volume, &ModelChoice::Fast(config), &TrainSettings { budget: fast_budget, ..settings.clone() }, |p| {
+            let t = p.elapsed.as_secs_f64();
+            if t - last >= 5.0 {
+                last = t;
+                let v = p.validation;
+                println!(
+                    "  {t:5.1} s step {:6} loss {:.4} mm^2  validation mean {:.3} max {:.3} voxel, gradient {:.4}",
+                    p.step, p.loss_mm2, v.distance_mean_voxels, v.distance_max_voxels, v.gradient_mean
+                );
+            }
+        })
+        .unwrap();
     println!(
         "fast model stopped: {:?} after {:.1} s, {} steps, {} samples",
         summary.stop, summary.seconds, summary.steps, summary.samples
@@ -145,7 +150,7 @@ fn main() {
     if std::env::var_os("TF_TRAIN_ONLY").is_some() {
         return;
     }
-    if let AnyField::Fast(f) = &fast {
+    if let (false, AnyField::Fast(f)) = (skip_fast, &fast) {
         let points = stick_points(&volume);
         let n = f.config.encoding.features();
         let mut feats = vec![0f32; n];
@@ -165,13 +170,16 @@ fn main() {
         let head = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
         println!("per point: encoding + jacobian {enc:.3} us, head + input gradient {head:.3} us");
     }
-    report("fast", &fast, &volume, summary.seconds, 20_000);
+    if !skip_fast {
+        report("fast", &fast, &volume, summary.seconds, 20_000, None);
+    }
     if !skip_mlp {
         let mlp_settings = TrainSettings { batch: 4096, learning_rate: None, ..settings.clone() };
         let (mlp, s) = train(&volume, &ModelChoice::Mlp(MlpConfig::default()), &mlp_settings, |_| {}).unwrap();
         println!("reference MLP: {} steps, {} samples in {:.1} s", s.steps, s.samples, s.seconds);
-        report("mlp 4x512", &mlp, &volume, s.seconds, 200);
+        // Its per-point query is ~1000x slower: Table I on a random 20,000 band voxels.
+        report("mlp 4x512", &mlp, &volume, s.seconds, 200, Some(20_000));
     }
     let (grid, _) = train(&volume, &ModelChoice::Grid, &settings, |_| {}).unwrap();
-    report("grid", &grid, &volume, 0.0, 20_000);
+    report("grid", &grid, &volume, 0.0, 20_000, None);
 }

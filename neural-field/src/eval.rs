@@ -18,12 +18,15 @@ pub struct EvalSettings {
     pub band_m: f64,
     /// Random points jittered off the band's voxels.
     pub off_grid_points: usize,
+    /// Evaluate a random subset of this many band voxels instead of all of them (for
+    /// the slow reference MLP; the report says how many were used).
+    pub max_band_voxels: Option<usize>,
     pub seed: u64,
 }
 
 impl Default for EvalSettings {
     fn default() -> Self {
-        Self { band_m: 0.02, off_grid_points: 200_000, seed: 7 }
+        Self { band_m: 0.02, off_grid_points: 200_000, max_band_voxels: None, seed: 7 }
     }
 }
 
@@ -107,8 +110,13 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
     let start = std::time::Instant::now();
     let band = volume.band_voxels(settings.band_m);
     let voxel = volume.voxel_size();
+    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let evaluated: Vec<u32> = match settings.max_band_voxels {
+        Some(n) if n < band.len() => (0..n).map(|_| band[rng.random_range(0..band.len())]).collect(),
+        _ => band.clone(),
+    };
     let on_voxels = stats(
-        &band,
+        &evaluated,
         |&index| {
             let [i, j, k] = volume.voxel_of(index as usize);
             let ijk = [i as f64, j as f64, k as f64];
@@ -118,7 +126,6 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
         volume,
         voxel,
     );
-    let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let max = volume.dims.map(|n| (n - 1) as f64);
     let off: Vec<[f64; 3]> = if band.is_empty() {
         Vec::new()
@@ -219,7 +226,8 @@ mod tests {
     fn the_grid_field_is_exact_on_the_band_voxels() {
         let v = sphere(24, 0.002, 0.018);
         let field = AnyField::Grid(GridField::new(v.clone()));
-        let report = evaluate(&field, &v, &EvalSettings { band_m: 0.01, off_grid_points: 1000, seed: 1 });
+        let report =
+            evaluate(&field, &v, &EvalSettings { band_m: 0.01, off_grid_points: 1000, max_band_voxels: None, seed: 1 });
         assert!(report.on_voxels.points > 100);
         assert!(report.on_voxels.distance_max_m < 1e-7, "{:?}", report.on_voxels);
         assert_eq!(report.off_grid.points, 1000);

@@ -65,7 +65,8 @@ pub struct TrainSettings {
     pub threads: usize,
     /// Band voxels in the validation set the progress reports use.
     pub validation_voxels: usize,
-    /// Validate (and report progress) at least this often.
+    /// Validate (and report progress) this often, or less often where validation
+    /// would take more than a tenth of the time.
     pub report_every: Duration,
 }
 
@@ -474,6 +475,7 @@ fn run<L: Learner>(
     let mut adams: Vec<Adam> = sizes.iter().map(|&n| Adam::new(n, beta2, epsilon)).collect();
     let start = Instant::now();
     let mut last_report = start;
+    let mut report_every = settings.report_every;
     let mut step = 0u64;
     let mut samples_seen = 0u64;
     let weight = 1.0 / (per_worker * threads) as f32;
@@ -517,9 +519,12 @@ fn run<L: Learner>(
         let loss_mm2 = sse / (per_worker * threads) as f64 * mm2;
         let now = Instant::now();
         let over = now.duration_since(start) >= settings.budget || settings.max_steps.is_some_and(|m| step >= m);
-        if now.duration_since(last_report) >= settings.report_every || over {
-            last_report = now;
+        if now.duration_since(last_report) >= report_every || over {
             accuracy = validate_on(&*field, volume, &validation);
+            last_report = Instant::now();
+            // Validation of a slow model (the reference MLP) may take seconds: keep it
+            // under a tenth of the training time.
+            report_every = settings.report_every.max(last_report.duration_since(now) * 10);
             progress(&Progress {
                 step,
                 samples: samples_seen,
