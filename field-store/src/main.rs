@@ -344,7 +344,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         start.elapsed().as_secs_f64()
     );
     let model = match args.model {
-        ModelArg::Fast => ModelChoice::Fast(FastConfig::default()),
+        ModelArg::Fast => ModelChoice::Fast(FastConfig::for_voxel_size(volume.voxel_size())),
         ModelArg::Mlp => ModelChoice::Mlp(MlpConfig::default()),
         ModelArg::Grid => ModelChoice::Grid,
     };

@@ -42,6 +42,15 @@ impl Default for FastConfig {
 }
 
 impl FastConfig {
+    /// The default shape, with no level finer than the data: the finest cell is at
+    /// least one voxel (`voxel_m`, metres) and the coarsest at least four.
+    pub fn for_voxel_size(voxel_m: f64) -> Self {
+        let mut c = Self::default();
+        c.encoding.finest_cell_m = c.encoding.finest_cell_m.max(voxel_m);
+        c.encoding.coarsest_cell_m = c.encoding.coarsest_cell_m.max(4.0 * c.encoding.finest_cell_m);
+        c
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         self.encoding.validate()?;
         if !(1..=64).contains(&self.hidden_width) || self.hidden_layers > 3 {
@@ -145,6 +154,15 @@ mod tests {
             hidden_layers: 1,
             output_scale_m: 0.02,
         }
+    }
+
+    #[test]
+    fn no_level_is_finer_than_the_data() {
+        let c = FastConfig::for_voxel_size(0.005);
+        assert_eq!(c.encoding.finest_cell_m, 0.005);
+        assert_eq!(c.encoding.coarsest_cell_m, 0.02);
+        assert_eq!(FastConfig::for_voxel_size(0.0005), FastConfig::default());
+        assert!(c.validate().is_ok());
     }
 
     #[test]
