@@ -25,7 +25,7 @@ use crate::encoding::EncodingConfig;
 use crate::fast::{FastConfig, FastField};
 use crate::mlp::Mlp;
 use crate::reference::{MlpConfig, MlpField};
-use crate::{Bounds, DistanceField, GridField, SdfVolume};
+use crate::{Bounds, DistanceField, GridField, QueryError, SdfVolume};
 
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 pub const MANIFEST_FILE: &str = "manifest.json";
@@ -132,6 +132,14 @@ impl DistanceField for AnyField {
             AnyField::Fast(f) => f.eval_inside(p),
             AnyField::Mlp(f) => f.eval_inside(p),
             AnyField::Grid(f) => f.eval_inside(p),
+        }
+    }
+
+    fn query(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) -> Result<(), QueryError> {
+        match self {
+            AnyField::Fast(f) => f.query(points, distances, gradients),
+            AnyField::Mlp(f) => f.query(points, distances, gradients),
+            AnyField::Grid(f) => f.query(points, distances, gradients),
         }
     }
 }

@@ -80,16 +80,7 @@ pub trait DistanceField: Send + Sync {
     /// the bounds by `s` metres gets `min(d(q), 0) - s`, where `q` is the nearest point
     /// of the bounds, and the unit gradient towards `q`: tissue, never free space.
     fn query(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) -> Result<(), QueryError> {
-        if points.len() != distances.len() || points.len() != gradients.len() {
-            return Err(QueryError::LengthMismatch {
-                points: points.len(),
-                distances: distances.len(),
-                gradients: gradients.len(),
-            });
-        }
-        if let Some(index) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-            return Err(QueryError::NonFinitePoint { index });
-        }
+        check_batch(points, distances, gradients)?;
         let bounds = self.bounds();
         for ((p, d), g) in points.iter().zip(distances.iter_mut()).zip(gradients.iter_mut()) {
             (*d, *g) = conservative(&bounds, *p, |q| self.eval_inside(q));
@@ -98,7 +89,23 @@ pub trait DistanceField: Send + Sync {
     }
 }
 
+/// The checks every batch query makes before answering anything.
+pub fn check_batch(points: &[[f64; 3]], distances: &[f64], gradients: &[[f64; 3]]) -> Result<(), QueryError> {
+    if points.len() != distances.len() || points.len() != gradients.len() {
+        return Err(QueryError::LengthMismatch {
+            points: points.len(),
+            distances: distances.len(),
+            gradients: gradients.len(),
+        });
+    }
+    if let Some(index) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        return Err(QueryError::NonFinitePoint { index });
+    }
+    Ok(())
+}
+
 /// The conservative answer of [`DistanceField::query`] for one point.
+#[inline(always)]
 pub fn conservative(bounds: &Bounds, p: [f64; 3], eval: impl FnOnce([f64; 3]) -> (f64, [f64; 3])) -> (f64, [f64; 3]) {
     let (q, outside) = bounds.clamp(p);
     if outside == 0.0 {
