@@ -150,6 +150,13 @@ fn main() {
     if std::env::var_os("TF_TRAIN_ONLY").is_some() {
         return;
     }
+    if std::env::var_os("TF_QUERY_LOOP").is_some() {
+        // For profilers: nothing but 32-point queries for a few seconds.
+        let repeats = env("TF_QUERY_REPEATS").unwrap_or(200_000);
+        let (median, p99) = query_latency(&fast, &stick_points(&volume), repeats);
+        println!("query loop: median {median:.2} us, p99 {p99:.2} us");
+        return;
+    }
     if let (false, AnyField::Fast(f)) = (skip_fast, &fast) {
         let points = stick_points(&volume);
         let n = f.config.encoding.features();

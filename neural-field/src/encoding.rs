@@ -199,22 +199,24 @@ impl Encoding {
                 *corner = table[row * F..row * F + F].try_into().expect("F values per row");
             }
             let [tx, ty, tz] = cell.t;
-            let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-            for j in 0..F {
-                let c00 = lerp(c[0][j], c[1][j], tx);
-                let c10 = lerp(c[2][j], c[3][j], tx);
-                let c01 = lerp(c[4][j], c[5][j], tx);
-                let c11 = lerp(c[6][j], c[7][j], tx);
-                let c0 = lerp(c00, c10, ty);
-                let c1 = lerp(c01, c11, ty);
-                features[l * F + j] = lerp(c0, c1, tz);
-                if JACOBIAN {
-                    let e0 = lerp(c[1][j] - c[0][j], c[3][j] - c[2][j], ty);
-                    let e1 = lerp(c[5][j] - c[4][j], c[7][j] - c[6][j], ty);
-                    let dx = lerp(e0, e1, tz) * level.cells[0] as f32;
-                    let dy = lerp(c10 - c00, c11 - c01, tz) * level.cells[1] as f32;
-                    let dz = (c1 - c0) * level.cells[2] as f32;
-                    jacobian[l * F + j] = [dx, dy, dz];
+            // Whole rows at a time, so each lerp is one vector operation over F lanes.
+            let c00 = lerp_rows(&c[0], &c[1], tx);
+            let c10 = lerp_rows(&c[2], &c[3], tx);
+            let c01 = lerp_rows(&c[4], &c[5], tx);
+            let c11 = lerp_rows(&c[6], &c[7], tx);
+            let c0 = lerp_rows(&c00, &c10, ty);
+            let c1 = lerp_rows(&c01, &c11, ty);
+            let value = lerp_rows(&c0, &c1, tz);
+            features[l * F..l * F + F].copy_from_slice(&value);
+            if JACOBIAN {
+                let e0 = lerp_rows(&sub_rows(&c[1], &c[0]), &sub_rows(&c[3], &c[2]), ty);
+                let e1 = lerp_rows(&sub_rows(&c[5], &c[4]), &sub_rows(&c[7], &c[6]), ty);
+                let dx = lerp_rows(&e0, &e1, tz);
+                let dy = lerp_rows(&sub_rows(&c10, &c00), &sub_rows(&c11, &c01), tz);
+                let dz = sub_rows(&c1, &c0);
+                let s = level.cells.map(|n| n as f32);
+                for j in 0..F {
+                    jacobian[l * F + j] = [dx[j] * s[0], dy[j] * s[1], dz[j] * s[2]];
                 }
             }
         }
@@ -269,6 +271,16 @@ impl Encoding {
             }
         }
     }
+}
+
+#[inline(always)]
+fn lerp_rows<const F: usize>(a: &[f32; F], b: &[f32; F], t: f32) -> [f32; F] {
+    std::array::from_fn(|j| a[j] + (b[j] - a[j]) * t)
+}
+
+#[inline(always)]
+fn sub_rows<const F: usize>(a: &[f32; F], b: &[f32; F]) -> [f32; F] {
+    std::array::from_fn(|j| a[j] - b[j])
 }
 
 #[cfg(test)]

@@ -124,12 +124,13 @@ impl FastField {
         self.encoding.encode_with_jacobian(u, &mut features[..n], &mut jacobian[..n]);
         let mut d_features = [0f32; MAX_FEATURES];
         let y = self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]);
-        let mut du = [0f64; 3];
-        for j in 0..n {
+        let mut du32 = [0f32; 3];
+        for (d, jac) in d_features[..n].iter().zip(&jacobian[..n]) {
             for a in 0..3 {
-                du[a] += (d_features[j] * jacobian[j][a]) as f64;
+                du32[a] += d * jac[a];
             }
         }
+        let du = du32.map(f64::from);
         let scale = self.config.output_scale_m;
         let extent = self.bounds.extent();
         (y as f64 * scale, [0, 1, 2].map(|a| du[a] * scale / extent[a]))

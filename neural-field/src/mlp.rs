@@ -81,18 +81,19 @@ impl Mlp {
     #[inline(always)]
     pub fn eval_with_input_gradient(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
         // Stack buffers sized for small heads keep their zeroing cheap.
-        if self.sizes.iter().all(|&w| w <= 64) {
-            self.eval_sized::<64>(input, d_input)
-        } else {
-            self.eval_sized::<MAX_WIDTH>(input, d_input)
+        let widest = self.sizes.iter().copied().max().unwrap_or(1);
+        match (widest, self.layers()) {
+            (..=32, ..=4) => self.eval_sized::<32, 4>(input, d_input),
+            (..=64, ..=4) => self.eval_sized::<64, 4>(input, d_input),
+            _ => self.eval_sized::<MAX_WIDTH, MAX_LAYERS>(input, d_input),
         }
     }
 
     #[inline(always)]
-    fn eval_sized<const W: usize>(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
+    fn eval_sized<const W: usize, const L: usize>(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
         let layers = self.layers();
         // Post-activation values of every hidden layer, kept for the backward pass.
-        let mut acts = [[0f32; W]; MAX_LAYERS];
+        let mut acts = [[0f32; W]; L];
         let mut at = 0;
         for l in 0..layers {
             let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
