@@ -1,0 +1,96 @@
+//! Guidance step time (field query + in-place update + clarabel solve + check), median
+//! and p99, for the point model and the stick with N = 8, 32, 64 samples, against an
+//! analytic plane (solver cost alone) and against the grid and fast fields of the
+//! phantom (field query included).
+//!
+//! `cargo bench -p guidance --bench qp`
+
+use std::time::{Duration, Instant};
+
+use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use guidance::testing::PlaneField;
+use guidance::vec3::{self, V3};
+use guidance::{GuidanceQp, GuidanceSettings, Outcome, Tool};
+use neural_field::fast::FastConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::{DistanceField, SdfVolume};
+
+fn phantom() -> SdfVolume {
+    let scan = head_phantom(&PhantomSettings::small());
+    let (mask, _) = air_mask(&scan, &MaskSettings::default());
+    let data = distance_transform::signed_distance(
+        &mask.data,
+        mask.dims,
+        scan.affine.spacing(),
+        distance_transform::Metric::Boundary,
+    )
+    .unwrap();
+    SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+}
+
+/// Runs `steps` guidance steps with a command that jitters and pushes down; returns
+/// median and p99 in microseconds and the share of steps that were solved.
+fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q: [f64; 4], steps: usize) -> (f64, f64, f64) {
+    let mut times = Vec::with_capacity(steps);
+    let mut solved = 0;
+    let mut iterations = 0u64;
+    for i in 0..steps {
+        let wobble = (i as f64 * 0.37).sin() * 0.002;
+        let p = [p0[0] + wobble, p0[1], p0[2]];
+        let v_des = [0.01 * (i as f64 * 0.11).cos(), 0.005, -0.04];
+        let w_des = [0.1 * (i as f64 * 0.07).sin(), 0.05, 0.0];
+        let t = Instant::now();
+        let outcome = qp.solve(field, p, q, v_des, w_des);
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+        if let Outcome::Solved(s) = outcome {
+            solved += 1;
+            iterations += s.iterations as u64;
+        } else if std::env::var_os("QP_DEBUG").is_some() && i < 5 {
+            println!("step {i}: {outcome:?}");
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    if std::env::var_os("QP_DEBUG").is_some() {
+        println!("  mean iterations {:.1}", iterations as f64 / solved.max(1) as f64);
+    }
+    (times[steps / 2], times[steps * 99 / 100], solved as f64 / steps as f64)
+}
+
+fn main() {
+    let settings = GuidanceSettings::default();
+    let volume = phantom();
+    let grid = neural_field::GridField::new(volume.clone());
+    let train_settings = TrainSettings { budget: Duration::from_secs(10), target: None, ..Default::default() };
+    let fast =
+        train(&volume, &ModelChoice::Fast(FastConfig::for_voxel_size(volume.voxel_size())), &train_settings, |_| {})
+            .unwrap()
+            .0;
+    let plane = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    // The stick points down (flange +z is patient -z).
+    let down = vec3::from_rotation_vector([std::f64::consts::PI, 0.0, 0.0]);
+    let steps = 20_000;
+    let mouth = [0.0, 0.045, -0.045];
+    // Along patient -y (posterior), from the oral cavity.
+    let back = vec3::from_rotation_vector([std::f64::consts::FRAC_PI_2, 0.0, 0.0]);
+
+    println!("{:<26} {:>10} {:>10} {:>8}", "problem / field", "median us", "p99 us", "solved");
+    let row = |name: &str, qp: &mut GuidanceQp, field: &dyn DistanceField, p: V3| {
+        let q = if p == mouth { back } else { down };
+        let (median, p99, share) = time(qp, field, p, q, steps);
+        println!("{name:<26} {median:>10.1} {p99:>10.1} {:>7.0}%", share * 100.0);
+    };
+    // Above the plane; in the phantom, the pivot at the mouth with the stick into the oral cavity.
+    let above = [0.0, 0.0, 0.12];
+    let mut point = GuidanceQp::point(0.002, settings).unwrap();
+    row("point / plane", &mut point, &plane, [0.0, 0.0, 0.02]);
+    row("point / grid", &mut point, &grid, [0.0, 0.045, -0.045]);
+    row("point / fast", &mut point, &fast, [0.0, 0.045, -0.045]);
+    for n in [8, 32, 64] {
+        let mut qp = GuidanceQp::rigid(Tool::stick(0.1, 0.002, n).unwrap(), settings).unwrap();
+        row(&format!("stick N={n} / plane"), &mut qp, &plane, above);
+        let mut qp = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), settings).unwrap();
+        row(&format!("stick N={n} / grid"), &mut qp, &grid, mouth);
+        row(&format!("stick N={n} / fast"), &mut qp, &fast, mouth);
+    }
+}

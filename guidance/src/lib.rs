@@ -1,0 +1,24 @@
+//! Guidance: the follower's per-cycle safety QP (DESIGN.md "Guidance"). It turns the
+//! velocity a command asks for into the closest velocity that lets no sample point of
+//! the tool approach tissue faster than `eta (d - d_safe)`, within speed limits.
+//!
+//! - [`settings`]: `d_safe`, `eta`, `lambda`, `mu` and the speed limits, with units and
+//!   validation.
+//! - [`tool`]: the straight stick of the source method and any rigid tool given as
+//!   sample points in the flange frame.
+//! - [`qp`]: the point and rigid-tool problems, built once and updated in place each
+//!   cycle, solved with clarabel; outcomes are values and the caller holds on anything
+//!   but [`qp::Outcome::Solved`] (S6).
+//! - [`closed_form`]: the point model's exact solution for one constraint, the
+//!   cross-check of the solver.
+
+pub mod closed_form;
+pub mod qp;
+pub mod settings;
+pub mod testing;
+pub mod tool;
+pub mod vec3;
+
+pub use qp::{GuidanceQp, Outcome, Solution};
+pub use settings::GuidanceSettings;
+pub use tool::Tool;

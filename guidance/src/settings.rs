@@ -1,0 +1,86 @@
+//! Guidance settings, their units, defaults and validation.
+
+/// How guidance trades tracking against safety. Every field is SI.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GuidanceSettings {
+    /// Clearance to keep between the tool's surface and tissue, metres (the source
+    /// method sweeps 5 to 20 mm). The tool's radius is added to it per sample point.
+    /// Adjustable at run time with [`crate::GuidanceQp::set_d_safe`].
+    pub d_safe_m: f64,
+    /// Rate of the approach constraint, 1/s: a point may approach tissue at most at
+    /// `eta (d - d_safe)` m/s, so clearance decays at most like `exp(-eta t)` towards
+    /// `d_safe`.
+    pub eta_per_s: f64,
+    /// Damping of the velocity (dimensionless): `lambda (|v|^2 + |w|^2)` in the cost.
+    pub lambda: f64,
+    /// Weight of angular tracking against linear tracking, m^2 (it converts rad^2/s^2
+    /// into m^2/s^2 in the cost).
+    pub mu_m2: f64,
+    /// Largest speed of the pivot, m/s.
+    pub v_max_m_s: f64,
+    /// Largest angular speed of the tool, rad/s.
+    pub w_max_rad_s: f64,
+    /// Time the solver may take per cycle, seconds; beyond, the outcome is a time limit.
+    pub time_limit_s: f64,
+}
+
+impl Default for GuidanceSettings {
+    fn default() -> Self {
+        Self {
+            d_safe_m: 0.01,
+            eta_per_s: 5.0,
+            lambda: 0.01,
+            mu_m2: 0.01,
+            v_max_m_s: 0.05,
+            w_max_rad_s: 0.5,
+            time_limit_s: 1e-3,
+        }
+    }
+}
+
+/// A setting that is out of its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("guidance setting `{name}` = {value} {unit} is outside {min}..={max}")]
+pub struct SettingsError {
+    pub name: &'static str,
+    pub value: f64,
+    pub unit: &'static str,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl GuidanceSettings {
+    /// Each setting within its physically sensible range.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        let check = |name, value: f64, unit, min, max| {
+            if value.is_finite() && (min..=max).contains(&value) {
+                Ok(())
+            } else {
+                Err(SettingsError { name, value, unit, min, max })
+            }
+        };
+        check("d_safe_m", self.d_safe_m, "m", 0.0, 0.05)?;
+        check("eta_per_s", self.eta_per_s, "1/s", 1e-3, 1e3)?;
+        check("lambda", self.lambda, "", 0.0, 10.0)?;
+        check("mu_m2", self.mu_m2, "m^2", 1e-6, 10.0)?;
+        check("v_max_m_s", self.v_max_m_s, "m/s", 1e-4, 1.0)?;
+        check("w_max_rad_s", self.w_max_rad_s, "rad/s", 1e-4, 3.2)?;
+        check("time_limit_s", self.time_limit_s, "s", 1e-5, 1.0)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_errors_name_the_setting_and_its_range() {
+        assert!(GuidanceSettings::default().validate().is_ok());
+        let bad = GuidanceSettings { d_safe_m: 0.2, ..Default::default() };
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("d_safe_m") && err.contains("0.2 m") && err.contains("0..=0.05"), "{err}");
+        let nan = GuidanceSettings { eta_per_s: f64::NAN, ..Default::default() };
+        assert_eq!(nan.validate().unwrap_err().name, "eta_per_s");
+    }
+}

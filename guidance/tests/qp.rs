@@ -1,0 +1,183 @@
+//! The QP as the follower relies on it: safe commands pass through (up to damping),
+//! unsafe ones are cut back to the allowed approach rate, the stick's every sample is
+//! protected, impossible situations are reported instead of answered, and the solver
+//! agrees with the closed-form point solution.
+
+use guidance::closed_form::point_projection;
+use guidance::qp::{desired_velocity, CONSTRAINT_TOLERANCE};
+use guidance::testing::{CavityField, PlaneField};
+use guidance::vec3::{self, V3};
+use guidance::{GuidanceQp, GuidanceSettings, Outcome, Tool};
+use neural_field::DistanceField;
+use proptest::prelude::*;
+
+const IDENTITY: [f64; 4] = [0.0, 0.0, 0.0, 1.0];
+
+/// Default settings with a time limit no loaded test machine reaches: these tests check
+/// answers, not speed (the bench measures that).
+fn relaxed() -> GuidanceSettings {
+    GuidanceSettings { time_limit_s: 1.0, ..GuidanceSettings::default() }
+}
+
+fn solved(outcome: Outcome) -> guidance::Solution {
+    match outcome {
+        Outcome::Solved(s) => s,
+        other => panic!("expected a solution, got {other:?}"),
+    }
+}
+
+/// Every sample's approach rate within its bound, for the field and pose given.
+fn assert_safe(qp: &GuidanceQp, field: &dyn DistanceField, p: V3, v: V3, w: V3) {
+    let s = qp.settings();
+    let points = qp.sample_points().to_vec();
+    let mut d = vec![0.0; points.len()];
+    let mut g = vec![[0.0; 3]; points.len()];
+    field.query(&points, &mut d, &mut g).unwrap();
+    for k in 0..points.len() {
+        let velocity = vec3::add(v, vec3::cross(w, vec3::sub(points[k], p)));
+        let approach = -vec3::dot(velocity, g[k]);
+        let allowed = s.eta_per_s * (d[k] - s.d_safe_m - qp.tool().radius_m);
+        assert!(approach <= allowed + 1e-5, "sample {k}: approaches at {approach} m/s, allowed {allowed}");
+    }
+    assert!(vec3::norm(v) <= s.v_max_m_s * (1.0 + 1e-5));
+    assert!(vec3::norm(w) <= s.w_max_rad_s * (1.0 + 1e-5));
+}
+
+#[test]
+fn a_safe_point_command_is_returned_damped_and_an_unsafe_one_is_cut_to_the_allowed_rate() {
+    let settings = GuidanceSettings { lambda: 0.0, ..relaxed() };
+    let mut qp = GuidanceQp::point(0.0, settings).unwrap();
+    let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    let p = [0.0, 0.0, 0.02];
+    let away = solved(qp.solve(&floor, p, IDENTITY, [0.01, 0.0, 0.01], [0.0; 3]));
+    assert!(vec3::norm(vec3::sub(away.v, [0.01, 0.0, 0.01])) < 1e-6, "{:?}", away.v);
+    assert_eq!(away.active_constraints, 0);
+    // 20 mm from tissue, d_safe 10 mm, eta 5/s: at most 5 cm/s towards it.
+    let down = solved(qp.solve(&floor, p, IDENTITY, [0.0, 0.0, -0.045], [0.0; 3]));
+    assert!((down.v[2] + 0.045).abs() < 1e-6);
+    let fast_down = solved(qp.solve(&floor, [0.0, 0.0, 0.012], IDENTITY, [0.0, 0.0, -0.04], [0.0; 3]));
+    assert!((fast_down.v[2] + 0.01).abs() < 1e-6, "{:?}", fast_down.v);
+    assert_eq!(fast_down.active_constraints, 1);
+}
+
+#[test]
+fn d_safe_changes_at_run_time_and_is_validated() {
+    let mut qp = GuidanceQp::point(0.0, GuidanceSettings { lambda: 0.0, ..relaxed() }).unwrap();
+    let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    qp.set_d_safe(0.015).unwrap();
+    let v = solved(qp.solve(&floor, [0.0, 0.0, 0.02], IDENTITY, [0.0, 0.0, -0.04], [0.0; 3])).v;
+    assert!((v[2] + 0.025).abs() < 1e-6, "{v:?}");
+    assert!(qp.set_d_safe(-0.001).is_err());
+    assert_eq!(qp.settings().d_safe_m, 0.015, "a refused change keeps the old value");
+}
+
+#[test]
+fn the_stick_protects_its_tip_by_slowing_or_turning() {
+    // A 10 cm stick pointing down (+z of the flange is patient -z) with its tip 15 mm
+    // above the floor; the pivot is far from tissue, so only the tip constrains.
+    let tool = Tool::stick(0.1, 0.002, 8).unwrap();
+    let mut qp = GuidanceQp::rigid(tool, relaxed()).unwrap();
+    let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    let down = vec3::from_rotation_vector([std::f64::consts::PI, 0.0, 0.0]);
+    let p = [0.0, 0.0, 0.115];
+    let out = solved(qp.solve(&floor, p, down, [0.0, 0.0, -0.05], [0.0; 3]));
+    // Tip clearance 15 mm - 2 mm radius - 10 mm d_safe = 3 mm: at most 15 mm/s.
+    assert!(out.v[2] >= -0.015 - 1e-6, "{:?}", out.v);
+    assert!(out.active_constraints >= 1);
+    assert!((out.min_clearance_m - 0.013).abs() < 1e-9);
+    assert_safe(&qp, &floor, p, out.v, out.w);
+    // A pure rotation that swings the tip into the floor is cut back too.
+    let spin = solved(qp.solve(&floor, p, down, [0.0; 3], [0.4, 0.0, 0.0]));
+    assert_safe(&qp, &floor, p, spin.v, spin.w);
+}
+
+#[test]
+fn a_tool_that_cannot_retreat_fast_enough_is_infeasible_not_answered() {
+    // Inside a 12 mm cavity with d_safe 10 mm and a 5 mm radius: every direction is too close.
+    let settings = GuidanceSettings { v_max_m_s: 0.001, ..relaxed() };
+    let tool = Tool::stick(0.02, 0.005, 4).unwrap();
+    let mut qp = GuidanceQp::rigid(tool, settings).unwrap();
+    let cavity = CavityField { centre: [0.0; 3], radius: 0.012 };
+    let outcome = qp.solve(&cavity, [0.0, 0.0, -0.01], IDENTITY, [0.0, 0.0, 0.01], [0.0; 3]);
+    assert!(matches!(outcome, Outcome::Infeasible { .. }), "{outcome:?}");
+}
+
+#[test]
+fn a_non_finite_pose_is_a_field_error_not_a_velocity() {
+    let mut qp = GuidanceQp::point(0.0, relaxed()).unwrap();
+    let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    let outcome = qp.solve(&floor, [f64::NAN, 0.0, 0.1], IDENTITY, [0.0; 3], [0.0; 3]);
+    assert!(matches!(outcome, Outcome::FieldError(_)), "{outcome:?}");
+}
+
+#[test]
+fn the_desired_velocity_closes_the_pose_error_in_one_period() {
+    let q_cmd = vec3::from_rotation_vector([0.0, 0.0, 0.01]);
+    let (v, w) = desired_velocity([0.0; 3], IDENTITY, [0.002, 0.0, -0.001], q_cmd, 0.002);
+    assert!(vec3::norm(vec3::sub(v, [1.0, 0.0, -0.5])) < 1e-12);
+    assert!(vec3::norm(vec3::sub(w, [0.0, 0.0, 5.0])) < 1e-9, "{w:?}");
+}
+
+fn unit(v: V3) -> V3 {
+    let n = vec3::norm(v).max(1e-9);
+    vec3::scale(v, 1.0 / n)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    #[test]
+    fn the_point_solver_agrees_with_the_closed_form(
+        n in prop::array::uniform3(-1.0f64..1.0),
+        height in 0.011f64..0.05,
+        v_des in prop::array::uniform3(-0.03f64..0.03),
+        lambda in 0.0f64..0.5,
+    ) {
+        let normal = unit(n);
+        prop_assume!(vec3::norm(n) > 0.1);
+        let settings = GuidanceSettings { lambda, v_max_m_s: 1.0, ..relaxed() };
+        let mut qp = GuidanceQp::point(0.0, settings).unwrap();
+        let field = PlaneField { normal, offset: 0.0 };
+        let p = vec3::scale(normal, height);
+        let out = solved(qp.solve(&field, p, IDENTITY, v_des, [0.0; 3]));
+        let exact = point_projection(v_des, lambda, normal, height, settings.d_safe_m, settings.eta_per_s);
+        prop_assert!(vec3::norm(vec3::sub(out.v, exact)) < 1e-5, "{:?} vs {:?}", out.v, exact);
+    }
+
+    #[test]
+    fn the_stick_answer_satisfies_every_constraint_and_leaves_safe_commands_alone(
+        normal in prop::array::uniform3(-1.0f64..1.0),
+        centre in prop::array::uniform3(-0.01f64..0.01),
+        radius in 0.04f64..0.08,
+        axis in prop::array::uniform3(-1.5f64..1.5),
+        v_des in prop::array::uniform3(-0.04f64..0.04),
+        w_des in prop::array::uniform3(-0.4f64..0.4),
+        cavity in any::<bool>(),
+    ) {
+        prop_assume!(vec3::norm(normal) > 0.1);
+        let settings = relaxed();
+        let tool = Tool::stick(0.03, 0.002, 16).unwrap();
+        let mut qp = GuidanceQp::rigid(tool, settings).unwrap();
+        let q = vec3::from_rotation_vector(axis);
+        let plane = PlaneField { normal: unit(normal), offset: -0.05 };
+        let sphere = CavityField { centre, radius };
+        let field: &dyn DistanceField = if cavity { &sphere } else { &plane };
+        let p = [0.0, 0.0, 0.0];
+        match qp.solve(field, p, q, v_des, w_des) {
+            Outcome::Solved(s) => {
+                assert_safe(&qp, field, p, s.v, s.w);
+                if s.active_constraints == 0 && vec3::norm(v_des) < settings.v_max_m_s * 0.9
+                    && vec3::norm(w_des) < settings.w_max_rad_s * 0.9 {
+                    let damped_v = vec3::scale(v_des, 1.0 / (1.0 + settings.lambda));
+                    let damped_w = vec3::scale(w_des, settings.mu_m2 / (settings.mu_m2 + settings.lambda));
+                    prop_assert!(vec3::norm(vec3::sub(s.v, damped_v)) < 1e-4, "{:?} vs {:?}", s.v, damped_v);
+                    prop_assert!(vec3::norm(vec3::sub(s.w, damped_w)) < 1e-3, "{:?} vs {:?}", s.w, damped_w);
+                }
+            }
+            // Deep inside a small cavity nothing may be feasible; that is a hold, not a failure.
+            Outcome::Infeasible { .. } => prop_assert!(cavity),
+            other => prop_assert!(false, "unexpected {:?}", other),
+        }
+        let _ = CONSTRAINT_TOLERANCE;
+    }
+}
