@@ -11,8 +11,11 @@
 //!   but [`qp::Outcome::Solved`] (S6).
 //! - [`closed_form`]: the point model's exact solution for one constraint, the
 //!   cross-check of the solver.
+//! - [`primitive`]: the baseline of the source method, spheres of air fitted to the
+//!   scan, behind the same field interface.
 
 pub mod closed_form;
+pub mod primitive;
 pub mod qp;
 pub mod settings;
 pub mod testing;

@@ -1,0 +1,174 @@
+//! The primitive baseline the source method compares against: the airway approximated by
+//! simple shapes (here spheres of air, in the style of vector-field-inequality active
+//! constraints), fitted automatically to the scan and answered through the same
+//! [`DistanceField`] interface, so the same QP runs on either.
+//!
+//! Fitting is greedy and repeatable: within a region of interest, the air voxel farthest
+//! from the wall that no sphere covers yet becomes the centre of a new sphere whose
+//! radius is that distance (the largest ball that stays in air, by the definition of the
+//! distance transform), until `max_spheres` are placed or no uncovered voxel is at least
+//! `min_radius_m` from the wall. The field is `max_i (r_i - |x - c_i|)`: exact inside
+//! one sphere, and a lower bound on the distance to the union's wall everywhere (each
+//! ball lies inside the union), so it never claims more room than the spheres give.
+
+use neural_field::{Bounds, DistanceField, SdfVolume};
+
+use crate::vec3::{self, V3};
+
+/// One sphere of air.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sphere {
+    pub centre: V3,
+    pub radius_m: f64,
+}
+
+/// The union of spheres of air as a distance field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SphereField {
+    pub spheres: Vec<Sphere>,
+    pub bounds: Bounds,
+}
+
+/// How spheres are fitted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitSettings {
+    /// Only centres inside this box (patient frame) are considered.
+    pub region: Bounds,
+    pub max_spheres: usize,
+    /// Smallest sphere worth placing, metres.
+    pub min_radius_m: f64,
+}
+
+impl SphereField {
+    /// Fits spheres to the air of `volume` inside `settings.region`.
+    pub fn fit(volume: &SdfVolume, settings: &FitSettings) -> Self {
+        let lo = volume.voxel_index(settings.region.min).map(|v| v.ceil() as usize);
+        let hi = volume.voxel_index(settings.region.max).map(|v| v.floor() as usize);
+        let mut candidates: Vec<(usize, f32)> = Vec::new();
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    let index = volume.index(i, j, k);
+                    let d = volume.data[index];
+                    if d as f64 >= settings.min_radius_m {
+                        candidates.push((index, d));
+                    }
+                }
+            }
+        }
+        // Deepest first; ties by index, so the fit is repeatable.
+        candidates.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        let mut spheres: Vec<Sphere> = Vec::new();
+        for &(index, d) in &candidates {
+            if spheres.len() >= settings.max_spheres {
+                break;
+            }
+            let [i, j, k] = volume.voxel_of(index);
+            let centre = volume.position([i as f64, j as f64, k as f64]);
+            let covered = spheres.iter().any(|s| vec3::norm(vec3::sub(centre, s.centre)) < s.radius_m);
+            if !covered {
+                spheres.push(Sphere { centre, radius_m: d as f64 });
+            }
+        }
+        Self { spheres, bounds: volume.bounds() }
+    }
+}
+
+impl DistanceField for SphereField {
+    fn bounds(&self) -> Bounds {
+        self.bounds
+    }
+
+    fn eval_inside(&self, p: V3) -> (f64, V3) {
+        let mut best = (f64::NEG_INFINITY, [0.0, 0.0, 1.0]);
+        for s in &self.spheres {
+            let r = vec3::sub(p, s.centre);
+            let len = vec3::norm(r);
+            let d = s.radius_m - len;
+            if d > best.0 {
+                // Towards the centre is away from the sphere's wall.
+                let g = if len > 1e-12 { vec3::scale(r, -1.0 / len) } else { [0.0, 0.0, 1.0] };
+                best = (d, g);
+            }
+        }
+        if self.spheres.is_empty() {
+            // No air at all: everything is tissue.
+            return (-1.0, [0.0, 0.0, 1.0]);
+        }
+        best
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ct_volume::mask::{air_mask, MaskSettings};
+    use ct_volume::phantom::{head_phantom, PhantomSettings};
+
+    fn phantom() -> SdfVolume {
+        let scan = head_phantom(&PhantomSettings::tiny());
+        let (mask, _) = air_mask(&scan, &MaskSettings::default());
+        let data = distance_transform::signed_distance(
+            &mask.data,
+            mask.dims,
+            scan.affine.spacing(),
+            distance_transform::Metric::Boundary,
+        )
+        .unwrap();
+        SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+    }
+
+    #[test]
+    fn fitted_spheres_stay_in_air_and_never_claim_more_room_than_the_scan_has() {
+        let volume = phantom();
+        // The oral cavity and pharynx of the phantom, away from the outside air.
+        let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
+        let field = SphereField::fit(&volume, &FitSettings { region, max_spheres: 24, min_radius_m: 0.004 });
+        assert!(field.spheres.len() >= 3, "{} spheres", field.spheres.len());
+        let mut inside = 0;
+        for k in 0..volume.dims[2] {
+            for j in 0..volume.dims[1] {
+                for i in 0..volume.dims[0] {
+                    let p = volume.position([i as f64, j as f64, k as f64]);
+                    let (d, g) = field.eval_inside(p);
+                    let truth = volume.get(i, j, k) as f64;
+                    // Never more room than the scan: up to the half-voxel of the wall placement.
+                    assert!(d <= truth + volume.voxel_size(), "voxel {i},{j},{k}: {d} > {truth}");
+                    assert!((vec3::norm(g) - 1.0).abs() < 1e-9);
+                    if d > 0.0 {
+                        inside += 1;
+                        assert!(truth > 0.0, "a sphere covers tissue at {i},{j},{k}");
+                    }
+                }
+            }
+        }
+        assert!(inside > 50, "the spheres cover {inside} voxels");
+    }
+
+    #[test]
+    fn the_same_qp_runs_on_the_fitted_spheres() {
+        let volume = phantom();
+        let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
+        let field = SphereField::fit(&volume, &FitSettings { region, max_spheres: 8, min_radius_m: 0.004 });
+        let settings = crate::GuidanceSettings { d_safe_m: 0.002, time_limit_s: 1.0, ..Default::default() };
+        let mut qp = crate::GuidanceQp::point(0.0, settings).unwrap();
+        let s = field.spheres[0];
+        // At the centre of the largest sphere, pushing hard along +x: cut to the allowed rate.
+        let out = qp.solve(&field, s.centre, [0.0, 0.0, 0.0, 1.0], [0.05, 0.0, 0.0], [0.0; 3]);
+        let crate::Outcome::Solved(sol) = out else { panic!("{out:?}") };
+        let allowed = settings.eta_per_s * (s.radius_m - settings.d_safe_m);
+        assert!(sol.v[0] <= allowed + 1e-5, "{} > {allowed}", sol.v[0]);
+    }
+
+    #[test]
+    fn the_fit_is_repeatable_and_respects_its_limits() {
+        let volume = phantom();
+        let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
+        let settings = FitSettings { region, max_spheres: 5, min_radius_m: 0.004 };
+        let a = SphereField::fit(&volume, &settings);
+        assert_eq!(a, SphereField::fit(&volume, &settings));
+        assert!(a.spheres.len() <= 5);
+        assert!(a.spheres.iter().all(|s| s.radius_m >= 0.004));
+        assert!(a.spheres.windows(2).all(|w| w[0].radius_m >= w[1].radius_m), "largest first");
+    }
+}
