@@ -11,10 +11,13 @@
 //!   but [`qp::Outcome::Solved`] (S6).
 //! - [`closed_form`]: the point model's exact solution for one constraint, the
 //!   cross-check of the solver.
+//! - [`closed_loop`]: the study's simulation: scripted operator, guidance at a fixed
+//!   rate, kinematic integration, clearance against the scan's ground truth (S8).
 //! - [`primitive`]: the baseline of the source method, spheres of air fitted to the
 //!   scan, behind the same field interface.
 
 pub mod closed_form;
+pub mod closed_loop;
 pub mod primitive;
 pub mod qp;
 pub mod settings;

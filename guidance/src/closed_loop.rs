@@ -1,0 +1,195 @@
+//! The closed-loop simulation at the heart of the study: the scripted operator commands
+//! a pose, guidance (or nothing) turns it into a velocity at a fixed rate, the tool pose
+//! is integrated kinematically, and clearance is measured against the ground-truth
+//! distance of the scan, never against the model being tested (DESIGN.md S8).
+//!
+//! Pure: fields, operator and settings in, a trajectory and its metrics out.
+
+use neural_field::DistanceField;
+use scripted_operator::ScriptedOperator;
+
+use crate::qp::{desired_velocity, GuidanceQp, Outcome};
+use crate::tool::Tool;
+use crate::vec3::{self, Quat, V3};
+
+/// What stands between the operator and the tool.
+pub enum Guidance<'a> {
+    /// Commands go straight to the tool, only speed-limited.
+    None { v_max_m_s: f64, w_max_rad_s: f64 },
+    /// The QP with the field it queries (a learned model or the primitive baseline).
+    Qp { qp: &'a mut GuidanceQp, field: &'a dyn DistanceField },
+}
+
+/// One control step of the simulation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    pub t_s: f64,
+    /// Pivot position and orientation after the step, patient frame.
+    pub position: V3,
+    pub orientation: Quat,
+    /// Smallest ground-truth clearance of the tool's surface (distance minus radius), metres.
+    pub clearance_m: f64,
+    /// Distance from the pivot to the commanded position, metres.
+    pub tracking_error_m: f64,
+    /// Whether the commanded pose itself kept the tool at least `d_safe` from tissue.
+    pub command_safe: bool,
+    /// Whether guidance held (anything but a solution).
+    pub held: bool,
+}
+
+/// Metrics of one run.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RunMetrics {
+    /// Episodes in which the tool's surface entered tissue (clearance below zero).
+    pub penetrations: u32,
+    /// Deepest penetration, metres (0 when none).
+    pub max_depth_m: f64,
+    pub min_clearance_m: f64,
+    /// Mean and largest tracking error over the steps whose command was safe, metres.
+    pub tracking_mean_m: f64,
+    pub tracking_max_m: f64,
+    pub held_steps: u64,
+    pub steps: u64,
+}
+
+/// Runs the operator's whole script at `rate_hz` and measures it against `truth`.
+pub fn simulate(
+    operator: &ScriptedOperator,
+    tool: &Tool,
+    mut guidance: Guidance<'_>,
+    truth: &dyn DistanceField,
+    d_safe_m: f64,
+    rate_hz: f64,
+) -> (Vec<Step>, RunMetrics) {
+    let dt = 1.0 / rate_hz;
+    let steps = (operator.duration_s() * rate_hz).ceil() as usize;
+    let start = operator.pose_at(0.0);
+    let mut p = start.position;
+    let mut q = start.orientation;
+    let n = tool.samples.len();
+    let mut points = vec![[0.0; 3]; n];
+    let mut d = vec![0.0; n];
+    let mut g = vec![[0.0; 3]; n];
+    let mut clearance = |p: V3, q: Quat, points: &mut Vec<V3>| {
+        tool.place(p, q, points);
+        truth
+            .query(points, &mut d, &mut g)
+            .map_or(f64::NEG_INFINITY, |_| d.iter().fold(f64::INFINITY, |m, &v| m.min(v)) - tool.radius_m)
+    };
+    let mut out = Vec::with_capacity(steps);
+    for s in 1..=steps {
+        let t = s as f64 * dt;
+        let cmd = operator.pose_at(t);
+        let (v_des, w_des) = desired_velocity(p, q, cmd.position, cmd.orientation, dt);
+        let (v, w, held) = match &mut guidance {
+            Guidance::None { v_max_m_s, w_max_rad_s } => (clip(v_des, *v_max_m_s), clip(w_des, *w_max_rad_s), false),
+            Guidance::Qp { qp, field } => match qp.solve(*field, p, q, v_des, w_des) {
+                Outcome::Solved(sol) => (sol.v, sol.w, false),
+                _ => ([0.0; 3], [0.0; 3], true),
+            },
+        };
+        p = vec3::add(p, vec3::scale(v, dt));
+        q = normalise(vec3::mul(vec3::from_rotation_vector(vec3::scale(w, dt)), q));
+        let command_safe = clearance(cmd.position, cmd.orientation, &mut points) >= d_safe_m;
+        let clearance_m = clearance(p, q, &mut points);
+        out.push(Step {
+            t_s: t,
+            position: p,
+            orientation: q,
+            clearance_m,
+            tracking_error_m: vec3::norm(vec3::sub(cmd.position, p)),
+            command_safe,
+            held,
+        });
+    }
+    let metrics = measure(&out);
+    (out, metrics)
+}
+
+/// Metrics of a trajectory.
+pub fn measure(steps: &[Step]) -> RunMetrics {
+    let mut m = RunMetrics { min_clearance_m: f64::INFINITY, steps: steps.len() as u64, ..Default::default() };
+    let mut inside = false;
+    let (mut sum, mut count) = (0.0, 0u64);
+    for s in steps {
+        if s.clearance_m < 0.0 {
+            if !inside {
+                m.penetrations += 1;
+            }
+            inside = true;
+            m.max_depth_m = m.max_depth_m.max(-s.clearance_m);
+        } else {
+            inside = false;
+        }
+        m.min_clearance_m = m.min_clearance_m.min(s.clearance_m);
+        if s.command_safe {
+            sum += s.tracking_error_m;
+            count += 1;
+            m.tracking_max_m = m.tracking_max_m.max(s.tracking_error_m);
+        }
+        m.held_steps += s.held as u64;
+    }
+    m.tracking_mean_m = if count > 0 { sum / count as f64 } else { 0.0 };
+    m
+}
+
+fn clip(v: V3, max: f64) -> V3 {
+    let n = vec3::norm(v);
+    if n > max {
+        vec3::scale(v, max / n)
+    } else {
+        v
+    }
+}
+
+fn normalise(q: Quat) -> Quat {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::PlaneField;
+    use crate::GuidanceSettings;
+    use scripted_operator::{Route, ScriptSettings};
+
+    /// Tissue below z = 0; the operator starts above and pushes through it.
+    fn setup() -> (ScriptedOperator, Tool, PlaneField) {
+        let route = Route {
+            start: [0.0, 0.0, 0.20],
+            mouth: [0.0, 0.0, 0.16],
+            pharynx: [0.0, 0.0, 0.13],
+            push_targets: vec![[0.0, 0.0, 0.08], [0.01, 0.0, 0.085]],
+        };
+        let settings = ScriptSettings { explore_s: 2.0, ..Default::default() };
+        let operator = ScriptedOperator::new(route, settings).unwrap();
+        (operator, Tool::stick(0.1, 0.002, 8).unwrap(), PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 })
+    }
+
+    #[test]
+    fn unguided_the_script_drives_the_tool_into_tissue_and_guided_it_keeps_d_safe() {
+        let (operator, tool, floor) = setup();
+        let settings = GuidanceSettings { d_safe_m: 0.005, time_limit_s: 1.0, ..Default::default() };
+        let (_, none) = simulate(
+            &operator,
+            &tool,
+            Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s },
+            &floor,
+            settings.d_safe_m,
+            500.0,
+        );
+        assert!(none.penetrations >= 2, "{none:?}");
+        assert!(none.max_depth_m > 0.01, "{none:?}");
+        let mut qp = GuidanceQp::rigid(tool.clone(), settings).unwrap();
+        let (steps, guided) =
+            simulate(&operator, &tool, Guidance::Qp { qp: &mut qp, field: &floor }, &floor, settings.d_safe_m, 500.0);
+        assert_eq!(guided.penetrations, 0, "{guided:?}");
+        // Exact field, linear constraint: clearance stays at d_safe within a fraction of a millimetre.
+        assert!(guided.min_clearance_m > settings.d_safe_m - 2e-4, "{guided:?}");
+        assert_eq!(guided.held_steps, 0);
+        assert_eq!(steps.len() as u64, guided.steps);
+        // Where the command is safe, guidance follows it closely.
+        assert!(guided.tracking_mean_m < 0.005, "{guided:?}");
+    }
+}
