@@ -1,0 +1,80 @@
+//! S8 on the phantom: the scripted operator drives a 4 cm stick through the mouth into
+//! the oral cavity and pushes it into the palate, the tongue and the cheek. Unguided, it
+//! enters tissue; guided by a fast field learned from the scan, no sample point comes
+//! closer than `d_safe - epsilon` to tissue, measured against the exact distance volume.
+//! Epsilon is the learned field's largest distance error in the band, measured here,
+//! plus 1 mm for linearisation over one control period and for tremor.
+
+use std::time::Duration;
+
+use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use guidance::closed_loop::{simulate, Guidance};
+use guidance::{GuidanceQp, GuidanceSettings, Tool};
+use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::fast::FastConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::{GridField, SdfVolume};
+use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
+
+fn phantom_sdf() -> SdfVolume {
+    let scan = head_phantom(&PhantomSettings::small());
+    let (mask, _) = air_mask(&scan, &MaskSettings::default());
+    let data = distance_transform::signed_distance(
+        &mask.data,
+        mask.dims,
+        scan.affine.spacing(),
+        distance_transform::Metric::Boundary,
+    )
+    .unwrap();
+    SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+}
+
+#[test]
+fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_tissue() {
+    let volume = phantom_sdf();
+    let truth = GridField::new(volume.clone());
+    let steps = TrainSettings {
+        budget: Duration::from_secs(600),
+        max_steps: Some(400),
+        target: None,
+        threads: 2,
+        report_every: Duration::from_secs(3600),
+        ..Default::default()
+    };
+    let config = FastConfig::for_voxel_size(volume.voxel_size());
+    let (field, _) = train(&volume, &ModelChoice::Fast(config), &steps, |_| {}).unwrap();
+    let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 10_000, ..Default::default() });
+    let epsilon = report.on_voxels.distance_max_m + 0.001;
+
+    // The pivot enters along -y through the mouth; the 4 cm stick ahead of it.
+    let length = 0.04;
+    let route = Route {
+        // Inside the scan's field of view (y <= 0.13), the tip already in the lips' opening.
+        start: [0.0, 0.125, -0.045],
+        mouth: [0.0, 0.105, -0.045],
+        pharynx: [0.0, 0.045 + length / 2.0, -0.045],
+        push_targets: vec![[0.0, 0.06, -0.015], [0.0, 0.06, -0.075], [0.045, 0.06, -0.045]],
+    };
+    let script = ScriptSettings { explore_amplitude_m: 0.003, explore_rotation_rad: 0.1, ..Default::default() };
+    let operator = ScriptedOperator::new(route, script).unwrap();
+    let tool = Tool::stick(length, 0.002, 8).unwrap();
+    let settings = GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
+
+    let none = Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s };
+    let (_, unguided) = simulate(&operator, &tool, none, &truth, settings.d_safe_m, 500.0);
+    assert!(unguided.penetrations >= 2 && unguided.max_depth_m > 0.005, "the script must hit tissue: {unguided:?}");
+
+    let mut qp = GuidanceQp::rigid(tool.clone(), settings).unwrap();
+    let (_, guided) =
+        simulate(&operator, &tool, Guidance::Qp { qp: &mut qp, field: &field }, &truth, settings.d_safe_m, 500.0);
+    println!("epsilon {epsilon} m\nunguided {unguided:?}\nguided   {guided:?}");
+    assert_eq!(guided.penetrations, 0, "{guided:?}");
+    assert!(
+        guided.min_clearance_m >= settings.d_safe_m - epsilon,
+        "clearance {} m below d_safe {} - epsilon {} m: {guided:?}",
+        guided.min_clearance_m,
+        settings.d_safe_m,
+        epsilon
+    );
+}
