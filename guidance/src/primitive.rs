@@ -1,15 +1,20 @@
 //! The primitive baseline the source method compares against: the airway approximated by
-//! simple shapes (here spheres of air, in the style of vector-field-inequality active
-//! constraints), fitted automatically to the scan and answered through the same
-//! [`DistanceField`] interface, so the same QP runs on either.
+//! simple shapes (spheres and cylinders of air with round ends, in the style of
+//! vector-field-inequality active constraints), fitted automatically to the scan and
+//! answered through the same [`DistanceField`] interface, so the same QP runs on either.
 //!
 //! Fitting is greedy and repeatable: within a region of interest, the air voxel farthest
 //! from the wall that no sphere covers yet becomes the centre of a new sphere whose
 //! radius is that distance (the largest ball that stays in air, by the definition of the
 //! distance transform), until `max_spheres` are placed or no uncovered voxel is at least
-//! `min_radius_m` from the wall. The field is `max_i (r_i - |x - c_i|)`: exact inside
-//! one sphere, and a lower bound on the distance to the union's wall everywhere (each
-//! ball lies inside the union), so it never claims more room than the spheres give.
+//! `min_radius_m` from the wall. Then every pair of overlapping spheres is joined by a
+//! cylinder (a capsule) along the segment between their centres, with the radius the
+//! distance volume allows along the whole segment: its smallest value sampled every
+//! half voxel, less the most it can dip between samples (the distance is 1-Lipschitz),
+//! so the capsule, a union of balls each inside air, is inside air too. The field is
+//! `max_i (r_i - dist(x, shape_i))`: exact inside one shape, and a lower bound on the
+//! distance to the union's wall everywhere (each shape lies inside the union), so it
+//! never claims more room than the shapes give.
 
 use neural_field::{Bounds, DistanceField, SdfVolume};
 
@@ -22,10 +27,32 @@ pub struct Sphere {
     pub radius_m: f64,
 }
 
-/// The union of spheres of air as a distance field.
+/// A cylinder of air with round ends: every point within `radius_m` of the segment `a`-`b`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Capsule {
+    pub a: V3,
+    pub b: V3,
+    pub radius_m: f64,
+}
+
+impl Capsule {
+    /// Signed distance to the capsule's surface (positive inside) and its gradient.
+    fn eval(&self, p: V3) -> (f64, V3) {
+        let ab = vec3::sub(self.b, self.a);
+        let t = (vec3::dot(vec3::sub(p, self.a), ab) / vec3::dot(ab, ab).max(1e-18)).clamp(0.0, 1.0);
+        let nearest = vec3::add(self.a, vec3::scale(ab, t));
+        let r = vec3::sub(p, nearest);
+        let len = vec3::norm(r);
+        let g = if len > 1e-12 { vec3::scale(r, -1.0 / len) } else { [0.0, 0.0, 1.0] };
+        (self.radius_m - len, g)
+    }
+}
+
+/// The union of spheres and capsules of air as a distance field.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SphereField {
+pub struct PrimitiveField {
     pub spheres: Vec<Sphere>,
+    pub capsules: Vec<Capsule>,
     pub bounds: Bounds,
 }
 
@@ -39,7 +66,7 @@ pub struct FitSettings {
     pub min_radius_m: f64,
 }
 
-impl SphereField {
+impl PrimitiveField {
     /// Fits spheres to the air of `volume` inside `settings.region`.
     pub fn fit(volume: &SdfVolume, settings: &FitSettings) -> Self {
         let lo = volume.voxel_index(settings.region.min).map(|v| v.ceil() as usize);
@@ -70,16 +97,46 @@ impl SphereField {
                 spheres.push(Sphere { centre, radius_m: d as f64 });
             }
         }
-        Self { spheres, bounds: volume.bounds() }
+        let mut capsules = Vec::new();
+        for (i, s) in spheres.iter().enumerate() {
+            for t in &spheres[i + 1..] {
+                let gap = vec3::norm(vec3::sub(s.centre, t.centre));
+                if gap < s.radius_m + t.radius_m && gap > 0.0 {
+                    if let Some(c) = capsule_between(volume, s.centre, t.centre, settings.min_radius_m) {
+                        capsules.push(c);
+                    }
+                }
+            }
+        }
+        Self { spheres, capsules, bounds: volume.bounds() }
     }
 }
 
-impl DistanceField for SphereField {
+/// The widest capsule of air along `a`-`b`, if at least `min_radius_m` wide.
+fn capsule_between(volume: &SdfVolume, a: V3, b: V3, min_radius_m: f64) -> Option<Capsule> {
+    let step = volume.voxel_size() / 2.0;
+    let length = vec3::norm(vec3::sub(b, a));
+    let samples = (length / step).ceil() as usize + 1;
+    let mut smallest = f64::INFINITY;
+    for k in 0..samples {
+        let p = vec3::add(a, vec3::scale(vec3::sub(b, a), k as f64 / (samples - 1).max(1) as f64));
+        smallest = smallest.min(volume.trilinear(volume.voxel_index(p)).0);
+    }
+    // Between samples (at most `step` apart) the distance dips by at most half a step.
+    let radius_m = smallest - step / 2.0;
+    (radius_m >= min_radius_m).then_some(Capsule { a, b, radius_m })
+}
+
+impl DistanceField for PrimitiveField {
     fn bounds(&self) -> Bounds {
         self.bounds
     }
 
     fn eval_inside(&self, p: V3) -> (f64, V3) {
+        if self.spheres.is_empty() {
+            // No air at all: everything is tissue.
+            return (-1.0, [0.0, 0.0, 1.0]);
+        }
         let mut best = (f64::NEG_INFINITY, [0.0, 0.0, 1.0]);
         for s in &self.spheres {
             let r = vec3::sub(p, s.centre);
@@ -91,9 +148,11 @@ impl DistanceField for SphereField {
                 best = (d, g);
             }
         }
-        if self.spheres.is_empty() {
-            // No air at all: everything is tissue.
-            return (-1.0, [0.0, 0.0, 1.0]);
+        for c in &self.capsules {
+            let (d, g) = c.eval(p);
+            if d > best.0 {
+                best = (d, g);
+            }
         }
         best
     }
@@ -123,8 +182,9 @@ mod tests {
         let volume = phantom();
         // The oral cavity and pharynx of the phantom, away from the outside air.
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
-        let field = SphereField::fit(&volume, &FitSettings { region, max_spheres: 24, min_radius_m: 0.004 });
+        let field = PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 24, min_radius_m: 0.004 });
         assert!(field.spheres.len() >= 3, "{} spheres", field.spheres.len());
+        assert!(!field.capsules.is_empty(), "overlapping spheres are joined by capsules");
         let mut inside = 0;
         for k in 0..volume.dims[2] {
             for j in 0..volume.dims[1] {
@@ -149,7 +209,7 @@ mod tests {
     fn the_same_qp_runs_on_the_fitted_spheres() {
         let volume = phantom();
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
-        let field = SphereField::fit(&volume, &FitSettings { region, max_spheres: 8, min_radius_m: 0.004 });
+        let field = PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 8, min_radius_m: 0.004 });
         let settings = crate::GuidanceSettings { d_safe_m: 0.002, time_limit_s: 1.0, ..Default::default() };
         let mut qp = crate::GuidanceQp::point(0.0, settings).unwrap();
         let s = field.spheres[0];
@@ -165,8 +225,8 @@ mod tests {
         let volume = phantom();
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
         let settings = FitSettings { region, max_spheres: 5, min_radius_m: 0.004 };
-        let a = SphereField::fit(&volume, &settings);
-        assert_eq!(a, SphereField::fit(&volume, &settings));
+        let a = PrimitiveField::fit(&volume, &settings);
+        assert_eq!(a, PrimitiveField::fit(&volume, &settings));
         assert!(a.spheres.len() <= 5);
         assert!(a.spheres.iter().all(|s| s.radius_m >= 0.004));
         assert!(a.spheres.windows(2).all(|w| w[0].radius_m >= w[1].radius_m), "largest first");
