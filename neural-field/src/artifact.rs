@@ -198,7 +198,7 @@ pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<Fiel
         accuracy: info.accuracy,
         payloads: vec![PayloadDigest {
             name: WEIGHTS_FILE.into(),
-            sha256: sha256_hex(&bytes),
+            sha256: ct_volume::sha256_hex(&bytes),
             size_bytes: bytes.len() as u64,
         }],
         created_ns: proto::validate::wall_clock_ns(),
@@ -242,7 +242,7 @@ pub fn load_model(dir: &Path) -> Result<(AnyField, FieldManifest), ArtifactError
         .find(|p| p.name == WEIGHTS_FILE)
         .ok_or_else(|| ArtifactError::NoWeights { path: dir.join(MANIFEST_FILE) })?;
     let bytes = std::fs::read(&path).map_err(io_err(&path))?;
-    let found_sha256 = sha256_hex(&bytes);
+    let found_sha256 = ct_volume::sha256_hex(&bytes);
     if bytes.len() as u64 != digest.size_bytes || found_sha256 != digest.sha256 {
         return Err(ArtifactError::Digest {
             path,
@@ -350,11 +350,6 @@ fn bytemuck_f32(data: &[f32]) -> &[u8] {
     // exactly the same memory. safetensors stores little-endian, as every target we
     // build for is.
     unsafe { std::slice::from_raw_parts(data.as_ptr().cast::<u8>(), std::mem::size_of_val(data)) }
-}
-
-/// Lower-case hex sha256.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    ct_volume::sha256_hex(bytes)
 }
 
 #[cfg(test)]

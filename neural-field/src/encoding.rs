@@ -136,15 +136,6 @@ impl Encoding {
         Self { config, levels, params: vec![0.0; offset] }
     }
 
-    /// Encoding with the given tables (from an artifact); `None` if the sizes disagree.
-    pub fn with_params(config: EncodingConfig, extent: [f64; 3], params: Vec<f32>) -> Option<Self> {
-        let mut e = Self::new(config, extent);
-        (e.params.len() == params.len()).then(|| {
-            e.params = params;
-            e
-        })
-    }
-
     /// Small uniform features, as Instant-NGP initialises them.
     pub fn initialise(&mut self, rng: &mut impl rand::Rng) {
         for p in &mut self.params {

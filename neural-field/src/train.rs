@@ -219,6 +219,18 @@ trait Learner: DistanceField + Sized {
     fn sparse_group(&self) -> Option<usize>;
 }
 
+/// Sum of squared errors of `outputs` against the samples' targets; writes
+/// d (weight * sum) / d output into `d_output`.
+fn squared_error(outputs: &[f32], samples: &[Sample], weight: f32, d_output: &mut [f32]) -> f64 {
+    let mut sse = 0.0;
+    for ((y, sample), d) in outputs.iter().zip(samples).zip(d_output.iter_mut()) {
+        let e = y - sample.target;
+        sse += (e * e) as f64;
+        *d = 2.0 * e * weight;
+    }
+    sse
+}
+
 struct FastScratch {
     head: BatchScratch,
     features: Vec<f32>,
@@ -258,12 +270,7 @@ impl Learner for FastField {
             self.encoding.encode(sample.u, &mut s.features[r * n..(r + 1) * n]);
         }
         self.head.forward_batch(&s.features, rows, &mut s.head);
-        let mut sse = 0.0;
-        for (r, sample) in samples.iter().enumerate() {
-            let e = s.head.outputs(rows)[r] - sample.target;
-            sse += (e * e) as f64;
-            s.d_output[r] = 2.0 * e * weight;
-        }
+        let sse = squared_error(s.head.outputs(rows), samples, weight, &mut s.d_output);
         let (tables, rest) = grads.split_at_mut(1);
         self.head.backward_batch(&s.features, rows, &s.d_output, &mut s.head, &mut rest[0], Some(&mut s.d_features));
         for (r, sample) in samples.iter().enumerate() {
@@ -306,12 +313,7 @@ impl Learner for MlpField {
             }
         }
         self.mlp.forward_batch(&s.input, rows, &mut s.net);
-        let mut sse = 0.0;
-        for (r, sample) in samples.iter().enumerate() {
-            let e = s.net.outputs(rows)[r] - sample.target;
-            sse += (e * e) as f64;
-            s.d_output[r] = 2.0 * e * weight;
-        }
+        let sse = squared_error(s.net.outputs(rows), samples, weight, &mut s.d_output);
         self.mlp.backward_batch(&s.input, rows, &s.d_output, &mut s.net, &mut grads[0], None);
         sse
     }
