@@ -7,7 +7,7 @@
 
 use std::time::{Duration, Instant};
 
-use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use guidance::testing::PlaneField;
 use guidance::vec3::{self, V3};
@@ -17,16 +17,7 @@ use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
 
 fn phantom() -> SdfVolume {
-    let scan = head_phantom(&PhantomSettings::small());
-    let (mask, _) = air_mask(&scan, &MaskSettings::default());
-    let data = distance_transform::signed_distance(
-        &mask.data,
-        mask.dims,
-        scan.affine.spacing(),
-        distance_transform::Metric::Boundary,
-    )
-    .unwrap();
-    SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+    SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap()
 }
 
 /// Runs `steps` guidance steps with a command that jitters and pushes down; returns

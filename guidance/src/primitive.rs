@@ -161,20 +161,11 @@ impl DistanceField for PrimitiveField {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ct_volume::mask::{air_mask, MaskSettings};
+    use ct_volume::mask::MaskSettings;
     use ct_volume::phantom::{head_phantom, PhantomSettings};
 
     fn phantom() -> SdfVolume {
-        let scan = head_phantom(&PhantomSettings::tiny());
-        let (mask, _) = air_mask(&scan, &MaskSettings::default());
-        let data = distance_transform::signed_distance(
-            &mask.data,
-            mask.dims,
-            scan.affine.spacing(),
-            distance_transform::Metric::Boundary,
-        )
-        .unwrap();
-        SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+        SdfVolume::from_scan(&head_phantom(&PhantomSettings::tiny()), &MaskSettings::default()).unwrap()
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use guidance::closed_loop::{simulate, Guidance};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
@@ -18,16 +18,7 @@ use neural_field::{GridField, SdfVolume};
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
 fn phantom_sdf() -> SdfVolume {
-    let scan = head_phantom(&PhantomSettings::small());
-    let (mask, _) = air_mask(&scan, &MaskSettings::default());
-    let data = distance_transform::signed_distance(
-        &mask.data,
-        mask.dims,
-        scan.affine.spacing(),
-        distance_transform::Metric::Boundary,
-    )
-    .unwrap();
-    SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+    SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap()
 }
 
 #[test]

@@ -9,9 +9,8 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use ct_volume::Volume;
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
@@ -31,12 +30,7 @@ fn load(which: &str) -> SdfVolume {
         }
         file => ct_volume::load_scan(&PathBuf::from(file)).unwrap().0,
     };
-    let (mask, _) = air_mask(&scan, &MaskSettings::default());
-    let spacing = scan.affine.spacing();
-    let data =
-        distance_transform::signed_distance(&mask.data, mask.dims, spacing, distance_transform::Metric::Boundary)
-            .unwrap();
-    SdfVolume::new(Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+    SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap()
 }
 
 fn fast_config() -> FastConfig {

@@ -39,6 +39,8 @@ pub enum SdfVolumeError {
     NonFinite([usize; 3]),
     #[error("the distance volume has no air voxel or no tissue voxel, so it has no wall")]
     NoWall,
+    #[error("distance transform: {0}")]
+    Distance(String),
 }
 
 impl SdfVolume {
@@ -64,6 +66,20 @@ impl SdfVolume {
             return Err(SdfVolumeError::NoWall);
         }
         Ok(v)
+    }
+
+    /// The exact signed distance of a scan's air mask (the default pipeline of
+    /// `field-store sdf`, without cropping), for tests, benchmarks and the phantom.
+    pub fn from_scan(scan: &ct_volume::CtScan, mask: &ct_volume::mask::MaskSettings) -> Result<Self, SdfVolumeError> {
+        let (air, _) = ct_volume::mask::air_mask(scan, mask);
+        let data = distance_transform::signed_distance(
+            &air.data,
+            air.dims,
+            scan.affine.spacing(),
+            distance_transform::Metric::Boundary,
+        )
+        .map_err(|e| SdfVolumeError::Distance(e.to_string()))?;
+        Self::new(Volume { dims: air.dims, data, affine: scan.affine }, None)
     }
 
     /// Reads the NIfTI written by `field-store sdf` (values in millimetres).

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use ct_volume::mask::{air_mask, MaskSettings};
+use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use neural_field::encoding::EncodingConfig;
 use neural_field::eval::{evaluate, EvalSettings};
@@ -14,16 +14,7 @@ use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
 
 fn phantom_sdf() -> SdfVolume {
-    let scan = head_phantom(&PhantomSettings::tiny());
-    let (mask, _) = air_mask(&scan, &MaskSettings::default());
-    let data = distance_transform::signed_distance(
-        &mask.data,
-        mask.dims,
-        scan.affine.spacing(),
-        distance_transform::Metric::Boundary,
-    )
-    .unwrap();
-    SdfVolume::new(ct_volume::Volume { dims: mask.dims, data, affine: scan.affine }, None).unwrap()
+    SdfVolume::from_scan(&head_phantom(&PhantomSettings::tiny()), &MaskSettings::default()).unwrap()
 }
 
 fn small_fast() -> FastConfig {
