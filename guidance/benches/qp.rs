@@ -1,7 +1,8 @@
-//! Guidance step time (field query + in-place update + clarabel solve + check), median
-//! and p99, for the point model and the stick with N = 8, 32, 64 samples, against an
-//! analytic plane (solver cost alone) and against the grid and fast fields of the
-//! phantom (field query included).
+//! Guidance step time (field query + constraint rows + solve + check), median and p99,
+//! for the point model and the stick with N = 8, 32, 64 samples, against an analytic
+//! plane (solver cost alone) and against the grid and fast fields of the phantom (field
+//! query included); each with the dense method (default) and with clarabel alone, in the
+//! same run. `dense` is the share of steps the dense method answered without fallback.
 //!
 //! `cargo bench -p guidance --bench qp`
 
@@ -11,7 +12,7 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use guidance::testing::PlaneField;
 use guidance::vec3::{self, V3};
-use guidance::{GuidanceQp, GuidanceSettings, Outcome, Tool};
+use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
@@ -21,10 +22,12 @@ fn phantom() -> SdfVolume {
 }
 
 /// Runs `steps` guidance steps with a command that jitters and pushes down; returns
-/// median and p99 in microseconds and the share of steps that were solved.
-fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q: [f64; 4], steps: usize) -> (f64, f64, f64) {
+/// median and p99 in microseconds, the share of steps that were solved and the share the
+/// dense method answered (the rest were held on infeasibility).
+fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q: [f64; 4], steps: usize) -> (f64, f64, f64, f64) {
     let mut times = Vec::with_capacity(steps);
     let mut solved = 0;
+    let mut dense = 0;
     let mut iterations = 0u64;
     for i in 0..steps {
         let wobble = (i as f64 * 0.37).sin() * 0.002;
@@ -36,6 +39,7 @@ fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q: [f64; 4], ste
         times.push(t.elapsed().as_secs_f64() * 1e6);
         if let Outcome::Solved(s) = outcome {
             solved += 1;
+            dense += (s.answered_by == Method::Dense) as u32;
             iterations += s.iterations as u64;
         } else if std::env::var_os("QP_DEBUG").is_some() && i < 5 {
             println!("step {i}: {outcome:?}");
@@ -45,7 +49,7 @@ fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q: [f64; 4], ste
     if std::env::var_os("QP_DEBUG").is_some() {
         println!("  mean iterations {:.1}", iterations as f64 / solved.max(1) as f64);
     }
-    (times[steps / 2], times[steps * 99 / 100], solved as f64 / steps as f64)
+    (times[steps / 2], times[steps * 99 / 100], solved as f64 / steps as f64, dense as f64 / steps as f64)
 }
 
 fn main() {
@@ -65,11 +69,21 @@ fn main() {
     // Along patient -y (posterior), from the oral cavity.
     let back = vec3::from_rotation_vector([std::f64::consts::FRAC_PI_2, 0.0, 0.0]);
 
-    println!("{:<26} {:>10} {:>10} {:>8}", "problem / field", "median us", "p99 us", "solved");
+    println!(
+        "{:<26} {:>9} {:>11} {:>8} {:>7} {:>13} {:>13}",
+        "problem / field", "dense med", "dense p99", "solved", "dense", "clarabel med", "clarabel p99"
+    );
     let row = |name: &str, qp: &mut GuidanceQp, field: &dyn DistanceField, p: V3| {
         let q = if p == mouth { back } else { down };
-        let (median, p99, share) = time(qp, field, p, q, steps);
-        println!("{name:<26} {median:>10.1} {p99:>10.1} {:>7.0}%", share * 100.0);
+        qp.set_method(Method::Dense);
+        let (median, p99, share, dense) = time(qp, field, p, q, steps);
+        qp.set_method(Method::Clarabel);
+        let (ref_median, ref_p99, _, _) = time(qp, field, p, q, steps / 4);
+        println!(
+            "{name:<26} {median:>9.1} {p99:>11.1} {:>7.0}% {:>6.0}% {ref_median:>13.1} {ref_p99:>13.1}",
+            share * 100.0,
+            dense * 100.0
+        );
     };
     // Above the plane; in the phantom, the pivot at the mouth with the stick into the oral cavity.
     let above = [0.0, 0.0, 0.12];

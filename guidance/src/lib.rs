@@ -7,7 +7,8 @@
 //! - [`tool`]: the straight stick of the source method and any rigid tool given as
 //!   sample points in the flange frame.
 //! - [`qp`]: the point and rigid-tool problems, built once and updated in place each
-//!   cycle, solved with clarabel; outcomes are values and the caller holds on anything
+//!   cycle, solved by the dense interior-point method of [`dense_ipm`] with clarabel as
+//!   reference and fallback; outcomes are values and the caller holds on anything
 //!   but [`qp::Outcome::Solved`] (S6).
 //! - [`closed_form`]: the point model's exact solution for one constraint, the
 //!   cross-check of the solver.
@@ -18,6 +19,7 @@
 
 pub mod closed_form;
 pub mod closed_loop;
+pub mod dense_ipm;
 pub mod primitive;
 pub mod qp;
 pub mod settings;
@@ -25,6 +27,6 @@ pub mod testing;
 pub mod tool;
 pub mod vec3;
 
-pub use qp::{GuidanceQp, Outcome, Solution};
+pub use qp::{GuidanceQp, Method, Outcome, Solution};
 pub use settings::GuidanceSettings;
 pub use tool::Tool;

@@ -9,9 +9,12 @@
 //!   `(w x r) . g = w . (r x g)`);
 //! - a second-order cone `|v| <= v_max`, and one for `|w| <= w_max`.
 //!
-//! The sparsity pattern never changes, so each cycle only overwrites the values of `A`,
-//! `b` and `q` (clarabel's data-updating API; presolve and equilibration are off so the
-//! updates are allowed and exact). There are no slack variables: when the constraints
+//! Each cycle fills the constraint rows once and solves with the dense interior-point
+//! method of [`crate::dense_ipm`] (about ten times faster than clarabel on this shape);
+//! when that does not converge, and always under [`Method::Clarabel`], clarabel solves
+//! the same problem. Its sparsity pattern never changes, so each cycle only overwrites
+//! the values of `A`, `b` and `q` (clarabel's data-updating API; presolve and
+//! equilibration are off so the updates are allowed and exact). There are no slack variables: when the constraints
 //! cannot all hold (a point is already closer than `d_safe` and cannot retreat fast
 //! enough within the speed limits, or two walls pinch the tool) the outcome is
 //! `Infeasible` and the caller holds, as DESIGN.md S6 requires. A solution the solver
@@ -21,6 +24,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 use neural_field::{DistanceField, QueryError};
 
+use crate::dense_ipm::{DenseIpm, DenseOutcome};
 use crate::settings::{GuidanceSettings, SettingsError};
 use crate::tool::Tool;
 use crate::vec3::{self, Quat, V3};
@@ -41,6 +45,8 @@ pub struct Solution {
     /// the field sees it.
     pub min_clearance_m: f64,
     pub iterations: u32,
+    /// Which solver produced it (clarabel when the dense method did not converge).
+    pub answered_by: Method,
 }
 
 /// What a guidance step concluded; anything but `Solved` means hold (S6).
@@ -70,6 +76,17 @@ pub enum GuidanceError {
     Solver(String),
 }
 
+/// Which solver answers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// The dense interior-point method of [`crate::dense_ipm`], with clarabel when it
+    /// does not converge (the default).
+    #[default]
+    Dense,
+    /// clarabel alone (the reference).
+    Clarabel,
+}
+
 /// Which problem is solved.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Form {
@@ -84,6 +101,10 @@ pub struct GuidanceQp {
     tool: Tool,
     settings: GuidanceSettings,
     form: Form,
+    method: Method,
+    dense: DenseIpm,
+    /// Constraint rows `[-g_k; -(r_k x g_k)]` of the current cycle.
+    rows: Vec<[f64; 6]>,
     solver: DefaultSolver<f64>,
     /// Values of `A` in its fixed CSC order: column-major, `n + 1` per column.
     a_values: Vec<f64>,
@@ -162,6 +183,9 @@ impl GuidanceQp {
             return Err(GuidanceError::Solver("clarabel does not allow in-place updates for this problem".into()));
         }
         Ok(Self {
+            method: Method::Dense,
+            dense: DenseIpm::new(vars, n),
+            rows: vec![[0.0; 6]; n],
             points: vec![[0.0; 3]; n],
             distances: vec![0.0; n],
             gradients: vec![[0.0; 3]; n],
@@ -173,6 +197,11 @@ impl GuidanceQp {
             b,
             q,
         })
+    }
+
+    /// Picks the solver (the bench and the property tests compare both).
+    pub fn set_method(&mut self, method: Method) {
+        self.method = method;
     }
 
     pub fn settings(&self) -> &GuidanceSettings {
@@ -204,6 +233,7 @@ impl GuidanceQp {
     /// One guidance step: the safe velocity closest to `(v_des, w_des)` for the tool's
     /// pivot at `p` with orientation `orientation`. Allocation-free.
     pub fn solve(&mut self, field: &dyn DistanceField, p: V3, orientation: Quat, v_des: V3, w_des: V3) -> Outcome {
+        let started = std::time::Instant::now();
         self.tool.place(p, orientation, &mut self.points);
         if let Err(e) = field.query(&self.points, &mut self.distances, &mut self.gradients) {
             return Outcome::FieldError(e);
@@ -214,16 +244,76 @@ impl GuidanceQp {
         let mut min_clearance_m = f64::INFINITY;
         for k in 0..n {
             let g = self.gradients[k];
-            let r = vec3::sub(self.points[k], p);
-            let rg = vec3::cross(r, g);
-            for c in 0..3 {
-                self.a_values[c * (n + 1) + k] = -g[c];
-                if self.form == Form::Rigid {
-                    self.a_values[(3 + c) * (n + 1) + k] = -rg[c];
-                }
-            }
+            let rg = vec3::cross(vec3::sub(self.points[k], p), g);
+            let rigid = self.form == Form::Rigid;
+            self.rows[k] = if rigid {
+                [-g[0], -g[1], -g[2], -rg[0], -rg[1], -rg[2]]
+            } else {
+                [-g[0], -g[1], -g[2], 0.0, 0.0, 0.0]
+            };
             self.b[k] = s.eta_per_s * (self.distances[k] - margin);
             min_clearance_m = min_clearance_m.min(self.distances[k] - self.tool.radius_m);
+        }
+        let (x, iterations, answered_by) = match self.method {
+            Method::Dense => {
+                let h_v = 2.0 * (1.0 + s.lambda);
+                let h_w = 2.0 * (s.mu_m2 + s.lambda);
+                let h = [h_v, h_v, h_v, h_w, h_w, h_w];
+                let q = [
+                    -2.0 * v_des[0],
+                    -2.0 * v_des[1],
+                    -2.0 * v_des[2],
+                    -2.0 * s.mu_m2 * w_des[0],
+                    -2.0 * s.mu_m2 * w_des[1],
+                    -2.0 * s.mu_m2 * w_des[2],
+                ];
+                match self.dense.solve(&self.rows, &self.b[..n], &h, &q, [s.v_max_m_s, s.w_max_rad_s]) {
+                    DenseOutcome::Solved { x, iterations } => (x, iterations, Method::Dense),
+                    DenseOutcome::Infeasible { .. } => return Outcome::Infeasible { min_clearance_m },
+                    DenseOutcome::NotConverged => match self.solve_clarabel(v_des, w_des, min_clearance_m) {
+                        Ok((x, iterations)) => (x, iterations, Method::Clarabel),
+                        Err(outcome) => return outcome,
+                    },
+                }
+            }
+            Method::Clarabel => match self.solve_clarabel(v_des, w_des, min_clearance_m) {
+                Ok((x, iterations)) => (x, iterations, Method::Clarabel),
+                Err(outcome) => return outcome,
+            },
+        };
+        if started.elapsed().as_secs_f64() > s.time_limit_s {
+            return Outcome::TimeLimit;
+        }
+        let v = [x[0], x[1], x[2]];
+        let w = if self.form == Form::Rigid { [x[3], x[4], x[5]] } else { [0.0; 3] };
+        // Trust, but verify: every constraint and limit, in our own arithmetic.
+        let mut active = 0;
+        for k in 0..n {
+            let lhs = -vec3::dot(self.gradients[k], v)
+                - vec3::dot(vec3::cross(vec3::sub(self.points[k], p), self.gradients[k]), w);
+            if lhs > self.b[k] + CONSTRAINT_TOLERANCE {
+                return Outcome::SolverFailure { status: SolverStatus::Solved };
+            }
+            if lhs >= self.b[k] - CONSTRAINT_TOLERANCE {
+                active += 1;
+            }
+        }
+        if vec3::norm(v) > s.v_max_m_s * (1.0 + 1e-6) || vec3::norm(w) > s.w_max_rad_s * (1.0 + 1e-6) {
+            return Outcome::SolverFailure { status: SolverStatus::Solved };
+        }
+        Outcome::Solved(Solution { v, w, active_constraints: active, min_clearance_m, iterations, answered_by })
+    }
+
+    /// The reference path: the rows of this cycle into clarabel's `A`, `b`, `q`, then its
+    /// interior-point solve. `Err` is the outcome to report when it found no answer.
+    fn solve_clarabel(&mut self, v_des: V3, w_des: V3, min_clearance_m: f64) -> Result<([f64; 6], u32), Outcome> {
+        let n = self.points.len();
+        let s = self.settings;
+        let vars = if self.form == Form::Rigid { 6 } else { 3 };
+        for k in 0..n {
+            for c in 0..vars {
+                self.a_values[c * (n + 1) + k] = self.rows[k][c];
+            }
         }
         for c in 0..3 {
             self.q[c] = -2.0 * v_des[c];
@@ -237,41 +327,21 @@ impl GuidanceQp {
             .and_then(|_| self.solver.update_b(&self.b))
             .and_then(|_| self.solver.update_q(&self.q));
         if updated.is_err() {
-            return Outcome::SolverFailure { status: SolverStatus::Unsolved };
+            return Err(Outcome::SolverFailure { status: SolverStatus::Unsolved });
         }
-        let started = std::time::Instant::now();
         self.solver.solve();
-        if started.elapsed().as_secs_f64() > s.time_limit_s {
-            return Outcome::TimeLimit;
-        }
         let solution = &self.solver.solution;
         match solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
-                return Outcome::Infeasible { min_clearance_m };
+                return Err(Outcome::Infeasible { min_clearance_m });
             }
-            SolverStatus::MaxTime => return Outcome::TimeLimit,
-            status => return Outcome::SolverFailure { status },
+            SolverStatus::MaxTime => return Err(Outcome::TimeLimit),
+            status => return Err(Outcome::SolverFailure { status }),
         }
-        let x = &solution.x;
-        let v = [x[0], x[1], x[2]];
-        let w = if self.form == Form::Rigid { [x[3], x[4], x[5]] } else { [0.0; 3] };
-        // Trust, but verify: every constraint and limit, in our own arithmetic.
-        let mut active = 0;
-        for k in 0..n {
-            let lhs = -vec3::dot(self.gradients[k], v)
-                - vec3::dot(vec3::cross(vec3::sub(self.points[k], p), self.gradients[k]), w);
-            if lhs > self.b[k] + CONSTRAINT_TOLERANCE {
-                return Outcome::SolverFailure { status: solution.status };
-            }
-            if lhs >= self.b[k] - CONSTRAINT_TOLERANCE {
-                active += 1;
-            }
-        }
-        if vec3::norm(v) > s.v_max_m_s * (1.0 + 1e-6) || vec3::norm(w) > s.w_max_rad_s * (1.0 + 1e-6) {
-            return Outcome::SolverFailure { status: solution.status };
-        }
-        Outcome::Solved(Solution { v, w, active_constraints: active, min_clearance_m, iterations: solution.iterations })
+        let mut x = [0.0; 6];
+        x[..vars].copy_from_slice(&solution.x[..vars]);
+        Ok((x, solution.iterations))
     }
 }
 

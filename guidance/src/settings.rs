@@ -20,7 +20,8 @@ pub struct GuidanceSettings {
     pub v_max_m_s: f64,
     /// Largest angular speed of the tool, rad/s.
     pub w_max_rad_s: f64,
-    /// Time the solver may take per cycle, seconds; beyond, the outcome is a time limit.
+    /// Time a guidance step (field query and solve) may take, seconds; beyond, the
+    /// outcome is a time limit.
     pub time_limit_s: f64,
 }
 

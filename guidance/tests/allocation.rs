@@ -1,8 +1,8 @@
-//! The real-time path allocates (almost) nothing: after the problem is built, a guidance
-//! step (field query, data update, solve, check) makes no heap allocation of ours. The
-//! one exception is inside clarabel 0.11: `solve` resets its nested timer maps
-//! (`timers.rs`, `InnerTimer::reset` clears a map whose entries own maps), so it
-//! allocates exactly one small node per call and frees it again. A counting global
+//! The real-time path allocates nothing: after the problem is built, a guidance step
+//! (field query, constraint rows, dense solve, check) makes no heap allocation. The
+//! clarabel fallback is the one exception: clarabel 0.11's `solve` resets its nested
+//! timer maps (`timers.rs`, `InnerTimer::reset` clears a map whose entries own maps), so
+//! it allocates exactly one small node per call and frees it again. A counting global
 //! allocator sees every allocation of this test binary, so any allocation we add fails
 //! the test.
 
@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use guidance::testing::PlaneField;
 use guidance::vec3;
-use guidance::{GuidanceQp, GuidanceSettings, Outcome, Tool};
+use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
 
 struct Counting;
 
@@ -51,8 +51,17 @@ fn a_guidance_step_allocates_nothing() {
     for i in 0..200 {
         p[0] = 0.001 * (i % 7) as f64;
         let outcome = qp.solve(&floor, p, down, [0.01, 0.0, -0.05], [0.1, -0.05, 0.0]);
-        assert!(matches!(outcome, Outcome::Solved(_)), "{outcome:?}");
+        assert!(matches!(outcome, Outcome::Solved(s) if s.answered_by == Method::Dense), "{outcome:?}");
     }
     let made = ALLOCATIONS.load(Ordering::SeqCst) - before;
-    assert!(made <= 200, "{made} allocations in 200 guidance steps; clarabel's timer accounts for at most 200");
+    assert_eq!(made, 0, "{made} allocations in 200 guidance steps");
+    // The clarabel reference: one timer node per solve, nothing of ours.
+    qp.set_method(Method::Clarabel);
+    assert!(matches!(qp.solve(&floor, p, down, [0.01, 0.0, -0.05], [0.1, -0.05, 0.0]), Outcome::Solved(_)));
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    for _ in 0..50 {
+        assert!(matches!(qp.solve(&floor, p, down, [0.01, 0.0, -0.05], [0.1, -0.05, 0.0]), Outcome::Solved(_)));
+    }
+    let made = ALLOCATIONS.load(Ordering::SeqCst) - before;
+    assert!(made <= 50, "{made} allocations in 50 clarabel steps; its timer accounts for at most 50");
 }

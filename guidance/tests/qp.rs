@@ -7,7 +7,7 @@ use guidance::closed_form::point_projection;
 use guidance::qp::desired_velocity;
 use guidance::testing::{CavityField, PlaneField};
 use guidance::vec3::{self, V3};
-use guidance::{GuidanceQp, GuidanceSettings, Outcome, Tool};
+use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
 use neural_field::DistanceField;
 use proptest::prelude::*;
 
@@ -196,6 +196,38 @@ proptest! {
             // Deep inside a small cavity nothing may be feasible; that is a hold, not a failure.
             Outcome::Infeasible { .. } => prop_assert!(cavity),
             other => prop_assert!(false, "unexpected {:?}", other),
+        }
+    }
+
+    #[test]
+    fn the_dense_solver_gives_clarabels_answer_and_holds_where_clarabel_finds_no_answer(
+        normal in prop::array::uniform3(-1.0f64..1.0),
+        centre in prop::array::uniform3(-0.01f64..0.01),
+        radius in 0.03f64..0.08,
+        axis in prop::array::uniform3(-1.5f64..1.5),
+        v_des in prop::array::uniform3(-0.5f64..0.5),
+        w_des in prop::array::uniform3(-2.0f64..2.0),
+        samples in 2usize..40,
+        cavity in any::<bool>(),
+    ) {
+        prop_assume!(vec3::norm(normal) > 0.1);
+        let tool = Tool::stick(0.03, 0.002, samples).unwrap();
+        let mut dense = GuidanceQp::rigid(tool.clone(), relaxed()).unwrap();
+        let mut reference = GuidanceQp::rigid(tool, relaxed()).unwrap();
+        reference.set_method(Method::Clarabel);
+        let q = vec3::from_rotation_vector(axis);
+        let plane = PlaneField { normal: unit(normal), offset: -0.05 };
+        let sphere = CavityField { centre, radius };
+        let field: &dyn DistanceField = if cavity { &sphere } else { &plane };
+        let p = [0.0, 0.0, 0.0];
+        match (dense.solve(field, p, q, v_des, w_des), reference.solve(field, p, q, v_des, w_des)) {
+            (Outcome::Solved(a), Outcome::Solved(b)) => {
+                // Both are interior-point answers; clarabel's is accurate to about 1e-5.
+                prop_assert!(vec3::norm(vec3::sub(a.v, b.v)) < 1e-4, "v {:?} vs {:?}", a.v, b.v);
+                prop_assert!(vec3::norm(vec3::sub(a.w, b.w)) < 1e-3, "w {:?} vs {:?}", a.w, b.w);
+            }
+            (Outcome::Infeasible { .. }, Outcome::Infeasible { .. }) => {}
+            (a, b) => prop_assert!(false, "dense {:?}, clarabel {:?}", a, b),
         }
     }
 }

@@ -1,0 +1,397 @@
+//! The guidance QP's fast path: a dense primal-dual interior-point method written for
+//! exactly this problem shape (3 or 6 variables, a diagonal cost, up to a few hundred
+//! linear rows and two speed balls).
+//!
+//! Why our own: clarabel is general (sparse LDL of the whole KKT system, cones of every
+//! kind) and spends 200 to 400 us on a 6 x 32 problem here, while the real-time target is
+//! 30 us with the field query included. Here every Newton system is reduced to the
+//! 6 x 6 normal matrix `H + sum z_i/s_i g_i g_i'`, factored by Cholesky on the stack, so
+//! one iteration costs about `21 N` multiply-adds. clarabel stays as the reference: the
+//! property tests compare the two, and [`crate::qp`] falls back to clarabel whenever
+//! this method does not converge (in practice: infeasible problems), so classification
+//! of infeasibility is never this module's guess.
+//!
+//! Problem: `min 1/2 x'Hx + q'x` with `H = diag(h)` positive, subject to
+//! - `a_k . x <= b_k` for every row `k`,
+//! - `|x[0..3]| <= v_max` and, with six variables, `|x[3..6]| <= w_max`, written as the
+//!   smooth convex constraints `(|v|^2 - v_max^2) / (2 v_max) <= 0`, whose curvature goes
+//!   into the Lagrangian's Hessian (which stays diagonal).
+//!
+//! Mehrotra predictor-corrector, infeasible start from `x = 0`. Stopping asks for primal
+//! residuals below 1e-10 (so every constraint holds to that), stationarity below 1e-9
+//! relative to the cost's scale and mean complementarity below 1e-11.
+
+// Index loops over rows and vector components mirror the equations and share indices
+// across several arrays; iterator chains would hide that.
+#![allow(clippy::needless_range_loop)]
+
+/// Largest number of linear rows (the tool's sample limit).
+pub const MAX_ROWS: usize = crate::tool::MAX_SAMPLES;
+
+const MAX_ITERATIONS: u32 = 40;
+const PRIMAL_TOLERANCE: f64 = 1e-10;
+const DUAL_TOLERANCE: f64 = 1e-9;
+const GAP_TOLERANCE: f64 = 1e-11;
+/// Fraction of the way to the boundary each step may go.
+const STEP_FRACTION: f64 = 0.99;
+
+/// What the dense method concluded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DenseOutcome {
+    /// Converged; `x[vars..]` is zero.
+    Solved { x: [f64; 6], iterations: u32 },
+    /// Proven infeasible: the multipliers `y >= 0` of the linear rows satisfy
+    /// `b'y + v_max |A_v'y| + w_max |A_w'y| < 0`, which no velocity within the speed
+    /// limits can meet (for any such `x`, `y'Ax >= -v_max |A_v'y| - w_max |A_w'y|`,
+    /// while `Ax <= b` would need `y'Ax <= b'y`). The certificate is checked in plain
+    /// arithmetic, so this is never a guess.
+    Infeasible { iterations: u32 },
+    /// Did not converge within its iteration cap and found no certificate: ask the
+    /// reference solver.
+    NotConverged,
+}
+
+/// Buffers for one problem size; built once, reused every cycle.
+pub struct DenseIpm {
+    vars: usize,
+    rows: usize,
+    /// Slacks and multipliers: `rows` linear ones, then one per speed ball.
+    s: Vec<f64>,
+    z: Vec<f64>,
+    ds: Vec<f64>,
+    dz: Vec<f64>,
+    /// Per-row `a_k . dx` of the predictor, reused by the corrector.
+    r_p: Vec<f64>,
+    r_c: Vec<f64>,
+}
+
+impl DenseIpm {
+    /// A solver for `vars` (3 or 6) variables and `rows` linear rows.
+    pub fn new(vars: usize, rows: usize) -> Self {
+        assert!(vars == 3 || vars == 6, "the guidance QP has 3 or 6 variables");
+        assert!(rows <= MAX_ROWS, "at most {MAX_ROWS} rows");
+        let m = rows + vars / 3;
+        Self {
+            vars,
+            rows,
+            s: vec![0.0; m],
+            z: vec![0.0; m],
+            ds: vec![0.0; m],
+            dz: vec![0.0; m],
+            r_p: vec![0.0; m],
+            r_c: vec![0.0; m],
+        }
+    }
+
+    /// Solves the problem for rows `a` (only the first `vars` entries of each are read)
+    /// and bounds `b`, cost `h`, `q`, and speed limits `limits = [v_max, w_max]`.
+    /// Allocation-free.
+    pub fn solve(&mut self, a: &[[f64; 6]], b: &[f64], h: &[f64; 6], q: &[f64; 6], limits: [f64; 2]) -> DenseOutcome {
+        assert_eq!(a.len(), self.rows);
+        assert_eq!(b.len(), self.rows);
+        // Sizes as constants, so the inner loops unroll and vectorise.
+        if self.vars == 6 {
+            self.solve_sized::<6, 2>(a, b, h, q, limits)
+        } else {
+            self.solve_sized::<3, 1>(a, b, h, q, limits)
+        }
+    }
+
+    fn solve_sized<const NV: usize, const BALLS: usize>(
+        &mut self,
+        a: &[[f64; 6]],
+        b: &[f64],
+        h: &[f64; 6],
+        q: &[f64; 6],
+        limits: [f64; 2],
+    ) -> DenseOutcome {
+        let rows = self.rows;
+        let m = rows + BALLS;
+        let mut x = [0.0f64; NV];
+        // Scale of the problem: rates in m/s (or rad/s) and the pull of the cost.
+        let q_scale = q[..NV].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let b_scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let floor = 0.1 * b_scale.max(limits[0]).max(1e-6);
+        for k in 0..rows {
+            self.s[k] = b[k].max(floor);
+            self.z[k] = 1.0;
+        }
+        for j in 0..BALLS {
+            // At x = 0 the ball constraint is -limit/2.
+            self.s[rows + j] = 0.5 * limits[j];
+            self.z[rows + j] = 1.0;
+        }
+        let dual_tolerance = DUAL_TOLERANCE * (1.0 + q_scale);
+        for iteration in 0..MAX_ITERATIONS {
+            // Residuals at the current point.
+            let mut r_d = [0.0f64; NV];
+            for c in 0..NV {
+                r_d[c] = h[c] * x[c] + q[c];
+            }
+            let mut primal = 0.0f64;
+            for k in 0..rows {
+                let row = &a[k];
+                let z = self.z[k];
+                let mut ax = 0.0;
+                for c in 0..NV {
+                    ax += row[c] * x[c];
+                    r_d[c] += z * row[c];
+                }
+                self.r_p[k] = ax - b[k] + self.s[k];
+                primal = primal.max(self.r_p[k].abs());
+            }
+            // Ball gradients at x: (x_block / limit) in their block.
+            let mut ball_g = [[0.0f64; NV]; BALLS];
+            for j in 0..BALLS {
+                let limit = limits[j];
+                let i = rows + j;
+                let mut sq = 0.0;
+                for c in 3 * j..3 * j + 3 {
+                    sq += x[c] * x[c];
+                    ball_g[j][c] = x[c] / limit;
+                    r_d[c] += self.z[i] * x[c] / limit;
+                }
+                self.r_p[i] = (sq - limit * limit) / (2.0 * limit) + self.s[i];
+                primal = primal.max(self.r_p[i].abs());
+            }
+            let gap = self.s[..m].iter().zip(&self.z[..m]).map(|(s, z)| s * z).sum::<f64>() / m as f64;
+            let dual = r_d.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if primal <= PRIMAL_TOLERANCE && dual <= dual_tolerance && gap <= GAP_TOLERANCE {
+                let mut out = [0.0; 6];
+                out[..NV].copy_from_slice(&x);
+                return DenseOutcome::Solved { x: out, iterations: iteration };
+            }
+            // The reduced Newton matrix M = H_L + sum z_i/s_i g_i g_i' (full, symmetric).
+            let mut mat = [[0.0f64; NV]; NV];
+            for c in 0..NV {
+                mat[c][c] = h[c];
+            }
+            for j in 0..BALLS {
+                let i = rows + j;
+                for c in 3 * j..3 * j + 3 {
+                    mat[c][c] += self.z[i] / limits[j];
+                }
+            }
+            for k in 0..m {
+                let g: &[f64] = if k < rows { &a[k][..NV] } else { &ball_g[k - rows] };
+                let weight = self.z[k] / self.s[k];
+                for r in 0..NV {
+                    let wr = weight * g[r];
+                    for c in 0..NV {
+                        mat[r][c] += wr * g[c];
+                    }
+                }
+            }
+            let Some(chol) = cholesky::<NV>(&mat) else { return DenseOutcome::NotConverged };
+            // Multipliers that grow without bound point at a Farkas certificate.
+            if iteration >= 3 && self.certifies_infeasibility::<NV>(a, b, limits) {
+                return DenseOutcome::Infeasible { iterations: iteration };
+            }
+
+            // Predictor (affine scaling): r_c = -s z.
+            for k in 0..m {
+                self.r_c[k] = -self.s[k] * self.z[k];
+            }
+            self.newton::<NV, BALLS>(&chol, a, &ball_g, &r_d);
+            let alpha_aff = self.step_to_boundary(m, 1.0);
+            let mut gap_aff = 0.0;
+            for k in 0..m {
+                gap_aff += (self.s[k] + alpha_aff * self.ds[k]) * (self.z[k] + alpha_aff * self.dz[k]);
+            }
+            gap_aff /= m as f64;
+            let sigma = (gap_aff / gap).clamp(0.0, 1.0).powi(3);
+            // Corrector: centring plus the second-order term of the predictor.
+            for k in 0..m {
+                self.r_c[k] = -self.s[k] * self.z[k] - self.ds[k] * self.dz[k] + sigma * gap;
+            }
+            let dx = self.newton::<NV, BALLS>(&chol, a, &ball_g, &r_d);
+            let alpha = self.step_to_boundary(m, STEP_FRACTION);
+            for c in 0..NV {
+                x[c] += alpha * dx[c];
+            }
+            for k in 0..m {
+                self.s[k] += alpha * self.ds[k];
+                self.z[k] += alpha * self.dz[k];
+            }
+            if !x.iter().all(|v| v.is_finite()) {
+                return DenseOutcome::NotConverged;
+            }
+        }
+        if self.certifies_infeasibility::<NV>(a, b, limits) {
+            return DenseOutcome::Infeasible { iterations: MAX_ITERATIONS };
+        }
+        DenseOutcome::NotConverged
+    }
+
+    /// Whether the current linear multipliers `y = z[..rows]` prove the problem
+    /// infeasible (see [`DenseOutcome::Infeasible`]), with a margin well above rounding.
+    fn certifies_infeasibility<const NV: usize>(&self, a: &[[f64; 6]], b: &[f64], limits: [f64; 2]) -> bool {
+        let mut u = [0.0f64; NV];
+        let mut by = 0.0;
+        let mut total = 0.0;
+        for k in 0..self.rows {
+            let y = self.z[k];
+            by += b[k] * y;
+            total += y * (b[k].abs() + limits[0]);
+            for c in 0..NV {
+                u[c] += a[k][c] * y;
+            }
+        }
+        let mut bound = by + limits[0] * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+        if NV == 6 {
+            bound += limits[1] * (u[3] * u[3] + u[4] * u[4] + u[5] * u[5]).sqrt();
+        }
+        total > 0.0 && bound < -1e-9 * total
+    }
+
+    /// Solves the Newton system for the current `r_c` and fills `ds`, `dz`; returns `dx`.
+    fn newton<const NV: usize, const BALLS: usize>(
+        &mut self,
+        chol: &[[f64; NV]; NV],
+        a: &[[f64; 6]],
+        ball_g: &[[f64; NV]; BALLS],
+        r_d: &[f64; NV],
+    ) -> [f64; NV] {
+        let rows = self.rows;
+        let m = rows + BALLS;
+        // ds = -r_p - g.dx and z ds + s dz = r_c give dz = (r_c + z r_p + z g.dx) / s, so
+        // M dx = -r_d - sum g (r_c + z r_p) / s.
+        let mut rhs = [0.0f64; NV];
+        for c in 0..NV {
+            rhs[c] = -r_d[c];
+        }
+        for k in 0..m {
+            let g: &[f64] = if k < rows { &a[k][..NV] } else { &ball_g[k - rows] };
+            let t = (self.r_c[k] + self.z[k] * self.r_p[k]) / self.s[k];
+            for c in 0..NV {
+                rhs[c] -= g[c] * t;
+            }
+        }
+        let dx = cholesky_solve::<NV>(chol, rhs);
+        for k in 0..m {
+            let g: &[f64] = if k < rows { &a[k][..NV] } else { &ball_g[k - rows] };
+            let mut gdx = 0.0;
+            for c in 0..NV {
+                gdx += g[c] * dx[c];
+            }
+            self.ds[k] = -self.r_p[k] - gdx;
+            self.dz[k] = (self.r_c[k] - self.z[k] * self.ds[k]) / self.s[k];
+        }
+        dx
+    }
+
+    /// The largest step `<= 1` keeping `s` and `z` positive, times `fraction`.
+    fn step_to_boundary(&self, m: usize, fraction: f64) -> f64 {
+        let mut alpha = 1.0f64;
+        for k in 0..m {
+            if self.ds[k] < 0.0 {
+                alpha = alpha.min(-fraction * self.s[k] / self.ds[k]);
+            }
+            if self.dz[k] < 0.0 {
+                alpha = alpha.min(-fraction * self.z[k] / self.dz[k]);
+            }
+        }
+        alpha
+    }
+}
+
+/// Lower Cholesky factor of the symmetric `mat`, or `None` when it is not positive definite.
+fn cholesky<const N: usize>(mat: &[[f64; N]; N]) -> Option<[[f64; N]; N]> {
+    let mut l = [[0.0f64; N]; N];
+    for r in 0..N {
+        for c in 0..=r {
+            let mut sum = mat[r][c];
+            for k in 0..c {
+                sum -= l[r][k] * l[c][k];
+            }
+            if r == c {
+                if sum <= 0.0 || !sum.is_finite() {
+                    return None;
+                }
+                l[r][r] = sum.sqrt();
+            } else {
+                l[r][c] = sum / l[c][c];
+            }
+        }
+    }
+    Some(l)
+}
+
+fn cholesky_solve<const N: usize>(l: &[[f64; N]; N], mut b: [f64; N]) -> [f64; N] {
+    for r in 0..N {
+        for k in 0..r {
+            b[r] -= l[r][k] * b[k];
+        }
+        b[r] /= l[r][r];
+    }
+    for r in (0..N).rev() {
+        for k in r + 1..N {
+            b[r] -= l[k][r] * b[k];
+        }
+        b[r] /= l[r][r];
+    }
+    b
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn solved(outcome: DenseOutcome) -> [f64; 6] {
+        match outcome {
+            DenseOutcome::Solved { x, .. } => x,
+            other => panic!("expected a solution, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn an_unconstrained_minimum_inside_the_limits_is_minus_q_over_h() {
+        let mut ipm = DenseIpm::new(6, 1);
+        let h = [2.0; 6];
+        let q = [-0.02, 0.01, 0.0, 0.1, -0.1, 0.05];
+        let x = solved(ipm.solve(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[1.0], &h, &q, [0.05, 0.5]));
+        for c in 0..6 {
+            assert!((x[c] + q[c] / h[c]).abs() < 1e-8, "{x:?}");
+        }
+    }
+
+    #[test]
+    fn one_active_row_projects_onto_its_plane() {
+        // min |v - (0, 0, -0.04)|^2  s.t.  -v_z <= 0.01: v = (0, 0, -0.01).
+        let mut ipm = DenseIpm::new(3, 1);
+        let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
+        let q = [0.0, 0.0, 0.08, 0.0, 0.0, 0.0];
+        let x = solved(ipm.solve(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[0.01], &h, &q, [1.0, 1.0]));
+        assert!((x[2] + 0.01).abs() < 1e-9 && x[0].abs() < 1e-9, "{x:?}");
+    }
+
+    #[test]
+    fn the_speed_ball_scales_a_free_command_onto_its_surface() {
+        let mut ipm = DenseIpm::new(3, 0);
+        let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
+        let q = [-2.0 * 0.3, -2.0 * 0.4, 0.0, 0.0, 0.0, 0.0];
+        let x = solved(ipm.solve(&[], &[], &h, &q, [0.05, 1.0]));
+        assert!((x[0] - 0.03).abs() < 1e-8 && (x[1] - 0.04).abs() < 1e-8, "{x:?}");
+    }
+
+    #[test]
+    fn contradictory_rows_are_proven_infeasible() {
+        // v_z <= -0.01 and -v_z <= -0.01.
+        let mut ipm = DenseIpm::new(3, 2);
+        let rows = [[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0, 0.0, 0.0]];
+        let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
+        assert!(matches!(
+            ipm.solve(&rows, &[-0.01, -0.01], &h, &[0.0; 6], [1.0, 1.0]),
+            DenseOutcome::Infeasible { .. }
+        ));
+    }
+
+    #[test]
+    fn a_retreat_faster_than_the_speed_limit_is_proven_infeasible() {
+        // Must move away at 0.1 m/s (v_z >= 0.1) with |v| <= 0.05.
+        let mut ipm = DenseIpm::new(3, 1);
+        let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
+        let outcome = ipm.solve(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[-0.1], &h, &[0.0; 6], [0.05, 1.0]);
+        assert!(matches!(outcome, DenseOutcome::Infeasible { .. }), "{outcome:?}");
+    }
+}
