@@ -44,6 +44,31 @@ pub fn load_scan(path: &Path) -> Result<(CtScan, LoadReport), ScanError> {
     }
 }
 
+/// sha256 of a scan's source: the file's bytes, or for a DICOM folder the bytes of its
+/// regular files in name order. It ties a field manifest (and a study) to the scan it
+/// came from.
+pub fn source_sha256(path: &Path) -> std::io::Result<String> {
+    use sha2::{Digest, Sha256};
+    let read = |file: &Path| {
+        std::fs::read(file).map_err(|e| std::io::Error::new(e.kind(), format!("cannot read {}: {e}", file.display())))
+    };
+    let mut hasher = Sha256::new();
+    if path.is_dir() {
+        let mut files: Vec<_> = std::fs::read_dir(path)
+            .map_err(|e| std::io::Error::new(e.kind(), format!("cannot list {}: {e}", path.display())))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        for file in files {
+            hasher.update(read(&file)?);
+        }
+    } else {
+        hasher.update(read(path)?);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
 /// Lower-case hex sha256 of a scan's source (the file, or the DICOM files in slice
 /// order), recorded in field manifests to tie a field to the scan it came from.
 pub fn sha256_hex(bytes: &[u8]) -> String {

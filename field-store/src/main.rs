@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand};
 use ct_volume::mask::{MaskSettings, RegionOfInterest, DEFAULT_AIR_THRESHOLD_HU};
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use distance_transform::stochastic::StochasticParams;
-use field_store::model::{read_points, read_sdf, scan_source_sha256, write_answers};
+use field_store::model::{read_points, read_sdf, write_answers};
 use field_store::picture::{most_interior_air_slice, write_slice_png, Plane};
 use field_store::sdf::{scan_to_sdf, SdfSettings};
 use neural_field::eval::{evaluate, EvalSettings};
@@ -243,7 +243,7 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
     let (min, max) = result.sdf.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &d| (a.min(d), b.max(d)));
     println!("distance {kind} signed EDT, {:.1} to {:.1} mm ({:.2} s)", min * 1e3, max * 1e3, result.distance_seconds);
     let start = Instant::now();
-    let description = format!("{SOURCE_HASH_PREFIX}{}", scan_source_sha256(&args.ct)?);
+    let description = format!("{SOURCE_HASH_PREFIX}{}", ct_volume::source_sha256(&args.ct)?);
     ct_volume::nifti_io::write_nifti_f32(&args.out, &result.sdf, 1e3, &description)?;
     println!("wrote    {} (float32, millimetres) in {:.2} s", args.out.display(), start.elapsed().as_secs_f64());
     if args.png {
@@ -319,7 +319,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         (None, Some(ct)) => {
             let (scan, _) = ct_volume::load_scan(ct)?;
             let result = scan_to_sdf(&scan, &SdfSettings::default())?;
-            SdfVolume::new(result.sdf, Some(scan_source_sha256(ct)?))?
+            SdfVolume::new(result.sdf, Some(ct_volume::source_sha256(ct)?))?
         }
         (None, None) => unreachable!("clap requires --sdf or --ct"),
     };

@@ -1,4 +1,4 @@
-//! The file side of field models: the scan's source hash, reading the distance volume a
+//! The file side of field models: reading the distance volume a
 //! command is given, and the `x,y,z` / `x,y,z,d,gx,gy,gz` point files of `query`.
 
 use std::io::{BufRead, Write};
@@ -6,27 +6,6 @@ use std::path::Path;
 
 use anyhow::Context;
 use neural_field::{DistanceField, SdfVolume};
-
-/// sha256 of a scan's source: the file's bytes, or for a DICOM folder the bytes of its
-/// regular files in name order. It ties a field manifest to the scan it came from.
-pub fn scan_source_sha256(path: &Path) -> anyhow::Result<String> {
-    use sha2::{Digest, Sha256};
-    let mut hasher = Sha256::new();
-    if path.is_dir() {
-        let mut files: Vec<_> = std::fs::read_dir(path)
-            .with_context(|| format!("cannot list {}", path.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file())
-            .collect();
-        files.sort();
-        for file in files {
-            hasher.update(std::fs::read(&file).with_context(|| format!("cannot read {}", file.display()))?);
-        }
-    } else {
-        hasher.update(std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?);
-    }
-    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
-}
 
 /// Reads a distance volume written by `field-store sdf`.
 pub fn read_sdf(path: &Path) -> anyhow::Result<SdfVolume> {

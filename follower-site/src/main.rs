@@ -17,6 +17,9 @@ struct Cli {
 enum Command {
     /// Print one robot's incoming commands as the follower validates them (JSON lines).
     Monitor(proto::net::MonitorArgs),
+    /// The closed-loop guidance study on a scan or the phantom: study.json, trajectory
+    /// CSVs and pictures in --out.
+    Study(follower_site::study::StudyArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -29,6 +32,7 @@ fn main() -> std::process::ExitCode {
         Command::Monitor(args) => {
             follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
         }
+        Command::Study(args) => follower_site::study::run(args).map(|path| println!("wrote    {}", path.display())),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,429 @@
+//! `follower-site study`: the closed-loop study on a scan or the phantom, written to a
+//! folder: `study.json` (settings, tool, per-run metrics), one trajectory CSV per run
+//! and, per `d_safe`, the tip paths on a sagittal CT slice (PNG) and clearance versus
+//! time (SVG). The runs themselves are [`guidance::study`]; this is the shell around it.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use ct_volume::mask::MaskSettings;
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use ct_volume::CtScan;
+use guidance::primitive::{FitSettings, PrimitiveField};
+use guidance::study::{
+    region_voxels, route_region, run_study, tip_path, GuidanceKind, StudyFields, StudyRun, StudySpec,
+};
+use guidance::{GuidanceSettings, Tool};
+use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::fast::FastConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::{GridField, SdfVolume};
+use scripted_operator::{Route, ScriptSettings};
+use serde_json::json;
+
+/// Format name and version of `study.json`.
+pub const STUDY_FORMAT: &str = "telefield-study/1";
+
+#[derive(clap::Args, Debug)]
+pub struct StudyArgs {
+    /// The scan: a .nii / .nii.gz file or a folder with one DICOM CT series.
+    #[arg(long, required_unless_present = "phantom", conflicts_with = "phantom")]
+    pub ct: Option<PathBuf>,
+    /// Use the built-in head phantom (small size) instead of a scan.
+    #[arg(long)]
+    pub phantom: bool,
+    /// Output folder (created; files in it are replaced).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The d_safe values to sweep, millimetres, comma separated.
+    #[arg(long, default_value = "5,10,15,20")]
+    pub d_safe_mm: String,
+    /// Stick length and radius, millimetres, and its number of sample points.
+    #[arg(long, default_value_t = 40.0)]
+    pub tool_length_mm: f64,
+    #[arg(long, default_value_t = 2.0)]
+    pub tool_radius_mm: f64,
+    #[arg(long, default_value_t = 16)]
+    pub tool_samples: usize,
+    /// Training budget of the learned field, seconds.
+    #[arg(long, default_value_t = 30.0)]
+    pub train_s: f64,
+    /// Stop training after this many steps instead (repeatable runs).
+    #[arg(long)]
+    pub train_steps: Option<u64>,
+    /// The route by hand, millimetres in the patient frame: start;mouth;pharynx[;push...],
+    /// each x,y,z (default: found in the scan).
+    #[arg(long)]
+    pub route_mm: Option<String>,
+    /// Air added in front of the scan's field of view, millimetres, so the tool can start
+    /// outside the face (beyond the field of view everything counts as tissue).
+    #[arg(long, default_value_t = 60.0)]
+    pub pad_anterior_mm: f64,
+    /// Control rate, Hz.
+    #[arg(long, default_value_t = 500.0)]
+    pub rate_hz: f64,
+    /// Seed of the scripted operator and of training.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Runs the study and writes its folder; returns the path of `study.json`.
+pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
+    let d_safe_m = parse_list(&args.d_safe_mm, "--d-safe-mm")?.into_iter().map(|v| v * 1e-3).collect::<Vec<_>>();
+    if d_safe_m.is_empty() {
+        bail!("--d-safe-mm needs at least one value");
+    }
+    if !(50.0..=2000.0).contains(&args.rate_hz) {
+        bail!("--rate-hz must be in 50..=2000, got {}", args.rate_hz);
+    }
+    let tool = Tool::stick(args.tool_length_mm * 1e-3, args.tool_radius_mm * 1e-3, args.tool_samples)
+        .context("the tool (--tool-length-mm, --tool-radius-mm, --tool-samples)")?;
+    let (scan, source, scan_sha256) = match &args.ct {
+        Some(path) => {
+            let (scan, _) = ct_volume::load_scan(path).with_context(|| format!("cannot read {}", path.display()))?;
+            let sha = ct_volume::source_sha256(path)?;
+            (scan, path.display().to_string(), Some(sha))
+        }
+        None => (head_phantom(&PhantomSettings::small()), "phantom (small)".to_string(), None),
+    };
+    if !(0.0..=200.0).contains(&args.pad_anterior_mm) {
+        bail!("--pad-anterior-mm must be in 0..=200, got {}", args.pad_anterior_mm);
+    }
+    let scan = pad_anterior(scan, args.pad_anterior_mm * 1e-3)?;
+    let mut volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).context("distance volume of the scan")?;
+    volume.source_scan_sha256 = scan_sha256.clone();
+    let truth = GridField::new(volume.clone());
+    let route = match &args.route_mm {
+        Some(text) => parse_route(text)?,
+        None => {
+            let start_clearance = d_safe_m.iter().cloned().fold(0.0, f64::max) + tool.radius_m + 0.005;
+            guidance::route::find_route(&volume, tool.length_m, tool.radius_m + 0.002, start_clearance)
+                .context("finding the route in the scan (or give --route-mm)")?
+        }
+    };
+    tracing::info!(?route, "route");
+
+    let budget = Duration::from_secs_f64(args.train_s.clamp(1.0, 3600.0));
+    let train_settings = TrainSettings {
+        budget: if args.train_steps.is_some() { Duration::from_secs(3600) } else { budget },
+        max_steps: args.train_steps,
+        target: None,
+        seed: args.seed,
+        report_every: Duration::from_secs(3600),
+        ..Default::default()
+    };
+    let config = FastConfig::for_voxel_size(volume.voxel_size());
+    let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &train_settings, |_| {})?;
+    let accuracy = evaluate(&learned, &volume, &EvalSettings { off_grid_points: 20_000, ..Default::default() });
+    tracing::info!(steps = summary.steps, max_voxels = accuracy.on_voxels.distance_max_voxels, "learned field");
+
+    let region = route_region(&route, &volume, 0.01);
+    let primitive = PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002 });
+    let script = ScriptSettings { seed: args.seed, ..Default::default() };
+    let base = GuidanceSettings { time_limit_s: 0.1, ..Default::default() };
+    let fields = StudyFields { truth: &truth, learned: &learned, primitive: &primitive };
+    let reach_points = region_voxels(&volume, &region);
+    let spec = StudySpec {
+        route: route.clone(),
+        script: script.clone(),
+        tool: tool.clone(),
+        base,
+        d_safe_m: d_safe_m.clone(),
+        rate_hz: args.rate_hz,
+    };
+    let runs = run_study(&spec, &fields, &reach_points)?;
+
+    std::fs::create_dir_all(args.out.join("runs")).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut records = Vec::new();
+    for run in &runs {
+        let name = format!("runs/{}-d{}mm.csv", run.guidance.name(), (run.d_safe_m * 1e3).round());
+        write_trajectory(&args.out.join(&name), run)?;
+        let m = &run.metrics;
+        records.push(json!({
+            "guidance": run.guidance.name(),
+            "d_safe_m": run.d_safe_m,
+            "trajectory": name,
+            "penetrations": m.penetrations,
+            "max_depth_m": m.max_depth_m,
+            "min_clearance_m": m.min_clearance_m,
+            "tracking_mean_m": m.tracking_mean_m,
+            "tracking_max_m": m.tracking_max_m,
+            "held_steps": m.held_steps,
+            "steps": m.steps,
+            "reach": run.reach,
+        }));
+    }
+    let mut pictures = Vec::new();
+    for &d_safe in &d_safe_m {
+        let of = |kind: GuidanceKind| runs.iter().find(|r| r.guidance == kind && r.d_safe_m == d_safe);
+        let set: Vec<&StudyRun> = GuidanceKind::ALL.iter().filter_map(|&k| of(k)).collect();
+        let mm = (d_safe * 1e3).round();
+        let png = format!("trajectory-d{mm}mm.png");
+        let svg = format!("clearance-d{mm}mm.svg");
+        write_trajectory_png(&args.out.join(&png), &scan, &volume, &tool, &set, route.pharynx[0])?;
+        std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe))
+            .with_context(|| format!("cannot write {svg}"))?;
+        pictures.push(json!({"d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
+    }
+    let study = json!({
+        "format": STUDY_FORMAT,
+        "scan": {
+            "source": source, "sha256": scan_sha256, "dims": volume.dims, "spacing_m": volume.spacing,
+            "anterior_air_padding_m": args.pad_anterior_mm * 1e-3,
+        },
+        "tool": {"kind": "stick", "length_m": tool.length_m, "radius_m": tool.radius_m, "samples": tool.samples.len()},
+        "guidance_settings": {
+            "eta_per_s": base.eta_per_s, "lambda": base.lambda, "mu_m2": base.mu_m2,
+            "v_max_m_s": base.v_max_m_s, "w_max_rad_s": base.w_max_rad_s,
+        },
+        "rate_hz": args.rate_hz,
+        "script": {"seed": script.seed, "duration_s": runs.first().map_or(0.0, |r| r.steps.len() as f64 / args.rate_hz)},
+        "route": {"start": route.start, "mouth": route.mouth, "pharynx": route.pharynx, "push_targets": route.push_targets},
+        "region": {"min": region.min, "max": region.max, "voxels": reach_points.len()},
+        "learned_field": {
+            "model": "fast", "training_steps": summary.steps,
+            "distance_mean_voxels": accuracy.on_voxels.distance_mean_voxels,
+            "distance_max_voxels": accuracy.on_voxels.distance_max_voxels,
+            "distance_max_m": accuracy.on_voxels.distance_max_m,
+            "gradient_mean": accuracy.on_voxels.gradient_mean,
+        },
+        "primitive": {"spheres": primitive.spheres.len(), "capsules": primitive.capsules.len()},
+        "runs": records,
+        "pictures": pictures,
+    });
+    let path = args.out.join("study.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&study)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    print_table(&runs);
+    Ok(path)
+}
+
+/// The scan with `metres` of air (-1000 HU) added beyond its anterior (+y) face.
+pub fn pad_anterior(scan: CtScan, metres: f64) -> anyhow::Result<CtScan> {
+    if metres <= 0.0 {
+        return Ok(scan);
+    }
+    if !scan.affine.is_canonical() {
+        bail!("--pad-anterior-mm needs a scan whose voxel axes run along the patient axes (give 0 to skip)");
+    }
+    let [nx, ny, nz] = scan.dims;
+    let extra = (metres / scan.affine.spacing()[1]).ceil() as usize;
+    let rows = ny + extra;
+    let mut data = vec![-1000.0f32; nx * rows * nz];
+    for k in 0..nz {
+        for j in 0..ny {
+            let from = scan.index(0, j, k);
+            let to = nx * (j + rows * k);
+            data[to..to + nx].copy_from_slice(&scan.data[from..from + nx]);
+        }
+    }
+    Ok(CtScan { dims: [nx, rows, nz], data, affine: scan.affine })
+}
+
+fn parse_list(text: &str, what: &str) -> anyhow::Result<Vec<f64>> {
+    text.split(',')
+        .map(|v| {
+            let x: f64 = v.trim().parse().with_context(|| format!("{what}: {v:?} is not a number"))?;
+            if !x.is_finite() || x < 0.0 {
+                bail!("{what}: {v:?} must be finite and not negative");
+            }
+            Ok(x)
+        })
+        .collect()
+}
+
+/// `start;mouth;pharynx[;push...]`, each `x,y,z` in millimetres.
+fn parse_route(text: &str) -> anyhow::Result<Route> {
+    let points = text
+        .split(';')
+        .map(|p| {
+            let v = p.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<Vec<_>, _>>();
+            match v {
+                Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => Ok([v[0] * 1e-3, v[1] * 1e-3, v[2] * 1e-3]),
+                _ => bail!("--route-mm: {p:?} is not x,y,z in millimetres"),
+            }
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if points.len() < 3 {
+        bail!("--route-mm needs start;mouth;pharynx and optional push targets, got {} points", points.len());
+    }
+    Ok(Route { start: points[0], mouth: points[1], pharynx: points[2], push_targets: points[3..].to_vec() })
+}
+
+fn write_trajectory(path: &Path, run: &StudyRun) -> anyhow::Result<()> {
+    let mut text = String::from("t,px,py,pz,qx,qy,qz,qw\n");
+    for s in &run.steps {
+        let (p, q) = (s.position, s.orientation);
+        writeln!(
+            text,
+            "{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
+            s.t_s, p[0], p[1], p[2], q[0], q[1], q[2], q[3]
+        )?;
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Line colours per guidance: none red, primitive orange, INF green.
+fn colour(kind: GuidanceKind) -> ([u8; 3], &'static str) {
+    match kind {
+        GuidanceKind::None => ([230, 40, 40], "#e62828"),
+        GuidanceKind::Primitive => ([255, 160, 0], "#ffa000"),
+        GuidanceKind::Inf => ([40, 210, 80], "#28d250"),
+    }
+}
+
+/// The sagittal slice through `x_m` (CT grey, tissue wall in white) with each run's tip
+/// path projected on it: superior up, anterior right.
+fn write_trajectory_png(
+    path: &Path,
+    scan: &CtScan,
+    volume: &SdfVolume,
+    tool: &Tool,
+    runs: &[&StudyRun],
+    x_m: f64,
+) -> anyhow::Result<()> {
+    let [nx, ny, nz] = volume.dims;
+    let i = (volume.voxel_index([x_m, 0.0, 0.0])[0].round().max(0.0) as usize).min(nx - 1);
+    let [_, sy, sz] = volume.spacing;
+    let pixel_m = sy.min(sz).min(nz as f64 * sz / 500.0);
+    let (width, height) = ((ny as f64 * sy / pixel_m).round() as usize, (nz as f64 * sz / pixel_m).round() as usize);
+    let mut rgb = vec![0u8; width * height * 3];
+    let same_grid = scan.dims == volume.dims;
+    for py in 0..height {
+        for px in 0..width {
+            let j = (((px as f64 + 0.5) * pixel_m / sy) as usize).min(ny - 1);
+            let k = nz - 1 - (((py as f64 + 0.5) * pixel_m / sz) as usize).min(nz - 1);
+            let d = volume.get(i, j, k);
+            let wall = [(1usize, 0usize), (0, 1)]
+                .iter()
+                .any(|&(dj, dk)| j + dj < ny && k + dk < nz && (volume.get(i, j + dj, k + dk) > 0.0) != (d > 0.0));
+            let grey = if same_grid {
+                ((scan.data[scan.index(i, j, k)] + 1000.0) / 2000.0 * 255.0).clamp(0.0, 255.0) as u8
+            } else if d > 0.0 {
+                0
+            } else {
+                128
+            };
+            let c = if wall { [255; 3] } else { [grey; 3] };
+            rgb[(py * width + px) * 3..(py * width + px) * 3 + 3].copy_from_slice(&c);
+        }
+    }
+    let to_pixel = |p: [f64; 3]| {
+        let v = volume.voxel_index(p);
+        ((v[1] + 0.5) * sy / pixel_m, height as f64 - (v[2] + 0.5) * sz / pixel_m)
+    };
+    for run in runs {
+        let (c, _) = colour(run.guidance);
+        let tips = tip_path(tool, &run.steps);
+        for pair in tips.windows(2) {
+            draw_line(&mut rgb, width, height, to_pixel(pair[0]), to_pixel(pair[1]), c);
+        }
+    }
+    let file = std::io::BufWriter::new(
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+    );
+    let mut encoder = png::Encoder::new(file, width as u32, height as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.write_header()?.write_image_data(&rgb)?;
+    Ok(())
+}
+
+fn draw_line(rgb: &mut [u8], width: usize, height: usize, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 10_000);
+    for s in 0..=steps {
+        let t = s as f64 / steps as f64;
+        let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+        if x >= 0.0 && y >= 0.0 && (x as usize) < width && (y as usize) < height {
+            let at = ((y as usize) * width + x as usize) * 3;
+            rgb[at..at + 3].copy_from_slice(&c);
+        }
+    }
+}
+
+/// Clearance (mm) versus time (s) for each run, with `d_safe` and the tissue line.
+fn clearance_svg(runs: &[&StudyRun], d_safe_m: f64) -> String {
+    let (w, h, left, bottom) = (800.0, 400.0, 60.0, 40.0);
+    let t_max = runs.iter().filter_map(|r| r.steps.last()).map(|s| s.t_s).fold(1e-3, f64::max);
+    let clearances = runs.iter().flat_map(|r| r.steps.iter().map(|s| s.clearance_m * 1e3));
+    let (lo, hi) = clearances.fold((0.0f64, d_safe_m * 1e3), |(lo, hi), c| (lo.min(c), hi.max(c)));
+    let (lo, hi) = (lo.floor() - 1.0, hi.ceil() + 1.0);
+    let x = |t: f64| left + t / t_max * (w - left - 10.0);
+    let y = |mm: f64| 10.0 + (hi - mm) / (hi - lo) * (h - bottom - 10.0);
+    let mut svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" \
+         font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+    );
+    let axis_y = y(lo);
+    let _ = writeln!(svg, "<line x1=\"{left}\" y1=\"{axis_y}\" x2=\"{}\" y2=\"{axis_y}\" stroke=\"black\"/>", w - 10.0);
+    let _ = writeln!(svg, "<line x1=\"{left}\" y1=\"10\" x2=\"{left}\" y2=\"{axis_y}\" stroke=\"black\"/>");
+    for (mm, label, dash) in [(0.0, "tissue", "4 2"), (d_safe_m * 1e3, "d_safe", "8 4")] {
+        let yy = y(mm);
+        let _ = writeln!(
+            svg,
+            "<line x1=\"{left}\" y1=\"{yy:.1}\" x2=\"{}\" y2=\"{yy:.1}\" stroke=\"grey\" stroke-dasharray=\"{dash}\"/>\
+             <text x=\"{}\" y=\"{:.1}\" fill=\"grey\">{label}</text>",
+            w - 10.0,
+            w - 60.0,
+            yy - 3.0
+        );
+    }
+    let _ = writeln!(svg, "<text x=\"{}\" y=\"{}\">time (s), 0 to {t_max:.1}</text>", w / 2.0 - 40.0, h - 10.0);
+    let _ = writeln!(
+        svg,
+        "<text x=\"12\" y=\"{}\" transform=\"rotate(-90 12 {})\">clearance (mm)</text>",
+        h / 2.0,
+        h / 2.0
+    );
+    let _ = writeln!(
+        svg,
+        "<text x=\"{}\" y=\"20\">{hi:.0}</text><text x=\"{}\" y=\"{axis_y:.1}\">{lo:.0}</text>",
+        left - 30.0,
+        left - 30.0
+    );
+    for (n, run) in runs.iter().enumerate() {
+        let (_, stroke) = colour(run.guidance);
+        // At most ~2000 vertices per line: every k-th step.
+        let every = (run.steps.len() / 2000).max(1);
+        let points: String = run
+            .steps
+            .iter()
+            .step_by(every)
+            .map(|s| format!("{:.1},{:.1} ", x(s.t_s), y(s.clearance_m * 1e3)))
+            .collect();
+        let _ = writeln!(svg, "<polyline fill=\"none\" stroke=\"{stroke}\" stroke-width=\"1.5\" points=\"{points}\"/>");
+        let _ = writeln!(
+            svg,
+            "<text x=\"{}\" y=\"{}\" fill=\"{stroke}\">{}</text>",
+            left + 10.0 + 110.0 * n as f64,
+            24,
+            run.guidance.name()
+        );
+    }
+    svg.push_str("</svg>\n");
+    svg
+}
+
+fn print_table(runs: &[StudyRun]) {
+    println!(
+        "{:<10} {:>7} {:>6} {:>10} {:>14} {:>14} {:>13} {:>7} {:>6}",
+        "guidance", "d_safe", "pen.", "depth mm", "min clear. mm", "track mean mm", "track max mm", "held %", "reach"
+    );
+    for r in runs {
+        let m = &r.metrics;
+        println!(
+            "{:<10} {:>5.0}mm {:>6} {:>10.2} {:>14.2} {:>14.2} {:>13.2} {:>7.1} {:>6.3}",
+            r.guidance.name(),
+            r.d_safe_m * 1e3,
+            m.penetrations,
+            m.max_depth_m * 1e3,
+            m.min_clearance_m * 1e3,
+            m.tracking_mean_m * 1e3,
+            m.tracking_max_m * 1e3,
+            100.0 * m.held_steps as f64 / m.steps.max(1) as f64,
+            r.reach
+        );
+    }
+}

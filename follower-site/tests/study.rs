@@ -1,0 +1,70 @@
+//! `follower-site study --phantom` as a reader of its output meets it: study.json names
+//! every run with its guidance, d_safe and trajectory file; unguided, the script enters
+//! tissue; guided, it does not; and the clearance recomputed from a trajectory CSV
+//! against the scan's exact distance matches the reported minimum.
+
+use std::process::Command;
+
+use ct_volume::mask::MaskSettings;
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use guidance::{vec3, Tool};
+use neural_field::{DistanceField, GridField, SdfVolume};
+
+#[test]
+fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
+    let out = std::env::temp_dir().join(format!("telefield-study-{}", std::process::id()));
+    let status = Command::new(env!("CARGO_BIN_EXE_follower-site"))
+        .args(["study", "--phantom", "--d-safe-mm", "5", "--train-steps", "150", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let study: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("study.json")).unwrap()).unwrap();
+    assert_eq!(study["format"], "telefield-study/1");
+    let length = study["tool"]["length_m"].as_f64().unwrap();
+    let radius = study["tool"]["radius_m"].as_f64().unwrap();
+    let samples = study["tool"]["samples"].as_u64().unwrap() as usize;
+    assert_eq!((length, radius), (0.04, 0.002));
+    let runs = study["runs"].as_array().unwrap();
+    let names: Vec<&str> = runs.iter().map(|r| r["guidance"].as_str().unwrap()).collect();
+    assert_eq!(names, ["inf", "primitive", "none"]);
+    for run in runs {
+        assert_eq!(run["d_safe_m"].as_f64(), Some(0.005));
+        assert!(out.join(run["trajectory"].as_str().unwrap()).is_file());
+    }
+    let none = &runs[2];
+    assert!(none["penetrations"].as_u64().unwrap() >= 2, "the script must hit tissue: {none}");
+    assert!(none["max_depth_m"].as_f64().unwrap() > 0.005, "{none}");
+    for guided in &runs[..2] {
+        assert_eq!(guided["penetrations"], 0, "{guided}");
+    }
+    for picture in ["trajectory-d5mm.png", "clearance-d5mm.svg"] {
+        assert!(std::fs::metadata(out.join(picture)).unwrap().len() > 1000, "{picture}");
+    }
+
+    // Recompute the INF run's clearance from its CSV, with the same padded phantom.
+    let padding = study["scan"]["anterior_air_padding_m"].as_f64().unwrap();
+    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), padding).unwrap();
+    let truth = GridField::new(SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap());
+    let tool = Tool::stick(length, radius, samples).unwrap();
+    let csv = std::fs::read_to_string(out.join(runs[0]["trajectory"].as_str().unwrap())).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("t,px,py,pz,qx,qy,qz,qw"));
+    let mut points = vec![[0.0; 3]; samples];
+    let (mut d, mut g) = (vec![0.0; samples], vec![[0.0; 3]; samples]);
+    let mut smallest = f64::INFINITY;
+    for line in lines {
+        let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+        let q = [v[4], v[5], v[6], v[7]];
+        for (k, s) in tool.samples.iter().enumerate() {
+            points[k] = vec3::add([v[1], v[2], v[3]], vec3::rotate(q, *s));
+        }
+        truth.query(&points, &mut d, &mut g).unwrap();
+        smallest = smallest.min(d.iter().cloned().fold(f64::INFINITY, f64::min) - radius);
+    }
+    let reported = runs[0]["min_clearance_m"].as_f64().unwrap();
+    // The CSV rounds positions to 1 um.
+    assert!((smallest - reported).abs() < 1e-4, "recomputed {smallest} m, reported {reported} m");
+    assert!(smallest > 0.0);
+    std::fs::remove_dir_all(&out).ok();
+}
