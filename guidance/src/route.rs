@@ -152,7 +152,7 @@ mod tests {
     fn on_the_phantom_the_route_enters_the_mouth_and_the_pushes_go_beyond_the_walls() {
         let volume = SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap();
         let length = 0.04;
-        let route = find_route(&volume, length, 0.004, 0.0).unwrap();
+        let route = find_route(&volume, length, 0.004, 0.02).unwrap();
         // The pivot moves posteriorly (-y) from the start through the mouth.
         assert!(route.start[1] > route.mouth[1] && route.mouth[1] > route.pharynx[1], "{route:?}");
         // At the deepest point the tip is in the phantom's real airway.
