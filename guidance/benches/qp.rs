@@ -2,7 +2,7 @@
 //! for the point model and the stick with N = 8, 32, 64 samples, against an analytic
 //! plane (solver cost alone) and against the grid and fast fields of the phantom (field
 //! query included); each with the dense method (default) and with clarabel alone, in the
-//! same run. `dense` is the share of steps the dense method answered without fallback.
+//! same run (`QP_DENSE_ONLY=1` skips clarabel). `dense` is the share of steps the dense method answered without fallback.
 //!
 //! `cargo bench -p guidance --bench qp`
 
@@ -77,8 +77,13 @@ fn main() {
         let q = if p == mouth { back } else { down };
         qp.set_method(Method::Dense);
         let (median, p99, share, dense) = time(qp, field, p, q, steps);
-        qp.set_method(Method::Clarabel);
-        let (ref_median, ref_p99, _, _) = time(qp, field, p, q, steps / 4);
+        let (ref_median, ref_p99) = if std::env::var_os("QP_DENSE_ONLY").is_some() {
+            (f64::NAN, f64::NAN)
+        } else {
+            qp.set_method(Method::Clarabel);
+            let (median, p99, _, _) = time(qp, field, p, q, steps / 4);
+            (median, p99)
+        };
         println!(
             "{name:<26} {median:>9.1} {p99:>11.1} {:>7.0}% {:>6.0}% {ref_median:>13.1} {ref_p99:>13.1}",
             share * 100.0,
