@@ -120,7 +120,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
     tracing::info!(steps = summary.steps, max_voxels = accuracy.on_voxels.distance_max_voxels, "learned field");
 
     let region = route_region(&route, &volume, 0.01);
-    let primitive = PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002 });
+    let primitive =
+        PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
     let script = ScriptSettings { seed: args.seed, ..Default::default() };
     let base = GuidanceSettings { time_limit_s: 0.1, ..Default::default() };
     let fields = StudyFields { truth: &truth, learned: &learned, primitive: &primitive };
@@ -189,7 +190,9 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
             "distance_max_m": accuracy.on_voxels.distance_max_m,
             "gradient_mean": accuracy.on_voxels.gradient_mean,
         },
-        "primitive": {"spheres": primitive.spheres.len(), "capsules": primitive.capsules.len()},
+        "primitive": {
+            "spheres": primitive.spheres.len(), "capsules": primitive.capsules.len(), "boxes": primitive.boxes.len(),
+        },
         "runs": records,
         "pictures": pictures,
     });

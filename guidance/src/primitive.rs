@@ -15,6 +15,13 @@
 //! `max_i (r_i - dist(x, shape_i))`: exact inside one shape, and a lower bound on the
 //! distance to the union's wall everywhere (each shape lies inside the union), so it
 //! never claims more room than the shapes give.
+//!
+//! Planes enter as the faces of axis-aligned boxes of air (the flat palate, tongue and
+//! cheeks of the oral cavity are what spheres fit worst): from each of the deepest
+//! sphere centres a box grows one voxel layer at a time, each face as far as every voxel
+//! of its new layer keeps at least one voxel diagonal of air (so, the distance being
+//! 1-Lipschitz, the whole box between the voxel centres is air). Inside a box the field
+//! is the distance to its nearest face, with that face's normal as gradient.
 
 use neural_field::{Bounds, DistanceField, SdfVolume};
 
@@ -48,11 +55,36 @@ impl Capsule {
     }
 }
 
-/// The union of spheres and capsules of air as a distance field.
+/// An axis-aligned box of air bounded by six planes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AirBox {
+    pub min: V3,
+    pub max: V3,
+}
+
+impl AirBox {
+    /// Distance to the nearest face (positive inside) and the inward normal of that face.
+    fn eval(&self, p: V3) -> (f64, V3) {
+        let mut best = (f64::INFINITY, [0.0, 0.0, 1.0]);
+        for a in 0..3 {
+            for (d, sign) in [(p[a] - self.min[a], 1.0), (self.max[a] - p[a], -1.0)] {
+                if d < best.0 {
+                    let mut g = [0.0; 3];
+                    g[a] = sign;
+                    best = (d, g);
+                }
+            }
+        }
+        best
+    }
+}
+
+/// The union of spheres, capsules and boxes of air as a distance field.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PrimitiveField {
     pub spheres: Vec<Sphere>,
     pub capsules: Vec<Capsule>,
+    pub boxes: Vec<AirBox>,
     pub bounds: Bounds,
 }
 
@@ -64,6 +96,8 @@ pub struct FitSettings {
     pub max_spheres: usize,
     /// Smallest sphere worth placing, metres.
     pub min_radius_m: f64,
+    /// Boxes grown from the deepest sphere centres (0 for spheres and capsules only).
+    pub max_boxes: usize,
 }
 
 impl PrimitiveField {
@@ -108,8 +142,45 @@ impl PrimitiveField {
                 }
             }
         }
-        Self { spheres, capsules, bounds: volume.bounds() }
+        let boxes = spheres.iter().take(settings.max_boxes).filter_map(|s| grow_box(volume, s.centre)).collect();
+        Self { spheres, capsules, boxes, bounds: volume.bounds() }
     }
+}
+
+/// The largest box of air grown layer by layer from the voxel at `centre`, or `None`
+/// when that voxel itself has too little room.
+fn grow_box(volume: &SdfVolume, centre: V3) -> Option<AirBox> {
+    let s = volume.spacing;
+    let needed = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt() as f32;
+    let c = volume.voxel_index(centre).map(|v| v.round() as usize);
+    let (mut lo, mut hi) = (c, c);
+    if volume.get(c[0], c[1], c[2]) < needed {
+        return None;
+    }
+    // A layer is the face of the box one voxel further out along `axis`.
+    let layer_is_air = |lo: [usize; 3], hi: [usize; 3], axis: usize, at: usize| {
+        let (mut l, mut h) = (lo, hi);
+        l[axis] = at;
+        h[axis] = at;
+        (l[2]..=h[2]).all(|k| (l[1]..=h[1]).all(|j| (l[0]..=h[0]).all(|i| volume.get(i, j, k) >= needed)))
+    };
+    let mut grew = true;
+    while grew {
+        grew = false;
+        for axis in 0..3 {
+            if lo[axis] > 0 && layer_is_air(lo, hi, axis, lo[axis] - 1) {
+                lo[axis] -= 1;
+                grew = true;
+            }
+            if hi[axis] + 1 < volume.dims[axis] && layer_is_air(lo, hi, axis, hi[axis] + 1) {
+                hi[axis] += 1;
+                grew = true;
+            }
+        }
+    }
+    let min = volume.position(lo.map(|v| v as f64));
+    let max = volume.position(hi.map(|v| v as f64));
+    Some(AirBox { min, max })
 }
 
 /// The widest capsule of air along `a`-`b`, if at least `min_radius_m` wide.
@@ -154,6 +225,12 @@ impl DistanceField for PrimitiveField {
                 best = (d, g);
             }
         }
+        for b in &self.boxes {
+            let (d, g) = b.eval(p);
+            if d > best.0 {
+                best = (d, g);
+            }
+        }
         best
     }
 }
@@ -173,7 +250,9 @@ mod tests {
         let volume = phantom();
         // The oral cavity and pharynx of the phantom, away from the outside air.
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
-        let field = PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 24, min_radius_m: 0.004 });
+        let field =
+            PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 24, min_radius_m: 0.004, max_boxes: 4 });
+        assert!(!field.boxes.is_empty(), "boxes grow from the deepest spheres");
         assert!(field.spheres.len() >= 3, "{} spheres", field.spheres.len());
         assert!(!field.capsules.is_empty(), "overlapping spheres are joined by capsules");
         let mut inside = 0;
@@ -200,7 +279,8 @@ mod tests {
     fn the_same_qp_runs_on_the_fitted_spheres() {
         let volume = phantom();
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
-        let field = PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 8, min_radius_m: 0.004 });
+        let field =
+            PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 8, min_radius_m: 0.004, max_boxes: 0 });
         let settings = crate::GuidanceSettings { d_safe_m: 0.002, time_limit_s: 1.0, ..Default::default() };
         let mut qp = crate::GuidanceQp::point(0.0, settings).unwrap();
         let s = field.spheres[0];
@@ -215,10 +295,10 @@ mod tests {
     fn the_fit_is_repeatable_and_respects_its_limits() {
         let volume = phantom();
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
-        let settings = FitSettings { region, max_spheres: 5, min_radius_m: 0.004 };
+        let settings = FitSettings { region, max_spheres: 5, min_radius_m: 0.004, max_boxes: 2 };
         let a = PrimitiveField::fit(&volume, &settings);
         assert_eq!(a, PrimitiveField::fit(&volume, &settings));
-        assert!(a.spheres.len() <= 5);
+        assert!(a.spheres.len() <= 5 && a.boxes.len() <= 2);
         assert!(a.spheres.iter().all(|s| s.radius_m >= 0.004));
         assert!(a.spheres.windows(2).all(|w| w[0].radius_m >= w[1].radius_m), "largest first");
     }
