@@ -83,8 +83,8 @@ pub fn jacobian(q: &Joints, tcp: &Vector3<f64>) -> Matrix6<f64> {
     let flange = pose_of(&f[6]);
     let point = flange.translation + flange.rotation * tcp;
     let mut j = Matrix6::zeros();
-    for i in 0..6 {
-        let frame = pose_of(&f[i]);
+    for (i, frame) in f[..6].iter().enumerate() {
+        let frame = pose_of(frame);
         let z = frame.rotation.column(2).into_owned();
         let linear = z.cross(&(point - frame.translation));
         j.fixed_view_mut::<3, 1>(0, i).copy_from(&linear);
@@ -208,8 +208,8 @@ mod tests {
             let out = velocity_ik(&q, &tcp, &v, &w).unwrap();
             assert_eq!(out.speed_scale, 1.0);
             assert!(out.residual < 1e-9, "{out:?}");
-            for i in 0..6 {
-                q[i] += out.qdot[i] * dt;
+            for (qi, speed) in q.iter_mut().zip(out.qdot) {
+                *qi += speed * dt;
             }
         }
         let end = forward(&q);
