@@ -1,8 +1,9 @@
 //! The follower site: the service that runs beside the UR5e. So far it holds the
 //! command monitor, a diagnostic that shows exactly what the follower would accept, and
-//! the offline closed-loop study of its guidance, and the UR5e kinematics its control
-//! cycle and simulated arm will use.
+//! the offline closed-loop study of its guidance, the UR5e kinematics, and the motion
+//! authority's state machine (S1 to S4, S6) that its control cycle will run.
 
 pub mod kinematics;
 pub mod monitor;
 pub mod study;
+pub mod supervisor;

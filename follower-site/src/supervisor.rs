@@ -1,0 +1,350 @@
+//! The follower's motion authority as a pure state machine: which commands count, when
+//! it may engage, when it must hold, and why (DESIGN.md S1, S2, S3, S4, S6). The control
+//! thread feeds it commands, engage requests, guidance outcomes and its own monotonic
+//! clock; it answers with the target to track or a hold. No I/O, no clock of its own,
+//! and nothing on [`Supervisor::cycle`] allocates.
+
+use proto::geometry::Pose;
+use proto::messages::{
+    EngageAction, EngageOutcome, FieldRef, FollowerCounters, HoldReason, LeaderCommand, Mode, RefusalReason,
+};
+
+/// Default watchdog timeout (S2), nanoseconds of the receiver's monotonic clock.
+pub const DEFAULT_STALE_TIMEOUT_NS: u64 = 50_000_000;
+
+/// The newest command applied, as the control cycle needs it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AppliedCommand {
+    pub seq: u64,
+    pub target: Pose,
+    pub dead_man: bool,
+    /// When it arrived, on the follower's monotonic clock.
+    pub received_ns: u64,
+}
+
+/// What became of a command handed to [`Supervisor::on_command`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandVerdict {
+    Applied,
+    /// Its sequence number was not newer than the last applied (S3).
+    OutOfOrder {
+        last_applied: u64,
+    },
+}
+
+/// What a control cycle should do.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CycleDecision {
+    /// Track this flange target (guidance still decides how fast and how far).
+    Track(Pose),
+    /// Command zero velocity.
+    Hold(HoldReason),
+    /// Command zero velocity; a fault needs attention at the robot.
+    Faulted,
+}
+
+/// The motion authority.
+#[derive(Debug, Clone)]
+pub struct Supervisor {
+    mode: Mode,
+    stale_timeout_ns: u64,
+    newest: Option<AppliedCommand>,
+    /// The verified field guidance uses; engaging names it exactly.
+    field: Option<FieldRef>,
+    counters: FollowerCounters,
+}
+
+impl Supervisor {
+    /// A supervisor in `Hold { Startup }` (S1).
+    pub fn new(stale_timeout_ns: u64) -> Self {
+        Self {
+            mode: Mode::Hold { reason: HoldReason::Startup },
+            stale_timeout_ns,
+            newest: None,
+            field: None,
+            counters: FollowerCounters::default(),
+        }
+    }
+
+    pub fn mode(&self) -> &Mode {
+        &self.mode
+    }
+
+    pub fn counters(&self) -> FollowerCounters {
+        self.counters
+    }
+
+    pub fn field(&self) -> Option<&FieldRef> {
+        self.field.as_ref()
+    }
+
+    pub fn newest(&self) -> Option<&AppliedCommand> {
+        self.newest.as_ref()
+    }
+
+    fn following(&self) -> bool {
+        matches!(self.mode, Mode::Engaged | Mode::Guided { .. } | Mode::Hold { reason: HoldReason::SolverFailure })
+    }
+
+    /// Installs a field whose hash and signature the caller has verified (S4). Allowed
+    /// only while holding, so guidance never changes under a moving tool; the switch
+    /// itself is a hold that needs a fresh engage.
+    pub fn load_verified_field(&mut self, field: FieldRef) -> Result<(), &'static str> {
+        if self.following() {
+            return Err("a field can only be switched while holding");
+        }
+        if let Mode::Fault { .. } = self.mode {
+            return Err("the follower is faulted");
+        }
+        if self.field.is_some() {
+            self.mode = Mode::Hold { reason: HoldReason::FieldSwitch };
+        }
+        self.field = Some(field);
+        Ok(())
+    }
+
+    /// A command that decoded and validated, received at `now_ns` (monotonic).
+    pub fn on_command(&mut self, command: &LeaderCommand, now_ns: u64) -> CommandVerdict {
+        if let Some(last) = self.newest {
+            if command.seq <= last.seq {
+                self.counters.commands_out_of_order += 1;
+                return CommandVerdict::OutOfOrder { last_applied: last.seq };
+            }
+        }
+        self.counters.commands_accepted += 1;
+        self.newest = Some(AppliedCommand {
+            seq: command.seq,
+            target: command.target,
+            dead_man: command.buttons.dead_man,
+            received_ns: now_ns,
+        });
+        CommandVerdict::Applied
+    }
+
+    /// Counts a command that failed to decode or validate.
+    pub fn on_invalid_command(&mut self) {
+        self.counters.commands_invalid += 1;
+    }
+
+    fn fresh(&self, now_ns: u64) -> Option<&AppliedCommand> {
+        self.newest.as_ref().filter(|c| now_ns.saturating_sub(c.received_ns) <= self.stale_timeout_ns)
+    }
+
+    /// An operator's engage or disengage (S1, S4).
+    pub fn on_engage(&mut self, action: &EngageAction, now_ns: u64) -> EngageOutcome {
+        let refuse = |reason, detail: String| EngageOutcome::Refused { reason, detail };
+        match action {
+            EngageAction::Disengage => {
+                if !matches!(self.mode, Mode::Fault { .. }) {
+                    self.mode = Mode::Hold { reason: HoldReason::OperatorRequest };
+                }
+                EngageOutcome::Disengaged
+            }
+            EngageAction::Engage { field } => {
+                if let Mode::Fault { reason } = &self.mode {
+                    return refuse(RefusalReason::Faulted, reason.clone());
+                }
+                let Some(loaded) = &self.field else {
+                    return refuse(RefusalReason::FieldNotVerified, "no verified field is loaded".into());
+                };
+                if loaded != field {
+                    return refuse(RefusalReason::FieldMismatch, format!("loaded {loaded}, asked for {field}"));
+                }
+                let Some(command) = self.fresh(now_ns) else {
+                    return refuse(
+                        RefusalReason::NoFreshCommand,
+                        format!("no command within {} ms", self.stale_timeout_ns / 1_000_000),
+                    );
+                };
+                if !command.dead_man {
+                    return refuse(
+                        RefusalReason::DeadManReleased,
+                        "the newest command has the dead-man released".into(),
+                    );
+                }
+                self.mode = Mode::Engaged;
+                EngageOutcome::Engaged
+            }
+        }
+    }
+
+    /// Start of a control cycle at `now_ns`: the target to track, or why to hold (S2).
+    pub fn cycle(&mut self, now_ns: u64) -> CycleDecision {
+        match self.mode {
+            Mode::Fault { .. } => return CycleDecision::Faulted,
+            Mode::Hold { reason } if reason != HoldReason::SolverFailure => return CycleDecision::Hold(reason),
+            _ => {}
+        }
+        let Some(command) = self.fresh(now_ns).copied() else {
+            self.counters.stale_events += 1;
+            self.mode = Mode::Hold { reason: HoldReason::StaleCommands };
+            return CycleDecision::Hold(HoldReason::StaleCommands);
+        };
+        if !command.dead_man {
+            self.mode = Mode::Hold { reason: HoldReason::DeadManReleased };
+            return CycleDecision::Hold(HoldReason::DeadManReleased);
+        }
+        CycleDecision::Track(command.target)
+    }
+
+    /// The guidance's verdict for the cycle that tracked: `Some(active constraints)` when
+    /// it solved, `None` for any other outcome (S6: this cycle holds, the state says
+    /// why, and following resumes by itself once guidance solves again; a stale link or
+    /// a released dead-man needs the operator).
+    pub fn on_guidance(&mut self, solved: Option<u32>) {
+        if !self.following() {
+            return;
+        }
+        self.mode = match solved {
+            Some(0) => Mode::Engaged,
+            Some(active_constraints) => Mode::Guided { active_constraints },
+            None => Mode::Hold { reason: HoldReason::SolverFailure },
+        };
+    }
+
+    /// A fault (robot protective stop, driver error): zero velocity until restarted.
+    pub fn fault(&mut self, reason: String) {
+        self.mode = Mode::Fault { reason };
+    }
+
+    /// Counts a cycle that overran its period.
+    pub fn on_overrun(&mut self) {
+        self.counters.cycle_overruns += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::geometry::{Quaternion, Vector3};
+    use proto::messages::Buttons;
+
+    const MS: u64 = 1_000_000;
+
+    fn field() -> FieldRef {
+        FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 3 }
+    }
+
+    fn command(seq: u64, dead_man: bool) -> LeaderCommand {
+        LeaderCommand {
+            robot_id: "ur5e-1".into(),
+            seq,
+            stamp_ns: 0,
+            target: Pose {
+                position: Vector3 { x: 0.4, y: 0.1, z: 0.3 },
+                orientation: Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 },
+            },
+            gripper_rad: 0.0,
+            buttons: Buttons { engage: false, clutch: false, dead_man },
+            link_rtt_s: None,
+        }
+    }
+
+    /// Loaded, fed a command at t = 0 and engaged.
+    fn engaged() -> Supervisor {
+        let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
+        s.load_verified_field(field()).unwrap();
+        s.on_command(&command(1, true), 0);
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, MS), EngageOutcome::Engaged);
+        s
+    }
+
+    #[test]
+    fn s1_starts_in_hold_and_moves_only_after_an_engage_with_a_verified_field() {
+        let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
+        assert_eq!(s.mode(), &Mode::Hold { reason: HoldReason::Startup });
+        s.on_command(&command(1, true), 0);
+        // Fresh commands alone never move the arm.
+        assert_eq!(s.cycle(MS), CycleDecision::Hold(HoldReason::Startup));
+        // Engaging without a verified field is refused.
+        let refused = s.on_engage(&EngageAction::Engage { field: field() }, MS);
+        assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, .. }));
+        assert_eq!(s.cycle(2 * MS), CycleDecision::Hold(HoldReason::Startup));
+        s.load_verified_field(field()).unwrap();
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, 2 * MS), EngageOutcome::Engaged);
+        assert!(matches!(s.cycle(3 * MS), CycleDecision::Track(_)));
+    }
+
+    #[test]
+    fn s2_stale_commands_hold_at_the_first_cycle_past_the_timeout_and_need_a_new_engage() {
+        let mut s = engaged();
+        // 2 ms cycles: the last one inside the timeout tracks, the next holds.
+        assert!(matches!(s.cycle(50 * MS), CycleDecision::Track(_)));
+        assert_eq!(s.cycle(52 * MS), CycleDecision::Hold(HoldReason::StaleCommands));
+        assert_eq!(s.counters().stale_events, 1);
+        // The link comes back: still holding until the operator engages again.
+        s.on_command(&command(2, true), 60 * MS);
+        assert_eq!(s.cycle(62 * MS), CycleDecision::Hold(HoldReason::StaleCommands));
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, 62 * MS), EngageOutcome::Engaged);
+        assert!(matches!(s.cycle(64 * MS), CycleDecision::Track(_)));
+    }
+
+    #[test]
+    fn s2_engaging_needs_a_fresh_command_with_the_dead_man_pressed() {
+        let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
+        s.load_verified_field(field()).unwrap();
+        s.on_command(&command(1, true), 0);
+        let late = s.on_engage(&EngageAction::Engage { field: field() }, 51 * MS);
+        assert!(matches!(late, EngageOutcome::Refused { reason: RefusalReason::NoFreshCommand, .. }));
+        s.on_command(&command(2, false), 60 * MS);
+        let released = s.on_engage(&EngageAction::Engage { field: field() }, 61 * MS);
+        assert!(matches!(released, EngageOutcome::Refused { reason: RefusalReason::DeadManReleased, .. }));
+    }
+
+    #[test]
+    fn s3_commands_not_newer_than_the_last_applied_are_dropped_and_counted() {
+        let mut s = engaged();
+        assert_eq!(s.on_command(&command(5, true), 2 * MS), CommandVerdict::Applied);
+        assert_eq!(s.on_command(&command(5, true), 3 * MS), CommandVerdict::OutOfOrder { last_applied: 5 });
+        assert_eq!(s.on_command(&command(4, true), 4 * MS), CommandVerdict::OutOfOrder { last_applied: 5 });
+        assert_eq!(s.newest().unwrap().seq, 5);
+        assert_eq!(s.counters().commands_out_of_order, 2);
+        assert_eq!(s.counters().commands_accepted, 2);
+        // A duplicate does not refresh the watchdog either.
+        assert_eq!(s.newest().unwrap().received_ns, 2 * MS);
+    }
+
+    #[test]
+    fn s4_engage_names_exactly_the_loaded_verified_field_and_fields_switch_only_in_hold() {
+        let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
+        s.load_verified_field(field()).unwrap();
+        s.on_command(&command(1, true), 0);
+        let other = FieldRef { version: 4, ..field() };
+        let refused = s.on_engage(&EngageAction::Engage { field: other.clone() }, MS);
+        assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, .. }));
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, MS), EngageOutcome::Engaged);
+        assert!(s.load_verified_field(other.clone()).is_err(), "no switch while following");
+        assert_eq!(s.field(), Some(&field()));
+        s.on_engage(&EngageAction::Disengage, 2 * MS);
+        s.load_verified_field(other.clone()).unwrap();
+        assert_eq!(s.mode(), &Mode::Hold { reason: HoldReason::FieldSwitch });
+        assert_eq!(s.field(), Some(&other));
+    }
+
+    #[test]
+    fn s6_a_failed_solve_holds_that_cycle_and_says_so() {
+        let mut s = engaged();
+        assert!(matches!(s.cycle(2 * MS), CycleDecision::Track(_)));
+        s.on_guidance(None);
+        assert_eq!(s.mode(), &Mode::Hold { reason: HoldReason::SolverFailure });
+        // Guidance solves again next cycle: following resumes, guided.
+        assert!(matches!(s.cycle(4 * MS), CycleDecision::Track(_)));
+        s.on_guidance(Some(2));
+        assert_eq!(s.mode(), &Mode::Guided { active_constraints: 2 });
+    }
+
+    #[test]
+    fn releasing_the_dead_man_holds_and_faults_stick() {
+        let mut s = engaged();
+        s.on_command(&command(2, false), 2 * MS);
+        assert_eq!(s.cycle(3 * MS), CycleDecision::Hold(HoldReason::DeadManReleased));
+        s.on_command(&command(3, true), 4 * MS);
+        assert_eq!(s.cycle(5 * MS), CycleDecision::Hold(HoldReason::DeadManReleased), "needs a new engage");
+        s.fault("protective stop".into());
+        assert_eq!(s.cycle(6 * MS), CycleDecision::Faulted);
+        let refused = s.on_engage(&EngageAction::Engage { field: field() }, 6 * MS);
+        assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::Faulted, .. }));
+        s.on_engage(&EngageAction::Disengage, 7 * MS);
+        assert_eq!(s.cycle(8 * MS), CycleDecision::Faulted);
+    }
+}
