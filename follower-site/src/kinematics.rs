@@ -159,6 +159,53 @@ pub fn velocity_ik(
     Ok(JointVelocity { qdot: qdot.into(), sigma_min, damping, speed_scale, residual })
 }
 
+/// Joints that put the flange at `target`, found from `seed` by damped least-squares
+/// steps on the pose error (position in metres, orientation as a rotation vector), or
+/// `None` when `iterations` do not bring it within 1e-6.
+pub fn solve_pose(seed: &Joints, target: &Pose, iterations: usize) -> Option<Joints> {
+    let mut q = *seed;
+    for _ in 0..iterations {
+        let now = forward(&q);
+        let dp = target.translation - now.translation;
+        let dr = nalgebra::Rotation3::from_matrix_unchecked(target.rotation * now.rotation.transpose()).scaled_axis();
+        if dp.norm() < 1e-6 && dr.norm() < 1e-6 {
+            return Some(q);
+        }
+        let j = jacobian(&q, &Vector3::zeros());
+        let error = Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z);
+        let step = j.transpose() * (j * j.transpose() + Matrix6::identity() * 1e-4).cholesky()?.solve(&error);
+        // At most 0.2 rad per iteration, so the iteration does not jump between branches.
+        let scale = (0.2 / step.amax().max(1e-12)).min(1.0);
+        for (qi, s) in q.iter_mut().zip(step.iter()) {
+            *qi += s * scale;
+        }
+    }
+    None
+}
+
+/// A simulated UR5e: joint positions integrated from commanded speeds, clamped to the
+/// speed limit and the joint range, as the controller would.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimulatedArm {
+    pub q: Joints,
+}
+
+impl SimulatedArm {
+    /// Moves for `dt_s` at `qdot` (each clamped to the speed limit); returns whether any
+    /// joint had to be clamped.
+    pub fn apply(&mut self, qdot: &Joints, dt_s: f64) -> bool {
+        let mut clamped = false;
+        for (q, &v) in self.q.iter_mut().zip(qdot) {
+            let v_ok = if v.is_finite() { v.clamp(-JOINT_SPEED_LIMIT_RAD_S, JOINT_SPEED_LIMIT_RAD_S) } else { 0.0 };
+            clamped |= v_ok != v;
+            let next = (*q + v_ok * dt_s).clamp(-JOINT_LIMIT_RAD, JOINT_LIMIT_RAD);
+            clamped |= next != *q + v_ok * dt_s;
+            *q = next;
+        }
+        clamped
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -241,6 +288,27 @@ mod tests {
         let j = jacobian(&WORKING, &tcp);
         let delivered = j * Vector6::from(out.qdot);
         assert!((delivered.normalize() - Vector6::new(1.0, 0.0, 0.0, 0.0, 0.0, 0.0)).norm() < 1e-6);
+    }
+
+    #[test]
+    fn pose_ik_finds_joints_for_a_reachable_pose() {
+        let goal = forward(&[0.5, -1.0, 1.2, -1.5, -1.4, 0.2]);
+        let q = solve_pose(&WORKING, &goal, 200).expect("reachable");
+        let got = forward(&q);
+        assert!((got.translation - goal.translation).norm() < 1e-5);
+        assert!((got.rotation - goal.rotation).norm() < 1e-5);
+        let far = Pose { rotation: Matrix3::identity(), translation: Vector3::new(2.0, 0.0, 0.0) };
+        assert_eq!(solve_pose(&WORKING, &far, 100), None, "beyond the 0.85 m reach");
+    }
+
+    #[test]
+    fn the_simulated_arm_never_exceeds_its_speed_or_range() {
+        let mut arm = SimulatedArm { q: [6.2, 0.0, 0.0, 0.0, 0.0, 0.0] };
+        assert!(arm.apply(&[10.0, -1.0, f64::NAN, 0.0, 0.0, 0.0], 0.1));
+        assert!(arm.q[0] <= JOINT_LIMIT_RAD);
+        assert!((arm.q[1] + 0.1).abs() < 1e-12);
+        assert_eq!(arm.q[2], 0.0);
+        assert!(!arm.apply(&[0.0, 0.5, 0.0, 0.0, 0.0, 0.0], 0.002));
     }
 
     #[test]

@@ -83,7 +83,11 @@ impl Supervisor {
     }
 
     fn following(&self) -> bool {
-        matches!(self.mode, Mode::Engaged | Mode::Guided { .. } | Mode::Hold { reason: HoldReason::SolverFailure })
+        match self.mode {
+            Mode::Engaged | Mode::Guided { .. } => true,
+            Mode::Hold { reason } => transient(reason),
+            Mode::Fault { .. } => false,
+        }
     }
 
     /// Installs a field whose hash and signature the caller has verified (S4). Allowed
@@ -172,7 +176,7 @@ impl Supervisor {
     pub fn cycle(&mut self, now_ns: u64) -> CycleDecision {
         match self.mode {
             Mode::Fault { .. } => return CycleDecision::Faulted,
-            Mode::Hold { reason } if reason != HoldReason::SolverFailure => return CycleDecision::Hold(reason),
+            Mode::Hold { reason } if !transient(reason) => return CycleDecision::Hold(reason),
             _ => {}
         }
         let Some(command) = self.fresh(now_ns).copied() else {
@@ -187,18 +191,19 @@ impl Supervisor {
         CycleDecision::Track(command.target)
     }
 
-    /// The guidance's verdict for the cycle that tracked: `Some(active constraints)` when
-    /// it solved, `None` for any other outcome (S6: this cycle holds, the state says
-    /// why, and following resumes by itself once guidance solves again; a stale link or
-    /// a released dead-man needs the operator).
-    pub fn on_guidance(&mut self, solved: Option<u32>) {
+    /// The verdict of the cycle that tracked: `Ok(active constraints)` when guidance
+    /// solved and the arm can deliver it, or the hold reason (`SolverFailure`, S6, or
+    /// `JointLimit`, S7). Such a hold lasts only that cycle and the state says why;
+    /// following resumes by itself once guidance solves again (a stale link or a
+    /// released dead-man needs the operator).
+    pub fn on_guidance(&mut self, verdict: Result<u32, HoldReason>) {
         if !self.following() {
             return;
         }
-        self.mode = match solved {
-            Some(0) => Mode::Engaged,
-            Some(active_constraints) => Mode::Guided { active_constraints },
-            None => Mode::Hold { reason: HoldReason::SolverFailure },
+        self.mode = match verdict {
+            Ok(0) => Mode::Engaged,
+            Ok(active_constraints) => Mode::Guided { active_constraints },
+            Err(reason) => Mode::Hold { reason },
         };
     }
 
@@ -211,6 +216,11 @@ impl Supervisor {
     pub fn on_overrun(&mut self) {
         self.counters.cycle_overruns += 1;
     }
+}
+
+/// Holds that end by themselves when the next cycle solves.
+fn transient(reason: HoldReason) -> bool {
+    matches!(reason, HoldReason::SolverFailure | HoldReason::JointLimit)
 }
 
 #[cfg(test)]
@@ -325,11 +335,11 @@ mod tests {
     fn s6_a_failed_solve_holds_that_cycle_and_says_so() {
         let mut s = engaged();
         assert!(matches!(s.cycle(2 * MS), CycleDecision::Track(_)));
-        s.on_guidance(None);
+        s.on_guidance(Err(HoldReason::SolverFailure));
         assert_eq!(s.mode(), &Mode::Hold { reason: HoldReason::SolverFailure });
         // Guidance solves again next cycle: following resumes, guided.
         assert!(matches!(s.cycle(4 * MS), CycleDecision::Track(_)));
-        s.on_guidance(Some(2));
+        s.on_guidance(Ok(2));
         assert_eq!(s.mode(), &Mode::Guided { active_constraints: 2 });
     }
 

@@ -122,6 +122,10 @@ pub enum HoldReason {
     SolverFailure,
     /// Switching to a new field version (only done while holding).
     FieldSwitch,
+    /// The corrected velocity cannot be delivered exactly within the UR5e's joint
+    /// speed and position limits or near a singularity (S7); holding is safer than
+    /// delivering a different one.
+    JointLimit,
 }
 
 /// The follower's motion mode.

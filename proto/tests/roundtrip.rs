@@ -101,6 +101,7 @@ fn mode() -> impl Strategy<Value = Mode> {
         Just(HoldReason::DeadManReleased),
         Just(HoldReason::SolverFailure),
         Just(HoldReason::FieldSwitch),
+        Just(HoldReason::JointLimit),
     ];
     prop_oneof![
         reason.prop_map(|reason| Mode::Hold { reason }),

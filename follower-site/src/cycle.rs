@@ -1,0 +1,126 @@
+//! One control cycle's computation, pure: the measured joints and the target flange
+//! pose (both in `base`) in, joint speeds out. The tool's pose goes into the `patient`
+//! frame through the registration `T_base_patient`, the guidance QP corrects the
+//! velocity the target asks for, and the corrected twist comes back to `base` for the
+//! damped least-squares IK. The cycle delivers the QP's twist exactly or holds: if the
+//! IK would have to slow it (joint speed limit) or bend it (near a singularity), or a
+//! joint would leave its range within the cycle, it commands zero (S7,
+//! `HoldReason::JointLimit`).
+
+use guidance::qp::desired_velocity;
+use guidance::{GuidanceQp, Outcome};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use neural_field::DistanceField;
+use proto::messages::HoldReason;
+
+use crate::kinematics::{forward, velocity_ik, Joints, Pose, JOINT_LIMIT_RAD};
+
+/// How much of the QP's twist the IK may fail to deliver, m/s (and rad/s).
+pub const TWIST_TOLERANCE: f64 = 1e-6;
+
+/// `T_base_patient`: `p_base = rotation * p_patient + translation`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Registration {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Registration {
+    pub fn identity() -> Self {
+        Self { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+    }
+
+    /// A pose in `base` expressed in `patient`.
+    pub fn to_patient(&self, pose: &Pose) -> Pose {
+        let inverse = self.rotation.transpose();
+        Pose { rotation: inverse * pose.rotation, translation: inverse * (pose.translation - self.translation) }
+    }
+
+    /// A pose in `patient` expressed in `base`.
+    pub fn to_base(&self, pose: &Pose) -> Pose {
+        Pose {
+            rotation: self.rotation * pose.rotation,
+            translation: self.rotation * pose.translation + self.translation,
+        }
+    }
+}
+
+/// What one cycle decided.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleResult {
+    /// Joint speeds to command, rad/s (zero on a hold).
+    pub qdot: Joints,
+    /// Active constraints when guidance solved and the arm delivers it, else why it holds.
+    pub verdict: Result<u32, HoldReason>,
+    /// The tool's clearance as the field sees it, metres (when the field answered).
+    pub min_clearance_m: Option<f64>,
+    /// The corrected pivot velocity and angular velocity in `base`.
+    pub v_base: Vector3<f64>,
+    pub w_base: Vector3<f64>,
+}
+
+impl CycleResult {
+    fn hold(reason: HoldReason, min_clearance_m: Option<f64>) -> Self {
+        Self {
+            qdot: [0.0; 6],
+            verdict: Err(reason),
+            min_clearance_m,
+            v_base: Vector3::zeros(),
+            w_base: Vector3::zeros(),
+        }
+    }
+}
+
+/// The guided cycle for one tool, field and registration.
+pub struct GuidedCycle {
+    pub qp: GuidanceQp,
+    pub registration: Registration,
+    pub period_s: f64,
+}
+
+/// Unit quaternion `[x, y, z, w]` of a rotation matrix.
+pub fn quaternion(rotation: &Matrix3<f64>) -> [f64; 4] {
+    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*rotation));
+    [q.i, q.j, q.k, q.w]
+}
+
+impl GuidedCycle {
+    /// The cycle for joints `q` tracking the flange target `target` (base frame).
+    pub fn track(&mut self, field: &dyn DistanceField, q: &Joints, target: &Pose) -> CycleResult {
+        let now = self.registration.to_patient(&forward(q));
+        let goal = self.registration.to_patient(target);
+        let p = now.translation.into();
+        let (v_des, w_des) = desired_velocity(
+            p,
+            quaternion(&now.rotation),
+            goal.translation.into(),
+            quaternion(&goal.rotation),
+            self.period_s,
+        );
+        let solution = match self.qp.solve(field, p, quaternion(&now.rotation), v_des, w_des) {
+            Outcome::Solved(s) => s,
+            Outcome::Infeasible { min_clearance_m } => {
+                return CycleResult::hold(HoldReason::SolverFailure, Some(min_clearance_m));
+            }
+            _ => return CycleResult::hold(HoldReason::SolverFailure, None),
+        };
+        let clearance = Some(solution.min_clearance_m);
+        let v_base = self.registration.rotation * Vector3::from(solution.v);
+        let w_base = self.registration.rotation * Vector3::from(solution.w);
+        // The pivot is the flange origin.
+        let Ok(ik) = velocity_ik(q, &Vector3::zeros(), &v_base, &w_base) else {
+            return CycleResult::hold(HoldReason::JointLimit, clearance);
+        };
+        let leaves_range = q.iter().zip(ik.qdot).any(|(x, v)| (x + v * self.period_s).abs() > JOINT_LIMIT_RAD);
+        if ik.speed_scale < 1.0 || ik.residual > TWIST_TOLERANCE || leaves_range {
+            return CycleResult::hold(HoldReason::JointLimit, clearance);
+        }
+        CycleResult {
+            qdot: ik.qdot,
+            verdict: Ok(solution.active_constraints),
+            min_clearance_m: clearance,
+            v_base,
+            w_base,
+        }
+    }
+}
