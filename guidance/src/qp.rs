@@ -83,6 +83,10 @@ pub enum Method {
     /// does not converge (the default).
     #[default]
     Dense,
+    /// The dense method alone: when it neither converges nor proves infeasibility, the
+    /// outcome is a solver failure (a hold) instead of a clarabel solve that can take
+    /// milliseconds. For the real-time loop, where a bounded step time matters more.
+    DenseOnly,
     /// clarabel alone (the reference).
     Clarabel,
 }
@@ -255,7 +259,7 @@ impl GuidanceQp {
             min_clearance_m = min_clearance_m.min(self.distances[k] - self.tool.radius_m);
         }
         let (x, iterations, answered_by) = match self.method {
-            Method::Dense => {
+            Method::Dense | Method::DenseOnly => {
                 let h_v = 2.0 * (1.0 + s.lambda);
                 let h_w = 2.0 * (s.mu_m2 + s.lambda);
                 let h = [h_v, h_v, h_v, h_w, h_w, h_w];
@@ -270,6 +274,9 @@ impl GuidanceQp {
                 match self.dense.solve(&self.rows, &self.b[..n], &h, &q, [s.v_max_m_s, s.w_max_rad_s]) {
                     DenseOutcome::Solved { x, iterations } => (x, iterations, Method::Dense),
                     DenseOutcome::Infeasible { .. } => return Outcome::Infeasible { min_clearance_m },
+                    DenseOutcome::NotConverged if self.method == Method::DenseOnly => {
+                        return Outcome::SolverFailure { status: SolverStatus::MaxIterations };
+                    }
                     DenseOutcome::NotConverged => match self.solve_clarabel(v_des, w_des, min_clearance_m) {
                         Ok((x, iterations)) => (x, iterations, Method::Clarabel),
                         Err(outcome) => return outcome,
