@@ -3,6 +3,7 @@
 //! the offline closed-loop study of its guidance, the UR5e kinematics, and the motion
 //! authority's state machine (S1 to S4, S6) that its control cycle will run.
 
+pub mod control_loop;
 pub mod cycle;
 pub mod kinematics;
 pub mod monitor;

@@ -22,6 +22,21 @@ pub struct AppliedCommand {
     pub received_ns: u64,
 }
 
+/// The parts of a validated [`LeaderCommand`] the motion authority uses: plain data,
+/// so handing it to the control thread moves no heap memory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IncomingCommand {
+    pub seq: u64,
+    pub target: Pose,
+    pub dead_man: bool,
+}
+
+impl From<&LeaderCommand> for IncomingCommand {
+    fn from(command: &LeaderCommand) -> Self {
+        Self { seq: command.seq, target: command.target, dead_man: command.buttons.dead_man }
+    }
+}
+
 /// What became of a command handed to [`Supervisor::on_command`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CommandVerdict {
@@ -109,6 +124,11 @@ impl Supervisor {
 
     /// A command that decoded and validated, received at `now_ns` (monotonic).
     pub fn on_command(&mut self, command: &LeaderCommand, now_ns: u64) -> CommandVerdict {
+        self.on_incoming(&command.into(), now_ns)
+    }
+
+    /// [`Supervisor::on_command`] for the fields the control thread receives.
+    pub fn on_incoming(&mut self, command: &IncomingCommand, now_ns: u64) -> CommandVerdict {
         if let Some(last) = self.newest {
             if command.seq <= last.seq {
                 self.counters.commands_out_of_order += 1;
@@ -119,7 +139,7 @@ impl Supervisor {
         self.newest = Some(AppliedCommand {
             seq: command.seq,
             target: command.target,
-            dead_man: command.buttons.dead_man,
+            dead_man: command.dead_man,
             received_ns: now_ns,
         });
         CommandVerdict::Applied

@@ -1,0 +1,182 @@
+//! The fixed-rate control thread (DESIGN.md "Real time", S5): each period it drains the
+//! inputs the network side left in a bounded lock-free queue, asks the supervisor what
+//! to do, runs the guided cycle against the loaded field, commands the driver and leaves
+//! a snapshot for the state publisher. It never waits on anything but its own clock,
+//! and in steady state (commands in, joint speeds out) it allocates nothing.
+//!
+//! `crossbeam-queue`'s `ArrayQueue` is the hand-off: bounded, lock-free, multi-producer
+//! (the command subscriber and the engage queryable both push). The snapshot queue has
+//! one slot and is written with `force_push`, so the publisher always reads the newest
+//! and the control thread never blocks on a slow reader.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_queue::ArrayQueue;
+use neural_field::DistanceField;
+use proto::geometry::Pose as WirePose;
+use proto::messages::{EngageAction, EngageOutcome, FollowerCounters, Mode};
+
+use crate::cycle::GuidedCycle;
+use crate::kinematics::{Joints, Pose, SimulatedArm};
+use crate::supervisor::{CycleDecision, IncomingCommand, Supervisor};
+
+/// Commands and requests from the network side.
+#[derive(Debug, Clone)]
+pub enum ControlInput {
+    /// A command that decoded and validated.
+    Command(IncomingCommand),
+    /// A command that did not (counted only).
+    InvalidCommand,
+    Engage {
+        request_id: u64,
+        action: EngageAction,
+    },
+}
+
+/// What the control thread leaves for the state publisher after each cycle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    pub cycle: u64,
+    /// Monotonic time of the cycle since the loop started, nanoseconds.
+    pub now_ns: u64,
+    pub mode: Mode,
+    pub joints: Joints,
+    pub min_clearance_m: Option<f64>,
+    pub last_applied_seq: Option<u64>,
+    pub counters: FollowerCounters,
+    /// Compute time of this cycle, seconds.
+    pub compute_s: f64,
+}
+
+/// A robot the control thread drives.
+pub trait RobotDriver: Send {
+    /// The measured joint positions.
+    fn joints(&mut self) -> Result<Joints, String>;
+    /// Joint speeds for the next `period_s`.
+    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), String>;
+}
+
+/// The simulated UR5e as a driver: it moves exactly as commanded, within its limits.
+pub struct SimulatedDriver {
+    pub arm: SimulatedArm,
+}
+
+impl RobotDriver for SimulatedDriver {
+    fn joints(&mut self) -> Result<Joints, String> {
+        Ok(self.arm.q)
+    }
+
+    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), String> {
+        self.arm.apply(qdot, period_s);
+        Ok(())
+    }
+}
+
+/// The queues shared with the network side.
+#[derive(Clone)]
+pub struct ControlLinks {
+    pub inputs: Arc<ArrayQueue<ControlInput>>,
+    pub replies: Arc<ArrayQueue<(u64, EngageOutcome)>>,
+    pub snapshot: Arc<ArrayQueue<Snapshot>>,
+    pub stop: Arc<AtomicBool>,
+}
+
+impl ControlLinks {
+    pub fn new(input_capacity: usize) -> Self {
+        Self {
+            inputs: Arc::new(ArrayQueue::new(input_capacity.max(1))),
+            replies: Arc::new(ArrayQueue::new(16)),
+            snapshot: Arc::new(ArrayQueue::new(1)),
+            stop: Arc::new(AtomicBool::new(false)),
+        }
+    }
+}
+
+fn to_pose(p: &WirePose) -> Pose {
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        p.orientation.w,
+        p.orientation.x,
+        p.orientation.y,
+        p.orientation.z,
+    ));
+    Pose {
+        rotation: q.to_rotation_matrix().into_inner(),
+        translation: nalgebra::Vector3::new(p.position.x, p.position.y, p.position.z),
+    }
+}
+
+/// Runs the loop until `links.stop` is set; returns the last snapshot.
+pub fn run(
+    mut supervisor: Supervisor,
+    mut cycle: GuidedCycle,
+    field: &dyn DistanceField,
+    driver: &mut dyn RobotDriver,
+    links: &ControlLinks,
+) -> Option<Snapshot> {
+    let period = Duration::from_secs_f64(cycle.period_s);
+    let start = Instant::now();
+    let mut next = start;
+    let mut last = None;
+    let mut count = 0u64;
+    while !links.stop.load(Ordering::Relaxed) {
+        let began = Instant::now();
+        let now_ns = began.duration_since(start).as_nanos() as u64;
+        while let Some(input) = links.inputs.pop() {
+            match input {
+                ControlInput::Command(command) => {
+                    supervisor.on_incoming(&command, now_ns);
+                }
+                ControlInput::InvalidCommand => supervisor.on_invalid_command(),
+                ControlInput::Engage { request_id, action } => {
+                    let outcome = supervisor.on_engage(&action, now_ns);
+                    let _ = links.replies.force_push((request_id, outcome));
+                }
+            }
+        }
+        let mut qdot = [0.0; 6];
+        let mut clearance = None;
+        let joints = match driver.joints() {
+            Ok(q) => q,
+            Err(e) => {
+                supervisor.fault(format!("driver: {e}"));
+                [0.0; 6]
+            }
+        };
+        if let CycleDecision::Track(target) = supervisor.cycle(now_ns) {
+            let result = cycle.track(field, &joints, &to_pose(&target));
+            supervisor.on_guidance(result.verdict);
+            qdot = result.qdot;
+            clearance = result.min_clearance_m;
+        }
+        if let Err(e) = driver.command(&qdot, cycle.period_s) {
+            supervisor.fault(format!("driver: {e}"));
+        }
+        let compute = began.elapsed();
+        if compute > period {
+            supervisor.on_overrun();
+        }
+        count += 1;
+        let snapshot = Snapshot {
+            cycle: count,
+            now_ns,
+            mode: supervisor.mode().clone(),
+            joints,
+            min_clearance_m: clearance,
+            last_applied_seq: supervisor.newest().map(|c| c.seq),
+            counters: supervisor.counters(),
+            compute_s: compute.as_secs_f64(),
+        };
+        let _ = links.snapshot.force_push(snapshot.clone());
+        last = Some(snapshot);
+        // Fixed rate: the next deadline, or the next one still ahead after an overrun.
+        next += period;
+        let now = Instant::now();
+        if next <= now {
+            next = now + period;
+        }
+        std::thread::sleep(next - now);
+    }
+    last
+}
