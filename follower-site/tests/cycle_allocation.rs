@@ -1,0 +1,62 @@
+//! The guided cycle allocates nothing: field query, QP (dense method alone, as the
+//! control thread runs it), frames and IK make no heap allocation once built. A counting
+//! global allocator sees every allocation of this test binary.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use follower_site::cycle::{GuidedCycle, Registration};
+use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};
+use guidance::testing::PlaneField;
+use guidance::{GuidanceQp, GuidanceSettings, Method, Tool};
+use nalgebra::{Matrix3, Vector3};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn a_guided_cycle_allocates_nothing() {
+    let settings = GuidanceSettings { time_limit_s: 1.0, ..Default::default() };
+    let mut qp = GuidanceQp::rigid(Tool::stick(0.1, 0.002, 32).unwrap(), settings).unwrap();
+    qp.set_method(Method::DenseOnly);
+    // Patient frame = base frame shifted; tissue is the plane z = 0 of the patient.
+    let registration = Registration { rotation: Matrix3::identity(), translation: Vector3::new(0.0, 0.0, 0.1) };
+    let mut cycle = GuidedCycle { qp, registration, period_s: 0.002 };
+    let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    let start = forward(&[0.3, -1.2, 1.5, -1.9, -1.57, 0.4]);
+    let q0 = solve_pose(&[0.3, -1.2, 1.5, -1.9, -1.57, 0.4], &start, 100).unwrap();
+    let mut arm = SimulatedArm { q: q0 };
+    let target = Pose { translation: start.translation + Vector3::new(0.01, 0.0, -0.01), ..start };
+    let first = cycle.track(&floor, &arm.q, &target);
+    assert!(first.verdict.is_ok(), "{first:?}");
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    for _ in 0..200 {
+        let result = cycle.track(&floor, &arm.q, &target);
+        assert!(result.verdict.is_ok(), "{result:?}");
+        arm.apply(&result.qdot, 0.002);
+    }
+    assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0);
+}
