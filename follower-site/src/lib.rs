@@ -7,5 +7,6 @@ pub mod control_loop;
 pub mod cycle;
 pub mod kinematics;
 pub mod monitor;
+pub mod rtde;
 pub mod study;
 pub mod supervisor;
