@@ -67,6 +67,10 @@ struct TrainArgs {
     /// Training time at most: seconds, or with a unit (90s, 2m).
     #[arg(long, default_value = "60s", value_parser = parse_duration)]
     budget: Duration,
+    /// Stop after this many optimiser steps even within the budget (repeatable runs,
+    /// whatever the machine's speed).
+    #[arg(long)]
+    max_steps: Option<u64>,
     /// Train for the whole budget instead of stopping at the accuracy target
     /// (0.1 voxel mean, 0.5 voxel max, gradient 0.05 mean on validation voxels).
     #[arg(long)]
@@ -351,6 +355,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let settings = TrainSettings {
         band_m: args.band_mm * 1e-3,
         budget: args.budget,
+        max_steps: args.max_steps,
         target: (!args.no_target).then(AccuracyTarget::default),
         seed: args.seed,
         batch: if args.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },

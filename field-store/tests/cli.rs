@@ -60,8 +60,11 @@ fn train_eval_and_query_a_model_from_the_phantom() {
         &path("sdf.nii.gz"),
         "--out",
         &path("model"),
+        // A step count, not a time: the result must not depend on how loaded the machine is.
         "--budget",
-        "3s",
+        "600s",
+        "--max-steps",
+        "300",
         "--patient",
         "p-007",
     ]);
@@ -73,7 +76,7 @@ fn train_eval_and_query_a_model_from_the_phantom() {
     assert_eq!(manifest["field"]["patient_id"], "p-007");
     assert_eq!(manifest["model"]["kind"], "fast");
     assert_eq!(manifest["frame"], "patient");
-    // 3 s of training on a 5 mm phantom: well under two voxels even on a slow machine.
+    // 300 steps on a 5 mm phantom: well under two voxels.
     assert!(manifest["accuracy"]["distance_mean_m"].as_f64().unwrap() < 0.01, "{manifest}");
     // The manifest names the scan the distance volume came from.
     let scan_hash = ct_volume::sha256_hex(&std::fs::read(dir.path().join("head.nii.gz")).unwrap());

@@ -123,7 +123,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
     let primitive =
         PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
     let script = ScriptSettings { seed: args.seed, ..Default::default() };
-    let base = GuidanceSettings { time_limit_s: 0.1, ..Default::default() };
+    // Offline: a slow step is never a reason to hold, so the results do not depend on the machine.
+    let base = GuidanceSettings { time_limit_s: 1.0, ..Default::default() };
     let fields = StudyFields { truth: &truth, learned: &learned, primitive: &primitive };
     let reach_points = region_voxels(&volume, &region);
     let spec = StudySpec {

@@ -61,7 +61,8 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     // between two commands does not count as a dropped link.
     let mut supervisor = Supervisor::new(5 * DEFAULT_STALE_TIMEOUT_NS);
     supervisor.load_verified_field(field_ref.clone()).unwrap();
-    let settings = GuidanceSettings { d_safe_m: 0.003, ..Default::default() };
+    // No time limit a loaded test machine could reach: this test checks behaviour, not speed.
+    let settings = GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
     let mut qp = GuidanceQp::rigid(Tool::stick(0.04, 0.002, 8).unwrap(), settings).unwrap();
     qp.set_method(guidance::Method::DenseOnly);
     let cycle = GuidedCycle { qp, registration, period_s: 0.002 };

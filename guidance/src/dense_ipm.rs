@@ -52,6 +52,18 @@ pub enum DenseOutcome {
     NotConverged,
 }
 
+/// One problem's data: rows `a` (only the first `vars` entries of each are read) and
+/// bounds `b`, the cost's diagonal `h` and linear term `q`, and the speed limits
+/// `[v_max, w_max]`.
+#[derive(Debug, Clone, Copy)]
+pub struct DenseProblem<'a> {
+    pub a: &'a [[f64; 6]],
+    pub b: &'a [f64],
+    pub h: [f64; 6],
+    pub q: [f64; 6],
+    pub limits: [f64; 2],
+}
+
 /// Buffers for one problem size; built once, reused every cycle.
 pub struct DenseIpm {
     vars: usize,
@@ -87,53 +99,38 @@ impl DenseIpm {
         }
     }
 
-    /// Solves the problem for rows `a` (only the first `vars` entries of each are read)
-    /// and bounds `b`, cost `h`, `q`, and speed limits `limits = [v_max, w_max]`.
-    /// Allocation-free.
-    pub fn solve(&mut self, a: &[[f64; 6]], b: &[f64], h: &[f64; 6], q: &[f64; 6], limits: [f64; 2]) -> DenseOutcome {
-        assert_eq!(a.len(), self.rows);
-        assert_eq!(b.len(), self.rows);
+    /// Solves `problem`. Allocation-free.
+    pub fn solve(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
+        assert_eq!(problem.a.len(), self.rows);
+        assert_eq!(problem.b.len(), self.rows);
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features `solve_avx2` is compiled for.
-            return unsafe { self.solve_avx2(a, b, h, q, limits) };
+            return unsafe { self.solve_avx2(problem) };
         }
-        self.solve_any(a, b, h, q, limits)
+        self.solve_any(problem)
     }
 
     /// The same method compiled for AVX2 and FMA (wider vectors, fused multiply-adds).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn solve_avx2(
-        &mut self,
-        a: &[[f64; 6]],
-        b: &[f64],
-        h: &[f64; 6],
-        q: &[f64; 6],
-        limits: [f64; 2],
-    ) -> DenseOutcome {
-        self.solve_any(a, b, h, q, limits)
+    unsafe fn solve_avx2(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
+        self.solve_any(problem)
     }
 
     #[inline(always)]
-    fn solve_any(&mut self, a: &[[f64; 6]], b: &[f64], h: &[f64; 6], q: &[f64; 6], limits: [f64; 2]) -> DenseOutcome {
+    fn solve_any(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
         // Sizes as constants, so the inner loops unroll and vectorise.
         if self.vars == 6 {
-            self.solve_sized::<6, 2>(a, b, h, q, limits)
+            self.solve_sized::<6, 2>(problem)
         } else {
-            self.solve_sized::<3, 1>(a, b, h, q, limits)
+            self.solve_sized::<3, 1>(problem)
         }
     }
 
     #[inline(always)]
-    fn solve_sized<const NV: usize, const BALLS: usize>(
-        &mut self,
-        a: &[[f64; 6]],
-        b: &[f64],
-        h: &[f64; 6],
-        q: &[f64; 6],
-        limits: [f64; 2],
-    ) -> DenseOutcome {
+    fn solve_sized<const NV: usize, const BALLS: usize>(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
+        let DenseProblem { a, b, h, q, limits } = *problem;
         let rows = self.rows;
         let m = rows + BALLS;
         let mut x = [0.0f64; NV];
@@ -374,6 +371,10 @@ fn cholesky_solve<const N: usize>(l: &[[f64; N]; N], mut b: [f64; N]) -> [f64; N
 mod tests {
     use super::*;
 
+    fn problem<'a>(a: &'a [[f64; 6]], b: &'a [f64], h: &[f64; 6], q: &[f64; 6], limits: [f64; 2]) -> DenseProblem<'a> {
+        DenseProblem { a, b, h: *h, q: *q, limits }
+    }
+
     fn solved(outcome: DenseOutcome) -> [f64; 6] {
         match outcome {
             DenseOutcome::Solved { x, .. } => x,
@@ -386,7 +387,7 @@ mod tests {
         let mut ipm = DenseIpm::new(6, 1);
         let h = [2.0; 6];
         let q = [-0.02, 0.01, 0.0, 0.1, -0.1, 0.05];
-        let x = solved(ipm.solve(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[1.0], &h, &q, [0.05, 0.5]));
+        let x = solved(ipm.solve(&problem(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[1.0], &h, &q, [0.05, 0.5])));
         for c in 0..6 {
             assert!((x[c] + q[c] / h[c]).abs() < 1e-8, "{x:?}");
         }
@@ -398,7 +399,7 @@ mod tests {
         let mut ipm = DenseIpm::new(3, 1);
         let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
         let q = [0.0, 0.0, 0.08, 0.0, 0.0, 0.0];
-        let x = solved(ipm.solve(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[0.01], &h, &q, [1.0, 1.0]));
+        let x = solved(ipm.solve(&problem(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[0.01], &h, &q, [1.0, 1.0])));
         assert!((x[2] + 0.01).abs() < 1e-8 && x[0].abs() < 1e-8, "{x:?}");
     }
 
@@ -407,7 +408,7 @@ mod tests {
         let mut ipm = DenseIpm::new(3, 0);
         let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
         let q = [-2.0 * 0.3, -2.0 * 0.4, 0.0, 0.0, 0.0, 0.0];
-        let x = solved(ipm.solve(&[], &[], &h, &q, [0.05, 1.0]));
+        let x = solved(ipm.solve(&problem(&[], &[], &h, &q, [0.05, 1.0])));
         assert!((x[0] - 0.03).abs() < 1e-8 && (x[1] - 0.04).abs() < 1e-8, "{x:?}");
     }
 
@@ -418,7 +419,7 @@ mod tests {
         let rows = [[0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0, 0.0, 0.0]];
         let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
         assert!(matches!(
-            ipm.solve(&rows, &[-0.01, -0.01], &h, &[0.0; 6], [1.0, 1.0]),
+            ipm.solve(&problem(&rows, &[-0.01, -0.01], &h, &[0.0; 6], [1.0, 1.0])),
             DenseOutcome::Infeasible { .. }
         ));
     }
@@ -428,7 +429,7 @@ mod tests {
         // Must move away at 0.1 m/s (v_z >= 0.1) with |v| <= 0.05.
         let mut ipm = DenseIpm::new(3, 1);
         let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
-        let outcome = ipm.solve(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[-0.1], &h, &[0.0; 6], [0.05, 1.0]);
+        let outcome = ipm.solve(&problem(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[-0.1], &h, &[0.0; 6], [0.05, 1.0]));
         assert!(matches!(outcome, DenseOutcome::Infeasible { .. }), "{outcome:?}");
     }
 }

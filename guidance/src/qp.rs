@@ -24,7 +24,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 use neural_field::{DistanceField, QueryError};
 
-use crate::dense_ipm::{DenseIpm, DenseOutcome};
+use crate::dense_ipm::{DenseIpm, DenseOutcome, DenseProblem};
 use crate::settings::{GuidanceSettings, SettingsError};
 use crate::tool::Tool;
 use crate::vec3::{self, Quat, V3};
@@ -271,7 +271,9 @@ impl GuidanceQp {
                     -2.0 * s.mu_m2 * w_des[1],
                     -2.0 * s.mu_m2 * w_des[2],
                 ];
-                match self.dense.solve(&self.rows, &self.b[..n], &h, &q, [s.v_max_m_s, s.w_max_rad_s]) {
+                let problem =
+                    DenseProblem { a: &self.rows, b: &self.b[..n], h, q, limits: [s.v_max_m_s, s.w_max_rad_s] };
+                match self.dense.solve(&problem) {
                     DenseOutcome::Solved { x, iterations } => (x, iterations, Method::Dense),
                     DenseOutcome::Infeasible { .. } => return Outcome::Infeasible { min_clearance_m },
                     DenseOutcome::NotConverged if self.method == Method::DenseOnly => {
