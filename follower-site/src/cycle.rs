@@ -89,15 +89,10 @@ impl GuidedCycle {
     pub fn track(&mut self, field: &dyn DistanceField, q: &Joints, target: &Pose) -> CycleResult {
         let now = self.registration.to_patient(&forward(q));
         let goal = self.registration.to_patient(target);
-        let p = now.translation.into();
-        let (v_des, w_des) = desired_velocity(
-            p,
-            quaternion(&now.rotation),
-            goal.translation.into(),
-            quaternion(&goal.rotation),
-            self.period_s,
-        );
-        let solution = match self.qp.solve(field, p, quaternion(&now.rotation), v_des, w_des) {
+        let (p, orientation) = (now.translation.into(), quaternion(&now.rotation));
+        let (v_des, w_des) =
+            desired_velocity(p, orientation, goal.translation.into(), quaternion(&goal.rotation), self.period_s);
+        let solution = match self.qp.solve(field, p, orientation, v_des, w_des) {
             Outcome::Solved(s) => s,
             Outcome::Infeasible { min_clearance_m } => {
                 return CycleResult::hold(HoldReason::SolverFailure, Some(min_clearance_m));

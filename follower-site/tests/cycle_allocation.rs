@@ -2,40 +2,14 @@
 //! control thread runs it), frames and IK make no heap allocation once built. A counting
 //! global allocator sees every allocation of this test binary.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use follower_site::cycle::{GuidedCycle, Registration};
 use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};
-use guidance::testing::PlaneField;
+use guidance::testing::{allocations, CountingAllocator, PlaneField};
 use guidance::{GuidanceQp, GuidanceSettings, Method, Tool};
 use nalgebra::{Matrix3, Vector3};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn a_guided_cycle_allocates_nothing() {
@@ -52,11 +26,11 @@ fn a_guided_cycle_allocates_nothing() {
     let target = Pose { translation: start.translation + Vector3::new(0.01, 0.0, -0.01), ..start };
     let first = cycle.track(&floor, &arm.q, &target);
     assert!(first.verdict.is_ok(), "{first:?}");
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = allocations();
     for _ in 0..200 {
         let result = cycle.track(&floor, &arm.q, &target);
         assert!(result.verdict.is_ok(), "{result:?}");
         arm.apply(&result.qdot, 0.002);
     }
-    assert_eq!(ALLOCATIONS.load(Ordering::SeqCst) - before, 0);
+    assert_eq!(allocations() - before, 0);
 }

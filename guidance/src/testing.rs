@@ -1,5 +1,6 @@
-//! Analytic fields for tests and benchmarks: exact distances and gradients, so the QP
-//! is checked against geometry rather than against a learned model.
+//! Test helpers: analytic fields with exact distances and gradients, so the QP is
+//! checked against geometry rather than against a learned model, and a counting
+//! allocator for the tests that prove the real-time path allocates nothing.
 
 use neural_field::{Bounds, DistanceField};
 
@@ -38,5 +39,38 @@ impl DistanceField for CavityField {
         let r = vec3::sub(p, self.centre);
         let len = vec3::norm(r).max(1e-12);
         (self.radius - len, vec3::scale(r, -1.0 / len))
+    }
+}
+
+/// A global allocator that counts allocations and reallocations (frees are not
+/// counted). A test binary installs it with
+/// `#[global_allocator] static GLOBAL: CountingAllocator = CountingAllocator;` and reads
+/// [`allocations`] before and after the code under test.
+pub struct CountingAllocator;
+
+static ALLOCATIONS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Allocations made so far through [`CountingAllocator`].
+pub fn allocations() -> usize {
+    ALLOCATIONS.load(std::sync::atomic::Ordering::SeqCst)
+}
+
+// SAFETY: every call is forwarded unchanged to the system allocator.
+unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { std::alloc::System.realloc(ptr, layout, new_size) }
     }
 }

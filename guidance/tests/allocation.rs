@@ -6,36 +6,12 @@
 //! allocator sees every allocation of this test binary, so any allocation we add fails
 //! the test.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-use guidance::testing::PlaneField;
+use guidance::testing::{allocations, CountingAllocator, PlaneField};
 use guidance::vec3;
 use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn a_guidance_step_allocates_nothing() {
@@ -47,21 +23,21 @@ fn a_guidance_step_allocates_nothing() {
     let mut p = [0.0, 0.0, 0.13];
     // One warm-up step, then count.
     assert!(matches!(qp.solve(&floor, p, down, [0.0, 0.0, -0.05], [0.1, 0.0, 0.0]), Outcome::Solved(_)));
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = allocations();
     for i in 0..200 {
         p[0] = 0.001 * (i % 7) as f64;
         let outcome = qp.solve(&floor, p, down, [0.01, 0.0, -0.05], [0.1, -0.05, 0.0]);
         assert!(matches!(outcome, Outcome::Solved(s) if s.answered_by == Method::Dense), "{outcome:?}");
     }
-    let made = ALLOCATIONS.load(Ordering::SeqCst) - before;
+    let made = allocations() - before;
     assert_eq!(made, 0, "{made} allocations in 200 guidance steps");
     // The clarabel reference: one timer node per solve, nothing of ours.
     qp.set_method(Method::Clarabel);
     assert!(matches!(qp.solve(&floor, p, down, [0.01, 0.0, -0.05], [0.1, -0.05, 0.0]), Outcome::Solved(_)));
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = allocations();
     for _ in 0..50 {
         assert!(matches!(qp.solve(&floor, p, down, [0.01, 0.0, -0.05], [0.1, -0.05, 0.0]), Outcome::Solved(_)));
     }
-    let made = ALLOCATIONS.load(Ordering::SeqCst) - before;
+    let made = allocations() - before;
     assert!(made <= 50, "{made} allocations in 50 clarabel steps; its timer accounts for at most 50");
 }
