@@ -39,6 +39,33 @@ enum Command {
     Eval(EvalArgs),
     /// Answer distance and gradient for the points of a CSV file.
     Query(QueryArgs),
+    /// Make a signing key pair: NAME.key (secret, owner-only) and NAME.pub.
+    Keygen(KeygenArgs),
+    /// Sign a model folder's manifest (its payloads are checked first).
+    Sign(SignArgs),
+}
+
+#[derive(clap::Args)]
+struct KeygenArgs {
+    /// Folder for the key files.
+    #[arg(long)]
+    out: PathBuf,
+    /// The key's name, which signatures record as their key id.
+    #[arg(long)]
+    name: String,
+}
+
+#[derive(clap::Args)]
+struct SignArgs {
+    /// The model folder (manifest.json beside weights.safetensors).
+    #[arg(long)]
+    model: PathBuf,
+    /// Secret key file written by `keygen`.
+    #[arg(long)]
+    key: PathBuf,
+    /// Key id to record; defaults to the key file's name without extension.
+    #[arg(long)]
+    key_id: Option<String>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -186,6 +213,11 @@ fn main() -> ExitCode {
         Command::Train(args) => train(args),
         Command::Eval(args) => eval(args),
         Command::Query(args) => query(args),
+        Command::Keygen(args) => field_store::keys::generate(&args.out, &args.name).map(|(secret, public)| {
+            println!("secret   {}", secret.display());
+            println!("public   {}", public.display());
+        }),
+        Command::Sign(args) => sign(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -194,6 +226,16 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+fn sign(args: SignArgs) -> anyhow::Result<()> {
+    let key_id = match args.key_id {
+        Some(id) => id,
+        None => args.key.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned(),
+    };
+    let manifest = field_store::keys::sign_model(&args.model, &args.key, &key_id)?;
+    println!("signed   {} with key `{key_id}`", manifest.field);
+    Ok(())
 }
 
 fn sdf(args: SdfArgs) -> anyhow::Result<()> {

@@ -7,7 +7,9 @@
 //! `crossbeam-queue`'s `ArrayQueue` is the hand-off: bounded, lock-free, multi-producer
 //! (the command subscriber and the engage queryable both push). The snapshot queue has
 //! one slot and is written with `force_push`, so the publisher always reads the newest
-//! and the control thread never blocks on a slow reader.
+//! and the control thread never blocks on a slow reader. The recorder gets every
+//! cycle's snapshot through a second, larger queue; when it falls behind, snapshots are
+//! dropped and counted rather than waited for.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -16,10 +18,12 @@ use std::time::{Duration, Instant};
 use crossbeam_queue::ArrayQueue;
 use neural_field::DistanceField;
 use proto::geometry::Pose as WirePose;
-use proto::messages::{EngageAction, EngageOutcome, FollowerCounters, Mode};
+use proto::messages::{CycleTimings, EngageAction, EngageOutcome, FollowerCounters, Mode};
 
-use crate::cycle::GuidedCycle;
-use crate::kinematics::{Joints, Pose, SimulatedArm};
+use crate::config::HapticsSection;
+use crate::cycle::{quaternion, GuidedCycle};
+use crate::haptics::HapticFilter;
+use crate::kinematics::{forward, Joints, Pose, SimulatedArm};
 use crate::supervisor::{CycleDecision, IncomingCommand, Supervisor};
 
 /// Commands and requests from the network side.
@@ -43,11 +47,25 @@ pub struct Snapshot {
     pub now_ns: u64,
     pub mode: Mode,
     pub joints: Joints,
+    /// The joint speeds commanded this cycle, rad/s (zero while holding).
+    pub qdot: Joints,
     pub min_clearance_m: Option<f64>,
     pub last_applied_seq: Option<u64>,
+    /// The flange target of the newest applied command, in `base`.
+    pub commanded: Option<WirePose>,
+    /// Where the flange goes within this period under the corrected command, in `base`
+    /// (`None` while holding).
+    pub corrected: Option<WirePose>,
+    /// The flange pose measured at the start of the cycle, in `base`.
+    pub actual: WirePose,
+    /// Haptic feedback for the leader, `base` frame, smoothed and capped.
+    pub force_n: [f64; 3],
+    pub torque_nm: [f64; 3],
     pub counters: FollowerCounters,
-    /// Compute time of this cycle, seconds.
-    pub compute_s: f64,
+    /// Compute time of this cycle's stages, seconds.
+    pub timings: CycleTimings,
+    /// Snapshots the recorder missed because it fell behind.
+    pub records_dropped: u64,
 }
 
 /// A robot the control thread drives.
@@ -80,6 +98,8 @@ pub struct ControlLinks {
     pub inputs: Arc<ArrayQueue<ControlInput>>,
     pub replies: Arc<ArrayQueue<(u64, EngageOutcome)>>,
     pub snapshot: Arc<ArrayQueue<Snapshot>>,
+    /// Every cycle's snapshot, for the recorder; `None` when nothing records.
+    pub records: Option<Arc<ArrayQueue<Snapshot>>>,
     pub stop: Arc<AtomicBool>,
 }
 
@@ -89,12 +109,29 @@ impl ControlLinks {
             inputs: Arc::new(ArrayQueue::new(input_capacity.max(1))),
             replies: Arc::new(ArrayQueue::new(16)),
             snapshot: Arc::new(ArrayQueue::new(1)),
+            records: None,
             stop: Arc::new(AtomicBool::new(false)),
         }
     }
+
+    /// Also hands every cycle's snapshot to a recorder, through a queue of `capacity`.
+    pub fn with_records(mut self, capacity: usize) -> Self {
+        self.records = Some(Arc::new(ArrayQueue::new(capacity.max(1))));
+        self
+    }
 }
 
-fn to_pose(p: &WirePose) -> Pose {
+/// A pose as the wire carries it.
+pub fn wire_pose(pose: &Pose) -> WirePose {
+    let q = quaternion(&pose.rotation);
+    WirePose {
+        position: proto::geometry::Vector3 { x: pose.translation.x, y: pose.translation.y, z: pose.translation.z },
+        orientation: proto::geometry::Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] },
+    }
+}
+
+/// A wire pose as the kinematics use it.
+pub fn to_pose(p: &WirePose) -> Pose {
     let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
         p.orientation.w,
         p.orientation.x,
@@ -113,6 +150,7 @@ pub fn run(
     mut cycle: GuidedCycle,
     field: &dyn DistanceField,
     driver: &mut dyn RobotDriver,
+    haptics: HapticsSection,
     links: &ControlLinks,
 ) -> Option<Snapshot> {
     let period = Duration::from_secs_f64(cycle.period_s);
@@ -120,6 +158,8 @@ pub fn run(
     let mut next = start;
     let mut last = None;
     let mut count = 0u64;
+    let mut records_dropped = 0u64;
+    let mut haptic = HapticFilter::new(haptics);
     while !links.stop.load(Ordering::Relaxed) {
         let began = Instant::now();
         let now_ns = began.duration_since(start).as_nanos() as u64;
@@ -137,6 +177,8 @@ pub fn run(
         }
         let mut qdot = [0.0; 6];
         let mut clearance = None;
+        let mut correction = None;
+        let mut timings = CycleTimings::default();
         let joints = match driver.joints() {
             Ok(q) => q,
             Err(e) => {
@@ -149,25 +191,50 @@ pub fn run(
             supervisor.on_guidance(result.verdict);
             qdot = result.qdot;
             clearance = result.min_clearance_m;
+            timings.field_query_s = result.field_query_s;
+            timings.qp_s = result.guidance_s;
+            timings.ik_s = result.ik_s;
+            if result.verdict.is_ok() {
+                correction = Some((result.v_base - result.v_des_base, result.w_base - result.w_des_base));
+            }
         }
         if let Err(e) = driver.command(&qdot, cycle.period_s) {
             supervisor.fault(format!("driver: {e}"));
         }
+        let (force, torque) = haptic.update(correction, cycle.period_s);
+        let corrected = correction.map(|_| {
+            let mut ahead = joints;
+            ahead.iter_mut().zip(qdot).for_each(|(q, v)| *q += v * cycle.period_s);
+            wire_pose(&forward(&ahead))
+        });
         let compute = began.elapsed();
         if compute > period {
             supervisor.on_overrun();
         }
+        timings.total_s = compute.as_secs_f64();
         count += 1;
         let snapshot = Snapshot {
             cycle: count,
             now_ns,
             mode: supervisor.mode().clone(),
             joints,
+            qdot,
             min_clearance_m: clearance,
             last_applied_seq: supervisor.newest().map(|c| c.seq),
+            commanded: supervisor.newest().map(|c| c.target),
+            corrected,
+            actual: wire_pose(&forward(&joints)),
+            force_n: force.into(),
+            torque_nm: torque.into(),
             counters: supervisor.counters(),
-            compute_s: compute.as_secs_f64(),
+            timings,
+            records_dropped,
         };
+        if let Some(records) = &links.records {
+            if records.push(snapshot.clone()).is_err() {
+                records_dropped += 1;
+            }
+        }
         let _ = links.snapshot.force_push(snapshot.clone());
         last = Some(snapshot);
         // Fixed rate: the next deadline, or the next one still ahead after an overrun.

@@ -7,6 +7,8 @@
 //! joint would leave its range within the cycle, it commands zero (S7,
 //! `HoldReason::JointLimit`).
 
+use std::time::Instant;
+
 use guidance::qp::desired_velocity;
 use guidance::{GuidanceQp, Outcome};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -57,6 +59,15 @@ pub struct CycleResult {
     /// The corrected pivot velocity and angular velocity in `base`.
     pub v_base: Vector3<f64>,
     pub w_base: Vector3<f64>,
+    /// The velocity and angular velocity the target asked for, in `base`: the
+    /// difference to the corrected twist is what the guidance changed (haptic feedback).
+    pub v_des_base: Vector3<f64>,
+    pub w_des_base: Vector3<f64>,
+    /// Seconds spent in the field query, in the rest of the guidance step (the QP) and
+    /// in the IK.
+    pub field_query_s: f64,
+    pub guidance_s: f64,
+    pub ik_s: f64,
 }
 
 impl CycleResult {
@@ -67,7 +78,19 @@ impl CycleResult {
             min_clearance_m,
             v_base: Vector3::zeros(),
             w_base: Vector3::zeros(),
+            v_des_base: Vector3::zeros(),
+            w_des_base: Vector3::zeros(),
+            field_query_s: 0.0,
+            guidance_s: 0.0,
+            ik_s: 0.0,
         }
+    }
+
+    fn timed(mut self, (field_query_s, guidance_s): (f64, f64), ik_s: f64) -> Self {
+        self.field_query_s = field_query_s;
+        self.guidance_s = guidance_s;
+        self.ik_s = ik_s;
+        self
     }
 }
 
@@ -92,23 +115,30 @@ impl GuidedCycle {
         let (p, orientation) = (now.translation.into(), quaternion(&now.rotation));
         let (v_des, w_des) =
             desired_velocity(p, orientation, goal.translation.into(), quaternion(&goal.rotation), self.period_s);
-        let solution = match self.qp.solve(field, p, orientation, v_des, w_des) {
+        let started = Instant::now();
+        let outcome = self.qp.solve(field, p, orientation, v_des, w_des);
+        let query_s = self.qp.last_query_seconds();
+        let guidance_s = (query_s, started.elapsed().as_secs_f64() - query_s);
+        let solution = match outcome {
             Outcome::Solved(s) => s,
             Outcome::Infeasible { min_clearance_m } => {
-                return CycleResult::hold(HoldReason::SolverFailure, Some(min_clearance_m));
+                return CycleResult::hold(HoldReason::SolverFailure, Some(min_clearance_m)).timed(guidance_s, 0.0);
             }
-            _ => return CycleResult::hold(HoldReason::SolverFailure, None),
+            _ => return CycleResult::hold(HoldReason::SolverFailure, None).timed(guidance_s, 0.0),
         };
         let clearance = Some(solution.min_clearance_m);
         let v_base = self.registration.rotation * Vector3::from(solution.v);
         let w_base = self.registration.rotation * Vector3::from(solution.w);
         // The pivot is the flange origin.
-        let Ok(ik) = velocity_ik(q, &Vector3::zeros(), &v_base, &w_base) else {
-            return CycleResult::hold(HoldReason::JointLimit, clearance);
+        let ik_started = Instant::now();
+        let ik = velocity_ik(q, &Vector3::zeros(), &v_base, &w_base);
+        let ik_s = ik_started.elapsed().as_secs_f64();
+        let Ok(ik) = ik else {
+            return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
         };
         let leaves_range = q.iter().zip(ik.qdot).any(|(x, v)| (x + v * self.period_s).abs() > JOINT_LIMIT_RAD);
         if ik.speed_scale < 1.0 || ik.residual > TWIST_TOLERANCE || leaves_range {
-            return CycleResult::hold(HoldReason::JointLimit, clearance);
+            return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
         }
         CycleResult {
             qdot: ik.qdot,
@@ -116,6 +146,11 @@ impl GuidedCycle {
             min_clearance_m: clearance,
             v_base,
             w_base,
+            v_des_base: self.registration.rotation * Vector3::from(v_des),
+            w_des_base: self.registration.rotation * Vector3::from(w_des),
+            field_query_s: guidance_s.0,
+            guidance_s: guidance_s.1,
+            ik_s,
         }
     }
 }

@@ -3,10 +3,15 @@
 //! the offline closed-loop study of its guidance, the UR5e kinematics, and the motion
 //! authority's state machine (S1 to S4, S6) that its control cycle will run.
 
+pub mod config;
 pub mod control_loop;
 pub mod cycle;
+pub mod field;
+pub mod haptics;
 pub mod kinematics;
 pub mod monitor;
+pub mod recording;
 pub mod rtde;
+pub mod service;
 pub mod study;
 pub mod supervisor;

@@ -20,6 +20,8 @@ enum Command {
     /// The closed-loop guidance study on a scan or the phantom: study.json, trajectory
     /// CSVs and pictures in --out.
     Study(follower_site::study::StudyArgs),
+    /// The follower service: guided control of the UR5e from the leader's commands.
+    Run(follower_site::service::RunArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -32,6 +34,9 @@ fn main() -> std::process::ExitCode {
         Command::Monitor(args) => {
             follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
         }
+        Command::Run(args) => follower_site::service::run(args).map(|summary| {
+            println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
+        }),
         Command::Study(args) => follower_site::study::run(args).map(|path| println!("wrote    {}", path.display())),
     };
     match result {

@@ -71,7 +71,7 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     let thread_links = links.clone();
     let control = std::thread::spawn(move || {
         let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
-        let last = run(supervisor, cycle, &field, &mut driver, &thread_links);
+        let last = run(supervisor, cycle, &field, &mut driver, Default::default(), &thread_links);
         (last, driver.arm.q)
     });
     let first = wait_for(&links, |_| true);

@@ -117,6 +117,8 @@ pub struct GuidanceQp {
     points: Vec<V3>,
     distances: Vec<f64>,
     gradients: Vec<V3>,
+    /// Seconds the field query of the last solve took.
+    query_s: f64,
 }
 
 impl GuidanceQp {
@@ -193,6 +195,7 @@ impl GuidanceQp {
             points: vec![[0.0; 3]; n],
             distances: vec![0.0; n],
             gradients: vec![[0.0; 3]; n],
+            query_s: 0.0,
             tool,
             settings,
             form,
@@ -224,6 +227,11 @@ impl GuidanceQp {
         Ok(())
     }
 
+    /// Seconds the field query of the last solve took (part of the solve's time).
+    pub fn last_query_seconds(&self) -> f64 {
+        self.query_s
+    }
+
     /// The sample points of the last solve, patient frame.
     pub fn sample_points(&self) -> &[V3] {
         &self.points
@@ -239,7 +247,9 @@ impl GuidanceQp {
     pub fn solve(&mut self, field: &dyn DistanceField, p: V3, orientation: Quat, v_des: V3, w_des: V3) -> Outcome {
         let started = std::time::Instant::now();
         self.tool.place(p, orientation, &mut self.points);
-        if let Err(e) = field.query(&self.points, &mut self.distances, &mut self.gradients) {
+        let queried = field.query(&self.points, &mut self.distances, &mut self.gradients);
+        self.query_s = started.elapsed().as_secs_f64();
+        if let Err(e) = queried {
             return Outcome::FieldError(e);
         }
         let n = self.points.len();

@@ -14,6 +14,7 @@ pub mod keys;
 pub mod messages;
 #[cfg(feature = "zenoh")]
 pub mod net;
+pub mod signing;
 pub mod validate;
 
 pub use codec::{decode, describe, encode, encode_into, from_json, to_json, DecodeError, EncodeError, WireMessage};

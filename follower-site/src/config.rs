@@ -1,0 +1,400 @@
+//! `follower.toml`: the follower service's configuration, its units, defaults and
+//! validation. Every error names the setting that is wrong; nothing starts on a config
+//! that does not validate.
+
+use std::path::{Path, PathBuf};
+
+use guidance::{GuidanceSettings, Tool};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use proto::messages::FieldRef;
+use proto::net::{ZenohArgs, ZenohMode};
+use proto::signing::TrustedKey;
+use serde::Deserialize;
+
+use crate::cycle::Registration;
+use crate::kinematics::{Joints, JOINT_LIMIT_RAD};
+
+/// The whole file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FollowerConfig {
+    /// The robot this follower drives; its commands arrive on
+    /// `telefield/robot/<robot_id>/command`.
+    pub robot_id: String,
+    #[serde(default)]
+    pub zenoh: ZenohSection,
+    #[serde(default)]
+    pub control: ControlSection,
+    pub tool: ToolSection,
+    #[serde(default)]
+    pub guidance: GuidanceSection,
+    pub registration: RegistrationSection,
+    pub field: FieldSection,
+    pub driver: DriverSection,
+    #[serde(default)]
+    pub recording: RecordingSection,
+    #[serde(default)]
+    pub haptics: HapticsSection,
+}
+
+/// The same settings as the shared Zenoh command-line block.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohSection {
+    /// A zenoh JSON5 config file, relative to the config file.
+    pub config: Option<PathBuf>,
+    #[serde(default)]
+    pub connect: Vec<String>,
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// `router`, `peer` or `client`.
+    pub mode: Option<String>,
+    pub multicast_scouting: Option<bool>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlSection {
+    /// Control rate, 100..=1000 Hz (500 for the UR5e's RTDE).
+    pub rate_hz: f64,
+    /// Watchdog timeout (S2), milliseconds of the follower's monotonic clock.
+    pub stale_timeout_ms: f64,
+    /// Rate of the state and haptic feedback streams, Hz.
+    pub state_rate_hz: f64,
+}
+
+impl Default for ControlSection {
+    fn default() -> Self {
+        Self { rate_hz: 500.0, stale_timeout_ms: 50.0, state_rate_hz: 50.0 }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToolSection {
+    pub length_m: f64,
+    pub radius_m: f64,
+    /// Sample points along the stick, 2..=256.
+    pub samples: usize,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GuidanceSection {
+    pub d_safe_m: f64,
+    pub eta_per_s: f64,
+    pub lambda: f64,
+    pub mu_m2: f64,
+    pub v_max_m_s: f64,
+    pub w_max_rad_s: f64,
+}
+
+impl Default for GuidanceSection {
+    fn default() -> Self {
+        let d = GuidanceSettings::default();
+        Self {
+            d_safe_m: d.d_safe_m,
+            eta_per_s: d.eta_per_s,
+            lambda: d.lambda,
+            mu_m2: d.mu_m2,
+            v_max_m_s: d.v_max_m_s,
+            w_max_rad_s: d.w_max_rad_s,
+        }
+    }
+}
+
+/// `T_base_patient`: where the patient frame sits in the robot's base frame.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegistrationSection {
+    pub translation_m: [f64; 3],
+    /// Unit quaternion `[x, y, z, w]`.
+    pub rotation_xyzw: [f64; 4],
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldSection {
+    /// The field the session uses (S4: anything else is refused).
+    pub patient_id: String,
+    pub field_id: String,
+    pub version: u64,
+    /// A model folder (manifest.json beside weights.safetensors), relative to the
+    /// config file, e.g. one exported from the field store.
+    pub dir: PathBuf,
+    /// Public key files (`NAME.pub`, one line of hex) of the stores trusted to sign
+    /// fields, relative to the config file; the key id is the file's name.
+    pub trusted_keys: Vec<PathBuf>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum DriverSection {
+    /// The simulated UR5e, starting at these joint positions.
+    Simulated { initial_joints_rad: Joints },
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingSection {
+    /// Folder for the session's MCAP files, relative to the config file; no recording
+    /// without it.
+    pub dir: Option<PathBuf>,
+}
+
+/// How the guidance's correction becomes a force for the leader's haptic device.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HapticsSection {
+    /// Force per unit of velocity correction, N per m/s.
+    pub force_per_m_s: f64,
+    /// Torque per unit of angular velocity correction, N m per rad/s.
+    pub torque_per_rad_s: f64,
+    /// Largest force rendered, N (a Sigma 7 renders about 20 N).
+    pub max_force_n: f64,
+    pub max_torque_nm: f64,
+    /// Corner frequency of the smoothing low-pass, Hz.
+    pub smoothing_hz: f64,
+}
+
+impl Default for HapticsSection {
+    fn default() -> Self {
+        Self { force_per_m_s: 400.0, torque_per_rad_s: 0.5, max_force_n: 20.0, max_torque_nm: 0.4, smoothing_hz: 10.0 }
+    }
+}
+
+/// A config that cannot be used, and which setting is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {detail}")]
+    Parse { path: PathBuf, detail: String },
+    #[error("{path}: `{setting}` {problem}")]
+    Invalid { path: PathBuf, setting: &'static str, problem: String },
+}
+
+/// A loaded, validated config with its paths resolved against the file's folder.
+#[derive(Debug, Clone)]
+pub struct LoadedConfig {
+    pub path: PathBuf,
+    pub config: FollowerConfig,
+}
+
+fn range(value: f64, min: f64, max: f64) -> Result<(), String> {
+    if value.is_finite() && (min..=max).contains(&value) {
+        Ok(())
+    } else {
+        Err(format!("= {value} is outside {min}..={max}"))
+    }
+}
+
+impl LoadedConfig {
+    /// Reads, parses and validates `path`.
+    pub fn read(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        Self::parse(path, &text)
+    }
+
+    /// Parses and validates `text`, resolving relative paths against `path`'s folder.
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let mut config: FollowerConfig =
+            toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), detail: e.to_string() })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let resolve = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        resolve(&mut config.field.dir);
+        config.field.trusted_keys.iter_mut().for_each(resolve);
+        if let Some(dir) = &mut config.recording.dir {
+            resolve(dir);
+        }
+        if let Some(file) = &mut config.zenoh.config {
+            resolve(file);
+        }
+        let loaded = Self { path: path.into(), config };
+        loaded.validate()?;
+        Ok(loaded)
+    }
+
+    fn invalid(&self, setting: &'static str, problem: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid { path: self.path.clone(), setting, problem: problem.into() }
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let c = &self.config;
+        let check = |setting, result: Result<(), String>| result.map_err(|p| self.invalid(setting, p));
+        if let Some(problem) = proto::validate::identifier_problem(&c.robot_id) {
+            return Err(self.invalid("robot_id", problem));
+        }
+        check("control.rate_hz", range(c.control.rate_hz, 100.0, 1000.0))?;
+        check("control.stale_timeout_ms", range(c.control.stale_timeout_ms, 2.0, 1000.0))?;
+        check("control.state_rate_hz", range(c.control.state_rate_hz, 1.0, 1000.0))?;
+        if let Some(mode) = &c.zenoh.mode {
+            if !["router", "peer", "client"].contains(&mode.as_str()) {
+                return Err(self.invalid("zenoh.mode", format!("= {mode:?} is not router, peer or client")));
+            }
+        }
+        self.tool().map_err(|e| self.invalid("tool", e.to_string()))?;
+        self.guidance_settings().validate().map_err(|e| self.invalid("guidance", e.to_string()))?;
+        let q = c.registration.rotation_xyzw;
+        let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
+            return Err(self.invalid("registration.rotation_xyzw", format!("has norm {norm}, not a unit quaternion")));
+        }
+        if c.registration.translation_m.iter().any(|x| !x.is_finite() || x.abs() > 2.0) {
+            return Err(self.invalid("registration.translation_m", "must be finite and within 2 m of the base"));
+        }
+        for (setting, id) in [("field.patient_id", &c.field.patient_id), ("field.field_id", &c.field.field_id)] {
+            if let Some(problem) = proto::validate::identifier_problem(id) {
+                return Err(self.invalid(setting, problem));
+            }
+        }
+        if c.field.version == 0 {
+            return Err(self.invalid("field.version", "versions are numbered from 1"));
+        }
+        if c.field.trusted_keys.is_empty() {
+            return Err(self.invalid("field.trusted_keys", "is empty: no field could be verified (S4)"));
+        }
+        match &c.driver {
+            DriverSection::Simulated { initial_joints_rad } => {
+                if initial_joints_rad.iter().any(|x| !x.is_finite() || x.abs() > JOINT_LIMIT_RAD) {
+                    return Err(self.invalid("driver.initial_joints_rad", "must be finite and within +-2 pi"));
+                }
+            }
+        }
+        let h = &c.haptics;
+        check("haptics.force_per_m_s", range(h.force_per_m_s, 0.0, 1e4))?;
+        check("haptics.torque_per_rad_s", range(h.torque_per_rad_s, 0.0, 100.0))?;
+        check("haptics.max_force_n", range(h.max_force_n, 0.0, 20.0))?;
+        check("haptics.max_torque_nm", range(h.max_torque_nm, 0.0, 1.0))?;
+        check("haptics.smoothing_hz", range(h.smoothing_hz, 0.1, 100.0))?;
+        Ok(())
+    }
+
+    /// The Zenoh settings as the shared command-line block holds them.
+    pub fn zenoh_args(&self) -> ZenohArgs {
+        let z = &self.config.zenoh;
+        let mode = z.mode.as_deref().map(|m| match m {
+            "router" => ZenohMode::Router,
+            "client" => ZenohMode::Client,
+            _ => ZenohMode::Peer,
+        });
+        ZenohArgs {
+            config: z.config.clone(),
+            connect: z.connect.clone(),
+            listen: z.listen.clone(),
+            mode,
+            multicast_scouting: z.multicast_scouting,
+        }
+    }
+
+    pub fn tool(&self) -> Result<Tool, guidance::tool::ToolError> {
+        let t = &self.config.tool;
+        Tool::stick(t.length_m, t.radius_m, t.samples)
+    }
+
+    /// The guidance settings; the time limit is one control period.
+    pub fn guidance_settings(&self) -> GuidanceSettings {
+        let g = &self.config.guidance;
+        GuidanceSettings {
+            d_safe_m: g.d_safe_m,
+            eta_per_s: g.eta_per_s,
+            lambda: g.lambda,
+            mu_m2: g.mu_m2,
+            v_max_m_s: g.v_max_m_s,
+            w_max_rad_s: g.w_max_rad_s,
+            time_limit_s: self.period_s(),
+        }
+    }
+
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.config.control.rate_hz
+    }
+
+    pub fn stale_timeout_ns(&self) -> u64 {
+        (self.config.control.stale_timeout_ms * 1e6) as u64
+    }
+
+    pub fn registration(&self) -> Registration {
+        let [x, y, z, w] = self.config.registration.rotation_xyzw;
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+        let rotation: Matrix3<f64> = q.to_rotation_matrix().into_inner();
+        Registration { rotation, translation: Vector3::from(self.config.registration.translation_m) }
+    }
+
+    pub fn field_ref(&self) -> FieldRef {
+        let f = &self.config.field;
+        FieldRef { patient_id: f.patient_id.clone(), field_id: f.field_id.clone(), version: f.version }
+    }
+
+    /// Reads the trusted public keys.
+    pub fn trusted_keys(&self) -> Result<Vec<TrustedKey>, ConfigError> {
+        self.config
+            .field
+            .trusted_keys
+            .iter()
+            .map(|path| {
+                let text =
+                    std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.clone(), source })?;
+                proto::signing::verifying_key(&text)
+                    .map_err(|e| self.invalid("field.trusted_keys", format!("{}: {e}", path.display())))?;
+                let key_id = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned();
+                Ok(TrustedKey { key_id, public_key_hex: text.trim().to_owned() })
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const EXAMPLE: &str = r#"
+robot_id = "ur5e-1"
+[tool]
+length_m = 0.12
+radius_m = 0.003
+samples = 16
+[registration]
+translation_m = [0.3, -0.45, 0.35]
+rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
+[field]
+patient_id = "phantom"
+field_id = "airway"
+version = 1
+dir = "fields/phantom"
+trusted_keys = ["keys/store-a.pub"]
+[driver]
+kind = "simulated"
+initial_joints_rad = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0]
+"#;
+
+    #[test]
+    fn the_example_parses_with_defaults_and_resolves_paths() {
+        let loaded = LoadedConfig::parse(Path::new("/etc/telefield/follower.toml"), EXAMPLE).unwrap();
+        assert_eq!(loaded.config.control.rate_hz, 500.0);
+        assert_eq!(loaded.stale_timeout_ns(), 50_000_000);
+        assert_eq!(loaded.config.field.dir, Path::new("/etc/telefield/fields/phantom"));
+        assert_eq!(loaded.guidance_settings().time_limit_s, 0.002);
+        assert_eq!(loaded.field_ref().to_string(), "phantom/airway/v1");
+    }
+
+    #[test]
+    fn errors_name_the_setting() {
+        let bad_rate = EXAMPLE.replace("[tool]", "[control]\nrate_hz = 5000\n[tool]");
+        let err = LoadedConfig::parse(Path::new("f.toml"), &bad_rate).unwrap_err().to_string();
+        assert!(err.contains("control.rate_hz") && err.contains("5000"), "{err}");
+        let bad_quat = EXAMPLE.replace("[0.0, 0.0, 0.0, 1.0]", "[0.0, 0.0, 0.0, 2.0]");
+        let err = LoadedConfig::parse(Path::new("f.toml"), &bad_quat).unwrap_err().to_string();
+        assert!(err.contains("registration.rotation_xyzw"), "{err}");
+        let unknown = EXAMPLE.replace("samples = 16", "samples = 16\nsampels = 3");
+        let err = LoadedConfig::parse(Path::new("f.toml"), &unknown).unwrap_err().to_string();
+        assert!(err.contains("sampels"), "{err}");
+        let no_keys = EXAMPLE.replace("trusted_keys = [\"keys/store-a.pub\"]", "trusted_keys = []");
+        let err = LoadedConfig::parse(Path::new("f.toml"), &no_keys).unwrap_err().to_string();
+        assert!(err.contains("field.trusted_keys"), "{err}");
+    }
+}

@@ -1,0 +1,386 @@
+//! `follower-site run --config follower.toml`: the follower service, the thin shell
+//! around the control thread. It verifies the session's field (S4), opens Zenoh,
+//! turns received commands and engage queries into control inputs (decoded and
+//! validated on Zenoh's threads, handed over without blocking), publishes the state
+//! and haptic feedback at a steady rate, and records the session to MCAP. The control
+//! thread itself never touches the network or a file (S5).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use guidance::{GuidanceQp, Method};
+use proto::messages::{
+    EngageOutcome, EngageReply, EngageRequest, FollowerState, HapticFeedback, LeaderCommand, RefusalReason,
+};
+use proto::validate::wall_clock_ns;
+use proto::{keys, Validate, ValidationContext, ValidationLimits, Vector3 as WireVector};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::query::Query;
+use zenoh::Wait;
+
+use crate::config::{DriverSection, LoadedConfig};
+use crate::control_loop::{self, ControlInput, ControlLinks, SimulatedDriver, Snapshot};
+use crate::cycle::GuidedCycle;
+use crate::field::load_verified;
+use crate::kinematics::SimulatedArm;
+use crate::recording::{Recorder, SessionInfo};
+use crate::supervisor::{IncomingCommand, Supervisor};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// The service's config (see deploy/follower.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Stop after this many seconds (otherwise on SIGINT / SIGTERM).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+}
+
+/// What a run did, printed as JSON when it ends.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunSummary {
+    pub cycles: u64,
+    pub rate_hz: f64,
+    pub cycle_overruns: u64,
+    /// Control-cycle compute time (field query + QP + IK + driver), seconds.
+    pub compute_median_s: f64,
+    pub compute_p99_s: f64,
+    pub compute_max_s: f64,
+    /// The same over the cycles in which guidance ran.
+    pub guided_cycles: u64,
+    pub guided_median_s: f64,
+    pub guided_p99_s: f64,
+    pub guided_max_s: f64,
+    pub commands_accepted: u64,
+    pub commands_out_of_order: u64,
+    pub commands_invalid: u64,
+    pub stale_events: u64,
+    pub records_dropped: u64,
+    pub recording: Option<PathBuf>,
+    pub final_mode: proto::messages::Mode,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+type PendingQueries = Arc<Mutex<HashMap<u64, Query>>>;
+
+/// Runs the service until a signal or `args.duration_s`.
+pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
+    let loaded = LoadedConfig::read(&args.config)?;
+    let config = &loaded.config;
+    let config_text = std::fs::read_to_string(&args.config).unwrap_or_default();
+    let robot = config.robot_id.clone();
+    let field_ref = loaded.field_ref();
+
+    // S4: the field is verified before anything can engage; a field that fails is not
+    // loaded, the follower still starts (holding) and every engage says why.
+    let trusted = loaded.trusted_keys()?;
+    let verified = match load_verified(&config.field.dir, &field_ref, &trusted) {
+        Ok(v) => {
+            tracing::info!(field = %field_ref, key = %v.key_id, kind = ?v.manifest.model.kind, "field verified");
+            Some(v)
+        }
+        Err(e) => {
+            tracing::error!(field = %field_ref, error = %e, "field refused; holding, engage will be refused");
+            None
+        }
+    };
+    let mut supervisor = Supervisor::new(loaded.stale_timeout_ns());
+    let signed_by = verified.as_ref().map(|v| v.key_id.clone()).unwrap_or_default();
+    let field: Box<dyn neural_field::DistanceField> = match verified {
+        Some(v) => {
+            supervisor.load_verified_field(field_ref.clone()).map_err(anyhow::Error::msg)?;
+            Box::new(v.field)
+        }
+        None => Box::new(crate::field::NoField),
+    };
+
+    let tool = loaded.tool()?;
+    let (tool_length_m, tool_radius_m) = (tool.length_m, tool.radius_m);
+    let mut qp = GuidanceQp::rigid(tool, loaded.guidance_settings())?;
+    // The real-time loop never waits for the reference solver (it can take milliseconds).
+    qp.set_method(Method::DenseOnly);
+    let registration = loaded.registration();
+    let cycle = GuidedCycle { qp, registration, period_s: loaded.period_s() };
+    let mut driver: Box<dyn control_loop::RobotDriver> = match &config.driver {
+        DriverSection::Simulated { initial_joints_rad } => {
+            Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
+        }
+    };
+
+    let links = ControlLinks::new(1024).with_records(16_384);
+    let epoch_ns = wall_clock_ns();
+    let mut recorder = match &config.recording.dir {
+        Some(dir) => Some(Recorder::create(
+            dir,
+            &SessionInfo {
+                robot_id: &robot,
+                config_toml: &config_text,
+                field: &field_ref.to_string(),
+                field_dir: &config.field.dir,
+                signed_by: &signed_by,
+                registration,
+                tool_length_m,
+                tool_radius_m,
+                epoch_ns,
+            },
+        )?),
+        None => None,
+    };
+    if let Some(r) = &recorder {
+        tracing::info!(path = %r.path.display(), "recording");
+    }
+
+    let session = proto::net::open_session(&loaded.zenoh_args())?;
+    let limits = ValidationLimits::default();
+    let (command_tx, command_rx) = std::sync::mpsc::sync_channel::<(LeaderCommand, u64)>(4096);
+    let recording_commands = recorder.is_some();
+    let _subscriber = {
+        let limits = limits.clone();
+        let inputs = links.inputs.clone();
+        let robot = robot.clone();
+        session
+            .declare_subscriber(keys::command(&robot)?)
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                let ctx = ValidationContext::now(limits.clone());
+                let checked = proto::decode::<LeaderCommand>(&bytes)
+                    .map_err(|e| e.to_string())
+                    .and_then(|c| c.validate(&ctx).map_err(|e| e.to_string()))
+                    .and_then(|c| {
+                        if c.robot_id == robot {
+                            Ok(c)
+                        } else {
+                            Err(format!("command for robot `{}`", c.robot_id))
+                        }
+                    });
+                match checked {
+                    Ok(command) => {
+                        let _ = inputs.push(ControlInput::Command(IncomingCommand::from(&command)));
+                        if recording_commands {
+                            let _ = command_tx.try_send((command, ctx.now_ns));
+                        }
+                    }
+                    Err(error) => {
+                        tracing::warn!(%error, "command rejected");
+                        let _ = inputs.push(ControlInput::InvalidCommand);
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot subscribe to commands: {e}"))?
+    };
+    let pending: PendingQueries = Arc::default();
+    let _queryable = {
+        let inputs = links.inputs.clone();
+        let pending = pending.clone();
+        let robot = robot.clone();
+        session
+            .declare_queryable(keys::engage(&robot)?)
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let ctx = ValidationContext::now(limits.clone());
+                let request = proto::decode::<EngageRequest>(&bytes)
+                    .map_err(|e| e.to_string())
+                    .and_then(|r| r.validate(&ctx).map_err(|e| e.to_string()));
+                let refuse = |request_id, detail: String| {
+                    let outcome = EngageOutcome::Refused { reason: RefusalReason::InvalidRequest, detail };
+                    reply(&query, &robot, request_id, outcome);
+                };
+                match request {
+                    Ok(r) if r.robot_id != robot => refuse(r.request_id, format!("request for robot `{}`", r.robot_id)),
+                    Ok(r) => {
+                        tracing::info!(request = r.request_id, action = ?r.action, "engage request");
+                        let input = ControlInput::Engage { request_id: r.request_id, action: r.action };
+                        // Parked before the hand-off, so the answer always finds it.
+                        let mut parked = pending.lock().expect("pending queries");
+                        if inputs.push(input).is_err() {
+                            drop(parked);
+                            refuse(r.request_id, "the follower's input queue is full".into());
+                        } else {
+                            parked.insert(r.request_id, query);
+                        }
+                    }
+                    Err(detail) => refuse(0, detail),
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the engage queryable: {e}"))?
+    };
+    let state_publisher = session
+        .declare_publisher(keys::state(&robot)?)
+        .congestion_control(CongestionControl::Drop)
+        .priority(Priority::InteractiveHigh)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot declare the state publisher: {e}"))?;
+    let feedback_publisher = session
+        .declare_publisher(keys::feedback(&robot)?)
+        .congestion_control(CongestionControl::Drop)
+        .priority(Priority::RealTime)
+        .express(true)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
+
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, links.stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, links.stop.clone())?;
+
+    let control = {
+        let links = links.clone();
+        let haptics = config.haptics;
+        std::thread::Builder::new()
+            .name("control".into())
+            .spawn(move || control_loop::run(supervisor, cycle, field.as_ref(), driver.as_mut(), haptics, &links))?
+    };
+    tracing::info!(robot = %robot, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
+
+    let started = Instant::now();
+    let state_period = Duration::from_secs_f64(1.0 / config.control.state_rate_hz);
+    let mut next_state = started;
+    let mut state_seq = 0u64;
+    let mut newest: Option<Snapshot> = None;
+    let mut compute = Vec::new();
+    let mut guided = Vec::new();
+    let records = links.records.clone().expect("records queue");
+    let mut last_mode = None;
+    let rate_hz = config.control.rate_hz;
+    let state_field = (!signed_by.is_empty()).then(|| field_ref.clone());
+    loop {
+        let stop =
+            links.stop.load(Ordering::Relaxed) || args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d);
+        while let Some((request_id, outcome)) = links.replies.pop() {
+            if let Some(query) = pending.lock().expect("pending queries").remove(&request_id) {
+                tracing::info!(request = request_id, ?outcome, "engage answered");
+                reply(&query, &robot, request_id, outcome);
+            }
+        }
+        while let Ok((command, received_ns)) = command_rx.try_recv() {
+            if let Some(r) = &mut recorder {
+                r.command(&command, received_ns)?;
+            }
+        }
+        while let Some(snapshot) = records.pop() {
+            compute.push(snapshot.timings.total_s);
+            if snapshot.timings.qp_s > 0.0 {
+                guided.push(snapshot.timings.total_s);
+            }
+            if last_mode.as_ref() != Some(&snapshot.mode) {
+                tracing::info!(mode = ?snapshot.mode, cycle = snapshot.cycle, "mode");
+                last_mode = Some(snapshot.mode.clone());
+            }
+            if let Some(r) = &mut recorder {
+                r.cycle(&snapshot)?;
+            }
+            newest = Some(snapshot);
+        }
+        if let Some(r) = &mut recorder {
+            r.maybe_flush()?;
+        }
+        if let Some(s) = links.snapshot.pop() {
+            newest = Some(s);
+        }
+        if Instant::now() >= next_state {
+            next_state += state_period;
+            if let Some(s) = &newest {
+                state_seq += 1;
+                let state = follower_state(&robot, state_seq, s, state_field.clone());
+                publish(&state_publisher, &state);
+                let feedback = HapticFeedback {
+                    robot_id: robot.clone(),
+                    seq: state_seq,
+                    stamp_ns: state.stamp_ns,
+                    force_n: WireVector { x: s.force_n[0], y: s.force_n[1], z: s.force_n[2] },
+                    torque_nm: WireVector { x: s.torque_nm[0], y: s.torque_nm[1], z: s.torque_nm[2] },
+                };
+                publish(&feedback_publisher, &feedback);
+                if let Some(r) = &mut recorder {
+                    r.state(&state)?;
+                }
+            }
+        }
+        if stop {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    links.stop.store(true, Ordering::Relaxed);
+    let last = control.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+    while let Some(snapshot) = records.pop() {
+        compute.push(snapshot.timings.total_s);
+        if let Some(r) = &mut recorder {
+            r.cycle(&snapshot)?;
+        }
+    }
+    let recording = recorder.map(Recorder::finish).transpose()?;
+    let last = last.context("the control thread ran no cycle")?;
+    compute.sort_by(f64::total_cmp);
+    guided.sort_by(f64::total_cmp);
+    let c = last.counters;
+    Ok(RunSummary {
+        cycles: last.cycle,
+        rate_hz,
+        cycle_overruns: c.cycle_overruns,
+        compute_median_s: percentile(&compute, 0.5),
+        compute_p99_s: percentile(&compute, 0.99),
+        compute_max_s: compute.last().copied().unwrap_or(0.0),
+        guided_cycles: guided.len() as u64,
+        guided_median_s: percentile(&guided, 0.5),
+        guided_p99_s: percentile(&guided, 0.99),
+        guided_max_s: guided.last().copied().unwrap_or(0.0),
+        commands_accepted: c.commands_accepted,
+        commands_out_of_order: c.commands_out_of_order,
+        commands_invalid: c.commands_invalid,
+        stale_events: c.stale_events,
+        records_dropped: last.records_dropped,
+        recording,
+        final_mode: last.mode,
+    })
+}
+
+fn follower_state(robot: &str, seq: u64, s: &Snapshot, field: Option<proto::messages::FieldRef>) -> FollowerState {
+    FollowerState {
+        robot_id: robot.to_owned(),
+        seq,
+        stamp_ns: wall_clock_ns(),
+        mode: s.mode.clone(),
+        last_applied_seq: s.last_applied_seq,
+        commanded: s.commanded,
+        corrected: s.corrected,
+        actual: s.actual,
+        min_clearance_m: s.min_clearance_m,
+        field,
+        timings: s.timings,
+        counters: s.counters,
+    }
+}
+
+fn publish<M: proto::WireMessage>(publisher: &zenoh::pubsub::Publisher<'_>, message: &M) {
+    match proto::encode(message) {
+        Ok(bytes) => {
+            if let Err(e) = publisher.put(bytes).wait() {
+                tracing::warn!(error = %e, "publish failed");
+            }
+        }
+        Err(e) => tracing::error!(error = %e, "cannot encode {}", M::NAME),
+    }
+}
+
+fn reply(query: &Query, robot: &str, request_id: u64, outcome: EngageOutcome) {
+    let message = EngageReply { robot_id: robot.to_owned(), request_id, stamp_ns: wall_clock_ns(), outcome };
+    match proto::encode(&message) {
+        Ok(bytes) => {
+            if let Err(e) = query.reply(query.key_expr().clone(), bytes).wait() {
+                tracing::warn!(error = %e, "engage reply failed");
+            }
+        }
+        Err(e) => tracing::error!(error = %e, "cannot encode the engage reply"),
+    }
+}

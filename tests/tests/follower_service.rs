@@ -1,0 +1,294 @@
+//! The follower service as a separate process (`follower-site run --config ..`) with a
+//! field built from the phantom and signed here, driven over a real Zenoh session the
+//! way the leader drives it: it starts holding (S1), refuses a field it was not given
+//! (S4), engages with a fresh command and the dead-man pressed, follows, publishes its
+//! state and haptic feedback, and holds by itself when the commands stop (S2). Then it
+//! is killed with SIGKILL, its MCAP recording reads back up to the last flushed chunk,
+//! and re-running the guidance on the recording gives bit-identical joint speeds.
+//! A second run refuses to engage with a tampered field. Every wait is bounded.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ct_volume::mask::MaskSettings;
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_site::cycle::{GuidedCycle, Registration};
+use follower_site::kinematics::{solve_pose, Pose};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use neural_field::artifact::ModelInfo;
+use neural_field::{AnyField, GridField, SdfVolume};
+use proto::keys;
+use proto::messages::{
+    Buttons, EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback,
+    HoldReason, LeaderCommand, Mode, RefusalReason,
+};
+use proto::validate::wall_clock_ns as now_ns;
+use tests::{binary, free_port, session_connecting_to, Process};
+use zenoh::Wait;
+
+const TOOL: (f64, f64, usize) = (0.04, 0.002, 8);
+
+fn registration() -> Registration {
+    Registration { rotation: Matrix3::identity(), translation: Vector3::new(0.3, -0.45, 0.35) }
+}
+
+/// The flange outside the phantom's face, the tool pointing posteriorly (patient -y).
+fn start_pose() -> Pose {
+    let down_y = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2);
+    registration().to_base(&Pose {
+        rotation: down_y.to_rotation_matrix().into_inner(),
+        translation: Vector3::new(0.0, 0.16, -0.04),
+    })
+}
+
+fn field_ref() -> FieldRef {
+    FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 }
+}
+
+/// Builds and signs the phantom's grid field in `dir/field`, with its key in `dir/keys`.
+fn signed_field(dir: &Path) -> GridField {
+    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
+    let field = AnyField::Grid(GridField::new(volume.clone()));
+    let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: None };
+    neural_field::save_model(&dir.join("field"), &field, &info).unwrap();
+    let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
+    field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
+    GridField::new(volume)
+}
+
+fn write_config(dir: &Path, endpoint: &str, q0: &[f64; 6]) -> std::path::PathBuf {
+    let t = registration().translation;
+    let text = format!(
+        r#"robot_id = "ur5e-test"
+[zenoh]
+mode = "peer"
+listen = ["{endpoint}"]
+[control]
+rate_hz = 500
+# Generous, so a loaded test machine pausing the command thread is not a lost link.
+stale_timeout_ms = 250
+state_rate_hz = 50
+[tool]
+length_m = {}
+radius_m = {}
+samples = {}
+[guidance]
+d_safe_m = 0.003
+[registration]
+translation_m = [{}, {}, {}]
+rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
+[field]
+patient_id = "phantom"
+field_id = "airway"
+version = 1
+dir = "field"
+trusted_keys = ["keys/store-a.pub"]
+[driver]
+kind = "simulated"
+initial_joints_rad = {q0:?}
+[recording]
+dir = "recordings"
+"#,
+        TOOL.0, TOOL.1, TOOL.2, t.x, t.y, t.z
+    );
+    let path = dir.join("follower.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn wire(pose: &Pose) -> proto::Pose {
+    follower_site::control_loop::wire_pose(pose)
+}
+
+/// Waits up to 10 s for a state that satisfies `done`.
+fn wait_state(
+    states: &std::sync::mpsc::Receiver<FollowerState>,
+    what: &str,
+    done: impl Fn(&FollowerState) -> bool,
+) -> FollowerState {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut last = None;
+    while Instant::now() < deadline {
+        if let Ok(s) = states.recv_timeout(Duration::from_millis(100)) {
+            if done(&s) {
+                return s;
+            }
+            last = Some(s);
+        }
+    }
+    panic!("no state where {what} within 10 s; last {last:?}");
+}
+
+fn engage(session: &zenoh::Session, robot: &str, request_id: u64, action: EngageAction) -> EngageOutcome {
+    let request = EngageRequest { robot_id: robot.into(), request_id, stamp_ns: now_ns(), action };
+    let replies = session
+        .get(keys::engage(robot).unwrap())
+        .payload(proto::encode(&request).unwrap())
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .unwrap();
+    let reply = replies.recv_timeout(Duration::from_secs(6)).unwrap().expect("a reply in time");
+    let bytes = reply.result().expect("an ok reply").payload().to_bytes();
+    let reply: EngageReply = proto::decode(&bytes).unwrap();
+    assert_eq!(reply.request_id, request_id);
+    reply.outcome
+}
+
+/// Publishes commands at ~500 Hz towards `goal` until `stop` is set.
+fn command_stream(
+    session: zenoh::Session,
+    robot: String,
+    start: Pose,
+    goal: Pose,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<u64> {
+    std::thread::spawn(move || {
+        let publisher = session.declare_publisher(keys::command(&robot).unwrap()).wait().unwrap();
+        let mut seq = 0;
+        let began = Instant::now();
+        // Bounded: at most 60 s of commands even if the test forgets to stop it.
+        while !stop.load(Ordering::Relaxed) && began.elapsed() < Duration::from_secs(60) {
+            seq += 1;
+            let s = (began.elapsed().as_secs_f64() / 2.0).min(1.0);
+            let target = Pose { translation: start.translation.lerp(&goal.translation, s), ..start };
+            let command = LeaderCommand {
+                robot_id: robot.clone(),
+                seq,
+                stamp_ns: now_ns(),
+                target: wire(&target),
+                gripper_rad: 0.0,
+                buttons: Buttons { engage: true, clutch: false, dead_man: true },
+                link_rtt_s: None,
+            };
+            publisher.put(proto::encode(&command).unwrap()).wait().unwrap();
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        seq
+    })
+}
+
+#[test]
+fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recording_replays() {
+    let dir = tempfile::tempdir().unwrap();
+    let truth = signed_field(dir.path());
+    let start = start_pose();
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start, 500).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let config = write_config(dir.path(), &endpoint, &q0);
+    let follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
+
+    let session = session_connecting_to(&endpoint).unwrap();
+    let (state_tx, states) = std::sync::mpsc::channel();
+    let _state_sub = session
+        .declare_subscriber(keys::state("ur5e-test").unwrap())
+        .callback(move |s| {
+            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    let (feedback_tx, feedback) = std::sync::mpsc::channel();
+    let _feedback_sub = session
+        .declare_subscriber(keys::feedback("ur5e-test").unwrap())
+        .callback(move |s| {
+            let _ = feedback_tx.send(proto::decode::<HapticFeedback>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+
+    // S1: holding at start, with the verified field loaded.
+    let first = wait_state(&states, "the follower reports", |_| true);
+    assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
+    assert_eq!(first.field, Some(field_ref()));
+    // Nothing to follow yet: engage is refused.
+    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() });
+    assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::NoFreshCommand, .. }), "{outcome:?}");
+
+    let goal = Pose { translation: start.translation + Vector3::new(0.02, 0.0, 0.0), ..start };
+    let stop = Arc::new(AtomicBool::new(false));
+    let stream = command_stream(session.clone(), "ur5e-test".into(), start, goal, stop.clone());
+    wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
+    // S4: a field other than the session's is refused.
+    let other = FieldRef { version: 2, ..field_ref() };
+    let outcome = engage(&session, "ur5e-test", 2, EngageAction::Engage { field: other });
+    assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, .. }), "{outcome:?}");
+    assert_eq!(engage(&session, "ur5e-test", 3, EngageAction::Engage { field: field_ref() }), EngageOutcome::Engaged);
+
+    let moved = wait_state(&states, "the flange has moved 1 cm towards the goal", |s| {
+        (s.actual.position.x - start.translation.x) > 0.01
+    });
+    assert!(matches!(moved.mode, Mode::Engaged | Mode::Guided { .. }), "{:?}", moved.mode);
+    assert!(moved.min_clearance_m.is_some_and(|c| c > 0.0));
+    let haptic = feedback.recv_timeout(Duration::from_secs(5)).expect("haptic feedback is published");
+    assert!((haptic.force_n.x.powi(2) + haptic.force_n.y.powi(2) + haptic.force_n.z.powi(2)).sqrt() <= 20.0);
+
+    // S2: the commands stop; the follower holds by itself and stays still.
+    stop.store(true, Ordering::Relaxed);
+    let sent = stream.join().unwrap();
+    let held = wait_state(&states, "the follower holds on stale commands", |s| {
+        s.mode == Mode::Hold { reason: HoldReason::StaleCommands }
+    });
+    assert!(held.counters.stale_events >= 1);
+    assert!(held.counters.commands_accepted <= sent);
+    let still = wait_state(&states, "a later state", |s| s.seq > held.seq + 5);
+    assert_eq!(still.actual, held.actual, "no motion while holding");
+
+    // Killed without warning, the recording still reads back and replays exactly.
+    // Wait past one flush interval so the held cycles are on disk.
+    std::thread::sleep(follower_site::recording::FLUSH_EVERY * 2);
+    drop(follower);
+    let recording = std::fs::read_dir(dir.path().join("recordings")).unwrap().next().unwrap().unwrap().path();
+    let bytes = std::fs::read(&recording).unwrap();
+    let (cycles, metadata) = follower_site::recording::read_cycles(&bytes).unwrap();
+    assert_eq!(metadata.get("field").map(String::as_str), Some("phantom/airway/v1"));
+    assert!(cycles.len() > 500, "{} cycles recorded", cycles.len());
+    assert!(cycles.windows(2).all(|w| w[1].cycle == w[0].cycle + 1), "no cycle is missing");
+    assert!(cycles.iter().any(|c| c.mode == Mode::Hold { reason: HoldReason::StaleCommands }));
+
+    let settings = guidance::GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
+    let mut qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap(), settings).unwrap();
+    qp.set_method(guidance::Method::DenseOnly);
+    let mut cycle = GuidedCycle { qp, registration: registration(), period_s: 0.002 };
+    let report = follower_site::recording::replay(&cycles, &truth, &mut cycle);
+    assert!(report.cycles_replayed > 100, "{report:?}");
+    assert_eq!(report.differences, 0, "{report:?}");
+}
+
+#[test]
+fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    // One byte of the weights changed after signing.
+    let weights = dir.path().join("field/weights.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&weights, bytes).unwrap();
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let config = write_config(dir.path(), &endpoint, &q0);
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
+    let session = session_connecting_to(&endpoint).unwrap();
+    let (state_tx, states) = std::sync::mpsc::channel();
+    let _sub = session
+        .declare_subscriber(keys::state("ur5e-test").unwrap())
+        .callback(move |s| {
+            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    let first = wait_state(&states, "the follower reports", |_| true);
+    assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
+    assert_eq!(first.field, None, "a tampered field is not loaded");
+    let stop = Arc::new(AtomicBool::new(false));
+    let stream = command_stream(session.clone(), "ur5e-test".into(), start_pose(), start_pose(), stop.clone());
+    wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
+    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() });
+    stop.store(true, Ordering::Relaxed);
+    stream.join().unwrap();
+    assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, .. }), "{outcome:?}");
+}
