@@ -132,6 +132,8 @@ pub struct FieldSection {
 pub enum DriverSection {
     /// The simulated UR5e, starting at these joint positions.
     Simulated { initial_joints_rad: Joints },
+    /// A UR5e (or `follower-site sim-ur5e`) over RTDE, running deploy/telefield.urscript.
+    Rtde { address: String },
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -264,6 +266,11 @@ impl LoadedConfig {
                     return Err(self.invalid("driver.initial_joints_rad", "must be finite and within +-2 pi"));
                 }
             }
+            DriverSection::Rtde { address } => {
+                if address.rsplit_once(':').and_then(|(_, port)| port.parse::<u16>().ok()).is_none() {
+                    return Err(self.invalid("driver.address", format!("= {address:?} is not HOST:PORT")));
+                }
+            }
         }
         let h = &c.haptics;
         check("haptics.force_per_m_s", range(h.force_per_m_s, 0.0, 1e4))?;
@@ -380,6 +387,16 @@ initial_joints_rad = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0]
         assert_eq!(loaded.config.field.dir, Path::new("/etc/telefield/fields/phantom"));
         assert_eq!(loaded.guidance_settings().time_limit_s, 0.002);
         assert_eq!(loaded.field_ref().to_string(), "phantom/airway/v1");
+    }
+
+    #[test]
+    fn the_documented_deploy_example_is_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
+        let loaded = LoadedConfig::read(&path).unwrap();
+        assert_eq!(loaded.config.robot_id, "ur5e-1");
+        assert_eq!(loaded.tool().unwrap().samples.len(), 32);
+        assert!(loaded.config.zenoh.config.as_ref().unwrap().ends_with("zenoh/site-client.json5"));
+        loaded.zenoh_args().zenoh_config().unwrap();
     }
 
     #[test]

@@ -22,6 +22,8 @@ enum Command {
     Study(follower_site::study::StudyArgs),
     /// The follower service: guided control of the UR5e from the leader's commands.
     Run(follower_site::service::RunArgs),
+    /// The simulated UR5e as an RTDE server (what the RTDE driver and ur_rtde talk to).
+    SimUr5e(follower_site::sim_ur5e::SimArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -37,6 +39,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(args) => follower_site::service::run(args).map(|summary| {
             println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
         }),
+        Command::SimUr5e(args) => follower_site::sim_ur5e::run(args),
         Command::Study(args) => follower_site::study::run(args).map(|path| println!("wrote    {}", path.display())),
     };
     match result {

@@ -115,6 +115,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         DriverSection::Simulated { initial_joints_rad } => {
             Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
         }
+        DriverSection::Rtde { address } => {
+            Box::new(crate::rtde_driver::RtdeDriver::connect(address, Duration::from_secs(5))?)
+        }
     };
 
     let links = ControlLinks::new(1024).with_records(16_384);

@@ -1,0 +1,99 @@
+//! The RTDE driver against the simulated UR5e's RTDE server, over real TCP on loopback:
+//! it sets up its recipes, reads the simulator's joints and TCP pose, moves the arm with
+//! joint speeds, the controller program's watchdog stops the arm when setpoints stop,
+//! and the driver reconnects (re-sending its recipes) after the server restarts.
+//! Every wait is bounded.
+
+use std::net::TcpListener;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use follower_site::control_loop::RobotDriver;
+use follower_site::kinematics::forward;
+use follower_site::rtde_driver::RtdeDriver;
+use follower_site::sim_ur5e::{rotation_vector, serve, SimController};
+
+const Q0: [f64; 6] = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+
+struct Server {
+    controller: Arc<Mutex<SimController>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Server {
+    fn start(listener: TcpListener, q: [f64; 6]) -> Self {
+        let controller = Arc::new(Mutex::new(SimController::new(q)));
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let (c, s) = (controller.clone(), stop.clone());
+            std::thread::spawn(move || serve(listener, c, s).unwrap())
+        };
+        Self { controller, stop, thread: Some(thread) }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        let _ = self.thread.take().unwrap().join();
+    }
+}
+
+/// Runs `f` every 2 ms until it returns true or 5 s pass.
+fn within_5s(mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    false
+}
+
+#[test]
+fn the_driver_reads_moves_is_stopped_by_the_watchdog_and_reconnects() {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap().to_string();
+    let server = Server::start(listener, Q0);
+    let mut driver = RtdeDriver::connect(&address, Duration::from_secs(5)).unwrap();
+
+    // The state matches the simulator's: joints, and the TCP pose as UR reports it.
+    let state = driver.state().unwrap();
+    assert_eq!(state.q, Q0);
+    let flange = forward(&Q0);
+    let r = rotation_vector(&flange.rotation);
+    let expected = [flange.translation.x, flange.translation.y, flange.translation.z, r.x, r.y, r.z];
+    assert!(state.tcp_pose.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-12), "{:?}", state.tcp_pose);
+    assert_eq!(driver.joints().unwrap(), Q0);
+
+    // Joint speeds move the arm.
+    let qd = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert!(within_5s(|| {
+        driver.command(&qd, 0.002).unwrap();
+        driver.joints().unwrap()[0] > 0.02
+    }));
+    // Setpoints stop: the program's watchdog stops the arm on its own.
+    assert!(within_5s(|| driver.state().unwrap().program_watchdog));
+    let stopped = server.controller.lock().unwrap().arm.q;
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(server.controller.lock().unwrap().arm.q, stopped, "no motion after the watchdog");
+
+    // The controller restarts on the same port: the driver reports the gap, then
+    // reconnects and sets up again by itself.
+    drop(server);
+    let listener = {
+        let mut bound = None;
+        assert!(within_5s(|| {
+            bound = TcpListener::bind(&address).ok();
+            bound.is_some()
+        }));
+        bound.unwrap()
+    };
+    assert!(within_5s(|| driver.joints().is_err()), "a lost link is reported");
+    let _server = Server::start(listener, stopped);
+    assert!(within_5s(|| driver.joints().is_ok_and(|q| q == stopped)));
+    assert!(driver.connections.load(Ordering::Relaxed) >= 2);
+}
