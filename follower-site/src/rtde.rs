@@ -167,6 +167,8 @@ impl Package {
         let text = |b: &[u8]| String::from_utf8(b.to_vec()).map_err(|_| RtdeError::Text(kind as char));
         let list = |b: &[u8]| -> Result<Vec<String>, RtdeError> {
             let s = text(b)?;
+            // ur_rtde ends its variable list with a comma; the controller ignores it.
+            let s = s.strip_suffix(',').unwrap_or(&s);
             Ok(if s.is_empty() { Vec::new() } else { s.split(',').map(str::to_string).collect() })
         };
         use Direction::*;
@@ -382,6 +384,15 @@ pub fn decode_values(types: &[DataType], payload: &[u8], out: &mut Vec<Value>) -
 mod tests {
     use super::*;
     use Direction::*;
+
+    #[test]
+    fn a_trailing_comma_in_a_variable_list_is_ignored_as_the_controller_does() {
+        let mut bytes = Package::SetupInputs { variables: vec!["input_int_register_24".into()] }.encode();
+        bytes.push(b',');
+        bytes[1] += 1;
+        let decoded = Package::decode(&bytes, ToController).unwrap();
+        assert_eq!(decoded, Package::SetupInputs { variables: vec!["input_int_register_24".into()] });
+    }
 
     #[test]
     fn a_version_request_is_the_five_bytes_every_client_sends() {

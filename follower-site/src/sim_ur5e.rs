@@ -234,6 +234,10 @@ fn next_package(buffer: &mut Vec<u8>) -> std::io::Result<Option<Vec<u8>>> {
 fn setup_reply(names: &[String], lookup: fn(&str) -> Option<DataType>, recipe_id: u8) -> (Package, Option<Recipe>) {
     let types: Vec<Option<DataType>> = names.iter().map(|n| lookup(n)).collect();
     let words = types.iter().map(|t| t.map_or("NOT_FOUND".to_string(), |t| t.name().to_string())).collect();
+    let missing: Vec<&String> = names.iter().zip(&types).filter(|(_, t)| t.is_none()).map(|(n, _)| n).collect();
+    if !missing.is_empty() {
+        tracing::warn!(?missing, "recipe asks for variables this controller does not have");
+    }
     if types.iter().all(Option::is_some) && !names.is_empty() {
         let recipe = Recipe { names: names.to_vec(), types: types.into_iter().flatten().collect() };
         (Package::SetupReply { recipe_id, types: words }, Some(recipe))
@@ -283,6 +287,12 @@ fn client(mut stream: TcpStream, controller: &Mutex<SimController>, stop: &Atomi
                     if !(1.0..=500.0).contains(&frequency_hz) {
                         Some(Package::SetupReply { recipe_id: 0, types: vec![] }.encode_reply_to(kind))
                     } else {
+                        tracing::info!(
+                            variables = variables.len(),
+                            frequency_hz,
+                            accepted = recipe.is_some(),
+                            "output recipe"
+                        );
                         output = recipe.map(|r| (r, frequency_hz));
                         Some(reply.encode_reply_to(kind))
                     }
@@ -441,5 +451,24 @@ mod tests {
         assert!((Vector3::new(p[0], p[1], p[2]) - f.translation).norm() < 1e-12);
         let r = nalgebra::Rotation3::from_scaled_axis(Vector3::new(p[3], p[4], p[5]));
         assert!((r.matrix() - f.rotation).norm() < 1e-9);
+    }
+}
+
+#[cfg(test)]
+mod urscript {
+    /// The shipped controller program and the simulator implement one register
+    /// protocol and one watchdog time.
+    #[test]
+    fn the_shipped_urscript_uses_the_simulators_registers_and_watchdog() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/telefield.urscript");
+        let script = std::fs::read_to_string(path).unwrap();
+        assert!(script.contains(&format!("WATCHDOG_S = {}", super::WATCHDOG_S)));
+        assert!(script.contains("read_input_integer_register(24)"));
+        assert!(script.contains("read_input_integer_register(25) == 1"));
+        for r in 24..30 {
+            assert!(script.contains(&format!("read_input_float_register({r})")), "register {r}");
+        }
+        assert!(script.contains("write_output_integer_register(24, last)"));
+        assert!(script.contains("write_output_integer_register(25, 1)"));
     }
 }
