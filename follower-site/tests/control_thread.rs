@@ -42,8 +42,17 @@ fn wait_for(links: &ControlLinks, done: impl Fn(&Snapshot) -> bool) -> Snapshot 
     panic!("condition not reached; last snapshot {last:?}");
 }
 
-#[test]
-fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_stop() {
+struct Fixture {
+    field: GridField,
+    supervisor: Supervisor,
+    cycle: GuidedCycle,
+    q0: [f64; 6],
+    start: Pose,
+    goal: Pose,
+    field_ref: FieldRef,
+}
+
+fn fixture() -> Fixture {
     let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
     let field = GridField::new(volume);
@@ -66,6 +75,44 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     let mut qp = GuidanceQp::rigid(Tool::stick(0.04, 0.002, 8).unwrap(), settings).unwrap();
     qp.set_method(guidance::Method::DenseOnly);
     let cycle = GuidedCycle { qp, registration, period_s: 0.002 };
+    Fixture { field, supervisor, cycle, q0, start, goal, field_ref }
+}
+
+#[test]
+fn s5_with_the_network_side_stalled_the_loop_runs_on_and_holds_by_itself() {
+    let Fixture { field, supervisor, cycle, q0, goal, field_ref, .. } = fixture();
+    // A recorder queue nobody drains and a snapshot slot nobody reads: the network side
+    // has stalled completely after handing over one command and an engage.
+    let links = ControlLinks::new(16).with_records(64);
+    links.inputs.push(ControlInput::Command(IncomingCommand { seq: 1, target: wire(&goal), dead_man: true })).unwrap();
+    links
+        .inputs
+        .push(ControlInput::Engage { request_id: 1, action: EngageAction::Engage { field: field_ref } })
+        .unwrap();
+    let thread_links = links.clone();
+    let control = std::thread::spawn(move || {
+        let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
+        run(supervisor, cycle, &field, &mut driver, Default::default(), &thread_links)
+    });
+    // Bounded: the watchdog (250 ms) must fire long before 5 s of cycles.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while links.records.as_ref().unwrap().len() < 64 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(600));
+    links.stop.store(true, Ordering::Relaxed);
+    let last = control.join().unwrap().unwrap();
+    assert_eq!(last.mode, Mode::Hold { reason: HoldReason::StaleCommands }, "held with nobody listening");
+    assert!(last.records_dropped > 0, "the full recorder queue was skipped, not waited on");
+    // Every cycle was either recorded or counted as dropped; a snapshot counts the
+    // drops before its own, and the last one was dropped too.
+    assert_eq!(last.cycle, 64 + last.records_dropped + 1);
+    assert_eq!(links.replies.pop().map(|r| r.1), Some(EngageOutcome::Engaged));
+}
+
+#[test]
+fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_stop() {
+    let Fixture { field, supervisor, cycle, q0, start, goal, field_ref } = fixture();
     let links = ControlLinks::new(1024);
 
     let thread_links = links.clone();
