@@ -60,6 +60,10 @@ fn signed_field(dir: &Path) -> GridField {
 }
 
 fn write_config(dir: &Path, endpoint: &str, q0: &[f64; 6]) -> std::path::PathBuf {
+    write_config_with_driver(dir, endpoint, &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"))
+}
+
+fn write_config_with_driver(dir: &Path, endpoint: &str, driver: &str) -> std::path::PathBuf {
     let t = registration().translation;
     let text = format!(
         r#"robot_id = "ur5e-test"
@@ -87,8 +91,7 @@ version = 1
 dir = "field"
 trusted_keys = ["keys/store-a.pub"]
 [driver]
-kind = "simulated"
-initial_joints_rad = {q0:?}
+{driver}
 [recording]
 dir = "recordings"
 "#,
@@ -291,4 +294,48 @@ fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
     assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, .. }), "{outcome:?}");
+}
+
+#[test]
+fn the_service_drives_the_simulated_ur5e_over_rtde() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let start = start_pose();
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start, 500).unwrap();
+    let rtde = format!("127.0.0.1:{}", free_port());
+    let joints = q0.iter().map(|q| q.to_string()).collect::<Vec<_>>().join(",");
+    let sim = Process::start(
+        &binary("follower-site").unwrap(),
+        &["sim-ur5e", "--rtde", &rtde, &format!("--initial-joints={joints}")],
+    )
+    .unwrap();
+    sim.next_line(Duration::from_secs(10)).expect("the simulator reports its address");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let config = write_config_with_driver(dir.path(), &endpoint, &format!("kind = \"rtde\"\naddress = \"{rtde}\""));
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
+    let session = session_connecting_to(&endpoint).unwrap();
+    let (state_tx, states) = std::sync::mpsc::channel();
+    let _sub = session
+        .declare_subscriber(keys::state("ur5e-test").unwrap())
+        .callback(move |s| {
+            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    let first = wait_state(&states, "the follower reports", |_| true);
+    assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
+    // The follower's measured pose is the simulator's, read over RTDE.
+    assert!((first.actual.position.x - start.translation.x).abs() < 1e-6, "{:?}", first.actual);
+    let goal = Pose { translation: start.translation + Vector3::new(0.02, 0.0, 0.0), ..start };
+    let stop = Arc::new(AtomicBool::new(false));
+    let stream = command_stream(session.clone(), "ur5e-test".into(), start, goal, stop.clone());
+    wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
+    assert_eq!(engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() }), EngageOutcome::Engaged);
+    wait_state(&states, "the arm has moved 1 cm over RTDE", |s| (s.actual.position.x - start.translation.x) > 0.01);
+    stop.store(true, Ordering::Relaxed);
+    stream.join().unwrap();
+    wait_state(&states, "the follower holds on stale commands", |s| {
+        s.mode == Mode::Hold { reason: HoldReason::StaleCommands }
+    });
 }
