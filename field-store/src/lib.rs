@@ -6,3 +6,4 @@ pub mod keys;
 pub mod model;
 pub mod picture;
 pub mod sdf;
+pub mod serve;

@@ -23,6 +23,8 @@ use neural_field::SdfVolume;
 #[derive(Parser)]
 #[command(version, about = "Telefield field store: patient field models and the scan-to-field pipeline")]
 struct Cli {
+    #[command(flatten)]
+    zenoh: proto::net::ZenohArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -43,6 +45,15 @@ enum Command {
     Keygen(KeygenArgs),
     /// Sign a model folder's manifest (its payloads are checked first).
     Sign(SignArgs),
+    /// Answer manifest and payload queries over Zenoh for the models in a folder.
+    Serve(ServeArgs),
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Folder holding model folders (manifest.json beside the payloads), at any depth.
+    #[arg(long)]
+    models: PathBuf,
 }
 
 #[derive(clap::Args)]
@@ -207,7 +218,9 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
-    let result = match Cli::parse().command {
+    let cli = Cli::parse();
+    let zenoh = cli.zenoh;
+    let result = match cli.command {
         Command::Sdf(args) => sdf(args),
         Command::Phantom(args) => phantom(args),
         Command::Train(args) => train(args),
@@ -218,6 +231,7 @@ fn main() -> ExitCode {
             println!("public   {}", public.display());
         }),
         Command::Sign(args) => sign(args),
+        Command::Serve(args) => serve(&zenoh, args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -226,6 +240,21 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+fn serve(zenoh: &proto::net::ZenohArgs, args: ServeArgs) -> anyhow::Result<()> {
+    let catalogue = field_store::serve::Catalogue::scan(&args.models)?;
+    anyhow::ensure!(!catalogue.is_empty(), "no intact model folder below {}", args.models.display());
+    let session = proto::net::open_session(zenoh)?;
+    let _queryables = field_store::serve::declare(&session, catalogue.clone())?;
+    println!("serving  {} field versions", catalogue.len());
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(())
 }
 
 fn sign(args: SignArgs) -> anyhow::Result<()> {

@@ -120,11 +120,27 @@ pub struct FieldSection {
     pub field_id: String,
     pub version: u64,
     /// A model folder (manifest.json beside weights.safetensors), relative to the
-    /// config file, e.g. one exported from the field store.
+    /// config file, e.g. one exported from the field store. With `fetch_from_store`
+    /// it is where the fetched copy is kept.
     pub dir: PathBuf,
+    /// Fetch the field from a field store over Zenoh at start (into `dir`); if no
+    /// store answers, a verified copy already in `dir` is used.
+    #[serde(default)]
+    pub fetch_from_store: bool,
+    /// How long a fetch may wait for the store's answers, seconds.
+    #[serde(default = "default_fetch_timeout_s")]
+    pub fetch_timeout_s: f64,
     /// Public key files (`NAME.pub`, one line of hex) of the stores trusted to sign
     /// fields, relative to the config file; the key id is the file's name.
     pub trusted_keys: Vec<PathBuf>,
+}
+
+fn default_state_timeout_ms() -> f64 {
+    crate::rtde_driver::DEFAULT_STATE_TIMEOUT.as_secs_f64() * 1e3
+}
+
+fn default_fetch_timeout_s() -> f64 {
+    30.0
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -133,7 +149,13 @@ pub enum DriverSection {
     /// The simulated UR5e, starting at these joint positions.
     Simulated { initial_joints_rad: Joints },
     /// A UR5e (or `follower-site sim-ur5e`) over RTDE, running deploy/telefield.urscript.
-    Rtde { address: String },
+    Rtde {
+        address: String,
+        /// How old the newest robot state may be before the link counts as lost (a
+        /// fault), milliseconds.
+        #[serde(default = "default_state_timeout_ms")]
+        state_timeout_ms: f64,
+    },
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -257,6 +279,7 @@ impl LoadedConfig {
         if c.field.version == 0 {
             return Err(self.invalid("field.version", "versions are numbered from 1"));
         }
+        check("field.fetch_timeout_s", range(c.field.fetch_timeout_s, 0.1, 600.0))?;
         if c.field.trusted_keys.is_empty() {
             return Err(self.invalid("field.trusted_keys", "is empty: no field could be verified (S4)"));
         }
@@ -266,7 +289,8 @@ impl LoadedConfig {
                     return Err(self.invalid("driver.initial_joints_rad", "must be finite and within +-2 pi"));
                 }
             }
-            DriverSection::Rtde { address } => {
+            DriverSection::Rtde { address, state_timeout_ms } => {
+                check("driver.state_timeout_ms", range(*state_timeout_ms, 4.0, 1000.0))?;
                 if address.rsplit_once(':').and_then(|(_, port)| port.parse::<u16>().ok()).is_none() {
                     return Err(self.invalid("driver.address", format!("= {address:?} is not HOST:PORT")));
                 }

@@ -6,6 +6,7 @@
 pub mod config;
 pub mod control_loop;
 pub mod cycle;
+pub mod fetch;
 pub mod field;
 pub mod haptics;
 pub mod kinematics;

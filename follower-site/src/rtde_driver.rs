@@ -9,8 +9,9 @@
 //! back. When the link drops it reconnects and sends the recipes again.
 //!
 //! The control thread never touches the socket: state and setpoints cross through
-//! one-slot lock-free queues. A state older than [`STATE_TIMEOUT`], or a robot that is
-//! not running in normal safety mode, is an error the control loop turns into a fault.
+//! one-slot lock-free queues. A state older than the state timeout (default
+//! [`DEFAULT_STATE_TIMEOUT`]), or a robot that is not running in normal safety mode, is
+//! an error the control loop turns into a fault.
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
@@ -24,8 +25,10 @@ use crate::control_loop::RobotDriver;
 use crate::kinematics::Joints;
 use crate::rtde::{self, DataType, Direction, Package, Value};
 
-/// The newest state may be this old before the driver reports the link lost.
-pub const STATE_TIMEOUT: Duration = Duration::from_millis(20);
+/// The newest state may be this old before the driver reports the link lost (25
+/// missed packages at 500 Hz; the controller program's own watchdog stops the arm after
+/// 20 ms without setpoints whatever this side does).
+pub const DEFAULT_STATE_TIMEOUT: Duration = Duration::from_millis(50);
 const OUTPUTS: [&str; 8] = [
     "timestamp",
     "actual_q",
@@ -81,13 +84,14 @@ pub struct RtdeDriver {
     pub connections: Arc<AtomicU64>,
     last: Option<RobotState>,
     heartbeat: i32,
+    state_timeout: Duration,
     io: Option<std::thread::JoinHandle<()>>,
 }
 
 impl RtdeDriver {
     /// Starts the I/O thread for the controller at `address` and waits up to `timeout`
     /// for the first state.
-    pub fn connect(address: &str, timeout: Duration) -> anyhow::Result<Self> {
+    pub fn connect(address: &str, timeout: Duration, state_timeout: Duration) -> anyhow::Result<Self> {
         let addr: SocketAddr = address
             .to_socket_addrs()
             .map_err(|e| anyhow::anyhow!("RTDE address {address}: {e}"))?
@@ -104,7 +108,8 @@ impl RtdeDriver {
                 .name("rtde-io".into())
                 .spawn(move || io_loop(addr, &states, &setpoints, &stop, &connections))?
         };
-        let mut driver = Self { states, setpoints, stop, connections, last: None, heartbeat: 0, io: Some(io) };
+        let mut driver =
+            Self { states, setpoints, stop, connections, last: None, heartbeat: 0, state_timeout, io: Some(io) };
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline {
             if let Some(s) = driver.states.pop() {
@@ -138,7 +143,7 @@ impl RobotDriver for RtdeDriver {
     fn joints(&mut self) -> Result<Joints, String> {
         let s = self.state().ok_or("no state from the controller yet")?;
         let age = s.received.elapsed();
-        if age > STATE_TIMEOUT {
+        if age > self.state_timeout {
             return Err(format!("no state from the controller for {} ms", age.as_millis()));
         }
         if s.robot_mode != ROBOT_MODE_RUNNING || s.safety_mode != SAFETY_MODE_NORMAL {

@@ -81,6 +81,19 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     let robot = config.robot_id.clone();
     let field_ref = loaded.field_ref();
 
+    let session = proto::net::open_session(&loaded.zenoh_args())?;
+    if config.field.fetch_from_store {
+        let timeout = Duration::from_secs_f64(config.field.fetch_timeout_s);
+        match crate::fetch::fetch_field(&session, &field_ref, &config.field.dir, timeout) {
+            Ok(f) => {
+                tracing::info!(field = %field_ref, bytes = f.bytes, chunks = f.chunks, seconds = f.seconds, "field fetched")
+            }
+            Err(e) if config.field.dir.join(neural_field::artifact::MANIFEST_FILE).exists() => {
+                tracing::warn!(field = %field_ref, error = %e, "fetch failed; using the copy already in {}", config.field.dir.display());
+            }
+            Err(e) => tracing::error!(field = %field_ref, error = %e, "fetch failed and there is no local copy"),
+        }
+    }
     // S4: the field is verified before anything can engage; a field that fails is not
     // loaded, the follower still starts (holding) and every engage says why.
     let trusted = loaded.trusted_keys()?;
@@ -115,9 +128,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         DriverSection::Simulated { initial_joints_rad } => {
             Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
         }
-        DriverSection::Rtde { address } => {
-            Box::new(crate::rtde_driver::RtdeDriver::connect(address, Duration::from_secs(5))?)
-        }
+        DriverSection::Rtde { address, state_timeout_ms } => Box::new(crate::rtde_driver::RtdeDriver::connect(
+            address,
+            Duration::from_secs(5),
+            Duration::from_secs_f64(state_timeout_ms / 1e3),
+        )?),
     };
 
     let links = ControlLinks::new(1024).with_records(16_384);
@@ -143,7 +158,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         tracing::info!(path = %r.path.display(), "recording");
     }
 
-    let session = proto::net::open_session(&loaded.zenoh_args())?;
     let limits = ValidationLimits::default();
     let (command_tx, command_rx) = std::sync::mpsc::sync_channel::<(LeaderCommand, u64)>(4096);
     let recording_commands = recorder.is_some();

@@ -58,7 +58,7 @@ fn the_driver_reads_moves_is_stopped_by_the_watchdog_and_reconnects() {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let address = listener.local_addr().unwrap().to_string();
     let server = Server::start(listener, Q0);
-    let mut driver = RtdeDriver::connect(&address, Duration::from_secs(5)).unwrap();
+    let mut driver = RtdeDriver::connect(&address, Duration::from_secs(5), Duration::from_millis(250)).unwrap();
 
     // The state matches the simulator's: joints, and the TCP pose as UR reports it.
     let state = driver.state().unwrap();

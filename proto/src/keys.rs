@@ -31,6 +31,10 @@ kedefine!(
     pub ke_announce: "telefield/field/${patient:*}/${field:*}/announce",
 );
 
+/// Size of every payload chunk but a payload's last, bytes: small enough that one chunk
+/// never holds up a slow link for long, large enough that a 4 MB model is 64 queries.
+pub const PAYLOAD_CHUNK_BYTES: usize = 64 * 1024;
+
 /// The version chunk that names a field's active version.
 pub const ACTIVE_VERSION: &str = "active";
 
@@ -143,6 +147,31 @@ pub fn payload_chunk(
 pub fn all_payload_chunks() -> OwnedKeyExpr {
     built(keformat!(ke_payload::formatter(), patient = "*", field = "*", version = "*", name = "*", chunk = "*"))
         .expect("the payload format accepts wildcards")
+}
+
+/// Every manifest of every field in a store, for the store's queryable.
+pub fn all_manifests() -> OwnedKeyExpr {
+    built(keformat!(ke_manifest::formatter(), patient = "*", field = "*", version = "*"))
+        .expect("the manifest format accepts wildcards")
+}
+
+/// The parts of a manifest key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ManifestKey {
+    pub patient: String,
+    pub field: String,
+    pub version: VersionSelector,
+}
+
+/// Parses a manifest key, validating every part.
+pub fn parse_manifest(key: &keyexpr) -> Result<ManifestKey, KeyError> {
+    let p = ke_manifest::parse(key)
+        .map_err(|_| KeyError::NoMatch { key: key.to_string(), format: ke_manifest::Format.to_string() })?;
+    Ok(ManifestKey {
+        patient: chunk("patient id", p.patient().as_str())?.to_owned(),
+        field: chunk("field id", p.field().as_str())?.to_owned(),
+        version: p.version().as_str().parse()?,
+    })
 }
 
 /// The list of versions of a field.

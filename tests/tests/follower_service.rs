@@ -64,12 +64,16 @@ fn write_config(dir: &Path, endpoint: &str, q0: &[f64; 6]) -> std::path::PathBuf
 }
 
 fn write_config_with_driver(dir: &Path, endpoint: &str, driver: &str) -> std::path::PathBuf {
+    write_config_full(dir, &format!("listen = [\"{endpoint}\"]"), "dir = \"field\"", driver)
+}
+
+fn write_config_full(dir: &Path, zenoh: &str, field: &str, driver: &str) -> std::path::PathBuf {
     let t = registration().translation;
     let text = format!(
         r#"robot_id = "ur5e-test"
 [zenoh]
 mode = "peer"
-listen = ["{endpoint}"]
+{zenoh}
 [control]
 rate_hz = 500
 # Generous, so a loaded test machine pausing the command thread is not a lost link.
@@ -88,7 +92,7 @@ rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
 patient_id = "phantom"
 field_id = "airway"
 version = 1
-dir = "field"
+{field}
 trusted_keys = ["keys/store-a.pub"]
 [driver]
 {driver}
@@ -311,7 +315,13 @@ fn the_service_drives_the_simulated_ur5e_over_rtde() {
     .unwrap();
     sim.next_line(Duration::from_secs(10)).expect("the simulator reports its address");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = write_config_with_driver(dir.path(), &endpoint, &format!("kind = \"rtde\"\naddress = \"{rtde}\""));
+    let config = write_config_with_driver(
+        dir.path(),
+        &endpoint,
+        &format!(
+            "kind = \"rtde\"\naddress = \"{rtde}\"\n# Generous, as for the command watchdog.\nstate_timeout_ms = 250"
+        ),
+    );
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
@@ -338,4 +348,56 @@ fn the_service_drives_the_simulated_ur5e_over_rtde() {
     wait_state(&states, "the follower holds on stale commands", |s| {
         s.mode == Mode::Hold { reason: HoldReason::StaleCommands }
     });
+}
+
+#[test]
+fn s4_the_follower_fetches_its_field_from_the_store_and_keeps_it_when_the_store_goes() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    std::fs::create_dir_all(dir.path().join("store/phantom")).unwrap();
+    std::fs::rename(dir.path().join("field"), dir.path().join("store/phantom/airway-v1")).unwrap();
+    let store_endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let store_dir = dir.path().join("store");
+    let store = Process::start(
+        &binary("field-store").unwrap(),
+        &["--mode", "peer", "--listen", &store_endpoint, "serve", "--models", store_dir.to_str().unwrap()],
+    )
+    .unwrap();
+    let line = store.next_line(Duration::from_secs(20)).unwrap();
+    assert!(line.contains("serving  1 field versions"), "{line}");
+
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let config = write_config_full(
+        dir.path(),
+        &format!("listen = [\"{endpoint}\"]\nconnect = [\"{store_endpoint}\"]"),
+        "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 10",
+        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
+    );
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
+    let session = session_connecting_to(&endpoint).unwrap();
+    let (state_tx, states) = std::sync::mpsc::channel();
+    let _sub = session
+        .declare_subscriber(keys::state("ur5e-test").unwrap())
+        .callback(move |s| {
+            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    let first = wait_state(&states, "the follower reports", |_| true);
+    assert_eq!(first.field, Some(field_ref()), "the fetched field is verified and loaded");
+    let cached = std::fs::read(dir.path().join("cache/airway-v1/weights.safetensors")).unwrap();
+    let original = std::fs::read(store_dir.join("phantom/airway-v1/weights.safetensors")).unwrap();
+    assert!(cached == original, "the fetched payload is the store's, byte for byte");
+
+    // The store goes away; the follower keeps its field and still engages with it.
+    drop(store);
+    let stop = Arc::new(AtomicBool::new(false));
+    let stream = command_stream(session.clone(), "ur5e-test".into(), start_pose(), start_pose(), stop.clone());
+    wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
+    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() });
+    stop.store(true, Ordering::Relaxed);
+    stream.join().unwrap();
+    assert_eq!(outcome, EngageOutcome::Engaged);
 }

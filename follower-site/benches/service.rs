@@ -1,0 +1,195 @@
+//! The follower service under load, as it runs: `follower-site run` as its own process
+//! with a fast field learned from the phantom (trained and signed here), commanded over
+//! Zenoh at 1 kHz by this process acting as the leader, for `SERVICE_BENCH_S` seconds
+//! (default 60) at 500 Hz and then at 1 kHz. Prints the service's own summary: control
+//! cycle compute time (field query + QP + IK + driver) median / p99 / max over all
+//! cycles and over the guided ones, and overruns.
+//!
+//! `cargo bench --workspace --bench service`
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ct_volume::mask::MaskSettings;
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_site::control_loop::wire_pose;
+use follower_site::cycle::Registration;
+use follower_site::kinematics::{solve_pose, Pose};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use neural_field::artifact::ModelInfo;
+use neural_field::fast::FastConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::SdfVolume;
+use proto::messages::{Buttons, EngageAction, EngageRequest, FieldRef, LeaderCommand};
+use proto::validate::wall_clock_ns;
+use zenoh::Wait;
+
+fn main() -> anyhow::Result<()> {
+    let seconds: f64 = std::env::var("SERVICE_BENCH_S").ok().and_then(|s| s.parse().ok()).unwrap_or(60.0);
+    let dir = tempfile::tempdir()?;
+    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06)?;
+    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
+    let settings = TrainSettings { budget: Duration::from_secs(20), target: None, ..Default::default() };
+    let config = FastConfig::for_voxel_size(volume.voxel_size());
+    let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {})?;
+    eprintln!("trained the phantom's fast field: {} steps", summary.steps);
+    let field_ref = FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 };
+    let info = ModelInfo { field: field_ref.clone(), source_scan_sha256: "00".repeat(32), accuracy: None };
+    neural_field::save_model(&dir.path().join("field"), &learned, &info)?;
+    let key = proto::signing::generate_key();
+    std::fs::create_dir_all(dir.path().join("keys"))?;
+    std::fs::write(dir.path().join("keys/bench.pub"), proto::signing::public_key_hex(&key))?;
+    let mut manifest = neural_field::artifact::read_manifest(&dir.path().join("field"))?;
+    proto::signing::sign_manifest(&mut manifest, "bench", &key);
+    neural_field::artifact::write_manifest(&dir.path().join("field"), &manifest)?;
+
+    // The flange outside the face, the tool pointing posteriorly (patient -y).
+    let registration = Registration { rotation: Matrix3::identity(), translation: Vector3::new(0.3, -0.45, 0.35) };
+    let down_y = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2);
+    let start = registration.to_base(&Pose {
+        rotation: down_y.to_rotation_matrix().into_inner(),
+        translation: Vector3::new(0.0, 0.16, -0.04),
+    });
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start, 500).ok_or_else(|| anyhow::anyhow!("no IK"))?;
+
+    println!("| rate | cycles | overruns | compute median / p99 / max (us) | guided cycles | guided median / p99 / max (us) |");
+    println!("|---|---|---|---|---|---|");
+    for rate in [500.0, 1000.0] {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let config = write_config(dir.path(), &endpoint, rate, &q0, &registration);
+        let summary = run_once(&config, &endpoint, seconds, start)?;
+        let us = |key: &str| summary[key].as_f64().unwrap_or(0.0) * 1e6;
+        println!(
+            "| {rate} Hz | {} | {} | {:.1} / {:.1} / {:.1} | {} | {:.1} / {:.1} / {:.1} |",
+            summary["cycles"],
+            summary["cycle_overruns"],
+            us("compute_median_s"),
+            us("compute_p99_s"),
+            us("compute_max_s"),
+            summary["guided_cycles"],
+            us("guided_median_s"),
+            us("guided_p99_s"),
+            us("guided_max_s"),
+        );
+    }
+    Ok(())
+}
+
+fn write_config(dir: &Path, endpoint: &str, rate: f64, q0: &[f64; 6], r: &Registration) -> std::path::PathBuf {
+    let t = r.translation;
+    let text = format!(
+        r#"robot_id = "ur5e-bench"
+[zenoh]
+mode = "peer"
+listen = ["{endpoint}"]
+[control]
+rate_hz = {rate}
+[tool]
+length_m = 0.04
+radius_m = 0.003
+samples = 32
+[guidance]
+d_safe_m = 0.005
+[registration]
+translation_m = [{}, {}, {}]
+rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
+[field]
+patient_id = "phantom"
+field_id = "airway"
+version = 1
+dir = "field"
+trusted_keys = ["keys/bench.pub"]
+[driver]
+kind = "simulated"
+initial_joints_rad = {q0:?}
+"#,
+        t.x, t.y, t.z
+    );
+    let path = dir.join(format!("follower-{rate}.toml"));
+    std::fs::write(&path, text).expect("temporary folder is writable");
+    path
+}
+
+/// Runs the service for `seconds` while commanding it; returns its JSON summary.
+fn run_once(config: &Path, endpoint: &str, seconds: f64, start: Pose) -> anyhow::Result<serde_json::Value> {
+    let child = Command::new(env!("CARGO_BIN_EXE_follower-site"))
+        .args(["run", "--config", config.to_str().unwrap_or_default(), "--duration-s", &seconds.to_string()])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()?;
+    let args = proto::net::ZenohArgs {
+        connect: vec![endpoint.into()],
+        mode: Some(proto::net::ZenohMode::Peer),
+        ..Default::default()
+    };
+    let session = proto::net::open_session(&args)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let leader = {
+        let (session, stop) = (session.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let publisher = session
+                .declare_publisher(proto::keys::command("ur5e-bench").expect("valid id"))
+                .express(true)
+                .wait()
+                .expect("publisher");
+            let began = Instant::now();
+            let mut seq = 0;
+            while !stop.load(Ordering::Relaxed) && began.elapsed().as_secs_f64() < seconds + 30.0 {
+                seq += 1;
+                // In and out of the mouth, 3 cm deep, and 1 cm sideways, every 4 s.
+                let t = began.elapsed().as_secs_f64();
+                let depth = 0.015 * (1.0 - (t * std::f64::consts::PI / 2.0).cos());
+                let side = 0.01 * (t * std::f64::consts::PI / 2.0).sin();
+                let target = Pose { translation: start.translation + Vector3::new(side, -depth, 0.0), ..start };
+                let command = LeaderCommand {
+                    robot_id: "ur5e-bench".into(),
+                    seq,
+                    stamp_ns: wall_clock_ns(),
+                    target: wire_pose(&target),
+                    gripper_rad: 0.0,
+                    buttons: Buttons { engage: true, clutch: false, dead_man: true },
+                    link_rtt_s: None,
+                };
+                let _ = publisher.put(proto::encode(&command).expect("encodes")).wait();
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+    };
+    // Engage once commands flow (retrying while the service starts up).
+    let field = FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 };
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut engaged = false;
+    while !engaged && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+        let request = EngageRequest {
+            robot_id: "ur5e-bench".into(),
+            request_id: 1,
+            stamp_ns: wall_clock_ns(),
+            action: EngageAction::Engage { field: field.clone() },
+        };
+        let Ok(replies) = session
+            .get(proto::keys::engage("ur5e-bench")?)
+            .payload(proto::encode(&request)?)
+            .timeout(Duration::from_secs(1))
+            .wait()
+        else {
+            continue;
+        };
+        if let Ok(Some(reply)) = replies.recv_timeout(Duration::from_secs(2)) {
+            if let Ok(sample) = reply.into_result() {
+                let reply: proto::messages::EngageReply = proto::decode(&sample.payload().to_bytes())?;
+                engaged = reply.outcome == proto::messages::EngageOutcome::Engaged;
+            }
+        }
+    }
+    anyhow::ensure!(engaged, "the service did not engage");
+    let output = child.wait_with_output()?;
+    stop.store(true, Ordering::Relaxed);
+    let _ = leader.join();
+    anyhow::ensure!(output.status.success(), "the service failed: {}", output.status);
+    Ok(serde_json::from_slice(&output.stdout)?)
+}
