@@ -1,7 +1,12 @@
-//! The follower site: the service that runs beside the UR5e. So far it holds the
-//! command monitor, a diagnostic that shows exactly what the follower would accept, and
-//! the offline closed-loop study of its guidance, the UR5e kinematics, and the motion
-//! authority's state machine (S1 to S4, S6) that its control cycle will run.
+//! The follower site: the service that runs beside the UR5e (`follower-site run`).
+//!
+//! Pure cores: the motion authority ([`supervisor`], S1 to S4 and S6), one control
+//! cycle ([`cycle`]: field query, QP, UR5e IK), the UR5e kinematics, haptic feedback,
+//! the config and its validation, the RTDE codec and variable table. Shells around them:
+//! the fixed-rate control thread ([`control_loop`]), the Zenoh service ([`service`]),
+//! the verified field load and the fetch from a store, MCAP recording and replay, the
+//! RTDE driver and the simulated UR5e's RTDE server. Also the command monitor and the
+//! offline closed-loop guidance study.
 
 pub mod config;
 pub mod control_loop;
