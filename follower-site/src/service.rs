@@ -64,11 +64,44 @@ pub struct RunSummary {
     pub final_mode: proto::messages::Mode,
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
+/// Cycle times in 0.1 us bins up to 10 ms (one more bin for anything longer): a
+/// session of any length summarises in fixed memory.
+struct TimeHistogram {
+    bins: Vec<u64>,
+    count: u64,
+    max_s: f64,
+}
+
+impl TimeHistogram {
+    const BIN_S: f64 = 1e-7;
+    const BINS: usize = 100_000;
+
+    fn new() -> Self {
+        Self { bins: vec![0; Self::BINS + 1], count: 0, max_s: 0.0 }
     }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+
+    fn add(&mut self, seconds: f64) {
+        let bin = ((seconds / Self::BIN_S) as usize).min(Self::BINS);
+        self.bins[bin] += 1;
+        self.count += 1;
+        self.max_s = self.max_s.max(seconds);
+    }
+
+    /// The upper edge of the bin holding quantile `q` (0 when empty).
+    fn quantile(&self, q: f64) -> f64 {
+        if self.count == 0 {
+            return 0.0;
+        }
+        let rank = ((self.count - 1) as f64 * q).round() as u64;
+        let mut seen = 0;
+        for (i, n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen > rank {
+                return if i == Self::BINS { self.max_s } else { ((i + 1) as f64 * Self::BIN_S).min(self.max_s) };
+            }
+        }
+        self.max_s
+    }
 }
 
 type PendingQueries = Arc<Mutex<HashMap<u64, Query>>>;
@@ -264,8 +297,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     let mut next_state = started;
     let mut state_seq = 0u64;
     let mut newest: Option<Snapshot> = None;
-    let mut compute = Vec::new();
-    let mut guided = Vec::new();
+    let mut compute = TimeHistogram::new();
+    let mut guided = TimeHistogram::new();
     let records = links.records.clone().expect("records queue");
     let mut last_mode = None;
     let rate_hz = config.control.rate_hz;
@@ -285,9 +318,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
             }
         }
         while let Some(snapshot) = records.pop() {
-            compute.push(snapshot.timings.total_s);
+            compute.add(snapshot.timings.total_s);
             if snapshot.timings.qp_s > 0.0 {
-                guided.push(snapshot.timings.total_s);
+                guided.add(snapshot.timings.total_s);
             }
             if last_mode.as_ref() != Some(&snapshot.mode) {
                 tracing::info!(mode = ?snapshot.mode, cycle = snapshot.cycle, "mode");
@@ -331,27 +364,25 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     links.stop.store(true, Ordering::Relaxed);
     let last = control.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
     while let Some(snapshot) = records.pop() {
-        compute.push(snapshot.timings.total_s);
+        compute.add(snapshot.timings.total_s);
         if let Some(r) = &mut recorder {
             r.cycle(&snapshot)?;
         }
     }
     let recording = recorder.map(Recorder::finish).transpose()?;
     let last = last.context("the control thread ran no cycle")?;
-    compute.sort_by(f64::total_cmp);
-    guided.sort_by(f64::total_cmp);
     let c = last.counters;
     Ok(RunSummary {
         cycles: last.cycle,
         rate_hz,
         cycle_overruns: c.cycle_overruns,
-        compute_median_s: percentile(&compute, 0.5),
-        compute_p99_s: percentile(&compute, 0.99),
-        compute_max_s: compute.last().copied().unwrap_or(0.0),
-        guided_cycles: guided.len() as u64,
-        guided_median_s: percentile(&guided, 0.5),
-        guided_p99_s: percentile(&guided, 0.99),
-        guided_max_s: guided.last().copied().unwrap_or(0.0),
+        compute_median_s: compute.quantile(0.5),
+        compute_p99_s: compute.quantile(0.99),
+        compute_max_s: compute.max_s,
+        guided_cycles: guided.count,
+        guided_median_s: guided.quantile(0.5),
+        guided_p99_s: guided.quantile(0.99),
+        guided_max_s: guided.max_s,
         commands_accepted: c.commands_accepted,
         commands_out_of_order: c.commands_out_of_order,
         commands_invalid: c.commands_invalid,
@@ -399,5 +430,24 @@ fn reply(query: &Query, robot: &str, request_id: u64, outcome: EngageOutcome) {
             }
         }
         Err(e) => tracing::error!(error = %e, "cannot encode the engage reply"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TimeHistogram;
+
+    #[test]
+    fn the_histogram_gives_quantiles_to_its_bin_width_and_the_exact_max() {
+        let mut h = TimeHistogram::new();
+        for i in 1..=1000 {
+            h.add(i as f64 * 1e-6);
+        }
+        h.add(0.5);
+        assert!((h.quantile(0.5) - 501e-6).abs() <= 2e-7, "{}", h.quantile(0.5));
+        assert!((h.quantile(0.99) - 991e-6).abs() <= 2e-7, "{}", h.quantile(0.99));
+        assert_eq!(h.max_s, 0.5);
+        assert_eq!(h.quantile(1.0), 0.5, "beyond the last bin the max is exact");
+        assert_eq!(TimeHistogram::new().quantile(0.5), 0.0);
     }
 }
