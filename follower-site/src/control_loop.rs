@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use crossbeam_queue::ArrayQueue;
 use neural_field::DistanceField;
 use proto::geometry::Pose as WirePose;
-use proto::messages::{CycleTimings, EngageAction, EngageOutcome, FollowerCounters, Mode};
+use proto::messages::{CycleTimings, EngageAction, EngageOutcome, FieldRef, FollowerCounters, Mode};
 
 use crate::config::HapticsSection;
 use crate::cycle::{quaternion, GuidedCycle};
@@ -100,6 +100,11 @@ pub struct ControlLinks {
     pub snapshot: Arc<ArrayQueue<Snapshot>>,
     /// Every cycle's snapshot, for the recorder; `None` when nothing records.
     pub records: Option<Arc<ArrayQueue<Snapshot>>>,
+    /// A verified field to switch to; it waits here until the follower holds.
+    pub fields: Arc<ArrayQueue<(FieldRef, Box<dyn DistanceField>)>>,
+    /// Fields switched away from, and the refs switched to, for the network side to
+    /// drop and report (off the control thread).
+    pub retired: Arc<ArrayQueue<(FieldRef, Box<dyn DistanceField>)>>,
     pub stop: Arc<AtomicBool>,
 }
 
@@ -110,6 +115,8 @@ impl ControlLinks {
             replies: Arc::new(ArrayQueue::new(16)),
             snapshot: Arc::new(ArrayQueue::new(1)),
             records: None,
+            fields: Arc::new(ArrayQueue::new(1)),
+            retired: Arc::new(ArrayQueue::new(4)),
             stop: Arc::new(AtomicBool::new(false)),
         }
     }
@@ -144,11 +151,13 @@ pub fn to_pose(p: &WirePose) -> Pose {
     }
 }
 
-/// Runs the loop until `links.stop` is set; returns the last snapshot.
+/// Runs the loop with `field` until `links.stop` is set; returns the last snapshot.
+/// A field handed over in `links.fields` replaces it at the first cycle the
+/// supervisor holds (S4: never under a moving tool).
 pub fn run(
     mut supervisor: Supervisor,
     mut cycle: GuidedCycle,
-    field: &dyn DistanceField,
+    mut field: Box<dyn DistanceField>,
     driver: &mut dyn RobotDriver,
     haptics: HapticsSection,
     links: &ControlLinks,
@@ -175,6 +184,15 @@ pub fn run(
                 }
             }
         }
+        if let Some((next_ref, next_field)) = links.fields.pop() {
+            // Cloning the ref allocates, once per switch, never in steady state.
+            if supervisor.load_verified_field(next_ref.clone()).is_ok() {
+                let old = std::mem::replace(&mut field, next_field);
+                let _ = links.retired.force_push((next_ref, old));
+            } else {
+                let _ = links.fields.force_push((next_ref, next_field));
+            }
+        }
         let mut qdot = [0.0; 6];
         let mut clearance = None;
         let mut correction = None;
@@ -187,7 +205,7 @@ pub fn run(
             }
         };
         if let CycleDecision::Track(target) = supervisor.cycle(now_ns) {
-            let result = cycle.track(field, &joints, &to_pose(&target));
+            let result = cycle.track(field.as_ref(), &joints, &to_pose(&target));
             supervisor.on_guidance(result.verdict);
             qdot = result.qdot;
             clearance = result.min_clearance_m;

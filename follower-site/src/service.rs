@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use guidance::{GuidanceQp, Method};
 use proto::messages::{
-    EngageOutcome, EngageReply, EngageRequest, FollowerState, HapticFeedback, LeaderCommand, RefusalReason,
+    EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback, LeaderCommand,
+    RefusalReason,
 };
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits, Vector3 as WireVector};
@@ -105,6 +106,60 @@ impl TimeHistogram {
 }
 
 type PendingQueries = Arc<Mutex<HashMap<u64, Query>>>;
+
+/// Which field the control thread has, which one is being fetched, and which one is
+/// verified and waiting for the follower to hold.
+struct FieldSwitch {
+    loaded: Option<FieldRef>,
+    fetching: Option<FieldRef>,
+    ready: Option<FieldRef>,
+}
+
+/// Fetches, verifies and hands over a field an engage asks for (with `fetch_from_store`).
+struct Fetcher {
+    session: zenoh::Session,
+    cache: PathBuf,
+    trusted: Vec<proto::signing::TrustedKey>,
+    timeout: Duration,
+    fields: Arc<crossbeam_queue::ArrayQueue<(FieldRef, Box<dyn neural_field::DistanceField>)>>,
+    switch: Arc<Mutex<FieldSwitch>>,
+}
+
+impl Fetcher {
+    /// `None` when `field` is the loaded one; otherwise why the engage must wait, after
+    /// starting a fetch of it if none is running.
+    fn needs_switch(&self, field: &FieldRef, switch: &Mutex<FieldSwitch>) -> Option<String> {
+        let mut state = switch.lock().expect("field switch");
+        if state.loaded.as_ref() == Some(field) {
+            return None;
+        }
+        if let Some(other) = &state.fetching {
+            return Some(format!("fetching {other} from the store; engage again once it is loaded"));
+        }
+        if state.ready.as_ref() == Some(field) {
+            return Some(format!("{field} is verified and replaces the loaded field once the follower holds"));
+        }
+        state.fetching = Some(field.clone());
+        let (session, trusted, timeout, fields, shared) =
+            (self.session.clone(), self.trusted.clone(), self.timeout, self.fields.clone(), self.switch.clone());
+        let wanted = field.clone();
+        let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
+        std::thread::spawn(move || {
+            let verified = crate::fetch::fetch_field(&session, &wanted, &dir, timeout)
+                .and_then(|_| load_verified(&dir, &wanted, &trusted).map_err(anyhow::Error::from));
+            match verified {
+                Ok(v) => {
+                    tracing::info!(field = %wanted, key = %v.key_id, "fetched and verified; switching at the next hold");
+                    shared.lock().expect("field switch").ready = Some(wanted.clone());
+                    let _ = fields.force_push((wanted, Box::new(v.field)));
+                }
+                Err(e) => tracing::error!(field = %wanted, error = %e, "cannot switch to the field"),
+            }
+            shared.lock().expect("field switch").fetching = None;
+        });
+        Some(format!("fetching {field} from the store; engage again once it is loaded"))
+    }
+}
 
 /// Runs the service until a signal or `args.duration_s`.
 pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
@@ -230,10 +285,24 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
             .map_err(|e| anyhow::anyhow!("cannot subscribe to commands: {e}"))?
     };
     let pending: PendingQueries = Arc::default();
+    let switch = Arc::new(Mutex::new(FieldSwitch {
+        loaded: (!signed_by.is_empty()).then(|| field_ref.clone()),
+        fetching: None,
+        ready: None,
+    }));
+    let fetcher = config.field.fetch_from_store.then(|| Fetcher {
+        session: session.clone(),
+        cache: config.field.dir.parent().map(|p| p.to_owned()).unwrap_or_default(),
+        trusted: trusted.clone(),
+        timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
+        fields: links.fields.clone(),
+        switch: switch.clone(),
+    });
     let _queryable = {
         let inputs = links.inputs.clone();
         let pending = pending.clone();
         let robot = robot.clone();
+        let switch = switch.clone();
         session
             .declare_queryable(keys::engage(&robot)?)
             .callback(move |query| {
@@ -250,6 +319,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
                     Ok(r) if r.robot_id != robot => refuse(r.request_id, format!("request for robot `{}`", r.robot_id)),
                     Ok(r) => {
                         tracing::info!(request = r.request_id, action = ?r.action, "engage request");
+                        if let (EngageAction::Engage { field }, Some(fetcher)) = (&r.action, &fetcher) {
+                            if let Some(detail) = fetcher.needs_switch(field, &switch) {
+                                let outcome = EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, detail };
+                                reply(&query, &robot, r.request_id, outcome);
+                                return;
+                            }
+                        }
                         let input = ControlInput::Engage { request_id: r.request_id, action: r.action };
                         // Parked before the hand-off, so the answer always finds it.
                         let mut parked = pending.lock().expect("pending queries");
@@ -288,7 +364,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         let haptics = config.haptics;
         std::thread::Builder::new()
             .name("control".into())
-            .spawn(move || control_loop::run(supervisor, cycle, field.as_ref(), driver.as_mut(), haptics, &links))?
+            .spawn(move || control_loop::run(supervisor, cycle, field, driver.as_mut(), haptics, &links))?
     };
     tracing::info!(robot = %robot, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
 
@@ -302,7 +378,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     let records = links.records.clone().expect("records queue");
     let mut last_mode = None;
     let rate_hz = config.control.rate_hz;
-    let state_field = (!signed_by.is_empty()).then(|| field_ref.clone());
+    let mut state_field = (!signed_by.is_empty()).then(|| field_ref.clone());
     loop {
         let stop =
             links.stop.load(Ordering::Relaxed) || args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d);
@@ -311,6 +387,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
                 tracing::info!(request = request_id, ?outcome, "engage answered");
                 reply(&query, &robot, request_id, outcome);
             }
+        }
+        while let Some((switched_to, old)) = links.retired.pop() {
+            drop(old);
+            tracing::info!(field = %switched_to, "switched field (while holding)");
+            let mut state = switch.lock().expect("field switch");
+            state.loaded = Some(switched_to.clone());
+            state.ready = None;
+            drop(state);
+            state_field = Some(switched_to);
         }
         while let Ok((command, received_ns)) = command_rx.try_recv() {
             if let Some(r) = &mut recorder {

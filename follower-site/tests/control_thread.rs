@@ -92,7 +92,7 @@ fn s5_with_the_network_side_stalled_the_loop_runs_on_and_holds_by_itself() {
     let thread_links = links.clone();
     let control = std::thread::spawn(move || {
         let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
-        run(supervisor, cycle, &field, &mut driver, Default::default(), &thread_links)
+        run(supervisor, cycle, Box::new(field), &mut driver, Default::default(), &thread_links)
     });
     // Bounded: the watchdog (250 ms) must fire long before 5 s of cycles.
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -118,7 +118,7 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     let thread_links = links.clone();
     let control = std::thread::spawn(move || {
         let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
-        let last = run(supervisor, cycle, &field, &mut driver, Default::default(), &thread_links);
+        let last = run(supervisor, cycle, Box::new(field), &mut driver, Default::default(), &thread_links);
         (last, driver.arm.q)
     });
     let first = wait_for(&links, |_| true);

@@ -351,20 +351,33 @@ fn the_service_drives_the_simulated_ur5e_over_rtde() {
 }
 
 #[test]
-fn s4_the_follower_fetches_its_field_from_the_store_and_keeps_it_when_the_store_goes() {
+fn s4_the_follower_fetches_its_field_from_the_store_switches_versions_in_hold_and_outlives_the_store() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
-    std::fs::create_dir_all(dir.path().join("store/phantom")).unwrap();
-    std::fs::rename(dir.path().join("field"), dir.path().join("store/phantom/airway-v1")).unwrap();
-    let store_endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let store_dir = dir.path().join("store");
+    std::fs::create_dir_all(store_dir.join("phantom")).unwrap();
+    std::fs::rename(dir.path().join("field"), store_dir.join("phantom/airway-v1")).unwrap();
+    // Version 2: the same model, published and signed as a new version.
+    let v2 = store_dir.join("phantom/airway-v2");
+    std::fs::create_dir_all(&v2).unwrap();
+    for name in ["weights.safetensors", "manifest.json"] {
+        std::fs::copy(store_dir.join("phantom/airway-v1").join(name), v2.join(name)).unwrap();
+    }
+    let mut manifest = neural_field::artifact::read_manifest(&v2).unwrap();
+    manifest.field.version = 2;
+    manifest.signature = None;
+    neural_field::artifact::write_manifest(&v2, &manifest).unwrap();
+    field_store::keys::sign_model(&v2, &dir.path().join("keys/store-a.key"), "store-a").unwrap();
+    let field_v2 = FieldRef { version: 2, ..field_ref() };
+
+    let store_endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let store = Process::start(
         &binary("field-store").unwrap(),
         &["--mode", "peer", "--listen", &store_endpoint, "serve", "--models", store_dir.to_str().unwrap()],
     )
     .unwrap();
     let line = store.next_line(Duration::from_secs(20)).unwrap();
-    assert!(line.contains("serving  1 field versions"), "{line}");
+    assert!(line.contains("serving  2 field versions"), "{line}");
 
     let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
@@ -391,12 +404,18 @@ fn s4_the_follower_fetches_its_field_from_the_store_and_keeps_it_when_the_store_
     let original = std::fs::read(store_dir.join("phantom/airway-v1/weights.safetensors")).unwrap();
     assert!(cached == original, "the fetched payload is the store's, byte for byte");
 
-    // The store goes away; the follower keeps its field and still engages with it.
-    drop(store);
     let stop = Arc::new(AtomicBool::new(false));
     let stream = command_stream(session.clone(), "ur5e-test".into(), start_pose(), start_pose(), stop.clone());
     wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
-    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() });
+    // The session asks for version 2: refused while it is fetched and verified, then
+    // switched in, since the follower is holding.
+    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_v2.clone() });
+    assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, .. }), "{outcome:?}");
+    wait_state(&states, "version 2 is loaded", |s| s.field.as_ref() == Some(&field_v2));
+
+    // The store goes away; the follower keeps its field and engages with it.
+    drop(store);
+    let outcome = engage(&session, "ur5e-test", 2, EngageAction::Engage { field: field_v2 });
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
     assert_eq!(outcome, EngageOutcome::Engaged);
