@@ -14,7 +14,9 @@ if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import rtde_receive" 
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet "ur-rtde==1.6.5"
 fi
-cargo build --quiet -p follower-site
+# The same build as the README's test command (same features, so nothing recompiles
+# after `cargo test --workspace`); it builds every binary.
+cargo test --workspace --no-run --quiet
 sim_log=$(mktemp)
 target/debug/follower-site sim-ur5e --rtde 127.0.0.1:30004 --initial-joints=0.3,-1.2,1.5,-1.9,-1.57,0.4 >"$sim_log" &
 sim=$!
