@@ -42,9 +42,8 @@ pub fn read_secret(path: &Path) -> anyhow::Result<ed25519_dalek::SigningKey> {
 /// Reads a public key file as a trusted key named after its file stem.
 pub fn read_public(path: &Path) -> anyhow::Result<TrustedKey> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    signing::verifying_key(&text).with_context(|| format!("{} is not a public key", path.display()))?;
-    let key_id = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned();
-    Ok(TrustedKey { key_id, public_key_hex: text.trim().to_owned() })
+    let key_id = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
+    signing::trusted_key(key_id, &text).with_context(|| format!("{} is not a public key", path.display()))
 }
 
 /// Signs the model in `dir` with the key at `key_path`, recorded under `key_id`; the

@@ -370,10 +370,9 @@ impl LoadedConfig {
             .map(|path| {
                 let text =
                     std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.clone(), source })?;
-                proto::signing::verifying_key(&text)
-                    .map_err(|e| self.invalid("field.trusted_keys", format!("{}: {e}", path.display())))?;
-                let key_id = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned();
-                Ok(TrustedKey { key_id, public_key_hex: text.trim().to_owned() })
+                let key_id = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
+                proto::signing::trusted_key(key_id, &text)
+                    .map_err(|e| self.invalid("field.trusted_keys", format!("{}: {e}", path.display())))
             })
             .collect()
     }

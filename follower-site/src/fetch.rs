@@ -20,12 +20,15 @@ const IN_FLIGHT: usize = 16;
 /// Largest payload a follower accepts, bytes (a manifest could claim anything).
 const MAX_PAYLOAD_BYTES: u64 = 1 << 30;
 
-fn get_one(
-    session: &zenoh::Session,
-    key: &zenoh::key_expr::OwnedKeyExpr,
-    timeout: Duration,
-) -> anyhow::Result<Vec<u8>> {
-    let replies = session.get(key).timeout(timeout).wait().map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+/// Starts query `key`; its answer is taken with [`answer`].
+fn ask(session: &zenoh::Session, key: &zenoh::key_expr::OwnedKeyExpr, timeout: Duration) -> anyhow::Result<Replies> {
+    session.get(key).timeout(timeout).wait().map_err(|e| anyhow::anyhow!("query {key}: {e}"))
+}
+
+type Replies = zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>;
+
+/// The bytes of the first reply to `key`, or why there are none.
+fn answer(key: &zenoh::key_expr::OwnedKeyExpr, replies: Replies, timeout: Duration) -> anyhow::Result<Vec<u8>> {
     match replies.recv_timeout(timeout + Duration::from_secs(1)) {
         Ok(Some(reply)) => match reply.into_result() {
             Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
@@ -53,7 +56,7 @@ pub fn fetch_field(
 ) -> anyhow::Result<Fetched> {
     let started = Instant::now();
     let key = keys::manifest(&field.patient_id, &field.field_id, VersionSelector::Number(field.version))?;
-    let manifest_bytes = get_one(session, &key, timeout)?;
+    let manifest_bytes = answer(&key, ask(session, &key, timeout)?, timeout)?;
     let manifest: FieldManifest =
         serde_json::from_slice(&manifest_bytes).context("the store's manifest is not a field manifest")?;
     let ctx = ValidationContext { limits: Default::default(), now_ns: proto::validate::wall_clock_ns() };

@@ -85,6 +85,12 @@ fn key_bytes(text: &str) -> Result<[u8; 32], SignatureError> {
     bytes.try_into().map_err(|v: Vec<u8>| SignatureError::BadKey(format!("{} bytes", v.len())))
 }
 
+/// A trusted key named `key_id` from the text of its `.pub` file (one line of hex).
+pub fn trusted_key(key_id: &str, text: &str) -> Result<TrustedKey, SignatureError> {
+    verifying_key(text)?;
+    Ok(TrustedKey { key_id: key_id.to_owned(), public_key_hex: text.trim().to_owned() })
+}
+
 /// Parses a public key from its hex form.
 pub fn verifying_key(text: &str) -> Result<VerifyingKey, SignatureError> {
     VerifyingKey::from_bytes(&key_bytes(text)?).map_err(|e| SignatureError::BadKey(e.to_string()))

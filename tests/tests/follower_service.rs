@@ -110,6 +110,21 @@ fn wire(pose: &Pose) -> proto::Pose {
     follower_site::control_loop::wire_pose(pose)
 }
 
+/// The robot's state stream, decoded, while the returned subscriber lives.
+fn subscribe_states(
+    session: &zenoh::Session,
+) -> (zenoh::pubsub::Subscriber<()>, std::sync::mpsc::Receiver<FollowerState>) {
+    let (state_tx, states) = std::sync::mpsc::channel();
+    let subscriber = session
+        .declare_subscriber(keys::state("ur5e-test").unwrap())
+        .callback(move |s| {
+            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    (subscriber, states)
+}
+
 /// Waits up to 10 s for a state that satisfies `done`.
 fn wait_state(
     states: &std::sync::mpsc::Receiver<FollowerState>,
@@ -189,14 +204,7 @@ fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recordin
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
 
     let session = session_connecting_to(&endpoint).unwrap();
-    let (state_tx, states) = std::sync::mpsc::channel();
-    let _state_sub = session
-        .declare_subscriber(keys::state("ur5e-test").unwrap())
-        .callback(move |s| {
-            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
-        })
-        .wait()
-        .unwrap();
+    let (_state_sub, states) = subscribe_states(&session);
     let (feedback_tx, feedback) = std::sync::mpsc::channel();
     let _feedback_sub = session
         .declare_subscriber(keys::feedback("ur5e-test").unwrap())
@@ -280,14 +288,7 @@ fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
-    let (state_tx, states) = std::sync::mpsc::channel();
-    let _sub = session
-        .declare_subscriber(keys::state("ur5e-test").unwrap())
-        .callback(move |s| {
-            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
-        })
-        .wait()
-        .unwrap();
+    let (_state_sub, states) = subscribe_states(&session);
     let first = wait_state(&states, "the follower reports", |_| true);
     assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
     assert_eq!(first.field, None, "a tampered field is not loaded");
@@ -325,14 +326,7 @@ fn the_service_drives_the_simulated_ur5e_over_rtde() {
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
-    let (state_tx, states) = std::sync::mpsc::channel();
-    let _sub = session
-        .declare_subscriber(keys::state("ur5e-test").unwrap())
-        .callback(move |s| {
-            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
-        })
-        .wait()
-        .unwrap();
+    let (_state_sub, states) = subscribe_states(&session);
     let first = wait_state(&states, "the follower reports", |_| true);
     assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
     // The follower's measured pose is the simulator's, read over RTDE.
@@ -390,14 +384,7 @@ fn s4_the_follower_fetches_its_field_from_the_store_switches_versions_in_hold_an
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
-    let (state_tx, states) = std::sync::mpsc::channel();
-    let _sub = session
-        .declare_subscriber(keys::state("ur5e-test").unwrap())
-        .callback(move |s| {
-            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
-        })
-        .wait()
-        .unwrap();
+    let (_state_sub, states) = subscribe_states(&session);
     let first = wait_state(&states, "the follower reports", |_| true);
     assert_eq!(first.field, Some(field_ref()), "the fetched field is verified and loaded");
     let cached = std::fs::read(dir.path().join("cache/airway-v1/weights.safetensors")).unwrap();
