@@ -11,7 +11,11 @@ cd "$(dirname "$0")/.."
 
 venv=${UR_RTDE_VENV:-.venv-ur-rtde}
 if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import rtde_receive" 2>/dev/null; then
-  python3 -m venv "$venv"
+  if ! python3 -m venv "$venv"; then
+    # A machine without Python's venv module (Debian splits it out): install it.
+    apt-get update -qq && apt-get install -y -qq python3-venv >/dev/null
+    rm -rf "$venv" && python3 -m venv "$venv"
+  fi
   "$venv/bin/pip" install --quiet "ur-rtde==1.6.5"
 fi
 # The same build as the README's test command (same features, so nothing recompiles
