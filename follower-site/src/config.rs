@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use guidance::{GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use proto::messages::FieldRef;
-use proto::net::{ZenohArgs, ZenohMode};
+use proto::net::{ZenohArgs, ZenohSection};
 use proto::signing::TrustedKey;
 use serde::Deserialize;
 
@@ -35,21 +35,6 @@ pub struct FollowerConfig {
     pub recording: RecordingSection,
     #[serde(default)]
     pub haptics: HapticsSection,
-}
-
-/// The same settings as the shared Zenoh command-line block.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ZenohSection {
-    /// A zenoh JSON5 config file, relative to the config file.
-    pub config: Option<PathBuf>,
-    #[serde(default)]
-    pub connect: Vec<String>,
-    #[serde(default)]
-    pub listen: Vec<String>,
-    /// `router`, `peer` or `client`.
-    pub mode: Option<String>,
-    pub multicast_scouting: Option<bool>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -235,9 +220,7 @@ impl LoadedConfig {
         if let Some(dir) = &mut config.recording.dir {
             resolve(dir);
         }
-        if let Some(file) = &mut config.zenoh.config {
-            resolve(file);
-        }
+        config.zenoh.resolve_paths(base);
         let loaded = Self { path: path.into(), config };
         loaded.validate()?;
         Ok(loaded)
@@ -256,10 +239,8 @@ impl LoadedConfig {
         check("control.rate_hz", range(c.control.rate_hz, 100.0, 1000.0))?;
         check("control.stale_timeout_ms", range(c.control.stale_timeout_ms, 2.0, 1000.0))?;
         check("control.state_rate_hz", range(c.control.state_rate_hz, 1.0, 1000.0))?;
-        if let Some(mode) = &c.zenoh.mode {
-            if !["router", "peer", "client"].contains(&mode.as_str()) {
-                return Err(self.invalid("zenoh.mode", format!("= {mode:?} is not router, peer or client")));
-            }
+        if let Some(problem) = c.zenoh.mode_problem() {
+            return Err(self.invalid("zenoh.mode", problem));
         }
         self.tool().map_err(|e| self.invalid("tool", e.to_string()))?;
         self.guidance_settings().validate().map_err(|e| self.invalid("guidance", e.to_string()))?;
@@ -307,19 +288,7 @@ impl LoadedConfig {
 
     /// The Zenoh settings as the shared command-line block holds them.
     pub fn zenoh_args(&self) -> ZenohArgs {
-        let z = &self.config.zenoh;
-        let mode = z.mode.as_deref().map(|m| match m {
-            "router" => ZenohMode::Router,
-            "client" => ZenohMode::Client,
-            _ => ZenohMode::Peer,
-        });
-        ZenohArgs {
-            config: z.config.clone(),
-            connect: z.connect.clone(),
-            listen: z.listen.clone(),
-            mode,
-            multicast_scouting: z.multicast_scouting,
-        }
+        self.config.zenoh.args()
     }
 
     pub fn tool(&self) -> Result<Tool, guidance::tool::ToolError> {

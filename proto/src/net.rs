@@ -85,6 +85,60 @@ impl ZenohArgs {
     }
 }
 
+/// The `[zenoh]` table of a site's TOML config file: the same settings as the shared
+/// command-line block, so every site joins the network the same way.
+#[derive(Debug, Clone, Default, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohSection {
+    /// A zenoh JSON5 config file, relative to the config file.
+    pub config: Option<PathBuf>,
+    #[serde(default)]
+    pub connect: Vec<String>,
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// `router`, `peer` or `client`.
+    pub mode: Option<String>,
+    pub multicast_scouting: Option<bool>,
+}
+
+impl ZenohSection {
+    /// Makes a relative `config` file path relative to `base` (the config file's folder).
+    pub fn resolve_paths(&mut self, base: &std::path::Path) {
+        if let Some(file) = &mut self.config {
+            if file.is_relative() {
+                *file = base.join(&*file);
+            }
+        }
+    }
+
+    /// What is wrong with `mode` (the only free text), worded to follow the setting's
+    /// name in an error: `zenoh.mode` + `= "x" is not router, peer or client`.
+    pub fn mode_problem(&self) -> Option<String> {
+        match self.mode.as_deref() {
+            Some(mode) if !["router", "peer", "client"].contains(&mode) => {
+                Some(format!("= {mode:?} is not router, peer or client"))
+            }
+            _ => None,
+        }
+    }
+
+    /// The same settings as the shared command-line block holds them.
+    pub fn args(&self) -> ZenohArgs {
+        let mode = self.mode.as_deref().map(|m| match m {
+            "router" => ZenohMode::Router,
+            "client" => ZenohMode::Client,
+            _ => ZenohMode::Peer,
+        });
+        ZenohArgs {
+            config: self.config.clone(),
+            connect: self.connect.clone(),
+            listen: self.listen.clone(),
+            mode,
+            multicast_scouting: self.multicast_scouting,
+        }
+    }
+}
+
 /// Opens a Zenoh session with the configuration `args` describe.
 pub fn open_session(args: &ZenohArgs) -> Result<zenoh::Session, SessionError> {
     use zenoh::Wait;
