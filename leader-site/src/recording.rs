@@ -36,7 +36,7 @@ pub enum Entry {
     Command(u64, LeaderCommand),
     Wrench(u64, Wrench),
     Engage(u64, EngageRequest),
-    State(u64, FollowerState),
+    State(u64, Box<FollowerState>),
     Feedback(u64, HapticFeedback),
 }
 
@@ -112,9 +112,12 @@ impl LeaderRecorder {
     }
 }
 
+/// Messages by topic: (log time ns, JSON bytes) each.
+pub type Messages = BTreeMap<String, Vec<(u64, Vec<u8>)>>;
+
 /// Every message of a recording, by topic, as (log time ns, JSON bytes), in file order.
 /// A file cut off by a killed process reads up to its last complete chunk.
-pub fn read_topics(bytes: &[u8]) -> anyhow::Result<BTreeMap<String, Vec<(u64, Vec<u8>)>>> {
+pub fn read_topics(bytes: &[u8]) -> anyhow::Result<Messages> {
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
     let mut messages: Vec<(u16, u64, Vec<u8>)> = Vec::new();
     let mut take = |record: mcap::records::Record<'_>, messages: &mut Vec<(u16, u64, Vec<u8>)>| match record {

@@ -339,7 +339,7 @@ pub fn run(
                 Incoming::State(state, at, wall_at) => {
                     states += 1;
                     core.on_state(&state, at);
-                    record(Entry::State(wall_at, *state));
+                    record(Entry::State(wall_at, state));
                 }
                 Incoming::Feedback(feedback, at, wall_at) => {
                     feedbacks += 1;

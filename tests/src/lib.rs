@@ -5,6 +5,13 @@
 //! Map of the tests:
 //! - `monitor.rs`: a command published over a real Zenoh session reaches a separate
 //!   `follower-site monitor` process, which validates it exactly as the follower will.
+//! - `follower_service.rs`: `follower-site run` driven by the test (S1, S2, S4, RTDE,
+//!   recording, field fetch and switch).
+//! - `leader_service.rs`: `leader-site run` with the scripted operator and a replay
+//!   driving `follower-site run` through a Zenoh router, and surviving a follower lost
+//!   and restarted mid-session.
+
+pub mod follower_fixture;
 
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
@@ -105,4 +112,15 @@ impl Drop for Process {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// A Zenoh router in this process, listening on `endpoint` (site processes connect to
+/// it as clients, as at a hospital site). Closed when dropped.
+pub fn router(endpoint: &str) -> anyhow::Result<zenoh::Session> {
+    let args = proto::net::ZenohArgs {
+        listen: vec![endpoint.to_owned()],
+        mode: Some(proto::net::ZenohMode::Router),
+        ..Default::default()
+    };
+    zenoh::open(args.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("cannot open router: {e}"))
 }

@@ -7,142 +7,22 @@
 //! and re-running the guidance on the recording gives bit-identical joint speeds.
 //! A second run refuses to engage with a tampered field. Every wait is bounded.
 
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use ct_volume::mask::MaskSettings;
-use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::cycle::{GuidedCycle, Registration};
+use follower_site::cycle::GuidedCycle;
 use follower_site::kinematics::{solve_pose, Pose};
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-use neural_field::artifact::ModelInfo;
-use neural_field::{AnyField, GridField, SdfVolume};
+use nalgebra::Vector3;
 use proto::keys;
 use proto::messages::{
-    Buttons, EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback,
-    HoldReason, LeaderCommand, Mode, RefusalReason,
+    Buttons, EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, HapticFeedback, HoldReason,
+    LeaderCommand, Mode, RefusalReason,
 };
 use proto::validate::wall_clock_ns as now_ns;
+use tests::follower_fixture::*;
 use tests::{binary, free_port, session_connecting_to, Process};
 use zenoh::Wait;
-
-const TOOL: (f64, f64, usize) = (0.04, 0.002, 8);
-
-fn registration() -> Registration {
-    Registration { rotation: Matrix3::identity(), translation: Vector3::new(0.3, -0.45, 0.35) }
-}
-
-/// The flange outside the phantom's face, the tool pointing posteriorly (patient -y).
-fn start_pose() -> Pose {
-    let down_y = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2);
-    registration().to_base(&Pose {
-        rotation: down_y.to_rotation_matrix().into_inner(),
-        translation: Vector3::new(0.0, 0.16, -0.04),
-    })
-}
-
-fn field_ref() -> FieldRef {
-    FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 }
-}
-
-/// Builds and signs the phantom's grid field in `dir/field`, with its key in `dir/keys`.
-fn signed_field(dir: &Path) -> GridField {
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
-    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
-    let field = AnyField::Grid(GridField::new(volume.clone()));
-    let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: None };
-    neural_field::save_model(&dir.join("field"), &field, &info).unwrap();
-    let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
-    field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
-    GridField::new(volume)
-}
-
-fn write_config(dir: &Path, endpoint: &str, q0: &[f64; 6]) -> std::path::PathBuf {
-    write_config_with_driver(dir, endpoint, &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"))
-}
-
-fn write_config_with_driver(dir: &Path, endpoint: &str, driver: &str) -> std::path::PathBuf {
-    write_config_full(dir, &format!("listen = [\"{endpoint}\"]"), "dir = \"field\"", driver)
-}
-
-fn write_config_full(dir: &Path, zenoh: &str, field: &str, driver: &str) -> std::path::PathBuf {
-    let t = registration().translation;
-    let text = format!(
-        r#"robot_id = "ur5e-test"
-[zenoh]
-mode = "peer"
-{zenoh}
-[control]
-rate_hz = 500
-# Generous, so a loaded test machine pausing the command thread is not a lost link.
-stale_timeout_ms = 250
-state_rate_hz = 50
-[tool]
-length_m = {}
-radius_m = {}
-samples = {}
-[guidance]
-d_safe_m = 0.003
-[registration]
-translation_m = [{}, {}, {}]
-rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
-[field]
-patient_id = "phantom"
-field_id = "airway"
-version = 1
-{field}
-trusted_keys = ["keys/store-a.pub"]
-[driver]
-{driver}
-[recording]
-dir = "recordings"
-"#,
-        TOOL.0, TOOL.1, TOOL.2, t.x, t.y, t.z
-    );
-    let path = dir.join("follower.toml");
-    std::fs::write(&path, text).unwrap();
-    path
-}
-
-fn wire(pose: &Pose) -> proto::Pose {
-    follower_site::control_loop::wire_pose(pose)
-}
-
-/// The robot's state stream, decoded, while the returned subscriber lives.
-fn subscribe_states(
-    session: &zenoh::Session,
-) -> (zenoh::pubsub::Subscriber<()>, std::sync::mpsc::Receiver<FollowerState>) {
-    let (state_tx, states) = std::sync::mpsc::channel();
-    let subscriber = session
-        .declare_subscriber(keys::state("ur5e-test").unwrap())
-        .callback(move |s| {
-            let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
-        })
-        .wait()
-        .unwrap();
-    (subscriber, states)
-}
-
-/// Waits up to 10 s for a state that satisfies `done`.
-fn wait_state(
-    states: &std::sync::mpsc::Receiver<FollowerState>,
-    what: &str,
-    done: impl Fn(&FollowerState) -> bool,
-) -> FollowerState {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let mut last = None;
-    while Instant::now() < deadline {
-        if let Ok(s) = states.recv_timeout(Duration::from_millis(100)) {
-            if done(&s) {
-                return s;
-            }
-            last = Some(s);
-        }
-    }
-    panic!("no state where {what} within 10 s; last {last:?}");
-}
 
 fn engage(session: &zenoh::Session, robot: &str, request_id: u64, action: EngageAction) -> EngageOutcome {
     let request = EngageRequest { robot_id: robot.into(), request_id, stamp_ns: now_ns(), action };

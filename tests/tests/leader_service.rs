@@ -1,0 +1,186 @@
+//! `leader-site run` as the surgeon's site runs it, against `follower-site run` with the
+//! simulated UR5e and a signed phantom field, both clients of a Zenoh router:
+//! - started before anything else is up, the leader keeps running ("link lost"),
+//!   joins when the router appears, its scripted operator engages the follower, the
+//!   robot follows the script (1 cm and more down the route), the leader disengages at
+//!   the end, and its summary and MCAP recording agree; then a replay of that recording
+//!   drives the robot the same way again;
+//! - the follower is killed mid-session: the leader keeps running and shows the link
+//!   lost, the restarted follower holds (S1) until the operator engages it again, and
+//!   the session finishes.
+//!
+//! Every wait is bounded.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use follower_site::kinematics::solve_pose;
+use proto::messages::{FollowerState, HoldReason, Mode};
+use tests::follower_fixture::*;
+use tests::{binary, free_port, router, session_connecting_to, Process};
+
+fn q0() -> [f64; 6] {
+    solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap()
+}
+
+fn follower_config(dir: &Path, router: &str) -> PathBuf {
+    let driver = format!("kind = \"simulated\"\ninitial_joints_rad = {:?}", q0());
+    write_config_full(dir, &format!("mode = \"client\"\nconnect = [\"{router}\"]"), "dir = \"field\"", &driver)
+}
+
+/// A short script: 3 cm down along patient -y (the tool's axis) and back.
+fn leader_config(dir: &Path, router: &str, retry_s: f64) -> PathBuf {
+    let text = format!(
+        r#"robot_id = "ur5e-test"
+[zenoh]
+mode = "client"
+connect = ["{router}"]
+[field]
+patient_id = "phantom"
+field_id = "airway"
+version = 1
+[device]
+rate_hz = 500
+[device.scripted]
+seed = 7
+start = [0.0, 0.0, 0.0]
+mouth = [0.0, -0.015, 0.0]
+pharynx = [0.0, -0.03, 0.0]
+push_targets = [[0.004, -0.03, 0.0]]
+insert_s = 2.0
+explore_s = 1.0
+push_s = 0.6
+retract_s = 1.5
+tremor_m = 0.0001
+drift_m = 0.0002
+[device.automatic]
+lead_in_s = 0.2
+retry_s = {retry_s}
+[teleop]
+scaling = 1.0
+[link]
+lost_after_ms = 400
+[recording]
+dir = "leader-recordings"
+"#
+    );
+    let path = dir.join("leader.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn summary(leader: &mut Process) -> serde_json::Value {
+    let status = leader.wait_exit(Duration::from_secs(40)).expect("the leader finishes its script");
+    let mut last = None;
+    while let Ok(line) = leader.next_line(Duration::from_millis(200)) {
+        last = Some(line);
+    }
+    assert!(status.success(), "leader exited with {status}");
+    serde_json::from_str(&last.expect("a summary line")).unwrap()
+}
+
+fn went_down_the_route(states: &std::sync::mpsc::Receiver<FollowerState>) -> FollowerState {
+    let start_y = start_pose().translation.y;
+    wait_state(states, "the robot followed the script 1 cm down the route", |s| {
+        matches!(s.mode, Mode::Engaged | Mode::Guided { .. }) && start_y - s.actual.position.y > 0.01
+    })
+}
+
+#[test]
+fn the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_replays() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let leader_toml = leader_config(dir.path(), &endpoint, 1.0);
+    let leader_bin = binary("leader-site").unwrap();
+    let mut leader =
+        Process::start(&leader_bin, &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"])
+            .unwrap();
+    let started: serde_json::Value = serde_json::from_str(&leader.next_line(Duration::from_secs(10)).unwrap()).unwrap();
+    assert_eq!(started["started"], "ur5e-test");
+    // No router yet: the leader keeps running and retrying.
+    assert!(leader.wait_exit(Duration::from_millis(1500)).is_err(), "the leader must not exit without a link");
+
+    let _router = router(&endpoint).unwrap();
+    let follower_toml = follower_config(dir.path(), &endpoint);
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
+            .unwrap();
+    let watcher = session_connecting_to(&endpoint).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    let moving = went_down_the_route(&states);
+    assert!(moving.last_applied_seq.is_some());
+    let done = summary(&mut leader);
+    let held = wait_state(&states, "the follower holds after the leader disengaged", |s| {
+        s.mode == Mode::Hold { reason: HoldReason::OperatorRequest }
+    });
+    assert!(start_pose().translation.y - held.actual.position.y < 0.01, "the script came back up: {:?}", held.actual);
+
+    let published = done["commands_published"].as_u64().unwrap();
+    assert!(published > 1000, "{done}");
+    assert!(done["engage_requests"].as_u64().unwrap() >= 2, "engage and the final disengage: {done}");
+    assert!(done["engaged_s"].as_f64().unwrap() > 4.0, "{done}");
+    let rtt = done["rtt_ms"].as_f64().expect("a round trip was measured");
+    assert!(rtt > 0.0 && rtt < 1000.0, "{done}");
+    assert!(done["states_received"].as_u64().unwrap() > 100, "{done}");
+    assert_eq!(done["invalid_messages"], 0);
+    assert!(done["publish_intervals"]["count"].as_u64().unwrap() > 1000, "{done}");
+
+    // The recording holds what the summary says.
+    let recording = PathBuf::from(done["recording"].as_str().unwrap());
+    let topics = leader_site::recording::read_topics(&std::fs::read(&recording).unwrap()).unwrap();
+    assert_eq!(done["records_dropped"], 0);
+    assert_eq!(topics["/leader/command"].len() as u64, published);
+    assert_eq!(topics["/follower/state"].len() as u64, done["states_received"].as_u64().unwrap());
+    assert!(topics["/leader/device"].len() as u64 >= published);
+    assert!(topics["/leader/engage"].len() >= 2);
+
+    // The session replayed (twice as fast) drives the robot the same way again.
+    let replay = format!("replay:{}", recording.display());
+    let leader_toml = leader_config(dir.path(), &endpoint, 1.0);
+    std::fs::write(&leader_toml, std::fs::read_to_string(&leader_toml).unwrap() + "[device.replay]\nspeed = 2.0\n")
+        .unwrap();
+    let mut again =
+        Process::start(&leader_bin, &["run", "--config", leader_toml.to_str().unwrap(), "--device", &replay]).unwrap();
+    went_down_the_route(&states);
+    let replayed = summary(&mut again);
+    assert!(replayed["device"].as_str().unwrap().contains("/leader/device"), "{replayed}");
+    assert!(replayed["engaged_s"].as_f64().unwrap() > 2.0, "{replayed}");
+}
+
+#[test]
+fn a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_again() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = router(&endpoint).unwrap();
+    let follower_toml = follower_config(dir.path(), &endpoint);
+    let follower_bin = binary("follower-site").unwrap();
+    let follower = Process::start(&follower_bin, &["run", "--config", follower_toml.to_str().unwrap()]).unwrap();
+    let watcher = session_connecting_to(&endpoint).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    wait_state(&states, "the follower reports", |_| true);
+
+    // Slow re-engaging, so the restarted follower is seen holding first.
+    let leader_toml = leader_config(dir.path(), &endpoint, 3.0);
+    let mut leader = Process::start(
+        &binary("leader-site").unwrap(),
+        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
+    )
+    .unwrap();
+    wait_state(&states, "the leader engaged the follower", |s| matches!(s.mode, Mode::Engaged | Mode::Guided { .. }));
+    drop(follower);
+    std::thread::sleep(Duration::from_millis(800));
+    assert!(leader.wait_exit(Duration::from_millis(200)).is_err(), "the leader keeps running without a follower");
+
+    let _restarted = Process::start(&follower_bin, &["run", "--config", follower_toml.to_str().unwrap()]).unwrap();
+    let first = wait_state(&states, "the restarted follower reports", |s| s.seq <= 5);
+    assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup }, "S1: no motion until engaged again");
+    wait_state(&states, "the operator engaged the restarted follower", |s| {
+        matches!(s.mode, Mode::Engaged | Mode::Guided { .. })
+    });
+    let done = summary(&mut leader);
+    assert!(done["link_lost_events"].as_u64().unwrap() >= 1, "{done}");
+    assert!(done["link_restored_events"].as_u64().unwrap() >= 1, "{done}");
+    assert!(done["engage_requests"].as_u64().unwrap() >= 3, "{done}");
+}
