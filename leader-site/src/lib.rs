@@ -28,11 +28,10 @@ use device::{DeviceChoice, DeviceError, InputDevice};
 pub fn open_device(choice: &DeviceChoice, loaded: &config::LoadedConfig) -> anyhow::Result<Box<dyn InputDevice>> {
     let d = &loaded.config.device;
     Ok(match choice {
-        DeviceChoice::Sigma7 => {
-            #[allow(unreachable_code)]
-            let device: Box<dyn InputDevice> = Box::new(sigma7::open(&d.sigma7.library, d.sigma7.buttons)?);
-            device
-        }
+        #[cfg(feature = "sigma7")]
+        DeviceChoice::Sigma7 => Box::new(sigma7::open(&d.sigma7.library, d.sigma7.buttons)?),
+        #[cfg(not(feature = "sigma7"))]
+        DeviceChoice::Sigma7 => match sigma7::open(&d.sigma7.library, d.sigma7.buttons)? {},
         DeviceChoice::Scripted => {
             let script = loaded.script().map_err(|e| DeviceError::Unavailable(e.to_string()))?;
             Box::new(automatic::AutomaticOperator::new(script, loaded.operator_timing(1.0)))

@@ -216,6 +216,16 @@ fn ask(
     Ok(reply)
 }
 
+/// Asks Linux to wake this thread within 1 us of its deadline instead of the default
+/// 50 us slack, which at 1 kHz is 5 % of the period.
+fn reduce_timer_slack() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: PR_SET_TIMERSLACK takes a plain integer and affects only this thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1000 as libc::c_ulong);
+    }
+}
+
 /// Runs the leader with `device` until it finishes, `duration` passes or `stop` is set.
 pub fn run(
     loaded: &LoadedConfig,
@@ -313,6 +323,7 @@ pub fn run(
     })?;
 
     let period = Duration::from_secs_f64(1.0 / c.device.rate_hz);
+    reduce_timer_slack();
     let refresh = Duration::from_secs_f64(1.0 / c.display.refresh_hz);
     let mut link: Option<Link> = None;
     let mut buffer = Vec::with_capacity(512);
@@ -416,12 +427,16 @@ pub fn run(
         {
             break;
         }
+        // Fixed rate: a cycle that woke a little late is followed at once, keeping the
+        // average rate; only one more than a period late re-anchors (no burst).
         next += period;
         let now = Instant::now();
-        if next <= now {
+        if next + period <= now {
             next = now + period;
         }
-        std::thread::sleep(next - now);
+        if next > now {
+            std::thread::sleep(next - now);
+        }
     }
     // Stopped early while the follower follows: ask it to hold (it would anyway, S2).
     if let Some(l) = &link {

@@ -86,10 +86,11 @@ pub fn open(library: &str, map: ButtonMap) -> Result<sdk::Sigma7, DeviceError> {
 
 #[cfg(not(feature = "sigma7"))]
 pub fn open(_library: &str, _map: ButtonMap) -> Result<std::convert::Infallible, DeviceError> {
-    Err(DeviceError::Unavailable(format!(
+    Err(DeviceError::Unavailable(
         "this leader-site was built without the `sigma7` feature; rebuild with `--features sigma7`, \
          or use one of the other devices: scripted, replay:<file.mcap>"
-    )))
+            .into(),
+    ))
 }
 
 #[cfg(feature = "sigma7")]
