@@ -25,3 +25,33 @@ fn a_bad_robot_id_is_refused_before_joining_the_network() {
     let text = String::from_utf8_lossy(&out.stderr);
     assert!(text.contains("robot id") && text.contains("ur5e/*"), "{text}");
 }
+
+fn leader(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_leader-site")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn run_refuses_an_unknown_device_a_missing_config_and_a_missing_sdk_clearly() {
+    let (ok, text) = leader(&["run", "--config", "leader.toml", "--device", "omega6"]);
+    assert!(!ok && text.contains("omega6") && text.contains("scripted"), "{text}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.toml");
+    let (ok, text) = leader(&["run", "--config", missing.to_str().unwrap(), "--device", "scripted"]);
+    assert!(!ok && text.contains("missing.toml"), "{text}");
+
+    let config = dir.path().join("leader.toml");
+    std::fs::write(
+        &config,
+        "robot_id = \"ur5e-1\"\n[field]\npatient_id = \"p\"\nfield_id = \"f\"\nversion = 1\n\
+         [device.sigma7]\nlibrary = \"/nonexistent/libdhd.so\"\n",
+    )
+    .unwrap();
+    let (ok, text) = leader(&["run", "--config", config.to_str().unwrap(), "--device", "sigma7"]);
+    assert!(!ok, "{text}");
+    assert!(text.contains("/nonexistent/libdhd.so") && text.contains("scripted, replay:"), "{text}");
+
+    let (ok, text) = leader(&["run", "--config", config.to_str().unwrap(), "--device", "replay:/nonexistent/x.mcap"]);
+    assert!(!ok && text.contains("/nonexistent/x.mcap"), "{text}");
+}
