@@ -1,0 +1,144 @@
+//! The three sites together for a minute, as deployed on one machine: an in-process
+//! Zenoh router, `field-store serve` with the phantom's fast field (trained and signed
+//! here), `follower-site run` at 500 Hz that fetches and verifies that field from the
+//! store at start, and `leader-site run --device scripted` at 1 kHz playing a 60 s
+//! script (down into the mouth, free motion, pushes toward tissue, back up). All three
+//! are clients of the router. Prints the follower's cycle timing and the leader's
+//! publish jitter, round trip and engaged time.
+//!
+//! `cargo bench --workspace --bench sites`
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use ct_volume::mask::MaskSettings;
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_site::kinematics::solve_pose;
+use neural_field::artifact::ModelInfo;
+use neural_field::fast::FastConfig;
+use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::SdfVolume;
+use tests::follower_fixture::{field_ref, start_pose, write_config_full};
+use tests::{binary, free_port, router};
+
+fn main() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06)?;
+    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
+    let settings = TrainSettings { budget: Duration::from_secs(20), target: None, ..Default::default() };
+    let config = FastConfig::for_voxel_size(volume.voxel_size());
+    let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {})?;
+    eprintln!("trained the phantom's fast field: {} steps", summary.steps);
+    let model = dir.path().join("store/phantom/airway-v1");
+    let info = ModelInfo { field: field_ref(), source_scan_sha256: "00".repeat(32), accuracy: None };
+    neural_field::save_model(&model, &learned, &info)?;
+    let (secret, _) = field_store::keys::generate(&dir.path().join("keys"), "store-a")?;
+    field_store::keys::sign_model(&model, &secret, "store-a")?;
+
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = router(&endpoint)?;
+    let client = ["--mode", "client", "--connect", &endpoint];
+    let store_dir = dir.path().join("store");
+    let mut store = Command::new(binary("field-store")?)
+        .args(client)
+        .args(["serve", "--models", store_dir.to_str().unwrap_or_default()])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()?;
+
+    let q0 =
+        solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).ok_or_else(|| anyhow::anyhow!("no IK"))?;
+    let follower_toml = write_config_full(
+        dir.path(),
+        &format!("mode = \"client\"\nconnect = [\"{endpoint}\"]"),
+        "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 20",
+        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
+    );
+    // The fixture's tool and stale timeout, but the RTDE rate and 32 samples.
+    let text = std::fs::read_to_string(&follower_toml)?.replace("samples = 8", "samples = 32");
+    std::fs::write(&follower_toml, text)?;
+    let began = Instant::now();
+    let follower = Command::new(binary("follower-site")?)
+        .args(["run", "--config", follower_toml.to_str().unwrap_or_default(), "--duration-s", "90"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()?;
+
+    let leader_toml = dir.path().join("leader.toml");
+    std::fs::write(&leader_toml, leader_config(&endpoint))?;
+    let leader = Command::new(binary("leader-site")?)
+        .args(["run", "--config", leader_toml.to_str().unwrap_or_default(), "--device", "scripted"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let leader_out = leader.wait_with_output()?;
+    anyhow::ensure!(leader_out.status.success(), "the leader failed: {}", leader_out.status);
+    let leader_summary: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&leader_out.stdout).lines().last().unwrap_or("{}"))?;
+    let session_s = began.elapsed().as_secs_f64();
+    // The follower runs to its --duration-s; stop it now the session is over.
+    let pid = follower.id().to_string();
+    let _ = Command::new("kill").args(["-TERM", &pid]).status();
+    let follower_out = follower.wait_with_output()?;
+    let _ = store.kill();
+    let _ = store.wait();
+    let f: serde_json::Value = serde_json::from_slice(&follower_out.stdout)?;
+
+    let us = |v: &serde_json::Value, key: &str| v[key].as_f64().unwrap_or(f64::NAN) * 1e6;
+    println!("three sites on one machine, {session_s:.1} s (router in-process, all clients)");
+    println!(
+        "follower 500 Hz: {} cycles, {} overruns, compute median / p99 / max {:.1} / {:.1} / {:.1} us; guided {} cycles, {:.1} / {:.1} / {:.1} us",
+        f["cycles"],
+        f["cycle_overruns"],
+        us(&f, "compute_median_s"),
+        us(&f, "compute_p99_s"),
+        us(&f, "compute_max_s"),
+        f["guided_cycles"],
+        us(&f, "guided_median_s"),
+        us(&f, "guided_p99_s"),
+        us(&f, "guided_max_s"),
+    );
+    let l = &leader_summary;
+    let i = &l["publish_intervals"];
+    println!(
+        "leader 1 kHz: {} commands, intervals median / p99 / max {} / {} / {} us, rtt {:.2} ms, engaged {:.1} s, link lost {} times",
+        l["commands_published"],
+        i["median_us"],
+        i["p99_us"],
+        i["max_us"],
+        l["rtt_ms"].as_f64().unwrap_or(f64::NAN),
+        l["engaged_s"].as_f64().unwrap_or(0.0),
+        l["link_lost_events"],
+    );
+    println!("follower summary: {f}");
+    Ok(())
+}
+
+fn leader_config(endpoint: &str) -> String {
+    format!(
+        r#"robot_id = "ur5e-test"
+[zenoh]
+mode = "client"
+connect = ["{endpoint}"]
+[field]
+patient_id = "phantom"
+field_id = "airway"
+version = 1
+[device]
+rate_hz = 1000
+[device.scripted]
+seed = 3
+start = [0.0, 0.0, 0.0]
+mouth = [0.0, -0.015, 0.0]
+pharynx = [0.0, -0.03, 0.0]
+push_targets = [[0.006, -0.03, 0.0], [-0.006, -0.035, 0.0]]
+insert_s = 4.0
+explore_s = 48.0
+push_s = 2.0
+retract_s = 4.0
+[teleop]
+scaling = 1.0
+"#
+    )
+}
