@@ -40,8 +40,8 @@ fn main() -> anyhow::Result<()> {
     let client = ["--mode", "client", "--connect", &endpoint];
     let store_dir = dir.path().join("store");
     let mut store = Command::new(binary("field-store")?)
-        .args(client)
         .args(["serve", "--models", store_dir.to_str().unwrap_or_default()])
+        .args(client)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .spawn()?;
@@ -57,6 +57,8 @@ fn main() -> anyhow::Result<()> {
     // The fixture's tool and stale timeout, but the RTDE rate and 32 samples.
     let text = std::fs::read_to_string(&follower_toml)?.replace("samples = 8", "samples = 32");
     std::fs::write(&follower_toml, text)?;
+    std::thread::sleep(Duration::from_millis(500));
+    anyhow::ensure!(store.try_wait()?.is_none(), "the field store exited at start");
     let began = Instant::now();
     let follower = Command::new(binary("follower-site")?)
         .args(["run", "--config", follower_toml.to_str().unwrap_or_default(), "--duration-s", "90"])
@@ -67,7 +69,16 @@ fn main() -> anyhow::Result<()> {
     let leader_toml = dir.path().join("leader.toml");
     std::fs::write(&leader_toml, leader_config(&endpoint))?;
     let leader = Command::new(binary("leader-site")?)
-        .args(["run", "--config", leader_toml.to_str().unwrap_or_default(), "--device", "scripted"])
+        // Bounded: the script lasts 60 s once engaged.
+        .args([
+            "run",
+            "--config",
+            leader_toml.to_str().unwrap_or_default(),
+            "--device",
+            "scripted",
+            "--duration-s",
+            "120",
+        ])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -102,11 +113,11 @@ fn main() -> anyhow::Result<()> {
     let l = &leader_summary;
     let i = &l["publish_intervals"];
     println!(
-        "leader 1 kHz: {} commands, intervals median / p99 / max {} / {} / {} us, rtt {:.2} ms, engaged {:.1} s, link lost {} times",
+        "leader 1 kHz: {} commands, intervals median / p99 / max {:.1} / {:.1} / {:.1} us, rtt {:.2} ms, engaged {:.1} s, link lost {} times",
         l["commands_published"],
-        i["median_us"],
-        i["p99_us"],
-        i["max_us"],
+        i["median_us"].as_f64().unwrap_or(f64::NAN),
+        i["p99_us"].as_f64().unwrap_or(f64::NAN),
+        i["max_us"].as_f64().unwrap_or(f64::NAN),
         l["rtt_ms"].as_f64().unwrap_or(f64::NAN),
         l["engaged_s"].as_f64().unwrap_or(0.0),
         l["link_lost_events"],

@@ -31,14 +31,16 @@ pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe()?;
     let profile_dir = exe.parent().and_then(|deps| deps.parent()).context("unexpected test executable location")?;
     let path = profile_dir.join(name);
-    if path.exists() {
+    // `cargo test --workspace` builds the debug binaries before any test; benches build
+    // only themselves, so a release binary may be stale and is always brought up to date.
+    let release = profile_dir.file_name().is_some_and(|n| n == "release");
+    if path.exists() && !release {
         return Ok(path);
     }
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut build = Command::new(cargo);
     build.args(["build", "--quiet", "--workspace", "--bins"]);
-    // Benches run from the release profile; build the binaries they start there too.
-    if profile_dir.file_name().is_some_and(|n| n == "release") {
+    if release {
         build.arg("--release");
     }
     let status = build

@@ -18,6 +18,7 @@ use follower_site::kinematics::solve_pose;
 use proto::messages::{FollowerState, HoldReason, Mode};
 use tests::follower_fixture::*;
 use tests::{binary, free_port, router, session_connecting_to, Process};
+use zenoh::Wait;
 
 fn q0() -> [f64; 6] {
     solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap()
@@ -183,4 +184,42 @@ fn a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_a
     assert!(done["link_lost_events"].as_u64().unwrap() >= 1, "{done}");
     assert!(done["link_restored_events"].as_u64().unwrap() >= 1, "{done}");
     assert!(done["engage_requests"].as_u64().unwrap() >= 3, "{done}");
+}
+
+#[test]
+fn the_leader_outlives_its_router_and_resumes_when_it_returns() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let router_session = router(&endpoint).unwrap();
+    let follower_toml = follower_config(dir.path(), &endpoint);
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
+            .unwrap();
+    let leader_toml = leader_config(dir.path(), &endpoint, 1.0);
+    let mut leader = Process::start(
+        &binary("leader-site").unwrap(),
+        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
+    )
+    .unwrap();
+    {
+        let watcher = session_connecting_to(&endpoint).unwrap();
+        let (_sub, states) = subscribe_states(&watcher);
+        wait_state(&states, "the leader engaged the follower", |s| {
+            matches!(s.mode, Mode::Engaged | Mode::Guided { .. })
+        });
+    }
+    router_session.close().wait().unwrap();
+    drop(router_session);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(leader.wait_exit(Duration::from_millis(100)).is_err(), "the leader keeps running without its router");
+    let _router = router(&endpoint).unwrap();
+    let watcher = session_connecting_to(&endpoint).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    wait_state(&states, "the follower is back and engaged again", |s| {
+        matches!(s.mode, Mode::Engaged | Mode::Guided { .. })
+    });
+    let done = summary(&mut leader);
+    assert!(done["link_lost_events"].as_u64().unwrap() >= 1, "{done}");
+    assert!(done["link_restored_events"].as_u64().unwrap() >= 1, "{done}");
 }
