@@ -47,6 +47,18 @@ enum Command {
     Sign(SignArgs),
     /// Answer manifest and payload queries over Zenoh for the models in a folder.
     Serve(ServeArgs),
+    /// Publish a signed model folder into a store (checked: signature, hashes, loads).
+    Import(field_store::catalogue::ImportArgs),
+    /// List a store's versions.
+    List(field_store::catalogue::ListArgs),
+    /// Show one version: manifest, signer, publisher, activation history.
+    Show(field_store::catalogue::ShowArgs),
+    /// Make a version the active one of its patient's field (recorded in the history).
+    Activate(field_store::catalogue::ActivateArgs),
+    /// Re-check every version's signature and payload hashes.
+    Verify(field_store::catalogue::VerifyArgs),
+    /// Write a version out as a model folder.
+    Export(field_store::catalogue::ExportArgs),
 }
 
 #[derive(clap::Args)]
@@ -232,6 +244,12 @@ fn main() -> ExitCode {
         }),
         Command::Sign(args) => sign(args),
         Command::Serve(args) => serve(&zenoh, args),
+        Command::Import(args) => field_store::catalogue::import(&args),
+        Command::List(args) => field_store::catalogue::list(&args),
+        Command::Show(args) => field_store::catalogue::show(&args),
+        Command::Activate(args) => field_store::catalogue::activate(&args),
+        Command::Verify(args) => field_store::catalogue::verify(&args),
+        Command::Export(args) => field_store::catalogue::export(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
