@@ -63,9 +63,14 @@ enum Command {
 
 #[derive(clap::Args)]
 struct ServeArgs {
-    /// Folder holding model folders (manifest.json beside the payloads), at any depth.
+    /// The store to serve (see `import`); versions added or activated while serving are
+    /// served and announced.
+    #[arg(long, conflicts_with = "models", required_unless_present = "models")]
+    store: Option<PathBuf>,
+    /// Or a plain folder holding model folders (manifest.json beside the payloads), at
+    /// any depth; the newest version of each field is its active one.
     #[arg(long)]
-    models: PathBuf,
+    models: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -261,16 +266,49 @@ fn main() -> ExitCode {
 }
 
 fn serve(zenoh: &proto::net::ZenohArgs, args: ServeArgs) -> anyhow::Result<()> {
-    let catalogue = field_store::serve::Catalogue::scan(&args.models)?;
-    anyhow::ensure!(!catalogue.is_empty(), "no intact model folder below {}", args.models.display());
+    use field_store::serve::{Catalogue, REFRESH};
+    use std::sync::{Arc, RwLock};
+    let load = |previous: &Catalogue| -> anyhow::Result<Catalogue> {
+        match (&args.store, &args.models) {
+            (Some(dir), _) => {
+                let store = field_store::store::Store::open(dir)?;
+                Catalogue::from_store(&store, previous)
+            }
+            (None, Some(dir)) => {
+                let catalogue = Catalogue::scan(dir)?;
+                anyhow::ensure!(!catalogue.is_empty(), "no intact model folder below {}", dir.display());
+                Ok(catalogue)
+            }
+            (None, None) => anyhow::bail!("give --store or --models"),
+        }
+    };
+    let first = load(&Catalogue::default())?;
+    let served = Arc::new(RwLock::new(first.clone()));
     let session = proto::net::open_session(zenoh)?;
-    let _queryables = field_store::serve::declare(&session, catalogue.clone())?;
-    println!("serving  {} field versions", catalogue.len());
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let _queryables = field_store::serve::declare(&session, served.clone())?;
+    println!("serving  {} field versions", first.len());
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let mut current = first;
+    let mut last_refresh = Instant::now();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(50));
+        if args.store.is_none() || last_refresh.elapsed() < REFRESH {
+            continue;
+        }
+        last_refresh = Instant::now();
+        match load(&current) {
+            Ok(next) if next != current => {
+                let changes = next.changes_since(&current, proto::validate::wall_clock_ns());
+                *served.write().unwrap_or_else(|p| p.into_inner()) = next.clone();
+                field_store::serve::announce(&session, &changes);
+                current = next;
+            }
+            Ok(_) => {}
+            // Keep serving what was there; say why the refresh failed.
+            Err(e) => tracing::warn!("store refresh failed, serving the previous catalogue: {e:#}"),
+        }
     }
     Ok(())
 }

@@ -1,33 +1,57 @@
-//! `field-store serve --models DIR`: answers field queries over Zenoh from a folder of
-//! model folders (each `manifest.json` beside its payloads, as `train` and `sign`
-//! write them, anywhere below DIR).
+//! `field-store serve --store DIR` (or `--models DIR`, a plain folder of model folders):
+//! answers field queries over Zenoh.
 //!
 //! - `telefield/field/<patient>/<field>/<version>/manifest`: the manifest's bytes,
-//!   exactly as signed; `<version>` may be `active`, which here is the newest version.
+//!   exactly as signed; `<version>` may be `active` (the store's active version; for a
+//!   plain folder, the newest).
 //! - `telefield/field/<patient>/<field>/<version>/payload/<name>/<chunk>`: chunk
 //!   `<chunk>` of payload `<name>`, [`proto::keys::PAYLOAD_CHUNK_BYTES`] each (the last
 //!   one shorter), so a large model crosses a slow link in bounded messages; the
 //!   receiver checks the assembled file against the signed manifest's sha256.
+//! - `telefield/field/<patient>/<field>/versions`: JSON `{"versions": [..], "active": n}`.
+//! - `telefield/field/<patient>/<field>/announce`: a [`FieldAnnouncement`] whenever a
+//!   version is added or activated (the store is re-read every [`REFRESH`], so versions
+//!   imported or activated by the CLI while serving are announced and served).
 //!
-//! Only models whose payloads match their manifest are served; the rest are skipped
-//! with a warning naming what was wrong.
+//! What is served is an in-memory [`Catalogue`]: version -> manifest and payload files.
+//! Store payloads are immutable content-addressed files, so queries read them without
+//! touching the database, which the server opens only briefly to refresh (the CLI can
+//! write to the store meanwhile).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
 
 use anyhow::Context;
 use proto::keys::{self, VersionSelector, PAYLOAD_CHUNK_BYTES};
+use proto::messages::{FieldAnnouncement, FieldEvent};
 use proto::FieldRef;
 use zenoh::Wait;
 
-/// The models a store serves.
-#[derive(Debug, Default, Clone)]
+use crate::store::{sha256_hex, Store};
+
+/// How often a served store is re-read for new and activated versions.
+pub const REFRESH: Duration = Duration::from_millis(500);
+
+/// One served version: its manifest and payload files.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServedVersion {
+    pub manifest: PathBuf,
+    pub manifest_sha256: String,
+    /// Payload name -> file.
+    pub payloads: BTreeMap<String, PathBuf>,
+}
+
+/// The versions served and the active one per (patient, field).
+#[derive(Debug, Default, Clone, PartialEq)]
 pub struct Catalogue {
-    models: BTreeMap<FieldRef, PathBuf>,
+    models: BTreeMap<FieldRef, ServedVersion>,
+    active: BTreeMap<(String, String), u64>,
 }
 
 impl Catalogue {
-    /// Every intact model folder below `dir`.
+    /// Every intact model folder below `dir`; the newest version of each field is active.
     pub fn scan(dir: &Path) -> anyhow::Result<Self> {
         let mut catalogue = Catalogue::default();
         let mut pending = vec![dir.to_owned()];
@@ -41,12 +65,55 @@ impl Catalogue {
                     match neural_field::load_model(&folder) {
                         Ok((_, manifest)) => {
                             tracing::info!(field = %manifest.field, dir = %folder.display(), "serving");
-                            catalogue.models.insert(manifest.field, folder.clone());
+                            let bytes = std::fs::read(&path)?;
+                            let version = ServedVersion {
+                                manifest: path.clone(),
+                                manifest_sha256: sha256_hex(&bytes),
+                                payloads: manifest
+                                    .payloads
+                                    .iter()
+                                    .map(|p| (p.name.clone(), folder.join(&p.name)))
+                                    .collect(),
+                            };
+                            catalogue.models.insert(manifest.field, version);
                         }
                         Err(e) => tracing::warn!(dir = %folder.display(), error = %e, "not serving a broken model"),
                     }
                 }
             }
+        }
+        for f in catalogue.models.keys() {
+            let newest = catalogue.active.entry((f.patient_id.clone(), f.field_id.clone())).or_insert(f.version);
+            *newest = (*newest).max(f.version);
+        }
+        Ok(catalogue)
+    }
+
+    /// Every version in `store` and its active versions. `previous` is reused for the
+    /// versions it already holds (versions never change).
+    pub fn from_store(store: &Store, previous: &Catalogue) -> anyhow::Result<Self> {
+        let mut catalogue = Catalogue::default();
+        for record in store.list(None)? {
+            let field = record.field.clone();
+            let version = match previous.models.get(&field) {
+                Some(v) if v.manifest_sha256 == record.manifest_sha256 => v.clone(),
+                _ => {
+                    let (_, manifest) = store.manifest(&field)?;
+                    ServedVersion {
+                        manifest: store.object_path(&record.manifest_sha256),
+                        manifest_sha256: record.manifest_sha256.clone(),
+                        payloads: manifest
+                            .payloads
+                            .iter()
+                            .map(|p| (p.name.clone(), store.object_path(&p.sha256)))
+                            .collect(),
+                    }
+                }
+            };
+            if let Some(active) = store.active(&field.patient_id, &field.field_id)? {
+                catalogue.active.insert((field.patient_id.clone(), field.field_id.clone()), active);
+            }
+            catalogue.models.insert(field, version);
         }
         Ok(catalogue)
     }
@@ -59,14 +126,59 @@ impl Catalogue {
         self.models.is_empty()
     }
 
-    /// The folder of the version `selector` names.
-    pub fn resolve(&self, patient: &str, field: &str, selector: VersionSelector) -> Option<(&FieldRef, &Path)> {
-        let mut matching = self.models.iter().filter(|(r, _)| r.patient_id == patient && r.field_id == field);
-        match selector {
-            VersionSelector::Number(n) => matching.find(|(r, _)| r.version == n),
-            VersionSelector::Active => matching.max_by_key(|(r, _)| r.version),
+    /// The version `selector` names.
+    pub fn resolve(
+        &self,
+        patient: &str,
+        field: &str,
+        selector: VersionSelector,
+    ) -> Result<(FieldRef, &ServedVersion), String> {
+        let number = match selector {
+            VersionSelector::Number(n) => n,
+            VersionSelector::Active => *self
+                .active
+                .get(&(patient.to_owned(), field.to_owned()))
+                .ok_or_else(|| format!("field {patient}/{field} has no active version"))?,
+        };
+        let f = FieldRef { patient_id: patient.into(), field_id: field.into(), version: number };
+        let served = self.models.get(&f).ok_or_else(|| format!("no field {patient}/{field} version {number}"))?;
+        Ok((f, served))
+    }
+
+    /// The version numbers of (patient, field) and its active one, as JSON.
+    pub fn versions_json(&self, patient: &str, field: &str) -> serde_json::Value {
+        let versions: Vec<u64> =
+            self.models.keys().filter(|f| f.patient_id == patient && f.field_id == field).map(|f| f.version).collect();
+        serde_json::json!({ "versions": versions, "active": self.active.get(&(patient.to_owned(), field.to_owned())) })
+    }
+
+    /// What changed from `before` to `self`, as announcements.
+    pub fn changes_since(&self, before: &Catalogue, stamp_ns: u64) -> Vec<FieldAnnouncement> {
+        let mut out = Vec::new();
+        for (f, v) in &self.models {
+            if !before.models.contains_key(f) {
+                out.push(FieldAnnouncement {
+                    field: f.clone(),
+                    event: FieldEvent::Added,
+                    stamp_ns,
+                    manifest_sha256: v.manifest_sha256.clone(),
+                });
+            }
         }
-        .map(|(r, p)| (r, p.as_path()))
+        for ((patient, field), version) in &self.active {
+            if before.active.get(&(patient.clone(), field.clone())) != Some(version) {
+                let f = FieldRef { patient_id: patient.clone(), field_id: field.clone(), version: *version };
+                if let Some(v) = self.models.get(&f) {
+                    out.push(FieldAnnouncement {
+                        field: f,
+                        event: FieldEvent::Activated,
+                        stamp_ns,
+                        manifest_sha256: v.manifest_sha256.clone(),
+                    });
+                }
+            }
+        }
+        out
     }
 }
 
@@ -85,49 +197,73 @@ fn read_chunk(path: &Path, index: u32) -> std::io::Result<Option<Vec<u8>>> {
     Ok(Some(bytes))
 }
 
-/// Declares the store's queryables on `session`; they answer until dropped.
-pub fn declare(
-    session: &zenoh::Session,
-    catalogue: Catalogue,
-) -> anyhow::Result<(zenoh::query::Queryable<()>, zenoh::query::Queryable<()>)> {
-    let catalogue = std::sync::Arc::new(catalogue);
+/// The queryables a store answers with; they answer until dropped.
+pub struct Served {
+    _queryables: [zenoh::query::Queryable<()>; 3],
+}
+
+/// Declares the store's queryables on `session`, answering from `catalogue`.
+pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> anyhow::Result<Served> {
+    let read = |c: &Arc<RwLock<Catalogue>>| c.read().unwrap_or_else(|poisoned| poisoned.into_inner()).clone();
     let manifests = {
         let catalogue = catalogue.clone();
         session
             .declare_queryable(keys::all_manifests())
             .callback(move |query| {
                 let answer = keys::parse_manifest(query.key_expr()).map_err(|e| e.to_string()).and_then(|k| {
-                    let (_, dir) = catalogue
-                        .resolve(&k.patient, &k.field, k.version)
-                        .ok_or_else(|| format!("no field {}/{} version {}", k.patient, k.field, k.version))?;
-                    std::fs::read(dir.join(neural_field::artifact::MANIFEST_FILE)).map_err(|e| e.to_string())
+                    let c = read(&catalogue);
+                    let (_, served) = c.resolve(&k.patient, &k.field, k.version)?;
+                    std::fs::read(&served.manifest).map_err(|e| e.to_string())
                 });
                 reply(&query, answer);
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot declare the manifest queryable: {e}"))?
     };
-    let payloads = session
-        .declare_queryable(keys::all_payload_chunks())
+    let payloads = {
+        let catalogue = catalogue.clone();
+        session
+            .declare_queryable(keys::all_payload_chunks())
+            .callback(move |query| {
+                let answer = keys::parse_payload_chunk(query.key_expr()).map_err(|e| e.to_string()).and_then(|k| {
+                    let c = read(&catalogue);
+                    let (f, served) = c.resolve(&k.patient, &k.field, k.version)?;
+                    // Only files the manifest names, never another path.
+                    let path = served.payloads.get(&k.name).ok_or_else(|| format!("{f} has no payload {}", k.name))?;
+                    read_chunk(path, k.chunk)
+                        .map_err(|e| e.to_string())?
+                        .ok_or_else(|| format!("payload {} has no chunk {}", k.name, k.chunk))
+                });
+                reply(&query, answer);
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the payload queryable: {e}"))?
+    };
+    let versions = session
+        .declare_queryable(keys::all_versions())
         .callback(move |query| {
-            let answer = keys::parse_payload_chunk(query.key_expr()).map_err(|e| e.to_string()).and_then(|k| {
-                let (_, dir) = catalogue
-                    .resolve(&k.patient, &k.field, k.version)
-                    .ok_or_else(|| format!("no field {}/{} version {}", k.patient, k.field, k.version))?;
-                // Only files the manifest names, never another path in the folder.
-                let manifest = neural_field::artifact::read_manifest(dir).map_err(|e| e.to_string())?;
-                if !manifest.payloads.iter().any(|p| p.name == k.name) {
-                    return Err(format!("{} has no payload {}", manifest.field, k.name));
-                }
-                read_chunk(&dir.join(&k.name), k.chunk)
-                    .map_err(|e| e.to_string())?
-                    .ok_or_else(|| format!("payload {} has no chunk {}", k.name, k.chunk))
-            });
+            let answer = keys::parse_versions(query.key_expr())
+                .map_err(|e| e.to_string())
+                .map(|(patient, field)| read(&catalogue).versions_json(&patient, &field).to_string().into_bytes());
             reply(&query, answer);
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the payload queryable: {e}"))?;
-    Ok((manifests, payloads))
+        .map_err(|e| anyhow::anyhow!("cannot declare the versions queryable: {e}"))?;
+    Ok(Served { _queryables: [manifests, payloads, versions] })
+}
+
+/// Publishes `announcements` on their fields' announce keys.
+pub fn announce(session: &zenoh::Session, announcements: &[FieldAnnouncement]) {
+    for a in announcements {
+        let sent = keys::announce(&a.field.patient_id, &a.field.field_id)
+            .map_err(|e| e.to_string())
+            .and_then(|key| proto::encode(a).map(|bytes| (key, bytes)).map_err(|e| e.to_string()))
+            .and_then(|(key, bytes)| session.put(key, bytes).wait().map_err(|e| e.to_string()));
+        match sent {
+            Ok(()) => tracing::info!(field = %a.field, event = ?a.event, "announced"),
+            Err(e) => tracing::warn!(field = %a.field, error = %e, "announcement failed"),
+        }
+    }
 }
 
 fn reply(query: &zenoh::query::Query, answer: Result<Vec<u8>, String>) {

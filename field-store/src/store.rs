@@ -36,6 +36,9 @@ const ACTIVE: TableDefinition<&str, u64> = TableDefinition::new("active");
 /// `patient/field/sequence (20 digits)` -> [`Activation`] JSON.
 const HISTORY: TableDefinition<&str, &[u8]> = TableDefinition::new("history");
 
+/// How long opening waits for another process to let go of the database.
+pub const OPEN_WAIT: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// What the catalogue holds about one version.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VersionRecord {
@@ -117,7 +120,24 @@ impl Store {
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
         let io = |e| StoreError::Io(dir.to_owned(), e);
         std::fs::create_dir_all(dir.join("objects/tmp")).map_err(io)?;
-        let db = Database::create(dir.join("catalogue.redb")).map_err(db_err)?;
+        // One process at a time holds the database; another (a server refreshing, a
+        // CLI verb) holds it only briefly, so wait for it, boundedly.
+        let deadline = std::time::Instant::now() + OPEN_WAIT;
+        let db = loop {
+            match Database::create(dir.join("catalogue.redb")) {
+                Ok(db) => break db,
+                Err(redb::DatabaseError::DatabaseAlreadyOpen) if std::time::Instant::now() < deadline => {
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                }
+                Err(redb::DatabaseError::DatabaseAlreadyOpen) => {
+                    return Err(StoreError::Database(format!(
+                        "{} is held by another process for more than {OPEN_WAIT:?}",
+                        dir.join("catalogue.redb").display()
+                    )))
+                }
+                Err(e) => return Err(db_err(e)),
+            }
+        };
         let tx = db.begin_write().map_err(db_err)?;
         tx.open_table(VERSIONS).map_err(db_err)?;
         tx.open_table(ACTIVE).map_err(db_err)?;
@@ -126,7 +146,8 @@ impl Store {
         Ok(Self { dir: dir.to_owned(), db })
     }
 
-    fn object_path(&self, sha: &str) -> PathBuf {
+    /// Where the object named `sha` lives (it may not exist).
+    pub fn object_path(&self, sha: &str) -> PathBuf {
         self.dir.join("objects").join(&sha[..2]).join(sha)
     }
 

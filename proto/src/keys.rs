@@ -180,6 +180,19 @@ pub fn versions(patient: &str, field: &str) -> Result<OwnedKeyExpr, KeyError> {
     built(keformat!(ke_versions::formatter(), patient, field))
 }
 
+/// Every field's version list, for the store's queryable.
+pub fn all_versions() -> OwnedKeyExpr {
+    built(keformat!(ke_versions::formatter(), patient = "*", field = "*"))
+        .expect("the versions format accepts wildcards")
+}
+
+/// The (patient, field) a versions key names, validated.
+pub fn parse_versions(key: &keyexpr) -> Result<(String, String), KeyError> {
+    let p = ke_versions::parse(key)
+        .map_err(|_| KeyError::NoMatch { key: key.to_string(), format: ke_versions::Format.to_string() })?;
+    Ok((chunk("patient id", p.patient().as_str())?.to_owned(), chunk("field id", p.field().as_str())?.to_owned()))
+}
+
 /// Announcements of new or activated versions of a field.
 pub fn announce(patient: &str, field: &str) -> Result<OwnedKeyExpr, KeyError> {
     let (patient, field) = (chunk("patient id", patient)?, chunk("field id", field)?);

@@ -1,0 +1,96 @@
+//! `field-store serve --store DIR` as its own process: it serves what the store holds,
+//! and versions imported or activated by the CLI while it runs are announced on
+//! `telefield/field/<patient>/<field>/announce` and served (`active` follows the
+//! activation); the versions query lists them. Every wait is bounded.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use proto::keys::{self, VersionSelector};
+use proto::messages::{FieldAnnouncement, FieldEvent, FieldManifest, FieldRef};
+use tests::follower_fixture::{field_ref, signed_field};
+use tests::{binary, free_port, session_connecting_to, Process};
+use zenoh::Wait;
+
+fn cli(args: &[&str]) -> String {
+    let out = Command::new(binary("field-store").unwrap()).args(args).output().unwrap();
+    assert!(out.status.success(), "field-store {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn get(session: &zenoh::Session, key: zenoh::key_expr::OwnedKeyExpr) -> Vec<u8> {
+    let replies = session.get(key).timeout(Duration::from_secs(5)).wait().unwrap();
+    let reply = replies.recv_timeout(Duration::from_secs(6)).unwrap().expect("a reply");
+    reply.into_result().expect("an ok reply").payload().to_bytes().into_owned()
+}
+
+/// The phantom field again as version `version`, re-signed.
+fn another_version(dir: &Path, version: u64) -> std::path::PathBuf {
+    let out = dir.join(format!("field-v{version}"));
+    std::fs::create_dir_all(&out).unwrap();
+    for name in ["weights.safetensors", "manifest.json"] {
+        std::fs::copy(dir.join("field").join(name), out.join(name)).unwrap();
+    }
+    let mut manifest = neural_field::artifact::read_manifest(&out).unwrap();
+    manifest.field.version = version;
+    manifest.signature = None;
+    neural_field::artifact::write_manifest(&out, &manifest).unwrap();
+    field_store::keys::sign_model(&out, &dir.join("keys/store-a.key"), "store-a").unwrap();
+    out
+}
+
+#[test]
+fn a_served_store_announces_and_serves_versions_added_and_activated_while_it_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let store = dir.path().join("store");
+    let (s, public) = (store.to_str().unwrap(), dir.path().join("keys/store-a.pub"));
+    let p = public.to_str().unwrap();
+    cli(&["import", "--store", s, "--model", dir.path().join("field").to_str().unwrap(), "--trusted", p]);
+    cli(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "1"]);
+
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let server = Process::start(
+        &binary("field-store").unwrap(),
+        &["serve", "--store", s, "--mode", "peer", "--listen", &endpoint],
+    )
+    .unwrap();
+    assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving  1 field versions"));
+    let session = session_connecting_to(&endpoint).unwrap();
+    let (tx, announcements) = std::sync::mpsc::channel();
+    let _sub = session
+        .declare_subscriber(keys::announce("phantom", "airway").unwrap())
+        .callback(move |s| {
+            let _ = tx.send(proto::decode::<FieldAnnouncement>(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    let active = |session: &zenoh::Session| -> FieldManifest {
+        serde_json::from_slice(&get(session, keys::manifest("phantom", "airway", VersionSelector::Active).unwrap()))
+            .unwrap()
+    };
+    assert_eq!(active(&session).field.version, 1);
+
+    // Imported while serving: announced as added, and served.
+    let v2 = another_version(dir.path(), 2);
+    cli(&["import", "--store", s, "--model", v2.to_str().unwrap(), "--trusted", p]);
+    let added = announcements.recv_timeout(Duration::from_secs(10)).expect("an announcement");
+    let field_v2 = FieldRef { version: 2, ..field_ref() };
+    assert_eq!((added.field.clone(), added.event), (field_v2.clone(), FieldEvent::Added));
+    let bytes = get(&session, keys::manifest("phantom", "airway", VersionSelector::Number(2)).unwrap());
+    assert_eq!(
+        added.manifest_sha256,
+        field_store::store::sha256_hex(&bytes),
+        "the announcement names the signed bytes"
+    );
+    assert_eq!(active(&session).field.version, 1, "added is not active");
+
+    cli(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "2", "--by", "dr-who"]);
+    let activated = announcements.recv_timeout(Duration::from_secs(10)).expect("an announcement");
+    assert_eq!((activated.field, activated.event), (field_v2, FieldEvent::Activated));
+    assert_eq!(active(&session).field.version, 2);
+    let listed: serde_json::Value =
+        serde_json::from_slice(&get(&session, keys::versions("phantom", "airway").unwrap())).unwrap();
+    assert_eq!(listed, serde_json::json!({ "versions": [1, 2], "active": 2 }));
+}
