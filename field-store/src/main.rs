@@ -47,6 +47,9 @@ enum Command {
     Sign(SignArgs),
     /// Answer manifest and payload queries over Zenoh for the models in a folder.
     Serve(ServeArgs),
+    /// The whole pipeline into a store: scan -> distance -> train -> evaluate -> sign ->
+    /// publish as the field's next version.
+    Build(BuildArgs),
     /// Publish a signed model folder into a store (checked: signature, hashes, loads).
     Import(field_store::catalogue::ImportArgs),
     /// List a store's versions.
@@ -145,6 +148,48 @@ struct TrainArgs {
     /// Version recorded in the manifest (a store renumbers on publish).
     #[arg(long, default_value_t = 1)]
     version: u64,
+}
+
+#[derive(clap::Args)]
+struct BuildArgs {
+    /// The scan: .nii / .nii.gz or a DICOM folder.
+    #[arg(long)]
+    ct: PathBuf,
+    #[arg(long)]
+    patient: String,
+    #[arg(long)]
+    field: String,
+    /// The store to publish into.
+    #[arg(long)]
+    store: PathBuf,
+    /// The secret key that signs the new version (`keygen`); its public half must be
+    /// trusted by the followers.
+    #[arg(long)]
+    key: PathBuf,
+    /// Key id recorded in the signature (default: the key file's stem).
+    #[arg(long)]
+    key_id: Option<String>,
+    /// Make the new version the active one.
+    #[arg(long)]
+    activate: bool,
+    /// Who builds it (recorded); defaults to $USER.
+    #[arg(long)]
+    by: Option<String>,
+    #[arg(long, value_enum, default_value_t = ModelArg::Fast)]
+    model: ModelArg,
+    #[arg(long, default_value = "60s", value_parser = parse_duration)]
+    budget: Duration,
+    #[arg(long)]
+    max_steps: Option<u64>,
+    #[arg(long)]
+    no_target: bool,
+    #[arg(long, default_value_t = 20.0)]
+    band_mm: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Print the published version as JSON at the end.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(clap::Args)]
@@ -249,6 +294,7 @@ fn main() -> ExitCode {
         }),
         Command::Sign(args) => sign(args),
         Command::Serve(args) => serve(&zenoh, args),
+        Command::Build(args) => build(args),
         Command::Import(args) => field_store::catalogue::import(&args),
         Command::List(args) => field_store::catalogue::list(&args),
         Command::Show(args) => field_store::catalogue::show(&args),
@@ -533,6 +579,54 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         &manifest.payloads[0].sha256[..16]
     );
     Ok(())
+}
+
+/// `train` into a scratch folder inside the store, `sign`, then `import` as the next
+/// version. Two builds of the same field at once pick the same number; the second
+/// publish is then refused (versions are immutable) and nothing stored changes.
+fn build(args: BuildArgs) -> anyhow::Result<()> {
+    let store = field_store::store::Store::open(&args.store)?;
+    let version = store.latest(&args.patient, &args.field)?.unwrap_or(0) + 1;
+    drop(store);
+    let scratch = args.store.join("objects/tmp").join(format!("build-{}-{}", std::process::id(), version));
+    let train_args = TrainArgs {
+        sdf: None,
+        ct: Some(args.ct.clone()),
+        out: scratch.clone(),
+        model: args.model,
+        budget: args.budget,
+        max_steps: args.max_steps,
+        no_target: args.no_target,
+        band_mm: args.band_mm,
+        seed: args.seed,
+        patient: args.patient.clone(),
+        field: args.field.clone(),
+        version,
+    };
+    let result = (|| -> anyhow::Result<()> {
+        train(train_args)?;
+        let key_id = match &args.key_id {
+            Some(id) => id.clone(),
+            None => args.key.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned(),
+        };
+        field_store::keys::sign_model(&scratch, &args.key, &key_id)?;
+        let secret = field_store::keys::read_secret(&args.key)?;
+        let own = proto::signing::trusted_key(&key_id, &proto::signing::public_key_hex(&secret))?;
+        let store = field_store::store::Store::open(&args.store)?;
+        let by = args.by.clone().unwrap_or_else(|| std::env::var("USER").unwrap_or_else(|_| "unknown".into()));
+        let (_, record) = store.publish(&scratch, &[own], &by)?;
+        println!("stored   {} (signed by {key_id})", record.field);
+        if args.activate {
+            let a = store.activate(&record.field, &by)?;
+            println!("active   {} (was {})", record.field, a.previous.map_or("none".into(), |v| format!("v{v}")));
+        }
+        if args.json {
+            println!("{}", serde_json::json!({ "version": record, "activated": args.activate }));
+        }
+        Ok(())
+    })();
+    let _ = std::fs::remove_dir_all(&scratch);
+    result
 }
 
 fn eval(args: EvalArgs) -> anyhow::Result<()> {

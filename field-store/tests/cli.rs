@@ -1,5 +1,5 @@
-//! The `field-store phantom` and `field-store sdf` commands as a user runs them: files
-//! in, files out, readable by any NIfTI tool, with a report on stdout.
+//! The `field-store` commands as a user runs them (phantom, sdf, train, eval, query,
+//! build): files in, files out, readable by any NIfTI tool, with a report on stdout.
 
 use std::process::Command;
 
@@ -118,4 +118,46 @@ fn a_tampered_model_is_refused_by_query_naming_the_file() {
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("weights.safetensors") && stderr.contains("sha256"), "{stderr}");
+}
+
+#[test]
+fn build_runs_the_whole_pipeline_into_the_stores_next_version_and_activates_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
+    field_store(&["keygen", "--out", &path("keys"), "--name", "site-a"]);
+    let (head, store, key) = (path("head.nii.gz"), path("store"), path("keys/site-a.key"));
+    let build = |extra: &[&str]| {
+        let mut args = vec![
+            "build",
+            "--ct",
+            &head,
+            "--patient",
+            "p7",
+            "--field",
+            "airway",
+            "--store",
+            &store,
+            "--key",
+            &key,
+            "--model",
+            "grid",
+            "--by",
+            "tech",
+        ];
+        args.extend_from_slice(extra);
+        field_store(&args)
+    };
+    let first = build(&[]);
+    assert!(first.contains("stored   p7/airway/v1 (signed by site-a)"), "{first}");
+    let second = build(&["--activate", "--json"]);
+    assert!(
+        second.contains("stored   p7/airway/v2") && second.contains("active   p7/airway/v2 (was none)"),
+        "{second}"
+    );
+    let json: serde_json::Value = serde_json::from_str(second.lines().last().unwrap()).unwrap();
+    assert_eq!(json["version"]["published_by"], "tech");
+    let verified = field_store(&["verify", "--store", &path("store"), "--trusted", &path("keys/site-a.pub")]);
+    assert_eq!(verified.matches("ok       p7/airway/").count(), 2, "{verified}");
+    assert!(std::fs::read_dir(dir.path().join("store/objects/tmp")).unwrap().next().is_none(), "no scratch left");
 }
