@@ -39,6 +39,37 @@ pub enum ControlInput {
     },
 }
 
+/// How many binding constraints a snapshot keeps for the recording's scene.
+pub const SHOWN_CONSTRAINTS: usize = 16;
+
+/// The constraints that bound a cycle's solution: sample point and field gradient, in
+/// the `patient` frame. Fixed size, so a snapshot stays allocation-free.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BindingConstraints {
+    pub count: usize,
+    pub points: [[f64; 3]; SHOWN_CONSTRAINTS],
+    pub gradients: [[f64; 3]; SHOWN_CONSTRAINTS],
+}
+
+impl BindingConstraints {
+    /// The first [`SHOWN_CONSTRAINTS`] binding constraints of the QP's last solve.
+    pub fn of(qp: &guidance::GuidanceQp) -> Self {
+        let mut out = Self::default();
+        let (points, gradients) = (qp.sample_points(), qp.sample_gradients());
+        for (k, _) in qp.binding_constraints().iter().enumerate().filter(|(_, b)| **b).take(SHOWN_CONSTRAINTS) {
+            out.points[out.count] = points[k];
+            out.gradients[out.count] = gradients[k];
+            out.count += 1;
+        }
+        out
+    }
+
+    /// (point, gradient) of each binding constraint.
+    pub fn iter(&self) -> impl Iterator<Item = (&[f64; 3], &[f64; 3])> {
+        self.points[..self.count].iter().zip(&self.gradients[..self.count])
+    }
+}
+
 /// What the control thread leaves for the state publisher after each cycle.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Snapshot {
@@ -64,6 +95,8 @@ pub struct Snapshot {
     pub counters: FollowerCounters,
     /// Compute time of this cycle's stages, seconds.
     pub timings: CycleTimings,
+    /// The constraints that bound this cycle's guidance (none while holding).
+    pub constraints: BindingConstraints,
     /// Snapshots the recorder missed because it fell behind.
     pub records_dropped: u64,
 }
@@ -197,6 +230,7 @@ pub fn run(
         let mut clearance = None;
         let mut correction = None;
         let mut timings = CycleTimings::default();
+        let mut constraints = BindingConstraints::default();
         let joints = match driver.joints() {
             Ok(q) => q,
             Err(e) => {
@@ -214,6 +248,7 @@ pub fn run(
             timings.ik_s = result.ik_s;
             if result.verdict.is_ok() {
                 correction = Some((result.v_base - result.v_des_base, result.w_base - result.w_des_base));
+                constraints = BindingConstraints::of(&cycle.qp);
             }
         }
         if let Err(e) = driver.command(&qdot, cycle.period_s) {
@@ -247,6 +282,7 @@ pub fn run(
             counters: supervisor.counters(),
             timings,
             records_dropped,
+            constraints,
         };
         if let Some(records) = &links.records {
             if records.push(snapshot.clone()).is_err() {

@@ -12,7 +12,8 @@
 //! - `/tf` (`foxglove.FrameTransform`): `base -> patient` (the registration) and
 //!   `base -> flange`.
 //! - `/follower/tool` (`foxglove.SceneUpdate`): the tool as a cylinder, green while
-//!   following freely, orange while guidance corrects, grey while holding.
+//!   following freely, orange while guidance corrects, grey while holding; and the
+//!   binding constraints as red arrows along the field's gradient at their samples.
 //!
 //! The session's config, field and signer go into a metadata record. Chunks are closed
 //! and flushed every [`FLUSH_EVERY`] so a killed process leaves a file that reads back
@@ -260,10 +261,43 @@ impl Recorder {
                         "size": { "x": d, "y": d, "z": self.tool_length_m },
                         "bottom_scale": 1.0, "top_scale": 1.0, "color": color,
                     }],
-                }],
+                }, self.constraint_arrows(snapshot, t)],
             }),
         )?;
         Ok(())
+    }
+
+    /// The binding constraints as arrows along the field's gradient at their sample
+    /// points, in `patient` (an empty entity when none bind, which clears the last ones).
+    fn constraint_arrows(&self, snapshot: &Snapshot, t: u64) -> serde_json::Value {
+        let arrows: Vec<serde_json::Value> = snapshot
+            .constraints
+            .iter()
+            .map(|(p, g)| {
+                // Foxglove arrows point along their pose's +x.
+                let q =
+                    nalgebra::UnitQuaternion::rotation_between(&nalgebra::Vector3::x(), &nalgebra::Vector3::from(*g))
+                        .unwrap_or_else(|| {
+                            nalgebra::UnitQuaternion::from_axis_angle(
+                                &nalgebra::Vector3::z_axis(),
+                                std::f64::consts::PI,
+                            )
+                        });
+                let c = q.coords;
+                json!({
+                    "pose": { "position": { "x": p[0], "y": p[1], "z": p[2] },
+                              "orientation": { "x": c.x, "y": c.y, "z": c.z, "w": c.w } },
+                    "shaft_length": 0.008, "shaft_diameter": 0.0008, "head_length": 0.003, "head_diameter": 0.002,
+                    "color": { "r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0 },
+                })
+            })
+            .collect();
+        json!({
+            "timestamp": stamp(t), "frame_id": "patient", "id": "constraints",
+            "lifetime": { "sec": 0, "nsec": 0 }, "frame_locked": false, "metadata": [],
+            "arrows": arrows, "cubes": [], "spheres": [], "lines": [], "triangles": [], "texts": [], "models": [],
+            "cylinders": [],
+        })
     }
 
     /// Closes the open chunk and writes it out when [`FLUSH_EVERY`] has passed.
@@ -376,4 +410,89 @@ pub fn replay(
         }
     }
     report
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control_loop::{BindingConstraints, Snapshot};
+    use proto::messages::{CycleTimings, FollowerCounters};
+
+    fn pose() -> WirePose {
+        WirePose { position: proto::Vector3::new(0.3, -0.4, 0.3), orientation: proto::Quaternion::IDENTITY }
+    }
+
+    #[test]
+    fn binding_constraints_become_arrows_along_the_gradient_in_the_patient_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let info = SessionInfo {
+            robot_id: "r1",
+            config_toml: "",
+            field: "p/f/v1",
+            field_dir: dir.path(),
+            signed_by: "k",
+            registration: Registration {
+                rotation: nalgebra::Matrix3::identity(),
+                translation: nalgebra::Vector3::zeros(),
+            },
+            tool_length_m: 0.1,
+            tool_radius_m: 0.002,
+            epoch_ns: 1_800_000_000_000_000_000,
+        };
+        let mut recorder = Recorder::create(dir.path(), &info).unwrap();
+        let mut constraints = BindingConstraints { count: 2, ..Default::default() };
+        constraints.points[0] = [0.01, 0.02, 0.03];
+        constraints.gradients[0] = [0.0, 1.0, 0.0];
+        constraints.points[1] = [0.0, 0.0, 0.05];
+        constraints.gradients[1] = [-1.0, 0.0, 0.0];
+        let snapshot = Snapshot {
+            cycle: 1,
+            now_ns: 2_000_000,
+            mode: Mode::Guided { active_constraints: 2 },
+            joints: [0.0; 6],
+            qdot: [0.0; 6],
+            min_clearance_m: Some(0.004),
+            last_applied_seq: Some(1),
+            commanded: Some(pose()),
+            corrected: Some(pose()),
+            actual: pose(),
+            force_n: [0.0; 3],
+            torque_nm: [0.0; 3],
+            counters: FollowerCounters::default(),
+            timings: CycleTimings::default(),
+            records_dropped: 0,
+            constraints,
+        };
+        recorder.cycle(&snapshot).unwrap();
+        let path = recorder.finish().unwrap();
+        let bytes = std::fs::read(path).unwrap();
+        let scene = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(Result::unwrap)
+            .find(|m| m.channel.topic == "/follower/tool")
+            .expect("a scene update");
+        let scene: serde_json::Value = serde_json::from_slice(&scene.data).unwrap();
+        let entity = &scene["entities"][1];
+        assert_eq!(entity["frame_id"], "patient");
+        let arrows = entity["arrows"].as_array().unwrap();
+        assert_eq!(arrows.len(), 2);
+        // +x of the first arrow's pose is the gradient +y.
+        let o = &arrows[0]["pose"]["orientation"];
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            o["w"].as_f64().unwrap(),
+            o["x"].as_f64().unwrap(),
+            o["y"].as_f64().unwrap(),
+            o["z"].as_f64().unwrap(),
+        ));
+        assert!((q * nalgebra::Vector3::x() - nalgebra::Vector3::y()).norm() < 1e-9);
+        let o = &arrows[1]["pose"]["orientation"];
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            o["w"].as_f64().unwrap(),
+            o["x"].as_f64().unwrap(),
+            o["y"].as_f64().unwrap(),
+            o["z"].as_f64().unwrap(),
+        ));
+        assert!((q * nalgebra::Vector3::x() + nalgebra::Vector3::x()).norm() < 1e-9, "the opposite direction too");
+        assert_eq!(arrows[1]["pose"]["position"]["z"], 0.05);
+    }
 }

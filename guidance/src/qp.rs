@@ -117,6 +117,8 @@ pub struct GuidanceQp {
     points: Vec<V3>,
     distances: Vec<f64>,
     gradients: Vec<V3>,
+    /// Which constraints bind at the last solution (all false unless it solved).
+    binding: Vec<bool>,
     /// Seconds the field query of the last solve took.
     query_s: f64,
 }
@@ -195,6 +197,7 @@ impl GuidanceQp {
             points: vec![[0.0; 3]; n],
             distances: vec![0.0; n],
             gradients: vec![[0.0; 3]; n],
+            binding: vec![false; n],
             query_s: 0.0,
             tool,
             settings,
@@ -242,10 +245,21 @@ impl GuidanceQp {
         &self.distances
     }
 
+    /// The field's gradients at the samples of the last solve (pointing away from tissue).
+    pub fn sample_gradients(&self) -> &[V3] {
+        &self.gradients
+    }
+
+    /// Which samples' constraints bind at the last solution (none unless it solved).
+    pub fn binding_constraints(&self) -> &[bool] {
+        &self.binding
+    }
+
     /// One guidance step: the safe velocity closest to `(v_des, w_des)` for the tool's
     /// pivot at `p` with orientation `orientation`. Allocation-free.
     pub fn solve(&mut self, field: &dyn DistanceField, p: V3, orientation: Quat, v_des: V3, w_des: V3) -> Outcome {
         let started = std::time::Instant::now();
+        self.binding.iter_mut().for_each(|b| *b = false);
         self.tool.place(p, orientation, &mut self.points);
         let queried = field.query(&self.points, &mut self.distances, &mut self.gradients);
         self.query_s = started.elapsed().as_secs_f64();
@@ -311,13 +325,16 @@ impl GuidanceQp {
             let lhs = -vec3::dot(self.gradients[k], v)
                 - vec3::dot(vec3::cross(vec3::sub(self.points[k], p), self.gradients[k]), w);
             if lhs > self.b[k] + CONSTRAINT_TOLERANCE {
+                self.binding.iter_mut().for_each(|b| *b = false);
                 return Outcome::SolverFailure { status: SolverStatus::Solved };
             }
             if lhs >= self.b[k] - CONSTRAINT_TOLERANCE {
                 active += 1;
+                self.binding[k] = true;
             }
         }
         if vec3::norm(v) > s.v_max_m_s * (1.0 + 1e-6) || vec3::norm(w) > s.w_max_rad_s * (1.0 + 1e-6) {
+            self.binding.iter_mut().for_each(|b| *b = false);
             return Outcome::SolverFailure { status: SolverStatus::Solved };
         }
         Outcome::Solved(Solution { v, w, active_constraints: active, min_clearance_m, iterations, answered_by })

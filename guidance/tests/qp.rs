@@ -84,6 +84,11 @@ fn the_stick_protects_its_tip_by_slowing_or_turning() {
     // Tip clearance 15 mm - 2 mm radius - 10 mm d_safe = 3 mm: at most 15 mm/s.
     assert!(out.v[2] >= -0.015 - 1e-6, "{:?}", out.v);
     assert!(out.active_constraints >= 1);
+    // The binding ones are reported per sample: the tip's, not the pivot's.
+    let binding = qp.binding_constraints();
+    assert_eq!(binding.iter().filter(|b| **b).count(), out.active_constraints as usize);
+    assert!(binding[binding.len() - 1] && !binding[0], "{binding:?}");
+    assert_eq!(qp.sample_gradients()[binding.len() - 1], [0.0, 0.0, 1.0]);
     assert!((out.min_clearance_m - 0.013).abs() < 1e-9);
     assert_safe(&qp, &floor, p, out.v, out.w);
     // A pure rotation that swings the tip into the floor is cut back too.

@@ -1,6 +1,6 @@
 //! The three sites together for a minute, as deployed on one machine: an in-process
 //! Zenoh router, `field-store serve` with the phantom's fast field (trained and signed
-//! here), `follower-site run` at 500 Hz that fetches and verifies that field from the
+//! here), `follower-site run` (500 Hz, then 1 kHz) that fetches and verifies that field from the
 //! store at start, and `leader-site run --device scripted` at 1 kHz playing a 60 s
 //! script (down into the mouth, free motion, pushes toward tissue, back up). All three
 //! are clients of the router. Prints the follower's cycle timing and the leader's
@@ -8,6 +8,7 @@
 //!
 //! `cargo bench --workspace --bench sites`
 
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -35,10 +36,18 @@ fn main() -> anyhow::Result<()> {
     let (secret, _) = field_store::keys::generate(&dir.path().join("keys"), "store-a")?;
     field_store::keys::sign_model(&model, &secret, "store-a")?;
 
+    for rate in [500.0, 1000.0] {
+        session(dir.path(), rate)?;
+    }
+    Ok(())
+}
+
+/// One 60 s session with the follower at `rate`, the field fetched from the store.
+fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let _router = router(&endpoint)?;
     let client = ["--mode", "client", "--connect", &endpoint];
-    let store_dir = dir.path().join("store");
+    let store_dir = dir.join("store");
     let mut store = Command::new(binary("field-store")?)
         .args(["serve", "--models", store_dir.to_str().unwrap_or_default()])
         .args(client)
@@ -49,13 +58,15 @@ fn main() -> anyhow::Result<()> {
     let q0 =
         solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).ok_or_else(|| anyhow::anyhow!("no IK"))?;
     let follower_toml = write_config_full(
-        dir.path(),
+        dir,
         &format!("mode = \"client\"\nconnect = [\"{endpoint}\"]"),
         "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 20",
         &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
     );
-    // The fixture's tool and stale timeout, but the RTDE rate and 32 samples.
-    let text = std::fs::read_to_string(&follower_toml)?.replace("samples = 8", "samples = 32");
+    // The fixture's tool and stale timeout, with 32 samples, at `rate`.
+    let text = std::fs::read_to_string(&follower_toml)?
+        .replace("samples = 8", "samples = 32")
+        .replace("rate_hz = 500", &format!("rate_hz = {rate}"));
     std::fs::write(&follower_toml, text)?;
     std::thread::sleep(Duration::from_millis(500));
     anyhow::ensure!(store.try_wait()?.is_none(), "the field store exited at start");
@@ -66,7 +77,7 @@ fn main() -> anyhow::Result<()> {
         .stdout(Stdio::piped())
         .spawn()?;
 
-    let leader_toml = dir.path().join("leader.toml");
+    let leader_toml = dir.join("leader.toml");
     std::fs::write(&leader_toml, leader_config(&endpoint))?;
     let leader = Command::new(binary("leader-site")?)
         // Bounded: the script lasts 60 s once engaged.
@@ -93,13 +104,14 @@ fn main() -> anyhow::Result<()> {
     let _ = Command::new("kill").args(["-TERM", &pid]).status();
     let follower_out = follower.wait_with_output()?;
     let _ = store.kill();
+    let _ = std::fs::remove_dir_all(dir.join("cache"));
     let _ = store.wait();
     let f: serde_json::Value = serde_json::from_slice(&follower_out.stdout)?;
 
     let us = |v: &serde_json::Value, key: &str| v[key].as_f64().unwrap_or(f64::NAN) * 1e6;
-    println!("three sites on one machine, {session_s:.1} s (router in-process, all clients)");
+    println!("three sites on one machine, follower at {rate} Hz, {session_s:.1} s (router in-process, all clients)");
     println!(
-        "follower 500 Hz: {} cycles, {} overruns, compute median / p99 / max {:.1} / {:.1} / {:.1} us; guided {} cycles, {:.1} / {:.1} / {:.1} us",
+        "follower {rate} Hz: {} cycles, {} overruns, compute median / p99 / max {:.1} / {:.1} / {:.1} us; guided {} cycles, {:.1} / {:.1} / {:.1} us",
         f["cycles"],
         f["cycle_overruns"],
         us(&f, "compute_median_s"),
