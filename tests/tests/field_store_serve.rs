@@ -90,6 +90,19 @@ fn a_served_store_announces_and_serves_versions_added_and_activated_while_it_run
     let activated = announcements.recv_timeout(Duration::from_secs(10)).expect("an announcement");
     assert_eq!((activated.field, activated.event), (field_v2, FieldEvent::Activated));
     assert_eq!(active(&session).field.version, 2);
+    // The follower's own fetch gets the served payloads, chunk by chunk, verified.
+    let fetched = dir.path().join("fetched");
+    follower_site::fetch::fetch_field(
+        &session,
+        &FieldRef { version: 2, ..field_ref() },
+        &fetched,
+        Duration::from_secs(20),
+    )
+    .unwrap();
+    assert_eq!(
+        std::fs::read(fetched.join("weights.safetensors")).unwrap(),
+        std::fs::read(v2.join("weights.safetensors")).unwrap()
+    );
     let listed: serde_json::Value =
         serde_json::from_slice(&get(&session, keys::versions("phantom", "airway").unwrap())).unwrap();
     assert_eq!(listed, serde_json::json!({ "versions": [1, 2], "active": 2 }));
