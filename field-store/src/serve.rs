@@ -202,9 +202,13 @@ pub struct Served {
     _queryables: [zenoh::query::Queryable<()>; 3],
 }
 
+/// The served catalogue, read in place (no copy per query; a refresh waits for readers).
+fn read(c: &RwLock<Catalogue>) -> std::sync::RwLockReadGuard<'_, Catalogue> {
+    c.read().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// Declares the store's queryables on `session`, answering from `catalogue`.
 pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> anyhow::Result<Served> {
-    let read = |c: &Arc<RwLock<Catalogue>>| c.read().unwrap_or_else(|poisoned| poisoned.into_inner()).clone();
     let manifests = {
         let catalogue = catalogue.clone();
         session

@@ -235,6 +235,7 @@ pub fn run(
 ) -> anyhow::Result<RunSummary> {
     let c = &loaded.config;
     let settings = loaded.leader_settings();
+    let lost_after = settings.lost_after;
     let robot = c.robot_id.clone();
     let mut core = LeaderCore::new(settings);
     let incoming: Arc<ArrayQueue<Incoming>> = Arc::new(ArrayQueue::new(4096));
@@ -384,7 +385,7 @@ pub fn run(
             if view.up {
                 tracing::info!("link up: follower state arriving");
             } else {
-                tracing::warn!("link lost: no follower state for {:?}", loaded.leader_settings().lost_after);
+                tracing::warn!("link lost: no follower state for {lost_after:?}");
             }
             was_up = view.up;
         }
