@@ -379,20 +379,33 @@ pub struct ReplayReport {
     pub cycles_replayed: usize,
     /// Cycles whose joint speeds came out different, bit for bit.
     pub differences: usize,
+    /// Guided cycles the original cut short at its time limit: a hold decided by the
+    /// machine's timing, which no replay can reproduce. They are checked to have
+    /// commanded zero speed instead of being re-run.
+    pub cut_by_time_limit: usize,
     /// The first differing cycle, if any.
     pub first_difference: Option<u64>,
 }
 
 /// Re-runs the guided cycle on every recorded cycle in which guidance ran and compares
-/// the joint speeds with the recorded ones exactly.
+/// the joint speeds with the recorded ones exactly. `original_time_limit_s` is the
+/// guidance time limit the recording ran under (the follower's period): a solver-failure
+/// hold whose recorded guidance time exceeded it was the clock's verdict, not the
+/// math's, so it is counted apart and must have commanded zero speed.
 pub fn replay(
     records: &[CycleRecord],
     field: &dyn neural_field::DistanceField,
     cycle: &mut crate::cycle::GuidedCycle,
+    original_time_limit_s: f64,
 ) -> ReplayReport {
     use proto::messages::HoldReason;
-    let mut report =
-        ReplayReport { cycles_read: records.len(), cycles_replayed: 0, differences: 0, first_difference: None };
+    let mut report = ReplayReport {
+        cycles_read: records.len(),
+        cycles_replayed: 0,
+        differences: 0,
+        cut_by_time_limit: 0,
+        first_difference: None,
+    };
     for record in records {
         let guided = matches!(
             record.mode,
@@ -401,9 +414,16 @@ pub fn replay(
                 | Mode::Hold { reason: HoldReason::SolverFailure | HoldReason::JointLimit }
         );
         let Some(target) = record.commanded.filter(|_| guided) else { continue };
-        report.cycles_replayed += 1;
-        let result = cycle.track(field, &record.joints, &crate::control_loop::to_pose(&target));
-        let same = result.qdot.iter().zip(record.qdot).all(|(a, b)| a.to_bits() == b.to_bits());
+        let timed_out = record.mode == Mode::Hold { reason: HoldReason::SolverFailure }
+            && record.field_query_s + record.qp_s > original_time_limit_s;
+        let same = if timed_out {
+            report.cut_by_time_limit += 1;
+            record.qdot.iter().all(|v| *v == 0.0)
+        } else {
+            report.cycles_replayed += 1;
+            let result = cycle.track(field, &record.joints, &crate::control_loop::to_pose(&target));
+            result.qdot.iter().zip(record.qdot).all(|(a, b)| a.to_bits() == b.to_bits())
+        };
         if !same {
             report.differences += 1;
             report.first_difference.get_or_insert(record.cycle);
@@ -494,5 +514,66 @@ mod tests {
         ));
         assert!((q * nalgebra::Vector3::x() + nalgebra::Vector3::x()).norm() < 1e-9, "the opposite direction too");
         assert_eq!(arrows[1]["pose"]["position"]["z"], 0.05);
+    }
+
+    #[test]
+    fn a_replay_flags_changed_speeds_and_sets_apart_holds_the_clock_decided() {
+        use crate::cycle::GuidedCycle;
+        use guidance::testing::PlaneField;
+        use proto::messages::HoldReason;
+        // Tissue far below: guidance follows freely.
+        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: -0.5 };
+        let settings = guidance::GuidanceSettings { time_limit_s: 1.0, ..Default::default() };
+        let qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(0.1, 0.002, 8).unwrap(), settings).unwrap();
+        let registration =
+            Registration { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::zeros() };
+        let mut cycle = GuidedCycle { qp, registration, period_s: 0.002 };
+        let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+        let mut target = crate::kinematics::forward(&joints);
+        target.translation.x += 0.001;
+        let commanded = crate::control_loop::wire_pose(&target);
+        let tracked = cycle.track(&field, &joints, &target);
+        assert!(tracked.verdict.is_ok() && tracked.qdot.iter().any(|v| *v != 0.0));
+        let record = |cycle: u64, mode: Mode, qdot: Joints, qp_s: f64| CycleRecord {
+            cycle,
+            now_ns: cycle * 2_000_000,
+            mode,
+            joints,
+            qdot,
+            commanded: Some(commanded),
+            corrected: None,
+            min_clearance_m: None,
+            force_n: [0.0; 3],
+            field_query_s: 0.0,
+            qp_s,
+            ik_s: 0.0,
+            total_s: qp_s,
+        };
+        let mut nudged = tracked.qdot;
+        nudged[2] = f64::from_bits(nudged[2].to_bits() + 1);
+        let timed_out = Mode::Hold { reason: HoldReason::SolverFailure };
+        let records = [
+            record(1, Mode::Engaged, tracked.qdot, 1e-5),
+            // The original's clock ran out (5 ms against a 2 ms limit) and it held still.
+            record(2, timed_out.clone(), [0.0; 6], 0.005),
+            // One bit off.
+            record(3, Mode::Engaged, nudged, 1e-5),
+            // A hold within the time limit is the math's verdict: re-run, and it solves.
+            record(4, timed_out.clone(), [0.0; 6], 1e-5),
+            // Out of time, yet it moved: wrong whatever the clock said.
+            record(5, timed_out, tracked.qdot, 0.005),
+            record(6, Mode::Hold { reason: HoldReason::StaleCommands }, [0.0; 6], 0.0),
+        ];
+        let report = replay(&records, &field, &mut cycle, 0.002);
+        assert_eq!(
+            report,
+            ReplayReport {
+                cycles_read: 6,
+                cycles_replayed: 3,
+                differences: 3,
+                cut_by_time_limit: 2,
+                first_difference: Some(3),
+            }
+        );
     }
 }

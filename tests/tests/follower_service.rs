@@ -147,7 +147,8 @@ fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recordin
     let mut qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap(), settings).unwrap();
     qp.set_method(guidance::Method::DenseOnly);
     let mut cycle = GuidedCycle { qp, registration: registration(), period_s: 0.002 };
-    let report = follower_site::recording::replay(&cycles, &truth, &mut cycle);
+    // The fixture's follower runs at 500 Hz, and its guidance time limit is the period.
+    let report = follower_site::recording::replay(&cycles, &truth, &mut cycle, 0.002);
     assert!(report.cycles_replayed > 100, "{report:?}");
     assert_eq!(report.differences, 0, "{report:?}");
 }
