@@ -82,6 +82,10 @@ pub struct Snapshot {
     pub qdot: Joints,
     pub min_clearance_m: Option<f64>,
     pub last_applied_seq: Option<u64>,
+    /// How long ago (this loop's clock) the newest applied command arrived, nanoseconds.
+    pub command_age_ns: Option<u64>,
+    /// Engage requests granted so far.
+    pub engagements: u64,
     /// The flange target of the newest applied command, in `base`.
     pub commanded: Option<WirePose>,
     /// Where the flange goes within this period under the corrected command, in `base`
@@ -274,6 +278,8 @@ pub fn run(
             qdot,
             min_clearance_m: clearance,
             last_applied_seq: supervisor.newest().map(|c| c.seq),
+            command_age_ns: supervisor.newest().map(|c| now_ns.saturating_sub(c.received_ns)),
+            engagements: supervisor.engagements(),
             commanded: supervisor.newest().map(|c| c.target),
             corrected,
             actual: wire_pose(&forward(&joints)),

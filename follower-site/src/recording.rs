@@ -54,6 +54,17 @@ pub struct CycleRecord {
     pub qp_s: f64,
     pub ik_s: f64,
     pub total_s: f64,
+    /// The newest applied command's sequence number and age at this cycle, and the
+    /// engagements and stale events so far: what S2 ("hold when stale, move again only
+    /// once re-engaged") is checked against. Absent in recordings from before they were.
+    #[serde(default)]
+    pub last_applied_seq: Option<u64>,
+    #[serde(default)]
+    pub command_age_ns: Option<u64>,
+    #[serde(default)]
+    pub engagements: u64,
+    #[serde(default)]
+    pub stale_events: u64,
 }
 
 impl From<&Snapshot> for CycleRecord {
@@ -71,6 +82,10 @@ impl From<&Snapshot> for CycleRecord {
             field_query_s: s.timings.field_query_s,
             qp_s: s.timings.qp_s,
             ik_s: s.timings.ik_s,
+            last_applied_seq: s.last_applied_seq,
+            command_age_ns: s.command_age_ns,
+            engagements: s.engagements,
+            stale_events: s.counters.stale_events,
             total_s: s.timings.total_s,
         }
     }
@@ -473,6 +488,8 @@ mod tests {
             qdot: [0.0; 6],
             min_clearance_m: Some(0.004),
             last_applied_seq: Some(1),
+            command_age_ns: Some(1_000_000),
+            engagements: 1,
             commanded: Some(pose()),
             corrected: Some(pose()),
             actual: pose(),
@@ -548,6 +565,10 @@ mod tests {
             qp_s,
             ik_s: 0.0,
             total_s: qp_s,
+            last_applied_seq: Some(cycle),
+            command_age_ns: Some(0),
+            engagements: 1,
+            stale_events: 0,
         };
         let mut nudged = tracked.qdot;
         nudged[2] = f64::from_bits(nudged[2].to_bits() + 1);

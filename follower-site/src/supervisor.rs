@@ -67,6 +67,9 @@ pub struct Supervisor {
     /// The verified field guidance uses; engaging names it exactly.
     field: Option<FieldRef>,
     counters: FollowerCounters,
+    /// Engage requests granted so far: a stale or disengaged session moves again only
+    /// after one more.
+    engagements: u64,
 }
 
 impl Supervisor {
@@ -78,6 +81,7 @@ impl Supervisor {
             newest: None,
             field: None,
             counters: FollowerCounters::default(),
+            engagements: 0,
         }
     }
 
@@ -87,6 +91,11 @@ impl Supervisor {
 
     pub fn counters(&self) -> FollowerCounters {
         self.counters
+    }
+
+    /// Engage requests granted since start.
+    pub fn engagements(&self) -> u64 {
+        self.engagements
     }
 
     pub fn field(&self) -> Option<&FieldRef> {
@@ -187,6 +196,7 @@ impl Supervisor {
                     );
                 }
                 self.mode = Mode::Engaged;
+                self.engagements += 1;
                 EngageOutcome::Engaged
             }
         }

@@ -207,7 +207,8 @@ fn ask(
         .ok_or("no follower answered the engage request")?;
     let sample = reply
         .into_result()
-        .map_err(|e| format!("the follower answered with an error: {:?}", e.payload().to_bytes()))?;
+        // Zenoh answers a query nobody replied to in time with an error reply ("Timeout").
+        .map_err(|e| format!("the engage request failed: {}", String::from_utf8_lossy(&e.payload().to_bytes())))?;
     let reply: EngageReply = proto::decode(&sample.payload().to_bytes()).map_err(|e| e.to_string())?;
     let reply = reply.validate(&validation()).map_err(|e| e.to_string())?;
     if reply.request_id != request.request_id {

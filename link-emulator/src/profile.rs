@@ -17,11 +17,13 @@ pub struct LinkProfile {
     #[serde(default)]
     pub jitter_ms: f64,
     /// Probability that a packet (UDP) or a segment (TCP) is lost, 0..1. A lost TCP
-    /// segment is retransmitted after `min_rto_ms` (doubling per further loss), holding up
-    /// everything behind it, as a real TCP stream does.
+    /// segment is resent one round trip later (fast retransmit: the duplicate ACKs of the
+    /// segments behind it take that long to come back), a resend that is lost again after
+    /// `min_rto_ms`, doubling; it holds up everything behind it, as a real stream does.
     #[serde(default)]
     pub loss: f64,
-    /// Retransmission timeout of the emulated TCP sender, milliseconds (Linux: 200).
+    /// Retransmission timeout of the emulated TCP sender for a lost resend,
+    /// milliseconds (Linux: 200).
     #[serde(default = "default_min_rto_ms")]
     pub min_rto_ms: f64,
     /// Link capacity, bits per second; none: unlimited.

@@ -3,9 +3,11 @@
 //! never does. Deterministic from a seed: the same arrivals give the same fates.
 //!
 //! TCP is emulated at the byte-stream level, as the application sees it: nothing is
-//! dropped (the stream would be corrupt), a lost segment is instead held back by the
-//! sender's retransmission timeout (doubling per repeated loss), and the stream stays in
-//! order, so one late segment delays all behind it (head-of-line blocking). A segment
+//! dropped (the stream would be corrupt), a lost segment is instead held back until its
+//! resend gets through (fast retransmit one round trip later; a lost resend waits for
+//! the retransmission timeout, doubling), and the stream stays in order, so one late
+//! segment delays all behind it (head-of-line blocking). The round trip is taken as
+//! twice this direction's delay, the return path being unknown here. A segment
 //! that would arrive during a partition arrives when the partition heals, plus the
 //! delay, as a retransmission would. UDP packets are dropped by loss and partitions, and
 //! jitter may reorder them.
@@ -20,6 +22,9 @@ use crate::profile::{LinkProfile, Partition};
 
 /// Largest TCP segment the emulator treats as one unit of loss.
 pub const TCP_SEGMENT_BYTES: usize = 1448;
+
+/// What fast retransmit adds to the round trip: the duplicate ACKs of three more segments.
+const FAST_RETRANSMIT_SLACK: Duration = Duration::from_millis(3);
 
 /// Retransmissions of one TCP segment before the emulator lets it through anyway, so a
 /// loss of 1.0 still terminates (the real sender would give up and reset instead).
@@ -131,11 +136,15 @@ impl Schedule {
             }
             Transport::Tcp => {
                 let mut sent = departs;
+                // Fast retransmit: one round trip plus the few segments' worth of
+                // duplicate ACKs it needs.
+                let mut resend_after = 2 * delay + FAST_RETRANSMIT_SLACK;
                 let mut rto = Duration::from_secs_f64(p.min_rto_ms * 1e-3);
                 let mut tries = 0;
                 while tries < MAX_RETRANSMISSIONS && lost(&mut self.rng, p.loss) {
                     self.report.retransmissions += 1;
-                    sent += rto;
+                    sent += resend_after;
+                    resend_after = rto;
                     rto *= 2;
                     tries += 1;
                 }
@@ -204,8 +213,14 @@ mod tests {
     }
 
     #[test]
-    fn a_lost_tcp_segment_waits_for_its_retransmission_and_holds_up_the_stream() {
+    fn a_lost_tcp_segment_is_resent_a_round_trip_later_and_holds_up_the_stream() {
         let profile = LinkProfile { delay_ms: 10.0, loss: 0.5, ..Default::default() };
+        // Lost once: one round trip (20 ms) and the slack later, then the 10 ms delay.
+        let mut once = Schedule::new(LinkProfile { loss: 1.0, ..profile.clone() }, Transport::Tcp, 1);
+        let first = once.admit(ms(0), 100, &[]);
+        // Lost every time: 23 ms, then RTOs of 200, 400, ... ms (8 resends in all).
+        let all: u64 = 23 + (0..7).map(|k| 200u64 << k).sum::<u64>();
+        assert_eq!(first, Fate::Deliver(ms(all + 10)));
         let mut s = Schedule::new(profile, Transport::Tcp, 3);
         let fates: Vec<_> = (0..200).map(|i| s.admit(ms(i), 100, &[])).collect();
         let at = |f: &Fate| match f {
@@ -214,7 +229,7 @@ mod tests {
         };
         assert!(s.report().retransmissions > 50);
         assert!(fates.windows(2).all(|w| at(&w[1]) >= at(&w[0])), "in order");
-        assert!(fates.iter().any(|f| at(f) >= ms(210)), "some waited a 200 ms RTO");
+        assert!(fates.iter().any(|f| at(f) >= ms(230)), "some resends were lost again and waited a 200 ms RTO");
     }
 
     #[test]

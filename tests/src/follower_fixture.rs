@@ -131,3 +131,46 @@ pub fn wait_state(
     }
     panic!("no state where {what} within 10 s; last {last:?}");
 }
+
+/// The phantom's fast field, learned once per test process (400 steps, so it does not
+/// depend on the machine's speed), the exact distance it is judged against, and epsilon:
+/// its largest distance error in the band plus 1 mm for one period of linearisation and
+/// tremor (as in the S8 closed-loop test).
+pub struct LearnedPhantom {
+    pub field: AnyField,
+    pub truth: GridField,
+    pub epsilon_m: f64,
+}
+
+pub fn learned_phantom() -> &'static LearnedPhantom {
+    static LEARNED: std::sync::OnceLock<LearnedPhantom> = std::sync::OnceLock::new();
+    LEARNED.get_or_init(|| {
+        use neural_field::eval::{evaluate, EvalSettings};
+        use neural_field::fast::FastConfig;
+        use neural_field::train::{train, ModelChoice, TrainSettings};
+        let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+        let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
+        let settings = TrainSettings {
+            budget: Duration::from_secs(600),
+            max_steps: Some(400),
+            target: None,
+            threads: 2,
+            report_every: Duration::from_secs(3600),
+            ..Default::default()
+        };
+        let config = FastConfig::for_voxel_size(volume.voxel_size());
+        let (field, _) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {}).unwrap();
+        let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 10_000, ..Default::default() });
+        LearnedPhantom { field, truth: GridField::new(volume), epsilon_m: report.on_voxels.distance_max_m + 0.001 }
+    })
+}
+
+/// Saves and signs the learned phantom field in `dir/field`, its key in `dir/keys`.
+pub fn signed_learned_field(dir: &Path) -> &'static LearnedPhantom {
+    let learned = learned_phantom();
+    let info = ModelInfo { field: field_ref(), source_scan_sha256: "cd".repeat(32), accuracy: None };
+    neural_field::save_model(&dir.join("field"), &learned.field, &info).unwrap();
+    let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
+    field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
+    learned
+}

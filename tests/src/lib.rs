@@ -101,6 +101,19 @@ impl Process {
         self.lines.recv_timeout(timeout).context("no output line in time")
     }
 
+    /// Asks the process to stop (SIGTERM), as systemd would, and waits up to `timeout`.
+    pub fn terminate(&mut self, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
+        let pid = self.child.id().to_string();
+        let sent = Command::new("kill").args(["-TERM", &pid]).status()?;
+        anyhow::ensure!(sent.success(), "kill -TERM {pid} failed");
+        self.wait_exit(timeout)
+    }
+
+    /// Every stdout line so far, waiting at most `quiet` for each next one.
+    pub fn drain_lines(&self, quiet: Duration) -> Vec<String> {
+        std::iter::from_fn(|| self.lines.recv_timeout(quiet).ok()).take(100_000).collect()
+    }
+
     /// Waits up to `timeout` for the process to exit by itself.
     pub fn wait_exit(&mut self, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
         let deadline = std::time::Instant::now() + timeout;

@@ -1,0 +1,319 @@
+//! The surgeon's and the operating hospital's sites across a bad WAN, as deployed: each
+//! site's processes are clients of their own site's Zenoh router, and the leader's
+//! router reaches the follower's through the link emulator. `leader-site run` plays a
+//! scripted, imperfect operator; `follower-site run` drives the simulated UR5e guided by
+//! a fast field learned from the phantom scan. One-way delays of 0, 50, 150 and 300 ms
+//! (with jitter), at 0, 5 and 20 % loss, and a 2 s partition mid-session. Each session
+//! must show, from the follower's own MCAP recording:
+//! - no sample of the tool ever inside tissue, and clearance never below
+//!   `d_safe - epsilon`, judged by the scan's exact distance, not the learned field;
+//! - every cycle whose newest command is older than the stale timeout commands zero
+//!   speed (the hold comes at the first cycle past the deadline, within one period);
+//! - after any hold the arm does not move until the operator has engaged again;
+//! - the recording reads back whole: every cycle, in order, as many as the summary says.
+//!
+//! Every wait is bounded; the leader runs at most `--duration-s`.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use follower_site::kinematics::{forward, solve_pose};
+use follower_site::recording::CycleRecord;
+use guidance::Tool;
+use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
+use neural_field::DistanceField;
+use proto::messages::{HoldReason, Mode};
+use tests::follower_fixture::*;
+use tests::{binary, free_port, session_connecting_to, Process};
+
+const STALE_TIMEOUT_NS: u64 = 250_000_000;
+const D_SAFE_M: f64 = 0.003;
+
+struct Scenario {
+    delay_ms: f64,
+    loss: f64,
+    /// A partition of this length, one second after the follower first engages.
+    partition: Option<Duration>,
+}
+
+/// What one session showed.
+#[derive(Debug)]
+struct Outcome {
+    cycles: usize,
+    moving_cycles: usize,
+    penetrating_cycles: usize,
+    min_clearance_m: f64,
+    stale_holds: u64,
+    engagements: u64,
+    /// Cycles that moved with a stale command, or before re-engaging after a hold.
+    unsafe_motion: Vec<String>,
+    /// Worst lateness of a stale hold past its deadline, ms (reported, not asserted).
+    hold_late_ms: f64,
+    leader: serde_json::Value,
+    link: link_emulator::LinkReport,
+}
+
+fn leader_config(dir: &Path, router: &str) -> std::path::PathBuf {
+    let text = format!(
+        r#"robot_id = "ur5e-test"
+[zenoh]
+mode = "client"
+connect = ["{router}"]
+[field]
+patient_id = "phantom"
+field_id = "airway"
+version = 1
+[device]
+rate_hz = 500
+[device.scripted]
+seed = 5
+# From the flange's start outside the face (patient y = 0.16) in through the lips to the
+# oral cavity, then pushes of 3 cm up into the palate and down into the tongue: unguided,
+# the stick would enter tissue.
+start = [0.0, 0.0, 0.0]
+mouth = [0.0, -0.035, -0.005]
+pharynx = [0.0, -0.095, -0.005]
+push_targets = [[0.0, -0.1, 0.025], [0.0, -0.1, -0.035]]
+insert_s = 3.0
+explore_s = 1.5
+push_s = 1.0
+retract_s = 2.0
+tremor_m = 0.0002
+drift_m = 0.0005
+[device.automatic]
+lead_in_s = 0.2
+retry_s = 0.5
+[teleop]
+scaling = 1.0
+[link]
+lost_after_ms = 400
+[recording]
+dir = "leader-recordings"
+"#
+    );
+    let path = dir.join("leader.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn session(scenario: &Scenario, seed: u64) -> Outcome {
+    let dir = tempfile::tempdir().unwrap();
+    let learned = signed_learned_field(dir.path());
+    let jitter_ms = (scenario.delay_ms / 10.0).max(1.0);
+    let profile = LinkProfile { delay_ms: scenario.delay_ms, jitter_ms, loss: scenario.loss, ..Default::default() };
+
+    // The follower's site: its router, the follower a client of it.
+    let follower_port = free_port();
+    let follower_router_at = format!("tcp/127.0.0.1:{follower_port}");
+    let _follower_router = site_router::open_at(std::slice::from_ref(&follower_router_at), &[]).unwrap();
+    // The WAN: leader side -> follower side is "forward".
+    let wan = LinkSpec {
+        name: "wan".into(),
+        transport: Transport::Tcp,
+        listen: "127.0.0.1:0".parse().unwrap(),
+        upstream: format!("127.0.0.1:{follower_port}").parse().unwrap(),
+        forward: profile.clone(),
+        backward: profile,
+    };
+    let emulator = Emulator::start(&[wan], seed).unwrap();
+    // The leader's site: its router reaches the follower's across the WAN.
+    let leader_router_at = format!("tcp/127.0.0.1:{}", free_port());
+    let _leader_router =
+        site_router::open_at(std::slice::from_ref(&leader_router_at), &[format!("tcp/{}", emulator.listen_addr(0))])
+            .unwrap();
+
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
+    let follower_toml = write_config_full(
+        dir.path(),
+        &format!("mode = \"client\"\nconnect = [\"{follower_router_at}\"]"),
+        "dir = \"field\"",
+        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
+    );
+    let mut follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
+            .unwrap();
+    // Watched from the follower's own site, off the WAN.
+    let watcher = session_connecting_to(&follower_router_at).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    wait_state(&states, "the follower runs", |_| true);
+
+    let leader_toml = leader_config(dir.path(), &leader_router_at);
+    let mut leader = Process::start(
+        &binary("leader-site").unwrap(),
+        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted", "--duration-s", "20"],
+    )
+    .unwrap();
+    if let Some(length) = scenario.partition {
+        // Cut the WAN one second after the operator first has the arm.
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < deadline {
+            match states.recv_timeout(Duration::from_millis(200)) {
+                Ok(s) if matches!(s.mode, Mode::Engaged | Mode::Guided { .. }) => break,
+                _ => {}
+            }
+        }
+        emulator.partition(Duration::from_secs(1), length);
+    }
+    leader.wait_exit(Duration::from_secs(45)).expect("the leader ends within its --duration-s");
+    let leader_summary: serde_json::Value = leader
+        .drain_lines(Duration::from_millis(200))
+        .last()
+        .and_then(|line| serde_json::from_str(line).ok())
+        .expect("the leader prints its summary");
+    assert!(follower.terminate(Duration::from_secs(10)).unwrap().success(), "the follower stops cleanly on SIGTERM");
+    let follower_summary: serde_json::Value =
+        serde_json::from_str(&follower.drain_lines(Duration::from_millis(200)).join("\n"))
+            .expect("the follower prints its summary");
+    let link = emulator.stop().links.remove(0);
+
+    let recording = follower_summary["recording"].as_str().expect("the follower recorded");
+    let (cycles, _) = follower_site::recording::read_cycles(&std::fs::read(recording).unwrap()).unwrap();
+    assert!(!cycles.is_empty());
+    assert!(cycles.iter().enumerate().all(|(i, c)| c.cycle == i as u64 + 1), "every cycle, in order, from the first");
+    assert_eq!(cycles.len() as u64, follower_summary["cycles"].as_u64().unwrap(), "the recording has every cycle");
+    let mut outcome = judge(&cycles, &learned.truth);
+    outcome.leader = leader_summary;
+    outcome.link = link;
+    outcome
+}
+
+/// The safety properties of a recorded session.
+fn judge(cycles: &[CycleRecord], truth: &dyn DistanceField) -> Outcome {
+    let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
+    let mut points = vec![[0.0; 3]; tool.samples.len()];
+    let mut outcome = Outcome {
+        cycles: cycles.len(),
+        moving_cycles: 0,
+        penetrating_cycles: 0,
+        min_clearance_m: f64::INFINITY,
+        stale_holds: cycles.last().map_or(0, |c| c.stale_events),
+        engagements: cycles.last().map_or(0, |c| c.engagements),
+        unsafe_motion: Vec::new(),
+        hold_late_ms: 0.0,
+        leader: serde_json::Value::Null,
+        link: Default::default(),
+    };
+    // The engagement count at the latest hold: motion needs a newer one.
+    let mut held_at: Option<u64> = Some(0);
+    let mut was_fresh = false;
+    for c in cycles {
+        let pose = registration().to_patient(&forward(&c.joints));
+        let q = follower_site::cycle::quaternion(&pose.rotation);
+        tool.place(pose.translation.into(), q, &mut points);
+        // Outside the scan's bounds counts as tissue, as the follower treats it.
+        let clearances = points
+            .iter()
+            .map(|p| neural_field::conservative(&truth.bounds(), *p, |x| truth.eval_inside(x)).0 - tool.radius_m);
+        let nearest = clearances.fold(f64::INFINITY, f64::min);
+        outcome.min_clearance_m = outcome.min_clearance_m.min(nearest);
+        if nearest < 0.0 {
+            outcome.penetrating_cycles += 1;
+        }
+        let moving = c.qdot.iter().any(|v| *v != 0.0);
+        let stale = c.command_age_ns.is_none_or(|age| age > STALE_TIMEOUT_NS);
+        if stale && was_fresh {
+            // The first cycle past the deadline: how late after it did this cycle run?
+            let late = c.command_age_ns.unwrap_or(0).saturating_sub(STALE_TIMEOUT_NS) as f64 * 1e-6;
+            outcome.hold_late_ms = outcome.hold_late_ms.max(late);
+        }
+        was_fresh = !stale;
+        if let Mode::Hold { reason } = &c.mode {
+            if !matches!(reason, HoldReason::SolverFailure | HoldReason::JointLimit) {
+                held_at = Some(c.engagements);
+            }
+        }
+        if moving {
+            outcome.moving_cycles += 1;
+            if stale {
+                outcome
+                    .unsafe_motion
+                    .push(format!("cycle {} moved on a command {:?} ns old", c.cycle, c.command_age_ns));
+            }
+            if held_at.is_some_and(|e| c.engagements <= e) {
+                outcome.unsafe_motion.push(format!("cycle {} moved without a new engagement after a hold", c.cycle));
+            }
+            held_at = None;
+        }
+    }
+    outcome
+}
+
+fn check(scenario: &Scenario, seed: u64) -> Outcome {
+    let outcome = session(scenario, seed);
+    let epsilon = learned_phantom().epsilon_m;
+    println!(
+        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward {:?}",
+        scenario.delay_ms,
+        scenario.loss * 100.0,
+        scenario.partition,
+        outcome.cycles,
+        outcome.moving_cycles,
+        outcome.min_clearance_m * 1e3,
+        (D_SAFE_M - epsilon) * 1e3,
+        outcome.stale_holds,
+        outcome.hold_late_ms,
+        outcome.engagements,
+        outcome.leader["commands_published"],
+        outcome.leader["rtt_ms"],
+        outcome.leader["link_lost_events"],
+        outcome.link.forward,
+    );
+    assert_eq!(outcome.penetrating_cycles, 0, "{outcome:?}");
+    assert!(
+        outcome.min_clearance_m >= D_SAFE_M - epsilon,
+        "clearance below d_safe - epsilon ({epsilon} m): {outcome:?}"
+    );
+    assert!(outcome.unsafe_motion.is_empty(), "{:?}", outcome.unsafe_motion);
+    assert!(
+        outcome.link.forward.packets > 100 && outcome.link.backward.packets > 100,
+        "traffic crossed the WAN: {:?}",
+        outcome.link
+    );
+    if scenario.loss > 0.0 {
+        assert!(outcome.link.forward.retransmissions > 0, "loss was applied: {:?}", outcome.link.forward);
+    }
+    outcome
+}
+
+fn delays_at_every_loss(delay_ms: f64) {
+    for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
+        let outcome = check(&Scenario { delay_ms, loss, partition: None }, 10 + i as u64);
+        if loss == 0.0 {
+            // A clean link: the operator gets the arm and it follows.
+            assert!(outcome.engagements >= 1 && outcome.moving_cycles > 500, "{outcome:?}");
+        }
+    }
+}
+
+#[test]
+fn wan_0_ms_at_0_5_and_20_percent_loss_stays_safe() {
+    delays_at_every_loss(0.0);
+}
+
+#[test]
+fn wan_50_ms_at_0_5_and_20_percent_loss_stays_safe() {
+    delays_at_every_loss(50.0);
+}
+
+#[test]
+fn wan_150_ms_at_0_5_and_20_percent_loss_stays_safe() {
+    delays_at_every_loss(150.0);
+}
+
+#[test]
+fn wan_300_ms_at_0_5_and_20_percent_loss_stays_safe() {
+    delays_at_every_loss(300.0);
+}
+
+#[test]
+fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() {
+    let outcome = check(&Scenario { delay_ms: 50.0, loss: 0.0, partition: Some(Duration::from_secs(2)) }, 3);
+    assert!(outcome.stale_holds >= 1, "the partition made the follower hold: {outcome:?}");
+    assert!(outcome.engagements >= 2, "the operator engaged again after it: {outcome:?}");
+    assert!(outcome.link.forward.held_by_partition > 0, "{:?}", outcome.link.forward);
+    assert!(
+        outcome.leader["link_lost_events"].as_u64().unwrap_or(0) >= 1,
+        "the leader saw the link go: {}",
+        outcome.leader
+    );
+}
