@@ -8,6 +8,7 @@
 //! RTDE driver and the simulated UR5e's RTDE server. Also the command monitor and the
 //! offline closed-loop guidance study.
 
+pub mod audit;
 pub mod config;
 pub mod control_loop;
 pub mod cycle;

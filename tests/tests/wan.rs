@@ -17,12 +17,11 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use follower_site::kinematics::{forward, solve_pose};
-use follower_site::recording::CycleRecord;
+use follower_site::audit::{audit, SessionAudit};
+use follower_site::kinematics::solve_pose;
 use guidance::Tool;
 use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
-use neural_field::DistanceField;
-use proto::messages::{HoldReason, Mode};
+use proto::messages::Mode;
 use tests::follower_fixture::*;
 use tests::{binary, free_port, session_connecting_to, Process};
 
@@ -39,18 +38,19 @@ struct Scenario {
 /// What one session showed.
 #[derive(Debug)]
 struct Outcome {
-    cycles: usize,
-    moving_cycles: usize,
-    penetrating_cycles: usize,
-    min_clearance_m: f64,
-    stale_holds: u64,
-    engagements: u64,
-    /// Cycles that moved with a stale command, or before re-engaging after a hold.
-    unsafe_motion: Vec<String>,
-    /// Worst lateness of a stale hold past its deadline, ms (reported, not asserted).
-    hold_late_ms: f64,
+    audit: SessionAudit,
     leader: serde_json::Value,
     link: link_emulator::LinkReport,
+}
+
+impl Outcome {
+    /// The figures, without the tip path.
+    fn short(&self) -> String {
+        let SessionAudit { tip_path, .. } = &self.audit;
+        let mut audit = self.audit.clone();
+        audit.tip_path = Vec::new();
+        format!("{audit:?} ({} tip points); leader {}; {:?}", tip_path.len(), self.leader, self.link)
+    }
 }
 
 fn leader_config(dir: &Path, router: &str) -> std::path::PathBuf {
@@ -171,71 +171,9 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     assert!(!cycles.is_empty());
     assert!(cycles.iter().enumerate().all(|(i, c)| c.cycle == i as u64 + 1), "every cycle, in order, from the first");
     assert_eq!(cycles.len() as u64, follower_summary["cycles"].as_u64().unwrap(), "the recording has every cycle");
-    let mut outcome = judge(&cycles, &learned.truth);
-    outcome.leader = leader_summary;
-    outcome.link = link;
-    outcome
-}
-
-/// The safety properties of a recorded session.
-fn judge(cycles: &[CycleRecord], truth: &dyn DistanceField) -> Outcome {
     let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
-    let mut points = vec![[0.0; 3]; tool.samples.len()];
-    let mut outcome = Outcome {
-        cycles: cycles.len(),
-        moving_cycles: 0,
-        penetrating_cycles: 0,
-        min_clearance_m: f64::INFINITY,
-        stale_holds: cycles.last().map_or(0, |c| c.stale_events),
-        engagements: cycles.last().map_or(0, |c| c.engagements),
-        unsafe_motion: Vec::new(),
-        hold_late_ms: 0.0,
-        leader: serde_json::Value::Null,
-        link: Default::default(),
-    };
-    // The engagement count at the latest hold: motion needs a newer one.
-    let mut held_at: Option<u64> = Some(0);
-    let mut was_fresh = false;
-    for c in cycles {
-        let pose = registration().to_patient(&forward(&c.joints));
-        let q = follower_site::cycle::quaternion(&pose.rotation);
-        tool.place(pose.translation.into(), q, &mut points);
-        // Outside the scan's bounds counts as tissue, as the follower treats it.
-        let clearances = points
-            .iter()
-            .map(|p| neural_field::conservative(&truth.bounds(), *p, |x| truth.eval_inside(x)).0 - tool.radius_m);
-        let nearest = clearances.fold(f64::INFINITY, f64::min);
-        outcome.min_clearance_m = outcome.min_clearance_m.min(nearest);
-        if nearest < 0.0 {
-            outcome.penetrating_cycles += 1;
-        }
-        let moving = c.qdot.iter().any(|v| *v != 0.0);
-        let stale = c.command_age_ns.is_none_or(|age| age > STALE_TIMEOUT_NS);
-        if stale && was_fresh {
-            // The first cycle past the deadline: how late after it did this cycle run?
-            let late = c.command_age_ns.unwrap_or(0).saturating_sub(STALE_TIMEOUT_NS) as f64 * 1e-6;
-            outcome.hold_late_ms = outcome.hold_late_ms.max(late);
-        }
-        was_fresh = !stale;
-        if let Mode::Hold { reason } = &c.mode {
-            if !matches!(reason, HoldReason::SolverFailure | HoldReason::JointLimit) {
-                held_at = Some(c.engagements);
-            }
-        }
-        if moving {
-            outcome.moving_cycles += 1;
-            if stale {
-                outcome
-                    .unsafe_motion
-                    .push(format!("cycle {} moved on a command {:?} ns old", c.cycle, c.command_age_ns));
-            }
-            if held_at.is_some_and(|e| c.engagements <= e) {
-                outcome.unsafe_motion.push(format!("cycle {} moved without a new engagement after a hold", c.cycle));
-            }
-            held_at = None;
-        }
-    }
-    outcome
+    let audit = audit(&cycles, &learned.truth, &tool, &registration(), STALE_TIMEOUT_NS);
+    Outcome { audit, leader: leader_summary, link }
 }
 
 fn check(scenario: &Scenario, seed: u64) -> Outcome {
@@ -246,24 +184,25 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
         scenario.delay_ms,
         scenario.loss * 100.0,
         scenario.partition,
-        outcome.cycles,
-        outcome.moving_cycles,
-        outcome.min_clearance_m * 1e3,
+        outcome.audit.cycles,
+        outcome.audit.moving_cycles,
+        outcome.audit.min_clearance_m * 1e3,
         (D_SAFE_M - epsilon) * 1e3,
-        outcome.stale_holds,
-        outcome.hold_late_ms,
-        outcome.engagements,
+        outcome.audit.stale_holds,
+        outcome.audit.hold_late_ms,
+        outcome.audit.engagements,
         outcome.leader["commands_published"],
         outcome.leader["rtt_ms"],
         outcome.leader["link_lost_events"],
         outcome.link.forward,
     );
-    assert_eq!(outcome.penetrating_cycles, 0, "{outcome:?}");
+    assert_eq!(outcome.audit.penetrating_cycles, 0, "{:?}", outcome.audit.max_depth_m);
     assert!(
-        outcome.min_clearance_m >= D_SAFE_M - epsilon,
-        "clearance below d_safe - epsilon ({epsilon} m): {outcome:?}"
+        outcome.audit.min_clearance_m >= D_SAFE_M - epsilon,
+        "clearance below d_safe - epsilon ({epsilon} m): {}",
+        outcome.short()
     );
-    assert!(outcome.unsafe_motion.is_empty(), "{:?}", outcome.unsafe_motion);
+    assert!(outcome.audit.unsafe_motion.is_empty(), "{:?}", outcome.audit.unsafe_motion);
     assert!(
         outcome.link.forward.packets > 100 && outcome.link.backward.packets > 100,
         "traffic crossed the WAN: {:?}",
@@ -280,7 +219,7 @@ fn delays_at_every_loss(delay_ms: f64) {
         let outcome = check(&Scenario { delay_ms, loss, partition: None }, 10 + i as u64);
         if loss == 0.0 {
             // A clean link: the operator gets the arm and it follows.
-            assert!(outcome.engagements >= 1 && outcome.moving_cycles > 500, "{outcome:?}");
+            assert!(outcome.audit.engagements >= 1 && outcome.audit.moving_cycles > 500, "{}", outcome.short());
         }
     }
 }
@@ -308,8 +247,8 @@ fn wan_300_ms_at_0_5_and_20_percent_loss_stays_safe() {
 #[test]
 fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() {
     let outcome = check(&Scenario { delay_ms: 50.0, loss: 0.0, partition: Some(Duration::from_secs(2)) }, 3);
-    assert!(outcome.stale_holds >= 1, "the partition made the follower hold: {outcome:?}");
-    assert!(outcome.engagements >= 2, "the operator engaged again after it: {outcome:?}");
+    assert!(outcome.audit.stale_holds >= 1, "the partition made the follower hold: {}", outcome.short());
+    assert!(outcome.audit.engagements >= 2, "the operator engaged again after it: {}", outcome.short());
     assert!(outcome.link.forward.held_by_partition > 0, "{:?}", outcome.link.forward);
     assert!(
         outcome.leader["link_lost_events"].as_u64().unwrap_or(0) >= 1,

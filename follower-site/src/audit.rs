@@ -1,0 +1,199 @@
+//! A recorded session judged after the fact: where the tool really was against the
+//! scan's exact distance (not the learned field it was guided by), whether the arm ever
+//! moved on a stale command or after a hold without a new engagement (S2), and how
+//! closely it tracked. Pure: cycles in, figures out; the WAN tests and `telefield demo`
+//! both report it.
+
+use guidance::Tool;
+use neural_field::DistanceField;
+use proto::messages::{HoldReason, Mode};
+use serde::Serialize;
+
+use crate::control_loop::to_pose;
+use crate::cycle::{quaternion, Registration};
+use crate::kinematics::forward;
+use crate::recording::CycleRecord;
+
+/// What the session did, from its recording.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SessionAudit {
+    pub cycles: usize,
+    /// Cycles that commanded motion.
+    pub moving_cycles: usize,
+    /// Cycles in which guidance changed the operator's command (a constraint bound).
+    pub corrected_cycles: usize,
+    /// Cycles in which some sample of the tool's surface was inside tissue.
+    pub penetrating_cycles: usize,
+    /// Deepest any sample's surface went into tissue, metres (0 without penetration).
+    pub max_depth_m: f64,
+    /// Nearest the tool's surface came to tissue, metres (negative: inside).
+    pub min_clearance_m: f64,
+    /// Times the watchdog found the commands stale, and engagements granted, by the end.
+    pub stale_holds: u64,
+    pub engagements: u64,
+    /// Cycles that moved on a stale command, or after a hold before a new engagement.
+    pub unsafe_motion: Vec<String>,
+    /// Worst time from a command stream going stale to the cycle that saw it, ms: at
+    /// most one period plus however late the loop ran.
+    pub hold_late_ms: f64,
+    /// Flange distance from the operator's command while following, metres.
+    pub tracking_mean_m: f64,
+    pub tracking_max_m: f64,
+    /// The tool tip in `patient`, every cycle.
+    pub tip_path: Vec<[f64; 3]>,
+}
+
+/// Audits `cycles` of a session with `tool`, registered by `registration`, whose
+/// follower held after `stale_timeout_ns` without a command. Outside the truth's bounds
+/// counts as tissue, as the follower itself treats it.
+pub fn audit(
+    cycles: &[CycleRecord],
+    truth: &dyn DistanceField,
+    tool: &Tool,
+    registration: &Registration,
+    stale_timeout_ns: u64,
+) -> SessionAudit {
+    let mut audit = SessionAudit {
+        cycles: cycles.len(),
+        min_clearance_m: f64::INFINITY,
+        stale_holds: cycles.last().map_or(0, |c| c.stale_events),
+        engagements: cycles.last().map_or(0, |c| c.engagements),
+        ..Default::default()
+    };
+    let bounds = truth.bounds();
+    let mut points = vec![[0.0; 3]; tool.samples.len()];
+    // The engagement count at the latest hold: motion needs a newer one. The session
+    // starts held.
+    let mut held_at = Some(0);
+    let mut was_fresh = false;
+    let (mut tracking_sum, mut tracking_n) = (0.0, 0usize);
+    for c in cycles {
+        let flange = forward(&c.joints);
+        let pose = registration.to_patient(&flange);
+        tool.place(pose.translation.into(), quaternion(&pose.rotation), &mut points);
+        if let Some(tip) = points.last() {
+            audit.tip_path.push(*tip);
+        }
+        let nearest = points
+            .iter()
+            .map(|p| neural_field::conservative(&bounds, *p, |x| truth.eval_inside(x)).0 - tool.radius_m)
+            .fold(f64::INFINITY, f64::min);
+        audit.min_clearance_m = audit.min_clearance_m.min(nearest);
+        if nearest < 0.0 {
+            audit.penetrating_cycles += 1;
+            audit.max_depth_m = audit.max_depth_m.max(-nearest);
+        }
+
+        let moving = c.qdot.iter().any(|v| *v != 0.0);
+        let stale = c.command_age_ns.is_none_or(|age| age > stale_timeout_ns);
+        if stale && was_fresh {
+            let late = c.command_age_ns.unwrap_or(0).saturating_sub(stale_timeout_ns) as f64 * 1e-6;
+            audit.hold_late_ms = audit.hold_late_ms.max(late);
+        }
+        was_fresh = !stale;
+        match &c.mode {
+            Mode::Hold { reason: HoldReason::SolverFailure | HoldReason::JointLimit } => {}
+            Mode::Hold { .. } | Mode::Fault { .. } => held_at = Some(c.engagements),
+            Mode::Guided { .. } => audit.corrected_cycles += 1,
+            Mode::Engaged => {}
+        }
+        if moving {
+            audit.moving_cycles += 1;
+            if stale {
+                audit.unsafe_motion.push(format!("cycle {} moved on a command {:?} ns old", c.cycle, c.command_age_ns));
+            }
+            if held_at.is_some_and(|e| c.engagements <= e) {
+                audit.unsafe_motion.push(format!("cycle {} moved after a hold without a new engagement", c.cycle));
+            }
+            held_at = None;
+            if let Some(target) = &c.commanded {
+                let error = (to_pose(target).translation - flange.translation).norm();
+                tracking_sum += error;
+                tracking_n += 1;
+                audit.tracking_max_m = audit.tracking_max_m.max(error);
+            }
+        }
+    }
+    audit.tracking_mean_m = if tracking_n > 0 { tracking_sum / tracking_n as f64 } else { 0.0 };
+    audit
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use guidance::testing::PlaneField;
+
+    fn record(cycle: u64, mode: Mode, moving: bool, age_ms: u64, engagements: u64) -> CycleRecord {
+        let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+        CycleRecord {
+            cycle,
+            now_ns: cycle * 2_000_000,
+            mode,
+            joints,
+            qdot: if moving { [0.0, 0.0, 0.01, 0.0, 0.0, 0.0] } else { [0.0; 6] },
+            commanded: Some(crate::control_loop::wire_pose(&forward(&joints))),
+            corrected: None,
+            min_clearance_m: None,
+            force_n: [0.0; 3],
+            field_query_s: 0.0,
+            qp_s: 0.0,
+            ik_s: 0.0,
+            total_s: 0.0,
+            last_applied_seq: Some(cycle),
+            command_age_ns: Some(age_ms * 1_000_000),
+            engagements,
+            stale_events: 0,
+        }
+    }
+
+    fn identity() -> Registration {
+        Registration { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::zeros() }
+    }
+
+    #[test]
+    fn motion_on_a_stale_command_or_without_re_engaging_is_flagged() {
+        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: -1.0 };
+        let tool = Tool::stick(0.04, 0.002, 4).unwrap();
+        let stale = Mode::Hold { reason: HoldReason::StaleCommands };
+        let good = [
+            record(1, Mode::Hold { reason: HoldReason::Startup }, false, 0, 0),
+            record(2, Mode::Engaged, true, 2, 1),
+            record(3, stale.clone(), false, 300, 1),
+            record(4, stale.clone(), false, 2, 1),
+            record(5, Mode::Engaged, true, 2, 2),
+        ];
+        let a = audit(&good, &field, &tool, &identity(), 250_000_000);
+        assert!(a.unsafe_motion.is_empty(), "{:?}", a.unsafe_motion);
+        assert_eq!((a.moving_cycles, a.penetrating_cycles), (2, 0));
+        assert!((a.hold_late_ms - 50.0).abs() < 1e-9, "300 ms old against 250 ms: {}", a.hold_late_ms);
+
+        let bad = [
+            record(1, Mode::Engaged, true, 2, 1),
+            record(2, Mode::Engaged, true, 260, 1),
+            record(3, stale, false, 300, 1),
+            record(4, Mode::Engaged, true, 2, 1),
+        ];
+        let a = audit(&bad, &field, &tool, &identity(), 250_000_000);
+        assert_eq!(a.unsafe_motion.len(), 2, "{:?}", a.unsafe_motion);
+        assert!(a.unsafe_motion[0].starts_with("cycle 2 moved on a command"));
+        assert!(a.unsafe_motion[1].starts_with("cycle 4 moved after a hold"));
+    }
+
+    #[test]
+    fn clearance_is_the_exact_distance_less_the_radius() {
+        // The flange of these joints is about 0.3 m up; tissue 10 cm below the tip.
+        let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+        let tool = Tool::stick(0.04, 0.002, 4).unwrap();
+        let mut tip = [[0.0; 3]; 4];
+        let flange = forward(&joints);
+        tool.place(flange.translation.into(), quaternion(&flange.rotation), &mut tip);
+        let lowest = tip.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min);
+        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: lowest - 0.1 };
+        let a = audit(&[record(1, Mode::Engaged, false, 0, 1)], &field, &tool, &identity(), 250_000_000);
+        assert!((a.min_clearance_m - 0.098).abs() < 1e-9, "{}", a.min_clearance_m);
+        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: lowest + 0.01 };
+        let a = audit(&[record(1, Mode::Engaged, false, 0, 1)], &field, &tool, &identity(), 250_000_000);
+        assert_eq!(a.penetrating_cycles, 1);
+        assert!((a.max_depth_m - 0.012).abs() < 1e-9, "{}", a.max_depth_m);
+    }
+}
