@@ -164,7 +164,9 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         let mm = (d_safe * 1e3).round();
         let png = format!("trajectory-d{mm}mm.png");
         let svg = format!("clearance-d{mm}mm.svg");
-        write_trajectory_png(&args.out.join(&png), &scan, &volume, &tool, &set, route.pharynx[0])?;
+        let tips: Vec<_> = set.iter().map(|run| (tip_path(&tool, &run.steps), colour(run.guidance).0)).collect();
+        let paths: Vec<_> = tips.iter().map(|(path, c)| (path.as_slice(), *c)).collect();
+        write_paths_png(&args.out.join(&png), &scan, &volume, &paths, route.pharynx[0])?;
         std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe))
             .with_context(|| format!("cannot write {svg}"))?;
         pictures.push(json!({"d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
@@ -278,14 +280,13 @@ fn colour(kind: GuidanceKind) -> ([u8; 3], &'static str) {
     }
 }
 
-/// The sagittal slice through `x_m` (CT grey, tissue wall in white) with each run's tip
-/// path projected on it: superior up, anterior right.
-fn write_trajectory_png(
+/// The sagittal slice through `x_m` (CT grey, tissue wall in white) with each path
+/// (patient frame, drawn in its colour) projected on it: superior up, anterior right.
+pub fn write_paths_png(
     path: &Path,
     scan: &CtScan,
     volume: &SdfVolume,
-    tool: &Tool,
-    runs: &[&StudyRun],
+    paths: &[(&[[f64; 3]], [u8; 3])],
     x_m: f64,
 ) -> anyhow::Result<()> {
     let [nx, ny, nz] = volume.dims;
@@ -318,11 +319,9 @@ fn write_trajectory_png(
         let v = volume.voxel_index(p);
         ((v[1] + 0.5) * sy / pixel_m, height as f64 - (v[2] + 0.5) * sz / pixel_m)
     };
-    for run in runs {
-        let (c, _) = colour(run.guidance);
-        let tips = tip_path(tool, &run.steps);
-        for pair in tips.windows(2) {
-            draw_line(&mut rgb, width, height, to_pixel(pair[0]), to_pixel(pair[1]), c);
+    for (points, c) in paths {
+        for pair in points.windows(2) {
+            draw_line(&mut rgb, width, height, to_pixel(pair[0]), to_pixel(pair[1]), *c);
         }
     }
     let file = std::io::BufWriter::new(

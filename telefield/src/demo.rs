@@ -1,0 +1,432 @@
+//! `telefield demo`: the whole system on one machine, as it runs across hospitals.
+//!
+//! 1. The scan: the built-in head phantom, or `--ct` (NIfTI or a DICOM folder), with air
+//!    added in front of the face so the tool can start outside it; the route through
+//!    the mouth is found in the scan.
+//! 2. The field: `field-store build` turns the scan into a fast field, signs it with a
+//!    key made here and publishes it, active, into a store.
+//! 3. Three sites, each a Zenoh router (`site-router`) with its processes as clients:
+//!    the field store's site (`field-store serve --store`), the operating site
+//!    (`follower-site run` with the simulated UR5e, fetching the active field from the
+//!    store and verifying it) and the surgeon's site (`leader-site run --device
+//!    scripted`). The leader's and the store's routers reach the follower's through the
+//!    link emulator (delay, jitter and loss as configured).
+//! 4. The scripted operator goes in through the mouth, explores, pushes toward the
+//!    walls and comes back: the source method's experiment.
+//! 5. The report: from the follower's MCAP recording judged against the scan's exact
+//!    distance, the leader's summary and the emulator's counts; `report.json` and a
+//!    sagittal picture of the tip's path.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use ct_volume::mask::MaskSettings;
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_site::cycle::Registration;
+use follower_site::kinematics::{solve_pose, Pose};
+use guidance::Tool;
+use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
+use neural_field::{GridField, SdfVolume};
+use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
+
+use crate::processes::{site_binaries, Site};
+use crate::report::{DemoReport, WanSettings};
+
+#[derive(clap::Args, Debug)]
+pub struct DemoArgs {
+    /// A real scan (.nii / .nii.gz or a DICOM folder) instead of the built-in phantom.
+    #[arg(long)]
+    pub ct: Option<PathBuf>,
+    /// Folder for everything the run makes (scan, store, keys, configs, recordings,
+    /// logs, report); created, and emptied first.
+    #[arg(long, default_value = "telefield-demo")]
+    pub out: PathBuf,
+    /// One-way WAN delay between the surgeon's and the operating site, milliseconds.
+    #[arg(long, default_value_t = 50.0)]
+    pub delay_ms: f64,
+    /// Jitter around it, milliseconds (default: a tenth of the delay).
+    #[arg(long)]
+    pub jitter_ms: Option<f64>,
+    /// Share of TCP segments lost on the WAN, each way (0..1).
+    #[arg(long, default_value_t = 0.0)]
+    pub loss: f64,
+    /// Training budget of the field, seconds.
+    #[arg(long, default_value_t = 20.0)]
+    pub train_s: f64,
+    /// Safety distance the follower keeps, millimetres.
+    #[arg(long, default_value_t = 3.0)]
+    pub d_safe_mm: f64,
+    /// The follower's watchdog, milliseconds (the deploy default is 50; a busy
+    /// one-machine run shares two cores among eight processes).
+    #[arg(long, default_value_t = 100)]
+    pub stale_timeout_ms: u64,
+    /// Seed of the operator, of training and of the WAN's losses.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+const ROBOT: &str = "ur5e-demo";
+const PATIENT: &str = "demo-patient";
+const TOOL_LENGTH_M: f64 = 0.04;
+const TOOL_RADIUS_M: f64 = 0.002;
+const TOOL_SAMPLES: usize = 16;
+const RATE_HZ: f64 = 500.0;
+
+fn step(n: usize, what: &str) {
+    eprintln!("[{n}/6] {what}");
+}
+
+/// Runs the demo; the report is printed and written whatever it says.
+pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
+    let began = Instant::now();
+    anyhow::ensure!((0.0..=2000.0).contains(&args.delay_ms), "--delay-ms must be in 0..=2000");
+    anyhow::ensure!((0.0..=0.5).contains(&args.loss), "--loss must be in 0..=0.5");
+    anyhow::ensure!((2.0..=600.0).contains(&args.train_s), "--train-s must be in 2..=600");
+    anyhow::ensure!((1.0..=20.0).contains(&args.d_safe_mm), "--d-safe-mm must be in 1..=20");
+    anyhow::ensure!((10..=1000).contains(&args.stale_timeout_ms), "--stale-timeout-ms must be in 10..=1000");
+    let bin = site_binaries(&["field-store", "follower-site", "leader-site", "site-router"])?;
+    if args.out.exists() {
+        std::fs::remove_dir_all(&args.out).with_context(|| format!("cannot empty {}", args.out.display()))?;
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let out = args.out.canonicalize()?;
+    let logs = out.join("logs");
+
+    step(1, "the scan, its exact distance and the route through the mouth");
+    let (scan, scan_name) = match &args.ct {
+        Some(path) => {
+            let (scan, _) =
+                ct_volume::load_scan(path).with_context(|| format!("cannot read the scan {}", path.display()))?;
+            (scan, path.display().to_string())
+        }
+        None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned()),
+    };
+    let scan = follower_site::study::pad_anterior(scan, 0.06)?;
+    let scan_path = out.join("scan.nii.gz");
+    ct_volume::nifti_io::write_nifti_i16(&scan_path, &scan, "telefield demo scan, HU")?;
+    // The truth is the distance of exactly what the field is built from.
+    let (scan, _) = ct_volume::load_scan(&scan_path)?;
+    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
+    let d_safe_m = args.d_safe_mm * 1e-3;
+    let route = guidance::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
+        .context("finding the route through the mouth")?;
+    let script = ScriptSettings { seed: args.seed, ..Default::default() };
+    let operator = ScriptedOperator::new(route.clone(), script.clone())?;
+    eprintln!(
+        "      {} x {} x {} voxels; route in at {:?} mm, {} pushes",
+        volume.dims[0],
+        volume.dims[1],
+        volume.dims[2],
+        route.start.map(|v| (v * 1e3).round()),
+        route.push_targets.len()
+    );
+
+    step(2, "the field: built from the scan, signed and published into the store");
+    let keys = out.join("keys");
+    field_store::keys::generate(&keys, "demo-store")?;
+    let store = out.join("store");
+    let mut build = Site::start(
+        "field-store-build",
+        &bin.join("field-store"),
+        &strings(&[
+            "build",
+            "--ct",
+            path_str(&scan_path)?,
+            "--patient",
+            PATIENT,
+            "--field",
+            "airway",
+            "--store",
+            path_str(&store)?,
+            "--key",
+            path_str(&keys.join("demo-store.key"))?,
+            "--activate",
+            "--json",
+            "--budget",
+            &format!("{}s", args.train_s.round() as u64),
+            "--seed",
+            &args.seed.to_string(),
+        ]),
+        &logs,
+    )?;
+    let mut published = None;
+    let deadline = Duration::from_secs_f64(args.train_s + 300.0);
+    while published.is_none() {
+        let line = build.next_line(deadline)?;
+        if line.starts_with('{') {
+            published = Some(serde_json::from_str::<serde_json::Value>(&line)?);
+        } else {
+            eprintln!("      {line}");
+        }
+    }
+    let published = published.unwrap_or_default();
+    let version = published["version"]["field"]["version"].as_u64().context("the build printed no version")?;
+    let field_name = format!("{PATIENT}/airway/v{version}");
+
+    step(3, "three sites on their routers, the WAN between them emulated");
+    let follower_port = free_port()?;
+    let follower_router = format!("tcp/127.0.0.1:{follower_port}");
+    let jitter_ms = args.jitter_ms.unwrap_or(args.delay_ms / 10.0);
+    let wan = LinkProfile { delay_ms: args.delay_ms, jitter_ms, loss: args.loss, ..Default::default() };
+    let store_wan = LinkProfile { delay_ms: 10.0, bandwidth_bps: Some(50e6), ..Default::default() };
+    let upstream = format!("127.0.0.1:{follower_port}").parse()?;
+    let link = |name: &str, profile: &LinkProfile| LinkSpec {
+        name: name.into(),
+        transport: Transport::Tcp,
+        listen: "127.0.0.1:0".parse().expect("a literal address"),
+        upstream,
+        forward: profile.clone(),
+        backward: profile.clone(),
+    };
+    let mut sites = Vec::new();
+    let mut router = |name: &str, listen: &str, connect: Option<String>| -> anyhow::Result<()> {
+        let mut argv = vec!["--listen".to_owned(), listen.to_owned()];
+        if let Some(c) = connect {
+            argv.extend(["--connect".to_owned(), c]);
+        }
+        let mut site = Site::start(name, &bin.join("site-router"), &argv, &logs)?;
+        site.next_line(Duration::from_secs(20))?;
+        sites.push(site);
+        Ok(())
+    };
+    router("follower-router", &follower_router, None)?;
+    let emulator = Emulator::start(&[link("leader-wan", &wan), link("store-wan", &store_wan)], args.seed)?;
+    let leader_router = format!("tcp/127.0.0.1:{}", free_port()?);
+    router("leader-router", &leader_router, Some(format!("tcp/{}", emulator.listen_addr(0))))?;
+    let store_router = format!("tcp/127.0.0.1:{}", free_port()?);
+    router("store-router", &store_router, Some(format!("tcp/{}", emulator.listen_addr(1))))?;
+    eprintln!(
+        "      WAN {} ms ± {jitter_ms} ms, {:.1} % loss between the surgeon's and the operating site",
+        args.delay_ms,
+        args.loss * 100.0
+    );
+
+    step(4, "the field store serves; the follower fetches and verifies the active field");
+    let serve = Site::start(
+        "field-store",
+        &bin.join("field-store"),
+        &strings(&["serve", "--store", path_str(&store)?, "--mode", "client", "--connect", &store_router]),
+        &logs,
+    )?;
+    let start = operator.pose_at(0.0);
+    let registration = Registration {
+        rotation: nalgebra::Matrix3::identity(),
+        translation: nalgebra::Vector3::new(0.3, -0.29, 0.31) - nalgebra::Vector3::from(start.position),
+    };
+    let start_pose = registration.to_base(&Pose {
+        rotation: nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            start.orientation[3],
+            start.orientation[0],
+            start.orientation[1],
+            start.orientation[2],
+        ))
+        .to_rotation_matrix()
+        .into_inner(),
+        translation: nalgebra::Vector3::from(start.position),
+    });
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose, 500)
+        .context("the UR5e cannot reach the route's start")?;
+    let follower_toml = out.join("follower.toml");
+    std::fs::write(&follower_toml, follower_config(args, &follower_router, version, &registration, &q0))?;
+    let mut follower = Site::start(
+        "follower",
+        &bin.join("follower-site"),
+        &strings(&["run", "--config", path_str(&follower_toml)?]),
+        &logs,
+    )?;
+    sites.push(serve);
+
+    step(5, "the scripted operator: in through the mouth, explore, push toward the walls, out");
+    let leader_toml = out.join("leader.toml");
+    std::fs::write(&leader_toml, leader_config(&leader_router, version, &route, &script, args.seed))?;
+    let bound_s = operator.duration_s() * 3.0 + 60.0;
+    let mut leader = Site::start(
+        "leader",
+        &bin.join("leader-site"),
+        &strings(&[
+            "run",
+            "--config",
+            path_str(&leader_toml)?,
+            "--device",
+            "scripted",
+            "--duration-s",
+            &format!("{bound_s:.0}"),
+        ]),
+        &logs,
+    )?;
+    let session_began = Instant::now();
+    let mut last_progress = Instant::now();
+    let leader_summary = loop {
+        if let Some(status) = leader.exited()? {
+            let lines = leader.stop(Duration::from_secs(1));
+            let summary = lines.iter().rev().find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok());
+            match summary {
+                Some(s) if status.success() && s.get("commands_published").is_some() => break s,
+                _ => bail!("the leader failed ({status}); its log is {}", leader.log.display()),
+            }
+        }
+        if let Some(status) = follower.exited()? {
+            bail!("the follower stopped ({status}); its log is {}", follower.log.display());
+        }
+        if last_progress.elapsed() >= Duration::from_secs(2) {
+            last_progress = Instant::now();
+            let status = leader.last_log();
+            eprintln!("      {:>5.1} s  {}", session_began.elapsed().as_secs_f64(), strip_ansi(&status));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+
+    step(6, "the report");
+    let follower_lines = follower.stop(Duration::from_secs(10));
+    let follower_summary: serde_json::Value = serde_json::from_str(&follower_lines.join("\n"))
+        .with_context(|| format!("the follower printed no summary; its log is {}", follower.log.display()))?;
+    let report_wan = emulator.stop();
+    for site in &mut sites {
+        site.stop(Duration::from_secs(5));
+    }
+    let recording = follower_summary["recording"].as_str().context("the follower made no recording")?;
+    let (cycles, _) = follower_site::recording::read_cycles(
+        &std::fs::read(recording).with_context(|| format!("cannot read {recording}"))?,
+    )?;
+    let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
+    let truth = GridField::new(volume.clone());
+    let audit = follower_site::audit::audit(&cycles, &truth, &tool, &registration, args.stale_timeout_ms * 1_000_000);
+    let png = out.join("trajectory.png");
+    follower_site::study::write_paths_png(&png, &scan, &volume, &[(&audit.tip_path, [40, 210, 80])], route.pharynx[0])?;
+    let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
+    report.scan = scan_name;
+    report.field = field_name;
+    report.d_safe_m = d_safe_m;
+    report.wan = WanSettings { delay_ms: args.delay_ms, jitter_ms, loss: args.loss };
+    if let Some(l) = report_wan.links.first() {
+        report.wan_forward = l.forward.clone();
+        report.wan_backward = l.backward.clone();
+    }
+    report.trajectory_png = png.display().to_string();
+    report.logs = logs.display().to_string();
+    report.duration_s = began.elapsed().as_secs_f64();
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    println!("{}", report.table());
+    println!("  {:<17} {}", "report", out.join("report.json").display());
+    println!("  {:<17} {:.0} s", "took", report.duration_s);
+    Ok(report)
+}
+
+fn follower_config(args: &DemoArgs, router: &str, version: u64, registration: &Registration, q0: &[f64; 6]) -> String {
+    let t = registration.translation;
+    format!(
+        r#"robot_id = "{ROBOT}"
+[zenoh]
+mode = "client"
+connect = ["{router}"]
+[control]
+rate_hz = {RATE_HZ}
+stale_timeout_ms = {stale}
+state_rate_hz = 50
+[tool]
+length_m = {TOOL_LENGTH_M}
+radius_m = {TOOL_RADIUS_M}
+samples = {TOOL_SAMPLES}
+[guidance]
+d_safe_m = {d_safe}
+[registration]
+translation_m = [{}, {}, {}]
+rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
+[field]
+patient_id = "{PATIENT}"
+field_id = "airway"
+version = {version}
+dir = "cache/{PATIENT}-airway-v{version}"
+fetch_from_store = true
+fetch_timeout_s = 60
+trusted_keys = ["keys/demo-store.pub"]
+[driver]
+kind = "simulated"
+initial_joints_rad = {q0:?}
+[recording]
+dir = "recordings"
+"#,
+        t.x,
+        t.y,
+        t.z,
+        stale = args.stale_timeout_ms,
+        d_safe = args.d_safe_mm * 1e-3,
+    )
+}
+
+fn leader_config(router: &str, version: u64, route: &Route, script: &ScriptSettings, seed: u64) -> String {
+    // The device's waypoints are relative to where the operator starts.
+    let rel = |p: [f64; 3]| [0, 1, 2].map(|a| p[a] - route.start[a]);
+    let pushes: Vec<[f64; 3]> = route.push_targets.iter().map(|p| rel(*p)).collect();
+    format!(
+        r#"robot_id = "{ROBOT}"
+[zenoh]
+mode = "client"
+connect = ["{router}"]
+[field]
+patient_id = "{PATIENT}"
+field_id = "airway"
+version = {version}
+[device]
+rate_hz = 500
+[device.scripted]
+seed = {seed}
+start = [0.0, 0.0, 0.0]
+mouth = {:?}
+pharynx = {:?}
+push_targets = {pushes:?}
+insert_s = {}
+explore_s = {}
+push_s = {}
+retract_s = {}
+tremor_m = {}
+drift_m = {}
+[device.automatic]
+lead_in_s = 0.5
+retry_s = 1.0
+[teleop]
+scaling = 1.0
+[recording]
+dir = "leader-recordings"
+"#,
+        rel(route.mouth),
+        rel(route.pharynx),
+        script.insert_s,
+        script.explore_s,
+        script.push_s,
+        script.retract_s,
+        script.tremor_m,
+        script.drift_m,
+    )
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+fn strings(args: &[&str]) -> Vec<String> {
+    args.iter().map(|s| (*s).to_owned()).collect()
+}
+
+fn path_str(path: &Path) -> anyhow::Result<&str> {
+    path.to_str().with_context(|| format!("{} is not UTF-8", path.display()))
+}
+
+/// A log line without its colour codes.
+fn strip_ansi(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for c in chars.by_ref() {
+                if c.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}

@@ -1,0 +1,173 @@
+//! The demo's report: what the session did, from the follower's recording (judged by
+//! the scan's exact distance), the leader's summary and the link emulator's counts.
+//! Written as `report.json` and printed as a short table.
+
+use serde::Serialize;
+
+use follower_site::audit::SessionAudit;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoReport {
+    pub scan: String,
+    pub field: String,
+    pub d_safe_m: f64,
+    pub wan: WanSettings,
+    /// From the follower's recording.
+    pub penetrating_cycles: usize,
+    pub max_depth_m: f64,
+    pub min_clearance_m: f64,
+    pub cycles: usize,
+    pub moving_cycles: usize,
+    /// Cycles in which guidance changed the operator's command.
+    pub corrected_cycles: usize,
+    pub tracking_mean_m: f64,
+    pub tracking_max_m: f64,
+    pub unsafe_motion: Vec<String>,
+    /// Watchdog: holds on stale commands, engagements granted, overrun cycles.
+    pub stale_holds: u64,
+    pub engagements: u64,
+    pub cycle_overruns: u64,
+    /// As the leader saw the link.
+    pub leader_rtt_ms: Option<f64>,
+    pub leader_state_loss: f64,
+    pub leader_link_lost_events: u64,
+    pub commands_published: u64,
+    pub engaged_s: f64,
+    /// What the emulator did to the leader's WAN link, towards the follower and back.
+    pub wan_forward: link_emulator::schedule::DirectionReport,
+    pub wan_backward: link_emulator::schedule::DirectionReport,
+    pub follower_recording: String,
+    pub leader_recording: Option<String>,
+    pub trajectory_png: String,
+    pub logs: String,
+    pub duration_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct WanSettings {
+    pub delay_ms: f64,
+    pub jitter_ms: f64,
+    pub loss: f64,
+}
+
+impl DemoReport {
+    pub fn from_parts(audit: &SessionAudit, leader: &serde_json::Value, follower: &serde_json::Value) -> Self {
+        Self {
+            scan: String::new(),
+            field: String::new(),
+            d_safe_m: 0.0,
+            wan: WanSettings { delay_ms: 0.0, jitter_ms: 0.0, loss: 0.0 },
+            penetrating_cycles: audit.penetrating_cycles,
+            max_depth_m: audit.max_depth_m,
+            min_clearance_m: audit.min_clearance_m,
+            cycles: audit.cycles,
+            moving_cycles: audit.moving_cycles,
+            corrected_cycles: audit.corrected_cycles,
+            tracking_mean_m: audit.tracking_mean_m,
+            tracking_max_m: audit.tracking_max_m,
+            unsafe_motion: audit.unsafe_motion.clone(),
+            stale_holds: audit.stale_holds,
+            engagements: audit.engagements,
+            cycle_overruns: follower["cycle_overruns"].as_u64().unwrap_or(0),
+            leader_rtt_ms: leader["rtt_ms"].as_f64(),
+            leader_state_loss: leader["loss"].as_f64().unwrap_or(0.0),
+            leader_link_lost_events: leader["link_lost_events"].as_u64().unwrap_or(0),
+            commands_published: leader["commands_published"].as_u64().unwrap_or(0),
+            engaged_s: leader["engaged_s"].as_f64().unwrap_or(0.0),
+            wan_forward: Default::default(),
+            wan_backward: Default::default(),
+            follower_recording: follower["recording"].as_str().unwrap_or_default().to_owned(),
+            leader_recording: leader["recording"].as_str().map(str::to_owned),
+            trajectory_png: String::new(),
+            logs: String::new(),
+            duration_s: 0.0,
+        }
+    }
+
+    /// No penetration and no motion the follower should not have made.
+    pub fn safe(&self) -> bool {
+        self.penetrating_cycles == 0 && self.unsafe_motion.is_empty()
+    }
+
+    /// The report as the table the demo prints.
+    pub fn table(&self) -> String {
+        let mm = |m: f64| format!("{:.2} mm", m * 1e3);
+        let share = |n: usize, of: usize| if of == 0 { 0.0 } else { n as f64 * 100.0 / of as f64 };
+        let rows = [
+            ("scan", self.scan.clone()),
+            ("field", self.field.clone()),
+            (
+                "WAN (one way)",
+                format!(
+                    "{} ms ± {} ms, {:.1} % loss; applied mean {:.1} ms, max {:.1} ms, {} resends",
+                    self.wan.delay_ms,
+                    self.wan.jitter_ms,
+                    self.wan.loss * 100.0,
+                    self.wan_forward.delay_mean_ms,
+                    self.wan_forward.delay_max_ms,
+                    self.wan_forward.retransmissions + self.wan_backward.retransmissions
+                ),
+            ),
+            ("penetrations", format!("{} cycles (deepest {})", self.penetrating_cycles, mm(self.max_depth_m))),
+            ("min clearance", format!("{} (d_safe {})", mm(self.min_clearance_m), mm(self.d_safe_m))),
+            (
+                "corrections",
+                format!(
+                    "{} of {} moving cycles ({:.1} %)",
+                    self.corrected_cycles,
+                    self.moving_cycles,
+                    share(self.corrected_cycles, self.moving_cycles)
+                ),
+            ),
+            ("tracking error", format!("mean {}, max {}", mm(self.tracking_mean_m), mm(self.tracking_max_m))),
+            (
+                "latency, loss",
+                format!(
+                    "leader round trip {}, state loss {:.1} %, link lost {} times",
+                    self.leader_rtt_ms.map_or("-".into(), |r| format!("{r:.1} ms")),
+                    self.leader_state_loss * 100.0,
+                    self.leader_link_lost_events
+                ),
+            ),
+            (
+                "watchdog",
+                format!(
+                    "{} stale holds, {} engagements, {} overrun cycles of {}",
+                    self.stale_holds, self.engagements, self.cycle_overruns, self.cycles
+                ),
+            ),
+            (
+                "unsafe motion",
+                if self.unsafe_motion.is_empty() { "none".into() } else { self.unsafe_motion.join("; ") },
+            ),
+            ("recording", self.follower_recording.clone()),
+            ("leader recording", self.leader_recording.clone().unwrap_or_else(|| "-".into())),
+            ("trajectory", self.trajectory_png.clone()),
+            ("logs", self.logs.clone()),
+        ];
+        let mut out = String::new();
+        for (name, value) in rows {
+            out.push_str(&format!("  {name:<17} {value}\n"));
+        }
+        out.push_str(&format!("  {:<17} {}\n", "verdict", if self.safe() { "SAFE" } else { "NOT SAFE" }));
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_penetration_or_unsafe_motion_makes_the_verdict_unsafe() {
+        let audit = SessionAudit { min_clearance_m: 0.004, cycles: 10, moving_cycles: 8, ..Default::default() };
+        let leader = serde_json::json!({"rtt_ms": 101.5, "loss": 0.01, "link_lost_events": 0, "commands_published": 9});
+        let follower = serde_json::json!({"cycle_overruns": 1, "recording": "r.mcap"});
+        let report = DemoReport::from_parts(&audit, &leader, &follower);
+        assert!(report.safe());
+        let table = report.table();
+        assert!(table.contains("round trip 101.5 ms") && table.contains("SAFE"), "{table}");
+        let unsafe_audit = SessionAudit { penetrating_cycles: 1, ..audit };
+        assert!(!DemoReport::from_parts(&unsafe_audit, &leader, &follower).safe());
+    }
+}
