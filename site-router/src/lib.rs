@@ -4,6 +4,8 @@
 //! minutes here) and no plugin loading; and it reads zenoh's own JSON5 configuration,
 //! so TLS, access control and WAN endpoints are configured exactly as zenohd's would be.
 
+pub mod pki;
+
 use proto::net::{ZenohArgs, ZenohMode};
 use zenoh::Wait;
 

@@ -1,5 +1,6 @@
 //! `site-router`: runs a site's Zenoh router until SIGTERM or SIGINT, logging the
-//! routers and clients it is connected to whenever that set changes.
+//! routers and peers it is connected to whenever that set changes; `site-router pki`
+//! makes the sites' certificates.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -14,6 +15,30 @@ use zenoh::Wait;
 struct Cli {
     #[command(flatten)]
     zenoh: ZenohArgs,
+    /// Without a command: run the router.
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(clap::Subcommand)]
+enum Command {
+    /// Make the sites' certificate authority (or reuse its key) and a key and
+    /// certificate per identity, for mutual TLS and access control by common name.
+    Pki {
+        /// Folder for ca.pem, ca.key and <name>.pem / <name>.key.
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// An identity (its certificate's common name), e.g. leader-router (repeatable).
+        #[arg(long = "name", required = true)]
+        names: Vec<String>,
+        /// A host name or address the certificates are also valid for (repeatable;
+        /// localhost, 127.0.0.1 and ::1 always are).
+        #[arg(long = "host")]
+        hosts: Vec<String>,
+        /// Validity, years from the start of this one.
+        #[arg(long, default_value_t = 2)]
+        years: u32,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -21,7 +46,19 @@ fn main() -> std::process::ExitCode {
         .with_writer(std::io::stderr)
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
-    match run(&Cli::parse()) {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Some(Command::Pki { out, names, hosts, years }) => {
+            site_router::pki::issue(out, names, hosts, *years).map(|issued| {
+                println!("ca       {}", issued.ca_certificate.display());
+                for (name, cert, key) in issued.identities {
+                    println!("{name:<8} {} {}", cert.display(), key.display());
+                }
+            })
+        }
+        None => run(&cli),
+    };
+    match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
