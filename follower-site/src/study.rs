@@ -241,7 +241,9 @@ fn parse_list(text: &str, what: &str) -> anyhow::Result<Vec<f64>> {
 }
 
 /// `start;mouth;pharynx[;push...]`, each `x,y,z` in millimetres.
-fn parse_route(text: &str) -> anyhow::Result<Route> {
+/// A route written `start;mouth;pharynx[;push...]`, each `x,y,z` in millimetres in the
+/// patient frame (the `--route-mm` of `study` and `telefield demo`).
+pub fn parse_route(text: &str) -> anyhow::Result<Route> {
     let points = text
         .split(';')
         .map(|p| {

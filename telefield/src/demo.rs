@@ -61,6 +61,10 @@ pub struct DemoArgs {
     /// one-machine run shares two cores among eight processes).
     #[arg(long, default_value_t = 100)]
     pub stale_timeout_ms: u64,
+    /// The route by hand, millimetres in the patient frame: start;mouth;pharynx[;push...],
+    /// each x,y,z (default: found in the scan; a scan whose mouth is closed needs it).
+    #[arg(long)]
+    pub route_mm: Option<String>,
     /// Seed of the operator, of training and of the WAN's losses.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -85,6 +89,12 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     anyhow::ensure!((2.0..=600.0).contains(&args.train_s), "--train-s must be in 2..=600");
     anyhow::ensure!((1.0..=20.0).contains(&args.d_safe_mm), "--d-safe-mm must be in 1..=20");
     anyhow::ensure!((10..=1000).contains(&args.stale_timeout_ms), "--stale-timeout-ms must be in 10..=1000");
+    if let Some(ct) = &args.ct {
+        anyhow::ensure!(ct.exists(), "the scan {} does not exist", ct.display());
+    }
+    if let Some(text) = &args.route_mm {
+        follower_site::study::parse_route(text)?;
+    }
     let bin = site_binaries(&["field-store", "follower-site", "leader-site", "site-router"])?;
     if args.out.exists() {
         std::fs::remove_dir_all(&args.out).with_context(|| format!("cannot empty {}", args.out.display()))?;
@@ -109,8 +119,11 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let (scan, _) = ct_volume::load_scan(&scan_path)?;
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
     let d_safe_m = args.d_safe_mm * 1e-3;
-    let route = guidance::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
-        .context("finding the route through the mouth")?;
+    let route = match &args.route_mm {
+        Some(text) => follower_site::study::parse_route(text)?,
+        None => guidance::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
+            .context("finding the route through the mouth (or give --route-mm)")?,
+    };
     let script = ScriptSettings { seed: args.seed, ..Default::default() };
     let operator = ScriptedOperator::new(route.clone(), script.clone())?;
     eprintln!(

@@ -140,7 +140,7 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let leader_toml = leader_config(dir.path(), &leader_router_at);
     let mut leader = Process::start(
         &binary("leader-site").unwrap(),
-        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted", "--duration-s", "20"],
+        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted", "--duration-s", "14"],
     )
     .unwrap();
     if let Some(length) = scenario.partition {
