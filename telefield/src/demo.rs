@@ -54,6 +54,10 @@ pub struct DemoArgs {
     /// Training budget of the field, seconds.
     #[arg(long, default_value_t = 20.0)]
     pub train_s: f64,
+    /// Stop training after this many steps instead (a run that does not depend on the
+    /// machine's speed; the budget still caps it).
+    #[arg(long)]
+    pub train_steps: Option<u64>,
     /// Safety distance the follower keeps, millimetres.
     #[arg(long, default_value_t = 3.0)]
     pub d_safe_mm: f64,
@@ -139,30 +143,29 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let keys = out.join("keys");
     field_store::keys::generate(&keys, "demo-store")?;
     let store = out.join("store");
-    let mut build = Site::start(
-        "field-store-build",
-        &bin.join("field-store"),
-        &strings(&[
-            "build",
-            "--ct",
-            path_str(&scan_path)?,
-            "--patient",
-            PATIENT,
-            "--field",
-            "airway",
-            "--store",
-            path_str(&store)?,
-            "--key",
-            path_str(&keys.join("demo-store.key"))?,
-            "--activate",
-            "--json",
-            "--budget",
-            &format!("{}s", args.train_s.round() as u64),
-            "--seed",
-            &args.seed.to_string(),
-        ]),
-        &logs,
-    )?;
+    let mut build_args = strings(&[
+        "build",
+        "--ct",
+        path_str(&scan_path)?,
+        "--patient",
+        PATIENT,
+        "--field",
+        "airway",
+        "--store",
+        path_str(&store)?,
+        "--key",
+        path_str(&keys.join("demo-store.key"))?,
+        "--activate",
+        "--json",
+        "--budget",
+        &format!("{}s", args.train_s.round() as u64),
+        "--seed",
+        &args.seed.to_string(),
+    ]);
+    if let Some(steps) = args.train_steps {
+        build_args.extend(["--max-steps".to_owned(), steps.to_string()]);
+    }
+    let mut build = Site::start("field-store-build", &bin.join("field-store"), &build_args, &logs)?;
     let mut published = None;
     let deadline = Duration::from_secs_f64(args.train_s + 300.0);
     while published.is_none() {

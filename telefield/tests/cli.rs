@@ -3,7 +3,8 @@
 use std::process::Command;
 
 fn demo(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_telefield")).env_remove("CARGO").arg("demo").args(args).output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_telefield")).env_remove("CARGO").arg("demo").args(args).output().unwrap();
     (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
@@ -11,9 +12,11 @@ fn demo(args: &[&str]) -> (bool, String) {
 fn out_of_range_settings_are_named_and_nothing_is_made() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    for (flag, value, named) in
-        [("--delay-ms", "-5", "--delay-ms"), ("--loss", "0.9", "--loss"), ("--stale-timeout-ms", "5", "--stale-timeout-ms")]
-    {
+    for (flag, value, named) in [
+        ("--delay-ms", "-5", "--delay-ms"),
+        ("--loss", "0.9", "--loss"),
+        ("--stale-timeout-ms", "5", "--stale-timeout-ms"),
+    ] {
         let (ok, stderr) = demo(&[&format!("{flag}={value}"), "--out", out.to_str().unwrap()]);
         assert!(!ok && stderr.contains(named), "{flag}={value}: {stderr}");
         assert!(!out.exists(), "{flag}={value} made {}", out.display());
