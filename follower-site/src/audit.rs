@@ -22,8 +22,11 @@ pub struct SessionAudit {
     pub moving_cycles: usize,
     /// Cycles in which guidance changed the operator's command (a constraint bound).
     pub corrected_cycles: usize,
-    /// Cycles in which some sample of the tool's surface was inside tissue.
+    /// Cycles in which some sample of the tool's surface was inside tissue the scan shows.
     pub penetrating_cycles: usize,
+    /// Cycles in which some sample was beyond the scan's field of view, where nothing is
+    /// known: the follower treats that as tissue (and holds), the audit counts it apart.
+    pub outside_scan_cycles: usize,
     /// Deepest any sample's surface went into tissue, metres (0 without penetration).
     pub max_depth_m: f64,
     /// Nearest the tool's surface came to tissue, metres (negative: inside).
@@ -74,9 +77,14 @@ pub fn audit(
         if let Some(tip) = points.last() {
             audit.tip_path.push(*tip);
         }
+        if points.iter().any(|p| bounds.clamp(*p).1 > 0.0) {
+            audit.outside_scan_cycles += 1;
+        }
+        // Inside the scan, the exact distance; beyond it, the nearest point of the scan's
+        // boundary (what is known), never the conservative "tissue" of the unknown.
         let nearest = points
             .iter()
-            .map(|p| neural_field::conservative(&bounds, *p, |x| truth.eval_inside(x)).0 - tool.radius_m)
+            .map(|p| truth.eval_inside(bounds.clamp(*p).0).0 - tool.radius_m)
             .fold(f64::INFINITY, f64::min);
         audit.min_clearance_m = audit.min_clearance_m.min(nearest);
         if nearest < 0.0 {

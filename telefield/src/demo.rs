@@ -30,7 +30,7 @@ use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
 use neural_field::{GridField, SdfVolume};
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
-use crate::processes::{site_binaries, Site};
+use crate::processes::{check_interrupted, site_binaries, stop_on_signals, Site};
 use crate::report::{DemoReport, WanSettings};
 
 #[derive(clap::Args, Debug)]
@@ -99,6 +99,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     if let Some(text) = &args.route_mm {
         follower_site::study::parse_route(text)?;
     }
+    stop_on_signals()?;
     let bin = site_binaries(&["field-store", "follower-site", "leader-site", "site-router"])?;
     if args.out.exists() {
         std::fs::remove_dir_all(&args.out).with_context(|| format!("cannot empty {}", args.out.display()))?;
@@ -282,6 +283,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
                 _ => bail!("the leader failed ({status}); its log is {}", leader.log.display()),
             }
         }
+        check_interrupted()?;
         if let Some(status) = follower.exited()? {
             bail!("the follower stopped ({status}); its log is {}", follower.log.display());
         }

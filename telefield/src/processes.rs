@@ -5,11 +5,39 @@
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
+
+/// Set by SIGINT or SIGTERM: every wait gives up, and dropping the [`Site`]s stops them,
+/// so an interrupted demo leaves no site running.
+pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// Routes SIGINT and SIGTERM to [`INTERRUPTED`].
+pub fn stop_on_signals() -> anyhow::Result<()> {
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe {
+            libc::signal(signal, on_signal as *const () as libc::sighandler_t);
+        }
+    }
+    Ok(())
+}
+
+extern "C" fn on_signal(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::Relaxed);
+}
+
+/// An error if the demo was interrupted.
+pub fn check_interrupted() -> anyhow::Result<()> {
+    if INTERRUPTED.load(Ordering::Relaxed) {
+        bail!("interrupted; stopping every site");
+    }
+    Ok(())
+}
 
 /// Where the site binaries are: next to this executable, as `cargo build --workspace
 /// --bins` or an installation leaves them. Under `cargo run` they are brought up to date
@@ -83,6 +111,7 @@ impl Site {
     pub fn next_line(&mut self, timeout: Duration) -> anyhow::Result<String> {
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline {
+            check_interrupted()?;
             if let Ok(line) = self.lines.recv_timeout(Duration::from_millis(100)) {
                 return Ok(line);
             }

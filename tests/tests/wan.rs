@@ -26,7 +26,9 @@ use tests::follower_fixture::*;
 use tests::{binary, free_port, session_connecting_to, Process};
 
 const STALE_TIMEOUT_NS: u64 = 250_000_000;
-const D_SAFE_M: f64 = 0.003;
+/// Above the learned field's largest error in the band (about 3.2 mm after 400 steps):
+/// guidance can only keep a margin the field can see.
+const D_SAFE_M: f64 = 0.005;
 
 struct Scenario {
     delay_ms: f64,
@@ -129,6 +131,9 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
         "dir = \"field\"",
         &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
     );
+    let text =
+        std::fs::read_to_string(&follower_toml).unwrap().replace("d_safe_m = 0.003", &format!("d_safe_m = {D_SAFE_M}"));
+    std::fs::write(&follower_toml, text).unwrap();
     let mut follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
@@ -180,12 +185,13 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
     let outcome = session(scenario, seed);
     let epsilon = learned_phantom().epsilon_m;
     println!(
-        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward {:?}",
+        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving, {} with the tool partly beyond the scan), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward {:?}",
         scenario.delay_ms,
         scenario.loss * 100.0,
         scenario.partition,
         outcome.audit.cycles,
         outcome.audit.moving_cycles,
+        outcome.audit.outside_scan_cycles,
         outcome.audit.min_clearance_m * 1e3,
         (D_SAFE_M - epsilon) * 1e3,
         outcome.audit.stale_holds,
