@@ -58,8 +58,9 @@ pub struct DemoArgs {
     /// machine's speed; the budget still caps it).
     #[arg(long)]
     pub train_steps: Option<u64>,
-    /// Safety distance the follower keeps, millimetres.
-    #[arg(long, default_value_t = 3.0)]
+    /// Safety distance the follower keeps, millimetres: above the field's error where
+    /// the tool goes (a 20 s phantom field errs by up to about 3 mm along the route).
+    #[arg(long, default_value_t = 5.0)]
     pub d_safe_mm: f64,
     /// The follower's watchdog, milliseconds (the deploy default is 50; a busy
     /// one-machine run shares two cores among eight processes).
