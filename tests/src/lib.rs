@@ -12,6 +12,7 @@
 //!   and restarted mid-session.
 
 pub mod follower_fixture;
+pub mod leader_fixture;
 
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;

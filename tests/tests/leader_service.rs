@@ -31,19 +31,7 @@ fn follower_config(dir: &Path, router: &str) -> PathBuf {
 
 /// A short script: 3 cm down along patient -y (the tool's axis) and back.
 fn leader_config(dir: &Path, router: &str, retry_s: f64) -> PathBuf {
-    let text = format!(
-        r#"robot_id = "ur5e-test"
-[zenoh]
-mode = "client"
-connect = ["{router}"]
-[field]
-patient_id = "phantom"
-field_id = "airway"
-version = 1
-[device]
-rate_hz = 500
-[device.scripted]
-seed = 7
+    let scripted = r#"seed = 7
 start = [0.0, 0.0, 0.0]
 mouth = [0.0, -0.015, 0.0]
 pharynx = [0.0, -0.03, 0.0]
@@ -53,21 +41,8 @@ explore_s = 1.0
 push_s = 0.6
 retract_s = 1.5
 tremor_m = 0.0001
-drift_m = 0.0002
-[device.automatic]
-lead_in_s = 0.2
-retry_s = {retry_s}
-[teleop]
-scaling = 1.0
-[link]
-lost_after_ms = 400
-[recording]
-dir = "leader-recordings"
-"#
-    );
-    let path = dir.join("leader.toml");
-    std::fs::write(&path, text).unwrap();
-    path
+drift_m = 0.0002"#;
+    tests::leader_fixture::write_leader_config(dir, router, scripted, retry_s)
 }
 
 fn summary(leader: &mut Process) -> serde_json::Value {

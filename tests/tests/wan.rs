@@ -56,19 +56,7 @@ impl Outcome {
 }
 
 fn leader_config(dir: &Path, router: &str) -> std::path::PathBuf {
-    let text = format!(
-        r#"robot_id = "ur5e-test"
-[zenoh]
-mode = "client"
-connect = ["{router}"]
-[field]
-patient_id = "phantom"
-field_id = "airway"
-version = 1
-[device]
-rate_hz = 500
-[device.scripted]
-seed = 5
+    let scripted = r#"seed = 5
 # From the flange's start outside the face (patient y = 0.16) in through the lips to the
 # oral cavity, then pushes of 3 cm up into the palate and down into the tongue: unguided,
 # the stick would enter tissue.
@@ -81,21 +69,8 @@ explore_s = 1.5
 push_s = 1.0
 retract_s = 2.0
 tremor_m = 0.0002
-drift_m = 0.0005
-[device.automatic]
-lead_in_s = 0.2
-retry_s = 0.5
-[teleop]
-scaling = 1.0
-[link]
-lost_after_ms = 400
-[recording]
-dir = "leader-recordings"
-"#
-    );
-    let path = dir.join("leader.toml");
-    std::fs::write(&path, text).unwrap();
-    path
+drift_m = 0.0005"#;
+    tests::leader_fixture::write_leader_config(dir, router, scripted, 0.5)
 }
 
 fn session(scenario: &Scenario, seed: u64) -> Outcome {
