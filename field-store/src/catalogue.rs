@@ -46,7 +46,7 @@ pub struct TrustArg {
 }
 
 impl TrustArg {
-    fn keys(&self) -> anyhow::Result<Vec<proto::signing::TrustedKey>> {
+    pub fn keys(&self) -> anyhow::Result<Vec<proto::signing::TrustedKey>> {
         self.trusted.iter().map(|p| crate::keys::read_public(p)).collect()
     }
 }

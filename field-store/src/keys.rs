@@ -33,6 +33,56 @@ pub fn generate(dir: &Path, name: &str) -> anyhow::Result<(PathBuf, PathBuf)> {
     Ok((secret_path, public_path))
 }
 
+/// One key pair of a key folder, as `keys list` shows it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct KeyInfo {
+    /// The key id signatures record (the file stem).
+    pub name: String,
+    pub public_key_hex: String,
+    /// Whether its secret key is here and may sign (not retired).
+    pub can_sign: bool,
+    /// Whether its secret key was retired by [`rotate`].
+    pub retired: bool,
+}
+
+/// Every public key in `dir` and whether it can still sign.
+pub fn list(dir: &Path) -> anyhow::Result<Vec<KeyInfo>> {
+    let mut out = Vec::new();
+    let entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+    for entry in entries {
+        let path = entry?.path();
+        if path.extension().is_none_or(|e| e != "pub") {
+            continue;
+        }
+        let key = read_public(&path)?;
+        out.push(KeyInfo {
+            can_sign: dir.join(format!("{}.key", key.key_id)).exists(),
+            retired: dir.join("retired").join(format!("{}.key", key.key_id)).exists(),
+            name: key.key_id,
+            public_key_hex: key.public_key_hex,
+        });
+    }
+    out.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(out)
+}
+
+/// Key rotation: a new pair `new` in `dir`, and the secret key of `old` moved to
+/// `dir/retired/` so nothing signs with it again. `old.pub` stays: versions it signed
+/// still verify for as long as followers keep trusting it. Returns the new pair's paths.
+pub fn rotate(dir: &Path, old: &str, new: &str) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let old_secret = dir.join(format!("{old}.key"));
+    anyhow::ensure!(old_secret.exists(), "{} does not exist: nothing to retire", old_secret.display());
+    read_secret(&old_secret)?;
+    let made = generate(dir, new)?;
+    let retired = dir.join("retired");
+    std::fs::create_dir_all(&retired).with_context(|| format!("creating {}", retired.display()))?;
+    let to = retired.join(format!("{old}.key"));
+    anyhow::ensure!(!to.exists(), "{} already exists; keys are never overwritten", to.display());
+    std::fs::rename(&old_secret, &to)
+        .with_context(|| format!("moving {} to {}", old_secret.display(), to.display()))?;
+    Ok(made)
+}
+
 /// Reads a secret key file written by [`generate`].
 pub fn read_secret(path: &Path) -> anyhow::Result<ed25519_dalek::SigningKey> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -75,5 +125,18 @@ mod tests {
             use std::os::unix::fs::PermissionsExt;
             assert_eq!(std::fs::metadata(&secret).unwrap().permissions().mode() & 0o777, 0o600);
         }
+    }
+
+    #[test]
+    fn rotation_retires_the_old_secret_and_keeps_its_public_key_trusted() {
+        let dir = tempfile::tempdir().unwrap();
+        generate(dir.path(), "site-2026").unwrap();
+        let (new_secret, _) = rotate(dir.path(), "site-2026", "site-2027").unwrap();
+        assert!(read_secret(&new_secret).is_ok());
+        let keys = list(dir.path()).unwrap();
+        let summary: Vec<(&str, bool, bool)> = keys.iter().map(|k| (k.name.as_str(), k.can_sign, k.retired)).collect();
+        assert_eq!(summary, [("site-2026", false, true), ("site-2027", true, false)]);
+        assert!(rotate(dir.path(), "site-2026", "site-2028").unwrap_err().to_string().contains("nothing to retire"));
+        assert!(!dir.path().join("site-2028.key").exists());
     }
 }

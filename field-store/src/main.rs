@@ -43,6 +43,9 @@ enum Command {
     Query(QueryArgs),
     /// Make a signing key pair: NAME.key (secret, owner-only) and NAME.pub.
     Keygen(KeygenArgs),
+    /// Signing keys: list a key folder, generate a pair, rotate (retire the old secret).
+    #[command(subcommand)]
+    Keys(KeysCommand),
     /// Sign a model folder's manifest (its payloads are checked first).
     Sign(SignArgs),
     /// Answer manifest and payload queries over Zenoh for the models in a folder.
@@ -62,6 +65,73 @@ enum Command {
     Verify(field_store::catalogue::VerifyArgs),
     /// Write a version out as a model folder.
     Export(field_store::catalogue::ExportArgs),
+    /// Pull, from every field store reachable over Zenoh, the versions this store lacks
+    /// (verified and signed by a trusted key), once or every few seconds.
+    Mirror(MirrorArgs),
+    /// Show or set which version numbers this store gives out (slot K of N mirrored
+    /// stores numbers K, K+N, K+2N, ...), so mirrored stores never share a number.
+    Numbering(NumberingArgs),
+}
+
+#[derive(Subcommand)]
+enum KeysCommand {
+    /// Every key pair in a folder: key id, public key, whether it can still sign.
+    List {
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A new key pair NAME.key (owner-only) and NAME.pub.
+    Generate {
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long)]
+        name: String,
+    },
+    /// A new key pair NEW, and OLD's secret key moved to DIR/retired/ (OLD.pub stays, so
+    /// versions it signed still verify; trust NEW.pub at the followers first).
+    Rotate {
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long)]
+        retire: String,
+        #[arg(long)]
+        name: String,
+    },
+}
+
+#[derive(clap::Args)]
+struct MirrorArgs {
+    /// The store to mirror into.
+    #[arg(long)]
+    store: PathBuf,
+    #[command(flatten)]
+    trust: field_store::catalogue::TrustArg,
+    /// One pass, then exit (non-zero on a conflict or a failed pull).
+    #[arg(long)]
+    once: bool,
+    /// Seconds between passes.
+    #[arg(long, default_value_t = 2.0)]
+    every_s: f64,
+    /// How long a store may take to answer a query, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    timeout_s: f64,
+    /// Print each pass's report as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct NumberingArgs {
+    #[arg(long)]
+    store: PathBuf,
+    /// This store's slot (1..=N); with --of, sets the numbering.
+    #[arg(long, requires = "of")]
+    slot: Option<u64>,
+    /// How many stores mirror each other.
+    #[arg(long, requires = "slot")]
+    of: Option<u64>,
 }
 
 #[derive(clap::Args)]
@@ -292,6 +362,9 @@ fn main() -> ExitCode {
             println!("secret   {}", secret.display());
             println!("public   {}", public.display());
         }),
+        Command::Keys(command) => keys(command),
+        Command::Mirror(args) => mirror(&zenoh, args),
+        Command::Numbering(args) => numbering(args),
         Command::Sign(args) => sign(args),
         Command::Serve(args) => serve(&zenoh, args),
         Command::Build(args) => build(args),
@@ -356,6 +429,102 @@ fn serve(zenoh: &proto::net::ZenohArgs, args: ServeArgs) -> anyhow::Result<()> {
             Err(e) => tracing::warn!("store refresh failed, serving the previous catalogue: {e:#}"),
         }
     }
+    Ok(())
+}
+
+fn keys(command: KeysCommand) -> anyhow::Result<()> {
+    use field_store::keys;
+    match command {
+        KeysCommand::List { dir, json } => {
+            let listed = keys::list(&dir)?;
+            if json {
+                println!("{}", serde_json::to_string(&listed)?);
+            }
+            for k in listed.iter().filter(|_| !json) {
+                let state = if k.can_sign {
+                    "signs"
+                } else if k.retired {
+                    "retired"
+                } else {
+                    "verify only"
+                };
+                println!("{:<24} {:<12} {}", k.name, state, k.public_key_hex);
+            }
+        }
+        KeysCommand::Generate { dir, name } => {
+            let (secret, public) = keys::generate(&dir, &name)?;
+            println!("secret   {}", secret.display());
+            println!("public   {}", public.display());
+        }
+        KeysCommand::Rotate { dir, retire, name } => {
+            let (secret, public) = keys::rotate(&dir, &retire, &name)?;
+            println!("secret   {}", secret.display());
+            println!("public   {} (trust it at every follower and store)", public.display());
+            println!("retired  {} (its .pub stays, for the versions it signed)", retire);
+        }
+    }
+    Ok(())
+}
+
+fn mirror(zenoh: &proto::net::ZenohArgs, args: MirrorArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.every_s.is_finite() && args.every_s > 0.0, "--every-s must be positive");
+    anyhow::ensure!(args.timeout_s.is_finite() && args.timeout_s > 0.0, "--timeout-s must be positive");
+    let trusted = args.trust.keys()?;
+    let numbering = field_store::store::Store::open(&args.store)?.numbering()?;
+    anyhow::ensure!(
+        numbering.of > 1,
+        "{} numbers every version ({}); give each mirrored store its own slot first \
+         (`field-store numbering --store DIR --slot K --of N`)",
+        args.store.display(),
+        numbering.describe()
+    );
+    let session = proto::net::open_session(zenoh)?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    println!("mirroring into {} ({})", args.store.display(), numbering.describe());
+    loop {
+        let report = field_store::mirror::mirror_once(&session, &args.store, &trusted, timeout)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else if args.once || !report.pulled.is_empty() || !report.clean() {
+            println!(
+                "pulled   {} ({} present, {} conflicts, {} failed, {} stores heard)",
+                report.pulled.iter().map(|f| f.to_string()).collect::<Vec<_>>().join(", "),
+                report.present,
+                report.conflicts.len(),
+                report.failed.len(),
+                report.stores_heard
+            );
+            for c in &report.conflicts {
+                println!("conflict {}: kept {}, store {} has {}", c.field, c.kept, c.other_store, c.other);
+            }
+            for (f, why) in &report.failed {
+                println!("failed   {f}: {why}");
+            }
+        }
+        if args.once {
+            anyhow::ensure!(report.clean(), "the mirror pass found conflicts or failed pulls (above)");
+            return Ok(());
+        }
+        let next = Instant::now() + Duration::from_secs_f64(args.every_s);
+        while Instant::now() < next {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+fn numbering(args: NumberingArgs) -> anyhow::Result<()> {
+    let store = field_store::store::Store::open(&args.store)?;
+    if let (Some(slot), Some(of)) = (args.slot, args.of) {
+        let numbering = field_store::numbering::Numbering::new(slot, of).map_err(anyhow::Error::msg)?;
+        store.set_numbering(numbering)?;
+    }
+    println!("numbering {}", store.numbering()?.describe());
     Ok(())
 }
 
@@ -586,7 +755,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
 /// publish is then refused (versions are immutable) and nothing stored changes.
 fn build(args: BuildArgs) -> anyhow::Result<()> {
     let store = field_store::store::Store::open(&args.store)?;
-    let version = store.latest(&args.patient, &args.field)?.unwrap_or(0) + 1;
+    let version = store.next_version(&args.patient, &args.field)?;
     drop(store);
     let scratch = args.store.join("objects/tmp").join(format!("build-{}-{}", std::process::id(), version));
     let train_args = TrainArgs {

@@ -8,7 +8,10 @@
 //!   `<chunk>` of payload `<name>`, [`proto::keys::PAYLOAD_CHUNK_BYTES`] each (the last
 //!   one shorter), so a large model crosses a slow link in bounded messages; the
 //!   receiver checks the assembled file against the signed manifest's sha256.
-//! - `telefield/field/<patient>/<field>/versions`: JSON `{"versions": [..], "active": n}`.
+//! - `telefield/field/<patient>/<field>/versions`: JSON `{"versions": [..], "active": n,
+//!   "manifests": {"<version>": "<manifest sha256>"}}`. A query with wildcards
+//!   (`telefield/field/*/*/versions`) gets one reply per field it matches, on that
+//!   field's own key: how a mirror learns everything a store holds.
 //! - `telefield/field/<patient>/<field>/announce`: a [`FieldAnnouncement`] whenever a
 //!   version is added or activated (the store is re-read every [`REFRESH`], so versions
 //!   imported or activated by the CLI while serving are announced and served).
@@ -145,11 +148,26 @@ impl Catalogue {
         Ok((f, served))
     }
 
-    /// The version numbers of (patient, field) and its active one, as JSON.
+    /// The version numbers of (patient, field), its active one and each version's
+    /// manifest hash, as JSON.
     pub fn versions_json(&self, patient: &str, field: &str) -> serde_json::Value {
-        let versions: Vec<u64> =
-            self.models.keys().filter(|f| f.patient_id == patient && f.field_id == field).map(|f| f.version).collect();
-        serde_json::json!({ "versions": versions, "active": self.active.get(&(patient.to_owned(), field.to_owned())) })
+        let of_field = || self.models.iter().filter(|(f, _)| f.patient_id == patient && f.field_id == field);
+        let versions: Vec<u64> = of_field().map(|(f, _)| f.version).collect();
+        let manifests: serde_json::Map<String, serde_json::Value> =
+            of_field().map(|(f, v)| (f.version.to_string(), v.manifest_sha256.clone().into())).collect();
+        serde_json::json!({
+            "versions": versions,
+            "active": self.active.get(&(patient.to_owned(), field.to_owned())),
+            "manifests": manifests,
+        })
+    }
+
+    /// Every (patient, field) served, once each.
+    pub fn fields(&self) -> Vec<(String, String)> {
+        let mut out: Vec<(String, String)> =
+            self.models.keys().map(|f| (f.patient_id.clone(), f.field_id.clone())).collect();
+        out.dedup();
+        out
     }
 
     /// What changed from `before` to `self`, as announcements.
@@ -246,6 +264,10 @@ pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> a
     let versions = session
         .declare_queryable(keys::all_versions())
         .callback(move |query| {
+            if query.key_expr().is_wild() {
+                reply_every_field(&query, &read(&catalogue));
+                return;
+            }
             let answer = keys::parse_versions(query.key_expr())
                 .map_err(|e| e.to_string())
                 .map(|(patient, field)| read(&catalogue).versions_json(&patient, &field).to_string().into_bytes());
@@ -266,6 +288,20 @@ pub fn announce(session: &zenoh::Session, announcements: &[FieldAnnouncement]) {
         match sent {
             Ok(()) => tracing::info!(field = %a.field, event = ?a.event, "announced"),
             Err(e) => tracing::warn!(field = %a.field, error = %e, "announcement failed"),
+        }
+    }
+}
+
+/// One versions reply, on the field's own key, for every field a wildcard query matches.
+fn reply_every_field(query: &zenoh::query::Query, catalogue: &Catalogue) {
+    for (patient, field) in catalogue.fields() {
+        let Ok(key) = keys::versions(&patient, &field) else { continue };
+        if !query.key_expr().intersects(&key) {
+            continue;
+        }
+        let body = catalogue.versions_json(&patient, &field).to_string().into_bytes();
+        if let Err(e) = query.reply(key, body).wait() {
+            tracing::warn!(error = %e, "field reply failed");
         }
     }
 }

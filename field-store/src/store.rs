@@ -29,12 +29,16 @@ use redb::{Database, ReadableTable, TableDefinition};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::numbering::Numbering;
+
 /// `patient/field/version (20 digits)` -> [`VersionRecord`] JSON.
 const VERSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("versions");
 /// `patient/field` -> active version number.
 const ACTIVE: TableDefinition<&str, u64> = TableDefinition::new("active");
 /// `patient/field/sequence (20 digits)` -> [`Activation`] JSON.
 const HISTORY: TableDefinition<&str, &[u8]> = TableDefinition::new("history");
+/// Store-wide settings: `numbering` -> [`Numbering`] JSON.
+const META: TableDefinition<&str, &[u8]> = TableDefinition::new("meta");
 
 /// How long opening waits for another process to let go of the database.
 pub const OPEN_WAIT: std::time::Duration = std::time::Duration::from_secs(10);
@@ -77,6 +81,14 @@ pub enum StoreError {
     VersionTaken { field: FieldRef },
     #[error("{0} is not in the store")]
     NoSuchVersion(FieldRef),
+    #[error("{field}: this store may not number it ({numbering}); publish it as version {next}")]
+    NotOurNumber { field: FieldRef, numbering: String, next: u64 },
+    #[error(
+        "{field} came from a mirror but its number is this store's to give ({numbering}): two \
+         mirrored stores share a slot, or this store is not set up to mirror (`field-store \
+         numbering --slot K --of N` on every store)"
+    )]
+    MirroredIntoOurNumbers { field: FieldRef, numbering: String },
     #[error("object {0} is missing or damaged: {1}")]
     Object(String, String),
 }
@@ -99,6 +111,15 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 fn now_ns() -> u64 {
     proto::validate::wall_clock_ns()
+}
+
+/// Where a version being published comes from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Origin {
+    /// Built or imported here: its number must be one this store gives out.
+    Local,
+    /// Pulled from another store: it keeps the number that store gave it.
+    Mirror { from: String },
 }
 
 /// What a publish did.
@@ -142,6 +163,7 @@ impl Store {
         tx.open_table(VERSIONS).map_err(db_err)?;
         tx.open_table(ACTIVE).map_err(db_err)?;
         tx.open_table(HISTORY).map_err(db_err)?;
+        tx.open_table(META).map_err(db_err)?;
         tx.commit().map_err(db_err)?;
         Ok(Self { dir: dir.to_owned(), db })
     }
@@ -182,13 +204,50 @@ impl Store {
         Ok(bytes)
     }
 
-    /// Publishes the model folder `dir` (manifest.json beside its payloads), signed by
-    /// one of `trusted`, as recorded by `by`.
+    /// Which version numbers this store gives out.
+    pub fn numbering(&self) -> Result<Numbering, StoreError> {
+        let tx = self.db.begin_read().map_err(db_err)?;
+        let meta = tx.open_table(META).map_err(db_err)?;
+        let value = meta.get("numbering").map_err(db_err)?;
+        Ok(value.map(|v| serde_json::from_slice(v.value()).map_err(db_err)).transpose()?.unwrap_or_default())
+    }
+
+    /// Sets which version numbers this store gives out from now on (versions already
+    /// stored keep theirs).
+    pub fn set_numbering(&self, numbering: Numbering) -> Result<(), StoreError> {
+        let tx = self.db.begin_write().map_err(db_err)?;
+        {
+            let mut meta = tx.open_table(META).map_err(db_err)?;
+            meta.insert("numbering", serde_json::to_vec(&numbering).map_err(db_err)?.as_slice()).map_err(db_err)?;
+        }
+        tx.commit().map_err(db_err)
+    }
+
+    /// The number a new version of (patient, field) built here gets: the first this
+    /// store owns above every number it knows for the field, its own or mirrored.
+    pub fn next_version(&self, patient: &str, field: &str) -> Result<u64, StoreError> {
+        Ok(self.numbering()?.next_after(self.latest(patient, field)?.unwrap_or(0)))
+    }
+
+    /// Publishes the model folder `dir` (manifest.json beside its payloads), built or
+    /// imported here, signed by one of `trusted`, as recorded by `by`.
     pub fn publish(
         &self,
         dir: &Path,
         trusted: &[TrustedKey],
         by: &str,
+    ) -> Result<(Published, VersionRecord), StoreError> {
+        self.publish_from(dir, trusted, by, &Origin::Local)
+    }
+
+    /// [`Store::publish`] for a version from `origin`: a local one must carry a number
+    /// this store gives out, a mirrored one must not (see [`crate::numbering`]).
+    pub fn publish_from(
+        &self,
+        dir: &Path,
+        trusted: &[TrustedKey],
+        by: &str,
+        origin: &Origin,
     ) -> Result<(Published, VersionRecord), StoreError> {
         let manifest_path = dir.join(neural_field::artifact::MANIFEST_FILE);
         let manifest_bytes = std::fs::read(&manifest_path).map_err(|e| StoreError::Io(manifest_path.clone(), e))?;
@@ -238,6 +297,17 @@ impl Store {
                 Err(StoreError::VersionTaken { field })
             };
         }
+        let numbering = self.numbering()?;
+        match origin {
+            Origin::Local if !numbering.owns(field.version) => {
+                let next = numbering.next_after(self.latest(&field.patient_id, &field.field_id)?.unwrap_or(0));
+                return Err(StoreError::NotOurNumber { field, numbering: numbering.describe(), next });
+            }
+            Origin::Mirror { .. } if numbering.owns(field.version) => {
+                return Err(StoreError::MirroredIntoOurNumbers { field, numbering: numbering.describe() });
+            }
+            _ => {}
+        }
         // Objects first (each durable on its own), then the catalogue in one transaction.
         for bytes in payloads.values() {
             self.put_object(bytes)?;
@@ -247,7 +317,10 @@ impl Store {
             field: field.clone(),
             manifest_sha256,
             published_ns: now_ns(),
-            published_by: by.into(),
+            published_by: match origin {
+                Origin::Local => by.into(),
+                Origin::Mirror { from } => format!("{by} (mirrored from {from})"),
+            },
             signed_by: key.key_id.clone(),
             payload_bytes: payloads.values().map(|b| b.len() as u64).sum(),
         };
@@ -488,5 +561,38 @@ mod tests {
         store
             .verify(&FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 1 }, &trusted(&key))
             .unwrap();
+    }
+
+    #[test]
+    fn a_mirrored_store_numbers_only_its_own_slot_and_takes_the_others_from_mirrors() {
+        let dir = tempfile::tempdir().unwrap();
+        let key = proto::signing::generate_key();
+        let store = Store::open(&dir.path().join("store")).unwrap();
+        assert_eq!(store.numbering().unwrap(), Numbering::default());
+        store.set_numbering(Numbering::new(2, 2).unwrap()).unwrap();
+        assert_eq!(store.next_version("p1", "airway").unwrap(), 2);
+
+        // Version 1 is slot 1's: refused when built here, taken from a mirror.
+        let v1 = model(dir.path(), 1, &key);
+        let err = store.publish(&v1, &trusted(&key), "alice").unwrap_err();
+        assert!(err.to_string().contains("publish it as version 2"), "{err}");
+        let from = Origin::Mirror { from: "store-a".into() };
+        let (added, record) = store.publish_from(&v1, &trusted(&key), "mirror", &from).unwrap();
+        assert_eq!(added, Published::Added);
+        assert_eq!(record.published_by, "mirror (mirrored from store-a)");
+        assert_eq!(store.next_version("p1", "airway").unwrap(), 2);
+
+        // Version 2 is ours: published here, refused from a mirror (a shared slot).
+        let v2 = model(dir.path(), 2, &key);
+        let err = store.publish_from(&v2, &trusted(&key), "mirror", &from).unwrap_err();
+        assert!(matches!(err, StoreError::MirroredIntoOurNumbers { .. }), "{err}");
+        store.publish(&v2, &trusted(&key), "alice").unwrap();
+        assert_eq!(store.next_version("p1", "airway").unwrap(), 4);
+
+        // The setting survives reopening.
+        drop(store);
+        let store = Store::open(&dir.path().join("store")).unwrap();
+        assert_eq!(store.numbering().unwrap(), Numbering::new(2, 2).unwrap());
+        assert_eq!(store.list(None).unwrap().len(), 2);
     }
 }

@@ -4,7 +4,7 @@
 //! cycle ([`cycle`]: field query, QP, UR5e IK), the UR5e kinematics, haptic feedback,
 //! the config and its validation, the RTDE codec and variable table. Shells around them:
 //! the fixed-rate control thread ([`control_loop`]), the Zenoh service ([`service`]),
-//! the verified field load and the fetch from a store, MCAP recording and replay, the
+//! the verified field load (fetched from a store by `field-client`), MCAP recording and replay, the
 //! RTDE driver and the simulated UR5e's RTDE server. Also the command monitor and the
 //! offline closed-loop guidance study.
 
@@ -12,7 +12,6 @@ pub mod audit;
 pub mod config;
 pub mod control_loop;
 pub mod cycle;
-pub mod fetch;
 pub mod field;
 pub mod haptics;
 pub mod kinematics;

@@ -145,7 +145,7 @@ impl Fetcher {
         let wanted = field.clone();
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
-            let verified = crate::fetch::fetch_field(&session, &wanted, &dir, timeout)
+            let verified = field_client::fetch_field(&session, &wanted, &dir, timeout)
                 .and_then(|_| load_verified(&dir, &wanted, &trusted).map_err(anyhow::Error::from));
             match verified {
                 Ok(v) => {
@@ -172,7 +172,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     let session = proto::net::open_session(&loaded.zenoh_args())?;
     if config.field.fetch_from_store {
         let timeout = Duration::from_secs_f64(config.field.fetch_timeout_s);
-        match crate::fetch::fetch_field(&session, &field_ref, &config.field.dir, timeout) {
+        match field_client::fetch_field(&session, &field_ref, &config.field.dir, timeout) {
             Ok(f) => {
                 tracing::info!(field = %field_ref, bytes = f.bytes, chunks = f.chunks, seconds = f.seconds, "field fetched")
             }

@@ -46,6 +46,23 @@ pub fn signed_field(dir: &Path) -> GridField {
     GridField::new(volume)
 }
 
+/// The field of [`signed_field`] again as version `version`, re-signed, in
+/// `dir/field-v<version>` (its manifest differs from every other version's).
+pub fn resigned_version(dir: &Path, version: u64) -> std::path::PathBuf {
+    let out = dir.join(format!("field-v{version}"));
+    std::fs::create_dir_all(&out).unwrap();
+    for name in ["weights.safetensors", "manifest.json"] {
+        std::fs::copy(dir.join("field").join(name), out.join(name)).unwrap();
+    }
+    let mut manifest = neural_field::artifact::read_manifest(&out).unwrap();
+    manifest.field.version = version;
+    manifest.created_ns += version;
+    manifest.signature = None;
+    neural_field::artifact::write_manifest(&out, &manifest).unwrap();
+    field_store::keys::sign_model(&out, &dir.join("keys/store-a.key"), "store-a").unwrap();
+    out
+}
+
 pub fn write_config(dir: &Path, endpoint: &str, q0: &[f64; 6]) -> std::path::PathBuf {
     write_config_with_driver(dir, endpoint, &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"))
 }

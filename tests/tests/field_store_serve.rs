@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use proto::keys::{self, VersionSelector};
 use proto::messages::{FieldAnnouncement, FieldEvent, FieldManifest, FieldRef};
-use tests::follower_fixture::{field_ref, signed_field};
+use tests::follower_fixture::{field_ref, resigned_version, signed_field};
 use tests::{binary, free_port, session_connecting_to, Process};
 use zenoh::Wait;
 
@@ -23,21 +23,6 @@ fn get(session: &zenoh::Session, key: zenoh::key_expr::OwnedKeyExpr) -> Vec<u8> 
     let replies = session.get(key).timeout(Duration::from_secs(5)).wait().unwrap();
     let reply = replies.recv_timeout(Duration::from_secs(6)).unwrap().expect("a reply");
     reply.into_result().expect("an ok reply").payload().to_bytes().into_owned()
-}
-
-/// The phantom field again as version `version`, re-signed.
-fn another_version(dir: &Path, version: u64) -> std::path::PathBuf {
-    let out = dir.join(format!("field-v{version}"));
-    std::fs::create_dir_all(&out).unwrap();
-    for name in ["weights.safetensors", "manifest.json"] {
-        std::fs::copy(dir.join("field").join(name), out.join(name)).unwrap();
-    }
-    let mut manifest = neural_field::artifact::read_manifest(&out).unwrap();
-    manifest.field.version = version;
-    manifest.signature = None;
-    neural_field::artifact::write_manifest(&out, &manifest).unwrap();
-    field_store::keys::sign_model(&out, &dir.join("keys/store-a.key"), "store-a").unwrap();
-    out
 }
 
 #[test]
@@ -73,7 +58,7 @@ fn a_served_store_announces_and_serves_versions_added_and_activated_while_it_run
     assert_eq!(active(&session).field.version, 1);
 
     // Imported while serving: announced as added, and served.
-    let v2 = another_version(dir.path(), 2);
+    let v2 = resigned_version(dir.path(), 2);
     cli(&["import", "--store", s, "--model", v2.to_str().unwrap(), "--trusted", p]);
     let added = announcements.recv_timeout(Duration::from_secs(10)).expect("an announcement");
     let field_v2 = FieldRef { version: 2, ..field_ref() };
@@ -92,18 +77,16 @@ fn a_served_store_announces_and_serves_versions_added_and_activated_while_it_run
     assert_eq!(active(&session).field.version, 2);
     // The follower's own fetch gets the served payloads, chunk by chunk, verified.
     let fetched = dir.path().join("fetched");
-    follower_site::fetch::fetch_field(
-        &session,
-        &FieldRef { version: 2, ..field_ref() },
-        &fetched,
-        Duration::from_secs(20),
-    )
-    .unwrap();
+    field_client::fetch_field(&session, &FieldRef { version: 2, ..field_ref() }, &fetched, Duration::from_secs(20))
+        .unwrap();
     assert_eq!(
         std::fs::read(fetched.join("weights.safetensors")).unwrap(),
         std::fs::read(v2.join("weights.safetensors")).unwrap()
     );
     let listed: serde_json::Value =
         serde_json::from_slice(&get(&session, keys::versions("phantom", "airway").unwrap())).unwrap();
-    assert_eq!(listed, serde_json::json!({ "versions": [1, 2], "active": 2 }));
+    assert_eq!((&listed["versions"], &listed["active"]), (&serde_json::json!([1, 2]), &serde_json::json!(2)));
+    let manifest_sha = |dir: &Path| field_store::store::sha256_hex(&std::fs::read(dir.join("manifest.json")).unwrap());
+    assert_eq!(listed["manifests"]["2"], manifest_sha(&v2), "{listed}");
+    assert_eq!(listed["manifests"]["1"], manifest_sha(&dir.path().join("field")), "{listed}");
 }

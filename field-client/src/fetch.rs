@@ -1,10 +1,15 @@
-//! Fetching the session's field from a field store over Zenoh (see `field-store serve`):
-//! the signed manifest, then every payload in chunks, many queries in flight so a slow
-//! link costs its delay once rather than once per chunk. The fetched folder is written
-//! beside the destination and renamed into place only when complete and matching the
-//! manifest's hashes, so a fetch cut off halfway never replaces a good local copy. The
-//! signature and the field's identity are checked afterwards by [`crate::field`], like
-//! any local folder.
+//! Fetching one field version from the field stores over Zenoh (see `field-store
+//! serve`): the signed manifest, then every payload in chunks, many queries in flight so
+//! a slow link costs its delay once rather than once per chunk. The fetched folder is
+//! written beside the destination and renamed into place only when complete and
+//! matching the manifest's hashes, so a fetch cut off halfway never replaces a good
+//! local copy. The signature is the caller's to check (the follower against its trusted
+//! keys, a mirroring store when it publishes), like any local folder.
+//!
+//! Several stores may answer (mirrors at two hospitals): every reply is read and the
+//! first good one taken, so one store lacking a version does not hide another that has
+//! it. Versions are immutable and checked against the signed manifest's hashes, so which
+//! store answered does not matter.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -20,21 +25,44 @@ const IN_FLIGHT: usize = 16;
 /// Largest payload a follower accepts, bytes (a manifest could claim anything).
 const MAX_PAYLOAD_BYTES: u64 = 1 << 30;
 
-/// Starts query `key`; its answer is taken with [`answer`].
-fn ask(session: &zenoh::Session, key: &zenoh::key_expr::OwnedKeyExpr, timeout: Duration) -> anyhow::Result<Replies> {
-    session.get(key).timeout(timeout).wait().map_err(|e| anyhow::anyhow!("query {key}: {e}"))
+/// Starts query `key` to every store (not only zenoh's best match, which may be one
+/// that lacks the version), replies unconsolidated so the first good one is taken as
+/// soon as it arrives; the answer is taken with [`answer`].
+pub(crate) fn ask(
+    session: &zenoh::Session,
+    key: &zenoh::key_expr::OwnedKeyExpr,
+    timeout: Duration,
+) -> anyhow::Result<Replies> {
+    session
+        .get(key)
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("query {key}: {e}"))
 }
 
-type Replies = zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>;
+pub(crate) type Replies = zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>;
 
-/// The bytes of the first reply to `key`, or why there are none.
-fn answer(key: &zenoh::key_expr::OwnedKeyExpr, replies: Replies, timeout: Duration) -> anyhow::Result<Vec<u8>> {
-    match replies.recv_timeout(timeout + Duration::from_secs(1)) {
-        Ok(Some(reply)) => match reply.into_result() {
-            Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-            Err(e) => bail!("the store refused {key}: {}", String::from_utf8_lossy(&e.payload().to_bytes())),
-        },
-        _ => bail!("no field store answered {key} within {timeout:?}"),
+/// The bytes of the first good reply to `key`, or why there is none.
+pub(crate) fn answer(
+    key: &zenoh::key_expr::OwnedKeyExpr,
+    replies: Replies,
+    timeout: Duration,
+) -> anyhow::Result<Vec<u8>> {
+    let deadline = Instant::now() + timeout + Duration::from_secs(1);
+    let mut refusals = Vec::new();
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match replies.recv_timeout(left) {
+            Ok(Some(reply)) => match reply.into_result() {
+                Ok(sample) => return Ok(sample.payload().to_bytes().into_owned()),
+                Err(e) => refusals.push(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+            },
+            // The query ended (every store answered) or its time ran out.
+            _ if refusals.is_empty() => bail!("no field store answered {key} within {timeout:?}"),
+            _ => bail!("the store refused {key}: {}", refusals.join("; ")),
+        }
     }
 }
 
@@ -84,21 +112,12 @@ pub fn fetch_field(
             let batch: Vec<_> = (first..(first + IN_FLIGHT as u32).min(count))
                 .map(|i| {
                     let key = keys::payload_chunk(&field.patient_id, &field.field_id, field.version, &payload.name, i)?;
-                    let replies =
-                        session.get(&key).timeout(timeout).wait().map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+                    let replies = ask(session, &key, timeout)?;
                     Ok((key, replies))
                 })
                 .collect::<anyhow::Result<_>>()?;
             for (key, replies) in batch {
-                let chunk = match replies.recv_timeout(timeout + Duration::from_secs(1)) {
-                    Ok(Some(reply)) => match reply.into_result() {
-                        Ok(sample) => sample.payload().to_bytes().into_owned(),
-                        Err(e) => {
-                            bail!("the store refused {key}: {}", String::from_utf8_lossy(&e.payload().to_bytes()))
-                        }
-                    },
-                    _ => bail!("no field store answered {key} within {timeout:?}"),
-                };
+                let chunk = answer(&key, replies, timeout)?;
                 if data.len() as u64 + chunk.len() as u64 > payload.size_bytes {
                     bail!("payload {} is longer than the manifest's {} bytes", payload.name, payload.size_bytes);
                 }
