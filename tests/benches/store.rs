@@ -1,9 +1,12 @@
 //! The field store's costs on this machine: publishing a 5.2 MB model (signature,
-//! hashes, load check, objects synced, one catalogue transaction) and listing a
-//! catalogue of 10,000 versions. Medians of repeated runs. (Fetching from a served
-//! store through a router is not measured yet: see the session note.)
+//! hashes, load check, objects synced, one catalogue transaction), listing a catalogue
+//! of 10,000 versions, and fetching that model (manifest, then 64 KiB chunks, 16 in
+//! flight, every hash checked) from a `field-store serve` process through a Zenoh
+//! router on loopback and through a link with 100 ms one-way delay (the link emulator
+//! between the store and the router). Medians of repeated runs.
 //!
-//! `cargo bench --workspace --bench store` (STORE_BENCH_VERSIONS, default 10000)
+//! `cargo bench --workspace --bench store` (STORE_BENCH_VERSIONS, default 10000;
+//! STORE_BENCH_SKIP_FETCH=1 skips the fetches)
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -88,5 +91,71 @@ fn main() -> anyhow::Result<()> {
     );
     drop(store);
 
+    if std::env::var_os("STORE_BENCH_SKIP_FETCH").is_none() {
+        let wanted = FieldRef { patient_id: "big".into(), field_id: "airway".into(), version: 9 };
+        for delay_ms in [0.0, 100.0] {
+            let (runs, seconds, bytes) = fetch_through_router(dir.path(), &store_dir, &wanted, delay_ms)?;
+            println!(
+                "fetch    {:.2} MB through a router, {delay_ms:.0} ms one-way: median {:.1} ms over {runs} ({:.1} MB/s)",
+                bytes as f64 / 1e6,
+                seconds * 1e3,
+                bytes as f64 / 1e6 / seconds
+            );
+        }
+    }
     Ok(())
+}
+
+/// Serves `store_dir` from a `field-store serve` process whose connection to the router
+/// crosses a link delayed `delay_ms` each way, and fetches `wanted` from a client of the
+/// router: (runs, median seconds, bytes).
+fn fetch_through_router(
+    dir: &Path,
+    store_dir: &Path,
+    wanted: &FieldRef,
+    delay_ms: f64,
+) -> anyhow::Result<(usize, f64, u64)> {
+    use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
+    let port = tests::free_port();
+    let router_at = format!("tcp/127.0.0.1:{port}");
+    let _router = tests::router(&router_at)?;
+    let profile = LinkProfile { delay_ms, ..Default::default() };
+    let link = LinkSpec {
+        name: "store-wan".into(),
+        transport: Transport::Tcp,
+        listen: "127.0.0.1:0".parse()?,
+        upstream: format!("127.0.0.1:{port}").parse()?,
+        forward: profile.clone(),
+        backward: profile,
+    };
+    let emulator = Emulator::start(&[link], 1)?;
+    let via = format!("tcp/{}", emulator.listen_addr(0));
+    let server = tests::Process::start(
+        &tests::binary("field-store")?,
+        &["serve", "--store", store_dir.to_str().unwrap(), "--mode", "client", "--connect", &via],
+    )?;
+    anyhow::ensure!(server.next_line(std::time::Duration::from_secs(30))?.contains("serving"));
+    let session = tests::session_connecting_to(&router_at)?;
+    let runs = if delay_ms > 0.0 { 3 } else { 7 };
+    let (mut times, mut bytes) = (Vec::new(), 0);
+    // The first fetch also waits for the store's queryables to reach the router.
+    let deadline = Instant::now() + std::time::Duration::from_secs(20);
+    while field_client::fetch_field(&session, wanted, &dir.join("warm-up"), std::time::Duration::from_secs(10)).is_err()
+    {
+        anyhow::ensure!(Instant::now() < deadline, "the served store never answered");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    for run in 0..runs {
+        let t = Instant::now();
+        let fetched = field_client::fetch_field(
+            &session,
+            wanted,
+            &dir.join(format!("fetched-{delay_ms}-{run}")),
+            std::time::Duration::from_secs(30),
+        )?;
+        times.push(t.elapsed().as_secs_f64());
+        bytes = fetched.bytes;
+    }
+    emulator.stop();
+    Ok((runs, median(times), bytes))
 }
