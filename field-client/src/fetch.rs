@@ -20,8 +20,10 @@ use proto::messages::{FieldManifest, FieldRef};
 use proto::{Validate, ValidationContext};
 use zenoh::Wait;
 
-/// Queries in flight at once.
-const IN_FLIGHT: usize = 16;
+/// Chunk queries in flight at once, a sliding window: across a link of round trip `rtt`
+/// a fetch moves about `IN_FLIGHT x 64 KiB` per `rtt` (4 MiB; 16 per 200 ms RTT gave
+/// 4.2 MB/s in the store bench), and holds at most that much in replies.
+const IN_FLIGHT: usize = 64;
 /// Largest payload a follower accepts, bytes (a manifest could claim anything).
 const MAX_PAYLOAD_BYTES: u64 = 1 << 30;
 
@@ -108,21 +110,28 @@ pub fn fetch_field(
         }
         let count = payload.size_bytes.div_ceil(PAYLOAD_CHUNK_BYTES as u64).max(1) as u32;
         let mut data = Vec::with_capacity(payload.size_bytes as usize);
-        for first in (0..count).step_by(IN_FLIGHT) {
-            let batch: Vec<_> = (first..(first + IN_FLIGHT as u32).min(count))
-                .map(|i| {
-                    let key = keys::payload_chunk(&field.patient_id, &field.field_id, field.version, &payload.name, i)?;
-                    let replies = ask(session, &key, timeout)?;
-                    Ok((key, replies))
-                })
-                .collect::<anyhow::Result<_>>()?;
-            for (key, replies) in batch {
-                let chunk = answer(&key, replies, timeout)?;
-                if data.len() as u64 + chunk.len() as u64 > payload.size_bytes {
-                    bail!("payload {} is longer than the manifest's {} bytes", payload.name, payload.size_bytes);
-                }
-                data.extend_from_slice(&chunk);
-                chunks += 1;
+        let ask_chunk = |i: u32| -> anyhow::Result<_> {
+            let key = keys::payload_chunk(&field.patient_id, &field.field_id, field.version, &payload.name, i)?;
+            let replies = ask(session, &key, timeout)?;
+            Ok((key, replies))
+        };
+        // Answers are taken in chunk order; each one taken lets the next query go.
+        let mut window = std::collections::VecDeque::with_capacity(IN_FLIGHT);
+        let mut next = 0u32;
+        while next < count && window.len() < IN_FLIGHT {
+            window.push_back(ask_chunk(next)?);
+            next += 1;
+        }
+        while let Some((key, replies)) = window.pop_front() {
+            let chunk = answer(&key, replies, timeout)?;
+            if data.len() as u64 + chunk.len() as u64 > payload.size_bytes {
+                bail!("payload {} is longer than the manifest's {} bytes", payload.name, payload.size_bytes);
+            }
+            data.extend_from_slice(&chunk);
+            chunks += 1;
+            if next < count {
+                window.push_back(ask_chunk(next)?);
+                next += 1;
             }
         }
         let found = ct_volume::sha256_hex(&data);

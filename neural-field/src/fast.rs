@@ -123,7 +123,19 @@ impl FastField {
         let mut jacobian = [[0f32; 3]; MAX_FEATURES];
         self.encoding.encode_with_jacobian(u, &mut features[..n], &mut jacobian[..n]);
         let mut d_features = [0f32; MAX_FEATURES];
-        let y = self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]);
+        let y = match (n, self.head.sizes.as_slice()) {
+            // The default shape, and the narrower one of `for_voxel_size` scans, on the
+            // head's constant-size path.
+            (32, [32, 16, 1]) => self.head.eval_one_hidden::<32, 16>(
+                features[..32].try_into().expect("32 features"),
+                (&mut d_features[..32]).try_into().expect("32 features"),
+            ),
+            (16, [16, 16, 1]) => self.head.eval_one_hidden::<16, 16>(
+                features[..16].try_into().expect("16 features"),
+                (&mut d_features[..16]).try_into().expect("16 features"),
+            ),
+            _ => self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]),
+        };
         let mut du32 = [0f32; 3];
         for (d, jac) in d_features[..n].iter().zip(&jacobian[..n]) {
             for a in 0..3 {

@@ -89,6 +89,40 @@ impl Mlp {
         }
     }
 
+    /// [`Mlp::eval_with_input_gradient`] for a head of one hidden layer whose sizes are
+    /// known when compiling (`I` inputs, `H` hidden units): every loop has a constant
+    /// trip count, so the forward dot products and the backward row updates become
+    /// straight runs of vector multiply-adds with no bounds checks or remainders. The
+    /// fast model's default head (32 -> 16 -> 1) takes this path; it computes exactly
+    /// what the general path does, in the same order per output.
+    #[inline(always)]
+    pub fn eval_one_hidden<const I: usize, const H: usize>(&self, input: &[f32; I], d_input: &mut [f32; I]) -> f32 {
+        debug_assert_eq!(self.sizes, [I, H, 1]);
+        let (w1, rest) = self.params.split_at(I * H);
+        let (b1, rest) = rest.split_at(H);
+        let (w2, b2) = rest.split_at(H);
+        let (b1, w2): (&[f32; H], &[f32; H]) = (b1.try_into().expect("H biases"), w2.try_into().expect("H weights"));
+        let mut y = b2[0];
+        // d y / d (pre-activation) of each hidden unit: its output weight where active.
+        let mut g = [0f32; H];
+        for o in 0..H {
+            let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
+            let z = b1[o] + dot(row, input);
+            let active = z > 0.0;
+            y += if active { w2[o] * z } else { 0.0 };
+            g[o] = if active { w2[o] } else { 0.0 };
+        }
+        let mut d = [0f32; I];
+        for (o, &go) in g.iter().enumerate() {
+            let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
+            for i in 0..I {
+                d[i] += go * row[i];
+            }
+        }
+        *d_input = d;
+        y
+    }
+
     #[inline(always)]
     fn eval_sized<const W: usize, const L: usize>(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
         let layers = self.layers();
@@ -314,6 +348,23 @@ mod tests {
         let mut m = Mlp::new(5, 16, 2);
         m.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
         m
+    }
+
+    #[test]
+    fn the_constant_size_head_answers_what_the_general_path_does() {
+        let mut m = Mlp::new(32, 16, 1);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        m.initialise(&mut rng);
+        for _ in 0..50 {
+            let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let (mut g_fixed, mut g_general) = ([0f32; 32], [0f32; 32]);
+            let y_fixed = m.eval_one_hidden::<32, 16>(&x, &mut g_fixed);
+            let y_general = m.eval_with_input_gradient(&x, &mut g_general);
+            assert!((y_fixed - y_general).abs() <= 1e-5 * (1.0 + y_general.abs()), "{y_fixed} vs {y_general}");
+            for (a, b) in g_fixed.iter().zip(&g_general) {
+                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+            }
+        }
     }
 
     #[test]
