@@ -152,10 +152,11 @@ impl Encoding {
     /// Features at normalised coordinates `u` (0..1 per axis of the bounds).
     #[inline]
     pub fn encode(&self, u: [f64; 3], features: &mut [f32]) {
+        let mut unused = [[0f32; MAX_FEATURES]; 3];
         match self.config.features_per_level {
-            1 => self.encode_f::<1, false>(u, features, &mut []),
-            2 => self.encode_f::<2, false>(u, features, &mut []),
-            4 => self.encode_f::<4, false>(u, features, &mut []),
+            1 => self.encode_f::<1, false>(u, features, &mut unused),
+            2 => self.encode_f::<2, false>(u, features, &mut unused),
+            4 => self.encode_f::<4, false>(u, features, &mut unused),
             f => self.encode_any::<false>(f, u, features, &mut []),
         }
     }
@@ -163,11 +164,39 @@ impl Encoding {
     /// Features and their Jacobian with respect to `u` (row per feature).
     #[inline(always)]
     pub fn encode_with_jacobian(&self, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
+        let n = features.len();
+        let mut by_axis = [[0f32; MAX_FEATURES]; 3];
+        self.encode_with_jacobian_by_axis(u, features, &mut by_axis);
+        for (i, row) in jacobian[..n].iter_mut().enumerate() {
+            *row = [by_axis[0][i], by_axis[1][i], by_axis[2][i]];
+        }
+    }
+
+    /// Features and their Jacobian laid out by axis: `by_axis[a][i]` is d feature i /
+    /// d u_a. Each level writes whole rows, and the caller's contraction with d y / d
+    /// features is three dot products, so both stay vector operations (the query's
+    /// layout; [`Encoding::encode_with_jacobian`] gives a row per feature).
+    #[inline(always)]
+    pub fn encode_with_jacobian_by_axis(
+        &self,
+        u: [f64; 3],
+        features: &mut [f32],
+        by_axis: &mut [[f32; MAX_FEATURES]; 3],
+    ) {
         match self.config.features_per_level {
-            1 => self.encode_f::<1, true>(u, features, jacobian),
-            2 => self.encode_f::<2, true>(u, features, jacobian),
-            4 => self.encode_f::<4, true>(u, features, jacobian),
-            f => self.encode_any::<true>(f, u, features, jacobian),
+            1 => self.encode_f::<1, true>(u, features, by_axis),
+            2 => self.encode_f::<2, true>(u, features, by_axis),
+            4 => self.encode_f::<4, true>(u, features, by_axis),
+            f => {
+                let n = features.len();
+                let mut rows = [[0f32; 3]; MAX_FEATURES];
+                self.encode_any::<true>(f, u, features, &mut rows[..n]);
+                for (i, row) in rows[..n].iter().enumerate() {
+                    for a in 0..3 {
+                        by_axis[a][i] = row[a];
+                    }
+                }
+            }
         }
     }
 
@@ -179,7 +208,7 @@ impl Encoding {
         &self,
         u: [f64; 3],
         features: &mut [f32],
-        jacobian: &mut [[f32; 3]],
+        by_axis: &mut [[f32; MAX_FEATURES]; 3],
     ) {
         for (l, level) in self.levels.iter().enumerate() {
             let cell = level.cell(u);
@@ -206,8 +235,10 @@ impl Encoding {
                 let dy = lerp_rows(&sub_rows(&c10, &c00), &sub_rows(&c11, &c01), tz);
                 let dz = sub_rows(&c1, &c0);
                 let s = level.cells.map(|n| n as f32);
-                for j in 0..F {
-                    jacobian[l * F + j] = [dx[j] * s[0], dy[j] * s[1], dz[j] * s[2]];
+                for (a, d) in [dx, dy, dz].iter().enumerate() {
+                    let row: &mut [f32; F] =
+                        (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
+                    *row = d.map(|v| v * s[a]);
                 }
             }
         }

@@ -120,8 +120,8 @@ impl FastField {
         let n = self.config.encoding.features();
         let u = self.bounds.normalise(p);
         let mut features = [0f32; MAX_FEATURES];
-        let mut jacobian = [[0f32; 3]; MAX_FEATURES];
-        self.encoding.encode_with_jacobian(u, &mut features[..n], &mut jacobian[..n]);
+        let mut jacobian = [[0f32; MAX_FEATURES]; 3];
+        self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], &mut jacobian);
         let mut d_features = [0f32; MAX_FEATURES];
         let y = match (n, self.head.sizes.as_slice()) {
             // The default shape, and the narrower one of `for_voxel_size` scans, on the
@@ -136,12 +136,17 @@ impl FastField {
             ),
             _ => self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]),
         };
-        let mut du32 = [0f32; 3];
-        for (d, jac) in d_features[..n].iter().zip(&jacobian[..n]) {
-            for a in 0..3 {
-                du32[a] += d * jac[a];
+        // Features past `n` are zero in both, so the contraction runs in whole octets.
+        let octets = n.div_ceil(8) * 8;
+        let du32 = [0, 1, 2].map(|a| {
+            let mut acc = [0f32; 8];
+            for (d, j) in d_features[..octets].chunks_exact(8).zip(jacobian[a][..octets].chunks_exact(8)) {
+                for lane in 0..8 {
+                    acc[lane] += d[lane] * j[lane];
+                }
             }
-        }
+            acc.iter().sum::<f32>()
+        });
         let du = du32.map(f64::from);
         let scale = self.config.output_scale_m;
         let extent = self.bounds.extent();
