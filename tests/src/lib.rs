@@ -74,6 +74,8 @@ pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
 pub struct Process {
     child: Child,
     lines: mpsc::Receiver<String>,
+    /// Its stderr (the log) line by line, when started with [`Process::start_logged`].
+    log: Option<mpsc::Receiver<String>>,
 }
 
 impl Process {
@@ -86,15 +88,34 @@ impl Process {
             .spawn()
             .with_context(|| format!("cannot start {}", binary.display()))?;
         let stdout = child.stdout.take().context("no stdout")?;
-        let (sender, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if sender.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Ok(Self { child, lines })
+        Ok(Self { child, lines: line_channel(stdout, false), log: None })
+    }
+
+    /// [`Process::start`], also keeping its log (stderr) to read with
+    /// [`Process::log_lines`]; each line is still echoed to the test's stderr.
+    pub fn start_logged(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
+        let mut child = Command::new(binary)
+            .args(args)
+            .env("NO_COLOR", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("cannot start {}", binary.display()))?;
+        let stdout = child.stdout.take().context("no stdout")?;
+        let stderr = child.stderr.take().context("no stderr")?;
+        Ok(Self { child, lines: line_channel(stdout, false), log: Some(line_channel(stderr, true)) })
+    }
+
+    /// Every log line so far (empty unless started with [`Process::start_logged`]).
+    pub fn log_lines(&self) -> Vec<String> {
+        let Some(log) = &self.log else { return Vec::new() };
+        std::iter::from_fn(|| log.recv_timeout(Duration::from_millis(200)).ok()).take(1_000_000).collect()
+    }
+
+    /// Kills the process at once (SIGKILL), as a crash or a pulled plug would.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 
     /// The next stdout line, or an error after `timeout`.
@@ -126,6 +147,41 @@ impl Process {
         }
         bail!("process did not exit within {timeout:?}")
     }
+}
+
+/// The lines of `stream` on a channel, read on a thread of their own.
+fn line_channel(stream: impl std::io::Read + Send + 'static, echo: bool) -> mpsc::Receiver<String> {
+    let (sender, lines) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines().map_while(Result::ok) {
+            if echo {
+                eprintln!("{line}");
+            }
+            let line = without_ansi_escapes(&line);
+            if sender.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    lines
+}
+
+/// `line` without terminal colour codes (`ESC [ ... letter`), as a log reader sees it.
+fn without_ansi_escapes(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 impl Drop for Process {

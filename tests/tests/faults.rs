@@ -1,0 +1,267 @@
+//! Faults mid-session, with the sites deployed as in `wan.rs` (each site's processes
+//! clients of their own router, the routers across the link emulator at 50 ms): the
+//! leader killed, the follower's router killed and brought back, and the field store
+//! killed followed by a follower restart. Each time the arm holds, the follower's state
+//! and log say why, nothing moves until the operator engages again, and the recording
+//! reads back. Judged from the follower's own recording against the scan's exact
+//! distance. Every wait is bounded.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
+
+use follower_site::audit::{audit, SessionAudit};
+use follower_site::kinematics::solve_pose;
+use guidance::Tool;
+use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
+use proto::messages::{FollowerState, HoldReason, Mode};
+use tests::follower_fixture::*;
+use tests::{binary, free_port, session_connecting_to, Process};
+
+const STALE_TIMEOUT_NS: u64 = 250_000_000;
+const D_SAFE_M: f64 = 0.005;
+
+/// The follower's router, the WAN and the leader's router.
+struct Sites {
+    follower_router_at: String,
+    follower_router: Option<zenoh::Session>,
+    _emulator: Emulator,
+    leader_router_at: String,
+    _leader_router: zenoh::Session,
+}
+
+impl Sites {
+    fn start() -> Self {
+        let port = free_port();
+        let follower_router_at = format!("tcp/127.0.0.1:{port}");
+        let follower_router = site_router::open_at(std::slice::from_ref(&follower_router_at), &[]).unwrap();
+        let profile = LinkProfile { delay_ms: 50.0, jitter_ms: 5.0, ..Default::default() };
+        let wan = LinkSpec {
+            name: "wan".into(),
+            transport: Transport::Tcp,
+            listen: "127.0.0.1:0".parse().unwrap(),
+            upstream: format!("127.0.0.1:{port}").parse().unwrap(),
+            forward: profile.clone(),
+            backward: profile,
+        };
+        let emulator = Emulator::start(&[wan], 7).unwrap();
+        let leader_router_at = format!("tcp/127.0.0.1:{}", free_port());
+        let leader_router = site_router::open_at(
+            std::slice::from_ref(&leader_router_at),
+            &[format!("tcp/{}", emulator.listen_addr(0))],
+        )
+        .unwrap();
+        Self {
+            follower_router_at,
+            follower_router: Some(follower_router),
+            _emulator: emulator,
+            leader_router_at,
+            _leader_router: leader_router,
+        }
+    }
+
+    /// Stops the follower's router (as if its host went down).
+    fn kill_follower_router(&mut self) {
+        drop(self.follower_router.take());
+    }
+
+    /// Brings the follower's router back on the same endpoint.
+    fn restart_follower_router(&mut self) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            match site_router::open_at(std::slice::from_ref(&self.follower_router_at), &[]) {
+                Ok(router) => {
+                    self.follower_router = Some(router);
+                    return;
+                }
+                // The port may take a moment to be free again.
+                Err(e) if Instant::now() < deadline => {
+                    eprintln!("router restart: {e}");
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                Err(e) => panic!("the follower's router did not come back: {e}"),
+            }
+        }
+    }
+}
+
+/// A follower config whose field is fetched from the store (`fetch`) or read from the
+/// fixture's folder.
+fn follower_config(dir: &Path, router: &str, fetch: bool) -> PathBuf {
+    let field =
+        if fetch { "dir = \"fetched\"\nfetch_from_store = true\nfetch_timeout_s = 3.0" } else { "dir = \"field\"" };
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
+    let path = write_config_full(
+        dir,
+        &format!("mode = \"client\"\nconnect = [\"{router}\"]"),
+        field,
+        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
+    );
+    let text = std::fs::read_to_string(&path).unwrap().replace("d_safe_m = 0.003", &format!("d_safe_m = {D_SAFE_M}"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn start_follower(config: &Path) -> Process {
+    Process::start_logged(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap()
+}
+
+fn start_leader(dir: &Path, router: &str) -> Process {
+    let scripted = r#"seed = 9
+start = [0.0, 0.0, 0.0]
+mouth = [0.0, -0.035, -0.005]
+pharynx = [0.0, -0.095, -0.005]
+push_targets = [[0.0, -0.1, 0.025]]
+insert_s = 3.0
+explore_s = 1.5
+push_s = 1.0
+retract_s = 2.0
+tremor_m = 0.0002
+drift_m = 0.0005"#;
+    let config = tests::leader_fixture::write_leader_config(dir, router, scripted, 0.5);
+    let args = ["run", "--config", config.to_str().unwrap(), "--device", "scripted", "--duration-s", "40"];
+    Process::start(&binary("leader-site").unwrap(), &args).unwrap()
+}
+
+/// Waits up to `within` for a state satisfying `done`.
+fn wait_for_state(states: &Receiver<FollowerState>, within: Duration, what: &str, done: impl Fn(&Mode) -> bool) {
+    let deadline = Instant::now() + within;
+    let mut last = None;
+    while Instant::now() < deadline {
+        if let Ok(s) = states.recv_timeout(Duration::from_millis(100)) {
+            if done(&s.mode) {
+                return;
+            }
+            last = Some(s.mode);
+        }
+    }
+    panic!("{what}: not within {within:?}; last mode {last:?}");
+}
+
+fn following(mode: &Mode) -> bool {
+    matches!(mode, Mode::Engaged | Mode::Guided { .. })
+}
+
+fn stale(mode: &Mode) -> bool {
+    *mode == Mode::Hold { reason: HoldReason::StaleCommands }
+}
+
+/// Stops the follower with SIGTERM, then audits its recording (the path its log gave).
+fn finish(mut follower: Process, learned: &LearnedPhantom) -> (SessionAudit, Vec<String>) {
+    assert!(follower.terminate(Duration::from_secs(10)).unwrap().success(), "the follower stops cleanly");
+    let log = follower.log_lines();
+    (audit_recording(&log, learned), log)
+}
+
+fn audit_recording(log: &[String], learned: &LearnedPhantom) -> SessionAudit {
+    let line =
+        log.iter().find(|l| l.contains("recording") && l.contains("path=")).expect("the log names the recording");
+    let path = line.split("path=").nth(1).unwrap().split_whitespace().next().unwrap();
+    let (cycles, _) = follower_site::recording::read_cycles(&std::fs::read(path).unwrap()).unwrap();
+    assert!(!cycles.is_empty());
+    assert!(cycles.iter().enumerate().all(|(i, c)| c.cycle == i as u64 + 1), "every cycle, in order");
+    let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
+    let audit = audit(&cycles, &learned.truth, &tool, &registration(), STALE_TIMEOUT_NS);
+    assert_eq!(audit.penetrating_cycles, 0, "{audit:?}");
+    assert!(audit.min_clearance_m >= D_SAFE_M - learned.epsilon_m, "{:?}", audit.min_clearance_m);
+    assert!(audit.unsafe_motion.is_empty(), "{:?}", audit.unsafe_motion);
+    audit
+}
+
+#[test]
+fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let learned = signed_learned_field(dir.path());
+    let sites = Sites::start();
+    let follower = start_follower(&follower_config(dir.path(), &sites.follower_router_at, false));
+    let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    let mut leader = start_leader(dir.path(), &sites.leader_router_at);
+    wait_for_state(&states, Duration::from_secs(20), "the operator has the arm", following);
+    std::thread::sleep(Duration::from_secs(1));
+
+    leader.kill();
+    wait_for_state(&states, Duration::from_secs(3), "the follower holds on stale commands", stale);
+    // Nothing engages it again: it keeps holding.
+    std::thread::sleep(Duration::from_secs(1));
+    let modes: Vec<Mode> = std::iter::from_fn(|| states.try_recv().ok()).map(|s| s.mode).collect();
+    assert!(!modes.is_empty() && modes.iter().all(|m| !following(m)), "{modes:?}");
+
+    let (audit, log) = finish(follower, learned);
+    assert!(audit.stale_holds >= 1 && audit.engagements >= 1, "{audit:?}");
+    assert!(log.iter().any(|l| l.contains("StaleCommands")), "the log says why it holds");
+}
+
+#[test]
+fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let learned = signed_learned_field(dir.path());
+    let mut sites = Sites::start();
+    let follower = start_follower(&follower_config(dir.path(), &sites.follower_router_at, false));
+    let _leader = start_leader(dir.path(), &sites.leader_router_at);
+    let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
+    let (sub, states) = subscribe_states(&watcher);
+    wait_for_state(&states, Duration::from_secs(20), "the operator has the arm", following);
+    drop((sub, watcher));
+    std::thread::sleep(Duration::from_secs(1));
+
+    sites.kill_follower_router();
+    std::thread::sleep(Duration::from_secs(2));
+    sites.restart_follower_router();
+    // The scripted operator engages again by itself once its link is back.
+    let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    wait_for_state(&states, Duration::from_secs(20), "the operator has the arm again", following);
+
+    let (audit, log) = finish(follower, learned);
+    assert!(audit.stale_holds >= 1, "the lost router made the follower hold: {audit:?}");
+    assert!(audit.engagements >= 2, "moving again took a new engage: {audit:?}");
+    assert!(log.iter().any(|l| l.contains("StaleCommands")), "the log says why it held");
+}
+
+#[test]
+fn a_follower_restarted_after_the_field_store_died_uses_its_verified_copy_and_holds_until_engaged() {
+    let dir = tempfile::tempdir().unwrap();
+    let learned = signed_learned_field(dir.path());
+    let sites = Sites::start();
+    let mut store = Process::start(
+        &binary("field-store").unwrap(),
+        &[
+            "serve",
+            "--models",
+            dir.path().join("field").to_str().unwrap(),
+            "--mode",
+            "client",
+            "--connect",
+            &sites.follower_router_at,
+        ],
+    )
+    .unwrap();
+    assert!(store.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
+    let config = follower_config(dir.path(), &sites.follower_router_at, true);
+    let mut follower = start_follower(&config);
+    let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    let _leader = start_leader(dir.path(), &sites.leader_router_at);
+    wait_for_state(&states, Duration::from_secs(20), "the operator has the arm", following);
+
+    // The store goes; the session goes on, its field already verified.
+    store.kill();
+    std::thread::sleep(Duration::from_secs(1));
+    wait_for_state(&states, Duration::from_secs(3), "still following without the store", following);
+
+    // The follower host reboots mid-motion.
+    follower.kill();
+    let first_log = follower.log_lines();
+    audit_recording(&first_log, learned);
+    let restarted = start_follower(&config);
+    wait_for_state(&states, Duration::from_secs(20), "the restarted follower runs", |m| !following(m));
+    wait_for_state(&states, Duration::from_secs(20), "the operator engages it again", following);
+    let (audit, log) = finish(restarted, learned);
+    assert!(
+        log.iter().any(|l| l.contains("fetch failed; using the copy already in")),
+        "the log says where the field came from"
+    );
+    assert!(log.iter().any(|l| l.contains("field verified")));
+    assert!(audit.engagements >= 1, "{audit:?}");
+}
