@@ -13,6 +13,7 @@
 
 pub mod follower_fixture;
 pub mod leader_fixture;
+pub mod sites;
 
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
@@ -91,12 +92,11 @@ impl Process {
         Ok(Self { child, lines: line_channel(stdout, false), log: None })
     }
 
-    /// [`Process::start`], also keeping its log (stderr) to read with
-    /// [`Process::log_lines`]; each line is still echoed to the test's stderr.
+    /// [`Process::start`], also keeping its log (stderr, plain text off a terminal) to
+    /// read with [`Process::log_lines`]; each line is still echoed to the test's stderr.
     pub fn start_logged(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
         let mut child = Command::new(binary)
             .args(args)
-            .env("NO_COLOR", "1")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -157,31 +157,12 @@ fn line_channel(stream: impl std::io::Read + Send + 'static, echo: bool) -> mpsc
             if echo {
                 eprintln!("{line}");
             }
-            let line = without_ansi_escapes(&line);
             if sender.send(line).is_err() {
                 break;
             }
         }
     });
     lines
-}
-
-/// `line` without terminal colour codes (`ESC [ ... letter`), as a log reader sees it.
-fn without_ansi_escapes(line: &str) -> String {
-    let mut out = String::with_capacity(line.len());
-    let mut chars = line.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for d in chars.by_ref() {
-                if d.is_ascii_alphabetic() {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
 }
 
 impl Drop for Process {

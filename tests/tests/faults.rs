@@ -11,78 +11,18 @@ use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
 use follower_site::audit::{audit, SessionAudit};
-use follower_site::kinematics::solve_pose;
 use guidance::Tool;
-use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
+use link_emulator::LinkProfile;
 use proto::messages::{FollowerState, HoldReason, Mode};
 use tests::follower_fixture::*;
-use tests::{binary, free_port, session_connecting_to, Process};
+use tests::sites::{routed_follower_config, TwoSites};
+use tests::{binary, session_connecting_to, Process};
 
 const STALE_TIMEOUT_NS: u64 = 250_000_000;
 const D_SAFE_M: f64 = 0.005;
 
-/// The follower's router, the WAN and the leader's router.
-struct Sites {
-    follower_router_at: String,
-    follower_router: Option<zenoh::Session>,
-    _emulator: Emulator,
-    leader_router_at: String,
-    _leader_router: zenoh::Session,
-}
-
-impl Sites {
-    fn start() -> Self {
-        let port = free_port();
-        let follower_router_at = format!("tcp/127.0.0.1:{port}");
-        let follower_router = site_router::open_at(std::slice::from_ref(&follower_router_at), &[]).unwrap();
-        let profile = LinkProfile { delay_ms: 50.0, jitter_ms: 5.0, ..Default::default() };
-        let wan = LinkSpec {
-            name: "wan".into(),
-            transport: Transport::Tcp,
-            listen: "127.0.0.1:0".parse().unwrap(),
-            upstream: format!("127.0.0.1:{port}").parse().unwrap(),
-            forward: profile.clone(),
-            backward: profile,
-        };
-        let emulator = Emulator::start(&[wan], 7).unwrap();
-        let leader_router_at = format!("tcp/127.0.0.1:{}", free_port());
-        let leader_router = site_router::open_at(
-            std::slice::from_ref(&leader_router_at),
-            &[format!("tcp/{}", emulator.listen_addr(0))],
-        )
-        .unwrap();
-        Self {
-            follower_router_at,
-            follower_router: Some(follower_router),
-            _emulator: emulator,
-            leader_router_at,
-            _leader_router: leader_router,
-        }
-    }
-
-    /// Stops the follower's router (as if its host went down).
-    fn kill_follower_router(&mut self) {
-        drop(self.follower_router.take());
-    }
-
-    /// Brings the follower's router back on the same endpoint.
-    fn restart_follower_router(&mut self) {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        loop {
-            match site_router::open_at(std::slice::from_ref(&self.follower_router_at), &[]) {
-                Ok(router) => {
-                    self.follower_router = Some(router);
-                    return;
-                }
-                // The port may take a moment to be free again.
-                Err(e) if Instant::now() < deadline => {
-                    eprintln!("router restart: {e}");
-                    std::thread::sleep(Duration::from_millis(200));
-                }
-                Err(e) => panic!("the follower's router did not come back: {e}"),
-            }
-        }
-    }
+fn start_sites() -> TwoSites {
+    TwoSites::start(LinkProfile { delay_ms: 50.0, jitter_ms: 5.0, ..Default::default() }, 7).unwrap()
 }
 
 /// A follower config whose field is fetched from the store (`fetch`) or read from the
@@ -90,16 +30,7 @@ impl Sites {
 fn follower_config(dir: &Path, router: &str, fetch: bool) -> PathBuf {
     let field =
         if fetch { "dir = \"fetched\"\nfetch_from_store = true\nfetch_timeout_s = 3.0" } else { "dir = \"field\"" };
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
-    let path = write_config_full(
-        dir,
-        &format!("mode = \"client\"\nconnect = [\"{router}\"]"),
-        field,
-        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
-    );
-    let text = std::fs::read_to_string(&path).unwrap().replace("d_safe_m = 0.003", &format!("d_safe_m = {D_SAFE_M}"));
-    std::fs::write(&path, text).unwrap();
-    path
+    routed_follower_config(dir, router, field, D_SAFE_M)
 }
 
 fn start_follower(config: &Path) -> Process {
@@ -172,7 +103,7 @@ fn audit_recording(log: &[String], learned: &LearnedPhantom) -> SessionAudit {
 fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
-    let sites = Sites::start();
+    let sites = start_sites();
     let follower = start_follower(&follower_config(dir.path(), &sites.follower_router_at, false));
     let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
@@ -196,7 +127,7 @@ fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
 fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
-    let mut sites = Sites::start();
+    let mut sites = start_sites();
     let follower = start_follower(&follower_config(dir.path(), &sites.follower_router_at, false));
     let _leader = start_leader(dir.path(), &sites.leader_router_at);
     let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
@@ -207,7 +138,7 @@ fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again()
 
     sites.kill_follower_router();
     std::thread::sleep(Duration::from_secs(2));
-    sites.restart_follower_router();
+    sites.restart_follower_router().unwrap();
     // The scripted operator engages again by itself once its link is back.
     let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
@@ -223,7 +154,7 @@ fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again()
 fn a_follower_restarted_after_the_field_store_died_uses_its_verified_copy_and_holds_until_engaged() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
-    let sites = Sites::start();
+    let sites = start_sites();
     let mut store = Process::start(
         &binary("field-store").unwrap(),
         &[

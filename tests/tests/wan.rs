@@ -18,12 +18,12 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use follower_site::audit::{audit, SessionAudit};
-use follower_site::kinematics::solve_pose;
 use guidance::Tool;
-use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
+use link_emulator::LinkProfile;
 use proto::messages::Mode;
 use tests::follower_fixture::*;
-use tests::{binary, free_port, session_connecting_to, Process};
+use tests::sites::{routed_follower_config, TwoSites};
+use tests::{binary, session_connecting_to, Process};
 
 const STALE_TIMEOUT_NS: u64 = 250_000_000;
 /// Above the learned field's largest error in the band (about 3.2 mm after 400 steps):
@@ -79,36 +79,11 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let jitter_ms = (scenario.delay_ms / 10.0).max(1.0);
     let profile = LinkProfile { delay_ms: scenario.delay_ms, jitter_ms, loss: scenario.loss, ..Default::default() };
 
-    // The follower's site: its router, the follower a client of it.
-    let follower_port = free_port();
-    let follower_router_at = format!("tcp/127.0.0.1:{follower_port}");
-    let _follower_router = site_router::open_at(std::slice::from_ref(&follower_router_at), &[]).unwrap();
-    // The WAN: leader side -> follower side is "forward".
-    let wan = LinkSpec {
-        name: "wan".into(),
-        transport: Transport::Tcp,
-        listen: "127.0.0.1:0".parse().unwrap(),
-        upstream: format!("127.0.0.1:{follower_port}").parse().unwrap(),
-        forward: profile.clone(),
-        backward: profile,
-    };
-    let emulator = Emulator::start(&[wan], seed).unwrap();
-    // The leader's site: its router reaches the follower's across the WAN.
-    let leader_router_at = format!("tcp/127.0.0.1:{}", free_port());
-    let _leader_router =
-        site_router::open_at(std::slice::from_ref(&leader_router_at), &[format!("tcp/{}", emulator.listen_addr(0))])
-            .unwrap();
-
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
-    let follower_toml = write_config_full(
-        dir.path(),
-        &format!("mode = \"client\"\nconnect = [\"{follower_router_at}\"]"),
-        "dir = \"field\"",
-        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
-    );
-    let text =
-        std::fs::read_to_string(&follower_toml).unwrap().replace("d_safe_m = 0.003", &format!("d_safe_m = {D_SAFE_M}"));
-    std::fs::write(&follower_toml, text).unwrap();
+    // The follower's site and the leader's, across the WAN (leader -> follower is
+    // "forward"); each site's processes are clients of their own router.
+    let sites = TwoSites::start(profile, seed).unwrap();
+    let (follower_router_at, leader_router_at) = (sites.follower_router_at.clone(), sites.leader_router_at.clone());
+    let follower_toml = routed_follower_config(dir.path(), &follower_router_at, "dir = \"field\"", D_SAFE_M);
     let mut follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
@@ -132,7 +107,7 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
                 _ => {}
             }
         }
-        emulator.partition(Duration::from_secs(1), length);
+        sites.emulator.partition(Duration::from_secs(1), length);
     }
     leader.wait_exit(Duration::from_secs(45)).expect("the leader ends within its --duration-s");
     let leader_summary: serde_json::Value = leader
@@ -144,7 +119,7 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let follower_summary: serde_json::Value =
         serde_json::from_str(&follower.drain_lines(Duration::from_millis(200)).join("\n"))
             .expect("the follower prints its summary");
-    let link = emulator.stop().links.remove(0);
+    let link = sites.stop_link();
 
     let recording = follower_summary["recording"].as_str().expect("the follower recorded");
     let (cycles, _) = follower_site::recording::read_cycles(&std::fs::read(recording).unwrap()).unwrap();
