@@ -6,7 +6,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use proto::keys;
-use zenoh::Wait;
 
 /// One store's versions of one field.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -25,13 +24,7 @@ pub struct ListedField {
 /// an error naming its store: a mirror must not guess.
 pub fn list_versions(session: &zenoh::Session, timeout: Duration) -> anyhow::Result<Vec<ListedField>> {
     let key = keys::all_versions();
-    let replies = session
-        .get(&key)
-        .target(zenoh::query::QueryTarget::All)
-        .consolidation(zenoh::query::ConsolidationMode::None)
-        .timeout(timeout)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+    let replies = crate::fetch::ask(session, &key, timeout)?;
     let deadline = Instant::now() + timeout + Duration::from_secs(1);
     let mut out = Vec::new();
     while let Ok(Some(reply)) = replies.recv_timeout(deadline.saturating_duration_since(Instant::now())) {

@@ -300,7 +300,7 @@ impl Store {
         let numbering = self.numbering()?;
         match origin {
             Origin::Local if !numbering.owns(field.version) => {
-                let next = numbering.next_after(self.latest(&field.patient_id, &field.field_id)?.unwrap_or(0));
+                let next = self.next_version(&field.patient_id, &field.field_id)?;
                 return Err(StoreError::NotOurNumber { field, numbering: numbering.describe(), next });
             }
             Origin::Mirror { .. } if numbering.owns(field.version) => {

@@ -82,28 +82,25 @@ pub struct Process {
 impl Process {
     /// Starts `binary` with `args`, capturing stdout line by line.
     pub fn start(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
-        let mut child = Command::new(binary)
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .with_context(|| format!("cannot start {}", binary.display()))?;
-        let stdout = child.stdout.take().context("no stdout")?;
-        Ok(Self { child, lines: line_channel(stdout, false), log: None })
+        Self::spawn(binary, args, false)
     }
 
     /// [`Process::start`], also keeping its log (stderr, plain text off a terminal) to
     /// read with [`Process::log_lines`]; each line is still echoed to the test's stderr.
     pub fn start_logged(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
+        Self::spawn(binary, args, true)
+    }
+
+    fn spawn(binary: &std::path::Path, args: &[&str], keep_log: bool) -> anyhow::Result<Self> {
         let mut child = Command::new(binary)
             .args(args)
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
+            .stderr(if keep_log { Stdio::piped() } else { Stdio::inherit() })
             .spawn()
             .with_context(|| format!("cannot start {}", binary.display()))?;
         let stdout = child.stdout.take().context("no stdout")?;
-        let stderr = child.stderr.take().context("no stderr")?;
-        Ok(Self { child, lines: line_channel(stdout, false), log: Some(line_channel(stderr, true)) })
+        let log = child.stderr.take().map(|stderr| line_channel(stderr, true));
+        Ok(Self { child, lines: line_channel(stdout, false), log })
     }
 
     /// Every log line so far (empty unless started with [`Process::start_logged`]).
