@@ -207,6 +207,12 @@ struct TrainArgs {
     /// and accuracy is measured.
     #[arg(long, default_value_t = 20.0)]
     band_mm: f64,
+    /// Fast model only: weight of the gradient term in the loss (0: distance MSE only;
+    /// 1 weighs a gradient error of 1 like a distance error of one voxel). On CThead in
+    /// 60 s, 2 lowers the gradient error by a fifth and raises the distance error by a
+    /// tenth.
+    #[arg(long, default_value_t = 0.0)]
+    gradient_weight: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Patient id recorded in the manifest.
@@ -255,6 +261,9 @@ struct BuildArgs {
     no_target: bool,
     #[arg(long, default_value_t = 20.0)]
     band_mm: f64,
+    /// As for `train`.
+    #[arg(long, default_value_t = 0.0)]
+    gradient_weight: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Print the published version as JSON at the end.
@@ -702,6 +711,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         max_steps: args.max_steps,
         target: (!args.no_target).then(AccuracyTarget::default),
         seed: args.seed,
+        gradient_weight: args.gradient_weight,
         batch: if args.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
         ..Default::default()
     };
@@ -769,6 +779,7 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         max_steps: args.max_steps,
         no_target: args.no_target,
         band_mm: args.band_mm,
+        gradient_weight: args.gradient_weight,
         seed: args.seed,
         patient: args.patient.clone(),
         field: args.field.clone(),

@@ -4,7 +4,7 @@
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
-//! `TF_FINE_MM`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`.
+//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -50,6 +50,9 @@ fn fast_config() -> FastConfig {
     if let Some(v) = env::<f64>("TF_FINE_MM") {
         c.encoding.finest_cell_m = v * 1e-3;
     }
+    if let Some(v) = env("TF_OFFSET") {
+        c.encoding.vertex_offset_cells = v;
+    }
     if let Some(v) = env("TF_HIDDEN") {
         c.hidden_width = v;
     }
@@ -82,6 +85,42 @@ fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64,
     }
     times.sort_by(f64::total_cmp);
     (times[times.len() / 2], times[(times.len() * 99) / 100])
+}
+
+/// The band voxels with the largest distance errors, with what surrounds them: where
+/// the model is worst, for choosing what to change.
+fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
+    let band = volume.band_voxels(0.02);
+    let mut errors: Vec<(f64, u32, f64, f64, f64)> = band
+        .iter()
+        .map(|&index| {
+            let [i, j, k] = volume.voxel_of(index as usize);
+            let p = volume.position([i as f64, j as f64, k as f64]);
+            let (d, g) = field.eval_inside(p);
+            let truth = volume.data[index as usize] as f64;
+            let r = volume.voxel_gradient(i, j, k);
+            let ge = ((g[0] - r[0]).powi(2) + (g[1] - r[1]).powi(2) + (g[2] - r[2]).powi(2)).sqrt();
+            let rn = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+            ((d - truth).abs(), index, truth, ge, rn)
+        })
+        .collect();
+    errors.sort_by(|a, b| b.0.total_cmp(&a.0));
+    println!("worst {count} band voxels (error mm, voxel, true distance mm, gradient error, |reference gradient|):");
+    for &(e, index, truth, ge, rn) in errors.iter().take(count) {
+        println!("  {:.3} {:?} {:.2} {:.3} {:.3}", e * 1e3, volume.voxel_of(index as usize), truth * 1e3, ge, rn);
+    }
+    let mut by_gradient: Vec<f64> = errors.iter().map(|e| e.3).collect();
+    by_gradient.sort_by(f64::total_cmp);
+    let q = |f: f64| by_gradient[((by_gradient.len() as f64 * f) as usize).min(by_gradient.len() - 1)];
+    println!("gradient error quantiles 50/90/99 %: {:.3} / {:.3} / {:.3}", q(0.5), q(0.9), q(0.99));
+    let short = errors.iter().filter(|e| e.4 < 0.9).count();
+    let short_sum: f64 = errors.iter().filter(|e| e.4 < 0.9).map(|e| e.3).sum();
+    let total: f64 = errors.iter().map(|e| e.3).sum();
+    println!(
+        "voxels whose reference gradient is shorter than 0.9 (ridges, thin walls): {short} of {}, {:.0} % of the gradient error",
+        errors.len(),
+        100.0 * short_sum / total
+    );
 }
 
 fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeats: usize, subset: Option<usize>) {
@@ -120,6 +159,9 @@ fn main() {
         settings.batch = b;
     }
     settings.learning_rate = env("TF_LR");
+    if let Some(w) = env("TF_GRAD_WEIGHT") {
+        settings.gradient_weight = w;
+    }
     let config = fast_config();
     println!("fast model: {config:?}");
     let mut last = 0.0;
@@ -170,6 +212,9 @@ fn main() {
         }
         let head = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
         println!("per point: encoding + jacobian {enc:.3} us, head + input gradient {head:.3} us");
+    }
+    if let Some(count) = env::<usize>("TF_WORST") {
+        worst_voxels(&fast, &volume, count);
     }
     if !skip_fast {
         report("fast", &fast, &volume, summary.seconds, 20_000, None);

@@ -5,7 +5,8 @@
 //! with these names and the manifest's hyper-parameters loads unchanged):
 //! - fast: `encoding.level{l}` `[entries, features_per_level]` for each level `l`
 //!   (dense levels index vertex `i + (cx+1) (j + (cy+1) k)`, hashed ones
-//!   `(i ^ j*2654435761 ^ k*805459861) mod entries`, see [`crate::encoding`]), and
+//!   `(i ^ j*2654435761 ^ k*805459861) mod entries`, see [`crate::encoding`]; a point
+//!   `u` lies at `u * span + vertex_offset_cells` in a level's vertex grid), and
 //!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for the head's linear
 //!   layers `n = 0, 1, ..` (ReLU between them). The input is `(p - min) / (max - min)`.
 //! - mlp: `mlp.{n}.weight`, `mlp.{n}.bias`; the input is `2 (p - min) / (max - min) - 1`.
@@ -67,6 +68,7 @@ impl AnyField {
                 p.insert("log2_table_size".into(), e.log2_table_size as f64);
                 p.insert("coarsest_cell_m".into(), e.coarsest_cell_m);
                 p.insert("finest_cell_m".into(), e.finest_cell_m);
+                p.insert("vertex_offset_cells".into(), e.vertex_offset_cells);
                 p.insert("hidden_width".into(), f.config.hidden_width as f64);
                 p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
                 p.insert("output_scale_m".into(), f.config.output_scale_m);
@@ -302,6 +304,8 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                     log2_table_size: count("log2_table_size")? as u32,
                     coarsest_cell_m: number("coarsest_cell_m")?,
                     finest_cell_m: number("finest_cell_m")?,
+                    // Models saved before the offset existed had their vertices on the corner.
+                    vertex_offset_cells: params.get("vertex_offset_cells").copied().unwrap_or(0.0),
                 },
                 hidden_width: count("hidden_width")?,
                 hidden_layers: count("hidden_layers")?,
@@ -375,6 +379,7 @@ mod tests {
                 log2_table_size: 10,
                 coarsest_cell_m: 0.01,
                 finest_cell_m: 0.001,
+                vertex_offset_cells: 0.5,
             },
             hidden_width: 8,
             hidden_layers: 1,

@@ -24,6 +24,11 @@ pub struct EncodingConfig {
     pub coarsest_cell_m: f64,
     /// Edge of a cell of the finest level, metres.
     pub finest_cell_m: f64,
+    /// Every level's vertices are shifted by this fraction of its cell (0..1) against
+    /// the bounds' corner. With 0 the finest level's vertices can fall exactly on the
+    /// voxel centres, where a trilinear gradient is one-sided; 0.5 puts them between
+    /// voxels, so the gradient at a voxel is a centred difference.
+    pub vertex_offset_cells: f64,
 }
 
 /// Largest number of encoded features (levels x features per level).
@@ -47,6 +52,9 @@ impl EncodingConfig {
         if !(10..=24).contains(&self.log2_table_size) {
             return Err(format!("log2 table size must be 10..=24, got {}", self.log2_table_size));
         }
+        if !(0.0..1.0).contains(&self.vertex_offset_cells) {
+            return Err(format!("vertex offset must be 0..1 cells, got {}", self.vertex_offset_cells));
+        }
         let ok = |v: f64| v.is_finite() && v > 0.0;
         if !ok(self.coarsest_cell_m) || !ok(self.finest_cell_m) || self.finest_cell_m > self.coarsest_cell_m {
             return Err(format!(
@@ -61,8 +69,13 @@ impl EncodingConfig {
 /// One resolution level.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Level {
-    /// Cells along each axis of the bounds.
+    /// Cells along each axis of the vertex grid (one more than `span` where the
+    /// vertices are offset, so the shifted grid still covers the bounds).
     pub cells: [u32; 3],
+    /// Cells per unit of normalised coordinate along each axis.
+    pub span: [u32; 3],
+    /// Position of the bounds' corner in the vertex grid, cells.
+    pub shift: f64,
     /// Table entries (vertices when dense).
     pub entries: u32,
     pub dense: bool,
@@ -93,7 +106,7 @@ impl Level {
         let mut t = [0f32; 3];
         for a in 0..3 {
             let n = self.cells[a];
-            let x = (u[a] * n as f64).clamp(0.0, n as f64);
+            let x = (u[a] * self.span[a] as f64 + self.shift).clamp(0.0, n as f64);
             // x >= 0, so truncation is floor (and avoids a libm call on baseline x86-64).
             let f = (x as u32).min(n - 1);
             base[a] = f;
@@ -126,11 +139,13 @@ impl Encoding {
         for l in 0..config.levels {
             let fraction = if config.levels == 1 { 1.0 } else { l as f64 / (config.levels - 1) as f64 };
             let cell = config.coarsest_cell_m * (config.finest_cell_m / config.coarsest_cell_m).powf(fraction);
-            let cells = extent.map(|e| ((e / cell).ceil() as u32).max(1));
+            let span = extent.map(|e| ((e / cell).ceil() as u32).max(1));
+            let shift = config.vertex_offset_cells;
+            let cells = span.map(|n| if shift > 0.0 { n + 1 } else { n });
             let vertices: u64 = cells.iter().map(|&c| c as u64 + 1).product();
             let dense = vertices <= table;
             let entries = vertices.min(table) as u32;
-            levels.push(Level { cells, entries, dense, offset });
+            levels.push(Level { cells, span, shift, entries, dense, offset });
             offset += entries as usize * config.features_per_level;
         }
         Self { config, levels, params: vec![0.0; offset] }
@@ -234,7 +249,7 @@ impl Encoding {
                 let dx = lerp_rows(&e0, &e1, tz);
                 let dy = lerp_rows(&sub_rows(&c10, &c00), &sub_rows(&c11, &c01), tz);
                 let dz = sub_rows(&c1, &c0);
-                let s = level.cells.map(|n| n as f32);
+                let s = level.span.map(|n| n as f32);
                 for (a, d) in [dx, dy, dz].iter().enumerate() {
                     let row: &mut [f32; F] =
                         (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
@@ -250,7 +265,7 @@ impl Encoding {
             let table = &self.params[level.offset..level.offset + level.entries as usize * f];
             let [tx, ty, tz] = cell.t;
             let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
-            let s = level.cells.map(|n| n as f32);
+            let s = level.span.map(|n| n as f32);
             features[l * f..l * f + f].fill(0.0);
             if JACOBIAN {
                 jacobian[l * f..l * f + f].fill([0.0; 3]);
@@ -293,6 +308,43 @@ impl Encoding {
             }
         }
     }
+
+    /// [`Encoding::backward`] plus the parameter gradient of a loss on the point's
+    /// input gradient: `r[a]` is d loss / d (d y / d u_a) and `dy_dfeatures` the head's
+    /// d y / d features. d y / d u_a = sum_j J[a][j] dy_dfeatures[j], and J is linear in
+    /// the table entries (through the trilinear weights' derivatives), so each corner
+    /// entry gains `(sum_a r[a] dw_a) * dy_dfeatures[j]`.
+    pub fn backward_with_gradient(
+        &self,
+        u: [f64; 3],
+        d_features: &[f32],
+        dy_dfeatures: &[f32],
+        r: [f32; 3],
+        d_params: &mut [f32],
+    ) {
+        let f = self.config.features_per_level;
+        for (l, level) in self.levels.iter().enumerate() {
+            let cell = level.cell(u);
+            let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
+            let [tx, ty, tz] = cell.t;
+            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
+            let s = level.span.map(|n| n as f32);
+            let rs = [r[0] * s[0], r[1] * s[1], r[2] * s[2]];
+            let df = &d_features[l * f..(l + 1) * f];
+            let p = &dy_dfeatures[l * f..(l + 1) * f];
+            for c in 0..8 {
+                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
+                let row = level.row(&cell, c);
+                let w = wx[x] * wy[y] * wz[z];
+                let sign = |b: usize| if b == 1 { 1.0 } else { -1.0 };
+                let k =
+                    sign(x) * rs[0] * wy[y] * wz[z] + wx[x] * sign(y) * rs[1] * wz[z] + wx[x] * wy[y] * sign(z) * rs[2];
+                for ((g, d), pj) in table[row * f..row * f + f].iter_mut().zip(df).zip(p) {
+                    *g += w * d + k * pj;
+                }
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -317,6 +369,7 @@ mod tests {
             log2_table_size: 10,
             coarsest_cell_m: 0.02,
             finest_cell_m: 0.002,
+            vertex_offset_cells: 0.0,
         }
     }
 

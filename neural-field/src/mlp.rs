@@ -123,6 +123,33 @@ impl Mlp {
         y
     }
 
+    /// Adds d (q . d y / d input) / d params for a head of at most one hidden ReLU
+    /// layer: the parameter gradient of a loss on the head's input gradient, where `q`
+    /// is d loss / d (d y / d input). With one hidden layer, d y / d input = W1' (m * w2)
+    /// for the active-unit mask m, so the loss reaches W1 through q and w2 through W1 q;
+    /// the biases move it only through the mask, whose derivative is zero almost
+    /// everywhere. Deeper heads would need a second-order pass (the caller refuses them).
+    pub fn backward_input_gradient(&self, input: &[f32], q: &[f32], d_params: &mut [f32]) {
+        let n_in = self.sizes[0];
+        debug_assert!(self.layers() <= 2 && input.len() == n_in && q.len() == n_in);
+        if self.layers() == 1 {
+            axpy(1.0, q, &mut d_params[..n_in]);
+            return;
+        }
+        let h = self.sizes[1];
+        let (w1, rest) = self.params.split_at(n_in * h);
+        let (b1, w2) = (&rest[..h], &rest[h..2 * h]);
+        let (d_w1, d_rest) = d_params.split_at_mut(n_in * h);
+        let d_w2 = &mut d_rest[h..2 * h];
+        for o in 0..h {
+            let row = &w1[o * n_in..(o + 1) * n_in];
+            if b1[o] + dot(row, input) > 0.0 {
+                axpy(w2[o], q, &mut d_w1[o * n_in..(o + 1) * n_in]);
+                d_w2[o] += dot(row, q);
+            }
+        }
+    }
+
     #[inline(always)]
     fn eval_sized<const W: usize, const L: usize>(&self, input: &[f32], d_input: &mut [f32]) -> f32 {
         let layers = self.layers();

@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::encoding::MAX_FEATURES;
 use crate::fast::{FastConfig, FastField};
 use crate::mlp::BatchScratch;
 use crate::reference::{MlpConfig, MlpField};
@@ -50,6 +51,12 @@ pub struct TrainSettings {
     pub tissue_band_m: f64,
     /// Fraction of samples drawn near the wall; the rest are uniform in the bounds.
     pub band_fraction: f64,
+    /// Weight of the fast model's gradient term: each sample's loss is its squared
+    /// distance error plus this times the squared norm of its gradient error (against
+    /// the volume's interpolated central differences) times the voxel size squared, so
+    /// 1 weighs a gradient error of 1 like a distance error of one voxel. 0 is plain
+    /// MSE. The reference MLP always trains on plain MSE, as the source method does.
+    pub gradient_weight: f64,
     /// Samples per optimiser step.
     pub batch: usize,
     /// Adam step size; `None` takes the model's default (1e-2 fast, 1e-3 MLP).
@@ -76,6 +83,7 @@ impl Default for TrainSettings {
             band_m: 0.02,
             tissue_band_m: 0.005,
             band_fraction: 0.9,
+            gradient_weight: 0.0,
             batch: 1 << 13,
             learning_rate: None,
             budget: Duration::from_secs(60),
@@ -94,6 +102,9 @@ impl TrainSettings {
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !(positive(self.band_m) && self.tissue_band_m.is_finite() && self.tissue_band_m >= 0.0) {
             return Err(format!("band widths must be positive, got {} m and {} m", self.band_m, self.tissue_band_m));
+        }
+        if !(self.gradient_weight.is_finite() && self.gradient_weight >= 0.0) {
+            return Err(format!("gradient weight must be zero or more, got {}", self.gradient_weight));
         }
         if !(0.0..=1.0).contains(&self.band_fraction) {
             return Err(format!("band fraction must be 0..=1, got {}", self.band_fraction));
@@ -176,11 +187,22 @@ pub enum TrainError {
     EmptyBand { band_m: f64 },
 }
 
-/// One training sample: normalised position in the bounds and distance / output scale.
+/// One training sample: normalised position in the bounds, distance / output scale and
+/// (where the gradient term is on) the reference gradient times voxel / output scale.
 #[derive(Debug, Clone, Copy)]
 struct Sample {
     u: [f64; 3],
     target: f32,
+    gradient: [f32; 3],
+}
+
+/// The gradient term of the fast model's loss, in the units the learner works in.
+#[derive(Debug, Clone, Copy)]
+struct GradientTerm {
+    weight: f32,
+    /// d distance / d x_a times voxel / output scale, per unit of d y / d u_a: voxel /
+    /// extent_a.
+    axis_scale: [f32; 3],
 }
 
 struct Sampler<'a> {
@@ -188,6 +210,8 @@ struct Sampler<'a> {
     near_wall: Vec<u32>,
     band_fraction: f64,
     inverse_scale: f64,
+    /// Voxel size / output scale where samples carry their reference gradient.
+    gradient_scale: Option<f64>,
 }
 
 impl Sampler<'_> {
@@ -201,7 +225,11 @@ impl Sampler<'_> {
                 [0, 1, 2].map(|a| rng.random_range(0.0..=max[a]))
             };
             let (d, _) = self.volume.trilinear(ijk);
-            *s = Sample { u: [0, 1, 2].map(|a| ijk[a] / max[a]), target: (d * self.inverse_scale) as f32 };
+            let gradient = match self.gradient_scale {
+                Some(k) => self.volume.interpolated_gradient(ijk).map(|g| (g * k) as f32),
+                None => [0.0; 3],
+            };
+            *s = Sample { u: [0, 1, 2].map(|a| ijk[a] / max[a]), target: (d * self.inverse_scale) as f32, gradient };
         }
     }
 }
@@ -209,8 +237,12 @@ impl Sampler<'_> {
 /// What the training loop needs of a model: per-worker scratch and the gradient of
 /// the squared error of a chunk of samples, per parameter group.
 trait Learner: DistanceField + Sized {
+    /// Whether [`TrainSettings::gradient_weight`] applies.
+    const HAS_GRADIENT_TERM: bool;
     type Scratch: Send;
-    fn scratch(&self, rows: usize) -> Self::Scratch;
+    /// Scratch for chunks of `rows` samples; `gradient` is the gradient term, for the
+    /// learners that have one.
+    fn scratch(&self, rows: usize, gradient: Option<GradientTerm>) -> Self::Scratch;
     /// Parameter groups; group 0 of the fast model (the feature tables) is sparse.
     fn groups(&mut self) -> Vec<&mut Vec<f32>>;
     fn group_sizes(&self) -> Vec<usize>;
@@ -236,18 +268,24 @@ struct FastScratch {
     features: Vec<f32>,
     d_features: Vec<f32>,
     d_output: Vec<f32>,
+    gradient: Option<GradientTerm>,
+    /// Per row, d features / d u by axis (only with the gradient term).
+    jacobians: Vec<[[f32; MAX_FEATURES]; 3]>,
 }
 
 impl Learner for FastField {
+    const HAS_GRADIENT_TERM: bool = true;
     type Scratch = FastScratch;
 
-    fn scratch(&self, rows: usize) -> FastScratch {
+    fn scratch(&self, rows: usize, gradient: Option<GradientTerm>) -> FastScratch {
         let n = self.config.encoding.features();
         FastScratch {
             head: BatchScratch::new(&self.head, rows),
             features: vec![0.0; rows * n],
             d_features: vec![0.0; rows * n],
             d_output: vec![0.0; rows],
+            gradient,
+            jacobians: vec![[[0.0; MAX_FEATURES]; 3]; if gradient.is_some() { rows } else { 0 }],
         }
     }
 
@@ -267,14 +305,45 @@ impl Learner for FastField {
         let n = self.config.encoding.features();
         let rows = samples.len();
         for (r, sample) in samples.iter().enumerate() {
-            self.encoding.encode(sample.u, &mut s.features[r * n..(r + 1) * n]);
+            let features = &mut s.features[r * n..(r + 1) * n];
+            match s.gradient {
+                Some(_) => self.encoding.encode_with_jacobian_by_axis(sample.u, features, &mut s.jacobians[r]),
+                None => self.encoding.encode(sample.u, features),
+            }
         }
         self.head.forward_batch(&s.features, rows, &mut s.head);
         let sse = squared_error(s.head.outputs(rows), samples, weight, &mut s.d_output);
         let (tables, rest) = grads.split_at_mut(1);
         self.head.backward_batch(&s.features, rows, &s.d_output, &mut s.head, &mut rest[0], Some(&mut s.d_features));
+        let Some(term) = s.gradient else {
+            for (r, sample) in samples.iter().enumerate() {
+                self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
+            }
+            return sse;
+        };
+        let k = 2.0 * term.weight * weight;
+        let mut dy_df = [0f32; MAX_FEATURES];
+        let mut q = [0f32; MAX_FEATURES];
         for (r, sample) in samples.iter().enumerate() {
-            self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
+            let features = &s.features[r * n..(r + 1) * n];
+            self.head.eval_with_input_gradient(features, &mut dy_df[..n]);
+            let jac = &s.jacobians[r];
+            // d loss / d (d y / d u_a) of this sample's squared gradient error.
+            let residual: [f32; 3] = std::array::from_fn(|a| {
+                let dy_du: f32 = jac[a][..n].iter().zip(&dy_df[..n]).map(|(j, p)| j * p).sum();
+                k * (term.axis_scale[a] * dy_du - sample.gradient[a]) * term.axis_scale[a]
+            });
+            for (j, qj) in q[..n].iter_mut().enumerate() {
+                *qj = residual[0] * jac[0][j] + residual[1] * jac[1][j] + residual[2] * jac[2][j];
+            }
+            self.head.backward_input_gradient(features, &q[..n], &mut rest[0]);
+            self.encoding.backward_with_gradient(
+                sample.u,
+                &s.d_features[r * n..(r + 1) * n],
+                &dy_df[..n],
+                residual,
+                &mut tables[0],
+            );
         }
         sse
     }
@@ -287,9 +356,10 @@ struct MlpScratch {
 }
 
 impl Learner for MlpField {
+    const HAS_GRADIENT_TERM: bool = false;
     type Scratch = MlpScratch;
 
-    fn scratch(&self, rows: usize) -> MlpScratch {
+    fn scratch(&self, rows: usize, _gradient: Option<GradientTerm>) -> MlpScratch {
         MlpScratch { net: BatchScratch::new(&self.mlp, rows), input: vec![0.0; rows * 3], d_output: vec![0.0; rows] }
     }
 
@@ -404,6 +474,12 @@ pub fn train(
         }
         ModelChoice::Fast(config) => {
             config.validate().map_err(TrainError::Model)?;
+            if settings.gradient_weight > 0.0 && config.hidden_layers > 1 {
+                return Err(TrainError::Model(format!(
+                    "the gradient term needs a head of at most one hidden layer, got {}",
+                    config.hidden_layers
+                )));
+            }
             let mut field = FastField::new(*config, bounds);
             field.encoding.initialise(&mut rng);
             field.head.initialise(&mut rng);
@@ -456,11 +532,17 @@ fn run<L: Learner>(
     progress: &mut impl FnMut(&Progress),
 ) -> Result<TrainSummary, TrainError> {
     let validation = validation_voxels(volume, settings, rng)?;
+    let extent = volume.bounds().extent();
+    let gradient = (L::HAS_GRADIENT_TERM && settings.gradient_weight > 0.0).then(|| GradientTerm {
+        weight: settings.gradient_weight as f32,
+        axis_scale: extent.map(|e| (volume.voxel_size() / e) as f32),
+    });
     let sampler = Sampler {
         volume,
         near_wall: volume.voxels_between(-settings.tissue_band_m, settings.band_m, true),
         band_fraction: settings.band_fraction,
         inverse_scale: 1.0 / output_scale,
+        gradient_scale: gradient.map(|_| volume.voxel_size() / output_scale),
     };
     const CHUNK: usize = 1024;
     let per_worker = settings.batch.div_ceil(threads);
@@ -470,8 +552,8 @@ fn run<L: Learner>(
     type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>);
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
-            let samples = vec![Sample { u: [0.0; 3], target: 0.0 }; per_worker];
-            (field.scratch(CHUNK), sizes.iter().map(|&n| vec![0.0; n]).collect(), samples)
+            let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: [0.0; 3] }; per_worker];
+            (field.scratch(CHUNK, gradient), sizes.iter().map(|&n| vec![0.0; n]).collect(), samples)
         })
         .collect();
     let mut adams: Vec<Adam> = sizes.iter().map(|&n| Adam::new(n, beta2, epsilon)).collect();
@@ -551,4 +633,78 @@ fn run<L: Learner>(
         validation: accuracy,
         threads,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encoding::EncodingConfig;
+    use crate::Bounds;
+
+    /// The fast model's loss for one sample, straight from its definition: squared
+    /// distance error plus the weighted squared gradient error, in the learner's units.
+    fn loss(field: &FastField, sample: &Sample, term: &GradientTerm) -> f64 {
+        let n = field.config.encoding.features();
+        let mut features = [0f32; MAX_FEATURES];
+        let mut jac = [[0f32; MAX_FEATURES]; 3];
+        field.encoding.encode_with_jacobian_by_axis(sample.u, &mut features[..n], &mut jac);
+        let mut dy_df = [0f32; MAX_FEATURES];
+        let y = field.head.eval_with_input_gradient(&features[..n], &mut dy_df[..n]) as f64;
+        let mut total = (y - sample.target as f64).powi(2);
+        for a in 0..3 {
+            let dy_du: f64 = (0..n).map(|j| jac[a][j] as f64 * dy_df[j] as f64).sum();
+            let e = term.axis_scale[a] as f64 * dy_du - sample.gradient[a] as f64;
+            total += term.weight as f64 * e * e;
+        }
+        total
+    }
+
+    #[test]
+    fn the_gradient_terms_parameter_gradient_matches_finite_differences() {
+        let config = FastConfig {
+            encoding: EncodingConfig {
+                levels: 3,
+                features_per_level: 2,
+                log2_table_size: 10,
+                coarsest_cell_m: 0.02,
+                finest_cell_m: 0.005,
+                vertex_offset_cells: 0.5,
+            },
+            hidden_width: 8,
+            hidden_layers: 1,
+            output_scale_m: 0.02,
+        };
+        let bounds = Bounds { min: [0.0; 3], max: [0.06, 0.05, 0.04] };
+        let mut field = FastField::new(config, bounds);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        field.encoding.initialise(&mut rng);
+        for p in &mut field.encoding.params {
+            *p *= 5e3;
+        }
+        field.head.initialise(&mut rng);
+        let term = GradientTerm { weight: 0.7, axis_scale: [0.03, 0.04, 0.05] };
+        let sample = Sample { u: [0.41, 0.37, 0.66], target: 0.3, gradient: [0.02, -0.03, 0.01] };
+        let mut scratch = field.scratch(1, Some(term));
+        let mut grads: Vec<Vec<f32>> = field.group_sizes().into_iter().map(|n| vec![0.0; n]).collect();
+        field.accumulate(&[sample], 1.0, &mut scratch, &mut grads);
+        let mut checked = 0;
+        for (group, analytic) in grads.iter().enumerate() {
+            // Every touched table entry and every head parameter.
+            for (i, &g) in analytic.iter().enumerate().filter(|(_, g)| group == 1 || **g != 0.0) {
+                let h = 1e-3f32;
+                let at = |delta: f32| {
+                    let mut f = field.clone();
+                    f.groups()[group][i] += delta;
+                    loss(&f, &sample, &term)
+                };
+                let fd = (at(h) - at(-h)) / (2.0 * h as f64);
+                assert!(
+                    (fd - g as f64).abs() < 2e-3 + 1e-2 * fd.abs(),
+                    "group {group} parameter {i}: finite difference {fd}, analytic {g}"
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 48, "only {checked} parameters checked");
+    }
 }

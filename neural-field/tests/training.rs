@@ -25,6 +25,7 @@ fn small_fast() -> FastConfig {
             log2_table_size: 14,
             coarsest_cell_m: 0.04,
             finest_cell_m: 0.005,
+            vertex_offset_cells: 0.5,
         },
         hidden_width: 16,
         hidden_layers: 1,
