@@ -292,21 +292,7 @@ impl Encoding {
     /// Adds d loss / d params for one point, given d loss / d features.
     #[inline]
     pub fn backward(&self, u: [f64; 3], d_features: &[f32], d_params: &mut [f32]) {
-        let f = self.config.features_per_level;
-        for (l, level) in self.levels.iter().enumerate() {
-            let cell = level.cell(u);
-            let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
-            let [tx, ty, tz] = cell.t;
-            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
-            let df = &d_features[l * f..(l + 1) * f];
-            for c in 0..8 {
-                let row = level.row(&cell, c);
-                let w = wx[c & 1] * wy[(c >> 1) & 1] * wz[c >> 2];
-                for (g, d) in table[row * f..row * f + f].iter_mut().zip(df) {
-                    *g += w * d;
-                }
-            }
-        }
+        self.backward_impl::<false>(u, d_features, &[], [0.0; 3], d_params);
     }
 
     /// [`Encoding::backward`] plus the parameter gradient of a loss on the point's
@@ -315,6 +301,20 @@ impl Encoding {
     /// the table entries (through the trilinear weights' derivatives), so each corner
     /// entry gains `(sum_a r[a] dw_a) * dy_dfeatures[j]`.
     pub fn backward_with_gradient(
+        &self,
+        u: [f64; 3],
+        d_features: &[f32],
+        dy_dfeatures: &[f32],
+        r: [f32; 3],
+        d_params: &mut [f32],
+    ) {
+        self.backward_impl::<true>(u, d_features, dy_dfeatures, r, d_params);
+    }
+
+    /// Both backward passes; without `GRADIENT` the gradient term compiles away, so the
+    /// plain pass (training's hot loop) pays nothing for it.
+    #[inline(always)]
+    fn backward_impl<const GRADIENT: bool>(
         &self,
         u: [f64; 3],
         d_features: &[f32],
@@ -331,16 +331,24 @@ impl Encoding {
             let s = level.span.map(|n| n as f32);
             let rs = [r[0] * s[0], r[1] * s[1], r[2] * s[2]];
             let df = &d_features[l * f..(l + 1) * f];
-            let p = &dy_dfeatures[l * f..(l + 1) * f];
             for c in 0..8 {
                 let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
                 let row = level.row(&cell, c);
                 let w = wx[x] * wy[y] * wz[z];
-                let sign = |b: usize| if b == 1 { 1.0 } else { -1.0 };
-                let k =
-                    sign(x) * rs[0] * wy[y] * wz[z] + wx[x] * sign(y) * rs[1] * wz[z] + wx[x] * wy[y] * sign(z) * rs[2];
-                for ((g, d), pj) in table[row * f..row * f + f].iter_mut().zip(df).zip(p) {
-                    *g += w * d + k * pj;
+                let entries = &mut table[row * f..row * f + f];
+                if GRADIENT {
+                    let sign = |b: usize| if b == 1 { 1.0 } else { -1.0 };
+                    let k = sign(x) * rs[0] * wy[y] * wz[z]
+                        + wx[x] * sign(y) * rs[1] * wz[z]
+                        + wx[x] * wy[y] * sign(z) * rs[2];
+                    let p = &dy_dfeatures[l * f..(l + 1) * f];
+                    for ((g, d), pj) in entries.iter_mut().zip(df).zip(p) {
+                        *g += w * d + k * pj;
+                    }
+                } else {
+                    for (g, d) in entries.iter_mut().zip(df) {
+                        *g += w * d;
+                    }
                 }
             }
         }

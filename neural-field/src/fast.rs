@@ -24,10 +24,11 @@ impl Default for FastConfig {
     /// of 4 features from 16 mm to 1 mm cells, tables of 2^15 rows (3.4 MB in all), a
     /// 16-unit head. Against 16 levels x 2 features it trains 2.7x more steps in the
     /// same time (half the random memory accesses per sample) and ends more accurate;
-    /// 2^16-row tables exceed the 4 MB size target. Vertices offset by half a cell put
-    /// the voxel centres inside the finest cells rather than on their corners, where the
-    /// gradient is one-sided: band gradient error 0.199 -> 0.189 at the same distance
-    /// error.
+    /// 2^16-row tables exceed the 4 MB size target. Vertices stay on the corner: offset
+    /// by half a cell (voxel centres inside the finest cells rather than on their
+    /// one-sided corners) CThead's band gradient error fell 0.199 -> 0.189 at the same
+    /// distance error, but the phantom's closed-loop test field (S8) then let the stick
+    /// 0.2 mm into tissue, so the offset is an option, not the default.
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
@@ -36,7 +37,7 @@ impl Default for FastConfig {
                 log2_table_size: 15,
                 coarsest_cell_m: 0.016,
                 finest_cell_m: 0.001,
-                vertex_offset_cells: 0.5,
+                vertex_offset_cells: 0.0,
             },
             hidden_width: 16,
             hidden_layers: 1,
