@@ -651,8 +651,8 @@ mod tests {
         let mut dy_df = [0f32; MAX_FEATURES];
         let y = field.head.eval_with_input_gradient(&features[..n], &mut dy_df[..n]) as f64;
         let mut total = (y - sample.target as f64).powi(2);
-        for a in 0..3 {
-            let dy_du: f64 = (0..n).map(|j| jac[a][j] as f64 * dy_df[j] as f64).sum();
+        for (a, row) in jac.iter().enumerate() {
+            let dy_du: f64 = (0..n).map(|j| row[j] as f64 * dy_df[j] as f64).sum();
             let e = term.axis_scale[a] as f64 * dy_du - sample.gradient[a] as f64;
             total += term.weight as f64 * e * e;
         }
