@@ -1,9 +1,11 @@
 //! Model artifacts: `weights.safetensors` beside `manifest.json` (DESIGN.md), and the
 //! one type that holds whichever model a folder contains.
 //!
-//! Tensor names (all `F32`, row-major, PyTorch's layouts; a model trained elsewhere
+//! Tensor names (`F32` unless said otherwise, row-major, PyTorch's layouts; a model trained elsewhere
 //! with these names and the manifest's hyper-parameters loads unchanged):
-//! - fast: `encoding.level{l}` `[entries, features_per_level]` for each level `l`
+//! - fast: `encoding.level{l}` `[entries, features_per_level]` for each level `l`, `F16`
+//!   where the manifest's `table_bits` is 16 (the default) and `F32` where it is 32 or
+//!   absent
 //!   (dense levels index vertex `i + (cx+1) (j + (cy+1) k)`, hashed ones
 //!   `(i ^ j*2654435761 ^ k*805459861) mod entries`, see [`crate::encoding`]; a point
 //!   `u` lies at `u * span + vertex_offset_cells` in a level's vertex grid), and
@@ -69,6 +71,7 @@ impl AnyField {
                 p.insert("coarsest_cell_m".into(), e.coarsest_cell_m);
                 p.insert("finest_cell_m".into(), e.finest_cell_m);
                 p.insert("vertex_offset_cells".into(), e.vertex_offset_cells);
+                p.insert("table_bits".into(), e.table_bits as f64);
                 p.insert("hidden_width".into(), f.config.hidden_width as f64);
                 p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
                 p.insert("output_scale_m".into(), f.config.output_scale_m);
@@ -87,24 +90,27 @@ impl AnyField {
         ModelSpec { kind: self.kind(), hyper_parameters: p }
     }
 
-    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        fn mlp_tensors<'a>(out: &mut Vec<(String, Vec<usize>, &'a [f32])>, prefix: &str, mlp: &'a Mlp) {
+    /// Every tensor: name, shape, values and the type it is stored as.
+    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32], Dtype)> {
+        fn mlp_tensors<'a>(out: &mut Vec<(String, Vec<usize>, &'a [f32], Dtype)>, prefix: &str, mlp: &'a Mlp) {
             for l in 0..mlp.layers() {
                 let (w, b) = mlp.offsets(l);
                 let (n_in, n_out) = (mlp.sizes[l], mlp.sizes[l + 1]);
-                out.push((format!("{prefix}.{l}.weight"), vec![n_out, n_in], &mlp.params[w..b]));
-                out.push((format!("{prefix}.{l}.bias"), vec![n_out], &mlp.params[b..b + n_out]));
+                out.push((format!("{prefix}.{l}.weight"), vec![n_out, n_in], &mlp.params[w..b], Dtype::F32));
+                out.push((format!("{prefix}.{l}.bias"), vec![n_out], &mlp.params[b..b + n_out], Dtype::F32));
             }
         }
         let mut out = Vec::new();
         match self {
             AnyField::Fast(f) => {
                 let per = f.config.encoding.features_per_level;
+                let dtype = table_dtype(f.config.encoding.table_bits);
                 for (l, level) in f.encoding.levels.iter().enumerate() {
                     out.push((
                         format!("encoding.level{l}"),
                         vec![level.entries as usize, per],
                         f.encoding.level_params(l),
+                        dtype,
                     ));
                 }
                 mlp_tensors(&mut out, "head", &f.head);
@@ -112,7 +118,7 @@ impl AnyField {
             AnyField::Mlp(f) => mlp_tensors(&mut out, "mlp", &f.mlp),
             AnyField::Grid(f) => {
                 let [nx, ny, nz] = f.volume.dims;
-                out.push(("grid.distance".into(), vec![nz, ny, nx], &f.volume.data[..]));
+                out.push(("grid.distance".into(), vec![nz, ny, nx], &f.volume.data[..], Dtype::F32));
             }
         }
         out
@@ -180,10 +186,21 @@ pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<Fiel
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let weights_path = dir.join(WEIGHTS_FILE);
     let tensors = field.tensors();
+    // Half-precision tensors are converted into buffers of their own; f32 ones are
+    // written from the model's memory.
+    let halves: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, data, dtype)| match dtype {
+            Dtype::F16 => data.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect(),
+            _ => Vec::new(),
+        })
+        .collect();
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
-        .map(|(name, shape, data)| {
-            let view = TensorView::new(Dtype::F32, shape.clone(), bytemuck_f32(data)).expect("shape matches data");
+        .zip(&halves)
+        .map(|((name, shape, data, dtype), half_bytes)| {
+            let bytes = if *dtype == Dtype::F16 { &half_bytes[..] } else { bytemuck_f32(data) };
+            let view = TensorView::new(*dtype, shape.clone(), bytes).expect("shape matches data");
             (name.clone(), view)
         })
         .collect();
@@ -272,20 +289,24 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
             Err(format!("hyper-parameter `{name}` must be a whole number, got {v}"))
         }
     };
-    let tensor = |name: &str, shape: &[usize]| -> Result<Vec<f32>, String> {
+    let tensor_as = |name: &str, shape: &[usize], dtype: Dtype| -> Result<Vec<f32>, String> {
         let t = tensors.tensor(name).map_err(|_| format!("tensor `{name}` is missing"))?;
-        if t.dtype() != Dtype::F32 {
-            return Err(format!("tensor `{name}` is {:?}, expected F32", t.dtype()));
+        if t.dtype() != dtype {
+            return Err(format!("tensor `{name}` is {:?}, expected {dtype:?}", t.dtype()));
         }
         if t.shape() != shape {
             return Err(format!("tensor `{name}` has shape {:?}, expected {shape:?}", t.shape()));
         }
-        let values: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let values: Vec<f32> = match dtype {
+            Dtype::F16 => t.data().chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+            _ => t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        };
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(format!("tensor `{name}` holds a non-finite value at element {i}"));
         }
         Ok(values)
     };
+    let tensor = |name: &str, shape: &[usize]| tensor_as(name, shape, Dtype::F32);
     let read_mlp = |prefix: &str, mlp: &mut Mlp| -> Result<(), String> {
         for l in 0..mlp.layers() {
             let (n_in, n_out) = (mlp.sizes[l], mlp.sizes[l + 1]);
@@ -306,6 +327,11 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                     finest_cell_m: number("finest_cell_m")?,
                     // Models saved before the offset existed had their vertices on the corner.
                     vertex_offset_cells: params.get("vertex_offset_cells").copied().unwrap_or(0.0),
+                    // Models saved before half-precision tables stored f32.
+                    table_bits: match params.get("table_bits") {
+                        Some(_) => count("table_bits")? as u32,
+                        None => 32,
+                    },
                 },
                 hidden_width: count("hidden_width")?,
                 hidden_layers: count("hidden_layers")?,
@@ -316,7 +342,11 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
             let per = config.encoding.features_per_level;
             for l in 0..field.encoding.levels.len() {
                 let level = field.encoding.levels[l];
-                let values = tensor(&format!("encoding.level{l}"), &[level.entries as usize, per])?;
+                let values = tensor_as(
+                    &format!("encoding.level{l}"),
+                    &[level.entries as usize, per],
+                    table_dtype(config.encoding.table_bits),
+                )?;
                 field.encoding.params[level.offset..level.offset + values.len()].copy_from_slice(&values);
             }
             read_mlp("head", &mut field.head)?;
@@ -346,6 +376,15 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                 SdfVolume::new(volume, Some(manifest.source_scan_sha256.clone())).map_err(|e| e.to_string())?;
             Ok(AnyField::Grid(GridField::new(volume)))
         }
+    }
+}
+
+/// How a fast model's feature tables are stored.
+fn table_dtype(bits: u32) -> Dtype {
+    if bits == 16 {
+        Dtype::F16
+    } else {
+        Dtype::F32
     }
 }
 
@@ -380,6 +419,7 @@ mod tests {
                 coarsest_cell_m: 0.01,
                 finest_cell_m: 0.001,
                 vertex_offset_cells: 0.5,
+                table_bits: 16,
             },
             hidden_width: 8,
             hidden_layers: 1,
@@ -388,6 +428,7 @@ mod tests {
         let mut f = FastField::new(config, v.bounds());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
         f.encoding.initialise(&mut rng);
+        f.encoding.round_to_table_precision();
         f.head.initialise(&mut rng);
         AnyField::Fast(f)
     }
@@ -408,6 +449,27 @@ mod tests {
             let p = [0.001, -0.002, 0.0015];
             assert_eq!(loaded.eval_inside(p), field.eval_inside(p), "{:?}", field.kind());
         }
+    }
+
+    #[test]
+    fn half_precision_tables_are_stored_as_f16_and_halve_the_weights() {
+        let AnyField::Fast(half) = fast_field() else { unreachable!() };
+        let mut full = half.clone();
+        full.config.encoding.table_bits = 32;
+        full.encoding.config.table_bits = 32;
+        let size = |field: &FastField| {
+            let dir = tempfile::tempdir().unwrap();
+            let manifest = save_model(dir.path(), &AnyField::Fast(field.clone()), &info()).unwrap();
+            let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE)).unwrap();
+            let tensors = SafeTensors::deserialize(&bytes).unwrap();
+            (manifest.payloads[0].size_bytes, tensors.tensor("encoding.level0").unwrap().dtype())
+        };
+        let (half_bytes, half_dtype) = size(&half);
+        let (full_bytes, full_dtype) = size(&full);
+        assert_eq!((half_dtype, full_dtype), (Dtype::F16, Dtype::F32));
+        let table_bytes = half.encoding.params.len() as u64 * 2;
+        assert_eq!(full_bytes - half_bytes, table_bytes);
+        assert_eq!(full.parameter_bytes() - half.parameter_bytes(), table_bytes as usize);
     }
 
     #[test]

@@ -29,6 +29,10 @@ pub struct EncodingConfig {
     /// voxel centres, where a trilinear gradient is one-sided; 0.5 puts them between
     /// voxels, so the gradient at a voxel is a centred difference.
     pub vertex_offset_cells: f64,
+    /// Bits per stored table entry: 32 (f32) or 16 (IEEE half precision, for twice the
+    /// entries in the same artifact size). Training works in f32 and rounds the tables
+    /// to this precision when it ends, so the model evaluated is the model stored.
+    pub table_bits: u32,
 }
 
 /// Largest number of encoded features (levels x features per level).
@@ -51,6 +55,9 @@ impl EncodingConfig {
         }
         if !(10..=24).contains(&self.log2_table_size) {
             return Err(format!("log2 table size must be 10..=24, got {}", self.log2_table_size));
+        }
+        if self.table_bits != 16 && self.table_bits != 32 {
+            return Err(format!("table entries are stored in 16 or 32 bits, got {}", self.table_bits));
         }
         if !(0.0..1.0).contains(&self.vertex_offset_cells) {
             return Err(format!("vertex offset must be 0..1 cells, got {}", self.vertex_offset_cells));
@@ -155,6 +162,17 @@ impl Encoding {
     pub fn initialise(&mut self, rng: &mut impl rand::Rng) {
         for p in &mut self.params {
             *p = rng.random_range(-1e-4..1e-4);
+        }
+    }
+
+    /// Rounds every table entry to the stored precision ([`EncodingConfig::table_bits`]),
+    /// saturating at half precision's largest finite value.
+    pub fn round_to_table_precision(&mut self) {
+        if self.config.table_bits == 16 {
+            let max = half::f16::MAX.to_f32();
+            for p in &mut self.params {
+                *p = half::f16::from_f32(p.clamp(-max, max)).to_f32();
+            }
         }
     }
 
@@ -378,6 +396,7 @@ mod tests {
             coarsest_cell_m: 0.02,
             finest_cell_m: 0.002,
             vertex_offset_cells: 0.0,
+            table_bits: 32,
         }
     }
 

@@ -26,6 +26,7 @@ fn small_fast() -> FastConfig {
             coarsest_cell_m: 0.04,
             finest_cell_m: 0.005,
             vertex_offset_cells: 0.5,
+            table_bits: 32,
         },
         hidden_width: 16,
         hidden_layers: 1,
