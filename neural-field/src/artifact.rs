@@ -468,7 +468,8 @@ mod tests {
         let (full_bytes, full_dtype) = size(&full);
         assert_eq!((half_dtype, full_dtype), (Dtype::F16, Dtype::F32));
         let table_bytes = half.encoding.params.len() as u64 * 2;
-        assert_eq!(full_bytes - half_bytes, table_bytes);
+        // Two bytes fewer per table entry; the JSON headers differ by a few offsets' digits.
+        assert!((full_bytes - half_bytes).abs_diff(table_bytes) <= 64, "{full_bytes} vs {half_bytes}");
         assert_eq!(full.parameter_bytes() - half.parameter_bytes(), table_bytes as usize);
     }
 
