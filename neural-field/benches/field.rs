@@ -4,8 +4,7 @@
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
-//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_BAND_FRACTION`,
-//! `TF_WALL_FRACTION`, `TF_WALL_MM`.
+//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_BAND_FRACTION`.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -166,12 +165,7 @@ fn main() {
     if let Some(f) = env("TF_BAND_FRACTION") {
         settings.band_fraction = f;
     }
-    if let Some(f) = env("TF_WALL_FRACTION") {
-        settings.wall_fraction = f;
-    }
-    if let Some(mm) = env::<f64>("TF_WALL_MM") {
-        settings.wall_m = mm * 1e-3;
-    }
+
     let config = fast_config();
     println!("fast model: {config:?}");
     let mut last = 0.0;

@@ -51,10 +51,6 @@ pub struct TrainSettings {
     pub tissue_band_m: f64,
     /// Fraction of samples drawn near the wall; the rest are uniform in the bounds.
     pub band_fraction: f64,
-    /// Of the samples drawn near the wall, the share drawn from voxels within
-    /// `wall_m` of it (air or tissue), where the largest errors sit.
-    pub wall_fraction: f64,
-    pub wall_m: f64,
     /// Weight of the fast model's gradient term: each sample's loss is its squared
     /// distance error plus this times the squared norm of its gradient error (against
     /// the volume's interpolated central differences) times the voxel size squared, so
@@ -87,8 +83,6 @@ impl Default for TrainSettings {
             band_m: 0.02,
             tissue_band_m: 0.005,
             band_fraction: 0.9,
-            wall_fraction: 0.0,
-            wall_m: 0.003,
             gradient_weight: 0.0,
             batch: 1 << 13,
             learning_rate: None,
@@ -111,12 +105,6 @@ impl TrainSettings {
         }
         if !(self.gradient_weight.is_finite() && self.gradient_weight >= 0.0) {
             return Err(format!("gradient weight must be zero or more, got {}", self.gradient_weight));
-        }
-        if !(0.0..=1.0).contains(&self.wall_fraction) || !positive(self.wall_m) {
-            return Err(format!(
-                "wall fraction must be 0..=1 and the wall band positive, got {} and {} m",
-                self.wall_fraction, self.wall_m
-            ));
         }
         if !(0.0..=1.0).contains(&self.band_fraction) {
             return Err(format!("band fraction must be 0..=1, got {}", self.band_fraction));
@@ -221,9 +209,6 @@ struct Sampler<'a> {
     volume: &'a SdfVolume,
     near_wall: Vec<u32>,
     band_fraction: f64,
-    /// Voxels within the wall band, and the share of near-wall samples drawn from them.
-    at_wall: Vec<u32>,
-    wall_fraction: f64,
     inverse_scale: f64,
     /// Voxel size / output scale where samples carry their reference gradient.
     gradient_scale: Option<f64>,
@@ -234,13 +219,7 @@ impl Sampler<'_> {
         let max = self.volume.dims.map(|n| (n - 1) as f64);
         for s in out {
             let ijk = if rng.random_bool(self.band_fraction) {
-                // Drawn only where the wall share is on, so runs without it repeat exactly.
-                let pool = if self.wall_fraction > 0.0 && rng.random_bool(self.wall_fraction) {
-                    &self.at_wall
-                } else {
-                    &self.near_wall
-                };
-                let v = self.volume.voxel_of(pool[rng.random_range(0..pool.len())] as usize);
+                let v = self.volume.voxel_of(self.near_wall[rng.random_range(0..self.near_wall.len())] as usize);
                 [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
             } else {
                 [0, 1, 2].map(|a| rng.random_range(0.0..=max[a]))
@@ -560,16 +539,10 @@ fn run<L: Learner>(
         weight: settings.gradient_weight as f32,
         axis_scale: extent.map(|e| (volume.voxel_size() / e) as f32),
     });
-    let at_wall = match settings.wall_fraction > 0.0 {
-        true => volume.voxels_between(-settings.wall_m, settings.wall_m, true),
-        false => Vec::new(),
-    };
     let sampler = Sampler {
         volume,
         near_wall: volume.voxels_between(-settings.tissue_band_m, settings.band_m, true),
         band_fraction: settings.band_fraction,
-        wall_fraction: if at_wall.is_empty() { 0.0 } else { settings.wall_fraction },
-        at_wall,
         inverse_scale: 1.0 / output_scale,
         gradient_scale: gradient.map(|_| volume.voxel_size() / output_scale),
     };
