@@ -733,6 +733,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let why = match summary.stop {
         StopReason::TargetReached => "accuracy target reached",
         StopReason::Budget => "budget spent",
+        StopReason::StepLimit => "step limit reached",
         StopReason::NothingToTrain => "nothing to train",
     };
     println!(

@@ -161,6 +161,8 @@ pub struct Progress {
 pub enum StopReason {
     TargetReached,
     Budget,
+    /// [`TrainSettings::max_steps`] was reached within the budget.
+    StepLimit,
     /// The grid field needs no training.
     NothingToTrain,
 }
@@ -623,7 +625,10 @@ fn run<L: Learner>(
                 break StopReason::TargetReached;
             }
             if over {
-                break StopReason::Budget;
+                break match settings.max_steps {
+                    Some(m) if step >= m => StopReason::StepLimit,
+                    _ => StopReason::Budget,
+                };
             }
         }
     };

@@ -10,7 +10,7 @@ use neural_field::encoding::EncodingConfig;
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::train::{train, ModelChoice, StopReason, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
 
 fn phantom_sdf() -> SdfVolume {
@@ -51,6 +51,7 @@ fn a_fast_model_fits_the_phantom_band_to_a_fraction_of_a_voxel_in_300_steps() {
     let volume = phantom_sdf();
     let (field, summary) = train(&volume, &ModelChoice::Fast(small_fast()), &steps(300), |_| {}).unwrap();
     assert_eq!(summary.steps, 300);
+    assert_eq!(summary.stop, StopReason::StepLimit, "300 steps take far less than the 600 s budget");
     let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 20_000, ..Default::default() });
     let s = report.on_voxels;
     println!("{}", report.table());
