@@ -319,8 +319,7 @@ impl Encoding {
                 let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
                 let row = level.row(&cell, c);
                 let w = wx[x] * wy[y] * wz[z];
-                let sign = |b: usize, n: f32| if b == 1 { n } else { -n };
-                let dw = [sign(x, s[0]) * wy[y] * wz[z], wx[x] * sign(y, s[1]) * wz[z], wx[x] * wy[y] * sign(z, s[2])];
+                let dw = corner_weight_derivatives(c, (&wx, &wy, &wz), s);
                 for j in 0..f {
                     let v = table[row * f + j];
                     features[l * f + j] += w * v;
@@ -374,7 +373,6 @@ impl Encoding {
             let [tx, ty, tz] = cell.t;
             let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
             let s = level.span.map(|n| n as f32);
-            let rs = [r[0] * s[0], r[1] * s[1], r[2] * s[2]];
             let df = &d_features[l * f..(l + 1) * f];
             for c in 0..8 {
                 let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
@@ -382,10 +380,8 @@ impl Encoding {
                 let w = wx[x] * wy[y] * wz[z];
                 let entries = &mut table[row * f..row * f + f];
                 if GRADIENT {
-                    let sign = |b: usize| if b == 1 { 1.0 } else { -1.0 };
-                    let k = sign(x) * rs[0] * wy[y] * wz[z]
-                        + wx[x] * sign(y) * rs[1] * wz[z]
-                        + wx[x] * wy[y] * sign(z) * rs[2];
+                    let dw = corner_weight_derivatives(c, (&wx, &wy, &wz), s);
+                    let k = r[0] * dw[0] + r[1] * dw[1] + r[2] * dw[2];
                     let p = &dy_dfeatures[l * f..(l + 1) * f];
                     for ((g, d), pj) in entries.iter_mut().zip(df).zip(p) {
                         *g += w * d + k * pj;
@@ -398,6 +394,15 @@ impl Encoding {
             }
         }
     }
+}
+
+/// d (trilinear weight of corner `c`) / d u_a for the weights `w` along each axis and
+/// `span` cells per unit of u (the Jacobian's and the gradient term's shared factor).
+#[inline(always)]
+fn corner_weight_derivatives(c: usize, (wx, wy, wz): (&[f32; 2], &[f32; 2], &[f32; 2]), span: [f32; 3]) -> [f32; 3] {
+    let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
+    let sign = |b: usize, n: f32| if b == 1 { n } else { -n };
+    [sign(x, span[0]) * wy[y] * wz[z], wx[x] * sign(y, span[1]) * wz[z], wx[x] * wy[y] * sign(z, span[2])]
 }
 
 #[inline(always)]
