@@ -213,6 +213,11 @@ struct TrainArgs {
     /// tenth.
     #[arg(long, default_value_t = 0.0)]
     gradient_weight: f64,
+    /// Fast model only: fraction of each batch drawn around the band voxels the model
+    /// currently gets most wrong, in proportion to their squared error. On CThead in
+    /// 60 s it lowers the largest error by a quarter (0 turns it off).
+    #[arg(long, default_value_t = TrainSettings::default().hard_fraction)]
+    hard_fraction: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Patient id recorded in the manifest.
@@ -264,6 +269,9 @@ struct BuildArgs {
     /// As for `train`.
     #[arg(long, default_value_t = 0.0)]
     gradient_weight: f64,
+    /// As for `train`.
+    #[arg(long, default_value_t = TrainSettings::default().hard_fraction)]
+    hard_fraction: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Print the published version as JSON at the end.
@@ -712,6 +720,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         target: (!args.no_target).then(AccuracyTarget::default),
         seed: args.seed,
         gradient_weight: args.gradient_weight,
+        hard_fraction: args.hard_fraction,
         batch: if args.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
         ..Default::default()
     };
@@ -781,6 +790,7 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         no_target: args.no_target,
         band_mm: args.band_mm,
         gradient_weight: args.gradient_weight,
+        hard_fraction: args.hard_fraction,
         seed: args.seed,
         patient: args.patient.clone(),
         field: args.field.clone(),

@@ -4,7 +4,8 @@
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
-//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_BAND_FRACTION`.
+//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_BAND_FRACTION`,
+//! `TF_HARD_FRACTION`.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -91,7 +92,7 @@ fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64,
 /// the model is worst, for choosing what to change.
 fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
     let band = volume.band_voxels(0.02);
-    let mut errors: Vec<(f64, u32, f64, f64, f64)> = band
+    let mut errors: Vec<(f64, u32, f64, f64, f64, f64)> = band
         .iter()
         .map(|&index| {
             let [i, j, k] = volume.voxel_of(index as usize);
@@ -101,18 +102,36 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
             let r = volume.voxel_gradient(i, j, k);
             let ge = ((g[0] - r[0]).powi(2) + (g[1] - r[1]).powi(2) + (g[2] - r[2]).powi(2)).sqrt();
             let rn = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-            ((d - truth).abs(), index, truth, ge, rn)
+            ((d - truth).abs(), index, truth, ge, rn, d)
         })
         .collect();
     errors.sort_by(|a, b| b.0.total_cmp(&a.0));
-    println!("worst {count} band voxels (error mm, voxel, true distance mm, gradient error, |reference gradient|):");
-    for &(e, index, truth, ge, rn) in errors.iter().take(count) {
-        println!("  {:.3} {:?} {:.2} {:.3} {:.3}", e * 1e3, volume.voxel_of(index as usize), truth * 1e3, ge, rn);
+    println!(
+        "worst {count} band voxels (error mm, voxel, true distance mm, model distance mm, gradient error, |reference gradient|):"
+    );
+    for &(e, index, truth, ge, rn, d) in errors.iter().take(count) {
+        let voxel = volume.voxel_of(index as usize);
+        println!("  {:.3} {voxel:?} {:.2} {:.2} {ge:.3} {rn:.3}", e * 1e3, truth * 1e3, d * 1e3);
     }
     let mut by_gradient: Vec<f64> = errors.iter().map(|e| e.3).collect();
     by_gradient.sort_by(f64::total_cmp);
     let q = |f: f64| by_gradient[((by_gradient.len() as f64 * f) as usize).min(by_gradient.len() - 1)];
     println!("gradient error quantiles 50/90/99 %: {:.3} / {:.3} / {:.3}", q(0.5), q(0.9), q(0.99));
+    println!("by true distance (mm): voxels, distance error mean / max (mm), gradient error mean, share of the gradient error");
+    let total_gradient: f64 = errors.iter().map(|e| e.3).sum();
+    for (lo, hi) in [(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, 21.0)] {
+        let bin: Vec<_> = errors.iter().filter(|e| e.2 * 1e3 >= lo && e.2 * 1e3 < hi).collect();
+        let n = bin.len().max(1) as f64;
+        let g: f64 = bin.iter().map(|e| e.3).sum();
+        println!(
+            "  {lo:>4}..{hi:<4} {:>8}  {:.3} / {:.3}  {:.3}  {:.0} %",
+            bin.len(),
+            bin.iter().map(|e| e.0).sum::<f64>() / n * 1e3,
+            bin.iter().map(|e| e.0).fold(0.0, f64::max) * 1e3,
+            g / n,
+            100.0 * g / total_gradient
+        );
+    }
     let short = errors.iter().filter(|e| e.4 < 0.9).count();
     let short_sum: f64 = errors.iter().filter(|e| e.4 < 0.9).map(|e| e.3).sum();
     let total: f64 = errors.iter().map(|e| e.3).sum();
@@ -161,6 +180,9 @@ fn main() {
     settings.learning_rate = env("TF_LR");
     if let Some(w) = env("TF_GRAD_WEIGHT") {
         settings.gradient_weight = w;
+    }
+    if let Some(f) = env("TF_HARD_FRACTION") {
+        settings.hard_fraction = f;
     }
     if let Some(f) = env("TF_BAND_FRACTION") {
         settings.band_fraction = f;

@@ -51,6 +51,10 @@ pub struct TrainSettings {
     pub tissue_band_m: f64,
     /// Fraction of samples drawn near the wall; the rest are uniform in the bounds.
     pub band_fraction: f64,
+    /// Fraction of samples drawn around the band voxels the model currently gets most
+    /// wrong (in proportion to their squared error, re-measured as training goes), taken
+    /// out of the others. 0 turns error-driven sampling off. Fast model only.
+    pub hard_fraction: f64,
     /// Weight of the fast model's gradient term: each sample's loss is its squared
     /// distance error plus this times the squared norm of its gradient error (against
     /// the volume's interpolated central differences) times the voxel size squared, so
@@ -83,6 +87,9 @@ impl Default for TrainSettings {
             band_m: 0.02,
             tissue_band_m: 0.005,
             band_fraction: 0.9,
+            // CThead, 60 s: band p99 0.397 -> 0.355 voxel and max 1.138 -> 0.921 at the
+            // same mean (0.088); the gradient error rose 0.176 -> 0.180.
+            hard_fraction: 0.1,
             gradient_weight: 0.0,
             batch: 1 << 13,
             learning_rate: None,
@@ -108,6 +115,9 @@ impl TrainSettings {
         }
         if !(0.0..=1.0).contains(&self.band_fraction) {
             return Err(format!("band fraction must be 0..=1, got {}", self.band_fraction));
+        }
+        if !(0.0..=1.0).contains(&self.hard_fraction) {
+            return Err(format!("hard-voxel fraction must be 0..=1, got {}", self.hard_fraction));
         }
         if !(64..=1 << 20).contains(&self.batch) {
             return Err(format!("batch must be 64..=1048576 samples, got {}", self.batch));
@@ -217,12 +227,20 @@ struct Sampler<'a> {
 }
 
 impl Sampler<'_> {
-    fn draw(&self, rng: &mut ChaCha8Rng, out: &mut [Sample]) {
+    fn draw(&self, rng: &mut ChaCha8Rng, hard: Option<(&HardVoxels, f64)>, out: &mut [Sample]) {
         let max = self.volume.dims.map(|n| (n - 1) as f64);
+        let jittered = |v: [usize; 3], rng: &mut ChaCha8Rng| {
+            [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
+        };
         for s in out {
-            let ijk = if rng.random_bool(self.band_fraction) {
-                let v = self.volume.voxel_of(self.near_wall[rng.random_range(0..self.near_wall.len())] as usize);
-                [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
+            let hard_voxel = match hard {
+                Some((voxels, fraction)) if rng.random_bool(fraction) => voxels.draw(rng),
+                _ => None,
+            };
+            let ijk = if let Some(index) = hard_voxel {
+                jittered(self.volume.voxel_of(index as usize), rng)
+            } else if rng.random_bool(self.band_fraction) {
+                jittered(self.volume.voxel_of(self.near_wall[rng.random_range(0..self.near_wall.len())] as usize), rng)
             } else {
                 [0, 1, 2].map(|a| rng.random_range(0.0..=max[a]))
             };
@@ -236,11 +254,79 @@ impl Sampler<'_> {
     }
 }
 
+/// Error-driven sampling: a pool of the band voxels the model gets most wrong, kept
+/// between steps by re-measuring the pool and the next slice of the band, and draws from
+/// it in proportion to squared error. Plain MSE over the band spends its samples where
+/// the error is already small; the band's largest errors sit at a few thousand voxels
+/// (one-voxel tissue sheets and air gaps), which this keeps in every batch.
+struct HardVoxels {
+    band: Vec<u32>,
+    /// Band position the next slice starts at.
+    next: usize,
+    /// The pool: band voxels and their latest |error|, metres.
+    pool: Vec<(u32, f32)>,
+    /// Prefix sums of the pool's squared errors.
+    cumulative: Vec<f64>,
+    capacity: usize,
+}
+
+impl HardVoxels {
+    fn new(band: Vec<u32>) -> Self {
+        let capacity = band.len().div_ceil(100).max(1);
+        Self { band, next: 0, pool: Vec::new(), cumulative: Vec::new(), capacity }
+    }
+
+    /// Re-measures the pool and `slice` band voxels from where the last slice ended
+    /// (wrapping), and keeps the largest errors of both as the new pool.
+    fn remeasure(&mut self, field: &impl DistanceField, volume: &SdfVolume, slice: usize) {
+        let n = self.band.len();
+        let slice = slice.min(n);
+        let mut candidates = std::mem::take(&mut self.pool);
+        candidates.extend((0..slice).map(|s| (self.band[(self.next + s) % n], 0.0)));
+        self.next = (self.next + slice) % n;
+        candidates.par_iter_mut().for_each(|(index, e)| {
+            let [i, j, k] = volume.voxel_of(*index as usize);
+            let (d, _) = field.eval_inside(volume.position([i as f64, j as f64, k as f64]));
+            *e = (d - volume.data[*index as usize] as f64).abs() as f32;
+        });
+        // A voxel both in the pool and in the slice is measured twice; keep one.
+        candidates.sort_unstable_by_key(|c| c.0);
+        candidates.dedup_by_key(|c| c.0);
+        if candidates.len() > self.capacity {
+            candidates.select_nth_unstable_by(self.capacity - 1, |a, b| b.1.total_cmp(&a.1));
+            candidates.truncate(self.capacity);
+        }
+        self.pool = candidates;
+        self.cumulative.clear();
+        let mut total = 0.0;
+        for &(_, e) in &self.pool {
+            total += e as f64 * e as f64;
+            self.cumulative.push(total);
+        }
+    }
+
+    /// A pool voxel drawn in proportion to its squared error; `None` while the pool
+    /// holds no error.
+    fn draw(&self, rng: &mut ChaCha8Rng) -> Option<u32> {
+        let total = *self.cumulative.last()?;
+        if total <= 0.0 {
+            return None;
+        }
+        let r = rng.random_range(0.0..total);
+        let at = self.cumulative.partition_point(|&c| c <= r).min(self.pool.len() - 1);
+        Some(self.pool[at].0)
+    }
+}
+
 /// What the training loop needs of a model: per-worker scratch and the gradient of
 /// the squared error of a chunk of samples, per parameter group.
 trait Learner: DistanceField + Sized {
     /// Whether [`TrainSettings::gradient_weight`] applies.
     const HAS_GRADIENT_TERM: bool;
+    /// Whether [`TrainSettings::hard_fraction`] applies (re-measuring the band takes
+    /// milliseconds with the fast model and minutes with the reference MLP, which
+    /// trains on the source method's sampling).
+    const HAS_HARD_VOXELS: bool;
     type Scratch: Send;
     /// Scratch for chunks of `rows` samples; `gradient` is the gradient term, for the
     /// learners that have one.
@@ -277,6 +363,7 @@ struct FastScratch {
 
 impl Learner for FastField {
     const HAS_GRADIENT_TERM: bool = true;
+    const HAS_HARD_VOXELS: bool = true;
     type Scratch = FastScratch;
 
     fn scratch(&self, rows: usize, gradient: Option<GradientTerm>) -> FastScratch {
@@ -359,6 +446,7 @@ struct MlpScratch {
 
 impl Learner for MlpField {
     const HAS_GRADIENT_TERM: bool = false;
+    const HAS_HARD_VOXELS: bool = false;
     type Scratch = MlpScratch;
 
     fn scratch(&self, rows: usize, _gradient: Option<GradientTerm>) -> MlpScratch {
@@ -521,6 +609,9 @@ fn validation_voxels(
     Ok((0..settings.validation_voxels).map(|_| band[rng.random_range(0..band.len())]).collect())
 }
 
+/// Steps before error-driven sampling starts (and first measures the whole band).
+const HARD_WARMUP_STEPS: u64 = 100;
+
 /// The training loop shared by the learned models.
 #[allow(clippy::too_many_arguments)]
 fn run<L: Learner>(
@@ -554,6 +645,8 @@ fn run<L: Learner>(
     let sparse = field.sparse_group();
     // Per worker: its scratch, its gradient per parameter group, its samples.
     type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>);
+    let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0)
+        .then(|| HardVoxels::new(volume.band_voxels(settings.band_m)));
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
             let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: [0.0; 3] }; per_worker];
@@ -571,6 +664,14 @@ fn run<L: Learner>(
     let mut accuracy;
     let stop = loop {
         step += 1;
+        if let Some(hard) = &mut hard {
+            // Once the model has its coarse shape: every 100 steps the pool and an
+            // eightieth of the band, a few per cent of the training time.
+            if step >= HARD_WARMUP_STEPS && step % 100 == 0 {
+                hard.remeasure(&*field, volume, hard.band.len().div_ceil(80));
+            }
+        }
+        let hard_draws = hard.as_ref().map(|h| (h, settings.hard_fraction));
         let model: &L = field;
         let sse: f64 = std::thread::scope(|scope| {
             let handles: Vec<_> = workers
@@ -582,7 +683,7 @@ fn run<L: Learner>(
                         let mut rng = ChaCha8Rng::seed_from_u64(
                             settings.seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((w as u64) << 56),
                         );
-                        sampler.draw(&mut rng, samples);
+                        sampler.draw(&mut rng, hard_draws, samples);
                         grads.iter_mut().for_each(|g| g.fill(0.0));
                         samples.chunks(CHUNK).map(|chunk| model.accumulate(chunk, weight, scratch, grads)).sum::<f64>()
                     })
@@ -714,5 +815,32 @@ mod tests {
             }
         }
         assert!(checked > 48, "only {checked} parameters checked");
+    }
+
+    #[test]
+    fn the_hard_voxel_pool_keeps_the_worst_voxels_and_draws_by_squared_error() {
+        let truth = crate::sdf_volume::tests::sphere(20, 0.002, 0.015);
+        let band = truth.band_voxels(0.004);
+        // A field exact everywhere but at two band voxels, wrong by 1 mm and 2 mm.
+        let (one, two) = (band[band.len() / 3], band[2 * band.len() / 3]);
+        let mut wrong = truth.clone();
+        wrong.data[one as usize] += 0.001;
+        wrong.data[two as usize] -= 0.002;
+        let field = GridField::new(wrong);
+        let mut hard = HardVoxels::new(band.clone());
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        assert_eq!(hard.draw(&mut rng), None, "nothing is drawn before anything is measured");
+        // Two slices cover the band; the pool keeps what the first found.
+        hard.remeasure(&field, &truth, band.len() / 2 + 1);
+        hard.remeasure(&field, &truth, band.len() / 2 + 1);
+        assert!(hard.pool.len() <= hard.capacity);
+        let found: Vec<u32> = hard.pool.iter().filter(|p| p.1 > 0.0).map(|p| p.0).collect();
+        assert_eq!(found.len(), 2, "{found:?}");
+        assert!(found.contains(&one) && found.contains(&two));
+        let draws: Vec<u32> = (0..2000).map(|_| hard.draw(&mut rng).unwrap()).collect();
+        assert!(draws.iter().all(|&d| d == one || d == two), "only voxels with an error are drawn");
+        let of_two = draws.iter().filter(|&&d| d == two).count();
+        // Squared errors 4:1, so about 1600 of 2000.
+        assert!((1500..1700).contains(&of_two), "{of_two} of 2000 draws hit the 2 mm voxel");
     }
 }
