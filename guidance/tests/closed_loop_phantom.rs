@@ -27,7 +27,7 @@ fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_
     let truth = GridField::new(volume.clone());
     let steps = TrainSettings {
         budget: Duration::from_secs(600),
-        max_steps: Some(400),
+        max_steps: Some(800),
         target: None,
         threads: 2,
         report_every: Duration::from_secs(3600),

@@ -61,7 +61,11 @@ pub struct TrainSettings {
     /// 1 weighs a gradient error of 1 like a distance error of one voxel. 0 is plain
     /// MSE. The reference MLP always trains on plain MSE, as the source method does.
     pub gradient_weight: f64,
-    /// Samples per optimiser step.
+    /// Samples per optimiser step. The fast model's default, 4096, was measured on
+    /// CThead in 60 s (2 cores): against 8192 it takes 1.8x the steps (Adam's pass over
+    /// the tables is about 2 ms a step whatever the batch) and lowers every error (band
+    /// mean 0.088 -> 0.085 voxel, p99 0.355 -> 0.336, gradient 0.180 -> 0.167); 2048
+    /// and 16384 were worse.
     pub batch: usize,
     /// Adam step size; `None` takes the model's default (1e-2 fast, 1e-3 MLP).
     pub learning_rate: Option<f64>,
@@ -91,7 +95,7 @@ impl Default for TrainSettings {
             // same mean (0.088); the gradient error rose 0.176 -> 0.180.
             hard_fraction: 0.1,
             gradient_weight: 0.0,
-            batch: 1 << 13,
+            batch: 1 << 12,
             learning_rate: None,
             budget: Duration::from_secs(60),
             max_steps: None,

@@ -169,7 +169,7 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
         let settings = TrainSettings {
             budget: Duration::from_secs(600),
-            max_steps: Some(400),
+            max_steps: Some(800),
             target: None,
             threads: 2,
             report_every: Duration::from_secs(3600),
