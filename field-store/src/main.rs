@@ -215,7 +215,7 @@ struct TrainArgs {
     gradient_weight: f64,
     /// Fast model only: fraction of each batch drawn around the band voxels the model
     /// currently gets most wrong, in proportion to their squared error. On CThead in
-    /// 60 s it lowers the largest error by a quarter (0 turns it off).
+    /// 60 s it lowers the largest error by about a fifth (0 turns it off).
     #[arg(long, default_value_t = TrainSettings::default().hard_fraction)]
     hard_fraction: f64,
     #[arg(long, default_value_t = 1)]

@@ -63,9 +63,9 @@ pub struct TrainSettings {
     pub gradient_weight: f64,
     /// Samples per optimiser step. The fast model's default, 4096, was measured on
     /// CThead in 60 s (2 cores): against 8192 it takes 1.8x the steps (Adam's pass over
-    /// the tables is about 2 ms a step whatever the batch) and lowers every error (band
-    /// mean 0.088 -> 0.085 voxel, p99 0.355 -> 0.336, gradient 0.180 -> 0.167); 2048
-    /// and 16384 were worse.
+    /// the tables is about 2 ms a step whatever the batch), which lowers the band's p99
+    /// error 0.355 -> 0.337 voxel and its gradient error 0.180 -> 0.168 (the mean,
+    /// 0.085 to 0.088, is within run-to-run spread); 2048 and 16384 were worse.
     pub batch: usize,
     /// Adam step size; `None` takes the model's default (1e-2 fast, 1e-3 MLP).
     pub learning_rate: Option<f64>,
@@ -91,8 +91,8 @@ impl Default for TrainSettings {
             band_m: 0.02,
             tissue_band_m: 0.005,
             band_fraction: 0.9,
-            // CThead, 60 s: band p99 0.397 -> 0.355 voxel and max 1.138 -> 0.921 at the
-            // same mean (0.088); the gradient error rose 0.176 -> 0.180.
+            // CThead, 60 s at batch 8192: band p99 0.397 -> 0.355 voxel and max 1.138 ->
+            // 0.921 at the same mean (0.088); the gradient error rose 0.176 -> 0.180.
             hard_fraction: 0.1,
             gradient_weight: 0.0,
             batch: 1 << 12,
@@ -613,7 +613,8 @@ fn validation_voxels(
     Ok((0..settings.validation_voxels).map(|_| band[rng.random_range(0..band.len())]).collect())
 }
 
-/// Steps before error-driven sampling starts (and first measures the whole band).
+/// Steps before error-driven sampling starts, so the first pool measures a model that
+/// has its coarse shape.
 const HARD_WARMUP_STEPS: u64 = 100;
 
 /// The training loop shared by the learned models.
