@@ -276,7 +276,7 @@ struct HardVoxels {
 
 impl HardVoxels {
     fn new(band: Vec<u32>) -> Self {
-        let capacity = band.len().div_ceil(100).max(1);
+        let capacity = band.len().div_ceil(100).clamp(1, HARD_POOL_MAX);
         Self { band, next: 0, pool: Vec::new(), cumulative: Vec::new(), capacity }
     }
 
@@ -621,6 +621,13 @@ fn validation_voxels(
     Ok((0..settings.validation_voxels).map(|_| band[rng.random_range(0..band.len())]).collect())
 }
 
+/// The hard-voxel pool's size and the band slice re-measured with it, at most. A
+/// refresh then costs the same on CThead's 2.5 M band voxels (where both limits are just
+/// met) as on the large phantom's 19.7 M, where a pool of 1 % and slices of 1/80 cost
+/// 12 % of the steps.
+const HARD_POOL_MAX: usize = 25_000;
+const HARD_SLICE_MAX: usize = 32_000;
+
 /// Steps before error-driven sampling starts, so the first pool measures a model that
 /// has its coarse shape.
 const HARD_WARMUP_STEPS: u64 = 100;
@@ -679,9 +686,10 @@ fn run<L: Learner>(
         step += 1;
         if let Some(hard) = &mut hard {
             // Once the model has its coarse shape: every 100 steps the pool and an
-            // eightieth of the band, a few per cent of the training time.
+            // eightieth of the band (at most HARD_SLICE_MAX voxels), a few per cent of
+            // the training time whatever the band's size.
             if step >= HARD_WARMUP_STEPS && step % 100 == 0 {
-                hard.remeasure(&*field, volume, hard.band.len().div_ceil(80));
+                hard.remeasure(&*field, volume, hard.band.len().div_ceil(80).min(HARD_SLICE_MAX));
             }
         }
         let hard_draws = hard.as_ref().map(|h| (h, settings.hard_fraction));
