@@ -117,8 +117,8 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
     by_gradient.sort_by(f64::total_cmp);
     let q = |f: f64| by_gradient[((by_gradient.len() as f64 * f) as usize).min(by_gradient.len() - 1)];
     println!("gradient error quantiles 50/90/99 %: {:.3} / {:.3} / {:.3}", q(0.5), q(0.9), q(0.99));
+    let total: f64 = errors.iter().map(|e| e.3).sum();
     println!("by true distance (mm): voxels, distance error mean / max (mm), gradient error mean, share of the gradient error");
-    let total_gradient: f64 = errors.iter().map(|e| e.3).sum();
     for (lo, hi) in [(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, 21.0)] {
         let bin: Vec<_> = errors.iter().filter(|e| e.2 * 1e3 >= lo && e.2 * 1e3 < hi).collect();
         let n = bin.len().max(1) as f64;
@@ -129,12 +129,11 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
             bin.iter().map(|e| e.0).sum::<f64>() / n * 1e3,
             bin.iter().map(|e| e.0).fold(0.0, f64::max) * 1e3,
             g / n,
-            100.0 * g / total_gradient
+            100.0 * g / total
         );
     }
     let short = errors.iter().filter(|e| e.4 < 0.9).count();
     let short_sum: f64 = errors.iter().filter(|e| e.4 < 0.9).map(|e| e.3).sum();
-    let total: f64 = errors.iter().map(|e| e.3).sum();
     println!(
         "voxels whose reference gradient is shorter than 0.9 (ridges, thin walls): {short} of {}, {:.0} % of the gradient error",
         errors.len(),
@@ -187,7 +186,6 @@ fn main() {
     if let Some(f) = env("TF_BAND_FRACTION") {
         settings.band_fraction = f;
     }
-
     let config = fast_config();
     println!("fast model: {config:?}");
     let mut last = 0.0;

@@ -562,7 +562,7 @@ pub fn train(
     match model {
         ModelChoice::Grid => {
             let field = GridField::new(volume.clone());
-            let voxels = validation_voxels(volume, settings, &mut rng)?;
+            let voxels = validation_voxels(&volume.band_voxels(settings.band_m), settings, &mut rng)?;
             let validation = validate_on(&field, volume, &voxels);
             let summary = TrainSummary {
                 steps: 0,
@@ -606,17 +606,13 @@ pub fn train(
     }
 }
 
-fn validation_voxels(
-    volume: &SdfVolume,
-    settings: &TrainSettings,
-    rng: &mut ChaCha8Rng,
-) -> Result<Vec<u32>, TrainError> {
-    let band = volume.band_voxels(settings.band_m);
+/// The validation voxels drawn from `band` (the band voxels of `settings.band_m`).
+fn validation_voxels(band: &[u32], settings: &TrainSettings, rng: &mut ChaCha8Rng) -> Result<Vec<u32>, TrainError> {
     if band.is_empty() {
         return Err(TrainError::EmptyBand { band_m: settings.band_m });
     }
     if band.len() <= settings.validation_voxels {
-        return Ok(band);
+        return Ok(band.to_vec());
     }
     Ok((0..settings.validation_voxels).map(|_| band[rng.random_range(0..band.len())]).collect())
 }
@@ -646,7 +642,9 @@ fn run<L: Learner>(
     rng: &mut ChaCha8Rng,
     progress: &mut impl FnMut(&Progress),
 ) -> Result<TrainSummary, TrainError> {
-    let validation = validation_voxels(volume, settings, rng)?;
+    // The band is found once: for validation and for the hard-voxel pool.
+    let band = volume.band_voxels(settings.band_m);
+    let validation = validation_voxels(&band, settings, rng)?;
     let extent = volume.bounds().extent();
     let gradient = (L::HAS_GRADIENT_TERM && settings.gradient_weight > 0.0).then(|| GradientTerm {
         weight: settings.gradient_weight as f32,
@@ -665,8 +663,7 @@ fn run<L: Learner>(
     let sparse = field.sparse_group();
     // Per worker: its scratch, its gradient per parameter group, its samples.
     type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>);
-    let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0)
-        .then(|| HardVoxels::new(volume.band_voxels(settings.band_m)));
+    let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0).then(|| HardVoxels::new(band));
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
             let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: [0.0; 3] }; per_worker];
