@@ -5,7 +5,7 @@
 
 use crate::encoding::{Encoding, EncodingConfig, MAX_FEATURES};
 use crate::mlp::Mlp;
-use crate::{Bounds, DistanceField};
+use crate::{check_batch, conservative, Bounds, DistanceField, QueryError};
 
 /// Shape of the fast model.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -113,9 +113,53 @@ impl DistanceField for FastField {
         }
         self.eval_portable(p)
     }
+
+    /// The trait's batch query, with the default head's first layer transposed once per
+    /// batch (see [`Mlp::eval_one_hidden_by_input`]).
+    fn query(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) -> Result<(), QueryError> {
+        check_batch(points, distances, gradients)?;
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has just been seen to support AVX2 and FMA.
+            unsafe { self.query_avx2(points, distances, gradients) };
+            return Ok(());
+        }
+        self.query_portable(points, distances, gradients);
+        Ok(())
+    }
 }
 
 impl FastField {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn query_avx2(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) {
+        self.query_portable(points, distances, gradients)
+    }
+
+    #[inline(always)]
+    fn query_portable(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) {
+        let bounds = self.bounds;
+        let answers = distances.iter_mut().zip(gradients.iter_mut());
+        if self.config.encoding.features() == 32 && self.head.sizes == [32, 16, 1] {
+            let by_input = self.head.first_layer_by_input::<32, 16>();
+            for (p, (d, g)) in points.iter().zip(answers) {
+                (*d, *g) = conservative(&bounds, *p, |q| {
+                    self.eval_with_head(q, |features, d_features| {
+                        self.head.eval_one_hidden_by_input::<32, 16>(
+                            &by_input,
+                            features[..32].try_into().expect("32 features"),
+                            (&mut d_features[..32]).try_into().expect("32 features"),
+                        )
+                    })
+                });
+            }
+        } else {
+            for (p, (d, g)) in points.iter().zip(answers) {
+                (*d, *g) = conservative(&bounds, *p, |q| self.eval_portable(q));
+            }
+        }
+    }
+
     /// The same code compiled for AVX2 + FMA: the builds target baseline x86-64, and
     /// the head's dot products and the encoding's lerps run about twice as fast with
     /// 8-wide fused multiply-adds.
@@ -128,12 +172,7 @@ impl FastField {
     #[inline(always)]
     fn eval_portable(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
         let n = self.config.encoding.features();
-        let u = self.bounds.normalise(p);
-        let mut features = [0f32; MAX_FEATURES];
-        let mut jacobian = [[0f32; MAX_FEATURES]; 3];
-        self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], &mut jacobian);
-        let mut d_features = [0f32; MAX_FEATURES];
-        let y = match (n, self.head.sizes.as_slice()) {
+        self.eval_with_head(p, |features, d_features| match (n, self.head.sizes.as_slice()) {
             // The default shape, and the narrower one of `for_voxel_size` scans, on the
             // head's constant-size path.
             (32, [32, 16, 1]) => self.head.eval_one_hidden::<32, 16>(
@@ -145,7 +184,24 @@ impl FastField {
                 (&mut d_features[..16]).try_into().expect("16 features"),
             ),
             _ => self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]),
-        };
+        })
+    }
+
+    /// Distance and gradient at `p` with `head` (features -> output and d output / d
+    /// features) evaluating the head.
+    #[inline(always)]
+    fn eval_with_head(
+        &self,
+        p: [f64; 3],
+        head: impl FnOnce(&[f32; MAX_FEATURES], &mut [f32; MAX_FEATURES]) -> f32,
+    ) -> (f64, [f64; 3]) {
+        let n = self.config.encoding.features();
+        let u = self.bounds.normalise(p);
+        let mut features = [0f32; MAX_FEATURES];
+        let mut jacobian = [[0f32; MAX_FEATURES]; 3];
+        self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], &mut jacobian);
+        let mut d_features = [0f32; MAX_FEATURES];
+        let y = head(&features, &mut d_features);
         // Features past `n` are zero in both, so the contraction runs in whole octets.
         let octets = n.div_ceil(8) * 8;
         let du32 = [0, 1, 2].map(|a| {
@@ -215,5 +271,35 @@ mod tests {
             let fd = (field.eval_inside(hi).0 - field.eval_inside(lo).0) / (2.0 * h);
             assert!((fd - g[a]).abs() < 2e-2 * (1.0 + fd.abs()), "axis {a}: {fd} vs {}", g[a]);
         }
+    }
+
+    #[test]
+    fn the_default_shapes_batch_query_answers_what_each_point_does_and_tissue_outside() {
+        let bounds = Bounds { min: [-0.05, -0.04, -0.03], max: [0.05, 0.06, 0.04] };
+        let mut field = FastField::new(FastConfig::default(), bounds);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        field.encoding.initialise(&mut rng);
+        for p in &mut field.encoding.params {
+            *p *= 3e3;
+        }
+        field.head.initialise(&mut rng);
+        let mut points: Vec<[f64; 3]> =
+            (0..30).map(|i| [0.003 * i as f64 - 0.04, 0.011 - 0.002 * i as f64, 0.0017 * i as f64 - 0.02]).collect();
+        points.push([0.0, 0.0, bounds.min[2] - 0.01]);
+        points.push([bounds.max[0] + 0.05, 0.0, 0.0]);
+        let (mut d, mut g) = (vec![0.0; points.len()], vec![[0.0; 3]; points.len()]);
+        field.query(&points, &mut d, &mut g).unwrap();
+        let mut varied = 0;
+        for (i, p) in points.iter().enumerate() {
+            let (d_one, g_one) = conservative(&bounds, *p, |q| field.eval_inside(q));
+            assert!((d[i] - d_one).abs() <= 1e-6 * (1.0 + d_one.abs()), "point {i}: {} vs {d_one}", d[i]);
+            for a in 0..3 {
+                assert!((g[i][a] - g_one[a]).abs() <= 1e-4 * (1.0 + g_one[a].abs()), "point {i}: {:?} vs {g_one:?}", g[i]);
+            }
+            varied += usize::from((d[i] - d[0]).abs() > 1e-4);
+        }
+        assert!(varied > 20, "the test field must vary: {d:?}");
+        assert!(d[30] <= -0.01 + 1e-12 && d[31] <= -0.05 + 1e-12, "{} {}", d[30], d[31]);
+        assert!(g[30][2] > 0.99 && g[31][0] < -0.99);
     }
 }

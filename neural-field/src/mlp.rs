@@ -123,6 +123,54 @@ impl Mlp {
         y
     }
 
+    /// The first layer's weights input by input (`[i][o]`), for
+    /// [`Mlp::eval_one_hidden_by_input`]: a batch query transposes them once.
+    pub fn first_layer_by_input<const I: usize, const H: usize>(&self) -> [[f32; H]; I] {
+        debug_assert_eq!(self.sizes, [I, H, 1]);
+        std::array::from_fn(|i| std::array::from_fn(|o| self.params[o * I + i]))
+    }
+
+    /// [`Mlp::eval_one_hidden`] with the forward pass over `w1_by_input` (from
+    /// [`Mlp::first_layer_by_input`]): each input adds its column to all hidden units at
+    /// once, so the forward pass is whole-vector multiply-adds with no horizontal sum per
+    /// unit (the backward pass already runs row by row). The same numbers up to the
+    /// order of the forward sums.
+    #[inline(always)]
+    pub fn eval_one_hidden_by_input<const I: usize, const H: usize>(
+        &self,
+        w1_by_input: &[[f32; H]; I],
+        input: &[f32; I],
+        d_input: &mut [f32; I],
+    ) -> f32 {
+        debug_assert_eq!(self.sizes, [I, H, 1]);
+        let (w1, rest) = self.params.split_at(I * H);
+        let (b1, rest) = rest.split_at(H);
+        let (w2, b2) = rest.split_at(H);
+        let (b1, w2): (&[f32; H], &[f32; H]) = (b1.try_into().expect("H biases"), w2.try_into().expect("H weights"));
+        let mut z = *b1;
+        for (column, &x) in w1_by_input.iter().zip(input) {
+            for o in 0..H {
+                z[o] += x * column[o];
+            }
+        }
+        let mut g = [0f32; H];
+        let mut terms = [0f32; H];
+        for o in 0..H {
+            let active = z[o] > 0.0;
+            terms[o] = if active { w2[o] * z[o] } else { 0.0 };
+            g[o] = if active { w2[o] } else { 0.0 };
+        }
+        let mut d = [0f32; I];
+        for (o, &go) in g.iter().enumerate() {
+            let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
+            for i in 0..I {
+                d[i] += go * row[i];
+            }
+        }
+        *d_input = d;
+        b2[0] + terms.iter().sum::<f32>()
+    }
+
     /// Adds d (q . d y / d input) / d params for a head of at most one hidden ReLU
     /// layer: the parameter gradient of a loss on the head's input gradient, where `q`
     /// is d loss / d (d y / d input). With one hidden layer, d y / d input = W1' (m * w2)
@@ -389,6 +437,24 @@ mod tests {
             let y_general = m.eval_with_input_gradient(&x, &mut g_general);
             assert!((y_fixed - y_general).abs() <= 1e-5 * (1.0 + y_general.abs()), "{y_fixed} vs {y_general}");
             for (a, b) in g_fixed.iter().zip(&g_general) {
+                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_input_major_forward_answers_what_the_constant_size_head_does() {
+        let mut m = Mlp::new(32, 16, 1);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        m.initialise(&mut rng);
+        let by_input = m.first_layer_by_input::<32, 16>();
+        for _ in 0..50 {
+            let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let (mut g_rows, mut g_columns) = ([0f32; 32], [0f32; 32]);
+            let y_rows = m.eval_one_hidden::<32, 16>(&x, &mut g_rows);
+            let y_columns = m.eval_one_hidden_by_input::<32, 16>(&by_input, &x, &mut g_columns);
+            assert!((y_rows - y_columns).abs() <= 1e-5 * (1.0 + y_rows.abs()), "{y_rows} vs {y_columns}");
+            for (a, b) in g_rows.iter().zip(&g_columns) {
                 assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
             }
         }
