@@ -209,8 +209,8 @@ struct TrainArgs {
     band_mm: f64,
     /// Fast model only: weight of the gradient term in the loss (0: distance MSE only;
     /// 1 weighs a gradient error of 1 like a distance error of one voxel). On CThead in
-    /// 60 s, 2 lowers the gradient error by a fifth and raises the distance error by a
-    /// tenth.
+    /// 60 s, 1 lowers the band's gradient error 0.168 -> 0.135 and raises its distance
+    /// error (mean 0.087 -> 0.094 voxel, max 0.96 -> 1.04).
     #[arg(long, default_value_t = 0.0)]
     gradient_weight: f64,
     /// Fast model only: fraction of each batch drawn around the band voxels the model

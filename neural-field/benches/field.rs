@@ -16,7 +16,7 @@ use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
-use neural_field::{AnyField, DistanceField, SdfVolume};
+use neural_field::{conservative, AnyField, DistanceField, SdfVolume};
 
 fn env<T: std::str::FromStr>(name: &str) -> Option<T> {
     std::env::var(name).ok().and_then(|v| v.parse().ok())
@@ -74,15 +74,22 @@ fn stick_points(volume: &SdfVolume) -> Vec<[f64; 3]> {
 fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64, f64) {
     let mut d = vec![0.0; points.len()];
     let mut g = vec![[0.0; 3]; points.len()];
+    call_latency(repeats, || {
+        field.query(points, &mut d, &mut g).unwrap();
+        std::hint::black_box(&d);
+    })
+}
+
+/// Median and p99 of `call`'s wall time, microseconds, after a tenth as many warm-ups.
+fn call_latency(repeats: usize, mut call: impl FnMut()) -> (f64, f64) {
     let mut times = Vec::with_capacity(repeats);
     for _ in 0..repeats / 10 {
-        field.query(points, &mut d, &mut g).unwrap();
+        call();
     }
     for _ in 0..repeats {
         let t = Instant::now();
-        field.query(points, &mut d, &mut g).unwrap();
+        call();
         times.push(t.elapsed().as_secs_f64() * 1e6);
-        std::hint::black_box(&d);
     }
     times.sort_by(f64::total_cmp);
     (times[times.len() / 2], times[(times.len() * 99) / 100])
@@ -141,6 +148,21 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
     );
 }
 
+/// The model's distance (mm) and gradient at every voxel, as raw little-endian f32
+/// quadruples in the volume's index order, for analysis outside.
+fn dump(field: &AnyField, volume: &SdfVolume, path: &str) {
+    let mut bytes = Vec::with_capacity(volume.data.len() * 16);
+    for index in 0..volume.data.len() {
+        let [i, j, k] = volume.voxel_of(index);
+        let (d, g) = field.eval_inside(volume.position([i as f64, j as f64, k as f64]));
+        for v in [d * 1e3, g[0], g[1], g[2]] {
+            bytes.extend_from_slice(&(v as f32).to_le_bytes());
+        }
+    }
+    std::fs::write(path, bytes).expect("the dump is written");
+    println!("wrote {path}");
+}
+
 fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeats: usize, subset: Option<usize>) {
     let settings =
         EvalSettings { max_band_voxels: subset, off_grid_points: subset.unwrap_or(200_000), ..Default::default() };
@@ -179,6 +201,9 @@ fn main() {
     settings.learning_rate = env("TF_LR");
     if let Some(w) = env("TF_GRAD_WEIGHT") {
         settings.gradient_weight = w;
+    }
+    if let Some(f) = env("TF_GRAD_FRACTION") {
+        settings.gradient_fraction = f;
     }
     if let Some(f) = env("TF_HARD_FRACTION") {
         settings.hard_fraction = f;
@@ -236,9 +261,30 @@ fn main() {
         }
         let head = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
         println!("per point: encoding + jacobian {enc:.3} us, head + input gradient {head:.3} us");
+        // The batch query against the same 32 points answered one by one through
+        // eval_inside (the trait's default query), in the same run.
+        let (mut d, mut g) = ([0.0; 32], [[0.0; 3]; 32]);
+        let bounds = f.bounds;
+        let (one_by_one, _) = call_latency(20_000, || {
+            for (i, p) in points.iter().enumerate() {
+                (d[i], g[i]) = conservative(&bounds, *p, |q| f.eval_inside(q));
+            }
+            std::hint::black_box(&d);
+        });
+        let (batch, _) = call_latency(20_000, || {
+            f.query(&points, &mut d, &mut g).unwrap();
+            std::hint::black_box(&d);
+        });
+        println!(
+            "32-point query, median: {batch:.2} us as a batch, {one_by_one:.2} us point by point ({:.2}x)",
+            one_by_one / batch
+        );
     }
     if let Some(count) = env::<usize>("TF_WORST") {
         worst_voxels(&fast, &volume, count);
+    }
+    if let Ok(path) = std::env::var("TF_DUMP") {
+        dump(&fast, &volume, &path);
     }
     if !skip_fast {
         report("fast", &fast, &volume, summary.seconds, 20_000, None);

@@ -294,7 +294,11 @@ mod tests {
             let (d_one, g_one) = conservative(&bounds, *p, |q| field.eval_inside(q));
             assert!((d[i] - d_one).abs() <= 1e-6 * (1.0 + d_one.abs()), "point {i}: {} vs {d_one}", d[i]);
             for a in 0..3 {
-                assert!((g[i][a] - g_one[a]).abs() <= 1e-4 * (1.0 + g_one[a].abs()), "point {i}: {:?} vs {g_one:?}", g[i]);
+                assert!(
+                    (g[i][a] - g_one[a]).abs() <= 1e-4 * (1.0 + g_one[a].abs()),
+                    "point {i}: {:?} vs {g_one:?}",
+                    g[i]
+                );
             }
             varied += usize::from((d[i] - d[0]).abs() > 1e-4);
         }

@@ -61,6 +61,14 @@ pub struct TrainSettings {
     /// 1 weighs a gradient error of 1 like a distance error of one voxel. 0 is plain
     /// MSE. The reference MLP always trains on plain MSE, as the source method does.
     pub gradient_weight: f64,
+    /// Share of the samples that carry the gradient term, its weight divided by this so
+    /// the expected loss is the same. A sample with the term costs several without (its
+    /// reference gradient reads 48 voxels, and the head and encoding run a second-order
+    /// pass). CThead, 60 s, weight 1: a quarter of the samples gave 8130 steps and band
+    /// errors 0.094 / 0.420 / 1.035 voxel, gradient 0.135; all of them 5050 steps and
+    /// 0.098 / 0.441 / 1.245, gradient 0.141; a tenth 8072 steps, 0.096 / 0.422 / 1.125,
+    /// gradient 0.137.
+    pub gradient_fraction: f64,
     /// Samples per optimiser step. The fast model's default, 4096, was measured on
     /// CThead in 60 s (2 cores): against 8192 it takes 1.8x the steps (Adam's pass over
     /// the tables is about 2 ms a step whatever the batch), which lowers the band's p99
@@ -95,6 +103,7 @@ impl Default for TrainSettings {
             // 0.921 at the same mean (0.088); the gradient error rose 0.176 -> 0.180.
             hard_fraction: 0.1,
             gradient_weight: 0.0,
+            gradient_fraction: 0.25,
             batch: 1 << 12,
             learning_rate: None,
             budget: Duration::from_secs(60),
@@ -116,6 +125,9 @@ impl TrainSettings {
         }
         if !(self.gradient_weight.is_finite() && self.gradient_weight >= 0.0) {
             return Err(format!("gradient weight must be zero or more, got {}", self.gradient_weight));
+        }
+        if !(self.gradient_fraction > 0.0 && self.gradient_fraction <= 1.0) {
+            return Err(format!("gradient fraction must be above 0 and at most 1, got {}", self.gradient_fraction));
         }
         if !(0.0..=1.0).contains(&self.band_fraction) {
             return Err(format!("band fraction must be 0..=1, got {}", self.band_fraction));
@@ -204,17 +216,20 @@ pub enum TrainError {
 }
 
 /// One training sample: normalised position in the bounds, distance / output scale and
-/// (where the gradient term is on) the reference gradient times voxel / output scale.
+/// (where it carries the gradient term) the reference gradient times voxel / output
+/// scale.
 #[derive(Debug, Clone, Copy)]
 struct Sample {
     u: [f64; 3],
     target: f32,
-    gradient: [f32; 3],
+    gradient: Option<[f32; 3]>,
 }
 
 /// The gradient term of the fast model's loss, in the units the learner works in.
 #[derive(Debug, Clone, Copy)]
 struct GradientTerm {
+    /// [`TrainSettings::gradient_weight`] over [`TrainSettings::gradient_fraction`]: the
+    /// samples that carry the term stand for all of them.
     weight: f32,
     /// d distance / d x_a times voxel / output scale, per unit of d y / d u_a: voxel /
     /// extent_a.
@@ -228,6 +243,8 @@ struct Sampler<'a> {
     inverse_scale: f64,
     /// Voxel size / output scale where samples carry their reference gradient.
     gradient_scale: Option<f64>,
+    /// Share of the samples that carry it.
+    gradient_fraction: f64,
 }
 
 impl Sampler<'_> {
@@ -250,8 +267,10 @@ impl Sampler<'_> {
             };
             let (d, _) = self.volume.trilinear(ijk);
             let gradient = match self.gradient_scale {
-                Some(k) => self.volume.interpolated_gradient(ijk).map(|g| (g * k) as f32),
-                None => [0.0; 3],
+                Some(k) if rng.random_bool(self.gradient_fraction) => {
+                    Some(self.volume.interpolated_gradient(ijk).map(|g| (g * k) as f32))
+                }
+                _ => None,
             };
             *s = Sample { u: [0, 1, 2].map(|a| ijk[a] / max[a]), target: (d * self.inverse_scale) as f32, gradient };
         }
@@ -399,9 +418,11 @@ impl Learner for FastField {
         let rows = samples.len();
         for (r, sample) in samples.iter().enumerate() {
             let features = &mut s.features[r * n..(r + 1) * n];
-            match s.gradient {
-                Some(_) => self.encoding.encode_with_jacobian_by_axis(sample.u, features, &mut s.jacobians[r]),
-                None => self.encoding.encode(sample.u, features),
+            match (s.gradient, sample.gradient) {
+                (Some(_), Some(_)) => {
+                    self.encoding.encode_with_jacobian_by_axis(sample.u, features, &mut s.jacobians[r])
+                }
+                _ => self.encoding.encode(sample.u, features),
             }
         }
         self.head.forward_batch(&s.features, rows, &mut s.head);
@@ -418,13 +439,17 @@ impl Learner for FastField {
         let mut dy_df = [0f32; MAX_FEATURES];
         let mut q = [0f32; MAX_FEATURES];
         for (r, sample) in samples.iter().enumerate() {
+            let Some(reference) = sample.gradient else {
+                self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
+                continue;
+            };
             let features = &s.features[r * n..(r + 1) * n];
             self.head.eval_with_input_gradient(features, &mut dy_df[..n]);
             let jac = &s.jacobians[r];
             // d loss / d (d y / d u_a) of this sample's squared gradient error.
             let residual: [f32; 3] = std::array::from_fn(|a| {
                 let dy_du: f32 = jac[a][..n].iter().zip(&dy_df[..n]).map(|(j, p)| j * p).sum();
-                k * (term.axis_scale[a] * dy_du - sample.gradient[a]) * term.axis_scale[a]
+                k * (term.axis_scale[a] * dy_du - reference[a]) * term.axis_scale[a]
             });
             for (j, qj) in q[..n].iter_mut().enumerate() {
                 *qj = residual[0] * jac[0][j] + residual[1] * jac[1][j] + residual[2] * jac[2][j];
@@ -647,7 +672,7 @@ fn run<L: Learner>(
     let validation = validation_voxels(&band, settings, rng)?;
     let extent = volume.bounds().extent();
     let gradient = (L::HAS_GRADIENT_TERM && settings.gradient_weight > 0.0).then(|| GradientTerm {
-        weight: settings.gradient_weight as f32,
+        weight: (settings.gradient_weight / settings.gradient_fraction) as f32,
         axis_scale: extent.map(|e| (volume.voxel_size() / e) as f32),
     });
     let sampler = Sampler {
@@ -656,6 +681,7 @@ fn run<L: Learner>(
         band_fraction: settings.band_fraction,
         inverse_scale: 1.0 / output_scale,
         gradient_scale: gradient.map(|_| volume.voxel_size() / output_scale),
+        gradient_fraction: settings.gradient_fraction,
     };
     const CHUNK: usize = 1024;
     let per_worker = settings.batch.div_ceil(threads);
@@ -666,7 +692,7 @@ fn run<L: Learner>(
     let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0).then(|| HardVoxels::new(band));
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
-            let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: [0.0; 3] }; per_worker];
+            let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: None }; per_worker];
             (field.scratch(CHUNK, gradient), sizes.iter().map(|&n| vec![0.0; n]).collect(), samples)
         })
         .collect();
@@ -779,7 +805,7 @@ mod tests {
         let mut total = (y - sample.target as f64).powi(2);
         for (a, row) in jac.iter().enumerate() {
             let dy_du: f64 = (0..n).map(|j| row[j] as f64 * dy_df[j] as f64).sum();
-            let e = term.axis_scale[a] as f64 * dy_du - sample.gradient[a] as f64;
+            let e = term.axis_scale[a] as f64 * dy_du - sample.gradient.expect("a gradient sample")[a] as f64;
             total += term.weight as f64 * e * e;
         }
         total
@@ -810,7 +836,7 @@ mod tests {
         }
         field.head.initialise(&mut rng);
         let term = GradientTerm { weight: 0.7, axis_scale: [0.03, 0.04, 0.05] };
-        let sample = Sample { u: [0.41, 0.37, 0.66], target: 0.3, gradient: [0.02, -0.03, 0.01] };
+        let sample = Sample { u: [0.41, 0.37, 0.66], target: 0.3, gradient: Some([0.02, -0.03, 0.01]) };
         let mut scratch = field.scratch(1, Some(term));
         let mut grads: Vec<Vec<f32>> = field.group_sizes().into_iter().map(|n| vec![0.0; n]).collect();
         field.accumulate(&[sample], 1.0, &mut scratch, &mut grads);

@@ -93,3 +93,21 @@ fn outside_its_bounds_a_trained_model_answers_tissue() {
     assert!(d[1] <= -0.05 + 1e-12, "{}", d[1]);
     assert!(g[0][2] > 0.99 && g[1][0] < -0.99);
 }
+
+#[test]
+fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
+    let volume = phantom_sdf();
+    let settings = EvalSettings { off_grid_points: 1000, ..Default::default() };
+    let plain = train(&volume, &ModelChoice::Fast(small_fast()), &steps(300), |_| {}).unwrap().0;
+    let with_term = TrainSettings { gradient_weight: 1.0, ..steps(300) };
+    assert_eq!(with_term.gradient_fraction, 0.25);
+    let guided = train(&volume, &ModelChoice::Fast(small_fast()), &with_term, |_| {}).unwrap().0;
+    let (a, b) = (evaluate(&plain, &volume, &settings).on_voxels, evaluate(&guided, &volume, &settings).on_voxels);
+    println!("plain {a:?}\nwith the gradient term {b:?}");
+    assert!(
+        b.gradient_mean < 0.9 * a.gradient_mean,
+        "gradient error {} with the term, {} without",
+        b.gradient_mean,
+        a.gradient_mean
+    );
+}
