@@ -148,6 +148,91 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
     );
 }
 
+/// Where the gradient error comes from: the reference is the volume's central
+/// differences, so the model's own central differences (the same stencil, 6 more
+/// queries per voxel) show how much of its analytic gradient's error is variation
+/// inside a voxel that the stencil averages out.
+fn own_central_differences(field: &AnyField, volume: &SdfVolume) {
+    let band = volume.band_voxels(0.02);
+    let (mut analytic, mut stencil) = (0.0, 0.0);
+    for &index in &band {
+        let at = volume.voxel_of(index as usize);
+        let model_at = |v: [usize; 3]| field.eval_inside(volume.position(v.map(|x| x as f64)));
+        let (_, g) = model_at(at);
+        let reference = volume.voxel_gradient(at[0], at[1], at[2]);
+        let central: [f64; 3] = std::array::from_fn(|a| {
+            let (mut lo, mut hi) = (at, at);
+            lo[a] = at[a].saturating_sub(1);
+            hi[a] = (at[a] + 1).min(volume.dims[a] - 1);
+            (model_at(hi).0 - model_at(lo).0) / ((hi[a] - lo[a]) as f64 * volume.spacing[a])
+        });
+        let error = |x: [f64; 3]| ((0..3).map(|a| (x[a] - reference[a]).powi(2)).sum::<f64>()).sqrt();
+        analytic += error(g);
+        stencil += error(central);
+    }
+    let n = band.len().max(1) as f64;
+    println!(
+        "band gradient error: analytic {:.3}, the model's own central differences {:.3}",
+        analytic / n,
+        stencil / n
+    );
+}
+
+/// What a smooth field's gradient error is for its distance error: the distance volume
+/// blurred by Gaussians of a few widths, each scored like a model on the band voxels
+/// (its central differences against the volume's). A model whose errors were as smooth
+/// as a blur's would sit on this curve.
+fn blur_floor(volume: &SdfVolume) {
+    let band = volume.band_voxels(0.02);
+    let voxel = volume.voxel_size();
+    println!("Gaussian blur of the distance volume: sigma (mm), band distance error mean (voxel), gradient error mean");
+    for sigma_mm in [0.5, 0.75, 1.0, 1.5, 2.0] {
+        let mut blurred = volume.clone();
+        blurred.data = gaussian_blur(volume, sigma_mm * 1e-3);
+        let (mut distance, mut gradient) = (0.0, 0.0);
+        for &index in &band {
+            let [i, j, k] = volume.voxel_of(index as usize);
+            distance += (blurred.data[index as usize] - volume.data[index as usize]).abs() as f64;
+            let (a, b) = (blurred.voxel_gradient(i, j, k), volume.voxel_gradient(i, j, k));
+            gradient += ((0..3).map(|x| (a[x] - b[x]).powi(2)).sum::<f64>()).sqrt();
+        }
+        let n = band.len().max(1) as f64;
+        println!("  {sigma_mm:.2}  {:.3}  {:.3}", distance / n / voxel, gradient / n);
+    }
+}
+
+/// Separable Gaussian of `sigma_m` metres, edges clamped, kernel cut at 3 sigma.
+fn gaussian_blur(volume: &SdfVolume, sigma_m: f64) -> Vec<f32> {
+    let dims = volume.dims;
+    let strides = [1, dims[0], dims[0] * dims[1]];
+    let mut data = volume.data.clone();
+    for axis in 0..3 {
+        let s = sigma_m / volume.spacing[axis];
+        let radius = (3.0 * s).ceil() as isize;
+        let mut kernel: Vec<f64> = (-radius..=radius).map(|x| (-0.5 * (x as f64 / s).powi(2)).exp()).collect();
+        let total: f64 = kernel.iter().sum();
+        kernel.iter_mut().for_each(|w| *w /= total);
+        let n = dims[axis] as isize;
+        let out: Vec<f32> = (0..data.len())
+            .map(|index| {
+                let pos = volume.voxel_of(index)[axis] as isize;
+                let line = index - pos as usize * strides[axis];
+                let acc: f64 = kernel
+                    .iter()
+                    .enumerate()
+                    .map(|(t, w)| {
+                        let q = (pos + t as isize - radius).clamp(0, n - 1) as usize;
+                        w * data[line + q * strides[axis]] as f64
+                    })
+                    .sum();
+                acc as f32
+            })
+            .collect();
+        data = out;
+    }
+    data
+}
+
 /// The model's distance (mm) and gradient at every voxel, as raw little-endian f32
 /// quadruples in the volume's index order, for analysis outside.
 fn dump(field: &AnyField, volume: &SdfVolume, path: &str) {
@@ -207,6 +292,9 @@ fn main() {
     }
     if let Some(f) = env("TF_HARD_FRACTION") {
         settings.hard_fraction = f;
+    }
+    if let Some(mm) = env::<f64>("TF_TISSUE_MM") {
+        settings.tissue_band_m = mm * 1e-3;
     }
     if let Some(f) = env("TF_BAND_FRACTION") {
         settings.band_fraction = f;
@@ -282,6 +370,8 @@ fn main() {
     }
     if let Some(count) = env::<usize>("TF_WORST") {
         worst_voxels(&fast, &volume, count);
+        own_central_differences(&fast, &volume);
+        blur_floor(&volume);
     }
     if let Ok(path) = std::env::var("TF_DUMP") {
         dump(&fast, &volume, &path);

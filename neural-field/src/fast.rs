@@ -29,9 +29,10 @@ impl Default for FastConfig {
     /// rate; half precision costs nothing measurable (features are O(1), its step is 1e-3
     /// of that). Vertices stay on the corner: offset by half a cell (voxel centres inside
     /// the finest cells rather than on their one-sided corners) CThead's band gradient
-    /// error fell 0.199 -> 0.189 at the same distance error, but the phantom's
-    /// closed-loop test field (S8) then let the stick 0.2 mm into tissue, so the offset
-    /// is an option, not the default.
+    /// error fell 0.168 -> 0.155 at the same distance error (60 s, batch 4096), but the
+    /// phantom's closed-loop test field (S8) then brought the stick to 0.06 mm of
+    /// tissue, below its bound of d_safe - epsilon = 0.31 mm (an earlier default let it
+    /// 0.2 mm in), so the offset is an option, not the default.
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
