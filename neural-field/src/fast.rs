@@ -21,7 +21,10 @@ pub struct FastConfig {
 
 impl Default for FastConfig {
     /// Chosen by measurement on CThead (2 cores, 60 s; see the crate's bench): 8 levels
-    /// of 4 features from 16 mm to 1 mm cells, a 16-unit head. Against 16 levels x 2
+    /// of 4 features from 16 mm to 1 mm cells, a 16-unit head. The 1 mm finest cell is
+    /// for the largest errors, at one-voxel air gaps: with 2 mm, 300 s gave band errors
+    /// 0.065 / 0.283 / 0.583 voxel (mean / p99 / max) and gradient 0.143, against
+    /// 0.071 / 0.273 / 0.450 and 0.158 with 1 mm. Against 16 levels x 2
     /// features it trains 2.7x more steps in the same time (half the random memory
     /// accesses per sample) and ends more accurate. Tables of 2^16 rows stored in half
     /// precision (3.1 MB in all): against 2^15 rows in f32 (3.4 MB) the band's mean error
