@@ -4,8 +4,11 @@
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
-//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_BAND_FRACTION`,
-//! `TF_HARD_FRACTION`.
+//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
+//! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`. Diagnostics: `TF_WORST=N` (the worst
+//! voxels, errors by distance, the model's own central differences and the blur floor),
+//! `TF_DUMP=PATH` (distance and gradient at every voxel, raw f32), `TF_QUERY_LOOP=1`
+//! (queries only, for profilers), `TF_TRAIN_ONLY=1`.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
