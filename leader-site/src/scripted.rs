@@ -1,5 +1,5 @@
 //! The `scripted` device: the scripted operator of the source method's experiment
-//! (crate `scripted-operator`), played by an [`AutomaticOperator`]. Its route is given
+//! (crate `scripted-operator`), played by an [`AutomaticOperator`](crate::automatic::AutomaticOperator). Its route is given
 //! in the device frame; only its motion relative to the route's start reaches the
 //! robot, anchored at the robot's pose when the follower engages.
 

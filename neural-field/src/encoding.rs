@@ -341,7 +341,7 @@ impl Encoding {
 
     /// [`Encoding::backward`] plus the parameter gradient of a loss on the point's
     /// input gradient: `r[a]` is d loss / d (d y / d u_a) and `dy_dfeatures` the head's
-    /// d y / d features. d y / d u_a = sum_j J[a][j] dy_dfeatures[j], and J is linear in
+    /// d y / d features. d y / d u_a = `sum_j J[a][j] dy_dfeatures[j]`, and J is linear in
     /// the table entries (through the trilinear weights' derivatives), so each corner
     /// entry gains `(sum_a r[a] dw_a) * dy_dfeatures[j]`.
     pub fn backward_with_gradient(
