@@ -97,12 +97,8 @@ impl Mlp {
     /// what the general path does, in the same order per output.
     #[inline(always)]
     pub fn eval_one_hidden<const I: usize, const H: usize>(&self, input: &[f32; I], d_input: &mut [f32; I]) -> f32 {
-        debug_assert_eq!(self.sizes, [I, H, 1]);
-        let (w1, rest) = self.params.split_at(I * H);
-        let (b1, rest) = rest.split_at(H);
-        let (w2, b2) = rest.split_at(H);
-        let (b1, w2): (&[f32; H], &[f32; H]) = (b1.try_into().expect("H biases"), w2.try_into().expect("H weights"));
-        let mut y = b2[0];
+        let (w1, b1, w2, b2) = self.one_hidden_parts::<I, H>();
+        let mut y = b2;
         // d y / d (pre-activation) of each hidden unit: its output weight where active.
         let mut g = [0f32; H];
         for o in 0..H {
@@ -112,15 +108,19 @@ impl Mlp {
             y += if active { w2[o] * z } else { 0.0 };
             g[o] = if active { w2[o] } else { 0.0 };
         }
-        let mut d = [0f32; I];
-        for (o, &go) in g.iter().enumerate() {
-            let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
-            for i in 0..I {
-                d[i] += go * row[i];
-            }
-        }
-        *d_input = d;
+        *d_input = input_gradient_by_rows::<I, H>(w1, &g);
         y
+    }
+
+    /// A one-hidden-layer head's parameters: first-layer weights (row by hidden unit),
+    /// hidden biases, output weights and output bias.
+    #[inline(always)]
+    fn one_hidden_parts<const I: usize, const H: usize>(&self) -> (&[f32], &[f32; H], &[f32; H], f32) {
+        debug_assert_eq!(self.sizes, [I, H, 1]);
+        let (w1, rest) = self.params.split_at(I * H);
+        let (b1, rest) = rest.split_at(H);
+        let (w2, b2) = rest.split_at(H);
+        (w1, b1.try_into().expect("H biases"), w2.try_into().expect("H weights"), b2[0])
     }
 
     /// The first layer's weights input by input (`[i][o]`), for
@@ -142,11 +142,7 @@ impl Mlp {
         input: &[f32; I],
         d_input: &mut [f32; I],
     ) -> f32 {
-        debug_assert_eq!(self.sizes, [I, H, 1]);
-        let (w1, rest) = self.params.split_at(I * H);
-        let (b1, rest) = rest.split_at(H);
-        let (w2, b2) = rest.split_at(H);
-        let (b1, w2): (&[f32; H], &[f32; H]) = (b1.try_into().expect("H biases"), w2.try_into().expect("H weights"));
+        let (w1, b1, w2, b2) = self.one_hidden_parts::<I, H>();
         let mut z = *b1;
         for (column, &x) in w1_by_input.iter().zip(input) {
             for o in 0..H {
@@ -160,15 +156,8 @@ impl Mlp {
             terms[o] = if active { w2[o] * z[o] } else { 0.0 };
             g[o] = if active { w2[o] } else { 0.0 };
         }
-        let mut d = [0f32; I];
-        for (o, &go) in g.iter().enumerate() {
-            let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
-            for i in 0..I {
-                d[i] += go * row[i];
-            }
-        }
-        *d_input = d;
-        b2[0] + terms.iter().sum::<f32>()
+        *d_input = input_gradient_by_rows::<I, H>(w1, &g);
+        b2 + terms.iter().sum::<f32>()
     }
 
     /// Adds d (q . d y / d input) / d params for a head of at most one hidden ReLU
@@ -242,6 +231,20 @@ impl Mlp {
         }
         y
     }
+}
+
+/// d y / d input of a one-hidden-layer head: the first layer's rows (`w1`, `H` rows of
+/// `I`) weighted by `g`, each hidden unit's d y / d (pre-activation).
+#[inline(always)]
+fn input_gradient_by_rows<const I: usize, const H: usize>(w1: &[f32], g: &[f32; H]) -> [f32; I] {
+    let mut d = [0f32; I];
+    for (o, &go) in g.iter().enumerate() {
+        let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
+        for i in 0..I {
+            d[i] += go * row[i];
+        }
+    }
+    d
 }
 
 #[inline(always)]
