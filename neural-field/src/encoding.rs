@@ -333,6 +333,31 @@ impl Encoding {
         }
     }
 
+    /// Asks the cache for the rows `u` reads of `table` (the parameters, or a gradient
+    /// laid out like them) without waiting for them. Training calls it a few samples
+    /// ahead: the fine levels' rows are random in tables of megabytes, so each is a
+    /// cache miss, and the gather and the scatter otherwise wait for them one sample at
+    /// a time.
+    #[inline(always)]
+    pub fn prefetch_rows(&self, u: [f64; 3], table: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let f = self.config.features_per_level;
+            for level in self.levels.iter().filter(|level| !level.dense) {
+                let cell = level.cell(u);
+                for c in 0..8 {
+                    let row = &table[level.offset + level.row(&cell, c) * f..];
+                    // SAFETY: a prefetch is only a hint; it reads and writes nothing, and the
+                    // pointer is to a live element anyway.
+                    unsafe { _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().cast()) };
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (u, table);
+    }
+
     /// Adds d loss / d params for one point, given d loss / d features.
     #[inline]
     pub fn backward(&self, u: [f64; 3], d_features: &[f32], d_params: &mut [f32]) {
@@ -366,7 +391,64 @@ impl Encoding {
         r: [f32; 3],
         d_params: &mut [f32],
     ) {
-        let f = self.config.features_per_level;
+        match self.config.features_per_level {
+            1 => self.backward_f::<1, GRADIENT>(u, d_features, dy_dfeatures, r, d_params),
+            2 => self.backward_f::<2, GRADIENT>(u, d_features, dy_dfeatures, r, d_params),
+            4 => self.backward_f::<4, GRADIENT>(u, d_features, dy_dfeatures, r, d_params),
+            f => self.backward_any::<GRADIENT>(f, u, d_features, dy_dfeatures, r, d_params),
+        }
+    }
+
+    /// The backward pass for a fixed number of features per level: each corner's row is
+    /// one vector load, add and store. The scatter into the tables is training's largest
+    /// cost (random rows, mostly cache misses), and scalar stores, F per row, filled the
+    /// store buffer while those misses were outstanding.
+    #[inline(always)]
+    fn backward_f<const F: usize, const GRADIENT: bool>(
+        &self,
+        u: [f64; 3],
+        d_features: &[f32],
+        dy_dfeatures: &[f32],
+        r: [f32; 3],
+        d_params: &mut [f32],
+    ) {
+        for (l, level) in self.levels.iter().enumerate() {
+            let cell = level.cell(u);
+            let table = &mut d_params[level.offset..level.offset + level.entries as usize * F];
+            let [tx, ty, tz] = cell.t;
+            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
+            let s = level.span.map(|n| n as f32);
+            let df: [f32; F] = d_features[l * F..(l + 1) * F].try_into().expect("F features per level");
+            let p: [f32; F] = if GRADIENT {
+                dy_dfeatures[l * F..(l + 1) * F].try_into().expect("F features per level")
+            } else {
+                [0.0; F]
+            };
+            for c in 0..8 {
+                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
+                let row = level.row(&cell, c);
+                let w = wx[x] * wy[y] * wz[z];
+                let entries: &mut [f32; F] = (&mut table[row * F..row * F + F]).try_into().expect("F values per row");
+                if GRADIENT {
+                    let dw = corner_weight_derivatives(c, (&wx, &wy, &wz), s);
+                    let k = r[0] * dw[0] + r[1] * dw[1] + r[2] * dw[2];
+                    *entries = std::array::from_fn(|j| entries[j] + w * df[j] + k * p[j]);
+                } else {
+                    *entries = std::array::from_fn(|j| entries[j] + w * df[j]);
+                }
+            }
+        }
+    }
+
+    fn backward_any<const GRADIENT: bool>(
+        &self,
+        f: usize,
+        u: [f64; 3],
+        d_features: &[f32],
+        dy_dfeatures: &[f32],
+        r: [f32; 3],
+        d_params: &mut [f32],
+    ) {
         for (l, level) in self.levels.iter().enumerate() {
             let cell = level.cell(u);
             let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
@@ -477,8 +559,26 @@ mod tests {
     }
 
     #[test]
+    fn prefetching_asks_for_rows_inside_the_tables_at_the_faces_and_corners_of_the_box() {
+        let e = Encoding::new(config(), [0.1, 0.12, 0.08]);
+        assert!(e.levels.iter().any(|l| l.dense) && e.levels.iter().any(|l| !l.dense));
+        // Every row index is checked against the table's length (a slice out of range
+        // panics), at the faces where the upper corner is clamped and inside.
+        for u in [[0.0; 3], [1.0; 3], [1.0, 0.0, 0.5], [0.999_999, 0.3, 1.0], [0.37, 0.61, 0.08]] {
+            e.prefetch_rows(u, &e.params);
+        }
+    }
+
+    #[test]
     fn backward_is_the_transpose_of_encode() {
-        let mut e = Encoding::new(config(), [0.1, 0.12, 0.08]);
+        // 1, 2 and 4 take the fixed-width passes, 3 the general one.
+        for features_per_level in [1, 2, 3, 4] {
+            backward_is_the_transpose_of_encode_with(EncodingConfig { features_per_level, ..config() });
+        }
+    }
+
+    fn backward_is_the_transpose_of_encode_with(config: EncodingConfig) {
+        let mut e = Encoding::new(config, [0.1, 0.12, 0.08]);
         e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(4));
         let u = [0.7, 0.2, 0.9];
         let n = e.config.features();
