@@ -8,7 +8,8 @@
 //! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`. Diagnostics: `TF_WORST=N` (the worst
 //! voxels, errors by distance, the model's own central differences and the blur floor),
 //! `TF_DUMP=PATH` (distance and gradient at every voxel, raw f32), `TF_QUERY_LOOP=1`
-//! (queries only, for profilers), `TF_TRAIN_ONLY=1`.
+//! (queries only, for profilers), `TF_TRAIN_ONLY=1`. The report also times the query with
+//! the caches flushed before each call (the worst case of a loop whose tables were evicted).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -81,6 +82,28 @@ fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64,
         field.query(points, &mut d, &mut g).unwrap();
         std::hint::black_box(&d);
     })
+}
+
+/// Median and p99 of a 32-point query, microseconds, each after writing a buffer twice
+/// the size of the last-level cache: the worst case of a control loop whose other work
+/// (the QP, the network, another process) has evicted the model's tables.
+fn cold_query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64, f64) {
+    let mut evict = vec![0u8; 64 << 20];
+    let mut d = vec![0.0; points.len()];
+    let mut g = vec![[0.0; 3]; points.len()];
+    let mut times = Vec::with_capacity(repeats);
+    for r in 0..repeats {
+        for line in evict.chunks_exact_mut(64) {
+            line[0] = line[0].wrapping_add(r as u8);
+        }
+        std::hint::black_box(&evict);
+        let t = Instant::now();
+        field.query(points, &mut d, &mut g).unwrap();
+        std::hint::black_box(&d);
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    times.sort_by(f64::total_cmp);
+    (times[times.len() / 2], times[(times.len() * 99) / 100])
 }
 
 /// Median and p99 of `call`'s wall time, microseconds, after a tenth as many warm-ups.
@@ -370,6 +393,8 @@ fn main() {
             "32-point query, median: {batch:.2} us as a batch, {one_by_one:.2} us point by point ({:.2}x)",
             one_by_one / batch
         );
+        let (cold_median, cold_p99) = cold_query_latency(&fast, &points, 400);
+        println!("32-point query with the caches flushed first: median {cold_median:.2} us, p99 {cold_p99:.2} us");
     }
     if let Some(count) = env::<usize>("TF_WORST") {
         worst_voxels(&fast, &volume, count);
