@@ -413,30 +413,22 @@ impl Encoding {
         d_params: &mut [f32],
     ) {
         for (l, level) in self.levels.iter().enumerate() {
-            let cell = level.cell(u);
             let table = &mut d_params[level.offset..level.offset + level.entries as usize * F];
-            let [tx, ty, tz] = cell.t;
-            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
-            let s = level.span.map(|n| n as f32);
             let df: [f32; F] = d_features[l * F..(l + 1) * F].try_into().expect("F features per level");
             let p: [f32; F] = if GRADIENT {
                 dy_dfeatures[l * F..(l + 1) * F].try_into().expect("F features per level")
             } else {
                 [0.0; F]
             };
-            for c in 0..8 {
-                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
-                let row = level.row(&cell, c);
-                let w = wx[x] * wy[y] * wz[z];
+            level.for_each_corner(u, |row, w, dw| {
                 let entries: &mut [f32; F] = (&mut table[row * F..row * F + F]).try_into().expect("F values per row");
                 if GRADIENT {
-                    let dw = corner_weight_derivatives(c, (&wx, &wy, &wz), s);
                     let k = r[0] * dw[0] + r[1] * dw[1] + r[2] * dw[2];
                     *entries = std::array::from_fn(|j| entries[j] + w * df[j] + k * p[j]);
                 } else {
                     *entries = std::array::from_fn(|j| entries[j] + w * df[j]);
                 }
-            }
+            });
         }
     }
 
@@ -450,21 +442,13 @@ impl Encoding {
         d_params: &mut [f32],
     ) {
         for (l, level) in self.levels.iter().enumerate() {
-            let cell = level.cell(u);
             let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
-            let [tx, ty, tz] = cell.t;
-            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
-            let s = level.span.map(|n| n as f32);
-            let df = &d_features[l * f..(l + 1) * f];
-            for c in 0..8 {
-                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
-                let row = level.row(&cell, c);
-                let w = wx[x] * wy[y] * wz[z];
+            let (df, p) =
+                (&d_features[l * f..(l + 1) * f], &dy_dfeatures[if GRADIENT { l * f..(l + 1) * f } else { 0..0 }]);
+            level.for_each_corner(u, |row, w, dw| {
                 let entries = &mut table[row * f..row * f + f];
                 if GRADIENT {
-                    let dw = corner_weight_derivatives(c, (&wx, &wy, &wz), s);
                     let k = r[0] * dw[0] + r[1] * dw[1] + r[2] * dw[2];
-                    let p = &dy_dfeatures[l * f..(l + 1) * f];
                     for ((g, d), pj) in entries.iter_mut().zip(df).zip(p) {
                         *g += w * d + k * pj;
                     }
@@ -473,7 +457,23 @@ impl Encoding {
                         *g += w * d;
                     }
                 }
-            }
+            });
+        }
+    }
+}
+
+impl Level {
+    /// Calls `visit(row, weight, d weight / d u)` for the 8 corners of `u`'s cell: the
+    /// backward passes' walk (the derivative compiles away where `visit` ignores it).
+    #[inline(always)]
+    fn for_each_corner(&self, u: [f64; 3], mut visit: impl FnMut(usize, f32, [f32; 3])) {
+        let cell = self.cell(u);
+        let [tx, ty, tz] = cell.t;
+        let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
+        let s = self.span.map(|n| n as f32);
+        for c in 0..8 {
+            let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
+            visit(self.row(&cell, c), wx[x] * wy[y] * wz[z], corner_weight_derivatives(c, (&wx, &wy, &wz), s));
         }
     }
 }
