@@ -102,6 +102,10 @@ fn cold_query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> 
         std::hint::black_box(&d);
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
+    median_and_p99(times)
+}
+
+fn median_and_p99(mut times: Vec<f64>) -> (f64, f64) {
     times.sort_by(f64::total_cmp);
     (times[times.len() / 2], times[(times.len() * 99) / 100])
 }
@@ -117,8 +121,7 @@ fn call_latency(repeats: usize, mut call: impl FnMut()) -> (f64, f64) {
         call();
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
-    times.sort_by(f64::total_cmp);
-    (times[times.len() / 2], times[(times.len() * 99) / 100])
+    median_and_p99(times)
 }
 
 /// The band voxels with the largest distance errors, with what surrounds them: where

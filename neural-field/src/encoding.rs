@@ -345,13 +345,12 @@ impl Encoding {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
             let f = self.config.features_per_level;
             for level in self.levels.iter().filter(|level| !level.dense) {
-                let cell = level.cell(u);
-                for c in 0..8 {
-                    let row = &table[level.offset + level.row(&cell, c) * f..];
+                level.for_each_corner(u, |row, _, _| {
+                    let row = &table[level.offset + row * f..];
                     // SAFETY: a prefetch is only a hint; it reads and writes nothing, and the
                     // pointer is to a live element anyway.
                     unsafe { _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().cast()) };
-                }
+                });
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -443,12 +442,12 @@ impl Encoding {
     ) {
         for (l, level) in self.levels.iter().enumerate() {
             let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
-            let (df, p) =
-                (&d_features[l * f..(l + 1) * f], &dy_dfeatures[if GRADIENT { l * f..(l + 1) * f } else { 0..0 }]);
+            let df = &d_features[l * f..(l + 1) * f];
             level.for_each_corner(u, |row, w, dw| {
                 let entries = &mut table[row * f..row * f + f];
                 if GRADIENT {
                     let k = r[0] * dw[0] + r[1] * dw[1] + r[2] * dw[2];
+                    let p = &dy_dfeatures[l * f..(l + 1) * f];
                     for ((g, d), pj) in entries.iter_mut().zip(df).zip(p) {
                         *g += w * d + k * pj;
                     }
@@ -464,7 +463,8 @@ impl Encoding {
 
 impl Level {
     /// Calls `visit(row, weight, d weight / d u)` for the 8 corners of `u`'s cell: the
-    /// backward passes' walk (the derivative compiles away where `visit` ignores it).
+    /// walk of the backward passes and of the prefetch (what `visit` ignores compiles
+    /// away).
     #[inline(always)]
     fn for_each_corner(&self, u: [f64; 3], mut visit: impl FnMut(usize, f32, [f32; 3])) {
         let cell = self.cell(u);

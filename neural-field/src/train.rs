@@ -380,6 +380,14 @@ fn squared_error(outputs: &[f32], samples: &[Sample], weight: f32, d_output: &mu
 /// 4059, 4 ahead 3789 to 3798, 8 ahead 4069 to 4490, 16 ahead 4093.
 const PREFETCH_AHEAD: usize = 8;
 
+/// Asks for `table`'s rows of the sample [`PREFETCH_AHEAD`] after sample `r`, if any.
+#[inline(always)]
+fn prefetch_ahead(encoding: &crate::encoding::Encoding, samples: &[Sample], r: usize, table: &[f32]) {
+    if let Some(ahead) = samples.get(r + PREFETCH_AHEAD) {
+        encoding.prefetch_rows(ahead.u, table);
+    }
+}
+
 struct FastScratch {
     head: BatchScratch,
     features: Vec<f32>,
@@ -423,9 +431,7 @@ impl Learner for FastField {
         let n = self.config.encoding.features();
         let rows = samples.len();
         for (r, sample) in samples.iter().enumerate() {
-            if let Some(ahead) = samples.get(r + PREFETCH_AHEAD) {
-                self.encoding.prefetch_rows(ahead.u, &self.encoding.params);
-            }
+            prefetch_ahead(&self.encoding, samples, r, &self.encoding.params);
             let features = &mut s.features[r * n..(r + 1) * n];
             match (s.gradient, sample.gradient) {
                 (Some(_), Some(_)) => {
@@ -440,9 +446,7 @@ impl Learner for FastField {
         self.head.backward_batch(&s.features, rows, &s.d_output, &mut s.head, &mut rest[0], Some(&mut s.d_features));
         let Some(term) = s.gradient else {
             for (r, sample) in samples.iter().enumerate() {
-                if let Some(ahead) = samples.get(r + PREFETCH_AHEAD) {
-                    self.encoding.prefetch_rows(ahead.u, &tables[0]);
-                }
+                prefetch_ahead(&self.encoding, samples, r, &tables[0]);
                 self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
             }
             return sse;
@@ -451,9 +455,7 @@ impl Learner for FastField {
         let mut dy_df = [0f32; MAX_FEATURES];
         let mut q = [0f32; MAX_FEATURES];
         for (r, sample) in samples.iter().enumerate() {
-            if let Some(ahead) = samples.get(r + PREFETCH_AHEAD) {
-                self.encoding.prefetch_rows(ahead.u, &tables[0]);
-            }
+            prefetch_ahead(&self.encoding, samples, r, &tables[0]);
             let Some(reference) = sample.gradient else {
                 self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
                 continue;
