@@ -11,6 +11,8 @@
 //! for a plain MLP). Here a point's encoding and its Jacobian are a few hundred
 //! multiply-adds on data that stays in cache.
 
+use std::ops::Range;
+
 /// Shape of the encoding.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EncodingConfig {
@@ -340,13 +342,21 @@ impl Encoding {
     /// a time.
     #[inline(always)]
     pub fn prefetch_rows(&self, u: [f64; 3], table: &[f32]) {
+        self.prefetch_rows_in(0..self.levels.len(), u, table);
+    }
+
+    /// [`Encoding::prefetch_rows`] for `levels` only, into `region`: the part of a
+    /// table that holds those levels (it starts at the first one's offset).
+    #[inline(always)]
+    pub fn prefetch_rows_in(&self, levels: Range<usize>, u: [f64; 3], region: &[f32]) {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
             let f = self.config.features_per_level;
-            for level in self.levels.iter().filter(|level| !level.dense) {
+            let base = self.levels.get(levels.start).map_or(0, |l| l.offset);
+            for level in self.levels[levels].iter().filter(|level| !level.dense) {
                 level.for_each_corner(u, |row, _, _| {
-                    let row = &table[level.offset + row * f..];
+                    let row = &region[level.offset - base + row * f..];
                     // SAFETY: a prefetch is only a hint; it reads and writes nothing, and the
                     // pointer is to a live element anyway.
                     unsafe { _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().cast()) };
@@ -354,13 +364,21 @@ impl Encoding {
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        let _ = (u, table);
+        let _ = (levels, u, region);
     }
 
     /// Adds d loss / d params for one point, given d loss / d features.
     #[inline]
     pub fn backward(&self, u: [f64; 3], d_features: &[f32], d_params: &mut [f32]) {
-        self.backward_impl::<false>(u, d_features, &[], [0.0; 3], d_params);
+        self.backward_in(0..self.levels.len(), u, d_features, d_params);
+    }
+
+    /// [`Encoding::backward`] for `levels` only, into `region`: the part of the
+    /// parameters' gradient that holds those levels (it starts at the first one's
+    /// offset; see [`Encoding::partition_levels`]). `d_features` is the whole point's.
+    #[inline]
+    pub fn backward_in(&self, levels: Range<usize>, u: [f64; 3], d_features: &[f32], region: &mut [f32]) {
+        self.backward_impl::<false>(levels, u, d_features, &[], [0.0; 3], region);
     }
 
     /// [`Encoding::backward`] plus the parameter gradient of a loss on the point's
@@ -376,7 +394,47 @@ impl Encoding {
         r: [f32; 3],
         d_params: &mut [f32],
     ) {
-        self.backward_impl::<true>(u, d_features, dy_dfeatures, r, d_params);
+        self.backward_with_gradient_in(0..self.levels.len(), u, d_features, dy_dfeatures, r, d_params);
+    }
+
+    /// [`Encoding::backward_with_gradient`] for `levels` only, into `region` (as
+    /// [`Encoding::backward_in`]).
+    pub fn backward_with_gradient_in(
+        &self,
+        levels: Range<usize>,
+        u: [f64; 3],
+        d_features: &[f32],
+        dy_dfeatures: &[f32],
+        r: [f32; 3],
+        region: &mut [f32],
+    ) {
+        self.backward_impl::<true>(levels, u, d_features, dy_dfeatures, r, region);
+    }
+
+    /// Splits the levels into at most `parts` runs of consecutive levels with about the
+    /// same number of parameters each, and their ranges in [`Encoding::params`]: the
+    /// training workers scatter into disjoint parts of one gradient, so none needs a
+    /// gradient of its own (a copy of every table) to be summed and cleared each step.
+    pub fn partition_levels(&self, parts: usize) -> Vec<(Range<usize>, Range<usize>)> {
+        let n = self.levels.len();
+        let parts = parts.clamp(1, n);
+        let end_of =
+            |l: usize| self.levels[l].offset + self.levels[l].entries as usize * self.config.features_per_level;
+        let mut out = Vec::with_capacity(parts);
+        let mut start = 0;
+        for p in 0..parts {
+            let last = if p + 1 == parts {
+                n - 1
+            } else {
+                // The level whose end is nearest this part's share of the parameters,
+                // leaving at least one level for each part after it.
+                let share = self.params.len() * (p + 1) / parts;
+                (start..n - (parts - p - 1)).min_by_key(|&l| end_of(l).abs_diff(share)).expect("a level is left")
+            };
+            out.push((start..last + 1, self.levels[start].offset..end_of(last)));
+            start = last + 1;
+        }
+        out
     }
 
     /// Both backward passes; without `GRADIENT` the gradient term compiles away, so the
@@ -384,17 +442,18 @@ impl Encoding {
     #[inline(always)]
     fn backward_impl<const GRADIENT: bool>(
         &self,
+        levels: Range<usize>,
         u: [f64; 3],
         d_features: &[f32],
         dy_dfeatures: &[f32],
         r: [f32; 3],
-        d_params: &mut [f32],
+        region: &mut [f32],
     ) {
         match self.config.features_per_level {
-            1 => self.backward_f::<1, GRADIENT>(u, d_features, dy_dfeatures, r, d_params),
-            2 => self.backward_f::<2, GRADIENT>(u, d_features, dy_dfeatures, r, d_params),
-            4 => self.backward_f::<4, GRADIENT>(u, d_features, dy_dfeatures, r, d_params),
-            f => self.backward_any::<GRADIENT>(f, u, d_features, dy_dfeatures, r, d_params),
+            1 => self.backward_f::<1, GRADIENT>(levels, u, d_features, dy_dfeatures, r, region),
+            2 => self.backward_f::<2, GRADIENT>(levels, u, d_features, dy_dfeatures, r, region),
+            4 => self.backward_f::<4, GRADIENT>(levels, u, d_features, dy_dfeatures, r, region),
+            f => self.backward_any::<GRADIENT>(f, levels, u, d_features, dy_dfeatures, r, region),
         }
     }
 
@@ -405,14 +464,14 @@ impl Encoding {
     #[inline(always)]
     fn backward_f<const F: usize, const GRADIENT: bool>(
         &self,
+        levels: Range<usize>,
         u: [f64; 3],
         d_features: &[f32],
         dy_dfeatures: &[f32],
         r: [f32; 3],
-        d_params: &mut [f32],
+        region: &mut [f32],
     ) {
-        for (l, level) in self.levels.iter().enumerate() {
-            let table = &mut d_params[level.offset..level.offset + level.entries as usize * F];
+        for (l, level, table) in self.level_tables(levels, region, F) {
             let df: [f32; F] = d_features[l * F..(l + 1) * F].try_into().expect("F features per level");
             let p: [f32; F] = if GRADIENT {
                 dy_dfeatures[l * F..(l + 1) * F].try_into().expect("F features per level")
@@ -431,17 +490,18 @@ impl Encoding {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn backward_any<const GRADIENT: bool>(
         &self,
         f: usize,
+        levels: Range<usize>,
         u: [f64; 3],
         d_features: &[f32],
         dy_dfeatures: &[f32],
         r: [f32; 3],
-        d_params: &mut [f32],
+        region: &mut [f32],
     ) {
-        for (l, level) in self.levels.iter().enumerate() {
-            let table = &mut d_params[level.offset..level.offset + level.entries as usize * f];
+        for (l, level, table) in self.level_tables(levels, region, f) {
             let df = &d_features[l * f..(l + 1) * f];
             level.for_each_corner(u, |row, w, dw| {
                 let entries = &mut table[row * f..row * f + f];
@@ -458,6 +518,26 @@ impl Encoding {
                 }
             });
         }
+    }
+}
+
+impl Encoding {
+    /// The levels of `levels` with their tables' slices of `region` (the part of a
+    /// gradient that starts at the first level's offset), `f` values per row.
+    #[inline(always)]
+    fn level_tables<'r>(
+        &'r self,
+        levels: Range<usize>,
+        region: &'r mut [f32],
+        f: usize,
+    ) -> impl Iterator<Item = (usize, &'r Level, &'r mut [f32])> + 'r {
+        // Levels are laid out one after the other, so each table starts where the last ended.
+        let mut rest = region;
+        self.levels[levels.clone()].iter().zip(levels).map(move |(level, l)| {
+            let (table, tail) = std::mem::take(&mut rest).split_at_mut(level.entries as usize * f);
+            rest = tail;
+            (l, level, table)
+        })
     }
 }
 
@@ -566,6 +646,51 @@ mod tests {
         // panics), at the faces where the upper corner is clamped and inside.
         for u in [[0.0; 3], [1.0; 3], [1.0, 0.0, 0.5], [0.999_999, 0.3, 1.0], [0.37, 0.61, 0.08]] {
             e.prefetch_rows(u, &e.params);
+        }
+    }
+
+    #[test]
+    fn the_level_parts_cover_every_level_and_parameter_once_in_order() {
+        let e = Encoding::new(EncodingConfig { levels: 7, ..config() }, [0.1, 0.12, 0.08]);
+        for parts in 1..=9 {
+            let split = e.partition_levels(parts);
+            assert_eq!(split.len(), parts.min(7), "{parts} parts");
+            let (mut level, mut param) = (0, 0);
+            for (levels, params) in &split {
+                assert!(!levels.is_empty(), "{parts} parts: {split:?}");
+                assert_eq!((levels.start, params.start), (level, param));
+                assert_eq!(params.start, e.levels[levels.start].offset);
+                (level, param) = (levels.end, params.end);
+            }
+            assert_eq!((level, param), (7, e.params.len()));
+        }
+        // Two parts of about the same size: the split is at the level nearest the middle.
+        let [(_, first), (_, second)] = <[_; 2]>::try_from(e.partition_levels(2)).unwrap();
+        let largest_level = e.levels.iter().map(|l| l.entries as usize * 2).max().unwrap();
+        assert!(first.len().abs_diff(second.len()) <= largest_level, "{first:?} {second:?}");
+    }
+
+    #[test]
+    fn backward_by_parts_adds_what_backward_does() {
+        for features_per_level in [2, 3] {
+            let mut e = Encoding::new(EncodingConfig { levels: 5, features_per_level, ..config() }, [0.1, 0.12, 0.08]);
+            e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(8));
+            let n = e.config.features();
+            let d_features: Vec<f32> = (0..n).map(|j| 0.5 * j as f32 - 2.0).collect();
+            let dy: Vec<f32> = (0..n).map(|j| 1.0 - 0.25 * j as f32).collect();
+            let (u, r) = ([0.31, 0.77, 0.05], [0.2, -0.7, 1.1]);
+            let (mut whole, mut whole_g) = (vec![0.0; e.params.len()], vec![0.0; e.params.len()]);
+            e.backward(u, &d_features, &mut whole);
+            e.backward_with_gradient(u, &d_features, &dy, r, &mut whole_g);
+            let (mut by_parts, mut by_parts_g) = (vec![0.0; e.params.len()], vec![0.0; e.params.len()]);
+            for (levels, params) in e.partition_levels(3) {
+                e.backward_in(levels.clone(), u, &d_features, &mut by_parts[params.clone()]);
+                e.backward_with_gradient_in(levels.clone(), u, &d_features, &dy, r, &mut by_parts_g[params.clone()]);
+                e.prefetch_rows_in(levels, u, &by_parts[params]);
+            }
+            assert!(whole.iter().filter(|g| **g != 0.0).count() >= 8 * 5, "every level has its corners");
+            assert_eq!(whole, by_parts);
+            assert_eq!(whole_g, by_parts_g);
         }
     }
 

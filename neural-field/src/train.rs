@@ -6,6 +6,7 @@
 //! seeded by `(seed, s, w)`, so a run is repeated exactly for the same seed and thread
 //! count (the sum of the workers' gradients is taken in a fixed order).
 
+use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
@@ -341,8 +342,16 @@ impl HardVoxels {
     }
 }
 
-/// What the training loop needs of a model: per-worker scratch and the gradient of
-/// the squared error of a chunk of samples, per parameter group.
+/// One part of the sparse group for the scatter phase: the encoding levels it holds and
+/// their range of the group's parameters.
+type SparsePart = (Range<usize>, Range<usize>);
+
+/// What the training loop needs of a model: per-worker scratch, and the gradient of the
+/// squared error of a worker's samples per parameter group. A step runs in two phases.
+/// In the first each worker takes its own samples through the model and adds the
+/// gradient of every dense group to a gradient of its own. In the second (models with
+/// a sparse group) each worker takes one part of the sparse group's gradient, shared
+/// by all, adds every sample's share of it, and takes the Adam step on that part.
 trait Learner: DistanceField + Sized {
     /// Whether [`TrainSettings::gradient_weight`] applies.
     const HAS_GRADIENT_TERM: bool;
@@ -350,16 +359,27 @@ trait Learner: DistanceField + Sized {
     /// milliseconds with the fast model and minutes with the reference MLP, which
     /// trains on the source method's sampling).
     const HAS_HARD_VOXELS: bool;
-    type Scratch: Send;
-    /// Scratch for chunks of `rows` samples; `gradient` is the gradient term, for the
-    /// learners that have one.
+    type Scratch: Send + Sync;
+    /// Scratch for a worker's `rows` samples a step; `gradient` is the gradient term,
+    /// for the learners that have one.
     fn scratch(&self, rows: usize, gradient: Option<GradientTerm>) -> Self::Scratch;
-    /// Parameter groups; group 0 of the fast model (the feature tables) is sparse.
+    /// Parameter groups.
     fn groups(&mut self) -> Vec<&mut Vec<f32>>;
     fn group_sizes(&self) -> Vec<usize>;
-    /// Adds d (sum of squared errors * `weight`) / d params, returns the sum of squared errors.
+    /// The first phase: adds d (sum of squared errors * `weight`) / d params of every
+    /// group but the sparse one to `grads`, keeps in `scratch` what
+    /// [`Learner::scatter`] needs, and returns the sum of squared errors.
     fn accumulate(&self, samples: &[Sample], weight: f32, scratch: &mut Self::Scratch, grads: &mut [Vec<f32>]) -> f64;
-    fn sparse_group(&self) -> Option<usize>;
+    /// The sparse group, whose entries a step mostly leaves untouched (Adam leaves
+    /// those alone), split into at most `parts` parts for the second phase.
+    fn sparse_parts(&self, _parts: usize) -> Option<(usize, Vec<SparsePart>)> {
+        None
+    }
+    /// The second phase: adds the sparse group's gradient, for `part` of it, of the
+    /// samples a worker's [`Learner::accumulate`] took, into `region` (that part's
+    /// slice of the gradient). It reads none of the group's parameters, which the
+    /// training loop updates meanwhile.
+    fn scatter(&self, _part: &SparsePart, _samples: &[Sample], _scratch: &Self::Scratch, _region: &mut [f32]) {}
 }
 
 /// Sum of squared errors of `outputs` against the samples' targets; writes
@@ -374,28 +394,44 @@ fn squared_error(outputs: &[f32], samples: &[Sample], weight: f32, d_output: &mu
     sse
 }
 
+/// Samples the learners take through their batched passes at a time.
+const CHUNK: usize = 1024;
+
 /// How many samples ahead the fast learner asks for its table rows
 /// ([`crate::encoding::Encoding::prefetch_rows`]). CThead, 30 s of training alone
 /// (`TF_TRAIN_ONLY=1`), steps: none 1620 to 2340 (the same binary, run twice), 2 ahead
 /// 4059, 4 ahead 3789 to 3798, 8 ahead 4069 to 4490, 16 ahead 4093.
 const PREFETCH_AHEAD: usize = 8;
 
-/// Asks for `table`'s rows of the sample [`PREFETCH_AHEAD`] after sample `r`, if any.
+/// Asks for the rows of `levels` in `region` (the part of a table holding them) of
+/// the sample [`PREFETCH_AHEAD`] after sample `r`, if any.
 #[inline(always)]
-fn prefetch_ahead(encoding: &crate::encoding::Encoding, samples: &[Sample], r: usize, table: &[f32]) {
+fn prefetch_ahead(
+    encoding: &crate::encoding::Encoding,
+    levels: &Range<usize>,
+    samples: &[Sample],
+    r: usize,
+    region: &[f32],
+) {
     if let Some(ahead) = samples.get(r + PREFETCH_AHEAD) {
-        encoding.prefetch_rows(ahead.u, table);
+        encoding.prefetch_rows_in(levels.clone(), ahead.u, region);
     }
 }
 
 struct FastScratch {
     head: BatchScratch,
+    /// A chunk's features.
     features: Vec<f32>,
-    d_features: Vec<f32>,
     d_output: Vec<f32>,
     gradient: Option<GradientTerm>,
-    /// Per row, d features / d u by axis (only with the gradient term).
+    /// Per row of a chunk, d features / d u by axis (only with the gradient term).
     jacobians: Vec<[[f32; MAX_FEATURES]; 3]>,
+    /// d loss / d features of every sample of the step, for the scatter.
+    d_features: Vec<f32>,
+    /// Per sample carrying the gradient term, for the scatter: the head's d y / d
+    /// features, and d loss / d (d y / d u).
+    dy_df: Vec<f32>,
+    residuals: Vec<[f32; 3]>,
 }
 
 impl Learner for FastField {
@@ -405,13 +441,17 @@ impl Learner for FastField {
 
     fn scratch(&self, rows: usize, gradient: Option<GradientTerm>) -> FastScratch {
         let n = self.config.encoding.features();
+        let chunk = rows.min(CHUNK);
+        let with_term = |len: usize| if gradient.is_some() { len } else { 0 };
         FastScratch {
-            head: BatchScratch::new(&self.head, rows),
-            features: vec![0.0; rows * n],
-            d_features: vec![0.0; rows * n],
-            d_output: vec![0.0; rows],
+            head: BatchScratch::new(&self.head, chunk),
+            features: vec![0.0; chunk * n],
+            d_output: vec![0.0; chunk],
             gradient,
-            jacobians: vec![[[0.0; MAX_FEATURES]; 3]; if gradient.is_some() { rows } else { 0 }],
+            jacobians: vec![[[0.0; MAX_FEATURES]; 3]; with_term(chunk)],
+            d_features: vec![0.0; rows * n],
+            dy_df: vec![0.0; with_term(rows * n)],
+            residuals: vec![[0.0; 3]; with_term(rows)],
         }
     }
 
@@ -423,64 +463,72 @@ impl Learner for FastField {
         vec![self.encoding.params.len(), self.head.params.len()]
     }
 
-    fn sparse_group(&self) -> Option<usize> {
-        Some(0)
+    fn sparse_parts(&self, parts: usize) -> Option<(usize, Vec<SparsePart>)> {
+        Some((0, self.encoding.partition_levels(parts)))
     }
 
     fn accumulate(&self, samples: &[Sample], weight: f32, s: &mut FastScratch, grads: &mut [Vec<f32>]) -> f64 {
         let n = self.config.encoding.features();
-        let rows = samples.len();
-        for (r, sample) in samples.iter().enumerate() {
-            prefetch_ahead(&self.encoding, samples, r, &self.encoding.params);
-            let features = &mut s.features[r * n..(r + 1) * n];
-            match (s.gradient, sample.gradient) {
-                (Some(_), Some(_)) => {
-                    self.encoding.encode_with_jacobian_by_axis(sample.u, features, &mut s.jacobians[r])
+        let all_levels = 0..self.encoding.levels.len();
+        let head_grads = &mut grads[1];
+        let mut sse = 0.0;
+        for (c, chunk) in samples.chunks(CHUNK).enumerate() {
+            let (first, rows) = (c * CHUNK, chunk.len());
+            for (r, sample) in chunk.iter().enumerate() {
+                prefetch_ahead(&self.encoding, &all_levels, chunk, r, &self.encoding.params);
+                let features = &mut s.features[r * n..(r + 1) * n];
+                match (s.gradient, sample.gradient) {
+                    (Some(_), Some(_)) => {
+                        self.encoding.encode_with_jacobian_by_axis(sample.u, features, &mut s.jacobians[r])
+                    }
+                    _ => self.encoding.encode(sample.u, features),
                 }
-                _ => self.encoding.encode(sample.u, features),
             }
-        }
-        self.head.forward_batch(&s.features, rows, &mut s.head);
-        let sse = squared_error(s.head.outputs(rows), samples, weight, &mut s.d_output);
-        let (tables, rest) = grads.split_at_mut(1);
-        self.head.backward_batch(&s.features, rows, &s.d_output, &mut s.head, &mut rest[0], Some(&mut s.d_features));
-        let Some(term) = s.gradient else {
-            for (r, sample) in samples.iter().enumerate() {
-                prefetch_ahead(&self.encoding, samples, r, &tables[0]);
-                self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
+            self.head.forward_batch(&s.features, rows, &mut s.head);
+            sse += squared_error(s.head.outputs(rows), chunk, weight, &mut s.d_output);
+            let d_features = &mut s.d_features[first * n..(first + rows) * n];
+            self.head.backward_batch(&s.features, rows, &s.d_output, &mut s.head, head_grads, Some(d_features));
+            let Some(term) = s.gradient else { continue };
+            let k = 2.0 * term.weight * weight;
+            let mut q = [0f32; MAX_FEATURES];
+            for (r, sample) in chunk.iter().enumerate() {
+                let Some(reference) = sample.gradient else { continue };
+                let features = &s.features[r * n..(r + 1) * n];
+                let dy_df = &mut s.dy_df[(first + r) * n..(first + r + 1) * n];
+                self.head.eval_with_input_gradient(features, dy_df);
+                let jac = &s.jacobians[r];
+                // d loss / d (d y / d u_a) of this sample's squared gradient error.
+                let residual: [f32; 3] = std::array::from_fn(|a| {
+                    let dy_du: f32 = jac[a][..n].iter().zip(dy_df.iter()).map(|(j, p)| j * p).sum();
+                    k * (term.axis_scale[a] * dy_du - reference[a]) * term.axis_scale[a]
+                });
+                for (j, qj) in q[..n].iter_mut().enumerate() {
+                    *qj = residual[0] * jac[0][j] + residual[1] * jac[1][j] + residual[2] * jac[2][j];
+                }
+                self.head.backward_input_gradient(features, &q[..n], head_grads);
+                s.residuals[first + r] = residual;
             }
-            return sse;
-        };
-        let k = 2.0 * term.weight * weight;
-        let mut dy_df = [0f32; MAX_FEATURES];
-        let mut q = [0f32; MAX_FEATURES];
-        for (r, sample) in samples.iter().enumerate() {
-            prefetch_ahead(&self.encoding, samples, r, &tables[0]);
-            let Some(reference) = sample.gradient else {
-                self.encoding.backward(sample.u, &s.d_features[r * n..(r + 1) * n], &mut tables[0]);
-                continue;
-            };
-            let features = &s.features[r * n..(r + 1) * n];
-            self.head.eval_with_input_gradient(features, &mut dy_df[..n]);
-            let jac = &s.jacobians[r];
-            // d loss / d (d y / d u_a) of this sample's squared gradient error.
-            let residual: [f32; 3] = std::array::from_fn(|a| {
-                let dy_du: f32 = jac[a][..n].iter().zip(&dy_df[..n]).map(|(j, p)| j * p).sum();
-                k * (term.axis_scale[a] * dy_du - reference[a]) * term.axis_scale[a]
-            });
-            for (j, qj) in q[..n].iter_mut().enumerate() {
-                *qj = residual[0] * jac[0][j] + residual[1] * jac[1][j] + residual[2] * jac[2][j];
-            }
-            self.head.backward_input_gradient(features, &q[..n], &mut rest[0]);
-            self.encoding.backward_with_gradient(
-                sample.u,
-                &s.d_features[r * n..(r + 1) * n],
-                &dy_df[..n],
-                residual,
-                &mut tables[0],
-            );
         }
         sse
+    }
+
+    fn scatter(&self, (levels, _): &SparsePart, samples: &[Sample], s: &FastScratch, region: &mut [f32]) {
+        let n = self.config.encoding.features();
+        for (r, sample) in samples.iter().enumerate() {
+            prefetch_ahead(&self.encoding, levels, samples, r, region);
+            let d_features = &s.d_features[r * n..(r + 1) * n];
+            match (s.gradient, sample.gradient) {
+                (Some(_), Some(_)) => self.encoding.backward_with_gradient_in(
+                    levels.clone(),
+                    sample.u,
+                    d_features,
+                    &s.dy_df[r * n..(r + 1) * n],
+                    s.residuals[r],
+                    region,
+                ),
+                _ => self.encoding.backward_in(levels.clone(), sample.u, d_features, region),
+            }
+        }
     }
 }
 
@@ -496,7 +544,8 @@ impl Learner for MlpField {
     type Scratch = MlpScratch;
 
     fn scratch(&self, rows: usize, _gradient: Option<GradientTerm>) -> MlpScratch {
-        MlpScratch { net: BatchScratch::new(&self.mlp, rows), input: vec![0.0; rows * 3], d_output: vec![0.0; rows] }
+        let chunk = rows.min(CHUNK);
+        MlpScratch { net: BatchScratch::new(&self.mlp, chunk), input: vec![0.0; chunk * 3], d_output: vec![0.0; chunk] }
     }
 
     fn groups(&mut self) -> Vec<&mut Vec<f32>> {
@@ -507,20 +556,19 @@ impl Learner for MlpField {
         vec![self.mlp.params.len()]
     }
 
-    fn sparse_group(&self) -> Option<usize> {
-        None
-    }
-
     fn accumulate(&self, samples: &[Sample], weight: f32, s: &mut MlpScratch, grads: &mut [Vec<f32>]) -> f64 {
-        let rows = samples.len();
-        for (r, sample) in samples.iter().enumerate() {
-            for a in 0..3 {
-                s.input[r * 3 + a] = (2.0 * sample.u[a] - 1.0) as f32;
+        let mut sse = 0.0;
+        for chunk in samples.chunks(CHUNK) {
+            let rows = chunk.len();
+            for (r, sample) in chunk.iter().enumerate() {
+                for a in 0..3 {
+                    s.input[r * 3 + a] = (2.0 * sample.u[a] - 1.0) as f32;
+                }
             }
+            self.mlp.forward_batch(&s.input, rows, &mut s.net);
+            sse += squared_error(s.net.outputs(rows), chunk, weight, &mut s.d_output);
+            self.mlp.backward_batch(&s.input, rows, &s.d_output, &mut s.net, &mut grads[0], None);
         }
-        self.mlp.forward_batch(&s.input, rows, &mut s.net);
-        let sse = squared_error(s.net.outputs(rows), samples, weight, &mut s.d_output);
-        self.mlp.backward_batch(&s.input, rows, &s.d_output, &mut s.net, &mut grads[0], None);
         sse
     }
 }
@@ -534,36 +582,79 @@ struct Adam {
     epsilon: f32,
 }
 
+/// Adam's coefficients for one step.
+#[derive(Clone, Copy)]
+struct AdamStep {
+    /// The learning rate with both bias corrections.
+    step: f32,
+    beta1: f32,
+    beta2: f32,
+    epsilon: f32,
+    /// Leave parameters without gradient (and their moments) untouched, as hash-grid
+    /// training does, so unvisited entries do not drift.
+    sparse: bool,
+}
+
 impl Adam {
     fn new(len: usize, beta2: f32, epsilon: f32) -> Self {
         Self { m: vec![0.0; len], v: vec![0.0; len], beta1: 0.9, beta2, epsilon }
     }
 
-    /// One step; `sparse` leaves parameters without gradient (and their moments)
-    /// untouched, as hash-grid training does, so unvisited entries do not drift. The
-    /// inner loop is branch-free over chunks so it vectorises: the same arithmetic as an
-    /// early return for untouched entries, 1.82 -> 1.66 ms a step on CThead's tables.
-    fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32, t: u64, sparse: bool) {
+    fn coefficients(&self, lr: f32, t: u64, sparse: bool) -> AdamStep {
         let c1 = 1.0 - self.beta1.powi(t as i32);
         let c2 = 1.0 - self.beta2.powi(t as i32);
-        let step = lr * c2.sqrt() / c1;
-        let (b1, b2, eps) = (self.beta1, self.beta2, self.epsilon);
+        AdamStep { step: lr * c2.sqrt() / c1, beta1: self.beta1, beta2: self.beta2, epsilon: self.epsilon, sparse }
+    }
+
+    /// One step over the whole group, on every core.
+    fn step(&mut self, params: &mut [f32], grads: &mut [f32], lr: f32, t: u64, sparse: bool) {
+        let c = self.coefficients(lr, t, sparse);
         const CHUNK: usize = 4096;
         params
             .par_chunks_mut(CHUNK)
-            .zip(grads.par_chunks(CHUNK))
+            .zip(grads.par_chunks_mut(CHUNK))
             .zip(self.m.par_chunks_mut(CHUNK).zip(self.v.par_chunks_mut(CHUNK)))
-            .for_each(|((p, g), (m, v))| {
-                for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                    let new_m = b1 * *m + (1.0 - b1) * g;
-                    let new_v = b2 * *v + (1.0 - b2) * g * g;
-                    let new_p = *p - step * new_m / (new_v.sqrt() + eps);
-                    let keep = sparse && g == 0.0;
-                    *m = if keep { *m } else { new_m };
-                    *v = if keep { *v } else { new_v };
-                    *p = if keep { *p } else { new_p };
-                }
-            });
+            .for_each(|((p, g), (m, v))| adam_update::<false>(p, g, m, v, c));
+    }
+}
+
+/// Adam's update of `p` with gradient `g` and moments `m`, `v`; `CLEAR` zeroes the
+/// gradient as it is read, for the next step (in the same pass over memory).
+fn adam_update<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has just been seen to support AVX2 and FMA.
+        unsafe { adam_update_avx2::<CLEAR>(p, g, m, v, c) };
+        return;
+    }
+    adam_update_portable::<CLEAR>(p, g, m, v, c);
+}
+
+/// The same code compiled for AVX2: the builds target baseline x86-64, and Adam's
+/// square root and division run 8 lanes wide instead of 4 (the same IEEE results).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn adam_update_avx2<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+    adam_update_portable::<CLEAR>(p, g, m, v, c);
+}
+
+/// Branch-free, so it vectorises: the same arithmetic as an early return for
+/// untouched entries, 1.82 -> 1.66 ms a step on CThead's tables.
+#[inline(always)]
+fn adam_update_portable<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+    let (b1, b2, eps, step) = (c.beta1, c.beta2, c.epsilon, c.step);
+    for (((p, g), m), v) in p.iter_mut().zip(g.iter_mut()).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let grad = *g;
+        let new_m = b1 * *m + (1.0 - b1) * grad;
+        let new_v = b2 * *v + (1.0 - b2) * grad * grad;
+        let new_p = *p - step * new_m / (new_v.sqrt() + eps);
+        let keep = c.sparse && grad == 0.0;
+        *m = if keep { *m } else { new_m };
+        *v = if keep { *v } else { new_v };
+        *p = if keep { *p } else { new_p };
+        if CLEAR {
+            *g = 0.0;
+        }
     }
 }
 
@@ -700,19 +791,23 @@ fn run<L: Learner>(
         gradient_scale: gradient.map(|_| volume.voxel_size() / output_scale),
         gradient_fraction: settings.gradient_fraction,
     };
-    const CHUNK: usize = 1024;
     let per_worker = settings.batch.div_ceil(threads);
     let sizes = field.group_sizes();
-    let sparse = field.sparse_group();
-    // Per worker: its scratch, its gradient per parameter group, its samples.
+    let sparse = field.sparse_parts(threads);
+    let sparse_group = sparse.as_ref().map(|(g, _)| *g);
+    // Per worker: its scratch, its gradient per dense parameter group (none for the
+    // sparse group, whose gradient is shared), its samples.
     type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>);
     let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0).then(|| HardVoxels::new(band));
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
             let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: None }; per_worker];
-            (field.scratch(CHUNK, gradient), sizes.iter().map(|&n| vec![0.0; n]).collect(), samples)
+            let grads = sizes.iter().enumerate().map(|(g, &n)| vec![0.0; if Some(g) == sparse_group { 0 } else { n }]);
+            (field.scratch(per_worker, gradient), grads.collect(), samples)
         })
         .collect();
+    // The sparse group's gradient, shared by the workers; Adam clears it as it reads it.
+    let mut shared = sparse.as_ref().map(|(g, _)| vec![0.0f32; sizes[*g]]);
     let mut adams: Vec<Adam> = sizes.iter().map(|&n| Adam::new(n, beta2, epsilon)).collect();
     let start = Instant::now();
     let mut last_report = start;
@@ -734,37 +829,54 @@ fn run<L: Learner>(
         }
         let hard_draws = hard.as_ref().map(|h| (h, settings.hard_fraction));
         let model: &L = field;
-        let sse: f64 = std::thread::scope(|scope| {
-            let handles: Vec<_> = workers
-                .iter_mut()
-                .enumerate()
-                .map(|(w, (scratch, grads, samples))| {
-                    let sampler = &sampler;
-                    scope.spawn(move || {
-                        let mut rng = ChaCha8Rng::seed_from_u64(
-                            settings.seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((w as u64) << 56),
-                        );
-                        sampler.draw(&mut rng, hard_draws, samples);
-                        grads.iter_mut().for_each(|g| g.fill(0.0));
-                        samples.chunks(CHUNK).map(|chunk| model.accumulate(chunk, weight, scratch, grads)).sum::<f64>()
-                    })
-                })
-                .collect();
-            handles.into_iter().map(|h| h.join().expect("a training worker panicked")).sum()
-        });
+        let sse: f64 = workers
+            .par_iter_mut()
+            .enumerate()
+            .map(|(w, (scratch, grads, samples))| {
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    settings.seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((w as u64) << 56),
+                );
+                sampler.draw(&mut rng, hard_draws, samples);
+                grads.iter_mut().for_each(|g| g.fill(0.0));
+                model.accumulate(samples, weight, scratch, grads)
+            })
+            .collect::<Vec<f64>>()
+            .into_iter()
+            .sum();
         samples_seen += (per_worker * threads) as u64;
-        // Sum the workers' gradients into worker 0's, in worker order.
+        let by_time = start.elapsed().as_secs_f64() / settings.budget.as_secs_f64();
+        let fraction = settings.max_steps.map_or(by_time, |m| by_time.max(step as f64 / m as f64));
+        let lr = (if decay { lr0 * 0.1f64.powf(((fraction - 0.3) / 0.7).clamp(0.0, 1.0)) } else { lr0 }) as f32;
+        if let (Some((g, parts)), Some(shared)) = (&sparse, &mut shared) {
+            // The second phase: each part's scatter of every worker's samples (in worker
+            // order, so the sums are the same run to run) and its Adam step. The scatter
+            // reads none of the group's parameters, so they are taken out of the model
+            // meanwhile and their parts handed to the Adam steps.
+            let mut params = std::mem::take(field.groups()[*g]);
+            let c = adams[*g].coefficients(lr, step, true);
+            let Adam { m, v, .. } = &mut adams[*g];
+            let regions = split_parts(parts, [&mut params[..], &mut shared[..], &mut m[..], &mut v[..]]);
+            let model: &L = field;
+            let workers = &workers;
+            parts.par_iter().zip(regions).for_each(|(part, [p, grad, m, v])| {
+                for (scratch, _, samples) in workers {
+                    model.scatter(part, samples, scratch, grad);
+                }
+                adam_update::<true>(p, grad, m, v, c);
+            });
+            *field.groups()[*g] = params;
+        }
+        // Sum the workers' dense gradients into worker 0's, in worker order.
         let (first, rest) = workers.split_at_mut(1);
         for (_, grads, _) in rest.iter() {
             for (total, g) in first[0].1.iter_mut().zip(grads) {
                 total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
             }
         }
-        let by_time = start.elapsed().as_secs_f64() / settings.budget.as_secs_f64();
-        let fraction = settings.max_steps.map_or(by_time, |m| by_time.max(step as f64 / m as f64));
-        let lr = if decay { lr0 * 0.1f64.powf(((fraction - 0.3) / 0.7).clamp(0.0, 1.0)) } else { lr0 };
         for (g, (params, adam)) in field.groups().into_iter().zip(adams.iter_mut()).enumerate() {
-            adam.step(params, &first[0].1[g], lr as f32, step, sparse == Some(g));
+            if Some(g) != sparse_group {
+                adam.step(params, &mut first[0].1[g], lr, step, false);
+            }
         }
         let loss_mm2 = sse / (per_worker * threads) as f64 * mm2;
         let now = Instant::now();
@@ -802,6 +914,26 @@ fn run<L: Learner>(
         validation: accuracy,
         threads,
     })
+}
+
+/// Each of `slices` (laid out like the sparse group) cut into the parts' parameter
+/// ranges, part by part.
+fn split_parts<'a, const N: usize>(parts: &[SparsePart], slices: [&'a mut [f32]; N]) -> Vec<[&'a mut [f32]; N]> {
+    let mut rest = slices;
+    let mut at = 0;
+    let mut out = Vec::with_capacity(parts.len());
+    for (_, range) in parts {
+        debug_assert_eq!(range.start, at, "the parts cover the group in order");
+        let mut part: [&'a mut [f32]; N] = std::array::from_fn(|_| <&mut [f32]>::default());
+        for (slot, slice) in part.iter_mut().zip(rest.iter_mut()) {
+            let (head, tail) = std::mem::take(slice).split_at_mut(range.end - at);
+            *slot = head;
+            *slice = tail;
+        }
+        at = range.end;
+        out.push(part);
+    }
+    out
 }
 
 #[cfg(test)]
@@ -857,6 +989,9 @@ mod tests {
         let mut scratch = field.scratch(1, Some(term));
         let mut grads: Vec<Vec<f32>> = field.group_sizes().into_iter().map(|n| vec![0.0; n]).collect();
         field.accumulate(&[sample], 1.0, &mut scratch, &mut grads);
+        let (tables, parts) = field.sparse_parts(1).expect("the fast model's tables are sparse");
+        assert_eq!(parts.len(), 1);
+        field.scatter(&parts[0], &[sample], &scratch, &mut grads[tables]);
         let mut checked = 0;
         for (group, analytic) in grads.iter().enumerate() {
             // Every touched table entry and every head parameter.
@@ -876,6 +1011,33 @@ mod tests {
             }
         }
         assert!(checked > 48, "only {checked} parameters checked");
+    }
+
+    #[test]
+    fn the_clearing_adam_step_updates_as_the_plain_one_and_leaves_untouched_entries() {
+        let adam = Adam::new(0, 0.99, 1e-15);
+        let c = adam.coefficients(1e-2, 3, true);
+        let grads: Vec<f32> = (0..37).map(|i| if i % 3 == 0 { 0.0 } else { (i as f32 - 18.0) * 1e-3 }).collect();
+        let start: Vec<f32> = (0..37).map(|i| i as f32 * 0.1).collect();
+        let moments: Vec<f32> = (0..37).map(|i| i as f32 * 3.7e-5).collect();
+        let run = |clear: bool| {
+            let (mut p, mut g, mut m, mut v) = (start.clone(), grads.clone(), moments.clone(), moments.clone());
+            if clear {
+                adam_update::<true>(&mut p, &mut g, &mut m, &mut v, c);
+            } else {
+                adam_update::<false>(&mut p, &mut g, &mut m, &mut v, c);
+            }
+            (p, g, m, v)
+        };
+        let (plain, cleared) = (run(false), run(true));
+        assert_eq!((&plain.0, &plain.2, &plain.3), (&cleared.0, &cleared.2, &cleared.3));
+        assert_eq!(plain.1, grads, "the plain step leaves the gradient");
+        assert!(cleared.1.iter().all(|&g| g == 0.0), "the clearing step zeroes it");
+        for i in 0..37 {
+            let untouched = grads[i] == 0.0;
+            assert_eq!(plain.0[i] == start[i], untouched, "entry {i}");
+            assert_eq!(plain.2[i] == moments[i], untouched, "entry {i}");
+        }
     }
 
     #[test]
