@@ -630,12 +630,45 @@ fn adam_update<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v
     adam_update_portable::<CLEAR>(p, g, m, v, c);
 }
 
-/// The same code compiled for AVX2: the builds target baseline x86-64, and Adam's
-/// square root and division run 8 lanes wide instead of 4 (the same IEEE results).
+/// [`adam_update_portable`] in AVX2 intrinsics, 8 lanes at a time, with the same
+/// operations in the same order (no fused multiply-adds), so the same IEEE results.
+/// Written out because the compiler turns the portable loop's selects into masked
+/// stores (`vmaskmovps`), which AMD's cores run in microcode: compiled for AVX2 that
+/// way, Adam took 40 % of a training step (perf, CThead); with blends and plain stores
+/// here 19 %, and a step takes 0.84x the time (30 s of training alone: 6770 and 8224
+/// steps against 5700 and 7100, alternated).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn adam_update_avx2<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
-    adam_update_portable::<CLEAR>(p, g, m, v, c);
+    use std::arch::x86_64::*;
+    let n = p.len();
+    assert!(g.len() == n && m.len() == n && v.len() == n, "Adam's slices differ in length");
+    let vector = n / 8 * 8;
+    let (b1, b2) = (_mm256_set1_ps(c.beta1), _mm256_set1_ps(c.beta2));
+    let (one_b1, one_b2) = (_mm256_set1_ps(1.0 - c.beta1), _mm256_set1_ps(1.0 - c.beta2));
+    let (eps, step, zero) = (_mm256_set1_ps(c.epsilon), _mm256_set1_ps(c.step), _mm256_setzero_ps());
+    for i in (0..vector).step_by(8) {
+        // SAFETY: i + 8 <= n for all four slices (checked above); unaligned loads and
+        // stores.
+        unsafe {
+            let (pp, gp, mp, vp) =
+                (p.as_mut_ptr().add(i), g.as_mut_ptr().add(i), m.as_mut_ptr().add(i), v.as_mut_ptr().add(i));
+            let (grad, mv, vv, pv) =
+                (_mm256_loadu_ps(gp), _mm256_loadu_ps(mp), _mm256_loadu_ps(vp), _mm256_loadu_ps(pp));
+            let new_m = _mm256_add_ps(_mm256_mul_ps(b1, mv), _mm256_mul_ps(one_b1, grad));
+            let new_v = _mm256_add_ps(_mm256_mul_ps(b2, vv), _mm256_mul_ps(_mm256_mul_ps(one_b2, grad), grad));
+            let update = _mm256_div_ps(_mm256_mul_ps(step, new_m), _mm256_add_ps(_mm256_sqrt_ps(new_v), eps));
+            let new_p = _mm256_sub_ps(pv, update);
+            let keep = if c.sparse { _mm256_cmp_ps::<_CMP_EQ_OQ>(grad, zero) } else { zero };
+            _mm256_storeu_ps(mp, _mm256_blendv_ps(new_m, mv, keep));
+            _mm256_storeu_ps(vp, _mm256_blendv_ps(new_v, vv, keep));
+            _mm256_storeu_ps(pp, _mm256_blendv_ps(new_p, pv, keep));
+            if CLEAR {
+                _mm256_storeu_ps(gp, zero);
+            }
+        }
+    }
+    adam_update_portable::<CLEAR>(&mut p[vector..], &mut g[vector..], &mut m[vector..], &mut v[vector..], c);
 }
 
 /// Branch-free, so it vectorises: the same arithmetic as an early return for
@@ -1030,6 +1063,12 @@ mod tests {
             (p, g, m, v)
         };
         let (plain, cleared) = (run(false), run(true));
+        let portable = {
+            let (mut p, mut g, mut m, mut v) = (start.clone(), grads.clone(), moments.clone(), moments.clone());
+            adam_update_portable::<false>(&mut p, &mut g, &mut m, &mut v, c);
+            (p, g, m, v)
+        };
+        assert_eq!(plain, portable, "the vector kernel (if this CPU has one) computes what the portable loop does");
         assert_eq!((&plain.0, &plain.2, &plain.3), (&cleared.0, &cleared.2, &cleared.3));
         assert_eq!(plain.1, grads, "the plain step leaves the gradient");
         assert!(cleared.1.iter().all(|&g| g == 0.0), "the clearing step zeroes it");
