@@ -138,17 +138,48 @@ impl SdfVolume {
         [0, 1, 2].map(|a| ((p[a] - self.origin[a]) / self.spacing[a]).clamp(0.0, (self.dims[a] - 1) as f64))
     }
 
-    /// Trilinear distance (metres) and its gradient (per metre) at a fractional index
-    /// inside the grid.
-    pub fn trilinear(&self, ijk: [f64; 3]) -> (f64, [f64; 3]) {
+    /// The lower corner of the grid cell that holds `ijk` (the last cell along an axis
+    /// past its end, the first before its start) and the position inside it.
+    #[inline(always)]
+    fn cell_of(&self, ijk: [f64; 3]) -> ([usize; 3], [f64; 3]) {
         let mut base = [0usize; 3];
         let mut t = [0.0; 3];
         for a in 0..3 {
-            let hi = self.dims[a] - 2;
-            let f = ijk[a].floor().clamp(0.0, hi as f64);
-            base[a] = f as usize;
-            t[a] = ijk[a] - f;
+            // floor clamped to the cells: for x >= 0 truncation is floor, and it avoids
+            // a libm call on baseline x86-64 (the sampler interpolates every training
+            // sample's target).
+            let f = if ijk[a] >= 0.0 { (ijk[a] as usize).min(self.dims[a] - 2) } else { 0 };
+            base[a] = f;
+            t[a] = ijk[a] - f as f64;
         }
+        (base, t)
+    }
+
+    /// Asks the cache for the voxels [`SdfVolume::trilinear`] reads at `ijk` without
+    /// waiting for them: the sampler's positions are random in a volume of tens of
+    /// megabytes, so each is a cache miss.
+    #[inline(always)]
+    pub fn prefetch_cell(&self, ijk: [f64; 3]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let ([i, j, k], _) = self.cell_of(ijk);
+            let (sy, sz) = (self.dims[0], self.dims[0] * self.dims[1]);
+            let o = self.index(i, j, k);
+            for offset in [0, sy, sz, sy + sz] {
+                // SAFETY: a prefetch is only a hint; the pointer is to a live voxel anyway
+                // (the cell's lower corner is at most the second-to-last voxel per axis).
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(self.data[o + offset..].as_ptr().cast()) };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = ijk;
+    }
+
+    /// Trilinear distance (metres) and its gradient (per metre) at a fractional index
+    /// inside the grid.
+    pub fn trilinear(&self, ijk: [f64; 3]) -> (f64, [f64; 3]) {
+        let (base, t) = self.cell_of(ijk);
         let [i, j, k] = base;
         let sx = 1;
         let sy = self.dims[0];
@@ -193,7 +224,7 @@ impl SdfVolume {
     /// [`Self::voxel_gradient`].
     pub fn interpolated_gradient(&self, ijk: [f64; 3]) -> [f64; 3] {
         let mut out = [0.0; 3];
-        let base = [0, 1, 2].map(|a| ijk[a].floor().clamp(0.0, (self.dims[a] - 2) as f64) as usize);
+        let (base, _) = self.cell_of(ijk);
         for corner in 0..8 {
             let mut w = 1.0;
             let mut v = [0usize; 3];

@@ -249,33 +249,84 @@ struct Sampler<'a> {
 }
 
 impl Sampler<'_> {
-    fn draw(&self, rng: &mut ChaCha8Rng, hard: Option<(&HardVoxels, f64)>, out: &mut [Sample]) {
+    /// Draws `out.len()` samples; `picks` (as long) is scratch.
+    fn draw(&self, rng: &mut ChaCha8Rng, hard: Option<(&HardVoxels, f64)>, picks: &mut [Pick], out: &mut [Sample]) {
         let max = self.volume.dims.map(|n| (n - 1) as f64);
-        let jittered = |v: [usize; 3], rng: &mut ChaCha8Rng| {
-            [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
-        };
-        for s in out {
+        // Three passes, each asking for the next one's memory a few samples ahead (the
+        // band's voxel list and the volume are tens of megabytes, read at random):
+        // which voxel or uniform position each sample takes, with its jitter (in `u`
+        // for now) and whether it carries the gradient term; then the voxels' positions;
+        // then the targets. The random numbers are drawn in the same order as one pass
+        // would.
+        for (s, pick) in out.iter_mut().zip(picks.iter_mut()) {
             let hard_voxel = match hard {
                 Some((voxels, fraction)) if rng.random_bool(fraction) => voxels.draw(rng),
                 _ => None,
             };
-            let ijk = if let Some(index) = hard_voxel {
-                jittered(self.volume.voxel_of(index as usize), rng)
+            *pick = if let Some(index) = hard_voxel {
+                Pick::Voxel(index)
             } else if rng.random_bool(self.band_fraction) {
-                jittered(self.volume.voxel_of(self.near_wall[rng.random_range(0..self.near_wall.len())] as usize), rng)
+                Pick::NearWall(rng.random_range(0..self.near_wall.len()) as u32)
             } else {
-                [0, 1, 2].map(|a| rng.random_range(0.0..=max[a]))
+                Pick::Uniform
             };
+            let offset = match pick {
+                Pick::Uniform => [0, 1, 2].map(|a| rng.random_range(0.0..=max[a])),
+                _ => [0, 1, 2].map(|_| rng.random_range(-0.5..0.5)),
+            };
+            let gradient = self.gradient_scale.is_some() && rng.random_bool(self.gradient_fraction);
+            *s = Sample { u: offset, target: 0.0, gradient: gradient.then_some([0.0; 3]) };
+        }
+        for r in 0..out.len() {
+            if let Some(Pick::NearWall(at)) = picks.get(r + PREFETCH_AHEAD) {
+                prefetch(&self.near_wall[*at as usize]);
+            }
+            let voxel = match picks[r] {
+                Pick::Uniform => continue,
+                Pick::Voxel(index) => index,
+                Pick::NearWall(at) => self.near_wall[at as usize],
+            };
+            let v = self.volume.voxel_of(voxel as usize);
+            let u = &mut out[r].u;
+            *u = [0, 1, 2].map(|a| (v[a] as f64 + u[a]).clamp(0.0, max[a]));
+        }
+        for r in 0..out.len() {
+            if let Some(ahead) = out.get(r + PREFETCH_AHEAD) {
+                self.volume.prefetch_cell(ahead.u);
+            }
+            let s = &mut out[r];
+            let ijk = s.u;
             let (d, _) = self.volume.trilinear(ijk);
-            let gradient = match self.gradient_scale {
-                Some(k) if rng.random_bool(self.gradient_fraction) => {
-                    Some(self.volume.interpolated_gradient(ijk).map(|g| (g * k) as f32))
-                }
-                _ => None,
-            };
-            *s = Sample { u: [0, 1, 2].map(|a| ijk[a] / max[a]), target: (d * self.inverse_scale) as f32, gradient };
+            if let (Some(k), Some(g)) = (self.gradient_scale, &mut s.gradient) {
+                *g = self.volume.interpolated_gradient(ijk).map(|g| (g * k) as f32);
+            }
+            s.u = [0, 1, 2].map(|a| ijk[a] / max[a]);
+            s.target = (d * self.inverse_scale) as f32;
         }
     }
+}
+
+/// Where a sample is drawn.
+#[derive(Debug, Clone, Copy)]
+enum Pick {
+    /// Anywhere in the bounds.
+    Uniform,
+    /// Around the band voxel at this position of [`Sampler::near_wall`].
+    NearWall(u32),
+    /// Around this voxel (one the model gets wrong).
+    Voxel(u32),
+}
+
+/// Asks the cache for `value` without waiting for it.
+#[inline(always)]
+fn prefetch<T>(value: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is only a hint; the pointer is to a live value anyway.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((value as *const T).cast())
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
 }
 
 /// Error-driven sampling: a pool of the band voxels the model gets most wrong, kept
@@ -830,13 +881,13 @@ fn run<L: Learner>(
     let sparse_group = sparse.as_ref().map(|(g, _)| *g);
     // Per worker: its scratch, its gradient per dense parameter group (none for the
     // sparse group, whose gradient is shared), its samples.
-    type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>);
+    type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>, Vec<Pick>);
     let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0).then(|| HardVoxels::new(band));
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
         .map(|_| {
             let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: None }; per_worker];
             let grads = sizes.iter().enumerate().map(|(g, &n)| vec![0.0; if Some(g) == sparse_group { 0 } else { n }]);
-            (field.scratch(per_worker, gradient), grads.collect(), samples)
+            (field.scratch(per_worker, gradient), grads.collect(), samples, vec![Pick::Uniform; per_worker])
         })
         .collect();
     // The sparse group's gradient, shared by the workers; Adam clears it as it reads it.
@@ -865,11 +916,11 @@ fn run<L: Learner>(
         let sse: f64 = workers
             .par_iter_mut()
             .enumerate()
-            .map(|(w, (scratch, grads, samples))| {
+            .map(|(w, (scratch, grads, samples, picks))| {
                 let mut rng = ChaCha8Rng::seed_from_u64(
                     settings.seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((w as u64) << 56),
                 );
-                sampler.draw(&mut rng, hard_draws, samples);
+                sampler.draw(&mut rng, hard_draws, picks, samples);
                 grads.iter_mut().for_each(|g| g.fill(0.0));
                 model.accumulate(samples, weight, scratch, grads)
             })
@@ -892,7 +943,7 @@ fn run<L: Learner>(
             let model: &L = field;
             let workers = &workers;
             parts.par_iter().zip(regions).for_each(|(part, [p, grad, m, v])| {
-                for (scratch, _, samples) in workers {
+                for (scratch, _, samples, _) in workers {
                     model.scatter(part, samples, scratch, grad);
                 }
                 adam_update::<true>(p, grad, m, v, c);
@@ -901,7 +952,7 @@ fn run<L: Learner>(
         }
         // Sum the workers' dense gradients into worker 0's, in worker order.
         let (first, rest) = workers.split_at_mut(1);
-        for (_, grads, _) in rest.iter() {
+        for (_, grads, _, _) in rest.iter() {
             for (total, g) in first[0].1.iter_mut().zip(grads) {
                 total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
             }
@@ -1077,6 +1128,52 @@ mod tests {
             assert_eq!(plain.0[i] == start[i], untouched, "entry {i}");
             assert_eq!(plain.2[i] == moments[i], untouched, "entry {i}");
         }
+    }
+
+    #[test]
+    fn samples_lie_in_the_bounds_near_the_wall_as_asked_with_interpolated_targets() {
+        let volume = crate::sdf_volume::tests::sphere(24, 0.002, 0.015);
+        let sampler = Sampler {
+            volume: &volume,
+            near_wall: volume.voxels_between(-0.001, 0.004, true),
+            band_fraction: 0.75,
+            inverse_scale: 50.0,
+            gradient_scale: Some(0.1),
+            gradient_fraction: 0.25,
+        };
+        let mut hard = HardVoxels::new(volume.band_voxels(0.004));
+        let mut wrong = volume.clone();
+        let worst = hard.band[hard.band.len() / 2];
+        wrong.data[worst as usize] += 0.003;
+        hard.remeasure(&GridField::new(wrong), &volume, hard.band.len());
+        let n = 4000;
+        let (mut picks, mut samples) =
+            (vec![Pick::Uniform; n], vec![Sample { u: [0.0; 3], target: 0.0, gradient: None }; n]);
+        sampler.draw(&mut ChaCha8Rng::seed_from_u64(4), Some((&hard, 0.2)), &mut picks, &mut samples);
+        let max = volume.dims.map(|d| (d - 1) as f64);
+        let (mut near, mut at_worst, mut with_gradient) = (0, 0, 0);
+        for s in &samples {
+            assert!(s.u.iter().all(|u| (0.0..=1.0).contains(u)), "{:?}", s.u);
+            let ijk = [0, 1, 2].map(|a| s.u[a] * max[a]);
+            let (d, _) = volume.trilinear(ijk);
+            assert!((s.target as f64 - d * 50.0).abs() < 1e-5, "target {} for distance {d}", s.target);
+            if let Some(g) = s.gradient {
+                let reference = volume.interpolated_gradient(ijk);
+                assert!((0..3).all(|a| (g[a] as f64 - reference[a] * 0.1).abs() < 1e-5));
+                with_gradient += 1;
+            }
+            near += usize::from((-0.003..=0.006).contains(&d));
+            let w = volume.voxel_of(worst as usize);
+            at_worst += usize::from((0..3).all(|a| (ijk[a] - w[a] as f64).abs() <= 0.5));
+        }
+        // A fifth around the one wrong voxel and three quarters of the rest near the
+        // wall (3200 of 4000), and the uniform samples that fall near it by chance.
+        assert!((700..900).contains(&at_worst), "{at_worst} of {n} around the wrong voxel");
+        assert!(near > 3200, "{near} of {n} near the wall");
+        assert!((850..1150).contains(&with_gradient), "{with_gradient} of {n} carry the gradient");
+        let mut again = samples.clone();
+        sampler.draw(&mut ChaCha8Rng::seed_from_u64(4), Some((&hard, 0.2)), &mut picks, &mut again);
+        assert!(samples.iter().zip(&again).all(|(a, b)| a.u == b.u && a.target == b.target), "the same seed");
     }
 
     #[test]
