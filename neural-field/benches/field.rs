@@ -4,7 +4,7 @@
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
-//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
+//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
 //! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`. Diagnostics: `TF_WORST=N` (the worst
 //! voxels, errors by distance, the model's own central differences and the blur floor),
 //! `TF_DUMP=PATH` (distance and gradient at every voxel, raw f32), `TF_QUERY_LOOP=1`
@@ -313,6 +313,12 @@ fn main() {
         settings.batch = b;
     }
     settings.learning_rate = env("TF_LR");
+    // A step count to stop at (with a budget long enough to reach it): the schedule then
+    // follows the steps, not the clock, so runs compare exactly whatever the machine's speed.
+    settings.max_steps = env("TF_STEPS");
+    if let Some(f) = env("TF_LR_FINAL") {
+        settings.final_learning_rate_fraction = f;
+    }
     if let Some(w) = env("TF_GRAD_WEIGHT") {
         settings.gradient_weight = w;
     }

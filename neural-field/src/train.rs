@@ -78,6 +78,13 @@ pub struct TrainSettings {
     pub batch: usize,
     /// Adam step size; `None` takes the model's default (1e-2 fast, 1e-3 MLP).
     pub learning_rate: Option<f64>,
+    /// The fast model's step size (the reference MLP keeps the source method's constant
+    /// one) decays exponentially from 30 % of the budget (or of
+    /// [`TrainSettings::max_steps`]) to this fraction of it at the end. CThead, 16000
+    /// steps of the fast model: 0.1 ends with band errors 0.080 / 0.304 / 0.737 voxel
+    /// (mean / p99 / max), 0.03 with 0.079 / 0.300 / 0.629, 0.01 with 0.080 / 0.306 /
+    /// 0.638; the max, set by the last steps' noise at a few voxels, is what moves.
+    pub final_learning_rate_fraction: f64,
     /// Wall-clock training time at most.
     pub budget: Duration,
     /// Optimiser steps at most (tests use this to be independent of machine speed).
@@ -107,6 +114,7 @@ impl Default for TrainSettings {
             gradient_fraction: 0.25,
             batch: 1 << 12,
             learning_rate: None,
+            final_learning_rate_fraction: 0.03,
             budget: Duration::from_secs(60),
             max_steps: None,
             target: Some(AccuracyTarget::default()),
@@ -138,6 +146,12 @@ impl TrainSettings {
         }
         if !(64..=1 << 20).contains(&self.batch) {
             return Err(format!("batch must be 64..=1048576 samples, got {}", self.batch));
+        }
+        if !(self.final_learning_rate_fraction > 0.0 && self.final_learning_rate_fraction <= 1.0) {
+            return Err(format!(
+                "the final learning-rate fraction must be above 0 and at most 1, got {}",
+                self.final_learning_rate_fraction
+            ));
         }
         if let Some(lr) = self.learning_rate {
             if !positive(lr) || lr > 1.0 {
@@ -930,7 +944,11 @@ fn run<L: Learner>(
         samples_seen += (per_worker * threads) as u64;
         let by_time = start.elapsed().as_secs_f64() / settings.budget.as_secs_f64();
         let fraction = settings.max_steps.map_or(by_time, |m| by_time.max(step as f64 / m as f64));
-        let lr = (if decay { lr0 * 0.1f64.powf(((fraction - 0.3) / 0.7).clamp(0.0, 1.0)) } else { lr0 }) as f32;
+        let lr = if decay {
+            lr0 * settings.final_learning_rate_fraction.powf(((fraction - 0.3) / 0.7).clamp(0.0, 1.0))
+        } else {
+            lr0
+        } as f32;
         if let (Some((g, parts)), Some(shared)) = (&sparse, &mut shared) {
             // The second phase: each part's scatter of every worker's samples (in worker
             // order, so the sums are the same run to run) and its Adam step. The scatter
