@@ -378,7 +378,7 @@ impl Encoding {
     /// offset; see [`Encoding::partition_levels`]). `d_features` is the whole point's.
     #[inline]
     pub fn backward_in(&self, levels: Range<usize>, u: [f64; 3], d_features: &[f32], region: &mut [f32]) {
-        self.backward_impl::<false>(levels, u, d_features, &[], [0.0; 3], region);
+        self.backward_impl::<false>(levels, u, Upstream { d_features, dy_dfeatures: &[], r: [0.0; 3] }, region);
     }
 
     /// [`Encoding::backward`] plus the parameter gradient of a loss on the point's
@@ -408,7 +408,7 @@ impl Encoding {
         r: [f32; 3],
         region: &mut [f32],
     ) {
-        self.backward_impl::<true>(levels, u, d_features, dy_dfeatures, r, region);
+        self.backward_impl::<true>(levels, u, Upstream { d_features, dy_dfeatures, r }, region);
     }
 
     /// Splits the levels into at most `parts` runs of consecutive levels with about the
@@ -440,20 +440,12 @@ impl Encoding {
     /// Both backward passes; without `GRADIENT` the gradient term compiles away, so the
     /// plain pass (training's hot loop) pays nothing for it.
     #[inline(always)]
-    fn backward_impl<const GRADIENT: bool>(
-        &self,
-        levels: Range<usize>,
-        u: [f64; 3],
-        d_features: &[f32],
-        dy_dfeatures: &[f32],
-        r: [f32; 3],
-        region: &mut [f32],
-    ) {
+    fn backward_impl<const GRADIENT: bool>(&self, levels: Range<usize>, u: [f64; 3], up: Upstream, region: &mut [f32]) {
         match self.config.features_per_level {
-            1 => self.backward_f::<1, GRADIENT>(levels, u, d_features, dy_dfeatures, r, region),
-            2 => self.backward_f::<2, GRADIENT>(levels, u, d_features, dy_dfeatures, r, region),
-            4 => self.backward_f::<4, GRADIENT>(levels, u, d_features, dy_dfeatures, r, region),
-            f => self.backward_any::<GRADIENT>(f, levels, u, d_features, dy_dfeatures, r, region),
+            1 => self.backward_f::<1, GRADIENT>(levels, u, up, region),
+            2 => self.backward_f::<2, GRADIENT>(levels, u, up, region),
+            4 => self.backward_f::<4, GRADIENT>(levels, u, up, region),
+            f => self.backward_any::<GRADIENT>(f, levels, u, up, region),
         }
     }
 
@@ -466,9 +458,7 @@ impl Encoding {
         &self,
         levels: Range<usize>,
         u: [f64; 3],
-        d_features: &[f32],
-        dy_dfeatures: &[f32],
-        r: [f32; 3],
+        Upstream { d_features, dy_dfeatures, r }: Upstream,
         region: &mut [f32],
     ) {
         for (l, level, table) in self.level_tables(levels, region, F) {
@@ -490,15 +480,12 @@ impl Encoding {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn backward_any<const GRADIENT: bool>(
         &self,
         f: usize,
         levels: Range<usize>,
         u: [f64; 3],
-        d_features: &[f32],
-        dy_dfeatures: &[f32],
-        r: [f32; 3],
+        Upstream { d_features, dy_dfeatures, r }: Upstream,
         region: &mut [f32],
     ) {
         for (l, level, table) in self.level_tables(levels, region, f) {
@@ -556,6 +543,16 @@ impl Level {
             visit(self.row(&cell, c), wx[x] * wy[y] * wz[z], corner_weight_derivatives(c, (&wx, &wy, &wz), s));
         }
     }
+}
+
+/// What flows back into the tables from one point: d loss / d features and, for the
+/// gradient term, the head's d y / d features and d loss / d (d y / d u) (empty and zero
+/// without it).
+#[derive(Clone, Copy)]
+struct Upstream<'a> {
+    d_features: &'a [f32],
+    dy_dfeatures: &'a [f32],
+    r: [f32; 3],
 }
 
 /// d (trilinear weight of corner `c`) / d u_a for the weights `w` along each axis and
