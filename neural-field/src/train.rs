@@ -72,9 +72,12 @@ pub struct TrainSettings {
     pub gradient_fraction: f64,
     /// Samples per optimiser step. The fast model's default, 4096, was measured on
     /// CThead in 60 s (2 cores): against 8192 it takes 1.8x the steps (Adam's pass over
-    /// the tables is about 2 ms a step whatever the batch), which lowers the band's p99
-    /// error 0.355 -> 0.337 voxel and its gradient error 0.180 -> 0.168 (the mean,
-    /// 0.085 to 0.088, is within run-to-run spread); 2048 and 16384 were worse.
+    /// the tables costs the same whatever the batch), which lowers the band's p99
+    /// error 0.355 -> 0.337 voxel and its gradient error 0.180 -> 0.168; 16384 was
+    /// worse. Against 2048, measured again once the tables' gradient was shared and
+    /// Adam cheaper: 2048 took 26361 and 30867 steps to 4096's 20764 and ended at band
+    /// errors 0.082 / 0.317 / 0.696 and 0.080 / 0.306 / 0.745 voxel (mean / p99 / max)
+    /// against 0.078 / 0.298 / 0.612.
     pub batch: usize,
     /// Adam step size; `None` takes the model's default (1e-2 fast, 1e-3 MLP).
     pub learning_rate: Option<f64>,
