@@ -87,6 +87,9 @@ pub struct TrainSettings {
     /// steps of the fast model: 0.1 ends with band errors 0.080 / 0.304 / 0.737 voxel
     /// (mean / p99 / max), 0.03 with 0.079 / 0.300 / 0.629, 0.01 with 0.080 / 0.306 /
     /// 0.638; the max, set by the last steps' noise at a few voxels, is what moves.
+    /// Very short runs lose by it, as they are still far from converged when the step
+    /// shrinks: the demo's 300 steps on the small head phantom end at 0.135 / 0.523 /
+    /// 1.553 voxel (gradient 0.283) against 0.124 / 0.481 / 1.362 (0.257) with 0.1.
     pub final_learning_rate_fraction: f64,
     /// Wall-clock training time at most.
     pub budget: Duration,
