@@ -335,18 +335,12 @@ impl Encoding {
         }
     }
 
-    /// Asks the cache for the rows `u` reads of `table` (the parameters, or a gradient
-    /// laid out like them) without waiting for them. Training calls it a few samples
-    /// ahead: the fine levels' rows are random in tables of megabytes, so each is a
-    /// cache miss, and the gather and the scatter otherwise wait for them one sample at
-    /// a time.
-    #[inline(always)]
-    pub fn prefetch_rows(&self, u: [f64; 3], table: &[f32]) {
-        self.prefetch_rows_in(0..self.levels.len(), u, table);
-    }
-
-    /// [`Encoding::prefetch_rows`] for `levels` only, into `region`: the part of a
-    /// table that holds those levels (it starts at the first one's offset).
+    /// Asks the cache for the rows `u` reads of `levels` in `region` (the part of the
+    /// parameters, or of a gradient laid out like them, that holds those levels: it
+    /// starts at the first one's offset) without waiting for them. Training calls it a
+    /// few samples ahead: the fine levels' rows are random in tables of megabytes, so
+    /// each is a cache miss, and the gather and the scatter otherwise wait for them one
+    /// sample at a time.
     #[inline(always)]
     pub fn prefetch_rows_in(&self, levels: Range<usize>, u: [f64; 3], region: &[f32]) {
         #[cfg(target_arch = "x86_64")]
@@ -642,7 +636,7 @@ mod tests {
         // Every row index is checked against the table's length (a slice out of range
         // panics), at the faces where the upper corner is clamped and inside.
         for u in [[0.0; 3], [1.0; 3], [1.0, 0.0, 0.5], [0.999_999, 0.3, 1.0], [0.37, 0.61, 0.08]] {
-            e.prefetch_rows(u, &e.params);
+            e.prefetch_rows_in(0..e.levels.len(), u, &e.params);
         }
     }
 

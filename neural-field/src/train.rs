@@ -469,7 +469,7 @@ fn squared_error(outputs: &[f32], samples: &[Sample], weight: f32, d_output: &mu
 const CHUNK: usize = 1024;
 
 /// How many samples ahead the fast learner asks for its table rows
-/// ([`crate::encoding::Encoding::prefetch_rows`]). CThead, 30 s of training alone
+/// ([`crate::encoding::Encoding::prefetch_rows_in`]). CThead, 30 s of training alone
 /// (`TF_TRAIN_ONLY=1`), steps: none 1620 to 2340 (the same binary, run twice), 2 ahead
 /// 4059, 4 ahead 3789 to 3798, 8 ahead 4069 to 4490, 16 ahead 4093.
 const PREFETCH_AHEAD: usize = 8;
