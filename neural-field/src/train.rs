@@ -854,6 +854,17 @@ fn validation_voxels(band: &[u32], settings: &TrainSettings, rng: &mut ChaCha8Rn
     Ok((0..settings.validation_voxels).map(|_| band[rng.random_range(0..band.len())]).collect())
 }
 
+/// What one training worker keeps between steps.
+struct Worker<S> {
+    scratch: S,
+    /// Its gradient per dense parameter group (empty for the sparse group, whose
+    /// gradient the workers share).
+    grads: Vec<Vec<f32>>,
+    samples: Vec<Sample>,
+    /// The sampler's scratch.
+    picks: Vec<Pick>,
+}
+
 /// The hard-voxel pool's size and the band slice re-measured with it, at most. A
 /// refresh then costs the same on CThead's 2.5 M band voxels (where both limits are just
 /// met) as on the large phantom's 19.7 M, where a pool of 1 % and slices of 1/80 cost
@@ -899,15 +910,17 @@ fn run<L: Learner>(
     let sizes = field.group_sizes();
     let sparse = field.sparse_parts(threads);
     let sparse_group = sparse.as_ref().map(|(g, _)| *g);
-    // Per worker: its scratch, its gradient per dense parameter group (none for the
-    // sparse group, whose gradient is shared), its samples.
-    type Worker<S> = (S, Vec<Vec<f32>>, Vec<Sample>, Vec<Pick>);
     let mut hard = (L::HAS_HARD_VOXELS && settings.hard_fraction > 0.0).then(|| HardVoxels::new(band));
     let mut workers: Vec<Worker<L::Scratch>> = (0..threads)
-        .map(|_| {
-            let samples = vec![Sample { u: [0.0; 3], target: 0.0, gradient: None }; per_worker];
-            let grads = sizes.iter().enumerate().map(|(g, &n)| vec![0.0; if Some(g) == sparse_group { 0 } else { n }]);
-            (field.scratch(per_worker, gradient), grads.collect(), samples, vec![Pick::Uniform; per_worker])
+        .map(|_| Worker {
+            scratch: field.scratch(per_worker, gradient),
+            grads: sizes
+                .iter()
+                .enumerate()
+                .map(|(g, &n)| vec![0.0; if Some(g) == sparse_group { 0 } else { n }])
+                .collect(),
+            samples: vec![Sample { u: [0.0; 3], target: 0.0, gradient: None }; per_worker],
+            picks: vec![Pick::Uniform; per_worker],
         })
         .collect();
     // The sparse group's gradient, shared by the workers; Adam clears it as it reads it.
@@ -936,7 +949,7 @@ fn run<L: Learner>(
         let sse: f64 = workers
             .par_iter_mut()
             .enumerate()
-            .map(|(w, (scratch, grads, samples, picks))| {
+            .map(|(w, Worker { scratch, grads, samples, picks })| {
                 let mut rng = ChaCha8Rng::seed_from_u64(
                     settings.seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((w as u64) << 56),
                 );
@@ -967,8 +980,8 @@ fn run<L: Learner>(
             let model: &L = field;
             let workers = &workers;
             parts.par_iter().zip(regions).for_each(|(part, [p, grad, m, v])| {
-                for (scratch, _, samples, _) in workers {
-                    model.scatter(part, samples, scratch, grad);
+                for worker in workers {
+                    model.scatter(part, &worker.samples, &worker.scratch, grad);
                 }
                 adam_update::<true>(p, grad, m, v, c);
             });
@@ -976,14 +989,14 @@ fn run<L: Learner>(
         }
         // Sum the workers' dense gradients into worker 0's, in worker order.
         let (first, rest) = workers.split_at_mut(1);
-        for (_, grads, _, _) in rest.iter() {
-            for (total, g) in first[0].1.iter_mut().zip(grads) {
+        for worker in rest.iter() {
+            for (total, g) in first[0].grads.iter_mut().zip(&worker.grads) {
                 total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
             }
         }
         for (g, (params, adam)) in field.groups().into_iter().zip(adams.iter_mut()).enumerate() {
             if Some(g) != sparse_group {
-                adam.step(params, &mut first[0].1[g], lr, step, false);
+                adam.step(params, &mut first[0].grads[g], lr, step, false);
             }
         }
         let loss_mm2 = sse / (per_worker * threads) as f64 * mm2;
