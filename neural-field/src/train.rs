@@ -708,6 +708,13 @@ fn adam_update<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v
 /// way, Adam took 40 % of a training step (perf, CThead); with blends and plain stores
 /// here 19 %, and a step takes 0.84x the time (30 s of training alone: 6770 and 8224
 /// steps against 5700 and 7100, alternated).
+///
+/// A sparse step skips each run of 16 entries (a cache line) whose gradient is all
+/// zero: it would leave them as they are anyway, and not reading their parameter and
+/// moments nor writing any of the four saves memory traffic. On CThead a third of the
+/// tables' lines go untouched in a step; 2500 steps of training alone took 0.84x to
+/// 0.87x the time (9.1 / 11.1 / 13.3 s against 10.5 / 13.0 / 15.9 s, alternated), with
+/// the same model bit for bit.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn adam_update_avx2<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
@@ -718,26 +725,42 @@ unsafe fn adam_update_avx2<const CLEAR: bool>(p: &mut [f32], g: &mut [f32], m: &
     let (b1, b2) = (_mm256_set1_ps(c.beta1), _mm256_set1_ps(c.beta2));
     let (one_b1, one_b2) = (_mm256_set1_ps(1.0 - c.beta1), _mm256_set1_ps(1.0 - c.beta2));
     let (eps, step, zero) = (_mm256_set1_ps(c.epsilon), _mm256_set1_ps(c.step), _mm256_setzero_ps());
-    for i in (0..vector).step_by(8) {
-        // SAFETY: i + 8 <= n for all four slices (checked above); unaligned loads and
-        // stores.
-        unsafe {
-            let (pp, gp, mp, vp) =
-                (p.as_mut_ptr().add(i), g.as_mut_ptr().add(i), m.as_mut_ptr().add(i), v.as_mut_ptr().add(i));
-            let (grad, mv, vv, pv) =
-                (_mm256_loadu_ps(gp), _mm256_loadu_ps(mp), _mm256_loadu_ps(vp), _mm256_loadu_ps(pp));
-            let new_m = _mm256_add_ps(_mm256_mul_ps(b1, mv), _mm256_mul_ps(one_b1, grad));
-            let new_v = _mm256_add_ps(_mm256_mul_ps(b2, vv), _mm256_mul_ps(_mm256_mul_ps(one_b2, grad), grad));
-            let update = _mm256_div_ps(_mm256_mul_ps(step, new_m), _mm256_add_ps(_mm256_sqrt_ps(new_v), eps));
-            let new_p = _mm256_sub_ps(pv, update);
-            let keep = if c.sparse { _mm256_cmp_ps::<_CMP_EQ_OQ>(grad, zero) } else { zero };
-            _mm256_storeu_ps(mp, _mm256_blendv_ps(new_m, mv, keep));
-            _mm256_storeu_ps(vp, _mm256_blendv_ps(new_v, vv, keep));
-            _mm256_storeu_ps(pp, _mm256_blendv_ps(new_p, pv, keep));
-            if CLEAR {
-                _mm256_storeu_ps(gp, zero);
-            }
+    let (pp, gp, mp, vp) = (p.as_mut_ptr(), g.as_mut_ptr(), m.as_mut_ptr(), v.as_mut_ptr());
+    // SAFETY (both closures' callers): i + 8 <= n for all four slices (checked above);
+    // unaligned loads and stores.
+    let untouched16 = |i: usize| unsafe {
+        let bits = _mm256_or_si256(
+            _mm256_castps_si256(_mm256_loadu_ps(gp.add(i))),
+            _mm256_castps_si256(_mm256_loadu_ps(gp.add(i + 8))),
+        );
+        _mm256_testz_si256(bits, bits) == 1
+    };
+    let update8 = |i: usize| unsafe {
+        let (gp, mp, vp, pp) = (gp.add(i), mp.add(i), vp.add(i), pp.add(i));
+        let (grad, mv, vv, pv) = (_mm256_loadu_ps(gp), _mm256_loadu_ps(mp), _mm256_loadu_ps(vp), _mm256_loadu_ps(pp));
+        let new_m = _mm256_add_ps(_mm256_mul_ps(b1, mv), _mm256_mul_ps(one_b1, grad));
+        let new_v = _mm256_add_ps(_mm256_mul_ps(b2, vv), _mm256_mul_ps(_mm256_mul_ps(one_b2, grad), grad));
+        let update = _mm256_div_ps(_mm256_mul_ps(step, new_m), _mm256_add_ps(_mm256_sqrt_ps(new_v), eps));
+        let new_p = _mm256_sub_ps(pv, update);
+        let keep = if c.sparse { _mm256_cmp_ps::<_CMP_EQ_OQ>(grad, zero) } else { zero };
+        _mm256_storeu_ps(mp, _mm256_blendv_ps(new_m, mv, keep));
+        _mm256_storeu_ps(vp, _mm256_blendv_ps(new_v, vv, keep));
+        _mm256_storeu_ps(pp, _mm256_blendv_ps(new_p, pv, keep));
+        if CLEAR {
+            _mm256_storeu_ps(gp, zero);
         }
+    };
+    let mut i = 0;
+    while i + 16 <= vector {
+        // An untouched run's gradient is already zero, so clearing it is nothing to do.
+        if !(c.sparse && untouched16(i)) {
+            update8(i);
+            update8(i + 8);
+        }
+        i += 16;
+    }
+    if i < vector {
+        update8(i);
     }
     adam_update_portable::<CLEAR>(&mut p[vector..], &mut g[vector..], &mut m[vector..], &mut v[vector..], c);
 }
@@ -1138,9 +1161,19 @@ mod tests {
     fn the_clearing_adam_step_updates_as_the_plain_one_and_leaves_untouched_entries() {
         let adam = Adam::new(0, 0.99, 1e-15);
         let c = adam.coefficients(1e-2, 3, true);
-        let grads: Vec<f32> = (0..37).map(|i| if i % 3 == 0 { 0.0 } else { (i as f32 - 18.0) * 1e-3 }).collect();
-        let start: Vec<f32> = (0..37).map(|i| i as f32 * 0.1).collect();
-        let moments: Vec<f32> = (0..37).map(|i| i as f32 * 3.7e-5).collect();
+        // Scattered zeros, a whole run of 16 (which the vector kernel skips), a run of 16
+        // with one entry touched, a negative zero, and a tail shorter than a vector.
+        const N: usize = 77;
+        let touched = |i: usize| i % 3 != 0 && !(16..32).contains(&i) && !(32..48).contains(&i) || i == 40;
+        let grads: Vec<f32> = (0..N)
+            .map(|i| match i {
+                50 => -0.0,
+                _ if touched(i) => (i as f32 - 38.0) * 1e-3,
+                _ => 0.0,
+            })
+            .collect();
+        let start: Vec<f32> = (0..N).map(|i| i as f32 * 0.1).collect();
+        let moments: Vec<f32> = (0..N).map(|i| i as f32 * 3.7e-5).collect();
         let run = |clear: bool| {
             let (mut p, mut g, mut m, mut v) = (start.clone(), grads.clone(), moments.clone(), moments.clone());
             if clear {
@@ -1160,7 +1193,7 @@ mod tests {
         assert_eq!((&plain.0, &plain.2, &plain.3), (&cleared.0, &cleared.2, &cleared.3));
         assert_eq!(plain.1, grads, "the plain step leaves the gradient");
         assert!(cleared.1.iter().all(|&g| g == 0.0), "the clearing step zeroes it");
-        for i in 0..37 {
+        for i in 0..N {
             let untouched = grads[i] == 0.0;
             assert_eq!(plain.0[i] == start[i], untouched, "entry {i}");
             assert_eq!(plain.2[i] == moments[i], untouched, "entry {i}");
