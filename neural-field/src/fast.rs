@@ -30,7 +30,13 @@ impl Default for FastConfig {
     /// precision (3.1 MB in all): against 2^15 rows in f32 (3.4 MB) the band's mean error
     /// fell 0.103 -> 0.087 voxel and the gradient error 0.199 -> 0.172 at the same step
     /// rate; half precision costs nothing measurable (features are O(1), its step is 1e-3
-    /// of that). Vertices stay on the corner: offset by half a cell (voxel centres inside
+    /// of that). At an equal 8000 steps (so whatever the machine's speed) band errors
+    /// were 0.107 / 0.412 / 1.005 with 2^15 rows, 0.090 / 0.354 / 0.902 with 2^16 and
+    /// 0.081 / 0.325 / 0.841 with 2^17 (5.7 MB, and each step about 1.5x the time); with
+    /// the coarsest cell at 5, 8, 24 or 32 mm instead of 16 the max was 22.3, 1.125,
+    /// 0.930 and 1.026. Smoothstep weights (C1 across cell faces) left the band gradient
+    /// error at 0.164 (60 s): their slope is zero at the vertices, another cell-scale
+    /// artefact. Vertices stay on the corner: offset by half a cell (voxel centres inside
     /// the finest cells rather than on their one-sided corners) CThead's band gradient
     /// error fell 0.168 -> 0.155 at the same distance error (60 s, batch 4096), but the
     /// phantom's closed-loop test field (S8) then brought the stick to 0.06 mm of
