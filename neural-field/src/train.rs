@@ -61,6 +61,10 @@ pub struct TrainSettings {
     /// the volume's interpolated central differences) times the voxel size squared, so
     /// 1 weighs a gradient error of 1 like a distance error of one voxel. 0 is plain
     /// MSE. The reference MLP always trains on plain MSE, as the source method does.
+    /// It trades the distance max for the gradient: on CThead (60 s, with the half-cell
+    /// vertex offset, [`crate::encoding::EncodingConfig::vertex_offset_cells`] 0.5) weight 1
+    /// gave band gradient error 0.132 at distance max 0.781 voxel, weight 3 0.124 at
+    /// 0.930, against 0.163 at about 0.6 with the defaults.
     pub gradient_weight: f64,
     /// Share of the samples that carry the gradient term, its weight divided by this so
     /// the expected loss is the same. A sample with the term costs several without (its
