@@ -16,6 +16,7 @@ use field_store::sdf::{scan_to_sdf, SdfSettings};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
+use neural_field::residual::{ResidualSettings, DEFAULT_RESIDUAL};
 use neural_field::sdf_volume::SOURCE_HASH_PREFIX;
 use neural_field::train::{AccuracyTarget, ModelChoice, StopReason, TrainSettings};
 use neural_field::SdfVolume;
@@ -218,6 +219,16 @@ struct TrainArgs {
     /// 60 s it lowers the largest error by about a fifth (0 turns it off).
     #[arg(long, default_value_t = TrainSettings::default().hard_fraction)]
     hard_fraction: f64,
+    /// Fast model only: blocks of 4 x 4 x 4 voxels (132 bytes each) where the trained
+    /// network's error is corrected exactly, the worst first; 0 stores the network
+    /// alone. On CThead in 60 s, 4096 blocks (0.54 MB) take the band's largest error
+    /// from 0.545 to 0.334 voxel.
+    #[arg(long, default_value_t = DEFAULT_RESIDUAL.max_blocks)]
+    residual_blocks: usize,
+    /// Fast model only: correct the blocks holding a band voxel off by more than this,
+    /// voxels.
+    #[arg(long, default_value_t = DEFAULT_RESIDUAL.threshold_voxels)]
+    residual_threshold: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Patient id recorded in the manifest.
@@ -272,6 +283,12 @@ struct BuildArgs {
     /// As for `train`.
     #[arg(long, default_value_t = TrainSettings::default().hard_fraction)]
     hard_fraction: f64,
+    /// As for `train`.
+    #[arg(long, default_value_t = DEFAULT_RESIDUAL.max_blocks)]
+    residual_blocks: usize,
+    /// As for `train`.
+    #[arg(long, default_value_t = DEFAULT_RESIDUAL.threshold_voxels)]
+    residual_threshold: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Print the published version as JSON at the end.
@@ -721,6 +738,10 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
         gradient_weight: args.gradient_weight,
         hard_fraction: args.hard_fraction,
+        residual: (args.residual_blocks > 0).then_some(ResidualSettings {
+            threshold_voxels: args.residual_threshold,
+            max_blocks: args.residual_blocks,
+        }),
         batch: if args.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
         ..Default::default()
     };
@@ -753,6 +774,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         summary.samples as f64 / 1e6,
         summary.threads
     );
+    if let (Some(fit), Some(r)) = (summary.residual, settings.residual) {
+        println!("         {}", fit.describe(r.threshold_voxels));
+    }
     let report = evaluate(&field, &volume, &EvalSettings { band_m: settings.band_m, ..Default::default() });
     print!("{}", report.table());
     let info =
@@ -791,6 +815,8 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         band_mm: args.band_mm,
         gradient_weight: args.gradient_weight,
         hard_fraction: args.hard_fraction,
+        residual_blocks: args.residual_blocks,
+        residual_threshold: args.residual_threshold,
         seed: args.seed,
         patient: args.patient.clone(),
         field: args.field.clone(),

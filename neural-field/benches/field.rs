@@ -5,7 +5,8 @@
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
 //! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
-//! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`. Diagnostics: `TF_WORST=N` (the worst
+//! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`, `TF_RESIDUAL_BLOCKS` (0: the network alone)
+//! with `TF_RESIDUAL_THRESHOLD` (voxels). Diagnostics: `TF_WORST=N` (the worst
 //! voxels, errors by distance, the model's own central differences and the blur floor),
 //! `TF_DUMP=PATH` (distance and gradient at every voxel, raw f32), `TF_QUERY_LOOP=1`
 //! (queries only, for profilers), `TF_TRAIN_ONLY=1`. The report also times the query with
@@ -19,6 +20,7 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
+use neural_field::residual::ResidualSettings;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{conservative, AnyField, DistanceField, SdfVolume};
 
@@ -148,6 +150,17 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
     for &(e, index, truth, ge, rn, d) in errors.iter().take(count) {
         let voxel = volume.voxel_of(index as usize);
         println!("  {:.3} {voxel:?} {:.2} {:.2} {ge:.3} {rn:.3}", e * 1e3, truth * 1e3, d * 1e3);
+    }
+    let voxel = volume.voxel_size();
+    for threshold in [0.2, 0.25, 0.3, 0.35, 0.4] {
+        let above: Vec<_> = errors.iter().filter(|e| e.0 / voxel > threshold).collect();
+        let blocks = |b: usize| {
+            let mut set: Vec<[usize; 3]> = above.iter().map(|e| volume.voxel_of(e.1 as usize).map(|c| c / b)).collect();
+            set.sort();
+            set.dedup();
+            set.len()
+        };
+        println!("above {threshold} voxel: {} voxels, {} blocks of 4^3, {} of 8^3", above.len(), blocks(4), blocks(8));
     }
     let mut by_gradient: Vec<f64> = errors.iter().map(|e| e.3).collect();
     by_gradient.sort_by(f64::total_cmp);
@@ -331,6 +344,12 @@ fn main() {
     if let Some(mm) = env::<f64>("TF_TISSUE_MM") {
         settings.tissue_band_m = mm * 1e-3;
     }
+    if let Some(blocks) = env::<usize>("TF_RESIDUAL_BLOCKS") {
+        settings.residual = (blocks > 0).then(|| ResidualSettings {
+            threshold_voxels: env("TF_RESIDUAL_THRESHOLD").unwrap_or(0.25),
+            max_blocks: blocks,
+        });
+    }
     if let Some(f) = env("TF_BAND_FRACTION") {
         settings.band_fraction = f;
     }
@@ -355,6 +374,9 @@ fn main() {
         "fast model stopped: {:?} after {:.1} s, {} steps, {} samples",
         summary.stop, summary.seconds, summary.steps, summary.samples
     );
+    if let (Some(fit), Some(r)) = (summary.residual, settings.residual) {
+        println!("{}", fit.describe(r.threshold_voxels));
+    }
     if std::env::var_os("TF_TRAIN_ONLY").is_some() {
         return;
     }

@@ -11,6 +11,12 @@
 //!   `u` lies at `u * span + vertex_offset_cells` in a level's vertex grid), and
 //!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for the head's linear
 //!   layers `n = 0, 1, ..` (ReLU between them). The input is `(p - min) / (max - min)`.
+//!   A fitted residual (see [`crate::residual`]) adds `residual.blocks` `[n]` `U32`, the
+//!   stored blocks' linear indices `bx + nbx (by + nby bz)` ascending, over blocks of
+//!   4 x 4 x 4 voxels of a grid of `residual_nx x residual_ny x residual_nz` voxels
+//!   whose first and last centres lie on the bounds, and `residual.values`
+//!   `[n, 4, 4, 4]` `F16`, metres, indexed `[block, z, y, x]`; the manifest then has
+//!   `residual_blocks` and the three sizes. A model without them is the network alone.
 //! - mlp: `mlp.{n}.weight`, `mlp.{n}.bias`; the input is `2 (p - min) / (max - min) - 1`.
 //! - grid: `grid.distance` `[nz, ny, nx]`, metres.
 //!
@@ -28,6 +34,7 @@ use crate::encoding::EncodingConfig;
 use crate::fast::{FastConfig, FastField};
 use crate::mlp::Mlp;
 use crate::reference::{MlpConfig, MlpField};
+use crate::residual::{SparseResidual, BLOCK_EDGE};
 use crate::{Bounds, DistanceField, GridField, QueryError, SdfVolume};
 
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
@@ -75,6 +82,12 @@ impl AnyField {
                 p.insert("hidden_width".into(), f.config.hidden_width as f64);
                 p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
                 p.insert("output_scale_m".into(), f.config.output_scale_m);
+                if let Some(r) = f.residual.as_ref().filter(|r| !r.blocks().is_empty()) {
+                    p.insert("residual_blocks".into(), r.blocks().len() as f64);
+                    for (a, name) in ["residual_nx", "residual_ny", "residual_nz"].into_iter().enumerate() {
+                        p.insert(name.into(), r.dims()[a] as f64);
+                    }
+                }
             }
             AnyField::Mlp(f) => {
                 p.insert("hidden_width".into(), f.config.hidden_width as f64);
@@ -90,14 +103,22 @@ impl AnyField {
         ModelSpec { kind: self.kind(), hyper_parameters: p }
     }
 
-    /// Every tensor: name, shape, values and the type it is stored as.
-    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32], Dtype)> {
-        fn mlp_tensors<'a>(out: &mut Vec<(String, Vec<usize>, &'a [f32], Dtype)>, prefix: &str, mlp: &'a Mlp) {
+    /// Every tensor: name, shape and values, with the type they are stored as.
+    fn tensors(&self) -> Vec<(String, Vec<usize>, Values<'_>)> {
+        fn mlp_tensors<'a>(out: &mut Vec<(String, Vec<usize>, Values<'a>)>, prefix: &str, mlp: &'a Mlp) {
             for l in 0..mlp.layers() {
                 let (w, b) = mlp.offsets(l);
                 let (n_in, n_out) = (mlp.sizes[l], mlp.sizes[l + 1]);
-                out.push((format!("{prefix}.{l}.weight"), vec![n_out, n_in], &mlp.params[w..b], Dtype::F32));
-                out.push((format!("{prefix}.{l}.bias"), vec![n_out], &mlp.params[b..b + n_out], Dtype::F32));
+                out.push((
+                    format!("{prefix}.{l}.weight"),
+                    vec![n_out, n_in],
+                    Values::Float(&mlp.params[w..b], Dtype::F32),
+                ));
+                out.push((
+                    format!("{prefix}.{l}.bias"),
+                    vec![n_out],
+                    Values::Float(&mlp.params[b..b + n_out], Dtype::F32),
+                ));
             }
         }
         let mut out = Vec::new();
@@ -109,19 +130,56 @@ impl AnyField {
                     out.push((
                         format!("encoding.level{l}"),
                         vec![level.entries as usize, per],
-                        f.encoding.level_params(l),
-                        dtype,
+                        Values::Float(f.encoding.level_params(l), dtype),
                     ));
                 }
                 mlp_tensors(&mut out, "head", &f.head);
+                if let Some(r) = f.residual.as_ref().filter(|r| !r.blocks().is_empty()) {
+                    let n = r.blocks().len();
+                    out.push(("residual.blocks".into(), vec![n], Values::Index(r.blocks())));
+                    let edge = BLOCK_EDGE;
+                    out.push((
+                        "residual.values".into(),
+                        vec![n, edge, edge, edge],
+                        Values::Float(r.values(), Dtype::F16),
+                    ));
+                }
             }
             AnyField::Mlp(f) => mlp_tensors(&mut out, "mlp", &f.mlp),
             AnyField::Grid(f) => {
                 let [nx, ny, nz] = f.volume.dims;
-                out.push(("grid.distance".into(), vec![nz, ny, nx], &f.volume.data[..], Dtype::F32));
+                out.push(("grid.distance".into(), vec![nz, ny, nx], Values::Float(&f.volume.data[..], Dtype::F32)));
             }
         }
         out
+    }
+}
+
+/// A tensor's values in memory, and how they are stored.
+enum Values<'a> {
+    /// Stored as F32, or rounded to F16.
+    Float(&'a [f32], Dtype),
+    /// Stored as U32.
+    Index(&'a [u32]),
+}
+
+impl Values<'_> {
+    fn dtype(&self) -> Dtype {
+        match self {
+            Values::Float(_, dtype) => *dtype,
+            Values::Index(_) => Dtype::U32,
+        }
+    }
+
+    /// Little-endian bytes, as safetensors stores them.
+    fn to_le_bytes(&self) -> Vec<u8> {
+        match self {
+            Values::Float(data, Dtype::F16) => {
+                data.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect()
+            }
+            Values::Float(data, _) => data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            Values::Index(data) => data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
     }
 }
 
@@ -186,21 +244,12 @@ pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<Fiel
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let weights_path = dir.join(WEIGHTS_FILE);
     let tensors = field.tensors();
-    // Half-precision tensors are converted into buffers of their own; f32 ones are
-    // written from the model's memory.
-    let halves: Vec<Vec<u8>> = tensors
-        .iter()
-        .map(|(_, _, data, dtype)| match dtype {
-            Dtype::F16 => data.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect(),
-            _ => Vec::new(),
-        })
-        .collect();
+    let payloads: Vec<Vec<u8>> = tensors.iter().map(|(_, _, values)| values.to_le_bytes()).collect();
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
-        .zip(&halves)
-        .map(|((name, shape, data, dtype), half_bytes)| {
-            let bytes = if *dtype == Dtype::F16 { &half_bytes[..] } else { bytemuck_f32(data) };
-            let view = TensorView::new(*dtype, shape.clone(), bytes).expect("shape matches data");
+        .zip(&payloads)
+        .map(|((name, shape, values), bytes)| {
+            let view = TensorView::new(values.dtype(), shape.clone(), bytes).expect("shape matches data");
             (name.clone(), view)
         })
         .collect();
@@ -350,6 +399,25 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                 field.encoding.params[level.offset..level.offset + values.len()].copy_from_slice(&values);
             }
             read_mlp("head", &mut field.head)?;
+            // Absent or 0: the network alone.
+            let n = if params.contains_key("residual_blocks") { count("residual_blocks")? } else { 0 };
+            if n > 0 {
+                let dims = [count("residual_nx")?, count("residual_ny")?, count("residual_nz")?];
+                let blocks =
+                    tensors.tensor("residual.blocks").map_err(|_| "tensor `residual.blocks` is missing".to_string())?;
+                if blocks.dtype() != Dtype::U32 || blocks.shape() != [n] {
+                    return Err(format!(
+                        "tensor `residual.blocks` is {:?} {:?}, expected U32 [{n}]",
+                        blocks.dtype(),
+                        blocks.shape()
+                    ));
+                }
+                let blocks: Vec<u32> =
+                    blocks.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+                let edge = BLOCK_EDGE;
+                let values = tensor_as("residual.values", &[n, edge, edge, edge], Dtype::F16)?;
+                field.residual = Some(Box::new(SparseResidual::new(dims, bounds, blocks, values)?));
+            }
             Ok(AnyField::Fast(field))
         }
         ModelKind::Mlp => {
@@ -386,13 +454,6 @@ fn table_dtype(bits: u32) -> Dtype {
     } else {
         Dtype::F32
     }
-}
-
-fn bytemuck_f32(data: &[f32]) -> &[u8] {
-    // SAFETY: f32 has no padding and every bit pattern is a valid u8; the slice covers
-    // exactly the same memory. safetensors stores little-endian, as every target we
-    // build for is.
-    unsafe { std::slice::from_raw_parts(data.as_ptr().cast::<u8>(), std::mem::size_of_val(data)) }
 }
 
 #[cfg(test)]
@@ -449,6 +510,35 @@ mod tests {
             let p = [0.001, -0.002, 0.0015];
             assert_eq!(loaded.eval_inside(p), field.eval_inside(p), "{:?}", field.kind());
         }
+    }
+
+    #[test]
+    fn a_fast_model_with_a_residual_round_trips_and_a_wrong_block_count_names_the_tensor() {
+        let AnyField::Fast(mut f) = fast_field() else { unreachable!() };
+        let volume = sphere(10, 0.002, 0.006);
+        let settings = crate::residual::ResidualSettings { threshold_voxels: 0.1, max_blocks: 100 };
+        let network = f.clone();
+        let band = volume.band_voxels(0.004);
+        let (residual, fit) = crate::residual::fit(&volume, &band, &settings, |p| network.eval_inside(p).0).unwrap();
+        assert!(fit.blocks_stored > 0, "the untrained network is off everywhere: {fit:?}");
+        f.residual = Some(Box::new(residual));
+        let field = AnyField::Fast(f);
+        let dir = tempfile::tempdir().unwrap();
+        let written = save_model(dir.path(), &field, &info()).unwrap();
+        assert_eq!(written.model.hyper_parameters["residual_blocks"], fit.blocks_stored as f64);
+        let (loaded, _) = load_model(dir.path()).unwrap();
+        // A band voxel of the sphere, now answered exactly (to half precision) by both.
+        let [i, j, k] = volume.voxel_of(band[band.len() / 2] as usize);
+        let p = volume.position([i as f64, j as f64, k as f64]);
+        assert_eq!(loaded.eval_inside(p), field.eval_inside(p));
+        assert!((field.eval_inside(p).0 - volume.get(i, j, k) as f64).abs() < 1e-6);
+        assert_eq!(loaded.parameter_bytes(), field.parameter_bytes());
+
+        let mut manifest = written;
+        manifest.model.hyper_parameters.insert("residual_blocks".into(), fit.blocks_stored as f64 + 1.0);
+        let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE)).unwrap();
+        let err = field_from_weights(&manifest, &bytes).unwrap_err();
+        assert!(err.contains("residual.blocks"), "{err}");
     }
 
     #[test]

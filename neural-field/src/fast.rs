@@ -5,6 +5,7 @@
 
 use crate::encoding::{Encoding, EncodingConfig, MAX_FEATURES};
 use crate::mlp::Mlp;
+use crate::residual::SparseResidual;
 use crate::{check_batch, conservative, Bounds, DistanceField, QueryError};
 
 /// Shape of the fast model.
@@ -92,6 +93,9 @@ pub struct FastField {
     pub bounds: Bounds,
     pub encoding: Encoding,
     pub head: Mlp,
+    /// Corrections where the network is furthest off, added to its answer; `None` for a
+    /// network alone (and for models saved before residuals existed).
+    pub residual: Option<Box<SparseResidual>>,
 }
 
 impl FastField {
@@ -99,13 +103,14 @@ impl FastField {
     pub fn new(config: FastConfig, bounds: Bounds) -> Self {
         let encoding = Encoding::new(config.encoding, bounds.extent());
         let head = Mlp::new(config.encoding.features(), config.hidden_width, config.hidden_layers);
-        Self { config, bounds, encoding, head }
+        Self { config, bounds, encoding, head, residual: None }
     }
 
-    /// Bytes of model parameters (f32 feature tables and head).
+    /// Bytes of model parameters as stored: feature tables, head and residual.
     pub fn parameter_bytes(&self) -> usize {
         self.encoding.params.len() * self.config.encoding.table_bits as usize / 8
             + self.head.params.len() * std::mem::size_of::<f32>()
+            + self.residual.as_ref().map_or(0, |r| r.stored_bytes())
     }
 }
 
@@ -226,7 +231,11 @@ impl FastField {
         let du = du32.map(f64::from);
         let scale = self.config.output_scale_m;
         let extent = self.bounds.extent();
-        (y as f64 * scale, [0, 1, 2].map(|a| du[a] * scale / extent[a]))
+        let (mut d, mut g) = (y as f64 * scale, [0, 1, 2].map(|a| du[a] * scale / extent[a]));
+        if let Some(residual) = &self.residual {
+            residual.add_to(p, &mut d, &mut g);
+        }
+        (d, g)
     }
 }
 
@@ -293,6 +302,11 @@ mod tests {
             *p *= 3e3;
         }
         field.head.initialise(&mut rng);
+        // A residual on a 5 mm grid, in every other block (the rest answer the network alone).
+        let dims = [21, 21, 15];
+        let blocks: Vec<u32> = (0..6 * 6 * 4).step_by(2).collect();
+        let values = (0..blocks.len() * crate::residual::BLOCK_VOXELS).map(|i| ((i % 7) as f32 - 3.0) * 1e-4).collect();
+        field.residual = Some(Box::new(SparseResidual::new(dims, bounds, blocks, values).unwrap()));
         let mut points: Vec<[f64; 3]> =
             (0..30).map(|i| [0.003 * i as f64 - 0.04, 0.011 - 0.002 * i as f64, 0.0017 * i as f64 - 0.02]).collect();
         points.push([0.0, 0.0, bounds.min[2] - 0.01]);

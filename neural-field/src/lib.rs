@@ -1,5 +1,6 @@
 //! Distance fields of the patient's airway behind one query interface: the fast
-//! multiresolution model (default), the source method's coordinate MLP (reference) and
+//! multiresolution model (default; a network plus a sparse residual where the network
+//! is furthest off), the source method's coordinate MLP (reference) and
 //! plain interpolation of the distance volume (reference); their training, evaluation
 //! and artifacts.
 //!
@@ -16,6 +17,7 @@ pub mod fast;
 pub mod grid;
 pub mod mlp;
 pub mod reference;
+pub mod residual;
 pub mod sdf_volume;
 pub mod train;
 

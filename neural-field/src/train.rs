@@ -17,6 +17,7 @@ use crate::encoding::MAX_FEATURES;
 use crate::fast::{FastConfig, FastField};
 use crate::mlp::BatchScratch;
 use crate::reference::{MlpConfig, MlpField};
+use crate::residual::{ResidualFit, ResidualSettings, DEFAULT_RESIDUAL};
 use crate::{AnyField, DistanceField, GridField, SdfVolume};
 
 /// Which model to fit.
@@ -95,6 +96,10 @@ pub struct TrainSettings {
     /// shrinks: the demo's 300 steps on the small head phantom end at 0.135 / 0.523 /
     /// 1.553 voxel (gradient 0.283) against 0.124 / 0.481 / 1.362 (0.257) with 0.1.
     pub final_learning_rate_fraction: f64,
+    /// The fast model's sparse residual ([`crate::residual`]), fitted when the network's
+    /// training ends and within the same budget (the network stops early by the fit's
+    /// estimated time); `None` stores the network alone.
+    pub residual: Option<ResidualSettings>,
     /// Wall-clock training time at most.
     pub budget: Duration,
     /// Optimiser steps at most (tests use this to be independent of machine speed).
@@ -125,6 +130,7 @@ impl Default for TrainSettings {
             batch: 1 << 12,
             learning_rate: None,
             final_learning_rate_fraction: 0.03,
+            residual: Some(DEFAULT_RESIDUAL),
             budget: Duration::from_secs(60),
             max_steps: None,
             target: Some(AccuracyTarget::default()),
@@ -166,6 +172,14 @@ impl TrainSettings {
         if let Some(lr) = self.learning_rate {
             if !positive(lr) || lr > 1.0 {
                 return Err(format!("learning rate must be in (0, 1], got {lr}"));
+            }
+        }
+        if let Some(r) = self.residual {
+            if !positive(r.threshold_voxels) || r.max_blocks > 1 << 24 {
+                return Err(format!(
+                    "the residual needs a positive threshold and at most 2^24 blocks, got {} voxel and {}",
+                    r.threshold_voxels, r.max_blocks
+                ));
             }
         }
         if self.budget.is_zero() {
@@ -225,8 +239,11 @@ pub struct TrainSummary {
     pub samples: u64,
     pub seconds: f64,
     pub stop: StopReason,
+    /// On the validation voxels, at the end (with the residual, where one was fitted).
     pub validation: QuickAccuracy,
     pub threads: usize,
+    /// The fast model's residual, where one was fitted.
+    pub residual: Option<ResidualFit>,
 }
 
 /// Errors before training starts.
@@ -835,6 +852,7 @@ pub fn train(
                 stop: StopReason::NothingToTrain,
                 validation,
                 threads,
+                residual: None,
             };
             Ok((AnyField::Grid(field), summary))
         }
@@ -851,10 +869,41 @@ pub fn train(
             field.head.initialise(&mut rng);
             let scale = config.output_scale_m;
             let lr = settings.learning_rate.unwrap_or(1e-2);
-            let summary =
-                run(&mut field, volume, settings, scale, lr, (0.99, 1e-15), true, threads, &mut rng, &mut progress)?;
+            let band = volume.band_voxels(settings.band_m);
+            let validation = validation_voxels(&band, settings, &mut rng)?;
+            let start = Instant::now();
+            // The fit evaluates the network on every band voxel: its time comes out of the
+            // budget (at most half of it, however large the band).
+            let reserve =
+                settings.residual.map_or(Duration::ZERO, |_| residual_fit_time(&field, volume, &band, threads));
+            let network_settings =
+                TrainSettings { budget: settings.budget - reserve.min(settings.budget / 2), ..settings.clone() };
+            let mut summary = run(
+                &mut field,
+                volume,
+                &network_settings,
+                (band.clone(), &validation),
+                scale,
+                lr,
+                (0.99, 1e-15),
+                true,
+                threads,
+                &mut progress,
+            )?;
             // The stored model is the one evaluated from here on.
             field.encoding.round_to_table_precision();
+            if let Some(residual_settings) = &settings.residual {
+                let network = &field;
+                let (residual, fit) =
+                    crate::residual::fit(volume, &band, residual_settings, |p| network.eval_inside(p).0)
+                        .map_err(TrainError::Model)?;
+                if !residual.blocks().is_empty() {
+                    field.residual = Some(Box::new(residual));
+                    summary.validation = validate_on(&field, volume, &validation);
+                }
+                summary.residual = Some(fit);
+                summary.seconds = start.elapsed().as_secs_f64();
+            }
             Ok((AnyField::Fast(field), summary))
         }
         ModelChoice::Mlp(config) => {
@@ -863,11 +912,37 @@ pub fn train(
             field.mlp.initialise(&mut rng);
             let scale = config.output_scale_m;
             let lr = settings.learning_rate.unwrap_or(1e-3);
-            let summary =
-                run(&mut field, volume, settings, scale, lr, (0.999, 1e-8), false, threads, &mut rng, &mut progress)?;
+            let band = volume.band_voxels(settings.band_m);
+            let validation = validation_voxels(&band, settings, &mut rng)?;
+            let summary = run(
+                &mut field,
+                volume,
+                settings,
+                (band, &validation),
+                scale,
+                lr,
+                (0.999, 1e-8),
+                false,
+                threads,
+                &mut progress,
+            )?;
             Ok((AnyField::Mlp(field), summary))
         }
     }
+}
+
+/// How long fitting the residual of `field` on `band` will take with `threads`
+/// workers, from timing the network on a spread of the band's voxels, with a margin.
+fn residual_fit_time(field: &FastField, volume: &SdfVolume, band: &[u32], threads: usize) -> Duration {
+    let probe: Vec<u32> = band.iter().step_by(band.len().div_ceil(4096).max(1)).copied().collect();
+    let start = Instant::now();
+    for &index in &probe {
+        let [i, j, k] = volume.voxel_of(index as usize);
+        std::hint::black_box(field.eval_inside(volume.position([i as f64, j as f64, k as f64])));
+    }
+    let per_voxel = start.elapsed().as_secs_f64() / probe.len().max(1) as f64;
+    // The blocks' own voxels, at most a few per cent of the band, are in the margin.
+    Duration::from_secs_f64(1.3 * per_voxel * band.len() as f64 / threads.max(1) as f64)
 }
 
 /// The validation voxels drawn from `band` (the band voxels of `settings.band_m`).
@@ -909,17 +984,14 @@ fn run<L: Learner>(
     field: &mut L,
     volume: &SdfVolume,
     settings: &TrainSettings,
+    (band, validation): (Vec<u32>, &[u32]),
     output_scale: f64,
     lr0: f64,
     (beta2, epsilon): (f32, f32),
     decay: bool,
     threads: usize,
-    rng: &mut ChaCha8Rng,
     progress: &mut impl FnMut(&Progress),
 ) -> Result<TrainSummary, TrainError> {
-    // The band is found once: for validation and for the hard-voxel pool.
-    let band = volume.band_voxels(settings.band_m);
-    let validation = validation_voxels(&band, settings, rng)?;
     let extent = volume.bounds().extent();
     let gradient = (L::HAS_GRADIENT_TERM && settings.gradient_weight > 0.0).then(|| GradientTerm {
         weight: (settings.gradient_weight / settings.gradient_fraction) as f32,
@@ -1030,7 +1102,7 @@ fn run<L: Learner>(
         let now = Instant::now();
         let over = now.duration_since(start) >= settings.budget || settings.max_steps.is_some_and(|m| step >= m);
         if now.duration_since(last_report) >= report_every || over {
-            accuracy = validate_on(&*field, volume, &validation);
+            accuracy = validate_on(&*field, volume, validation);
             last_report = Instant::now();
             // Validation of a slow model (the reference MLP) may take seconds: keep it
             // under a tenth of the training time.
@@ -1061,6 +1133,7 @@ fn run<L: Learner>(
         stop,
         validation: accuracy,
         threads,
+        residual: None,
     })
 }
 

@@ -10,6 +10,7 @@ use neural_field::encoding::EncodingConfig;
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
+use neural_field::residual::ResidualSettings;
 use neural_field::train::{train, ModelChoice, StopReason, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
 
@@ -98,8 +99,10 @@ fn outside_its_bounds_a_trained_model_answers_tissue() {
 fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
     let volume = phantom_sdf();
     let settings = EvalSettings { off_grid_points: 1000, ..Default::default() };
-    let plain = train(&volume, &ModelChoice::Fast(small_fast()), &steps(300), |_| {}).unwrap().0;
-    let with_term = TrainSettings { gradient_weight: 1.0, ..steps(300) };
+    // The networks alone: the residual would correct both where they are worst.
+    let network = TrainSettings { residual: None, ..steps(300) };
+    let plain = train(&volume, &ModelChoice::Fast(small_fast()), &network, |_| {}).unwrap().0;
+    let with_term = TrainSettings { gradient_weight: 1.0, ..network };
     assert_eq!(with_term.gradient_fraction, 0.25);
     let guided = train(&volume, &ModelChoice::Fast(small_fast()), &with_term, |_| {}).unwrap().0;
     let (a, b) = (evaluate(&plain, &volume, &settings).on_voxels, evaluate(&guided, &volume, &settings).on_voxels);
@@ -110,4 +113,26 @@ fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
         b.gradient_mean,
         a.gradient_mean
     );
+}
+
+#[test]
+fn the_residual_brings_every_band_voxel_within_its_threshold_for_132_bytes_a_block() {
+    let volume = phantom_sdf();
+    let alone = TrainSettings { residual: None, ..steps(300) };
+    let threshold_voxels = 0.15;
+    let refined =
+        TrainSettings { residual: Some(ResidualSettings { threshold_voxels, max_blocks: 100_000 }), ..steps(300) };
+    let (network, _) = train(&volume, &ModelChoice::Fast(small_fast()), &alone, |_| {}).unwrap();
+    let (field, summary) = train(&volume, &ModelChoice::Fast(small_fast()), &refined, |_| {}).unwrap();
+    let fit = summary.residual.expect("a residual was fitted");
+    let settings = EvalSettings { off_grid_points: 20_000, ..Default::default() };
+    let (before, after) = (evaluate(&network, &volume, &settings), evaluate(&field, &volume, &settings));
+    println!("network alone\n{}with the residual ({fit:?})\n{}", before.table(), after.table());
+    assert!(before.on_voxels.distance_max_voxels > 2.0 * threshold_voxels, "{}", before.table());
+    assert!((fit.network_max_voxels - before.on_voxels.distance_max_voxels).abs() < 1e-6);
+    assert_eq!(fit.blocks_stored, fit.blocks_over, "no cap was reached");
+    assert!(after.on_voxels.distance_max_voxels <= threshold_voxels + 1e-3, "{}", after.table());
+    assert!(after.off_grid.distance_max_voxels < before.off_grid.distance_max_voxels, "{}", after.table());
+    assert!(after.off_grid.distance_mean_voxels < before.off_grid.distance_mean_voxels, "{}", after.table());
+    assert_eq!(field.parameter_bytes() - network.parameter_bytes(), 132 * fit.blocks_stored);
 }

@@ -151,8 +151,10 @@ pub fn wait_state(
 
 /// The phantom's fast field, learned once per test process (400 steps, so it does not
 /// depend on the machine's speed), the exact distance it is judged against, and epsilon:
-/// its largest distance error in the band plus 1 mm for one period of linearisation and
-/// tremor (as in the S8 closed-loop test).
+/// its largest distance error in the band, on the voxels or off the grid (its residual
+/// corrects the voxels exactly where the network is worst, so there the off-grid points
+/// bound it), plus 1 mm for one period of linearisation and tremor (as in the S8
+/// closed-loop test).
 pub struct LearnedPhantom {
     pub field: AnyField,
     pub truth: GridField,
@@ -178,7 +180,13 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         let config = FastConfig::for_voxel_size(volume.voxel_size());
         let (field, _) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {}).unwrap();
         let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 10_000, ..Default::default() });
-        LearnedPhantom { field, truth: GridField::new(volume), epsilon_m: report.on_voxels.distance_max_m + 0.001 }
+        let largest = report.on_voxels.distance_max_m.max(report.off_grid.distance_max_m);
+        eprintln!(
+            "learned phantom field: band max {:.3} mm on the voxels, {:.3} mm off the grid",
+            report.on_voxels.distance_max_m * 1e3,
+            report.off_grid.distance_max_m * 1e3
+        );
+        LearnedPhantom { field, truth: GridField::new(volume), epsilon_m: largest + 0.001 }
     })
 }
 
