@@ -18,9 +18,9 @@ use std::time::{Duration, Instant};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use neural_field::eval::{evaluate, EvalSettings};
-use neural_field::fast::FastConfig;
+use neural_field::fast::{FastConfig, FastField};
 use neural_field::reference::MlpConfig;
-use neural_field::residual::ResidualSettings;
+use neural_field::residual::{ResidualSettings, BLOCK_EDGE};
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{conservative, AnyField, DistanceField, SdfVolume};
 
@@ -75,6 +75,36 @@ fn stick_points(volume: &SdfVolume) -> Vec<[f64; 3]> {
     let centre = volume.voxel_of(band[band.len() / 2] as usize);
     let c = volume.position(centre.map(|v| v as f64));
     (0..32).map(|i| [c[0], c[1], c[2] + (i as f64 / 31.0 - 0.5) * 0.1]).collect()
+}
+
+/// What the residual adds to a query: how many of the benchmark's stick points it
+/// changes, and the 32-point query's median inside stored blocks with and without it,
+/// measured in alternation so the machine's drift falls on both.
+fn residual_query_cost(field: &AnyField, volume: &SdfVolume) {
+    let AnyField::Fast(with) = field else { return };
+    let Some(residual) = &with.residual else { return };
+    let alone = AnyField::Fast(FastField { residual: None, ..with.clone() });
+    let changed = stick_points(volume).iter().filter(|p| field.eval_inside(**p) != alone.eval_inside(**p)).count();
+    let blocks = residual.blocks();
+    let block_dims = volume.dims.map(|n| n.div_ceil(BLOCK_EDGE));
+    let inside: Vec<[f64; 3]> = (0..32)
+        .map(|n| {
+            let b = blocks[n * blocks.len() / 32] as usize;
+            let corner = [b % block_dims[0], (b / block_dims[0]) % block_dims[1], b / (block_dims[0] * block_dims[1])];
+            volume.position([0, 1, 2].map(|a| (corner[a] * BLOCK_EDGE) as f64 + [1.3, 1.6, 1.2][a]))
+        })
+        .collect();
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for _ in 0..5 {
+        a.push(query_latency(field, &inside, 4000).0);
+        b.push(query_latency(&alone, &inside, 4000).0);
+    }
+    a.sort_by(f64::total_cmp);
+    b.sort_by(f64::total_cmp);
+    println!(
+        "residual: changes {changed} of the 32 stick points; 32 points inside stored blocks: median {:.2} us with it, {:.2} us without",
+        a[2], b[2]
+    );
 }
 
 fn query_latency(field: &AnyField, points: &[[f64; 3]], repeats: usize) -> (f64, f64) {
@@ -376,6 +406,9 @@ fn main() {
     );
     if let (Some(fit), Some(r)) = (summary.residual, settings.residual) {
         println!("{}", fit.describe(r.threshold_voxels));
+        if !skip_fast {
+            residual_query_cost(&fast, &volume);
+        }
     }
     if std::env::var_os("TF_TRAIN_ONLY").is_some() {
         return;

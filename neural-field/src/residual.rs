@@ -63,6 +63,11 @@ impl SparseResidual {
                 ct_volume::nifti_io::MAX_AXIS
             ));
         }
+        let voxels: u64 = dims.iter().map(|&n| n as u64).product();
+        if voxels > 1 << 31 {
+            // Block indices are u32, and the bit sets a loaded model allocates stay under 8 MB.
+            return Err(format!("residual grid {dims:?} holds {voxels} voxels, more than 2^31"));
+        }
         let extent = bounds.extent();
         if extent.iter().any(|e| !(e.is_finite() && *e > 0.0)) {
             return Err(format!("residual bounds must have a positive extent, got {extent:?} m"));
@@ -151,13 +156,19 @@ impl SparseResidual {
     fn voxel(&self, i: usize, j: usize, k: usize) -> f32 {
         let [bx, by, _] = self.block_dims;
         let b = i / BLOCK_EDGE + bx * (j / BLOCK_EDGE + by * (k / BLOCK_EDGE));
-        if !Self::is_set(&self.stored, b) {
-            return 0.0;
-        }
-        let below = (self.stored[b / 64] & ((1u64 << (b % 64)) - 1)).count_ones();
-        let slot = (self.rank[b / 64] + below) as usize;
+        let Some(slot) = self.slot(b) else { return 0.0 };
         let local = i % BLOCK_EDGE + BLOCK_EDGE * (j % BLOCK_EDGE + BLOCK_EDGE * (k % BLOCK_EDGE));
         self.values[slot * BLOCK_VOXELS + local]
+    }
+
+    /// Where block `b`'s values start, in blocks, if it is stored.
+    #[inline]
+    fn slot(&self, b: usize) -> Option<usize> {
+        if !Self::is_set(&self.stored, b) {
+            return None;
+        }
+        let below = (self.stored[b / 64] & ((1u64 << (b % 64)) - 1)).count_ones();
+        Some((self.rank[b / 64] + below) as usize)
     }
 
     /// Adds the residual and its gradient at `p` (metres, inside the bounds) to `d`, `g`.
@@ -179,8 +190,19 @@ impl SparseResidual {
             return;
         }
         let mut c = [0f64; 8];
-        for (n, v) in c.iter_mut().enumerate() {
-            *v = self.voxel(base[0] + (n & 1), base[1] + ((n >> 1) & 1), base[2] + (n >> 2)) as f64;
+        if base.iter().all(|&v| v % BLOCK_EDGE != BLOCK_EDGE - 1) {
+            // All eight corners in the lower corner's block (27 of 64 cells): one lookup.
+            let Some(slot) = self.slot(b) else { return };
+            let local =
+                base[0] % BLOCK_EDGE + BLOCK_EDGE * (base[1] % BLOCK_EDGE + BLOCK_EDGE * (base[2] % BLOCK_EDGE));
+            let values = &self.values[slot * BLOCK_VOXELS + local..];
+            for (n, v) in c.iter_mut().enumerate() {
+                *v = values[(n & 1) + BLOCK_EDGE * ((n >> 1) & 1) + BLOCK_EDGE * BLOCK_EDGE * (n >> 2)] as f64;
+            }
+        } else {
+            for (n, v) in c.iter_mut().enumerate() {
+                *v = self.voxel(base[0] + (n & 1), base[1] + ((n >> 1) & 1), base[2] + (n >> 2)) as f64;
+            }
         }
         let [tx, ty, tz] = t;
         let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
@@ -461,5 +483,7 @@ mod tests {
         assert!(e.contains("not finite"), "{e}");
         let e = SparseResidual::new([1, 13, 7], bounds(), vec![], vec![]).unwrap_err();
         assert!(e.contains("voxels per axis"), "{e}");
+        let e = SparseResidual::new([2048, 2048, 1024], bounds(), vec![], vec![]).unwrap_err();
+        assert!(e.contains("more than 2^31"), "{e}");
     }
 }

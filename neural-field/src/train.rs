@@ -932,17 +932,24 @@ pub fn train(
 }
 
 /// How long fitting the residual of `field` on `band` will take with `threads`
-/// workers, from timing the network on a spread of the band's voxels, with a margin.
+/// workers: the network timed on a run of the band's voxels in the fit's order (the
+/// second pass, as the fit's tables are warm), with a margin for the blocks' own voxels
+/// (at most a few per cent of the band). The large phantom's 19.7 M band voxels
+/// reserved 9.5 s too many when timed on a cold spread of the band.
 fn residual_fit_time(field: &FastField, volume: &SdfVolume, band: &[u32], threads: usize) -> Duration {
-    let probe: Vec<u32> = band.iter().step_by(band.len().div_ceil(4096).max(1)).copied().collect();
-    let start = Instant::now();
-    for &index in &probe {
-        let [i, j, k] = volume.voxel_of(index as usize);
-        std::hint::black_box(field.eval_inside(volume.position([i as f64, j as f64, k as f64])));
-    }
-    let per_voxel = start.elapsed().as_secs_f64() / probe.len().max(1) as f64;
-    // The blocks' own voxels, at most a few per cent of the band, are in the margin.
-    Duration::from_secs_f64(1.3 * per_voxel * band.len() as f64 / threads.max(1) as f64)
+    let mid = band.len() / 2;
+    let probe = &band[mid.saturating_sub(2048)..(mid + 2048).min(band.len())];
+    let time = || {
+        let start = Instant::now();
+        for &index in probe {
+            let [i, j, k] = volume.voxel_of(index as usize);
+            std::hint::black_box(field.eval_inside(volume.position([i as f64, j as f64, k as f64])));
+        }
+        start.elapsed().as_secs_f64()
+    };
+    time();
+    let per_voxel = time() / probe.len().max(1) as f64;
+    Duration::from_secs_f64(1.1 * per_voxel * band.len() as f64 / threads.max(1) as f64)
 }
 
 /// The validation voxels drawn from `band` (the band voxels of `settings.band_m`).
