@@ -3,8 +3,9 @@
 //! enters tissue; guided by a fast field learned from the scan, no sample point comes
 //! closer than `d_safe - epsilon` to tissue, measured against the exact distance volume.
 //! Epsilon is the learned field's largest distance error in the band, on the voxels or
-//! off the grid (the residual makes the voxels exact where the network is worst),
-//! measured here, plus 1 mm for linearisation over one control period and for tremor.
+//! at a million off-grid points (the residual makes the voxels exact where the network
+//! is worst, so its largest errors lie between them), measured here, plus 1 mm for
+//! linearisation over one control period and for tremor.
 
 use std::time::Duration;
 
@@ -36,7 +37,7 @@ fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_
     };
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (field, _) = train(&volume, &ModelChoice::Fast(config), &steps, |_| {}).unwrap();
-    let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 10_000, ..Default::default() });
+    let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 1_000_000, ..Default::default() });
     let epsilon = report.on_voxels.distance_max_m.max(report.off_grid.distance_max_m) + 0.001;
 
     // The pivot enters along -y through the mouth; the 4 cm stick ahead of it.

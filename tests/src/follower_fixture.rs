@@ -149,7 +149,7 @@ pub fn wait_state(
     panic!("no state where {what} within 10 s; last {last:?}");
 }
 
-/// The phantom's fast field, learned once per test process (400 steps, so it does not
+/// The phantom's fast field, learned once per test process (800 steps, so it does not
 /// depend on the machine's speed), the exact distance it is judged against, and epsilon:
 /// its largest distance error in the band, on the voxels or off the grid (its residual
 /// corrects the voxels exactly where the network is worst, so there the off-grid points
@@ -179,7 +179,10 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         };
         let config = FastConfig::for_voxel_size(volume.voxel_size());
         let (field, _) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {}).unwrap();
-        let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 10_000, ..Default::default() });
+        // A million off-grid points: the residual makes the voxels exact where the network
+        // is worst, so the largest error lies between them (10,000 points found 0.84 mm of
+        // the 1.33 mm a million find).
+        let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 1_000_000, ..Default::default() });
         let largest = report.on_voxels.distance_max_m.max(report.off_grid.distance_max_m);
         eprintln!(
             "learned phantom field: band max {:.3} mm on the voxels, {:.3} mm off the grid",

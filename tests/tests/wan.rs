@@ -26,7 +26,8 @@ use tests::sites::{routed_follower_config, TwoSites};
 use tests::{binary, session_connecting_to, Process};
 
 const STALE_TIMEOUT_NS: u64 = 250_000_000;
-/// Above the learned field's largest error in the band (about 3.2 mm after 400 steps):
+/// Above the learned field's largest error in the band (800 steps: the network alone
+/// 1.7 mm; with its residual 0.5 mm on the voxels, 1.3 mm at a million off-grid points):
 /// guidance can only keep a margin the field can see.
 const D_SAFE_M: f64 = 0.005;
 
