@@ -872,10 +872,15 @@ pub fn train(
             let band = volume.band_voxels(settings.band_m);
             let validation = validation_voxels(&band, settings, &mut rng)?;
             let start = Instant::now();
-            // The fit evaluates the network on every band voxel: its time comes out of the
-            // budget (at most half of it, however large the band).
-            let reserve =
-                settings.residual.map_or(Duration::ZERO, |_| residual_fit_time(&field, volume, &band, threads));
+            // The fit evaluates the network on every band voxel and validates once more:
+            // that time, and the estimate's own, come out of the budget (at most half of
+            // it, however large the band).
+            let reserve = settings.residual.map_or(Duration::ZERO, |r| {
+                // The band, the stored blocks' voxels, and the validations ending the
+                // network's training and following the fit.
+                let voxels = band.len() + r.max_blocks * crate::residual::BLOCK_VOXELS + 2 * validation.len();
+                residual_fit_time(&field, volume, &band, voxels) + start.elapsed()
+            });
             let network_settings =
                 TrainSettings { budget: settings.budget - reserve.min(settings.budget / 2), ..settings.clone() };
             let mut summary = run(
@@ -931,25 +936,29 @@ pub fn train(
     }
 }
 
-/// How long fitting the residual of `field` on `band` will take with `threads`
-/// workers: the network timed on a run of the band's voxels in the fit's order (the
-/// second pass, as the fit's tables are warm), with a margin for the blocks' own voxels
-/// (at most a few per cent of the band). The large phantom's 19.7 M band voxels
-/// reserved 9.5 s too many when timed on a cold spread of the band.
-fn residual_fit_time(field: &FastField, volume: &SdfVolume, band: &[u32], threads: usize) -> Duration {
+/// How long evaluating `field` on `voxels` band voxels will take (fitting its residual on
+/// `band`, then validating): the network timed on a run of the band's voxels in the
+/// fit's order and on its threads (the second pass, as the fit's tables are warm), with
+/// a margin of half for the fit's sorting and its less regular reads. CThead, 20 s: the
+/// fit and last validation took 0.96 s where an estimate of the band alone with a fifth
+/// more said 0.68 s. Timed on a cold spread of the band instead, it reserved 9.5 s too
+/// many for the large phantom's 19.7 M band voxels.
+fn residual_fit_time(field: &FastField, volume: &SdfVolume, band: &[u32], voxels: usize) -> Duration {
     let mid = band.len() / 2;
-    let probe = &band[mid.saturating_sub(2048)..(mid + 2048).min(band.len())];
+    let probe = &band[mid.saturating_sub(1 << 15)..(mid + (1 << 15)).min(band.len())];
     let time = || {
         let start = Instant::now();
-        for &index in probe {
-            let [i, j, k] = volume.voxel_of(index as usize);
-            std::hint::black_box(field.eval_inside(volume.position([i as f64, j as f64, k as f64])));
-        }
+        probe.par_chunks(4096).for_each(|chunk| {
+            for &index in chunk {
+                let [i, j, k] = volume.voxel_of(index as usize);
+                std::hint::black_box(field.eval_inside(volume.position([i as f64, j as f64, k as f64])));
+            }
+        });
         start.elapsed().as_secs_f64()
     };
     time();
     let per_voxel = time() / probe.len().max(1) as f64;
-    Duration::from_secs_f64(1.1 * per_voxel * band.len() as f64 / threads.max(1) as f64)
+    Duration::from_secs_f64(1.5 * per_voxel * voxels as f64)
 }
 
 /// The validation voxels drawn from `band` (the band voxels of `settings.band_m`).
