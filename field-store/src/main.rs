@@ -180,17 +180,9 @@ enum ModelArg {
     Grid,
 }
 
-#[derive(clap::Args)]
-struct TrainArgs {
-    /// Distance volume written by `field-store sdf` (NIfTI, millimetres).
-    #[arg(long, conflicts_with = "ct", required_unless_present = "ct")]
-    sdf: Option<PathBuf>,
-    /// A scan (.nii / .nii.gz or DICOM folder): run the default `sdf` pipeline first.
-    #[arg(long)]
-    ct: Option<PathBuf>,
-    /// Model folder to write (weights.safetensors, manifest.json, eval.json).
-    #[arg(long)]
-    out: PathBuf,
+/// How to train: the options `train` and `build` share.
+#[derive(clap::Args, Clone)]
+struct TrainingArgs {
     #[arg(long, value_enum, default_value_t = ModelArg::Fast)]
     model: ModelArg,
     /// Training time at most: seconds, or with a unit (90s, 2m).
@@ -231,6 +223,21 @@ struct TrainArgs {
     residual_threshold: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Distance volume written by `field-store sdf` (NIfTI, millimetres).
+    #[arg(long, conflicts_with = "ct", required_unless_present = "ct")]
+    sdf: Option<PathBuf>,
+    /// A scan (.nii / .nii.gz or DICOM folder): run the default `sdf` pipeline first.
+    #[arg(long)]
+    ct: Option<PathBuf>,
+    /// Model folder to write (weights.safetensors, manifest.json, eval.json).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    training: TrainingArgs,
     /// Patient id recorded in the manifest.
     #[arg(long, default_value = "unassigned")]
     patient: String,
@@ -267,30 +274,8 @@ struct BuildArgs {
     /// Who builds it (recorded); defaults to $USER.
     #[arg(long)]
     by: Option<String>,
-    #[arg(long, value_enum, default_value_t = ModelArg::Fast)]
-    model: ModelArg,
-    #[arg(long, default_value = "60s", value_parser = parse_duration)]
-    budget: Duration,
-    #[arg(long)]
-    max_steps: Option<u64>,
-    #[arg(long)]
-    no_target: bool,
-    #[arg(long, default_value_t = 20.0)]
-    band_mm: f64,
-    /// As for `train`.
-    #[arg(long, default_value_t = 0.0)]
-    gradient_weight: f64,
-    /// As for `train`.
-    #[arg(long, default_value_t = TrainSettings::default().hard_fraction)]
-    hard_fraction: f64,
-    /// As for `train`.
-    #[arg(long, default_value_t = DEFAULT_RESIDUAL.max_blocks)]
-    residual_blocks: usize,
-    /// As for `train`.
-    #[arg(long, default_value_t = DEFAULT_RESIDUAL.threshold_voxels)]
-    residual_threshold: f64,
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    #[command(flatten)]
+    training: TrainingArgs,
     /// Print the published version as JSON at the end.
     #[arg(long)]
     json: bool,
@@ -706,9 +691,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         (None, None) => unreachable!("clap requires --sdf or --ct"),
     };
     anyhow::ensure!(
-        args.band_mm.is_finite() && args.band_mm > 0.0,
+        args.training.band_mm.is_finite() && args.training.band_mm > 0.0,
         "--band-mm must be a positive number of millimetres, got {}",
-        args.band_mm
+        args.training.band_mm
     );
     let source_scan_sha256 = volume.source_scan_sha256.clone().ok_or_else(|| {
         anyhow::anyhow!(
@@ -721,31 +706,31 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let [nx, ny, nz] = volume.dims;
     println!(
         "volume   {nx} x {ny} x {nz} voxels, {} band voxels (air within {} mm) ({:.2} s)",
-        volume.band_voxels(args.band_mm * 1e-3).len(),
-        args.band_mm,
+        volume.band_voxels(args.training.band_mm * 1e-3).len(),
+        args.training.band_mm,
         start.elapsed().as_secs_f64()
     );
-    let model = match args.model {
+    let model = match args.training.model {
         ModelArg::Fast => ModelChoice::Fast(FastConfig::for_voxel_size(volume.voxel_size())),
         ModelArg::Mlp => ModelChoice::Mlp(MlpConfig::default()),
         ModelArg::Grid => ModelChoice::Grid,
     };
     let settings = TrainSettings {
-        band_m: args.band_mm * 1e-3,
-        budget: args.budget,
-        max_steps: args.max_steps,
-        target: (!args.no_target).then(AccuracyTarget::default),
-        seed: args.seed,
-        gradient_weight: args.gradient_weight,
-        hard_fraction: args.hard_fraction,
-        residual: (args.residual_blocks > 0).then_some(ResidualSettings {
-            threshold_voxels: args.residual_threshold,
-            max_blocks: args.residual_blocks,
+        band_m: args.training.band_mm * 1e-3,
+        budget: args.training.budget,
+        max_steps: args.training.max_steps,
+        target: (!args.training.no_target).then(AccuracyTarget::default),
+        seed: args.training.seed,
+        gradient_weight: args.training.gradient_weight,
+        hard_fraction: args.training.hard_fraction,
+        residual: (args.training.residual_blocks > 0).then_some(ResidualSettings {
+            threshold_voxels: args.training.residual_threshold,
+            max_blocks: args.training.residual_blocks,
         }),
-        batch: if args.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
+        batch: if args.training.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
         ..Default::default()
     };
-    let bar = indicatif::ProgressBar::new(args.budget.as_millis() as u64);
+    let bar = indicatif::ProgressBar::new(args.training.budget.as_millis() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("train    [{bar:30}] {elapsed:>4} / budget {msg}")
             .expect("a valid template")
@@ -808,16 +793,7 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         sdf: None,
         ct: Some(args.ct.clone()),
         out: scratch.clone(),
-        model: args.model,
-        budget: args.budget,
-        max_steps: args.max_steps,
-        no_target: args.no_target,
-        band_mm: args.band_mm,
-        gradient_weight: args.gradient_weight,
-        hard_fraction: args.hard_fraction,
-        residual_blocks: args.residual_blocks,
-        residual_threshold: args.residual_threshold,
-        seed: args.seed,
+        training: args.training.clone(),
         patient: args.patient.clone(),
         field: args.field.clone(),
         version,
