@@ -171,14 +171,15 @@ impl Values<'_> {
         }
     }
 
-    /// Little-endian bytes, as safetensors stores them.
-    fn to_le_bytes(&self) -> Vec<u8> {
+    /// Little-endian bytes, as safetensors stores them: f32 tensors straight from the
+    /// model's memory (a grid model is the whole distance volume), the others converted.
+    fn to_le_bytes(&self) -> std::borrow::Cow<'_, [u8]> {
         match self {
             Values::Float(data, Dtype::F16) => {
-                data.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect()
+                data.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect::<Vec<u8>>().into()
             }
-            Values::Float(data, _) => data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            Values::Index(data) => data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            Values::Float(data, _) => as_bytes(data).into(),
+            Values::Index(data) => as_bytes(data).into(),
         }
     }
 }
@@ -244,7 +245,7 @@ pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<Fiel
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let weights_path = dir.join(WEIGHTS_FILE);
     let tensors = field.tensors();
-    let payloads: Vec<Vec<u8>> = tensors.iter().map(|(_, _, values)| values.to_le_bytes()).collect();
+    let payloads: Vec<std::borrow::Cow<'_, [u8]>> = tensors.iter().map(|(_, _, values)| values.to_le_bytes()).collect();
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
         .zip(&payloads)
@@ -445,6 +446,19 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
             Ok(AnyField::Grid(GridField::new(volume)))
         }
     }
+}
+
+/// Element types whose memory is their little-endian bytes, with no padding.
+trait Plain: Copy {}
+impl Plain for f32 {}
+impl Plain for u32 {}
+
+/// The memory of `data` as bytes.
+fn as_bytes<T: Plain>(data: &[T]) -> &[u8] {
+    // SAFETY: `Plain` types have no padding and every bit pattern is a valid u8; the
+    // slice covers exactly the same memory. safetensors stores little-endian, as every
+    // target we build for is.
+    unsafe { std::slice::from_raw_parts(data.as_ptr().cast::<u8>(), std::mem::size_of_val(data)) }
 }
 
 /// How a fast model's feature tables are stored.
