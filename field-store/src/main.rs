@@ -759,8 +759,8 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         summary.samples as f64 / 1e6,
         summary.threads
     );
-    if let (Some(fit), Some(r)) = (summary.residual, settings.residual) {
-        println!("         {}", fit.describe(r.threshold_voxels));
+    if let Some(fit) = summary.residual {
+        println!("         {}", fit.describe());
     }
     let report = evaluate(&field, &volume, &EvalSettings { band_m: settings.band_m, ..Default::default() });
     print!("{}", report.table());

@@ -20,7 +20,7 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::{FastConfig, FastField};
 use neural_field::reference::MlpConfig;
-use neural_field::residual::{ResidualSettings, BLOCK_EDGE};
+use neural_field::residual::{block_corner, ResidualSettings};
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{conservative, AnyField, DistanceField, SdfVolume};
 
@@ -86,12 +86,10 @@ fn residual_query_cost(field: &AnyField, volume: &SdfVolume) {
     let alone = AnyField::Fast(FastField { residual: None, ..with.clone() });
     let changed = stick_points(volume).iter().filter(|p| field.eval_inside(**p) != alone.eval_inside(**p)).count();
     let blocks = residual.blocks();
-    let block_dims = volume.dims.map(|n| n.div_ceil(BLOCK_EDGE));
     let inside: Vec<[f64; 3]> = (0..32)
         .map(|n| {
-            let b = blocks[n * blocks.len() / 32] as usize;
-            let corner = [b % block_dims[0], (b / block_dims[0]) % block_dims[1], b / (block_dims[0] * block_dims[1])];
-            volume.position([0, 1, 2].map(|a| (corner[a] * BLOCK_EDGE) as f64 + [1.3, 1.6, 1.2][a]))
+            let corner = block_corner(blocks[n * blocks.len() / 32], residual.block_dims());
+            volume.position([0, 1, 2].map(|a| corner[a] as f64 + [1.3, 1.6, 1.2][a]))
         })
         .collect();
     let (mut a, mut b) = (Vec::new(), Vec::new());
@@ -404,8 +402,8 @@ fn main() {
         "fast model stopped: {:?} after {:.1} s, {} steps, {} samples",
         summary.stop, summary.seconds, summary.steps, summary.samples
     );
-    if let (Some(fit), Some(r)) = (summary.residual, settings.residual) {
-        println!("{}", fit.describe(r.threshold_voxels));
+    if let Some(fit) = summary.residual {
+        println!("{}", fit.describe());
         if !skip_fast {
             residual_query_cost(&fast, &volume);
         }

@@ -104,8 +104,7 @@ impl SparseResidual {
         let mut near = vec![0u64; words];
         let [bx, by, _] = block_dims;
         for &b in &blocks {
-            let b = b as usize;
-            let (i, j, k) = (b % bx, (b / bx) % by, b / (bx * by));
+            let [i, j, k] = block_coordinates(b as usize, block_dims);
             // The blocks one down along any axes reach this one through a cell's upper corners.
             for c in 0..8 {
                 let (di, dj, dk) = (c & 1, (c >> 1) & 1, c >> 2);
@@ -144,7 +143,12 @@ impl SparseResidual {
 
     /// Bytes stored: a 4-byte index and half-precision values per block.
     pub fn stored_bytes(&self) -> usize {
-        self.blocks.len() * (4 + 2 * BLOCK_VOXELS)
+        self.blocks.len() * BLOCK_BYTES
+    }
+
+    /// Blocks along each axis.
+    pub fn block_dims(&self) -> [usize; 3] {
+        self.block_dims
     }
 
     fn is_set(bits: &[u64], b: usize) -> bool {
@@ -153,12 +157,9 @@ impl SparseResidual {
 
     /// The residual at voxel `(i, j, k)` of the grid.
     #[inline]
-    fn voxel(&self, i: usize, j: usize, k: usize) -> f32 {
-        let [bx, by, _] = self.block_dims;
-        let b = i / BLOCK_EDGE + bx * (j / BLOCK_EDGE + by * (k / BLOCK_EDGE));
-        let Some(slot) = self.slot(b) else { return 0.0 };
-        let local = i % BLOCK_EDGE + BLOCK_EDGE * (j % BLOCK_EDGE + BLOCK_EDGE * (k % BLOCK_EDGE));
-        self.values[slot * BLOCK_VOXELS + local]
+    fn voxel(&self, ijk: [usize; 3]) -> f32 {
+        let Some(slot) = self.slot(block_of(ijk, self.block_dims)) else { return 0.0 };
+        self.values[slot * BLOCK_VOXELS + local_index(ijk)]
     }
 
     /// Where block `b`'s values start, in blocks, if it is stored.
@@ -184,8 +185,7 @@ impl SparseResidual {
             base[a] = f;
             t[a] = x - f as f64;
         }
-        let [bx, by, _] = self.block_dims;
-        let b = base[0] / BLOCK_EDGE + bx * (base[1] / BLOCK_EDGE + by * (base[2] / BLOCK_EDGE));
+        let b = block_of(base, self.block_dims);
         if !Self::is_set(&self.near, b) {
             return;
         }
@@ -193,15 +193,13 @@ impl SparseResidual {
         if base.iter().all(|&v| v % BLOCK_EDGE != BLOCK_EDGE - 1) {
             // All eight corners in the lower corner's block (27 of 64 cells): one lookup.
             let Some(slot) = self.slot(b) else { return };
-            let local =
-                base[0] % BLOCK_EDGE + BLOCK_EDGE * (base[1] % BLOCK_EDGE + BLOCK_EDGE * (base[2] % BLOCK_EDGE));
-            let values = &self.values[slot * BLOCK_VOXELS + local..];
+            let values = &self.values[slot * BLOCK_VOXELS + local_index(base)..];
             for (n, v) in c.iter_mut().enumerate() {
                 *v = values[(n & 1) + BLOCK_EDGE * ((n >> 1) & 1) + BLOCK_EDGE * BLOCK_EDGE * (n >> 2)] as f64;
             }
         } else {
             for (n, v) in c.iter_mut().enumerate() {
-                *v = self.voxel(base[0] + (n & 1), base[1] + ((n >> 1) & 1), base[2] + (n >> 2)) as f64;
+                *v = self.voxel([base[0] + (n & 1), base[1] + ((n >> 1) & 1), base[2] + (n >> 2)]) as f64;
             }
         }
         let [tx, ty, tz] = t;
@@ -222,11 +220,29 @@ impl SparseResidual {
     }
 }
 
-/// The first voxel of block `b` on a grid of `block_dims` blocks.
-fn block_corner(b: u32, block_dims: [usize; 3]) -> [usize; 3] {
-    let b = b as usize;
+/// Bytes a stored block costs: its u32 index and its half-precision values.
+pub const BLOCK_BYTES: usize = 4 + 2 * BLOCK_VOXELS;
+
+/// The block coordinates of block `b` on a grid of `block_dims` blocks.
+fn block_coordinates(b: usize, block_dims: [usize; 3]) -> [usize; 3] {
     [b % block_dims[0], (b / block_dims[0]) % block_dims[1], b / (block_dims[0] * block_dims[1])]
-        .map(|c| c * BLOCK_EDGE)
+}
+
+/// The first voxel of block `b` on a grid of `block_dims` blocks.
+pub fn block_corner(b: u32, block_dims: [usize; 3]) -> [usize; 3] {
+    block_coordinates(b as usize, block_dims).map(|c| c * BLOCK_EDGE)
+}
+
+/// The block holding voxel `ijk` on a grid of `block_dims` blocks.
+#[inline]
+fn block_of([i, j, k]: [usize; 3], block_dims: [usize; 3]) -> usize {
+    i / BLOCK_EDGE + block_dims[0] * (j / BLOCK_EDGE + block_dims[1] * (k / BLOCK_EDGE))
+}
+
+/// Where voxel `ijk` lies among its block's stored values.
+#[inline]
+fn local_index([i, j, k]: [usize; 3]) -> usize {
+    i % BLOCK_EDGE + BLOCK_EDGE * (j % BLOCK_EDGE + BLOCK_EDGE * (k % BLOCK_EDGE))
 }
 
 /// Offset of a block's `local`-th stored voxel from its first.
@@ -254,6 +270,8 @@ pub const DEFAULT_RESIDUAL: ResidualSettings = ResidualSettings { threshold_voxe
 /// What fitting a residual found and stored.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResidualFit {
+    /// The settings' threshold, voxels.
+    pub threshold_voxels: f64,
     /// Band voxels the network missed by more than the threshold.
     pub voxels_over: usize,
     /// Blocks holding them.
@@ -266,12 +284,13 @@ pub struct ResidualFit {
 
 impl ResidualFit {
     /// One line for a training summary.
-    pub fn describe(&self, threshold_voxels: f64) -> String {
+    pub fn describe(&self) -> String {
         format!(
-            "residual: {} of the {} blocks over {threshold_voxels} voxel stored ({:.0} kB; {} band voxels over), network band max {:.3} voxel, {:.3} left where none is stored",
+            "residual: {} of the {} blocks over {} voxel stored ({:.0} kB; {} band voxels over), network band max {:.3} voxel, {:.3} left where none is stored",
             self.blocks_stored,
             self.blocks_over,
-            (self.blocks_stored * (4 + 2 * BLOCK_VOXELS)) as f64 / 1e3,
+            self.threshold_voxels,
+            (self.blocks_stored * BLOCK_BYTES) as f64 / 1e3,
             self.voxels_over,
             self.network_max_voxels,
             self.unstored_max_voxels
@@ -291,9 +310,6 @@ pub fn fit(
 ) -> Result<(SparseResidual, ResidualFit), String> {
     let voxel = volume.voxel_size();
     let block_dims = volume.dims.map(|n| n.div_ceil(BLOCK_EDGE));
-    let block_of = |[i, j, k]: [usize; 3]| {
-        (i / BLOCK_EDGE + block_dims[0] * (j / BLOCK_EDGE + block_dims[1] * (k / BLOCK_EDGE))) as u32
-    };
     let error_at = |[i, j, k]: [usize; 3]| {
         let index = volume.index(i, j, k);
         volume.data[index] as f64 - distance(volume.position([i as f64, j as f64, k as f64]))
@@ -309,7 +325,7 @@ pub fn fit(
                 let e = error_at(ijk).abs() / voxel;
                 max = max.max(e);
                 if e > settings.threshold_voxels {
-                    over.push((block_of(ijk), e));
+                    over.push((block_of(ijk, block_dims) as u32, e));
                 }
             }
             (over, max)
@@ -347,6 +363,7 @@ pub fn fit(
         })
         .collect();
     let fit = ResidualFit {
+        threshold_voxels: settings.threshold_voxels,
         voxels_over,
         blocks_over,
         blocks_stored: blocks.len(),
@@ -372,12 +389,12 @@ mod tests {
         let values = blocks
             .iter()
             .flat_map(|&b| {
-                let b = b as usize;
-                let corner =
-                    [b % block_dims[0], (b / block_dims[0]) % block_dims[1], b / (block_dims[0] * block_dims[1])];
+                let corner = block_corner(b, block_dims);
                 let f = &f;
-                (0..BLOCK_VOXELS)
-                    .map(move |l| f([corner[0] * 4 + l % 4, corner[1] * 4 + (l / 4) % 4, corner[2] * 4 + l / 16]))
+                (0..BLOCK_VOXELS).map(move |l| {
+                    let offset = voxel_in_block(l);
+                    f([0, 1, 2].map(|a| corner[a] + offset[a]))
+                })
             })
             .collect();
         SparseResidual::new(dims, bounds(), blocks, values).unwrap()
