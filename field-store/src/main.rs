@@ -221,6 +221,12 @@ struct TrainingArgs {
     /// voxels.
     #[arg(long, default_value_t = DEFAULT_RESIDUAL.threshold_voxels)]
     residual_threshold: f64,
+    /// Fast model only: the finest this many of its levels interpolate with quadratic
+    /// B-splines (27 vertices a point, gradient continuous) instead of trilinearly (8).
+    /// On CThead in 60 s, all 8 take the band's gradient error from 0.17 to 0.12 and
+    /// double the 32-point query (about 10 -> 20 us).
+    #[arg(long)]
+    bspline_levels: Option<usize>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
 }
@@ -711,7 +717,13 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         start.elapsed().as_secs_f64()
     );
     let model = match args.training.model {
-        ModelArg::Fast => ModelChoice::Fast(FastConfig::for_voxel_size(volume.voxel_size())),
+        ModelArg::Fast => {
+            let mut config = FastConfig::for_voxel_size(volume.voxel_size());
+            if let Some(levels) = args.training.bspline_levels {
+                config.encoding.bspline_levels = levels;
+            }
+            ModelChoice::Fast(config)
+        }
         ModelArg::Mlp => ModelChoice::Mlp(MlpConfig::default()),
         ModelArg::Grid => ModelChoice::Grid,
     };

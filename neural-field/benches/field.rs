@@ -4,7 +4,7 @@
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
-//! `TF_FINE_MM`, `TF_OFFSET`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
+//! `TF_FINE_MM`, `TF_OFFSET`, `TF_BSPLINE`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
 //! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`, `TF_RESIDUAL_BLOCKS` (0: the network alone)
 //! with `TF_RESIDUAL_THRESHOLD` (voxels). Diagnostics: `TF_WORST=N` (the worst
 //! voxels, errors by distance, the model's own central differences and the blur floor),
@@ -59,6 +59,9 @@ fn fast_config() -> FastConfig {
     }
     if let Some(v) = env("TF_OFFSET") {
         c.encoding.vertex_offset_cells = v;
+    }
+    if let Some(v) = env("TF_BSPLINE") {
+        c.encoding.bspline_levels = v;
     }
     if let Some(v) = env("TF_HIDDEN") {
         c.hidden_width = v;

@@ -8,7 +8,10 @@
 //!   absent
 //!   (dense levels index vertex `i + (cx+1) (j + (cy+1) k)`, hashed ones
 //!   `(i ^ j*2654435761 ^ k*805459861) mod entries`, see [`crate::encoding`]; a point
-//!   `u` lies at `u * span + vertex_offset_cells` in a level's vertex grid), and
+//!   `u` lies at `u * span + vertex_offset_cells` in a level's vertex grid; the finest
+//!   `bspline_levels` levels, if the manifest has it, interpolate with quadratic
+//!   B-spline weights over the 3 x 3 x 3 nearest vertices and have one more vertex on
+//!   either side along each axis, grid index `i` lying at position `i - 1`), and
 //!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for the head's linear
 //!   layers `n = 0, 1, ..` (ReLU between them). The input is `(p - min) / (max - min)`.
 //!   A fitted residual (see [`crate::residual`]) adds `residual.blocks` `[n]` `U32`, the
@@ -79,6 +82,9 @@ impl AnyField {
                 p.insert("finest_cell_m".into(), e.finest_cell_m);
                 p.insert("vertex_offset_cells".into(), e.vertex_offset_cells);
                 p.insert("table_bits".into(), e.table_bits as f64);
+                if e.bspline_levels > 0 {
+                    p.insert("bspline_levels".into(), e.bspline_levels as f64);
+                }
                 p.insert("hidden_width".into(), f.config.hidden_width as f64);
                 p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
                 p.insert("output_scale_m".into(), f.config.output_scale_m);
@@ -382,6 +388,11 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                         Some(_) => count("table_bits")? as u32,
                         None => 32,
                     },
+                    // Models saved before B-spline levels existed were trilinear throughout.
+                    bspline_levels: match params.get("bspline_levels") {
+                        Some(_) => count("bspline_levels")?,
+                        None => 0,
+                    },
                 },
                 hidden_width: count("hidden_width")?,
                 hidden_layers: count("hidden_layers")?,
@@ -495,6 +506,7 @@ mod tests {
                 finest_cell_m: 0.001,
                 vertex_offset_cells: 0.5,
                 table_bits: 16,
+                bspline_levels: 0,
             },
             hidden_width: 8,
             hidden_layers: 1,
@@ -516,7 +528,16 @@ mod tests {
         );
         mlp.mlp.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
         let grid = AnyField::Grid(GridField::new(sphere(9, 0.002, 0.005)));
-        for field in [fast_field(), AnyField::Mlp(mlp), grid] {
+        let mut bspline = fast_field();
+        if let AnyField::Fast(f) = &mut bspline {
+            let config = FastConfig { encoding: EncodingConfig { bspline_levels: 2, ..f.config.encoding }, ..f.config };
+            *f = FastField::new(config, f.bounds);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            f.encoding.initialise(&mut rng);
+            f.encoding.round_to_table_precision();
+            f.head.initialise(&mut rng);
+        }
+        for field in [fast_field(), bspline, AnyField::Mlp(mlp), grid] {
             let dir = tempfile::tempdir().unwrap();
             let written = save_model(dir.path(), &field, &info()).unwrap();
             let (loaded, manifest) = load_model(dir.path()).unwrap();

@@ -35,6 +35,11 @@ pub struct EncodingConfig {
     /// entries in the same artifact size). Training works in f32 and rounds the tables
     /// to this precision when it ends, so the model evaluated is the model stored.
     pub table_bits: u32,
+    /// The finest this many levels interpolate with quadratic B-spline weights (27
+    /// vertices a point) instead of trilinear ones (8): their gradient is continuous
+    /// across cell faces, where a trilinear level's jumps, and at a vertex it is not
+    /// one-sided. 0 for every level trilinear.
+    pub bspline_levels: usize,
 }
 
 /// Largest number of encoded features (levels x features per level).
@@ -60,6 +65,12 @@ impl EncodingConfig {
         }
         if self.table_bits != 16 && self.table_bits != 32 {
             return Err(format!("table entries are stored in 16 or 32 bits, got {}", self.table_bits));
+        }
+        if self.bspline_levels > self.levels {
+            return Err(format!(
+                "B-spline levels must be at most the {} levels, got {}",
+                self.levels, self.bspline_levels
+            ));
         }
         if !(0.0..1.0).contains(&self.vertex_offset_cells) {
             return Err(format!("vertex offset must be 0..1 cells, got {}", self.vertex_offset_cells));
@@ -88,6 +99,11 @@ pub struct Level {
     /// Table entries (vertices when dense).
     pub entries: u32,
     pub dense: bool,
+    /// Quadratic B-spline weights over the 3 x 3 x 3 vertices nearest a point, instead
+    /// of trilinear ones over its cell's 8. The vertex grid then has one more vertex
+    /// before and after the bounds along each axis (so `cells` is two more), and the
+    /// vertex at grid index `i` is centred at position `i - 1`.
+    pub bspline: bool,
     /// Offset of the level's first feature in [`Encoding::params`].
     pub offset: usize,
 }
@@ -143,12 +159,54 @@ impl Level {
         let i = cell.base[0] + (c & 1) as u32;
         let j = cell.base[1] + ((c >> 1) & 1) as u32;
         let k = cell.base[2] + ((c >> 2) & 1) as u32;
+        self.row_of(i, j, k)
+    }
+
+    /// Table row of the vertex at grid index (i, j, k).
+    #[inline(always)]
+    fn row_of(&self, i: u32, j: u32, k: u32) -> usize {
         let row = if self.dense {
             i + (self.cells[0] + 1) * (j + (self.cells[1] + 1) * k)
         } else {
             (i ^ j.wrapping_mul(2_654_435_761) ^ k.wrapping_mul(805_459_861)) & (self.entries - 1)
         };
         row as usize
+    }
+}
+
+/// The vertices of a point on a B-spline level: the grid index of the first of the 3
+/// along each axis, and each axis' 3 weights and their derivatives by the position in
+/// cells.
+#[derive(Clone, Copy)]
+struct Stencil {
+    base: [u32; 3],
+    w: [[f32; 3]; 3],
+    dw: [[f32; 3]; 3],
+}
+
+impl Level {
+    /// The B-spline stencil of `u`. With x the position in the vertex grid and m the
+    /// nearest vertex, t = x - m + 1/2 is in [0, 1), and the uniform quadratic B-spline
+    /// gives the vertices m - 1, m, m + 1 the weights (1 - t)^2 / 2, 3/4 - (t - 1/2)^2
+    /// and t^2 / 2: they sum to 1, and they and their derivatives (-(1 - t), 1 - 2t, t)
+    /// are continuous as x crosses from one nearest vertex to the next.
+    #[inline(always)]
+    fn stencil(&self, u: [f64; 3]) -> Stencil {
+        let mut base = [0u32; 3];
+        let mut w = [[0f32; 3]; 3];
+        let mut dw = [[0f32; 3]; 3];
+        for a in 0..3 {
+            // The bounds span `cells - 2` cells, the grid's outer vertices lying outside.
+            let n = self.cells[a] - 2;
+            let x = (u[a] * self.span[a] as f64 + self.shift).clamp(0.0, n as f64) + 0.5;
+            // x > 0, so truncation is floor; m - 1 is at grid index m.
+            let m = (x as u32).min(n);
+            let t = (x - m as f64) as f32;
+            base[a] = m;
+            w[a] = [0.5 * (1.0 - t) * (1.0 - t), 0.75 - (t - 0.5) * (t - 0.5), 0.5 * t * t];
+            dw[a] = [t - 1.0, 1.0 - 2.0 * t, t];
+        }
+        Stencil { base, w, dw }
     }
 }
 
@@ -163,11 +221,13 @@ impl Encoding {
             let cell = config.coarsest_cell_m * (config.finest_cell_m / config.coarsest_cell_m).powf(fraction);
             let span = extent.map(|e| ((e / cell).ceil() as u32).max(1));
             let shift = config.vertex_offset_cells;
-            let cells = span.map(|n| if shift > 0.0 { n + 1 } else { n });
+            let bspline = l + config.bspline_levels >= config.levels;
+            let extra = u32::from(shift > 0.0) + if bspline { 2 } else { 0 };
+            let cells = span.map(|n| n + extra);
             let vertices: u64 = cells.iter().map(|&c| c as u64 + 1).product();
             let dense = vertices <= table;
             let entries = vertices.min(table) as u32;
-            levels.push(Level { cells, span, shift, entries, dense, offset });
+            levels.push(Level { cells, span, shift, entries, dense, bspline, offset });
             offset += entries as usize * config.features_per_level;
         }
         Self { config, levels, params: vec![0.0; offset] }
@@ -273,8 +333,12 @@ impl Encoding {
         by_axis: &mut [[f32; MAX_FEATURES]; 3],
     ) {
         for (l, level) in self.levels.iter().enumerate() {
-            let cell = level.cell_shifted::<SHIFTED>(u);
             let table = &self.params[level.offset..level.offset + level.entries as usize * F];
+            if level.bspline {
+                level.encode_bspline::<F, JACOBIAN>(table, u, l, features, by_axis);
+                continue;
+            }
+            let cell = level.cell_shifted::<SHIFTED>(u);
             let mut c = [[0f32; F]; 8];
             for (k, corner) in c.iter_mut().enumerate() {
                 let row = level.row(&cell, k);
@@ -308,20 +372,12 @@ impl Encoding {
 
     fn encode_any<const JACOBIAN: bool>(&self, f: usize, u: [f64; 3], features: &mut [f32], jacobian: &mut [[f32; 3]]) {
         for (l, level) in self.levels.iter().enumerate() {
-            let cell = level.cell(u);
             let table = &self.params[level.offset..level.offset + level.entries as usize * f];
-            let [tx, ty, tz] = cell.t;
-            let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
-            let s = level.span.map(|n| n as f32);
             features[l * f..l * f + f].fill(0.0);
             if JACOBIAN {
                 jacobian[l * f..l * f + f].fill([0.0; 3]);
             }
-            for c in 0..8 {
-                let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
-                let row = level.row(&cell, c);
-                let w = wx[x] * wy[y] * wz[z];
-                let dw = corner_weight_derivatives(c, (&wx, &wy, &wz), s);
+            level.for_each_corner(u, |row, w, dw| {
                 for j in 0..f {
                     let v = table[row * f + j];
                     features[l * f + j] += w * v;
@@ -331,7 +387,7 @@ impl Encoding {
                         }
                     }
                 }
-            }
+            });
         }
     }
 
@@ -528,15 +584,101 @@ impl Level {
     /// away).
     #[inline(always)]
     fn for_each_corner(&self, u: [f64; 3], mut visit: impl FnMut(usize, f32, [f32; 3])) {
+        let s = self.span.map(|n| n as f32);
+        if self.bspline {
+            let Stencil { base, w, dw } = self.stencil(u);
+            for k in 0..3 {
+                for j in 0..3 {
+                    let rows = self.row_triple(base, j, k);
+                    for (i, row) in rows.into_iter().enumerate() {
+                        let weight = w[0][i] * w[1][j] * w[2][k];
+                        let d = [
+                            dw[0][i] * w[1][j] * w[2][k] * s[0],
+                            w[0][i] * dw[1][j] * w[2][k] * s[1],
+                            w[0][i] * w[1][j] * dw[2][k] * s[2],
+                        ];
+                        visit(row, weight, d);
+                    }
+                }
+            }
+            return;
+        }
         let cell = self.cell(u);
         let [tx, ty, tz] = cell.t;
         let (wx, wy, wz) = ([1.0 - tx, tx], [1.0 - ty, ty], [1.0 - tz, tz]);
-        let s = self.span.map(|n| n as f32);
         for c in 0..8 {
             let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
             visit(self.row(&cell, c), wx[x] * wy[y] * wz[z], corner_weight_derivatives(c, (&wx, &wy, &wz), s));
         }
     }
+}
+
+impl Level {
+    /// The table rows of the 3 B-spline vertices along x from `base`, at `(j, k)` past
+    /// it along y and z. Consecutive along x: in a dense table the next rows, in a
+    /// hashed one the same hash of (y, z) with the next x.
+    #[inline(always)]
+    fn row_triple(&self, base: [u32; 3], j: usize, k: usize) -> [usize; 3] {
+        let (y, z) = (base[1] + j as u32, base[2] + k as u32);
+        if self.dense {
+            let first = self.row_of(base[0], y, z);
+            [first, first + 1, first + 2]
+        } else {
+            let h = y.wrapping_mul(2_654_435_761) ^ z.wrapping_mul(805_459_861);
+            let mask = self.entries - 1;
+            [0, 1, 2].map(|i| (((base[0] + i) ^ h) & mask) as usize)
+        }
+    }
+
+    /// This B-spline level's features of `u` (level `l`, `F` per vertex, from `table`)
+    /// and, with `JACOBIAN`, their derivatives by axis. The 27-vertex sum is factored
+    /// like the trilinear one: along x for each of the 9 (y, z) rows, then y, then z,
+    /// whole feature rows at a time.
+    #[inline(always)]
+    fn encode_bspline<const F: usize, const JACOBIAN: bool>(
+        &self,
+        table: &[f32],
+        u: [f64; 3],
+        l: usize,
+        features: &mut [f32],
+        by_axis: &mut [[f32; MAX_FEATURES]; 3],
+    ) {
+        let Stencil { base, w, dw } = self.stencil(u);
+        // Along x: the value and its x-derivative on each (y, z) row.
+        let mut vx = [[[0f32; F]; 3]; 3];
+        let mut dx = [[[0f32; F]; 3]; 3];
+        for k in 0..3 {
+            for j in 0..3 {
+                let c = self
+                    .row_triple(base, j, k)
+                    .map(|row| -> [f32; F] { table[row * F..row * F + F].try_into().expect("F values per row") });
+                vx[k][j] = weigh_rows(&c, &w[0]);
+                if JACOBIAN {
+                    dx[k][j] = weigh_rows(&c, &dw[0]);
+                }
+            }
+        }
+        // Along y, then z.
+        let vy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &w[1]));
+        let value = weigh_rows(&vy, &w[2]);
+        features[l * F..l * F + F].copy_from_slice(&value);
+        if JACOBIAN {
+            let dxy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&dx[k], &w[1]));
+            let dyy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &dw[1]));
+            let s = self.span.map(|n| n as f32);
+            let d = [weigh_rows(&dxy, &w[2]), weigh_rows(&dyy, &w[2]), weigh_rows(&vy, &dw[2])];
+            for (a, d) in d.iter().enumerate() {
+                let row: &mut [f32; F] = (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
+                *row = d.map(|v| v * s[a]);
+            }
+        }
+    }
+}
+
+/// `w[0] * rows[0] + w[1] * rows[1] + w[2] * rows[2]`, lane by lane.
+#[inline(always)]
+fn weigh_rows<const F: usize>(rows: &[[f32; F]; 3], w: &[f32; 3]) -> [f32; F] {
+    std::array::from_fn(|j| w[0] * rows[0][j] + w[1] * rows[1][j] + w[2] * rows[2][j])
 }
 
 /// What flows back into the tables from one point: d loss / d features and, for the
@@ -582,6 +724,7 @@ mod tests {
             finest_cell_m: 0.002,
             vertex_offset_cells: 0.0,
             table_bits: 32,
+            bspline_levels: 0,
         }
     }
 
@@ -597,7 +740,19 @@ mod tests {
 
     #[test]
     fn the_jacobian_matches_finite_differences() {
-        let mut e = Encoding::new(config(), [0.1, 0.12, 0.08]);
+        // Trilinear throughout; the two finest levels B-splines; and B-splines on
+        // offset vertices with 3 features (the general pass).
+        for c in [
+            config(),
+            EncodingConfig { bspline_levels: 2, ..config() },
+            EncodingConfig { bspline_levels: 4, vertex_offset_cells: 0.5, features_per_level: 3, ..config() },
+        ] {
+            the_jacobian_matches_finite_differences_with(c);
+        }
+    }
+
+    fn the_jacobian_matches_finite_differences_with(config: EncodingConfig) {
+        let mut e = Encoding::new(config, [0.1, 0.12, 0.08]);
         e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
         for p in &mut e.params {
             *p *= 1e4;
@@ -631,12 +786,68 @@ mod tests {
 
     #[test]
     fn prefetching_asks_for_rows_inside_the_tables_at_the_faces_and_corners_of_the_box() {
-        let e = Encoding::new(config(), [0.1, 0.12, 0.08]);
-        assert!(e.levels.iter().any(|l| l.dense) && e.levels.iter().any(|l| !l.dense));
-        // Every row index is checked against the table's length (a slice out of range
-        // panics), at the faces where the upper corner is clamped and inside.
-        for u in [[0.0; 3], [1.0; 3], [1.0, 0.0, 0.5], [0.999_999, 0.3, 1.0], [0.37, 0.61, 0.08]] {
-            e.prefetch_rows_in(0..e.levels.len(), u, &e.params);
+        for c in [config(), EncodingConfig { bspline_levels: 4, ..config() }] {
+            let e = Encoding::new(c, [0.1, 0.12, 0.08]);
+            assert!(e.levels.iter().any(|l| l.dense) && e.levels.iter().any(|l| !l.dense));
+            // Every row index is checked against the table's length (a slice out of range
+            // panics), at the faces where the upper corner is clamped, inside, and past
+            // the box (clamped to it).
+            let mut features = vec![0.0; e.config.features()];
+            for u in [[0.0; 3], [1.0; 3], [1.0, 0.0, 0.5], [0.999_999, 0.3, 1.0], [0.37, 0.61, 0.08], [-0.2, 1.3, 0.5]]
+            {
+                e.prefetch_rows_in(0..e.levels.len(), u, &e.params);
+                e.encode(u, &mut features);
+            }
+        }
+    }
+
+    #[test]
+    fn a_bspline_level_is_dense_with_one_more_vertex_on_either_side_of_the_box() {
+        let e = Encoding::new(EncodingConfig { bspline_levels: 1, ..config() }, [0.1, 0.12, 0.08]);
+        assert_eq!(e.levels.iter().map(|l| l.bspline).collect::<Vec<_>>(), [false, false, false, true]);
+        let coarse = Encoding::new(EncodingConfig { bspline_levels: 4, ..config() }, [0.1, 0.12, 0.08]);
+        assert_eq!(coarse.levels[0].cells, [7, 8, 6]);
+        assert_eq!(coarse.levels[0].entries, 8 * 9 * 7);
+        let bad = EncodingConfig { bspline_levels: 5, ..config() }.validate().unwrap_err();
+        assert!(bad.contains("B-spline levels"), "{bad}");
+    }
+
+    #[test]
+    fn a_bspline_level_reproduces_a_linear_function_and_its_gradient_is_continuous() {
+        // One dense B-spline level whose single feature is x + 2y - z at its vertices
+        // (grid index i lies at position i - 1): quadratic B-splines reproduce linear
+        // functions exactly, so the feature is the same function of position everywhere.
+        let c = EncodingConfig { levels: 1, features_per_level: 1, bspline_levels: 1, ..config() };
+        let mut e =
+            Encoding::new(EncodingConfig { coarsest_cell_m: 0.02, finest_cell_m: 0.02, ..c }, [0.1, 0.12, 0.08]);
+        let level = e.levels[0];
+        assert!(level.dense && level.bspline);
+        let [nx, ny, _] = level.cells.map(|n| n + 1);
+        for (row, value) in e.params.iter_mut().enumerate() {
+            let (i, j, k) = (row % nx as usize, row / nx as usize % ny as usize, row / (nx * ny) as usize);
+            *value = (i as f32 - 1.0) + 2.0 * (j as f32 - 1.0) - (k as f32 - 1.0);
+        }
+        let span = level.span.map(|n| n as f32);
+        let mut f = [0.0];
+        let mut jac = [[0.0; 3]];
+        for u in [[0.31, 0.52, 0.77], [0.1, 0.5, 0.0], [0.999, 0.001, 0.5]] {
+            e.encode_with_jacobian(u, &mut f, &mut jac);
+            let x = u.map(|v| v as f32);
+            let expected = x[0] * span[0] + 2.0 * x[1] * span[1] - x[2] * span[2];
+            assert!((f[0] - expected).abs() < 1e-4, "{u:?}: {} vs {expected}", f[0]);
+            assert!((jac[0][0] - span[0]).abs() < 1e-3 && (jac[0][1] - 2.0 * span[1]).abs() < 1e-3, "{jac:?}");
+        }
+        // Random features: the gradient does not jump where the nearest vertex changes
+        // (half-way between vertices), nor at a vertex (where a trilinear one does).
+        e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(5));
+        let (mut left, mut right) = ([[0.0; 3]], [[0.0; 3]]);
+        for x in [2.5, 3.0] {
+            let u = |dx: f64| [(x + dx) / span[0] as f64, 0.4, 0.6];
+            e.encode_with_jacobian(u(-1e-6), &mut f, &mut left);
+            e.encode_with_jacobian(u(1e-6), &mut f, &mut right);
+            let jump = (0..3).map(|a| (left[0][a] - right[0][a]).abs()).fold(0.0, f32::max);
+            let scale = left[0].iter().map(|v| v.abs()).fold(0.0, f32::max);
+            assert!(scale > 0.0 && jump < 1e-3 * scale, "at {x} cells: {left:?} vs {right:?}");
         }
     }
 
@@ -663,8 +874,9 @@ mod tests {
 
     #[test]
     fn backward_by_parts_adds_what_backward_does() {
-        for features_per_level in [2, 3] {
-            let mut e = Encoding::new(EncodingConfig { levels: 5, features_per_level, ..config() }, [0.1, 0.12, 0.08]);
+        for (features_per_level, bspline_levels) in [(2, 0), (3, 0), (2, 2)] {
+            let c = EncodingConfig { levels: 5, features_per_level, bspline_levels, ..config() };
+            let mut e = Encoding::new(c, [0.1, 0.12, 0.08]);
             e.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(8));
             let n = e.config.features();
             let d_features: Vec<f32> = (0..n).map(|j| 0.5 * j as f32 - 2.0).collect();
@@ -690,6 +902,11 @@ mod tests {
         // 1, 2 and 4 take the fixed-width passes, 3 the general one.
         for features_per_level in [1, 2, 3, 4] {
             backward_is_the_transpose_of_encode_with(EncodingConfig { features_per_level, ..config() });
+            backward_is_the_transpose_of_encode_with(EncodingConfig {
+                features_per_level,
+                bspline_levels: 2,
+                ..config()
+            });
         }
     }
 

@@ -1208,6 +1208,7 @@ mod tests {
                 finest_cell_m: 0.005,
                 vertex_offset_cells: 0.5,
                 table_bits: 32,
+                bspline_levels: 0,
             },
             hidden_width: 8,
             hidden_layers: 1,

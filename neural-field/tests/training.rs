@@ -1,6 +1,7 @@
 //! Training as a user relies on it: a fast model fitted to a small phantom within a
 //! fixed number of steps meets a stated error, beats the reference MLP given the same
-//! steps, is reproducible from its seed, and answers tissue outside its bounds.
+//! steps, is reproducible from its seed, and answers tissue outside its bounds; its
+//! gradient term, B-spline levels and residual each do what they are for.
 
 use std::time::Duration;
 
@@ -28,6 +29,7 @@ fn small_fast() -> FastConfig {
             finest_cell_m: 0.005,
             vertex_offset_cells: 0.5,
             table_bits: 32,
+            bspline_levels: 0,
         },
         hidden_width: 16,
         hidden_layers: 1,
@@ -113,6 +115,30 @@ fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
         b.gradient_mean,
         a.gradient_mean
     );
+}
+
+#[test]
+fn bspline_levels_lower_the_gradient_error_at_the_same_steps() {
+    let volume = phantom_sdf();
+    let settings = EvalSettings { off_grid_points: 1000, ..Default::default() };
+    let network = TrainSettings { residual: None, ..steps(300) };
+    // The default shape's vertices (on the voxel centres, the finest cell one voxel),
+    // where a trilinear gradient is one-sided at every voxel: 0.195 against 0.131.
+    let mut config = small_fast();
+    config.encoding.vertex_offset_cells = 0.0;
+    assert_eq!(config.encoding.finest_cell_m, volume.voxel_size());
+    let trilinear = train(&volume, &ModelChoice::Fast(config), &network, |_| {}).unwrap().0;
+    config.encoding.bspline_levels = config.encoding.levels;
+    let bspline = train(&volume, &ModelChoice::Fast(config), &network, |_| {}).unwrap().0;
+    let (a, b) = (evaluate(&trilinear, &volume, &settings).on_voxels, evaluate(&bspline, &volume, &settings).on_voxels);
+    println!("trilinear {a:?}\nB-spline {b:?}");
+    assert!(
+        b.gradient_mean < 0.8 * a.gradient_mean,
+        "gradient error {} B-spline, {} trilinear",
+        b.gradient_mean,
+        a.gradient_mean
+    );
+    assert!(b.distance_mean_voxels < 0.1, "B-spline distance mean {} voxel", b.distance_mean_voxels);
 }
 
 #[test]
