@@ -156,22 +156,39 @@ impl FastField {
     fn query_portable(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) {
         let bounds = self.bounds;
         let answers = distances.iter_mut().zip(gradients.iter_mut());
+        // The closures are inlined by force: one left out of line (as they were) is
+        // compiled for baseline x86-64, without this function's AVX2 and FMA, and the
+        // 32-point query took 10.4 us instead of 9.1 (CThead, the default shape).
         if self.config.encoding.features() == 32 && self.head.sizes == [32, 16, 1] {
             let by_input = self.head.first_layer_by_input::<32, 16>();
             for (p, (d, g)) in points.iter().zip(answers) {
-                (*d, *g) = conservative(&bounds, *p, |q| {
-                    self.eval_with_head(q, |features, d_features| {
-                        self.head.eval_one_hidden_by_input::<32, 16>(
-                            &by_input,
-                            features[..32].try_into().expect("32 features"),
-                            (&mut d_features[..32]).try_into().expect("32 features"),
+                (*d, *g) = conservative(
+                    &bounds,
+                    *p,
+                    #[inline(always)]
+                    |q| {
+                        self.eval_with_head(
+                            q,
+                            #[inline(always)]
+                            |features, d_features| {
+                                self.head.eval_one_hidden_by_input::<32, 16>(
+                                    &by_input,
+                                    features[..32].try_into().expect("32 features"),
+                                    (&mut d_features[..32]).try_into().expect("32 features"),
+                                )
+                            },
                         )
-                    })
-                });
+                    },
+                );
             }
         } else {
             for (p, (d, g)) in points.iter().zip(answers) {
-                (*d, *g) = conservative(&bounds, *p, |q| self.eval_portable(q));
+                (*d, *g) = conservative(
+                    &bounds,
+                    *p,
+                    #[inline(always)]
+                    |q| self.eval_portable(q),
+                );
             }
         }
     }
@@ -188,19 +205,23 @@ impl FastField {
     #[inline(always)]
     fn eval_portable(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
         let n = self.config.encoding.features();
-        self.eval_with_head(p, |features, d_features| match (n, self.head.sizes.as_slice()) {
-            // The default shape, and the narrower one of `for_voxel_size` scans, on the
-            // head's constant-size path.
-            (32, [32, 16, 1]) => self.head.eval_one_hidden::<32, 16>(
-                features[..32].try_into().expect("32 features"),
-                (&mut d_features[..32]).try_into().expect("32 features"),
-            ),
-            (16, [16, 16, 1]) => self.head.eval_one_hidden::<16, 16>(
-                features[..16].try_into().expect("16 features"),
-                (&mut d_features[..16]).try_into().expect("16 features"),
-            ),
-            _ => self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]),
-        })
+        self.eval_with_head(
+            p,
+            #[inline(always)]
+            |features, d_features| match (n, self.head.sizes.as_slice()) {
+                // The default shape, and the narrower one of `for_voxel_size` scans, on the
+                // head's constant-size path.
+                (32, [32, 16, 1]) => self.head.eval_one_hidden::<32, 16>(
+                    features[..32].try_into().expect("32 features"),
+                    (&mut d_features[..32]).try_into().expect("32 features"),
+                ),
+                (16, [16, 16, 1]) => self.head.eval_one_hidden::<16, 16>(
+                    features[..16].try_into().expect("16 features"),
+                    (&mut d_features[..16]).try_into().expect("16 features"),
+                ),
+                _ => self.head.eval_with_input_gradient(&features[..n], &mut d_features[..n]),
+            },
+        )
     }
 
     /// Distance and gradient at `p` with `head` (features -> output and d output / d

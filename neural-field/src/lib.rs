@@ -110,10 +110,12 @@ pub fn check_batch(points: &[[f64; 3]], distances: &[f64], gradients: &[[f64; 3]
 #[inline(always)]
 pub fn conservative(bounds: &Bounds, p: [f64; 3], eval: impl FnOnce([f64; 3]) -> (f64, [f64; 3])) -> (f64, [f64; 3]) {
     let (q, outside) = bounds.clamp(p);
+    // One call of `eval`, not one for each case: the fast model's query passes closures
+    // marked to be inlined into its AVX2 function, and each call site is a copy.
+    let (d, g) = eval(if outside == 0.0 { p } else { q });
     if outside == 0.0 {
-        return eval(p);
+        return (d, g);
     }
-    let (d, _) = eval(q);
     let towards = [0, 1, 2].map(|a| (q[a] - p[a]) / outside);
     (d.min(0.0) - outside, towards)
 }
