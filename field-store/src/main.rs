@@ -224,7 +224,7 @@ struct TrainingArgs {
     /// Fast model only: the finest this many of its levels interpolate with quadratic
     /// B-splines (27 vertices a point, gradient continuous) instead of trilinearly (8).
     /// On CThead in 60 s, all 8 take the band's gradient error from 0.17 to 0.12 and
-    /// double the 32-point query (about 10 -> 20 us).
+    /// the 32-point query from 9.1 to 16.3 us.
     #[arg(long)]
     bspline_levels: Option<usize>,
     #[arg(long, default_value_t = 1)]

@@ -43,6 +43,15 @@ impl Default for FastConfig {
     /// phantom's closed-loop test field (S8) then brought the stick to 0.06 mm of
     /// tissue, below its bound of d_safe - epsilon = 0.31 mm (an earlier default let it
     /// 0.2 mm in), so the offset is an option, not the default.
+    ///
+    /// Trilinear, not B-spline, levels ([`EncodingConfig::bspline_levels`]): all 8 levels
+    /// as quadratic B-splines (C1, 27 vertices a point) took CThead's band gradient
+    /// error from 0.167 / 0.171 to 0.118 / 0.119 in 60 s (0.106 with gradient weight 1),
+    /// and the distance mean from 0.070 / 0.073 to 0.062 / 0.064 voxel, with the band max
+    /// within 0.5 either way; but the 32-point query went from 9.1 to 16.3 us, past its
+    /// 10 us target, and the gradient target (0.05) is not met either way. Only the 4
+    /// finest, or the 4 coarsest, as B-splines gave 0.155 and 0.144 (8000 steps): every
+    /// level's kinks count. It is `field-store train --bspline-levels 8`.
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
