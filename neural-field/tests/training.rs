@@ -8,7 +8,7 @@ use std::time::Duration;
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use neural_field::encoding::EncodingConfig;
-use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::eval::{evaluate, ErrorStats, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
 use neural_field::residual::ResidualSettings;
@@ -97,17 +97,21 @@ fn outside_its_bounds_a_trained_model_answers_tissue() {
     assert!(g[0][2] > 0.99 && g[1][0] < -0.99);
 }
 
+/// The band voxels' errors of a fast model of `config` trained on `volume` with
+/// `settings`.
+fn band_errors(volume: &SdfVolume, config: FastConfig, settings: &TrainSettings) -> ErrorStats {
+    let field = train(volume, &ModelChoice::Fast(config), settings, |_| {}).unwrap().0;
+    evaluate(&field, volume, &EvalSettings { off_grid_points: 1000, ..Default::default() }).on_voxels
+}
+
 #[test]
 fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
     let volume = phantom_sdf();
-    let settings = EvalSettings { off_grid_points: 1000, ..Default::default() };
     // The networks alone: the residual would correct both where they are worst.
     let network = TrainSettings { residual: None, ..steps(300) };
-    let plain = train(&volume, &ModelChoice::Fast(small_fast()), &network, |_| {}).unwrap().0;
     let with_term = TrainSettings { gradient_weight: 1.0, ..network };
     assert_eq!(with_term.gradient_fraction, 0.25);
-    let guided = train(&volume, &ModelChoice::Fast(small_fast()), &with_term, |_| {}).unwrap().0;
-    let (a, b) = (evaluate(&plain, &volume, &settings).on_voxels, evaluate(&guided, &volume, &settings).on_voxels);
+    let (a, b) = (band_errors(&volume, small_fast(), &network), band_errors(&volume, small_fast(), &with_term));
     println!("plain {a:?}\nwith the gradient term {b:?}");
     assert!(
         b.gradient_mean < 0.9 * a.gradient_mean,
@@ -120,17 +124,15 @@ fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
 #[test]
 fn bspline_levels_lower_the_gradient_error_at_the_same_steps() {
     let volume = phantom_sdf();
-    let settings = EvalSettings { off_grid_points: 1000, ..Default::default() };
     let network = TrainSettings { residual: None, ..steps(300) };
     // The default shape's vertices (on the voxel centres, the finest cell one voxel),
     // where a trilinear gradient is one-sided at every voxel: 0.195 against 0.131.
     let mut config = small_fast();
     config.encoding.vertex_offset_cells = 0.0;
     assert_eq!(config.encoding.finest_cell_m, volume.voxel_size());
-    let trilinear = train(&volume, &ModelChoice::Fast(config), &network, |_| {}).unwrap().0;
+    let a = band_errors(&volume, config, &network);
     config.encoding.bspline_levels = config.encoding.levels;
-    let bspline = train(&volume, &ModelChoice::Fast(config), &network, |_| {}).unwrap().0;
-    let (a, b) = (evaluate(&trilinear, &volume, &settings).on_voxels, evaluate(&bspline, &volume, &settings).on_voxels);
+    let b = band_errors(&volume, config, &network);
     println!("trilinear {a:?}\nB-spline {b:?}");
     assert!(
         b.gradient_mean < 0.8 * a.gradient_mean,
