@@ -740,11 +740,13 @@ mod tests {
 
     #[test]
     fn the_jacobian_matches_finite_differences() {
-        // Trilinear throughout; the two finest levels B-splines; and B-splines on
-        // offset vertices with 3 features (the general pass).
+        // Trilinear throughout; the two finest levels B-splines, with 2 and with 4
+        // features (the query's width); and B-splines on offset vertices with 3
+        // features (the general pass).
         for c in [
             config(),
             EncodingConfig { bspline_levels: 2, ..config() },
+            EncodingConfig { bspline_levels: 3, features_per_level: 4, ..config() },
             EncodingConfig { bspline_levels: 4, vertex_offset_cells: 0.5, features_per_level: 3, ..config() },
         ] {
             the_jacobian_matches_finite_differences_with(c);

@@ -304,8 +304,18 @@ mod tests {
 
     #[test]
     fn the_analytic_gradient_matches_finite_differences() {
+        // The general shape, and the default shape with every level a B-spline (the
+        // query's AVX2 pass, 4 features).
+        let mut bspline = FastConfig::default();
+        bspline.encoding.bspline_levels = bspline.encoding.levels;
+        for config in [small_config(), bspline] {
+            the_analytic_gradient_matches_finite_differences_with(config);
+        }
+    }
+
+    fn the_analytic_gradient_matches_finite_differences_with(config: FastConfig) {
         let bounds = Bounds { min: [-0.05, -0.04, -0.03], max: [0.05, 0.06, 0.04] };
-        let mut field = FastField::new(small_config(), bounds);
+        let mut field = FastField::new(config, bounds);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         field.encoding.initialise(&mut rng);
         for p in &mut field.encoding.params {
