@@ -51,7 +51,11 @@ impl Default for FastConfig {
     /// within 0.5 either way; but the 32-point query went from 9.1 to 16.3 us, past its
     /// 10 us target, and the gradient target (0.05) is not met either way. Only the 4
     /// finest, or the 4 coarsest, as B-splines gave 0.155 and 0.144 (8000 steps): every
-    /// level's kinks count. It is `field-store train --bspline-levels 8`.
+    /// level's kinks count. It is `field-store train --bspline-levels 8`. In the
+    /// closed-loop phantom test (S8, d_safe 3 mm) the B-spline field kept the stick
+    /// 2.50 mm from tissue where the trilinear one let it to 1.89 mm.
+    /// (`cargo test -p guidance --test closed_loop_phantom -- --nocapture`, with
+    /// `bspline_levels` set in the test's config.)
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
