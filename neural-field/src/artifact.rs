@@ -496,6 +496,11 @@ mod tests {
     }
 
     fn fast_field() -> AnyField {
+        fast_field_with(0, 2)
+    }
+
+    /// A small fast model with `bspline_levels`, its parameters drawn from `seed`.
+    fn fast_field_with(bspline_levels: usize, seed: u64) -> AnyField {
         let v = sphere(10, 0.002, 0.006);
         let config = FastConfig {
             encoding: EncodingConfig {
@@ -506,14 +511,14 @@ mod tests {
                 finest_cell_m: 0.001,
                 vertex_offset_cells: 0.5,
                 table_bits: 16,
-                bspline_levels: 0,
+                bspline_levels,
             },
             hidden_width: 8,
             hidden_layers: 1,
             output_scale_m: 0.02,
         };
         let mut f = FastField::new(config, v.bounds());
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         f.encoding.initialise(&mut rng);
         f.encoding.round_to_table_precision();
         f.head.initialise(&mut rng);
@@ -528,16 +533,7 @@ mod tests {
         );
         mlp.mlp.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
         let grid = AnyField::Grid(GridField::new(sphere(9, 0.002, 0.005)));
-        let mut bspline = fast_field();
-        if let AnyField::Fast(f) = &mut bspline {
-            let config = FastConfig { encoding: EncodingConfig { bspline_levels: 2, ..f.config.encoding }, ..f.config };
-            *f = FastField::new(config, f.bounds);
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-            f.encoding.initialise(&mut rng);
-            f.encoding.round_to_table_precision();
-            f.head.initialise(&mut rng);
-        }
-        for field in [fast_field(), bspline, AnyField::Mlp(mlp), grid] {
+        for field in [fast_field(), fast_field_with(2, 3), AnyField::Mlp(mlp), grid] {
             let dir = tempfile::tempdir().unwrap();
             let written = save_model(dir.path(), &field, &info()).unwrap();
             let (loaded, manifest) = load_model(dir.path()).unwrap();

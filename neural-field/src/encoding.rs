@@ -208,6 +208,58 @@ impl Level {
         }
         Stencil { base, w, dw }
     }
+
+    /// The table rows of the 3 B-spline vertices along x from `base`, at `(j, k)` past
+    /// it along y and z.
+    #[inline(always)]
+    fn row_triple(&self, base: [u32; 3], j: usize, k: usize) -> [usize; 3] {
+        let (y, z) = (base[1] + j as u32, base[2] + k as u32);
+        [0, 1, 2].map(|i| self.row_of(base[0] + i, y, z))
+    }
+
+    /// This B-spline level's features of `u` (level `l`, `F` per vertex, from `table`)
+    /// and, with `JACOBIAN`, their derivatives by axis. The 27-vertex sum is factored
+    /// like the trilinear one: along x for each of the 9 (y, z) rows, then y, then z,
+    /// whole feature rows at a time.
+    #[inline(always)]
+    fn encode_bspline<const F: usize, const JACOBIAN: bool>(
+        &self,
+        table: &[f32],
+        u: [f64; 3],
+        l: usize,
+        features: &mut [f32],
+        by_axis: &mut [[f32; MAX_FEATURES]; 3],
+    ) {
+        let Stencil { base, w, dw } = self.stencil(u);
+        // Along x: the value and its x-derivative on each (y, z) row.
+        let mut vx = [[[0f32; F]; 3]; 3];
+        let mut dx = [[[0f32; F]; 3]; 3];
+        for k in 0..3 {
+            for j in 0..3 {
+                let c = self
+                    .row_triple(base, j, k)
+                    .map(|row| -> [f32; F] { table[row * F..row * F + F].try_into().expect("F values per row") });
+                vx[k][j] = weigh_rows(&c, &w[0]);
+                if JACOBIAN {
+                    dx[k][j] = weigh_rows(&c, &dw[0]);
+                }
+            }
+        }
+        // Along y, then z.
+        let vy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &w[1]));
+        let value = weigh_rows(&vy, &w[2]);
+        features[l * F..l * F + F].copy_from_slice(&value);
+        if JACOBIAN {
+            let dxy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&dx[k], &w[1]));
+            let dyy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &dw[1]));
+            let s = self.span.map(|n| n as f32);
+            let d = [weigh_rows(&dxy, &w[2]), weigh_rows(&dyy, &w[2]), weigh_rows(&vy, &dw[2])];
+            for (a, d) in d.iter().enumerate() {
+                let row: &mut [f32; F] = (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
+                *row = d.map(|v| v * s[a]);
+            }
+        }
+    }
 }
 
 impl Encoding {
@@ -579,7 +631,8 @@ impl Encoding {
 }
 
 impl Level {
-    /// Calls `visit(row, weight, d weight / d u)` for the 8 corners of `u`'s cell: the
+    /// Calls `visit(row, weight, d weight / d u)` for the 8 corners of `u`'s cell (the
+    /// 27 vertices of its stencil on a B-spline level): the
     /// walk of the backward passes and of the prefetch (what `visit` ignores compiles
     /// away).
     #[inline(always)]
@@ -609,68 +662,6 @@ impl Level {
         for c in 0..8 {
             let (x, y, z) = (c & 1, (c >> 1) & 1, c >> 2);
             visit(self.row(&cell, c), wx[x] * wy[y] * wz[z], corner_weight_derivatives(c, (&wx, &wy, &wz), s));
-        }
-    }
-}
-
-impl Level {
-    /// The table rows of the 3 B-spline vertices along x from `base`, at `(j, k)` past
-    /// it along y and z. Consecutive along x: in a dense table the next rows, in a
-    /// hashed one the same hash of (y, z) with the next x.
-    #[inline(always)]
-    fn row_triple(&self, base: [u32; 3], j: usize, k: usize) -> [usize; 3] {
-        let (y, z) = (base[1] + j as u32, base[2] + k as u32);
-        if self.dense {
-            let first = self.row_of(base[0], y, z);
-            [first, first + 1, first + 2]
-        } else {
-            let h = y.wrapping_mul(2_654_435_761) ^ z.wrapping_mul(805_459_861);
-            let mask = self.entries - 1;
-            [0, 1, 2].map(|i| (((base[0] + i) ^ h) & mask) as usize)
-        }
-    }
-
-    /// This B-spline level's features of `u` (level `l`, `F` per vertex, from `table`)
-    /// and, with `JACOBIAN`, their derivatives by axis. The 27-vertex sum is factored
-    /// like the trilinear one: along x for each of the 9 (y, z) rows, then y, then z,
-    /// whole feature rows at a time.
-    #[inline(always)]
-    fn encode_bspline<const F: usize, const JACOBIAN: bool>(
-        &self,
-        table: &[f32],
-        u: [f64; 3],
-        l: usize,
-        features: &mut [f32],
-        by_axis: &mut [[f32; MAX_FEATURES]; 3],
-    ) {
-        let Stencil { base, w, dw } = self.stencil(u);
-        // Along x: the value and its x-derivative on each (y, z) row.
-        let mut vx = [[[0f32; F]; 3]; 3];
-        let mut dx = [[[0f32; F]; 3]; 3];
-        for k in 0..3 {
-            for j in 0..3 {
-                let c = self
-                    .row_triple(base, j, k)
-                    .map(|row| -> [f32; F] { table[row * F..row * F + F].try_into().expect("F values per row") });
-                vx[k][j] = weigh_rows(&c, &w[0]);
-                if JACOBIAN {
-                    dx[k][j] = weigh_rows(&c, &dw[0]);
-                }
-            }
-        }
-        // Along y, then z.
-        let vy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &w[1]));
-        let value = weigh_rows(&vy, &w[2]);
-        features[l * F..l * F + F].copy_from_slice(&value);
-        if JACOBIAN {
-            let dxy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&dx[k], &w[1]));
-            let dyy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &dw[1]));
-            let s = self.span.map(|n| n as f32);
-            let d = [weigh_rows(&dxy, &w[2]), weigh_rows(&dyy, &w[2]), weigh_rows(&vy, &dw[2])];
-            for (a, d) in d.iter().enumerate() {
-                let row: &mut [f32; F] = (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
-                *row = d.map(|v| v * s[a]);
-            }
         }
     }
 }
