@@ -214,7 +214,8 @@ impl Level {
     #[inline(always)]
     fn row_triple(&self, base: [u32; 3], j: usize, k: usize) -> [usize; 3] {
         let (y, z) = (base[1] + j as u32, base[2] + k as u32);
-        [0, 1, 2].map(|i| self.row_of(base[0] + i, y, z))
+        // Written out: a closure here is compiled out of line, without AVX2, 27 calls a level.
+        [self.row_of(base[0], y, z), self.row_of(base[0] + 1, y, z), self.row_of(base[0] + 2, y, z)]
     }
 
     /// This B-spline level's features of `u` (level `l`, `F` per vertex, from `table`)
@@ -236,9 +237,8 @@ impl Level {
         let mut dx = [[[0f32; F]; 3]; 3];
         for k in 0..3 {
             for j in 0..3 {
-                let c = self
-                    .row_triple(base, j, k)
-                    .map(|row| -> [f32; F] { table[row * F..row * F + F].try_into().expect("F values per row") });
+                let [r0, r1, r2] = self.row_triple(base, j, k);
+                let c = [table_row::<F>(table, r0), table_row::<F>(table, r1), table_row::<F>(table, r2)];
                 vx[k][j] = weigh_rows(&c, &w[0]);
                 if JACOBIAN {
                     dx[k][j] = weigh_rows(&c, &dw[0]);
@@ -246,17 +246,19 @@ impl Level {
             }
         }
         // Along y, then z.
-        let vy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &w[1]));
+        let vy = [weigh_rows(&vx[0], &w[1]), weigh_rows(&vx[1], &w[1]), weigh_rows(&vx[2], &w[1])];
         let value = weigh_rows(&vy, &w[2]);
         features[l * F..l * F + F].copy_from_slice(&value);
         if JACOBIAN {
-            let dxy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&dx[k], &w[1]));
-            let dyy: [[f32; F]; 3] = std::array::from_fn(|k| weigh_rows(&vx[k], &dw[1]));
+            let dxy = [weigh_rows(&dx[0], &w[1]), weigh_rows(&dx[1], &w[1]), weigh_rows(&dx[2], &w[1])];
+            let dyy = [weigh_rows(&vx[0], &dw[1]), weigh_rows(&vx[1], &dw[1]), weigh_rows(&vx[2], &dw[1])];
             let s = self.span.map(|n| n as f32);
             let d = [weigh_rows(&dxy, &w[2]), weigh_rows(&dyy, &w[2]), weigh_rows(&vy, &dw[2])];
             for (a, d) in d.iter().enumerate() {
                 let row: &mut [f32; F] = (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
-                *row = d.map(|v| v * s[a]);
+                for (o, v) in row.iter_mut().zip(d) {
+                    *o = v * s[a];
+                }
             }
         }
     }
@@ -416,7 +418,9 @@ impl Encoding {
                 for (a, d) in [dx, dy, dz].iter().enumerate() {
                     let row: &mut [f32; F] =
                         (&mut by_axis[a][l * F..l * F + F]).try_into().expect("F features per level");
-                    *row = d.map(|v| v * s[a]);
+                    for (o, v) in row.iter_mut().zip(d) {
+                        *o = v * s[a];
+                    }
                 }
             }
         }
@@ -574,9 +578,13 @@ impl Encoding {
                 let entries: &mut [f32; F] = (&mut table[row * F..row * F + F]).try_into().expect("F values per row");
                 if GRADIENT {
                     let k = r[0] * dw[0] + r[1] * dw[1] + r[2] * dw[2];
-                    *entries = std::array::from_fn(|j| entries[j] + w * df[j] + k * p[j]);
+                    for (j, e) in entries.iter_mut().enumerate() {
+                        *e += w * df[j] + k * p[j];
+                    }
                 } else {
-                    *entries = std::array::from_fn(|j| entries[j] + w * df[j]);
+                    for (j, e) in entries.iter_mut().enumerate() {
+                        *e += w * df[j];
+                    }
                 }
             });
         }
@@ -666,10 +674,20 @@ impl Level {
     }
 }
 
+/// Row `row` of a table of `F` features per row.
+#[inline(always)]
+fn table_row<const F: usize>(table: &[f32], row: usize) -> [f32; F] {
+    table[row * F..row * F + F].try_into().expect("F values per row")
+}
+
 /// `w[0] * rows[0] + w[1] * rows[1] + w[2] * rows[2]`, lane by lane.
 #[inline(always)]
 fn weigh_rows<const F: usize>(rows: &[[f32; F]; 3], w: &[f32; 3]) -> [f32; F] {
-    std::array::from_fn(|j| w[0] * rows[0][j] + w[1] * rows[1][j] + w[2] * rows[2][j])
+    let mut out = [0f32; F];
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = w[0] * rows[0][j] + w[1] * rows[1][j] + w[2] * rows[2][j];
+    }
+    out
 }
 
 /// What flows back into the tables from one point: d loss / d features and, for the
@@ -693,12 +711,20 @@ fn corner_weight_derivatives(c: usize, (wx, wy, wz): (&[f32; 2], &[f32; 2], &[f3
 
 #[inline(always)]
 fn lerp_rows<const F: usize>(a: &[f32; F], b: &[f32; F], t: f32) -> [f32; F] {
-    std::array::from_fn(|j| a[j] + (b[j] - a[j]) * t)
+    let mut out = [0f32; F];
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = a[j] + (b[j] - a[j]) * t;
+    }
+    out
 }
 
 #[inline(always)]
 fn sub_rows<const F: usize>(a: &[f32; F], b: &[f32; F]) -> [f32; F] {
-    std::array::from_fn(|j| a[j] - b[j])
+    let mut out = [0f32; F];
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = a[j] - b[j];
+    }
+    out
 }
 
 #[cfg(test)]

@@ -37,18 +37,25 @@ pub struct Bounds {
 impl Bounds {
     /// The point of the box nearest to `p`, and how far `p` is from it (0 inside).
     pub fn clamp(&self, p: [f64; 3]) -> ([f64; 3], f64) {
-        let q = [0, 1, 2].map(|a| p[a].clamp(self.min[a], self.max[a]));
+        // Written out: the fast query inlines this into its AVX2 code, and a closure
+        // would stay out of line.
+        let q = [
+            p[0].clamp(self.min[0], self.max[0]),
+            p[1].clamp(self.min[1], self.max[1]),
+            p[2].clamp(self.min[2], self.max[2]),
+        ];
         let outside = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
         (q, outside)
     }
 
     /// Position of `p` in the box as fractions of each side, 0..1 inside.
     pub fn normalise(&self, p: [f64; 3]) -> [f64; 3] {
-        [0, 1, 2].map(|a| (p[a] - self.min[a]) / (self.max[a] - self.min[a]))
+        let e = self.extent();
+        [(p[0] - self.min[0]) / e[0], (p[1] - self.min[1]) / e[1], (p[2] - self.min[2]) / e[2]]
     }
 
     pub fn extent(&self) -> [f64; 3] {
-        [0, 1, 2].map(|a| self.max[a] - self.min[a])
+        [self.max[0] - self.min[0], self.max[1] - self.min[1], self.max[2] - self.min[2]]
     }
 
     pub fn to_aabb(self) -> proto::Aabb {
