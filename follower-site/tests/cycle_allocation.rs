@@ -1,6 +1,6 @@
 //! The guided cycle allocates nothing: field query, QP (dense method alone, as the
 //! control thread runs it), frames and IK make no heap allocation once built. A counting
-//! global allocator sees every allocation of this test binary.
+//! global allocator sees every allocation the test's thread makes.
 
 use follower_site::cycle::{GuidedCycle, Registration};
 use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};

@@ -42,23 +42,34 @@ impl DistanceField for CavityField {
     }
 }
 
-/// A global allocator that counts allocations and reallocations (frees are not
-/// counted). A test binary installs it with
+/// A global allocator that counts allocations and reallocations, thread by thread
+/// (frees are not counted). A test binary installs it with
 /// `#[global_allocator] static GLOBAL: CountingAllocator = CountingAllocator;` and reads
-/// [`allocations`] before and after the code under test.
+/// [`allocations`] before and after the code under test, on the thread that runs it.
 pub struct CountingAllocator;
 
-static ALLOCATIONS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+thread_local! {
+    // Const-initialised with no destructor: reading it never allocates, and it is
+    // there for as long as its thread is.
+    static THREAD_ALLOCATIONS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
 
-/// Allocations made so far through [`CountingAllocator`].
+/// Allocations the calling thread has made so far through [`CountingAllocator`]. Per
+/// thread, because the test harness's own threads allocate when they like: a count
+/// over all threads once read 4 during a full `cargo test --workspace`, from code
+/// that allocates nothing when run alone.
 pub fn allocations() -> usize {
-    ALLOCATIONS.load(std::sync::atomic::Ordering::SeqCst)
+    THREAD_ALLOCATIONS.with(|n| n.get())
+}
+
+fn count_allocation() {
+    let _ = THREAD_ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
 }
 
 // SAFETY: every call is forwarded unchanged to the system allocator.
 unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        count_allocation();
         // SAFETY: forwarded unchanged to the system allocator.
         unsafe { std::alloc::System.alloc(layout) }
     }
@@ -69,7 +80,7 @@ unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        count_allocation();
         // SAFETY: forwarded unchanged to the system allocator.
         unsafe { std::alloc::System.realloc(ptr, layout, new_size) }
     }

@@ -3,8 +3,8 @@
 //! clarabel fallback is the one exception: clarabel 0.11's `solve` resets its nested
 //! timer maps (`timers.rs`, `InnerTimer::reset` clears a map whose entries own maps), so
 //! it allocates exactly one small node per call and frees it again. A counting global
-//! allocator sees every allocation of this test binary, so any allocation we add fails
-//! the test.
+//! allocator sees every allocation the test's thread makes, so any allocation we add
+//! fails the test.
 
 use guidance::testing::{allocations, CountingAllocator, PlaneField};
 use guidance::vec3;
@@ -12,6 +12,13 @@ use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
+
+#[test]
+fn the_counter_sees_this_threads_allocations() {
+    let before = allocations();
+    let v = std::hint::black_box(vec![1u8; 100]);
+    assert!(allocations() - before >= 1, "a Vec of {} bytes was not counted", v.len());
+}
 
 #[test]
 fn a_guidance_step_allocates_nothing() {
