@@ -227,6 +227,12 @@ struct TrainingArgs {
     /// the 32-point query from 9.1 to 16.3 us.
     #[arg(long)]
     bspline_levels: Option<usize>,
+    /// Fast model only: the head's ReLU is smoothed on this much either side of zero
+    /// (pre-activation units; 0 is the plain ReLU), so its gradient does not jump where
+    /// a unit switches. The default 0.2 took CThead's band gradient error from 0.187
+    /// to 0.168 at 4000 steps (trilinear levels), 0.125 to 0.107 with 8 B-spline levels.
+    #[arg(long)]
+    relu_smoothing: Option<f32>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
 }
@@ -721,6 +727,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             let mut config = FastConfig::for_voxel_size(volume.voxel_size());
             if let Some(levels) = args.training.bspline_levels {
                 config.encoding.bspline_levels = levels;
+            }
+            if let Some(c) = args.training.relu_smoothing {
+                config.relu_smoothing = c;
             }
             ModelChoice::Fast(config)
         }

@@ -69,6 +69,9 @@ fn fast_config() -> FastConfig {
     if let Some(v) = env("TF_LAYERS") {
         c.hidden_layers = v;
     }
+    if let Some(v) = env("TF_SMOOTH_C") {
+        c.relu_smoothing = v;
+    }
     c
 }
 

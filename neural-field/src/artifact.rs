@@ -13,7 +13,9 @@
 //!   B-spline weights over the 3 x 3 x 3 nearest vertices and have one more vertex on
 //!   either side along each axis, grid index `i` lying at position `i - 1`), and
 //!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for the head's linear
-//!   layers `n = 0, 1, ..` (ReLU between them). The input is `(p - min) / (max - min)`.
+//!   layers `n = 0, 1, ..` (ReLU between them, smoothed on `[-c, c]` where the manifest
+//!   has `relu_smoothing` c: 0 below, `(z + c)^2 / 4c` between, `z` above; absent
+//!   means the plain ReLU). The input is `(p - min) / (max - min)`.
 //!   A fitted residual (see [`crate::residual`]) adds `residual.blocks` `[n]` `U32`, the
 //!   stored blocks' linear indices `bx + nbx (by + nby bz)` ascending, over blocks of
 //!   4 x 4 x 4 voxels of a grid of `residual_nx x residual_ny x residual_nz` voxels
@@ -88,6 +90,9 @@ impl AnyField {
                 p.insert("hidden_width".into(), f.config.hidden_width as f64);
                 p.insert("hidden_layers".into(), f.config.hidden_layers as f64);
                 p.insert("output_scale_m".into(), f.config.output_scale_m);
+                if f.config.relu_smoothing > 0.0 {
+                    p.insert("relu_smoothing".into(), f.config.relu_smoothing as f64);
+                }
                 if let Some(r) = f.residual.as_ref().filter(|r| !r.blocks().is_empty()) {
                     p.insert("residual_blocks".into(), r.blocks().len() as f64);
                     for (a, name) in ["residual_nx", "residual_ny", "residual_nz"].into_iter().enumerate() {
@@ -397,6 +402,8 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                 hidden_width: count("hidden_width")?,
                 hidden_layers: count("hidden_layers")?,
                 output_scale_m: number("output_scale_m")?,
+                // Models saved before the smoothed ReLU existed had a plain one.
+                relu_smoothing: params.get("relu_smoothing").copied().unwrap_or(0.0) as f32,
             };
             config.validate()?;
             let mut field = FastField::new(config, bounds);
@@ -501,6 +508,12 @@ mod tests {
 
     /// A small fast model with `bspline_levels`, its parameters drawn from `seed`.
     fn fast_field_with(bspline_levels: usize, seed: u64) -> AnyField {
+        fast_field_shaped(bspline_levels, 0.0, seed)
+    }
+
+    /// A small fast model with `bspline_levels` and a head whose ReLU is smoothed by
+    /// `relu_smoothing`, its parameters drawn from `seed`.
+    fn fast_field_shaped(bspline_levels: usize, relu_smoothing: f32, seed: u64) -> AnyField {
         let v = sphere(10, 0.002, 0.006);
         let config = FastConfig {
             encoding: EncodingConfig {
@@ -516,6 +529,7 @@ mod tests {
             hidden_width: 8,
             hidden_layers: 1,
             output_scale_m: 0.02,
+            relu_smoothing,
         };
         let mut f = FastField::new(config, v.bounds());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -533,7 +547,7 @@ mod tests {
         );
         mlp.mlp.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
         let grid = AnyField::Grid(GridField::new(sphere(9, 0.002, 0.005)));
-        for field in [fast_field(), fast_field_with(2, 3), AnyField::Mlp(mlp), grid] {
+        for field in [fast_field(), fast_field_with(2, 3), fast_field_shaped(0, 0.2, 4), AnyField::Mlp(mlp), grid] {
             let dir = tempfile::tempdir().unwrap();
             let written = save_model(dir.path(), &field, &info()).unwrap();
             let (loaded, manifest) = load_model(dir.path()).unwrap();

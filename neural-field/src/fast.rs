@@ -1,5 +1,6 @@
 //! The fast model, Telefield's default field: the multiresolution feature-grid encoding
-//! of the normalised point followed by a small ReLU head. Distance and gradient come
+//! of the normalised point followed by a small ReLU head (its ReLU smoothed, so the
+//! gradient stays continuous where a hidden unit switches). Distance and gradient come
 //! from one forward pass and one analytic backward pass through the head and the
 //! encoding's Jacobian, all on the stack.
 
@@ -18,6 +19,9 @@ pub struct FastConfig {
     pub hidden_layers: usize,
     /// The head's output is distance divided by this, metres.
     pub output_scale_m: f64,
+    /// The head's ReLU is smoothed on this much either side of zero, in pre-activation
+    /// units (0..=10; 0 is the plain ReLU; see [`Mlp::smoothing`]).
+    pub relu_smoothing: f32,
 }
 
 impl Default for FastConfig {
@@ -56,6 +60,15 @@ impl Default for FastConfig {
     /// 2.50 mm from tissue where the trilinear one let it to 1.89 mm.
     /// (`cargo test -p guidance --test closed_loop_phantom -- --nocapture`, with
     /// `bspline_levels` set in the test's config.)
+    ///
+    /// The head's ReLU is smoothed on [-0.2, 0.2] ([`Mlp::smoothing`]): a plain ReLU's
+    /// gradient jumps wherever a hidden unit switches, and with features that vary on
+    /// the voxel scale the units switch everywhere. CThead, 60 s, alternated: band
+    /// gradient error 0.167 -> 0.154 trilinear (distance mean 0.069 -> 0.065 voxel),
+    /// 0.117 -> 0.099 with 8 B-spline levels (0.062 -> 0.057), band max within 0.36 in
+    /// all four. At 4000 steps with B-spline levels, smoothing by 0.05, 0.2 and 0.5 gave
+    /// 0.113, 0.107 and 0.110 (plain: 0.125); trilinear, 0.2 gave 0.168 and 1.0 gave
+    /// 0.190, against 0.187 plain. The 32-point query costs about 4 % more (11.2 against 10.8 us, alternated).
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
@@ -71,6 +84,7 @@ impl Default for FastConfig {
             hidden_width: 16,
             hidden_layers: 1,
             output_scale_m: 0.02,
+            relu_smoothing: 0.2,
         }
     }
 }
@@ -96,6 +110,9 @@ impl FastConfig {
         if !(self.output_scale_m.is_finite() && self.output_scale_m > 0.0) {
             return Err(format!("output scale must be positive, got {} m", self.output_scale_m));
         }
+        if !(0.0..=10.0).contains(&self.relu_smoothing) {
+            return Err(format!("the head's ReLU smoothing must be 0..=10, got {}", self.relu_smoothing));
+        }
         Ok(())
     }
 }
@@ -116,7 +133,8 @@ impl FastField {
     /// Untrained model over `bounds` (features and weights zero).
     pub fn new(config: FastConfig, bounds: Bounds) -> Self {
         let encoding = Encoding::new(config.encoding, bounds.extent());
-        let head = Mlp::new(config.encoding.features(), config.hidden_width, config.hidden_layers);
+        let head = Mlp::new(config.encoding.features(), config.hidden_width, config.hidden_layers)
+            .with_smoothing(config.relu_smoothing);
         Self { config, bounds, encoding, head, residual: None }
     }
 
@@ -254,19 +272,19 @@ impl FastField {
         let y = head(&features, &mut d_features);
         // Features past `n` are zero in both, so the contraction runs in whole octets.
         let octets = n.div_ceil(8) * 8;
-        let du32 = [0, 1, 2].map(|a| {
+        // Loops, not `[0, 1, 2].map`: a closure would be compiled out of line, without AVX2.
+        let scale = self.config.output_scale_m;
+        let extent = self.bounds.extent();
+        let (mut d, mut g) = (y as f64 * scale, [0f64; 3]);
+        for (a, g) in g.iter_mut().enumerate() {
             let mut acc = [0f32; 8];
             for (d, j) in d_features[..octets].chunks_exact(8).zip(jacobian[a][..octets].chunks_exact(8)) {
                 for lane in 0..8 {
                     acc[lane] += d[lane] * j[lane];
                 }
             }
-            acc.iter().sum::<f32>()
-        });
-        let du = du32.map(f64::from);
-        let scale = self.config.output_scale_m;
-        let extent = self.bounds.extent();
-        let (mut d, mut g) = (y as f64 * scale, [0, 1, 2].map(|a| du[a] * scale / extent[a]));
+            *g = f64::from(acc.iter().sum::<f32>()) * scale / extent[a];
+        }
         if let Some(residual) = &self.residual {
             residual.add_to(p, &mut d, &mut g);
         }
@@ -294,6 +312,7 @@ mod tests {
             hidden_width: 16,
             hidden_layers: 1,
             output_scale_m: 0.02,
+            relu_smoothing: 0.0,
         }
     }
 

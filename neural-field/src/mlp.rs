@@ -1,5 +1,6 @@
 //! A fully connected ReLU network with one linear output: the head of the fast model and
-//! the whole of the reference model. Batched forward/backward for training through
+//! the whole of the reference model. The ReLU may be smoothed (see [`Mlp::smoothing`]),
+//! as the fast model's head is by default. Batched forward/backward for training through
 //! `matrixmultiply`'s sgemm (the maintained GEMM kernel `ndarray` uses); a per-point
 //! forward with the input gradient for queries, on stack buffers, allocation-free.
 //!
@@ -20,6 +21,11 @@ pub struct Mlp {
     pub sizes: Vec<usize>,
     /// Layer after layer: weight `[out, in]`, then bias `[out]`.
     pub params: Vec<f32>,
+    /// The hidden units' ReLU is smoothed on `[-c, c]` of the pre-activation, with `c`
+    /// this: 0 below, `(z + c)^2 / 4c` between, `z` above. Its slope is then continuous,
+    /// so the network's input gradient no longer jumps where a unit switches on; 0 is
+    /// the plain ReLU.
+    pub smoothing: f32,
 }
 
 impl Mlp {
@@ -29,7 +35,13 @@ impl Mlp {
         sizes.extend(std::iter::repeat_n(hidden_width, hidden_layers));
         sizes.push(1);
         let count = sizes.windows(2).map(|w| w[1] * w[0] + w[1]).sum();
-        Self { sizes, params: vec![0.0; count] }
+        Self { sizes, params: vec![0.0; count], smoothing: 0.0 }
+    }
+
+    /// The same network with its ReLU smoothed by `c` (see [`Mlp::smoothing`]).
+    pub fn with_smoothing(mut self, c: f32) -> Self {
+        self.smoothing = c;
+        self
     }
 
     pub fn validate_shape(inputs: usize, hidden_width: usize, hidden_layers: usize) -> Result<(), String> {
@@ -103,10 +115,9 @@ impl Mlp {
         let mut g = [0f32; H];
         for o in 0..H {
             let row: &[f32; I] = w1[o * I..(o + 1) * I].try_into().expect("I weights per row");
-            let z = b1[o] + dot(row, input);
-            let active = z > 0.0;
-            y += if active { w2[o] * z } else { 0.0 };
-            g[o] = if active { w2[o] } else { 0.0 };
+            let (a, slope) = activate(b1[o] + dot(row, input), self.smoothing);
+            y += w2[o] * a;
+            g[o] = w2[o] * slope;
         }
         *d_input = input_gradient_by_rows::<I, H>(w1, &g);
         y
@@ -152,23 +163,25 @@ impl Mlp {
         let mut g = [0f32; H];
         let mut terms = [0f32; H];
         for o in 0..H {
-            let active = z[o] > 0.0;
-            terms[o] = if active { w2[o] * z[o] } else { 0.0 };
-            g[o] = if active { w2[o] } else { 0.0 };
+            let (a, slope) = activate(z[o], self.smoothing);
+            terms[o] = w2[o] * a;
+            g[o] = w2[o] * slope;
         }
         *d_input = input_gradient_by_rows::<I, H>(w1, &g);
         b2 + terms.iter().sum::<f32>()
     }
 
-    /// Adds d (q . d y / d input) / d params for a head of at most one hidden ReLU
-    /// layer: the parameter gradient of a loss on the head's input gradient, where `q`
-    /// is d loss / d (d y / d input). With one hidden layer, d y / d input = W1' (m * w2)
-    /// for the active-unit mask m, so the loss reaches W1 through q and w2 through W1 q;
-    /// the biases move it only through the mask, whose derivative is zero almost
-    /// everywhere. Deeper heads would need a second-order pass (the caller refuses them).
-    pub fn backward_input_gradient(&self, input: &[f32], q: &[f32], d_params: &mut [f32]) {
+    /// Adds d (q . d y / d input) / d params to `d_params` and d (q . d y / d input) /
+    /// d input to `d_input`, for a head of at most one hidden layer: the gradient of a
+    /// loss on the head's input gradient, where `q` is d loss / d (d y / d input). With
+    /// one hidden layer, d y / d input = W1' (s(z) * w2) for the units' slopes s, so the
+    /// loss reaches W1 through q and w2 through W1 q; through the pre-activations z it
+    /// also reaches the biases, W1 and the input by the slope's derivative, which is
+    /// 1 / 2c inside a smoothed ReLU's bend and zero elsewhere (so nothing for a plain
+    /// ReLU). Deeper heads would need a second-order pass (the caller refuses them).
+    pub fn backward_input_gradient(&self, input: &[f32], q: &[f32], d_params: &mut [f32], d_input: &mut [f32]) {
         let n_in = self.sizes[0];
-        debug_assert!(self.layers() <= 2 && input.len() == n_in && q.len() == n_in);
+        debug_assert!(self.layers() <= 2 && input.len() == n_in && q.len() == n_in && d_input.len() == n_in);
         if self.layers() == 1 {
             axpy(1.0, q, &mut d_params[..n_in]);
             return;
@@ -177,12 +190,23 @@ impl Mlp {
         let (w1, rest) = self.params.split_at(n_in * h);
         let (b1, w2) = (&rest[..h], &rest[h..2 * h]);
         let (d_w1, d_rest) = d_params.split_at_mut(n_in * h);
-        let d_w2 = &mut d_rest[h..2 * h];
+        let (d_b1, d_w2) = d_rest.split_at_mut(h);
         for o in 0..h {
             let row = &w1[o * n_in..(o + 1) * n_in];
-            if b1[o] + dot(row, input) > 0.0 {
-                axpy(w2[o], q, &mut d_w1[o * n_in..(o + 1) * n_in]);
-                d_w2[o] += dot(row, q);
+            let z = b1[o] + dot(row, input);
+            let (_, slope) = activate(z, self.smoothing);
+            if slope == 0.0 {
+                continue;
+            }
+            let row_q = dot(row, q);
+            axpy(w2[o] * slope, q, &mut d_w1[o * n_in..(o + 1) * n_in]);
+            d_w2[o] += slope * row_q;
+            let bend = slope_derivative(z, self.smoothing);
+            if bend != 0.0 {
+                let through_z = w2[o] * row_q * bend;
+                axpy(through_z, input, &mut d_w1[o * n_in..(o + 1) * n_in]);
+                d_b1[o] += through_z;
+                axpy(through_z, row, d_input);
             }
         }
     }
@@ -203,7 +227,7 @@ impl Mlp {
             let out = &mut after[0][..n_out];
             for o in 0..n_out {
                 let z = b[o] + dot(&w[o * n_in..(o + 1) * n_in], x);
-                out[o] = if l + 1 < layers { z.max(0.0) } else { z };
+                out[o] = if l + 1 < layers { activate(z, self.smoothing).0 } else { z };
             }
         }
         let y = acts[layers - 1][0];
@@ -225,11 +249,46 @@ impl Mlp {
                 d_input.copy_from_slice(&g_in[..n_in]);
             } else {
                 for i in 0..n_in {
-                    g[i] = if acts[l - 1][i] > 0.0 { g_in[i] } else { 0.0 };
+                    g[i] = g_in[i] * slope_of_output(acts[l - 1][i], self.smoothing);
                 }
             }
         }
         y
+    }
+}
+
+/// The hidden units' activation of pre-activation `z` and its slope: ReLU smoothed on
+/// `[-c, c]` (see [`Mlp::smoothing`]); with `c = 0`, the plain ReLU. Without branches on
+/// `z` (t is `z + c` held to the bend), so the batched passes' loops stay vectorised.
+#[inline(always)]
+fn activate(z: f32, c: f32) -> (f32, f32) {
+    if c == 0.0 {
+        return if z > 0.0 { (z, 1.0) } else { (0.0, 0.0) };
+    }
+    // One division, the same for every unit, so it leaves the callers' loops.
+    let slope = (z + c).clamp(0.0, 2.0 * c) * (0.5 / c);
+    // t^2 / 4c = t * slope / 2 = c * slope^2.
+    (c * slope * slope + (z - c).max(0.0), slope)
+}
+
+/// The activation's slope from its output `a` (what the batched pass keeps): `a` is
+/// `t^2 / 4c` inside the bend, where the slope `t / 2c` is `sqrt(a / c)`, and at least
+/// `c` above it, where the slope is 1.
+#[inline(always)]
+fn slope_of_output(a: f32, c: f32) -> f32 {
+    if c == 0.0 {
+        return if a > 0.0 { 1.0 } else { 0.0 };
+    }
+    (a.max(0.0) / c).sqrt().min(1.0)
+}
+
+/// d slope / d z: `1 / 2c` inside the bend, zero elsewhere.
+#[inline(always)]
+fn slope_derivative(z: f32, c: f32) -> f32 {
+    if z > -c && z < c {
+        0.5 / c
+    } else {
+        0.0
     }
 }
 
@@ -350,7 +409,7 @@ impl Mlp {
                 for (v, b) in row.iter_mut().zip(bias) {
                     *v += b;
                     if l + 1 < layers {
-                        *v = v.max(0.0);
+                        *v = activate(*v, self.smoothing).0;
                     }
                 }
             }
@@ -408,9 +467,7 @@ impl Mlp {
             }
             let act = &scratch.acts[l - 1];
             for (d, a) in below.iter_mut().zip(act) {
-                if *a <= 0.0 {
-                    *d = 0.0;
-                }
+                *d *= slope_of_output(*a, self.smoothing);
             }
             std::mem::swap(&mut scratch.delta, &mut scratch.delta_below);
         }
@@ -422,97 +479,185 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    fn net() -> Mlp {
-        let mut m = Mlp::new(5, 16, 2);
+    /// The plain ReLU, and one smoothed widely enough that many units sit in its bend.
+    const SMOOTHINGS: [f32; 2] = [0.0, 0.5];
+
+    fn net(smoothing: f32) -> Mlp {
+        let mut m = Mlp::new(5, 16, 2).with_smoothing(smoothing);
         m.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
         m
     }
 
     #[test]
+    fn the_smoothed_relu_is_the_relu_outside_its_bend_and_its_slope_is_continuous() {
+        let c = 0.5;
+        for z in [-3.0f32, -0.51, 0.51, 2.0] {
+            assert_eq!(activate(z, c), activate(z, 0.0), "z = {z}");
+        }
+        // At the bend's ends value and slope meet the straight pieces.
+        assert_eq!(activate(-c, c), (0.0, 0.0));
+        let (a, s) = activate(c - 1e-6, c);
+        assert!((a - c).abs() < 1e-5 && (s - 1.0).abs() < 1e-5, "{a} {s}");
+        // Inside: the slope is the value's derivative, and it can be read back from the value.
+        for z in [-0.4f32, -0.1, 0.0, 0.2, 0.45] {
+            let (a, s) = activate(z, c);
+            let fd = (activate(z + 1e-3, c).0 - activate(z - 1e-3, c).0) / 2e-3;
+            assert!((fd - s).abs() < 1e-3, "z = {z}: {fd} vs {s}");
+            assert!((slope_of_output(a, c) - s).abs() < 1e-5, "z = {z}");
+            let curvature = (activate(z + 1e-3, c).1 - activate(z - 1e-3, c).1) / 2e-3;
+            assert!((curvature - slope_derivative(z, c)).abs() < 1e-2, "z = {z}");
+        }
+    }
+
+    #[test]
+    fn a_smoothed_head_has_a_continuous_input_gradient_where_a_plain_one_jumps() {
+        // One hidden unit switching on at x = 0: the plain ReLU's gradient steps from 0
+        // to w1 w2 there, the smoothed one's passes through continuously.
+        let mut m = Mlp::new(1, 1, 1);
+        m.params.copy_from_slice(&[2.0, 0.0, 3.0, 0.0]);
+        let jump = |m: &Mlp| {
+            let (mut below, mut above) = ([0f32], [0f32]);
+            m.eval_with_input_gradient(&[-1e-4], &mut below);
+            m.eval_with_input_gradient(&[1e-4], &mut above);
+            (above[0] - below[0]).abs()
+        };
+        assert!((jump(&m) - 6.0).abs() < 1e-6, "{}", jump(&m));
+        // Smoothed, it changes only by the bend's curvature over the 2e-4 step: 6 x 4e-4.
+        assert!(jump(&m.clone().with_smoothing(0.5)) < 3e-3, "{}", jump(&m.with_smoothing(0.5)));
+    }
+
+    #[test]
     fn the_constant_size_head_answers_what_the_general_path_does() {
-        let mut m = Mlp::new(32, 16, 1);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        m.initialise(&mut rng);
-        for _ in 0..50 {
-            let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-            let (mut g_fixed, mut g_general) = ([0f32; 32], [0f32; 32]);
-            let y_fixed = m.eval_one_hidden::<32, 16>(&x, &mut g_fixed);
-            let y_general = m.eval_with_input_gradient(&x, &mut g_general);
-            assert!((y_fixed - y_general).abs() <= 1e-5 * (1.0 + y_general.abs()), "{y_fixed} vs {y_general}");
-            for (a, b) in g_fixed.iter().zip(&g_general) {
-                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        for smoothing in SMOOTHINGS {
+            let mut m = Mlp::new(32, 16, 1).with_smoothing(smoothing);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+            m.initialise(&mut rng);
+            for _ in 0..50 {
+                let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let (mut g_fixed, mut g_general) = ([0f32; 32], [0f32; 32]);
+                let y_fixed = m.eval_one_hidden::<32, 16>(&x, &mut g_fixed);
+                let y_general = m.eval_with_input_gradient(&x, &mut g_general);
+                assert!((y_fixed - y_general).abs() <= 1e-5 * (1.0 + y_general.abs()), "{y_fixed} vs {y_general}");
+                for (a, b) in g_fixed.iter().zip(&g_general) {
+                    assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+                }
             }
         }
     }
 
     #[test]
     fn the_input_major_forward_answers_what_the_constant_size_head_does() {
-        let mut m = Mlp::new(32, 16, 1);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        m.initialise(&mut rng);
-        let by_input = m.first_layer_by_input::<32, 16>();
-        for _ in 0..50 {
-            let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-            let (mut g_rows, mut g_columns) = ([0f32; 32], [0f32; 32]);
-            let y_rows = m.eval_one_hidden::<32, 16>(&x, &mut g_rows);
-            let y_columns = m.eval_one_hidden_by_input::<32, 16>(&by_input, &x, &mut g_columns);
-            assert!((y_rows - y_columns).abs() <= 1e-5 * (1.0 + y_rows.abs()), "{y_rows} vs {y_columns}");
-            for (a, b) in g_rows.iter().zip(&g_columns) {
-                assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        for smoothing in SMOOTHINGS {
+            let mut m = Mlp::new(32, 16, 1).with_smoothing(smoothing);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+            m.initialise(&mut rng);
+            let by_input = m.first_layer_by_input::<32, 16>();
+            for _ in 0..50 {
+                let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let (mut g_rows, mut g_columns) = ([0f32; 32], [0f32; 32]);
+                let y_rows = m.eval_one_hidden::<32, 16>(&x, &mut g_rows);
+                let y_columns = m.eval_one_hidden_by_input::<32, 16>(&by_input, &x, &mut g_columns);
+                assert!((y_rows - y_columns).abs() <= 1e-5 * (1.0 + y_rows.abs()), "{y_rows} vs {y_columns}");
+                for (a, b) in g_rows.iter().zip(&g_columns) {
+                    assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+                }
             }
         }
     }
 
     #[test]
     fn the_input_gradient_matches_finite_differences() {
-        let m = net();
-        let x = [0.3f32, -0.2, 0.5, 0.1, -0.7];
-        let mut g = [0.0; 5];
-        let y = m.eval_with_input_gradient(&x, &mut g);
-        for i in 0..5 {
-            let (mut hi, mut lo) = (x, x);
-            hi[i] += 1e-3;
-            lo[i] -= 1e-3;
-            let mut scratch = [0.0; 5];
-            let fd =
-                (m.eval_with_input_gradient(&hi, &mut scratch) - m.eval_with_input_gradient(&lo, &mut scratch)) / 2e-3;
-            assert!((fd - g[i]).abs() < 1e-3, "input {i}: {fd} vs {}", g[i]);
+        for smoothing in SMOOTHINGS {
+            let m = net(smoothing);
+            let x = [0.3f32, -0.2, 0.5, 0.1, -0.7];
+            let mut g = [0.0; 5];
+            let y = m.eval_with_input_gradient(&x, &mut g);
+            for i in 0..5 {
+                let (mut hi, mut lo) = (x, x);
+                hi[i] += 1e-3;
+                lo[i] -= 1e-3;
+                let mut scratch = [0.0; 5];
+                let fd = (m.eval_with_input_gradient(&hi, &mut scratch)
+                    - m.eval_with_input_gradient(&lo, &mut scratch))
+                    / 2e-3;
+                assert!((fd - g[i]).abs() < 1e-3, "input {i}: {fd} vs {}", g[i]);
+            }
+            assert!(y.is_finite());
         }
-        assert!(y.is_finite());
+    }
+
+    #[test]
+    fn the_input_gradients_backward_pass_matches_finite_differences() {
+        // L = q . d y / d input, through every parameter and input.
+        for smoothing in SMOOTHINGS {
+            let mut m = Mlp::new(5, 16, 1).with_smoothing(smoothing);
+            m.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(11));
+            let x = [0.3f32, -0.2, 0.5, 0.1, -0.7];
+            let q = [0.9f32, -0.4, 0.2, 0.7, -1.1];
+            let loss = |m: &Mlp, x: &[f32; 5]| {
+                let mut g = [0f32; 5];
+                m.eval_with_input_gradient(x, &mut g);
+                g.iter().zip(&q).map(|(g, q)| (g * q) as f64).sum::<f64>()
+            };
+            let (mut d_params, mut d_input) = (vec![0f32; m.params.len()], [0f32; 5]);
+            m.backward_input_gradient(&x, &q, &mut d_params, &mut d_input);
+            let h = 1e-3;
+            for (p, &g) in d_params.iter().enumerate() {
+                let (mut plus, mut minus) = (m.clone(), m.clone());
+                plus.params[p] += h;
+                minus.params[p] -= h;
+                let fd = (loss(&plus, &x) - loss(&minus, &x)) / (2.0 * h as f64);
+                let g = g as f64;
+                assert!((fd - g).abs() < 1e-3 + 1e-2 * fd.abs(), "smoothing {smoothing}, param {p}: {fd} vs {g}");
+            }
+            for i in 0..5 {
+                let (mut plus, mut minus) = (x, x);
+                plus[i] += h;
+                minus[i] -= h;
+                let fd = (loss(&m, &plus) - loss(&m, &minus)) / (2.0 * h as f64);
+                let g = d_input[i] as f64;
+                assert!((fd - g).abs() < 1e-3 + 1e-2 * fd.abs(), "smoothing {smoothing}, input {i}: {fd} vs {g}");
+            }
+            // A plain ReLU's input gradient is constant between switches; a smoothed one's is not.
+            let curved = d_input.iter().any(|d| d.abs() > 1e-2);
+            assert_eq!(curved, smoothing > 0.0, "{d_input:?}");
+        }
     }
 
     #[test]
     fn batched_and_per_point_passes_agree() {
-        let m = net();
-        let rows = 7;
-        let input: Vec<f32> = (0..rows * 5).map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0).collect();
-        let mut scratch = BatchScratch::new(&m, rows);
-        m.forward_batch(&input, rows, &mut scratch);
-        let ones = vec![1.0; rows];
-        let mut grads = vec![0.0; m.params.len()];
-        let mut d_input = vec![0.0; rows * 5];
-        m.backward_batch(&input, rows, &ones, &mut scratch, &mut grads, Some(&mut d_input));
-        for r in 0..rows {
-            let mut g = [0.0; 5];
-            let y = m.eval_with_input_gradient(&input[r * 5..(r + 1) * 5], &mut g);
-            assert!((y - scratch.outputs(rows)[r]).abs() < 1e-5);
-            for i in 0..5 {
-                assert!((g[i] - d_input[r * 5 + i]).abs() < 1e-5);
+        for smoothing in SMOOTHINGS {
+            let m = net(smoothing);
+            let rows = 7;
+            let input: Vec<f32> = (0..rows * 5).map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0).collect();
+            let mut scratch = BatchScratch::new(&m, rows);
+            m.forward_batch(&input, rows, &mut scratch);
+            let ones = vec![1.0; rows];
+            let mut grads = vec![0.0; m.params.len()];
+            let mut d_input = vec![0.0; rows * 5];
+            m.backward_batch(&input, rows, &ones, &mut scratch, &mut grads, Some(&mut d_input));
+            for r in 0..rows {
+                let mut g = [0.0; 5];
+                let y = m.eval_with_input_gradient(&input[r * 5..(r + 1) * 5], &mut g);
+                assert!((y - scratch.outputs(rows)[r]).abs() < 1e-5);
+                for i in 0..5 {
+                    assert!((g[i] - d_input[r * 5 + i]).abs() < 1e-5);
+                }
             }
-        }
-        // The parameter gradient of the summed output, against a finite difference.
-        for &p in &[0usize, 40, 100, m.params.len() - 1] {
-            let mut plus = m.clone();
-            plus.params[p] += 1e-2;
-            let mut minus = m.clone();
-            minus.params[p] -= 1e-2;
-            let total = |net: &Mlp| {
-                let mut s = BatchScratch::new(net, rows);
-                net.forward_batch(&input, rows, &mut s);
-                s.outputs(rows).iter().map(|&v| v as f64).sum::<f64>()
-            };
-            let fd = (total(&plus) - total(&minus)) / 2e-2;
-            assert!((fd - grads[p] as f64).abs() < 1e-2 * (1.0 + fd.abs()), "param {p}: {fd} vs {}", grads[p]);
+            // The parameter gradient of the summed output, against a finite difference.
+            for &p in &[0usize, 40, 100, m.params.len() - 1] {
+                let mut plus = m.clone();
+                plus.params[p] += 1e-2;
+                let mut minus = m.clone();
+                minus.params[p] -= 1e-2;
+                let total = |net: &Mlp| {
+                    let mut s = BatchScratch::new(net, rows);
+                    net.forward_batch(&input, rows, &mut s);
+                    s.outputs(rows).iter().map(|&v| v as f64).sum::<f64>()
+                };
+                let fd = (total(&plus) - total(&minus)) / 2e-2;
+                assert!((fd - grads[p] as f64).abs() < 1e-2 * (1.0 + fd.abs()), "param {p}: {fd} vs {}", grads[p]);
+            }
         }
     }
 }

@@ -597,7 +597,8 @@ impl Learner for FastField {
                 for (j, qj) in q[..n].iter_mut().enumerate() {
                     *qj = residual[0] * jac[0][j] + residual[1] * jac[1][j] + residual[2] * jac[2][j];
                 }
-                self.head.backward_input_gradient(features, &q[..n], head_grads);
+                let d_features = &mut s.d_features[(first + r) * n..(first + r + 1) * n];
+                self.head.backward_input_gradient(features, &q[..n], head_grads, d_features);
                 s.residuals[first + r] = residual;
             }
         }
@@ -1199,56 +1200,61 @@ mod tests {
 
     #[test]
     fn the_gradient_terms_parameter_gradient_matches_finite_differences() {
-        let config = FastConfig {
-            encoding: EncodingConfig {
-                levels: 3,
-                features_per_level: 2,
-                log2_table_size: 10,
-                coarsest_cell_m: 0.02,
-                finest_cell_m: 0.005,
-                vertex_offset_cells: 0.5,
-                table_bits: 32,
-                bspline_levels: 0,
-            },
-            hidden_width: 8,
-            hidden_layers: 1,
-            output_scale_m: 0.02,
-        };
-        let bounds = Bounds { min: [0.0; 3], max: [0.06, 0.05, 0.04] };
-        let mut field = FastField::new(config, bounds);
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        field.encoding.initialise(&mut rng);
-        for p in &mut field.encoding.params {
-            *p *= 5e3;
-        }
-        field.head.initialise(&mut rng);
-        let term = GradientTerm { weight: 0.7, axis_scale: [0.03, 0.04, 0.05] };
-        let sample = Sample { u: [0.41, 0.37, 0.66], target: 0.3, gradient: Some([0.02, -0.03, 0.01]) };
-        let mut scratch = field.scratch(1, Some(term));
-        let mut grads: Vec<Vec<f32>> = field.group_sizes().into_iter().map(|n| vec![0.0; n]).collect();
-        field.accumulate(&[sample], 1.0, &mut scratch, &mut grads);
-        let (tables, parts) = field.sparse_parts(1).expect("the fast model's tables are sparse");
-        assert_eq!(parts.len(), 1);
-        field.scatter(&parts[0], &[sample], &scratch, &mut grads[tables]);
-        let mut checked = 0;
-        for (group, analytic) in grads.iter().enumerate() {
-            // Every touched table entry and every head parameter.
-            for (i, &g) in analytic.iter().enumerate().filter(|(_, g)| group == 1 || **g != 0.0) {
-                let h = 1e-3f32;
-                let at = |delta: f32| {
-                    let mut f = field.clone();
-                    f.groups()[group][i] += delta;
-                    loss(&f, &sample, &term)
-                };
-                let fd = (at(h) - at(-h)) / (2.0 * h as f64);
-                assert!(
-                    (fd - g as f64).abs() < 2e-3 + 1e-2 * fd.abs(),
-                    "group {group} parameter {i}: finite difference {fd}, analytic {g}"
-                );
-                checked += 1;
+        // The plain ReLU, and a smoothed one wide enough that units sit in its bend,
+        // where the term also reaches the biases and the features through the slope.
+        for relu_smoothing in [0.0, 1.0] {
+            let config = FastConfig {
+                encoding: EncodingConfig {
+                    levels: 3,
+                    features_per_level: 2,
+                    log2_table_size: 10,
+                    coarsest_cell_m: 0.02,
+                    finest_cell_m: 0.005,
+                    vertex_offset_cells: 0.5,
+                    table_bits: 32,
+                    bspline_levels: 0,
+                },
+                hidden_width: 8,
+                hidden_layers: 1,
+                output_scale_m: 0.02,
+                relu_smoothing,
+            };
+            let bounds = Bounds { min: [0.0; 3], max: [0.06, 0.05, 0.04] };
+            let mut field = FastField::new(config, bounds);
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            field.encoding.initialise(&mut rng);
+            for p in &mut field.encoding.params {
+                *p *= 5e3;
             }
+            field.head.initialise(&mut rng);
+            let term = GradientTerm { weight: 0.7, axis_scale: [0.03, 0.04, 0.05] };
+            let sample = Sample { u: [0.41, 0.37, 0.66], target: 0.3, gradient: Some([0.02, -0.03, 0.01]) };
+            let mut scratch = field.scratch(1, Some(term));
+            let mut grads: Vec<Vec<f32>> = field.group_sizes().into_iter().map(|n| vec![0.0; n]).collect();
+            field.accumulate(&[sample], 1.0, &mut scratch, &mut grads);
+            let (tables, parts) = field.sparse_parts(1).expect("the fast model's tables are sparse");
+            assert_eq!(parts.len(), 1);
+            field.scatter(&parts[0], &[sample], &scratch, &mut grads[tables]);
+            let mut checked = 0;
+            for (group, analytic) in grads.iter().enumerate() {
+                // Every touched table entry and every head parameter.
+                for (i, &g) in analytic.iter().enumerate().filter(|(_, g)| group == 1 || **g != 0.0) {
+                    let h = 1e-3f32;
+                    let at = |delta: f32| {
+                        let mut f = field.clone();
+                        f.groups()[group][i] += delta;
+                        loss(&f, &sample, &term)
+                    };
+                    let fd = (at(h) - at(-h)) / (2.0 * h as f64);
+                    assert!(
+                        (fd - g as f64).abs() < 2e-3 + 1e-2 * fd.abs(),
+                        "group {group} parameter {i}: finite difference {fd}, analytic {g}"
+                    );
+                    checked += 1;
+                }
+            }
+            assert!(checked > 48, "only {checked} parameters checked");
         }
-        assert!(checked > 48, "only {checked} parameters checked");
     }
 
     #[test]

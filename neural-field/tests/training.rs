@@ -34,6 +34,7 @@ fn small_fast() -> FastConfig {
         hidden_width: 16,
         hidden_layers: 1,
         output_scale_m: 0.02,
+        relu_smoothing: 0.0,
     }
 }
 
