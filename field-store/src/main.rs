@@ -229,8 +229,9 @@ struct TrainingArgs {
     bspline_levels: Option<usize>,
     /// Fast model only: the head's ReLU is smoothed on this much either side of zero
     /// (pre-activation units; 0 is the plain ReLU), so its gradient does not jump where
-    /// a unit switches. The default 0.2 took CThead's band gradient error from 0.187
-    /// to 0.168 at 4000 steps (trilinear levels), 0.125 to 0.107 with 8 B-spline levels.
+    /// a unit switches. 0.2 takes CThead's band gradient error from 0.167 to 0.154 in
+    /// 60 s (0.117 to 0.099 with 8 B-spline levels); the default stays 0, see
+    /// `FastConfig::default` for the closed-loop reason.
     #[arg(long)]
     relu_smoothing: Option<f32>,
     #[arg(long, default_value_t = 1)]

@@ -1,5 +1,5 @@
 //! The fast model, Telefield's default field: the multiresolution feature-grid encoding
-//! of the normalised point followed by a small ReLU head (its ReLU smoothed, so the
+//! of the normalised point followed by a small ReLU head (optionally smoothed, so the
 //! gradient stays continuous where a hidden unit switches). Distance and gradient come
 //! from one forward pass and one analytic backward pass through the head and the
 //! encoding's Jacobian, all on the stack.
@@ -61,14 +61,21 @@ impl Default for FastConfig {
     /// (`cargo test -p guidance --test closed_loop_phantom -- --nocapture`, with
     /// `bspline_levels` set in the test's config.)
     ///
-    /// The head's ReLU is smoothed on [-0.2, 0.2] ([`Mlp::smoothing`]): a plain ReLU's
+    /// A plain ReLU head, though smoothing it ([`FastConfig::relu_smoothing`] 0.2,
+    /// `field-store train --relu-smoothing 0.2`) is more accurate: a plain ReLU's
     /// gradient jumps wherever a hidden unit switches, and with features that vary on
     /// the voxel scale the units switch everywhere. CThead, 60 s, alternated: band
     /// gradient error 0.167 -> 0.154 trilinear (distance mean 0.069 -> 0.065 voxel),
     /// 0.117 -> 0.099 with 8 B-spline levels (0.062 -> 0.057), band max within 0.36 in
-    /// all four. At 4000 steps with B-spline levels, smoothing by 0.05, 0.2 and 0.5 gave
-    /// 0.113, 0.107 and 0.110 (plain: 0.125); trilinear, 0.2 gave 0.168 and 1.0 gave
-    /// 0.190, against 0.187 plain. The 32-point query costs about 4 % more (11.2 against 10.8 us, alternated).
+    /// all four. It is not the default because of the closed loop: S8 (d_safe 3 mm) kept
+    /// the stick 1.95 mm from tissue smoothed against 1.89 mm plain, but CI's CThead
+    /// demo (d_safe 5 mm) came to 1.86 and 1.84 mm smoothed against 2.73 mm plain this
+    /// session (3.15 to 3.21 mm in earlier ones), SAFE either way; until that is
+    /// understood the plain head, which every closed-loop test so far has run, stays.
+    /// At 4000 steps with B-spline levels, smoothing by 0.05, 0.2 and 0.5 gave 0.113,
+    /// 0.107 and 0.110 (plain: 0.125); trilinear, 0.2 gave 0.168 and 1.0 gave 0.190,
+    /// against 0.187 plain. Smoothed, the 32-point query costs about 4 % more (11.2
+    /// against 10.8 us, alternated).
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
@@ -84,7 +91,7 @@ impl Default for FastConfig {
             hidden_width: 16,
             hidden_layers: 1,
             output_scale_m: 0.02,
-            relu_smoothing: 0.2,
+            relu_smoothing: 0.0,
         }
     }
 }

@@ -1,6 +1,6 @@
 //! A fully connected ReLU network with one linear output: the head of the fast model and
-//! the whole of the reference model. The ReLU may be smoothed (see [`Mlp::smoothing`]),
-//! as the fast model's head is by default. Batched forward/backward for training through
+//! the whole of the reference model. The fast model's head may smooth its ReLU (see
+//! [`Mlp::smoothing`]). Batched forward/backward for training through
 //! `matrixmultiply`'s sgemm (the maintained GEMM kernel `ndarray` uses); a per-point
 //! forward with the input gradient for queries, on stack buffers, allocation-free.
 //!
