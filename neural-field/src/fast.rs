@@ -69,8 +69,8 @@ impl Default for FastConfig {
     /// 0.117 -> 0.099 with 8 B-spline levels (0.062 -> 0.057), band max within 0.36 in
     /// all four. It is not the default because of the closed loop: S8 (d_safe 3 mm) kept
     /// the stick 1.95 mm from tissue smoothed against 1.89 mm plain, but CI's CThead
-    /// demo (d_safe 5 mm) came to 1.86 and 1.84 mm smoothed against 2.73 mm plain this
-    /// session (3.15 to 3.21 mm in earlier ones), SAFE either way; until that is
+    /// demo (d_safe 5 mm) came to 1.86 and 1.84 mm smoothed against 2.73 and 3.21 mm
+    /// plain this session (3.15 to 3.21 mm in earlier ones), SAFE either way; until that is
     /// understood the plain head, which every closed-loop test so far has run, stays.
     /// At 4000 steps with B-spline levels, smoothing by 0.05, 0.2 and 0.5 gave 0.113,
     /// 0.107 and 0.110 (plain: 0.125); trilinear, 0.2 gave 0.168 and 1.0 gave 0.190,
