@@ -19,7 +19,7 @@ use neural_field::reference::MlpConfig;
 use neural_field::residual::{ResidualSettings, DEFAULT_RESIDUAL};
 use neural_field::sdf_volume::SOURCE_HASH_PREFIX;
 use neural_field::train::{AccuracyTarget, ModelChoice, StopReason, TrainSettings};
-use neural_field::SdfVolume;
+use neural_field::{GridInterpolation, SdfVolume};
 
 #[derive(Parser)]
 #[command(version, about = "Telefield field store: patient field models and the scan-to-field pipeline")]
@@ -176,8 +176,17 @@ enum ModelArg {
     Fast,
     /// The source method's 4 x 512 coordinate MLP (slow reference).
     Mlp,
-    /// Trilinear interpolation of the distance volume (reference).
+    /// Interpolation of the distance volume itself (reference; see --interpolation).
     Grid,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum InterpolationArg {
+    /// 8 voxels a point; the gradient jumps at every cell face.
+    Trilinear,
+    /// Catmull-Rom over 4 x 4 x 4 voxels: the gradient is continuous, and on the voxels
+    /// it is the volume's central difference (Table I's reference).
+    Tricubic,
 }
 
 /// How to train: the options `train` and `build` share.
@@ -234,6 +243,13 @@ struct TrainingArgs {
     /// `FastConfig::default` for the closed-loop reason.
     #[arg(long)]
     relu_smoothing: Option<f32>,
+    /// Grid model only: how it interpolates between voxels (default trilinear). On
+    /// CThead tricubic takes the band voxels' gradient error from 0.120 to 0 (there it
+    /// is the reference, central differences) and the off-grid one from 0.085 to 0.092
+    /// (the reference there blends the voxels' gradients trilinearly), at the same
+    /// 29.6 MB; the 32-point query takes 3.7 instead of 1.4 us.
+    #[arg(long, value_enum)]
+    interpolation: Option<InterpolationArg>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
 }
@@ -694,6 +710,11 @@ fn parse_duration(text: &str) -> Result<Duration, String> {
 
 fn train(args: TrainArgs) -> anyhow::Result<()> {
     let start = Instant::now();
+    anyhow::ensure!(
+        args.training.interpolation.is_none() || args.training.model == ModelArg::Grid,
+        "--interpolation applies to --model grid only, not --model {}",
+        format!("{:?}", args.training.model).to_lowercase()
+    );
     let volume = match (&args.sdf, &args.ct) {
         (Some(path), _) => read_sdf(path)?,
         (None, Some(ct)) => {
@@ -735,7 +756,10 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             ModelChoice::Fast(config)
         }
         ModelArg::Mlp => ModelChoice::Mlp(MlpConfig::default()),
-        ModelArg::Grid => ModelChoice::Grid,
+        ModelArg::Grid => ModelChoice::Grid(match args.training.interpolation {
+            Some(InterpolationArg::Tricubic) => GridInterpolation::Tricubic,
+            Some(InterpolationArg::Trilinear) | None => GridInterpolation::Trilinear,
+        }),
     };
     let settings = TrainSettings {
         band_m: args.training.band_mm * 1e-3,

@@ -100,6 +100,50 @@ fn train_eval_and_query_a_model_from_the_phantom() {
 }
 
 #[test]
+fn a_tricubic_grid_reproduces_the_volumes_central_differences_and_says_so_in_its_manifest() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
+    let manifest = |name: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.path().join(name).join("manifest.json")).unwrap()).unwrap()
+    };
+    let train = |out: &str, interpolation: &str| {
+        field_store(&[
+            "train",
+            "--ct",
+            &path("head.nii.gz"),
+            "--out",
+            &path(out),
+            "--model",
+            "grid",
+            "--interpolation",
+            interpolation,
+        ])
+    };
+    train("trilinear", "trilinear");
+    train("tricubic", "tricubic");
+    let (trilinear, tricubic) = (manifest("trilinear"), manifest("tricubic"));
+    assert_eq!(trilinear["model"]["hyper_parameters"]["interpolation_order"], 1.0);
+    assert_eq!(tricubic["model"]["hyper_parameters"]["interpolation_order"], 3.0);
+    // Both are exact on the voxels; only the tricubic gradient there is the volume's
+    // central difference, the reference the gradient error is measured against.
+    for m in [&trilinear, &tricubic] {
+        assert!(m["accuracy"]["distance_max_m"].as_f64().unwrap() < 1e-7, "{m}");
+    }
+    assert!(tricubic["accuracy"]["gradient_mean"].as_f64().unwrap() < 1e-5, "{tricubic}");
+    assert!(trilinear["accuracy"]["gradient_mean"].as_f64().unwrap() > 0.01, "{trilinear}");
+
+    let out = Command::new(env!("CARGO_BIN_EXE_field-store"))
+        .args(["train", "--ct", &path("head.nii.gz"), "--out", &path("fast"), "--interpolation", "tricubic"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("--interpolation applies to --model grid only"), "{stderr}");
+    assert!(!dir.path().join("fast").exists(), "nothing is written for refused options");
+}
+
+#[test]
 fn a_tampered_model_is_refused_by_query_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();

@@ -1,6 +1,6 @@
 //! Field benchmark: training time to the accuracy target, model size, Table I and the
 //! 32-point query latency, for the fast model, the reference MLP (same wall-clock
-//! budget) and the grid field, on CThead and on the large phantom.
+//! budget) and the grid field (trilinear and tricubic), on CThead and on the large phantom.
 //!
 //! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
@@ -22,7 +22,7 @@ use neural_field::fast::{FastConfig, FastField};
 use neural_field::reference::MlpConfig;
 use neural_field::residual::{block_corner, ResidualSettings};
 use neural_field::train::{train, ModelChoice, TrainSettings};
-use neural_field::{conservative, AnyField, DistanceField, SdfVolume};
+use neural_field::{conservative, AnyField, DistanceField, GridInterpolation, SdfVolume};
 
 fn env<T: std::str::FromStr>(name: &str) -> Option<T> {
     std::env::var(name).ok().and_then(|v| v.parse().ok())
@@ -482,6 +482,10 @@ fn main() {
         // Its per-point query is ~1000x slower: Table I on a random 20,000 band voxels.
         report("mlp 4x512", &mlp, &volume, s.seconds, 200, Some(20_000));
     }
-    let (grid, _) = train(&volume, &ModelChoice::Grid, &settings, |_| {}).unwrap();
-    report("grid", &grid, &volume, 0.0, 20_000, None);
+    for (name, interpolation) in
+        [("grid", GridInterpolation::Trilinear), ("grid tricubic", GridInterpolation::Tricubic)]
+    {
+        let (grid, _) = train(&volume, &ModelChoice::Grid(interpolation), &settings, |_| {}).unwrap();
+        report(name, &grid, &volume, 0.0, 20_000, None);
+    }
 }

@@ -23,7 +23,8 @@
 //!   `[n, 4, 4, 4]` `F16`, metres, indexed `[block, z, y, x]`; the manifest then has
 //!   `residual_blocks` and the three sizes. A model without them is the network alone.
 //! - mlp: `mlp.{n}.weight`, `mlp.{n}.bias`; the input is `2 (p - min) / (max - min) - 1`.
-//! - grid: `grid.distance` `[nz, ny, nx]`, metres.
+//! - grid: `grid.distance` `[nz, ny, nx]`, metres; the manifest's `interpolation_order` is
+//!   1 (trilinear; also when absent) or 3 (Catmull-Rom tricubic, see [`SdfVolume::tricubic`]).
 //!
 //! Every model's output times `output_scale_m` is the distance in metres.
 //! Loading checks every payload's size and sha256 against the manifest before parsing
@@ -40,7 +41,7 @@ use crate::fast::{FastConfig, FastField};
 use crate::mlp::Mlp;
 use crate::reference::{MlpConfig, MlpField};
 use crate::residual::{SparseResidual, BLOCK_EDGE};
-use crate::{Bounds, DistanceField, GridField, QueryError, SdfVolume};
+use crate::{Bounds, DistanceField, GridField, GridInterpolation, QueryError, SdfVolume};
 
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 pub const MANIFEST_FILE: &str = "manifest.json";
@@ -109,6 +110,7 @@ impl AnyField {
                 for (a, name) in ["nx", "ny", "nz"].into_iter().enumerate() {
                     p.insert(name.into(), f.volume.dims[a] as f64);
                 }
+                p.insert("interpolation_order".into(), f.interpolation.order() as f64);
             }
         }
         ModelSpec { kind: self.kind(), hyper_parameters: p }
@@ -461,7 +463,12 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
             let volume = ct_volume::Volume { dims, data, affine: ct_volume::Affine::diagonal(spacing, bounds.min) };
             let volume =
                 SdfVolume::new(volume, Some(manifest.source_scan_sha256.clone())).map_err(|e| e.to_string())?;
-            Ok(AnyField::Grid(GridField::new(volume)))
+            // Models saved before tricubic grids existed were trilinear.
+            let interpolation = match params.get("interpolation_order") {
+                Some(&order) => GridInterpolation::from_order(order)?,
+                None => GridInterpolation::Trilinear,
+            };
+            Ok(AnyField::Grid(GridField::with_interpolation(volume, interpolation)))
         }
     }
 }
@@ -547,7 +554,11 @@ mod tests {
         );
         mlp.mlp.initialise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
         let grid = AnyField::Grid(GridField::new(sphere(9, 0.002, 0.005)));
-        for field in [fast_field(), fast_field_with(2, 3), fast_field_shaped(0, 0.2, 4), AnyField::Mlp(mlp), grid] {
+        let tricubic =
+            AnyField::Grid(GridField::with_interpolation(sphere(9, 0.002, 0.005), GridInterpolation::Tricubic));
+        for field in
+            [fast_field(), fast_field_with(2, 3), fast_field_shaped(0, 0.2, 4), AnyField::Mlp(mlp), grid, tricubic]
+        {
             let dir = tempfile::tempdir().unwrap();
             let written = save_model(dir.path(), &field, &info()).unwrap();
             let (loaded, manifest) = load_model(dir.path()).unwrap();
@@ -555,6 +566,29 @@ mod tests {
             let p = [0.001, -0.002, 0.0015];
             assert_eq!(loaded.eval_inside(p), field.eval_inside(p), "{:?}", field.kind());
         }
+    }
+
+    #[test]
+    fn a_grid_keeps_its_interpolation_and_an_unknown_order_is_refused() {
+        let volume = sphere(9, 0.002, 0.005);
+        let field = AnyField::Grid(GridField::with_interpolation(volume.clone(), GridInterpolation::Tricubic));
+        let dir = tempfile::tempdir().unwrap();
+        let written = save_model(dir.path(), &field, &info()).unwrap();
+        assert_eq!(written.model.hyper_parameters["interpolation_order"], 3.0);
+        let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE)).unwrap();
+        let AnyField::Grid(loaded) = field_from_weights(&written, &bytes).unwrap() else { panic!("not a grid") };
+        assert_eq!(loaded.interpolation, GridInterpolation::Tricubic);
+
+        // A manifest from before tricubic grids: trilinear.
+        let mut old = written.clone();
+        old.model.hyper_parameters.remove("interpolation_order");
+        let AnyField::Grid(loaded) = field_from_weights(&old, &bytes).unwrap() else { panic!("not a grid") };
+        assert_eq!(loaded.interpolation, GridInterpolation::Trilinear);
+
+        let mut bad = written;
+        bad.model.hyper_parameters.insert("interpolation_order".into(), 2.0);
+        let err = field_from_weights(&bad, &bytes).unwrap_err();
+        assert!(err.contains("interpolation_order must be 1 (trilinear) or 3 (tricubic), got 2"), "{err}");
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Distance fields of the patient's airway behind one query interface: the fast
 //! multiresolution model (default; a network plus a sparse residual where the network
 //! is furthest off), the source method's coordinate MLP (reference) and
-//! plain interpolation of the distance volume (reference); their training, evaluation
+//! plain trilinear or tricubic interpolation of the distance volume (reference); their training, evaluation
 //! and artifacts.
 //!
 //! Every field answers signed distance in metres (positive in air) and its gradient in
@@ -23,7 +23,7 @@ pub mod train;
 
 pub use artifact::{load_model, save_model, AnyField, ArtifactError};
 pub use fast::FastField;
-pub use grid::GridField;
+pub use grid::{GridField, GridInterpolation};
 pub use reference::MlpField;
 pub use sdf_volume::SdfVolume;
 

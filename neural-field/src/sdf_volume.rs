@@ -1,5 +1,5 @@
 //! The exact signed distance volume a field is learned from and measured against:
-//! trilinear values and gradients off the grid, central-difference gradients on it, the
+//! trilinear and tricubic values and gradients off the grid, central-difference gradients on it, the
 //! evaluation band, and the NIfTI file the `field-store sdf` command writes.
 
 use std::path::Path;
@@ -204,6 +204,62 @@ impl SdfVolume {
         (value, [dx / self.spacing[0], dy / self.spacing[1], dz / self.spacing[2]])
     }
 
+    /// Catmull-Rom tricubic distance (metres) and its gradient (per metre) at a
+    /// fractional index inside the grid: 4 x 4 x 4 voxels a point, gradient continuous.
+    /// On a voxel it gives the voxel's value and exactly [`Self::voxel_gradient`] (a
+    /// Catmull-Rom segment's end slope is the central difference), one-sided at the
+    /// faces too: the nodes past a face are extrapolated linearly from the two inside
+    /// it, which also keeps affine distances exact up to the faces. Unlike trilinear it
+    /// can overshoot the voxels between them, by a fraction of their second difference.
+    pub fn tricubic(&self, ijk: [f64; 3]) -> (f64, [f64; 3]) {
+        let (base, t) = self.cell_of(ijk);
+        let mut node = [[0usize; 4]; 3];
+        let mut weight = [[0.0; 4]; 3];
+        let mut slope = [[0.0; 4]; 3];
+        for a in 0..3 {
+            (weight[a], slope[a]) = catmull_rom(t[a]);
+            // Fold the linearly extrapolated node past each face into the two inside.
+            for w in [&mut weight[a], &mut slope[a]] {
+                if base[a] == 0 {
+                    w[1] += 2.0 * w[0];
+                    w[2] -= w[0];
+                    w[0] = 0.0;
+                }
+                if base[a] + 2 == self.dims[a] {
+                    w[2] += 2.0 * w[3];
+                    w[1] -= w[3];
+                    w[3] = 0.0;
+                }
+            }
+            let last = self.dims[a] - 1;
+            for (n, v) in node[a].iter_mut().enumerate() {
+                // Nodes past a face carry no weight once folded; any voxel will do.
+                *v = (base[a] + n).saturating_sub(1).min(last);
+            }
+        }
+        let (mut value, mut dx, mut dy, mut dz) = (0.0, 0.0, 0.0, 0.0);
+        for c in 0..4 {
+            let (mut v_z, mut dx_z, mut dy_z) = (0.0, 0.0, 0.0);
+            for b in 0..4 {
+                let row = self.index(0, node[1][b], node[2][c]);
+                let (mut v_y, mut dx_y) = (0.0, 0.0);
+                for a in 0..4 {
+                    let d = self.data[row + node[0][a]] as f64;
+                    v_y += weight[0][a] * d;
+                    dx_y += slope[0][a] * d;
+                }
+                v_z += weight[1][b] * v_y;
+                dx_z += weight[1][b] * dx_y;
+                dy_z += slope[1][b] * v_y;
+            }
+            value += weight[2][c] * v_z;
+            dx += weight[2][c] * dx_z;
+            dy += weight[2][c] * dy_z;
+            dz += slope[2][c] * v_z;
+        }
+        (value, [dx / self.spacing[0], dy / self.spacing[1], dz / self.spacing[2]])
+    }
+
     /// The distance volume's own gradient at a voxel (per metre): central differences,
     /// one-sided at the faces of the grid. This is the reference gradient of Table I.
     pub fn voxel_gradient(&self, i: usize, j: usize, k: usize) -> [f64; 3] {
@@ -260,6 +316,26 @@ impl SdfVolume {
     }
 }
 
+/// Catmull-Rom weights of the nodes at -1, 0, 1, 2 for a position `t` in 0..=1 between
+/// nodes 0 and 1, and their derivatives in `t`.
+fn catmull_rom(t: f64) -> ([f64; 4], [f64; 4]) {
+    let (t2, t3) = (t * t, t * t * t);
+    (
+        [
+            0.5 * (-t3 + 2.0 * t2 - t),
+            0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
+            0.5 * (-3.0 * t3 + 4.0 * t2 + t),
+            0.5 * (t3 - t2),
+        ],
+        [
+            0.5 * (-3.0 * t2 + 4.0 * t - 1.0),
+            0.5 * (9.0 * t2 - 10.0 * t),
+            0.5 * (-9.0 * t2 + 8.0 * t + 1.0),
+            0.5 * (3.0 * t2 - 2.0 * t),
+        ],
+    )
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -295,6 +371,88 @@ pub(crate) mod tests {
             lo[a] -= 1e-4;
             let fd = (v.trilinear(hi).0 - v.trilinear(lo).0) / (2e-4 * v.spacing[a]);
             assert!((fd - g[a]).abs() < 1e-6, "axis {a}: {fd} vs {}", g[a]);
+        }
+    }
+
+    /// A volume of `dims` voxels of `spacing` metres holding `f` of each voxel's
+    /// position.
+    fn volume_of(dims: [usize; 3], spacing: [f64; 3], f: impl Fn([f64; 3]) -> f64) -> SdfVolume {
+        let origin = [-0.01, 0.02, -0.005];
+        let mut data = Vec::with_capacity(dims.iter().product());
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    let p = [0, 1, 2].map(|a| origin[a] + [i, j, k][a] as f64 * spacing[a]);
+                    data.push(f(p) as f32);
+                }
+            }
+        }
+        let volume = Volume { dims, data, affine: ct_volume::Affine::diagonal(spacing, origin) };
+        SdfVolume::new(volume, None).unwrap()
+    }
+
+    /// Anisotropic, with an axis of only two voxels, and values no polynomial fits.
+    fn bumpy() -> SdfVolume {
+        volume_of([7, 2, 5], [0.001, 0.0015, 0.002], |p| {
+            0.004 - (p[0] * 0.9).abs()
+                + (p[0] * 1100.0).sin() * 0.001
+                + (p[1] * 700.0).sin() * 0.001
+                + (p[2] * 900.0).cos() * 0.0015
+        })
+    }
+
+    #[test]
+    fn tricubic_gives_every_voxel_its_value_and_its_central_differences() {
+        let v = bumpy();
+        for k in 0..v.dims[2] {
+            for j in 0..v.dims[1] {
+                for i in 0..v.dims[0] {
+                    let (d, g) = v.tricubic([i as f64, j as f64, k as f64]);
+                    let want = v.voxel_gradient(i, j, k);
+                    assert!((d - v.get(i, j, k) as f64).abs() < 1e-9, "value at {:?}", [i, j, k]);
+                    for a in 0..3 {
+                        assert!((g[a] - want[a]).abs() < 1e-6, "axis {a} at {:?}: {g:?} vs {want:?}", [i, j, k]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tricubic_gradient_matches_finite_differences_and_is_continuous() {
+        let v = bumpy();
+        let h = 1e-5;
+        for p in [[0.3, 0.2, 0.7], [3.5, 0.5, 2.25], [5.9, 0.95, 3.6], [1.0 + 1e-3, 0.4, 4.0 - 1e-3]] {
+            let (_, g) = v.tricubic(p);
+            for a in 0..3 {
+                let (mut hi, mut lo) = (p, p);
+                hi[a] += h;
+                lo[a] -= h;
+                let fd = (v.tricubic(hi).0 - v.tricubic(lo).0) / (2.0 * h * v.spacing[a]);
+                assert!((fd - g[a]).abs() < 1e-5 * (1.0 + g[a].abs()), "axis {a} at {p:?}: {fd} vs {}", g[a]);
+            }
+        }
+        // Across a cell face the tricubic gradient is continuous, where the trilinear
+        // one jumps.
+        let (below, above) = ([2.0 - 1e-9, 0.5, 2.5], [2.0 + 1e-9, 0.5, 2.5]);
+        let jump = |f: &dyn Fn([f64; 3]) -> (f64, [f64; 3])| {
+            let (a, b) = (f(below).1, f(above).1);
+            (0..3).map(|n| (a[n] - b[n]).abs()).fold(0.0, f64::max)
+        };
+        assert!(jump(&|p| v.tricubic(p)) < 1e-5);
+        assert!(jump(&|p| v.trilinear(p)) > 0.1);
+    }
+
+    #[test]
+    fn tricubic_is_exact_for_an_affine_distance_up_to_the_faces() {
+        let affine = |p: [f64; 3]| 0.02 + 0.6 * p[0] - 0.48 * p[1] + 0.64 * p[2];
+        let v = volume_of([4, 3, 5], [0.001, 0.002, 0.0015], affine);
+        for ijk in [[0.0, 0.0, 0.0], [0.25, 1.9, 3.7], [2.6, 0.1, 0.4], [3.0, 2.0, 4.0], [1.5, 1.5, 2.5]] {
+            let (d, g) = v.tricubic(ijk);
+            assert!((d - affine(v.position(ijk))).abs() < 1e-7, "at {ijk:?}");
+            for (a, want) in [0.6, -0.48, 0.64].into_iter().enumerate() {
+                assert!((g[a] - want).abs() < 1e-4, "axis {a} at {ijk:?}: {}", g[a]);
+            }
         }
     }
 

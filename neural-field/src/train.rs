@@ -18,14 +18,14 @@ use crate::fast::{FastConfig, FastField};
 use crate::mlp::BatchScratch;
 use crate::reference::{MlpConfig, MlpField};
 use crate::residual::{ResidualFit, ResidualSettings, DEFAULT_RESIDUAL};
-use crate::{AnyField, DistanceField, GridField, SdfVolume};
+use crate::{AnyField, DistanceField, GridField, GridInterpolation, SdfVolume};
 
 /// Which model to fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ModelChoice {
     Fast(FastConfig),
     Mlp(MlpConfig),
-    Grid,
+    Grid(GridInterpolation),
 }
 
 /// Accuracy to stop at, measured on the validation voxels of the band.
@@ -842,8 +842,8 @@ pub fn train(
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let threads = if settings.threads == 0 { rayon::current_num_threads() } else { settings.threads };
     match model {
-        ModelChoice::Grid => {
-            let field = GridField::new(volume.clone());
+        ModelChoice::Grid(interpolation) => {
+            let field = GridField::with_interpolation(volume.clone(), *interpolation);
             let voxels = validation_voxels(&volume.band_voxels(settings.band_m), settings, &mut rng)?;
             let validation = validate_on(&field, volume, &voxels);
             let summary = TrainSummary {
