@@ -1183,26 +1183,34 @@ mod tests {
     /// The fast model's loss for one sample, straight from its definition: squared
     /// distance error plus the weighted squared gradient error, in the learner's units.
     fn loss(field: &FastField, sample: &Sample, term: &GradientTerm) -> f64 {
-        let n = field.config.encoding.features();
-        let mut features = [0f32; MAX_FEATURES];
-        let mut jac = [[0f32; MAX_FEATURES]; 3];
-        field.encoding.encode_with_jacobian_by_axis(sample.u, &mut features[..n], &mut jac);
-        let mut dy_df = [0f32; MAX_FEATURES];
-        let y = field.head.eval_with_input_gradient(&features[..n], &mut dy_df[..n]) as f64;
+        let (y, dy_du) = output(field, sample.u);
         let mut total = (y - sample.target as f64).powi(2);
-        for (a, row) in jac.iter().enumerate() {
-            let dy_du: f64 = (0..n).map(|j| row[j] as f64 * dy_df[j] as f64).sum();
-            let e = term.axis_scale[a] as f64 * dy_du - sample.gradient.expect("a gradient sample")[a] as f64;
+        for a in 0..3 {
+            let e = term.axis_scale[a] as f64 * dy_du[a] - sample.gradient.expect("a gradient sample")[a] as f64;
             total += term.weight as f64 * e * e;
         }
         total
+    }
+
+    /// The network's output at `u` and its derivative in each of `u`'s axes.
+    fn output(field: &FastField, u: [f64; 3]) -> (f64, [f64; 3]) {
+        let n = field.config.encoding.features();
+        let mut features = [0f32; MAX_FEATURES];
+        let mut jac = [[0f32; MAX_FEATURES]; 3];
+        field.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], &mut jac);
+        let mut dy_df = [0f32; MAX_FEATURES];
+        let y = field.head.eval_with_input_gradient(&features[..n], &mut dy_df[..n]) as f64;
+        let dy_du = [0, 1, 2].map(|a| (0..n).map(|j| jac[a][j] as f64 * dy_df[j] as f64).sum());
+        (y, dy_du)
     }
 
     #[test]
     fn the_gradient_terms_parameter_gradient_matches_finite_differences() {
         // The plain ReLU, and a smoothed one wide enough that units sit in its bend,
         // where the term also reaches the biases and the features through the slope.
-        for relu_smoothing in [0.0, 1.0] {
+        // With the sample's target at the network's own output the distance term's
+        // gradient vanishes and the gradient term is checked alone.
+        for (relu_smoothing, own_target) in [(0.0, false), (1.0, false), (0.0, true), (1.0, true)] {
             let config = FastConfig {
                 encoding: EncodingConfig {
                     levels: 3,
@@ -1228,7 +1236,12 @@ mod tests {
             }
             field.head.initialise(&mut rng);
             let term = GradientTerm { weight: 0.7, axis_scale: [0.03, 0.04, 0.05] };
-            let sample = Sample { u: [0.41, 0.37, 0.66], target: 0.3, gradient: Some([0.02, -0.03, 0.01]) };
+            let u = [0.41, 0.37, 0.66];
+            // The reference gradient far from the network's, so the gradient term's own
+            // parameter gradients are well above the finite differences' tolerance.
+            let (target, gradient) =
+                if own_target { (output(&field, u).0 as f32, [2.0, -3.0, 1.0]) } else { (0.3, [0.02, -0.03, 0.01]) };
+            let sample = Sample { u, target, gradient: Some(gradient) };
             let mut scratch = field.scratch(1, Some(term));
             let mut grads: Vec<Vec<f32>> = field.group_sizes().into_iter().map(|n| vec![0.0; n]).collect();
             field.accumulate(&[sample], 1.0, &mut scratch, &mut grads);
