@@ -230,17 +230,18 @@ struct TrainingArgs {
     /// voxels.
     #[arg(long, default_value_t = DEFAULT_RESIDUAL.threshold_voxels)]
     residual_threshold: f64,
-    /// Fast model only: the finest this many of its levels interpolate with quadratic
-    /// B-splines (27 vertices a point, gradient continuous) instead of trilinearly (8).
-    /// On CThead in 60 s, all 8 take the band's gradient error from 0.17 to 0.12 and
-    /// the 32-point query from 9.1 to 16.3 us.
+    /// Fast model only: the finest this many of its levels (default all 8) interpolate
+    /// with quadratic B-splines (27 vertices a point, gradient continuous) instead of
+    /// trilinearly (8). 0 with `--relu-smoothing 0` is the faster, rougher shape: on
+    /// CThead in 60 s its band gradient error is 0.167 against the default's 0.099, its
+    /// 32-point query 9.1 against 16 to 20 us, and CI's CThead demo came to 2.7 to
+    /// 3.3 mm least clearance against 4.25 mm (d_safe 5 mm); see `FastConfig::default`.
     #[arg(long)]
     bspline_levels: Option<usize>,
     /// Fast model only: the head's ReLU is smoothed on this much either side of zero
-    /// (pre-activation units; 0 is the plain ReLU), so its gradient does not jump where
-    /// a unit switches. 0.2 takes CThead's band gradient error from 0.167 to 0.154 in
-    /// 60 s (0.117 to 0.099 with 8 B-spline levels); the default stays 0, see
-    /// `FastConfig::default` for the closed-loop reason.
+    /// (pre-activation units; default 0.2; 0 is the plain ReLU), so its gradient does not
+    /// jump where a unit switches: with 8 B-spline levels on CThead in 60 s, 0.2 takes
+    /// the band's gradient error from 0.117 to 0.099.
     #[arg(long)]
     relu_smoothing: Option<f32>,
     /// Grid model only: how it interpolates between voxels (default trilinear). On

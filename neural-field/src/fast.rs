@@ -48,34 +48,33 @@ impl Default for FastConfig {
     /// tissue, below its bound of d_safe - epsilon = 0.31 mm (an earlier default let it
     /// 0.2 mm in), so the offset is an option, not the default.
     ///
-    /// Trilinear, not B-spline, levels ([`EncodingConfig::bspline_levels`]): all 8 levels
-    /// as quadratic B-splines (C1, 27 vertices a point) took CThead's band gradient
-    /// error from 0.167 / 0.171 to 0.118 / 0.119 in 60 s (0.106 with gradient weight 1),
-    /// and the distance mean from 0.070 / 0.073 to 0.062 / 0.064 voxel, with the band max
-    /// within 0.5 either way; but the 32-point query went from 9.1 to 16.3 us, past its
-    /// 10 us target, and the gradient target (0.05) is not met either way. Only the 4
-    /// finest, or the 4 coarsest, as B-splines gave 0.155 and 0.144 (8000 steps): every
-    /// level's kinks count. It is `field-store train --bspline-levels 8`. In the
-    /// closed-loop phantom test (S8, d_safe 3 mm) the B-spline field kept the stick
-    /// 2.50 mm from tissue where the trilinear one let it to 1.89 mm.
-    /// (`cargo test -p guidance --test closed_loop_phantom -- --nocapture`, with
-    /// `bspline_levels` set in the test's config.)
-    ///
-    /// A plain ReLU head, though smoothing it ([`FastConfig::relu_smoothing`] 0.2,
-    /// `field-store train --relu-smoothing 0.2`) is more accurate: a plain ReLU's
-    /// gradient jumps wherever a hidden unit switches, and with features that vary on
-    /// the voxel scale the units switch everywhere. CThead, 60 s, alternated: band
-    /// gradient error 0.167 -> 0.154 trilinear (distance mean 0.069 -> 0.065 voxel),
-    /// 0.117 -> 0.099 with 8 B-spline levels (0.062 -> 0.057), band max within 0.36 in
-    /// all four. It is not the default because of the closed loop: S8 (d_safe 3 mm) kept
-    /// the stick 1.95 mm from tissue smoothed against 1.89 mm plain, but CI's CThead
-    /// demo (d_safe 5 mm) came to 1.86 and 1.84 mm smoothed against 2.73 and 3.21 mm
-    /// plain this session (3.15 to 3.21 mm in earlier ones), SAFE either way; until that is
-    /// understood the plain head, which every closed-loop test so far has run, stays.
-    /// At 4000 steps with B-spline levels, smoothing by 0.05, 0.2 and 0.5 gave 0.113,
-    /// 0.107 and 0.110 (plain: 0.125); trilinear, 0.2 gave 0.168 and 1.0 gave 0.190,
-    /// against 0.187 plain. Smoothed, the 32-point query costs about 4 % more (11.2
-    /// against 10.8 us, alternated).
+    /// Quadratic B-spline levels ([`EncodingConfig::bspline_levels`] 8) and a smoothed
+    /// ReLU head ([`FastConfig::relu_smoothing`] 0.2), so the field is C1: the guidance
+    /// QP constrains each cycle's motion by the gradient at its start, and a gradient
+    /// that jumps on the sub-millimetre scale of one cycle's move lets the tool drift
+    /// in while every cycle's first-order prediction says it moves away. CI's CThead
+    /// demo (d_safe 5 mm), replayed with `follower-site`'s `field_along_session`
+    /// example over the half second before its least clearance: with trilinear levels
+    /// and a plain head the field's distance at the tip fell 0.45 mm where its gradient
+    /// predicted +3.35 mm (least clearance 3.29 mm; 2.73 and 3.21 mm in other runs),
+    /// smoothed-head trilinear fields fell 1.41 and 1.78 mm against +1.22 and +5.23 mm
+    /// (3.24 and 1.85 mm; 1.84 and 1.86 mm in CI), while the scan's own distance along
+    /// the same paths changed as its gradient said (-2.12 against -2.08 mm). With this
+    /// default the field and the scan agree along the path (-0.47 / +0.79 against
+    /// -0.48 / +0.77 mm, where the path itself turns a corner of the wall) and the
+    /// least clearance was 4.25 mm in both of two runs, the field 0.07 mm off there.
+    /// In the closed-loop phantom test (S8, d_safe 3 mm) B-spline levels kept the stick
+    /// 2.50 mm from tissue where trilinear ones let it to 1.89 mm.
+    /// The cost is the query: 27 vertices a level instead of 8 take the 32-point query
+    /// from 9.1 to 16 to 20 us, past the 10 us target (a 500 Hz cycle has 2000 us).
+    /// `--bspline-levels 0 --relu-smoothing 0` is the faster, rougher shape.
+    /// CThead, 60 s, alternated: band gradient error 0.099 against 0.167 for that shape
+    /// (0.117 with B-splines and a plain head, 0.154 trilinear and smoothed), distance
+    /// mean 0.057 against 0.069 voxel, band max within 0.36 in all four; smoothing by
+    /// 0.05, 0.2 and 0.5 gave 0.113, 0.107 and 0.110 at 4000 steps (plain: 0.125). Only
+    /// the 4 finest, or the 4 coarsest, levels as B-splines gave 0.155 and 0.144 (8000
+    /// steps), 0.137 and 0.139 smoothed (4000 steps; all 8: 0.107): every level's kinks
+    /// count.
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
@@ -86,12 +85,12 @@ impl Default for FastConfig {
                 finest_cell_m: 0.001,
                 vertex_offset_cells: 0.0,
                 table_bits: 16,
-                bspline_levels: 0,
+                bspline_levels: 8,
             },
             hidden_width: 16,
             hidden_layers: 1,
             output_scale_m: 0.02,
-            relu_smoothing: 0.0,
+            relu_smoothing: 0.2,
         }
     }
 }
