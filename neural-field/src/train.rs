@@ -1185,8 +1185,9 @@ mod tests {
     fn loss(field: &FastField, sample: &Sample, term: &GradientTerm) -> f64 {
         let (y, dy_du) = output(field, sample.u);
         let mut total = (y - sample.target as f64).powi(2);
-        for a in 0..3 {
-            let e = term.axis_scale[a] as f64 * dy_du[a] - sample.gradient.expect("a gradient sample")[a] as f64;
+        let reference = sample.gradient.expect("a gradient sample");
+        for ((scale, dy), want) in term.axis_scale.iter().zip(dy_du).zip(reference) {
+            let e = *scale as f64 * dy - want as f64;
             total += term.weight as f64 * e * e;
         }
         total
