@@ -235,7 +235,8 @@ struct TrainingArgs {
     /// trilinearly (8). 0 with `--relu-smoothing 0` is the faster, rougher shape: on
     /// CThead in 60 s its band gradient error is 0.167 against the default's 0.099, its
     /// 32-point query 9.1 against 16 to 20 us, and CI's CThead demo came to 2.7 to
-    /// 3.3 mm least clearance against 4.25 mm (d_safe 5 mm); see `FastConfig::default`.
+    /// 3.3 mm least clearance against 3.25 to 4.25 mm (d_safe 5 mm); see
+    /// `FastConfig::default`.
     #[arg(long)]
     bspline_levels: Option<usize>,
     /// Fast model only: the head's ReLU is smoothed on this much either side of zero

@@ -1,5 +1,5 @@
 //! The fast model, Telefield's default field: the multiresolution feature-grid encoding
-//! of the normalised point followed by a small ReLU head (optionally smoothed, so the
+//! of the normalised point followed by a small ReLU head (smoothed by default, so the
 //! gradient stays continuous where a hidden unit switches). Distance and gradient come
 //! from one forward pass and one analytic backward pass through the head and the
 //! encoding's Jacobian, all on the stack.
@@ -61,12 +61,16 @@ impl Default for FastConfig {
     /// (3.24 and 1.85 mm; 1.84 and 1.86 mm in CI), while the scan's own distance along
     /// the same paths changed as its gradient said (-2.12 against -2.08 mm). With this
     /// default the field and the scan agree along the path (-0.47 / +0.79 against
-    /// -0.48 / +0.77 mm, where the path itself turns a corner of the wall) and the
-    /// least clearance was 4.25 mm in both of two runs, the field 0.07 mm off there.
-    /// In the closed-loop phantom test (S8, d_safe 3 mm) B-spline levels kept the stick
-    /// 2.50 mm from tissue where trilinear ones let it to 1.89 mm.
+    /// -0.48 / +0.77 mm) and the least clearance was 4.25, 4.25 and 4.23 mm in three
+    /// runs, the field 0.07 mm off there; CI's run came to 3.25 mm, where the scan's own
+    /// gradient mispredicted as much as the field's (-0.17 / +3.75 against -0.13 /
+    /// +4.16 mm): what is left is the guidance's, at a ridge of the wall's distance, not
+    /// the field's. In the closed-loop phantom test (S8, d_safe 3 mm) this default kept
+    /// the stick 2.68 mm from tissue, against 1.89 mm trilinear with a plain head, 1.95
+    /// mm trilinear smoothed and 2.50 mm B-spline plain.
     /// The cost is the query: 27 vertices a level instead of 8 take the 32-point query
-    /// from 9.1 to 16 to 20 us, past the 10 us target (a 500 Hz cycle has 2000 us).
+    /// from 9.1 to 11.6 us median (p99 19 to 22 us) to 16 to 20 us (p99 31 to 42 us),
+    /// past the 10 and 30 us targets (CThead, alternated; a 500 Hz cycle has 2000 us).
     /// `--bspline-levels 0 --relu-smoothing 0` is the faster, rougher shape.
     /// CThead, 60 s, alternated: band gradient error 0.099 against 0.167 for that shape
     /// (0.117 with B-splines and a plain head, 0.154 trilinear and smoothed), distance
