@@ -715,7 +715,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.training.interpolation.is_none() || args.training.model == ModelArg::Grid,
         "--interpolation applies to --model grid only, not --model {}",
-        format!("{:?}", args.training.model).to_lowercase()
+        clap::ValueEnum::to_possible_value(&args.training.model).expect("no model value is skipped").get_name()
     );
     let volume = match (&args.sdf, &args.ct) {
         (Some(path), _) => read_sdf(path)?,

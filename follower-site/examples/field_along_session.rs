@@ -6,18 +6,18 @@
 //! QP constrains). Used to tell a field's error from the controller's behaviour.
 //!
 //! `cargo run -p follower-site --example field_along_session -- --scan DEMO/scan.nii.gz
-//!  --model DEMO/cache/demo-patient-airway-v1 --recording DEMO/recordings/X.mcap
-//!  --registration TX,TY,TZ [--window T0,T1]` (the registration's translation, metres, from
-//! the follower's config; its rotation is the identity, as in `telefield demo`.)
+//!  --config DEMO/follower.toml --recording DEMO/recordings/X.mcap [--window T0,T1]`
+//! The follower's own config gives the tool, the registration and the model folder
+//! (`[field] dir`), so the replay places the tool exactly as the follower did.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
 use ct_volume::mask::MaskSettings;
-use follower_site::cycle::{quaternion, Registration};
+use follower_site::config::LoadedConfig;
+use follower_site::cycle::quaternion;
 use follower_site::kinematics::forward;
-use guidance::Tool;
 use neural_field::{DistanceField, GridField, SdfVolume};
 
 #[derive(Parser)]
@@ -25,25 +25,18 @@ struct Args {
     /// The scan the session's field was built from.
     #[arg(long)]
     scan: PathBuf,
-    /// The model folder the follower loaded.
+    /// The follower's config file of the session.
     #[arg(long)]
-    model: PathBuf,
+    config: PathBuf,
+    /// The model folder the follower loaded; default: the config's `[field] dir`.
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// The follower's recording (.mcap).
     #[arg(long)]
     recording: PathBuf,
-    /// `T_base_patient`'s translation, metres: x,y,z.
-    #[arg(long, value_delimiter = ',', required = true)]
-    registration: Vec<f64>,
     /// Seconds from the recording's start: the window of the tip's prediction check.
     #[arg(long, value_delimiter = ',')]
     window: Option<Vec<f64>>,
-    /// The tool as the follower's config gives it.
-    #[arg(long, default_value_t = 0.04)]
-    tool_length_m: f64,
-    #[arg(long, default_value_t = 0.002)]
-    tool_radius_m: f64,
-    #[arg(long, default_value_t = 16)]
-    tool_samples: usize,
 }
 
 /// One cycle, replayed.
@@ -65,20 +58,19 @@ struct Replayed {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let (scan, _) = ct_volume::load_scan(&args.scan)?;
-    let truth = GridField::new(SdfVolume::from_scan(&scan, &MaskSettings::default())?);
-    let (field, _) = neural_field::load_model(&args.model)?;
-    let bytes = std::fs::read(&args.recording).with_context(|| format!("cannot read {}", args.recording.display()))?;
-    let (cycles, _) = follower_site::recording::read_cycles(&bytes)?;
-    anyhow::ensure!(!cycles.is_empty(), "{} holds no cycles", args.recording.display());
-    let t = &args.registration;
-    anyhow::ensure!(t.len() == 3, "--registration takes x,y,z, got {} values", t.len());
     if let Some(w) = &args.window {
         anyhow::ensure!(w.len() == 2 && w[0] < w[1], "--window takes T0,T1 with T0 < T1, got {w:?}");
     }
-    let registration =
-        Registration { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::new(t[0], t[1], t[2]) };
-    let tool = Tool::stick(args.tool_length_m, args.tool_radius_m, args.tool_samples)?;
+    let follower = LoadedConfig::read(&args.config)?;
+    let tool = follower.tool()?;
+    let registration = follower.registration();
+    let model = args.model.clone().unwrap_or_else(|| follower.config.field.dir.clone());
+    let (scan, _) = ct_volume::load_scan(&args.scan)?;
+    let truth = GridField::new(SdfVolume::from_scan(&scan, &MaskSettings::default())?);
+    let (field, _) = neural_field::load_model(&model)?;
+    let bytes = std::fs::read(&args.recording).with_context(|| format!("cannot read {}", args.recording.display()))?;
+    let (cycles, _) = follower_site::recording::read_cycles(&bytes)?;
+    anyhow::ensure!(!cycles.is_empty(), "{} holds no cycles", args.recording.display());
     let n = tool.samples.len();
     let mut points = vec![[0.0; 3]; n];
     let (mut d, mut g) = (vec![0.0; n], vec![[0.0; 3]; n]);
