@@ -337,11 +337,12 @@ mod tests {
 
     #[test]
     fn the_analytic_gradient_matches_finite_differences() {
-        // The general shape, and the default shape with every level a B-spline (the
-        // query's AVX2 pass, 4 features).
-        let mut bspline = FastConfig::default();
-        bspline.encoding.bspline_levels = bspline.encoding.levels;
-        for config in [small_config(), bspline] {
+        // The general shape, the default (every level a B-spline, smoothed head) and the
+        // trilinear, plain-head shape: the query's AVX2 pass at 4 features both ways.
+        let mut trilinear = FastConfig::default();
+        trilinear.encoding.bspline_levels = 0;
+        trilinear.relu_smoothing = 0.0;
+        for config in [small_config(), FastConfig::default(), trilinear] {
             the_analytic_gradient_matches_finite_differences_with(config);
         }
     }
