@@ -13,6 +13,9 @@
 
 use std::ops::Range;
 
+#[cfg(target_arch = "x86_64")]
+mod bspline_avx2;
+
 /// Shape of the encoding.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EncodingConfig {
@@ -386,6 +389,17 @@ impl Encoding {
         features: &mut [f32],
         by_axis: &mut [[f32; MAX_FEATURES]; 3],
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if F == 4
+            && JACOBIAN
+            && self.all_bspline4()
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has just been seen to support AVX2 and FMA.
+            unsafe { self.encode_bspline4_avx2(u, features, by_axis) };
+            return;
+        }
         for (l, level) in self.levels.iter().enumerate() {
             let table = &self.params[level.offset..level.offset + level.entries as usize * F];
             if level.bspline {
@@ -867,6 +881,49 @@ mod tests {
             let jump = (0..3).map(|a| (left[0][a] - right[0][a]).abs()).fold(0.0, f32::max);
             let scale = left[0].iter().map(|v| v.abs()).fold(0.0, f32::max);
             assert!(scale > 0.0 && jump < 1e-3 * scale, "at {x} cells: {left:?} vs {right:?}");
+        }
+    }
+
+    #[test]
+    fn the_avx2_bspline_levels_answer_what_the_portable_ones_do() {
+        use rand::Rng;
+        if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        // The default field's encoding on CThead's box (3 dense levels and 5 hashed), and
+        // the same on vertices offset by half a cell; points inside, on the faces and
+        // corners, and past them (clamped).
+        let default = crate::fast::FastConfig::default().encoding;
+        for config in [default, EncodingConfig { vertex_offset_cells: 0.5, ..default }] {
+            let mut e = Encoding::new(config, [0.256, 0.256, 0.226]);
+            assert!(e.all_bspline4() && e.levels.iter().any(|l| l.dense) && e.levels.iter().any(|l| !l.dense));
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+            for p in &mut e.params {
+                *p = rng.random_range(-1.0..1.0);
+            }
+            let mut points = vec![[0.0; 3], [1.0; 3], [1.0, 0.0, 0.5], [0.999_999, 0.3, 1.0], [-0.2, 1.3, 0.5]];
+            points.extend((0..200).map(|_| [0, 1, 2].map(|_| rng.random_range(-0.05..1.05))));
+            let n = config.features();
+            for u in points {
+                let (mut features, mut by_axis) = ([0f32; MAX_FEATURES], [[0f32; MAX_FEATURES]; 3]);
+                e.encode_with_jacobian_by_axis(u, &mut features[..n], &mut by_axis);
+                let (mut expected, mut expected_by_axis) = ([0f32; MAX_FEATURES], [[0f32; MAX_FEATURES]; 3]);
+                for (l, level) in e.levels.iter().enumerate() {
+                    let table = &e.params[level.offset..level.offset + level.entries as usize * 4];
+                    level.encode_bspline::<4, true>(table, u, l, &mut expected, &mut expected_by_axis);
+                }
+                let close = |a: &[f32], b: &[f32], what: &str| {
+                    let scale = 1.0 + b.iter().fold(0f32, |m, v| m.max(v.abs()));
+                    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                        assert!((x - y).abs() <= 1e-5 * scale, "{u:?}, {what} {i}: {x} vs {y}");
+                    }
+                };
+                close(&features[..n], &expected[..n], "feature");
+                for a in 0..3 {
+                    close(&by_axis[a][..n], &expected_by_axis[a][..n], "derivative");
+                }
+                assert!(features[..n].iter().any(|v| v.abs() > 1e-3), "the test field must vary");
+            }
         }
     }
 

@@ -202,6 +202,7 @@ impl FastField {
         // 32-point query took 10.4 us instead of 9.1 (CThead, the default shape).
         if self.config.encoding.features() == 32 && self.head.sizes == [32, 16, 1] {
             let by_input = self.head.first_layer_by_input::<32, 16>();
+            let mut scratch = Scratch::new();
             for (p, (d, g)) in points.iter().zip(answers) {
                 (*d, *g) = conservative(
                     &bounds,
@@ -210,6 +211,7 @@ impl FastField {
                     |q| {
                         self.eval_with_head(
                             q,
+                            &mut scratch,
                             #[inline(always)]
                             |features, d_features| {
                                 self.head.eval_one_hidden_by_input::<32, 16>(
@@ -248,6 +250,7 @@ impl FastField {
         let n = self.config.encoding.features();
         self.eval_with_head(
             p,
+            &mut Scratch::new(),
             #[inline(always)]
             |features, d_features| match (n, self.head.sizes.as_slice()) {
                 // The default shape, and the narrower one of `for_voxel_size` scans, on the
@@ -266,21 +269,22 @@ impl FastField {
     }
 
     /// Distance and gradient at `p` with `head` (features -> output and d output / d
-    /// features) evaluating the head.
+    /// features) evaluating the head, in `scratch` (a batch's points share one, so its
+    /// 1.3 kB are zeroed once, not once a point).
     #[inline(always)]
     fn eval_with_head(
         &self,
         p: [f64; 3],
+        scratch: &mut Scratch,
         head: impl FnOnce(&[f32; MAX_FEATURES], &mut [f32; MAX_FEATURES]) -> f32,
     ) -> (f64, [f64; 3]) {
         let n = self.config.encoding.features();
         let u = self.bounds.normalise(p);
-        let mut features = [0f32; MAX_FEATURES];
-        let mut jacobian = [[0f32; MAX_FEATURES]; 3];
-        self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], &mut jacobian);
-        let mut d_features = [0f32; MAX_FEATURES];
-        let y = head(&features, &mut d_features);
-        // Features past `n` are zero in both, so the contraction runs in whole octets.
+        let Scratch { features, jacobian, d_features } = scratch;
+        self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], jacobian);
+        let y = head(features, d_features);
+        // Features past `n` are zero in both (nothing writes there), so the contraction
+        // runs in whole octets.
         let octets = n.div_ceil(8) * 8;
         // Loops, not `[0, 1, 2].map`: a closure would be compiled out of line, without AVX2.
         let scale = self.config.output_scale_m;
@@ -299,6 +303,21 @@ impl FastField {
             residual.add_to(p, &mut d, &mut g);
         }
         (d, g)
+    }
+}
+
+/// One point's features, their Jacobian by axis and d output / d features: written
+/// up to the model's feature count by every point, zero past it.
+struct Scratch {
+    features: [f32; MAX_FEATURES],
+    jacobian: [[f32; MAX_FEATURES]; 3],
+    d_features: [f32; MAX_FEATURES],
+}
+
+impl Scratch {
+    #[inline(always)]
+    fn new() -> Self {
+        Self { features: [0.0; MAX_FEATURES], jacobian: [[0.0; MAX_FEATURES]; 3], d_features: [0.0; MAX_FEATURES] }
     }
 }
 

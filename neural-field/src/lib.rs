@@ -36,6 +36,7 @@ pub struct Bounds {
 
 impl Bounds {
     /// The point of the box nearest to `p`, and how far `p` is from it (0 inside).
+    #[inline(always)]
     pub fn clamp(&self, p: [f64; 3]) -> ([f64; 3], f64) {
         // Written out: the fast query inlines this into its AVX2 code, and a closure
         // would stay out of line.
@@ -44,6 +45,10 @@ impl Bounds {
             p[1].clamp(self.min[1], self.max[1]),
             p[2].clamp(self.min[2], self.max[2]),
         ];
+        if q == p {
+            // Inside, the query's usual case: no square root.
+            return (q, 0.0);
+        }
         let outside = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
         (q, outside)
     }

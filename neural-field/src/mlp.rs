@@ -154,11 +154,26 @@ impl Mlp {
         d_input: &mut [f32; I],
     ) -> f32 {
         let (w1, b1, w2, b2) = self.one_hidden_parts::<I, H>();
-        let mut z = *b1;
-        for (column, &x) in w1_by_input.iter().zip(input) {
+        // Four partial sums over interleaved inputs, so the multiply-adds form four
+        // independent chains a quarter as long (the query waits on this chain).
+        let (mut z0, mut z1, mut z2, mut z3) = (*b1, [0f32; H], [0f32; H], [0f32; H]);
+        let (columns, inputs) = (w1_by_input.chunks_exact(4), input.chunks_exact(4));
+        for (column, &x) in columns.remainder().iter().zip(inputs.remainder()) {
             for o in 0..H {
-                z[o] += x * column[o];
+                z0[o] += x * column[o];
             }
+        }
+        for (columns, x) in columns.zip(inputs) {
+            for o in 0..H {
+                z0[o] += x[0] * columns[0][o];
+                z1[o] += x[1] * columns[1][o];
+                z2[o] += x[2] * columns[2][o];
+                z3[o] += x[3] * columns[3][o];
+            }
+        }
+        let mut z = [0f32; H];
+        for o in 0..H {
+            z[o] = (z0[o] + z1[o]) + (z2[o] + z3[o]);
         }
         let mut g = [0f32; H];
         let mut terms = [0f32; H];
@@ -167,7 +182,7 @@ impl Mlp {
             terms[o] = w2[o] * a;
             g[o] = w2[o] * slope;
         }
-        *d_input = input_gradient_by_rows::<I, H>(w1, &g);
+        *d_input = input_gradient_by_rows_split::<I, H>(w1, &g);
         b2 + terms.iter().sum::<f32>()
     }
 
@@ -304,6 +319,30 @@ fn input_gradient_by_rows<const I: usize, const H: usize>(w1: &[f32], g: &[f32; 
         }
     }
     d
+}
+
+/// [`input_gradient_by_rows`] in two partial sums over alternate hidden units, so the
+/// query's backward pass is two independent chains of multiply-adds, each half as long.
+#[inline(always)]
+fn input_gradient_by_rows_split<const I: usize, const H: usize>(w1: &[f32], g: &[f32; H]) -> [f32; I] {
+    let (mut d0, mut d1) = ([0f32; I], [0f32; I]);
+    let (pairs, slopes) = (w1[..I * H].chunks_exact(2 * I), g.chunks_exact(2));
+    if let [go] = slopes.remainder() {
+        for (d, w) in d0.iter_mut().zip(pairs.remainder()) {
+            *d += go * w;
+        }
+    }
+    for (rows, go) in pairs.zip(slopes) {
+        for i in 0..I {
+            d0[i] += go[0] * rows[i];
+            d1[i] += go[1] * rows[I + i];
+        }
+    }
+    let mut sum = [0f32; I];
+    for i in 0..I {
+        sum[i] = d0[i] + d1[i];
+    }
+    sum
 }
 
 #[inline(always)]
@@ -547,16 +586,23 @@ mod tests {
 
     #[test]
     fn the_input_major_forward_answers_what_the_constant_size_head_does() {
+        // The default head, and one whose inputs and hidden units do not fill the
+        // forward pass's four and the backward pass's two partial sums.
+        the_input_major_forward_answers_what_the_constant_size_head_does_with::<32, 16>();
+        the_input_major_forward_answers_what_the_constant_size_head_does_with::<30, 15>();
+    }
+
+    fn the_input_major_forward_answers_what_the_constant_size_head_does_with<const I: usize, const H: usize>() {
         for smoothing in SMOOTHINGS {
-            let mut m = Mlp::new(32, 16, 1).with_smoothing(smoothing);
+            let mut m = Mlp::new(I, H, 1).with_smoothing(smoothing);
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
             m.initialise(&mut rng);
-            let by_input = m.first_layer_by_input::<32, 16>();
+            let by_input = m.first_layer_by_input::<I, H>();
             for _ in 0..50 {
-                let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-                let (mut g_rows, mut g_columns) = ([0f32; 32], [0f32; 32]);
-                let y_rows = m.eval_one_hidden::<32, 16>(&x, &mut g_rows);
-                let y_columns = m.eval_one_hidden_by_input::<32, 16>(&by_input, &x, &mut g_columns);
+                let x: [f32; I] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let (mut g_rows, mut g_columns) = ([0f32; I], [0f32; I]);
+                let y_rows = m.eval_one_hidden::<I, H>(&x, &mut g_rows);
+                let y_columns = m.eval_one_hidden_by_input::<I, H>(&by_input, &x, &mut g_columns);
                 assert!((y_rows - y_columns).abs() <= 1e-5 * (1.0 + y_rows.abs()), "{y_rows} vs {y_columns}");
                 for (a, b) in g_rows.iter().zip(&g_columns) {
                     assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
