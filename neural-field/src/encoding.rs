@@ -15,6 +15,8 @@ use std::ops::Range;
 
 #[cfg(target_arch = "x86_64")]
 mod bspline_avx2;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use bspline_avx2::PreparedPoint;
 
 /// Shape of the encoding.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,6 +49,8 @@ pub struct EncodingConfig {
 
 /// Largest number of encoded features (levels x features per level).
 pub const MAX_FEATURES: usize = 64;
+/// Most levels an encoding has.
+pub const MAX_LEVELS: usize = 32;
 
 impl EncodingConfig {
     pub fn features(&self) -> usize {
@@ -54,8 +58,8 @@ impl EncodingConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        if !(1..=32).contains(&self.levels) {
-            return Err(format!("levels must be 1..=32, got {}", self.levels));
+        if !(1..=MAX_LEVELS).contains(&self.levels) {
+            return Err(format!("levels must be 1..={MAX_LEVELS}, got {}", self.levels));
         }
         if !(1..=8).contains(&self.features_per_level) {
             return Err(format!("features per level must be 1..=8, got {}", self.features_per_level));

@@ -4,10 +4,12 @@
 //! from one forward pass and one analytic backward pass through the head and the
 //! encoding's Jacobian, all on the stack.
 
+#[cfg(target_arch = "x86_64")]
+use crate::encoding::PreparedPoint;
 use crate::encoding::{Encoding, EncodingConfig, MAX_FEATURES};
 use crate::mlp::Mlp;
 use crate::residual::SparseResidual;
-use crate::{check_batch, conservative, Bounds, DistanceField, QueryError};
+use crate::{check_batch, conservative, conservative_answer, Bounds, DistanceField, QueryError};
 
 /// Shape of the fast model.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -190,7 +192,49 @@ impl FastField {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn query_avx2(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) {
+        if self.encoding.all_bspline4() && self.config.encoding.features() == 32 && self.head.sizes == [32, 16, 1] {
+            return self.query_bspline4_avx2(points, distances, gradients);
+        }
         self.query_portable(points, distances, gradients)
+    }
+
+    /// The default shape's batch query (8 B-spline levels of 4 features, a 32 -> 16 -> 1
+    /// head), four points at a time in three steps: every stencil of the four, then
+    /// their gathers, then their heads. Each step's chains of dependent operations (the
+    /// stencil's conversions, the gather's sums, the head's layers) are independent
+    /// across points, so the CPU overlaps four instead of waiting on one point's chain
+    /// after another.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn query_bspline4_avx2(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) {
+        const GROUP: usize = 4;
+        let bounds = self.bounds;
+        let by_input = self.head.first_layer_by_input::<32, 16>();
+        let mut scratch = [Scratch::new(), Scratch::new(), Scratch::new(), Scratch::new()];
+        let mut prepared = [PreparedPoint::new(), PreparedPoint::new(), PreparedPoint::new(), PreparedPoint::new()];
+        let groups = points.chunks(GROUP).zip(distances.chunks_mut(GROUP)).zip(gradients.chunks_mut(GROUP));
+        for ((points, distances), gradients) in groups {
+            let mut at = [[0f64; 3]; GROUP];
+            let mut outside = [0f64; GROUP];
+            for (i, p) in points.iter().enumerate() {
+                let (q, s) = bounds.clamp(*p);
+                (at[i], outside[i]) = (if s == 0.0 { *p } else { q }, s);
+                self.encoding.prepare_bspline4_avx2(bounds.normalise(at[i]), &mut prepared[i]);
+            }
+            for (prepared, scratch) in prepared.iter().zip(scratch.iter_mut()).take(points.len()) {
+                self.encoding.gather_bspline4_avx2(prepared, &mut scratch.features[..32], &mut scratch.jacobian);
+            }
+            for (i, p) in points.iter().enumerate() {
+                let Scratch { features, d_features, .. } = &mut scratch[i];
+                let y = self.head.eval_one_hidden_by_input::<32, 16>(
+                    &by_input,
+                    features[..32].try_into().expect("32 features"),
+                    (&mut d_features[..32]).try_into().expect("32 features"),
+                );
+                let answer = self.finish(at[i], y, &scratch[i]);
+                (distances[i], gradients[i]) = conservative_answer(*p, at[i], outside[i], answer);
+            }
+        }
     }
 
     #[inline(always)]
@@ -283,9 +327,18 @@ impl FastField {
         let Scratch { features, jacobian, d_features } = scratch;
         self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], jacobian);
         let y = head(features, d_features);
+        self.finish(p, y, scratch)
+    }
+
+    /// Distance and gradient at `p` from the head's output `y` and, in `scratch`, the
+    /// encoding's Jacobian and the head's d y / d features: the chain rule's contraction,
+    /// the output scale, and the residual.
+    #[inline(always)]
+    fn finish(&self, p: [f64; 3], y: f32, scratch: &Scratch) -> (f64, [f64; 3]) {
+        let Scratch { jacobian, d_features, .. } = scratch;
         // Features past `n` are zero in both (nothing writes there), so the contraction
         // runs in whole octets.
-        let octets = n.div_ceil(8) * 8;
+        let octets = self.config.encoding.features().div_ceil(8) * 8;
         // Loops, not `[0, 1, 2].map`: a closure would be compiled out of line, without AVX2.
         let scale = self.config.output_scale_m;
         let extent = self.bounds.extent();
@@ -402,8 +455,9 @@ mod tests {
         let blocks: Vec<u32> = (0..6 * 6 * 4).step_by(2).collect();
         let values = (0..blocks.len() * crate::residual::BLOCK_VOXELS).map(|i| ((i % 7) as f32 - 3.0) * 1e-4).collect();
         field.residual = Some(Box::new(SparseResidual::new(dims, bounds, blocks, values).unwrap()));
+        // 31 points: the AVX2 query's last group of four is short.
         let mut points: Vec<[f64; 3]> =
-            (0..30).map(|i| [0.003 * i as f64 - 0.04, 0.011 - 0.002 * i as f64, 0.0017 * i as f64 - 0.02]).collect();
+            (0..29).map(|i| [0.003 * i as f64 - 0.04, 0.011 - 0.002 * i as f64, 0.0017 * i as f64 - 0.02]).collect();
         points.push([0.0, 0.0, bounds.min[2] - 0.01]);
         points.push([bounds.max[0] + 0.05, 0.0, 0.0]);
         let (mut d, mut g) = (vec![0.0; points.len()], vec![[0.0; 3]; points.len()]);
@@ -422,7 +476,7 @@ mod tests {
             varied += usize::from((d[i] - d[0]).abs() > 1e-4);
         }
         assert!(varied > 20, "the test field must vary: {d:?}");
-        assert!(d[30] <= -0.01 + 1e-12 && d[31] <= -0.05 + 1e-12, "{} {}", d[30], d[31]);
-        assert!(g[30][2] > 0.99 && g[31][0] < -0.99);
+        assert!(d[29] <= -0.01 + 1e-12 && d[30] <= -0.05 + 1e-12, "{} {}", d[29], d[30]);
+        assert!(g[29][2] > 0.99 && g[30][0] < -0.99);
     }
 }

@@ -124,7 +124,15 @@ pub fn conservative(bounds: &Bounds, p: [f64; 3], eval: impl FnOnce([f64; 3]) ->
     let (q, outside) = bounds.clamp(p);
     // One call of `eval`, not one for each case: the fast model's query passes closures
     // marked to be inlined into its AVX2 function, and each call site is a copy.
-    let (d, g) = eval(if outside == 0.0 { p } else { q });
+    let answer = eval(if outside == 0.0 { p } else { q });
+    conservative_answer(p, q, outside, answer)
+}
+
+/// [`conservative`]'s answer for `p` from the model's answer at `q`, the point of the
+/// bounds nearest to `p` and `outside` metres from it (`q` is `p` and `outside` 0
+/// inside), for a batch query that evaluates its points in steps.
+#[inline(always)]
+pub fn conservative_answer(p: [f64; 3], q: [f64; 3], outside: f64, (d, g): (f64, [f64; 3])) -> (f64, [f64; 3]) {
     if outside == 0.0 {
         return (d, g);
     }

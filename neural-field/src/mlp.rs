@@ -177,10 +177,22 @@ impl Mlp {
         }
         let mut g = [0f32; H];
         let mut terms = [0f32; H];
-        for o in 0..H {
-            let (a, slope) = activate(z[o], self.smoothing);
-            terms[o] = w2[o] * a;
-            g[o] = w2[o] * slope;
+        let c = self.smoothing;
+        if c == 0.0 {
+            for o in 0..H {
+                let on = if z[o] > 0.0 { 1.0 } else { 0.0 };
+                terms[o] = w2[o] * z[o] * on;
+                g[o] = w2[o] * on;
+            }
+        } else {
+            // `activate` without its branch on c and with the clamp written as max and min
+            // (f32::clamp checks its bounds), so the 16 units are two vector passes.
+            let half_over_c = 0.5 / c;
+            for o in 0..H {
+                let slope = (z[o] + c).max(0.0).min(2.0 * c) * half_over_c;
+                terms[o] = w2[o] * (c * slope * slope + (z[o] - c).max(0.0));
+                g[o] = w2[o] * slope;
+            }
         }
         *d_input = input_gradient_by_rows_split::<I, H>(w1, &g);
         b2 + terms.iter().sum::<f32>()

@@ -12,7 +12,7 @@
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 
-use super::{Encoding, Level, MAX_FEATURES};
+use super::{Encoding, Level, MAX_FEATURES, MAX_LEVELS};
 
 /// A level's stencil for one point, ready for the gather: the first vertex along each
 /// axis, and per vertex and axis the weight and its derivative by u.
@@ -24,13 +24,22 @@ struct Prepared {
     dw: [[f32; 4]; 3],
 }
 
+/// Every level's stencil for one point, from [`Encoding::prepare_bspline4_avx2`].
+pub(crate) struct PreparedPoint {
+    /// How many of `levels` are written.
+    count: usize,
+    levels: [MaybeUninit<Prepared>; MAX_LEVELS],
+}
+
+impl PreparedPoint {
+    pub(crate) fn new() -> Self {
+        Self { count: 0, levels: [const { MaybeUninit::uninit() }; MAX_LEVELS] }
+    }
+}
+
 impl Encoding {
     /// Features and their derivatives by axis of every level of `u`, for an encoding
     /// whose levels are all B-splines of 4 features (see [`Encoding::all_bspline4`]).
-    /// The stencils of up to 8 levels are worked out first, then their rows gathered:
-    /// each stencil is a chain of dependent conversions from `u` to the row addresses,
-    /// and separated so the chains of different levels overlap instead of each gather
-    /// waiting on its own.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn encode_bspline4_avx2(
         &self,
@@ -38,25 +47,50 @@ impl Encoding {
         features: &mut [f32],
         by_axis: &mut [[f32; MAX_FEATURES]; 3],
     ) {
+        let mut prepared = PreparedPoint::new();
+        self.prepare_bspline4_avx2(u, &mut prepared);
+        self.gather_bspline4_avx2(&prepared, features, by_axis);
+    }
+
+    /// The first half of [`Encoding::encode_bspline4_avx2`]: every level's stencil of
+    /// `u`. Separated from the gather because each stencil is a chain of dependent
+    /// conversions from `u` to the row addresses; worked out ahead (for every level of
+    /// a point, or for several points), the chains overlap instead of each gather
+    /// waiting on its own.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(crate) fn prepare_bspline4_avx2(&self, u: [f64; 3], out: &mut PreparedPoint) {
         debug_assert!(self.all_bspline4());
-        for (chunk, levels) in self.levels.chunks(8).enumerate() {
-            let mut prepared = [MaybeUninit::<Prepared>::uninit(); 8];
-            for (p, level) in prepared.iter_mut().zip(levels) {
-                p.write(level.prepare_avx2(u));
-            }
-            // SAFETY: the first `levels.len()` were written just above.
-            let prepared = unsafe { std::slice::from_raw_parts(prepared.as_ptr().cast::<Prepared>(), levels.len()) };
-            for (i, (level, p)) in levels.iter().zip(prepared).enumerate() {
-                let table = &self.params[level.offset..level.offset + level.entries as usize * 4];
-                level.gather_avx2(table, p, chunk * 8 + i, features, by_axis);
-            }
+        for (p, level) in out.levels.iter_mut().zip(&self.levels) {
+            p.write(level.prepare_avx2(u));
+        }
+        out.count = self.levels.len();
+    }
+
+    /// The second half: this encoding's features of the point `prepared` holds, and
+    /// their derivatives by axis.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub(crate) fn gather_bspline4_avx2(
+        &self,
+        prepared: &PreparedPoint,
+        features: &mut [f32],
+        by_axis: &mut [[f32; MAX_FEATURES]; 3],
+    ) {
+        assert_eq!(prepared.count, self.levels.len(), "a point prepared for this encoding");
+        // SAFETY: the first `count` were written by `prepare_bspline4_avx2`.
+        let stencils =
+            unsafe { std::slice::from_raw_parts(prepared.levels.as_ptr().cast::<Prepared>(), prepared.count) };
+        for (l, (level, p)) in self.levels.iter().zip(stencils).enumerate() {
+            let table = &self.params[level.offset..level.offset + level.entries as usize * 4];
+            level.gather_avx2(table, p, l, features, by_axis);
         }
     }
 
     /// Whether every level is a B-spline level of 4 features a vertex, the shape
     /// [`Encoding::encode_bspline4_avx2`] takes.
-    pub(super) fn all_bspline4(&self) -> bool {
-        self.config.features_per_level == 4 && self.levels.iter().all(|l| l.bspline)
+    pub(crate) fn all_bspline4(&self) -> bool {
+        self.config.features_per_level == 4 && self.levels.len() <= MAX_LEVELS && self.levels.iter().all(|l| l.bspline)
     }
 }
 
