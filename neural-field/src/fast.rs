@@ -226,12 +226,12 @@ impl FastField {
             }
             for (i, p) in points.iter().enumerate() {
                 let Scratch { features, d_features, .. } = &mut scratch[i];
-                let y = self.head.eval_one_hidden_by_input::<32, 16>(
+                let y = self.head.eval_32_16_avx2(
                     &by_input,
                     features[..32].try_into().expect("32 features"),
                     (&mut d_features[..32]).try_into().expect("32 features"),
                 );
-                let answer = self.finish(at[i], y, &scratch[i]);
+                let answer = self.finish_32_avx2(at[i], y, &scratch[i]);
                 (distances[i], gradients[i]) = conservative_answer(*p, at[i], outside[i], answer);
             }
         }
@@ -328,6 +328,39 @@ impl FastField {
         self.encoding.encode_with_jacobian_by_axis(u, &mut features[..n], jacobian);
         let y = head(features, d_features);
         self.finish(p, y, scratch)
+    }
+
+    /// [`FastField::finish`] for 32 features: the contraction in three pairs of 8-lane
+    /// multiply-adds (the portable loop's length is only known at run time, and it
+    /// compiled to scalar code).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn finish_32_avx2(&self, p: [f64; 3], y: f32, scratch: &Scratch) -> (f64, [f64; 3]) {
+        use std::arch::x86_64::*;
+        let Scratch { jacobian, d_features, .. } = scratch;
+        // SAFETY: each load reads 8 floats at an offset below 32 of a 64-float array.
+        let load = |v: &[f32; MAX_FEATURES], at: usize| unsafe { _mm256_loadu_ps(v.as_ptr().add(at)) };
+        let scale = self.config.output_scale_m;
+        let extent = self.bounds.extent();
+        let (mut d, mut g) = (y as f64 * scale, [0f64; 3]);
+        for (a, g) in g.iter_mut().enumerate() {
+            let near = _mm256_fmadd_ps(
+                load(d_features, 8),
+                load(&jacobian[a], 8),
+                _mm256_mul_ps(load(d_features, 0), load(&jacobian[a], 0)),
+            );
+            let far = _mm256_fmadd_ps(
+                load(d_features, 24),
+                load(&jacobian[a], 24),
+                _mm256_mul_ps(load(d_features, 16), load(&jacobian[a], 16)),
+            );
+            *g = f64::from(crate::mlp::horizontal_sum(_mm256_add_ps(near, far))) * scale / extent[a];
+        }
+        if let Some(residual) = &self.residual {
+            residual.add_to(p, &mut d, &mut g);
+        }
+        (d, g)
     }
 
     /// Distance and gradient at `p` from the head's output `y` and, in `scratch`, the

@@ -9,6 +9,11 @@
 
 use rand::Rng;
 
+#[cfg(target_arch = "x86_64")]
+mod head_avx2;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use head_avx2::horizontal_sum;
+
 /// Widest layer a query can evaluate on its stack buffers.
 pub const MAX_WIDTH: usize = 512;
 /// Most layers (hidden + output) a query can evaluate.
@@ -620,6 +625,34 @@ mod tests {
                     assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
                 }
             }
+        }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_avx2_head_answers_what_the_constant_size_head_does() {
+        if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        for smoothing in SMOOTHINGS {
+            let mut m = Mlp::new(32, 16, 1).with_smoothing(smoothing);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+            m.initialise(&mut rng);
+            let by_input = m.first_layer_by_input::<32, 16>();
+            let mut active = 0;
+            for _ in 0..50 {
+                let x: [f32; 32] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                let (mut g_rows, mut g_avx2) = ([0f32; 32], [0f32; 32]);
+                let y_rows = m.eval_one_hidden::<32, 16>(&x, &mut g_rows);
+                // SAFETY: the CPU has just been seen to support AVX2 and FMA.
+                let y_avx2 = unsafe { m.eval_32_16_avx2(&by_input, &x, &mut g_avx2) };
+                assert!((y_rows - y_avx2).abs() <= 1e-5 * (1.0 + y_rows.abs()), "{y_rows} vs {y_avx2}");
+                for (a, b) in g_rows.iter().zip(&g_avx2) {
+                    assert!((a - b).abs() <= 1e-5 * (1.0 + a.abs()), "{a} vs {b}");
+                }
+                active += usize::from(g_rows.iter().any(|v| *v != 0.0));
+            }
+            assert!(active > 40, "the test head must be active: {active} of 50");
         }
     }
 
