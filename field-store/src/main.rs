@@ -233,8 +233,8 @@ struct TrainingArgs {
     /// Fast model only: the finest this many of its levels (default all 8) interpolate
     /// with quadratic B-splines (27 vertices a point, gradient continuous) instead of
     /// trilinearly (8). 0 with `--relu-smoothing 0` is the faster, rougher shape: on
-    /// CThead in 60 s its band gradient error is 0.167 against the default's 0.099, its
-    /// 32-point query 9.1 against 16 to 20 us, and CI's CThead demo came to 2.7 to
+    /// CThead in 60 s its band gradient error is 0.167 against the default's 0.099 (the
+    /// 32-point query about 9.5 us either way), and CI's CThead demo came to 2.7 to
     /// 3.3 mm least clearance against 3.25 to 4.25 mm (d_safe 5 mm); see
     /// `FastConfig::default`.
     #[arg(long)]

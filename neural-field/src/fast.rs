@@ -70,10 +70,12 @@ impl Default for FastConfig {
     /// the field's. In the closed-loop phantom test (S8, d_safe 3 mm) this default kept
     /// the stick 2.68 mm from tissue, against 1.89 mm trilinear with a plain head, 1.95
     /// mm trilinear smoothed and 2.50 mm B-spline plain.
-    /// The cost is the query: 27 vertices a level instead of 8 take the 32-point query
-    /// from 9.1 to 11.6 us median (p99 19 to 22 us) to 16 to 20 us (p99 31 to 42 us),
-    /// past the 10 and 30 us targets (CThead, alternated; a 500 Hz cycle has 2000 us).
-    /// `--bspline-levels 0 --relu-smoothing 0` is the faster, rougher shape.
+    /// The query reads 27 vertices a level instead of 8; through the portable code that
+    /// took the 32-point query from 9.1 to 11.6 us median to 16 to 20 us (p99 31 to 42
+    /// us). Its AVX2 kernels (`encoding::bspline_avx2`, the head's `eval_32_16_avx2`)
+    /// bring it to 9.2 to 9.6 us (p99 18 to 23 us), the trilinear shape's 9.3 us in the
+    /// same bench run (CThead; a 500 Hz cycle has 2000 us).
+    /// `--bspline-levels 0 --relu-smoothing 0` is the rougher shape.
     /// CThead, 60 s, alternated: band gradient error 0.099 against 0.167 for that shape
     /// (0.117 with B-splines and a plain head, 0.154 trilinear and smoothed), distance
     /// mean 0.057 against 0.069 voxel, band max within 0.36 in all four; smoothing by

@@ -5,9 +5,10 @@
 //! 32-point query. Here the stencil is one set of vector operations for the three axes,
 //! every level's stencil is worked out before any rows are gathered, and each row is
 //! loaded once into both halves of a register so value and derivative share a
-//! multiply-add: the encoding takes 7 us, and with the head's shorter chains (see
-//! `Mlp::eval_one_hidden_by_input`) the query 11.5 instead of 18.8 us (CThead, the
-//! bench's query loop, alternated). No crate offers this kernel (see `encoding`).
+//! multiply-add; the encoding of 32 points takes 7 us. With the batch query's groups of
+//! four points and the AVX2 head (`FastField::query_bspline4_avx2`) the 32-point CThead
+//! query takes 9.2 to 9.6 instead of 18.8 us (the bench's query loop, alternated). No
+//! crate offers this kernel (see `encoding`).
 
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
