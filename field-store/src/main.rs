@@ -210,10 +210,11 @@ struct TrainingArgs {
     #[arg(long, default_value_t = 20.0)]
     band_mm: f64,
     /// Fast model only: weight of the gradient term in the loss (0: distance MSE only;
-    /// 1 weighs a gradient error of 1 like a distance error of one voxel). On CThead in
-    /// 60 s, 1 lowers the band's gradient error 0.168 -> 0.135 and raises its distance
-    /// error (mean 0.087 -> 0.094 voxel, max 0.96 -> 1.04).
-    #[arg(long, default_value_t = 0.0)]
+    /// 1, the default, weighs a gradient error of 1 like a distance error of one voxel).
+    /// On CThead in 60 s with the default shape, 1 lowers the band's gradient error
+    /// 0.101 -> 0.085 and raises its distance error (p99 0.273 -> 0.311 voxel, max
+    /// 0.356 -> 0.401); see `TrainSettings::gradient_weight`.
+    #[arg(long, default_value_t = TrainSettings::default().gradient_weight)]
     gradient_weight: f64,
     /// Fast model only: fraction of each batch drawn around the band voxels the model
     /// currently gets most wrong, in proportion to their squared error. On CThead in

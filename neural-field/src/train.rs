@@ -62,18 +62,24 @@ pub struct TrainSettings {
     /// the volume's interpolated central differences) times the voxel size squared, so
     /// 1 weighs a gradient error of 1 like a distance error of one voxel. 0 is plain
     /// MSE. The reference MLP always trains on plain MSE, as the source method does.
-    /// It trades the distance max for the gradient: on CThead (60 s, with the half-cell
-    /// vertex offset, [`crate::encoding::EncodingConfig::vertex_offset_cells`] 0.5) weight 1
-    /// gave band gradient error 0.132 at distance max 0.781 voxel, weight 3 0.124 at
-    /// 0.930, against 0.163 at about 0.6 with the defaults.
+    /// It trades the distance max for the gradient. With the default (C1) shape on
+    /// CThead in 60 s, weight 1 (the default) gave band gradient error 0.085, off-grid
+    /// 0.094 -> 0.069 in the demo's field, at distance mean / p99 / max 0.059 / 0.311 /
+    /// 0.401 voxel, against 0.101 at 0.058 / 0.273 / 0.356 without the term; weights 0.3,
+    /// 3 and 10 gave 0.091, 0.085 and 0.086 (max 0.388, 0.436, 0.459), so 1 is where
+    /// the gradient stops improving. In the closed loop: CI's CThead demo came to 4.37 mm
+    /// least clearance (d_safe 5 mm; 3.24 mm without the term just before, 3.25 to 4.25
+    /// mm in earlier runs), and S8 (d_safe 3 mm) to 2.61 against 2.68 mm. The term costs
+    /// steps: its samples run a second-order pass (see `gradient_fraction`).
     pub gradient_weight: f64,
     /// Share of the samples that carry the gradient term, its weight divided by this so
     /// the expected loss is the same. A sample with the term costs several without (its
     /// reference gradient reads 48 voxels, and the head and encoding run a second-order
-    /// pass). CThead, 60 s, weight 1: a quarter of the samples gave 8130 steps and band
-    /// errors 0.094 / 0.420 / 1.035 voxel, gradient 0.135; all of them 5050 steps and
-    /// 0.098 / 0.441 / 1.245, gradient 0.141; a tenth 8072 steps, 0.096 / 0.422 / 1.125,
-    /// gradient 0.137.
+    /// pass). CThead, 60 s, weight 1, an older trilinear shape: a quarter of the samples
+    /// gave 8130 steps and band errors 0.094 / 0.420 / 1.035 voxel, gradient 0.135; all
+    /// of them 5050 steps and 0.098 / 0.441 / 1.245, gradient 0.141; a tenth 8072 steps,
+    /// 0.096 / 0.422 / 1.125, gradient 0.137. With the default shape a half and a tenth
+    /// gave band gradient errors 0.086 and 0.088 against a quarter's 0.085.
     pub gradient_fraction: f64,
     /// Samples per optimiser step. The fast model's default, 4096, was measured on
     /// CThead in 60 s (2 cores): against 8192 it takes 1.8x the steps (Adam's pass over
@@ -125,7 +131,8 @@ impl Default for TrainSettings {
             // CThead, 60 s at batch 8192: band p99 0.397 -> 0.355 voxel and max 1.138 ->
             // 0.921 at the same mean (0.088); the gradient error rose 0.176 -> 0.180.
             hard_fraction: 0.1,
-            gradient_weight: 0.0,
+            // CThead, 60 s, the default shape: band gradient error 0.101 -> 0.085.
+            gradient_weight: 1.0,
             gradient_fraction: 0.25,
             batch: 1 << 12,
             learning_rate: None,
@@ -861,8 +868,9 @@ pub fn train(
             config.validate().map_err(TrainError::Model)?;
             if settings.gradient_weight > 0.0 && config.hidden_layers > 1 {
                 return Err(TrainError::Model(format!(
-                    "the gradient term needs a head of at most one hidden layer, got {}",
-                    config.hidden_layers
+                    "the gradient term (weight {}; 1 by default) needs a head of at most one hidden layer, got {}; \
+                     train with gradient weight 0 (--gradient-weight 0) for a deeper head",
+                    settings.gradient_weight, config.hidden_layers
                 )));
             }
             let mut field = FastField::new(*config, bounds);

@@ -106,10 +106,23 @@ fn band_errors(volume: &SdfVolume, config: FastConfig, settings: &TrainSettings)
 }
 
 #[test]
+fn a_deeper_head_is_refused_the_default_gradient_term_and_trains_without_it() {
+    let volume = phantom_sdf();
+    let deeper = FastConfig { hidden_layers: 2, ..small_fast() };
+    let by_default = TrainSettings { residual: None, ..steps(20) };
+    let refused = train(&volume, &ModelChoice::Fast(deeper), &by_default, |_| {}).unwrap_err().to_string();
+    assert!(refused.contains("at most one hidden layer") && refused.contains("--gradient-weight 0"), "{refused}");
+    let without = TrainSettings { gradient_weight: 0.0, ..by_default };
+    let (field, summary) = train(&volume, &ModelChoice::Fast(deeper), &without, |_| {}).unwrap();
+    assert_eq!(summary.steps, 20);
+    assert!(field.eval_inside([0.0, 0.05, -0.045]).0.is_finite());
+}
+
+#[test]
 fn the_gradient_term_on_a_quarter_of_the_samples_lowers_the_gradient_error() {
     let volume = phantom_sdf();
     // The networks alone: the residual would correct both where they are worst.
-    let network = TrainSettings { residual: None, ..steps(300) };
+    let network = TrainSettings { residual: None, gradient_weight: 0.0, ..steps(300) };
     let with_term = TrainSettings { gradient_weight: 1.0, ..network };
     assert_eq!(with_term.gradient_fraction, 0.25);
     let (a, b) = (band_errors(&volume, small_fast(), &network), band_errors(&volume, small_fast(), &with_term));
