@@ -67,10 +67,13 @@ pub struct TrainSettings {
     /// 0.094 -> 0.069 in the demo's field, at distance mean / p99 / max 0.059 / 0.311 /
     /// 0.401 voxel, against 0.101 at 0.058 / 0.273 / 0.356 without the term; weights 0.3,
     /// 3 and 10 gave 0.091, 0.085 and 0.086 (max 0.388, 0.436, 0.459), so 1 is where
-    /// the gradient stops improving. In the closed loop: CI's CThead demo came to 4.37 mm
-    /// least clearance (d_safe 5 mm; 3.24 mm without the term just before, 3.25 to 4.25
-    /// mm in earlier runs), and S8 (d_safe 3 mm) to 2.61 against 2.68 mm. The term costs
-    /// steps: its samples run a second-order pass (see `gradient_fraction`).
+    /// the gradient stops improving. In the closed loop CI's CThead demo came to 4.37 and
+    /// 4.47 mm least clearance (d_safe 5 mm; 3.24 mm without the term just before, 3.25
+    /// to 4.25 mm in earlier runs), though replayed the 3.24 mm run's shortfall was at a
+    /// ridge of the wall's distance where the scan's own gradient mispredicts as much, so
+    /// the rise is not clearly the term's; S8 (d_safe 3 mm) came to 2.61 against 2.68 mm.
+    /// The term costs steps: its samples run a second-order pass (see
+    /// `gradient_fraction`).
     pub gradient_weight: f64,
     /// Share of the samples that carry the gradient term, its weight divided by this so
     /// the expected loss is the same. A sample with the term costs several without (its
