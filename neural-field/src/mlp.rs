@@ -182,22 +182,10 @@ impl Mlp {
         }
         let mut g = [0f32; H];
         let mut terms = [0f32; H];
-        let c = self.smoothing;
-        if c == 0.0 {
-            for o in 0..H {
-                let on = if z[o] > 0.0 { 1.0 } else { 0.0 };
-                terms[o] = w2[o] * z[o] * on;
-                g[o] = w2[o] * on;
-            }
-        } else {
-            // `activate` without its branch on c and with the clamp written as max and min
-            // (f32::clamp checks its bounds), so the 16 units are two vector passes.
-            let half_over_c = 0.5 / c;
-            for o in 0..H {
-                let slope = (z[o] + c).max(0.0).min(2.0 * c) * half_over_c;
-                terms[o] = w2[o] * (c * slope * slope + (z[o] - c).max(0.0));
-                g[o] = w2[o] * slope;
-            }
+        for o in 0..H {
+            let (a, slope) = activate(z[o], self.smoothing);
+            terms[o] = w2[o] * a;
+            g[o] = w2[o] * slope;
         }
         *d_input = input_gradient_by_rows_split::<I, H>(w1, &g);
         b2 + terms.iter().sum::<f32>()
@@ -297,8 +285,9 @@ fn activate(z: f32, c: f32) -> (f32, f32) {
     if c == 0.0 {
         return if z > 0.0 { (z, 1.0) } else { (0.0, 0.0) };
     }
-    // One division, the same for every unit, so it leaves the callers' loops.
-    let slope = (z + c).clamp(0.0, 2.0 * c) * (0.5 / c);
+    // One division, the same for every unit, so it leaves the callers' loops; max and
+    // min rather than f32::clamp, whose check of its bounds stays in the loop.
+    let slope = (z + c).max(0.0).min(2.0 * c) * (0.5 / c);
     // t^2 / 4c = t * slope / 2 = c * slope^2.
     (c * slope * slope + (z - c).max(0.0), slope)
 }
