@@ -219,8 +219,8 @@ impl FastField {
             let mut at = [[0f64; 3]; GROUP];
             let mut outside = [0f64; GROUP];
             for (i, p) in points.iter().enumerate() {
-                let (q, s) = bounds.clamp(*p);
-                (at[i], outside[i]) = (if s == 0.0 { *p } else { q }, s);
+                // The point itself inside (`q` is `p` there), the nearest point of the box outside.
+                (at[i], outside[i]) = bounds.clamp(*p);
                 self.encoding.prepare_bspline4_avx2(bounds.normalise(at[i]), &mut prepared[i]);
             }
             for (prepared, scratch) in prepared.iter().zip(scratch.iter_mut()).take(points.len()) {
@@ -343,10 +343,8 @@ impl FastField {
         let Scratch { jacobian, d_features, .. } = scratch;
         // SAFETY: each load reads 8 floats at an offset below 32 of a 64-float array.
         let load = |v: &[f32; MAX_FEATURES], at: usize| unsafe { _mm256_loadu_ps(v.as_ptr().add(at)) };
-        let scale = self.config.output_scale_m;
-        let extent = self.bounds.extent();
-        let (mut d, mut g) = (y as f64 * scale, [0f64; 3]);
-        for (a, g) in g.iter_mut().enumerate() {
+        let mut dy_du = [0f32; 3];
+        for (a, sum) in dy_du.iter_mut().enumerate() {
             let near = _mm256_fmadd_ps(
                 load(d_features, 8),
                 load(&jacobian[a], 8),
@@ -357,17 +355,14 @@ impl FastField {
                 load(&jacobian[a], 24),
                 _mm256_mul_ps(load(d_features, 16), load(&jacobian[a], 16)),
             );
-            *g = f64::from(crate::mlp::horizontal_sum(_mm256_add_ps(near, far))) * scale / extent[a];
+            *sum = crate::mlp::horizontal_sum(_mm256_add_ps(near, far));
         }
-        if let Some(residual) = &self.residual {
-            residual.add_to(p, &mut d, &mut g);
-        }
-        (d, g)
+        self.answer(p, y, dy_du)
     }
 
     /// Distance and gradient at `p` from the head's output `y` and, in `scratch`, the
     /// encoding's Jacobian and the head's d y / d features: the chain rule's contraction,
-    /// the output scale, and the residual.
+    /// then [`FastField::answer`].
     #[inline(always)]
     fn finish(&self, p: [f64; 3], y: f32, scratch: &Scratch) -> (f64, [f64; 3]) {
         let Scratch { jacobian, d_features, .. } = scratch;
@@ -375,17 +370,30 @@ impl FastField {
         // runs in whole octets.
         let octets = self.config.encoding.features().div_ceil(8) * 8;
         // Loops, not `[0, 1, 2].map`: a closure would be compiled out of line, without AVX2.
-        let scale = self.config.output_scale_m;
-        let extent = self.bounds.extent();
-        let (mut d, mut g) = (y as f64 * scale, [0f64; 3]);
-        for (a, g) in g.iter_mut().enumerate() {
+        let mut dy_du = [0f32; 3];
+        for (a, sum) in dy_du.iter_mut().enumerate() {
             let mut acc = [0f32; 8];
             for (d, j) in d_features[..octets].chunks_exact(8).zip(jacobian[a][..octets].chunks_exact(8)) {
                 for lane in 0..8 {
                     acc[lane] += d[lane] * j[lane];
                 }
             }
-            *g = f64::from(acc.iter().sum::<f32>()) * scale / extent[a];
+            *sum = acc.iter().sum::<f32>();
+        }
+        self.answer(p, y, dy_du)
+    }
+
+    /// Distance and gradient at `p` from the head's output `y` and its derivatives by
+    /// the normalised coordinates `dy_du`: the output scale, the box's extent, and the
+    /// residual.
+    #[inline(always)]
+    fn answer(&self, p: [f64; 3], y: f32, dy_du: [f32; 3]) -> (f64, [f64; 3]) {
+        let scale = self.config.output_scale_m;
+        let extent = self.bounds.extent();
+        let mut d = y as f64 * scale;
+        let mut g = [0f64; 3];
+        for ((g, dy), e) in g.iter_mut().zip(dy_du).zip(extent) {
+            *g = f64::from(dy) * scale / e;
         }
         if let Some(residual) = &self.residual {
             residual.add_to(p, &mut d, &mut g);
