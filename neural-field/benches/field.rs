@@ -7,7 +7,8 @@
 //! `TF_FINE_MM`, `TF_OFFSET`, `TF_BSPLINE`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
 //! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`, `TF_RESIDUAL_BLOCKS` (0: the network alone)
 //! with `TF_RESIDUAL_THRESHOLD` (voxels). Diagnostics: `TF_WORST=N` (the worst
-//! voxels, errors by distance, the model's own central differences and the blur floor),
+//! voxels, errors by distance, the analytic gradient against the model's own central
+//! differences, also per axis, and the blur floor),
 //! `TF_DUMP=PATH` (distance and gradient at every voxel, raw f32), `TF_QUERY_LOOP=1`
 //! (queries only, for profilers), `TF_TRAIN_ONLY=1`. The report also times the query with
 //! the caches flushed before each call (the worst case of a loop whose tables were evicted).
@@ -231,6 +232,9 @@ fn worst_voxels(field: &AnyField, volume: &SdfVolume, count: usize) {
 fn own_central_differences(field: &AnyField, volume: &SdfVolume) {
     let band = volume.band_voxels(0.02);
     let (mut analytic, mut stencil) = (0.0, 0.0);
+    // Mean |error| of each component, analytic and central: whether the slice axis
+    // (the widest stencil) carries the error.
+    let (mut analytic_axes, mut stencil_axes) = ([0.0; 3], [0.0; 3]);
     for &index in &band {
         let at = volume.voxel_of(index as usize);
         let model_at = |v: [usize; 3]| field.eval_inside(volume.position(v.map(|x| x as f64)));
@@ -245,12 +249,23 @@ fn own_central_differences(field: &AnyField, volume: &SdfVolume) {
         let error = |x: [f64; 3]| ((0..3).map(|a| (x[a] - reference[a]).powi(2)).sum::<f64>()).sqrt();
         analytic += error(g);
         stencil += error(central);
+        for (a, r) in reference.iter().enumerate() {
+            analytic_axes[a] += (g[a] - r).abs();
+            stencil_axes[a] += (central[a] - r).abs();
+        }
     }
     let n = band.len().max(1) as f64;
     println!(
         "band gradient error: analytic {:.3}, the model's own central differences {:.3}",
         analytic / n,
         stencil / n
+    );
+    let per_axis = |sums: [f64; 3]| sums.map(|x| format!("{:.3}", x / n)).join(" / ");
+    println!(
+        "mean |error| of the x / y / z components (spacing {:?} mm): analytic {}, central differences {}",
+        volume.spacing.map(|s| s * 1e3),
+        per_axis(analytic_axes),
+        per_axis(stencil_axes)
     );
 }
 

@@ -83,6 +83,16 @@ impl Default for FastConfig {
     /// the 4 finest, or the 4 coarsest, levels as B-splines gave 0.155 and 0.144 (8000
     /// steps), 0.137 and 0.139 smoothed (4000 steps; all 8: 0.107): every level's kinks
     /// count.
+    ///
+    /// The band gradient target (0.05 mean) is not met within 4 MB, and more
+    /// steps do not reach it: CThead, 200 s in one window, the default came to 0.083
+    /// (13958 steps; 0.080 after 20078 steps in another run), 2 features on 2^17 rows
+    /// (3.46 MB) to 0.082, and 2^18 rows (10.8 MB, 9777 steps) to 0.068, off the grid
+    /// 0.065, 0.065 and 0.054: what is left is the tables' capacity. Its components are
+    /// 0.045 / 0.048 / 0.029 (x / y / z): the 2 mm slices' wider stencil is not where it
+    /// comes from. Gradient samples put on the voxel centres, where it is measured (a
+    /// bench experiment, not kept), left it at 0.080 and raised the off-grid error from
+    /// 0.064 to 0.080.
     fn default() -> Self {
         Self {
             encoding: EncodingConfig {
