@@ -246,13 +246,16 @@ fn own_central_differences(field: &AnyField, volume: &SdfVolume) {
             hi[a] = (at[a] + 1).min(volume.dims[a] - 1);
             (model_at(hi).0 - model_at(lo).0) / ((hi[a] - lo[a]) as f64 * volume.spacing[a])
         });
-        let error = |x: [f64; 3]| ((0..3).map(|a| (x[a] - reference[a]).powi(2)).sum::<f64>()).sqrt();
-        analytic += error(g);
-        stencil += error(central);
-        for (a, r) in reference.iter().enumerate() {
-            analytic_axes[a] += (g[a] - r).abs();
-            stencil_axes[a] += (central[a] - r).abs();
-        }
+        // One difference to the reference per gradient, summed as a norm and per axis.
+        let accumulate = |x: [f64; 3], sum: &mut f64, axes: &mut [f64; 3]| {
+            let difference: [f64; 3] = std::array::from_fn(|a| x[a] - reference[a]);
+            *sum += difference.iter().map(|e| e * e).sum::<f64>().sqrt();
+            for (axis, e) in axes.iter_mut().zip(difference) {
+                *axis += e.abs();
+            }
+        };
+        accumulate(g, &mut analytic, &mut analytic_axes);
+        accumulate(central, &mut stencil, &mut stencil_axes);
     }
     let n = band.len().max(1) as f64;
     println!(

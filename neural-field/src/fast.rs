@@ -84,7 +84,7 @@ impl Default for FastConfig {
     /// steps), 0.137 and 0.139 smoothed (4000 steps; all 8: 0.107): every level's kinks
     /// count.
     ///
-    /// The band gradient target (0.05 mean) is not met within 4 MB, and more
+    /// The training target's band gradient error (0.05 mean) is not met within 4 MB, and more
     /// steps do not reach it: CThead, 200 s in one window, the default came to 0.083
     /// (13958 steps; 0.080 after 20078 steps in another run), 2 features on 2^17 rows
     /// (3.46 MB) to 0.082, and 2^18 rows (10.8 MB, 9777 steps) to 0.068, off the grid
