@@ -2,31 +2,48 @@
 //! one type that holds whichever model a folder contains.
 //!
 //! Tensor names (`F32` unless said otherwise, row-major, PyTorch's layouts; a model trained elsewhere
-//! with these names and the manifest's hyper-parameters loads unchanged):
+//! with these names and the manifest's hyper-parameters loads unchanged, and
+//! `tests/foreign_artifact.rs` writes one of each kind from this text alone):
 //! - fast: `encoding.level{l}` `[entries, features_per_level]` for each level `l`, `F16`
 //!   where the manifest's `table_bits` is 16 (the default) and `F32` where it is 32 or
-//!   absent
-//!   (dense levels index vertex `i + (cx+1) (j + (cy+1) k)`, hashed ones
-//!   `(i ^ j*2654435761 ^ k*805459861) mod entries`, see [`crate::encoding`]; a point
-//!   `u` lies at `u * span + vertex_offset_cells` in a level's vertex grid; the finest
-//!   `bspline_levels` levels, if the manifest has it, interpolate with quadratic
-//!   B-spline weights over the 3 x 3 x 3 nearest vertices and have one more vertex on
-//!   either side along each axis, grid index `i` lying at position `i - 1`), and
-//!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for the head's linear
-//!   layers `n = 0, 1, ..` (ReLU between them, smoothed on `[-c, c]` where the manifest
-//!   has `relu_smoothing` c: 0 below, `(z + c)^2 / 4c` between, `z` above; absent
-//!   means the plain ReLU). The input is `(p - min) / (max - min)`.
+//!   absent. The input is `u = (p - min) / (max - min)`. Level `l` of `L`, coarsest
+//!   first, has cells of `coarsest_cell_m (finest_cell_m / coarsest_cell_m)^(l / (L - 1))`
+//!   metres (`coarsest_cell_m` for `L` = 1), `span_a = max(1, ceil(extent_a / cell))`
+//!   of them over the bounds along axis `a`, and a vertex grid of `cells_a = span_a + e`
+//!   cells, `e` being 1 where `vertex_offset_cells` is above 0, plus 2 on a B-spline
+//!   level. The finest `bspline_levels` levels (0 where the manifest has none) are
+//!   B-spline levels. A level is dense where its `(cells_x + 1)(cells_y + 1)(cells_z + 1)`
+//!   vertices are at most `2^log2_table_size`, one entry each, vertex `(i, j, k)` at row
+//!   `i + (cells_x + 1) (j + (cells_y + 1) k)`; otherwise it has `2^log2_table_size`
+//!   entries, vertex `(i, j, k)` at row `(i ^ j*2654435761 ^ k*805459861) mod entries` in
+//!   wrapping u32 arithmetic. A point lies at `x_a = u_a span_a + vertex_offset_cells` in
+//!   the level's vertex grid. A trilinear level clamps `x_a` to `[0, cells_a]` and
+//!   interpolates the 8 vertices of its cell (the lower one `min(floor(x_a), cells_a - 1)`).
+//!   A B-spline level clamps `x_a` to `[0, cells_a - 2]`; the vertex at grid index `i`
+//!   lies at position `i - 1`, so the bounds' corner is grid index 1; with `m` the nearest
+//!   position (`min(floor(x_a + 1/2), cells_a - 2)`) and `t = x_a + 1/2 - m`, the
+//!   vertices at positions `m - 1, m, m + 1` get the quadratic B-spline weights
+//!   `(1 - t)^2 / 2`, `3/4 - (t - 1/2)^2` and `t^2 / 2` per axis, their product over the
+//!   3 x 3 x 3. The levels' features, level 0's first, are the input of the head:
+//!   `head.{n}.weight` `[out, in]`, `head.{n}.bias` `[out]` for its linear layers
+//!   `n = 0, 1, ..` (ReLU between them, smoothed on `[-c, c]` where the manifest has
+//!   `relu_smoothing` c: 0 below, `(z + c)^2 / 4c` between, `z` above; absent means the
+//!   plain ReLU).
 //!   A fitted residual (see [`crate::residual`]) adds `residual.blocks` `[n]` `U32`, the
 //!   stored blocks' linear indices `bx + nbx (by + nby bz)` ascending, over blocks of
 //!   4 x 4 x 4 voxels of a grid of `residual_nx x residual_ny x residual_nz` voxels
 //!   whose first and last centres lie on the bounds, and `residual.values`
 //!   `[n, 4, 4, 4]` `F16`, metres, indexed `[block, z, y, x]`; the manifest then has
-//!   `residual_blocks` and the three sizes. A model without them is the network alone.
-//! - mlp: `mlp.{n}.weight`, `mlp.{n}.bias`; the input is `2 (p - min) / (max - min) - 1`.
-//! - grid: `grid.distance` `[nz, ny, nx]`, metres; the manifest's `interpolation_order` is
-//!   1 (trilinear; also when absent) or 3 (Catmull-Rom tricubic, see [`SdfVolume::tricubic`]).
+//!   `residual_blocks` and the three sizes. The residual is zero at every voxel of a block
+//!   not stored, interpolated trilinearly and added to the distance. A model without them
+//!   is the network alone.
+//! - mlp: `mlp.{n}.weight`, `mlp.{n}.bias`, a plain ReLU between layers; the input is
+//!   `2 (p - min) / (max - min) - 1`.
+//! - grid: `grid.distance` `[nz, ny, nx]`, metres, its first and last voxel centres on
+//!   the bounds; the manifest's `interpolation_order` is 1 (trilinear; also when absent)
+//!   or 3 (Catmull-Rom tricubic, see [`SdfVolume::tricubic`]).
 //!
-//! Every model's output times `output_scale_m` is the distance in metres.
+//! The fast model's head and the MLP output the distance divided by `output_scale_m`.
 //! Loading checks every payload's size and sha256 against the manifest before parsing
 //! it; the signature is the field store's to check.
 
