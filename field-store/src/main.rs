@@ -246,6 +246,13 @@ struct TrainingArgs {
     /// the band's gradient error from 0.117 to 0.099.
     #[arg(long)]
     relu_smoothing: Option<f32>,
+    /// Fast model only: each hashed level's table holds 2^this rows (10..=24; default
+    /// 16), the coarser levels whose vertices fit it are stored densely. Each step up
+    /// doubles the hashed levels' size: on CThead in 200 s, 16 is a 3.77 MB model with
+    /// band gradient error 0.083, 18 a 10.8 MB one with 0.068 (fewer steps, as each
+    /// step's table pass is larger); see `FastConfig::default`.
+    #[arg(long)]
+    log2_table_size: Option<u32>,
     /// Grid model only: how it interpolates between voxels (default trilinear). On
     /// CThead tricubic takes the band voxels' gradient error from 0.120 to 0 (there it
     /// is the reference, central differences) and the off-grid one from 0.085 to 0.092
@@ -718,6 +725,11 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         "--interpolation applies to --model grid only, not --model {}",
         clap::ValueEnum::to_possible_value(&args.training.model).expect("no model value is skipped").get_name()
     );
+    anyhow::ensure!(
+        args.training.log2_table_size.is_none() || args.training.model == ModelArg::Fast,
+        "--log2-table-size applies to --model fast only, not --model {}",
+        clap::ValueEnum::to_possible_value(&args.training.model).expect("no model value is skipped").get_name()
+    );
     let volume = match (&args.sdf, &args.ct) {
         (Some(path), _) => read_sdf(path)?,
         (None, Some(ct)) => {
@@ -755,6 +767,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             }
             if let Some(c) = args.training.relu_smoothing {
                 config.relu_smoothing = c;
+            }
+            if let Some(bits) = args.training.log2_table_size {
+                config.encoding.log2_table_size = bits;
             }
             ModelChoice::Fast(config)
         }

@@ -144,6 +144,42 @@ fn a_tricubic_grid_reproduces_the_volumes_central_differences_and_says_so_in_its
 }
 
 #[test]
+fn the_table_size_option_sizes_the_fast_models_hashed_levels_and_is_refused_elsewhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
+    let train = |out: &str, extra: &[&str]| {
+        let mut args = vec!["train", "--ct", &path("head.nii.gz"), "--out", &path(out), "--max-steps", "20"]
+            .into_iter()
+            .map(String::from)
+            .collect::<Vec<_>>();
+        args.extend(extra.iter().map(|a| a.to_string()));
+        Command::new(env!("CARGO_BIN_EXE_field-store")).args(&args).output().unwrap()
+    };
+    let weights = |out: &str| std::fs::metadata(dir.path().join(out).join("weights.safetensors")).unwrap().len();
+    for (out, bits) in [("small", "10"), ("large", "12")] {
+        let run = train(out, &["--log2-table-size", bits]);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        let manifest: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(out).join("manifest.json")).unwrap()).unwrap();
+        assert_eq!(manifest["model"]["hyper_parameters"]["log2_table_size"], bits.parse::<f64>().unwrap());
+    }
+    // Four times the rows on every hashed level: a larger model on disk.
+    assert!(weights("large") > weights("small"), "{} <= {} bytes", weights("large"), weights("small"));
+
+    for (extra, expected) in [
+        (&["--log2-table-size", "30"][..], "log2 table size must be 10..=24, got 30"),
+        (&["--log2-table-size", "12", "--model", "grid"][..], "--log2-table-size applies to --model fast only"),
+    ] {
+        let run = train("refused", extra);
+        assert!(!run.status.success());
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(stderr.contains(expected), "{stderr}");
+        assert!(!dir.path().join("refused").exists(), "nothing is written for refused options");
+    }
+}
+
+#[test]
 fn a_tampered_model_is_refused_by_query_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
