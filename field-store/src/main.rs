@@ -720,15 +720,16 @@ fn parse_duration(text: &str) -> Result<Duration, String> {
 
 fn train(args: TrainArgs) -> anyhow::Result<()> {
     let start = Instant::now();
+    let model_name = clap::ValueEnum::to_possible_value(&args.training.model).expect("no model value is skipped");
     anyhow::ensure!(
         args.training.interpolation.is_none() || args.training.model == ModelArg::Grid,
         "--interpolation applies to --model grid only, not --model {}",
-        clap::ValueEnum::to_possible_value(&args.training.model).expect("no model value is skipped").get_name()
+        model_name.get_name()
     );
     anyhow::ensure!(
         args.training.log2_table_size.is_none() || args.training.model == ModelArg::Fast,
         "--log2-table-size applies to --model fast only, not --model {}",
-        clap::ValueEnum::to_possible_value(&args.training.model).expect("no model value is skipped").get_name()
+        model_name.get_name()
     );
     let volume = match (&args.sdf, &args.ct) {
         (Some(path), _) => read_sdf(path)?,

@@ -149,12 +149,11 @@ fn the_table_size_option_sizes_the_fast_models_hashed_levels_and_is_refused_else
     let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
     field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
     let train = |out: &str, extra: &[&str]| {
-        let mut args = vec!["train", "--ct", &path("head.nii.gz"), "--out", &path(out), "--max-steps", "20"]
-            .into_iter()
-            .map(String::from)
-            .collect::<Vec<_>>();
-        args.extend(extra.iter().map(|a| a.to_string()));
-        Command::new(env!("CARGO_BIN_EXE_field-store")).args(&args).output().unwrap()
+        Command::new(env!("CARGO_BIN_EXE_field-store"))
+            .args(["train", "--ct", &path("head.nii.gz"), "--out", &path(out), "--max-steps", "20"])
+            .args(extra)
+            .output()
+            .unwrap()
     };
     let weights = |out: &str| std::fs::metadata(dir.path().join(out).join("weights.safetensors")).unwrap().len();
     for (out, bits) in [("small", "10"), ("large", "12")] {

@@ -12,7 +12,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
-use sha2::{Digest, Sha256};
 
 const MIN: [f64; 3] = [-0.011, -0.008, -0.012];
 const MAX: [f64; 3] = [0.009, 0.007, 0.010];
@@ -57,7 +56,7 @@ fn write_folder(dir: &Path, kind: &str, hyper_parameters: &BTreeMap<&str, f64>, 
         .collect();
     let weights = safetensors::serialize(views, None).unwrap();
     std::fs::write(dir.join("weights.safetensors"), &weights).unwrap();
-    let sha256: String = Sha256::digest(&weights).iter().map(|b| format!("{b:02x}")).collect();
+    let sha256 = ct_volume::sha256_hex(&weights);
     let manifest = serde_json::json!({
         "schema_version": 1,
         "field": { "patient_id": "p1", "field_id": "airway", "version": 1 },
@@ -242,22 +241,28 @@ impl Residual {
     }
 
     fn at(&self, p: [f64; 3]) -> f64 {
-        let mut base = [0usize; 3];
-        let mut t = [0f64; 3];
-        for a in 0..3 {
-            let n = self.dims[a];
-            let x = ((p[a] - MIN[a]) / (extent()[a] / (n - 1) as f64)).clamp(0.0, (n - 1) as f64);
-            base[a] = (x.floor() as usize).min(n - 2);
-            t[a] = x - base[a] as f64;
-        }
-        let mut sum = 0.0;
-        for c in 0..8 {
-            let corner = [0, 1, 2].map(|a| base[a] + (c >> a & 1));
-            let w: f64 = (0..3).map(|a| if c >> a & 1 == 1 { t[a] } else { 1.0 - t[a] }).product();
-            sum += w * self.voxel(corner);
-        }
-        sum
+        trilinear(self.dims, p, |v| self.voxel(v))
     }
+}
+
+/// Trilinear interpolation at `p` of `voxel` on a grid of `dims` voxels whose first and
+/// last centres lie on the bounds (a grid model's voxels, a residual's).
+fn trilinear(dims: [usize; 3], p: [f64; 3], voxel: impl Fn([usize; 3]) -> f64) -> f64 {
+    let mut base = [0usize; 3];
+    let mut t = [0f64; 3];
+    for a in 0..3 {
+        let n = dims[a];
+        let x = ((p[a] - MIN[a]) / (extent()[a] / (n - 1) as f64)).clamp(0.0, (n - 1) as f64);
+        base[a] = (x.floor() as usize).min(n - 2);
+        t[a] = x - base[a] as f64;
+    }
+    let mut sum = 0.0;
+    for c in 0..8 {
+        let corner = [0, 1, 2].map(|a| base[a] + (c >> a & 1));
+        let w: f64 = (0..3).map(|a| if c >> a & 1 == 1 { t[a] } else { 1.0 - t[a] }).product();
+        sum += w * voxel(corner);
+    }
+    sum
 }
 
 /// The documented fast model: every level's features (level 0 first) into the head,
@@ -466,18 +471,6 @@ fn a_grid_written_elsewhere_answers_as_trilinear_interpolation_of_its_voxels() {
     write_folder(dir.path(), "grid", &hyper, &[f32_tensor("grid.distance", &[6, 5, 7], &voxels)]);
     let (field, _) = load_model(dir.path()).unwrap();
     assert!(matches!(field, AnyField::Grid(_)));
-    let distance = |p: [f64; 3]| {
-        let x: [f64; 3] = [0, 1, 2].map(|a| (p[a] - MIN[a]) / extent()[a] * (dims[a] - 1) as f64);
-        let base = [0, 1, 2].map(|a| (x[a].floor() as usize).min(dims[a] - 2));
-        let mut sum = 0.0;
-        for c in 0..8 {
-            let [i, j, k] = [0, 1, 2].map(|a| base[a] + (c >> a & 1));
-            let w: f64 = (0..3)
-                .map(|a| if c >> a & 1 == 1 { x[a] - base[a] as f64 } else { 1.0 + base[a] as f64 - x[a] })
-                .product();
-            sum += w * voxels[i + dims[0] * (j + dims[1] * k)];
-        }
-        sum
-    };
+    let distance = |p: [f64; 3]| trilinear(dims, p, |[i, j, k]| voxels[i + dims[0] * (j + dims[1] * k)]);
     assert_answers_as(&field, &random_points(101, 7), distance, 1e-9);
 }
