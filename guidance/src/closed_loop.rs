@@ -1,14 +1,16 @@
 //! The closed-loop simulation at the heart of the study: the scripted operator commands
 //! a pose, guidance (or nothing) turns it into a velocity at a fixed rate, the tool pose
-//! is integrated kinematically, and clearance is measured against the ground-truth
-//! distance of the scan, never against the model being tested (DESIGN.md S8).
+//! is integrated kinematically, and clearance is measured along the whole tool against
+//! the ground-truth distance of the scan, never against the model being tested and
+//! never only at the QP's samples (DESIGN.md S8, [`crate::clearance`]).
 //!
 //! Pure: fields, operator and settings in, a trajectory and its metrics out.
 
 use neural_field::DistanceField;
 use scripted_operator::ScriptedOperator;
 
-use crate::qp::{desired_velocity, GuidanceQp, Outcome};
+use crate::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
+use crate::qp::{desired_velocity, GuidanceQp, Outcome, SolveMode};
 use crate::tool::Tool;
 use crate::vec3::{self, Quat, V3};
 
@@ -27,7 +29,8 @@ pub struct Step {
     /// Pivot position and orientation after the step, patient frame.
     pub position: V3,
     pub orientation: Quat,
-    /// Smallest ground-truth clearance of the tool's surface (distance minus radius), metres.
+    /// Smallest ground-truth clearance of the tool's whole surface (distance minus
+    /// radius), metres.
     pub clearance_m: f64,
     /// Distance from the pivot to the commanded position, metres.
     pub tracking_error_m: f64,
@@ -35,6 +38,8 @@ pub struct Step {
     pub command_safe: bool,
     /// Whether guidance held (anything but a solution).
     pub held: bool,
+    /// Whether guidance answered with the recovery problem (S6).
+    pub recovering: bool,
 }
 
 /// Metrics of one run.
@@ -49,6 +54,8 @@ pub struct RunMetrics {
     pub tracking_mean_m: f64,
     pub tracking_max_m: f64,
     pub held_steps: u64,
+    /// Steps answered by the recovery problem.
+    pub recovery_steps: u64,
     pub steps: u64,
 }
 
@@ -66,32 +73,26 @@ pub fn simulate(
     let start = operator.pose_at(0.0);
     let mut p = start.position;
     let mut q = start.orientation;
-    let n = tool.samples.len();
-    let mut points = vec![[0.0; 3]; n];
-    let mut d = vec![0.0; n];
-    let mut g = vec![[0.0; 3]; n];
-    let mut clearance = |p: V3, q: Quat, points: &mut Vec<V3>| {
-        tool.place(p, q, points);
-        truth
-            .query(points, &mut d, &mut g)
-            .map_or(f64::NEG_INFINITY, |_| d.iter().fold(f64::INFINITY, |m, &v| m.min(v)) - tool.radius_m)
-    };
+    let mut surface = SurfaceClearance::new(tool, DEFAULT_SPACING_M);
+    let mut clearance = |p: V3, q: Quat| surface.measure(truth, p, q);
     let mut out = Vec::with_capacity(steps);
     for s in 1..=steps {
         let t = s as f64 * dt;
         let cmd = operator.pose_at(t);
         let (v_des, w_des) = desired_velocity(p, q, cmd.position, cmd.orientation, dt);
-        let (v, w, held) = match &mut guidance {
-            Guidance::None { v_max_m_s, w_max_rad_s } => (clip(v_des, *v_max_m_s), clip(w_des, *w_max_rad_s), false),
+        let (v, w, held, recovering) = match &mut guidance {
+            Guidance::None { v_max_m_s, w_max_rad_s } => {
+                (clip(v_des, *v_max_m_s), clip(w_des, *w_max_rad_s), false, false)
+            }
             Guidance::Qp { qp, field } => match qp.solve(*field, p, q, v_des, w_des) {
-                Outcome::Solved(sol) => (sol.v, sol.w, false),
-                _ => ([0.0; 3], [0.0; 3], true),
+                Outcome::Solved(sol) => (sol.v, sol.w, false, sol.mode == SolveMode::Recovery),
+                _ => ([0.0; 3], [0.0; 3], true, false),
             },
         };
         p = vec3::add(p, vec3::scale(v, dt));
         q = normalise(vec3::mul(vec3::from_rotation_vector(vec3::scale(w, dt)), q));
-        let command_safe = clearance(cmd.position, cmd.orientation, &mut points) >= d_safe_m;
-        let clearance_m = clearance(p, q, &mut points);
+        let command_safe = clearance(cmd.position, cmd.orientation) >= d_safe_m;
+        let clearance_m = clearance(p, q);
         out.push(Step {
             t_s: t,
             position: p,
@@ -100,6 +101,7 @@ pub fn simulate(
             tracking_error_m: vec3::norm(vec3::sub(cmd.position, p)),
             command_safe,
             held,
+            recovering,
         });
     }
     let metrics = measure(&out);
@@ -128,6 +130,7 @@ pub fn measure(steps: &[Step]) -> RunMetrics {
             m.tracking_max_m = m.tracking_max_m.max(s.tracking_error_m);
         }
         m.held_steps += s.held as u64;
+        m.recovery_steps += s.recovering as u64;
     }
     m.tracking_mean_m = if count > 0 { sum / count as f64 } else { 0.0 };
     m

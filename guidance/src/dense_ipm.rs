@@ -12,10 +12,13 @@
 //! of infeasibility is never this module's guess.
 //!
 //! Problem: `min 1/2 x'Hx + q'x` with `H = diag(h)` positive, subject to
-//! - `a_k . x <= b_k` for every row `k`,
-//! - `|x[0..3]| <= v_max` and, with six variables, `|x[3..6]| <= w_max`, written as the
-//!   smooth convex constraints `(|v|^2 - v_max^2) / (2 v_max) <= 0`, whose curvature goes
-//!   into the Lagrangian's Hessian (which stays diagonal).
+//! - `a_k . x <= b_k` for every row `k` (up to the capacity the solver was built for;
+//!   the count may change from cycle to cycle),
+//! - `|x[0..3]| <= v_max` and, with six variables, `|x[3..6]| <= w_max` and the tip's
+//!   speed `|v + w x r_tip| <= v_max` (S7: every point of a stick moves at most `v_max`,
+//!   and the speed along a segment is largest at one of its ends), each written as the
+//!   smooth convex constraint `(|M x|^2 - limit^2) / (2 limit) <= 0` for its 3-row map
+//!   `M`, whose curvature `M'M / limit` goes into the Lagrangian's Hessian.
 //!
 //! Mehrotra predictor-corrector, infeasible start from `x = 0`. Stopping asks for primal
 //! residuals below 1e-9 (so every constraint holds to 1e-9 m/s), stationarity below 1e-9
@@ -26,8 +29,9 @@
 // across several arrays; iterator chains would hide that.
 #![allow(clippy::needless_range_loop)]
 
-/// Largest number of linear rows (the tool's sample limit).
-pub const MAX_ROWS: usize = crate::tool::MAX_SAMPLES;
+/// Largest number of linear rows: every sample of the largest tool with its ridge
+/// probes (see [`crate::qp`]).
+pub const MAX_ROWS: usize = crate::tool::MAX_SAMPLES * (1 + crate::qp::PROBES_PER_SAMPLE);
 
 const MAX_ITERATIONS: u32 = 40;
 const PRIMAL_TOLERANCE: f64 = 1e-9;
@@ -53,8 +57,9 @@ pub enum DenseOutcome {
 }
 
 /// One problem's data: rows `a` (only the first `vars` entries of each are read) and
-/// bounds `b`, the cost's diagonal `h` and linear term `q`, and the speed limits
-/// `[v_max, w_max]`.
+/// bounds `b`, the cost's diagonal `h` and linear term `q`, the speed limits
+/// `[v_max, w_max]`, and (six variables only) the tip's offset from the pivot, whose
+/// speed `|v + w x tip|` is also held within `v_max`.
 #[derive(Debug, Clone, Copy)]
 pub struct DenseProblem<'a> {
     pub a: &'a [[f64; 6]],
@@ -62,11 +67,15 @@ pub struct DenseProblem<'a> {
     pub h: [f64; 6],
     pub q: [f64; 6],
     pub limits: [f64; 2],
+    pub tip: [f64; 3],
 }
 
 /// Buffers for one problem size; built once, reused every cycle.
 pub struct DenseIpm {
     vars: usize,
+    /// Most linear rows a problem may have.
+    capacity: usize,
+    /// Linear rows of the problem being solved.
     rows: usize,
     /// Slacks and multipliers: `rows` linear ones, then one per speed ball.
     s: Vec<f64>,
@@ -81,14 +90,16 @@ pub struct DenseIpm {
 }
 
 impl DenseIpm {
-    /// A solver for `vars` (3 or 6) variables and `rows` linear rows.
-    pub fn new(vars: usize, rows: usize) -> Self {
+    /// A solver for `vars` (3 or 6) variables and up to `capacity` linear rows.
+    pub fn new(vars: usize, capacity: usize) -> Self {
         assert!(vars == 3 || vars == 6, "the guidance QP has 3 or 6 variables");
-        assert!(rows <= MAX_ROWS, "at most {MAX_ROWS} rows");
-        let m = rows + vars / 3;
+        assert!(capacity <= MAX_ROWS, "at most {MAX_ROWS} rows");
+        // Speed balls: the pivot's; with rotation also the angular speed and the tip's.
+        let m = capacity + if vars == 6 { 3 } else { 1 };
         Self {
             vars,
-            rows,
+            capacity,
+            rows: 0,
             s: vec![0.0; m],
             z: vec![0.0; m],
             ds: vec![0.0; m],
@@ -101,8 +112,9 @@ impl DenseIpm {
 
     /// Solves `problem`. Allocation-free.
     pub fn solve(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
-        assert_eq!(problem.a.len(), self.rows);
-        assert_eq!(problem.b.len(), self.rows);
+        assert!(problem.a.len() <= self.capacity, "{} rows, capacity {}", problem.a.len(), self.capacity);
+        assert_eq!(problem.b.len(), problem.a.len());
+        self.rows = problem.a.len();
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features `solve_avx2` is compiled for.
@@ -122,7 +134,7 @@ impl DenseIpm {
     fn solve_any(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
         // Sizes as constants, so the inner loops unroll and vectorise.
         if self.vars == 6 {
-            self.solve_sized::<6, 2>(problem)
+            self.solve_sized::<6, 3>(problem)
         } else {
             self.solve_sized::<3, 1>(problem)
         }
@@ -130,9 +142,37 @@ impl DenseIpm {
 
     #[inline(always)]
     fn solve_sized<const NV: usize, const BALLS: usize>(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
-        let DenseProblem { a, b, h, q, limits } = *problem;
+        let DenseProblem { a, b, h, q, limits, tip } = *problem;
         let rows = self.rows;
         let m = rows + BALLS;
+        // Ball j holds |maps[j] x| <= ball_limits[j]: the pivot's speed, then the angular
+        // speed and the tip's speed v + w x tip = v - [tip]x w.
+        let mut maps = [[[0.0f64; NV]; 3]; BALLS];
+        let mut ball_limits = [limits[0]; BALLS];
+        for r in 0..3 {
+            maps[0][r][r] = 1.0;
+        }
+        if BALLS == 3 {
+            ball_limits[1] = limits[1];
+            let [tx, ty, tz] = tip;
+            let skew = [[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]];
+            for r in 0..3 {
+                maps[1][r][3 + r] = 1.0;
+                maps[2][r][r] = 1.0;
+                for c in 0..3 {
+                    maps[2][r][3 + c] = -skew[r][c];
+                }
+            }
+        }
+        // The Hessian of each ball's constraint times its limit: M'M.
+        let mut curvature = [[[0.0f64; NV]; NV]; BALLS];
+        for j in 0..BALLS {
+            for r in 0..NV {
+                for c in 0..NV {
+                    curvature[j][r][c] = (0..3).map(|i| maps[j][i][r] * maps[j][i][c]).sum();
+                }
+            }
+        }
         let mut x = [0.0f64; NV];
         // Scale of the problem: rates in m/s (or rad/s) and the pull of the cost.
         let q_scale = q[..NV].iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -144,7 +184,7 @@ impl DenseIpm {
         }
         for j in 0..BALLS {
             // At x = 0 the ball constraint is -limit/2.
-            self.s[rows + j] = 0.5 * limits[j];
+            self.s[rows + j] = 0.5 * ball_limits[j];
             self.z[rows + j] = 1.0;
         }
         let dual_tolerance = DUAL_TOLERANCE * (1.0 + q_scale);
@@ -166,16 +206,22 @@ impl DenseIpm {
                 self.r_p[k] = ax - b[k] + self.s[k];
                 primal = primal.max(self.r_p[k].abs());
             }
-            // Ball gradients at x: (x_block / limit) in their block.
+            // Ball gradients at x: M'(M x) / limit.
             let mut ball_g = [[0.0f64; NV]; BALLS];
             for j in 0..BALLS {
-                let limit = limits[j];
+                let limit = ball_limits[j];
                 let i = rows + j;
-                let mut sq = 0.0;
-                for c in 3 * j..3 * j + 3 {
-                    sq += x[c] * x[c];
-                    ball_g[j][c] = x[c] / limit;
-                    r_d[c] += self.z[i] * x[c] / limit;
+                let mut mapped = [0.0f64; 3];
+                for r in 0..3 {
+                    for c in 0..NV {
+                        mapped[r] += maps[j][r][c] * x[c];
+                    }
+                }
+                let sq = mapped[0] * mapped[0] + mapped[1] * mapped[1] + mapped[2] * mapped[2];
+                for c in 0..NV {
+                    let g = (0..3).map(|r| maps[j][r][c] * mapped[r]).sum::<f64>() / limit;
+                    ball_g[j][c] = g;
+                    r_d[c] += self.z[i] * g;
                 }
                 self.r_p[i] = (sq - limit * limit) / (2.0 * limit) + self.s[i];
                 primal = primal.max(self.r_p[i].abs());
@@ -193,9 +239,11 @@ impl DenseIpm {
                 mat[c][c] = h[c];
             }
             for j in 0..BALLS {
-                let i = rows + j;
-                for c in 3 * j..3 * j + 3 {
-                    mat[c][c] += self.z[i] / limits[j];
+                let weight = self.z[rows + j] / ball_limits[j];
+                for r in 0..NV {
+                    for c in 0..NV {
+                        mat[r][c] += weight * curvature[j][r][c];
+                    }
                 }
             }
             for k in 0..m {
@@ -372,7 +420,7 @@ mod tests {
     use super::*;
 
     fn problem<'a>(a: &'a [[f64; 6]], b: &'a [f64], h: &[f64; 6], q: &[f64; 6], limits: [f64; 2]) -> DenseProblem<'a> {
-        DenseProblem { a, b, h: *h, q: *q, limits }
+        DenseProblem { a, b, h: *h, q: *q, limits, tip: [0.0; 3] }
     }
 
     fn solved(outcome: DenseOutcome) -> [f64; 6] {

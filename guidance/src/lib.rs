@@ -10,6 +10,7 @@
 //!   cycle, solved by the dense interior-point method of [`dense_ipm`] with clarabel as
 //!   reference and fallback; outcomes are values and the caller holds on anything
 //!   but [`qp::Outcome::Solved`] (S6).
+//! - [`clearance`]: the whole tool's clearance against a reference distance (S8).
 //! - [`closed_form`]: the point model's exact solution for one constraint, the
 //!   cross-check of the solver.
 //! - [`closed_loop`]: the study's simulation: scripted operator, guidance at a fixed
@@ -20,6 +21,7 @@
 //! - [`primitive`]: the baseline of the source method, spheres of air fitted to the
 //!   scan, behind the same field interface.
 
+pub mod clearance;
 pub mod closed_form;
 pub mod closed_loop;
 pub mod dense_ipm;
@@ -32,6 +34,6 @@ pub mod testing;
 pub mod tool;
 pub mod vec3;
 
-pub use qp::{GuidanceQp, Method, Outcome, Solution};
+pub use qp::{GuidanceQp, Method, NonFinite, Outcome, Solution, SolveMode};
 pub use settings::GuidanceSettings;
 pub use tool::Tool;

@@ -4,21 +4,56 @@
 //! model. Clarabel solves `min 1/2 x'Px + q'x  s.t.  Ax + s = b, s in K` with
 //! - `P = 2 diag((1 + lambda) I, (mu + lambda) I)`, `q = -2 [v_des; mu w_des]`
 //!   (the DESIGN.md cost up to a constant);
-//! - one nonnegative row per sample `k`: `-g_k . v - (r_k x g_k) . w <= eta (d_k - d_safe - radius)`
+//! - one nonnegative row per wall a sample sees: `-n . v - (r_k x n) . w <= eta (d - margin)`
 //!   with `r_k = x_k - p` (the velocity of sample `k` is `v + w x r_k`, and
-//!   `(w x r) . g = w . (r x g)`);
-//! - a second-order cone `|v| <= v_max`, and one for `|w| <= w_max`.
+//!   `(w x r) . g = w . (r x g)`), `n` the wall's unit normal and `d` its distance;
+//! - second-order cones `|v| <= v_max`, `|w| <= w_max` and `|v + w x r_tip| <= v_max`:
+//!   the speed of a point of a segment is largest at one of its ends, so the pivot's
+//!   and the tip's balls hold every point of a stick within `v_max` (S7).
+//!
+//! What the rows stand for (S8, the whole tool):
+//! - **Unit normals.** A distance field's gradient has length 1 wherever one wall is
+//!   nearest; a learned field's is shorter near every ridge, which would weaken the row.
+//!   Rows use the normalised gradient.
+//! - **Every nearby wall.** One gradient describes one wall. Where two walls meet (a
+//!   ridge of the distance, `d = min(d_A, d_B)`), a row for A alone lets the sample slide
+//!   into B, which gets its row only once it is nearest, a cycle late; over a slide the
+//!   loss is about (speed across the ridge) / eta. So every sample within
+//!   [`GuidanceSettings::probe_band_m`] of its margin is probed at
+//!   [`PROBES_PER_SAMPLE`] points `y = x_k + delta` at [`GuidanceSettings::probe_radius_m`]
+//!   across its normal and along it (0 turns probing off), and each probe that sees another wall (its normal more than
+//!   about 5 degrees from the sample's) adds that wall's row at `x_k`: the plane through
+//!   the wall point `y - d_y n_y` with normal `n_y`, at distance `d_y - n_y . delta` from
+//!   `x_k`. For the exact distance that is a lower bound of the distance from `x_k` to
+//!   that wall point, exact for flat walls. Look-ahead at the predicted points needs the
+//!   step first and a Lipschitz bound (`|u_k| <= eta (d_k - margin)`) stops all sliding
+//!   at the margin, so neither was chosen; the bench measures the probes' cost.
+//! - **Between samples.** The tool is a capsule around the polyline of its samples. For
+//!   the exact distance, a point between two samples `h` apart that both keep `D` from
+//!   every tissue point keeps at least `sqrt(D^2 - h^2/4)` (expand `|t - x|^2` along the
+//!   segment), so each sample's margin is `R + sqrt(R_low^2 + h^2/4) - R_low` with
+//!   `R = d_safe + radius` and `R_low = R - field_error` (the field's certified error,
+//!   [`GuidanceSettings::field_error_m`]): the surface between samples then keeps `R`
+//!   up to the same error.
 //!
 //! Each cycle fills the constraint rows once and solves with the dense interior-point
 //! method of [`crate::dense_ipm`] (about ten times faster than clarabel on this shape);
 //! when that does not converge, and always under [`Method::Clarabel`], clarabel solves
-//! the same problem. Its sparsity pattern never changes, so each cycle only overwrites
-//! the values of `A`, `b` and `q` (clarabel's data-updating API; presolve and
-//! equilibration are off so the updates are allowed and exact). There are no slack variables: when the constraints
-//! cannot all hold (a point is already closer than `d_safe` and cannot retreat fast
-//! enough within the speed limits, or two walls pinch the tool) the outcome is
-//! `Infeasible` and the caller holds, as DESIGN.md S6 requires. A solution the solver
-//! calls solved is checked against every constraint again before it is returned.
+//! the same problem, sized for the most rows a cycle can have (unused rows are `0 <= 1`).
+//! Its sparsity pattern never changes, so each cycle only overwrites the values of `A`,
+//! `b` and `q` (clarabel's data-updating API; presolve and equilibration are off so the
+//! updates are allowed and exact).
+//!
+//! When the constraints cannot all hold (a sample is already inside its margin and
+//! cannot retreat fast enough within the speed limits, or two walls pinch the tool), the
+//! step solves the recovery problem of DESIGN.md S6: every row's right-hand side is
+//! raised to at least 0, so samples inside the margin may not approach any wall further
+//! while the others keep their barrier and the speed limits stay. Zero velocity is
+//! always feasible there, so the operator can always steer out; the solution says
+//! [`SolveMode::Recovery`], and the next cycle tries the normal problem first. A field
+//! error, a non-finite distance, gradient or solution, a solver failure and the time
+//! limit are holds, each with its own outcome. A solution the solver calls solved is
+//! checked against every row and speed limit again, NaN-safely, before it is returned.
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
@@ -32,6 +67,28 @@ use crate::vec3::{self, Quat, V3};
 /// How far a returned velocity may violate a constraint, m/s (solver tolerance).
 pub const CONSTRAINT_TOLERANCE: f64 = 1e-6;
 
+/// Ridge probes per sample: both ways along two directions across its normal, and one
+/// along it, away from the wall (where a slit's far wall or a tube's opposite side is).
+pub const PROBES_PER_SAMPLE: usize = 5;
+
+/// A probe whose unit normal is within about 5 degrees of its sample's sees the same
+/// wall and adds no row.
+const SAME_WALL_COS: f64 = 0.996;
+
+/// Gradients shorter than this carry no direction: the sample gets no row of its own
+/// (its probes still give the walls around it).
+const SHORTEST_GRADIENT: f64 = 1e-6;
+
+/// Which problem a solution answers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SolveMode {
+    /// Every constraint as DESIGN.md states it.
+    Normal,
+    /// The normal problem was infeasible; samples inside the margin may only not
+    /// approach (S6).
+    Recovery,
+}
+
 /// A velocity that satisfies every constraint.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Solution {
@@ -44,16 +101,22 @@ pub struct Solution {
     /// Smallest `d_k - radius` over the samples, metres: the tool's clearance now, as
     /// the field sees it.
     pub min_clearance_m: f64,
+    /// Samples closer to tissue than their margin (as the field sees it).
+    pub inside_margin: u32,
+    /// Rows the ridge probes added this cycle.
+    pub probe_rows: u32,
     pub iterations: u32,
     /// Which solver produced it (clarabel when the dense method did not converge).
     pub answered_by: Method,
+    pub mode: SolveMode,
 }
 
 /// What a guidance step concluded; anything but `Solved` means hold (S6).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Outcome {
     Solved(Solution),
-    /// No velocity satisfies every constraint and limit.
+    /// Not even the recovery problem could be solved (zero velocity is feasible there,
+    /// so this is a numerical failure).
     Infeasible {
         min_clearance_m: f64,
     },
@@ -65,6 +128,21 @@ pub enum Outcome {
     },
     /// The field refused the query (non-finite pose).
     FieldError(QueryError),
+    /// A number the step depends on was not finite: which one.
+    NonFinite(NonFinite),
+}
+
+/// Which number was not finite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum NonFinite {
+    #[error("the field answered a non-finite distance")]
+    FieldDistance,
+    #[error("the field answered a non-finite gradient")]
+    FieldGradient,
+    #[error("the desired velocity is not finite")]
+    Command,
+    #[error("the solver returned a non-finite velocity")]
+    Solution,
 }
 
 /// Errors building a problem.
@@ -107,20 +185,35 @@ pub struct GuidanceQp {
     form: Form,
     method: Method,
     dense: DenseIpm,
-    /// Constraint rows `[-g_k; -(r_k x g_k)]` of the current cycle.
+    /// Constraint rows `[-n; -(r_k x n)]` of the current cycle: the samples' own rows,
+    /// then the probes' (only the first `row_count` are in use).
     rows: Vec<[f64; 6]>,
+    /// Right-hand sides of those rows (raised to 0 while recovering).
+    row_b: Vec<f64>,
+    /// The sample each row belongs to.
+    row_sample: Vec<usize>,
+    row_count: usize,
+    /// Offset of the farthest sample from the pivot, patient frame (the tip's ball).
+    tip: V3,
     solver: DefaultSolver<f64>,
-    /// Values of `A` in its fixed CSC order: column-major, `n + 1` per column.
+    /// Values of `A` in its fixed CSC order (see [`GuidanceQp::build`]).
     a_values: Vec<f64>,
     b: Vec<f64>,
     q: Vec<f64>,
     points: Vec<V3>,
     distances: Vec<f64>,
     gradients: Vec<V3>,
-    /// Which constraints bind at the last solution (all false unless it solved).
+    probe_points: Vec<V3>,
+    probe_owner: Vec<usize>,
+    probe_distances: Vec<f64>,
+    probe_gradients: Vec<V3>,
+    /// Which samples have a binding row at the last solution (all false unless it solved).
     binding: Vec<bool>,
-    /// Seconds the field query of the last solve took.
+    /// Seconds the field queries of the last solve took.
     query_s: f64,
+    /// Each sample's margin, metres: `d_safe + radius` plus the between-samples bound.
+    margin_m: f64,
+    mode: SolveMode,
 }
 
 impl GuidanceQp {
@@ -135,44 +228,56 @@ impl GuidanceQp {
         Self::build(tool, settings, Form::Point)
     }
 
+    /// Rows in clarabel's problem: the linear rows, then the cones' (4 each: pivot, and
+    /// for the rigid form angular speed and tip).
     fn build(tool: Tool, settings: GuidanceSettings, form: Form) -> Result<Self, GuidanceError> {
         settings.validate()?;
         let n = tool.samples.len();
+        let capacity = n * (1 + PROBES_PER_SAMPLE);
         let vars = if form == Form::Rigid { 6 } else { 3 };
-        let rows = n + 4 * (vars / 3);
-        // Column c: the n constraint rows, then the row of its speed cone.
+        let cones = if form == Form::Rigid { 3 } else { 1 };
+        let rows = capacity + 4 * cones;
+        // Column c: every linear row, then its entries in the cones. The pivot cone's
+        // rows are capacity+1..4, the angular cone's capacity+5..8, the tip's
+        // capacity+9..12: v columns appear in the pivot's and the tip's (one row each),
+        // w columns in the angular cone's (one) and in all three of the tip's (its
+        // map v - [r_tip]x w).
         let mut colptr = Vec::with_capacity(vars + 1);
-        let mut rowval = Vec::with_capacity(vars * (n + 1));
+        let mut rowval = Vec::new();
+        let mut a_values = Vec::new();
         for c in 0..vars {
-            colptr.push(c * (n + 1));
-            rowval.extend(0..n);
-            // Cone rows: [t, v_x, v_y, v_z] at n..n+4, then [t, w_x, w_y, w_z].
-            rowval.push(n + 4 * (c / 3) + 1 + c % 3);
-        }
-        colptr.push(vars * (n + 1));
-        // A representative start (gradients along +z) so the first factorisation is sound.
-        let mut a_values = vec![0.0; vars * (n + 1)];
-        for c in 0..vars {
-            for k in 0..n {
-                a_values[c * (n + 1) + k] = if c == 2 { -1.0 } else { 0.0 };
+            colptr.push(rowval.len());
+            for k in 0..capacity {
+                rowval.push(k);
+                // A representative start (walls below, along +z) so the first
+                // factorisation is sound.
+                a_values.push(if c == 2 && k < n { -1.0 } else { 0.0 });
             }
-            a_values[c * (n + 1) + n] = -1.0;
+            if c < 3 {
+                rowval.push(capacity + 1 + c);
+                a_values.push(-1.0);
+                if form == Form::Rigid {
+                    rowval.push(capacity + 9 + c);
+                    a_values.push(-1.0);
+                }
+            } else {
+                rowval.push(capacity + 5 + (c - 3));
+                a_values.push(-1.0);
+                rowval.extend(capacity + 9..capacity + 12);
+                a_values.extend([0.0; 3]);
+            }
         }
+        colptr.push(rowval.len());
         let a = CscMatrix::new(rows, vars, colptr, rowval, a_values.clone());
         let p_diag: Vec<f64> = (0..vars)
             .map(|c| if c < 3 { 2.0 * (1.0 + settings.lambda) } else { 2.0 * (settings.mu_m2 + settings.lambda) })
             .collect();
         let p = CscMatrix::new(vars, vars, (0..=vars).collect(), (0..vars).collect(), p_diag);
         let q = vec![0.0; vars];
-        let mut b = vec![0.0; rows];
-        b[n] = settings.v_max_m_s;
-        if form == Form::Rigid {
-            b[n + 4] = settings.w_max_rad_s;
-        }
-        let mut cones = vec![SupportedConeT::NonnegativeConeT(n), SupportedConeT::SecondOrderConeT(4)];
-        if form == Form::Rigid {
-            cones.push(SupportedConeT::SecondOrderConeT(4));
-        }
+        let mut b = vec![1.0; capacity];
+        b.resize(rows, 0.0);
+        let mut cone_list = vec![SupportedConeT::NonnegativeConeT(capacity)];
+        cone_list.extend(std::iter::repeat_n(SupportedConeT::SecondOrderConeT(4), cones));
         let solver_settings = DefaultSettings {
             verbose: false,
             presolve_enable: false,
@@ -185,28 +290,59 @@ impl GuidanceQp {
             max_iter: 50,
             ..DefaultSettings::default()
         };
-        let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, solver_settings)
-            .map_err(|e| GuidanceError::Solver(e.to_string()))?;
-        if !solver.is_data_update_allowed() {
-            return Err(GuidanceError::Solver("clarabel does not allow in-place updates for this problem".into()));
-        }
-        Ok(Self {
+        let mut this = Self {
             method: Method::Dense,
-            dense: DenseIpm::new(vars, n),
-            rows: vec![[0.0; 6]; n],
+            dense: DenseIpm::new(vars, capacity),
+            rows: vec![[0.0; 6]; capacity],
+            row_b: vec![0.0; capacity],
+            row_sample: vec![0; capacity],
+            row_count: 0,
+            tip: [0.0; 3],
             points: vec![[0.0; 3]; n],
             distances: vec![0.0; n],
             gradients: vec![[0.0; 3]; n],
+            probe_points: vec![[0.0; 3]; n * PROBES_PER_SAMPLE],
+            probe_owner: vec![0; n * PROBES_PER_SAMPLE],
+            probe_distances: vec![0.0; n * PROBES_PER_SAMPLE],
+            probe_gradients: vec![[0.0; 3]; n * PROBES_PER_SAMPLE],
             binding: vec![false; n],
             query_s: 0.0,
+            margin_m: 0.0,
+            mode: SolveMode::Normal,
             tool,
             settings,
             form,
-            solver,
+            solver: DefaultSolver::new(&p, &q, &a, &b, &cone_list, solver_settings)
+                .map_err(|e| GuidanceError::Solver(e.to_string()))?,
             a_values,
             b,
             q,
-        })
+        };
+        if !this.solver.is_data_update_allowed() {
+            return Err(GuidanceError::Solver("clarabel does not allow in-place updates for this problem".into()));
+        }
+        this.set_cone_limits();
+        this.margin_m = this.margin_for(&settings);
+        Ok(this)
+    }
+
+    /// The cones' `t` rows in clarabel's `b`: the speed limits.
+    fn set_cone_limits(&mut self) {
+        let capacity = self.rows.len();
+        self.b[capacity] = self.settings.v_max_m_s;
+        if self.form == Form::Rigid {
+            self.b[capacity + 4] = self.settings.w_max_rad_s;
+            self.b[capacity + 8] = self.settings.v_max_m_s;
+        }
+    }
+
+    /// Each sample's margin for `settings`: `d_safe + radius`, raised so that the
+    /// surface between two samples keeps `d_safe + radius` (module doc).
+    fn margin_for(&self, settings: &GuidanceSettings) -> f64 {
+        let r = settings.d_safe_m + self.tool.radius_m;
+        let r_low = (r - settings.field_error_m).max(1e-4);
+        let h = self.tool.max_gap_m();
+        r + ((r_low * r_low + h * h / 4.0).sqrt() - r_low)
     }
 
     /// Picks the solver (the bench and the property tests compare both).
@@ -227,10 +363,17 @@ impl GuidanceQp {
         let next = GuidanceSettings { d_safe_m, ..self.settings };
         next.validate()?;
         self.settings = next;
+        self.margin_m = self.margin_for(&next);
         Ok(())
     }
 
-    /// Seconds the field query of the last solve took (part of the solve's time).
+    /// The distance each sample's axis point keeps from tissue, metres: `d_safe`, the
+    /// radius and the between-samples bound.
+    pub fn sample_margin_m(&self) -> f64 {
+        self.margin_m
+    }
+
+    /// Seconds the field queries of the last solve took (part of the solve's time).
     pub fn last_query_seconds(&self) -> f64 {
         self.query_s
     }
@@ -255,101 +398,251 @@ impl GuidanceQp {
         &self.binding
     }
 
+    /// The rows of the last solve as `(row, right-hand side, sample)`: `row . [v; w] <=
+    /// rhs` (recovery's raised right-hand sides when it recovered).
+    pub fn constraint_rows(&self) -> impl Iterator<Item = (&[f64; 6], f64, usize)> {
+        (0..self.row_count).map(|i| (&self.rows[i], self.row_b[i], self.row_sample[i]))
+    }
+
+    /// Whether the twist `(v, w)` (patient frame) meets every row of the last solve and
+    /// every speed limit, the tool's every sample included: how a caller checks a twist
+    /// it can deliver only approximately (the arm near a singularity) before sending it.
+    pub fn admits(&self, p: V3, v: V3, w: V3) -> bool {
+        let s = &self.settings;
+        let rows_hold = self.constraint_rows().all(|(row, rhs, _)| {
+            let lhs = row[0] * v[0] + row[1] * v[1] + row[2] * v[2] + row[3] * w[0] + row[4] * w[1] + row[5] * w[2];
+            lhs <= rhs + CONSTRAINT_TOLERANCE
+        });
+        let speed_ok = |x: V3, limit: f64| vec3::norm(x) <= limit * (1.0 + 1e-6);
+        let w = if self.form == Form::Rigid { w } else { [0.0; 3] };
+        rows_hold
+            && speed_ok(w, s.w_max_rad_s)
+            && self.points.iter().all(|x| speed_ok(vec3::add(v, vec3::cross(w, vec3::sub(*x, p))), s.v_max_m_s))
+    }
+
     /// One guidance step: the safe velocity closest to `(v_des, w_des)` for the tool's
     /// pivot at `p` with orientation `orientation`. Allocation-free.
     pub fn solve(&mut self, field: &dyn DistanceField, p: V3, orientation: Quat, v_des: V3, w_des: V3) -> Outcome {
         let started = std::time::Instant::now();
         self.binding.iter_mut().for_each(|b| *b = false);
+        self.row_count = 0;
+        self.mode = SolveMode::Normal;
+        if !v_des.iter().chain(&w_des).all(|x| x.is_finite()) {
+            return Outcome::NonFinite(NonFinite::Command);
+        }
         self.tool.place(p, orientation, &mut self.points);
-        let queried = field.query(&self.points, &mut self.distances, &mut self.gradients);
-        self.query_s = started.elapsed().as_secs_f64();
-        if let Err(e) = queried {
+        if let Err(e) = field.query(&self.points, &mut self.distances, &mut self.gradients) {
+            self.query_s = started.elapsed().as_secs_f64();
             return Outcome::FieldError(e);
         }
-        let n = self.points.len();
-        let s = self.settings;
-        let margin = s.d_safe_m + self.tool.radius_m;
-        let mut min_clearance_m = f64::INFINITY;
-        for k in 0..n {
-            let g = self.gradients[k];
-            let rg = vec3::cross(vec3::sub(self.points[k], p), g);
-            let rigid = self.form == Form::Rigid;
-            self.rows[k] = if rigid {
-                [-g[0], -g[1], -g[2], -rg[0], -rg[1], -rg[2]]
-            } else {
-                [-g[0], -g[1], -g[2], 0.0, 0.0, 0.0]
-            };
-            self.b[k] = s.eta_per_s * (self.distances[k] - margin);
-            min_clearance_m = min_clearance_m.min(self.distances[k] - self.tool.radius_m);
+        if let Some(bad) = non_finite(&self.distances, &self.gradients) {
+            return Outcome::NonFinite(bad);
         }
-        let (x, iterations, answered_by) = match self.method {
-            Method::Dense | Method::DenseOnly => {
-                let h_v = 2.0 * (1.0 + s.lambda);
-                let h_w = 2.0 * (s.mu_m2 + s.lambda);
-                let h = [h_v, h_v, h_v, h_w, h_w, h_w];
-                let q = [
-                    -2.0 * v_des[0],
-                    -2.0 * v_des[1],
-                    -2.0 * v_des[2],
-                    -2.0 * s.mu_m2 * w_des[0],
-                    -2.0 * s.mu_m2 * w_des[1],
-                    -2.0 * s.mu_m2 * w_des[2],
-                ];
-                let problem =
-                    DenseProblem { a: &self.rows, b: &self.b[..n], h, q, limits: [s.v_max_m_s, s.w_max_rad_s] };
-                match self.dense.solve(&problem) {
-                    DenseOutcome::Solved { x, iterations } => (x, iterations, Method::Dense),
-                    DenseOutcome::Infeasible { .. } => return Outcome::Infeasible { min_clearance_m },
-                    DenseOutcome::NotConverged if self.method == Method::DenseOnly => {
-                        return Outcome::SolverFailure { status: SolverStatus::MaxIterations };
-                    }
-                    DenseOutcome::NotConverged => match self.solve_clarabel(v_des, w_des, min_clearance_m) {
-                        Ok((x, iterations)) => (x, iterations, Method::Clarabel),
-                        Err(outcome) => return outcome,
-                    },
+        let (min_clearance_m, inside_margin, probes) = self.sample_rows(p);
+        let probed = field.query(
+            &self.probe_points[..probes],
+            &mut self.probe_distances[..probes],
+            &mut self.probe_gradients[..probes],
+        );
+        self.query_s = started.elapsed().as_secs_f64();
+        if let Err(e) = probed {
+            return Outcome::FieldError(e);
+        }
+        if let Some(bad) = non_finite(&self.probe_distances[..probes], &self.probe_gradients[..probes]) {
+            return Outcome::NonFinite(bad);
+        }
+        let probe_rows = self.probe_rows(p, probes);
+        let far = self.tool.farthest_sample();
+        self.tip = vec3::sub(self.points[far], p);
+
+        let (x, iterations, answered_by) = match self.solve_rows(v_des, w_des) {
+            Ok(answer) => answer,
+            Err(Outcome::Infeasible { .. }) => {
+                // S6: samples inside the margin may no longer approach; zero is feasible.
+                self.mode = SolveMode::Recovery;
+                self.row_b[..self.row_count].iter_mut().for_each(|b| *b = b.max(0.0));
+                match self.solve_rows(v_des, w_des) {
+                    Ok(answer) => answer,
+                    Err(Outcome::Infeasible { .. }) => return Outcome::Infeasible { min_clearance_m },
+                    Err(other) => return other,
                 }
             }
-            Method::Clarabel => match self.solve_clarabel(v_des, w_des, min_clearance_m) {
-                Ok((x, iterations)) => (x, iterations, Method::Clarabel),
-                Err(outcome) => return outcome,
-            },
+            Err(other) => return other,
         };
-        if started.elapsed().as_secs_f64() > s.time_limit_s {
+        if started.elapsed().as_secs_f64() > self.settings.time_limit_s {
             return Outcome::TimeLimit;
+        }
+        if !x.iter().all(|v| v.is_finite()) {
+            return Outcome::NonFinite(NonFinite::Solution);
         }
         let v = [x[0], x[1], x[2]];
         let w = if self.form == Form::Rigid { [x[3], x[4], x[5]] } else { [0.0; 3] };
-        // Trust, but verify: every constraint and limit, in our own arithmetic.
-        let mut active = 0;
-        for k in 0..n {
-            let lhs = -vec3::dot(self.gradients[k], v)
-                - vec3::dot(vec3::cross(vec3::sub(self.points[k], p), self.gradients[k]), w);
-            if lhs > self.b[k] + CONSTRAINT_TOLERANCE {
-                self.binding.iter_mut().for_each(|b| *b = false);
-                return Outcome::SolverFailure { status: SolverStatus::Solved };
-            }
-            if lhs >= self.b[k] - CONSTRAINT_TOLERANCE {
-                active += 1;
-                self.binding[k] = true;
-            }
-        }
-        if vec3::norm(v) > s.v_max_m_s * (1.0 + 1e-6) || vec3::norm(w) > s.w_max_rad_s * (1.0 + 1e-6) {
-            self.binding.iter_mut().for_each(|b| *b = false);
+        // Trust, but verify: every row and limit, in our own arithmetic (NaN fails).
+        if !self.admits(p, v, w) {
             return Outcome::SolverFailure { status: SolverStatus::Solved };
         }
-        Outcome::Solved(Solution { v, w, active_constraints: active, min_clearance_m, iterations, answered_by })
+        let mut active = 0;
+        for i in 0..self.row_count {
+            let row = &self.rows[i];
+            let lhs = row[0] * v[0] + row[1] * v[1] + row[2] * v[2] + row[3] * w[0] + row[4] * w[1] + row[5] * w[2];
+            if lhs >= self.row_b[i] - CONSTRAINT_TOLERANCE {
+                active += 1;
+                self.binding[self.row_sample[i]] = true;
+            }
+        }
+        Outcome::Solved(Solution {
+            v,
+            w,
+            active_constraints: active,
+            min_clearance_m,
+            inside_margin,
+            probe_rows,
+            iterations,
+            answered_by,
+            mode: self.mode,
+        })
+    }
+
+    /// Each sample's own row (unit normal, its distance) and, for samples within the
+    /// probe band, its probe points. Returns the least clearance, the samples inside the
+    /// margin and the number of probe points.
+    fn sample_rows(&mut self, p: V3) -> (f64, u32, usize) {
+        let s = self.settings;
+        let margin = self.margin_m;
+        let rigid = self.form == Form::Rigid;
+        let mut min_clearance_m = f64::INFINITY;
+        let mut inside = 0;
+        let mut probes = 0;
+        for k in 0..self.points.len() {
+            let d = self.distances[k];
+            min_clearance_m = min_clearance_m.min(d - self.tool.radius_m);
+            inside += (d < margin) as u32;
+            let g = self.gradients[k];
+            let length = vec3::norm(g);
+            let normal = if length > SHORTEST_GRADIENT { vec3::scale(g, 1.0 / length) } else { [0.0; 3] };
+            if length > SHORTEST_GRADIENT {
+                let lever = vec3::sub(self.points[k], p);
+                self.push_row(normal, lever, s.eta_per_s * (d - margin), k, rigid);
+            }
+            if s.probe_band_m > 0.0 && d - margin < s.probe_band_m {
+                let (t1, t2) =
+                    vec3::orthonormal_pair(if length > SHORTEST_GRADIENT { normal } else { [0.0, 0.0, 1.0] });
+                let away = if length > SHORTEST_GRADIENT { normal } else { vec3::cross(t1, t2) };
+                for offset in [t1, vec3::scale(t1, -1.0), t2, vec3::scale(t2, -1.0), away] {
+                    self.probe_points[probes] = vec3::add(self.points[k], vec3::scale(offset, s.probe_radius_m));
+                    self.probe_owner[probes] = k;
+                    probes += 1;
+                }
+            }
+        }
+        (min_clearance_m, inside, probes)
+    }
+
+    /// The rows of the walls the probes saw that their sample's row does not describe.
+    fn probe_rows(&mut self, p: V3, probes: usize) -> u32 {
+        let s = self.settings;
+        let margin = self.margin_m;
+        let rigid = self.form == Form::Rigid;
+        let mut added = 0;
+        for j in 0..probes {
+            let k = self.probe_owner[j];
+            let g = self.probe_gradients[j];
+            let length = vec3::norm(g);
+            if length <= SHORTEST_GRADIENT {
+                continue;
+            }
+            let normal = vec3::scale(g, 1.0 / length);
+            let own = self.gradients[k];
+            let own_length = vec3::norm(own);
+            if own_length > SHORTEST_GRADIENT && vec3::dot(normal, own) > SAME_WALL_COS * own_length {
+                continue;
+            }
+            let delta = vec3::sub(self.probe_points[j], self.points[k]);
+            let distance = self.probe_distances[j] - vec3::dot(normal, delta);
+            if distance - margin >= s.probe_band_m {
+                continue;
+            }
+            let lever = vec3::sub(self.points[k], p);
+            self.push_row(normal, lever, s.eta_per_s * (distance - margin), k, rigid);
+            added += 1;
+        }
+        added
+    }
+
+    fn push_row(&mut self, normal: V3, lever: V3, rhs: f64, sample: usize, rigid: bool) {
+        let i = self.row_count;
+        let rn = vec3::cross(lever, normal);
+        self.rows[i] = if rigid {
+            [-normal[0], -normal[1], -normal[2], -rn[0], -rn[1], -rn[2]]
+        } else {
+            [-normal[0], -normal[1], -normal[2], 0.0, 0.0, 0.0]
+        };
+        self.row_b[i] = rhs;
+        self.row_sample[i] = sample;
+        self.row_count += 1;
+    }
+
+    /// Solves this cycle's rows with the chosen method. `Err` is the outcome to report
+    /// (`Infeasible` when the rows and limits admit no velocity).
+    fn solve_rows(&mut self, v_des: V3, w_des: V3) -> Result<([f64; 6], u32, Method), Outcome> {
+        let s = self.settings;
+        match self.method {
+            Method::Dense | Method::DenseOnly => {
+                let h_v = 2.0 * (1.0 + s.lambda);
+                let h_w = 2.0 * (s.mu_m2 + s.lambda);
+                let problem = DenseProblem {
+                    a: &self.rows[..self.row_count],
+                    b: &self.row_b[..self.row_count],
+                    h: [h_v, h_v, h_v, h_w, h_w, h_w],
+                    q: [
+                        -2.0 * v_des[0],
+                        -2.0 * v_des[1],
+                        -2.0 * v_des[2],
+                        -2.0 * s.mu_m2 * w_des[0],
+                        -2.0 * s.mu_m2 * w_des[1],
+                        -2.0 * s.mu_m2 * w_des[2],
+                    ],
+                    limits: [s.v_max_m_s, s.w_max_rad_s],
+                    tip: self.tip,
+                };
+                match self.dense.solve(&problem) {
+                    DenseOutcome::Solved { x, iterations } => Ok((x, iterations, Method::Dense)),
+                    DenseOutcome::Infeasible { .. } => Err(Outcome::Infeasible { min_clearance_m: f64::NAN }),
+                    DenseOutcome::NotConverged if self.method == Method::DenseOnly => {
+                        Err(Outcome::SolverFailure { status: SolverStatus::MaxIterations })
+                    }
+                    DenseOutcome::NotConverged => {
+                        self.solve_clarabel(v_des, w_des).map(|(x, iterations)| (x, iterations, Method::Clarabel))
+                    }
+                }
+            }
+            Method::Clarabel => {
+                self.solve_clarabel(v_des, w_des).map(|(x, iterations)| (x, iterations, Method::Clarabel))
+            }
+        }
     }
 
     /// The reference path: the rows of this cycle into clarabel's `A`, `b`, `q`, then its
     /// interior-point solve. `Err` is the outcome to report when it found no answer.
-    fn solve_clarabel(&mut self, v_des: V3, w_des: V3, min_clearance_m: f64) -> Result<([f64; 6], u32), Outcome> {
-        let n = self.points.len();
+    fn solve_clarabel(&mut self, v_des: V3, w_des: V3) -> Result<([f64; 6], u32), Outcome> {
+        let capacity = self.rows.len();
         let s = self.settings;
         let vars = if self.form == Form::Rigid { 6 } else { 3 };
-        for k in 0..n {
-            for c in 0..vars {
-                self.a_values[c * (n + 1) + k] = self.rows[k][c];
+        let column = |c: usize| if c < 3 { c * (capacity + 2) } else { 3 * (capacity + 2) + (c - 3) * (capacity + 4) };
+        for c in 0..vars {
+            let start = if self.form == Form::Rigid { column(c) } else { c * (capacity + 1) };
+            for k in 0..capacity {
+                self.a_values[start + k] = if k < self.row_count { self.rows[k][c] } else { 0.0 };
             }
+            if c >= 3 {
+                // The tip cone's rows hold -(v - [r]x w): +[r]x in the w columns.
+                let [tx, ty, tz] = self.tip;
+                let skew_column = [[0.0, tz, -ty], [-tz, 0.0, tx], [ty, -tx, 0.0]][c - 3];
+                self.a_values[start + capacity + 1..start + capacity + 4].copy_from_slice(&skew_column);
+            }
+        }
+        for k in 0..capacity {
+            self.b[k] = if k < self.row_count { self.row_b[k] } else { 1.0 };
         }
         for c in 0..3 {
             self.q[c] = -2.0 * v_des[c];
@@ -370,7 +663,7 @@ impl GuidanceQp {
         match solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {}
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
-                return Err(Outcome::Infeasible { min_clearance_m });
+                return Err(Outcome::Infeasible { min_clearance_m: f64::NAN });
             }
             SolverStatus::MaxTime => return Err(Outcome::TimeLimit),
             status => return Err(Outcome::SolverFailure { status }),
@@ -379,6 +672,17 @@ impl GuidanceQp {
         x[..vars].copy_from_slice(&solution.x[..vars]);
         Ok((x, solution.iterations))
     }
+}
+
+/// The first kind of non-finite number among a batch's answers.
+fn non_finite(distances: &[f64], gradients: &[V3]) -> Option<NonFinite> {
+    if !distances.iter().all(|d| d.is_finite()) {
+        return Some(NonFinite::FieldDistance);
+    }
+    if !gradients.iter().flatten().all(|g| g.is_finite()) {
+        return Some(NonFinite::FieldGradient);
+    }
+    None
 }
 
 /// The velocity a commanded pose asks for: position error over `dt`, and the rotation

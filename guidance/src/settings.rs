@@ -23,6 +23,17 @@ pub struct GuidanceSettings {
     /// Time a guidance step (field query and solve) may take, seconds; beyond, the
     /// outcome is a time limit.
     pub time_limit_s: f64,
+    /// The field's certified largest distance error (its manifest's epsilon), metres:
+    /// the between-samples margin is sized so the surface keeps `d_safe` up to it.
+    pub field_error_m: f64,
+    /// How far across a sample's normal its ridge probes look for other walls, metres:
+    /// wider than a learned field's blend across a ridge (about a voxel) and than a
+    /// cycle's motion.
+    pub probe_radius_m: f64,
+    /// Samples (and probed walls) closer than this to their margin get probes (rows),
+    /// metres; farther walls cannot bind within a few cycles. 0 turns the probes off
+    /// (one row per sample, for comparison).
+    pub probe_band_m: f64,
 }
 
 impl Default for GuidanceSettings {
@@ -35,6 +46,9 @@ impl Default for GuidanceSettings {
             v_max_m_s: 0.05,
             w_max_rad_s: 0.5,
             time_limit_s: 1e-3,
+            field_error_m: 0.0,
+            probe_radius_m: 0.002,
+            probe_band_m: 0.005,
         }
     }
 }
@@ -67,6 +81,9 @@ impl GuidanceSettings {
         check("v_max_m_s", self.v_max_m_s, "m/s", 1e-4, 1.0)?;
         check("w_max_rad_s", self.w_max_rad_s, "rad/s", 1e-4, 3.2)?;
         check("time_limit_s", self.time_limit_s, "s", 1e-5, 1.0)?;
+        check("field_error_m", self.field_error_m, "m", 0.0, 0.05)?;
+        check("probe_radius_m", self.probe_radius_m, "m", 1e-4, 0.02)?;
+        check("probe_band_m", self.probe_band_m, "m", 0.0, 0.05)?;
         Ok(())
     }
 }

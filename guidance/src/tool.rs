@@ -1,6 +1,7 @@
-//! Tool models: where on the tool clearance is enforced. A tool is a set of sample points
-//! in the flange frame (the pivot is the flange origin) with a radius that adds to
-//! `d_safe` at each point.
+//! Tool models: where on the tool clearance is enforced. A tool is a polyline of sample
+//! points in the flange frame (the pivot is the flange origin) with a radius: its
+//! surface is the capsule around every segment between consecutive samples, and the
+//! QP keeps the whole of it out, not only the samples (see [`crate::qp`]).
 
 use crate::vec3::{self, Quat, V3};
 
@@ -55,6 +56,18 @@ impl Tool {
             return Err(ToolError::Sample(i));
         }
         Ok(Self { samples, radius_m, length_m: 0.0 })
+    }
+
+    /// The longest segment between consecutive samples, metres (0 for one sample).
+    pub fn max_gap_m(&self) -> f64 {
+        self.samples.windows(2).map(|w| vec3::norm(vec3::sub(w[1], w[0]))).fold(0.0, f64::max)
+    }
+
+    /// The index of the sample farthest from the pivot (the stick's tip).
+    pub fn farthest_sample(&self) -> usize {
+        (0..self.samples.len())
+            .max_by(|&a, &b| vec3::norm(self.samples[a]).total_cmp(&vec3::norm(self.samples[b])))
+            .unwrap_or(0)
     }
 
     /// The sample points in the patient frame for the pivot at `p` with orientation `q`.

@@ -23,6 +23,22 @@ pub fn dot(a: V3, b: V3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+/// Two unit vectors orthogonal to the unit vector `n` and to each other.
+#[inline]
+pub fn orthonormal_pair(n: V3) -> (V3, V3) {
+    // Start from the axis least aligned with n.
+    let axis = if n[0].abs() <= n[1].abs() && n[0].abs() <= n[2].abs() {
+        [1.0, 0.0, 0.0]
+    } else if n[1].abs() <= n[2].abs() {
+        [0.0, 1.0, 0.0]
+    } else {
+        [0.0, 0.0, 1.0]
+    };
+    let t1 = cross(n, axis);
+    let t1 = scale(t1, 1.0 / norm(t1));
+    (t1, cross(n, t1))
+}
+
 #[inline]
 pub fn cross(a: V3, b: V3) -> V3 {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]

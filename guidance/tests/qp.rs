@@ -1,13 +1,14 @@
 //! The QP as the follower relies on it: safe commands pass through (up to damping),
 //! unsafe ones are cut back to the allowed approach rate, the stick's every sample is
-//! protected, impossible situations are reported instead of answered, and the solver
-//! agrees with the closed-form point solution.
+//! protected and every point of it moves at most `v_max`, impossible situations are
+//! answered by the recovery problem (never a lock-up), non-finite numbers are holds,
+//! and the solver agrees with the closed-form point solution and with clarabel.
 
 use guidance::closed_form::point_projection;
 use guidance::qp::desired_velocity;
 use guidance::testing::{CavityField, PlaneField};
 use guidance::vec3::{self, V3};
-use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
+use guidance::{GuidanceQp, GuidanceSettings, Method, NonFinite, Outcome, SolveMode, Tool};
 use neural_field::DistanceField;
 use proptest::prelude::*;
 
@@ -26,9 +27,13 @@ fn solved(outcome: Outcome) -> guidance::Solution {
     }
 }
 
-/// Every sample's approach rate within its bound, for the field and pose given.
-fn assert_safe(qp: &GuidanceQp, field: &dyn DistanceField, p: V3, v: V3, w: V3) {
+/// Every sample's approach rate within its bound (in recovery: no approach at all
+/// inside the margin), for the field and pose given, and every sample's speed within
+/// `v_max`. The margin is at least `d_safe + radius`.
+fn assert_safe(qp: &GuidanceQp, field: &dyn DistanceField, p: V3, v: V3, w: V3, mode: SolveMode) {
     let s = qp.settings();
+    let margin = qp.sample_margin_m();
+    assert!(margin >= s.d_safe_m + qp.tool().radius_m);
     let points = qp.sample_points().to_vec();
     let mut d = vec![0.0; points.len()];
     let mut g = vec![[0.0; 3]; points.len()];
@@ -36,8 +41,12 @@ fn assert_safe(qp: &GuidanceQp, field: &dyn DistanceField, p: V3, v: V3, w: V3) 
     for k in 0..points.len() {
         let velocity = vec3::add(v, vec3::cross(w, vec3::sub(points[k], p)));
         let approach = -vec3::dot(velocity, g[k]);
-        let allowed = s.eta_per_s * (d[k] - s.d_safe_m - qp.tool().radius_m);
+        let mut allowed = s.eta_per_s * (d[k] - margin);
+        if mode == SolveMode::Recovery {
+            allowed = allowed.max(0.0);
+        }
         assert!(approach <= allowed + 1e-5, "sample {k}: approaches at {approach} m/s, allowed {allowed}");
+        assert!(vec3::norm(velocity) <= s.v_max_m_s * (1.0 + 1e-5), "sample {k} moves at {velocity:?}");
     }
     assert!(vec3::norm(v) <= s.v_max_m_s * (1.0 + 1e-5));
     assert!(vec3::norm(w) <= s.w_max_rad_s * (1.0 + 1e-5));
@@ -81,8 +90,12 @@ fn the_stick_protects_its_tip_by_slowing_or_turning() {
     let down = vec3::from_rotation_vector([std::f64::consts::PI, 0.0, 0.0]);
     let p = [0.0, 0.0, 0.115];
     let out = solved(qp.solve(&floor, p, down, [0.0, 0.0, -0.05], [0.0; 3]));
-    // Tip clearance 15 mm - 2 mm radius - 10 mm d_safe = 3 mm: at most 15 mm/s.
-    assert!(out.v[2] >= -0.015 - 1e-6, "{:?}", out.v);
+    // Samples 14.3 mm apart: the margin is 12 mm (d_safe and radius) plus
+    // sqrt(12^2 + 14.3^2 / 4) - 12 = 1.96 mm between samples.
+    let margin = qp.sample_margin_m();
+    assert!((margin - (0.012 + ((0.012f64.powi(2) + (0.1f64 / 7.0).powi(2) / 4.0).sqrt() - 0.012))).abs() < 1e-12);
+    // Tip 15 mm above the floor: at most eta (15 mm - margin), 5.2 mm/s.
+    assert!(out.v[2] >= -5.0 * (0.015 - margin) - 1e-6, "{:?}", out.v);
     assert!(out.active_constraints >= 1);
     // The binding ones are reported per sample: the tip's, not the pivot's.
     let binding = qp.binding_constraints();
@@ -90,29 +103,80 @@ fn the_stick_protects_its_tip_by_slowing_or_turning() {
     assert!(binding[binding.len() - 1] && !binding[0], "{binding:?}");
     assert_eq!(qp.sample_gradients()[binding.len() - 1], [0.0, 0.0, 1.0]);
     assert!((out.min_clearance_m - 0.013).abs() < 1e-9);
-    assert_safe(&qp, &floor, p, out.v, out.w);
+    assert_safe(&qp, &floor, p, out.v, out.w, out.mode);
     // A pure rotation that swings the tip into the floor is cut back too.
     let spin = solved(qp.solve(&floor, p, down, [0.0; 3], [0.4, 0.0, 0.0]));
-    assert_safe(&qp, &floor, p, spin.v, spin.w);
+    assert_safe(&qp, &floor, p, spin.v, spin.w, spin.mode);
 }
 
 #[test]
-fn a_tool_that_cannot_retreat_fast_enough_is_infeasible_not_answered() {
-    // Inside a 12 mm cavity with d_safe 10 mm and a 5 mm radius: every direction is too close.
+fn no_point_of_the_stick_moves_faster_than_v_max_not_even_its_tip() {
+    // A 12 cm stick far from tissue asked to spin at w_max: the tip would move at
+    // 0.5 rad/s x 0.12 m = 6 cm/s, over v_max (5 cm/s).
+    let tool = Tool::stick(0.12, 0.002, 32).unwrap();
+    let settings = relaxed();
+    let mut qp = GuidanceQp::rigid(tool, settings).unwrap();
+    let far = PlaneField { normal: [0.0, 0.0, 1.0], offset: -0.5 };
+    let out = solved(qp.solve(&far, [0.0; 3], IDENTITY, [0.01, 0.0, 0.0], [0.0, 0.6, 0.0]));
+    let tip = vec3::add(out.v, vec3::cross(out.w, [0.0, 0.0, 0.12]));
+    assert!(vec3::norm(tip) <= settings.v_max_m_s * (1.0 + 1e-6), "tip at {tip:?}");
+    assert!(vec3::norm(tip) > 0.9 * settings.v_max_m_s, "the tip ball binds, it does not stop the spin: {tip:?}");
+    assert_safe(&qp, &far, [0.0; 3], out.v, out.w, out.mode);
+    // The reference solver honours the same ball.
+    qp.set_method(Method::Clarabel);
+    let reference = solved(qp.solve(&far, [0.0; 3], IDENTITY, [0.01, 0.0, 0.0], [0.0, 0.6, 0.0]));
+    assert!(vec3::norm(vec3::sub(reference.w, out.w)) < 1e-3, "{:?} vs {:?}", reference.w, out.w);
+}
+
+#[test]
+fn a_tool_that_cannot_retreat_fast_enough_recovers_instead_of_locking_up() {
+    // A 4 mm stick below the centre of a 12 mm cavity with d_safe 10 mm and a 5 mm
+    // radius: every sample is inside its margin and may not retreat fast enough, so the
+    // normal problem is infeasible.
     let settings = GuidanceSettings { v_max_m_s: 0.001, ..relaxed() };
-    let tool = Tool::stick(0.02, 0.005, 4).unwrap();
+    let tool = Tool::stick(0.004, 0.005, 4).unwrap();
     let mut qp = GuidanceQp::rigid(tool, settings).unwrap();
     let cavity = CavityField { centre: [0.0; 3], radius: 0.012 };
-    let outcome = qp.solve(&cavity, [0.0, 0.0, -0.01], IDENTITY, [0.0, 0.0, 0.01], [0.0; 3]);
-    assert!(matches!(outcome, Outcome::Infeasible { .. }), "{outcome:?}");
+    let p = [0.0, 0.0, -0.01];
+    // Asked to move towards the centre (away from every wall), it does, in recovery.
+    let out = solved(qp.solve(&cavity, p, IDENTITY, [0.0, 0.0, 0.01], [0.0; 3]));
+    assert_eq!(out.mode, SolveMode::Recovery);
+    assert_eq!(out.inside_margin, 4);
+    assert!(out.v[2] > 0.5 * settings.v_max_m_s, "{:?}", out.v);
+    assert_safe(&qp, &cavity, p, out.v, out.w, out.mode);
+    // Asked to push into the wall, it does not approach.
+    let push = solved(qp.solve(&cavity, p, IDENTITY, [0.0, 0.0, -0.01], [0.0; 3]));
+    assert_eq!(push.mode, SolveMode::Recovery);
+    assert_safe(&qp, &cavity, p, push.v, push.w, push.mode);
+}
+
+/// A field whose every answer is the same given numbers.
+struct Constant(f64, V3);
+
+impl DistanceField for Constant {
+    fn bounds(&self) -> neural_field::Bounds {
+        neural_field::Bounds { min: [-1.0; 3], max: [1.0; 3] }
+    }
+    fn eval_inside(&self, _: V3) -> (f64, V3) {
+        (self.0, self.1)
+    }
 }
 
 #[test]
-fn a_non_finite_pose_is_a_field_error_not_a_velocity() {
-    let mut qp = GuidanceQp::point(0.0, relaxed()).unwrap();
+fn non_finite_poses_commands_and_field_answers_are_holds_naming_the_cause() {
+    let mut qp = GuidanceQp::rigid(Tool::stick(0.05, 0.002, 8).unwrap(), relaxed()).unwrap();
     let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
     let outcome = qp.solve(&floor, [f64::NAN, 0.0, 0.1], IDENTITY, [0.0; 3], [0.0; 3]);
     assert!(matches!(outcome, Outcome::FieldError(_)), "{outcome:?}");
+    let outcome = qp.solve(&floor, [0.0, 0.0, 0.1], IDENTITY, [f64::INFINITY, 0.0, 0.0], [0.0; 3]);
+    assert_eq!(outcome, Outcome::NonFinite(NonFinite::Command));
+    let outcome = qp.solve(&Constant(f64::NAN, [0.0, 0.0, 1.0]), [0.0, 0.0, 0.1], IDENTITY, [0.0; 3], [0.0; 3]);
+    assert_eq!(outcome, Outcome::NonFinite(NonFinite::FieldDistance));
+    let outcome = qp.solve(&Constant(0.05, [0.0, f64::NAN, 1.0]), [0.0, 0.0, 0.1], IDENTITY, [0.0; 3], [0.0; 3]);
+    assert_eq!(outcome, Outcome::NonFinite(NonFinite::FieldGradient));
+    // Within the probe band, the probes' answers are checked too.
+    let outcome = qp.solve(&Constant(0.001, [0.0, 0.0, f64::NAN]), [0.0, 0.0, 0.1], IDENTITY, [0.0; 3], [0.0; 3]);
+    assert_eq!(outcome, Outcome::NonFinite(NonFinite::FieldGradient));
 }
 
 #[test]
@@ -133,7 +197,7 @@ fn slack(qp: &GuidanceQp, field: &dyn DistanceField, p: V3, v: V3, w: V3) -> f64
     (0..points.len())
         .map(|k| {
             let velocity = vec3::add(v, vec3::cross(w, vec3::sub(points[k], p)));
-            s.eta_per_s * (d[k] - s.d_safe_m - qp.tool().radius_m) + vec3::dot(velocity, g[k])
+            s.eta_per_s * (d[k] - qp.sample_margin_m()) + vec3::dot(velocity, g[k])
         })
         .fold(f64::INFINITY, f64::min)
 }
@@ -188,8 +252,14 @@ proptest! {
         let damped_v = vec3::scale(v_des, 1.0 / (1.0 + settings.lambda));
         let damped_w = vec3::scale(w_des, settings.mu_m2 / (settings.mu_m2 + settings.lambda));
         match qp.solve(field, p, q, v_des, w_des) {
+            // Deep inside a small cavity the normal problem may be infeasible; then the
+            // recovery problem answers.
+            Outcome::Solved(s) if s.mode == SolveMode::Recovery => {
+                prop_assert!(cavity);
+                assert_safe(&qp, field, p, s.v, s.w, s.mode);
+            }
             Outcome::Solved(s) => {
-                assert_safe(&qp, field, p, s.v, s.w);
+                assert_safe(&qp, field, p, s.v, s.w, s.mode);
                 // Is the damped command itself safe, with room to spare?
                 let margin = slack(&qp, field, p, damped_v, damped_w);
                 if margin > 1e-3 && vec3::norm(damped_v) < settings.v_max_m_s * 0.9
@@ -198,8 +268,6 @@ proptest! {
                     prop_assert!(vec3::norm(vec3::sub(s.w, damped_w)) < 1e-3, "{:?} vs {:?}", s.w, damped_w);
                 }
             }
-            // Deep inside a small cavity nothing may be feasible; that is a hold, not a failure.
-            Outcome::Infeasible { .. } => prop_assert!(cavity),
             other => prop_assert!(false, "unexpected {:?}", other),
         }
     }
@@ -227,12 +295,53 @@ proptest! {
         let p = [0.0, 0.0, 0.0];
         match (dense.solve(field, p, q, v_des, w_des), reference.solve(field, p, q, v_des, w_des)) {
             (Outcome::Solved(a), Outcome::Solved(b)) => {
+                prop_assert_eq!(a.mode, b.mode);
                 // Both are interior-point answers; clarabel's is accurate to about 1e-5.
                 prop_assert!(vec3::norm(vec3::sub(a.v, b.v)) < 1e-4, "v {:?} vs {:?}", a.v, b.v);
                 prop_assert!(vec3::norm(vec3::sub(a.w, b.w)) < 1e-3, "w {:?} vs {:?}", a.w, b.w);
             }
-            (Outcome::Infeasible { .. }, Outcome::Infeasible { .. }) => {}
             (a, b) => prop_assert!(false, "dense {:?}, clarabel {:?}", a, b),
+        }
+    }
+
+    /// S6: whatever finite numbers the field answers and wherever the tool is, the step
+    /// solves (the recovery problem has zero as a solution), and in recovery no sample
+    /// inside its margin approaches a wall its rows describe.
+    #[test]
+    fn the_recovery_problem_solves_for_every_finite_field_and_never_lets_a_sample_inside_approach(
+        d in -0.05f64..0.05,
+        g in prop::array::uniform3(-2.0f64..2.0),
+        centre in prop::array::uniform3(-0.02f64..0.02),
+        radius in 0.005f64..0.03,
+        axis in prop::array::uniform3(-3.0f64..3.0),
+        v_des in prop::array::uniform3(-0.5f64..0.5),
+        w_des in prop::array::uniform3(-2.0f64..2.0),
+        samples in 2usize..40,
+        kind in 0u8..2,
+    ) {
+        let tool = Tool::stick(0.03, 0.002, samples).unwrap();
+        let mut qp = GuidanceQp::rigid(tool, relaxed()).unwrap();
+        let q = vec3::from_rotation_vector(axis);
+        let constant = Constant(d, g);
+        let cavity = CavityField { centre, radius };
+        let field: &dyn DistanceField = if kind == 0 { &constant } else { &cavity };
+        let p = [0.0, 0.0, 0.0];
+        let s = match qp.solve(field, p, q, v_des, w_des) {
+            Outcome::Solved(s) => s,
+            other => return Err(TestCaseError::fail(format!("{other:?}"))),
+        };
+        let lever = |k: usize| vec3::sub(qp.sample_points()[k], p);
+        for (row, rhs, k) in qp.constraint_rows() {
+            let velocity = vec3::add(s.v, vec3::cross(s.w, lever(k)));
+            // The row is [-n; -(r x n)], so row . [v; w] = -n . (v + w x r): the approach.
+            let approach = row[0] * velocity[0] + row[1] * velocity[1] + row[2] * velocity[2];
+            prop_assert!(approach <= rhs + 1e-6, "row of sample {}: {} > {}", k, approach, rhs);
+            if s.mode == SolveMode::Recovery {
+                prop_assert!(rhs >= 0.0);
+            }
+        }
+        if kind == 1 {
+            assert_safe(&qp, field, p, s.v, s.w, s.mode);
         }
     }
 }
