@@ -6,7 +6,7 @@
 
 use guidance::Tool;
 use neural_field::DistanceField;
-use proto::messages::{HoldReason, Mode};
+use proto::messages::Mode;
 use serde::Serialize;
 
 use crate::control_loop::to_pose;
@@ -100,9 +100,9 @@ pub fn audit(
         }
         was_fresh = !stale;
         match &c.mode {
-            Mode::Hold { reason: HoldReason::SolverFailure | HoldReason::JointLimit } => {}
+            Mode::Hold { reason } if crate::supervisor::transient(*reason) => {}
             Mode::Hold { .. } | Mode::Fault { .. } => held_at = Some(c.engagements),
-            Mode::Guided { .. } => audit.corrected_cycles += 1,
+            Mode::Guided { .. } | Mode::Recovering { .. } => audit.corrected_cycles += 1,
             Mode::Engaged => {}
         }
         if moving {
@@ -130,6 +130,7 @@ pub fn audit(
 mod tests {
     use super::*;
     use guidance::testing::PlaneField;
+    use proto::messages::HoldReason;
 
     fn record(cycle: u64, mode: Mode, moving: bool, age_ms: u64, engagements: u64) -> CycleRecord {
         let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];

@@ -12,7 +12,7 @@ use proto::signing::TrustedKey;
 use serde::Deserialize;
 
 use crate::cycle::Registration;
-use crate::kinematics::{Joints, JOINT_LIMIT_RAD};
+use crate::kinematics::{within_joint_limits, Joints};
 
 /// The whole file.
 #[derive(Debug, Clone, Deserialize)]
@@ -266,8 +266,11 @@ impl LoadedConfig {
         }
         match &c.driver {
             DriverSection::Simulated { initial_joints_rad } => {
-                if initial_joints_rad.iter().any(|x| !x.is_finite() || x.abs() > JOINT_LIMIT_RAD) {
-                    return Err(self.invalid("driver.initial_joints_rad", "must be finite and within +-2 pi"));
+                if !within_joint_limits(initial_joints_rad) {
+                    return Err(self.invalid(
+                        "driver.initial_joints_rad",
+                        "must be finite and within the UR5e's joint ranges (+-2 pi, the elbow +-pi)",
+                    ));
                 }
             }
             DriverSection::Rtde { address, state_timeout_ms } => {
@@ -307,6 +310,7 @@ impl LoadedConfig {
             v_max_m_s: g.v_max_m_s,
             w_max_rad_s: g.w_max_rad_s,
             time_limit_s: self.period_s(),
+            ..GuidanceSettings::default()
         }
     }
 

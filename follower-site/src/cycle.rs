@@ -2,20 +2,24 @@
 //! pose (both in `base`) in, joint speeds out. The tool's pose goes into the `patient`
 //! frame through the registration `T_base_patient`, the guidance QP corrects the
 //! velocity the target asks for, and the corrected twist comes back to `base` for the
-//! damped least-squares IK. The cycle delivers the QP's twist exactly or holds: if the
-//! IK would have to slow it (joint speed limit) or bend it (near a singularity), or a
-//! joint would leave its range within the cycle, it commands zero (S7,
-//! `HoldReason::JointLimit`).
+//! damped least-squares IK. The cycle delivers the QP's twist exactly, or a twist the IK
+//! can deliver (slowed for a joint's speed limit, bent near a singularity) only if that
+//! twist itself meets every guidance row and speed limit of the cycle, so the operator
+//! can always move back the way he came; otherwise, or if a joint would leave its range
+//! within the cycle, it commands zero (S7, `HoldReason::JointLimit`). When the normal
+//! problem is infeasible the QP's recovery answer moves the arm (S6, `Motion::Recovering`);
+//! solver failures, time limits, field errors and non-finite numbers hold, each with its
+//! own reason.
 
 use std::time::Instant;
 
 use guidance::qp::desired_velocity;
-use guidance::{GuidanceQp, Outcome};
+use guidance::{GuidanceQp, Outcome, SolveMode};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use neural_field::DistanceField;
 use proto::messages::HoldReason;
 
-use crate::kinematics::{forward, velocity_ik, Joints, Pose, JOINT_LIMIT_RAD};
+use crate::kinematics::{forward, jacobian, velocity_ik, Joints, Pose, JOINT_LIMITS_RAD};
 
 /// How much of the QP's twist the IK may fail to deliver, m/s (and rad/s).
 pub const TWIST_TOLERANCE: f64 = 1e-6;
@@ -47,13 +51,22 @@ impl Registration {
     }
 }
 
+/// How the arm moves in a cycle that does not hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Motion {
+    /// The normal problem, with this many constraints active.
+    Normal { active_constraints: u32 },
+    /// The recovery problem (S6), with this many samples inside the margin.
+    Recovering { inside_margin: u32 },
+}
+
 /// What one cycle decided.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CycleResult {
     /// Joint speeds to command, rad/s (zero on a hold).
     pub qdot: Joints,
-    /// Active constraints when guidance solved and the arm delivers it, else why it holds.
-    pub verdict: Result<u32, HoldReason>,
+    /// How guidance let the arm move, else why it holds.
+    pub verdict: Result<Motion, HoldReason>,
     /// The tool's clearance as the field sees it, metres (when the field answered).
     pub min_clearance_m: Option<f64>,
     /// The corrected pivot velocity and angular velocity in `base`.
@@ -124,9 +137,18 @@ impl GuidedCycle {
             Outcome::Infeasible { min_clearance_m } => {
                 return CycleResult::hold(HoldReason::SolverFailure, Some(min_clearance_m)).timed(guidance_s, 0.0);
             }
-            _ => return CycleResult::hold(HoldReason::SolverFailure, None).timed(guidance_s, 0.0),
+            Outcome::SolverFailure { .. } => {
+                return CycleResult::hold(HoldReason::SolverFailure, None).timed(guidance_s, 0.0)
+            }
+            Outcome::TimeLimit => return CycleResult::hold(HoldReason::TimeLimit, None).timed(guidance_s, 0.0),
+            Outcome::FieldError(_) => return CycleResult::hold(HoldReason::FieldError, None).timed(guidance_s, 0.0),
+            Outcome::NonFinite(_) => return CycleResult::hold(HoldReason::NonFinite, None).timed(guidance_s, 0.0),
         };
         let clearance = Some(solution.min_clearance_m);
+        let motion = match solution.mode {
+            SolveMode::Normal => Motion::Normal { active_constraints: solution.active_constraints },
+            SolveMode::Recovery => Motion::Recovering { inside_margin: solution.inside_margin },
+        };
         let v_base = self.registration.rotation * Vector3::from(solution.v);
         let w_base = self.registration.rotation * Vector3::from(solution.w);
         // The pivot is the flange origin.
@@ -136,13 +158,25 @@ impl GuidedCycle {
         let Ok(ik) = ik else {
             return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
         };
-        let leaves_range = q.iter().zip(ik.qdot).any(|(x, v)| (x + v * self.period_s).abs() > JOINT_LIMIT_RAD);
-        if ik.speed_scale < 1.0 || ik.residual > TWIST_TOLERANCE || leaves_range {
+        let leaves_range =
+            (0..6).any(|i| !ik.qdot[i].is_finite() || (q[i] + ik.qdot[i] * self.period_s).abs() > JOINT_LIMITS_RAD[i]);
+        if leaves_range {
             return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
+        }
+        if ik.speed_scale < 1.0 || ik.residual > TWIST_TOLERANCE {
+            // The twist the joints would deliver, back in the patient frame: sent only
+            // if it is as safe as the QP's own answer.
+            let delivered = jacobian(q, &Vector3::zeros()) * nalgebra::Vector6::from(ik.qdot);
+            let inverse = self.registration.rotation.transpose();
+            let v = inverse * Vector3::new(delivered[0], delivered[1], delivered[2]);
+            let w = inverse * Vector3::new(delivered[3], delivered[4], delivered[5]);
+            if !self.qp.admits(p, v.into(), w.into()) {
+                return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
+            }
         }
         CycleResult {
             qdot: ik.qdot,
-            verdict: Ok(solution.active_constraints),
+            verdict: Ok(motion),
             min_clearance_m: clearance,
             v_base,
             w_base,

@@ -18,8 +18,19 @@ pub const A: [f64; 6] = [0.0, -0.425, -0.3922, 0.0, 0.0, 0.0];
 pub const ALPHA: [f64; 6] =
     [std::f64::consts::FRAC_PI_2, 0.0, 0.0, std::f64::consts::FRAC_PI_2, -std::f64::consts::FRAC_PI_2, 0.0];
 
-/// UR5e joint position range (every joint +-360 degrees), radians.
-pub const JOINT_LIMIT_RAD: f64 = 2.0 * std::f64::consts::PI;
+/// UR5e joint position ranges, radians, base to wrist 3: every joint +-360 degrees but
+/// the elbow, which UR's own description of the UR5e (`ur_description`,
+/// `config/ur5e/joint_limits.yaml`) limits to +-180 degrees, since beyond it the
+/// forearm meets the upper arm.
+pub const JOINT_LIMITS_RAD: [f64; 6] = {
+    const TURN: f64 = 2.0 * std::f64::consts::PI;
+    [TURN, TURN, std::f64::consts::PI, TURN, TURN, TURN]
+};
+
+/// Whether every joint is finite and within its range.
+pub fn within_joint_limits(q: &Joints) -> bool {
+    q.iter().zip(JOINT_LIMITS_RAD).all(|(x, limit)| x.is_finite() && x.abs() <= limit)
+}
 /// UR5e joint speed limit used here (180 degrees/s on every joint), rad/s.
 pub const JOINT_SPEED_LIMIT_RAD_S: f64 = std::f64::consts::PI;
 
@@ -130,7 +141,7 @@ pub fn velocity_ik(
     v: &Vector3<f64>,
     w: &Vector3<f64>,
 ) -> Result<JointVelocity, IkError> {
-    if let Some(joint) = q.iter().position(|x| !x.is_finite() || x.abs() > JOINT_LIMIT_RAD) {
+    if let Some(joint) = (0..6).find(|&i| !q[i].is_finite() || q[i].abs() > JOINT_LIMITS_RAD[i]) {
         return Err(IkError::OutOfRange { joint, position_rad: q[joint] });
     }
     if !(v.iter().chain(w.iter()).all(|x| x.is_finite())) {
@@ -195,10 +206,10 @@ impl SimulatedArm {
     /// joint had to be clamped.
     pub fn apply(&mut self, qdot: &Joints, dt_s: f64) -> bool {
         let mut clamped = false;
-        for (q, &v) in self.q.iter_mut().zip(qdot) {
+        for ((q, &v), limit) in self.q.iter_mut().zip(qdot).zip(JOINT_LIMITS_RAD) {
             let v_ok = if v.is_finite() { v.clamp(-JOINT_SPEED_LIMIT_RAD_S, JOINT_SPEED_LIMIT_RAD_S) } else { 0.0 };
             clamped |= v_ok != v;
-            let next = (*q + v_ok * dt_s).clamp(-JOINT_LIMIT_RAD, JOINT_LIMIT_RAD);
+            let next = (*q + v_ok * dt_s).clamp(-limit, limit);
             clamped |= next != *q + v_ok * dt_s;
             *q = next;
         }
@@ -305,10 +316,17 @@ mod tests {
     fn the_simulated_arm_never_exceeds_its_speed_or_range() {
         let mut arm = SimulatedArm { q: [6.2, 0.0, 0.0, 0.0, 0.0, 0.0] };
         assert!(arm.apply(&[10.0, -1.0, f64::NAN, 0.0, 0.0, 0.0], 0.1));
-        assert!(arm.q[0] <= JOINT_LIMIT_RAD);
+        assert!(arm.q[0] <= JOINT_LIMITS_RAD[0]);
         assert!((arm.q[1] + 0.1).abs() < 1e-12);
         assert_eq!(arm.q[2], 0.0);
         assert!(!arm.apply(&[0.0, 0.5, 0.0, 0.0, 0.0, 0.0], 0.002));
+        // The elbow stops at +-180 degrees (UR's description of the UR5e), the others go on.
+        let mut arm = SimulatedArm { q: [3.1, 0.0, 3.1, 0.0, 0.0, 0.0] };
+        assert!(arm.apply(&[1.0, 0.0, 1.0, 0.0, 0.0, 0.0], 0.1));
+        assert!((arm.q[0] - 3.2).abs() < 1e-12);
+        assert_eq!(arm.q[2], std::f64::consts::PI);
+        assert!(!within_joint_limits(&[0.0, 0.0, 3.2, 0.0, 0.0, 0.0]));
+        assert!(within_joint_limits(&[6.0, -6.0, 3.1, 6.0, -6.0, 6.0]));
     }
 
     #[test]

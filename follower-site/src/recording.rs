@@ -258,6 +258,7 @@ impl Recorder {
         let color = match snapshot.mode {
             Mode::Engaged => json!({ "r": 0.2, "g": 0.8, "b": 0.3, "a": 1.0 }),
             Mode::Guided { .. } => json!({ "r": 1.0, "g": 0.55, "b": 0.0, "a": 1.0 }),
+            Mode::Recovering { .. } => json!({ "r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0 }),
             _ => json!({ "r": 0.6, "g": 0.6, "b": 0.6, "a": 1.0 }),
         };
         let d = self.tool_radius_m * 2.0;
@@ -422,14 +423,12 @@ pub fn replay(
         first_difference: None,
     };
     for record in records {
-        let guided = matches!(
-            record.mode,
-            Mode::Engaged
-                | Mode::Guided { .. }
-                | Mode::Hold { reason: HoldReason::SolverFailure | HoldReason::JointLimit }
-        );
+        let guided = match record.mode {
+            Mode::Hold { reason } => crate::supervisor::transient(reason),
+            ref mode => mode.is_following(),
+        };
         let Some(target) = record.commanded.filter(|_| guided) else { continue };
-        let timed_out = record.mode == Mode::Hold { reason: HoldReason::SolverFailure }
+        let timed_out = record.mode == Mode::Hold { reason: HoldReason::TimeLimit }
             && record.field_query_s + record.qp_s > original_time_limit_s;
         let same = if timed_out {
             report.cut_by_time_limit += 1;
@@ -572,7 +571,7 @@ mod tests {
         };
         let mut nudged = tracked.qdot;
         nudged[2] = f64::from_bits(nudged[2].to_bits() + 1);
-        let timed_out = Mode::Hold { reason: HoldReason::SolverFailure };
+        let timed_out = Mode::Hold { reason: HoldReason::TimeLimit };
         let records = [
             record(1, Mode::Engaged, tracked.qdot, 1e-5),
             // The original's clock ran out (5 ms against a 2 ms limit) and it held still.

@@ -381,10 +381,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
         .clone()
         .try_into()
         .map_err(|v: Vec<f64>| anyhow::anyhow!("--initial-joints needs 6 values, got {}", v.len()))?;
-    anyhow::ensure!(
-        q.iter().all(|x| x.is_finite() && x.abs() <= crate::kinematics::JOINT_LIMIT_RAD),
-        "--initial-joints outside +-2 pi"
-    );
+    anyhow::ensure!(crate::kinematics::within_joint_limits(&q), "--initial-joints outside +-2 pi");
     let listener = TcpListener::bind(&args.rtde).map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", args.rtde))?;
     let controller = Arc::new(Mutex::new(SimController::new(q)));
     let tcp = match controller.lock().expect("controller").output("actual_TCP_pose", DataType::Vector6d) {

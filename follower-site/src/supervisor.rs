@@ -4,6 +4,7 @@
 //! clock; it answers with the target to track or a hold. No I/O, no clock of its own,
 //! and nothing on [`Supervisor::cycle`] allocates.
 
+use crate::cycle::Motion;
 use proto::geometry::Pose;
 use proto::messages::{
     EngageAction, EngageOutcome, FieldRef, FollowerCounters, HoldReason, LeaderCommand, Mode, RefusalReason,
@@ -108,7 +109,7 @@ impl Supervisor {
 
     fn following(&self) -> bool {
         match self.mode {
-            Mode::Engaged | Mode::Guided { .. } => true,
+            Mode::Engaged | Mode::Guided { .. } | Mode::Recovering { .. } => true,
             Mode::Hold { reason } => transient(reason),
             Mode::Fault { .. } => false,
         }
@@ -221,18 +222,20 @@ impl Supervisor {
         CycleDecision::Track(command.target)
     }
 
-    /// The verdict of the cycle that tracked: `Ok(active constraints)` when guidance
-    /// solved and the arm can deliver it, or the hold reason (`SolverFailure`, S6, or
-    /// `JointLimit`, S7). Such a hold lasts only that cycle and the state says why;
+    /// The verdict of the cycle that tracked: how guidance let the arm move (the
+    /// normal problem, or the recovery problem when the normal one was infeasible, S6),
+    /// or the hold reason (`SolverFailure`, `TimeLimit`, `FieldError`, `NonFinite`, S6,
+    /// or `JointLimit`, S7). Such a hold lasts only that cycle and the state says why;
     /// following resumes by itself once guidance solves again (a stale link or a
     /// released dead-man needs the operator).
-    pub fn on_guidance(&mut self, verdict: Result<u32, HoldReason>) {
+    pub fn on_guidance(&mut self, verdict: Result<Motion, HoldReason>) {
         if !self.following() {
             return;
         }
         self.mode = match verdict {
-            Ok(0) => Mode::Engaged,
-            Ok(active_constraints) => Mode::Guided { active_constraints },
+            Ok(Motion::Normal { active_constraints: 0 }) => Mode::Engaged,
+            Ok(Motion::Normal { active_constraints }) => Mode::Guided { active_constraints },
+            Ok(Motion::Recovering { inside_margin }) => Mode::Recovering { inside_margin },
             Err(reason) => Mode::Hold { reason },
         };
     }
@@ -249,8 +252,16 @@ impl Supervisor {
 }
 
 /// Holds that end by themselves when the next cycle solves.
-fn transient(reason: HoldReason) -> bool {
-    matches!(reason, HoldReason::SolverFailure | HoldReason::JointLimit)
+/// Holds that last one cycle: guidance's own verdicts, re-judged every cycle.
+pub fn transient(reason: HoldReason) -> bool {
+    matches!(
+        reason,
+        HoldReason::SolverFailure
+            | HoldReason::JointLimit
+            | HoldReason::TimeLimit
+            | HoldReason::FieldError
+            | HoldReason::NonFinite
+    )
 }
 
 #[cfg(test)]
@@ -369,7 +380,7 @@ mod tests {
         assert_eq!(s.mode(), &Mode::Hold { reason: HoldReason::SolverFailure });
         // Guidance solves again next cycle: following resumes, guided.
         assert!(matches!(s.cycle(4 * MS), CycleDecision::Track(_)));
-        s.on_guidance(Ok(2));
+        s.on_guidance(Ok(Motion::Normal { active_constraints: 2 }));
         assert_eq!(s.mode(), &Mode::Guided { active_constraints: 2 });
     }
 

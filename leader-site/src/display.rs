@@ -30,6 +30,9 @@ pub fn status_line(
         Mode::Hold { reason } => format!("HOLD ({reason:?})"),
         Mode::Engaged => "ENGAGED".to_owned(),
         Mode::Guided { active_constraints } => format!("GUIDED ({active_constraints} active)"),
+        Mode::Recovering { inside_margin } => {
+            format!("RECOVERING ({inside_margin} inside the margin: steer away from the wall)")
+        }
         Mode::Fault { reason } => format!("FAULT ({reason})"),
     };
     let clearance = f.min_clearance_m.map_or("clearance -".to_owned(), |c| format!("clearance {:.2} mm", c * 1e3));
@@ -66,6 +69,9 @@ mod tests {
         {
             assert!(line.contains(part), "{part} missing from {line}");
         }
+        let recovering = FollowerView { mode: Mode::Recovering { inside_margin: 3 }, ..view.clone() };
+        let line = status_line("ur5e-1", Some(&recovering), &up, None, &w);
+        assert!(line.contains("RECOVERING (3 inside the margin"), "{line}");
         let lost = LinkView { rtt_s: None, loss: 1.0, up: false, silent_for: Some(Duration::from_millis(1200)) };
         let line = status_line("ur5e-1", Some(&view), &lost, None, &Wrench::default());
         assert!(line.contains("LINK LOST") && line.contains("1.2 s"), "{line}");

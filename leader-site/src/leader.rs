@@ -161,7 +161,7 @@ impl LeaderCore {
 
     /// Whether the follower is following, as far as the leader knows now.
     pub fn engaged(&self, link: &LinkView) -> bool {
-        link.up && self.follower.as_ref().is_some_and(|f| matches!(f.mode, Mode::Engaged | Mode::Guided { .. }))
+        link.up && self.follower.as_ref().is_some_and(|f| f.mode.is_following())
     }
 
     /// Whether the session is over: the device finished and the follower no longer follows.

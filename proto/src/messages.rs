@@ -118,8 +118,14 @@ pub enum HoldReason {
     StaleCommands,
     /// The dead-man switch was released.
     DeadManReleased,
-    /// The guidance QP failed or was infeasible (S6).
+    /// The guidance QP's solver failed, or not even its recovery problem solved (S6).
     SolverFailure,
+    /// The guidance step took longer than its time limit (S6).
+    TimeLimit,
+    /// The field refused the query, e.g. a non-finite pose (S6).
+    FieldError,
+    /// A distance, gradient, command or solution was not a finite number (S6).
+    NonFinite,
     /// Switching to a new field version (only done while holding).
     FieldSwitch,
     /// The corrected velocity cannot be delivered exactly within the UR5e's joint
@@ -138,8 +144,19 @@ pub enum Mode {
     Engaged,
     /// Following commands with the guidance correcting them.
     Guided { active_constraints: u32 },
+    /// Following with the recovery problem (S6): the normal constraints could not all
+    /// hold, so the samples inside the margin may not approach tissue any further;
+    /// the operator can steer out, and the follower returns to `Guided` by itself.
+    Recovering { inside_margin: u32 },
     /// Stopped by a fault that needs attention; never leaves by itself.
     Fault { reason: String },
+}
+
+impl Mode {
+    /// Whether the follower is following commands (engaged, guided or recovering).
+    pub fn is_following(&self) -> bool {
+        matches!(self, Mode::Engaged | Mode::Guided { .. } | Mode::Recovering { .. })
+    }
 }
 
 /// Compute time of each stage of the last control cycle, in seconds.

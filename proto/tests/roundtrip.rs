@@ -102,11 +102,15 @@ fn mode() -> impl Strategy<Value = Mode> {
         Just(HoldReason::SolverFailure),
         Just(HoldReason::FieldSwitch),
         Just(HoldReason::JointLimit),
+        Just(HoldReason::TimeLimit),
+        Just(HoldReason::FieldError),
+        Just(HoldReason::NonFinite),
     ];
     prop_oneof![
         reason.prop_map(|reason| Mode::Hold { reason }),
         Just(Mode::Engaged),
         any::<u32>().prop_map(|active_constraints| Mode::Guided { active_constraints }),
+        any::<u32>().prop_map(|inside_margin| Mode::Recovering { inside_margin }),
         ".{0,40}".prop_map(|reason| Mode::Fault { reason }),
     ]
 }
