@@ -72,7 +72,12 @@ pub struct GuidanceSection {
     pub mu_m2: f64,
     pub v_max_m_s: f64,
     pub w_max_rad_s: f64,
+    /// The largest certified field error accepted, as a share of `d_safe` (S4).
+    pub max_field_error_share: f64,
 }
+
+/// The default share of `d_safe` a field's certified error may take (DESIGN.md S4).
+pub const DEFAULT_MAX_FIELD_ERROR_SHARE: f64 = 0.5;
 
 impl Default for GuidanceSection {
     fn default() -> Self {
@@ -84,6 +89,7 @@ impl Default for GuidanceSection {
             mu_m2: d.mu_m2,
             v_max_m_s: d.v_max_m_s,
             w_max_rad_s: d.w_max_rad_s,
+            max_field_error_share: DEFAULT_MAX_FIELD_ERROR_SHARE,
         }
     }
 }
@@ -244,6 +250,7 @@ impl LoadedConfig {
         }
         self.tool().map_err(|e| self.invalid("tool", e.to_string()))?;
         self.guidance_settings().validate().map_err(|e| self.invalid("guidance", e.to_string()))?;
+        check("guidance.max_field_error_share", range(c.guidance.max_field_error_share, 0.0, 1.0))?;
         let q = c.registration.rotation_xyzw;
         let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
         if !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
@@ -299,7 +306,13 @@ impl LoadedConfig {
         Tool::stick(t.length_m, t.radius_m, t.samples)
     }
 
-    /// The guidance settings; the time limit is one control period.
+    /// The largest certified field error a field may have to be engaged, metres (S4).
+    pub fn max_field_error_m(&self) -> f64 {
+        self.config.guidance.max_field_error_share * self.config.guidance.d_safe_m
+    }
+
+    /// The guidance settings; the time limit is one control period. The between-samples
+    /// margin is sized for the largest field error S4 accepts, whichever field is loaded.
     pub fn guidance_settings(&self) -> GuidanceSettings {
         let g = &self.config.guidance;
         GuidanceSettings {
@@ -310,6 +323,7 @@ impl LoadedConfig {
             v_max_m_s: g.v_max_m_s,
             w_max_rad_s: g.w_max_rad_s,
             time_limit_s: self.period_s(),
+            field_error_m: g.max_field_error_share * g.d_safe_m,
             ..GuidanceSettings::default()
         }
     }

@@ -120,6 +120,8 @@ struct Fetcher {
     session: zenoh::Session,
     cache: PathBuf,
     trusted: Vec<proto::signing::TrustedKey>,
+    /// The largest certified field error this session accepts, metres (S4).
+    max_error_m: f64,
     timeout: Duration,
     fields: Arc<crossbeam_queue::ArrayQueue<(FieldRef, Box<dyn neural_field::DistanceField>)>>,
     switch: Arc<Mutex<FieldSwitch>>,
@@ -142,11 +144,12 @@ impl Fetcher {
         state.fetching = Some(field.clone());
         let (session, trusted, timeout, fields, shared) =
             (self.session.clone(), self.trusted.clone(), self.timeout, self.fields.clone(), self.switch.clone());
+        let max_error_m = self.max_error_m;
         let wanted = field.clone();
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
             let verified = field_client::fetch_field(&session, &wanted, &dir, timeout)
-                .and_then(|_| load_verified(&dir, &wanted, &trusted).map_err(anyhow::Error::from));
+                .and_then(|_| load_verified(&dir, &wanted, &trusted, max_error_m).map_err(anyhow::Error::from));
             match verified {
                 Ok(v) => {
                     tracing::info!(field = %wanted, key = %v.key_id, "fetched and verified; switching at the next hold");
@@ -185,17 +188,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     // S4: the field is verified before anything can engage; a field that fails is not
     // loaded, the follower still starts (holding) and every engage says why.
     let trusted = loaded.trusted_keys()?;
-    let verified = match load_verified(&config.field.dir, &field_ref, &trusted) {
+    let mut supervisor = Supervisor::new(loaded.stale_timeout_ns());
+    let verified = match load_verified(&config.field.dir, &field_ref, &trusted, loaded.max_field_error_m()) {
         Ok(v) => {
             tracing::info!(field = %field_ref, key = %v.key_id, kind = ?v.manifest.model.kind, "field verified");
             Some(v)
         }
         Err(e) => {
             tracing::error!(field = %field_ref, error = %e, "field refused; holding, engage will be refused");
+            supervisor.note_field_refusal(e.to_string());
             None
         }
     };
-    let mut supervisor = Supervisor::new(loaded.stale_timeout_ns());
     let signed_by = verified.as_ref().map(|v| v.key_id.clone()).unwrap_or_default();
     let field: Box<dyn neural_field::DistanceField> = match verified {
         Some(v) => {

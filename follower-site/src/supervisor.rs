@@ -67,6 +67,8 @@ pub struct Supervisor {
     newest: Option<AppliedCommand>,
     /// The verified field guidance uses; engaging names it exactly.
     field: Option<FieldRef>,
+    /// Why the session's field was refused, for the engage refusals while none is loaded.
+    field_refusal: Option<String>,
     counters: FollowerCounters,
     /// Engage requests granted so far: a stale or disengaged session moves again only
     /// after one more.
@@ -81,6 +83,7 @@ impl Supervisor {
             stale_timeout_ns,
             newest: None,
             field: None,
+            field_refusal: None,
             counters: FollowerCounters::default(),
             engagements: 0,
         }
@@ -132,6 +135,12 @@ impl Supervisor {
         Ok(())
     }
 
+    /// Why the session's field could not be loaded (S4): every engage refused for want
+    /// of a field says so.
+    pub fn note_field_refusal(&mut self, why: String) {
+        self.field_refusal = Some(why);
+    }
+
     /// A command that decoded and validated, received at `now_ns` (monotonic).
     pub fn on_command(&mut self, command: &LeaderCommand, now_ns: u64) -> CommandVerdict {
         self.on_incoming(&command.into(), now_ns)
@@ -179,7 +188,11 @@ impl Supervisor {
                     return refuse(RefusalReason::Faulted, reason.clone());
                 }
                 let Some(loaded) = &self.field else {
-                    return refuse(RefusalReason::FieldNotVerified, "no verified field is loaded".into());
+                    let detail = match &self.field_refusal {
+                        Some(why) => format!("no verified field is loaded: {why}"),
+                        None => "no verified field is loaded".into(),
+                    };
+                    return refuse(RefusalReason::FieldNotVerified, detail);
                 };
                 if loaded != field {
                     return refuse(RefusalReason::FieldMismatch, format!("loaded {loaded}, asked for {field}"));

@@ -1,11 +1,11 @@
 //! S8 on the phantom: the scripted operator drives a 4 cm stick through the mouth into
 //! the oral cavity and pushes it into the palate, the tongue and the cheek. Unguided, it
-//! enters tissue; guided by a fast field learned from the scan, no sample point comes
-//! closer than `d_safe - epsilon` to tissue, measured against the exact distance volume.
-//! Epsilon is the learned field's largest distance error in the band, on the voxels or
-//! at a million off-grid points (the residual makes the voxels exact where the network
-//! is worst, so its largest errors lie between them), measured here, plus 1 mm for
-//! linearisation over one control period and for tremor.
+//! enters tissue; guided by a fast field learned from the scan, no point of the stick's
+//! surface comes closer than `d_safe - epsilon` to tissue, measured along the whole tool
+//! against the exact distance volume. Epsilon is the learned field's certified error,
+//! its largest distance error in the band, on the voxels or at a million off-grid points
+//! (the residual makes the voxels exact where the network is worst, so its largest
+//! errors lie between them), measured here, with nothing added (S8).
 
 use std::time::Duration;
 
@@ -38,7 +38,7 @@ fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (field, _) = train(&volume, &ModelChoice::Fast(config), &steps, |_| {}).unwrap();
     let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 1_000_000, ..Default::default() });
-    let epsilon = report.on_voxels.distance_max_m.max(report.off_grid.distance_max_m) + 0.001;
+    let epsilon = report.certified_error_m();
 
     // The pivot enters along -y through the mouth; the 4 cm stick ahead of it.
     let length = 0.04;
@@ -52,7 +52,8 @@ fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_
     let script = ScriptSettings { explore_amplitude_m: 0.003, explore_rotation_rad: 0.1, ..Default::default() };
     let operator = ScriptedOperator::new(route, script).unwrap();
     let tool = Tool::stick(length, 0.002, 8).unwrap();
-    let settings = GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
+    let settings =
+        GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, field_error_m: epsilon, ..Default::default() };
 
     let none = Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s };
     let (_, unguided) = simulate(&operator, &tool, none, &truth, settings.d_safe_m, 500.0);

@@ -60,7 +60,13 @@ pub struct EvalReport {
 }
 
 impl EvalReport {
-    /// The manifest's accuracy record (the on-voxel figures).
+    /// The largest distance error found, on the band's voxels or between them, metres:
+    /// the certified error (S8's epsilon) the manifest carries.
+    pub fn certified_error_m(&self) -> f64 {
+        self.on_voxels.distance_max_m.max(self.off_grid.distance_max_m)
+    }
+
+    /// The manifest's accuracy record (the on-voxel figures and the certified error).
     pub fn accuracy(&self) -> proto::FieldAccuracy {
         let s = &self.on_voxels;
         proto::FieldAccuracy {
@@ -72,6 +78,7 @@ impl EvalReport {
             gradient_mean: s.gradient_mean,
             gradient_max: s.gradient_max,
             points_evaluated: s.points,
+            certified_error_m: Some(self.certified_error_m()),
         }
     }
 

@@ -272,6 +272,11 @@ pub struct FieldAccuracy {
     pub gradient_mean: f64,
     pub gradient_max: f64,
     pub points_evaluated: u64,
+    /// The certified largest distance error, metres: the largest over the band's voxels
+    /// and the random points between them, S8's epsilon (DESIGN.md S4, S8). Absent in
+    /// manifests written before it existed, which the follower refuses.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub certified_error_m: Option<f64>,
 }
 
 /// One payload file of a field and its digest.

@@ -431,6 +431,9 @@ impl Validate for FieldManifest {
             ] {
                 c.range(name, value, 0.0, 1e3)?;
             }
+            if let Some(certified) = a.certified_error_m {
+                c.range("accuracy.certified_error_m", certified, 0.0, 1e3)?;
+            }
         }
         if self.payloads.len() > MAX_PAYLOADS {
             return c.fail("payloads", Problem::TooMany { count: self.payloads.len(), max: MAX_PAYLOADS });

@@ -165,16 +165,18 @@ fn feedback() -> impl Strategy<Value = HapticFeedback> {
 fn manifest() -> impl Strategy<Value = FieldManifest> {
     let kind = prop_oneof![Just(ModelKind::Fast), Just(ModelKind::Mlp), Just(ModelKind::Grid)];
     let params = proptest::collection::btree_map(id(), real(), 0..6);
-    let accuracy = (real(), real(), real(), real(), real(), real(), real(), any::<u64>()).prop_map(|a| FieldAccuracy {
-        band_m: a.0,
-        voxel_size_m: a.1,
-        distance_mean_m: a.2,
-        distance_p99_m: a.3,
-        distance_max_m: a.4,
-        gradient_mean: a.5,
-        gradient_max: a.6,
-        points_evaluated: a.7,
-    });
+    let accuracy = (real(), real(), real(), real(), real(), real(), real(), any::<u64>(), proptest::option::of(real()))
+        .prop_map(|a| FieldAccuracy {
+            band_m: a.0,
+            voxel_size_m: a.1,
+            distance_mean_m: a.2,
+            distance_p99_m: a.3,
+            distance_max_m: a.4,
+            gradient_mean: a.5,
+            gradient_max: a.6,
+            points_evaluated: a.7,
+            certified_error_m: a.8,
+        });
     let payload =
         (id(), hex(32), any::<u64>()).prop_map(|(name, sha256, size_bytes)| PayloadDigest { name, sha256, size_bytes });
     let signature = (id(), hex(64)).prop_map(|(key_id, ed25519_hex)| ManifestSignature { key_id, ed25519_hex });

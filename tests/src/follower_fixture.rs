@@ -39,7 +39,19 @@ pub fn signed_field(dir: &Path) -> GridField {
     let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
     let field = AnyField::Grid(GridField::new(volume.clone()));
-    let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: None };
+    // The grid interpolates the very volume these tests judge against: certified exact.
+    let accuracy = proto::messages::FieldAccuracy {
+        band_m: 0.02,
+        voxel_size_m: volume.voxel_size(),
+        distance_mean_m: 0.0,
+        distance_p99_m: 0.0,
+        distance_max_m: 0.0,
+        gradient_mean: 0.0,
+        gradient_max: 0.0,
+        points_evaluated: 0,
+        certified_error_m: Some(0.0),
+    };
+    let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: Some(accuracy) };
     neural_field::save_model(&dir.join("field"), &field, &info).unwrap();
     let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
     field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
@@ -150,15 +162,16 @@ pub fn wait_state(
 }
 
 /// The phantom's fast field, learned once per test process (800 steps, so it does not
-/// depend on the machine's speed), the exact distance it is judged against, and epsilon:
-/// its largest distance error in the band, on the voxels or off the grid (its residual
-/// corrects the voxels exactly where the network is worst, so there the off-grid points
-/// bound it), plus 1 mm for one period of linearisation and tremor (as in the S8
-/// closed-loop test).
+/// depend on the machine's speed), the exact distance it is judged against, and S8's
+/// epsilon: its certified error, the largest distance error in the band, on the voxels
+/// or off the grid (its residual corrects the voxels exactly where the network is
+/// worst, so there the off-grid points bound it), with nothing added.
 pub struct LearnedPhantom {
     pub field: AnyField,
     pub truth: GridField,
     pub epsilon_m: f64,
+    /// The manifest's accuracy record, the certified error included.
+    pub accuracy: proto::messages::FieldAccuracy,
 }
 
 pub fn learned_phantom() -> &'static LearnedPhantom {
@@ -183,20 +196,21 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         // is worst, so the largest error lies between them (10,000 points found 0.84 mm of
         // the 1.33 mm a million find).
         let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 1_000_000, ..Default::default() });
-        let largest = report.on_voxels.distance_max_m.max(report.off_grid.distance_max_m);
+        let largest = report.certified_error_m();
         eprintln!(
             "learned phantom field: band max {:.3} mm on the voxels, {:.3} mm off the grid",
             report.on_voxels.distance_max_m * 1e3,
             report.off_grid.distance_max_m * 1e3
         );
-        LearnedPhantom { field, truth: GridField::new(volume), epsilon_m: largest + 0.001 }
+        LearnedPhantom { field, truth: GridField::new(volume), epsilon_m: largest, accuracy: report.accuracy() }
     })
 }
 
 /// Saves and signs the learned phantom field in `dir/field`, its key in `dir/keys`.
 pub fn signed_learned_field(dir: &Path) -> &'static LearnedPhantom {
     let learned = learned_phantom();
-    let info = ModelInfo { field: field_ref(), source_scan_sha256: "cd".repeat(32), accuracy: None };
+    let info =
+        ModelInfo { field: field_ref(), source_scan_sha256: "cd".repeat(32), accuracy: Some(learned.accuracy.clone()) };
     neural_field::save_model(&dir.join("field"), &learned.field, &info).unwrap();
     let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
     field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
