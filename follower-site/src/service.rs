@@ -298,6 +298,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         session: session.clone(),
         cache: config.field.dir.parent().map(|p| p.to_owned()).unwrap_or_default(),
         trusted: trusted.clone(),
+        max_error_m: loaded.max_field_error_m(),
         timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
         fields: links.fields.clone(),
         switch: switch.clone(),

@@ -67,6 +67,18 @@ pub struct StudyArgs {
     /// Seed of the scripted operator and of training.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Which routes: `given` (the one found or given) or `all` (also its variants that
+    /// push into corners, across the airway and deep: `guidance::route::variants`).
+    #[arg(long, default_value = "all", value_parser = ["given", "all"])]
+    pub routes: String,
+    /// How far across each sample's normal the ridge probes look, millimetres
+    /// (`GuidanceSettings::probe_radius_m`).
+    #[arg(long, default_value_t = GuidanceSettings::default().probe_radius_m * 1e3)]
+    pub probe_radius_mm: f64,
+    /// Samples within this of their margin are probed, millimetres; 0 turns the probes
+    /// off (`GuidanceSettings::probe_band_m`).
+    #[arg(long, default_value_t = GuidanceSettings::default().probe_band_m * 1e3)]
+    pub probe_band_mm: f64,
 }
 
 /// Runs the study and writes its folder; returns the path of `study.json`.
@@ -104,6 +116,10 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         }
     };
     tracing::info!(?route, "route");
+    let mut routes = guidance::route::variants(&route);
+    if args.routes == "given" {
+        routes.truncate(1);
+    }
 
     let budget = Duration::from_secs_f64(args.train_s.clamp(1.0, 3600.0));
     let train_settings = TrainSettings {
@@ -116,60 +132,86 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
     };
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &train_settings, |_| {})?;
-    let accuracy = evaluate(&learned, &volume, &EvalSettings { off_grid_points: 20_000, ..Default::default() });
-    tracing::info!(steps = summary.steps, max_voxels = accuracy.on_voxels.distance_max_voxels, "learned field");
+    let accuracy = evaluate(&learned, &volume, &EvalSettings::default());
+    // S8's epsilon: the learned field's certified error, nothing added.
+    let epsilon_m = accuracy.certified_error_m();
+    tracing::info!(steps = summary.steps, epsilon_m, "learned field");
 
-    let region = route_region(&route, &volume, 0.01);
-    let primitive =
-        PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
     let script = ScriptSettings { seed: args.seed, ..Default::default() };
     // Offline: a slow step is never a reason to hold, so the results do not depend on the machine.
-    let base = GuidanceSettings { time_limit_s: 1.0, ..Default::default() };
-    let fields = StudyFields { truth: &truth, learned: &learned, primitive: &primitive };
-    let reach_points = region_voxels(&volume, &region);
-    let spec = StudySpec {
-        route: route.clone(),
-        script: script.clone(),
-        tool: tool.clone(),
-        base,
-        d_safe_m: d_safe_m.clone(),
-        rate_hz: args.rate_hz,
+    let base = GuidanceSettings {
+        time_limit_s: 1.0,
+        field_error_m: epsilon_m,
+        probe_radius_m: args.probe_radius_mm * 1e-3,
+        probe_band_m: args.probe_band_mm * 1e-3,
+        ..Default::default()
     };
-    let runs = run_study(&spec, &fields, &reach_points)?;
-
+    base.validate().context("--probe-radius-mm / --probe-band-mm")?;
     std::fs::create_dir_all(args.out.join("runs")).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut records = Vec::new();
-    for run in &runs {
-        let name = format!("runs/{}-d{}mm.csv", run.guidance.name(), (run.d_safe_m * 1e3).round());
-        write_trajectory(&args.out.join(&name), run)?;
-        let m = &run.metrics;
-        records.push(json!({
-            "guidance": run.guidance.name(),
-            "d_safe_m": run.d_safe_m,
-            "trajectory": name,
-            "penetrations": m.penetrations,
-            "max_depth_m": m.max_depth_m,
-            "min_clearance_m": m.min_clearance_m,
-            "tracking_mean_m": m.tracking_mean_m,
-            "tracking_max_m": m.tracking_max_m,
-            "held_steps": m.held_steps,
-            "steps": m.steps,
-            "reach": run.reach,
-        }));
-    }
     let mut pictures = Vec::new();
-    for &d_safe in &d_safe_m {
-        let of = |kind: GuidanceKind| runs.iter().find(|r| r.guidance == kind && r.d_safe_m == d_safe);
-        let set: Vec<&StudyRun> = GuidanceKind::ALL.iter().filter_map(|&k| of(k)).collect();
-        let mm = (d_safe * 1e3).round();
-        let png = format!("trajectory-d{mm}mm.png");
-        let svg = format!("clearance-d{mm}mm.svg");
-        let tips: Vec<_> = set.iter().map(|run| (tip_path(&tool, &run.steps), colour(run.guidance).0)).collect();
-        let paths: Vec<_> = tips.iter().map(|(path, c)| (path.as_slice(), *c)).collect();
-        write_paths_png(&args.out.join(&png), &scan, &volume, &paths, route.pharynx[0])?;
-        std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe))
-            .with_context(|| format!("cannot write {svg}"))?;
-        pictures.push(json!({"d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
+    let mut route_records = Vec::new();
+    let mut every_run = Vec::new();
+    for (route_name, route) in &routes {
+        let region = route_region(route, &volume, 0.01);
+        let primitive =
+            PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
+        let fields = StudyFields { truth: &truth, learned: &learned, primitive: &primitive };
+        let reach_points = region_voxels(&volume, &region);
+        let spec = StudySpec {
+            route: route.clone(),
+            script: script.clone(),
+            tool: tool.clone(),
+            base,
+            d_safe_m: d_safe_m.clone(),
+            rate_hz: args.rate_hz,
+        };
+        let runs = run_study(&spec, &fields, &reach_points)?;
+        for run in &runs {
+            let name = format!("runs/{route_name}-{}-d{}mm.csv", run.guidance.name(), (run.d_safe_m * 1e3).round());
+            write_trajectory(&args.out.join(&name), run)?;
+            let m = &run.metrics;
+            records.push(json!({
+                "route": route_name,
+                "guidance": run.guidance.name(),
+                "d_safe_m": run.d_safe_m,
+                "trajectory": name,
+                "penetrations": m.penetrations,
+                "max_depth_m": m.max_depth_m,
+                "min_clearance_m": m.min_clearance_m,
+                "margin_shortfall_m": m.margin_shortfall_m,
+                "tracking_mean_m": m.tracking_mean_m,
+                "tracking_max_m": m.tracking_max_m,
+                "held_steps": m.held_steps,
+                "recovery_steps": m.recovery_steps,
+                "steps": m.steps,
+                "route_reach": m.route_reach,
+                "reach": run.reach,
+            }));
+        }
+        for &d_safe in &d_safe_m {
+            let of = |kind: GuidanceKind| runs.iter().find(|r| r.guidance == kind && r.d_safe_m == d_safe);
+            let set: Vec<&StudyRun> = GuidanceKind::ALL.iter().filter_map(|&k| of(k)).collect();
+            let mm = (d_safe * 1e3).round();
+            let png = format!("trajectory-{route_name}-d{mm}mm.png");
+            let svg = format!("clearance-{route_name}-d{mm}mm.svg");
+            let tips: Vec<_> = set.iter().map(|run| (tip_path(&tool, &run.steps), colour(run.guidance).0)).collect();
+            let paths: Vec<_> = tips.iter().map(|(path, c)| (path.as_slice(), *c)).collect();
+            write_paths_png(&args.out.join(&png), &scan, &volume, &paths, route.pharynx[0])?;
+            std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe))
+                .with_context(|| format!("cannot write {svg}"))?;
+            pictures
+                .push(json!({"route": route_name, "d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
+        }
+        route_records.push(json!({
+            "name": route_name,
+            "start": route.start, "mouth": route.mouth, "pharynx": route.pharynx, "push_targets": route.push_targets,
+            "region": {"min": region.min, "max": region.max, "voxels": reach_points.len()},
+            "primitive": {
+                "spheres": primitive.spheres.len(), "capsules": primitive.capsules.len(), "boxes": primitive.boxes.len(),
+            },
+        }));
+        every_run.extend(runs.into_iter().map(|r| (route_name.clone(), r)));
     }
     let study = json!({
         "format": STUDY_FORMAT,
@@ -181,20 +223,23 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         "guidance_settings": {
             "eta_per_s": base.eta_per_s, "lambda": base.lambda, "mu_m2": base.mu_m2,
             "v_max_m_s": base.v_max_m_s, "w_max_rad_s": base.w_max_rad_s,
+            "probe_radius_m": base.probe_radius_m, "probe_band_m": base.probe_band_m,
         },
+        "clearance": "whole tool surface against the scan's exact distance (guidance::clearance)",
         "rate_hz": args.rate_hz,
-        "script": {"seed": script.seed, "duration_s": runs.first().map_or(0.0, |r| r.steps.len() as f64 / args.rate_hz)},
-        "route": {"start": route.start, "mouth": route.mouth, "pharynx": route.pharynx, "push_targets": route.push_targets},
-        "region": {"min": region.min, "max": region.max, "voxels": reach_points.len()},
+        "script": {
+            "seed": script.seed,
+            "duration_s": every_run.first().map_or(0.0, |(_, r)| r.steps.len() as f64 / args.rate_hz),
+        },
+        "routes": route_records,
         "learned_field": {
             "model": "fast", "training_steps": summary.steps,
             "distance_mean_voxels": accuracy.on_voxels.distance_mean_voxels,
             "distance_max_voxels": accuracy.on_voxels.distance_max_voxels,
             "distance_max_m": accuracy.on_voxels.distance_max_m,
+            "off_grid_distance_max_m": accuracy.off_grid.distance_max_m,
+            "certified_error_m": epsilon_m,
             "gradient_mean": accuracy.on_voxels.gradient_mean,
-        },
-        "primitive": {
-            "spheres": primitive.spheres.len(), "capsules": primitive.capsules.len(), "boxes": primitive.boxes.len(),
         },
         "runs": records,
         "pictures": pictures,
@@ -202,7 +247,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
     let path = args.out.join("study.json");
     std::fs::write(&path, serde_json::to_string_pretty(&study)? + "\n")
         .with_context(|| format!("cannot write {}", path.display()))?;
-    print_table(&runs);
+    println!("learned field: certified error (epsilon) {:.3} mm", epsilon_m * 1e3);
+    print_table(&every_run);
     Ok(path)
 }
 
@@ -279,6 +325,7 @@ fn colour(kind: GuidanceKind) -> ([u8; 3], &'static str) {
         GuidanceKind::None => ([230, 40, 40], "#e62828"),
         GuidanceKind::Primitive => ([255, 160, 0], "#ffa000"),
         GuidanceKind::Inf => ([40, 210, 80], "#28d250"),
+        GuidanceKind::InfOneRow => ([60, 120, 255], "#3c78ff"),
     }
 }
 
@@ -411,23 +458,39 @@ fn clearance_svg(runs: &[&StudyRun], d_safe_m: f64) -> String {
     svg
 }
 
-fn print_table(runs: &[StudyRun]) {
+fn print_table(runs: &[(String, StudyRun)]) {
     println!(
-        "{:<10} {:>7} {:>6} {:>10} {:>14} {:>14} {:>13} {:>7} {:>6}",
-        "guidance", "d_safe", "pen.", "depth mm", "min clear. mm", "track mean mm", "track max mm", "held %", "reach"
+        "{:<8} {:<12} {:>7} {:>6} {:>10} {:>14} {:>12} {:>14} {:>13} {:>7} {:>7} {:>6} {:>6}",
+        "route",
+        "guidance",
+        "d_safe",
+        "pen.",
+        "depth mm",
+        "min clear. mm",
+        "shortfall mm",
+        "track mean mm",
+        "track max mm",
+        "held %",
+        "recov %",
+        "depth",
+        "reach"
     );
-    for r in runs {
+    for (route, r) in runs {
         let m = &r.metrics;
         println!(
-            "{:<10} {:>5.0}mm {:>6} {:>10.2} {:>14.2} {:>14.2} {:>13.2} {:>7.1} {:>6.3}",
+            "{:<8} {:<12} {:>5.0}mm {:>6} {:>10.2} {:>14.2} {:>12.3} {:>14.2} {:>13.2} {:>7.1} {:>7.1} {:>6.3} {:>6.3}",
+            route,
             r.guidance.name(),
             r.d_safe_m * 1e3,
             m.penetrations,
             m.max_depth_m * 1e3,
             m.min_clearance_m * 1e3,
+            m.margin_shortfall_m * 1e3,
             m.tracking_mean_m * 1e3,
             m.tracking_max_m * 1e3,
             100.0 * m.held_steps as f64 / m.steps.max(1) as f64,
+            100.0 * m.recovery_steps as f64 / m.steps.max(1) as f64,
+            m.route_reach,
             r.reach
         );
     }

@@ -1,7 +1,9 @@
 //! `follower-site study --phantom` as a reader of its output meets it: study.json names
 //! every run with its guidance, d_safe and trajectory file; unguided, the script enters
-//! tissue; guided, it does not; and the clearance recomputed from a trajectory CSV
-//! against the scan's exact distance matches the reported minimum.
+//! tissue; guided, it does not, and the learned field's run keeps S8 (never below
+//! `min(d_safe, best so far) - epsilon`, epsilon the field's certified error); and the
+//! whole tool's clearance recomputed from a trajectory CSV against the scan's exact
+//! distance matches the reported minimum.
 
 use std::process::Command;
 
@@ -14,7 +16,7 @@ use neural_field::{DistanceField, GridField, SdfVolume};
 fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     let out = std::env::temp_dir().join(format!("telefield-study-{}", std::process::id()));
     let status = Command::new(env!("CARGO_BIN_EXE_follower-site"))
-        .args(["study", "--phantom", "--d-safe-mm", "5", "--train-steps", "150", "--out"])
+        .args(["study", "--phantom", "--d-safe-mm", "5", "--train-steps", "150", "--routes", "given", "--out"])
         .arg(&out)
         .status()
         .unwrap();
@@ -24,29 +26,38 @@ fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     let length = study["tool"]["length_m"].as_f64().unwrap();
     let radius = study["tool"]["radius_m"].as_f64().unwrap();
     let samples = study["tool"]["samples"].as_u64().unwrap() as usize;
+    assert_eq!(samples, 16, "the study's default stick");
     assert_eq!((length, radius), (0.04, 0.002));
     let runs = study["runs"].as_array().unwrap();
     let names: Vec<&str> = runs.iter().map(|r| r["guidance"].as_str().unwrap()).collect();
-    assert_eq!(names, ["inf", "primitive", "none"]);
+    assert_eq!(names, ["inf", "inf-one-row", "primitive", "none"]);
+    let epsilon = study["learned_field"]["certified_error_m"].as_f64().unwrap();
+    assert!(epsilon > 0.0 && epsilon < 0.0025, "{epsilon}");
+    let inf = &runs[0];
+    assert!(inf["margin_shortfall_m"].as_f64().unwrap() <= epsilon, "S8: {inf}");
+    assert!(inf["route_reach"].as_f64().unwrap() > 0.5, "the tool went in: {inf}");
     for run in runs {
         assert_eq!(run["d_safe_m"].as_f64(), Some(0.005));
         assert!(out.join(run["trajectory"].as_str().unwrap()).is_file());
     }
-    let none = &runs[2];
+    let none = &runs[3];
     assert!(none["penetrations"].as_u64().unwrap() >= 2, "the script must hit tissue: {none}");
     assert!(none["max_depth_m"].as_f64().unwrap() > 0.005, "{none}");
-    for guided in &runs[..2] {
+    for guided in [&runs[0], &runs[2]] {
         assert_eq!(guided["penetrations"], 0, "{guided}");
     }
-    for picture in ["trajectory-d5mm.png", "clearance-d5mm.svg"] {
+    for picture in ["trajectory-given-d5mm.png", "clearance-given-d5mm.svg"] {
         assert!(std::fs::metadata(out.join(picture)).unwrap().len() > 1000, "{picture}");
     }
 
-    // Recompute the INF run's clearance from its CSV, with the same padded phantom.
+    // Recompute the INF run's clearance from its CSV, with the same padded phantom, every
+    // 0.1 mm along the stick's axis.
     let padding = study["scan"]["anterior_air_padding_m"].as_f64().unwrap();
     let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), padding).unwrap();
     let truth = GridField::new(SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap());
-    let tool = Tool::stick(length, radius, samples).unwrap();
+    let axis_points = (length / 1e-4).round() as usize + 1;
+    let tool = Tool::stick(length, radius, axis_points).unwrap();
+    let samples = axis_points;
     let csv = std::fs::read_to_string(out.join(runs[0]["trajectory"].as_str().unwrap())).unwrap();
     let mut lines = csv.lines();
     assert_eq!(lines.next(), Some("t,px,py,pz,qx,qy,qz,qw"));
@@ -63,7 +74,8 @@ fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
         smallest = smallest.min(d.iter().cloned().fold(f64::INFINITY, f64::min) - radius);
     }
     let reported = runs[0]["min_clearance_m"].as_f64().unwrap();
-    // The CSV rounds positions to 1 um.
+    // The CSV rounds positions to 1 um; the report is a lower bound within 1 um of the
+    // least over the surface.
     assert!((smallest - reported).abs() < 1e-4, "recomputed {smallest} m, reported {reported} m");
     assert!(smallest > 0.0);
     std::fs::remove_dir_all(&out).ok();

@@ -57,6 +57,14 @@ pub struct RunMetrics {
     /// Steps answered by the recovery problem.
     pub recovery_steps: u64,
     pub steps: u64,
+    /// How far into the airway the tool got against the commanded route: the pivot's
+    /// deepest advance along the route (start to pharynx) over the route's own, so 1
+    /// is the commanded depth.
+    pub route_reach: f64,
+    /// The most the clearance ever fell below `min(d_safe, best clearance so far)`,
+    /// metres (0 when never): S8 for a run that may start inside the margin, where the
+    /// tool may only move away.
+    pub margin_shortfall_m: f64,
 }
 
 /// Runs the operator's whole script at `rate_hz` and measures it against `truth`.
@@ -104,7 +112,17 @@ pub fn simulate(
             recovering,
         });
     }
-    let metrics = measure(&out);
+    let mut metrics = measure(&out);
+    let route = operator.route();
+    let along = vec3::sub(route.pharynx, start.position);
+    let depth = vec3::norm(along).max(1e-9);
+    let advance = |p: V3| vec3::dot(vec3::sub(p, start.position), along) / (depth * depth);
+    metrics.route_reach = out.iter().map(|s| advance(s.position)).fold(0.0, f64::max);
+    let mut best = clearance(start.position, start.orientation);
+    for s in &out {
+        metrics.margin_shortfall_m = metrics.margin_shortfall_m.max(best.min(d_safe_m) - s.clearance_m);
+        best = best.max(s.clearance_m);
+    }
     (out, metrics)
 }
 

@@ -20,8 +20,10 @@
 //!   into B, which gets its row only once it is nearest, a cycle late; over a slide the
 //!   loss is about (speed across the ridge) / eta. So every sample within
 //!   [`GuidanceSettings::probe_band_m`] of its margin is probed at
-//!   [`PROBES_PER_SAMPLE`] points `y = x_k + delta` at [`GuidanceSettings::probe_radius_m`]
-//!   across its normal and along it (0 turns probing off), and each probe that sees another wall (its normal more than
+//!   [`PROBES_PER_SAMPLE`] points `y = x_k + delta`: four at [`GuidanceSettings::probe_radius_m`]
+//!   across its normal, and one along it past the middle between this wall and any
+//!   facing wall near enough to bind (a slit's, a tube's other side); a band of 0 turns
+//!   probing off. Each probe that sees another wall (its normal more than
 //!   about 5 degrees from the sample's) adds that wall's row at `x_k`: the plane through
 //!   the wall point `y - d_y n_y` with normal `n_y`, at distance `d_y - n_y . delta` from
 //!   `x_k`. For the exact distance that is a lower bound of the distance from `x_k` to
@@ -527,9 +529,13 @@ impl GuidanceQp {
             if s.probe_band_m > 0.0 && d - margin < s.probe_band_m {
                 let (t1, t2) =
                     vec3::orthonormal_pair(if length > SHORTEST_GRADIENT { normal } else { [0.0, 0.0, 1.0] });
+                // Along the normal the probe must pass the middle between this wall and
+                // any facing wall close enough to bind: one `margin + band` away at most.
                 let away = if length > SHORTEST_GRADIENT { normal } else { vec3::cross(t1, t2) };
-                for offset in [t1, vec3::scale(t1, -1.0), t2, vec3::scale(t2, -1.0), away] {
-                    self.probe_points[probes] = vec3::add(self.points[k], vec3::scale(offset, s.probe_radius_m));
+                let beyond_middle = s.probe_radius_m.max(0.5 * (margin + s.probe_band_m - d) + s.probe_radius_m);
+                let (t1, t2) = (vec3::scale(t1, s.probe_radius_m), vec3::scale(t2, s.probe_radius_m));
+                for offset in [t1, vec3::scale(t1, -1.0), t2, vec3::scale(t2, -1.0), vec3::scale(away, beyond_middle)] {
+                    self.probe_points[probes] = vec3::add(self.points[k], offset);
                     self.probe_owner[probes] = k;
                     probes += 1;
                 }

@@ -128,6 +128,44 @@ pub fn find_route(
 }
 
 /// Distance from `p` along unit `dir` to the first tissue, metres (at most 10 cm).
+/// The route as given, and variants of it that push where one gradient is not enough:
+/// into the corners between consecutive push targets' walls (their offsets from the
+/// pharynx point added), sideways and diagonally across the airway (left, right, and up
+/// and down on both sides, each as far from the pharynx point as the longest push), and
+/// deep and up or down into the posterior wall (the route's own direction, beyond the
+/// pharynx point). Each with its name; nobody tuned the guidance to them.
+pub fn variants(route: &Route) -> Vec<(String, Route)> {
+    let centre = route.pharynx;
+    let offsets: Vec<V3> = route.push_targets.iter().map(|t| vec3::sub(*t, centre)).collect();
+    let reach = offsets.iter().map(|o| vec3::norm(*o)).fold(PUSH_BEYOND_M, f64::max);
+    let with = |targets: Vec<V3>| Route { push_targets: targets, ..route.clone() };
+    let at = |direction: V3| vec3::add(centre, vec3::scale(direction, reach / vec3::norm(direction)));
+    let corners = (0..offsets.len())
+        .map(|i| vec3::add(centre, vec3::add(offsets[i], offsets[(i + 1) % offsets.len()])))
+        .collect::<Vec<_>>();
+    let inward = vec3::sub(route.pharynx, route.start);
+    let inward = vec3::scale(inward, 1.0 / vec3::norm(inward).max(1e-9));
+    let mut out = vec![("given".to_string(), route.clone())];
+    if offsets.len() >= 2 {
+        out.push(("corners".into(), with(corners)));
+    }
+    out.push((
+        "across".into(),
+        with(vec![
+            at([1.0, 0.0, 0.0]),
+            at([1.0, 0.0, 1.0]),
+            at([-1.0, 0.0, -1.0]),
+            at([-1.0, 0.0, 0.0]),
+            at([-1.0, 0.0, 1.0]),
+        ]),
+    ));
+    out.push((
+        "deep".into(),
+        with(vec![at(inward), at(vec3::add(inward, [0.0, 0.0, 1.0])), at(vec3::add(inward, [0.0, 0.0, -1.0]))]),
+    ));
+    out
+}
+
 fn distance_to_tissue(volume: &SdfVolume, p: V3, dir: V3) -> f64 {
     let step = volume.voxel_size() / 2.0;
     let mut t = 0.0;

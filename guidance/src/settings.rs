@@ -47,7 +47,7 @@ impl Default for GuidanceSettings {
             w_max_rad_s: 0.5,
             time_limit_s: 1e-3,
             field_error_m: 0.0,
-            probe_radius_m: 0.002,
+            probe_radius_m: 0.001,
             probe_band_m: 0.005,
         }
     }

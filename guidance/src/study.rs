@@ -18,6 +18,10 @@ use crate::vec3;
 pub enum GuidanceKind {
     /// The QP on the learned (implicit neural) field.
     Inf,
+    /// The same, with one row per sample from its own gradient and no ridge probes
+    /// (`probe_band_m = 0`): the rows guidance had before it saw every nearby wall, for
+    /// comparison.
+    InfOneRow,
     /// The QP on the primitive baseline.
     Primitive,
     /// No guidance: the command, speed-limited.
@@ -25,11 +29,13 @@ pub enum GuidanceKind {
 }
 
 impl GuidanceKind {
-    pub const ALL: [GuidanceKind; 3] = [GuidanceKind::Inf, GuidanceKind::Primitive, GuidanceKind::None];
+    pub const ALL: [GuidanceKind; 4] =
+        [GuidanceKind::Inf, GuidanceKind::InfOneRow, GuidanceKind::Primitive, GuidanceKind::None];
 
     pub fn name(self) -> &'static str {
         match self {
             GuidanceKind::Inf => "inf",
+            GuidanceKind::InfOneRow => "inf-one-row",
             GuidanceKind::Primitive => "primitive",
             GuidanceKind::None => "none",
         }
@@ -90,8 +96,14 @@ pub fn run_study(
                     let (steps, metrics) = simulate(&operator, tool, none, fields.truth, d_safe, rate_hz);
                     (steps, metrics, 1.0)
                 }
-                GuidanceKind::Inf | GuidanceKind::Primitive => {
-                    let field = if kind == GuidanceKind::Inf { fields.learned } else { fields.primitive };
+                GuidanceKind::Inf | GuidanceKind::InfOneRow | GuidanceKind::Primitive => {
+                    let field = if kind == GuidanceKind::Primitive { fields.primitive } else { fields.learned };
+                    let settings = match kind {
+                        GuidanceKind::InfOneRow => GuidanceSettings { probe_band_m: 0.0, ..settings },
+                        // The primitives claim no more air than the scan has: no field error.
+                        GuidanceKind::Primitive => GuidanceSettings { field_error_m: 0.0, ..settings },
+                        _ => settings,
+                    };
                     let mut qp = GuidanceQp::rigid(tool.clone(), settings).map_err(StudyError::Guidance)?;
                     let guided = Guidance::Qp { qp: &mut qp, field };
                     let (steps, metrics) = simulate(&operator, tool, guided, fields.truth, d_safe, rate_hz);
