@@ -1,9 +1,11 @@
 //! A recorded session judged after the fact: where the tool really was against the
-//! scan's exact distance (not the learned field it was guided by), whether the arm ever
+//! scan's exact distance along the whole tool (not the learned field it was guided by,
+//! not only at the QP's samples), whether the arm ever
 //! moved on a stale command or after a hold without a new engagement (S2), and how
 //! closely it tracked. Pure: cycles in, figures out; the WAN tests and `telefield demo`
 //! both report it.
 
+use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::Tool;
 use neural_field::DistanceField;
 use proto::messages::Mode;
@@ -65,6 +67,7 @@ pub fn audit(
     };
     let bounds = truth.bounds();
     let mut points = vec![[0.0; 3]; tool.samples.len()];
+    let mut surface = SurfaceClearance::new(tool, DEFAULT_SPACING_M);
     // The engagement count at the latest hold: motion needs a newer one. The session
     // starts held.
     let mut held_at = Some(0);
@@ -80,12 +83,12 @@ pub fn audit(
         if points.iter().any(|p| bounds.clamp(*p).1 > 0.0) {
             audit.outside_scan_cycles += 1;
         }
-        // Inside the scan, the exact distance; beyond it, the nearest point of the scan's
-        // boundary (what is known), never the conservative "tissue" of the unknown.
-        let nearest = points
-            .iter()
-            .map(|p| truth.eval_inside(bounds.clamp(*p).0).0 - tool.radius_m)
-            .fold(f64::INFINITY, f64::min);
+        // Along the whole tool: inside the scan, the exact distance; beyond it, the
+        // nearest point of the scan's boundary (what is known), never the conservative
+        // "tissue" of the unknown.
+        let nearest = surface.measure_by(pose.translation.into(), quaternion(&pose.rotation), |p| {
+            truth.eval_inside(bounds.clamp(p).0).0
+        });
         audit.min_clearance_m = audit.min_clearance_m.min(nearest);
         if nearest < 0.0 {
             audit.penetrating_cycles += 1;
@@ -199,10 +202,13 @@ mod tests {
         let lowest = tip.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min);
         let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: lowest - 0.1 };
         let a = audit(&[record(1, Mode::Engaged, false, 0, 1)], &field, &tool, &identity(), 250_000_000);
-        assert!((a.min_clearance_m - 0.098).abs() < 1e-9, "{}", a.min_clearance_m);
+        // Along the whole tool, a lower bound within h^2 / 8d of the least (0.25 mm axis
+        // steps, 0.1 m away: 0.08 um).
+        assert!(a.min_clearance_m <= 0.098 && a.min_clearance_m > 0.098 - 1e-7, "{}", a.min_clearance_m);
         let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: lowest + 0.01 };
         let a = audit(&[record(1, Mode::Engaged, false, 0, 1)], &field, &tool, &identity(), 250_000_000);
         assert_eq!(a.penetrating_cycles, 1);
-        assert!((a.max_depth_m - 0.012).abs() < 1e-9, "{}", a.max_depth_m);
+        // Inside tissue the bound between axis points is d - h/2: at most 0.125 mm deeper.
+        assert!(a.max_depth_m >= 0.012 && a.max_depth_m <= 0.012 + 1.25e-4, "{}", a.max_depth_m);
     }
 }

@@ -3,6 +3,9 @@
 //! plane (solver cost alone) and against the grid and fast fields of the phantom (field
 //! query included); each with the dense method (default) and with clarabel alone, in the
 //! same run (`QP_DENSE_ONLY=1` skips clarabel). `dense` is the share of steps the dense method answered without fallback.
+//! For N = 32 the fields' rows are also timed with one row per sample and no ridge
+//! probes (`probe_band_m = 0`, the rows before guidance saw every nearby wall), in the
+//! same run.
 //!
 //! `cargo bench -p guidance --bench qp`
 
@@ -102,5 +105,11 @@ fn main() {
         let mut qp = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), settings).unwrap();
         row(&format!("stick N={n} / grid"), &mut qp, &grid, mouth);
         row(&format!("stick N={n} / fast"), &mut qp, &fast, mouth);
+        if n == 32 {
+            let one_row = GuidanceSettings { probe_band_m: 0.0, ..settings };
+            let mut qp = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), one_row).unwrap();
+            row(&format!("stick N={n} one row / grid"), &mut qp, &grid, mouth);
+            row(&format!("stick N={n} one row / fast"), &mut qp, &fast, mouth);
+        }
     }
 }

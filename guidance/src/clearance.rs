@@ -58,12 +58,30 @@ impl SurfaceClearance {
     /// The least clearance of the tool's surface (distance minus radius), metres, for the
     /// pivot at `p` with orientation `q`; minus infinity when `reference` refuses the query.
     pub fn measure(&mut self, reference: &dyn DistanceField, p: V3, q: Quat) -> f64 {
-        for (out, a) in self.points.iter_mut().zip(&self.axis) {
-            *out = vec3::add(p, vec3::rotate(q, *a));
-        }
+        self.place(p, q);
         if reference.query(&self.points, &mut self.distances, &mut self.gradients).is_err() {
             return f64::NEG_INFINITY;
         }
+        self.least()
+    }
+
+    /// [`Self::measure`] with any distance function of a patient-frame point (for a
+    /// caller with its own convention outside the reference's bounds).
+    pub fn measure_by(&mut self, p: V3, q: Quat, distance: impl Fn(V3) -> f64) -> f64 {
+        self.place(p, q);
+        for (d, x) in self.distances.iter_mut().zip(&self.points) {
+            *d = distance(*x);
+        }
+        self.least()
+    }
+
+    fn place(&mut self, p: V3, q: Quat) {
+        for (out, a) in self.points.iter_mut().zip(&self.axis) {
+            *out = vec3::add(p, vec3::rotate(q, *a));
+        }
+    }
+
+    fn least(&self) -> f64 {
         let d = &self.distances;
         let mut least = d[0];
         for (i, &h) in self.gaps.iter().enumerate() {

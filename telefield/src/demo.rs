@@ -181,6 +181,13 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let published = published.unwrap_or_default();
     let version = published["version"]["field"]["version"].as_u64().context("the build printed no version")?;
     let field_name = format!("{PATIENT}/airway/v{version}");
+    // S8's epsilon: the certified error in the manifest the follower engages, read back
+    // from the store before anything else opens it.
+    let field_ref = proto::messages::FieldRef { patient_id: PATIENT.into(), field_id: "airway".into(), version };
+    let (_, manifest) = field_store::store::Store::open(&store)?.manifest(&field_ref)?;
+    let epsilon_m = follower_site::field::certified_error_m(&manifest)
+        .context("the built field's manifest has no certified error")?;
+    eprintln!("      certified distance error (epsilon) {:.3} mm", epsilon_m * 1e3);
 
     step(3, "three sites on their routers, the WAN between them emulated");
     let follower_port = free_port()?;
@@ -315,8 +322,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     follower_site::study::write_paths_png(&png, &scan, &volume, &[(&audit.tip_path, [40, 210, 80])], route.pharynx[0])?;
     let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
     report.scan = scan_name;
-    report.field = field_name;
+    report.field = field_name.clone();
     report.d_safe_m = d_safe_m;
+    report.epsilon_m = epsilon_m;
+    report.epsilon_source = format!("manifest accuracy.certified_error_m of {field_name}");
     report.wan = WanSettings { delay_ms: args.delay_ms, jitter_ms, loss: args.loss };
     if let Some(l) = report_wan.links.first() {
         report.wan_forward = l.forward.clone();

@@ -29,8 +29,8 @@ fn main() -> std::process::ExitCode {
     };
     match result {
         Ok(report) if report.safe() => std::process::ExitCode::SUCCESS,
-        Ok(_) => {
-            eprintln!("error: the session was not safe (see the report above)");
+        Ok(report) => {
+            eprintln!("error: the session does not count as safe: {}", report.failures().join("; "));
             std::process::ExitCode::FAILURE
         }
         Err(e) => {

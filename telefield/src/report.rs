@@ -11,6 +11,9 @@ pub struct DemoReport {
     pub scan: String,
     pub field: String,
     pub d_safe_m: f64,
+    /// S8's epsilon: the field's certified distance error, metres, and where it came from.
+    pub epsilon_m: f64,
+    pub epsilon_source: String,
     pub wan: WanSettings,
     /// From the follower's recording.
     pub penetrating_cycles: usize,
@@ -56,6 +59,8 @@ impl DemoReport {
             scan: String::new(),
             field: String::new(),
             d_safe_m: 0.0,
+            epsilon_m: 0.0,
+            epsilon_source: String::new(),
             wan: WanSettings { delay_ms: 0.0, jitter_ms: 0.0, loss: 0.0 },
             penetrating_cycles: audit.penetrating_cycles,
             max_depth_m: audit.max_depth_m,
@@ -84,9 +89,38 @@ impl DemoReport {
         }
     }
 
-    /// No penetration and no motion the follower should not have made.
+    /// Why the session does not count, if it does not: it must have engaged and moved
+    /// (a session that did nothing proves nothing), never entered tissue, never moved
+    /// when it should not have, and kept the whole tool at least `d_safe - epsilon`
+    /// from tissue (S8).
+    pub fn failures(&self) -> Vec<String> {
+        let mm = |m: f64| format!("{:.2} mm", m * 1e3);
+        let mut out = Vec::new();
+        if self.engagements == 0 {
+            out.push("the follower never engaged".to_owned());
+        } else if self.moving_cycles == 0 {
+            out.push("the arm never moved".to_owned());
+        }
+        if self.penetrating_cycles > 0 {
+            out.push(format!("{} cycles in tissue", self.penetrating_cycles));
+        }
+        if !self.unsafe_motion.is_empty() {
+            out.push(format!("{} unsafe motions", self.unsafe_motion.len()));
+        }
+        if !(self.min_clearance_m >= self.d_safe_m - self.epsilon_m) {
+            out.push(format!(
+                "clearance {} below d_safe {} - epsilon {}",
+                mm(self.min_clearance_m),
+                mm(self.d_safe_m),
+                mm(self.epsilon_m)
+            ));
+        }
+        out
+    }
+
+    /// The session engaged, moved and was safe ([`Self::failures`] is empty).
     pub fn safe(&self) -> bool {
-        self.penetrating_cycles == 0 && self.unsafe_motion.is_empty()
+        self.failures().is_empty()
     }
 
     /// The report as the table the demo prints.
@@ -109,7 +143,16 @@ impl DemoReport {
                 ),
             ),
             ("penetrations", format!("{} cycles (deepest {})", self.penetrating_cycles, mm(self.max_depth_m))),
-            ("min clearance", format!("{} (d_safe {})", mm(self.min_clearance_m), mm(self.d_safe_m))),
+            (
+                "min clearance",
+                format!(
+                    "{} along the whole tool (d_safe {}, epsilon {}: {})",
+                    mm(self.min_clearance_m),
+                    mm(self.d_safe_m),
+                    mm(self.epsilon_m),
+                    self.epsilon_source
+                ),
+            ),
             (
                 "corrections",
                 format!(
@@ -149,7 +192,10 @@ impl DemoReport {
         for (name, value) in rows {
             out.push_str(&format!("  {name:<17} {value}\n"));
         }
-        out.push_str(&format!("  {:<17} {}\n", "verdict", if self.safe() { "SAFE" } else { "NOT SAFE" }));
+        let failures = self.failures();
+        let verdict =
+            if failures.is_empty() { "SAFE".to_owned() } else { format!("NOT SAFE: {}", failures.join("; ")) };
+        out.push_str(&format!("  {:<17} {}\n", "verdict", verdict));
         out
     }
 }
@@ -159,15 +205,32 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_penetration_or_unsafe_motion_makes_the_verdict_unsafe() {
-        let audit = SessionAudit { min_clearance_m: 0.004, cycles: 10, moving_cycles: 8, ..Default::default() };
+    fn a_penetration_unsafe_motion_lost_clearance_or_a_session_that_did_nothing_is_not_safe() {
+        let audit =
+            SessionAudit { min_clearance_m: 0.004, cycles: 10, moving_cycles: 8, engagements: 1, ..Default::default() };
         let leader = serde_json::json!({"rtt_ms": 101.5, "loss": 0.01, "link_lost_events": 0, "commands_published": 9});
         let follower = serde_json::json!({"cycle_overruns": 1, "recording": "r.mcap"});
-        let report = DemoReport::from_parts(&audit, &leader, &follower);
-        assert!(report.safe());
+        let judged = |audit: &SessionAudit| {
+            let mut report = DemoReport::from_parts(audit, &leader, &follower);
+            (report.d_safe_m, report.epsilon_m) = (0.005, 0.001);
+            report.epsilon_source = "manifest".into();
+            report
+        };
+        let report = judged(&audit);
+        assert!(report.safe(), "{:?}", report.failures());
         let table = report.table();
         assert!(table.contains("round trip 101.5 ms") && table.contains("SAFE"), "{table}");
-        let unsafe_audit = SessionAudit { penetrating_cycles: 1, ..audit };
-        assert!(!DemoReport::from_parts(&unsafe_audit, &leader, &follower).safe());
+        assert!(table.contains("epsilon 1.00 mm: manifest"), "{table}");
+        for (bad, why) in [
+            (SessionAudit { penetrating_cycles: 1, ..audit.clone() }, "cycles in tissue"),
+            (SessionAudit { min_clearance_m: 0.0039, ..audit.clone() }, "below d_safe"),
+            (SessionAudit { engagements: 0, ..audit.clone() }, "never engaged"),
+            (SessionAudit { moving_cycles: 0, ..audit.clone() }, "never moved"),
+            (SessionAudit { min_clearance_m: f64::NAN, ..audit.clone() }, "below d_safe"),
+        ] {
+            let failures = judged(&bad).failures();
+            assert!(failures.iter().any(|f| f.contains(why)), "{why}: {failures:?}");
+            assert!(judged(&bad).table().contains("NOT SAFE"));
+        }
     }
 }
