@@ -1,22 +1,26 @@
 //! The follower's control path end to end without a network: the scripted operator's
 //! poses become flange targets in `base` through a registration, the guided cycle
 //! corrects them against the phantom's distance field, and a simulated UR5e follows the
-//! joint speeds. Measured against the scan's exact distance (S8), no sample of the tool
-//! comes closer than `d_safe - epsilon`, epsilon one voxel (2 mm): the guidance field
-//! here is the trilinear grid, exact at voxel centres but with a gradient that jumps at
-//! cell faces, so the linearised constraint overshoots where the tool slides along an
-//! edge of the airway (the kinematic simulation of the guidance crate loses the same
-//! 1.36 mm, so the arm path adds nothing). No joint speed exceeds the UR5e's limit (S7),
-//! and the tool still goes where the operator takes it.
+//! joint speeds. Measured along the whole tool against the scan's exact distance (S8),
+//! the tool's surface never comes closer than `d_safe - epsilon`: the guidance field is
+//! the very grid the clearance is judged by, so its certified error, epsilon, is 0 (its
+//! gradient jumps at every cell face, a ridge the probed rows see), and the only
+//! allowance is the arm's discrete steps (`DISCRETISATION_M`). No joint speed exceeds
+//! the UR5e's limit (S7), and the tool still goes where the operator takes it.
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::cycle::{quaternion, GuidedCycle, Registration};
 use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm, JOINT_SPEED_LIMIT_RAD_S};
+use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::{DistanceField, GridField, SdfVolume};
 use scripted_operator::{ScriptSettings, ScriptedOperator};
+
+/// One period's motion along an arc rather than the line the rows linearise, and the
+/// IK's 1e-6 delivery tolerance over a period: far below a micrometre.
+const DISCRETISATION_M: f64 = 1e-6;
 
 fn rotation_of(q: [f64; 4]) -> Matrix3<f64> {
     UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2])).to_rotation_matrix().into_inner()
@@ -48,8 +52,7 @@ fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
     let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &target_at(0.0), 500).expect("start pose reachable");
     let mut arm = SimulatedArm { q: q0 };
 
-    let n = tool.samples.len();
-    let (mut points, mut d, mut g) = (vec![[0.0; 3]; n], vec![0.0; n], vec![[0.0; 3]; n]);
+    let mut surface = SurfaceClearance::new(&tool, DEFAULT_SPACING_M);
     let mut min_clearance = f64::INFINITY;
     let mut deepest_y = f64::INFINITY;
     let mut held = 0;
@@ -64,15 +67,72 @@ fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
         assert!(result.qdot.iter().all(|v| v.abs() <= JOINT_SPEED_LIMIT_RAD_S), "step {s}: {:?}", result.qdot);
         assert!(!arm.apply(&result.qdot, period), "step {s}: the controller had to clamp");
         let now = registration.to_patient(&forward(&arm.q));
-        tool.place(now.translation.into(), quaternion(&now.rotation), &mut points);
-        field.query(&points, &mut d, &mut g).unwrap();
-        min_clearance = min_clearance.min(d.iter().cloned().fold(f64::INFINITY, f64::min) - tool.radius_m);
+        min_clearance = min_clearance.min(surface.measure(&field, now.translation.into(), quaternion(&now.rotation)));
         deepest_y = deepest_y.min(now.translation.y);
     }
     println!("min clearance {min_clearance} m, deepest pivot y {deepest_y}, held {held} of {steps}: {reasons:?}");
-    let epsilon = volume.voxel_size();
-    assert!(min_clearance >= d_safe - epsilon, "clearance {min_clearance} m below d_safe - {epsilon} m");
+    assert!(min_clearance >= d_safe - DISCRETISATION_M, "clearance {min_clearance} m below d_safe {d_safe} m");
     // The pivot went at least 3 cm past the mouth point on its way to the pharynx.
     assert!(deepest_y < route.mouth[1] - 0.03, "deepest pivot y {deepest_y}, mouth {:?}", route.mouth);
     assert!(held < steps / 2, "held {held} of {steps} steps");
+}
+
+/// S6 through the arm: the tool starts pinched in a slit narrower than its margin, so
+/// the normal problem is infeasible; the cycle answers with the recovery problem
+/// instead of holding, and when the operator retracts the flange moves out within
+/// 0.1 s, its whole-tool clearance never decreasing while it recovers, and the follower
+/// leaves recovery by itself once out.
+#[test]
+fn s6_a_pinched_tool_is_not_locked_up_the_operator_retracts_it_through_the_arm() {
+    use follower_site::cycle::Motion;
+    use guidance::testing::Slit;
+    let field = Slit { half_width: 0.006 };
+    let tool = Tool::stick(0.04, 0.002, 16).unwrap();
+    let settings = GuidanceSettings { d_safe_m: 0.005, time_limit_s: 1.0, ..Default::default() };
+    let registration = Registration { rotation: Matrix3::identity(), translation: Vector3::new(0.5, 0.1, 0.3) };
+    let period = 0.002;
+    let mut cycle =
+        GuidedCycle { qp: GuidanceQp::rigid(tool.clone(), settings).unwrap(), registration, period_s: period };
+    // The stick along patient +x inside the slit, 1 mm above its middle.
+    let along_x = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::FRAC_PI_2);
+    let start =
+        Pose { rotation: along_x.to_rotation_matrix().into_inner(), translation: Vector3::new(-0.06, 0.0, 0.001) };
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &registration.to_base(&start), 500).expect("reachable");
+    let mut arm = SimulatedArm { q: q0 };
+    let mut surface = SurfaceClearance::new(&tool, DEFAULT_SPACING_M);
+    let clearance = |q: &[f64; 6], surface: &mut SurfaceClearance| {
+        let now = registration.to_patient(&forward(q));
+        surface.measure(&field, now.translation.into(), quaternion(&now.rotation))
+    };
+    let mut last = clearance(&arm.q, &mut surface);
+    let (mut moved_at, mut normal_at) = (None, None);
+    for s in 1..=1500 {
+        let t = s as f64 * period;
+        // Retract along +x at 5 cm/s after 0.1 s of holding the pose.
+        let x = -0.06 + 0.05 * (t - 0.1).max(0.0);
+        let target = Pose { translation: Vector3::new(x, 0.0, 0.001), ..start };
+        let result = cycle.track(&field, &arm.q, &registration.to_base(&target));
+        let motion = result.verdict.unwrap_or_else(|reason| panic!("step {s}: held for {reason:?}"));
+        arm.apply(&result.qdot, period);
+        let now = clearance(&arm.q, &mut surface);
+        match motion {
+            Motion::Recovering { .. } => {
+                assert!(now >= last - DISCRETISATION_M, "step {s}: clearance {now} after {last}");
+            }
+            Motion::Normal { .. } => {
+                normal_at.get_or_insert(t);
+            }
+        }
+        if s == 1 {
+            assert!(matches!(motion, Motion::Recovering { inside_margin: 16 }), "{motion:?}");
+        }
+        let pivot = registration.to_patient(&forward(&arm.q)).translation;
+        if moved_at.is_none() && pivot.x - start.translation.x > 1e-3 {
+            moved_at = Some(t);
+        }
+        last = now;
+    }
+    let moved_at = moved_at.expect("the tool moved out");
+    assert!(moved_at - 0.1 <= 0.1, "1 mm out {:.3} s after the retract began", moved_at - 0.1);
+    assert!(normal_at.is_some(), "it left recovery by itself");
 }

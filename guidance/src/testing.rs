@@ -1,5 +1,6 @@
-//! Test helpers: analytic fields with exact distances and gradients, so the QP is
-//! checked against geometry rather than against a learned model, and a counting
+//! Test helpers: analytic fields with exact distances and gradients (a plane, a cavity,
+//! walls meeting at ridges, a slit), so the QP is checked against geometry rather than
+//! against a learned model, and a counting
 //! allocator for the tests that prove the real-time path allocates nothing.
 
 use neural_field::{Bounds, DistanceField};
@@ -39,6 +40,57 @@ impl DistanceField for CavityField {
         let r = vec3::sub(p, self.centre);
         let len = vec3::norm(r).max(1e-12);
         (self.radius - len, vec3::scale(r, -1.0 / len))
+    }
+}
+
+/// Air is where every plane's signed distance is positive; tissue is the union of the
+/// other sides, so the exact distance is the smallest of the planes' and its gradient
+/// that plane's normal.
+pub struct Planes(pub Vec<(V3, f64)>);
+
+impl DistanceField for Planes {
+    fn bounds(&self) -> Bounds {
+        Bounds { min: [-1.0; 3], max: [1.0; 3] }
+    }
+    fn eval_inside(&self, p: V3) -> (f64, V3) {
+        self.0
+            .iter()
+            .map(|&(n, offset)| (vec3::dot(n, p) - offset, n))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .expect("at least one plane")
+    }
+}
+
+/// A slit between z = -w/2 and z = w/2 for x < 0, open for x >= 0: the exact distance to
+/// the two quarter-spaces of tissue.
+pub struct Slit {
+    pub half_width: f64,
+}
+
+impl DistanceField for Slit {
+    fn bounds(&self) -> Bounds {
+        Bounds { min: [-1.0; 3], max: [1.0; 3] }
+    }
+    fn eval_inside(&self, p: V3) -> (f64, V3) {
+        let quarter = |sign: f64| {
+            // Tissue where x < 0 and sign * z > half_width.
+            let dx = p[0].max(0.0);
+            let dz = (self.half_width - sign * p[2]).max(0.0);
+            if dx == 0.0 && dz == 0.0 {
+                let depth = (-p[0]).min(sign * p[2] - self.half_width);
+                let g = if -p[0] < sign * p[2] - self.half_width { [1.0, 0.0, 0.0] } else { [0.0, 0.0, -sign] };
+                (-depth, g)
+            } else {
+                let d = (dx * dx + dz * dz).sqrt();
+                (d, [dx / d, 0.0, -sign * dz / d])
+            }
+        };
+        let (a, b) = (quarter(1.0), quarter(-1.0));
+        if a.0 <= b.0 {
+            a
+        } else {
+            b
+        }
     }
 }
 

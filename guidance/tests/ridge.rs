@@ -6,9 +6,10 @@
 
 use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::qp::desired_velocity;
+use guidance::testing::{Planes, Slit};
 use guidance::vec3::{self, Quat, V3};
 use guidance::{GuidanceQp, GuidanceSettings, Outcome, SolveMode, Tool};
-use neural_field::{Bounds, DistanceField};
+use neural_field::DistanceField;
 
 const RATE_HZ: f64 = 500.0;
 
@@ -16,24 +17,6 @@ const RATE_HZ: f64 = 500.0;
 /// exactly, moves each point along an arc, not the line the rows linearise; at 0.5 rad/s
 /// and 12 cm that is below 0.1 um a step, and the barrier does not let it add up.
 const DISCRETISATION_M: f64 = 1e-6;
-
-/// Air is where every plane's signed distance is positive; tissue is the union of the
-/// other sides, so the exact distance is the smallest of the planes' and its gradient
-/// that plane's normal.
-struct Planes(Vec<(V3, f64)>);
-
-impl DistanceField for Planes {
-    fn bounds(&self) -> Bounds {
-        Bounds { min: [-1.0; 3], max: [1.0; 3] }
-    }
-    fn eval_inside(&self, p: V3) -> (f64, V3) {
-        self.0
-            .iter()
-            .map(|&(n, offset)| (vec3::dot(n, p) - offset, n))
-            .min_by(|a, b| a.0.total_cmp(&b.0))
-            .expect("at least one plane")
-    }
-}
 
 /// Two walls through the z axis with `opening_deg` of air between them, around +x.
 fn wedge(opening_deg: f64) -> Planes {
@@ -115,39 +98,6 @@ fn sliding_into_a_ridge_keeps_d_safe_along_the_whole_tool() {
         );
         assert!(guided >= d_safe - DISCRETISATION_M, "{opening} degrees: {:.4} mm", guided * 1e3);
         assert!(single_row < d_safe - 0.5e-3, "{opening} degrees: one row per sample kept {:.4} mm", single_row * 1e3);
-    }
-}
-
-/// A slit between z = -w/2 and z = w/2 for x < 0, open for x >= 0: the exact distance to
-/// the two quarter-spaces of tissue.
-struct Slit {
-    half_width: f64,
-}
-
-impl DistanceField for Slit {
-    fn bounds(&self) -> Bounds {
-        Bounds { min: [-1.0; 3], max: [1.0; 3] }
-    }
-    fn eval_inside(&self, p: V3) -> (f64, V3) {
-        let quarter = |sign: f64| {
-            // Tissue where x < 0 and sign * z > half_width.
-            let dx = p[0].max(0.0);
-            let dz = (self.half_width - sign * p[2]).max(0.0);
-            if dx == 0.0 && dz == 0.0 {
-                let depth = (-p[0]).min(sign * p[2] - self.half_width);
-                let g = if -p[0] < sign * p[2] - self.half_width { [1.0, 0.0, 0.0] } else { [0.0, 0.0, -sign] };
-                (-depth, g)
-            } else {
-                let d = (dx * dx + dz * dz).sqrt();
-                (d, [dx / d, 0.0, -sign * dz / d])
-            }
-        };
-        let (a, b) = (quarter(1.0), quarter(-1.0));
-        if a.0 <= b.0 {
-            a
-        } else {
-            b
-        }
     }
 }
 
