@@ -86,3 +86,57 @@ impl neural_field::DistanceField for NoField {
         (-1.0, [0.0, 0.0, 1.0])
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ct_volume::mask::MaskSettings;
+    use ct_volume::phantom::{head_phantom, PhantomSettings};
+    use neural_field::artifact::{read_manifest, write_manifest, ModelInfo};
+    use neural_field::{GridField, SdfVolume};
+    use proto::messages::FieldAccuracy;
+
+    fn field_ref() -> FieldRef {
+        FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 1 }
+    }
+
+    /// The phantom's grid saved with `certified` as its certified error, signed.
+    fn saved(dir: &Path, certified: Option<f64>) -> Vec<TrustedKey> {
+        let volume = SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap();
+        let accuracy = FieldAccuracy {
+            band_m: 0.02,
+            voxel_size_m: volume.voxel_size(),
+            distance_mean_m: 0.0,
+            distance_p99_m: 0.0,
+            distance_max_m: certified.unwrap_or(0.0),
+            gradient_mean: 0.0,
+            gradient_max: 0.0,
+            points_evaluated: 1,
+            certified_error_m: certified,
+        };
+        let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: Some(accuracy) };
+        neural_field::save_model(dir, &AnyField::Grid(GridField::new(volume)), &info).unwrap();
+        let key = proto::signing::generate_key();
+        let mut manifest = read_manifest(dir).unwrap();
+        proto::signing::sign_manifest(&mut manifest, "store-a", &key);
+        write_manifest(dir, &manifest).unwrap();
+        vec![proto::signing::trusted_key("store-a", &proto::signing::public_key_hex(&key)).unwrap()]
+    }
+
+    #[test]
+    fn s4_a_field_is_refused_without_a_certified_error_or_with_one_too_large_for_d_safe() {
+        let dir = tempfile::tempdir().unwrap();
+        // d_safe 5 mm, half of it: 2.5 mm accepted.
+        let trusted = saved(dir.path(), Some(0.0012));
+        let verified = load_verified(dir.path(), &field_ref(), &trusted, 0.0025).unwrap();
+        assert_eq!(certified_error_m(&verified.manifest), Some(0.0012));
+        let refused = load_verified(dir.path(), &field_ref(), &trusted, 0.001).err().expect("too coarse");
+        let text = refused.to_string();
+        assert!(matches!(refused, FieldRejection::TooCoarse { .. }), "{text}");
+        assert!(text.contains("1.200 mm") && text.contains("1.000 mm"), "names both numbers: {text}");
+        let trusted = saved(dir.path(), None);
+        let refused = load_verified(dir.path(), &field_ref(), &trusted, 0.0025).err().expect("no certified error");
+        assert!(matches!(refused, FieldRejection::NoCertifiedError(_)), "{refused}");
+        assert!(refused.to_string().contains("certified_error_m"), "{refused}");
+    }
+}

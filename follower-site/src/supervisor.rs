@@ -369,6 +369,19 @@ mod tests {
     }
 
     #[test]
+    fn s4_while_the_field_was_refused_every_engage_says_why() {
+        let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
+        s.note_field_refusal("its certified distance error 3.000 mm exceeds the 2.500 mm".into());
+        s.on_command(&command(1, true), 0);
+        match s.on_engage(&EngageAction::Engage { field: field() }, MS) {
+            EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, detail } => {
+                assert!(detail.contains("3.000 mm exceeds the 2.500 mm"), "{detail}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
     fn s4_engage_names_exactly_the_loaded_verified_field_and_fields_switch_only_in_hold() {
         let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
         s.load_verified_field(field()).unwrap();

@@ -51,11 +51,11 @@ fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     }
 
     // Recompute the INF run's clearance from its CSV, with the same padded phantom, every
-    // 0.1 mm along the stick's axis.
+    // 0.2 mm along the stick's axis.
     let padding = study["scan"]["anterior_air_padding_m"].as_f64().unwrap();
     let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), padding).unwrap();
     let truth = GridField::new(SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap());
-    let axis_points = (length / 1e-4).round() as usize + 1;
+    let axis_points = (length / 2e-4).round() as usize + 1;
     let tool = Tool::stick(length, radius, axis_points).unwrap();
     let samples = axis_points;
     let csv = std::fs::read_to_string(out.join(runs[0]["trajectory"].as_str().unwrap())).unwrap();

@@ -79,7 +79,12 @@ fn stale(mode: &Mode) -> bool {
 
 /// Stops the follower with SIGTERM, then audits its recording (the path its log gave).
 fn finish(mut follower: Process, learned: &LearnedPhantom) -> (SessionAudit, Vec<String>) {
-    assert!(follower.terminate(Duration::from_secs(10)).unwrap().success(), "the follower stops cleanly");
+    let status = follower.terminate(Duration::from_secs(10)).unwrap();
+    assert!(
+        status.success(),
+        "the follower stops cleanly: {status:?}; {:?}",
+        follower.log_lines().iter().rev().take(8).collect::<Vec<_>>()
+    );
     let log = follower.log_lines();
     (audit_recording(&log, learned), log)
 }

@@ -143,7 +143,14 @@ fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recordin
     assert!(cycles.windows(2).all(|w| w[1].cycle == w[0].cycle + 1), "no cycle is missing");
     assert!(cycles.iter().any(|c| c.mode == Mode::Hold { reason: HoldReason::StaleCommands }));
 
-    let settings = guidance::GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
+    // The follower's own settings: its between-samples margin is sized for the largest
+    // field error S4 accepts.
+    let settings = guidance::GuidanceSettings {
+        d_safe_m: 0.003,
+        time_limit_s: 1.0,
+        field_error_m: follower_site::config::DEFAULT_MAX_FIELD_ERROR_SHARE * 0.003,
+        ..Default::default()
+    };
     let mut qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap(), settings).unwrap();
     qp.set_method(guidance::Method::DenseOnly);
     let mut cycle = GuidedCycle { qp, registration: registration(), period_s: 0.002 };
