@@ -61,7 +61,7 @@ pub fn load_verified(
     }
     let certified_m =
         certified_error_m(&manifest).ok_or_else(|| FieldRejection::NoCertifiedError(manifest.field.clone()))?;
-    if !(certified_m <= max_error_m) {
+    if certified_m > max_error_m {
         return Err(FieldRejection::TooCoarse { field: manifest.field.clone(), certified_m, allowed_m: max_error_m });
     }
     let key_id = key.key_id.clone();

@@ -15,7 +15,7 @@ use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm, JOINT_S
 use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-use neural_field::{DistanceField, GridField, SdfVolume};
+use neural_field::{GridField, SdfVolume};
 use scripted_operator::{ScriptSettings, ScriptedOperator};
 
 /// One period's motion along an arc rather than the line the rows linearise, and the

@@ -107,7 +107,8 @@ impl DemoReport {
         if !self.unsafe_motion.is_empty() {
             out.push(format!("{} unsafe motions", self.unsafe_motion.len()));
         }
-        if !(self.min_clearance_m >= self.d_safe_m - self.epsilon_m) {
+        // NaN is no clearance at all.
+        if self.min_clearance_m.is_nan() || self.min_clearance_m < self.d_safe_m - self.epsilon_m {
             out.push(format!(
                 "clearance {} below d_safe {} - epsilon {}",
                 mm(self.min_clearance_m),
