@@ -136,3 +136,34 @@ fn s6_a_pinched_tool_is_not_locked_up_the_operator_retracts_it_through_the_arm()
     assert!(moved_at - 0.1 <= 0.1, "1 mm out {:.3} s after the retract began", moved_at - 0.1);
     assert!(normal_at.is_some(), "it left recovery by itself");
 }
+
+/// S6 at a singularity: with the wrist straight (wrist 2 at 0) the damped IK cannot
+/// deliver every twist exactly. Far from tissue, the twist it can deliver meets every
+/// row and limit, so the arm moves toward the target instead of holding every cycle.
+#[test]
+fn s6_at_a_wrist_singularity_the_arm_still_moves_where_it_safely_can() {
+    use follower_site::kinematics::velocity_ik;
+    use guidance::testing::PlaneField;
+    let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: -0.9 };
+    let tool = Tool::stick(0.04, 0.002, 8).unwrap();
+    let settings = GuidanceSettings { d_safe_m: 0.005, time_limit_s: 1.0, ..Default::default() };
+    let registration = Registration { rotation: Matrix3::identity(), translation: Vector3::zeros() };
+    let period = 0.002;
+    let mut cycle = GuidedCycle { qp: GuidanceQp::rigid(tool, settings).unwrap(), registration, period_s: period };
+    let mut arm = SimulatedArm { q: [0.3, -1.2, 1.5, -1.9, 0.0, 0.4] };
+    let start = forward(&arm.q);
+    // 2 cm along base y, orientation kept: the straight wrist cannot follow it exactly.
+    let target = Pose { translation: start.translation + Vector3::new(0.0, 0.02, 0.0), ..start };
+    let v = Vector3::new(0.0, 0.05, 0.0);
+    let ik = velocity_ik(&arm.q, &Vector3::zeros(), &v, &Vector3::zeros()).unwrap();
+    assert!(ik.residual > 1e-6 || ik.speed_scale < 1.0, "the start is near a singularity: {ik:?}");
+    let mut moving = 0;
+    for s in 1..=250 {
+        let result = cycle.track(&field, &arm.q, &target);
+        assert!(result.verdict.is_ok(), "step {s}: {:?}", result.verdict);
+        moving += result.qdot.iter().any(|v| *v != 0.0) as usize;
+        arm.apply(&result.qdot, period);
+    }
+    let moved = (forward(&arm.q).translation - start.translation).y;
+    assert!(moving > 200 && moved > 0.002, "moved {moved} m in {moving} moving cycles");
+}

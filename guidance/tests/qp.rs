@@ -345,3 +345,23 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn a_tool_that_left_the_fields_bounds_is_not_locked_up_it_can_come_back_the_way_it_went() {
+    // The field is defined on [-1, 1]^3; outside it answers tissue with a gradient back
+    // inside. The stick along +x pokes 5 mm out of the bounds.
+    let tool = Tool::stick(0.05, 0.002, 8).unwrap();
+    let mut qp = GuidanceQp::rigid(tool, relaxed()).unwrap();
+    let open = PlaneField { normal: [0.0, 0.0, 1.0], offset: -0.5 };
+    let along_x = vec3::from_rotation_vector([0.0, std::f64::consts::FRAC_PI_2, 0.0]);
+    let p = [0.955, 0.0, 0.0];
+    // Held, or pushed further out: recovery, never a velocity further out.
+    let out = solved(qp.solve(&open, p, along_x, [0.01, 0.0, 0.0], [0.0; 3]));
+    assert_eq!(out.mode, SolveMode::Recovery);
+    let tip_velocity = vec3::add(out.v, vec3::cross(out.w, [0.05, 0.0, 0.0]));
+    assert!(tip_velocity[0] <= 1e-6, "the tip does not go further out: {tip_velocity:?}");
+    // Asked back the way it came, it moves back at the commanded speed.
+    let back = solved(qp.solve(&open, p, along_x, [-0.02, 0.0, 0.0], [0.0; 3]));
+    assert_eq!(back.mode, SolveMode::Recovery);
+    assert!(back.v[0] < -0.015, "{:?}", back.v);
+}
