@@ -19,7 +19,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use neural_field::DistanceField;
 use proto::messages::HoldReason;
 
-use crate::kinematics::{forward, jacobian, velocity_ik, Joints, Pose, JOINT_LIMITS_RAD};
+use crate::kinematics::{forward, velocity_ik, Joints, Pose, JOINT_LIMITS_RAD};
 
 /// How much of the QP's twist the IK may fail to deliver, m/s (and rad/s).
 pub const TWIST_TOLERANCE: f64 = 1e-6;
@@ -166,7 +166,7 @@ impl GuidedCycle {
         if ik.speed_scale < 1.0 || ik.residual > TWIST_TOLERANCE {
             // The twist the joints would deliver, back in the patient frame: sent only
             // if it is as safe as the QP's own answer.
-            let delivered = jacobian(q, &Vector3::zeros()) * nalgebra::Vector6::from(ik.qdot);
+            let delivered = ik.delivered;
             let inverse = self.registration.rotation.transpose();
             let v = inverse * Vector3::new(delivered[0], delivered[1], delivered[2]);
             let w = inverse * Vector3::new(delivered[3], delivered[4], delivered[5]);

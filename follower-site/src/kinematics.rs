@@ -118,6 +118,8 @@ pub struct JointVelocity {
     pub speed_scale: f64,
     /// |J qdot - xdot|, the part of the twist not delivered (m/s and rad/s mixed).
     pub residual: f64,
+    /// `J qdot`: the twist the joint speeds deliver, linear then angular (base frame).
+    pub delivered: [f64; 6],
 }
 
 /// Why no joint velocity is given.
@@ -160,14 +162,22 @@ pub fn velocity_ik(
     let xdot = Vector6::new(v.x, v.y, v.z, w.x, w.y, w.z);
     let damped = jjt + Matrix6::identity() * (damping * damping);
     let Some(solution) = damped.cholesky().map(|c| c.solve(&xdot)) else {
-        return Ok(JointVelocity { qdot: [0.0; 6], sigma_min, damping, speed_scale: 0.0, residual: xdot.norm() });
+        return Ok(JointVelocity {
+            qdot: [0.0; 6],
+            sigma_min,
+            damping,
+            speed_scale: 0.0,
+            residual: xdot.norm(),
+            delivered: [0.0; 6],
+        });
     };
     let mut qdot = j.transpose() * solution;
     let fastest = qdot.amax();
     let speed_scale = if fastest > JOINT_SPEED_LIMIT_RAD_S { JOINT_SPEED_LIMIT_RAD_S / fastest } else { 1.0 };
     qdot *= speed_scale;
-    let residual = (j * qdot - xdot).norm();
-    Ok(JointVelocity { qdot: qdot.into(), sigma_min, damping, speed_scale, residual })
+    let delivered = j * qdot;
+    let residual = (delivered - xdot).norm();
+    Ok(JointVelocity { qdot: qdot.into(), sigma_min, damping, speed_scale, residual, delivered: delivered.into() })
 }
 
 /// Joints that put the flange at `target`, found from `seed` by damped least-squares

@@ -411,10 +411,7 @@ impl GuidanceQp {
     /// it can deliver only approximately (the arm near a singularity) before sending it.
     pub fn admits(&self, p: V3, v: V3, w: V3) -> bool {
         let s = &self.settings;
-        let rows_hold = self.constraint_rows().all(|(row, rhs, _)| {
-            let lhs = row[0] * v[0] + row[1] * v[1] + row[2] * v[2] + row[3] * w[0] + row[4] * w[1] + row[5] * w[2];
-            lhs <= rhs + CONSTRAINT_TOLERANCE
-        });
+        let rows_hold = self.constraint_rows().all(|(row, rhs, _)| row_value(row, v, w) <= rhs + CONSTRAINT_TOLERANCE);
         let speed_ok = |x: V3, limit: f64| vec3::norm(x) <= limit * (1.0 + 1e-6);
         let w = if self.form == Form::Rigid { w } else { [0.0; 3] };
         rows_hold
@@ -485,9 +482,7 @@ impl GuidanceQp {
         }
         let mut active = 0;
         for i in 0..self.row_count {
-            let row = &self.rows[i];
-            let lhs = row[0] * v[0] + row[1] * v[1] + row[2] * v[2] + row[3] * w[0] + row[4] * w[1] + row[5] * w[2];
-            if lhs >= self.row_b[i] - CONSTRAINT_TOLERANCE {
+            if row_value(&self.rows[i], v, w) >= self.row_b[i] - CONSTRAINT_TOLERANCE {
                 active += 1;
                 self.binding[self.row_sample[i]] = true;
             }
@@ -511,7 +506,6 @@ impl GuidanceQp {
     fn sample_rows(&mut self, p: V3) -> (f64, u32, usize) {
         let s = self.settings;
         let margin = self.margin_m;
-        let rigid = self.form == Form::Rigid;
         let mut min_clearance_m = f64::INFINITY;
         let mut inside = 0;
         let mut probes = 0;
@@ -524,7 +518,7 @@ impl GuidanceQp {
             let normal = if length > SHORTEST_GRADIENT { vec3::scale(g, 1.0 / length) } else { [0.0; 3] };
             if length > SHORTEST_GRADIENT {
                 let lever = vec3::sub(self.points[k], p);
-                self.push_row(normal, lever, s.eta_per_s * (d - margin), k, rigid);
+                self.push_row(normal, lever, s.eta_per_s * (d - margin), k);
             }
             if s.probe_band_m > 0.0 && d - margin < s.probe_band_m {
                 let (t1, t2) =
@@ -548,7 +542,6 @@ impl GuidanceQp {
     fn probe_rows(&mut self, p: V3, probes: usize) -> u32 {
         let s = self.settings;
         let margin = self.margin_m;
-        let rigid = self.form == Form::Rigid;
         let mut added = 0;
         for j in 0..probes {
             let k = self.probe_owner[j];
@@ -569,16 +562,16 @@ impl GuidanceQp {
                 continue;
             }
             let lever = vec3::sub(self.points[k], p);
-            self.push_row(normal, lever, s.eta_per_s * (distance - margin), k, rigid);
+            self.push_row(normal, lever, s.eta_per_s * (distance - margin), k);
             added += 1;
         }
         added
     }
 
-    fn push_row(&mut self, normal: V3, lever: V3, rhs: f64, sample: usize, rigid: bool) {
+    fn push_row(&mut self, normal: V3, lever: V3, rhs: f64, sample: usize) {
         let i = self.row_count;
         let rn = vec3::cross(lever, normal);
-        self.rows[i] = if rigid {
+        self.rows[i] = if self.form == Form::Rigid {
             [-normal[0], -normal[1], -normal[2], -rn[0], -rn[1], -rn[2]]
         } else {
             [-normal[0], -normal[1], -normal[2], 0.0, 0.0, 0.0]
@@ -678,6 +671,12 @@ impl GuidanceQp {
         x[..vars].copy_from_slice(&solution.x[..vars]);
         Ok((x, solution.iterations))
     }
+}
+
+/// `row . [v; w]`: the approach rate a row bounds.
+#[inline]
+fn row_value(row: &[f64; 6], v: V3, w: V3) -> f64 {
+    row[0] * v[0] + row[1] * v[1] + row[2] * v[2] + row[3] * w[0] + row[4] * w[1] + row[5] * w[2]
 }
 
 /// The first kind of non-finite number among a batch's answers.
