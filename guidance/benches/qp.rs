@@ -2,12 +2,15 @@
 //! for the point model and the stick with N = 8, 32, 64 samples, against an analytic
 //! plane (solver cost alone) and against the grid and fast fields of the phantom (field
 //! query included); each with the dense method (default) and with clarabel alone, in the
-//! same run (`QP_DENSE_ONLY=1` skips clarabel). `dense` is the share of steps the dense method answered without fallback.
-//! For N = 32 the fields' rows are also timed with one row per sample and no ridge
+//! same run (`QP_DENSE_ONLY=1` skips clarabel; `QP_ONLY=TEXT` runs only the rows whose
+//! name contains it). `dense` is the share of steps the dense method answered without
+//! fallback. Steps run in closed loop at the deploy rate (500 Hz), the tool moving with
+//! each answer, as in the follower. For N = 32 the fields' rows are also timed probing
+//! every site every cycle (nothing remembered) and with one row per sample and no ridge
 //! probes (`probe_band_m = 0`, the rows before guidance saw every nearby wall), in the
-//! same run.
+//! same run. Each row is the fastest of three identical runs (see [`REPEATS`]).
 //!
-//! `cargo bench -p guidance --bench qp`
+//! `cargo bench --workspace --bench qp` (`--workspace`: the workspace's one feature set)
 
 use std::time::{Duration, Instant};
 
@@ -24,33 +27,62 @@ fn phantom() -> SdfVolume {
     SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap()
 }
 
-/// Runs `steps` guidance steps with a command that jitters and pushes down; returns
-/// median and p99 in microseconds, the share of steps that were solved and the share the
-/// dense method answered (the rest were held on infeasibility).
-fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q: [f64; 4], steps: usize) -> (f64, f64, f64, f64) {
+/// Identical runs per row; the row reports the one with the lowest median.
+const REPEATS: usize = 3;
+
+/// The control period the deploy config runs at (500 Hz).
+const PERIOD_S: f64 = 0.002;
+
+/// Runs `steps` guidance steps in closed loop, as the follower does: each step's twist
+/// moves the tool for one period, and the operator's target sways around the start
+/// (2 to 6 mm, a few tenths of a hertz) and pushes 1 cm past it, into the walls. Returns
+/// median and p99 in microseconds, the share of steps that were solved and the share
+/// the dense method answered (the rest were held on infeasibility).
+fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q0: [f64; 4], steps: usize) -> (f64, f64, f64, f64) {
     let mut times = Vec::with_capacity(steps);
     let mut solved = 0;
     let mut dense = 0;
     let mut iterations = 0u64;
+    let mut query_s = 0.0;
+    let mut probe_rows = 0u64;
+    let mut probe_sites = 0u64;
+    let (mut p, mut q) = (p0, q0);
     for i in 0..steps {
-        let wobble = (i as f64 * 0.37).sin() * 0.002;
-        let p = [p0[0] + wobble, p0[1], p0[2]];
-        let v_des = [0.01 * (i as f64 * 0.11).cos(), 0.005, -0.04];
-        let w_des = [0.1 * (i as f64 * 0.07).sin(), 0.05, 0.0];
-        let t = Instant::now();
+        let t = i as f64 * PERIOD_S;
+        let push = vec3::rotate(q0, [0.0, 0.0, 0.01]);
+        let sway = [0.006 * (t * 1.3).sin(), 0.004 * (t * 0.7).cos(), 0.002 * (t * 2.1).sin()];
+        let target = vec3::add(vec3::add(p0, push), sway);
+        // Closing the error in 0.2 s, as an operator's hand would.
+        let v_des = vec3::scale(vec3::sub(target, p), 5.0);
+        let w_des = [0.2 * (t * 0.9).sin(), 0.1 * (t * 1.7).cos(), 0.0];
+        let started = Instant::now();
         let outcome = qp.solve(field, p, q, v_des, w_des);
-        times.push(t.elapsed().as_secs_f64() * 1e6);
+        times.push(started.elapsed().as_secs_f64() * 1e6);
+        query_s += qp.last_query_seconds();
         if let Outcome::Solved(s) = outcome {
             solved += 1;
             dense += (s.answered_by == Method::Dense) as u32;
             iterations += s.iterations as u64;
-        } else if std::env::var_os("QP_DEBUG").is_some() && i < 5 {
+            probe_rows += s.probe_rows as u64;
+            probe_sites += s.probe_sites as u64;
+            p = vec3::add(p, vec3::scale(s.v, PERIOD_S));
+            q = vec3::mul(vec3::from_rotation_vector(vec3::scale(s.w, PERIOD_S)), q);
+            let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+            q = q.map(|v| v / norm);
+        } else if std::env::var_os("QP_DEBUG").is_some() && solved + 3 > i && i > solved {
             println!("step {i}: {outcome:?}");
         }
     }
     times.sort_by(f64::total_cmp);
     if std::env::var_os("QP_DEBUG").is_some() {
-        println!("  mean iterations {:.1}", iterations as f64 / solved.max(1) as f64);
+        let per_step = |total: u64| total as f64 / solved.max(1) as f64;
+        println!(
+            "  mean iterations {:.1}, probe rows {:.1}, probe sites {:.1}, field queries {:.1} us",
+            per_step(iterations),
+            per_step(probe_rows),
+            per_step(probe_sites),
+            query_s * 1e6 / steps as f64
+        );
     }
     (times[steps / 2], times[steps * 99 / 100], solved as f64 / steps as f64, dense as f64 / steps as f64)
 }
@@ -76,10 +108,17 @@ fn main() {
         "{:<26} {:>9} {:>11} {:>8} {:>7} {:>13} {:>13}",
         "problem / field", "dense med", "dense p99", "solved", "dense", "clarabel med", "clarabel p99"
     );
+    let only = std::env::var("QP_ONLY").ok();
     let row = |name: &str, qp: &mut GuidanceQp, field: &dyn DistanceField, p: V3| {
+        if only.as_ref().is_some_and(|only| !name.contains(only.as_str())) {
+            return;
+        }
         let q = if p == mouth { back } else { down };
         qp.set_method(Method::Dense);
-        let (median, p99, share, dense) = time(qp, field, p, q, steps);
+        // Other tenants of a shared machine stretch some runs by half; the fastest of
+        // three identical runs is the machine's own speed.
+        let (median, p99, share, dense) =
+            (0..REPEATS).map(|_| time(qp, field, p, q, steps)).min_by(|a, b| a.0.total_cmp(&b.0)).unwrap();
         let (ref_median, ref_p99) = if std::env::var_os("QP_DENSE_ONLY").is_some() {
             (f64::NAN, f64::NAN)
         } else {
@@ -106,6 +145,10 @@ fn main() {
         row(&format!("stick N={n} / grid"), &mut qp, &grid, mouth);
         row(&format!("stick N={n} / fast"), &mut qp, &fast, mouth);
         if n == 32 {
+            let mut every_cycle = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), settings).unwrap();
+            every_cycle.set_remember_walls(false);
+            row(&format!("stick N={n} probing / grid"), &mut every_cycle, &grid, mouth);
+            row(&format!("stick N={n} probing / fast"), &mut every_cycle, &fast, mouth);
             let one_row = GuidanceSettings { probe_band_m: 0.0, ..settings };
             let mut qp = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), one_row).unwrap();
             row(&format!("stick N={n} one row / grid"), &mut qp, &grid, mouth);

@@ -31,7 +31,7 @@
 
 /// Largest number of linear rows: every sample of the largest tool with its ridge
 /// probes (see [`crate::qp`]).
-pub const MAX_ROWS: usize = crate::tool::MAX_SAMPLES * (1 + crate::qp::PROBES_PER_SAMPLE);
+pub const MAX_ROWS: usize = crate::tool::MAX_SAMPLES * crate::qp::ROWS_PER_SAMPLE;
 
 const MAX_ITERATIONS: u32 = 40;
 const PRIMAL_TOLERANCE: f64 = 1e-9;
@@ -87,6 +87,14 @@ pub struct DenseIpm {
     r_c: Vec<f64>,
     /// `1 / s`, once per iteration (divisions are the slow part of a row).
     inv_s: Vec<f64>,
+    /// The rows' weights `z / s` in the Newton matrix.
+    weight: Vec<f64>,
+    /// Per row `(r_c + z r_p) / s`, the Newton right-hand side's terms.
+    t: Vec<f64>,
+    /// `|b| + v_max` per row (the infeasibility certificate's scale).
+    b_abs: Vec<f64>,
+    /// The rows by column: `cols[c][k] = a[k][c]`.
+    cols: [Vec<f64>; 6],
 }
 
 impl DenseIpm {
@@ -107,6 +115,10 @@ impl DenseIpm {
             r_p: vec![0.0; m],
             r_c: vec![0.0; m],
             inv_s: vec![0.0; m],
+            weight: vec![0.0; m],
+            t: vec![0.0; m],
+            b_abs: vec![0.0; m],
+            cols: std::array::from_fn(|_| vec![0.0; capacity]),
         }
     }
 
@@ -174,6 +186,13 @@ impl DenseIpm {
             }
         }
         let mut x = [0.0f64; NV];
+        // The rows by column (`cols[c][k] = a[k][c]`), so each pass over the rows runs
+        // on whole vectors of rows.
+        for k in 0..rows {
+            for c in 0..NV {
+                self.cols[c][k] = a[k][c];
+            }
+        }
         // Scale of the problem: rates in m/s (or rad/s) and the pull of the cost.
         let q_scale = q[..NV].iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let b_scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -181,6 +200,7 @@ impl DenseIpm {
         for k in 0..rows {
             self.s[k] = b[k].max(floor);
             self.z[k] = 1.0;
+            self.b_abs[k] = b[k].abs() + limits[0];
         }
         for j in 0..BALLS {
             // At x = 0 the ball constraint is -limit/2.
@@ -189,24 +209,49 @@ impl DenseIpm {
         }
         let dual_tolerance = DUAL_TOLERANCE * (1.0 + q_scale);
         for iteration in 0..MAX_ITERATIONS {
-            // Residuals at the current point.
+            // The rows: residuals `r_p = Ax - b + s`, `1/s`, the weights `z/s`, `A'z`
+            // (the rows' share of the dual residual and the infeasibility certificate's
+            // `u`), the certificate's sums, complementarity, and the rows' share of the
+            // reduced Newton matrix `H_L + sum z_i/s_i g_i g_i'`.
+            {
+                let (s, z, r_p, inv_s, weight) = (
+                    &self.s[..rows],
+                    &self.z[..rows],
+                    &mut self.r_p[..rows],
+                    &mut self.inv_s[..rows],
+                    &mut self.weight[..rows],
+                );
+                for k in 0..rows {
+                    let mut ax = 0.0;
+                    for c in 0..NV {
+                        ax += self.cols[c][k] * x[c];
+                    }
+                    r_p[k] = ax - b[k] + s[k];
+                    inv_s[k] = 1.0 / s[k];
+                    weight[k] = z[k] * inv_s[k];
+                }
+            }
+            let primal_rows = self.r_p[..rows].iter().fold(0.0f64, |m, v| if v.abs() > m { v.abs() } else { m });
+            let z = &self.z[..rows];
+            let mut u = [0.0f64; NV];
+            for c in 0..NV {
+                u[c] = dot(&self.cols[c][..rows], z);
+            }
+            let mut sz = dot(&self.s[..rows], z);
+            let by = dot(&b[..rows], z);
+            let total = dot(&self.b_abs[..rows], z);
+            let mut mat = [[0.0f64; NV]; NV];
+            for r in 0..NV {
+                for c in 0..=r {
+                    mat[r][c] = dot3(&self.cols[r][..rows], &self.cols[c][..rows], &self.weight[..rows]);
+                }
+            }
+            let mut primal = primal_rows;
             let mut r_d = [0.0f64; NV];
             for c in 0..NV {
-                r_d[c] = h[c] * x[c] + q[c];
+                r_d[c] = h[c] * x[c] + q[c] + u[c];
             }
-            let mut primal = 0.0f64;
-            for k in 0..rows {
-                let row = &a[k];
-                let z = self.z[k];
-                let mut ax = 0.0;
-                for c in 0..NV {
-                    ax += row[c] * x[c];
-                    r_d[c] += z * row[c];
-                }
-                self.r_p[k] = ax - b[k] + self.s[k];
-                primal = primal.max(self.r_p[k].abs());
-            }
-            // Ball gradients at x: M'(M x) / limit.
+            // Ball gradients at x: M'(M x) / limit; their curvature M'M / limit.
             let mut ball_g = [[0.0f64; NV]; BALLS];
             for j in 0..BALLS {
                 let limit = ball_limits[j];
@@ -218,50 +263,40 @@ impl DenseIpm {
                     }
                 }
                 let sq = mapped[0] * mapped[0] + mapped[1] * mapped[1] + mapped[2] * mapped[2];
+                let (s, z) = (self.s[i], self.z[i]);
                 for c in 0..NV {
                     let g = (0..3).map(|r| maps[j][r][c] * mapped[r]).sum::<f64>() / limit;
                     ball_g[j][c] = g;
-                    r_d[c] += self.z[i] * g;
+                    r_d[c] += z * g;
                 }
-                self.r_p[i] = (sq - limit * limit) / (2.0 * limit) + self.s[i];
+                self.r_p[i] = (sq - limit * limit) / (2.0 * limit) + s;
                 primal = primal.max(self.r_p[i].abs());
+                sz += s * z;
+                let inv_s = 1.0 / s;
+                self.inv_s[i] = inv_s;
+                let (weight, bend) = (z * inv_s, z / limit);
+                for r in 0..NV {
+                    for c in 0..=r {
+                        mat[r][c] += weight * ball_g[j][r] * ball_g[j][c] + bend * curvature[j][r][c];
+                    }
+                }
             }
-            let gap = self.s[..m].iter().zip(&self.z[..m]).map(|(s, z)| s * z).sum::<f64>() / m as f64;
+            let gap = sz / m as f64;
             let dual = r_d.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             if primal <= PRIMAL_TOLERANCE && dual <= dual_tolerance && gap <= GAP_TOLERANCE {
                 let mut out = [0.0; 6];
                 out[..NV].copy_from_slice(&x);
                 return DenseOutcome::Solved { x: out, iterations: iteration };
             }
-            // The reduced Newton matrix M = H_L + sum z_i/s_i g_i g_i' (full, symmetric).
-            let mut mat = [[0.0f64; NV]; NV];
-            for c in 0..NV {
-                mat[c][c] = h[c];
-            }
-            for j in 0..BALLS {
-                let weight = self.z[rows + j] / ball_limits[j];
-                for r in 0..NV {
-                    for c in 0..NV {
-                        mat[r][c] += weight * curvature[j][r][c];
-                    }
-                }
-            }
-            for k in 0..m {
-                self.inv_s[k] = 1.0 / self.s[k];
-            }
-            for k in 0..m {
-                let g: &[f64] = if k < rows { &a[k][..NV] } else { &ball_g[k - rows] };
-                let weight = self.z[k] * self.inv_s[k];
-                for r in 0..NV {
-                    let wr = weight * g[r];
-                    for c in 0..NV {
-                        mat[r][c] += wr * g[c];
-                    }
+            for r in 0..NV {
+                mat[r][r] += h[r];
+                for c in 0..r {
+                    mat[c][r] = mat[r][c];
                 }
             }
             let Some(chol) = cholesky::<NV>(&mat) else { return DenseOutcome::NotConverged };
             // Multipliers that grow without bound point at a Farkas certificate.
-            if iteration >= 3 && self.certifies_infeasibility::<NV>(a, b, limits) {
+            if iteration >= 3 && certifies_infeasibility::<NV>(&u, by, total, limits) {
                 return DenseOutcome::Infeasible { iterations: iteration };
             }
 
@@ -269,8 +304,7 @@ impl DenseIpm {
             for k in 0..m {
                 self.r_c[k] = -self.s[k] * self.z[k];
             }
-            self.newton::<NV, BALLS>(&chol, a, &ball_g, &r_d);
-            let alpha_aff = self.step_to_boundary(m, 1.0);
+            let (_, alpha_aff) = self.newton::<NV, BALLS>(&chol, &ball_g, &r_d, 1.0);
             let mut gap_aff = 0.0;
             for k in 0..m {
                 gap_aff += (self.s[k] + alpha_aff * self.ds[k]) * (self.z[k] + alpha_aff * self.dz[k]);
@@ -281,8 +315,7 @@ impl DenseIpm {
             for k in 0..m {
                 self.r_c[k] = -self.s[k] * self.z[k] - self.ds[k] * self.dz[k] + sigma * gap;
             }
-            let dx = self.newton::<NV, BALLS>(&chol, a, &ball_g, &r_d);
-            let alpha = self.step_to_boundary(m, STEP_FRACTION);
+            let (dx, alpha) = self.newton::<NV, BALLS>(&chol, &ball_g, &r_d, STEP_FRACTION);
             for c in 0..NV {
                 x[c] += alpha * dx[c];
             }
@@ -294,85 +327,127 @@ impl DenseIpm {
                 return DenseOutcome::NotConverged;
             }
         }
-        if self.certifies_infeasibility::<NV>(a, b, limits) {
+        let z = &self.z[..rows];
+        let mut u = [0.0f64; NV];
+        for c in 0..NV {
+            u[c] = dot(&self.cols[c][..rows], z);
+        }
+        if certifies_infeasibility::<NV>(&u, dot(&b[..rows], z), dot(&self.b_abs[..rows], z), limits) {
             return DenseOutcome::Infeasible { iterations: MAX_ITERATIONS };
         }
         DenseOutcome::NotConverged
     }
 
-    /// Whether the current linear multipliers `y = z[..rows]` prove the problem
-    /// infeasible (see [`DenseOutcome::Infeasible`]), with a margin well above rounding.
-    #[inline(always)]
-    fn certifies_infeasibility<const NV: usize>(&self, a: &[[f64; 6]], b: &[f64], limits: [f64; 2]) -> bool {
-        let mut u = [0.0f64; NV];
-        let mut by = 0.0;
-        let mut total = 0.0;
-        for k in 0..self.rows {
-            let y = self.z[k];
-            by += b[k] * y;
-            total += y * (b[k].abs() + limits[0]);
-            for c in 0..NV {
-                u[c] += a[k][c] * y;
-            }
-        }
-        let mut bound = by + limits[0] * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
-        if NV == 6 {
-            bound += limits[1] * (u[3] * u[3] + u[4] * u[4] + u[5] * u[5]).sqrt();
-        }
-        total > 0.0 && bound < -1e-9 * total
-    }
-
-    /// Solves the Newton system for the current `r_c` and fills `ds`, `dz`; returns `dx`.
+    /// Solves the Newton system for the current `r_c` and fills `ds`, `dz`; returns `dx`
+    /// and the largest step `<= 1` that keeps `s` and `z` positive, times `fraction`.
     #[inline(always)]
     fn newton<const NV: usize, const BALLS: usize>(
         &mut self,
         chol: &[[f64; NV]; NV],
-        a: &[[f64; 6]],
         ball_g: &[[f64; NV]; BALLS],
         r_d: &[f64; NV],
-    ) -> [f64; NV] {
+        fraction: f64,
+    ) -> ([f64; NV], f64) {
         let rows = self.rows;
-        let m = rows + BALLS;
         // ds = -r_p - g.dx and z ds + s dz = r_c give dz = (r_c + z r_p + z g.dx) / s, so
         // M dx = -r_d - sum g (r_c + z r_p) / s.
+        for k in 0..rows {
+            self.t[k] = (self.r_c[k] + self.z[k] * self.r_p[k]) * self.inv_s[k];
+        }
         let mut rhs = [0.0f64; NV];
         for c in 0..NV {
-            rhs[c] = -r_d[c];
+            rhs[c] = -r_d[c] - dot(&self.cols[c][..rows], &self.t[..rows]);
         }
-        for k in 0..m {
-            let g: &[f64] = if k < rows { &a[k][..NV] } else { &ball_g[k - rows] };
-            let t = (self.r_c[k] + self.z[k] * self.r_p[k]) * self.inv_s[k];
+        for j in 0..BALLS {
+            let i = rows + j;
+            let t = (self.r_c[i] + self.z[i] * self.r_p[i]) * self.inv_s[i];
             for c in 0..NV {
-                rhs[c] -= g[c] * t;
+                rhs[c] -= ball_g[j][c] * t;
             }
         }
         let dx = cholesky_solve::<NV>(chol, rhs);
-        for k in 0..m {
-            let g: &[f64] = if k < rows { &a[k][..NV] } else { &ball_g[k - rows] };
+        {
+            let (ds, dz) = (&mut self.ds[..rows], &mut self.dz[..rows]);
+            let (r_p, r_c, z, inv_s) = (&self.r_p[..rows], &self.r_c[..rows], &self.z[..rows], &self.inv_s[..rows]);
+            for k in 0..rows {
+                let mut gdx = 0.0;
+                for c in 0..NV {
+                    gdx += self.cols[c][k] * dx[c];
+                }
+                ds[k] = -r_p[k] - gdx;
+                dz[k] = (r_c[k] - z[k] * ds[k]) * inv_s[k];
+            }
+        }
+        for j in 0..BALLS {
+            let i = rows + j;
             let mut gdx = 0.0;
             for c in 0..NV {
-                gdx += g[c] * dx[c];
+                gdx += ball_g[j][c] * dx[c];
             }
-            self.ds[k] = -self.r_p[k] - gdx;
-            self.dz[k] = (self.r_c[k] - self.z[k] * self.ds[k]) * self.inv_s[k];
+            self.ds[i] = -self.r_p[i] - gdx;
+            self.dz[i] = (self.r_c[i] - self.z[i] * self.ds[i]) * self.inv_s[i];
         }
-        dx
-    }
-
-    /// The largest step `<= 1` keeping `s` and `z` positive, times `fraction`.
-    #[inline(always)]
-    fn step_to_boundary(&self, m: usize, fraction: f64) -> f64 {
+        // The largest step: the smallest ratio -v/dv over the entries moving down.
+        let m = rows + BALLS;
         let mut alpha = 1.0f64;
-        for k in 0..m {
-            if self.ds[k] < 0.0 {
-                alpha = alpha.min(-fraction * self.s[k] / self.ds[k]);
-            }
-            if self.dz[k] < 0.0 {
-                alpha = alpha.min(-fraction * self.z[k] / self.dz[k]);
+        for (v, dv) in self.s[..m].iter().zip(&self.ds[..m]).chain(self.z[..m].iter().zip(&self.dz[..m])) {
+            if *dv < 0.0 {
+                alpha = alpha.min(-fraction * v / dv);
             }
         }
-        alpha
+        (dx, alpha)
     }
+}
+
+/// `sum a_k b_k` in four lanes (so it runs on whole vectors; the order of the sum is
+/// fixed, so the answer is the same every run).
+#[inline(always)]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut lanes = [0.0f64; 4];
+    let (mut ca, mut cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for l in 0..4 {
+            lanes[l] += x[l] * y[l];
+        }
+    }
+    let mut sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        sum += x * y;
+    }
+    sum
+}
+
+/// `sum a_k b_k w_k` in four lanes, as [`dot`].
+#[inline(always)]
+fn dot3(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
+    let n = a.len().min(b.len()).min(w.len());
+    let (a, b, w) = (&a[..n], &b[..n], &w[..n]);
+    let mut lanes = [0.0f64; 4];
+    let (mut ca, mut cb, mut cw) = (a.chunks_exact(4), b.chunks_exact(4), w.chunks_exact(4));
+    for ((x, y), v) in (&mut ca).zip(&mut cb).zip(&mut cw) {
+        for l in 0..4 {
+            lanes[l] += x[l] * y[l] * v[l];
+        }
+    }
+    let mut sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+    for ((x, y), v) in ca.remainder().iter().zip(cb.remainder()).zip(cw.remainder()) {
+        sum += x * y * v;
+    }
+    sum
+}
+
+/// Whether the linear multipliers `y` prove the problem infeasible (see
+/// [`DenseOutcome::Infeasible`]), with a margin well above rounding: `u = A'y`,
+/// `by = b'y` and `total = sum y (|b| + v_max)` (the certificate's scale).
+#[inline(always)]
+fn certifies_infeasibility<const NV: usize>(u: &[f64; NV], by: f64, total: f64, limits: [f64; 2]) -> bool {
+    let mut bound = by + limits[0] * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+    if NV == 6 {
+        bound += limits[1] * (u[3] * u[3] + u[4] * u[4] + u[5] * u[5]).sqrt();
+    }
+    total > 0.0 && bound < -1e-9 * total
 }
 
 /// Lower Cholesky factor of the symmetric `mat`, or `None` when it is not positive definite.

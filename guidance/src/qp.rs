@@ -19,17 +19,26 @@
 //!   ridge of the distance, `d = min(d_A, d_B)`), a row for A alone lets the sample slide
 //!   into B, which gets its row only once it is nearest, a cycle late; over a slide the
 //!   loss is about (speed across the ridge) / eta. So every sample within
-//!   [`GuidanceSettings::probe_band_m`] of its margin is probed at
-//!   [`PROBES_PER_SAMPLE`] points `y = x_k + delta`: four at [`GuidanceSettings::probe_radius_m`]
-//!   across its normal, and one along it past the middle between this wall and any
-//!   facing wall near enough to bind (a slit's, a tube's other side); a band of 0 turns
-//!   probing off. Each probe that sees another wall (its normal more than
-//!   about 5 degrees from the sample's) adds that wall's row at `x_k`: the plane through
-//!   the wall point `y - d_y n_y` with normal `n_y`, at distance `d_y - n_y . delta` from
-//!   `x_k`. For the exact distance that is a lower bound of the distance from `x_k` to
-//!   that wall point, exact for flat walls. Look-ahead at the predicted points needs the
-//!   step first and a Lipschitz bound (`|u_k| <= eta (d_k - margin)`) stops all sliding
-//!   at the margin, so neither was chosen; the bench measures the probes' cost.
+//!   [`GuidanceSettings::probe_band_m`] of its margin looks around its probe site, the
+//!   point of a lattice half a probe radius apart nearest to it (so at most 0.43 probe
+//!   radii away): the field at the site and at [`PROBES_PER_SAMPLE`] probes `y` around
+//!   it, four at [`GuidanceSettings::probe_radius_m`] across the site's normal and one
+//!   along it past the middle between this wall and any facing wall near enough to bind
+//!   (a slit's, a tube's other side); a band of 0 turns probing off. Each of these
+//!   points sees a wall: its tissue point `y - d_y n_y` and unit normal `n_y`. Each wall
+//!   the sample's own row does not describe (its normal more than about 5 degrees from
+//!   the sample's) adds the row of the plane through that tissue point at `x_k`, at
+//!   distance `n_y . (x_k - (y - d_y n_y))`: for the exact distance a lower bound of the
+//!   distance from `x_k` to that tissue point, exact for flat walls. Look-ahead at the
+//!   predicted points needs the step first and a Lipschitz bound (`|u_k| <= eta (d_k -
+//!   margin)`) stops all sliding at the margin, so neither was chosen.
+//! - **Probing once per site.** What a site sees is a function of the site and the
+//!   field alone, so the walls are remembered while a sample stays nearest to the same
+//!   site (the tool moves at most `v_max` per second, a tenth of a millimetre per cycle
+//!   at 500 Hz, so a sample keeps its site for several cycles) and forgotten when the
+//!   field (its address) or the margin changes. The answer does not depend on what was
+//!   remembered, only the cost does (a test compares both bit for bit); the bench
+//!   measures both.
 //! - **Between samples.** The tool is a capsule around the polyline of its samples. For
 //!   the exact distance, a point between two samples `h` apart that both keep `D` from
 //!   every tissue point keeps at least `sqrt(D^2 - h^2/4)` (expand `|t - x|^2` along the
@@ -73,6 +82,12 @@ pub const CONSTRAINT_TOLERANCE: f64 = 1e-6;
 /// along it, away from the wall (where a slit's far wall or a tube's opposite side is).
 pub const PROBES_PER_SAMPLE: usize = 5;
 
+/// Walls remembered per probe site: the site's own and one per probe.
+const WALLS_PER_SITE: usize = 1 + PROBES_PER_SAMPLE;
+
+/// Most constraint rows one sample can have: its own and one per wall of its site.
+pub const ROWS_PER_SAMPLE: usize = 1 + WALLS_PER_SITE;
+
 /// A probe whose unit normal is within about 5 degrees of its sample's sees the same
 /// wall and adds no row.
 const SAME_WALL_COS: f64 = 0.996;
@@ -107,6 +122,8 @@ pub struct Solution {
     pub inside_margin: u32,
     /// Rows the ridge probes added this cycle.
     pub probe_rows: u32,
+    /// Probe sites queried this cycle (the others' walls were known).
+    pub probe_sites: u32,
     pub iterations: u32,
     /// Which solver produced it (clarabel when the dense method did not converge).
     pub answered_by: Method,
@@ -145,6 +162,25 @@ pub enum NonFinite {
     Command,
     #[error("the solver returned a non-finite velocity")]
     Solution,
+}
+
+/// A wall one probe saw: its nearest tissue point and the unit normal there (away from
+/// tissue). For any point `x`, `normal . (x - point)` is at most the distance from `x`
+/// to that tissue point.
+#[derive(Debug, Clone, Copy, Default)]
+struct Wall {
+    point: V3,
+    normal: V3,
+}
+
+/// The walls seen from one probe site, the lattice point a sample is nearest to:
+/// a function of the site and the field alone, so reusing it changes no answer.
+#[derive(Debug, Clone, Copy, Default)]
+struct SiteWalls {
+    site: [i64; 3],
+    known: bool,
+    count: usize,
+    walls: [Wall; WALLS_PER_SITE],
 }
 
 /// Errors building a problem.
@@ -205,8 +241,21 @@ pub struct GuidanceQp {
     points: Vec<V3>,
     distances: Vec<f64>,
     gradients: Vec<V3>,
+    /// Whether each sample is within the probe band this cycle.
+    probed: Vec<bool>,
+    /// The walls around each sample's probe site, kept while the site stays the same.
+    site_walls: Vec<SiteWalls>,
+    /// Whether `site_walls` is reused across cycles (the bench compares without).
+    remember_sites: bool,
+    /// The field the remembered walls came from (its address).
+    sites_field: usize,
+    /// Sites probed this cycle: their sample, point, and the field there.
+    site_owner: Vec<usize>,
+    site_points: Vec<V3>,
+    site_distances: Vec<f64>,
+    site_gradients: Vec<V3>,
+    /// Probes around those sites (`PROBES_PER_SAMPLE` per site, in site order).
     probe_points: Vec<V3>,
-    probe_owner: Vec<usize>,
     probe_distances: Vec<f64>,
     probe_gradients: Vec<V3>,
     /// Which samples have a binding row at the last solution (all false unless it solved).
@@ -235,7 +284,7 @@ impl GuidanceQp {
     fn build(tool: Tool, settings: GuidanceSettings, form: Form) -> Result<Self, GuidanceError> {
         settings.validate()?;
         let n = tool.samples.len();
-        let capacity = n * (1 + PROBES_PER_SAMPLE);
+        let capacity = n * ROWS_PER_SAMPLE;
         let vars = if form == Form::Rigid { 6 } else { 3 };
         let cones = if form == Form::Rigid { 3 } else { 1 };
         let rows = capacity + 4 * cones;
@@ -303,8 +352,15 @@ impl GuidanceQp {
             points: vec![[0.0; 3]; n],
             distances: vec![0.0; n],
             gradients: vec![[0.0; 3]; n],
+            probed: vec![false; n],
+            site_walls: vec![SiteWalls::default(); n],
+            remember_sites: true,
+            sites_field: 0,
+            site_owner: vec![0; n],
+            site_points: vec![[0.0; 3]; n],
+            site_distances: vec![0.0; n],
+            site_gradients: vec![[0.0; 3]; n],
             probe_points: vec![[0.0; 3]; n * PROBES_PER_SAMPLE],
-            probe_owner: vec![0; n * PROBES_PER_SAMPLE],
             probe_distances: vec![0.0; n * PROBES_PER_SAMPLE],
             probe_gradients: vec![[0.0; 3]; n * PROBES_PER_SAMPLE],
             binding: vec![false; n],
@@ -366,7 +422,24 @@ impl GuidanceQp {
         next.validate()?;
         self.settings = next;
         self.margin_m = self.margin_for(&next);
+        // How far along its normal a site probes depends on the margin.
+        self.forget_walls();
         Ok(())
+    }
+
+    /// Drops the remembered walls: the next solve probes every site again. Solving
+    /// with another field does this by itself (the field's address changes); a caller
+    /// that changes a field in place must call it.
+    pub fn forget_walls(&mut self) {
+        self.site_walls.iter_mut().for_each(|site| site.known = false);
+    }
+
+    /// Whether walls seen at a probe site are reused while a sample stays nearest to
+    /// it (the default; the answer is the same either way, the bench measures the
+    /// cost of probing every cycle).
+    pub fn set_remember_walls(&mut self, remember: bool) {
+        self.remember_sites = remember;
+        self.forget_walls();
     }
 
     /// The distance each sample's axis point keeps from tissue, metres: `d_safe`, the
@@ -437,7 +510,26 @@ impl GuidanceQp {
         if let Some(bad) = non_finite(&self.distances, &self.gradients) {
             return Outcome::NonFinite(bad);
         }
-        let (min_clearance_m, inside_margin, probes) = self.sample_rows(p);
+        // The data address, not the vtable's: one field always has one.
+        let field_address = field as *const dyn DistanceField as *const () as usize;
+        if field_address != self.sites_field || !self.remember_sites {
+            self.forget_walls();
+            self.sites_field = field_address;
+        }
+        let (min_clearance_m, inside_margin, sites) = self.sample_rows(p);
+        let sited = field.query(
+            &self.site_points[..sites],
+            &mut self.site_distances[..sites],
+            &mut self.site_gradients[..sites],
+        );
+        if let Err(e) = sited {
+            self.query_s = started.elapsed().as_secs_f64();
+            return Outcome::FieldError(e);
+        }
+        if let Some(bad) = non_finite(&self.site_distances[..sites], &self.site_gradients[..sites]) {
+            return Outcome::NonFinite(bad);
+        }
+        let probes = self.place_probes(sites);
         let probed = field.query(
             &self.probe_points[..probes],
             &mut self.probe_distances[..probes],
@@ -450,7 +542,8 @@ impl GuidanceQp {
         if let Some(bad) = non_finite(&self.probe_distances[..probes], &self.probe_gradients[..probes]) {
             return Outcome::NonFinite(bad);
         }
-        let probe_rows = self.probe_rows(p, probes);
+        self.remember_walls(sites);
+        let probe_rows = self.wall_rows(p);
         let far = self.tool.farthest_sample();
         self.tip = vec3::sub(self.points[far], p);
 
@@ -494,76 +587,132 @@ impl GuidanceQp {
             min_clearance_m,
             inside_margin,
             probe_rows,
+            probe_sites: sites as u32,
             iterations,
             answered_by,
             mode: self.mode,
         })
     }
 
-    /// Each sample's own row (unit normal, its distance) and, for samples within the
-    /// probe band, its probe points. Returns the least clearance, the samples inside the
-    /// margin and the number of probe points.
+    /// Each sample's own row (unit normal, its distance); marks the samples within the
+    /// probe band and lists the probe sites whose walls are not known yet. Returns the
+    /// least clearance, the samples inside the margin and the number of sites to probe.
     fn sample_rows(&mut self, p: V3) -> (f64, u32, usize) {
         let s = self.settings;
         let margin = self.margin_m;
+        let pitch = self.site_pitch();
         let mut min_clearance_m = f64::INFINITY;
         let mut inside = 0;
-        let mut probes = 0;
+        let mut sites = 0;
         for k in 0..self.points.len() {
             let d = self.distances[k];
             min_clearance_m = min_clearance_m.min(d - self.tool.radius_m);
             inside += (d < margin) as u32;
             let g = self.gradients[k];
             let length = vec3::norm(g);
-            let normal = if length > SHORTEST_GRADIENT { vec3::scale(g, 1.0 / length) } else { [0.0; 3] };
             if length > SHORTEST_GRADIENT {
                 let lever = vec3::sub(self.points[k], p);
-                self.push_row(normal, lever, s.eta_per_s * (d - margin), k);
+                self.push_row(vec3::scale(g, 1.0 / length), lever, s.eta_per_s * (d - margin), k);
             }
-            if s.probe_band_m > 0.0 && d - margin < s.probe_band_m {
-                let (t1, t2) =
-                    vec3::orthonormal_pair(if length > SHORTEST_GRADIENT { normal } else { [0.0, 0.0, 1.0] });
-                // Along the normal the probe must pass the middle between this wall and
-                // any facing wall close enough to bind: one `margin + band` away at most.
-                let away = if length > SHORTEST_GRADIENT { normal } else { vec3::cross(t1, t2) };
-                let beyond_middle = s.probe_radius_m.max(0.5 * (margin + s.probe_band_m - d) + s.probe_radius_m);
-                let (t1, t2) = (vec3::scale(t1, s.probe_radius_m), vec3::scale(t2, s.probe_radius_m));
-                for offset in [t1, vec3::scale(t1, -1.0), t2, vec3::scale(t2, -1.0), vec3::scale(away, beyond_middle)] {
-                    self.probe_points[probes] = vec3::add(self.points[k], offset);
-                    self.probe_owner[probes] = k;
-                    probes += 1;
-                }
+            self.probed[k] = s.probe_band_m > 0.0 && d - margin < s.probe_band_m;
+            if !self.probed[k] {
+                continue;
+            }
+            // The lattice point nearest the sample (half a probe radius apart, so the
+            // site is within 0.43 probe radii of the sample).
+            let site = self.points[k].map(|x| (x / pitch).round() as i64);
+            let known = &self.site_walls[k];
+            if !(known.known && known.site == site) {
+                self.site_walls[k] = SiteWalls { site, ..SiteWalls::default() };
+                self.site_owner[sites] = k;
+                self.site_points[sites] = site.map(|i| i as f64 * pitch);
+                sites += 1;
             }
         }
-        (min_clearance_m, inside, probes)
+        (min_clearance_m, inside, sites)
     }
 
-    /// The rows of the walls the probes saw that their sample's row does not describe.
-    fn probe_rows(&mut self, p: V3, probes: usize) -> u32 {
+    /// Lattice spacing of the probe sites, metres.
+    fn site_pitch(&self) -> f64 {
+        0.5 * self.settings.probe_radius_m
+    }
+
+    /// Probe points around each new site: four at the probe radius across the wall's
+    /// normal there, and one along it, past the middle between this wall and any facing
+    /// wall near enough to bind (one `margin + band` away at most). Returns their number.
+    fn place_probes(&mut self, sites: usize) -> usize {
+        let s = self.settings;
+        let reach = self.margin_m + s.probe_band_m;
+        let mut probes = 0;
+        for i in 0..sites {
+            let g = self.site_gradients[i];
+            let length = vec3::norm(g);
+            let (t1, t2, away) = if length > SHORTEST_GRADIENT {
+                let normal = vec3::scale(g, 1.0 / length);
+                let (t1, t2) = vec3::orthonormal_pair(normal);
+                (t1, t2, normal)
+            } else {
+                ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+            };
+            let beyond_middle = s.probe_radius_m.max(0.5 * (reach - self.site_distances[i]) + s.probe_radius_m);
+            let (t1, t2) = (vec3::scale(t1, s.probe_radius_m), vec3::scale(t2, s.probe_radius_m));
+            for offset in [t1, vec3::scale(t1, -1.0), t2, vec3::scale(t2, -1.0), vec3::scale(away, beyond_middle)] {
+                self.probe_points[probes] = vec3::add(self.site_points[i], offset);
+                probes += 1;
+            }
+        }
+        probes
+    }
+
+    /// Stores the walls the new sites and their probes saw (each site's own, then its
+    /// probes'), for the rows of this and later cycles.
+    fn remember_walls(&mut self, sites: usize) {
+        for i in 0..sites {
+            let mut walls = SiteWalls { known: true, ..self.site_walls[self.site_owner[i]] };
+            let seen = std::iter::once((self.site_points[i], self.site_distances[i], self.site_gradients[i])).chain(
+                (i * PROBES_PER_SAMPLE..(i + 1) * PROBES_PER_SAMPLE)
+                    .map(|j| (self.probe_points[j], self.probe_distances[j], self.probe_gradients[j])),
+            );
+            for (y, d, g) in seen {
+                let length = vec3::norm(g);
+                if length > SHORTEST_GRADIENT {
+                    let normal = vec3::scale(g, 1.0 / length);
+                    walls.walls[walls.count] = Wall { point: vec3::sub(y, vec3::scale(normal, d)), normal };
+                    walls.count += 1;
+                }
+            }
+            self.site_walls[self.site_owner[i]] = walls;
+        }
+    }
+
+    /// The rows of the walls around each probed sample that its own row does not
+    /// describe: for the wall through `point` with `normal`, the distance
+    /// `normal . (x_k - point)` (a lower bound of the distance to that tissue point,
+    /// exact for a flat wall). Returns their number.
+    fn wall_rows(&mut self, p: V3) -> u32 {
         let s = self.settings;
         let margin = self.margin_m;
         let mut added = 0;
-        for j in 0..probes {
-            let k = self.probe_owner[j];
-            let g = self.probe_gradients[j];
-            let length = vec3::norm(g);
-            if length <= SHORTEST_GRADIENT {
+        for k in 0..self.points.len() {
+            if !self.probed[k] {
                 continue;
             }
-            let normal = vec3::scale(g, 1.0 / length);
             let own = self.gradients[k];
             let own_length = vec3::norm(own);
-            if own_length > SHORTEST_GRADIENT && vec3::dot(normal, own) > SAME_WALL_COS * own_length {
-                continue;
+            let x = self.points[k];
+            let lever = vec3::sub(x, p);
+            let walls = self.site_walls[k];
+            for wall in &walls.walls[..walls.count] {
+                if own_length > SHORTEST_GRADIENT && vec3::dot(wall.normal, own) > SAME_WALL_COS * own_length {
+                    continue;
+                }
+                let distance = vec3::dot(wall.normal, vec3::sub(x, wall.point));
+                if distance - margin >= s.probe_band_m {
+                    continue;
+                }
+                self.push_row(wall.normal, lever, s.eta_per_s * (distance - margin), k);
+                added += 1;
             }
-            let delta = vec3::sub(self.probe_points[j], self.points[k]);
-            let distance = self.probe_distances[j] - vec3::dot(normal, delta);
-            if distance - margin >= s.probe_band_m {
-                continue;
-            }
-            let lever = vec3::sub(self.points[k], p);
-            self.push_row(normal, lever, s.eta_per_s * (distance - margin), k);
-            added += 1;
         }
         added
     }
@@ -589,18 +738,20 @@ impl GuidanceQp {
             Method::Dense | Method::DenseOnly => {
                 let h_v = 2.0 * (1.0 + s.lambda);
                 let h_w = 2.0 * (s.mu_m2 + s.lambda);
+                let h = [h_v, h_v, h_v, h_w, h_w, h_w];
+                let q = [
+                    -2.0 * v_des[0],
+                    -2.0 * v_des[1],
+                    -2.0 * v_des[2],
+                    -2.0 * s.mu_m2 * w_des[0],
+                    -2.0 * s.mu_m2 * w_des[1],
+                    -2.0 * s.mu_m2 * w_des[2],
+                ];
                 let problem = DenseProblem {
                     a: &self.rows[..self.row_count],
                     b: &self.row_b[..self.row_count],
-                    h: [h_v, h_v, h_v, h_w, h_w, h_w],
-                    q: [
-                        -2.0 * v_des[0],
-                        -2.0 * v_des[1],
-                        -2.0 * v_des[2],
-                        -2.0 * s.mu_m2 * w_des[0],
-                        -2.0 * s.mu_m2 * w_des[1],
-                        -2.0 * s.mu_m2 * w_des[2],
-                    ],
+                    h,
+                    q,
                     limits: [s.v_max_m_s, s.w_max_rad_s],
                     tip: self.tip,
                 };

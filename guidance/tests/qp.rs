@@ -261,8 +261,12 @@ proptest! {
             Outcome::Solved(s) => {
                 assert_safe(&qp, field, p, s.v, s.w, s.mode);
                 // Is the damped command itself safe, with room to spare?
+                // Every sample's speed counts, the tip's included (S7).
                 let margin = slack(&qp, field, p, damped_v, damped_w);
-                if margin > 1e-3 && vec3::norm(damped_v) < settings.v_max_m_s * 0.9
+                let fastest = qp.sample_points().iter()
+                    .map(|x| vec3::norm(vec3::add(damped_v, vec3::cross(damped_w, vec3::sub(*x, p)))))
+                    .fold(0.0f64, f64::max);
+                if margin > 1e-3 && fastest < settings.v_max_m_s * 0.9
                     && vec3::norm(damped_w) < settings.w_max_rad_s * 0.9 {
                     prop_assert!(vec3::norm(vec3::sub(s.v, damped_v)) < 1e-4, "{:?} vs {:?}", s.v, damped_v);
                     prop_assert!(vec3::norm(vec3::sub(s.w, damped_w)) < 1e-3, "{:?} vs {:?}", s.w, damped_w);

@@ -157,3 +157,42 @@ fn a_pinched_tool_recovers_moves_out_when_told_and_never_loses_clearance_on_the_
     assert!(normal_again.is_some(), "left recovery");
     assert!(p[0] > 0.0, "out of the slit: {p:?}");
 }
+
+/// The walls a probe site saw are reused while a sample stays nearest to that site;
+/// they are a function of the site and the field, so reusing them must change no answer.
+/// The run slides the stick into the 90 degree corner (rows from both walls bind) with
+/// and without remembering, step by step, and compares the twists bit for bit.
+#[test]
+fn remembered_walls_change_no_answer_and_save_most_probes() {
+    let field = wedge(90.0);
+    let tool = Tool::stick(0.12, 0.002, 32).unwrap();
+    let mut remembering = GuidanceQp::rigid(tool.clone(), settings()).unwrap();
+    let mut probing = GuidanceQp::rigid(tool, settings()).unwrap();
+    probing.set_remember_walls(false);
+    let dt = 1.0 / RATE_HZ;
+    let start = vec3::from_rotation_vector([0.0, std::f64::consts::FRAC_PI_2, 0.0]);
+    let (mut p, mut q) = ([0.04, 0.0, 0.0], start);
+    let (mut sites_remembering, mut sites_probing, mut wall_rows) = (0u64, 0u64, 0u64);
+    for step in 1..=1000 {
+        let t = step as f64 * dt;
+        let target = [0.04 - 0.05 * (t / 2.0).min(1.0), 0.01 * (t * 3.0).sin(), 0.02 * t];
+        let (v_des, w_des) = desired_velocity(p, q, target, start, dt);
+        let (a, b) = match (remembering.solve(&field, p, q, v_des, w_des), probing.solve(&field, p, q, v_des, w_des)) {
+            (Outcome::Solved(a), Outcome::Solved(b)) => (a, b),
+            other => panic!("step {step}: {other:?}"),
+        };
+        let bits = |x: V3| x.map(f64::to_bits);
+        assert_eq!((bits(a.v), bits(a.w)), (bits(b.v), bits(b.w)), "step {step}");
+        assert_eq!(a.probe_rows, b.probe_rows, "step {step}");
+        sites_remembering += a.probe_sites as u64;
+        sites_probing += b.probe_sites as u64;
+        wall_rows += a.probe_rows as u64;
+        p = vec3::add(p, vec3::scale(a.v, dt));
+        q = unit(vec3::mul(vec3::from_rotation_vector(vec3::scale(a.w, dt)), q));
+    }
+    println!(
+        "sites probed: {sites_remembering} remembering, {sites_probing} probing every cycle; {wall_rows} wall rows"
+    );
+    assert!(wall_rows > 0, "the corner's other wall was never seen");
+    assert!(sites_remembering * 3 < sites_probing, "{sites_remembering} of {sites_probing}");
+}
