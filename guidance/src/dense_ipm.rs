@@ -93,8 +93,9 @@ pub struct DenseIpm {
     t: Vec<f64>,
     /// `|b| + v_max` per row (the infeasibility certificate's scale).
     b_abs: Vec<f64>,
-    /// The rows by column: `cols[c][k] = a[k][c]`.
+    /// The rows by column: `cols[c][k] = a[k][c]`, and weighted: `z_k / s_k a[k][c]`.
     cols: [Vec<f64>; 6],
+    weighted: [Vec<f64>; 6],
 }
 
 impl DenseIpm {
@@ -119,6 +120,7 @@ impl DenseIpm {
             t: vec![0.0; m],
             b_abs: vec![0.0; m],
             cols: std::array::from_fn(|_| vec![0.0; capacity]),
+            weighted: std::array::from_fn(|_| vec![0.0; capacity]),
         }
     }
 
@@ -240,10 +242,18 @@ impl DenseIpm {
             let mut sz = dot(&self.s[..rows], z);
             let by = dot(&b[..rows], z);
             let total = dot(&self.b_abs[..rows], z);
+            // `A' W A`: each column weighted once, then one dot product per entry.
+            for c in 0..NV {
+                let (weighted, col, weight) =
+                    (&mut self.weighted[c][..rows], &self.cols[c][..rows], &self.weight[..rows]);
+                for k in 0..rows {
+                    weighted[k] = col[k] * weight[k];
+                }
+            }
             let mut mat = [[0.0f64; NV]; NV];
             for r in 0..NV {
                 for c in 0..=r {
-                    mat[r][c] = dot3(&self.cols[r][..rows], &self.cols[c][..rows], &self.weight[..rows]);
+                    mat[r][c] = dot(&self.cols[r][..rows], &self.weighted[c][..rows]);
                 }
             }
             let mut primal = primal_rows;
@@ -415,25 +425,6 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     let mut sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
     for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
         sum += x * y;
-    }
-    sum
-}
-
-/// `sum a_k b_k w_k` in four lanes, as [`dot`].
-#[inline(always)]
-fn dot3(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
-    let n = a.len().min(b.len()).min(w.len());
-    let (a, b, w) = (&a[..n], &b[..n], &w[..n]);
-    let mut lanes = [0.0f64; 4];
-    let (mut ca, mut cb, mut cw) = (a.chunks_exact(4), b.chunks_exact(4), w.chunks_exact(4));
-    for ((x, y), v) in (&mut ca).zip(&mut cb).zip(&mut cw) {
-        for l in 0..4 {
-            lanes[l] += x[l] * y[l] * v[l];
-        }
-    }
-    let mut sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
-    for ((x, y), v) in ca.remainder().iter().zip(cb.remainder()).zip(cw.remainder()) {
-        sum += x * y * v;
     }
     sum
 }
