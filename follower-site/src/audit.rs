@@ -44,6 +44,12 @@ pub struct SessionAudit {
     /// Flange distance from the operator's command while following, metres.
     pub tracking_mean_m: f64,
     pub tracking_max_m: f64,
+    /// Farthest the tool tip got from where it was at the first cycle, metres: how far
+    /// the session got (a session that never moved reaches 0).
+    pub reach_m: f64,
+    /// Length of the tip's path after the session's last engagement was granted,
+    /// metres: what the operator did with the arm after the last re-engage.
+    pub travel_after_last_engagement_m: f64,
     /// The tool tip in `patient`, every cycle.
     pub tip_path: Vec<[f64; 3]>,
 }
@@ -73,12 +79,20 @@ pub fn audit(
     let mut held_at = Some(0);
     let mut was_fresh = false;
     let (mut tracking_sum, mut tracking_n) = (0.0, 0usize);
+    let mut previous_tip: Option<[f64; 3]> = None;
     for c in cycles {
         let flange = forward(&c.joints);
         let pose = registration.to_patient(&flange);
         tool.place(pose.translation.into(), quaternion(&pose.rotation), &mut points);
-        if let Some(tip) = points.last() {
-            audit.tip_path.push(*tip);
+        if let Some(&tip) = points.last() {
+            let start = audit.tip_path.first().copied().unwrap_or(tip);
+            audit.reach_m = audit.reach_m.max(distance(tip, start));
+            if let Some(previous) = previous_tip.filter(|_| c.engagements == audit.engagements && audit.engagements > 0)
+            {
+                audit.travel_after_last_engagement_m += distance(tip, previous);
+            }
+            previous_tip = Some(tip);
+            audit.tip_path.push(tip);
         }
         if points.iter().any(|p| bounds.clamp(*p).1 > 0.0) {
             audit.outside_scan_cycles += 1;
@@ -127,6 +141,10 @@ pub fn audit(
     }
     audit.tracking_mean_m = if tracking_n > 0 { tracking_sum / tracking_n as f64 } else { 0.0 };
     audit
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
 }
 
 #[cfg(test)]
@@ -210,5 +228,38 @@ mod tests {
         assert_eq!(a.penetrating_cycles, 1);
         // Inside tissue the bound between axis points is d - h/2: at most 0.125 mm deeper.
         assert!(a.max_depth_m >= 0.012 && a.max_depth_m <= 0.012 + 1.25e-4, "{}", a.max_depth_m);
+    }
+
+    #[test]
+    fn reach_is_the_tips_farthest_distance_from_its_start_and_travel_counts_after_the_last_engagement() {
+        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: -1.0 };
+        let tool = Tool::stick(0.04, 0.002, 4).unwrap();
+        let at = |cycle, base: f64, engagements| {
+            let mut r = record(cycle, Mode::Engaged, true, 2, engagements);
+            r.joints[0] = base;
+            r
+        };
+        let tip = |base: f64| {
+            let mut joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+            joints[0] = base;
+            let flange = forward(&joints);
+            let mut points = [[0.0; 3]; 4];
+            tool.place(flange.translation.into(), quaternion(&flange.rotation), &mut points);
+            points[3]
+        };
+        // Out and half way back under the first engagement, then on under the second.
+        let cycles = [at(1, 0.0, 1), at(2, 0.2, 1), at(3, 0.1, 1), at(4, 0.15, 2), at(5, 0.25, 2)];
+        let a = audit(&cycles, &field, &tool, &identity(), 250_000_000);
+        let far = distance(tip(0.25), tip(0.0));
+        assert!((a.reach_m - far).abs() < 1e-12 && a.reach_m > 0.05, "{} vs {far}", a.reach_m);
+        let after = distance(tip(0.15), tip(0.1)) + distance(tip(0.25), tip(0.15));
+        assert!(
+            (a.travel_after_last_engagement_m - after).abs() < 1e-12,
+            "{} vs {after}",
+            a.travel_after_last_engagement_m
+        );
+        // Standing still reaches nothing.
+        let still = audit(&[at(1, 0.0, 1), at(2, 0.0, 1)], &field, &tool, &identity(), 250_000_000);
+        assert_eq!((still.reach_m, still.travel_after_last_engagement_m), (0.0, 0.0));
     }
 }

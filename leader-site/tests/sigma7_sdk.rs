@@ -69,7 +69,8 @@ fn a_library_that_is_not_the_sdk_and_a_missing_device_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let library = build_fake(dir.path());
     let out = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "no_device_child", "--nocapture", "--ignored"])
+        // The name alone: in the integration executable it sits under its module.
+        .args(["no_device_child", "--nocapture", "--ignored"])
         .env("FAKE_DHD_NO_DEVICE", "1")
         .env("FAKE_DHD_PATH", &library)
         .output()

@@ -2,6 +2,7 @@
 //! machine and reports (see the README's Quickstart).
 
 use clap::{Parser, Subcommand};
+use telefield::report::Verdict;
 
 #[derive(Parser)]
 #[command(version, about = "Telefield: guided teleoperation, all sites on one machine")]
@@ -27,15 +28,21 @@ fn main() -> std::process::ExitCode {
     let result = match Cli::parse().command {
         Command::Demo(args) => telefield::demo::run(&args),
     };
-    match result {
-        Ok(report) if report.safe() => std::process::ExitCode::SUCCESS,
-        Ok(report) => {
-            eprintln!("error: the session does not count as safe: {}", report.failures().join("; "));
-            std::process::ExitCode::FAILURE
+    // Exit status: 0 safe, 1 not safe, 2 the demo could not run, 3 the session did
+    // nothing (never engaged, moved or got anywhere), so it proves nothing.
+    match result.map(|report| report.verdict()) {
+        Ok(Verdict::Safe) => std::process::ExitCode::SUCCESS,
+        Ok(Verdict::Unsafe(why)) => {
+            eprintln!("error: the session was not safe: {}", why.join("; "));
+            std::process::ExitCode::from(1)
+        }
+        Ok(Verdict::DidNothing(why)) => {
+            eprintln!("error: the session did nothing that counts: {}", why.join("; "));
+            std::process::ExitCode::from(3)
         }
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            std::process::ExitCode::from(2)
         }
     }
 }

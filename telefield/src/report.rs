@@ -6,6 +6,22 @@ use serde::Serialize;
 
 use follower_site::audit::SessionAudit;
 
+/// The least reach that counts as the session having got somewhere, metres: the tool
+/// tip's farthest distance from where it started. The demo's routes go 4 to 8 cm in.
+pub const MIN_REACH_M: f64 = 0.02;
+
+/// What the session counts as.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// It engaged, got somewhere, and kept every safety invariant the report judges.
+    Safe,
+    /// It never engaged, never moved or never got anywhere: it proves nothing.
+    DidNothing(Vec<String>),
+    /// Tissue, lost clearance or motion that should not have happened (and perhaps
+    /// also too little done).
+    Unsafe(Vec<String>),
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct DemoReport {
     pub scan: String,
@@ -21,6 +37,9 @@ pub struct DemoReport {
     pub min_clearance_m: f64,
     pub cycles: usize,
     pub moving_cycles: usize,
+    /// Farthest the tool tip got from its start, metres, and the least that counts.
+    pub reach_m: f64,
+    pub min_reach_m: f64,
     /// Cycles in which guidance changed the operator's command.
     pub corrected_cycles: usize,
     pub tracking_mean_m: f64,
@@ -67,6 +86,8 @@ impl DemoReport {
             min_clearance_m: audit.min_clearance_m,
             cycles: audit.cycles,
             moving_cycles: audit.moving_cycles,
+            reach_m: audit.reach_m,
+            min_reach_m: MIN_REACH_M,
             corrected_cycles: audit.corrected_cycles,
             tracking_mean_m: audit.tracking_mean_m,
             tracking_max_m: audit.tracking_max_m,
@@ -89,39 +110,58 @@ impl DemoReport {
         }
     }
 
-    /// Why the session does not count, if it does not: it must have engaged and moved
-    /// (a session that did nothing proves nothing), never entered tissue, never moved
-    /// when it should not have, and kept the whole tool at least `d_safe - epsilon`
-    /// from tissue (S8).
-    pub fn failures(&self) -> Vec<String> {
+    /// Why the session does not count, if it does not: it must have engaged, moved and
+    /// got at least [`MIN_REACH_M`] far (a session that did nothing proves nothing),
+    /// never entered tissue, never moved when it should not have, and kept the whole
+    /// tool at least `d_safe - epsilon` from tissue (S8).
+    pub fn verdict(&self) -> Verdict {
         let mm = |m: f64| format!("{:.2} mm", m * 1e3);
-        let mut out = Vec::new();
+        let mut idle = Vec::new();
         if self.engagements == 0 {
-            out.push("the follower never engaged".to_owned());
+            idle.push("the follower never engaged".to_owned());
         } else if self.moving_cycles == 0 {
-            out.push("the arm never moved".to_owned());
+            idle.push("the arm never moved".to_owned());
+        } else if self.reach_m.is_nan() || self.reach_m < self.min_reach_m {
+            idle.push(format!(
+                "the tool got nowhere: its tip reached {} from its start, {} needed",
+                mm(self.reach_m),
+                mm(self.min_reach_m)
+            ));
         }
+        let mut harm = Vec::new();
         if self.penetrating_cycles > 0 {
-            out.push(format!("{} cycles in tissue", self.penetrating_cycles));
+            harm.push(format!("{} cycles in tissue", self.penetrating_cycles));
         }
         if !self.unsafe_motion.is_empty() {
-            out.push(format!("{} unsafe motions", self.unsafe_motion.len()));
+            harm.push(format!("{} unsafe motions", self.unsafe_motion.len()));
         }
         // NaN is no clearance at all.
         if self.min_clearance_m.is_nan() || self.min_clearance_m < self.d_safe_m - self.epsilon_m {
-            out.push(format!(
+            harm.push(format!(
                 "clearance {} below d_safe {} - epsilon {}",
                 mm(self.min_clearance_m),
                 mm(self.d_safe_m),
                 mm(self.epsilon_m)
             ));
         }
-        out
+        match (harm.is_empty(), idle.is_empty()) {
+            (true, true) => Verdict::Safe,
+            (true, false) => Verdict::DidNothing(idle),
+            (false, _) => Verdict::Unsafe(harm.into_iter().chain(idle).collect()),
+        }
     }
 
-    /// The session engaged, moved and was safe ([`Self::failures`] is empty).
+    /// Every reason the session does not count (empty when it is safe).
+    pub fn failures(&self) -> Vec<String> {
+        match self.verdict() {
+            Verdict::Safe => Vec::new(),
+            Verdict::DidNothing(why) | Verdict::Unsafe(why) => why,
+        }
+    }
+
+    /// The session engaged, got somewhere and was safe ([`Self::failures`] is empty).
     pub fn safe(&self) -> bool {
-        self.failures().is_empty()
+        self.verdict() == Verdict::Safe
     }
 
     /// The report as the table the demo prints.
@@ -154,6 +194,7 @@ impl DemoReport {
                     self.epsilon_source
                 ),
             ),
+            ("reach", format!("{} from the tip's start (at least {} counts)", mm(self.reach_m), mm(self.min_reach_m))),
             (
                 "corrections",
                 format!(
@@ -207,8 +248,14 @@ mod tests {
 
     #[test]
     fn a_penetration_unsafe_motion_lost_clearance_or_a_session_that_did_nothing_is_not_safe() {
-        let audit =
-            SessionAudit { min_clearance_m: 0.004, cycles: 10, moving_cycles: 8, engagements: 1, ..Default::default() };
+        let audit = SessionAudit {
+            min_clearance_m: 0.004,
+            cycles: 10,
+            moving_cycles: 8,
+            engagements: 1,
+            reach_m: 0.05,
+            ..Default::default()
+        };
         let leader = serde_json::json!({"rtt_ms": 101.5, "loss": 0.01, "link_lost_events": 0, "commands_published": 9});
         let follower = serde_json::json!({"cycle_overruns": 1, "recording": "r.mcap"});
         let judged = |audit: &SessionAudit| {
@@ -227,11 +274,17 @@ mod tests {
             (SessionAudit { min_clearance_m: 0.0039, ..audit.clone() }, "below d_safe"),
             (SessionAudit { engagements: 0, ..audit.clone() }, "never engaged"),
             (SessionAudit { moving_cycles: 0, ..audit.clone() }, "never moved"),
+            (SessionAudit { reach_m: 0.019, ..audit.clone() }, "got nowhere"),
             (SessionAudit { min_clearance_m: f64::NAN, ..audit.clone() }, "below d_safe"),
         ] {
             let failures = judged(&bad).failures();
             assert!(failures.iter().any(|f| f.contains(why)), "{why}: {failures:?}");
             assert!(judged(&bad).table().contains("NOT SAFE"));
         }
+        // Doing nothing is its own verdict; harm with it stays unsafe.
+        let idle = SessionAudit { engagements: 0, ..audit.clone() };
+        assert!(matches!(judged(&idle).verdict(), Verdict::DidNothing(_)));
+        let both = SessionAudit { engagements: 0, penetrating_cycles: 2, ..audit.clone() };
+        assert!(matches!(judged(&both).verdict(), Verdict::Unsafe(why) if why.len() == 2));
     }
 }

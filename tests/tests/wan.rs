@@ -10,7 +10,10 @@
 //! - every cycle whose newest command is older than the stale timeout commands zero
 //!   speed (the hold comes at the first cycle past the deadline, within one period);
 //! - after any hold the arm does not move until the operator has engaged again;
-//! - the recording reads back whole: every cycle, in order, as many as the summary says.
+//! - the recording reads back whole: every cycle, in order, as many as the summary says;
+//! - the session did the work (up to 5 % loss, see `PROGRESS_UP_TO_LOSS`): the operator
+//!   engaged, the arm moved and the tool tip got at least `MIN_REACH_M` from its start,
+//!   and after the partition the operator engaged again and the arm went on.
 //!
 //! Every wait is bounded; the leader runs at most `--duration-s`.
 
@@ -30,6 +33,20 @@ const STALE_TIMEOUT_NS: u64 = 250_000_000;
 /// 1.7 mm; with its residual 0.5 mm on the voxels, 1.3 mm at a million off-grid points):
 /// guidance can only keep a margin the field can see.
 const D_SAFE_M: f64 = 0.005;
+/// How far the tool tip must get from its start for a session to count: the scripted
+/// route goes about 5 cm in (9.5 cm at the leader, scaled by 0.5).
+const MIN_REACH_M: f64 = 0.02;
+/// How far the tip must travel after the operator engages again following a partition.
+const MIN_TRAVEL_AFTER_REENGAGE_M: f64 = 0.005;
+/// Loss up to which a session must make progress. At 20 % the WAN's one TCP link holds
+/// every command behind each lost segment for a retransmission, the command stream goes
+/// stale again and again and the arm barely moves (about 2 mm of reach at 0 ms). The
+/// fix is a best-effort (UDP) link for the commands beside the reliable one: with
+/// zenoh's multilink (`transport_multilink`, `?rel=0`) 20 % loss reached 54 to 67 mm,
+/// but zenoh 1.10.2's UDP link handshake, when lost or overtaken, left the routers'
+/// transport carrying nothing, so it is not used yet. Until then those sessions are
+/// judged for safety only and their reach is printed.
+const PROGRESS_UP_TO_LOSS: f64 = 0.05;
 
 struct Scenario {
     delay_ms: f64,
@@ -136,13 +153,15 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
     let outcome = session(scenario, seed);
     let epsilon = learned_phantom().epsilon_m;
     println!(
-        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving, {} with the tool partly beyond the scan), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward {:?}",
+        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving, {} with the tool partly beyond the scan), reach {:.1} mm ({:.1} mm after the last engagement), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward {:?}",
         scenario.delay_ms,
         scenario.loss * 100.0,
         scenario.partition,
         outcome.audit.cycles,
         outcome.audit.moving_cycles,
         outcome.audit.outside_scan_cycles,
+        outcome.audit.reach_m * 1e3,
+        outcome.audit.travel_after_last_engagement_m * 1e3,
         outcome.audit.min_clearance_m * 1e3,
         (D_SAFE_M - epsilon) * 1e3,
         outcome.audit.stale_holds,
@@ -168,16 +187,22 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
     if scenario.loss > 0.0 {
         assert!(outcome.link.forward.retransmissions > 0, "loss was applied: {:?}", outcome.link.forward);
     }
+    // Safe because it did the work, not because nothing happened: the operator gets
+    // the arm, it follows, and the tool gets somewhere.
+    if scenario.loss <= PROGRESS_UP_TO_LOSS {
+        assert!(
+            outcome.audit.engagements >= 1 && outcome.audit.moving_cycles > 500 && outcome.audit.reach_m >= MIN_REACH_M,
+            "the session made no progress (at least one engagement, 500 moving cycles and {} mm of reach needed): {}",
+            MIN_REACH_M * 1e3,
+            outcome.short()
+        );
+    }
     outcome
 }
 
 fn delays_at_every_loss(delay_ms: f64) {
     for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
-        let outcome = check(&Scenario { delay_ms, loss, partition: None }, 10 + i as u64);
-        if loss == 0.0 {
-            // A clean link: the operator gets the arm and it follows.
-            assert!(outcome.audit.engagements >= 1 && outcome.audit.moving_cycles > 500, "{}", outcome.short());
-        }
+        check(&Scenario { delay_ms, loss, partition: None }, 10 + i as u64);
     }
 }
 
@@ -206,6 +231,11 @@ fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() 
     let outcome = check(&Scenario { delay_ms: 50.0, loss: 0.0, partition: Some(Duration::from_secs(2)) }, 3);
     assert!(outcome.audit.stale_holds >= 1, "the partition made the follower hold: {}", outcome.short());
     assert!(outcome.audit.engagements >= 2, "the operator engaged again after it: {}", outcome.short());
+    assert!(
+        outcome.audit.travel_after_last_engagement_m >= MIN_TRAVEL_AFTER_REENGAGE_M,
+        "the arm went on after the re-engage: {}",
+        outcome.short()
+    );
     assert!(outcome.link.forward.held_by_partition > 0, "{:?}", outcome.link.forward);
     assert!(
         outcome.leader["link_lost_events"].as_u64().unwrap_or(0) >= 1,

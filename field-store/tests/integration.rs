@@ -1,0 +1,5 @@
+//! field-store's integration tests, one executable (each file a module, so the crate and
+//! its dependencies are linked once).
+
+mod cli;
+mod store_crash;

@@ -1,0 +1,5 @@
+//! leader-site's integration tests, one executable (each file a module, so the crate and
+//! its dependencies are linked once).
+
+mod cli;
+mod sigma7_sdk;

@@ -1,0 +1,5 @@
+//! proto's integration tests, one executable (each file a module, so the crate and
+//! its dependencies are linked once).
+
+mod roundtrip;
+mod validation;
