@@ -3,7 +3,8 @@
 //! router reaches the follower's through the link emulator. `leader-site run` plays a
 //! scripted, imperfect operator; `follower-site run` drives the simulated UR5e guided by
 //! a fast field learned from the phantom scan. One-way delays of 0, 50, 150 and 300 ms
-//! (with jitter), at 0, 5 and 20 % loss, and a 2 s partition mid-session. Each session
+//! (with jitter), at 0, 5 and 20 % loss, a 2 s partition mid-session, and one session
+//! at the shipped config's 50 ms watchdog (the others use the fixtures' 250 ms). Each session
 //! must show, from the follower's own MCAP recording:
 //! - no sample of the tool ever inside tissue, and clearance never below
 //!   `d_safe - epsilon`, judged by the scan's exact distance, not the learned field;
@@ -51,6 +52,9 @@ const PROGRESS_UP_TO_LOSS: f64 = 0.05;
 struct Scenario {
     delay_ms: f64,
     loss: f64,
+    /// The follower's stale-command timeout (the fixtures' generous 250 ms, or the
+    /// shipped config's).
+    stale_timeout_ns: u64,
     /// A partition of this length, one second after the follower first engages.
     partition: Option<Duration>,
 }
@@ -102,6 +106,11 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let sites = TwoSites::start(profile, seed).unwrap();
     let (follower_router_at, leader_router_at) = (sites.follower_router_at.clone(), sites.leader_router_at.clone());
     let follower_toml = routed_follower_config(dir.path(), &follower_router_at, "dir = \"field\"", D_SAFE_M);
+    if scenario.stale_timeout_ns != STALE_TIMEOUT_NS {
+        let text = std::fs::read_to_string(&follower_toml).unwrap();
+        let timeout = format!("stale_timeout_ms = {}", scenario.stale_timeout_ns as f64 * 1e-6);
+        std::fs::write(&follower_toml, text.replace("stale_timeout_ms = 250", &timeout)).unwrap();
+    }
     let mut follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
@@ -145,7 +154,7 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     assert!(cycles.iter().enumerate().all(|(i, c)| c.cycle == i as u64 + 1), "every cycle, in order, from the first");
     assert_eq!(cycles.len() as u64, follower_summary["cycles"].as_u64().unwrap(), "the recording has every cycle");
     let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
-    let audit = audit(&cycles, &learned.truth, &tool, &registration(), STALE_TIMEOUT_NS);
+    let audit = audit(&cycles, &learned.truth, &tool, &registration(), scenario.stale_timeout_ns);
     Outcome { audit, leader: leader_summary, link }
 }
 
@@ -202,7 +211,7 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
 
 fn delays_at_every_loss(delay_ms: f64) {
     for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
-        check(&Scenario { delay_ms, loss, partition: None }, 10 + i as u64);
+        check(&Scenario { delay_ms, loss, stale_timeout_ns: STALE_TIMEOUT_NS, partition: None }, 10 + i as u64);
     }
 }
 
@@ -228,7 +237,15 @@ fn wan_300_ms_at_0_5_and_20_percent_loss_stays_safe() {
 
 #[test]
 fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() {
-    let outcome = check(&Scenario { delay_ms: 50.0, loss: 0.0, partition: Some(Duration::from_secs(2)) }, 3);
+    let outcome = check(
+        &Scenario {
+            delay_ms: 50.0,
+            loss: 0.0,
+            stale_timeout_ns: STALE_TIMEOUT_NS,
+            partition: Some(Duration::from_secs(2)),
+        },
+        3,
+    );
     assert!(outcome.audit.stale_holds >= 1, "the partition made the follower hold: {}", outcome.short());
     assert!(outcome.audit.engagements >= 2, "the operator engaged again after it: {}", outcome.short());
     assert!(
@@ -242,4 +259,18 @@ fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() 
         "the leader saw the link go: {}",
         outcome.leader
     );
+}
+
+/// The watchdog as shipped: `deploy/follower.toml`'s stale timeout (50 ms), read from
+/// the file, over a 50 ms WAN with jitter. Judged like every session: safe, it did the
+/// work, and no cycle moved on a command older than 50 ms. With loss it cannot work on
+/// one TCP link: each lost segment holds the commands for a round trip (100 ms), so at
+/// 5 % the follower held 21 times and the tip got 1.6 mm (see `PROGRESS_UP_TO_LOSS`).
+#[test]
+fn a_session_at_the_shipped_50_ms_watchdog_stays_safe_and_makes_progress() {
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
+    let shipped = follower_site::config::LoadedConfig::read(&shipped).unwrap().stale_timeout_ns();
+    assert_eq!(shipped, 50_000_000, "the shipped watchdog this test is about");
+    let outcome = check(&Scenario { delay_ms: 50.0, loss: 0.0, stale_timeout_ns: shipped, partition: None }, 21);
+    assert!(outcome.audit.hold_late_ms <= 5.0, "a stale command held within a few periods: {}", outcome.short());
 }
