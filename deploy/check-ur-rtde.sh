@@ -22,7 +22,7 @@ fi
 # after `cargo test --workspace`); it builds every binary.
 cargo test --workspace --no-run --quiet
 sim_log=$(mktemp)
-target/debug/follower-site sim-ur5e --rtde 127.0.0.1:30004 --initial-joints=0.3,-1.2,1.5,-1.9,-1.57,0.4 >"$sim_log" &
+"${CARGO_TARGET_DIR:-target}/debug/follower-site" sim-ur5e --rtde 127.0.0.1:30004 --initial-joints=0.3,-1.2,1.5,-1.9,-1.57,0.4 >"$sim_log" &
 sim=$!
 trap 'kill $sim 2>/dev/null; wait $sim 2>/dev/null; rm -f "$sim_log"' EXIT
 for _ in $(seq 100); do [ -s "$sim_log" ] && break; sleep 0.1; done
