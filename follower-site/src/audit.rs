@@ -6,6 +6,7 @@
 //! both report it.
 
 use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
+use guidance::vec3;
 use guidance::Tool;
 use neural_field::DistanceField;
 use proto::messages::Mode;
@@ -86,10 +87,10 @@ pub fn audit(
         tool.place(pose.translation.into(), quaternion(&pose.rotation), &mut points);
         if let Some(&tip) = points.last() {
             let start = audit.tip_path.first().copied().unwrap_or(tip);
-            audit.reach_m = audit.reach_m.max(distance(tip, start));
+            audit.reach_m = audit.reach_m.max(vec3::norm(vec3::sub(tip, start)));
             if let Some(previous) = previous_tip.filter(|_| c.engagements == audit.engagements && audit.engagements > 0)
             {
-                audit.travel_after_last_engagement_m += distance(tip, previous);
+                audit.travel_after_last_engagement_m += vec3::norm(vec3::sub(tip, previous));
             }
             previous_tip = Some(tip);
             audit.tip_path.push(tip);
@@ -141,10 +142,6 @@ pub fn audit(
     }
     audit.tracking_mean_m = if tracking_n > 0 { tracking_sum / tracking_n as f64 } else { 0.0 };
     audit
-}
-
-fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
-    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
 }
 
 #[cfg(test)]
@@ -250,9 +247,9 @@ mod tests {
         // Out and half way back under the first engagement, then on under the second.
         let cycles = [at(1, 0.0, 1), at(2, 0.2, 1), at(3, 0.1, 1), at(4, 0.15, 2), at(5, 0.25, 2)];
         let a = audit(&cycles, &field, &tool, &identity(), 250_000_000);
-        let far = distance(tip(0.25), tip(0.0));
+        let far = vec3::norm(vec3::sub(tip(0.25), tip(0.0)));
         assert!((a.reach_m - far).abs() < 1e-12 && a.reach_m > 0.05, "{} vs {far}", a.reach_m);
-        let after = distance(tip(0.15), tip(0.1)) + distance(tip(0.25), tip(0.15));
+        let after = vec3::norm(vec3::sub(tip(0.15), tip(0.1))) + vec3::norm(vec3::sub(tip(0.25), tip(0.15)));
         assert!(
             (a.travel_after_last_engagement_m - after).abs() < 1e-12,
             "{} vs {after}",

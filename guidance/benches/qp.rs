@@ -69,7 +69,8 @@ fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q0: [f64; 4], st
             q = vec3::mul(vec3::from_rotation_vector(vec3::scale(s.w, PERIOD_S)), q);
             let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
             q = q.map(|v| v / norm);
-        } else if std::env::var_os("QP_DEBUG").is_some() && solved + 3 > i && i > solved {
+        } else if std::env::var_os("QP_DEBUG").is_some() && i - solved <= 3 {
+            // The first three steps that were not solved.
             println!("step {i}: {outcome:?}");
         }
     }
