@@ -18,13 +18,46 @@ pub struct Issued {
     pub identities: Vec<(String, PathBuf, PathBuf)>,
 }
 
+/// When a certificate is valid: from the start of `not_before` to the start of
+/// `not_after`, each a (year, month, day) in UTC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Validity {
+    pub not_before: (i32, u8, u8),
+    pub not_after: (i32, u8, u8),
+}
+
+impl Validity {
+    /// From the first of January of this year, for `years`.
+    pub fn years_from_this_year(years: u32) -> Self {
+        let year = this_year();
+        Self { not_before: (year, 1, 1), not_after: (year + years as i32, 1, 1) }
+    }
+}
+
 /// Makes `dir/ca.pem` and `dir/ca.key` (unless `ca.key` is already there, then it is
 /// reused) and, per name, `dir/<name>.pem` and `dir/<name>.key`: valid from the start
 /// of this year for `years`, for `localhost`, 127.0.0.1, ::1 and `hosts`, usable both to
 /// listen and to connect. Keys are written owner-only.
 pub fn issue(dir: &Path, names: &[String], hosts: &[String], years: u32) -> anyhow::Result<Issued> {
-    anyhow::ensure!(!names.is_empty(), "name at least one identity");
     anyhow::ensure!((1..=30).contains(&years), "validity must be 1..=30 years");
+    let validity = Validity::years_from_this_year(years);
+    issue_with(dir, names, hosts, validity, validity)
+}
+
+/// [`issue`] with the authority's and the identities' validity given apart, e.g. to
+/// issue a certificate that has already expired from an authority that has not (what
+/// the access-control tests need to show an expired certificate refused).
+pub fn issue_with(
+    dir: &Path,
+    names: &[String],
+    hosts: &[String],
+    ca_validity: Validity,
+    identity_validity: Validity,
+) -> anyhow::Result<Issued> {
+    anyhow::ensure!(!names.is_empty(), "name at least one identity");
+    for v in [ca_validity, identity_validity] {
+        anyhow::ensure!(v.not_before < v.not_after, "a validity must end after it starts: {v:?}");
+    }
     for name in names {
         anyhow::ensure!(
             !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.'),
@@ -33,10 +66,9 @@ pub fn issue(dir: &Path, names: &[String], hosts: &[String], years: u32) -> anyh
         anyhow::ensure!(name != "ca", "\"ca\" names the authority itself");
     }
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let year = this_year();
-    let validity = |params: &mut CertificateParams| {
-        params.not_before = rcgen::date_time_ymd(year, 1, 1);
-        params.not_after = rcgen::date_time_ymd(year + years as i32, 1, 1);
+    let validity = |params: &mut CertificateParams, v: Validity| {
+        params.not_before = rcgen::date_time_ymd(v.not_before.0, v.not_before.1, v.not_before.2);
+        params.not_after = rcgen::date_time_ymd(v.not_after.0, v.not_after.1, v.not_after.2);
     };
 
     let ca_key_path = dir.join("ca.key");
@@ -53,7 +85,7 @@ pub fn issue(dir: &Path, names: &[String], hosts: &[String], years: u32) -> anyh
     ca.distinguished_name.push(DnType::OrganizationName, "Telefield");
     ca.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
     ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
-    validity(&mut ca);
+    validity(&mut ca, ca_validity);
     let ca_certificate = dir.join("ca.pem");
     std::fs::write(&ca_certificate, ca.self_signed(&ca_key)?.pem())?;
     let issuer = Issuer::new(ca, ca_key);
@@ -68,7 +100,7 @@ pub fn issue(dir: &Path, names: &[String], hosts: &[String], years: u32) -> anyh
         params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
         params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
         params.use_authority_key_identifier_extension = true;
-        validity(&mut params);
+        validity(&mut params, identity_validity);
         let key = KeyPair::generate()?;
         let certificate = params.signed_by(&key, &issuer)?;
         let (cert_path, key_path) = (dir.join(format!("{name}.pem")), dir.join(format!("{name}.key")));

@@ -2,4 +2,3 @@
 //! its dependencies are linked once).
 
 mod configs;
-mod security;

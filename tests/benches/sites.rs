@@ -142,7 +142,7 @@ fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
 
 fn leader_config(endpoint: &str) -> String {
     format!(
-        r#"robot_id = "ur5e-test"
+        r#"robot_id = "ur5e-1"
 [zenoh]
 mode = "client"
 connect = ["{endpoint}"]

@@ -88,7 +88,7 @@ pub fn write_config_full(dir: &Path, zenoh: &str, field: &str, driver: &str) -> 
     // Peer unless the caller names a mode (clients of a router, as at a site).
     let zenoh = if zenoh.contains("mode") { zenoh.to_owned() } else { format!("mode = \"peer\"\n{zenoh}") };
     let text = format!(
-        r#"robot_id = "ur5e-test"
+        r#"robot_id = "ur5e-1"
 [zenoh]
 {zenoh}
 [control]
@@ -133,7 +133,7 @@ pub fn subscribe_states(
 ) -> (zenoh::pubsub::Subscriber<()>, std::sync::mpsc::Receiver<FollowerState>) {
     let (state_tx, states) = std::sync::mpsc::channel();
     let subscriber = session
-        .declare_subscriber(keys::state("ur5e-test").unwrap())
+        .declare_subscriber(keys::state("ur5e-1").unwrap())
         .callback(move |s| {
             let _ = state_tx.send(proto::decode::<FollowerState>(&s.payload().to_bytes()).unwrap());
         })

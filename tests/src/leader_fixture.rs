@@ -1,5 +1,5 @@
 //! The leader side of the cross-process tests: a `leader.toml` for the scripted
-//! operator driving robot `ur5e-test` on the phantom's field, a client of `router`.
+//! operator driving robot `ur5e-1` on the phantom's field, a client of `router`.
 
 use std::path::{Path, PathBuf};
 
@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 /// and timing); `retry_s` is how often the automatic operator asks to engage again.
 pub fn write_leader_config(dir: &Path, router: &str, scripted: &str, retry_s: f64) -> PathBuf {
     let text = format!(
-        r#"robot_id = "ur5e-test"
+        r#"robot_id = "ur5e-1"
 [zenoh]
 mode = "client"
 connect = ["{router}"]

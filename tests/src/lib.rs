@@ -10,6 +10,14 @@
 //! - `leader_service.rs`: `leader-site run` with the scripted operator and a replay
 //!   driving `follower-site run` through a Zenoh router, and surviving a follower lost
 //!   and restarted mid-session.
+//! - `wan.rs`: guided sessions between two sites across the link emulator (delay, loss,
+//!   a partition, the shipped watchdog, and the shipped mutual-TLS topology with the
+//!   field store at its own site), judged from the follower's recording.
+//! - `faults.rs`: the leader, the follower's router or the field store killed mid-session.
+//! - `field_store_serve.rs`, `field_store_mirror.rs`: serving, announcing and mirroring
+//!   field versions between stores.
+//! - `security.rs`: the shipped access control, identity by identity, with positive
+//!   controls, and mirrored stores through it.
 
 pub mod follower_fixture;
 pub mod leader_fixture;

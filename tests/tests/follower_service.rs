@@ -87,7 +87,7 @@ fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recordin
     let (_state_sub, states) = subscribe_states(&session);
     let (feedback_tx, feedback) = std::sync::mpsc::channel();
     let _feedback_sub = session
-        .declare_subscriber(keys::feedback("ur5e-test").unwrap())
+        .declare_subscriber(keys::feedback("ur5e-1").unwrap())
         .callback(move |s| {
             let _ = feedback_tx.send(proto::decode::<HapticFeedback>(&s.payload().to_bytes()).unwrap());
         })
@@ -99,18 +99,18 @@ fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recordin
     assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
     assert_eq!(first.field, Some(field_ref()));
     // Nothing to follow yet: engage is refused.
-    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() });
+    let outcome = engage(&session, "ur5e-1", 1, EngageAction::Engage { field: field_ref() });
     assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::NoFreshCommand, .. }), "{outcome:?}");
 
     let goal = Pose { translation: start.translation + Vector3::new(0.02, 0.0, 0.0), ..start };
     let stop = Arc::new(AtomicBool::new(false));
-    let stream = command_stream(session.clone(), "ur5e-test".into(), start, goal, stop.clone());
+    let stream = command_stream(session.clone(), "ur5e-1".into(), start, goal, stop.clone());
     wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
     // S4: a field other than the session's is refused.
     let other = FieldRef { version: 2, ..field_ref() };
-    let outcome = engage(&session, "ur5e-test", 2, EngageAction::Engage { field: other });
+    let outcome = engage(&session, "ur5e-1", 2, EngageAction::Engage { field: other });
     assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, .. }), "{outcome:?}");
-    assert_eq!(engage(&session, "ur5e-test", 3, EngageAction::Engage { field: field_ref() }), EngageOutcome::Engaged);
+    assert_eq!(engage(&session, "ur5e-1", 3, EngageAction::Engage { field: field_ref() }), EngageOutcome::Engaged);
 
     let moved = wait_state(&states, "the flange has moved 1 cm towards the goal", |s| {
         (s.actual.position.x - start.translation.x) > 0.01
@@ -181,9 +181,9 @@ fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
     assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
     assert_eq!(first.field, None, "a tampered field is not loaded");
     let stop = Arc::new(AtomicBool::new(false));
-    let stream = command_stream(session.clone(), "ur5e-test".into(), start_pose(), start_pose(), stop.clone());
+    let stream = command_stream(session.clone(), "ur5e-1".into(), start_pose(), start_pose(), stop.clone());
     wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
-    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() });
+    let outcome = engage(&session, "ur5e-1", 1, EngageAction::Engage { field: field_ref() });
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
     assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, .. }), "{outcome:?}");
@@ -221,9 +221,9 @@ fn the_service_drives_the_simulated_ur5e_over_rtde() {
     assert!((first.actual.position.x - start.translation.x).abs() < 1e-6, "{:?}", first.actual);
     let goal = Pose { translation: start.translation + Vector3::new(0.02, 0.0, 0.0), ..start };
     let stop = Arc::new(AtomicBool::new(false));
-    let stream = command_stream(session.clone(), "ur5e-test".into(), start, goal, stop.clone());
+    let stream = command_stream(session.clone(), "ur5e-1".into(), start, goal, stop.clone());
     wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
-    assert_eq!(engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_ref() }), EngageOutcome::Engaged);
+    assert_eq!(engage(&session, "ur5e-1", 1, EngageAction::Engage { field: field_ref() }), EngageOutcome::Engaged);
     wait_state(&states, "the arm has moved 1 cm over RTDE", |s| (s.actual.position.x - start.translation.x) > 0.01);
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
@@ -280,17 +280,17 @@ fn s4_the_follower_fetches_its_field_from_the_store_switches_versions_in_hold_an
     assert!(cached == original, "the fetched payload is the store's, byte for byte");
 
     let stop = Arc::new(AtomicBool::new(false));
-    let stream = command_stream(session.clone(), "ur5e-test".into(), start_pose(), start_pose(), stop.clone());
+    let stream = command_stream(session.clone(), "ur5e-1".into(), start_pose(), start_pose(), stop.clone());
     wait_state(&states, "commands arrive", |s| s.last_applied_seq.is_some());
     // The session asks for version 2: refused while it is fetched and verified, then
     // switched in, since the follower is holding.
-    let outcome = engage(&session, "ur5e-test", 1, EngageAction::Engage { field: field_v2.clone() });
+    let outcome = engage(&session, "ur5e-1", 1, EngageAction::Engage { field: field_v2.clone() });
     assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, .. }), "{outcome:?}");
     wait_state(&states, "version 2 is loaded", |s| s.field.as_ref() == Some(&field_v2));
 
     // The store goes away; the follower keeps its field and engages with it.
     drop(store);
-    let outcome = engage(&session, "ur5e-test", 2, EngageAction::Engage { field: field_v2 });
+    let outcome = engage(&session, "ur5e-1", 2, EngageAction::Engage { field: field_v2 });
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
     assert_eq!(outcome, EngageOutcome::Engaged);

@@ -7,4 +7,5 @@ mod field_store_serve;
 mod follower_service;
 mod leader_service;
 mod monitor;
+mod security;
 mod wan;

@@ -73,7 +73,7 @@ fn the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_
         Process::start(&leader_bin, &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"])
             .unwrap();
     let started: serde_json::Value = serde_json::from_str(&leader.next_line(Duration::from_secs(10)).unwrap()).unwrap();
-    assert_eq!(started["started"], "ur5e-test");
+    assert_eq!(started["started"], "ur5e-1");
     // No router yet: the leader keeps running and retrying.
     assert!(leader.wait_exit(Duration::from_millis(1500)).is_err(), "the leader must not exit without a link");
 

@@ -10,7 +10,7 @@ use zenoh::Wait;
 
 fn command(seq: u64, orientation_w: f64) -> LeaderCommand {
     LeaderCommand {
-        robot_id: "ur5e-test".into(),
+        robot_id: "ur5e-1".into(),
         seq,
         stamp_ns: proto::validate::wall_clock_ns(),
         target: Pose {
@@ -33,7 +33,7 @@ fn follower_monitor_prints_valid_commands_and_names_invalid_fields() {
         &[
             "monitor",
             "--robot",
-            "ur5e-test",
+            "ur5e-1",
             "--count",
             "1000",
             "--duration-s",
@@ -46,10 +46,10 @@ fn follower_monitor_prints_valid_commands_and_names_invalid_fields() {
     )
     .unwrap();
     let first = monitor.next_line(Duration::from_secs(20)).unwrap();
-    assert!(first.contains("telefield/robot/ur5e-test/command"), "{first}");
+    assert!(first.contains("telefield/robot/ur5e-1/command"), "{first}");
 
     let session = session_connecting_to(&listen).unwrap();
-    let publisher = session.declare_publisher(keys::command("ur5e-test").unwrap()).wait().unwrap();
+    let publisher = session.declare_publisher(keys::command("ur5e-1").unwrap()).wait().unwrap();
     // The connection and the subscription take a moment to propagate: send a good
     // command until the monitor reports one (bounded), then one bad command.
     let deadline = Instant::now() + Duration::from_secs(15);
@@ -64,7 +64,7 @@ fn follower_monitor_prints_valid_commands_and_names_invalid_fields() {
     };
     let good: serde_json::Value = serde_json::from_str(&good).unwrap();
     assert_eq!(good["type"], "LeaderCommand");
-    assert_eq!(good["message"]["robot_id"], "ur5e-test");
+    assert_eq!(good["message"]["robot_id"], "ur5e-1");
     assert_eq!(good["message"]["target"]["position"]["z"], 0.4);
 
     publisher.put(proto::encode(&command(seq + 100, 0.5)).unwrap()).wait().unwrap();

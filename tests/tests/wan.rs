@@ -28,6 +28,7 @@ use proto::messages::Mode;
 use tests::follower_fixture::*;
 use tests::sites::{routed_follower_config, TwoSites};
 use tests::{binary, session_connecting_to, Process};
+use zenoh::Wait;
 
 const STALE_TIMEOUT_NS: u64 = 250_000_000;
 /// Above the learned field's largest error in the band (800 steps: the network alone
@@ -49,7 +50,18 @@ const MIN_TRAVEL_AFTER_REENGAGE_M: f64 = 0.005;
 /// judged for safety only and their reach is printed.
 const PROGRESS_UP_TO_LOSS: f64 = 0.05;
 
+/// How the sites are wired.
+#[derive(Clone, Copy, PartialEq)]
+enum Topology {
+    /// Plain TCP routers from flags; the follower reads its field from a local folder.
+    Plain,
+    /// The shipped mutual-TLS router configs with their access control, the field store
+    /// at its own site across the WAN, and the follower fetching its field from it.
+    ShippedTls,
+}
+
 struct Scenario {
+    topology: Topology,
     delay_ms: f64,
     loss: f64,
     /// The follower's stale-command timeout (the fixtures' generous 250 ms, or the
@@ -103,9 +115,21 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
 
     // The follower's site and the leader's, across the WAN (leader -> follower is
     // "forward"); each site's processes are clients of their own router.
-    let sites = TwoSites::start(profile, seed).unwrap();
+    let sites = match scenario.topology {
+        Topology::Plain => TwoSites::start(profile, seed),
+        Topology::ShippedTls => TwoSites::start_shipped_tls(profile, seed, dir.path()),
+    }
+    .unwrap();
     let (follower_router_at, leader_router_at) = (sites.follower_router_at.clone(), sites.leader_router_at.clone());
-    let follower_toml = routed_follower_config(dir.path(), &follower_router_at, "dir = \"field\"", D_SAFE_M);
+    // Watched from the follower's own site, off the WAN.
+    let watcher = session_connecting_to(&follower_router_at).unwrap();
+    let (_store, field) = match &sites.store_router_at {
+        Some(store_router_at) => {
+            (Some(serve_from_store_site(dir.path(), store_router_at, &watcher)), FETCHED_FROM_THE_STORE)
+        }
+        None => (None, "dir = \"field\""),
+    };
+    let follower_toml = routed_follower_config(dir.path(), &follower_router_at, field, D_SAFE_M);
     if scenario.stale_timeout_ns != STALE_TIMEOUT_NS {
         let text = std::fs::read_to_string(&follower_toml).unwrap();
         let timeout = format!("stale_timeout_ms = {}", scenario.stale_timeout_ns as f64 * 1e-6);
@@ -114,8 +138,6 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let mut follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
-    // Watched from the follower's own site, off the WAN.
-    let watcher = session_connecting_to(&follower_router_at).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
     wait_state(&states, "the follower runs", |_| true);
 
@@ -147,6 +169,11 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
         serde_json::from_str(&follower.drain_lines(Duration::from_millis(200)).join("\n"))
             .expect("the follower prints its summary");
     let link = sites.stop_link();
+    if scenario.topology == Topology::ShippedTls {
+        let fetched = std::fs::read(dir.path().join("cache/airway-v1/weights.safetensors"));
+        let original = std::fs::read(dir.path().join("field/weights.safetensors")).unwrap();
+        assert!(fetched.is_ok_and(|f| f == original), "the follower ran on the field it fetched from the store");
+    }
 
     let recording = follower_summary["recording"].as_str().expect("the follower recorded");
     let (cycles, _) = follower_site::recording::read_cycles(&std::fs::read(recording).unwrap()).unwrap();
@@ -156,6 +183,48 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
     let audit = audit(&cycles, &learned.truth, &tool, &registration(), scenario.stale_timeout_ns);
     Outcome { audit, leader: leader_summary, link }
+}
+
+/// The follower's `[field]` when it fetches its field from the store at start.
+const FETCHED_FROM_THE_STORE: &str = "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 20";
+
+/// The field store's site: the signed field of `dir/field` imported and activated, and
+/// `field-store serve` a client of its site's router, running until dropped. Returns
+/// once the operating site (`watcher`, on its router) gets the store's answer, as a
+/// deployment starts the store before the follower.
+fn serve_from_store_site(dir: &Path, store_router_at: &str, watcher: &zenoh::Session) -> Process {
+    let store = dir.join("store");
+    let cli = |args: &[&str]| {
+        let out = std::process::Command::new(binary("field-store").unwrap()).args(args).output().unwrap();
+        assert!(out.status.success(), "field-store {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    let (s, public) = (store.to_str().unwrap(), dir.join("keys/store-a.pub"));
+    cli(&[
+        "import",
+        "--store",
+        s,
+        "--model",
+        dir.join("field").to_str().unwrap(),
+        "--trusted",
+        public.to_str().unwrap(),
+    ]);
+    cli(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "1"]);
+    let server = Process::start(
+        &binary("field-store").unwrap(),
+        &["serve", "--store", s, "--mode", "client", "--connect", store_router_at],
+    )
+    .unwrap();
+    assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
+    let versions = proto::keys::versions("phantom", "airway").unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let replies = watcher.get(&versions).timeout(Duration::from_secs(2)).wait().unwrap();
+        if matches!(replies.recv_timeout(Duration::from_secs(3)), Ok(Some(reply)) if reply.result().is_ok()) {
+            return server;
+        }
+        assert!(Instant::now() < deadline, "the store's answers never reached the operating site");
+        std::thread::sleep(Duration::from_millis(200));
+    }
 }
 
 fn check(scenario: &Scenario, seed: u64) -> Outcome {
@@ -211,7 +280,9 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
 
 fn delays_at_every_loss(delay_ms: f64) {
     for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
-        check(&Scenario { delay_ms, loss, stale_timeout_ns: STALE_TIMEOUT_NS, partition: None }, 10 + i as u64);
+        let scenario =
+            Scenario { topology: Topology::Plain, delay_ms, loss, stale_timeout_ns: STALE_TIMEOUT_NS, partition: None };
+        check(&scenario, 10 + i as u64);
     }
 }
 
@@ -239,6 +310,7 @@ fn wan_300_ms_at_0_5_and_20_percent_loss_stays_safe() {
 fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() {
     let outcome = check(
         &Scenario {
+            topology: Topology::Plain,
             delay_ms: 50.0,
             loss: 0.0,
             stale_timeout_ns: STALE_TIMEOUT_NS,
@@ -271,6 +343,30 @@ fn a_session_at_the_shipped_50_ms_watchdog_stays_safe_and_makes_progress() {
     let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
     let shipped = follower_site::config::LoadedConfig::read(&shipped).unwrap().stale_timeout_ns();
     assert_eq!(shipped, 50_000_000, "the shipped watchdog this test is about");
-    let outcome = check(&Scenario { delay_ms: 50.0, loss: 0.0, stale_timeout_ns: shipped, partition: None }, 21);
+    let scenario =
+        Scenario { topology: Topology::Plain, delay_ms: 50.0, loss: 0.0, stale_timeout_ns: shipped, partition: None };
+    let outcome = check(&scenario, 21);
     assert!(outcome.audit.hold_late_ms <= 5.0, "a stale command held within a few periods: {}", outcome.short());
+}
+
+/// The deployment the README describes, end to end: the leader's, the follower's and the
+/// field store's sites each behind its own router, opened from the shipped mutual-TLS
+/// configs with their access control as shipped, the surgeon's and the store's sites
+/// across emulated 50 ms WAN links; the follower fetches its field from the store over
+/// them. Judged like every other session, and the link must never drop out (at no loss,
+/// the plain TCP sessions never do).
+#[test]
+fn the_shipped_mtls_topology_carries_a_guided_session_and_the_field_across_the_wan() {
+    let scenario = Scenario {
+        topology: Topology::ShippedTls,
+        delay_ms: 50.0,
+        loss: 0.0,
+        stale_timeout_ns: STALE_TIMEOUT_NS,
+        partition: None,
+    };
+    let outcome = check(&scenario, 31);
+    // zenoh 1.10.2's own TLS link stalled here for seconds at a time (the leader lost
+    // the follower's state 3 times in one session, all of it in another); the patched
+    // link in vendor/zenoh-link-tls does not.
+    assert_eq!(outcome.leader["link_lost_events"], 0, "the TLS link carried the session: {}", outcome.short());
 }
