@@ -8,7 +8,8 @@
 //! each answer, as in the follower. For N = 32 the fields' rows are also timed probing
 //! every site every cycle (nothing remembered) and with one row per sample and no ridge
 //! probes (`probe_band_m = 0`, the rows before guidance saw every nearby wall), in the
-//! same run. Each row is the fastest of three identical runs (see [`REPEATS`]).
+//! same run, and writing every row, those that cannot bind included (`all rows`, the
+//! rows before they were left out). Each row is the fastest of three identical runs (see [`REPEATS`]).
 //!
 //! `cargo bench --workspace --bench qp` (`--workspace`: the workspace's one feature set)
 
@@ -150,6 +151,13 @@ fn main() {
             every_cycle.set_remember_walls(false);
             row(&format!("stick N={n} probing / grid"), &mut every_cycle, &grid, mouth);
             row(&format!("stick N={n} probing / fast"), &mut every_cycle, &fast, mouth);
+            let mut all_rows = GuidanceQp::rigid(Tool::stick(0.1, 0.002, n).unwrap(), settings).unwrap();
+            all_rows.set_skip_unbindable_rows(false);
+            row(&format!("stick N={n} all rows / plane"), &mut all_rows, &plane, above);
+            let mut all_rows = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), settings).unwrap();
+            all_rows.set_skip_unbindable_rows(false);
+            row(&format!("stick N={n} all rows / grid"), &mut all_rows, &grid, mouth);
+            row(&format!("stick N={n} all rows / fast"), &mut all_rows, &fast, mouth);
             let one_row = GuidanceSettings { probe_band_m: 0.0, ..settings };
             let mut qp = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), one_row).unwrap();
             row(&format!("stick N={n} one row / grid"), &mut qp, &grid, mouth);

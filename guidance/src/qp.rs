@@ -46,6 +46,14 @@
 //!   `R = d_safe + radius` and `R_low = R - field_error` (the field's certified error,
 //!   [`GuidanceSettings::field_error_m`]): the surface between samples then keeps `R`
 //!   up to the same error.
+//! - **Rows that cannot bind are left out.** Every point of the tool moves at most
+//!   `v_max` (the speed cones below), so a unit-normal row `-n . u_k <= b` with
+//!   `b > v_max` holds for every velocity the cones admit: it changes neither the
+//!   feasible set nor the answer (nor the recovery problem, which only raises negative
+//!   right-hand sides), only the solver's work. With the defaults (`v_max / eta` = 1 cm)
+//!   a sample more than a centimetre beyond its margin writes no row. A small slack
+//!   ([`NEVER_BINDING_SLACK`]) covers the solver's tolerance on the cones; the returned
+//!   twist is checked against the speed limits, which imply every row left out.
 //!
 //! Each cycle fills the constraint rows once and solves with the dense interior-point
 //! method of [`crate::dense_ipm`] (about ten times faster than clarabel on this shape);
@@ -95,6 +103,10 @@ const SAME_WALL_COS: f64 = 0.996;
 /// Gradients shorter than this carry no direction: the sample gets no row of its own
 /// (its probes still give the walls around it).
 const SHORTEST_GRADIENT: f64 = 1e-6;
+/// A row whose right-hand side exceeds `v_max` by this share is left out: no twist
+/// within the speed limits (to the solver's and the final check's tolerance, 1e-6) can
+/// reach it.
+const NEVER_BINDING_SLACK: f64 = 1e-3;
 
 /// Which problem a solution answers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -247,6 +259,9 @@ pub struct GuidanceQp {
     site_walls: Vec<SiteWalls>,
     /// Whether `site_walls` is reused across cycles (the bench compares without).
     remember_sites: bool,
+    /// Whether rows that cannot bind are left out (the default; the bench measures
+    /// writing them all).
+    skip_unbindable_rows: bool,
     /// The field the remembered walls came from (its address).
     sites_field: usize,
     /// Sites probed this cycle: their sample, point, and the field there.
@@ -355,6 +370,7 @@ impl GuidanceQp {
             probed: vec![false; n],
             site_walls: vec![SiteWalls::default(); n],
             remember_sites: true,
+            skip_unbindable_rows: true,
             sites_field: 0,
             site_owner: vec![0; n],
             site_points: vec![[0.0; 3]; n],
@@ -432,6 +448,14 @@ impl GuidanceQp {
     /// that changes a field in place must call it.
     pub fn forget_walls(&mut self) {
         self.site_walls.iter_mut().for_each(|site| site.known = false);
+    }
+
+    /// Whether rows whose right-hand side exceeds `v_max` are left out (the default;
+    /// within the speed limits they hold for every twist, so the feasible set and the
+    /// answer are the same either way, to the solver's tolerance; the bench measures the
+    /// cost of writing them all).
+    pub fn set_skip_unbindable_rows(&mut self, skip: bool) {
+        self.skip_unbindable_rows = skip;
     }
 
     /// Whether walls seen at a probe site are reused while a sample stays nearest to
@@ -710,14 +734,18 @@ impl GuidanceQp {
                 if distance - margin >= s.probe_band_m {
                     continue;
                 }
-                self.push_row(wall.normal, lever, s.eta_per_s * (distance - margin), k);
-                added += 1;
+                added += self.push_row(wall.normal, lever, s.eta_per_s * (distance - margin), k) as u32;
             }
         }
         added
     }
 
-    fn push_row(&mut self, normal: V3, lever: V3, rhs: f64, sample: usize) {
+    /// Writes the row `-normal . (v + w x lever) <= rhs` for `sample`, unless it can
+    /// never bind (see the module's notes); returns whether it was written.
+    fn push_row(&mut self, normal: V3, lever: V3, rhs: f64, sample: usize) -> bool {
+        if self.skip_unbindable_rows && rhs > self.settings.v_max_m_s * (1.0 + NEVER_BINDING_SLACK) {
+            return false;
+        }
         let i = self.row_count;
         let rn = vec3::cross(lever, normal);
         self.rows[i] = if self.form == Form::Rigid {
@@ -728,6 +756,7 @@ impl GuidanceQp {
         self.row_b[i] = rhs;
         self.row_sample[i] = sample;
         self.row_count += 1;
+        true
     }
 
     /// Solves this cycle's rows with the chosen method. `Err` is the outcome to report

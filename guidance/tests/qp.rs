@@ -81,6 +81,29 @@ fn d_safe_changes_at_run_time_and_is_validated() {
 }
 
 #[test]
+fn samples_too_far_to_bind_write_no_row_and_still_keep_their_barrier() {
+    // The stick of the test below, tip 15 mm above the floor, pivot 115 mm: with
+    // v_max / eta = 1 cm, only samples within 1 cm of their margin can bind.
+    let tool = Tool::stick(0.1, 0.002, 8).unwrap();
+    let mut qp = GuidanceQp::rigid(tool, relaxed()).unwrap();
+    let floor = PlaneField { normal: [0.0, 0.0, 1.0], offset: 0.0 };
+    let down = vec3::from_rotation_vector([std::f64::consts::PI, 0.0, 0.0]);
+    let p = [0.0, 0.0, 0.115];
+    let s = qp.settings();
+    let reach = s.v_max_m_s / s.eta_per_s;
+    // Straight down at twice the speed limit, then a swing of the tip into the floor.
+    for (v_des, w_des) in [([0.0, 0.0, -0.1], [0.0; 3]), ([0.0; 3], [0.5, 0.0, 0.0])] {
+        let out = solved(qp.solve(&floor, p, down, v_des, w_des));
+        let margin = qp.sample_margin_m();
+        let near: Vec<usize> = (0..8).filter(|&k| qp.sample_distances()[k] - margin <= reach * (1.0 + 1e-3)).collect();
+        let rows: Vec<usize> = qp.constraint_rows().map(|(_, _, k)| k).collect();
+        assert_eq!(rows, near, "rows only for the samples that can bind");
+        assert!(rows.len() < 8 && !rows.is_empty(), "{rows:?}");
+        assert_safe(&qp, &floor, p, out.v, out.w, out.mode);
+    }
+}
+
+#[test]
 fn the_stick_protects_its_tip_by_slowing_or_turning() {
     // A 10 cm stick pointing down (+z of the flange is patient -z) with its tip 15 mm
     // above the floor; the pivot is far from tissue, so only the tip constrains.
