@@ -187,3 +187,15 @@ pub fn router(endpoint: &str) -> anyhow::Result<zenoh::Session> {
     };
     zenoh::open(args.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("cannot open router: {e}"))
 }
+
+/// Runs the workspace's `field-store` with `args` and returns what it did.
+pub fn field_store(args: &[&str]) -> std::process::Output {
+    Command::new(binary("field-store").expect("the field-store binary")).args(args).output().expect("field-store runs")
+}
+
+/// Runs `field-store` with `args`, which must succeed, and returns its stdout.
+pub fn field_store_ok(args: &[&str]) -> String {
+    let out = field_store(args);
+    assert!(out.status.success(), "field-store {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}

@@ -8,7 +8,6 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use field_store::store::Store;
@@ -16,15 +15,7 @@ use proto::messages::FieldRef;
 use tests::follower_fixture::{field_ref, resigned_version, signed_field};
 use tests::{binary, free_port, router, Process};
 
-fn field_store(args: &[&str]) -> std::process::Output {
-    Command::new(binary("field-store").unwrap()).args(args).output().unwrap()
-}
-
-fn cli(args: &[&str]) -> String {
-    let out = field_store(args);
-    assert!(out.status.success(), "field-store {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use tests::{field_store, field_store_ok as cli};
 
 /// Version number -> manifest sha256, as the store's `list --json` gives them.
 fn versions(store: &Path) -> BTreeMap<u64, String> {

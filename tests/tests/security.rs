@@ -13,7 +13,6 @@
 
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::process::Command;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -21,7 +20,7 @@ use proto::net::{ZenohArgs, ZenohMode};
 use site_router::pki::{issue, issue_with, Validity};
 use tests::follower_fixture::{resigned_version, signed_field};
 use tests::sites::{shipped_tls_config, SITE_IDENTITIES};
-use tests::{binary, free_port, Process};
+use tests::{binary, field_store, field_store_ok as cli, free_port, Process};
 use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::Wait;
 
@@ -256,16 +255,6 @@ fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_others_cannot_
     assert!(tls_client(&pki, &rogue, Some("leader-router"), wan).is_err(), "another authority's certificate got in");
     assert!(tls_client(&pki, &expired, Some("leader-router"), wan).is_err(), "an expired certificate got in");
     assert!(tls_client(&pki, &expired, Some("store-router"), wan).is_ok(), "its valid sibling gets in");
-}
-
-fn field_store(args: &[&str]) -> std::process::Output {
-    Command::new(binary("field-store").unwrap()).args(args).output().unwrap()
-}
-
-fn cli(args: &[&str]) -> String {
-    let out = field_store(args);
-    assert!(out.status.success(), "field-store {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// The version numbers `store` holds.
