@@ -16,9 +16,11 @@
 //!   engaged, the arm moved and the tool tip got at least `MIN_REACH_M` from its start,
 //!   and after the partition the operator engaged again and the arm went on.
 //!
-//! Every wait is bounded; the leader runs at most `--duration-s`.
+//! Every wait is bounded; the leader runs at most `--duration-s`. The three loss levels at
+//! one delay run side by side, at most `SESSIONS_AT_ONCE` sessions at a time.
 
 use std::path::Path;
+use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use follower_site::audit::{audit, SessionAudit};
@@ -108,6 +110,7 @@ drift_m = 0.0005"#;
 }
 
 fn session(scenario: &Scenario, seed: u64) -> Outcome {
+    let _slot = SessionSlot::take();
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let jitter_ms = (scenario.delay_ms / 10.0).max(1.0);
@@ -278,12 +281,51 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
     outcome
 }
 
-fn delays_at_every_loss(delay_ms: f64) {
-    for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
-        let scenario =
-            Scenario { topology: Topology::Plain, delay_ms, loss, stale_timeout_ns: STALE_TIMEOUT_NS, partition: None };
-        check(&scenario, 10 + i as u64);
+/// How many WAN sessions run at once in this executable. A session's processes (two
+/// routers, the emulator, the leader at 1 kHz, the follower at 1 kHz) keep about 0.6 of
+/// a core busy and spend the rest waiting on the emulated WAN, so three fit these
+/// machines' two cores with room for the harness's other test; more and the control
+/// loops would be judged on a starved machine instead of on the network.
+const SESSIONS_AT_ONCE: usize = 3;
+
+/// Sessions running now, at most `SESSIONS_AT_ONCE` (a counting semaphore).
+static RUNNING: (Mutex<usize>, Condvar) = (Mutex::new(0), Condvar::new());
+
+/// One of the `SESSIONS_AT_ONCE` places, held until dropped.
+struct SessionSlot;
+
+impl SessionSlot {
+    fn take() -> SessionSlot {
+        let (count, freed) = &RUNNING;
+        let mut running = freed.wait_while(count.lock().unwrap(), |n| *n >= SESSIONS_AT_ONCE).unwrap();
+        *running += 1;
+        SessionSlot
     }
+}
+
+impl Drop for SessionSlot {
+    fn drop(&mut self) {
+        let (count, freed) = &RUNNING;
+        *count.lock().unwrap_or_else(|poisoned| poisoned.into_inner()) -= 1;
+        freed.notify_one();
+    }
+}
+
+/// The three loss levels at one delay, as independent sessions side by side (each on
+/// its own ports, folders and seed); the test fails if any of them does.
+fn delays_at_every_loss(delay_ms: f64) {
+    std::thread::scope(|scope| {
+        for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
+            let scenario = Scenario {
+                topology: Topology::Plain,
+                delay_ms,
+                loss,
+                stale_timeout_ns: STALE_TIMEOUT_NS,
+                partition: None,
+            };
+            scope.spawn(move || check(&scenario, 10 + i as u64));
+        }
+    });
 }
 
 #[test]
