@@ -104,8 +104,7 @@ fn audit_recording(log: &[String], learned: &LearnedPhantom) -> SessionAudit {
     audit
 }
 
-#[test]
-fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
+pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let sites = start_sites();
@@ -128,8 +127,7 @@ fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
     assert!(log.iter().any(|l| l.contains("StaleCommands")), "the log says why it holds");
 }
 
-#[test]
-fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again() {
+pub(super) fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let mut sites = start_sites();
@@ -155,8 +153,7 @@ fn losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again()
     assert!(log.iter().any(|l| l.contains("StaleCommands")), "the log says why it held");
 }
 
-#[test]
-fn a_follower_restarted_after_the_field_store_died_uses_its_verified_copy_and_holds_until_engaged() {
+pub(super) fn a_follower_restarted_after_the_field_store_died_uses_its_verified_copy_and_holds_until_engaged() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let sites = start_sites();

@@ -62,8 +62,7 @@ fn wait_served(session: &zenoh::Session, count: usize) {
     }
 }
 
-#[test]
-fn two_mirrored_stores_converge_without_sharing_a_number_and_a_taken_slot_is_a_conflict() {
+pub(super) fn two_mirrored_stores_converge_without_sharing_a_number_and_a_taken_slot_is_a_conflict() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let public = dir.path().join("keys/store-a.pub");

@@ -25,8 +25,7 @@ fn get(session: &zenoh::Session, key: zenoh::key_expr::OwnedKeyExpr) -> Vec<u8> 
     reply.into_result().expect("an ok reply").payload().to_bytes().into_owned()
 }
 
-#[test]
-fn a_served_store_announces_and_serves_versions_added_and_activated_while_it_runs() {
+pub(super) fn a_served_store_announces_and_serves_versions_added_and_activated_while_it_runs() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let store = dir.path().join("store");

@@ -72,8 +72,7 @@ fn command_stream(
     })
 }
 
-#[test]
-fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recording_replays() {
+pub(super) fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recording_replays() {
     let dir = tempfile::tempdir().unwrap();
     let truth = signed_field(dir.path());
     let start = start_pose();
@@ -160,8 +159,7 @@ fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recordin
     assert_eq!(report.differences, 0, "{report:?}");
 }
 
-#[test]
-fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
+pub(super) fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     // One byte of the weights changed after signing.
@@ -189,8 +187,7 @@ fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
     assert!(matches!(outcome, EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, .. }), "{outcome:?}");
 }
 
-#[test]
-fn the_service_drives_the_simulated_ur5e_over_rtde() {
+pub(super) fn the_service_drives_the_simulated_ur5e_over_rtde() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let start = start_pose();
@@ -232,8 +229,7 @@ fn the_service_drives_the_simulated_ur5e_over_rtde() {
     });
 }
 
-#[test]
-fn s4_the_follower_fetches_its_field_from_the_store_switches_versions_in_hold_and_outlives_the_store() {
+pub(super) fn s4_the_follower_fetches_its_field_from_the_store_switches_versions_in_hold_and_outlives_the_store() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let store_dir = dir.path().join("store");

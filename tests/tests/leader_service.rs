@@ -62,8 +62,7 @@ fn went_down_the_route(states: &std::sync::mpsc::Receiver<FollowerState>) -> Fol
     })
 }
 
-#[test]
-fn the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_replays() {
+pub(super) fn the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_replays() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
@@ -124,8 +123,7 @@ fn the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_
     assert!(replayed["engaged_s"].as_f64().unwrap() > 2.0, "{replayed}");
 }
 
-#[test]
-fn a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_again() {
+pub(super) fn a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_again() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
@@ -161,8 +159,7 @@ fn a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_a
     assert!(done["engage_requests"].as_u64().unwrap() >= 3, "{done}");
 }
 
-#[test]
-fn the_leader_outlives_its_router_and_resumes_when_it_returns() {
+pub(super) fn the_leader_outlives_its_router_and_resumes_when_it_returns() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());

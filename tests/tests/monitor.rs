@@ -23,8 +23,7 @@ fn command(seq: u64, orientation_w: f64) -> LeaderCommand {
     }
 }
 
-#[test]
-fn follower_monitor_prints_valid_commands_and_names_invalid_fields() {
+pub(super) fn follower_monitor_prints_valid_commands_and_names_invalid_fields() {
     let port = free_port();
     let listen = format!("tcp/127.0.0.1:{port}");
     let bin = binary("follower-site").unwrap();

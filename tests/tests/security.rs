@@ -133,8 +133,7 @@ fn record(
         .unwrap()
 }
 
-#[test]
-fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_others_cannot_get_in() {
+pub(super) fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_others_cannot_get_in() {
     let dir = tempfile::tempdir().unwrap();
     let pki = dir.path().join("pki");
     let mut names: Vec<String> = SITE_IDENTITIES.map(String::from).to_vec();
@@ -276,8 +275,8 @@ fn store_site(identity: &str, pki: &Path, wan: u16, dir: &Path) -> (zenoh::Sessi
     (router, format!("tcp/127.0.0.1:{local}"))
 }
 
-#[test]
-fn mirrored_stores_pull_each_others_versions_through_the_shipped_acl_and_a_store_without_a_policy_pulls_nothing() {
+pub(super) fn mirrored_stores_pull_each_others_versions_through_the_shipped_acl_and_a_store_without_a_policy_pulls_nothing(
+) {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let public = dir.path().join("keys/store-a.pub");

@@ -16,11 +16,9 @@
 //!   engaged, the arm moved and the tool tip got at least `MIN_REACH_M` from its start,
 //!   and after the partition the operator engaged again and the arm went on.
 //!
-//! Every wait is bounded; the leader runs at most `--duration-s`. The three loss levels at
-//! one delay run side by side, at most `SESSIONS_AT_ONCE` sessions at a time.
+//! Every wait is bounded; the leader runs at most `--duration-s`.
 
 use std::path::Path;
-use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use follower_site::audit::{audit, SessionAudit};
@@ -110,7 +108,6 @@ drift_m = 0.0005"#;
 }
 
 fn session(scenario: &Scenario, seed: u64) -> Outcome {
-    let _slot = SessionSlot::take();
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let jitter_ms = (scenario.delay_ms / 10.0).max(1.0);
@@ -281,75 +278,31 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
     outcome
 }
 
-/// How many WAN sessions run at once in this executable. A session's processes (two
-/// routers, the emulator, the leader at 1 kHz, the follower at 1 kHz) keep about 0.6 of
-/// a core busy and spend the rest waiting on the emulated WAN, so three fit these
-/// machines' two cores with room for the harness's other test; more and the control
-/// loops would be judged on a starved machine instead of on the network.
-const SESSIONS_AT_ONCE: usize = 3;
-
-/// Sessions running now, at most `SESSIONS_AT_ONCE` (a counting semaphore).
-static RUNNING: (Mutex<usize>, Condvar) = (Mutex::new(0), Condvar::new());
-
-/// One of the `SESSIONS_AT_ONCE` places, held until dropped.
-struct SessionSlot;
-
-impl SessionSlot {
-    fn take() -> SessionSlot {
-        let (count, freed) = &RUNNING;
-        let mut running = freed.wait_while(count.lock().unwrap(), |n| *n >= SESSIONS_AT_ONCE).unwrap();
-        *running += 1;
-        SessionSlot
-    }
-}
-
-impl Drop for SessionSlot {
-    fn drop(&mut self) {
-        let (count, freed) = &RUNNING;
-        *count.lock().unwrap_or_else(|poisoned| poisoned.into_inner()) -= 1;
-        freed.notify_one();
-    }
-}
-
-/// The three loss levels at one delay, as independent sessions side by side (each on
-/// its own ports, folders and seed); the test fails if any of them does.
 fn delays_at_every_loss(delay_ms: f64) {
-    std::thread::scope(|scope| {
-        for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
-            let scenario = Scenario {
-                topology: Topology::Plain,
-                delay_ms,
-                loss,
-                stale_timeout_ns: STALE_TIMEOUT_NS,
-                partition: None,
-            };
-            scope.spawn(move || check(&scenario, 10 + i as u64));
-        }
-    });
+    for (i, loss) in [0.0, 0.05, 0.2].into_iter().enumerate() {
+        let scenario =
+            Scenario { topology: Topology::Plain, delay_ms, loss, stale_timeout_ns: STALE_TIMEOUT_NS, partition: None };
+        check(&scenario, 10 + i as u64);
+    }
 }
 
-#[test]
-fn wan_0_ms_at_0_5_and_20_percent_loss_stays_safe() {
+pub(super) fn wan_0_ms_at_0_5_and_20_percent_loss_stays_safe() {
     delays_at_every_loss(0.0);
 }
 
-#[test]
-fn wan_50_ms_at_0_5_and_20_percent_loss_stays_safe() {
+pub(super) fn wan_50_ms_at_0_5_and_20_percent_loss_stays_safe() {
     delays_at_every_loss(50.0);
 }
 
-#[test]
-fn wan_150_ms_at_0_5_and_20_percent_loss_stays_safe() {
+pub(super) fn wan_150_ms_at_0_5_and_20_percent_loss_stays_safe() {
     delays_at_every_loss(150.0);
 }
 
-#[test]
-fn wan_300_ms_at_0_5_and_20_percent_loss_stays_safe() {
+pub(super) fn wan_300_ms_at_0_5_and_20_percent_loss_stays_safe() {
     delays_at_every_loss(300.0);
 }
 
-#[test]
-fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() {
+pub(super) fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() {
     let outcome = check(
         &Scenario {
             topology: Topology::Plain,
@@ -380,8 +333,7 @@ fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again() 
 /// work, and no cycle moved on a command older than 50 ms. With loss it cannot work on
 /// one TCP link: each lost segment holds the commands for a round trip (100 ms), so at
 /// 5 % the follower held 21 times and the tip got 1.6 mm (see `PROGRESS_UP_TO_LOSS`).
-#[test]
-fn a_session_at_the_shipped_50_ms_watchdog_stays_safe_and_makes_progress() {
+pub(super) fn a_session_at_the_shipped_50_ms_watchdog_stays_safe_and_makes_progress() {
     let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
     let shipped = follower_site::config::LoadedConfig::read(&shipped).unwrap().stale_timeout_ns();
     assert_eq!(shipped, 50_000_000, "the shipped watchdog this test is about");
@@ -397,8 +349,7 @@ fn a_session_at_the_shipped_50_ms_watchdog_stays_safe_and_makes_progress() {
 /// across emulated 50 ms WAN links; the follower fetches its field from the store over
 /// them. Judged like every other session, and the link must never drop out (at no loss,
 /// the plain TCP sessions never do).
-#[test]
-fn the_shipped_mtls_topology_carries_a_guided_session_and_the_field_across_the_wan() {
+pub(super) fn the_shipped_mtls_topology_carries_a_guided_session_and_the_field_across_the_wan() {
     let scenario = Scenario {
         topology: Topology::ShippedTls,
         delay_ms: 50.0,
