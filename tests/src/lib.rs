@@ -27,7 +27,7 @@ use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::sync::{mpsc, Mutex};
 use std::time::Duration;
 
 use anyhow::{bail, Context};
@@ -79,6 +79,23 @@ pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
     zenoh::open(config).wait().map_err(|e| anyhow::anyhow!("cannot open session: {e}"))
 }
 
+/// The ids of the children [`Process`] started and has not reaped yet, so that a
+/// harness giving up on a hung test can kill them before it exits (no `Drop` runs then,
+/// and an orphaned follower would keep its ports and the harness's pipes).
+static LIVE_CHILDREN: Mutex<Vec<u32>> = Mutex::new(Vec::new());
+
+fn live_children() -> std::sync::MutexGuard<'static, Vec<u32>> {
+    LIVE_CHILDREN.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Kills (SIGKILL) every child a [`Process`] started that is still running: for a
+/// harness about to exit on a time limit.
+pub fn kill_every_child() {
+    for pid in std::mem::take(&mut *live_children()) {
+        let _ = Command::new("kill").args(["-KILL", &pid.to_string()]).status();
+    }
+}
+
 /// A child process whose stdout lines arrive on a channel; killed when dropped.
 pub struct Process {
     child: Child,
@@ -106,6 +123,7 @@ impl Process {
             .stderr(if keep_log { Stdio::piped() } else { Stdio::inherit() })
             .spawn()
             .with_context(|| format!("cannot start {}", binary.display()))?;
+        live_children().push(child.id());
         let stdout = child.stdout.take().context("no stdout")?;
         let log = child.stderr.take().map(|stderr| line_channel(stderr, true));
         Ok(Self { child, lines: line_channel(stdout, false), log })
@@ -121,6 +139,13 @@ impl Process {
     pub fn kill(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        self.reaped();
+    }
+
+    /// Forgets the child once it has been waited for: its id may be reused from now on.
+    fn reaped(&self) {
+        let pid = self.child.id();
+        live_children().retain(|&live| live != pid);
     }
 
     /// The next stdout line, or an error after `timeout`.
@@ -146,6 +171,7 @@ impl Process {
         let deadline = std::time::Instant::now() + timeout;
         while std::time::Instant::now() < deadline {
             if let Some(status) = self.child.try_wait()? {
+                self.reaped();
                 return Ok(status);
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -174,6 +200,7 @@ impl Drop for Process {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        self.reaped();
     }
 }
 

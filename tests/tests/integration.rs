@@ -14,6 +14,11 @@
 //!
 //! A test is a `pub(super) fn` in its module, listed below; one not listed is dead code,
 //! which clippy (`-D warnings`) refuses, so none is silently left out.
+//!
+//! Every test is bounded in time: one that runs past [`TEST_TIME_LIMIT`] is hung (a
+//! zenoh close that never returns, a child that never exits), and the run stops there,
+//! naming it, after killing every child process the tests started, so nothing is left
+//! running behind a failed run.
 
 mod faults;
 mod field_store_mirror;
@@ -25,6 +30,8 @@ mod security;
 mod wan;
 
 use std::process::ExitCode;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use libtest_mimic::{Arguments, Trial};
 
@@ -32,11 +39,58 @@ use libtest_mimic::{Arguments, Trial};
 /// are judged on the network they see rather than on a starved machine.
 const TESTS_AT_ONCE: usize = 4;
 
+/// The longest test takes under a minute alone on CI's machine kind; five is a hang.
+const TEST_TIME_LIMIT: Duration = Duration::from_secs(300);
+
+/// Seconds the time keeper watches at most: longer than every test in a row.
+const RUN_TIME_LIMIT_S: u64 = 3600;
+
+/// The tests running now, with when each started.
+static RUNNING: Mutex<Vec<(&'static str, Instant)>> = Mutex::new(Vec::new());
+
+fn running() -> std::sync::MutexGuard<'static, Vec<(&'static str, Instant)>> {
+    RUNNING.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Runs one test, listed in [`RUNNING`] while it runs (a panic unlists it too).
+fn timed(name: &'static str, test: fn()) {
+    struct Listed(&'static str);
+    impl Drop for Listed {
+        fn drop(&mut self) {
+            running().retain(|(name, _)| *name != self.0);
+        }
+    }
+    running().push((name, Instant::now()));
+    let _listed = Listed(name);
+    test();
+}
+
+/// Once a second, whether a test has run past [`TEST_TIME_LIMIT`]; if one has, kills
+/// every child the tests started and ends the run with a failure naming it.
+fn keep_time() {
+    for _ in 0..RUN_TIME_LIMIT_S {
+        std::thread::sleep(Duration::from_secs(1));
+        let hung: Vec<&str> = running()
+            .iter()
+            .filter(|(_, started)| started.elapsed() > TEST_TIME_LIMIT)
+            .map(|(name, _)| *name)
+            .collect();
+        if !hung.is_empty() {
+            eprintln!("error: {hung:?} ran past {TEST_TIME_LIMIT:?}, hung; killing the tests' processes and stopping");
+            tests::kill_every_child();
+            std::process::exit(101);
+        }
+    }
+    eprintln!("error: the tests ran past {RUN_TIME_LIMIT_S} s; killing their processes and stopping");
+    tests::kill_every_child();
+    std::process::exit(101);
+}
+
 /// `module::test` trials, named as libtest names them.
 macro_rules! trials {
     ($($module:ident :: $test:ident),* $(,)?) => {
         vec![$(Trial::test(concat!(stringify!($module), "::", stringify!($test)), || {
-            $module::$test();
+            timed(concat!(stringify!($module), "::", stringify!($test)), $module::$test);
             Ok(())
         })),*]
     };
@@ -74,5 +128,6 @@ fn main() -> ExitCode {
         follower_service::s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold, // 1
         monitor::follower_monitor_prints_valid_commands_and_names_invalid_fields, // 1
     ];
+    std::thread::spawn(keep_time);
     libtest_mimic::run(&args, trials).exit_code()
 }
