@@ -9,7 +9,9 @@
 //! every site every cycle (nothing remembered) and with one row per sample and no ridge
 //! probes (`probe_band_m = 0`, the rows before guidance saw every nearby wall), in the
 //! same run, and writing every row, those that cannot bind included (`all rows`, the
-//! rows before they were left out). Each row is the fastest of three identical runs (see [`REPEATS`]).
+//! rows before they were left out), and with the interior-point iterations alone (`IPM
+//! only`: no active-set solve first, the solver before it). Each row is the fastest of
+//! three identical runs (see [`REPEATS`]).
 //!
 //! `cargo bench --workspace --bench qp` (`--workspace`: the workspace's one feature set)
 
@@ -158,6 +160,10 @@ fn main() {
             all_rows.set_skip_unbindable_rows(false);
             row(&format!("stick N={n} all rows / grid"), &mut all_rows, &grid, mouth);
             row(&format!("stick N={n} all rows / fast"), &mut all_rows, &fast, mouth);
+            let mut ipm_only = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), settings).unwrap();
+            ipm_only.set_active_set_first(false);
+            row(&format!("stick N={n} IPM only / grid"), &mut ipm_only, &grid, mouth);
+            row(&format!("stick N={n} IPM only / fast"), &mut ipm_only, &fast, mouth);
             let one_row = GuidanceSettings { probe_band_m: 0.0, ..settings };
             let mut qp = GuidanceQp::rigid(Tool::stick(0.02, 0.002, n).unwrap(), one_row).unwrap();
             row(&format!("stick N={n} one row / grid"), &mut qp, &grid, mouth);

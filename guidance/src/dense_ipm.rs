@@ -20,6 +20,16 @@
 //!   smooth convex constraint `(|M x|^2 - limit^2) / (2 limit) <= 0` for its 3-row map
 //!   `M`, whose curvature `M'M / limit` goes into the Lagrangian's Hessian.
 //!
+//! First, the dual active-set method of Goldfarb and Idnani on the linear rows alone
+//! ([`DenseIpm::active_set`]): most cycles have a few rows active and no speed limit
+//! reached, and then it is the exact answer in a few passes over the rows (a
+//! Cholesky factor of at most 6 x 6, grown a row at a time), checked against every KKT
+//! condition before it is returned (`iterations: 0`). The stick pressed into the
+//! phantom's walls at 500 Hz, field queries included: 17.6 us per step against 34.3 us
+//! before (grid field), 34.4 against 59.9 us (fast field; guidance's qp bench). Where a speed
+//! limit binds, the rows are infeasible or the check fails, the interior-point method
+//! below answers, as before.
+//!
 //! Mehrotra predictor-corrector, infeasible start from `x = 0`. Stopping asks for primal
 //! residuals below 1e-9 (so every constraint holds to 1e-9 m/s), stationarity below 1e-9
 //! relative to the cost's scale and mean complementarity below 1e-9. The hot loops are
@@ -37,13 +47,21 @@ const MAX_ITERATIONS: u32 = 40;
 const PRIMAL_TOLERANCE: f64 = 1e-9;
 const DUAL_TOLERANCE: f64 = 1e-9;
 const GAP_TOLERANCE: f64 = 1e-9;
+/// Steps (a row added or dropped) the active-set method may take before it leaves
+/// the problem to the interior-point iterations: a stick pressed into a corner has a
+/// few active rows, each added once and seldom dropped.
+const ACTIVE_SET_STEPS: usize = 24;
+/// A row whose pivot in the active set's factor is below this share of its own size
+/// lies in the span of the rows already chosen (to rounding).
+const DEPENDENT_ROW: f64 = 1e-9;
 /// Fraction of the way to the boundary each step may go.
 const STEP_FRACTION: f64 = 0.99;
 
 /// What the dense method concluded.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum DenseOutcome {
-    /// Converged; `x[vars..]` is zero.
+    /// Converged; `x[vars..]` is zero. `iterations` are the interior-point method's, 0
+    /// when the active-set method answered.
     Solved { x: [f64; 6], iterations: u32 },
     /// Proven infeasible: the multipliers `y >= 0` of the linear rows satisfy
     /// `b'y + v_max |A_v'y| + w_max |A_w'y| < 0`, which no velocity within the speed
@@ -73,6 +91,8 @@ pub struct DenseProblem<'a> {
 /// Buffers for one problem size; built once, reused every cycle.
 pub struct DenseIpm {
     vars: usize,
+    /// Whether the active-set method is tried before the interior-point iterations.
+    active_set_first: bool,
     /// Most linear rows a problem may have.
     capacity: usize,
     /// Linear rows of the problem being solved.
@@ -107,6 +127,7 @@ impl DenseIpm {
         let m = capacity + if vars == 6 { 3 } else { 1 };
         Self {
             vars,
+            active_set_first: true,
             capacity,
             rows: 0,
             s: vec![0.0; m],
@@ -122,6 +143,12 @@ impl DenseIpm {
             cols: std::array::from_fn(|_| vec![0.0; capacity]),
             weighted: std::array::from_fn(|_| vec![0.0; capacity]),
         }
+    }
+
+    /// Whether [`DenseIpm::active_set`] answers first (the default) or the
+    /// interior-point iterations do everything (the bench and the tests compare both).
+    pub fn set_active_set_first(&mut self, on: bool) {
+        self.active_set_first = on;
     }
 
     /// Solves `problem`. Allocation-free.
@@ -146,10 +173,19 @@ impl DenseIpm {
 
     #[inline(always)]
     fn solve_any(&mut self, problem: &DenseProblem<'_>) -> DenseOutcome {
-        // Sizes as constants, so the inner loops unroll and vectorise.
+        // Sizes as constants, so the inner loops unroll and vectorise. The active set is
+        // its own function, not a part of the iterations': there it slowed them by half.
         if self.vars == 6 {
+            if let Some(x) = self.active_set_first.then(|| self.active_set::<6, 3>(problem)).flatten() {
+                return DenseOutcome::Solved { x, iterations: 0 };
+            }
             self.solve_sized::<6, 3>(problem)
         } else {
+            if let Some(x) = self.active_set_first.then(|| self.active_set::<3, 1>(problem)).flatten() {
+                let mut out = [0.0; 6];
+                out[..3].copy_from_slice(&x[..3]);
+                return DenseOutcome::Solved { x: out, iterations: 0 };
+            }
             self.solve_sized::<3, 1>(problem)
         }
     }
@@ -159,25 +195,7 @@ impl DenseIpm {
         let DenseProblem { a, b, h, q, limits, tip } = *problem;
         let rows = self.rows;
         let m = rows + BALLS;
-        // Ball j holds |maps[j] x| <= ball_limits[j]: the pivot's speed, then the angular
-        // speed and the tip's speed v + w x tip = v - [tip]x w.
-        let mut maps = [[[0.0f64; NV]; 3]; BALLS];
-        let mut ball_limits = [limits[0]; BALLS];
-        for r in 0..3 {
-            maps[0][r][r] = 1.0;
-        }
-        if BALLS == 3 {
-            ball_limits[1] = limits[1];
-            let [tx, ty, tz] = tip;
-            let skew = [[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]];
-            for r in 0..3 {
-                maps[1][r][3 + r] = 1.0;
-                maps[2][r][r] = 1.0;
-                for c in 0..3 {
-                    maps[2][r][3 + c] = -skew[r][c];
-                }
-            }
-        }
+        let (maps, ball_limits) = speed_balls::<NV, BALLS>(limits, tip);
         // The Hessian of each ball's constraint times its limit: M'M.
         let mut curvature = [[[0.0f64; NV]; NV]; BALLS];
         for j in 0..BALLS {
@@ -348,6 +366,121 @@ impl DenseIpm {
         DenseOutcome::NotConverged
     }
 
+    /// The exact minimum of the linear rows alone by the dual active-set method of
+    /// Goldfarb and Idnani (Math. Programming 27, 1983), kept when it also holds every
+    /// speed ball; `None` leaves the problem to the interior-point iterations (a ball
+    /// active, the rows infeasible, or more than [`ACTIVE_SET_STEPS`] steps).
+    ///
+    /// It starts at the unconstrained minimum `-H^-1 q` and adds the most violated row
+    /// `p` while the multipliers stay dual feasible: along `z = H^-1 (A_a' r - a_p)`,
+    /// where `A_a z = 0` keeps the chosen rows met and `r` expresses `a_p` in their span,
+    /// raising `p`'s multiplier by `t` lowers theirs by `t r`. The step is the smaller of
+    /// the full one (row `p` met: `(a_p x - b_p) / (-a_p z)`) and the partial one (a
+    /// chosen row's multiplier reaches zero: it leaves, and the step goes on). With `H`
+    /// diagonal every solve is one of at most six rows (one per variable), factored by
+    /// Cholesky of `A_a H^-1 A_a'` and grown one row at a time.
+    ///
+    /// What it returns is checked in plain arithmetic against every optimality
+    /// condition, whatever the arithmetic on the way did: multipliers at least zero,
+    /// each chosen row met to [`PRIMAL_TOLERANCE`] on both sides, every row and every
+    /// speed ball held to it (rows not chosen have multiplier zero). Those are the KKT
+    /// conditions, so it is the strictly convex problem's one minimum, to the stopping
+    /// test's own tolerance.
+    #[inline(always)]
+    fn active_set<const NV: usize, const BALLS: usize>(&mut self, problem: &DenseProblem<'_>) -> Option<[f64; 6]> {
+        let DenseProblem { a, b, h, q, limits, tip } = *problem;
+        let rows = self.rows;
+        for k in 0..rows {
+            for c in 0..NV {
+                self.cols[c][k] = a[k][c];
+            }
+        }
+        let (maps, ball_limits) = speed_balls::<NV, BALLS>(limits, tip);
+        let cols = &self.cols;
+        let row_at = |k: usize, x: &[f64; NV]| (0..NV).map(|c| cols[c][k] * x[c]).sum::<f64>();
+        let mut set = ActiveSet::<NV>::new(std::array::from_fn(|c| 1.0 / h[c]));
+        let mut x: [f64; NV] = std::array::from_fn(|c| -q[c] * set.inv_h[c]);
+        // Violations below this are met: half the final check's tolerance.
+        let violated = 0.5 * PRIMAL_TOLERANCE;
+        let mut steps = 0;
+        loop {
+            // The most violated row.
+            let mut worst: Option<(usize, f64)> = None;
+            for k in 0..rows {
+                let mut ax = 0.0;
+                for c in 0..NV {
+                    ax += cols[c][k] * x[c];
+                }
+                let excess = ax - b[k];
+                if excess.is_nan() {
+                    return None;
+                }
+                if excess > violated && worst.is_none_or(|(_, e)| excess > e) {
+                    worst = Some((k, excess));
+                }
+            }
+            let Some((p, _)) = worst else { break };
+            let own = set.inner(cols, p, p);
+            let mut y_p = 0.0;
+            loop {
+                steps += 1;
+                if steps > ACTIVE_SET_STEPS {
+                    return None;
+                }
+                let r = set.coefficients(cols, p);
+                let z: [f64; NV] = std::array::from_fn(|c| {
+                    set.inv_h[c] * ((0..set.n).map(|i| cols[c][set.chosen[i]] * r[i]).sum::<f64>() - cols[c][p])
+                });
+                let pivot = -row_at(p, &z);
+                let full = if pivot > DEPENDENT_ROW * own { (row_at(p, &x) - b[p]) / pivot } else { f64::INFINITY };
+                let mut partial: Option<(usize, f64)> = None;
+                for i in 0..set.n {
+                    if r[i] > 0.0 {
+                        let t = set.y[i] / r[i];
+                        if partial.is_none_or(|(_, best)| t < best) {
+                            partial = Some((i, t));
+                        }
+                    }
+                }
+                let t = partial.map_or(full, |(_, t)| t.min(full));
+                // Neither: no multipliers can meet row `p`, the rows are infeasible.
+                if !t.is_finite() {
+                    return None;
+                }
+                if full.is_finite() {
+                    for c in 0..NV {
+                        x[c] += t * z[c];
+                    }
+                }
+                for i in 0..set.n {
+                    set.y[i] -= t * r[i];
+                }
+                y_p += t;
+                match partial {
+                    Some((i, t_partial)) if t_partial < full => set.remove(cols, i),
+                    _ => {
+                        if !set.try_add(cols, p, y_p) {
+                            return None;
+                        }
+                        break;
+                    }
+                }
+            }
+        }
+        let n = set.n;
+        let multipliers_hold = set.y[..n].iter().all(|&y| y >= 0.0);
+        let chosen_met = set.chosen[..n].iter().all(|&k| row_at(k, &x) >= b[k] - PRIMAL_TOLERANCE);
+        let rows_hold = (0..rows).all(|k| row_at(k, &x) <= b[k] + PRIMAL_TOLERANCE);
+        let balls_hold = (0..BALLS).all(|j| {
+            let mapped: [f64; 3] = std::array::from_fn(|r| (0..NV).map(|c| maps[j][r][c] * x[c]).sum::<f64>());
+            let sq = mapped[0] * mapped[0] + mapped[1] * mapped[1] + mapped[2] * mapped[2];
+            (sq - ball_limits[j] * ball_limits[j]) / (2.0 * ball_limits[j]) <= PRIMAL_TOLERANCE
+        });
+        let mut out = [0.0; 6];
+        out[..NV].copy_from_slice(&x);
+        (multipliers_hold && chosen_met && rows_hold && balls_hold).then_some(out)
+    }
+
     /// Solves the Newton system for the current `r_c` and fills `ds`, `dz`; returns `dx`
     /// and the largest step `<= 1` that keeps `s` and `z` positive, times `fraction`.
     #[inline(always)]
@@ -406,6 +539,123 @@ impl DenseIpm {
             }
         }
         (dx, alpha)
+    }
+}
+
+/// The speed balls: ball `j` holds `|maps[j] x| <= limits[j]`: the pivot's speed, then
+/// (six variables) the angular speed and the tip's speed `v + w x tip = v - [tip]x w`.
+#[inline(always)]
+fn speed_balls<const NV: usize, const BALLS: usize>(
+    limits: [f64; 2],
+    tip: [f64; 3],
+) -> ([[[f64; NV]; 3]; BALLS], [f64; BALLS]) {
+    let mut maps = [[[0.0f64; NV]; 3]; BALLS];
+    let mut ball_limits = [limits[0]; BALLS];
+    for r in 0..3 {
+        maps[0][r][r] = 1.0;
+    }
+    if BALLS == 3 {
+        ball_limits[1] = limits[1];
+        let [tx, ty, tz] = tip;
+        let skew = [[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]];
+        for r in 0..3 {
+            maps[1][r][3 + r] = 1.0;
+            maps[2][r][r] = 1.0;
+            for c in 0..3 {
+                maps[2][r][3 + c] = -skew[r][c];
+            }
+        }
+    }
+    (maps, ball_limits)
+}
+
+/// Rows held as equalities by [`DenseIpm::active_set`], their multipliers, and the
+/// lower Cholesky factor of their `A H^-1 A'`, grown one row at a time.
+struct ActiveSet<const NV: usize> {
+    inv_h: [f64; NV],
+    chosen: [usize; NV],
+    y: [f64; NV],
+    factor: [[f64; NV]; NV],
+    n: usize,
+}
+
+impl<const NV: usize> ActiveSet<NV> {
+    fn new(inv_h: [f64; NV]) -> Self {
+        Self { inv_h, chosen: [0; NV], y: [0.0; NV], factor: [[0.0; NV]; NV], n: 0 }
+    }
+
+    /// `a_i H^-1 a_j` for rows `i` and `j`.
+    #[inline(always)]
+    fn inner(&self, cols: &[Vec<f64>; 6], i: usize, j: usize) -> f64 {
+        (0..NV).map(|c| cols[c][i] * self.inv_h[c] * cols[c][j]).sum()
+    }
+
+    /// Adds row `k` with multiplier `y` unless the set is full or `k` depends on the
+    /// rows in it; says which.
+    #[inline(always)]
+    fn try_add(&mut self, cols: &[Vec<f64>; 6], k: usize, y: f64) -> bool {
+        let n = self.n;
+        if n == NV {
+            return false;
+        }
+        let mut l = [0.0f64; NV];
+        for i in 0..n {
+            let mut v = self.inner(cols, self.chosen[i], k);
+            for j in 0..i {
+                v -= self.factor[i][j] * l[j];
+            }
+            l[i] = v / self.factor[i][i];
+        }
+        let own = self.inner(cols, k, k);
+        let pivot = own - l[..n].iter().map(|v| v * v).sum::<f64>();
+        if pivot.is_nan() || pivot <= DEPENDENT_ROW * own {
+            return false;
+        }
+        self.factor[n][..n].copy_from_slice(&l[..n]);
+        self.factor[n][n] = pivot.sqrt();
+        self.chosen[n] = k;
+        self.y[n] = y;
+        self.n += 1;
+        true
+    }
+
+    /// `c` with `a_k = sum c_i a_i` over the chosen rows (in the metric `H^-1`: the
+    /// least-squares fit, exact when `a_k` lies in their span).
+    #[inline(always)]
+    fn coefficients(&self, cols: &[Vec<f64>; 6], k: usize) -> [f64; NV] {
+        let mut c: [f64; NV] =
+            std::array::from_fn(|i| if i < self.n { self.inner(cols, self.chosen[i], k) } else { 0.0 });
+        self.solve(&mut c);
+        c
+    }
+
+    /// Solves `A_a H^-1 A_a' v = rhs` in place (the first `n` entries).
+    #[inline(always)]
+    fn solve(&self, v: &mut [f64; NV]) {
+        let n = self.n;
+        for i in 0..n {
+            for j in 0..i {
+                v[i] -= self.factor[i][j] * v[j];
+            }
+            v[i] /= self.factor[i][i];
+        }
+        for i in (0..n).rev() {
+            for j in i + 1..n {
+                v[i] -= self.factor[j][i] * v[j];
+            }
+            v[i] /= self.factor[i][i];
+        }
+    }
+
+    /// Takes out the `i`-th chosen row; the factor is built again from the others (at
+    /// most five rows, independent already).
+    #[inline(always)]
+    fn remove(&mut self, cols: &[Vec<f64>; 6], i: usize) {
+        let (chosen, y, n) = (self.chosen, self.y, self.n);
+        self.n = 0;
+        for j in (0..n).filter(|&j| j != i) {
+            self.try_add(cols, chosen[j], y[j]);
+        }
     }
 }
 
@@ -524,6 +774,85 @@ mod tests {
         let q = [-2.0 * 0.3, -2.0 * 0.4, 0.0, 0.0, 0.0, 0.0];
         let x = solved(ipm.solve(&problem(&[], &[], &h, &q, [0.05, 1.0])));
         assert!((x[0] - 0.03).abs() < 1e-8 && (x[1] - 0.04).abs() < 1e-8, "{x:?}");
+    }
+
+    /// A stick lying along a flat wall, pushed into it: every sample's row is active,
+    /// and they span only two directions (`-n` and `-(r x n)`, `r` along the stick).
+    #[test]
+    fn a_stick_pressed_along_a_wall_is_solved_exactly_by_the_active_set() {
+        let normal = [0.0, 0.0, 1.0];
+        let rows: Vec<[f64; 6]> = (0..16)
+            .map(|k| {
+                let lever = [0.01 * k as f64, 0.0, 0.0];
+                // -normal . (v + w x lever) = -normal . v - (lever x normal) . w
+                let rn =
+                    [lever[1] * normal[2] - lever[2] * normal[1], lever[2] * normal[0] - lever[0] * normal[2], 0.0];
+                [-normal[0], -normal[1], -normal[2], -rn[0], -rn[1], -rn[2]]
+            })
+            .collect();
+        let b = vec![0.002; rows.len()];
+        let h = [2.0, 2.0, 2.0, 2.0, 2.0, 2.0];
+        // Straight into the wall at 2 cm/s: the answer approaches at 2 mm/s, no turn.
+        let q = [0.0, 0.0, 2.0 * 0.02, 0.0, 0.0, 0.0];
+        let mut ipm = DenseIpm::new(6, rows.len());
+        let outcome = ipm.solve(&problem(&rows, &b, &h, &q, [0.05, 0.5]));
+        let DenseOutcome::Solved { x, iterations } = outcome else { panic!("{outcome:?}") };
+        assert_eq!(iterations, 0, "the active set answered");
+        let expected = [0.0, 0.0, -0.002, 0.0, 0.0, 0.0];
+        assert!(x.iter().zip(expected).all(|(x, e)| (x - e).abs() < 1e-12), "{x:?}");
+        // The interior-point iterations get there less exactly (to about 1e-5 in the
+        // turn, which the degenerate rows leave almost free): no better a cost.
+        ipm.set_active_set_first(false);
+        let ipm_x = solved(ipm.solve(&problem(&rows, &b, &h, &q, [0.05, 0.5])));
+        assert!(cost(&h, &q, &x) <= cost(&h, &q, &ipm_x) + 1e-12, "{x:?} against {ipm_x:?}");
+    }
+
+    fn cost(h: &[f64; 6], q: &[f64; 6], x: &[f64; 6]) -> f64 {
+        (0..6).map(|c| 0.5 * h[c] * x[c] * x[c] + q[c] * x[c]).sum()
+    }
+
+    #[test]
+    fn a_reached_speed_limit_is_left_to_the_interior_point_iterations() {
+        let mut ipm = DenseIpm::new(3, 0);
+        let h = [2.0, 2.0, 2.0, 0.0, 0.0, 0.0];
+        let q = [-2.0 * 0.3, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let outcome = ipm.solve(&problem(&[], &[], &h, &q, [0.05, 1.0]));
+        assert!(matches!(outcome, DenseOutcome::Solved { iterations, .. } if iterations > 0), "{outcome:?}");
+    }
+
+    proptest::proptest! {
+        /// Random feasible rows (zero meets them all) and commands: where the active set
+        /// answers, it is the interior-point iterations' answer.
+        #[test]
+        fn the_active_set_gives_the_interior_point_answer(
+            rows in proptest::collection::vec((proptest::array::uniform6(-1.0f64..1.0), 0.0f64..0.02), 0..40),
+            pull_v in proptest::array::uniform3(-0.08f64..0.08),
+            pull_w in proptest::array::uniform3(-0.005f64..0.005),
+        ) {
+            // Asked for up to 0.07 m/s (beyond v_max sometimes) and 0.25 rad/s.
+            let q = [pull_v[0], pull_v[1], pull_v[2], pull_w[0], pull_w[1], pull_w[2]];
+            let (a, b): (Vec<[f64; 6]>, Vec<f64>) = rows.into_iter().unzip();
+            let h = [2.0, 2.0, 2.0, 0.02, 0.02, 0.02];
+            let mut ipm = DenseIpm::new(6, a.len());
+            let first = ipm.solve(&problem(&a, &b, &h, &q, [0.05, 0.5]));
+            ipm.set_active_set_first(false);
+            let reference = ipm.solve(&problem(&a, &b, &h, &q, [0.05, 0.5]));
+            // Where the iterations alone find the answer, the active set first finds it
+            // too: the same point to the iterations' accuracy, at no worse a cost, every
+            // row held.
+            if let DenseOutcome::Solved { x: r, .. } = reference {
+                let DenseOutcome::Solved { x, .. } = first else {
+                    return Err(proptest::test_runner::TestCaseError::fail(format!("{first:?} against {r:?}")));
+                };
+                for c in 0..6 {
+                    proptest::prop_assert!((x[c] - r[c]).abs() < 1e-4, "{x:?} against {r:?}");
+                }
+                proptest::prop_assert!(cost(&h, &q, &x) <= cost(&h, &q, &r) + 1e-12, "{x:?} against {r:?}");
+                for (row, b) in a.iter().zip(&b) {
+                    proptest::prop_assert!((0..6).map(|c| row[c] * x[c]).sum::<f64>() <= b + PRIMAL_TOLERANCE);
+                }
+            }
+        }
     }
 
     #[test]

@@ -424,6 +424,12 @@ impl GuidanceQp {
         self.method = method;
     }
 
+    /// Whether the dense method tries its active-set solve first (the default; see
+    /// [`DenseIpm::set_active_set_first`]). The bench times both.
+    pub fn set_active_set_first(&mut self, on: bool) {
+        self.dense.set_active_set_first(on);
+    }
+
     pub fn settings(&self) -> &GuidanceSettings {
         &self.settings
     }
