@@ -11,7 +11,8 @@
 //! same run, and writing every row, those that cannot bind included (`all rows`, the
 //! rows before they were left out), and with the interior-point iterations alone (`IPM
 //! only`: no active-set solve first, the solver before it). Each row is the fastest of
-//! three identical runs (see [`REPEATS`]).
+//! three identical runs (see [`REPEATS`]). `QP_DUMP=1` prints the first unsolved steps'
+//! outcome, pose, command and rows, to reproduce them outside the loop.
 //!
 //! `cargo bench --workspace --bench qp` (`--workspace`: the workspace's one feature set)
 
@@ -72,6 +73,9 @@ fn time(qp: &mut GuidanceQp, field: &dyn DistanceField, p0: V3, q0: [f64; 4], st
             q = vec3::mul(vec3::from_rotation_vector(vec3::scale(s.w, PERIOD_S)), q);
             let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
             q = q.map(|v| v / norm);
+        } else if std::env::var_os("QP_DUMP").is_some() && i - solved <= 1 {
+            let rows: Vec<_> = qp.constraint_rows().map(|(a, b, _)| (a.to_vec(), b)).collect();
+            println!("DUMP {outcome:?} p {p:?} q {q:?} v_des {v_des:?} w_des {w_des:?} rows {rows:?}");
         } else if std::env::var_os("QP_DEBUG").is_some() && i - solved <= 3 {
             // The first three steps that were not solved.
             println!("step {i}: {outcome:?}");
