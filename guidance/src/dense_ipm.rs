@@ -51,9 +51,12 @@ const GAP_TOLERANCE: f64 = 1e-9;
 /// the problem to the interior-point iterations: a stick pressed into a corner has a
 /// few active rows, each added once and seldom dropped.
 const ACTIVE_SET_STEPS: usize = 24;
-/// A row whose pivot in the active set's factor is below this share of its own size
-/// lies in the span of the rows already chosen (to rounding).
-const DEPENDENT_ROW: f64 = 1e-9;
+/// A row whose squared pivot in the active set's factor is below this share of its own
+/// squared size lies in the span of the rows already chosen (to rounding: a residual of
+/// 1e-7 of the row). Looser (1e-9, a residual of 3e-5) took a stick's near-parallel
+/// rows inside the margin for dependent ones whose violation no exchange can mend, and
+/// gave the problem up as infeasible.
+const DEPENDENT_ROW: f64 = 1e-14;
 /// Fraction of the way to the boundary each step may go.
 const STEP_FRACTION: f64 = 0.99;
 
@@ -382,7 +385,7 @@ impl DenseIpm {
     ///
     /// What it returns is checked in plain arithmetic against every optimality
     /// condition, whatever the arithmetic on the way did: multipliers at least zero,
-    /// each chosen row met to [`PRIMAL_TOLERANCE`] on both sides, every row and every
+    /// stationarity to the iterations' dual tolerance, each chosen row met to [`PRIMAL_TOLERANCE`] on both sides, every row and every
     /// speed ball held to it (rows not chosen have multiplier zero). Those are the KKT
     /// conditions, so it is the strictly convex problem's one minimum, to the stopping
     /// test's own tolerance.
@@ -469,6 +472,14 @@ impl DenseIpm {
         }
         let n = set.n;
         let multipliers_hold = set.y[..n].iter().all(|&y| y >= 0.0);
+        // Stationarity, `H x + q + A_a' y = 0`, as the iterations' stopping test asks it
+        // (the steps keep it in exact arithmetic; near-parallel rows carry large
+        // multipliers, so it is measured, not assumed).
+        let q_scale = q[..NV].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let stationary = (0..NV).all(|c| {
+            let pull = h[c] * x[c] + q[c] + (0..n).map(|i| cols[c][set.chosen[i]] * set.y[i]).sum::<f64>();
+            pull.abs() <= DUAL_TOLERANCE * (1.0 + q_scale)
+        });
         let chosen_met = set.chosen[..n].iter().all(|&k| row_at(k, &x) >= b[k] - PRIMAL_TOLERANCE);
         let rows_hold = (0..rows).all(|k| row_at(k, &x) <= b[k] + PRIMAL_TOLERANCE);
         let balls_hold = (0..BALLS).all(|j| {
@@ -478,7 +489,7 @@ impl DenseIpm {
         });
         let mut out = [0.0; 6];
         out[..NV].copy_from_slice(&x);
-        (multipliers_hold && chosen_met && rows_hold && balls_hold).then_some(out)
+        (multipliers_hold && stationary && chosen_met && rows_hold && balls_hold).then_some(out)
     }
 
     /// Solves the Newton system for the current `r_c` and fills `ds`, `dz`; returns `dx`
@@ -853,6 +864,296 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A step of the qp bench (`QP_DUMP=1`) with the stick inside the margin along its
+    /// whole length: the recovery problem, 32 near-parallel rows through zero, the command
+    /// beyond v_max. The interior-point iterations alone do not converge on it (not even
+    /// in 400 iterations), so the follower held there for good; the active set, which
+    /// gave it up as infeasible while it took near-parallel rows for dependent ones,
+    /// solves it.
+    #[test]
+    fn a_stick_inside_the_margin_along_its_length_recovers_by_turning_away() {
+        let a: Vec<[f64; 6]> = vec![
+            [0.039194808761111526, 0.009420697256453428, -0.9991871783751941, -0.0, 0.0, -0.0],
+            [
+                0.04770503444777783,
+                0.015334382629786493,
+                -0.9987437541219969,
+                0.0006406376966312905,
+                6.927585883934777e-5,
+                3.1663723334711855e-5,
+            ],
+            [
+                0.04977304597130416,
+                0.004765213082042227,
+                -0.9987491860517439,
+                0.0012812254943525123,
+                0.0001385413457674364,
+                6.45113661799081e-5,
+            ],
+            [
+                0.044871083279453446,
+                0.009132262657915896,
+                -0.9989510436773542,
+                0.001922261902421147,
+                0.00020789366305040973,
+                8.824507867757373e-5,
+            ],
+            [
+                0.03708553276277814,
+                0.006367603899467807,
+                -0.9992918076719535,
+                0.0025638603867195846,
+                0.00027737005124628785,
+                9.691694682899159e-5,
+            ],
+            [
+                0.02303757878914876,
+                0.32686082993067345,
+                -0.9447916531281196,
+                0.003034353891535916,
+                0.0003279650392277274,
+                0.00018745200719573184,
+            ],
+            [
+                0.01745869400367703,
+                0.3327064407589903,
+                -0.942868823475021,
+                0.003633919183054255,
+                0.0003928463761623635,
+                0.00020590987610932191,
+            ],
+            [
+                0.01592684325389564,
+                0.3378198258212576,
+                -0.9410760335626771,
+                0.004231619377747779,
+                0.00045747753385908224,
+                0.00023583781908113834,
+            ],
+            [
+                0.02647328132190145,
+                -0.0018672504619626732,
+                -0.9996477773454826,
+                0.00512937010202138,
+                0.0005551663926661205,
+                0.00013480210336647266,
+            ],
+            [
+                0.04130513820510427,
+                0.0007424114080077094,
+                -0.9991463027921179,
+                0.00576770972816446,
+                0.0006238894477223944,
+                0.00023890318107071636,
+            ],
+            [
+                0.04723207941418303,
+                0.008469010900845906,
+                -0.9988480397580874,
+                0.006406861162326491,
+                0.0006928437816234182,
+                0.00030883283990677134,
+            ],
+            [
+                0.04779452644923416,
+                0.029028511203747654,
+                -0.9984352902310631,
+                0.0070452435633843544,
+                0.00076179600715157,
+                0.0003594002408278214,
+            ],
+            [
+                -0.0044434754105422344,
+                0.011486299420984685,
+                -0.9999241573498899,
+                0.007696613491548349,
+                0.0008339781402943908,
+                -2.4622257581432023e-5,
+            ],
+            [
+                -0.010766605233717232,
+                -0.027869687855508404,
+                -0.9995535807101978,
+                0.00833353159940884,
+                0.000903362682463896,
+                -0.00011495159752465526,
+            ],
+            [
+                -0.013196471959090897,
+                -0.008913613580221452,
+                -0.9998731922702875,
+                0.008978156432531526,
+                0.0009732545802038405,
+                -0.00012717133115714007,
+            ],
+            [
+                -0.014861187537929105,
+                -0.013635027887885662,
+                -0.9997965948729066,
+                0.009618525849057265,
+                0.0010427600985293767,
+                -0.00015719275331704788,
+            ],
+            [
+                -0.008154763437011357,
+                0.005967532091988613,
+                -0.9999489428935948,
+                0.010262168133965315,
+                0.001112158159426491,
+                -7.705264806082968e-5,
+            ],
+            [
+                0.0014046064888160305,
+                0.041536641141766396,
+                -0.9991359940084592,
+                0.01089631609483534,
+                0.0011802704753121757,
+                6.438513661806434e-5,
+            ],
+            [
+                0.0009630524414630853,
+                0.02197081766466748,
+                -0.9997581486045216,
+                0.01154351133052737,
+                0.0012504977523646813,
+                3.8600800534677986e-5,
+            ],
+            [
+                -0.009664630077808649,
+                -0.008217237284726437,
+                -0.9999195327309421,
+                0.012185241202166207,
+                0.0013207261588603914,
+                -0.00012862891928116632,
+            ],
+            [
+                -0.020875516290884025,
+                0.05013787317502185,
+                -0.998524114126982,
+                0.012811808969623672,
+                0.0013889018649200393,
+                -0.00019810892747253628,
+            ],
+            [
+                -0.037217513947562904,
+                0.006093901739636904,
+                -0.9992886074689087,
+                0.013460208462552617,
+                0.0014603858383488667,
+                -0.0004924063425856785,
+            ],
+            [
+                -0.04168142848329519,
+                0.0009846490517198111,
+                -0.99913046644862,
+                0.014098636874791003,
+                0.0015299504502379697,
+                -0.0005866549765337245,
+            ],
+            [
+                -0.021965975301287348,
+                0.003756407246550835,
+                -0.9997516618309077,
+                0.014748819538850612,
+                0.0015992666120210565,
+                -0.0003180436914109905,
+            ],
+            [
+                0.014842149635052282,
+                -0.034185870104334035,
+                -0.99930527711977,
+                0.015380751307287431,
+                0.0016656789278574943,
+                0.00017145984601709218,
+            ],
+            [
+                0.09916293673758389,
+                -0.09199036885242884,
+                -0.9908100140874494,
+                0.01588150624835424,
+                0.0017146524436267175,
+                0.0014302694447081742,
+            ],
+            [
+                0.33711470301925267,
+                -0.5543543085541305,
+                0.7609500493433935,
+                -0.012728725846823902,
+                -0.0013984482927165934,
+                0.004620283289739744,
+            ],
+            [
+                0.12227464428727229,
+                -0.3776558076055031,
+                0.9178371327998538,
+                -0.015922405975183546,
+                -0.0017309921770463635,
+                0.0014089507081577737,
+            ],
+            [
+                0.05028894448093668,
+                -0.01549666876136101,
+                0.9986144778242972,
+                -0.0179355460232588,
+                -0.0019468540467161846,
+                0.0008729994860575805,
+            ],
+            [
+                -0.004599392903971047,
+                0.14878742630313227,
+                0.9888585072491438,
+                -0.01838181680654189,
+                -0.001992441589235988,
+                0.00021429259776419268,
+            ],
+            [
+                -0.03254306540180604,
+                -0.004519087216987079,
+                0.9994601176360061,
+                -0.01923204234374397,
+                -0.0020809928762615835,
+                -0.0006356169584946647,
+            ],
+            [
+                -0.030176458518098706,
+                -0.00466180718557143,
+                -0.9995337157420303,
+                0.019873808146968788,
+                0.00215574848326678,
+                -0.0006100552900914944,
+            ],
+        ];
+        let b: Vec<f64> = vec![
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ];
+        let quat: [f64; 4] = [0.7077510525067366, 0.034254585677629054, 0.04200300685515495, 0.7043797402330552];
+        let v_des: [f64; 3] = [-0.019897451900419992, -0.053679587956092775, -0.024372352420893133];
+        let w_des: [f64; 3] = [-0.07923929770300572, -0.05604631242585883, 0.0];
+        let s = crate::GuidanceSettings::default();
+        let tip = crate::vec3::rotate(quat, [0.0, 0.0, 0.02]);
+        let h_v = 2.0 * (1.0 + s.lambda);
+        let h_w = 2.0 * (s.mu_m2 + s.lambda);
+        let h = [h_v, h_v, h_v, h_w, h_w, h_w];
+        let q = [
+            -2.0 * v_des[0],
+            -2.0 * v_des[1],
+            -2.0 * v_des[2],
+            -2.0 * s.mu_m2 * w_des[0],
+            -2.0 * s.mu_m2 * w_des[1],
+            -2.0 * s.mu_m2 * w_des[2],
+        ];
+        let mut ipm = DenseIpm::new(6, a.len());
+        let problem = DenseProblem { a: &a, b: &b, h, q, limits: [s.v_max_m_s, s.w_max_rad_s], tip };
+        let outcome = ipm.solve(&problem);
+        let DenseOutcome::Solved { x, iterations: 0 } = outcome else { panic!("{outcome:?}") };
+        for (row, b) in a.iter().zip(&b) {
+            assert!((0..6).map(|c| row[c] * x[c]).sum::<f64>() <= b + PRIMAL_TOLERANCE, "{x:?}");
+        }
+        // It turns away from the wall it lies along rather than standing still.
+        assert!(x[3..].iter().map(|w| w * w).sum::<f64>().sqrt() > 0.01, "{x:?}");
     }
 
     #[test]
