@@ -26,9 +26,9 @@
 //! Cholesky factor of at most 6 x 6, grown a row at a time), checked against every KKT
 //! condition before it is returned (`iterations: 0`). The stick pressed into the
 //! phantom's walls at 500 Hz, field queries included: 17.6 us per step against 34.3 us
-//! before (grid field), 34.4 against 59.9 us (fast field; guidance's qp bench). Where a speed
-//! limit binds, the rows are infeasible or the check fails, the interior-point method
-//! below answers, as before.
+//! before (grid field), 34.4 against 59.9 us (fast field; guidance's qp bench). Where
+//! a speed limit binds, the rows are infeasible or the check fails, the interior-point
+//! method below answers, as before.
 //!
 //! Mehrotra predictor-corrector, infeasible start from `x = 0`. Stopping asks for primal
 //! residuals below 1e-9 (so every constraint holds to 1e-9 m/s), stationarity below 1e-9
@@ -185,9 +185,7 @@ impl DenseIpm {
             self.solve_sized::<6, 3>(problem)
         } else {
             if let Some(x) = self.active_set_first.then(|| self.active_set::<3, 1>(problem)).flatten() {
-                let mut out = [0.0; 6];
-                out[..3].copy_from_slice(&x[..3]);
-                return DenseOutcome::Solved { x: out, iterations: 0 };
+                return DenseOutcome::Solved { x, iterations: 0 };
             }
             self.solve_sized::<3, 1>(problem)
         }
@@ -385,10 +383,10 @@ impl DenseIpm {
     ///
     /// What it returns is checked in plain arithmetic against every optimality
     /// condition, whatever the arithmetic on the way did: multipliers at least zero,
-    /// stationarity to the iterations' dual tolerance, each chosen row met to [`PRIMAL_TOLERANCE`] on both sides, every row and every
-    /// speed ball held to it (rows not chosen have multiplier zero). Those are the KKT
-    /// conditions, so it is the strictly convex problem's one minimum, to the stopping
-    /// test's own tolerance.
+    /// stationarity to the iterations' dual tolerance, each chosen row met to
+    /// [`PRIMAL_TOLERANCE`] on both sides, every row and every speed ball held to it
+    /// (rows not chosen have multiplier zero). Those are the KKT conditions, so it is
+    /// the strictly convex problem's one minimum, to the stopping test's own tolerance.
     #[inline(always)]
     fn active_set<const NV: usize, const BALLS: usize>(&mut self, problem: &DenseProblem<'_>) -> Option<[f64; 6]> {
         let DenseProblem { a, b, h, q, limits, tip } = *problem;
@@ -643,19 +641,7 @@ impl<const NV: usize> ActiveSet<NV> {
     /// Solves `A_a H^-1 A_a' v = rhs` in place (the first `n` entries).
     #[inline(always)]
     fn solve(&self, v: &mut [f64; NV]) {
-        let n = self.n;
-        for i in 0..n {
-            for j in 0..i {
-                v[i] -= self.factor[i][j] * v[j];
-            }
-            v[i] /= self.factor[i][i];
-        }
-        for i in (0..n).rev() {
-            for j in i + 1..n {
-                v[i] -= self.factor[j][i] * v[j];
-            }
-            v[i] /= self.factor[i][i];
-        }
+        substitute(&self.factor, v, self.n);
     }
 
     /// Takes out the `i`-th chosen row; the factor is built again from the others (at
@@ -727,19 +713,25 @@ fn cholesky<const N: usize>(mat: &[[f64; N]; N]) -> Option<[[f64; N]; N]> {
 
 #[inline(always)]
 fn cholesky_solve<const N: usize>(l: &[[f64; N]; N], mut b: [f64; N]) -> [f64; N] {
-    for r in 0..N {
-        for k in 0..r {
-            b[r] -= l[r][k] * b[k];
-        }
-        b[r] /= l[r][r];
-    }
-    for r in (0..N).rev() {
-        for k in r + 1..N {
-            b[r] -= l[k][r] * b[k];
-        }
-        b[r] /= l[r][r];
-    }
+    substitute(l, &mut b, N);
     b
+}
+
+/// Solves `L L' v = b` in place for the leading `n x n` block of the lower factor `l`.
+#[inline(always)]
+fn substitute<const N: usize>(l: &[[f64; N]; N], v: &mut [f64; N], n: usize) {
+    for r in 0..n {
+        for k in 0..r {
+            v[r] -= l[r][k] * v[k];
+        }
+        v[r] /= l[r][r];
+    }
+    for r in (0..n).rev() {
+        for k in r + 1..n {
+            v[r] -= l[k][r] * v[k];
+        }
+        v[r] /= l[r][r];
+    }
 }
 
 #[cfg(test)]
@@ -1134,17 +1126,7 @@ mod tests {
         let w_des: [f64; 3] = [-0.07923929770300572, -0.05604631242585883, 0.0];
         let s = crate::GuidanceSettings::default();
         let tip = crate::vec3::rotate(quat, [0.0, 0.0, 0.02]);
-        let h_v = 2.0 * (1.0 + s.lambda);
-        let h_w = 2.0 * (s.mu_m2 + s.lambda);
-        let h = [h_v, h_v, h_v, h_w, h_w, h_w];
-        let q = [
-            -2.0 * v_des[0],
-            -2.0 * v_des[1],
-            -2.0 * v_des[2],
-            -2.0 * s.mu_m2 * w_des[0],
-            -2.0 * s.mu_m2 * w_des[1],
-            -2.0 * s.mu_m2 * w_des[2],
-        ];
+        let (h, q) = crate::qp::dense_cost(&s, v_des, w_des);
         let mut ipm = DenseIpm::new(6, a.len());
         let problem = DenseProblem { a: &a, b: &b, h, q, limits: [s.v_max_m_s, s.w_max_rad_s], tip };
         let outcome = ipm.solve(&problem);

@@ -771,17 +771,7 @@ impl GuidanceQp {
         let s = self.settings;
         match self.method {
             Method::Dense | Method::DenseOnly => {
-                let h_v = 2.0 * (1.0 + s.lambda);
-                let h_w = 2.0 * (s.mu_m2 + s.lambda);
-                let h = [h_v, h_v, h_v, h_w, h_w, h_w];
-                let q = [
-                    -2.0 * v_des[0],
-                    -2.0 * v_des[1],
-                    -2.0 * v_des[2],
-                    -2.0 * s.mu_m2 * w_des[0],
-                    -2.0 * s.mu_m2 * w_des[1],
-                    -2.0 * s.mu_m2 * w_des[2],
-                ];
+                let (h, q) = dense_cost(&s, v_des, w_des);
                 let problem = DenseProblem {
                     a: &self.rows[..self.row_count],
                     b: &self.row_b[..self.row_count],
@@ -857,6 +847,23 @@ impl GuidanceQp {
         x[..vars].copy_from_slice(&solution.x[..vars]);
         Ok((x, solution.iterations))
     }
+}
+
+/// The cost `||v - v_des||^2 + lambda ||v||^2 + mu ||w - w_des||^2 + lambda ||w||^2` as
+/// the dense method takes it, `1/2 x'Hx + q'x` (constants dropped): `H`'s diagonal and `q`.
+pub(crate) fn dense_cost(s: &GuidanceSettings, v_des: V3, w_des: V3) -> ([f64; 6], [f64; 6]) {
+    let h_v = 2.0 * (1.0 + s.lambda);
+    let h_w = 2.0 * (s.mu_m2 + s.lambda);
+    let h = [h_v, h_v, h_v, h_w, h_w, h_w];
+    let q = [
+        -2.0 * v_des[0],
+        -2.0 * v_des[1],
+        -2.0 * v_des[2],
+        -2.0 * s.mu_m2 * w_des[0],
+        -2.0 * s.mu_m2 * w_des[1],
+        -2.0 * s.mu_m2 * w_des[2],
+    ];
+    (h, q)
 }
 
 /// `row . [v; w]`: the approach rate a row bounds.
