@@ -170,6 +170,11 @@ mod tests {
             command_age_ns: Some(age_ms * 1_000_000),
             engagements,
             stale_events: 0,
+            driver_error: None,
+            clock_ns: Vec::new(),
+            field_offered: None,
+            torque_nm: [0.0; 3],
+            counters: None,
         }
     }
 

@@ -11,8 +11,7 @@
 //! solver failures, time limits, field errors and non-finite numbers hold, each with its
 //! own reason.
 
-use std::time::Instant;
-
+use guidance::clock::{seconds_between, Clock, MonotonicClock};
 use guidance::qp::desired_velocity;
 use guidance::{GuidanceQp, Outcome, SolveMode};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -72,6 +71,9 @@ pub struct CycleResult {
     /// The corrected pivot velocity and angular velocity in `base`.
     pub v_base: Vector3<f64>,
     pub w_base: Vector3<f64>,
+    /// The flange pose measured at the start of the cycle, in `base` (forward
+    /// kinematics of the measured joints, computed once per cycle).
+    pub flange_base: Pose,
     /// The velocity and angular velocity the target asked for, in `base`: the
     /// difference to the corrected twist is what the guidance changed (haptic feedback).
     pub v_des_base: Vector3<f64>,
@@ -84,9 +86,10 @@ pub struct CycleResult {
 }
 
 impl CycleResult {
-    fn hold(reason: HoldReason, min_clearance_m: Option<f64>) -> Self {
+    fn hold(reason: HoldReason, min_clearance_m: Option<f64>, flange_base: Pose) -> Self {
         Self {
             qdot: [0.0; 6],
+            flange_base,
             verdict: Err(reason),
             min_clearance_m,
             v_base: Vector3::zeros(),
@@ -121,28 +124,40 @@ pub fn quaternion(rotation: &Matrix3<f64>) -> [f64; 4] {
 }
 
 impl GuidedCycle {
-    /// The cycle for joints `q` tracking the flange target `target` (base frame).
+    /// The cycle for joints `q` tracking the flange target `target` (base frame), timed
+    /// by the machine's clock.
     pub fn track(&mut self, field: &dyn DistanceField, q: &Joints, target: &Pose) -> CycleResult {
-        let now = self.registration.to_patient(&forward(q));
+        self.track_timed(field, q, target, &mut MonotonicClock::starting_now())
+    }
+
+    /// [`GuidedCycle::track`] with every time reading (the QP's time limit, the stages'
+    /// durations) taken from `clock`: a function of its arguments.
+    pub fn track_timed(
+        &mut self,
+        field: &dyn DistanceField,
+        q: &Joints,
+        target: &Pose,
+        clock: &mut dyn Clock,
+    ) -> CycleResult {
+        let flange = forward(q);
+        let now = self.registration.to_patient(&flange);
         let goal = self.registration.to_patient(target);
         let (p, orientation) = (now.translation.into(), quaternion(&now.rotation));
         let (v_des, w_des) =
             desired_velocity(p, orientation, goal.translation.into(), quaternion(&goal.rotation), self.period_s);
-        let started = Instant::now();
-        let outcome = self.qp.solve(field, p, orientation, v_des, w_des);
+        let started = clock.now_ns();
+        let outcome = self.qp.solve_timed(field, p, orientation, v_des, w_des, clock);
         let query_s = self.qp.last_query_seconds();
-        let guidance_s = (query_s, started.elapsed().as_secs_f64() - query_s);
+        let solved = clock.now_ns();
+        let guidance_s = (query_s, seconds_between(started, solved) - query_s);
+        let hold = |reason, clearance| CycleResult::hold(reason, clearance, flange).timed(guidance_s, 0.0);
         let solution = match outcome {
             Outcome::Solved(s) => s,
-            Outcome::Infeasible { min_clearance_m } => {
-                return CycleResult::hold(HoldReason::SolverFailure, Some(min_clearance_m)).timed(guidance_s, 0.0);
-            }
-            Outcome::SolverFailure { .. } => {
-                return CycleResult::hold(HoldReason::SolverFailure, None).timed(guidance_s, 0.0)
-            }
-            Outcome::TimeLimit => return CycleResult::hold(HoldReason::TimeLimit, None).timed(guidance_s, 0.0),
-            Outcome::FieldError(_) => return CycleResult::hold(HoldReason::FieldError, None).timed(guidance_s, 0.0),
-            Outcome::NonFinite(_) => return CycleResult::hold(HoldReason::NonFinite, None).timed(guidance_s, 0.0),
+            Outcome::Infeasible { min_clearance_m } => return hold(HoldReason::SolverFailure, Some(min_clearance_m)),
+            Outcome::SolverFailure { .. } => return hold(HoldReason::SolverFailure, None),
+            Outcome::TimeLimit => return hold(HoldReason::TimeLimit, None),
+            Outcome::FieldError(_) => return hold(HoldReason::FieldError, None),
+            Outcome::NonFinite(_) => return hold(HoldReason::NonFinite, None),
         };
         let clearance = Some(solution.min_clearance_m);
         let motion = match solution.mode {
@@ -152,16 +167,16 @@ impl GuidedCycle {
         let v_base = self.registration.rotation * Vector3::from(solution.v);
         let w_base = self.registration.rotation * Vector3::from(solution.w);
         // The pivot is the flange origin.
-        let ik_started = Instant::now();
         let ik = velocity_ik(q, &Vector3::zeros(), &v_base, &w_base);
-        let ik_s = ik_started.elapsed().as_secs_f64();
+        let ik_s = seconds_between(solved, clock.now_ns());
+        let joint_limit = || CycleResult::hold(HoldReason::JointLimit, clearance, flange).timed(guidance_s, ik_s);
         let Ok(ik) = ik else {
-            return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
+            return joint_limit();
         };
         let leaves_range =
             (0..6).any(|i| !ik.qdot[i].is_finite() || (q[i] + ik.qdot[i] * self.period_s).abs() > JOINT_LIMITS_RAD[i]);
         if leaves_range {
-            return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
+            return joint_limit();
         }
         if ik.speed_scale < 1.0 || ik.residual > TWIST_TOLERANCE {
             // The twist the joints would deliver, back in the patient frame: sent only
@@ -171,7 +186,7 @@ impl GuidedCycle {
             let v = inverse * Vector3::new(delivered[0], delivered[1], delivered[2]);
             let w = inverse * Vector3::new(delivered[3], delivered[4], delivered[5]);
             if !self.qp.admits(p, v.into(), w.into()) {
-                return CycleResult::hold(HoldReason::JointLimit, clearance).timed(guidance_s, ik_s);
+                return joint_limit();
             }
         }
         CycleResult {
@@ -180,6 +195,7 @@ impl GuidedCycle {
             min_clearance_m: clearance,
             v_base,
             w_base,
+            flange_base: flange,
             v_des_base: self.registration.rotation * Vector3::from(v_des),
             w_des_base: self.registration.rotation * Vector3::from(w_des),
             field_query_s: guidance_s.0,

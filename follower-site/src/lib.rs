@@ -1,7 +1,8 @@
 //! The follower site: the service that runs beside the UR5e (`follower-site run`).
 //!
-//! Pure cores: the motion authority ([`supervisor`], S1 to S4 and S6), one control
-//! cycle ([`cycle`]: field query, QP, UR5e IK), the UR5e kinematics, haptic feedback,
+//! Pure cores: the follower's whole step ([`follower_core`]: inputs, measured joints and
+//! a clock in, joint speeds and what the state shows out), the motion authority
+//! ([`supervisor`], S1 to S4 and S6), one guided cycle ([`cycle`]: field query, QP, UR5e IK), the UR5e kinematics, haptic feedback,
 //! the config and its validation, the RTDE codec and variable table. Shells around them:
 //! the fixed-rate control thread ([`control_loop`]), the Zenoh service ([`service`]),
 //! the verified field load (fetched from a store by `field-client`), MCAP recording and replay, the
@@ -13,6 +14,7 @@ pub mod config;
 pub mod control_loop;
 pub mod cycle;
 pub mod field;
+pub mod follower_core;
 pub mod haptics;
 pub mod kinematics;
 pub mod monitor;

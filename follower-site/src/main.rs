@@ -22,6 +22,13 @@ enum Command {
     Study(follower_site::study::StudyArgs),
     /// The follower service: guided control of the UR5e from the leader's commands.
     Run(follower_site::service::RunArgs),
+    /// Replay a session's recording through the follower's core, rebuilt from the
+    /// recorded config: every cycle must come out bit-identical (exit status 1 and the
+    /// first differing cycle otherwise).
+    Replay {
+        /// The MCAP recording.
+        file: std::path::PathBuf,
+    },
     /// The simulated UR5e as an RTDE server (what the RTDE driver and ur_rtde talk to).
     SimUr5e(follower_site::sim_ur5e::SimArgs),
 }
@@ -42,6 +49,13 @@ fn main() -> std::process::ExitCode {
             println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
         }),
         Command::SimUr5e(args) => follower_site::sim_ur5e::run(args),
+        Command::Replay { file } => follower_site::recording::replay_file(file).and_then(|report| {
+            println!("{}", serde_json::to_string_pretty(&report).expect("reports serialise"));
+            match &report.first_difference {
+                None => Ok(()),
+                Some(d) => anyhow::bail!("cycle {} differs from the recording in {}", d.cycle, d.fields.join(", ")),
+            }
+        }),
         Command::Study(args) => follower_site::study::run(args).map(|path| println!("wrote    {}", path.display())),
     };
     match result {

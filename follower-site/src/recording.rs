@@ -3,8 +3,11 @@
 //! Channels (JSON messages; Foxglove's well-known schemas where one fits, our own JSON
 //! schemas otherwise):
 //! - `/follower/cycle` (`telefield.Cycle`): every control cycle, exactly what the
-//!   control thread saw and decided (joints, target, joint speeds, clearance, mode,
-//!   timings). [`replay`] re-runs the guidance from these.
+//!   core measured and decided (joints or the driver's error, the clock readings,
+//!   target, joint speeds, clearance, mode, counters, timings).
+//! - `/follower/input` (`telefield.Input`): every input the core was given, with its
+//!   cycle. With the cycles' measured joints and clock readings, [`replay`] rebuilds
+//!   the whole core from the session's config and requires the same cycles, bit for bit.
 //! - `/leader/command` (`telefield.LeaderCommand`): every command received, as decoded.
 //! - `/follower/state` (`telefield.FollowerState`): the state as published.
 //! - `/follower/commanded`, `/follower/corrected`, `/follower/actual`
@@ -27,12 +30,12 @@ use std::time::{Duration, Instant};
 
 use mcap::records::MessageHeader;
 use proto::geometry::Pose as WirePose;
-use proto::messages::{FollowerState, LeaderCommand, Mode};
+use proto::messages::{FieldRef, FollowerCounters, FollowerState, LeaderCommand, Mode};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::control_loop::Snapshot;
 use crate::cycle::Registration;
+use crate::follower_core::{ControlInput, FieldOffer, FollowerCore, ReplayClock, Snapshot};
 use crate::kinematics::Joints;
 
 /// How often the open chunk is closed and written out.
@@ -65,6 +68,26 @@ pub struct CycleRecord {
     pub engagements: u64,
     #[serde(default)]
     pub stale_events: u64,
+    /// What the driver said instead of the joints (then `joints` are the last measured).
+    #[serde(default)]
+    pub driver_error: Option<String>,
+    /// Every clock reading the step took, nanoseconds of the loop's clock.
+    #[serde(default)]
+    pub clock_ns: Vec<u64>,
+    /// The field offered before this cycle and whether it was installed.
+    #[serde(default)]
+    pub field_offered: Option<(FieldRef, bool)>,
+    #[serde(default)]
+    pub torque_nm: [f64; 3],
+    #[serde(default)]
+    pub counters: Option<FollowerCounters>,
+}
+
+/// One input the core was given, as recorded on `/follower/input`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputRecord {
+    pub cycle: u64,
+    pub input: ControlInput,
 }
 
 impl From<&Snapshot> for CycleRecord {
@@ -87,6 +110,11 @@ impl From<&Snapshot> for CycleRecord {
             engagements: s.engagements,
             stale_events: s.counters.stale_events,
             total_s: s.timings.total_s,
+            driver_error: s.driver_error.clone(),
+            clock_ns: s.clock.as_slice().to_vec(),
+            field_offered: s.field_offered.clone(),
+            torque_nm: s.torque_nm,
+            counters: Some(s.counters),
         }
     }
 }
@@ -98,6 +126,7 @@ const OBJECT_SCHEMA: &str = r#"{"type":"object"}"#;
 
 struct Channels {
     cycle: u16,
+    input: u16,
     command: u16,
     state: u16,
     commanded: u16,
@@ -136,6 +165,8 @@ fn pose_json(p: &WirePose) -> serde_json::Value {
 pub struct SessionInfo<'a> {
     pub robot_id: &'a str,
     pub config_toml: &'a str,
+    /// Where the config was read (its relative paths are relative to its folder).
+    pub config_path: &'a Path,
     pub field: &'a str,
     pub field_dir: &'a Path,
     pub signed_by: &'a str,
@@ -164,6 +195,7 @@ impl Recorder {
         };
         let channels = Channels {
             cycle: channel("telefield.Cycle", OBJECT_SCHEMA, "/follower/cycle")?,
+            input: channel("telefield.Input", OBJECT_SCHEMA, "/follower/input")?,
             command: channel("telefield.LeaderCommand", OBJECT_SCHEMA, "/leader/command")?,
             state: channel("telefield.FollowerState", OBJECT_SCHEMA, "/follower/state")?,
             commanded: channel("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA, "/follower/commanded")?,
@@ -180,6 +212,7 @@ impl Recorder {
                 ("field_dir".into(), info.field_dir.display().to_string()),
                 ("signed_by".into(), info.signed_by.into()),
                 ("config".into(), info.config_toml.into()),
+                ("config_path".into(), info.config_path.display().to_string()),
                 ("tool_length_m".into(), info.tool_length_m.to_string()),
                 ("tool_radius_m".into(), info.tool_radius_m.to_string()),
                 ("epoch_ns".into(), info.epoch_ns.to_string()),
@@ -210,6 +243,13 @@ impl Recorder {
     /// Records one received command at wall-clock `received_ns`.
     pub fn command(&mut self, command: &LeaderCommand, received_ns: u64) -> anyhow::Result<()> {
         self.write(self.channels.command, received_ns, command)
+    }
+
+    /// Records one input the core was given at `cycle` (logged at that cycle's time,
+    /// `now_ns` of the loop's clock).
+    pub fn input(&mut self, cycle: u64, now_ns: u64, input: ControlInput) -> anyhow::Result<()> {
+        let record = InputRecord { cycle, input };
+        self.write(self.channels.input, self.epoch_ns + now_ns, &record)
     }
 
     /// Records one published state.
@@ -335,13 +375,28 @@ impl Recorder {
 /// Every `/follower/cycle` record of a recording, in order; a file cut off by a killed
 /// process reads up to its last complete chunk.
 pub fn read_cycles(bytes: &[u8]) -> anyhow::Result<(Vec<CycleRecord>, BTreeMap<String, String>)> {
-    let mut cycles = Vec::new();
+    let recording = read_recording(bytes)?;
+    Ok((recording.cycles, recording.metadata))
+}
+
+/// What a recording holds for a replay.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub cycles: Vec<CycleRecord>,
+    pub inputs: Vec<InputRecord>,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// The cycles, the inputs and the session's metadata of a recording; a file cut off by
+/// a killed process reads up to its last complete chunk.
+pub fn read_recording(bytes: &[u8]) -> anyhow::Result<Recording> {
+    let mut messages = Vec::new();
     let mut metadata = BTreeMap::new();
     for record in mcap::read::LinearReader::new(bytes)? {
         let record = match record {
             Ok(r) => r,
             // The tail a kill left unfinished.
-            Err(_) if !cycles.is_empty() => break,
+            Err(_) if !messages.is_empty() => break,
             Err(e) => return Err(e.into()),
         };
         match record {
@@ -349,7 +404,7 @@ pub fn read_cycles(bytes: &[u8]) -> anyhow::Result<(Vec<CycleRecord>, BTreeMap<S
             mcap::records::Record::Chunk { header, data } => {
                 for inner in mcap::read::ChunkReader::new(header, &data)? {
                     if let mcap::records::Record::Message { header, data } = inner? {
-                        cycles.push((header.channel_id, data.into_owned()));
+                        messages.push((header.channel_id, data.into_owned()));
                     }
                 }
             }
@@ -357,12 +412,18 @@ pub fn read_cycles(bytes: &[u8]) -> anyhow::Result<(Vec<CycleRecord>, BTreeMap<S
         }
     }
     let cycle_channel = channel_id(bytes, "/follower/cycle")?;
-    let records = cycles
-        .into_iter()
-        .filter(|(channel, _)| *channel == cycle_channel)
-        .map(|(_, data)| serde_json::from_slice(&data).map_err(anyhow::Error::from))
-        .collect::<anyhow::Result<Vec<CycleRecord>>>()?;
-    Ok((records, metadata))
+    // Recordings from before the inputs were recorded have no such channel.
+    let input_channel = channel_id(bytes, "/follower/input").ok();
+    let mut cycles = Vec::new();
+    let mut inputs = Vec::new();
+    for (channel, data) in messages {
+        if channel == cycle_channel {
+            cycles.push(serde_json::from_slice(&data)?);
+        } else if Some(channel) == input_channel {
+            inputs.push(serde_json::from_slice(&data)?);
+        }
+    }
+    Ok(Recording { cycles, inputs, metadata })
 }
 
 fn channel_id(bytes: &[u8], topic: &str) -> anyhow::Result<u16> {
@@ -387,63 +448,143 @@ fn channel_id(bytes: &[u8], topic: &str) -> anyhow::Result<u16> {
     anyhow::bail!("the recording has no {topic} channel")
 }
 
+/// The first cycle a replay did not reproduce.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CycleDifference {
+    pub cycle: u64,
+    /// The record's fields that differ (`clock_ns` also when the replay read the clock
+    /// more or fewer times than the original).
+    pub fields: Vec<String>,
+    pub recorded: serde_json::Value,
+    pub replayed: serde_json::Value,
+}
+
 /// What a replay found.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ReplayReport {
     pub cycles_read: usize,
-    /// Cycles in which the guidance ran (following, or holding on its verdict).
-    pub cycles_replayed: usize,
-    /// Cycles whose joint speeds came out different, bit for bit.
-    pub differences: usize,
-    /// Guided cycles the original cut short at its time limit: a hold decided by the
-    /// machine's timing, which no replay can reproduce. They are checked to have
-    /// commanded zero speed instead of being re-run.
-    pub cut_by_time_limit: usize,
-    /// The first differing cycle, if any.
-    pub first_difference: Option<u64>,
+    pub inputs_read: usize,
+    /// Cycles replayed identically before the first difference (all of them without one).
+    pub cycles_identical: usize,
+    pub first_difference: Option<CycleDifference>,
 }
 
-/// Re-runs the guided cycle on every recorded cycle in which guidance ran and compares
-/// the joint speeds with the recorded ones exactly. `original_time_limit_s` is the
-/// guidance time limit the recording ran under (the follower's period): a solver-failure
-/// hold whose recorded guidance time exceeded it was the clock's verdict, not the
-/// math's, so it is counted apart and must have commanded zero speed.
+/// Why a recording cannot be replayed at all.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("the recording has no inputs (`/follower/input`): it was made before they were recorded")]
+    NoInputs,
+    #[error("cycle {missing} is missing from the recording (the recorder fell behind and dropped records, or the file was cut off before it)")]
+    MissingCycle { missing: u64 },
+    #[error("cycle {cycle} was offered field {field}, which cannot be loaded: {why}")]
+    Field { cycle: u64, field: String, why: String },
+}
+
+/// Gives a replay the field a recording names, or why it cannot.
+pub type FieldLoader<'a> = dyn FnMut(&FieldRef) -> Result<Box<dyn neural_field::DistanceField>, String> + 'a;
+
+/// Replays a recorded session through `core` (built from the session's config, with
+/// its initial field): each cycle gets the recorded inputs, measured joints and clock
+/// readings, and must produce the recorded cycle exactly, every field bit for bit.
+/// Stops at the first difference and names it. `load_field` gives the fields offered
+/// during the session.
 pub fn replay(
-    records: &[CycleRecord],
-    field: &dyn neural_field::DistanceField,
-    cycle: &mut crate::cycle::GuidedCycle,
-    original_time_limit_s: f64,
-) -> ReplayReport {
-    use proto::messages::HoldReason;
+    recording: &Recording,
+    mut core: FollowerCore,
+    load_field: &mut FieldLoader<'_>,
+) -> Result<ReplayReport, ReplayError> {
+    if recording.inputs.is_empty() && recording.cycles.iter().any(|c| c.clock_ns.is_empty()) {
+        return Err(ReplayError::NoInputs);
+    }
+    let mut by_cycle: BTreeMap<u64, Vec<ControlInput>> = BTreeMap::new();
+    for r in &recording.inputs {
+        by_cycle.entry(r.cycle).or_default().push(r.input.clone());
+    }
     let mut report = ReplayReport {
-        cycles_read: records.len(),
-        cycles_replayed: 0,
-        differences: 0,
-        cut_by_time_limit: 0,
+        cycles_read: recording.cycles.len(),
+        inputs_read: recording.inputs.len(),
+        cycles_identical: 0,
         first_difference: None,
     };
-    for record in records {
-        let guided = match record.mode {
-            Mode::Hold { reason } => crate::supervisor::transient(reason),
-            ref mode => mode.is_following(),
-        };
-        let Some(target) = record.commanded.filter(|_| guided) else { continue };
-        let timed_out = record.mode == Mode::Hold { reason: HoldReason::TimeLimit }
-            && record.field_query_s + record.qp_s > original_time_limit_s;
-        let same = if timed_out {
-            report.cut_by_time_limit += 1;
-            record.qdot.iter().all(|v| *v == 0.0)
-        } else {
-            report.cycles_replayed += 1;
-            let result = cycle.track(field, &record.joints, &crate::control_loop::to_pose(&target));
-            result.qdot.iter().zip(record.qdot).all(|(a, b)| a.to_bits() == b.to_bits())
-        };
-        if !same {
-            report.differences += 1;
-            report.first_difference.get_or_insert(record.cycle);
+    let no_inputs = Vec::new();
+    for (expected, record) in (1u64..).zip(&recording.cycles) {
+        if record.cycle != expected {
+            return Err(ReplayError::MissingCycle { missing: expected });
         }
+        if let Some((field_ref, _)) = &record.field_offered {
+            let field = load_field(field_ref).map_err(|why| ReplayError::Field {
+                cycle: record.cycle,
+                field: field_ref.to_string(),
+                why,
+            })?;
+            // Installed or not, the comparison below checks it went as recorded.
+            let _: FieldOffer = core.offer_field(field_ref.clone(), field);
+        }
+        let measured = match &record.driver_error {
+            Some(e) => Err(e.clone()),
+            None => Ok(record.joints),
+        };
+        let inputs = by_cycle.get(&record.cycle).unwrap_or(&no_inputs);
+        let mut clock = ReplayClock::new(&record.clock_ns);
+        let snapshot = core.step(record.cycle, record.now_ns, inputs, measured, &mut clock, &mut |_, _| {});
+        let replayed = CycleRecord::from(&snapshot);
+        let clock_diverged = clock.extra_readings > 0 || clock.unread() > 0;
+        if replayed != *record || clock_diverged {
+            let (recorded, replayed) = (serde_json::to_value(record).ok(), serde_json::to_value(&replayed).ok());
+            let (recorded, replayed) = (recorded.unwrap_or_default(), replayed.unwrap_or_default());
+            let mut fields: Vec<String> = match (&recorded, &replayed) {
+                (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+                    a.keys().filter(|k| a.get(*k) != b.get(*k)).cloned().collect()
+                }
+                _ => vec!["(the whole record)".into()],
+            };
+            if clock_diverged && !fields.iter().any(|f| f == "clock_ns") {
+                fields.push("clock_ns".into());
+            }
+            report.first_difference = Some(CycleDifference { cycle: record.cycle, fields, recorded, replayed });
+            return Ok(report);
+        }
+        report.cycles_identical += 1;
     }
-    report
+    Ok(report)
+}
+
+/// `follower-site replay FILE`: the recording's core rebuilt from the session's config
+/// (as recorded in the file) and its verified field, exactly as the service builds it,
+/// then [`replay`]ed. Fields switched to during the session are read and verified from
+/// where the service fetched them (beside the session's field folder).
+pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
+    use anyhow::Context;
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let recording = read_recording(&bytes).with_context(|| format!("reading {}", path.display()))?;
+    let meta = |key: &str| {
+        recording.metadata.get(key).with_context(|| format!("{}: the session metadata has no `{key}`", path.display()))
+    };
+    let config_path = PathBuf::from(meta("config_path")?);
+    let loaded = crate::config::LoadedConfig::parse(&config_path, meta("config")?)
+        .with_context(|| format!("the config recorded in {}", path.display()))?;
+    let trusted = loaded.trusted_keys()?;
+    let max_error_m = loaded.max_field_error_m();
+    let field_ref = loaded.field_ref();
+    let mut supervisor = crate::supervisor::Supervisor::new(loaded.stale_timeout_ns());
+    // The service verified the field when it recorded (`signed_by`); it is verified again.
+    let field: Box<dyn neural_field::DistanceField> = if meta("signed_by")?.is_empty() {
+        supervisor.note_field_refusal("refused when the session was recorded".into());
+        Box::new(crate::field::NoField)
+    } else {
+        let verified = crate::field::load_verified(&loaded.config.field.dir, &field_ref, &trusted, max_error_m)
+            .with_context(|| format!("the session's field {field_ref}"))?;
+        supervisor.load_verified_field(field_ref.clone()).map_err(anyhow::Error::msg)?;
+        Box::new(verified.field)
+    };
+    let cache = loaded.config.field.dir.parent().map(Path::to_path_buf).unwrap_or_default();
+    let core = FollowerCore::from_config(&loaded, supervisor, field)?;
+    let mut load_field = |r: &FieldRef| -> Result<Box<dyn neural_field::DistanceField>, String> {
+        let dir = cache.join(format!("{}-{}-v{}", r.patient_id, r.field_id, r.version));
+        let verified = crate::field::load_verified(&dir, r, &trusted, max_error_m).map_err(|e| e.to_string())?;
+        Ok(Box::new(verified.field))
+    };
+    Ok(replay(&recording, core, &mut load_field)?)
 }
 
 #[cfg(test)]
@@ -462,6 +603,7 @@ mod tests {
         let info = SessionInfo {
             robot_id: "r1",
             config_toml: "",
+            config_path: Path::new("follower.toml"),
             field: "p/f/v1",
             field_dir: dir.path(),
             signed_by: "k",
@@ -484,11 +626,13 @@ mod tests {
             now_ns: 2_000_000,
             mode: Mode::Guided { active_constraints: 2 },
             joints: [0.0; 6],
+            driver_error: None,
             qdot: [0.0; 6],
             min_clearance_m: Some(0.004),
             last_applied_seq: Some(1),
             command_age_ns: Some(1_000_000),
             engagements: 1,
+            field_offered: None,
             commanded: Some(pose()),
             corrected: Some(pose()),
             actual: pose(),
@@ -496,6 +640,7 @@ mod tests {
             torque_nm: [0.0; 3],
             counters: FollowerCounters::default(),
             timings: CycleTimings::default(),
+            clock: Default::default(),
             records_dropped: 0,
             constraints,
         };
@@ -532,68 +677,124 @@ mod tests {
         assert_eq!(arrows[1]["pose"]["position"]["z"], 0.05);
     }
 
-    #[test]
-    fn a_replay_flags_changed_speeds_and_sets_apart_holds_the_clock_decided() {
-        use crate::cycle::GuidedCycle;
+    /// A core on a plane of tissue 11 cm below the flange's start (1 cm below the tip of
+    /// its 10 cm stick, which points down).
+    fn plane_core(v_max_m_s: f64) -> (FollowerCore, Joints) {
+        use crate::supervisor::Supervisor;
         use guidance::testing::PlaneField;
-        use proto::messages::HoldReason;
-        // Tissue far below: guidance follows freely.
-        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: -0.5 };
-        let settings = guidance::GuidanceSettings { time_limit_s: 1.0, ..Default::default() };
-        let qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(0.1, 0.002, 8).unwrap(), settings).unwrap();
-        let registration =
-            Registration { rotation: nalgebra::Matrix3::identity(), translation: nalgebra::Vector3::zeros() };
-        let mut cycle = GuidedCycle { qp, registration, period_s: 0.002 };
         let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
-        let mut target = crate::kinematics::forward(&joints);
-        target.translation.x += 0.001;
-        let commanded = crate::control_loop::wire_pose(&target);
-        let tracked = cycle.track(&field, &joints, &target);
-        assert!(tracked.verdict.is_ok() && tracked.qdot.iter().any(|v| *v != 0.0));
-        let record = |cycle: u64, mode: Mode, qdot: Joints, qp_s: f64| CycleRecord {
-            cycle,
-            now_ns: cycle * 2_000_000,
-            mode,
-            joints,
-            qdot,
-            commanded: Some(commanded),
-            corrected: None,
-            min_clearance_m: None,
-            force_n: [0.0; 3],
-            field_query_s: 0.0,
-            qp_s,
-            ik_s: 0.0,
-            total_s: qp_s,
-            last_applied_seq: Some(cycle),
-            command_age_ns: Some(0),
-            engagements: 1,
-            stale_events: 0,
+        let start = crate::kinematics::forward(&joints);
+        let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: start.translation.z - 0.11 };
+        let settings = guidance::GuidanceSettings { time_limit_s: 1.0, v_max_m_s, ..Default::default() };
+        let qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(0.1, 0.002, 8).unwrap(), settings).unwrap();
+        let cycle = crate::cycle::GuidedCycle { qp, registration: Registration::identity(), period_s: 0.002 };
+        let mut supervisor = Supervisor::new(20_000_000);
+        supervisor.load_verified_field(field_ref(1)).unwrap();
+        (FollowerCore::new(supervisor, cycle, Box::new(field), Default::default()), joints)
+    }
+
+    fn field_ref(version: u64) -> FieldRef {
+        FieldRef { patient_id: "p".into(), field_id: "f".into(), version }
+    }
+
+    /// A session of 400 cycles run by the core on the simulated arm and recorded: the
+    /// operator engages and pushes down towards the plane (guided), stops sending (a
+    /// stale hold), a second field is offered while holding (a switch), he engages on
+    /// it and moves again, then the driver fails (a fault).
+    fn recorded_session(dir: &Path) -> PathBuf {
+        use crate::follower_core::ControlInput;
+        use crate::kinematics::SimulatedArm;
+        use crate::supervisor::IncomingCommand;
+        use proto::messages::EngageAction;
+        let (mut core, joints) = plane_core(0.05);
+        let info = SessionInfo {
+            robot_id: "r1",
+            config_toml: "",
+            config_path: Path::new("follower.toml"),
+            field: "p/f/v1",
+            field_dir: dir,
+            signed_by: "k",
+            registration: Registration::identity(),
+            tool_length_m: 0.1,
+            tool_radius_m: 0.002,
+            epoch_ns: 1_800_000_000_000_000_000,
         };
-        let mut nudged = tracked.qdot;
-        nudged[2] = f64::from_bits(nudged[2].to_bits() + 1);
-        let timed_out = Mode::Hold { reason: HoldReason::TimeLimit };
-        let records = [
-            record(1, Mode::Engaged, tracked.qdot, 1e-5),
-            // The original's clock ran out (5 ms against a 2 ms limit) and it held still.
-            record(2, timed_out.clone(), [0.0; 6], 0.005),
-            // One bit off.
-            record(3, Mode::Engaged, nudged, 1e-5),
-            // A hold within the time limit is the math's verdict: re-run, and it solves.
-            record(4, timed_out.clone(), [0.0; 6], 1e-5),
-            // Out of time, yet it moved: wrong whatever the clock said.
-            record(5, timed_out, tracked.qdot, 0.005),
-            record(6, Mode::Hold { reason: HoldReason::StaleCommands }, [0.0; 6], 0.0),
-        ];
-        let report = replay(&records, &field, &mut cycle, 0.002);
-        assert_eq!(
-            report,
-            ReplayReport {
-                cycles_read: 6,
-                cycles_replayed: 3,
-                differences: 3,
-                cut_by_time_limit: 2,
-                first_difference: Some(3),
+        let mut recorder = Recorder::create(dir, &info).unwrap();
+        let mut arm = SimulatedArm { q: joints };
+        let start = crate::kinematics::forward(&joints);
+        let mut clock = guidance::MonotonicClock::starting_now();
+        let mut seq = 0;
+        for cycle in 1..=400u64 {
+            let now_ns = cycle * 2_000_000;
+            let mut inputs = Vec::new();
+            let sending = !(150..200).contains(&cycle);
+            if sending {
+                seq += 1;
+                let mut target = start;
+                target.translation.z -= 0.0005 * (cycle.min(300) as f64);
+                let target = crate::follower_core::wire_pose(&target);
+                inputs.push(ControlInput::Command(IncomingCommand { seq, target, dead_man: true }));
             }
-        );
+            let field = |version| EngageAction::Engage { field: field_ref(version) };
+            match cycle {
+                3 => inputs.push(ControlInput::Engage { request_id: 1, action: field(1) }),
+                210 => inputs.push(ControlInput::Engage { request_id: 2, action: field(2) }),
+                380 => inputs.push(ControlInput::DriverFault("the controller closed the connection".into())),
+                _ => {}
+            }
+            if cycle == 205 {
+                let (_, plane_joints) = plane_core(0.05);
+                let moved = crate::kinematics::forward(&plane_joints).translation.z - 0.112;
+                let second = guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset: moved };
+                let offer = core.offer_field(field_ref(2), Box::new(second));
+                assert!(matches!(offer, FieldOffer::Switched(_)), "offered while holding");
+            }
+            let measured = if cycle == 390 { Err("no state for 3 periods".to_string()) } else { Ok(arm.q) };
+            let snapshot = core.step(cycle, now_ns, &inputs, measured, &mut clock, &mut |_, _| {});
+            arm.apply(&snapshot.qdot, 0.002);
+            for input in inputs {
+                recorder.input(cycle, now_ns, input).unwrap();
+            }
+            recorder.cycle(&snapshot).unwrap();
+        }
+        recorder.finish().unwrap()
+    }
+
+    #[test]
+    fn a_recorded_session_replays_bit_identically_and_a_changed_setting_names_the_first_differing_cycle() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = recorded_session(dir.path());
+        let recording = read_recording(&std::fs::read(&path).unwrap()).unwrap();
+        let modes: Vec<&Mode> = recording.cycles.iter().map(|c| &c.mode).collect();
+        let seen = |pred: &dyn Fn(&Mode) -> bool| modes.iter().any(|m| pred(m));
+        assert!(seen(&|m| matches!(m, Mode::Guided { .. })), "guidance corrected the push");
+        assert!(seen(&|m| *m == Mode::Hold { reason: proto::messages::HoldReason::StaleCommands }));
+        assert!(seen(&|m| matches!(m, Mode::Fault { .. })));
+        assert_eq!(recording.cycles[204].field_offered, Some((field_ref(2), true)));
+        assert_eq!(recording.cycles.last().unwrap().engagements, 2, "engaged again on the new field");
+        let second = || -> Box<dyn neural_field::DistanceField> {
+            let (_, plane_joints) = plane_core(0.05);
+            let moved = crate::kinematics::forward(&plane_joints).translation.z - 0.112;
+            Box::new(guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset: moved })
+        };
+        let mut load = |r: &FieldRef| if r.version == 2 { Ok(second()) } else { Err(format!("no {r}")) };
+
+        let report = replay(&recording, plane_core(0.05).0, &mut load).unwrap();
+        assert_eq!(report.first_difference, None);
+        assert_eq!((report.cycles_read, report.cycles_identical), (400, 400));
+
+        // A slower speed limit: the first guided cycle that moved faster differs.
+        let report = replay(&recording, plane_core(0.02).0, &mut load).unwrap();
+        let difference = report.first_difference.expect("a difference");
+        assert!(difference.fields.iter().any(|f| f == "qdot"), "{difference:?}");
+        let first_fast = recording.cycles.iter().find(|c| c.qdot.iter().any(|v| v.abs() > 0.0)).unwrap().cycle;
+        assert!(difference.cycle >= first_fast && difference.cycle < 150, "{difference:?}");
+        assert_eq!(report.cycles_identical as u64, difference.cycle - 1);
+
+        // A recording missing a cycle cannot be replayed whole, and says which.
+        let mut cut = recording.clone();
+        cut.cycles.remove(99);
+        let err = replay(&cut, plane_core(0.05).0, &mut load).unwrap_err();
+        assert!(err.to_string().contains("cycle 100 is missing"), "{err}");
     }
 }

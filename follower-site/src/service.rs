@@ -12,7 +12,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use guidance::{GuidanceQp, Method};
 use proto::messages::{
     EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback, LeaderCommand,
     RefusalReason,
@@ -25,8 +24,8 @@ use zenoh::Wait;
 
 use crate::config::{DriverSection, LoadedConfig};
 use crate::control_loop::{self, ControlInput, ControlLinks, SimulatedDriver, Snapshot};
-use crate::cycle::GuidedCycle;
 use crate::field::load_verified;
+use crate::follower_core::FollowerCore;
 use crate::kinematics::SimulatedArm;
 use crate::recording::{Recorder, SessionInfo};
 use crate::supervisor::{IncomingCommand, Supervisor};
@@ -209,13 +208,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         None => Box::new(crate::field::NoField),
     };
 
-    let tool = loaded.tool()?;
-    let (tool_length_m, tool_radius_m) = (tool.length_m, tool.radius_m);
-    let mut qp = GuidanceQp::rigid(tool, loaded.guidance_settings())?;
-    // The real-time loop never waits for the reference solver (it can take milliseconds).
-    qp.set_method(Method::DenseOnly);
-    let registration = loaded.registration();
-    let cycle = GuidedCycle { qp, registration, period_s: loaded.period_s() };
+    let core = FollowerCore::from_config(&loaded, supervisor, field)?;
+    let registration = core.cycle.registration;
+    let (tool_length_m, tool_radius_m) = (core.cycle.qp.tool().length_m, core.cycle.qp.tool().radius_m);
     let mut driver: Box<dyn control_loop::RobotDriver> = match &config.driver {
         DriverSection::Simulated { initial_joints_rad } => {
             Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
@@ -235,6 +230,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
             &SessionInfo {
                 robot_id: &robot,
                 config_toml: &config_text,
+                config_path: &args.config,
                 field: &field_ref.to_string(),
                 field_dir: &config.field.dir,
                 signed_by: &signed_by,
@@ -366,10 +362,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
 
     let control = {
         let links = links.clone();
-        let haptics = config.haptics;
         std::thread::Builder::new()
             .name("control".into())
-            .spawn(move || control_loop::run(supervisor, cycle, field, driver.as_mut(), haptics, &links))?
+            .spawn(move || control_loop::run(core, driver.as_mut(), &links))?
     };
     tracing::info!(robot = %robot, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
 
@@ -381,6 +376,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     let mut compute = TimeHistogram::new();
     let mut guided = TimeHistogram::new();
     let records = links.records.clone().expect("records queue");
+    let input_records = links.input_records.clone().expect("input records queue");
     let mut last_mode = None;
     let rate_hz = config.control.rate_hz;
     let mut state_field = (!signed_by.is_empty()).then(|| field_ref.clone());
@@ -405,6 +401,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         while let Ok((command, received_ns)) = command_rx.try_recv() {
             if let Some(r) = &mut recorder {
                 r.command(&command, received_ns)?;
+            }
+        }
+        while let Some((cycle, now_ns, input)) = input_records.pop() {
+            if let Some(r) = &mut recorder {
+                r.input(cycle, now_ns, input)?;
             }
         }
         while let Some(snapshot) = records.pop() {
@@ -453,6 +454,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     }
     links.stop.store(true, Ordering::Relaxed);
     let last = control.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+    while let Some((cycle, now_ns, input)) = input_records.pop() {
+        if let Some(r) = &mut recorder {
+            r.input(cycle, now_ns, input)?;
+        }
+    }
     while let Some(snapshot) = records.pop() {
         compute.add(snapshot.timings.total_s);
         if let Some(r) = &mut recorder {

@@ -25,7 +25,7 @@ pub struct AppliedCommand {
 
 /// The parts of a validated [`LeaderCommand`] the motion authority uses: plain data,
 /// so handing it to the control thread moves no heap memory.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct IncomingCommand {
     pub seq: u64,
     pub target: Pose,

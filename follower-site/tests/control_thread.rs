@@ -10,6 +10,7 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::control_loop::{run, ControlInput, ControlLinks, SimulatedDriver, Snapshot};
 use follower_site::cycle::{quaternion, GuidedCycle, Registration};
+use follower_site::follower_core::FollowerCore;
 use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};
 use follower_site::supervisor::{IncomingCommand, Supervisor, DEFAULT_STALE_TIMEOUT_NS};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
@@ -92,7 +93,7 @@ fn s5_with_the_network_side_stalled_the_loop_runs_on_and_holds_by_itself() {
     let thread_links = links.clone();
     let control = std::thread::spawn(move || {
         let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
-        run(supervisor, cycle, Box::new(field), &mut driver, Default::default(), &thread_links)
+        run(FollowerCore::new(supervisor, cycle, Box::new(field), Default::default()), &mut driver, &thread_links)
     });
     // Bounded: the watchdog (250 ms) must fire long before 5 s of cycles.
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -118,7 +119,8 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     let thread_links = links.clone();
     let control = std::thread::spawn(move || {
         let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
-        let last = run(supervisor, cycle, Box::new(field), &mut driver, Default::default(), &thread_links);
+        let last =
+            run(FollowerCore::new(supervisor, cycle, Box::new(field), Default::default()), &mut driver, &thread_links);
         (last, driver.arm.q)
     });
     let first = wait_for(&links, |_| true);

@@ -10,6 +10,8 @@
 //!   cycle, solved by the dense interior-point method of [`dense_ipm`] with clarabel as
 //!   reference and fallback; outcomes are values and the caller holds on anything
 //!   but [`qp::Outcome::Solved`] (S6).
+//! - [`clock`]: the monotonic clock a solve reads, passed in (recorded and replayed by
+//!   the follower).
 //! - [`clearance`]: the whole tool's clearance against a reference distance (S8).
 //! - [`closed_form`]: the point model's exact solution for one constraint, the
 //!   cross-check of the solver.
@@ -22,6 +24,7 @@
 //!   scan, behind the same field interface.
 
 pub mod clearance;
+pub mod clock;
 pub mod closed_form;
 pub mod closed_loop;
 pub mod dense_ipm;
@@ -34,6 +37,7 @@ pub mod testing;
 pub mod tool;
 pub mod vec3;
 
+pub use clock::{Clock, MonotonicClock};
 pub use qp::{GuidanceQp, Method, NonFinite, Outcome, Solution, SolveMode};
 pub use settings::GuidanceSettings;
 pub use tool::Tool;

@@ -523,9 +523,25 @@ impl GuidanceQp {
     }
 
     /// One guidance step: the safe velocity closest to `(v_des, w_des)` for the tool's
-    /// pivot at `p` with orientation `orientation`. Allocation-free.
+    /// pivot at `p` with orientation `orientation`, timed by the machine's clock.
+    /// Allocation-free.
     pub fn solve(&mut self, field: &dyn DistanceField, p: V3, orientation: Quat, v_des: V3, w_des: V3) -> Outcome {
-        let started = std::time::Instant::now();
+        self.solve_timed(field, p, orientation, v_des, w_des, &mut crate::clock::MonotonicClock::starting_now())
+    }
+
+    /// [`GuidanceQp::solve`] with the time (the field queries' duration and the time
+    /// limit) read from `clock` and nowhere else: three readings when it solves.
+    pub fn solve_timed(
+        &mut self,
+        field: &dyn DistanceField,
+        p: V3,
+        orientation: Quat,
+        v_des: V3,
+        w_des: V3,
+        clock: &mut dyn crate::clock::Clock,
+    ) -> Outcome {
+        let started = clock.now_ns();
+        let elapsed_s = |clock: &mut dyn crate::clock::Clock| crate::clock::seconds_between(started, clock.now_ns());
         self.binding.iter_mut().for_each(|b| *b = false);
         self.row_count = 0;
         self.mode = SolveMode::Normal;
@@ -534,7 +550,7 @@ impl GuidanceQp {
         }
         self.tool.place(p, orientation, &mut self.points);
         if let Err(e) = field.query(&self.points, &mut self.distances, &mut self.gradients) {
-            self.query_s = started.elapsed().as_secs_f64();
+            self.query_s = elapsed_s(clock);
             return Outcome::FieldError(e);
         }
         if let Some(bad) = non_finite(&self.distances, &self.gradients) {
@@ -553,7 +569,7 @@ impl GuidanceQp {
             &mut self.site_gradients[..sites],
         );
         if let Err(e) = sited {
-            self.query_s = started.elapsed().as_secs_f64();
+            self.query_s = elapsed_s(clock);
             return Outcome::FieldError(e);
         }
         if let Some(bad) = non_finite(&self.site_distances[..sites], &self.site_gradients[..sites]) {
@@ -565,7 +581,7 @@ impl GuidanceQp {
             &mut self.probe_distances[..probes],
             &mut self.probe_gradients[..probes],
         );
-        self.query_s = started.elapsed().as_secs_f64();
+        self.query_s = elapsed_s(clock);
         if let Err(e) = probed {
             return Outcome::FieldError(e);
         }
@@ -591,7 +607,7 @@ impl GuidanceQp {
             }
             Err(other) => return other,
         };
-        if started.elapsed().as_secs_f64() > self.settings.time_limit_s {
+        if elapsed_s(clock) > self.settings.time_limit_s {
             return Outcome::TimeLimit;
         }
         if !x.iter().all(|v| v.is_finite()) {

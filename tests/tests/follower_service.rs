@@ -11,7 +11,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use follower_site::cycle::GuidedCycle;
 use follower_site::kinematics::{solve_pose, Pose};
 use nalgebra::Vector3;
 use proto::keys;
@@ -74,7 +73,7 @@ fn command_stream(
 
 pub(super) fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recording_replays() {
     let dir = tempfile::tempdir().unwrap();
-    let truth = signed_field(dir.path());
+    signed_field(dir.path());
     let start = start_pose();
     let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start, 500).unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
@@ -142,21 +141,18 @@ pub(super) fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_kill
     assert!(cycles.windows(2).all(|w| w[1].cycle == w[0].cycle + 1), "no cycle is missing");
     assert!(cycles.iter().any(|c| c.mode == Mode::Hold { reason: HoldReason::StaleCommands }));
 
-    // The follower's own settings: its between-samples margin is sized for the largest
-    // field error S4 accepts.
-    let settings = guidance::GuidanceSettings {
-        d_safe_m: 0.003,
-        time_limit_s: 1.0,
-        field_error_m: follower_site::config::DEFAULT_MAX_FIELD_ERROR_SHARE * 0.003,
-        ..Default::default()
-    };
-    let mut qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap(), settings).unwrap();
-    qp.set_method(guidance::Method::DenseOnly);
-    let mut cycle = GuidedCycle { qp, registration: registration(), period_s: 0.002 };
-    // The fixture's follower runs at 500 Hz, and its guidance time limit is the period.
-    let report = follower_site::recording::replay(&cycles, &truth, &mut cycle, 0.002);
-    assert!(report.cycles_replayed > 100, "{report:?}");
-    assert_eq!(report.differences, 0, "{report:?}");
+    // The whole core replays from the recording, rebuilt from the recorded config by the
+    // follower's own command: every cycle bit for bit.
+    let out = std::process::Command::new(binary("follower-site").unwrap())
+        .args(["replay", recording.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "replay: {stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["first_difference"], serde_json::Value::Null, "{report}");
+    assert_eq!(report["cycles_identical"].as_u64(), Some(cycles.len() as u64), "{report}");
+    assert!(report["inputs_read"].as_u64().unwrap() > 100, "the commands were recorded as inputs: {report}");
 }
 
 pub(super) fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
