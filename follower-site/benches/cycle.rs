@@ -2,7 +2,10 @@
 //! median / p99 / max, for the 4 cm stick with 16 samples on the phantom's grid field and
 //! on a fast field trained for 10 s, while the scripted operator drives the simulated
 //! UR5e through the mouth; plus how many cycles would overrun a 2 ms (500 Hz) and a 1 ms
-//! (1 kHz) period on compute alone.
+//! (1 kHz) period on compute alone. Each is measured twice in the same run: the guided
+//! cycle alone (`track`) and the follower's whole step around it (`step`: the command
+//! input, the supervisor, haptics and the snapshot, `FollowerCore::step`), so the
+//! core's cost over the cycle is a ratio of peers.
 //!
 //! `cargo bench --workspace --bench cycle` (`CYCLE_DENSE_ONLY=1`: no clarabel fallback)
 
@@ -11,6 +14,10 @@ use std::time::{Duration, Instant};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::cycle::{GuidedCycle, Registration};
+use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
+use follower_site::supervisor::{IncomingCommand, Supervisor};
+use guidance::Clock;
+use proto::messages::{EngageAction, FieldRef};
 use follower_site::kinematics::{solve_pose, Pose, SimulatedArm};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -35,17 +42,20 @@ fn main() {
     };
     println!(
         "{:<14} {:>6} {:>10} {:>10} {:>10} {:>12} {:>12}",
-        "field", "rate", "median us", "p99 us", "max us", "over 2 ms", "over 1 ms"
+        "field / path", "rate", "median us", "p99 us", "max us", "over 2 ms", "over 1 ms"
     );
-    for (name, field) in [("grid", &grid as &dyn DistanceField), ("fast", &fast as &dyn DistanceField)] {
+    let fields: Vec<(&str, Box<dyn DistanceField>)> = vec![("grid", Box::new(grid)), ("fast", Box::new(fast))];
+    let mut seq = 1;
+    for (name, field) in fields {
+        let guidance = GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
+        let mut qp = GuidanceQp::rigid(tool.clone(), guidance).unwrap();
+        if std::env::var_os("CYCLE_DENSE_ONLY").is_some() {
+            qp.set_method(guidance::Method::DenseOnly);
+        }
+        let mut core = core_around(GuidedCycle { qp, registration, period_s: 0.002 }, field);
         for rate in [500.0, 1000.0] {
             let period = 1.0 / rate;
-            let guidance = GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, ..Default::default() };
-            let mut qp = GuidanceQp::rigid(tool.clone(), guidance).unwrap();
-            if std::env::var_os("CYCLE_DENSE_ONLY").is_some() {
-                qp.set_method(guidance::Method::DenseOnly);
-            }
-            let mut cycle = GuidedCycle { qp, registration, period_s: period };
+            core.cycle.period_s = period;
             let target_at = |t: f64| {
                 let pose = operator.pose_at(t);
                 let q = pose.orientation;
@@ -56,26 +66,58 @@ fn main() {
                 })
             };
             let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &target_at(0.0), 500).unwrap();
-            let mut arm = SimulatedArm { q: q0 };
             let steps = (operator.duration_s() * rate) as usize;
-            let mut times = Vec::with_capacity(steps);
-            for s in 1..=steps {
-                let target = target_at(s as f64 * period);
-                let started = Instant::now();
-                let result = cycle.track(field, &arm.q, &target);
-                times.push(started.elapsed().as_secs_f64() * 1e6);
-                arm.apply(&result.qdot, period);
+            for path in ["track", "step"] {
+                let mut arm = SimulatedArm { q: q0 };
+                let mut times = Vec::with_capacity(steps);
+                let mut clock = guidance::MonotonicClock::starting_now();
+                for s in 1..=steps {
+                    let target = target_at(s as f64 * period);
+                    seq += 1;
+                    let started = Instant::now();
+                    let qdot = if path == "track" {
+                        let (cycle, field) = core.cycle_and_field();
+                        cycle.track(field, &arm.q, &target).qdot
+                    } else {
+                        let command =
+                            ControlInput::Command(IncomingCommand { seq, target: wire_pose(&target), dead_man: true });
+                        let now_ns = clock.now_ns();
+                        core.step(seq, now_ns, &[command], Ok(arm.q), &mut clock, &mut |_, _| {}).qdot
+                    };
+                    times.push(started.elapsed().as_secs_f64() * 1e6);
+                    arm.apply(&qdot, period);
+                }
+                report(&format!("{name} / {path}"), rate, times);
             }
-            times.sort_by(f64::total_cmp);
-            let over = |limit: f64| times.iter().filter(|&&t| t > limit).count();
-            println!(
-                "{name:<14} {rate:>6.0} {:>10.1} {:>10.1} {:>10.1} {:>12} {:>12}",
-                times[steps / 2],
-                times[steps * 99 / 100],
-                times[steps - 1],
-                over(2000.0),
-                over(1000.0)
-            );
         }
     }
+}
+
+/// A core tracking with `field`, engaged on a first command.
+fn core_around(cycle: GuidedCycle, field: Box<dyn DistanceField>) -> FollowerCore {
+    let field_ref = FieldRef { patient_id: "bench".into(), field_id: "airway".into(), version: 1 };
+    let mut supervisor = Supervisor::new(50_000_000);
+    supervisor.load_verified_field(field_ref.clone()).unwrap();
+    let mut core = FollowerCore::new(supervisor, cycle, field, Default::default());
+    let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+    let target = wire_pose(&follower_site::kinematics::forward(&joints));
+    let command = ControlInput::Command(IncomingCommand { seq: 1, target, dead_man: true });
+    let engage = ControlInput::Engage { request_id: 1, action: EngageAction::Engage { field: field_ref } };
+    let mut clock = guidance::MonotonicClock::starting_now();
+    core.step(1, 0, &[command, engage], Ok(joints), &mut clock, &mut |_, _| {});
+    core
+}
+
+fn report(name: &str, rate: f64, mut times: Vec<f64>) {
+    let steps = times.len();
+    times.sort_by(f64::total_cmp);
+    let over = |limit: f64| times.iter().filter(|&&t| t > limit).count();
+    println!(
+        "{name:<14} {rate:>6.0} {:>10.1} {:>10.1} {:>10.1} {:>12} {:>12}",
+        times[steps / 2],
+        times[steps * 99 / 100],
+        times[steps - 1],
+        over(2000.0),
+        over(1000.0)
+    );
 }

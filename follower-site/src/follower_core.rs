@@ -273,6 +273,12 @@ impl FollowerCore {
         Ok(Self::new(supervisor, cycle, field, loaded.config.haptics))
     }
 
+    /// The guided cycle and the loaded field together, to run the cycle alone (the
+    /// benches compare it with the whole step).
+    pub fn cycle_and_field(&mut self) -> (&mut GuidedCycle, &dyn DistanceField) {
+        (&mut self.cycle, self.field.as_ref())
+    }
+
     /// Offers a verified field; it replaces the loaded one only while the supervisor
     /// holds (S4). Called between cycles; the next snapshot shows the offer.
     pub fn offer_field(&mut self, field_ref: FieldRef, field: Box<dyn DistanceField>) -> FieldOffer {
