@@ -15,15 +15,15 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::cycle::{GuidedCycle, Registration};
 use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
+use follower_site::kinematics::{solve_pose, Pose, SimulatedArm};
 use follower_site::supervisor::{IncomingCommand, Supervisor};
 use guidance::Clock;
-use proto::messages::{EngageAction, FieldRef};
-use follower_site::kinematics::{solve_pose, Pose, SimulatedArm};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, GridField, SdfVolume};
+use proto::messages::{EngageAction, FieldRef};
 use scripted_operator::{ScriptSettings, ScriptedOperator};
 
 fn main() {
