@@ -172,7 +172,7 @@ mod tests {
             stale_events: 0,
             driver_error: None,
             clock_ns: Vec::new(),
-            field_offered: None,
+            field_switched: None,
             torque_nm: [0.0; 3],
             counters: None,
         }

@@ -112,7 +112,7 @@ pub fn run(mut core: FollowerCore, driver: &mut dyn RobotDriver, links: &Control
         let began = Instant::now();
         let now_ns = began.duration_since(start).as_nanos() as u64;
         if let Some((next_ref, next_field)) = links.fields.pop() {
-            match core.offer_field(next_ref.clone(), next_field) {
+            match core.offer_field(&next_ref, next_field) {
                 FieldOffer::Switched(old) => {
                     let _ = links.retired.force_push((next_ref, old));
                 }

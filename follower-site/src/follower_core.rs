@@ -171,9 +171,8 @@ pub struct Snapshot {
     pub command_age_ns: Option<u64>,
     /// Engage requests granted so far.
     pub engagements: u64,
-    /// The field the store's side offered before this cycle, and whether it was
-    /// installed (S4: only while holding).
-    pub field_offered: Option<(FieldRef, bool)>,
+    /// The field installed before this cycle (S4: only while holding).
+    pub field_switched: Option<FieldRef>,
     /// The flange target of the newest applied command, in `base`.
     pub commanded: Option<WirePose>,
     /// Where the flange goes within this period under the corrected command, in `base`
@@ -243,19 +242,19 @@ pub struct FollowerCore {
     haptic: HapticFilter,
     /// The last joints the driver measured (kept when it fails).
     last_joints: Option<Joints>,
-    field_offered: Option<(FieldRef, bool)>,
+    field_switched: Option<FieldRef>,
 }
 
 impl FollowerCore {
     /// A core tracking with `field` (the supervisor knows which one it is, or why none
-    /// is loaded), starting from the arm's pose at `initial_joints` until measured.
+    /// is loaded); the arm's pose is unknown until the driver first measures it.
     pub fn new(
         supervisor: Supervisor,
         cycle: GuidedCycle,
         field: Box<dyn DistanceField>,
         haptics: HapticsSection,
     ) -> Self {
-        Self { supervisor, cycle, field, haptic: HapticFilter::new(haptics), last_joints: None, field_offered: None }
+        Self { supervisor, cycle, field, haptic: HapticFilter::new(haptics), last_joints: None, field_switched: None }
     }
 
     /// The core `loaded` describes: its tool, guidance settings (the dense solver only:
@@ -280,16 +279,19 @@ impl FollowerCore {
     }
 
     /// Offers a verified field; it replaces the loaded one only while the supervisor
-    /// holds (S4). Called between cycles; the next snapshot shows the offer.
-    pub fn offer_field(&mut self, field_ref: FieldRef, field: Box<dyn DistanceField>) -> FieldOffer {
-        // Cloning the ref allocates, once per offer, never in steady state.
-        let installed = self.supervisor.load_verified_field(field_ref.clone()).is_ok();
-        self.field_offered = Some((field_ref, installed));
-        if installed {
-            FieldOffer::Switched(std::mem::replace(&mut self.field, field))
-        } else {
-            FieldOffer::NotNow(field)
+    /// holds (S4). Called between cycles; the next snapshot shows a switch.
+    pub fn offer_field(&mut self, field_ref: &FieldRef, field: Box<dyn DistanceField>) -> FieldOffer {
+        // While it cannot switch (moving, faulted) a waiting field is offered every cycle:
+        // refused without a copy of its ref.
+        if !self.supervisor.may_switch_field() {
+            return FieldOffer::NotNow(field);
         }
+        // Cloning the ref allocates, once per switch, never in steady state.
+        if self.supervisor.load_verified_field(field_ref.clone()).is_err() {
+            return FieldOffer::NotNow(field);
+        }
+        self.field_switched = Some(field_ref.clone());
+        FieldOffer::Switched(std::mem::replace(&mut self.field, field))
     }
 
     /// One control cycle at `now_ns` (the loop's monotonic clock): `inputs` in arrival
@@ -375,7 +377,7 @@ impl FollowerCore {
             last_applied_seq: newest.map(|c| c.seq),
             command_age_ns: newest.map(|c| now_ns.saturating_sub(c.received_ns)),
             engagements: self.supervisor.engagements(),
-            field_offered: self.field_offered.take(),
+            field_switched: self.field_switched.take(),
             commanded: newest.map(|c| c.target),
             corrected,
             actual,

@@ -74,9 +74,9 @@ pub struct CycleRecord {
     /// Every clock reading the step took, nanoseconds of the loop's clock.
     #[serde(default)]
     pub clock_ns: Vec<u64>,
-    /// The field offered before this cycle and whether it was installed.
+    /// The field installed before this cycle.
     #[serde(default)]
-    pub field_offered: Option<(FieldRef, bool)>,
+    pub field_switched: Option<FieldRef>,
     #[serde(default)]
     pub torque_nm: [f64; 3],
     #[serde(default)]
@@ -112,7 +112,7 @@ impl From<&Snapshot> for CycleRecord {
             total_s: s.timings.total_s,
             driver_error: s.driver_error.clone(),
             clock_ns: s.clock.as_slice().to_vec(),
-            field_offered: s.field_offered.clone(),
+            field_switched: s.field_switched.clone(),
             torque_nm: s.torque_nm,
             counters: Some(s.counters),
         }
@@ -511,14 +511,14 @@ pub fn replay(
         if record.cycle != expected {
             return Err(ReplayError::MissingCycle { missing: expected });
         }
-        if let Some((field_ref, _)) = &record.field_offered {
+        if let Some(field_ref) = &record.field_switched {
             let field = load_field(field_ref).map_err(|why| ReplayError::Field {
                 cycle: record.cycle,
                 field: field_ref.to_string(),
                 why,
             })?;
             // Installed or not, the comparison below checks it went as recorded.
-            let _: FieldOffer = core.offer_field(field_ref.clone(), field);
+            let _: FieldOffer = core.offer_field(field_ref, field);
         }
         let measured = match &record.driver_error {
             Some(e) => Err(e.clone()),
@@ -632,7 +632,7 @@ mod tests {
             last_applied_seq: Some(1),
             command_age_ns: Some(1_000_000),
             engagements: 1,
-            field_offered: None,
+            field_switched: None,
             commanded: Some(pose()),
             corrected: Some(pose()),
             actual: pose(),
@@ -693,6 +693,13 @@ mod tests {
         (FollowerCore::new(supervisor, cycle, Box::new(field), Default::default()), joints)
     }
 
+    /// The session's second field: the plane 2 mm lower.
+    fn second_plane() -> Box<dyn neural_field::DistanceField> {
+        let (_, joints) = plane_core(0.05);
+        let offset = crate::kinematics::forward(&joints).translation.z - 0.112;
+        Box::new(guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset })
+    }
+
     fn field_ref(version: u64) -> FieldRef {
         FieldRef { patient_id: "p".into(), field_id: "f".into(), version }
     }
@@ -743,10 +750,7 @@ mod tests {
                 _ => {}
             }
             if cycle == 205 {
-                let (_, plane_joints) = plane_core(0.05);
-                let moved = crate::kinematics::forward(&plane_joints).translation.z - 0.112;
-                let second = guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset: moved };
-                let offer = core.offer_field(field_ref(2), Box::new(second));
+                let offer = core.offer_field(&field_ref(2), second_plane());
                 assert!(matches!(offer, FieldOffer::Switched(_)), "offered while holding");
             }
             let measured = if cycle == 390 { Err("no state for 3 periods".to_string()) } else { Ok(arm.q) };
@@ -770,14 +774,9 @@ mod tests {
         assert!(seen(&|m| matches!(m, Mode::Guided { .. })), "guidance corrected the push");
         assert!(seen(&|m| *m == Mode::Hold { reason: proto::messages::HoldReason::StaleCommands }));
         assert!(seen(&|m| matches!(m, Mode::Fault { .. })));
-        assert_eq!(recording.cycles[204].field_offered, Some((field_ref(2), true)));
+        assert_eq!(recording.cycles[204].field_switched, Some(field_ref(2)));
         assert_eq!(recording.cycles.last().unwrap().engagements, 2, "engaged again on the new field");
-        let second = || -> Box<dyn neural_field::DistanceField> {
-            let (_, plane_joints) = plane_core(0.05);
-            let moved = crate::kinematics::forward(&plane_joints).translation.z - 0.112;
-            Box::new(guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset: moved })
-        };
-        let mut load = |r: &FieldRef| if r.version == 2 { Ok(second()) } else { Err(format!("no {r}")) };
+        let mut load = |r: &FieldRef| if r.version == 2 { Ok(second_plane()) } else { Err(format!("no {r}")) };
 
         let report = replay(&recording, plane_core(0.05).0, &mut load).unwrap();
         assert_eq!(report.first_difference, None);

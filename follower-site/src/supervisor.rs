@@ -118,6 +118,12 @@ impl Supervisor {
         }
     }
 
+    /// Whether [`Supervisor::load_verified_field`] would install a field now (holding,
+    /// not faulted).
+    pub fn may_switch_field(&self) -> bool {
+        !self.following() && !matches!(self.mode, Mode::Fault { .. })
+    }
+
     /// Installs a field whose hash and signature the caller has verified (S4). Allowed
     /// only while holding, so guidance never changes under a moving tool; the switch
     /// itself is a hold that needs a fresh engage.
