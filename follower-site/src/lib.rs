@@ -24,5 +24,6 @@ pub mod rtde_driver;
 pub mod rtde_vars;
 pub mod service;
 pub mod sim_ur5e;
+pub mod simulated_session;
 pub mod study;
 pub mod supervisor;

@@ -2,6 +2,8 @@
 //! folder: `study.json` (settings, tool, per-run metrics), one trajectory CSV per run
 //! and, per `d_safe`, the tip paths on a sagittal CT slice (PNG) and clearance versus
 //! time (SVG). The runs themselves are [`guidance::study`]; this is the shell around it.
+//! The guided runs go through the follower's own core on the simulated UR5e
+//! ([`crate::simulated_session`]) unless `--follower kinematic` asks for the guidance alone.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -13,7 +15,8 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use ct_volume::CtScan;
 use guidance::primitive::{FitSettings, PrimitiveField};
 use guidance::study::{
-    region_voxels, route_region, run_study, tip_path, GuidanceKind, StudyFields, StudyRun, StudySpec,
+    kinematic, region_voxels, route_region, run_study, tip_path, GuidanceKind, MakeFollower, StudyFields, StudyRun,
+    StudySpec,
 };
 use guidance::{GuidanceSettings, Tool};
 use neural_field::eval::{evaluate, EvalSettings};
@@ -22,6 +25,8 @@ use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{GridField, SdfVolume};
 use scripted_operator::{Route, ScriptSettings};
 use serde_json::json;
+
+use crate::simulated_session::SimulatedFollower;
 
 /// Format name and version of `study.json`.
 pub const STUDY_FORMAT: &str = "telefield-study/1";
@@ -79,6 +84,11 @@ pub struct StudyArgs {
     /// off (`GuidanceSettings::probe_band_m`).
     #[arg(long, default_value_t = GuidanceSettings::default().probe_band_m * 1e3)]
     pub probe_band_mm: f64,
+    /// What carries the guided runs: `core`, the follower's own control step (supervisor,
+    /// dense QP, UR5e inverse kinematics, joint-range check) on the simulated arm, or
+    /// `kinematic`, the guidance's twist integrated exactly (the guidance alone).
+    #[arg(long, default_value = "core", value_parser = ["core", "kinematic"])]
+    pub follower: String,
 }
 
 /// Runs the study and writes its folder; returns the path of `study.json`.
@@ -133,6 +143,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &train_settings, |_| {})?;
     let accuracy = evaluate(&learned, &volume, &EvalSettings::default());
+    let learned: std::sync::Arc<dyn neural_field::DistanceField> = std::sync::Arc::new(learned);
     // S8's epsilon: the learned field's certified error, nothing added.
     let epsilon_m = accuracy.certified_error_m();
     tracing::info!(steps = summary.steps, epsilon_m, "learned field");
@@ -156,7 +167,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         let region = route_region(route, &volume, 0.01);
         let primitive =
             PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
-        let fields = StudyFields { truth: &truth, learned: &learned, primitive: &primitive };
+        let counts = (primitive.spheres.len(), primitive.capsules.len(), primitive.boxes.len());
+        let fields = StudyFields { truth: &truth, learned: learned.clone(), primitive: std::sync::Arc::new(primitive) };
         let reach_points = region_voxels(&volume, &region);
         let spec = StudySpec {
             route: route.clone(),
@@ -166,7 +178,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
             d_safe_m: d_safe_m.clone(),
             rate_hz: args.rate_hz,
         };
-        let runs = run_study(&spec, &fields, &reach_points)?;
+        let follower: &MakeFollower = if args.follower == "core" { &SimulatedFollower::for_study } else { &kinematic };
+        let runs = run_study(&spec, &fields, &reach_points, follower)?;
         for run in &runs {
             let name = format!("runs/{route_name}-{}-d{}mm.csv", run.guidance.name(), (run.d_safe_m * 1e3).round());
             write_trajectory(&args.out.join(&name), run)?;
@@ -208,7 +221,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
             "start": route.start, "mouth": route.mouth, "pharynx": route.pharynx, "push_targets": route.push_targets,
             "region": {"min": region.min, "max": region.max, "voxels": reach_points.len()},
             "primitive": {
-                "spheres": primitive.spheres.len(), "capsules": primitive.capsules.len(), "boxes": primitive.boxes.len(),
+                "spheres": counts.0, "capsules": counts.1, "boxes": counts.2,
             },
         }));
         every_run.extend(runs.into_iter().map(|r| (route_name.clone(), r)));
@@ -226,6 +239,11 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
             "probe_radius_m": base.probe_radius_m, "probe_band_m": base.probe_band_m,
         },
         "clearance": "whole tool surface against the scan's exact distance (guidance::clearance)",
+        "follower": if args.follower == "core" {
+            "the follower's core on the simulated UR5e (follower_site::simulated_session)"
+        } else {
+            "kinematic: the guidance's twist integrated exactly (guidance::closed_loop::Kinematic)"
+        },
         "rate_hz": args.rate_hz,
         "script": {
             "seed": script.seed,

@@ -1,10 +1,16 @@
 //! The closed-loop simulation at the heart of the study: the scripted operator commands
-//! a pose, guidance (or nothing) turns it into a velocity at a fixed rate, the tool pose
-//! is integrated kinematically, and clearance is measured along the whole tool against
-//! the ground-truth distance of the scan, never against the model being tested and
-//! never only at the QP's samples (DESIGN.md S8, [`crate::clearance`]).
+//! a pose at a fixed rate, a [`Follower`] moves the tool one period toward it, and
+//! clearance is measured along the whole tool against the ground-truth distance of the
+//! scan, never against the model being tested and never only at the QP's samples
+//! (DESIGN.md S8, [`crate::clearance`]).
 //!
-//! Pure: fields, operator and settings in, a trajectory and its metrics out.
+//! The follower is either [`Kinematic`] (guidance, or nothing, turns the command into a
+//! twist that is integrated exactly: the guidance alone) or, in `follower-site study`,
+//! the follower's own core on the simulated UR5e (the code that drives the arm).
+//!
+//! Pure: fields, operator and follower in, a trajectory and its metrics out.
+
+use std::sync::Arc;
 
 use neural_field::DistanceField;
 use scripted_operator::ScriptedOperator;
@@ -14,12 +20,66 @@ use crate::qp::{desired_velocity, GuidanceQp, Outcome, SolveMode};
 use crate::tool::Tool;
 use crate::vec3::{self, Quat, V3};
 
-/// What stands between the operator and the tool.
-pub enum Guidance<'a> {
+/// What stands between the operator and the tool in the [`Kinematic`] follower.
+pub enum Guidance {
     /// Commands go straight to the tool, only speed-limited.
     None { v_max_m_s: f64, w_max_rad_s: f64 },
     /// The QP with the field it queries (a learned model or the primitive baseline).
-    Qp { qp: &'a mut GuidanceQp, field: &'a dyn DistanceField },
+    Qp { qp: Box<GuidanceQp>, field: Arc<dyn DistanceField> },
+}
+
+/// Where the tool is after one period, and how guidance answered in it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Followed {
+    /// Pivot position and orientation, patient frame.
+    pub position: V3,
+    pub orientation: Quat,
+    /// Whether the follower held (anything but a solution).
+    pub held: bool,
+    /// Whether guidance answered with the recovery problem (S6).
+    pub recovering: bool,
+}
+
+/// What moves the tool toward the operator's commanded pivot pose, one control period
+/// per call, starting where the operator's script starts.
+pub trait Follower {
+    fn follow(&mut self, position: V3, orientation: Quat) -> Followed;
+}
+
+/// The guidance alone: its twist (or the speed-limited command) integrated exactly over
+/// each period, no arm.
+pub struct Kinematic {
+    guidance: Guidance,
+    position: V3,
+    orientation: Quat,
+    dt_s: f64,
+}
+
+impl Kinematic {
+    /// Starting at the operator's start pose, at `rate_hz`.
+    pub fn new(guidance: Guidance, operator: &ScriptedOperator, rate_hz: f64) -> Self {
+        let start = operator.pose_at(0.0);
+        Self { guidance, position: start.position, orientation: start.orientation, dt_s: 1.0 / rate_hz }
+    }
+}
+
+impl Follower for Kinematic {
+    fn follow(&mut self, position: V3, orientation: Quat) -> Followed {
+        let (p, q, dt) = (self.position, self.orientation, self.dt_s);
+        let (v_des, w_des) = desired_velocity(p, q, position, orientation, dt);
+        let (v, w, held, recovering) = match &mut self.guidance {
+            Guidance::None { v_max_m_s, w_max_rad_s } => {
+                (clip(v_des, *v_max_m_s), clip(w_des, *w_max_rad_s), false, false)
+            }
+            Guidance::Qp { qp, field } => match qp.solve(field.as_ref(), p, q, v_des, w_des) {
+                Outcome::Solved(sol) => (sol.v, sol.w, false, sol.mode == SolveMode::Recovery),
+                _ => ([0.0; 3], [0.0; 3], true, false),
+            },
+        };
+        self.position = vec3::add(p, vec3::scale(v, dt));
+        self.orientation = normalise(vec3::mul(vec3::from_rotation_vector(vec3::scale(w, dt)), q));
+        Followed { position: self.position, orientation: self.orientation, held, recovering }
+    }
 }
 
 /// One control step of the simulation.
@@ -67,11 +127,12 @@ pub struct RunMetrics {
     pub margin_shortfall_m: f64,
 }
 
-/// Runs the operator's whole script at `rate_hz` and measures it against `truth`.
+/// Runs the operator's whole script at `rate_hz` through `follower` and measures it
+/// against `truth`.
 pub fn simulate(
     operator: &ScriptedOperator,
     tool: &Tool,
-    mut guidance: Guidance<'_>,
+    follower: &mut dyn Follower,
     truth: &dyn DistanceField,
     d_safe_m: f64,
     rate_hz: f64,
@@ -79,26 +140,13 @@ pub fn simulate(
     let dt = 1.0 / rate_hz;
     let steps = (operator.duration_s() * rate_hz).ceil() as usize;
     let start = operator.pose_at(0.0);
-    let mut p = start.position;
-    let mut q = start.orientation;
     let mut surface = SurfaceClearance::new(tool, DEFAULT_SPACING_M);
     let mut clearance = |p: V3, q: Quat| surface.measure(truth, p, q);
     let mut out = Vec::with_capacity(steps);
     for s in 1..=steps {
         let t = s as f64 * dt;
         let cmd = operator.pose_at(t);
-        let (v_des, w_des) = desired_velocity(p, q, cmd.position, cmd.orientation, dt);
-        let (v, w, held, recovering) = match &mut guidance {
-            Guidance::None { v_max_m_s, w_max_rad_s } => {
-                (clip(v_des, *v_max_m_s), clip(w_des, *w_max_rad_s), false, false)
-            }
-            Guidance::Qp { qp, field } => match qp.solve(*field, p, q, v_des, w_des) {
-                Outcome::Solved(sol) => (sol.v, sol.w, false, sol.mode == SolveMode::Recovery),
-                _ => ([0.0; 3], [0.0; 3], true, false),
-            },
-        };
-        p = vec3::add(p, vec3::scale(v, dt));
-        q = normalise(vec3::mul(vec3::from_rotation_vector(vec3::scale(w, dt)), q));
+        let Followed { position: p, orientation: q, held, recovering } = follower.follow(cmd.position, cmd.orientation);
         let command_safe = clearance(cmd.position, cmd.orientation) >= d_safe_m;
         let clearance_m = clearance(p, q);
         out.push(Step {
@@ -192,19 +240,15 @@ mod tests {
     fn unguided_the_script_drives_the_tool_into_tissue_and_guided_it_keeps_d_safe() {
         let (operator, tool, floor) = setup();
         let settings = GuidanceSettings { d_safe_m: 0.005, time_limit_s: 1.0, ..Default::default() };
-        let (_, none) = simulate(
-            &operator,
-            &tool,
-            Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s },
-            &floor,
-            settings.d_safe_m,
-            500.0,
-        );
+        let none = Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s };
+        let (_, none) =
+            simulate(&operator, &tool, &mut Kinematic::new(none, &operator, 500.0), &floor, settings.d_safe_m, 500.0);
         assert!(none.penetrations >= 2, "{none:?}");
         assert!(none.max_depth_m > 0.01, "{none:?}");
-        let mut qp = GuidanceQp::rigid(tool.clone(), settings).unwrap();
-        let (steps, guided) =
-            simulate(&operator, &tool, Guidance::Qp { qp: &mut qp, field: &floor }, &floor, settings.d_safe_m, 500.0);
+        let qp = Box::new(GuidanceQp::rigid(tool.clone(), settings).unwrap());
+        let guided = Guidance::Qp { qp, field: Arc::new(floor) };
+        let mut follower = Kinematic::new(guided, &operator, 500.0);
+        let (steps, guided) = simulate(&operator, &tool, &mut follower, &floor, settings.d_safe_m, 500.0);
         assert_eq!(guided.penetrations, 0, "{guided:?}");
         // Exact field, linear constraint: clearance stays at d_safe within a fraction of a millimetre.
         assert!(guided.min_clearance_m > settings.d_safe_m - 2e-4, "{guided:?}");

@@ -2,12 +2,16 @@
 //! scripted operator runs with no guidance, with the primitive baseline and with the
 //! learned field (INF), each measured against the scan's exact distance (S8), plus how
 //! much of the air each guidance lets the tool reach. Pure: fields in, runs out; the
-//! follower's `study` command writes them.
+//! follower's `study` command writes them. What carries the guided runs is the caller's
+//! choice ([`MakeFollower`]): [`kinematic`] is the guidance alone; `follower-site study`
+//! runs them through the follower's own core on the simulated UR5e.
+
+use std::sync::Arc;
 
 use neural_field::{Bounds, DistanceField, SdfVolume};
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
-use crate::closed_loop::{simulate, Guidance, RunMetrics, Step};
+use crate::closed_loop::{simulate, Follower, Guidance, Kinematic, RunMetrics, Step};
 use crate::qp::{GuidanceError, GuidanceQp};
 use crate::settings::GuidanceSettings;
 use crate::tool::Tool;
@@ -58,8 +62,23 @@ pub struct StudyRun {
 pub struct StudyFields<'a> {
     /// The exact distance of the scan, the only judge of clearance.
     pub truth: &'a dyn DistanceField,
-    pub learned: &'a dyn DistanceField,
-    pub primitive: &'a dyn DistanceField,
+    pub learned: Arc<dyn DistanceField>,
+    pub primitive: Arc<dyn DistanceField>,
+}
+
+/// What carries a guided run: the QP (its settings this run's) and the field it
+/// queries in, a follower that starts where the operator's script starts out.
+pub type MakeFollower<'m> =
+    dyn Fn(GuidanceQp, Arc<dyn DistanceField>, &ScriptedOperator, f64) -> Result<Box<dyn Follower>, StudyError> + 'm;
+
+/// The guidance alone, integrated kinematically ([`Kinematic`]).
+pub fn kinematic(
+    qp: GuidanceQp,
+    field: Arc<dyn DistanceField>,
+    operator: &ScriptedOperator,
+    rate_hz: f64,
+) -> Result<Box<dyn Follower>, StudyError> {
+    Ok(Box::new(Kinematic::new(Guidance::Qp { qp: Box::new(qp), field }, operator, rate_hz)))
 }
 
 /// What a study runs: one script, one tool, a sweep of `d_safe`.
@@ -75,11 +94,13 @@ pub struct StudySpec {
     pub rate_hz: f64,
 }
 
-/// Runs every guidance at every `d_safe`; reach is counted over `reach_points`.
+/// Runs every guidance at every `d_safe`, the guided ones through `follower`, the
+/// unguided one kinematically; reach is counted over `reach_points`.
 pub fn run_study(
     spec: &StudySpec,
     fields: &StudyFields<'_>,
     reach_points: &[[f64; 3]],
+    follower: &MakeFollower<'_>,
 ) -> Result<Vec<StudyRun>, StudyError> {
     let StudySpec { route, script, tool, base, d_safe_m, rate_hz } = spec;
     let rate_hz = *rate_hz;
@@ -93,22 +114,23 @@ pub fn run_study(
             let (steps, metrics, reach) = match kind {
                 GuidanceKind::None => {
                     let none = Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s };
-                    let (steps, metrics) = simulate(&operator, tool, none, fields.truth, d_safe, rate_hz);
+                    let mut none = Kinematic::new(none, &operator, rate_hz);
+                    let (steps, metrics) = simulate(&operator, tool, &mut none, fields.truth, d_safe, rate_hz);
                     (steps, metrics, 1.0)
                 }
                 GuidanceKind::Inf | GuidanceKind::InfOneRow | GuidanceKind::Primitive => {
-                    let field = if kind == GuidanceKind::Primitive { fields.primitive } else { fields.learned };
+                    let field = if kind == GuidanceKind::Primitive { &fields.primitive } else { &fields.learned };
                     let settings = match kind {
                         GuidanceKind::InfOneRow => GuidanceSettings { probe_band_m: 0.0, ..settings },
                         // The primitives claim no more air than the scan has: no field error.
                         GuidanceKind::Primitive => GuidanceSettings { field_error_m: 0.0, ..settings },
                         _ => settings,
                     };
-                    let mut qp = GuidanceQp::rigid(tool.clone(), settings).map_err(StudyError::Guidance)?;
-                    let guided = Guidance::Qp { qp: &mut qp, field };
-                    let (steps, metrics) = simulate(&operator, tool, guided, fields.truth, d_safe, rate_hz);
+                    let qp = GuidanceQp::rigid(tool.clone(), settings).map_err(StudyError::Guidance)?;
+                    let mut guided = follower(qp, field.clone(), &operator, rate_hz)?;
+                    let (steps, metrics) = simulate(&operator, tool, guided.as_mut(), fields.truth, d_safe, rate_hz);
                     let margin = d_safe + tool.radius_m;
-                    (steps, metrics, reach(fields.truth, field, reach_points, margin))
+                    (steps, metrics, reach(fields.truth, field.as_ref(), reach_points, margin))
                 }
             };
             runs.push(StudyRun { guidance: kind, d_safe_m: d_safe, steps, metrics, reach });
@@ -124,6 +146,10 @@ pub enum StudyError {
     Script(String),
     #[error(transparent)]
     Guidance(#[from] GuidanceError),
+    /// The follower that was to carry a run could not be set up (the arm cannot reach
+    /// the route's start, ...).
+    #[error("the follower: {0}")]
+    Follower(String),
 }
 
 /// The voxel centres of `volume` inside `region`: where reach is counted.

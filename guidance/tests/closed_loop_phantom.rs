@@ -11,7 +11,9 @@ use std::time::Duration;
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use guidance::closed_loop::{simulate, Guidance};
+use std::sync::Arc;
+
+use guidance::closed_loop::{simulate, Guidance, Kinematic};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
@@ -56,12 +58,13 @@ fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_
         GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, field_error_m: epsilon, ..Default::default() };
 
     let none = Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s };
-    let (_, unguided) = simulate(&operator, &tool, none, &truth, settings.d_safe_m, 500.0);
+    let mut none = Kinematic::new(none, &operator, 500.0);
+    let (_, unguided) = simulate(&operator, &tool, &mut none, &truth, settings.d_safe_m, 500.0);
     assert!(unguided.penetrations >= 2 && unguided.max_depth_m > 0.005, "the script must hit tissue: {unguided:?}");
 
-    let mut qp = GuidanceQp::rigid(tool.clone(), settings).unwrap();
-    let (_, guided) =
-        simulate(&operator, &tool, Guidance::Qp { qp: &mut qp, field: &field }, &truth, settings.d_safe_m, 500.0);
+    let qp = Box::new(GuidanceQp::rigid(tool.clone(), settings).unwrap());
+    let mut guided = Kinematic::new(Guidance::Qp { qp, field: Arc::new(field) }, &operator, 500.0);
+    let (_, guided) = simulate(&operator, &tool, &mut guided, &truth, settings.d_safe_m, 500.0);
     println!("epsilon {epsilon} m\nunguided {unguided:?}\nguided   {guided:?}");
     assert_eq!(guided.penetrations, 0, "{guided:?}");
     assert!(

@@ -103,6 +103,22 @@ pub trait DistanceField: Send + Sync {
     }
 }
 
+/// A shared field answers as the field it shares (the study hands one trained field to
+/// many followers, each of which owns its field).
+impl<T: DistanceField + ?Sized> DistanceField for std::sync::Arc<T> {
+    fn bounds(&self) -> Bounds {
+        (**self).bounds()
+    }
+
+    fn eval_inside(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
+        (**self).eval_inside(p)
+    }
+
+    fn query(&self, points: &[[f64; 3]], distances: &mut [f64], gradients: &mut [[f64; 3]]) -> Result<(), QueryError> {
+        (**self).query(points, distances, gradients)
+    }
+}
+
 /// The checks every batch query makes before answering anything.
 pub fn check_batch(points: &[[f64; 3]], distances: &[f64], gradients: &[[f64; 3]]) -> Result<(), QueryError> {
     if points.len() != distances.len() || points.len() != gradients.len() {

@@ -24,7 +24,6 @@ use anyhow::{bail, Context};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::cycle::Registration;
-use follower_site::kinematics::{solve_pose, Pose};
 use guidance::Tool;
 use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
 use neural_field::{GridField, SdfVolume};
@@ -235,23 +234,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         &logs,
     )?;
     let start = operator.pose_at(0.0);
-    let registration = Registration {
-        rotation: nalgebra::Matrix3::identity(),
-        translation: nalgebra::Vector3::new(0.3, -0.29, 0.31) - nalgebra::Vector3::from(start.position),
-    };
-    let start_pose = registration.to_base(&Pose {
-        rotation: nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            start.orientation[3],
-            start.orientation[0],
-            start.orientation[1],
-            start.orientation[2],
-        ))
-        .to_rotation_matrix()
-        .into_inner(),
-        translation: nalgebra::Vector3::from(start.position),
-    });
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose, 500)
-        .context("the UR5e cannot reach the route's start")?;
+    let (registration, q0) = follower_site::simulated_session::place_at_start(start.position, start.orientation)
+        .map_err(anyhow::Error::msg)?;
     let follower_toml = out.join("follower.toml");
     std::fs::write(&follower_toml, follower_config(args, &follower_router, version, &registration, &q0))?;
     let mut follower = Site::start(
