@@ -7,7 +7,8 @@
 //! the fixed-rate control thread ([`control_loop`]), the Zenoh service ([`service`]),
 //! the verified field load (fetched from a store by `field-client`), MCAP recording and replay, the
 //! RTDE driver and the simulated UR5e's RTDE server. Also the command monitor and the
-//! offline closed-loop guidance study.
+//! offline closed-loop guidance study, whose guided runs are the core on the simulated
+//! arm ([`simulated_session`]).
 
 pub mod audit;
 pub mod config;

@@ -125,11 +125,6 @@ impl SimulatedFollower {
         Ok(Box::new(Self::engaged(qp, field, operator, rate_hz).map_err(StudyError::Follower)?))
     }
 
-    /// The joints of the simulated arm.
-    pub fn joints(&self) -> Joints {
-        self.arm.q
-    }
-
     fn command(&self, position: V3, orientation: Quat) -> ControlInput {
         let target = wire_pose(&self.registration.to_base(&patient_pose(position, orientation)));
         ControlInput::Command(IncomingCommand { seq: self.cycle + 1, target, dead_man: true })
