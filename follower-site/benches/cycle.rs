@@ -15,11 +15,12 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::cycle::{GuidedCycle, Registration};
 use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
-use follower_site::kinematics::{solve_pose, Pose, SimulatedArm};
+use follower_site::kinematics::{solve_pose, SimulatedArm};
+use follower_site::simulated_session::patient_pose;
 use follower_site::supervisor::{IncomingCommand, Supervisor};
 use guidance::Clock;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, GridField, SdfVolume};
@@ -58,12 +59,7 @@ fn main() {
             core.cycle.period_s = period;
             let target_at = |t: f64| {
                 let pose = operator.pose_at(t);
-                let q = pose.orientation;
-                let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]));
-                registration.to_base(&Pose {
-                    rotation: rotation.to_rotation_matrix().into_inner(),
-                    translation: pose.position.into(),
-                })
+                registration.to_base(&patient_pose(pose.position, pose.orientation))
             };
             let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &target_at(0.0), 500).unwrap();
             let steps = (operator.duration_s() * rate) as usize;

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use guidance::{GuidanceSettings, Tool};
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use proto::messages::FieldRef;
 use proto::net::{ZenohArgs, ZenohSection};
 use proto::signing::TrustedKey;
@@ -337,9 +337,7 @@ impl LoadedConfig {
     }
 
     pub fn registration(&self) -> Registration {
-        let [x, y, z, w] = self.config.registration.rotation_xyzw;
-        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
-        let rotation: Matrix3<f64> = q.to_rotation_matrix().into_inner();
+        let rotation = crate::cycle::rotation_matrix(self.config.registration.rotation_xyzw);
         Registration { rotation, translation: Vector3::from(self.config.registration.translation_m) }
     }
 

@@ -117,6 +117,11 @@ pub struct GuidedCycle {
     pub period_s: f64,
 }
 
+/// The rotation matrix of a quaternion `[x, y, z, w]` (normalised first).
+pub fn rotation_matrix(q: [f64; 4]) -> Matrix3<f64> {
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2])).to_rotation_matrix().into_inner()
+}
+
 /// Unit quaternion `[x, y, z, w]` of a rotation matrix.
 pub fn quaternion(rotation: &Matrix3<f64>) -> [f64; 4] {
     let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*rotation));

@@ -29,7 +29,7 @@ use proto::messages::{CycleTimings, EngageAction, EngageOutcome, FieldRef, Follo
 use serde::{Deserialize, Serialize};
 
 use crate::config::HapticsSection;
-use crate::cycle::{quaternion, GuidedCycle};
+use crate::cycle::{quaternion, rotation_matrix, GuidedCycle};
 use crate::haptics::HapticFilter;
 use crate::kinematics::{forward, Joints, Pose};
 use crate::supervisor::{CycleDecision, IncomingCommand, Supervisor};
@@ -205,14 +205,9 @@ pub fn wire_pose(pose: &Pose) -> WirePose {
 
 /// A wire pose as the kinematics use it.
 pub fn to_pose(p: &WirePose) -> Pose {
-    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        p.orientation.w,
-        p.orientation.x,
-        p.orientation.y,
-        p.orientation.z,
-    ));
+    let q = &p.orientation;
     Pose {
-        rotation: q.to_rotation_matrix().into_inner(),
+        rotation: rotation_matrix([q.x, q.y, q.z, q.w]),
         translation: nalgebra::Vector3::new(p.position.x, p.position.y, p.position.z),
     }
 }

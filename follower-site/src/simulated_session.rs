@@ -16,7 +16,7 @@ use proto::messages::{EngageAction, EngageOutcome, FieldRef, Mode};
 use scripted_operator::ScriptedOperator;
 
 use crate::config::HapticsSection;
-use crate::cycle::{quaternion, GuidedCycle, Registration};
+use crate::cycle::{quaternion, rotation_matrix, GuidedCycle, Registration};
 use crate::follower_core::{wire_pose, ControlInput, FollowerCore};
 use crate::kinematics::{forward, solve_pose, Joints, Pose, SimulatedArm};
 use crate::supervisor::{IncomingCommand, Supervisor};
@@ -34,13 +34,7 @@ const STALE_TIMEOUT_NS: u64 = 50_000_000;
 
 /// A pose in the `patient` frame as the kinematics use it.
 pub fn patient_pose(position: V3, orientation: Quat) -> Pose {
-    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        orientation[3],
-        orientation[0],
-        orientation[1],
-        orientation[2],
-    ));
-    Pose { rotation: q.to_rotation_matrix().into_inner(), translation: nalgebra::Vector3::from(position) }
+    Pose { rotation: rotation_matrix(orientation), translation: nalgebra::Vector3::from(position) }
 }
 
 /// The registration (patient axes along the base's) that puts the pivot pose `start`

@@ -22,9 +22,7 @@ use scripted_operator::{ScriptSettings, ScriptedOperator};
 /// IK's 1e-6 delivery tolerance over a period: far below a micrometre.
 const DISCRETISATION_M: f64 = 1e-6;
 
-fn rotation_of(q: [f64; 4]) -> Matrix3<f64> {
-    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2])).to_rotation_matrix().into_inner()
-}
+use follower_site::cycle::rotation_matrix as rotation_of;
 
 #[test]
 fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {

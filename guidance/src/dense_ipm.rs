@@ -220,15 +220,16 @@ impl DenseIpm {
         for c in 0..NV {
             x[c] = -q[c] / h[c];
         }
+        // |M x|^2 of each ball at the unscaled start.
+        let mut start_sq = [0.0f64; BALLS];
         let mut scale = 1.0f64;
         for j in 0..BALLS {
-            let mut sq = 0.0;
             for r in 0..3 {
                 let mapped: f64 = (0..NV).map(|c| maps[j][r][c] * x[c]).sum();
-                sq += mapped * mapped;
+                start_sq[j] += mapped * mapped;
             }
-            if sq > 0.0 {
-                scale = scale.min(START_INSIDE_BALLS * ball_limits[j] / sq.sqrt());
+            if start_sq[j] > 0.0 {
+                scale = scale.min(START_INSIDE_BALLS * ball_limits[j] / start_sq[j].sqrt());
             }
         }
         x.iter_mut().for_each(|v| *v *= scale);
@@ -256,11 +257,7 @@ impl DenseIpm {
         for j in 0..BALLS {
             // Minus the ball constraint's value at the start: at least (1 - 0.9^2) limit / 2
             // when the start was scaled, and never below a hundredth of the limit.
-            let mut sq = 0.0;
-            for r in 0..3 {
-                let mapped: f64 = (0..NV).map(|c| maps[j][r][c] * x[c]).sum();
-                sq += mapped * mapped;
-            }
+            let sq = scale * scale * start_sq[j];
             self.s[rows + j] =
                 ((ball_limits[j] * ball_limits[j] - sq) / (2.0 * ball_limits[j])).max(0.01 * ball_limits[j]);
             // A reached ball's multiplier balances the cost's pull (|h x + q| at most
