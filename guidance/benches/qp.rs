@@ -135,7 +135,7 @@ fn main() {
             (median, p99)
         };
         println!(
-            "{name:<26} {median:>9.1} {p99:>11.1} {:>7.0}% {:>6.0}% {ref_median:>13.1} {ref_p99:>13.1}",
+            "{name:<26} {median:>9.1} {p99:>11.1} {:>7.2}% {:>6.0}% {ref_median:>13.1} {ref_p99:>13.1}",
             share * 100.0,
             dense * 100.0
         );

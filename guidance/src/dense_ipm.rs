@@ -33,10 +33,15 @@
 //! Mehrotra predictor-corrector, infeasible start from the unconstrained minimum scaled
 //! to 0.9 of the nearest speed ball (from `x = 0` the balls' gradients vanish, and
 //! commands far beyond both limits took 30 to 80 iterations: 1.5 % of them missed the
-//! cap, and the follower held). A reached ball's slack is floored at 1e-12 of its limit
-//! in the Newton matrix, whose factor it otherwise broke. Stopping asks for primal
-//! residuals below 1e-9 (so every constraint holds to 1e-9 m/s), stationarity below 1e-9
-//! relative to the cost's scale and mean complementarity below 1e-9. The hot loops are
+//! cap, and the follower held). Slacks never fall below a floor (1e-12 of the ball's
+//! limit, or of the rows' scale): an active constraint's slack otherwise shrank a
+//! hundredfold per step until its weight broke the Newton matrix's factor, or it kept
+//! limiting the step until the iterations froze a few 1e-9 short; a slack at its floor
+//! stays there and no longer limits the step. Stopping asks for primal residuals below
+//! 1e-9 (so every constraint holds to 1e-9 m/s), mean complementarity below 1e-9 and
+//! stationarity below 1e-9 relative to the cost's scale, or, where the rows' large
+//! multipliers make rounding alone exceed that, relative to the size of the terms it
+//! sums (the usual relative test of OSQP and clarabel). The hot loops are
 //! also compiled for AVX2 and FMA and picked at run time (about 20 % faster).
 
 // Index loops over rows and vector components mirror the equations and share indices
@@ -244,10 +249,14 @@ impl DenseIpm {
         let q_scale = q[..NV].iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let b_scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let floor = 0.1 * b_scale.max(limits[0]).max(1e-6);
-        // The least slack the Newton matrix sees: an active constraint's slack shrinks a
-        // hundredfold each step, and past about 1e-20 its weight z/s broke the factor
-        // before the other residuals converged.
-        let slack_floor = 1e-12 * floor;
+        // The least value of each slack, the rows' then each ball's (1e-12 of its
+        // limit): an active constraint's slack shrinks a hundredfold each step, and past
+        // about 1e-20 its weight z/s broke the factor before the other residuals
+        // converged (see `newton` for the step).
+        let mut floors = [1e-12 * floor; 4];
+        for j in 0..BALLS {
+            floors[1 + j] = 1e-12 * ball_limits[j];
+        }
         for k in 0..rows {
             let ax: f64 = (0..NV).map(|c| self.cols[c][k] * x[c]).sum();
             self.s[k] = (b[k] - ax).max(floor);
@@ -285,7 +294,7 @@ impl DenseIpm {
                         ax += self.cols[c][k] * x[c];
                     }
                     r_p[k] = ax - b[k] + s[k];
-                    inv_s[k] = 1.0 / s[k].max(slack_floor);
+                    inv_s[k] = 1.0 / s[k];
                     weight[k] = z[k] * inv_s[k];
                 }
             }
@@ -338,7 +347,7 @@ impl DenseIpm {
                 self.r_p[i] = (sq - limit * limit) / (2.0 * limit) + s;
                 primal = primal.max(self.r_p[i].abs());
                 sz += s * z;
-                let inv_s = 1.0 / s.max(1e-12 * limit);
+                let inv_s = 1.0 / s;
                 self.inv_s[i] = inv_s;
                 let (weight, bend) = (z * inv_s, z / limit);
                 for r in 0..NV {
@@ -349,7 +358,17 @@ impl DenseIpm {
             }
             let gap = sz / m as f64;
             let dual = r_d.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            if primal <= PRIMAL_TOLERANCE && dual <= dual_tolerance && gap <= GAP_TOLERANCE {
+            // Stationarity against the size of the terms it sums, where the absolute test
+            // alone fails: near-parallel rows carry multipliers whose products cancel, and
+            // the rounding of `A'z` alone can exceed it (a stick inside the margin along
+            // its length stalled at 4e-9, four times the test, with every other residual
+            // met, until the cap). The relative test is checked only then, off the
+            // common path.
+            let stationary = dual <= dual_tolerance
+                || (primal <= PRIMAL_TOLERANCE
+                    && gap <= GAP_TOLERANCE
+                    && dual <= DUAL_TOLERANCE * (1.0 + self.stationarity_scale::<NV, BALLS>(&x, problem, &ball_g)));
+            if primal <= PRIMAL_TOLERANCE && stationary && gap <= GAP_TOLERANCE {
                 let mut out = [0.0; 6];
                 out[..NV].copy_from_slice(&x);
                 return DenseOutcome::Solved { x: out, iterations: iteration };
@@ -370,7 +389,7 @@ impl DenseIpm {
             for k in 0..m {
                 self.r_c[k] = -self.s[k] * self.z[k];
             }
-            let (_, alpha_aff) = self.newton::<NV, BALLS>(&chol, &ball_g, &r_d, 1.0);
+            let (_, alpha_aff) = self.newton::<NV, BALLS>(&chol, &ball_g, &r_d, &floors, 1.0);
             let mut gap_aff = 0.0;
             for k in 0..m {
                 gap_aff += (self.s[k] + alpha_aff * self.ds[k]) * (self.z[k] + alpha_aff * self.dz[k]);
@@ -381,12 +400,13 @@ impl DenseIpm {
             for k in 0..m {
                 self.r_c[k] = -self.s[k] * self.z[k] - self.ds[k] * self.dz[k] + sigma * gap;
             }
-            let (dx, alpha) = self.newton::<NV, BALLS>(&chol, &ball_g, &r_d, STEP_FRACTION);
+            let (dx, alpha) = self.newton::<NV, BALLS>(&chol, &ball_g, &r_d, &floors, STEP_FRACTION);
             for c in 0..NV {
                 x[c] += alpha * dx[c];
             }
             for k in 0..m {
-                self.s[k] += alpha * self.ds[k];
+                let floor = if k < rows { floors[0] } else { floors[1 + k - rows] };
+                self.s[k] = (self.s[k] + alpha * self.ds[k]).max(floor);
                 self.z[k] += alpha * self.dz[k];
             }
             if !x.iter().all(|v| v.is_finite()) {
@@ -527,6 +547,24 @@ impl DenseIpm {
         (multipliers_hold && stationary && chosen_met && rows_hold && balls_hold).then_some(out)
     }
 
+    /// The largest size, over the variables, of the terms the stationarity residual
+    /// `H x + q + A'z + sum z_j g_j` sums: `|h x| + |q| + sum |a_k| z_k + sum z_j |g_j|`.
+    /// Rounding makes the residual at least about machine epsilon times this.
+    #[inline(always)]
+    fn stationarity_scale<const NV: usize, const BALLS: usize>(
+        &self,
+        x: &[f64; NV],
+        problem: &DenseProblem<'_>,
+        ball_g: &[[f64; NV]; BALLS],
+    ) -> f64 {
+        let rows = self.rows;
+        (0..NV).fold(0.0f64, |largest, c| {
+            let rows_term: f64 = (0..rows).map(|k| self.cols[c][k].abs() * self.z[k]).sum();
+            let balls_term: f64 = (0..BALLS).map(|j| ball_g[j][c].abs() * self.z[rows + j]).sum();
+            largest.max((problem.h[c] * x[c]).abs() + problem.q[c].abs() + rows_term + balls_term)
+        })
+    }
+
     /// Solves the Newton system for the current `r_c` and fills `ds`, `dz`; returns `dx`
     /// and the largest step `<= 1` that keeps `s` and `z` positive, times `fraction`.
     #[inline(always)]
@@ -535,6 +573,7 @@ impl DenseIpm {
         chol: &[[f64; NV]; NV],
         ball_g: &[[f64; NV]; BALLS],
         r_d: &[f64; NV],
+        floors: &[f64; 4],
         fraction: f64,
     ) -> ([f64; NV], f64) {
         let rows = self.rows;
@@ -576,10 +615,19 @@ impl DenseIpm {
             self.ds[i] = -self.r_p[i] - gdx;
             self.dz[i] = (self.r_c[i] - self.z[i] * self.ds[i]) * self.inv_s[i];
         }
-        // The largest step: the smallest ratio -v/dv over the entries moving down.
+        // The largest step: the smallest ratio -v/dv over the entries moving down. A
+        // slack already at its floor does not limit it (it stays at the floor, see
+        // `floors`): it would shrink the step a hundredfold per iteration, and the
+        // iterations stalled a few 1e-9 from the answer.
         let m = rows + BALLS;
         let mut alpha = 1.0f64;
-        for (v, dv) in self.s[..m].iter().zip(&self.ds[..m]).chain(self.z[..m].iter().zip(&self.dz[..m])) {
+        for k in 0..m {
+            let floor = if k < rows { floors[0] } else { floors[1 + k - rows] };
+            if self.ds[k] < 0.0 && self.s[k] > floor {
+                alpha = alpha.min(-fraction * self.s[k] / self.ds[k]);
+            }
+        }
+        for (v, dv) in self.z[..m].iter().zip(&self.dz[..m]) {
             if *dv < 0.0 {
                 alpha = alpha.min(-fraction * v / dv);
             }
@@ -1264,4 +1312,309 @@ mod tests {
         let outcome = ipm.solve(&problem(&[[0.0, 0.0, -1.0, 0.0, 0.0, 0.0]], &[-0.1], &h, &[0.0; 6], [0.05, 1.0]));
         assert!(matches!(outcome, DenseOutcome::Infeasible { .. }), "{outcome:?}");
     }
+
+    /// A step of the qp bench (`QP_DUMP=1`, one row per sample) where the pivot is
+    /// pinned: 32 near-parallel rows through zero (the recovery problem, the whole stick
+    /// inside the margin), answered by `v = 0` and a slow turn. The bench held at this
+    /// pose for good. Perturbed by rounding-sized changes (1e-9 relative, what the
+    /// follower's frames change between cycles), 45 % of the problems missed the
+    /// iteration cap: a slack collapsing a hundredfold per step limited every step
+    /// (the iterations froze 4e-9 from the answer), or the stationarity residual could
+    /// not fall below its absolute test under the rows' large multipliers. Since, at
+    /// most 2 % may (1.5 % do: the multipliers run away on a few), and every answer
+    /// holds every row and speed ball.
+    #[test]
+    fn a_pinned_stick_inside_the_margin_converges_under_rounding_sized_changes() {
+        let s = crate::GuidanceSettings::default();
+        let limits = [s.v_max_m_s, s.w_max_rad_s];
+        let mut ipm = DenseIpm::new(6, LOCKUP_ROWS.len());
+        let (mut solved, cases) = (0, 2000u64);
+        for case in 0..cases {
+            // A fixed, spread sequence of relative changes in [-0.5e-9, 0.5e-9).
+            let change =
+                |i: u64| ((case.wrapping_mul(2654435761).wrapping_add(i * 40503) % 1000) as f64 / 1000.0 - 0.5) * 1e-9;
+            let tip: [f64; 3] = std::array::from_fn(|c| LOCKUP_TIP[c] * (1.0 + change(c as u64)));
+            let mut a = LOCKUP_ROWS;
+            for (r, row) in a.iter_mut().enumerate() {
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v *= 1.0 + change((r * 6 + c + 3) as u64) * (case % 7) as f64;
+                }
+            }
+            let (h, q) = crate::qp::dense_cost(&s, LOCKUP_V.map(|v| v * (1.0 + change(300))), LOCKUP_W);
+            let outcome = ipm.solve(&DenseProblem { a: &a, b: &LOCKUP_B, h, q, limits, tip });
+            let DenseOutcome::Solved { x, .. } = outcome else {
+                continue;
+            };
+            solved += 1;
+            for (row, b) in a.iter().zip(&LOCKUP_B) {
+                assert!((0..6).map(|c| row[c] * x[c]).sum::<f64>() <= b + PRIMAL_TOLERANCE, "case {case}: {x:?}");
+            }
+            let norm = |v: &[f64]| v.iter().map(|c| c * c).sum::<f64>().sqrt();
+            assert!(norm(&x[..3]) <= limits[0] * (1.0 + 1e-7) && norm(&x[3..]) <= limits[1] * (1.0 + 1e-7), "{x:?}");
+            // The stick turns (the answer is not the hold).
+            assert!(norm(&x[3..]) > 0.04, "case {case}: {x:?}");
+        }
+        assert!(solved as f64 >= 0.98 * cases as f64, "{solved} of {cases} converged");
+    }
+
+    /// The bench's pinned-stick problem (see the test above): rows, right-hand sides,
+    /// the commanded twist and the tip's offset.
+    const LOCKUP_ROWS: [[f64; 6]; 32] = [
+        [-0.02299096323271706, -0.004435593752690581, -0.9997258329750676, -0.0, -0.0, -0.0],
+        [
+            -0.039119327893195624,
+            -0.01691601947603297,
+            -0.9990913504130997,
+            0.0006444660063609351,
+            1.1415389259522046e-5,
+            -2.542728445741051e-5,
+        ],
+        [
+            -0.03816677167437139,
+            -0.02251085149632607,
+            -0.9990177971912546,
+            0.0012888317480134193,
+            2.2828185830287728e-5,
+            -4.9753296782109e-5,
+        ],
+        [
+            -0.02802963162833795,
+            -0.008714611975737804,
+            -0.9995691048091131,
+            0.00193433437276226,
+            3.424654439507011e-5,
+            -5.454062655416137e-5,
+        ],
+        [
+            -0.0216557373592703,
+            0.018238773508928535,
+            -0.9995991077328533,
+            0.0025792416733593886,
+            4.565118766934084e-5,
+            -5.504482563698536e-5,
+        ],
+        [
+            -0.017197778456031147,
+            0.35220221154551645,
+            -0.9357659101498753,
+            0.003018972479730315,
+            5.341256541999228e-5,
+            -3.5380211917223465e-5,
+        ],
+        [
+            -0.014711304753123999,
+            0.3534408825539279,
+            -0.9353411784220564,
+            0.0036211266784552634,
+            6.405884650836304e-5,
+            -3.274792511839902e-5,
+        ],
+        [
+            -0.012369839404743236,
+            0.3440705327587234,
+            -0.9388623198106468,
+            0.004240515739117433,
+            7.500861087127858e-5,
+            -2.8381420171990962e-5,
+        ],
+        [
+            -0.0077068713154180915,
+            0.0001271161476557663,
+            -0.9999702935467697,
+            0.005160329280826127,
+            9.128267308991761e-5,
+            -3.975957132660611e-5,
+        ],
+        [
+            -0.0028727240318705163,
+            -0.0005162943229574877,
+            -0.9999957404393324,
+            0.005805515393814261,
+            0.00010267473169178477,
+            -1.673072523582726e-5,
+        ],
+        [
+            -0.0020110805029386458,
+            0.020271391807466545,
+            -0.9997924915848282,
+            0.006449361384434184,
+            0.00011405571389786902,
+            -1.0660328980308884e-5,
+        ],
+        [
+            -0.005877709336330248,
+            0.025552441730900818,
+            -0.9996562035292669,
+            0.007093358358688175,
+            0.00012546460447837105,
+            -3.850000782238613e-5,
+        ],
+        [
+            -0.006674242718703478,
+            0.0038643925379411854,
+            -0.9999702600349896,
+            0.007740515193149578,
+            0.00013691805583489287,
+            -5.113449279164089e-5,
+        ],
+        [
+            -0.010705314283645122,
+            -0.02040452270562888,
+            -0.9997344906020017,
+            0.008383429544096425,
+            0.00014831809068526313,
+            -9.279824670000756e-5,
+        ],
+        [
+            -0.011986868093025028,
+            -0.008947138455991682,
+            -0.9998881255954438,
+            0.009029773203491171,
+            0.00015976032361044487,
+            -0.0001096803684612105,
+        ],
+        [
+            -0.010040533070199524,
+            -0.012921703798167287,
+            -0.9998660996686601,
+            0.009674515259998583,
+            0.00017115398995048127,
+            -9.936219619917407e-5,
+        ],
+        [
+            -0.006128706234836051,
+            0.0010060436372299972,
+            -0.9999807132320538,
+            0.010320772854457615,
+            0.00018255512499300178,
+            -6.307054294642417e-5,
+        ],
+        [
+            -0.0026621275588780222,
+            0.028563015464280334,
+            -0.9995884489250801,
+            0.010961744490862301,
+            0.0001938604596519567,
+            -2.365405764840395e-5,
+        ],
+        [
+            0.0032581591923254503,
+            0.03013090863335596,
+            -0.9995406508709919,
+            0.011606011552564025,
+            0.00020520303972517605,
+            4.401740662486237e-5,
+        ],
+        [
+            0.003651178620357311,
+            -0.00042061510755953663,
+            -0.9999932459659984,
+            0.012256058353762136,
+            0.00021669771555480225,
+            4.465821352126452e-5,
+        ],
+        [
+            0.0058913191907128005,
+            0.06643076655863892,
+            -0.9977736444768546,
+            0.012873120432766514,
+            0.00022757496984899677,
+            9.11605970452674e-5,
+        ],
+        [
+            0.00661963632727165,
+            0.0233545800002813,
+            -0.9997053285883322,
+            0.013542509259403725,
+            0.0002394091033694782,
+            9.526585743809472e-5,
+        ],
+        [
+            0.018437554148163435,
+            0.0015778708341623844,
+            -0.9998287688002702,
+            0.014188912421737955,
+            0.0002507156907028054,
+            0.0002620493090729501,
+        ],
+        [
+            0.045519712866371055,
+            -0.03151032014433956,
+            -0.9984663516939188,
+            0.014813284268507388,
+            0.00026145536322170603,
+            0.0006670809719144126,
+        ],
+        [
+            0.08410179754196369,
+            -0.014056596200234106,
+            -0.9963580178597823,
+            0.015424901159182979,
+            0.00027180123407268637,
+            0.0012981692233266589,
+        ],
+        [
+            0.15599531162174995,
+            -0.047273612952696366,
+            -0.986625900871466,
+            0.01591026163645843,
+            0.00027948802894766544,
+            0.0025021781922377664,
+        ],
+        [
+            0.6770189464878262,
+            -0.6342964332567881,
+            -0.3732470774892025,
+            0.006252020580464001,
+            0.00010224709838765994,
+            0.011166548027715953,
+        ],
+        [
+            0.1695907246368863,
+            -0.4420445193041059,
+            0.8808153206378383,
+            -0.01534656207154048,
+            -0.00027347915131760686,
+            0.0028175538779417167,
+        ],
+        [
+            0.058432504939661296,
+            -0.026625465318896768,
+            0.9979362339162902,
+            -0.018024770147827825,
+            -0.0003195215851662731,
+            0.0010468855867822513,
+        ],
+        [
+            0.0013361807183851643,
+            0.1596850841734245,
+            0.9871671026293442,
+            -0.018464462520641576,
+            -0.00032657566706653163,
+            7.78197748641777e-5,
+        ],
+        [
+            -0.023650510026033807,
+            0.00504797339201814,
+            0.9997075429044946,
+            -0.0193460755659305,
+            -0.0003417684655426054,
+            -0.0004559526626075512,
+        ],
+        [
+            -0.021972048110648124,
+            -0.004378797763061702,
+            -0.9997489961145116,
+            0.019991783645297724,
+            0.0003538544151019379,
+            -0.0004409205617676432,
+        ],
+    ];
+    const LOCKUP_B: [f64; 32] = [
+        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    ];
+    const LOCKUP_V: [f64; 3] = [-0.028960782978992763, -0.048910340604384275, -0.015515008673334593];
+    const LOCKUP_W: [f64; 3] = [0.016300430352053825, 0.08760509948102234, 0.0];
+    const LOCKUP_TIP: [f64; 3] = [0.0003536161601346224, -0.019996868107335617, -1.4883182297521086e-05];
 }
