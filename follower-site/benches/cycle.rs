@@ -16,7 +16,7 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_site::cycle::{GuidedCycle, Registration};
 use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
 use follower_site::kinematics::{solve_pose, SimulatedArm};
-use follower_site::simulated_session::patient_pose;
+use follower_site::simulated_session::{patient_pose, SIMULATED_LEADER_SESSION};
 use follower_site::supervisor::{IncomingCommand, Supervisor};
 use guidance::Clock;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
@@ -75,8 +75,12 @@ fn main() {
                         let (cycle, field) = core.cycle_and_field();
                         cycle.track(field, &arm.q, &target).qdot
                     } else {
-                        let command =
-                            ControlInput::Command(IncomingCommand { seq, target: wire_pose(&target), dead_man: true });
+                        let command = ControlInput::Command(IncomingCommand {
+                            session: SIMULATED_LEADER_SESSION,
+                            seq,
+                            target: wire_pose(&target),
+                            dead_man: true,
+                        });
                         let now_ns = clock.now_ns();
                         core.step(seq, now_ns, &[command], Ok(arm.q), &mut clock, &mut |_, _| {}).qdot
                     };
@@ -97,8 +101,13 @@ fn core_around(cycle: GuidedCycle, field: Box<dyn DistanceField>) -> FollowerCor
     let mut core = FollowerCore::new(supervisor, cycle, field, Default::default());
     let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
     let target = wire_pose(&follower_site::kinematics::forward(&joints));
-    let command = ControlInput::Command(IncomingCommand { seq: 1, target, dead_man: true });
-    let engage = ControlInput::Engage { request_id: 1, action: EngageAction::Engage { field: field_ref } };
+    let command =
+        ControlInput::Command(IncomingCommand { session: SIMULATED_LEADER_SESSION, seq: 1, target, dead_man: true });
+    let engage = ControlInput::Engage {
+        request_id: 1,
+        session: SIMULATED_LEADER_SESSION,
+        action: EngageAction::Engage { field: field_ref },
+    };
     let mut clock = guidance::MonotonicClock::starting_now();
     core.step(1, 0, &[command, engage], Ok(joints), &mut clock, &mut |_, _| {});
     core

@@ -27,6 +27,9 @@ use proto::messages::{Buttons, EngageAction, EngageRequest, FieldRef, LeaderComm
 use proto::validate::wall_clock_ns;
 use zenoh::Wait;
 
+/// The leader session of the bench's commands and engage.
+const BENCH_LEADER_SESSION: u64 = 0xbe7c;
+
 fn main() -> anyhow::Result<()> {
     let seconds: f64 = std::env::var("SERVICE_BENCH_S").ok().and_then(|s| s.parse().ok()).unwrap_or(60.0);
     let dir = tempfile::tempdir()?;
@@ -149,6 +152,7 @@ fn run_once(config: &Path, endpoint: &str, seconds: f64, start: Pose) -> anyhow:
                 let target = Pose { translation: start.translation + Vector3::new(side, -depth, 0.0), ..start };
                 let command = LeaderCommand {
                     robot_id: "ur5e-bench".into(),
+                    session: BENCH_LEADER_SESSION,
                     seq,
                     stamp_ns: wall_clock_ns(),
                     target: wire_pose(&target),
@@ -170,6 +174,7 @@ fn run_once(config: &Path, endpoint: &str, seconds: f64, start: Pose) -> anyhow:
         let request = EngageRequest {
             robot_id: "ur5e-bench".into(),
             request_id: 1,
+            session: BENCH_LEADER_SESSION,
             stamp_ns: wall_clock_ns(),
             action: EngageAction::Engage { field: field.clone() },
         };

@@ -167,6 +167,7 @@ mod tests {
             ik_s: 0.0,
             total_s: 0.0,
             last_applied_seq: Some(cycle),
+            last_applied_session: Some(1),
             command_age_ns: Some(age_ms * 1_000_000),
             engagements,
             stale_events: 0,

@@ -42,10 +42,8 @@ pub enum ControlInput {
     Command(IncomingCommand),
     /// A command that did not (counted only).
     InvalidCommand,
-    Engage {
-        request_id: u64,
-        action: EngageAction,
-    },
+    /// An engage or disengage request of leader session `session`.
+    Engage { request_id: u64, session: u64, action: EngageAction },
     /// The driver refused the last cycle's joint speeds.
     DriverFault(String),
     /// The last cycle ran past its period.
@@ -167,6 +165,8 @@ pub struct Snapshot {
     pub qdot: Joints,
     pub min_clearance_m: Option<f64>,
     pub last_applied_seq: Option<u64>,
+    /// The leader session of the newest applied command.
+    pub last_applied_session: Option<u64>,
     /// How long ago (this loop's clock) the newest applied command arrived, nanoseconds.
     pub command_age_ns: Option<u64>,
     /// Engage requests granted so far.
@@ -310,8 +310,8 @@ impl FollowerCore {
                     self.supervisor.on_incoming(command, now_ns);
                 }
                 ControlInput::InvalidCommand => self.supervisor.on_invalid_command(),
-                ControlInput::Engage { request_id, action } => {
-                    reply(*request_id, self.supervisor.on_engage(action, now_ns))
+                ControlInput::Engage { request_id, session, action } => {
+                    reply(*request_id, self.supervisor.on_engage(action, *session, now_ns))
                 }
                 ControlInput::DriverFault(why) => self.supervisor.fault(format!("driver: {why}")),
                 ControlInput::Overrun => self.supervisor.on_overrun(),
@@ -370,6 +370,7 @@ impl FollowerCore {
             qdot,
             min_clearance_m: clearance,
             last_applied_seq: newest.map(|c| c.seq),
+            last_applied_session: newest.map(|c| c.session),
             command_age_ns: newest.map(|c| now_ns.saturating_sub(c.received_ns)),
             engagements: self.supervisor.engagements(),
             field_switched: self.field_switched.take(),

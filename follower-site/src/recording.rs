@@ -62,6 +62,9 @@ pub struct CycleRecord {
     /// once re-engaged") is checked against. Absent in recordings from before they were.
     #[serde(default)]
     pub last_applied_seq: Option<u64>,
+    /// The leader session of that command (S3).
+    #[serde(default)]
+    pub last_applied_session: Option<u64>,
     #[serde(default)]
     pub command_age_ns: Option<u64>,
     #[serde(default)]
@@ -106,6 +109,7 @@ impl From<&Snapshot> for CycleRecord {
             qp_s: s.timings.qp_s,
             ik_s: s.timings.ik_s,
             last_applied_seq: s.last_applied_seq,
+            last_applied_session: s.last_applied_session,
             command_age_ns: s.command_age_ns,
             engagements: s.engagements,
             stale_events: s.counters.stale_events,
@@ -591,6 +595,7 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
 mod tests {
     use super::*;
     use crate::control_loop::{BindingConstraints, Snapshot};
+    use crate::simulated_session::SIMULATED_LEADER_SESSION;
     use proto::messages::{CycleTimings, FollowerCounters};
 
     fn pose() -> WirePose {
@@ -630,6 +635,7 @@ mod tests {
             qdot: [0.0; 6],
             min_clearance_m: Some(0.004),
             last_applied_seq: Some(1),
+            last_applied_session: Some(SIMULATED_LEADER_SESSION),
             command_age_ns: Some(1_000_000),
             engagements: 1,
             field_switched: None,
@@ -740,12 +746,25 @@ mod tests {
                 let mut target = start;
                 target.translation.z -= 0.0005 * (cycle.min(300) as f64);
                 let target = crate::follower_core::wire_pose(&target);
-                inputs.push(ControlInput::Command(IncomingCommand { seq, target, dead_man: true }));
+                inputs.push(ControlInput::Command(IncomingCommand {
+                    session: SIMULATED_LEADER_SESSION,
+                    seq,
+                    target,
+                    dead_man: true,
+                }));
             }
             let field = |version| EngageAction::Engage { field: field_ref(version) };
             match cycle {
-                3 => inputs.push(ControlInput::Engage { request_id: 1, action: field(1) }),
-                210 => inputs.push(ControlInput::Engage { request_id: 2, action: field(2) }),
+                3 => inputs.push(ControlInput::Engage {
+                    request_id: 1,
+                    session: SIMULATED_LEADER_SESSION,
+                    action: field(1),
+                }),
+                210 => inputs.push(ControlInput::Engage {
+                    request_id: 2,
+                    session: SIMULATED_LEADER_SESSION,
+                    action: field(2),
+                }),
                 380 => inputs.push(ControlInput::DriverFault("the controller closed the connection".into())),
                 _ => {}
             }

@@ -57,6 +57,7 @@ pub struct RunSummary {
     pub guided_max_s: f64,
     pub commands_accepted: u64,
     pub commands_out_of_order: u64,
+    pub commands_other_session: u64,
     pub commands_invalid: u64,
     pub stale_events: u64,
     pub records_dropped: u64,
@@ -327,7 +328,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
                                 return;
                             }
                         }
-                        let input = ControlInput::Engage { request_id: r.request_id, action: r.action };
+                        let input =
+                            ControlInput::Engage { request_id: r.request_id, session: r.session, action: r.action };
                         // Parked before the hand-off, so the answer always finds it.
                         let mut parked = pending.lock().expect("pending queries");
                         if inputs.push(input).is_err() {
@@ -481,6 +483,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         guided_max_s: guided.max_s,
         commands_accepted: c.commands_accepted,
         commands_out_of_order: c.commands_out_of_order,
+        commands_other_session: c.commands_other_session,
         commands_invalid: c.commands_invalid,
         stale_events: c.stale_events,
         records_dropped: last.records_dropped,
@@ -496,6 +499,7 @@ fn follower_state(robot: &str, seq: u64, s: &Snapshot, field: Option<proto::mess
         stamp_ns: wall_clock_ns(),
         mode: s.mode.clone(),
         last_applied_seq: s.last_applied_seq,
+        last_applied_session: s.last_applied_session,
         commanded: s.commanded,
         corrected: s.corrected,
         actual: s.actual,

@@ -26,6 +26,9 @@ use crate::supervisor::{IncomingCommand, Supervisor};
 pub const START_IN_BASE_M: [f64; 3] = [0.3, -0.29, 0.31];
 
 /// The joints [`solve_pose`] starts from: a typical working pose, elbow up.
+/// The leader session of the simulated operator's commands and engage (S3).
+pub const SIMULATED_LEADER_SESSION: u64 = 0x5111;
+
 const SEED_JOINTS: Joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
 
 /// The stale timeout of the simulated session's supervisor, nanoseconds (the shipped
@@ -99,7 +102,11 @@ impl SimulatedFollower {
         // The first cycle: the operator holds the start pose with the dead-man pressed
         // and engages on the loaded field; the arm does not move yet.
         follower.inputs.push(follower.command(start.position, start.orientation));
-        follower.inputs.push(ControlInput::Engage { request_id: 1, action: EngageAction::Engage { field: field_ref } });
+        follower.inputs.push(ControlInput::Engage {
+            request_id: 1,
+            session: SIMULATED_LEADER_SESSION,
+            action: EngageAction::Engage { field: field_ref },
+        });
         let mut answer = None;
         let snapshot = follower.step(&mut |_, outcome| answer = Some(outcome));
         match answer {
@@ -121,7 +128,12 @@ impl SimulatedFollower {
 
     fn command(&self, position: V3, orientation: Quat) -> ControlInput {
         let target = wire_pose(&self.registration.to_base(&patient_pose(position, orientation)));
-        ControlInput::Command(IncomingCommand { seq: self.cycle + 1, target, dead_man: true })
+        ControlInput::Command(IncomingCommand {
+            session: SIMULATED_LEADER_SESSION,
+            seq: self.cycle + 1,
+            target,
+            dead_man: true,
+        })
     }
 
     /// One cycle of the core on the inputs gathered, then the arm moves for a period.

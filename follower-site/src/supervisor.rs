@@ -13,9 +13,15 @@ use proto::messages::{
 /// Default watchdog timeout (S2), nanoseconds of the receiver's monotonic clock.
 pub const DEFAULT_STALE_TIMEOUT_NS: u64 = 50_000_000;
 
+/// Leader sessions remembered as replaced, whose commands stay refused (S3): a leader
+/// restarted more often than this within one follower run could see its oldest
+/// sessions' commands taken for new ones again.
+pub const RETIRED_SESSIONS: usize = 8;
+
 /// The newest command applied, as the control cycle needs it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AppliedCommand {
+    pub session: u64,
     pub seq: u64,
     pub target: Pose,
     pub dead_man: bool,
@@ -27,6 +33,7 @@ pub struct AppliedCommand {
 /// so handing it to the control thread moves no heap memory.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct IncomingCommand {
+    pub session: u64,
     pub seq: u64,
     pub target: Pose,
     pub dead_man: bool,
@@ -34,7 +41,7 @@ pub struct IncomingCommand {
 
 impl From<&LeaderCommand> for IncomingCommand {
     fn from(command: &LeaderCommand) -> Self {
-        Self { seq: command.seq, target: command.target, dead_man: command.buttons.dead_man }
+        Self { session: command.session, seq: command.seq, target: command.target, dead_man: command.buttons.dead_man }
     }
 }
 
@@ -42,9 +49,14 @@ impl From<&LeaderCommand> for IncomingCommand {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CommandVerdict {
     Applied,
-    /// Its sequence number was not newer than the last applied (S3).
+    /// Its sequence number was not newer than the last applied of its session (S3).
     OutOfOrder {
         last_applied: u64,
+    },
+    /// It came from another leader session than the one followed, or from a session a
+    /// newer one replaced (S3).
+    OtherSession {
+        followed: u64,
     },
 }
 
@@ -73,6 +85,10 @@ pub struct Supervisor {
     /// Engage requests granted so far: a stale or disengaged session moves again only
     /// after one more.
     engagements: u64,
+    /// Leader sessions replaced by a newer one (0: an empty slot; sessions are nonzero),
+    /// written round-robin.
+    retired: [u64; RETIRED_SESSIONS],
+    next_retired: usize,
 }
 
 impl Supervisor {
@@ -86,6 +102,8 @@ impl Supervisor {
             field_refusal: None,
             counters: FollowerCounters::default(),
             engagements: 0,
+            retired: [0; RETIRED_SESSIONS],
+            next_retired: 0,
         }
     }
 
@@ -153,15 +171,31 @@ impl Supervisor {
     }
 
     /// [`Supervisor::on_command`] for the fields the control thread receives.
+    ///
+    /// Sequence numbers count within one leader session (S3). A command of a session
+    /// never seen before replaces the current one only while the follower holds: a
+    /// restarted leader takes over once the dead one's commands went stale, and moves
+    /// the arm only after its own engage; the replaced session is retired, and its
+    /// late commands are refused from then on. While following, every other session's
+    /// command is refused.
     pub fn on_incoming(&mut self, command: &IncomingCommand, now_ns: u64) -> CommandVerdict {
         if let Some(last) = self.newest {
-            if command.seq <= last.seq {
-                self.counters.commands_out_of_order += 1;
-                return CommandVerdict::OutOfOrder { last_applied: last.seq };
+            if command.session == last.session {
+                if command.seq <= last.seq {
+                    self.counters.commands_out_of_order += 1;
+                    return CommandVerdict::OutOfOrder { last_applied: last.seq };
+                }
+            } else if self.following() || self.retired.contains(&command.session) {
+                self.counters.commands_other_session += 1;
+                return CommandVerdict::OtherSession { followed: last.session };
+            } else {
+                self.retired[self.next_retired] = last.session;
+                self.next_retired = (self.next_retired + 1) % RETIRED_SESSIONS;
             }
         }
         self.counters.commands_accepted += 1;
         self.newest = Some(AppliedCommand {
+            session: command.session,
             seq: command.seq,
             target: command.target,
             dead_man: command.dead_man,
@@ -179,8 +213,10 @@ impl Supervisor {
         self.newest.as_ref().filter(|c| now_ns.saturating_sub(c.received_ns) <= self.stale_timeout_ns)
     }
 
-    /// An operator's engage or disengage (S1, S4).
-    pub fn on_engage(&mut self, action: &EngageAction, now_ns: u64) -> EngageOutcome {
+    /// An operator's engage or disengage (S1, S3, S4), asked by leader session
+    /// `session`. A disengage is granted whoever asks; an engage needs a fresh command of
+    /// the asking session.
+    pub fn on_engage(&mut self, action: &EngageAction, session: u64, now_ns: u64) -> EngageOutcome {
         let refuse = |reason, detail: String| EngageOutcome::Refused { reason, detail };
         match action {
             EngageAction::Disengage => {
@@ -209,6 +245,12 @@ impl Supervisor {
                         format!("no command within {} ms", self.stale_timeout_ns / 1_000_000),
                     );
                 };
+                if command.session != session {
+                    return refuse(
+                        RefusalReason::OtherSession,
+                        format!("the newest command is leader session {:x}'s, not {session:x}'s", command.session),
+                    );
+                }
                 if !command.dead_man {
                     return refuse(
                         RefusalReason::DeadManReleased,
@@ -290,14 +332,21 @@ mod tests {
     use proto::messages::Buttons;
 
     const MS: u64 = 1_000_000;
+    /// The leader session of [`command`].
+    const SESSION: u64 = 0x5eed;
 
     fn field() -> FieldRef {
         FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 3 }
     }
 
     fn command(seq: u64, dead_man: bool) -> LeaderCommand {
+        session_command(SESSION, seq, dead_man)
+    }
+
+    fn session_command(session: u64, seq: u64, dead_man: bool) -> LeaderCommand {
         LeaderCommand {
             robot_id: "ur5e-1".into(),
+            session,
             seq,
             stamp_ns: 0,
             target: Pose {
@@ -315,7 +364,7 @@ mod tests {
         let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
         s.load_verified_field(field()).unwrap();
         s.on_command(&command(1, true), 0);
-        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, MS), EngageOutcome::Engaged);
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, SESSION, MS), EngageOutcome::Engaged);
         s
     }
 
@@ -327,11 +376,11 @@ mod tests {
         // Fresh commands alone never move the arm.
         assert_eq!(s.cycle(MS), CycleDecision::Hold(HoldReason::Startup));
         // Engaging without a verified field is refused.
-        let refused = s.on_engage(&EngageAction::Engage { field: field() }, MS);
+        let refused = s.on_engage(&EngageAction::Engage { field: field() }, SESSION, MS);
         assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, .. }));
         assert_eq!(s.cycle(2 * MS), CycleDecision::Hold(HoldReason::Startup));
         s.load_verified_field(field()).unwrap();
-        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, 2 * MS), EngageOutcome::Engaged);
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 2 * MS), EngageOutcome::Engaged);
         assert!(matches!(s.cycle(3 * MS), CycleDecision::Track(_)));
     }
 
@@ -345,7 +394,7 @@ mod tests {
         // The link comes back: still holding until the operator engages again.
         s.on_command(&command(2, true), 60 * MS);
         assert_eq!(s.cycle(62 * MS), CycleDecision::Hold(HoldReason::StaleCommands));
-        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, 62 * MS), EngageOutcome::Engaged);
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 62 * MS), EngageOutcome::Engaged);
         assert!(matches!(s.cycle(64 * MS), CycleDecision::Track(_)));
     }
 
@@ -354,10 +403,10 @@ mod tests {
         let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
         s.load_verified_field(field()).unwrap();
         s.on_command(&command(1, true), 0);
-        let late = s.on_engage(&EngageAction::Engage { field: field() }, 51 * MS);
+        let late = s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 51 * MS);
         assert!(matches!(late, EngageOutcome::Refused { reason: RefusalReason::NoFreshCommand, .. }));
         s.on_command(&command(2, false), 60 * MS);
-        let released = s.on_engage(&EngageAction::Engage { field: field() }, 61 * MS);
+        let released = s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 61 * MS);
         assert!(matches!(released, EngageOutcome::Refused { reason: RefusalReason::DeadManReleased, .. }));
     }
 
@@ -375,11 +424,45 @@ mod tests {
     }
 
     #[test]
+    fn s3_a_restarted_leader_takes_over_after_the_dead_ones_commands_went_stale_and_a_fresh_engage() {
+        const RESTARTED: u64 = 0xbeef;
+        let mut s = engaged();
+        assert_eq!(s.on_command(&command(500, true), 10 * MS), CommandVerdict::Applied);
+        // While following the first session, another one is refused and moves nothing.
+        let intruder = session_command(RESTARTED, 1, true);
+        assert_eq!(s.on_command(&intruder, 12 * MS), CommandVerdict::OtherSession { followed: SESSION });
+        assert_eq!(s.counters().commands_other_session, 1);
+        assert!(matches!(s.cycle(12 * MS), CycleDecision::Track(t) if t == command(500, true).target));
+        // The first leader dies: its commands go stale, the follower holds.
+        assert_eq!(s.cycle(62 * MS), CycleDecision::Hold(HoldReason::StaleCommands));
+        // The restarted leader counts from 1 again; holding, its commands are taken...
+        assert_eq!(s.on_command(&session_command(RESTARTED, 1, true), 70 * MS), CommandVerdict::Applied);
+        assert_eq!(
+            s.on_command(&session_command(RESTARTED, 1, true), 71 * MS),
+            CommandVerdict::OutOfOrder { last_applied: 1 }
+        );
+        // ...but move nothing before its own engage, and the dead session cannot engage.
+        assert_eq!(s.cycle(72 * MS), CycleDecision::Hold(HoldReason::StaleCommands));
+        let stolen = s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 72 * MS);
+        assert!(matches!(stolen, EngageOutcome::Refused { reason: RefusalReason::OtherSession, .. }), "{stolen:?}");
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, RESTARTED, 72 * MS), EngageOutcome::Engaged);
+        let restarted_target = session_command(RESTARTED, 1, true).target;
+        assert!(matches!(s.cycle(74 * MS), CycleDecision::Track(t) if t == restarted_target));
+        assert_eq!(s.on_command(&session_command(RESTARTED, 2, true), 75 * MS), CommandVerdict::Applied);
+        // A late command of the dead session is refused, following or holding: retired.
+        assert_eq!(s.on_command(&command(501, true), 76 * MS), CommandVerdict::OtherSession { followed: RESTARTED });
+        s.on_engage(&EngageAction::Disengage, RESTARTED, 77 * MS);
+        assert_eq!(s.on_command(&command(502, true), 78 * MS), CommandVerdict::OtherSession { followed: RESTARTED });
+        assert_eq!(s.newest().unwrap().session, RESTARTED);
+        assert_eq!(s.counters().commands_other_session, 3);
+    }
+
+    #[test]
     fn s4_while_the_field_was_refused_every_engage_says_why() {
         let mut s = Supervisor::new(DEFAULT_STALE_TIMEOUT_NS);
         s.note_field_refusal("its certified distance error 3.000 mm exceeds the 2.500 mm".into());
         s.on_command(&command(1, true), 0);
-        match s.on_engage(&EngageAction::Engage { field: field() }, MS) {
+        match s.on_engage(&EngageAction::Engage { field: field() }, SESSION, MS) {
             EngageOutcome::Refused { reason: RefusalReason::FieldNotVerified, detail } => {
                 assert!(detail.contains("3.000 mm exceeds the 2.500 mm"), "{detail}");
             }
@@ -393,12 +476,12 @@ mod tests {
         s.load_verified_field(field()).unwrap();
         s.on_command(&command(1, true), 0);
         let other = FieldRef { version: 4, ..field() };
-        let refused = s.on_engage(&EngageAction::Engage { field: other.clone() }, MS);
+        let refused = s.on_engage(&EngageAction::Engage { field: other.clone() }, SESSION, MS);
         assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, .. }));
-        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, MS), EngageOutcome::Engaged);
+        assert_eq!(s.on_engage(&EngageAction::Engage { field: field() }, SESSION, MS), EngageOutcome::Engaged);
         assert!(s.load_verified_field(other.clone()).is_err(), "no switch while following");
         assert_eq!(s.field(), Some(&field()));
-        s.on_engage(&EngageAction::Disengage, 2 * MS);
+        s.on_engage(&EngageAction::Disengage, SESSION, 2 * MS);
         s.load_verified_field(other.clone()).unwrap();
         assert_eq!(s.mode(), &Mode::Hold { reason: HoldReason::FieldSwitch });
         assert_eq!(s.field(), Some(&other));
@@ -425,9 +508,9 @@ mod tests {
         assert_eq!(s.cycle(5 * MS), CycleDecision::Hold(HoldReason::DeadManReleased), "needs a new engage");
         s.fault("protective stop".into());
         assert_eq!(s.cycle(6 * MS), CycleDecision::Faulted);
-        let refused = s.on_engage(&EngageAction::Engage { field: field() }, 6 * MS);
+        let refused = s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 6 * MS);
         assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::Faulted, .. }));
-        s.on_engage(&EngageAction::Disengage, 7 * MS);
+        s.on_engage(&EngageAction::Disengage, SESSION, 7 * MS);
         assert_eq!(s.cycle(8 * MS), CycleDecision::Faulted);
     }
 }

@@ -12,6 +12,7 @@ use follower_site::control_loop::{run, ControlInput, ControlLinks, SimulatedDriv
 use follower_site::cycle::{quaternion, GuidedCycle, Registration};
 use follower_site::follower_core::FollowerCore;
 use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};
+use follower_site::simulated_session::SIMULATED_LEADER_SESSION;
 use follower_site::supervisor::{IncomingCommand, Supervisor, DEFAULT_STALE_TIMEOUT_NS};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -85,10 +86,22 @@ fn s5_with_the_network_side_stalled_the_loop_runs_on_and_holds_by_itself() {
     // A recorder queue nobody drains and a snapshot slot nobody reads: the network side
     // has stalled completely after handing over one command and an engage.
     let links = ControlLinks::new(16).with_records(64);
-    links.inputs.push(ControlInput::Command(IncomingCommand { seq: 1, target: wire(&goal), dead_man: true })).unwrap();
     links
         .inputs
-        .push(ControlInput::Engage { request_id: 1, action: EngageAction::Engage { field: field_ref } })
+        .push(ControlInput::Command(IncomingCommand {
+            session: SIMULATED_LEADER_SESSION,
+            seq: 1,
+            target: wire(&goal),
+            dead_man: true,
+        }))
+        .unwrap();
+    links
+        .inputs
+        .push(ControlInput::Engage {
+            request_id: 1,
+            session: SIMULATED_LEADER_SESSION,
+            action: EngageAction::Engage { field: field_ref },
+        })
         .unwrap();
     let thread_links = links.clone();
     let control = std::thread::spawn(move || {
@@ -126,11 +139,16 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     let first = wait_for(&links, |_| true);
     assert_eq!(first.mode, Mode::Hold { reason: HoldReason::Startup });
 
-    let command = |seq: u64| IncomingCommand { seq, target: wire(&goal), dead_man: true };
+    let command =
+        |seq: u64| IncomingCommand { session: SIMULATED_LEADER_SESSION, seq, target: wire(&goal), dead_man: true };
     links.inputs.push(ControlInput::Command(command(1))).unwrap();
     links
         .inputs
-        .push(ControlInput::Engage { request_id: 7, action: EngageAction::Engage { field: field_ref } })
+        .push(ControlInput::Engage {
+            request_id: 7,
+            session: SIMULATED_LEADER_SESSION,
+            action: EngageAction::Engage { field: field_ref },
+        })
         .unwrap();
     let deadline = Instant::now() + Duration::from_secs(5);
     let reply = loop {

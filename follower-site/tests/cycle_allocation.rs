@@ -5,6 +5,7 @@
 
 use follower_site::cycle::{GuidedCycle, Registration};
 use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};
+use follower_site::simulated_session::SIMULATED_LEADER_SESSION;
 use guidance::testing::{allocations, CountingAllocator, PlaneField};
 use guidance::{GuidanceQp, GuidanceSettings, Method, Tool};
 use nalgebra::{Matrix3, Vector3};
@@ -55,8 +56,13 @@ fn the_followers_step_with_a_command_every_cycle_allocates_nothing() {
     let mut arm = SimulatedArm { q: solve_pose(&[0.3, -1.2, 1.5, -1.9, -1.57, 0.4], &start, 100).unwrap() };
     let target = wire_pose(&Pose { translation: start.translation + Vector3::new(0.01, 0.0, -0.01), ..start });
     let mut clock = guidance::MonotonicClock::starting_now();
-    let command = |seq| ControlInput::Command(IncomingCommand { seq, target, dead_man: true });
-    let engage = ControlInput::Engage { request_id: 1, action: EngageAction::Engage { field: field_ref } };
+    let command =
+        |seq| ControlInput::Command(IncomingCommand { session: SIMULATED_LEADER_SESSION, seq, target, dead_man: true });
+    let engage = ControlInput::Engage {
+        request_id: 1,
+        session: SIMULATED_LEADER_SESSION,
+        action: EngageAction::Engage { field: field_ref },
+    };
     let mut answer = None;
     core.step(1, 0, &[command(1), engage], Ok(arm.q), &mut clock, &mut |_, outcome| answer = Some(outcome));
     assert_eq!(answer, Some(EngageOutcome::Engaged));

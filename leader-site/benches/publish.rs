@@ -57,6 +57,7 @@ fn main() -> anyhow::Result<()> {
                 stamp_ns: wall_clock_ns(),
                 mode: Mode::Hold { reason: HoldReason::Startup },
                 last_applied_seq: None,
+                last_applied_session: None,
                 commanded: None,
                 corrected: None,
                 actual: proto::Pose {

@@ -53,6 +53,8 @@ pub struct LeaderSettings {
 
 pub struct LeaderCore {
     settings: LeaderSettings,
+    /// This run's leader session (S3): in every command and engage request.
+    session: u64,
     teleop: Teleop,
     pub link: LinkMonitor,
     haptics: HapticRenderer,
@@ -83,10 +85,23 @@ fn to_pose(t: &Target) -> Pose {
     }
 }
 
+/// A leader session number for this run: nonzero and, drawn from the standard
+/// library's per-process random hash keys, different for every start of the program, so
+/// a restarted leader is a new session to the follower (S3).
+pub fn new_session() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut hasher = std::collections::hash_map::RandomState::new().build_hasher();
+    hasher.write_u32(std::process::id());
+    hasher.finish().max(1)
+}
+
 impl LeaderCore {
-    pub fn new(settings: LeaderSettings) -> Self {
+    /// The leader's decisions for leader session `session` (nonzero; see [`new_session`]).
+    pub fn new(settings: LeaderSettings, session: u64) -> Self {
+        assert_ne!(session, 0, "leader sessions are nonzero");
         let command = LeaderCommand {
             robot_id: settings.robot_id.clone(),
+            session,
             seq: 0,
             stamp_ns: 0,
             target: Pose { position: proto::Vector3::ZERO, orientation: Quaternion::IDENTITY },
@@ -99,6 +114,7 @@ impl LeaderCore {
             link: LinkMonitor::new(settings.lost_after),
             haptics: HapticRenderer::new(settings.render),
             settings,
+            session,
             command,
             follower: None,
             engage_button_was: false,
@@ -108,6 +124,11 @@ impl LeaderCore {
             disengage_sent_at_end: false,
             commands_published: 0,
         }
+    }
+
+    /// This run's leader session.
+    pub fn session(&self) -> u64 {
+        self.session
     }
 
     /// The command to publish when a step says so.
@@ -124,7 +145,9 @@ impl LeaderCore {
         if state.robot_id != self.settings.robot_id {
             return;
         }
-        self.link.state_received(state.seq, state.last_applied_seq, at);
+        // Round trips are measured on this session's own commands only.
+        let applied = state.last_applied_seq.filter(|_| state.last_applied_session == Some(self.session));
+        self.link.state_received(state.seq, applied, at);
         self.follower = Some(FollowerView {
             mode: state.mode.clone(),
             min_clearance_m: state.min_clearance_m,
@@ -173,7 +196,13 @@ impl LeaderCore {
         let request_id = self.next_request_id;
         self.next_request_id += 1;
         self.pending = Some((request_id, now));
-        EngageRequest { robot_id: self.settings.robot_id.clone(), request_id, stamp_ns: wall_ns, action }
+        EngageRequest {
+            robot_id: self.settings.robot_id.clone(),
+            request_id,
+            session: self.session,
+            stamp_ns: wall_ns,
+            action,
+        }
     }
 
     /// One device cycle at `now` (monotonic) and `wall_ns` (the wall clock, for stamps).
@@ -229,6 +258,7 @@ mod tests {
     use proto::messages::{CycleTimings, FollowerCounters, HoldReason};
 
     const MS: Duration = Duration::from_millis(1);
+    const SESSION: u64 = 0x1eade5;
 
     fn settings() -> LeaderSettings {
         LeaderSettings {
@@ -253,6 +283,7 @@ mod tests {
             stamp_ns: 1,
             mode,
             last_applied_seq: applied,
+            last_applied_session: applied.map(|_| SESSION),
             commanded: None,
             corrected: None,
             actual: Pose { position: proto::Vector3::new(0.3, 0.1, 0.2), orientation: Quaternion::IDENTITY },
@@ -278,7 +309,7 @@ mod tests {
     #[test]
     fn nothing_is_published_before_the_follower_is_heard_and_engage_names_the_field() {
         let t0 = Instant::now();
-        let mut core = LeaderCore::new(settings());
+        let mut core = LeaderCore::new(settings(), SESSION);
         let (step, link) = core.step(&hand(0.0, true), t0, 1);
         assert!(!step.publish && step.request.is_none() && !link.up, "no follower yet: no target, no engage");
         core.on_state(&state(1, Mode::Hold { reason: HoldReason::Startup }, None), t0 + MS);
@@ -311,7 +342,7 @@ mod tests {
     #[test]
     fn a_lost_link_stops_the_target_from_following_and_the_force_goes_to_zero() {
         let t0 = Instant::now();
-        let mut core = LeaderCore::new(settings());
+        let mut core = LeaderCore::new(settings(), SESSION);
         core.on_state(&state(1, Mode::Engaged, None), t0);
         core.on_feedback(
             &HapticFeedback {
@@ -338,7 +369,7 @@ mod tests {
     #[test]
     fn a_finished_script_disengages_once_and_then_the_session_is_over() {
         let t0 = Instant::now();
-        let mut core = LeaderCore::new(settings());
+        let mut core = LeaderCore::new(settings(), SESSION);
         core.on_state(&state(1, Mode::Guided { active_constraints: 2 }, None), t0);
         let mut done = hand(0.0, false);
         done.finished = true;

@@ -102,6 +102,8 @@ pub struct IntervalSummary {
 #[derive(Debug, Clone, Serialize)]
 pub struct RunSummary {
     pub robot_id: String,
+    /// This run's leader session (S3), in every command it published.
+    pub session: u64,
     pub device: String,
     pub duration_s: f64,
     pub commands_published: u64,
@@ -238,7 +240,8 @@ pub fn run(
     let settings = loaded.leader_settings();
     let lost_after = settings.lost_after;
     let robot = c.robot_id.clone();
-    let mut core = LeaderCore::new(settings);
+    let mut core = LeaderCore::new(settings, crate::leader::new_session());
+    tracing::info!(session = format!("{:x}", core.session()), "leader session");
     let incoming: Arc<ArrayQueue<Incoming>> = Arc::new(ArrayQueue::new(4096));
     let (reply_tx, replies) = mpsc::channel();
     let (link_tx, link_rx) = mpsc::channel::<Link>();
@@ -446,6 +449,7 @@ pub fn run(
             let request = EngageRequest {
                 robot_id: robot.clone(),
                 request_id: u64::MAX / 2,
+                session: core.session(),
                 stamp_ns: wall_clock_ns(),
                 action: proto::messages::EngageAction::Disengage,
             };
@@ -466,6 +470,7 @@ pub fn run(
     stop.store(true, Ordering::Relaxed);
     Ok(RunSummary {
         robot_id: robot,
+        session: core.session(),
         device: device.describe(),
         duration_s: start.elapsed().as_secs_f64(),
         commands_published: core.commands_published,

@@ -21,7 +21,7 @@ use crate::messages::*;
 
 /// The first byte of every encoded message. Bump it with any change to a message's
 /// fields or their meaning.
-pub const FORMAT_VERSION: u8 = 1;
+pub const FORMAT_VERSION: u8 = 2;
 
 /// Nesting limit for decoding; our deepest message nests five levels.
 const MAX_DEPTH: usize = 16;

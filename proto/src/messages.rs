@@ -19,8 +19,11 @@ use crate::geometry::{Aabb, Pose, Vector3};
 pub struct LeaderCommand {
     /// The robot this command is for; must match the key it was published on.
     pub robot_id: String,
-    /// Per-stream sequence number, starting at 1; the follower drops any command not
-    /// newer than the last one it applied (S3).
+    /// The leader session this command belongs to: a nonzero number the leader draws
+    /// at random when it starts, so a restarted leader is a new session (S3).
+    pub session: u64,
+    /// Sequence number within the session, starting at 1; the follower drops any
+    /// command of a session not newer than the last one of it it applied (S3).
     pub seq: u64,
     /// Sender's wall clock, nanoseconds since the UNIX epoch. Informational only: the
     /// follower's watchdog uses its own monotonic clock (clocks across sites disagree).
@@ -64,6 +67,9 @@ pub struct EngageRequest {
     pub robot_id: String,
     /// Chosen by the leader, echoed in the reply.
     pub request_id: u64,
+    /// The asking leader's session ([`LeaderCommand::session`]): an engage is granted
+    /// only on a fresh command of this session, which the follower then follows.
+    pub session: u64,
     pub stamp_ns: u64,
     pub action: EngageAction,
 }
@@ -82,6 +88,8 @@ pub enum RefusalReason {
     NoFreshCommand,
     /// The follower is in a fault that needs attention at the robot.
     Faulted,
+    /// The newest command is another leader session's than the request's (S3).
+    OtherSession,
     /// The request was malformed or for another robot.
     InvalidRequest,
 }
@@ -177,6 +185,9 @@ pub struct FollowerCounters {
     pub commands_accepted: u64,
     /// Commands dropped for a sequence number not newer than the last applied (S3).
     pub commands_out_of_order: u64,
+    /// Commands dropped for coming from a leader session other than the one followed,
+    /// or from one a newer session replaced (S3).
+    pub commands_other_session: u64,
     /// Commands that failed to decode or validate.
     pub commands_invalid: u64,
     /// Times the watchdog found the command stream stale (S2).
@@ -195,6 +206,8 @@ pub struct FollowerState {
     pub mode: Mode,
     /// Sequence number of the last command applied, `None` before the first.
     pub last_applied_seq: Option<u64>,
+    /// The leader session of that command ([`LeaderCommand::session`]).
+    pub last_applied_session: Option<u64>,
     /// The flange pose the newest command asked for, in `base`.
     pub commanded: Option<Pose>,
     /// The flange pose after guidance, in `base`.

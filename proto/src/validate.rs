@@ -78,6 +78,7 @@ pub enum Problem {
     StampTooOld { stamp_ns: u64 },
     ClockSkew { skew_s: f64, max_s: f64 },
     SequenceZero,
+    SessionZero,
     SequenceTooLarge { seq: u64 },
     BadIdentifier { value: String, reason: &'static str },
     TextTooLong { len: usize, max: usize },
@@ -104,6 +105,7 @@ impl fmt::Display for Problem {
                 write!(f, "timestamp is {skew_s:.3} s from the receiver's clock (limit {max_s} s)")
             }
             Problem::SequenceZero => write!(f, "sequence numbers start at 1"),
+            Problem::SessionZero => write!(f, "a leader session is a nonzero number"),
             Problem::SequenceTooLarge { seq } => write!(f, "sequence number {seq} is beyond 2^63"),
             Problem::BadIdentifier { value, reason } => write!(f, "identifier {value:?} {reason}"),
             Problem::TextTooLong { len, max } => write!(f, "{len} bytes is longer than {max}"),
@@ -222,6 +224,14 @@ impl Check {
         Ok(())
     }
 
+    fn session(&self, field: &str, session: u64) -> Checked {
+        if session == 0 {
+            self.fail(field, Problem::SessionZero)
+        } else {
+            Ok(())
+        }
+    }
+
     fn seq(&self, field: &str, seq: u64) -> Checked {
         if seq == 0 {
             self.fail(field, Problem::SequenceZero)
@@ -288,6 +298,7 @@ impl Validate for LeaderCommand {
     fn validate(mut self, ctx: &ValidationContext) -> Result<Self, ValidationError> {
         let c = Check { message: "LeaderCommand" };
         c.id("robot_id", &self.robot_id)?;
+        c.session("session", self.session)?;
         c.seq("seq", self.seq)?;
         c.stamp("stamp_ns", self.stamp_ns, ctx)?;
         self.target = c.pose("target", self.target)?;
@@ -304,6 +315,7 @@ impl Validate for EngageRequest {
     fn validate(self, ctx: &ValidationContext) -> Result<Self, ValidationError> {
         let c = Check { message: "EngageRequest" };
         c.id("robot_id", &self.robot_id)?;
+        c.session("session", self.session)?;
         c.stamp("stamp_ns", self.stamp_ns, ctx)?;
         if let EngageAction::Engage { field } = &self.action {
             c.field_ref("action.engage.field", field)?;
@@ -335,6 +347,9 @@ impl Validate for FollowerState {
         }
         if let Some(seq) = self.last_applied_seq {
             c.seq("last_applied_seq", seq)?;
+        }
+        if let Some(session) = self.last_applied_session {
+            c.session("last_applied_session", session)?;
         }
         if let Some(pose) = self.commanded {
             self.commanded = Some(c.pose("commanded", pose)?);

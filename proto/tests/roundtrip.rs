@@ -44,9 +44,10 @@ fn buttons() -> impl Strategy<Value = Buttons> {
 }
 
 fn leader_command() -> impl Strategy<Value = LeaderCommand> {
-    (id(), any::<u64>(), any::<u64>(), pose(), real(), buttons(), proptest::option::of(real())).prop_map(
-        |(robot_id, seq, stamp_ns, target, gripper_rad, buttons, link_rtt_s)| LeaderCommand {
+    (id(), any::<(u64, u64)>(), any::<u64>(), pose(), real(), buttons(), proptest::option::of(real())).prop_map(
+        |(robot_id, (session, seq), stamp_ns, target, gripper_rad, buttons, link_rtt_s)| LeaderCommand {
             robot_id,
+            session,
             seq,
             stamp_ns,
             target,
@@ -60,17 +61,15 @@ fn leader_command() -> impl Strategy<Value = LeaderCommand> {
 fn engage_request() -> impl Strategy<Value = EngageRequest> {
     let action =
         prop_oneof![field_ref().prop_map(|field| EngageAction::Engage { field }), Just(EngageAction::Disengage)];
-    (id(), any::<u64>(), any::<u64>(), action).prop_map(|(robot_id, request_id, stamp_ns, action)| EngageRequest {
-        robot_id,
-        request_id,
-        stamp_ns,
-        action,
+    (id(), any::<(u64, u64)>(), any::<u64>(), action).prop_map(|(robot_id, (request_id, session), stamp_ns, action)| {
+        EngageRequest { robot_id, request_id, session, stamp_ns, action }
     })
 }
 
 fn refusal() -> impl Strategy<Value = RefusalReason> {
     prop_oneof![
         Just(RefusalReason::FieldNotVerified),
+        Just(RefusalReason::OtherSession),
         Just(RefusalReason::FieldMismatch),
         Just(RefusalReason::DeadManReleased),
         Just(RefusalReason::NoFreshCommand),
@@ -122,21 +121,22 @@ fn follower_state() -> impl Strategy<Value = FollowerState> {
         ik_s,
         total_s,
     });
-    let counters = any::<[u64; 5]>().prop_map(|c| FollowerCounters {
+    let counters = any::<[u64; 6]>().prop_map(|c| FollowerCounters {
         commands_accepted: c[0],
         commands_out_of_order: c[1],
+        commands_other_session: c[5],
         commands_invalid: c[2],
         stale_events: c[3],
         cycle_overruns: c[4],
     });
     (
-        (id(), any::<u64>(), any::<u64>(), mode(), proptest::option::of(any::<u64>())),
+        (id(), any::<u64>(), any::<u64>(), mode(), proptest::option::of(any::<(u64, u64)>())),
         (proptest::option::of(pose()), proptest::option::of(pose()), pose(), proptest::option::of(real())),
         (proptest::option::of(field_ref()), timings, counters),
     )
         .prop_map(
             |(
-                (robot_id, seq, stamp_ns, mode, last_applied_seq),
+                (robot_id, seq, stamp_ns, mode, last_applied),
                 (commanded, corrected, actual, min_clearance_m),
                 (field, timings, counters),
             )| FollowerState {
@@ -144,7 +144,8 @@ fn follower_state() -> impl Strategy<Value = FollowerState> {
                 seq,
                 stamp_ns,
                 mode,
-                last_applied_seq,
+                last_applied_seq: last_applied.map(|(_, seq)| seq),
+                last_applied_session: last_applied.map(|(session, _)| session),
                 commanded,
                 corrected,
                 actual,

@@ -16,6 +16,7 @@ fn ctx() -> ValidationContext {
 fn command() -> LeaderCommand {
     LeaderCommand {
         robot_id: "ur5e-1".into(),
+        session: 0x5eed,
         seq: 42,
         stamp_ns: NOW_NS - 30_000_000,
         target: Pose { position: Vector3::new(0.3, -0.2, 0.4), orientation: Quaternion::IDENTITY },
@@ -51,6 +52,7 @@ fn state() -> FollowerState {
         stamp_ns: NOW_NS,
         mode: Mode::Hold { reason: HoldReason::Startup },
         last_applied_seq: None,
+        last_applied_session: None,
         commanded: None,
         corrected: None,
         actual: Pose::default(),
@@ -149,6 +151,21 @@ fn sequence_numbers_start_at_one_and_stay_below_2_63() {
 }
 
 #[test]
+fn commands_and_engage_requests_name_a_nonzero_leader_session() {
+    let mut c = command();
+    c.session = 0;
+    fails_on(c.validate(&ctx()), "session", |p| matches!(p, Problem::SessionZero));
+    let r = EngageRequest {
+        robot_id: "ur5e-1".into(),
+        request_id: 1,
+        session: 0,
+        stamp_ns: NOW_NS,
+        action: EngageAction::Disengage,
+    };
+    fails_on(r.validate(&ctx()), "session", |p| matches!(p, Problem::SessionZero));
+}
+
+#[test]
 fn gripper_and_rtt_must_be_in_range() {
     let mut c = command();
     c.gripper_rad = -0.1;
@@ -174,6 +191,7 @@ fn engage_requests_check_the_field_they_name() {
     let r = EngageRequest {
         robot_id: "ur5e-1".into(),
         request_id: 1,
+        session: 0x5eed,
         stamp_ns: NOW_NS,
         action: EngageAction::Engage { field: f },
     };
@@ -183,6 +201,7 @@ fn engage_requests_check_the_field_they_name() {
     let r = EngageRequest {
         robot_id: "ur5e-1".into(),
         request_id: 1,
+        session: 0x5eed,
         stamp_ns: NOW_NS,
         action: EngageAction::Engage { field: f },
     };

@@ -1,7 +1,8 @@
 //! Faults mid-session, with the sites deployed as in `wan.rs` (each site's processes
 //! clients of their own router, the routers across the link emulator at 50 ms): the
-//! leader killed, the follower's router killed and brought back, and the field store
-//! killed followed by a follower restart. Each time the arm holds, the follower's state
+//! leader killed and a new one started (a new leader session, S3), the follower's router
+//! killed and brought back, and the field store killed followed by a follower restart.
+//! Each time the arm holds, the follower's state
 //! and log say why, nothing moves until the operator engages again, and the recording
 //! reads back. Judged from the follower's own recording against the scan's exact
 //! distance. Every wait is bounded.
@@ -13,10 +14,11 @@ use std::time::{Duration, Instant};
 use follower_site::audit::{audit, SessionAudit};
 use guidance::Tool;
 use link_emulator::LinkProfile;
-use proto::messages::{FollowerState, HoldReason, Mode};
+use proto::messages::{FollowerState, HoldReason, LeaderCommand, Mode};
 use tests::follower_fixture::*;
 use tests::sites::{routed_follower_config, TwoSites};
 use tests::{binary, session_connecting_to, Process};
+use zenoh::Wait;
 
 const STALE_TIMEOUT_NS: u64 = 250_000_000;
 const D_SAFE_M: f64 = 0.005;
@@ -104,26 +106,89 @@ fn audit_recording(log: &[String], learned: &LearnedPhantom) -> SessionAudit {
     audit
 }
 
-pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_says_why() {
+/// Waits up to `within` for a state satisfying `done`, and returns it.
+fn state_where(
+    states: &Receiver<FollowerState>,
+    within: Duration,
+    what: &str,
+    done: impl Fn(&FollowerState) -> bool,
+) -> FollowerState {
+    let deadline = Instant::now() + within;
+    let mut last = None;
+    while Instant::now() < deadline {
+        if let Ok(s) = states.recv_timeout(Duration::from_millis(100)) {
+            if done(&s) {
+                return s;
+            }
+            last = Some(s);
+        }
+    }
+    panic!("{what}: not within {within:?}; last state {last:?}");
+}
+
+/// The leader killed: the arm holds and says why, nothing engages it again; then a
+/// restarted leader (a new session, counting from 1 again, S3) is taken once the dead
+/// one's commands went stale, engages and drives the arm, and a late command of the
+/// dead session is refused and moves nothing.
+pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leader_takes_over() {
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let sites = start_sites();
     let follower = start_follower(&follower_config(dir.path(), &sites.follower_router_at, false));
     let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
+    // The commands as the follower's site receives them, to send one of the dead
+    // session's again later.
+    let (command_tx, commands) = std::sync::mpsc::channel();
+    let _commands_sub = watcher
+        .declare_subscriber(proto::keys::command("ur5e-1").unwrap())
+        .callback(move |s| {
+            if let Ok(c) = proto::decode::<LeaderCommand>(&s.payload().to_bytes()) {
+                let _ = command_tx.send(c);
+            }
+        })
+        .wait()
+        .unwrap();
     let mut leader = start_leader(dir.path(), &sites.leader_router_at);
-    wait_for_state(&states, Duration::from_secs(20), "the operator has the arm", following);
+    let first = state_where(&states, Duration::from_secs(20), "the operator has the arm", |s| following(&s.mode));
+    let dead_session = first.last_applied_session.expect("a command was applied");
     std::thread::sleep(Duration::from_secs(1));
 
     leader.kill();
     wait_for_state(&states, Duration::from_secs(3), "the follower holds on stale commands", stale);
     // Nothing engages it again: it keeps holding.
     std::thread::sleep(Duration::from_secs(1));
-    let modes: Vec<Mode> = std::iter::from_fn(|| states.try_recv().ok()).map(|s| s.mode).collect();
-    assert!(!modes.is_empty() && modes.iter().all(|m| !following(m)), "{modes:?}");
+    let held: Vec<FollowerState> = std::iter::from_fn(|| states.try_recv().ok()).collect();
+    assert!(!held.is_empty() && held.iter().all(|s| !following(&s.mode)), "{:?}", held.last());
+    let held_at = held.last().unwrap().actual.position;
+    let dead_command = std::iter::from_fn(|| commands.try_recv().ok())
+        .filter(|c| c.session == dead_session)
+        .last()
+        .expect("the dead session's commands were seen");
+
+    let mut restarted = start_leader(dir.path(), &sites.leader_router_at);
+    let taken = state_where(&states, Duration::from_secs(20), "the restarted leader has the arm", |s| {
+        following(&s.mode) && s.last_applied_session.is_some_and(|session| session != dead_session)
+    });
+    let new_session = taken.last_applied_session.unwrap();
+    let moved = state_where(&states, Duration::from_secs(10), "the restarted leader moves the arm", |s| {
+        let d = s.actual.position;
+        following(&s.mode)
+            && ((d.x - held_at.x).powi(2) + (d.y - held_at.y).powi(2) + (d.z - held_at.z).powi(2)).sqrt() > 0.002
+    });
+    let refused_before = moved.counters.commands_other_session;
+    // A late command of the dead session, newer than any it sent: refused (retired).
+    let late =
+        LeaderCommand { seq: dead_command.seq + 1_000_000, stamp_ns: proto::validate::wall_clock_ns(), ..dead_command };
+    watcher.put(proto::keys::command("ur5e-1").unwrap(), proto::encode(&late).unwrap()).wait().unwrap();
+    let after = state_where(&states, Duration::from_secs(3), "the dead session's command is refused", |s| {
+        s.counters.commands_other_session > refused_before
+    });
+    assert_eq!(after.last_applied_session, Some(new_session), "the restarted leader keeps the arm");
+    restarted.kill();
 
     let (audit, log) = finish(follower, learned);
-    assert!(audit.stale_holds >= 1 && audit.engagements >= 1, "{audit:?}");
+    assert!(audit.stale_holds >= 1 && audit.engagements >= 2, "{audit:?}");
     assert!(log.iter().any(|l| l.contains("StaleCommands")), "the log says why it holds");
 }
 

@@ -23,8 +23,12 @@ use tests::follower_fixture::*;
 use tests::{binary, free_port, session_connecting_to, Process};
 use zenoh::Wait;
 
+/// The leader session of this test's commands and engage requests (S3).
+const LEADER_SESSION: u64 = 0x7e57;
+
 fn engage(session: &zenoh::Session, robot: &str, request_id: u64, action: EngageAction) -> EngageOutcome {
-    let request = EngageRequest { robot_id: robot.into(), request_id, stamp_ns: now_ns(), action };
+    let request =
+        EngageRequest { robot_id: robot.into(), request_id, session: LEADER_SESSION, stamp_ns: now_ns(), action };
     let replies = session
         .get(keys::engage(robot).unwrap())
         .payload(proto::encode(&request).unwrap())
@@ -57,6 +61,7 @@ fn command_stream(
             let target = Pose { translation: start.translation.lerp(&goal.translation, s), ..start };
             let command = LeaderCommand {
                 robot_id: robot.clone(),
+                session: LEADER_SESSION,
                 seq,
                 stamp_ns: now_ns(),
                 target: wire(&target),

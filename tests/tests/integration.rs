@@ -110,7 +110,7 @@ fn main() -> ExitCode {
         wan::wan_50_ms_at_0_5_and_20_percent_loss_stays_safe,  // 37
         wan::wan_0_ms_at_0_5_and_20_percent_loss_stays_safe,   // 36
         leader_service::the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_replays, // 18
-        faults::killing_the_leader_mid_session_holds_the_arm_and_says_why, // 16
+        faults::killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leader_takes_over, // 16
         faults::a_follower_restarted_after_the_field_store_died_uses_its_verified_copy_and_holds_until_engaged, // 15
         wan::a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engages_again, // 13
         wan::the_shipped_mtls_topology_carries_a_guided_session_and_the_field_across_the_wan, // 12

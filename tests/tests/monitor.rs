@@ -11,6 +11,7 @@ use zenoh::Wait;
 fn command(seq: u64, orientation_w: f64) -> LeaderCommand {
     LeaderCommand {
         robot_id: "ur5e-1".into(),
+        session: 0x7e57,
         seq,
         stamp_ns: proto::validate::wall_clock_ns(),
         target: Pose {
