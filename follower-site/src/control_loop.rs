@@ -64,10 +64,50 @@ pub struct ControlLinks {
     pub input_records: Option<Arc<ArrayQueue<(u64, u64, ControlInput)>>>,
     /// A verified field to switch to; it waits here until the follower holds.
     pub fields: Arc<ArrayQueue<(FieldRef, Box<dyn DistanceField>)>>,
-    /// Fields switched away from, and the refs switched to, for the network side to
-    /// drop and report (off the control thread).
-    pub retired: Arc<ArrayQueue<(FieldRef, Box<dyn DistanceField>)>>,
+    /// Fields the control thread is done with, for the network side to free and report
+    /// (off the control thread: a field is megabytes).
+    pub retired: Arc<ArrayQueue<Retired>>,
     pub stop: Arc<AtomicBool>,
+}
+
+/// A field the control thread hands back.
+pub enum Retired {
+    /// The core switched to `to`; `old` is the field it used before.
+    Switched { to: FieldRef, old: Box<dyn DistanceField> },
+    /// `field_ref` waited for a hold and a newer verified field replaced it: never used.
+    Superseded { field_ref: FieldRef, field: Box<dyn DistanceField> },
+}
+
+/// Retired fields the queue had no room for, kept until it has (fixed capacity, so
+/// nothing here allocates; a field is only freed here when even this is full).
+struct RetiredBacklog {
+    waiting: Vec<Retired>,
+}
+
+impl RetiredBacklog {
+    const CAPACITY: usize = 8;
+
+    fn new() -> Self {
+        Self { waiting: Vec::with_capacity(Self::CAPACITY) }
+    }
+
+    /// Hands over what waited, then `next`; what the queue cannot take waits.
+    fn hand_over(&mut self, queue: &ArrayQueue<Retired>, next: Option<Retired>) {
+        // Oldest first, so the network side reports switches in the order they happened.
+        while !self.waiting.is_empty() {
+            if let Err(item) = queue.push(self.waiting.remove(0)) {
+                self.waiting.insert(0, item);
+                break;
+            }
+        }
+        if let Some(item) = next {
+            if let Err(item) = queue.push(item) {
+                if self.waiting.len() < Self::CAPACITY {
+                    self.waiting.push(item);
+                }
+            }
+        }
+    }
 }
 
 impl ControlLinks {
@@ -108,19 +148,33 @@ pub fn run(mut core: FollowerCore, driver: &mut dyn RobotDriver, links: &Control
     let mut records_dropped = 0u64;
     // Room for a full input queue and the thread's own two inputs, allocated once.
     let mut inputs: Vec<ControlInput> = Vec::with_capacity(links.inputs.capacity() + 2);
+    // The verified field waiting for a hold, kept here (not put back in the queue,
+    // where it could displace a newer one arriving meanwhile).
+    let mut waiting: Option<(FieldRef, Box<dyn DistanceField>)> = None;
+    let mut backlog = RetiredBacklog::new();
     while !links.stop.load(Ordering::Relaxed) {
         let began = Instant::now();
         let now_ns = began.duration_since(start).as_nanos() as u64;
-        if let Some((next_ref, next_field)) = links.fields.pop() {
-            match core.offer_field(&next_ref, next_field) {
-                FieldOffer::Switched(old) => {
-                    let _ = links.retired.force_push((next_ref, old));
-                }
-                FieldOffer::NotNow(field) => {
-                    let _ = links.fields.force_push((next_ref, field));
-                }
+        let mut retiring = None;
+        if let Some(newer) = links.fields.pop() {
+            if let Some((field_ref, field)) = waiting.replace(newer) {
+                retiring = Some(Retired::Superseded { field_ref, field });
             }
         }
+        if let Some((next_ref, next_field)) = waiting.take() {
+            match core.offer_field(&next_ref, next_field) {
+                FieldOffer::Switched(old) => {
+                    // A newer field and a switch in one cycle cannot both happen: the
+                    // newer one replaced the waiting one above and is the one switched.
+                    if let Some(superseded) = retiring.take() {
+                        backlog.hand_over(&links.retired, Some(superseded));
+                    }
+                    retiring = Some(Retired::Switched { to: next_ref, old });
+                }
+                FieldOffer::NotNow(field) => waiting = Some((next_ref, field)),
+            }
+        }
+        backlog.hand_over(&links.retired, retiring);
         while inputs.len() < inputs.capacity() {
             let Some(input) = links.inputs.pop() else { break };
             inputs.push(input);

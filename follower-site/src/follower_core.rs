@@ -313,7 +313,7 @@ impl FollowerCore {
                 ControlInput::Engage { request_id, session, action } => {
                     reply(*request_id, self.supervisor.on_engage(action, *session, now_ns))
                 }
-                ControlInput::DriverFault(why) => self.supervisor.fault(format!("driver: {why}")),
+                ControlInput::DriverFault(why) => self.supervisor.fault(format_args!("driver: {why}")),
                 ControlInput::Overrun => self.supervisor.on_overrun(),
             }
         }
@@ -323,7 +323,7 @@ impl FollowerCore {
                 None
             }
             Err(e) => {
-                self.supervisor.fault(format!("driver: {e}"));
+                self.supervisor.fault(format_args!("driver: {e}"));
                 Some(e)
             }
         };

@@ -23,7 +23,7 @@ use zenoh::query::Query;
 use zenoh::Wait;
 
 use crate::config::{DriverSection, LoadedConfig};
-use crate::control_loop::{self, ControlInput, ControlLinks, SimulatedDriver, Snapshot};
+use crate::control_loop::{self, ControlInput, ControlLinks, Retired, SimulatedDriver, Snapshot};
 use crate::field::load_verified;
 use crate::follower_core::FollowerCore;
 use crate::kinematics::SimulatedArm;
@@ -391,14 +391,22 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
                 reply(&query, &robot, request_id, outcome);
             }
         }
-        while let Some((switched_to, old)) = links.retired.pop() {
-            drop(old);
-            tracing::info!(field = %switched_to, "switched field (while holding)");
-            let mut state = switch.lock().expect("field switch");
-            state.loaded = Some(switched_to.clone());
-            state.ready = None;
-            drop(state);
-            state_field = Some(switched_to);
+        while let Some(retired) = links.retired.pop() {
+            match retired {
+                Retired::Switched { to, old } => {
+                    drop(old);
+                    tracing::info!(field = %to, "switched field (while holding)");
+                    let mut state = switch.lock().expect("field switch");
+                    state.loaded = Some(to.clone());
+                    state.ready = None;
+                    drop(state);
+                    state_field = Some(to);
+                }
+                Retired::Superseded { field_ref, field } => {
+                    drop(field);
+                    tracing::info!(field = %field_ref, "a newer verified field replaced the one waiting to switch");
+                }
+            }
         }
         while let Ok((command, received_ns)) = command_rx.try_recv() {
             if let Some(r) = &mut recorder {

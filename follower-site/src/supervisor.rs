@@ -227,7 +227,7 @@ impl Supervisor {
             }
             EngageAction::Engage { field } => {
                 if let Mode::Fault { reason } = &self.mode {
-                    return refuse(RefusalReason::Faulted, reason.clone());
+                    return refuse(RefusalReason::Faulted, reason.to_string());
                 }
                 let Some(loaded) = &self.field else {
                     let detail = match &self.field_refusal {
@@ -302,8 +302,13 @@ impl Supervisor {
     }
 
     /// A fault (robot protective stop, driver error): zero velocity until restarted.
-    pub fn fault(&mut self, reason: String) {
-        self.mode = Mode::Fault { reason };
+    /// The first fault's reason stays (what went wrong first is the cause); later ones,
+    /// such as the same driver error every cycle, are not even formatted, so a faulted
+    /// cycle allocates nothing.
+    pub fn fault(&mut self, reason: std::fmt::Arguments<'_>) {
+        if !matches!(self.mode, Mode::Fault { .. }) {
+            self.mode = Mode::Fault { reason: reason.to_string().into() };
+        }
     }
 
     /// Counts a cycle that overran its period.
@@ -506,8 +511,11 @@ mod tests {
         assert_eq!(s.cycle(3 * MS), CycleDecision::Hold(HoldReason::DeadManReleased));
         s.on_command(&command(3, true), 4 * MS);
         assert_eq!(s.cycle(5 * MS), CycleDecision::Hold(HoldReason::DeadManReleased), "needs a new engage");
-        s.fault("protective stop".into());
+        s.fault(format_args!("protective stop"));
         assert_eq!(s.cycle(6 * MS), CycleDecision::Faulted);
+        // The first cause stays.
+        s.fault(format_args!("driver: connection lost"));
+        assert_eq!(s.mode(), &Mode::Fault { reason: "protective stop".into() });
         let refused = s.on_engage(&EngageAction::Engage { field: field() }, SESSION, 6 * MS);
         assert!(matches!(refused, EngageOutcome::Refused { reason: RefusalReason::Faulted, .. }));
         s.on_engage(&EngageAction::Disengage, SESSION, 7 * MS);

@@ -181,3 +181,68 @@ fn s1_s2_s3_the_thread_engages_follows_drops_repeats_and_holds_when_commands_sto
     let moved = forward(&q).translation - start.translation;
     assert!(moved.x > 0.01, "moved {moved}");
 }
+
+#[test]
+fn s4_a_field_waiting_for_a_hold_gives_way_to_a_newer_one_and_every_field_let_go_is_freed_off_the_thread() {
+    use follower_site::control_loop::Retired;
+    let Fixture { field, supervisor, cycle, q0, goal, field_ref, .. } = fixture();
+    let links = ControlLinks::new(1024);
+    let thread_links = links.clone();
+    let control = std::thread::spawn(move || {
+        let mut driver = SimulatedDriver { arm: SimulatedArm { q: q0 } };
+        run(FollowerCore::new(supervisor, cycle, Box::new(field), Default::default()), &mut driver, &thread_links)
+    });
+    let command =
+        |seq: u64| IncomingCommand { session: SIMULATED_LEADER_SESSION, seq, target: wire(&goal), dead_man: true };
+    links.inputs.push(ControlInput::Command(command(1))).unwrap();
+    links
+        .inputs
+        .push(ControlInput::Engage {
+            request_id: 1,
+            session: SIMULATED_LEADER_SESSION,
+            action: EngageAction::Engage { field: field_ref.clone() },
+        })
+        .unwrap();
+    let version = |v| FieldRef { version: v, ..field_ref.clone() };
+    let plane = || -> Box<dyn neural_field::DistanceField> {
+        Box::new(guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset: -1.0 })
+    };
+    let mut seq = 1;
+    let mut stream = |links: &ControlLinks, cycles: u64| {
+        for _ in 0..cycles {
+            seq += 1;
+            links.inputs.push(ControlInput::Command(command(seq))).unwrap();
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    };
+    stream(&links, 20);
+    // Verified while the arm moves: version 2 waits for a hold, then version 3 arrives.
+    links.fields.push((version(2), plane())).map_err(|_| "the hand-over slot is free").unwrap();
+    stream(&links, 20);
+    links.fields.push((version(3), plane())).map_err(|_| "the waiting field left the slot").unwrap();
+    stream(&links, 20);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let superseded = loop {
+        if let Some(retired) = links.retired.pop() {
+            break retired;
+        }
+        assert!(Instant::now() < deadline, "version 2 was not handed back");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    assert!(matches!(&superseded, Retired::Superseded { field_ref, .. } if field_ref.version == 2));
+    // The commands stop: the follower holds and switches to the newest verified field.
+    let switched = wait_for(&links, |s| s.field_switched.is_some());
+    assert_eq!(switched.field_switched, Some(version(3)));
+    assert!(!switched.mode.is_following(), "no switch under a moving tool: {:?}", switched.mode);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let old = loop {
+        if let Some(retired) = links.retired.pop() {
+            break retired;
+        }
+        assert!(Instant::now() < deadline, "the replaced field was not handed back");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    assert!(matches!(&old, Retired::Switched { to, .. } if to.version == 3));
+    links.stop.store(true, Ordering::Relaxed);
+    control.join().unwrap();
+}

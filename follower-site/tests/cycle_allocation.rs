@@ -1,6 +1,7 @@
 //! The guided cycle allocates nothing: field query, QP (dense method alone, as the
 //! control thread runs it), frames and IK make no heap allocation once built; nor does
-//! the follower's whole step with a command arriving every cycle. A counting global
+//! the follower's whole step with a command arriving every cycle, nor a faulted one with
+//! the driver failing every cycle. A counting global
 //! allocator sees every allocation the test's thread makes.
 
 use follower_site::cycle::{GuidedCycle, Registration};
@@ -75,4 +76,18 @@ fn the_followers_step_with_a_command_every_cycle_allocates_nothing() {
         arm.apply(&out.qdot, 0.002);
     }
     assert_eq!(allocations() - before, 0);
+
+    // The driver fails (the RTDE link lost): the first failed cycle faults and says why;
+    // every later one, still failing, allocates nothing (the reason is not formatted
+    // again, and the mode is handed on without a copy). The driver's own error texts
+    // are made before counting: they are the driver's, not the step's.
+    let mut errors: Vec<Result<[f64; 6], String>> = (0..201).map(|_| Err("RTDE connection lost".into())).collect();
+    let faulted = core.step(202, 404_000_000, &[], errors.pop().unwrap(), &mut clock, &mut |_, _| {});
+    assert_eq!(faulted.mode, Mode::Fault { reason: "driver: RTDE connection lost".into() });
+    let before = allocations();
+    for n in 203..403u64 {
+        let out = core.step(n, n * 2_000_000, &[], errors.pop().unwrap(), &mut clock, &mut |_, _| {});
+        assert!(matches!(out.mode, Mode::Fault { .. }) && out.qdot == [0.0; 6], "{:?}", out.mode);
+    }
+    assert_eq!(allocations() - before, 0, "faulted cycles allocate nothing");
 }

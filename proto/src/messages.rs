@@ -7,6 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -156,8 +157,28 @@ pub enum Mode {
     /// hold, so the samples inside the margin may not approach tissue any further;
     /// the operator can steer out, and the follower returns to `Guided` by itself.
     Recovering { inside_margin: u32 },
-    /// Stopped by a fault that needs attention; never leaves by itself.
-    Fault { reason: String },
+    /// Stopped by a fault that needs attention; never leaves by itself. The reason is
+    /// shared (`Arc<str>`, a string on the wire), so the follower's control thread
+    /// hands the mode on every faulted cycle without copying it.
+    Fault {
+        #[serde(with = "shared_text")]
+        reason: Arc<str>,
+    },
+}
+
+/// `Arc<str>` as a plain string on the wire.
+mod shared_text {
+    use std::sync::Arc;
+
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(text: &Arc<str>, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(text)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Arc<str>, D::Error> {
+        String::deserialize(deserializer).map(Arc::from)
+    }
 }
 
 impl Mode {

@@ -110,7 +110,7 @@ fn mode() -> impl Strategy<Value = Mode> {
         Just(Mode::Engaged),
         any::<u32>().prop_map(|active_constraints| Mode::Guided { active_constraints }),
         any::<u32>().prop_map(|inside_margin| Mode::Recovering { inside_margin }),
-        ".{0,40}".prop_map(|reason| Mode::Fault { reason }),
+        ".{0,40}".prop_map(|reason: String| Mode::Fault { reason: reason.into() }),
     ]
 }
 

@@ -231,7 +231,7 @@ fn follower_state_checks_poses_and_timings() {
     s.min_clearance_m = Some(f64::NAN);
     fails_on(s.validate(&ctx()), "min_clearance_m", |p| matches!(p, Problem::NotFinite { .. }));
     let mut s = state();
-    s.mode = Mode::Fault { reason: "y".repeat(513) };
+    s.mode = Mode::Fault { reason: "y".repeat(513).into() };
     fails_on(s.validate(&ctx()), "mode.fault.reason", |p| matches!(p, Problem::TextTooLong { .. }));
 }
 
@@ -341,7 +341,7 @@ fn a_forged_length_does_not_allocate_it() {
 #[test]
 fn encoding_an_oversized_message_is_an_error() {
     let mut s = state();
-    s.mode = Mode::Fault { reason: "z".repeat(5000) };
+    s.mode = Mode::Fault { reason: "z".repeat(5000).into() };
     assert!(matches!(encode(&s), Err(EncodeError::TooLarge { .. })));
 }
 
