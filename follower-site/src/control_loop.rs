@@ -23,6 +23,7 @@ use guidance::MonotonicClock;
 use neural_field::DistanceField;
 use proto::messages::{EngageOutcome, FieldRef};
 
+pub use crate::driver::DriverError;
 pub use crate::follower_core::{to_pose, wire_pose, BindingConstraints, ControlInput, Snapshot, SHOWN_CONSTRAINTS};
 use crate::follower_core::{FieldOffer, FollowerCore};
 use crate::kinematics::{Joints, SimulatedArm};
@@ -30,9 +31,9 @@ use crate::kinematics::{Joints, SimulatedArm};
 /// A robot the control thread drives.
 pub trait RobotDriver: Send {
     /// The measured joint positions.
-    fn joints(&mut self) -> Result<Joints, String>;
+    fn joints(&mut self) -> Result<Joints, DriverError>;
     /// Joint speeds for the next `period_s`.
-    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), String>;
+    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), DriverError>;
 }
 
 /// The simulated UR5e as a driver: it moves exactly as commanded, within its limits.
@@ -41,11 +42,11 @@ pub struct SimulatedDriver {
 }
 
 impl RobotDriver for SimulatedDriver {
-    fn joints(&mut self) -> Result<Joints, String> {
+    fn joints(&mut self) -> Result<Joints, DriverError> {
         Ok(self.arm.q)
     }
 
-    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), String> {
+    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), DriverError> {
         self.arm.apply(qdot, period_s);
         Ok(())
     }

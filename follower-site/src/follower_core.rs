@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::HapticsSection;
 use crate::cycle::{quaternion, rotation_matrix, GuidedCycle};
+use crate::driver::DriverError;
 use crate::haptics::HapticFilter;
 use crate::kinematics::{forward, Joints, Pose};
 use crate::supervisor::{CycleDecision, IncomingCommand, Supervisor};
@@ -45,7 +46,7 @@ pub enum ControlInput {
     /// An engage or disengage request of leader session `session`.
     Engage { request_id: u64, session: u64, action: EngageAction },
     /// The driver refused the last cycle's joint speeds.
-    DriverFault(String),
+    DriverFault(DriverError),
     /// The last cycle ran past its period.
     Overrun,
 }
@@ -160,7 +161,7 @@ pub struct Snapshot {
     /// The measured joints (the last measured ones when the driver failed).
     pub joints: Joints,
     /// What the driver said instead of the joints this cycle, if it failed.
-    pub driver_error: Option<String>,
+    pub driver_error: Option<DriverError>,
     /// The joint speeds commanded this cycle, rad/s (zero while holding).
     pub qdot: Joints,
     pub min_clearance_m: Option<f64>,
@@ -298,7 +299,7 @@ impl FollowerCore {
         cycle: u64,
         now_ns: u64,
         inputs: &[ControlInput],
-        measured: Result<Joints, String>,
+        measured: Result<Joints, DriverError>,
         clock: &mut dyn Clock,
         reply: &mut dyn FnMut(u64, EngageOutcome),
     ) -> Snapshot {

@@ -35,6 +35,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::cycle::Registration;
+use crate::driver::DriverError;
 use crate::follower_core::{ControlInput, FieldOffer, FollowerCore, ReplayClock, Snapshot};
 use crate::kinematics::Joints;
 
@@ -73,7 +74,7 @@ pub struct CycleRecord {
     pub stale_events: u64,
     /// What the driver said instead of the joints (then `joints` are the last measured).
     #[serde(default)]
-    pub driver_error: Option<String>,
+    pub driver_error: Option<DriverError>,
     /// Every clock reading the step took, nanoseconds of the loop's clock.
     #[serde(default)]
     pub clock_ns: Vec<u64>,
@@ -114,7 +115,7 @@ impl From<&Snapshot> for CycleRecord {
             engagements: s.engagements,
             stale_events: s.counters.stale_events,
             total_s: s.timings.total_s,
-            driver_error: s.driver_error.clone(),
+            driver_error: s.driver_error,
             clock_ns: s.clock.as_slice().to_vec(),
             field_switched: s.field_switched.clone(),
             torque_nm: s.torque_nm,
@@ -524,8 +525,8 @@ pub fn replay(
             // Installed or not, the comparison below checks it went as recorded.
             let _: FieldOffer = core.offer_field(field_ref, field);
         }
-        let measured = match &record.driver_error {
-            Some(e) => Err(e.clone()),
+        let measured = match record.driver_error {
+            Some(e) => Err(e),
             None => Ok(record.joints),
         };
         let inputs = by_cycle.get(&record.cycle).unwrap_or(&no_inputs);
@@ -765,14 +766,14 @@ mod tests {
                     session: SIMULATED_LEADER_SESSION,
                     action: field(2),
                 }),
-                380 => inputs.push(ControlInput::DriverFault("the controller closed the connection".into())),
+                380 => inputs.push(ControlInput::DriverFault(DriverError::SendFailed)),
                 _ => {}
             }
             if cycle == 205 {
                 let offer = core.offer_field(&field_ref(2), second_plane());
                 assert!(matches!(offer, FieldOffer::Switched(_)), "offered while holding");
             }
-            let measured = if cycle == 390 { Err("no state for 3 periods".to_string()) } else { Ok(arm.q) };
+            let measured = if cycle == 390 { Err(DriverError::LinkLost { ms: 6 }) } else { Ok(arm.q) };
             let snapshot = core.step(cycle, now_ns, &inputs, measured, &mut clock, &mut |_, _| {});
             arm.apply(&snapshot.qdot, 0.002);
             for input in inputs {

@@ -218,6 +218,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         }
         DriverSection::Rtde { address, state_timeout_ms } => Box::new(crate::rtde_driver::RtdeDriver::connect(
             address,
+            config.control.rate_hz,
             Duration::from_secs(5),
             Duration::from_secs_f64(state_timeout_ms / 1e3),
         )?),

@@ -15,6 +15,13 @@
 //!
 //! The watchdog: when the heartbeat has not changed for [`WATCHDOG_S`], the program
 //! stops the arm by itself, whatever the registers still say, until it changes again.
+//!
+//! Like the real controller, speeds change at most at `speedj`'s acceleration
+//! ([`ACCELERATION`]) and every stop is `stopj`'s ramp ([`STOP_DECELERATION`]), not an
+//! instant halt. The faults a real UR5e brings are produced on request
+//! ([`SimController::inject`]): a protective stop, an emergency stop, the program paused
+//! or stopped (its heartbeat echo stops), the speed slider below 100 %; a lost RTDE link
+//! is the server going away.
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -30,6 +37,10 @@ use crate::rtde_vars::{self, FIRST_RTDE_REGISTER, REGISTERS};
 
 /// Heartbeat age after which the controller program stops the arm, seconds.
 pub const WATCHDOG_S: f64 = 0.02;
+/// `speedj`'s acceleration between setpoints, rad/s^2 (`deploy/telefield.urscript`).
+pub const ACCELERATION: f64 = 20.0;
+/// `stopj`'s deceleration, rad/s^2 (`deploy/telefield.urscript`).
+pub const STOP_DECELERATION: f64 = 10.0;
 /// The controller's own cycle, seconds (e-Series: 500 Hz).
 pub const CONTROLLER_PERIOD_S: f64 = 0.002;
 /// The controller version the simulator reports (an e-Series, so clients choose 500 Hz).
@@ -38,7 +49,32 @@ pub const CONTROLLER_VERSION: (u32, u32, u32, u32) = (5, 15, 0, 0);
 /// UR robot mode `ROBOT_MODE_RUNNING`, safety mode `NORMAL`, runtime state `PLAYING`.
 const ROBOT_MODE_RUNNING: i32 = 7;
 const SAFETY_MODE_NORMAL: i32 = 1;
+const SAFETY_MODE_PROTECTIVE_STOP: i32 = 3;
+const SAFETY_MODE_ROBOT_EMERGENCY_STOP: i32 = 7;
 const RUNTIME_PLAYING: u32 = 2;
+const RUNTIME_PAUSED: u32 = 4;
+const RUNTIME_STOPPED: u32 = 1;
+
+/// A fault the simulated controller can be put in, as a real one gets into it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum InjectedFault {
+    /// A protective stop (safety mode 3): the arm ramps to a stop; setpoints are ignored.
+    ProtectiveStop,
+    /// The emergency-stop button (safety mode 7, robot emergency stop).
+    EmergencyStop,
+    /// The program paused from the teach pendant (runtime state 4): it stops reading
+    /// setpoints, so its heartbeat echo stops.
+    ProgramPaused,
+    /// The program stopped (runtime state 1), likewise.
+    ProgramStopped,
+    /// Another program plays (runtime state 2, as if all were well) that reads no
+    /// setpoints: only the missing heartbeat echo shows it.
+    OtherProgram,
+    /// The speed slider at this fraction: the program's speeds are scaled by it.
+    SpeedScaling(f64),
+    /// Back to normal: safety mode normal, program playing, slider at 100 %.
+    Clear,
+}
 
 /// The controller's state, pure.
 #[derive(Debug, Clone)]
@@ -53,6 +89,11 @@ pub struct SimController {
     last_heartbeat: i32,
     heartbeat_age_s: f64,
     pub watchdog_holding: bool,
+    safety_mode: i32,
+    runtime_state: u32,
+    speed_scaling: f64,
+    /// Whether the playing program is Telefield's (reads the setpoint registers).
+    ours: bool,
 }
 
 /// The axis-angle (rotation vector) form UR uses for orientations.
@@ -73,22 +114,59 @@ impl SimController {
             // Nothing has been heard yet: the program starts holding.
             heartbeat_age_s: f64::INFINITY,
             watchdog_holding: true,
+            safety_mode: SAFETY_MODE_NORMAL,
+            runtime_state: RUNTIME_PLAYING,
+            speed_scaling: 1.0,
+            ours: true,
         }
     }
 
-    /// One controller cycle of the program: watchdog, then the commanded speeds.
+    /// Puts the controller into `fault` (or out of every fault).
+    pub fn inject(&mut self, fault: InjectedFault) {
+        match fault {
+            InjectedFault::ProtectiveStop => self.safety_mode = SAFETY_MODE_PROTECTIVE_STOP,
+            InjectedFault::EmergencyStop => self.safety_mode = SAFETY_MODE_ROBOT_EMERGENCY_STOP,
+            InjectedFault::ProgramPaused => self.runtime_state = RUNTIME_PAUSED,
+            InjectedFault::ProgramStopped => self.runtime_state = RUNTIME_STOPPED,
+            InjectedFault::OtherProgram => self.ours = false,
+            InjectedFault::SpeedScaling(fraction) => self.speed_scaling = fraction.clamp(0.0, 1.0),
+            InjectedFault::Clear => {
+                self.safety_mode = SAFETY_MODE_NORMAL;
+                self.runtime_state = RUNTIME_PLAYING;
+                self.speed_scaling = 1.0;
+                self.ours = true;
+            }
+        }
+    }
+
+    /// One controller cycle: the program (when playing) runs its watchdog and takes
+    /// the commanded speeds, scaled by the slider; the speeds move toward them at
+    /// `speedj`'s acceleration, or ramp down at `stopj`'s when the program stops the arm,
+    /// is not playing, or the controller is in a safety stop.
     pub fn step(&mut self, dt_s: f64) {
         let r = FIRST_RTDE_REGISTER;
-        let heartbeat = self.input_int[r];
-        if heartbeat != self.last_heartbeat {
-            self.last_heartbeat = heartbeat;
-            self.heartbeat_age_s = 0.0;
-        } else {
-            self.heartbeat_age_s += dt_s;
+        let playing = self.runtime_state == RUNTIME_PLAYING && self.ours;
+        if playing {
+            let heartbeat = self.input_int[r];
+            if heartbeat != self.last_heartbeat {
+                self.last_heartbeat = heartbeat;
+                self.heartbeat_age_s = 0.0;
+            } else {
+                self.heartbeat_age_s += dt_s;
+            }
+            self.watchdog_holding = self.heartbeat_age_s > WATCHDOG_S;
         }
-        self.watchdog_holding = self.heartbeat_age_s > WATCHDOG_S;
-        let follow = self.input_int[r + 1] == 1 && !self.watchdog_holding;
-        self.qd = if follow { std::array::from_fn(|i| self.input_double[r + i]) } else { [0.0; 6] };
+        let follow =
+            playing && self.safety_mode == SAFETY_MODE_NORMAL && self.input_int[r + 1] == 1 && !self.watchdog_holding;
+        let (target, rate): (Joints, f64) = if follow {
+            (std::array::from_fn(|i| self.input_double[r + i] * self.speed_scaling), ACCELERATION)
+        } else {
+            ([0.0; 6], STOP_DECELERATION)
+        };
+        let step = rate * dt_s;
+        for (qd, target) in self.qd.iter_mut().zip(target) {
+            *qd += (target - *qd).clamp(-step, step);
+        }
         self.arm.apply(&self.qd, dt_s);
         self.time_s += dt_s;
         self.output_int[r] = self.last_heartbeat;
@@ -129,10 +207,10 @@ impl SimController {
             "actual_qd" | "target_qd" => Value::Vector6d(self.qd),
             "actual_TCP_pose" | "target_TCP_pose" => Value::Vector6d(tcp()),
             "robot_mode" => Value::Int32(ROBOT_MODE_RUNNING),
-            "safety_mode" | "safety_status" => Value::Int32(SAFETY_MODE_NORMAL),
-            "runtime_state" => Value::Uint32(RUNTIME_PLAYING),
+            "safety_mode" | "safety_status" => Value::Int32(self.safety_mode),
+            "runtime_state" => Value::Uint32(self.runtime_state),
             "joint_mode" => Value::Vector6Int32([253; 6]),
-            "speed_scaling" | "target_speed_fraction" => Value::Double(1.0),
+            "speed_scaling" | "target_speed_fraction" => Value::Double(self.speed_scaling),
             // Bit 0 power on, 1 program running; safety bit 0 normal mode.
             "robot_status_bits" => Value::Uint32(0b11),
             "safety_status_bits" => Value::Uint32(0b1),
@@ -373,8 +451,33 @@ pub struct SimArgs {
     pub initial_joints: Vec<f64>,
 }
 
+/// A fault asked for on the simulator's standard input, one per line:
+/// `protective-stop`, `emergency-stop`, `pause`, `stop`, `other-program`,
+/// `speed-scaling FRACTION` or `clear`.
+pub fn parse_fault(line: &str) -> Result<InjectedFault, String> {
+    let mut words = line.split_whitespace();
+    let fault = match words.next() {
+        Some("protective-stop") => InjectedFault::ProtectiveStop,
+        Some("emergency-stop") => InjectedFault::EmergencyStop,
+        Some("pause") => InjectedFault::ProgramPaused,
+        Some("stop") => InjectedFault::ProgramStopped,
+        Some("other-program") => InjectedFault::OtherProgram,
+        Some("clear") => InjectedFault::Clear,
+        Some("speed-scaling") => {
+            let fraction = words.next().and_then(|w| w.parse::<f64>().ok()).filter(|f| (0.0..=1.0).contains(f));
+            InjectedFault::SpeedScaling(fraction.ok_or("speed-scaling needs a fraction from 0 to 1")?)
+        }
+        other => return Err(format!("unknown fault {other:?}")),
+    };
+    match words.next() {
+        None => Ok(fault),
+        Some(extra) => Err(format!("unexpected {extra:?} after the fault")),
+    }
+}
+
 /// `follower-site sim-ur5e`: prints one JSON line with the address and the starting
-/// state, then serves until SIGINT / SIGTERM.
+/// state, then serves until SIGINT / SIGTERM, taking faults to produce on its standard
+/// input ([`parse_fault`]).
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     let q: Joints = args
         .initial_joints
@@ -395,6 +498,20 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    {
+        let controller = controller.clone();
+        std::thread::spawn(move || {
+            for line in std::io::stdin().lines().map_while(Result::ok) {
+                match parse_fault(&line) {
+                    Ok(fault) => {
+                        tracing::info!(?fault, "fault produced on request");
+                        controller.lock().expect("controller").inject(fault);
+                    }
+                    Err(e) => tracing::warn!("{e}"),
+                }
+            }
+        });
+    }
     serve(listener, controller, stop)?;
     Ok(())
 }
@@ -422,14 +539,23 @@ mod tests {
             c.step(CONTROLLER_PERIOD_S);
         }
         assert!(!c.watchdog_holding);
-        assert!((c.arm.q[0] - 0.1 * 50.0 * CONTROLLER_PERIOD_S).abs() < 1e-12);
+        // speedj's ramp: 0.1 rad/s is reached in 5 ms (at 20 rad/s^2), then held.
+        assert_eq!(c.qd[0], 0.1);
+        let ramp = 0.04 * CONTROLLER_PERIOD_S + 0.08 * CONTROLLER_PERIOD_S;
+        assert!((c.arm.q[0] - (ramp + 0.1 * 48.0 * CONTROLLER_PERIOD_S)).abs() < 1e-12, "{}", c.arm.q[0]);
         assert_eq!(c.output("output_int_register_24", DataType::Int32), Value::Int32(50));
-        // The driver goes silent: within the watchdog time plus one cycle the arm stops.
+        // The driver goes silent: past the watchdog time the program holds the arm, and
+        // stopj's ramp (10 rad/s^2) brings 0.1 rad/s to rest in 10 ms.
         let steps = (WATCHDOG_S / CONTROLLER_PERIOD_S).ceil() as usize + 1;
         for _ in 0..steps {
             c.step(CONTROLLER_PERIOD_S);
         }
         assert!(c.watchdog_holding);
+        assert!(c.qd[0] > 0.0 && c.qd[0] < 0.1, "ramping down, not halted: {}", c.qd[0]);
+        for _ in 0..5 {
+            c.step(CONTROLLER_PERIOD_S);
+        }
+        assert_eq!(c.qd, [0.0; 6], "at rest after the ramp");
         let q = c.arm.q;
         c.step(CONTROLLER_PERIOD_S);
         assert_eq!(c.arm.q, q, "stopped");
@@ -438,6 +564,64 @@ mod tests {
         command(&mut c, 51, false, [0.1; 6]);
         c.step(CONTROLLER_PERIOD_S);
         assert_eq!(c.arm.q, q);
+    }
+
+    #[test]
+    fn each_injected_fault_shows_in_the_outputs_and_stops_the_arm_on_a_ramp() {
+        let q0 = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+        // Setpoints every cycle, each with a new heartbeat; returns the last one.
+        let run = |c: &mut SimController, steps: usize| {
+            for _ in 0..steps {
+                let beat = c.input_int[FIRST_RTDE_REGISTER] + 1;
+                command(c, beat, true, [0.2, 0.0, 0.0, 0.0, 0.0, 0.0]);
+                c.step(CONTROLLER_PERIOD_S);
+            }
+            c.input_int[FIRST_RTDE_REGISTER]
+        };
+        let int = |c: &SimController, name| match c.output(name, DataType::Int32) {
+            Value::Int32(v) => v,
+            other => panic!("{other:?}"),
+        };
+        for (fault, safety, runtime) in [
+            (InjectedFault::ProtectiveStop, 3, 2),
+            (InjectedFault::EmergencyStop, 7, 2),
+            (InjectedFault::ProgramPaused, 1, 4),
+            (InjectedFault::ProgramStopped, 1, 1),
+        ] {
+            let mut c = SimController::new(q0);
+            run(&mut c, 50);
+            assert_eq!(c.qd[0], 0.2, "{fault:?}: following");
+            c.inject(fault);
+            run(&mut c, 1);
+            assert_eq!(int(&c, "safety_mode"), safety, "{fault:?}");
+            assert_eq!(c.output("runtime_state", DataType::Uint32), Value::Uint32(runtime), "{fault:?}");
+            assert!(c.qd[0] > 0.0 && c.qd[0] < 0.2, "{fault:?}: a ramp, not a halt");
+            let beat = run(&mut c, 20);
+            assert_eq!(c.qd, [0.0; 6], "{fault:?}: stopped within 20 ms although setpoints flow");
+            let echo = int(&c, "output_int_register_24");
+            if runtime != 2 {
+                assert!(beat - echo >= 20, "{fault:?}: a program not playing echoes no heartbeat");
+            } else {
+                assert_eq!(echo, beat, "{fault:?}: the program still runs");
+            }
+            c.inject(InjectedFault::Clear);
+            run(&mut c, 20);
+            assert_eq!(c.qd[0], 0.2, "{fault:?}: cleared, following again");
+        }
+        let mut c = SimController::new(q0);
+        c.inject(InjectedFault::SpeedScaling(0.5));
+        run(&mut c, 50);
+        assert_eq!(c.output("speed_scaling", DataType::Double), Value::Double(0.5));
+        assert!((c.qd[0] - 0.1).abs() < 1e-12, "the slider scales the speeds: {}", c.qd[0]);
+    }
+
+    #[test]
+    fn faults_are_asked_for_by_name() {
+        assert_eq!(parse_fault("protective-stop"), Ok(InjectedFault::ProtectiveStop));
+        assert_eq!(parse_fault(" speed-scaling 0.3 "), Ok(InjectedFault::SpeedScaling(0.3)));
+        assert!(parse_fault("speed-scaling 3").unwrap_err().contains("fraction"));
+        assert!(parse_fault("explode").unwrap_err().contains("explode"));
+        assert!(parse_fault("clear now").is_err());
     }
 
     #[test]
@@ -454,12 +638,14 @@ mod tests {
 #[cfg(test)]
 mod urscript {
     /// The shipped controller program and the simulator implement one register
-    /// protocol and one watchdog time.
+    /// protocol, one watchdog time and one acceleration and stop ramp.
     #[test]
     fn the_shipped_urscript_uses_the_simulators_registers_and_watchdog() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/telefield.urscript");
         let script = std::fs::read_to_string(path).unwrap();
         assert!(script.contains(&format!("WATCHDOG_S = {}", super::WATCHDOG_S)));
+        assert!(script.contains(&format!("ACCELERATION = {:.1}", super::ACCELERATION)));
+        assert!(script.contains(&format!("STOP_DECELERATION = {:.1}", super::STOP_DECELERATION)));
         assert!(script.contains("read_input_integer_register(24)"));
         assert!(script.contains("read_input_integer_register(25) == 1"));
         for r in 24..30 {

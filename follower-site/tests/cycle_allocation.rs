@@ -40,6 +40,7 @@ fn a_guided_cycle_allocates_nothing() {
 
 #[test]
 fn the_followers_step_with_a_command_every_cycle_allocates_nothing() {
+    use follower_site::control_loop::DriverError;
     use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
     use follower_site::supervisor::{IncomingCommand, Supervisor};
     use proto::messages::{EngageAction, EngageOutcome, FieldRef, Mode};
@@ -79,14 +80,16 @@ fn the_followers_step_with_a_command_every_cycle_allocates_nothing() {
 
     // The driver fails (the RTDE link lost): the first failed cycle faults and says why;
     // every later one, still failing, allocates nothing (the reason is not formatted
-    // again, and the mode is handed on without a copy). The driver's own error texts
-    // are made before counting: they are the driver's, not the step's.
-    let mut errors: Vec<Result<[f64; 6], String>> = (0..201).map(|_| Err("RTDE connection lost".into())).collect();
-    let faulted = core.step(202, 404_000_000, &[], errors.pop().unwrap(), &mut clock, &mut |_, _| {});
-    assert_eq!(faulted.mode, Mode::Fault { reason: "driver: RTDE connection lost".into() });
+    // again, and the mode is handed on without a copy).
+    let lost = Err(DriverError::LinkLost { ms: 60 });
+    let faulted = core.step(202, 404_000_000, &[], lost, &mut clock, &mut |_, _| {});
+    assert_eq!(
+        faulted.mode,
+        Mode::Fault { reason: "driver: RTDE link lost: no state from the controller for 60 ms".into() }
+    );
     let before = allocations();
     for n in 203..403u64 {
-        let out = core.step(n, n * 2_000_000, &[], errors.pop().unwrap(), &mut clock, &mut |_, _| {});
+        let out = core.step(n, n * 2_000_000, &[], lost, &mut clock, &mut |_, _| {});
         assert!(matches!(out.mode, Mode::Fault { .. }) && out.qdot == [0.0; 6], "{:?}", out.mode);
     }
     assert_eq!(allocations() - before, 0, "faulted cycles allocate nothing");

@@ -1,7 +1,10 @@
 //! The RTDE driver against the simulated UR5e's RTDE server, over real TCP on loopback:
 //! it sets up its recipes, reads the simulator's joints and TCP pose, moves the arm with
-//! joint speeds, the controller program's watchdog stops the arm when setpoints stop,
-//! and the driver reconnects (re-sending its recipes) after the server restarts.
+//! joint speeds, the controller program's watchdog stops the arm (on stopj's ramp) when
+//! setpoints stop, and the driver reconnects (re-sending its recipes) after the server
+//! restarts; and each fault a real controller brings (protective and emergency stop,
+//! the program paused, stopped or replaced, the speed slider down, the link lost) is a
+//! driver error of its own, produced by the simulated UR5e on request.
 //! Every wait is bounded.
 
 use std::net::TcpListener;
@@ -9,10 +12,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use follower_site::control_loop::DriverError;
 use follower_site::control_loop::RobotDriver;
 use follower_site::kinematics::forward;
 use follower_site::rtde_driver::RtdeDriver;
-use follower_site::sim_ur5e::{rotation_vector, serve, SimController};
+use follower_site::sim_ur5e::{rotation_vector, serve, InjectedFault, SimController};
 
 const Q0: [f64; 6] = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
 
@@ -58,7 +62,7 @@ fn the_driver_reads_moves_is_stopped_by_the_watchdog_and_reconnects() {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let address = listener.local_addr().unwrap().to_string();
     let server = Server::start(listener, Q0);
-    let mut driver = RtdeDriver::connect(&address, Duration::from_secs(5), Duration::from_millis(250)).unwrap();
+    let mut driver = RtdeDriver::connect(&address, 500.0, Duration::from_secs(5), Duration::from_millis(250)).unwrap();
 
     // The state matches the simulator's: joints, and the TCP pose as UR reports it.
     let state = driver.state().unwrap();
@@ -75,8 +79,10 @@ fn the_driver_reads_moves_is_stopped_by_the_watchdog_and_reconnects() {
         driver.command(&qd, 0.002).unwrap();
         driver.joints().unwrap()[0] > 0.02
     }));
-    // Setpoints stop: the program's watchdog stops the arm on its own.
+    // Setpoints stop: the program's watchdog stops the arm on its own, on stopj's ramp
+    // (0.2 rad/s at 10 rad/s^2: 20 ms).
     assert!(within_5s(|| driver.state().unwrap().program_watchdog));
+    assert!(within_5s(|| server.controller.lock().unwrap().qd == [0.0; 6]), "ramped to rest");
     let stopped = server.controller.lock().unwrap().arm.q;
     std::thread::sleep(Duration::from_millis(50));
     assert_eq!(server.controller.lock().unwrap().arm.q, stopped, "no motion after the watchdog");
@@ -96,4 +102,52 @@ fn the_driver_reads_moves_is_stopped_by_the_watchdog_and_reconnects() {
     let _server = Server::start(listener, stopped);
     assert!(within_5s(|| driver.joints().is_ok_and(|q| q == stopped)));
     assert!(driver.connections.load(Ordering::Relaxed) >= 2);
+}
+
+/// Whether a driver error is the one a fault should give.
+type Expected = fn(&DriverError) -> bool;
+
+#[test]
+fn each_fault_of_the_controller_is_its_own_driver_error_and_clears_with_it() {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap().to_string();
+    let server = Server::start(listener, Q0);
+    let mut driver = RtdeDriver::connect(&address, 500.0, Duration::from_secs(5), Duration::from_millis(50)).unwrap();
+    let qd = [0.05, 0.0, 0.0, 0.0, 0.0, 0.0];
+    // Setpoints every cycle, as the control thread sends them; `joints` as it reads them.
+    let cycle = |driver: &mut RtdeDriver| {
+        driver.command(&qd, 0.002).unwrap();
+        driver.joints()
+    };
+    assert!(within_5s(|| cycle(&mut driver).is_ok()), "drivable at first");
+    let cases: [(InjectedFault, Expected); 6] = [
+        (InjectedFault::ProtectiveStop, |e| *e == DriverError::ProtectiveStop),
+        (InjectedFault::EmergencyStop, |e| *e == DriverError::EmergencyStop { safety_mode: 7 }),
+        (InjectedFault::ProgramPaused, |e| *e == DriverError::ProgramNotRunning { runtime_state: 4 }),
+        (InjectedFault::ProgramStopped, |e| *e == DriverError::ProgramNotRunning { runtime_state: 1 }),
+        (InjectedFault::OtherProgram, |e| matches!(e, DriverError::HeartbeatLost { .. })),
+        (InjectedFault::SpeedScaling(0.5), |e| matches!(e, DriverError::SpeedScaling { percent } if *percent == 50.0)),
+    ];
+    for (fault, expected) in cases {
+        server.controller.lock().unwrap().inject(fault);
+        let mut seen = None;
+        assert!(
+            within_5s(|| {
+                seen = cycle(&mut driver).err();
+                seen.as_ref().is_some_and(expected)
+            }),
+            "{fault:?}: last {seen:?}"
+        );
+        let reason = seen.unwrap().to_string();
+        assert!(!reason.is_empty(), "{fault:?}: {reason}");
+        server.controller.lock().unwrap().inject(InjectedFault::Clear);
+        assert!(within_5s(|| cycle(&mut driver).is_ok()), "{fault:?}: cleared");
+    }
+    // The controller goes away: the link is lost, by name.
+    drop(server);
+    let mut seen = None;
+    assert!(within_5s(|| {
+        seen = cycle(&mut driver).err();
+        matches!(seen, Some(DriverError::LinkLost { .. }))
+    }));
 }
