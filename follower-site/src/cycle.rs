@@ -6,7 +6,8 @@
 //! can deliver (slowed for a joint's speed limit, bent near a singularity) only if that
 //! twist itself meets every guidance row and speed limit of the cycle, so the operator
 //! can always move back the way he came; otherwise, or if a joint would leave its range
-//! within the cycle, it commands zero (S7, `HoldReason::JointLimit`). When the normal
+//! within the cycle or on the controller's stop ramp after it, it commands zero (S7,
+//! `HoldReason::JointLimit`). When the normal
 //! problem is infeasible the QP's recovery answer moves the arm (S6, `Motion::Recovering`);
 //! solver failures, time limits, field errors and non-finite numbers hold, each with its
 //! own reason.
@@ -18,7 +19,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use neural_field::DistanceField;
 use proto::messages::HoldReason;
 
-use crate::kinematics::{forward, velocity_ik, Joints, Pose, JOINT_LIMITS_RAD};
+use crate::kinematics::{forward, rest_after, velocity_ik, Joints, Pose, JOINT_LIMITS_RAD};
 
 /// How much of the QP's twist the IK may fail to deliver, m/s (and rad/s).
 pub const TWIST_TOLERANCE: f64 = 1e-6;
@@ -178,8 +179,11 @@ impl GuidedCycle {
         let Ok(ik) = ik else {
             return joint_limit();
         };
-        let leaves_range =
-            (0..6).any(|i| !ik.qdot[i].is_finite() || (q[i] + ik.qdot[i] * self.period_s).abs() > JOINT_LIMITS_RAD[i]);
+        // Within range where the joint would come to rest on the controller's stop ramp
+        // after this cycle, so a hold at the next cycle does not carry it out of range.
+        let leaves_range = (0..6).any(|i| {
+            !ik.qdot[i].is_finite() || rest_after(q[i], ik.qdot[i], self.period_s).abs() > JOINT_LIMITS_RAD[i]
+        });
         if leaves_range {
             return joint_limit();
         }

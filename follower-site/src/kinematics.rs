@@ -31,6 +31,18 @@ pub const JOINT_LIMITS_RAD: [f64; 6] = {
 pub fn within_joint_limits(q: &Joints) -> bool {
     q.iter().zip(JOINT_LIMITS_RAD).all(|(x, limit)| x.is_finite() && x.abs() <= limit)
 }
+/// How fast the controller program brings a joint to rest when it stops the arm
+/// (`stopj` in `deploy/telefield.urscript`), rad/s^2: a joint moving at `v` goes on for
+/// `v^2 / (2 STOP_DECELERATION_RAD_S2)` after any hold.
+pub const STOP_DECELERATION_RAD_S2: f64 = 10.0;
+
+/// Where joint `i` comes to rest if it moves at `qdot` for `period_s` and the controller
+/// then stops it on its ramp: what the range check holds within the limits, so a hold
+/// at any cycle still ends inside the range.
+pub fn rest_after(q: f64, qdot: f64, period_s: f64) -> f64 {
+    q + qdot * period_s + qdot * qdot.abs() / (2.0 * STOP_DECELERATION_RAD_S2)
+}
+
 /// UR5e joint speed limit used here (180 degrees/s on every joint), rad/s.
 pub const JOINT_SPEED_LIMIT_RAD_S: f64 = std::f64::consts::PI;
 

@@ -39,8 +39,9 @@ use crate::rtde_vars::{self, FIRST_RTDE_REGISTER, REGISTERS};
 pub const WATCHDOG_S: f64 = 0.02;
 /// `speedj`'s acceleration between setpoints, rad/s^2 (`deploy/telefield.urscript`).
 pub const ACCELERATION: f64 = 20.0;
-/// `stopj`'s deceleration, rad/s^2 (`deploy/telefield.urscript`).
-pub const STOP_DECELERATION: f64 = 10.0;
+/// `stopj`'s deceleration, rad/s^2 (`deploy/telefield.urscript`), the one the
+/// follower's range check allows for.
+pub const STOP_DECELERATION: f64 = crate::kinematics::STOP_DECELERATION_RAD_S2;
 /// The controller's own cycle, seconds (e-Series: 500 Hz).
 pub const CONTROLLER_PERIOD_S: f64 = 0.002;
 /// The controller version the simulator reports (an e-Series, so clients choose 500 Hz).
@@ -613,6 +614,28 @@ mod tests {
         run(&mut c, 50);
         assert_eq!(c.output("speed_scaling", DataType::Double), Value::Double(0.5));
         assert!((c.qd[0] - 0.1).abs() < 1e-12, "the slider scales the speeds: {}", c.qd[0]);
+    }
+
+    #[test]
+    fn the_stop_ramp_ends_no_further_than_the_followers_range_check_allows_for() {
+        let q0 = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
+        let mut c = SimController::new(q0);
+        for beat in 1..=100 {
+            command(&mut c, beat, true, [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]);
+            c.step(CONTROLLER_PERIOD_S);
+        }
+        assert_eq!(c.qd[0], 0.5);
+        // The follower holds: where the joint would rest by its model, and where it does.
+        let held_at = c.arm.q[0];
+        let modelled = crate::kinematics::rest_after(held_at, c.qd[0], 0.0);
+        assert!((modelled - held_at - 0.0125).abs() < 1e-12, "0.5 rad/s at 10 rad/s^2 goes on for 12.5 mrad");
+        command(&mut c, 101, false, [0.0; 6]);
+        for _ in 0..100 {
+            c.step(CONTROLLER_PERIOD_S);
+        }
+        assert_eq!(c.qd, [0.0; 6]);
+        let rested = c.arm.q[0];
+        assert!(rested <= modelled && rested >= modelled - 0.5 * CONTROLLER_PERIOD_S, "{rested} vs {modelled}");
     }
 
     #[test]
