@@ -165,8 +165,8 @@ pub fn run(mut core: FollowerCore, driver: &mut dyn RobotDriver, links: &Control
         if let Some((next_ref, next_field)) = waiting.take() {
             match core.offer_field(&next_ref, next_field) {
                 FieldOffer::Switched(old) => {
-                    // A newer field and a switch in one cycle cannot both happen: the
-                    // newer one replaced the waiting one above and is the one switched.
+                    // The newer field may have superseded the waiting one above and
+                    // be switched to in the same cycle: the superseded one goes first.
                     if let Some(superseded) = retiring.take() {
                         backlog.hand_over(&links.retired, Some(superseded));
                     }

@@ -340,6 +340,23 @@ mod tests {
     }
 
     #[test]
+    fn every_command_and_request_names_the_session_and_round_trips_count_only_its_own() {
+        let t0 = Instant::now();
+        let mut core = LeaderCore::new(settings(), SESSION);
+        core.on_state(&state(1, Mode::Hold { reason: HoldReason::Startup }, None), t0);
+        core.step(&hand(0.0, false), t0 + MS, 1);
+        assert_eq!(core.command().session, SESSION);
+        let (step, _) = core.step(&hand(0.0, true), t0 + 2 * MS, 2);
+        assert_eq!(step.request.unwrap().session, SESSION);
+        // The follower applied seq 1 of another (a dead) session: no round trip from it.
+        let other = FollowerState { last_applied_session: Some(SESSION + 1), ..state(2, Mode::Engaged, Some(1)) };
+        core.on_state(&other, t0 + 10 * MS);
+        assert_eq!(core.link.rtt_median(), None);
+        core.on_state(&state(3, Mode::Engaged, Some(2)), t0 + 12 * MS);
+        assert!(core.link.rtt_median().is_some_and(|rtt| (rtt - 0.010).abs() < 1e-9), "{:?}", core.link.rtt_median());
+    }
+
+    #[test]
     fn a_lost_link_stops_the_target_from_following_and_the_force_goes_to_zero() {
         let t0 = Instant::now();
         let mut core = LeaderCore::new(settings(), SESSION);
