@@ -45,8 +45,10 @@ fn main() -> std::process::ExitCode {
         Command::Monitor(args) => {
             follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
         }
-        Command::Run(args) => follower_site::service::run(args).map(|summary| {
-            println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
+        Command::Run(args) => shutdown_on_signals().and_then(|shutdown| {
+            follower_site::service::run(args, shutdown).map(|summary| {
+                println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
+            })
         }),
         Command::SimUr5e(args) => follower_site::sim_ur5e::run(args),
         Command::Replay { file } => follower_site::recording::replay_file(file).and_then(|report| {
@@ -65,4 +67,13 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// A flag SIGINT and SIGTERM set: the service stops cleanly (the arm holds, the
+/// recording is finished) on either.
+fn shutdown_on_signals() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let shutdown = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, shutdown.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, shutdown.clone())?;
+    Ok(shutdown)
 }

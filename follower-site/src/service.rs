@@ -7,7 +7,7 @@
 
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -164,8 +164,10 @@ impl Fetcher {
     }
 }
 
-/// Runs the service until a signal or `args.duration_s`.
-pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
+/// Runs the service until `shutdown` is set (the binary sets it on SIGINT and SIGTERM)
+/// or `args.duration_s` passes, then stops the control thread (the arm holds), writes
+/// the recording's end and returns the summary.
+pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     let loaded = LoadedConfig::read(&args.config)?;
     let config = &loaded.config;
     let config_text = std::fs::read_to_string(&args.config).unwrap_or_default();
@@ -360,9 +362,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
 
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, links.stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, links.stop.clone())?;
-
     let control = {
         let links = links.clone();
         std::thread::Builder::new()
@@ -384,8 +383,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<RunSummary> {
     let rate_hz = config.control.rate_hz;
     let mut state_field = (!signed_by.is_empty()).then(|| field_ref.clone());
     loop {
-        let stop =
-            links.stop.load(Ordering::Relaxed) || args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d);
+        let stop = shutdown.load(Ordering::Relaxed)
+            || links.stop.load(Ordering::Relaxed)
+            || args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d);
         while let Some((request_id, outcome)) = links.replies.pop() {
             if let Some(query) = pending.lock().expect("pending queries").remove(&request_id) {
                 tracing::info!(request = request_id, ?outcome, "engage answered");

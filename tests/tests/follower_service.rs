@@ -292,3 +292,31 @@ pub(super) fn s4_the_follower_fetches_its_field_from_the_store_switches_versions
     stream.join().unwrap();
     assert_eq!(outcome, EngageOutcome::Engaged);
 }
+
+/// `service::run` in this process, as a supervisor embedding it would run it: it stops
+/// when its shutdown flag is set (no signal involved), holds the arm and returns its
+/// summary.
+pub(super) fn the_service_stops_when_its_shutdown_flag_is_set_and_returns_its_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let config = write_config(dir.path(), &endpoint, &q0);
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let service = {
+        let (args, shutdown) = (follower_site::service::RunArgs { config, duration_s: None }, shutdown.clone());
+        std::thread::spawn(move || follower_site::service::run(&args, shutdown))
+    };
+    let session = session_connecting_to(&endpoint).unwrap();
+    let (_state_sub, states) = subscribe_states(&session);
+    wait_state(&states, "the service reports", |_| true);
+    shutdown.store(true, Ordering::Relaxed);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !service.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(service.is_finished(), "the service stops within 10 s of its shutdown");
+    let summary = service.join().unwrap().unwrap();
+    assert!(summary.cycles > 0, "{summary:?}");
+    assert_eq!(summary.final_mode, Mode::Hold { reason: HoldReason::Startup });
+}

@@ -126,6 +126,7 @@ fn main() -> ExitCode {
         follower_service::s4_the_follower_fetches_its_field_from_the_store_switches_versions_in_hold_and_outlives_the_store, // 2
         field_store_serve::a_served_store_announces_and_serves_versions_added_and_activated_while_it_runs, // 2
         follower_service::s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold, // 1
+        follower_service::the_service_stops_when_its_shutdown_flag_is_set_and_returns_its_summary, // 1
         monitor::follower_monitor_prints_valid_commands_and_names_invalid_fields, // 1
     ];
     std::thread::spawn(keep_time);
