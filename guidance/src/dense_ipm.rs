@@ -41,7 +41,11 @@
 //! 1e-9 (so every constraint holds to 1e-9 m/s), mean complementarity below 1e-9 and
 //! stationarity below 1e-9 relative to the cost's scale, or, where the rows' large
 //! multipliers make rounding alone exceed that, relative to the size of the terms it
-//! sums (the usual relative test of OSQP and clarabel). The hot loops are
+//! sums (the usual relative test of OSQP and clarabel). Near a reached speed ball (a
+//! curved constraint the Newton steps linearise) Mehrotra's nearly-uncentred steps can
+//! settle into a cycle; once the worst residual stops halving there, the iterations
+//! take at least half centring ([`STALLED_CENTERING`]): random 2 m/s commands missed the
+//! cap on 25 in 100,000 problems, none since (50 m/s: 81, now 38). The hot loops are
 //! also compiled for AVX2 and FMA and picked at run time (about 20 % faster).
 
 // Index loops over rows and vector components mirror the equations and share indices
@@ -69,6 +73,14 @@ const DEPENDENT_ROW: f64 = 1e-14;
 /// Where the iterations start: the unconstrained minimum scaled to at most this share
 /// of each speed ball's radius.
 const START_INSIDE_BALLS: f64 = 0.9;
+/// From this iteration on, iterations near a reached speed ball whose worst residual
+/// did not halve over the last two take at least [`STALLED_CENTERING`] of centring.
+const STALL_CHECK_FROM: u32 = 6;
+/// The centring a stalled iteration takes: Mehrotra's heuristic choice of nearly no
+/// centring near a binding speed ball (a curved constraint, linearised) can cycle.
+/// Everywhere (not only near a ball) it cost the pinned stick's degenerate rows more
+/// than it saved.
+const STALLED_CENTERING: f64 = 0.5;
 /// Fraction of the way to the boundary each step may go.
 const STEP_FRACTION: f64 = 0.99;
 
@@ -275,6 +287,9 @@ impl DenseIpm {
             self.z[rows + j] = q_scale.max(1.0);
         }
         let dual_tolerance = DUAL_TOLERANCE * (1.0 + q_scale);
+        // The worst residual of the last two iterations (relative to its tolerance): the
+        // iterations stalled when it did not halve over two.
+        let mut merits = [f64::INFINITY; 2];
         for iteration in 0..MAX_ITERATIONS {
             // The rows: residuals `r_p = Ax - b + s`, `1/s`, the weights `z/s`, `A'z`
             // (the rows' share of the dual residual and the infeasibility certificate's
@@ -395,7 +410,13 @@ impl DenseIpm {
                 gap_aff += (self.s[k] + alpha_aff * self.ds[k]) * (self.z[k] + alpha_aff * self.dz[k]);
             }
             gap_aff /= m as f64;
+            let merit = (primal / PRIMAL_TOLERANCE).max(dual / dual_tolerance).max(gap / GAP_TOLERANCE);
+            // Only near a reached speed ball, the curved constraint the cycles come from.
+            let ball_reached = (0..BALLS).any(|j| self.s[rows + j] < 0.1 * ball_limits[j]);
+            let stalled = iteration >= STALL_CHECK_FROM && ball_reached && merit > 0.5 * merits[0];
+            merits = [merits[1], merit];
             let sigma = (gap_aff / gap).clamp(0.0, 1.0).powi(3);
+            let sigma = if stalled { sigma.max(STALLED_CENTERING) } else { sigma };
             // Corrector: centring plus the second-order term of the predictor.
             for k in 0..m {
                 self.r_c[k] = -self.s[k] * self.z[k] - self.ds[k] * self.dz[k] + sigma * gap;
@@ -1355,6 +1376,65 @@ mod tests {
             assert!(norm(&x[3..]) > 0.04, "case {case}: {x:?}");
         }
         assert!(solved as f64 >= 0.98 * cases as f64, "{solved} of {cases} converged");
+    }
+
+    /// Random fast commands (2 m/s, 2 rad/s) for tips of 1 to 12 cm with 0 to 16 rows
+    /// that zero meets, from a fixed generator: near a binding speed ball (a curved
+    /// constraint the Newton steps linearise) Mehrotra's iterations settled into a
+    /// 2- to 4-cycle on 25 in 100,000 such problems and missed the cap (each a one-cycle
+    /// hold in the follower). With more centring once they stall, none of 20,000 does.
+    #[test]
+    fn fast_commands_near_a_binding_speed_ball_do_not_cycle() {
+        let mut seed = 12345u64;
+        let mut uniform = move || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut symmetric = |scale: f64| (uniform() * 2.0 - 1.0) * scale;
+        let limits = [0.05, 0.5];
+        let mut missed = Vec::new();
+        for case in 0..20_000 {
+            let pull_v: [f64; 3] = std::array::from_fn(|_| symmetric(2.0));
+            let pull_w: [f64; 3] = std::array::from_fn(|_| symmetric(2.0));
+            let direction: [f64; 3] = std::array::from_fn(|_| symmetric(1.0));
+            let length = 0.01 + (symmetric(1.0) + 1.0) * 0.055;
+            let rows = ((symmetric(1.0) + 1.0) * 8.0) as usize;
+            let h = [2.02, 2.02, 2.02, 0.04, 0.04, 0.04];
+            let q = [
+                -2.0 * pull_v[0],
+                -2.0 * pull_v[1],
+                -2.0 * pull_v[2],
+                -0.04 * pull_w[0],
+                -0.04 * pull_w[1],
+                -0.04 * pull_w[2],
+            ];
+            let n = direction.iter().map(|t| t * t).sum::<f64>().sqrt().max(1e-9);
+            let tip = direction.map(|t| t / n * length);
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for _ in 0..rows {
+                let normal: [f64; 3] = std::array::from_fn(|_| symmetric(1.0));
+                let lever: [f64; 3] = std::array::from_fn(|_| symmetric(0.1));
+                let m = normal.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-9);
+                let g = normal.map(|v| v / m);
+                let rg = [
+                    lever[1] * g[2] - lever[2] * g[1],
+                    lever[2] * g[0] - lever[0] * g[2],
+                    lever[0] * g[1] - lever[1] * g[0],
+                ];
+                a.push([-g[0], -g[1], -g[2], -rg[0], -rg[1], -rg[2]]);
+                b.push((symmetric(1.0) + 1.0) * 0.01);
+            }
+            let mut ipm = DenseIpm::new(6, a.len().max(1));
+            match ipm.solve(&DenseProblem { a: &a, b: &b, h, q, limits, tip }) {
+                DenseOutcome::Solved { x, .. } => {
+                    for (row, b) in a.iter().zip(&b) {
+                        assert!((0..6).map(|c| row[c] * x[c]).sum::<f64>() <= b + PRIMAL_TOLERANCE, "case {case}");
+                    }
+                }
+                other => missed.push((case, other)),
+            }
+        }
+        assert!(missed.is_empty(), "{} missed: {:?}", missed.len(), &missed[..missed.len().min(5)]);
     }
 
     /// The bench's pinned-stick problem (see the test above): rows, right-hand sides,
