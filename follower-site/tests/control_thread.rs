@@ -44,6 +44,18 @@ fn wait_for(links: &ControlLinks, done: impl Fn(&Snapshot) -> bool) -> Snapshot 
     panic!("condition not reached; last snapshot {last:?}");
 }
 
+/// The next field the control thread hands back, within 5 s.
+fn next_retired(links: &ControlLinks, what: &str) -> follower_site::control_loop::Retired {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        if let Some(retired) = links.retired.pop() {
+            return retired;
+        }
+        assert!(Instant::now() < deadline, "{what}");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 struct Fixture {
     field: GridField,
     supervisor: Supervisor,
@@ -221,27 +233,13 @@ fn s4_a_field_waiting_for_a_hold_gives_way_to_a_newer_one_and_every_field_let_go
     stream(&links, 20);
     links.fields.push((version(3), plane())).map_err(|_| "the waiting field left the slot").unwrap();
     stream(&links, 20);
-    let deadline = Instant::now() + Duration::from_secs(5);
-    let superseded = loop {
-        if let Some(retired) = links.retired.pop() {
-            break retired;
-        }
-        assert!(Instant::now() < deadline, "version 2 was not handed back");
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let superseded = next_retired(&links, "version 2 was not handed back");
     assert!(matches!(&superseded, Retired::Superseded { field_ref, .. } if field_ref.version == 2));
     // The commands stop: the follower holds and switches to the newest verified field.
     let switched = wait_for(&links, |s| s.field_switched.is_some());
     assert_eq!(switched.field_switched, Some(version(3)));
     assert!(!switched.mode.is_following(), "no switch under a moving tool: {:?}", switched.mode);
-    let deadline = Instant::now() + Duration::from_secs(5);
-    let old = loop {
-        if let Some(retired) = links.retired.pop() {
-            break retired;
-        }
-        assert!(Instant::now() < deadline, "the replaced field was not handed back");
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let old = next_retired(&links, "the replaced field was not handed back");
     assert!(matches!(&old, Retired::Switched { to, .. } if to.version == 3));
     links.stop.store(true, Ordering::Relaxed);
     control.join().unwrap();

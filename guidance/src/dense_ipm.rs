@@ -848,6 +848,16 @@ mod tests {
         DenseProblem { a, b, h: *h, q: *q, limits, tip: [0.0; 3] }
     }
 
+    /// The row keeping a point at `lever` from the pivot off a wall with normal
+    /// `normal` (normalised here): `-g . (v + w x lever) <= b`.
+    fn wall_row(normal: [f64; 3], lever: [f64; 3]) -> [f64; 6] {
+        let m = normal.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-9);
+        let g = normal.map(|v| v / m);
+        let rg =
+            [lever[1] * g[2] - lever[2] * g[1], lever[2] * g[0] - lever[0] * g[2], lever[0] * g[1] - lever[1] * g[0]];
+        [-g[0], -g[1], -g[2], -rg[0], -rg[1], -rg[2]]
+    }
+
     fn solved(outcome: DenseOutcome) -> [f64; 6] {
         match outcome {
             DenseOutcome::Solved { x, .. } => x,
@@ -996,21 +1006,8 @@ mod tests {
                 -0.04 * pull_w[0], -0.04 * pull_w[1], -0.04 * pull_w[2]];
             let n = tip_direction.iter().map(|t| t * t).sum::<f64>().sqrt().max(1e-9);
             let tip = tip_direction.map(|t| t / n * tip_length);
-            // Each row keeps a point at `lever` from the pivot off a wall with normal `g`:
-            // -g . (v + w x lever) <= b.
-            let (a, b): (Vec<[f64; 6]>, Vec<f64>) = rows
-                .iter()
-                .map(|(normal, lever, b)| {
-                    let m = normal.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-9);
-                    let g = normal.map(|v| v / m);
-                    let rg = [
-                        lever[1] * g[2] - lever[2] * g[1],
-                        lever[2] * g[0] - lever[0] * g[2],
-                        lever[0] * g[1] - lever[1] * g[0],
-                    ];
-                    ([-g[0], -g[1], -g[2], -rg[0], -rg[1], -rg[2]], *b)
-                })
-                .unzip();
+            let (a, b): (Vec<[f64; 6]>, Vec<f64>) =
+                rows.iter().map(|(normal, lever, b)| (wall_row(*normal, *lever), *b)).unzip();
             let limits = [0.05, 0.5];
             let mut ipm = DenseIpm::new(6, a.len().max(1));
             let outcome = ipm.solve(&DenseProblem { a: &a, b: &b, h, q, limits, tip });
@@ -1414,14 +1411,7 @@ mod tests {
             for _ in 0..rows {
                 let normal: [f64; 3] = std::array::from_fn(|_| symmetric(1.0));
                 let lever: [f64; 3] = std::array::from_fn(|_| symmetric(0.1));
-                let m = normal.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-9);
-                let g = normal.map(|v| v / m);
-                let rg = [
-                    lever[1] * g[2] - lever[2] * g[1],
-                    lever[2] * g[0] - lever[0] * g[2],
-                    lever[0] * g[1] - lever[1] * g[0],
-                ];
-                a.push([-g[0], -g[1], -g[2], -rg[0], -rg[1], -rg[2]]);
+                a.push(wall_row(normal, lever));
                 b.push((symmetric(1.0) + 1.0) * 0.01);
             }
             let mut ipm = DenseIpm::new(6, a.len().max(1));

@@ -148,7 +148,17 @@ pub fn wait_state(
     what: &str,
     done: impl Fn(&FollowerState) -> bool,
 ) -> FollowerState {
-    let deadline = Instant::now() + Duration::from_secs(10);
+    wait_state_within(states, Duration::from_secs(10), what, done)
+}
+
+/// Waits up to `within` for a state that satisfies `done`.
+pub fn wait_state_within(
+    states: &std::sync::mpsc::Receiver<FollowerState>,
+    within: Duration,
+    what: &str,
+    done: impl Fn(&FollowerState) -> bool,
+) -> FollowerState {
+    let deadline = Instant::now() + within;
     let mut last = None;
     while Instant::now() < deadline {
         if let Ok(s) = states.recv_timeout(Duration::from_millis(100)) {
@@ -158,7 +168,7 @@ pub fn wait_state(
             last = Some(s);
         }
     }
-    panic!("no state where {what} within 10 s; last {last:?}");
+    panic!("no state where {what} within {within:?}; last {last:?}");
 }
 
 /// The phantom's fast field, learned once per test process (800 steps, so it does not

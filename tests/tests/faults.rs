@@ -106,26 +106,6 @@ fn audit_recording(log: &[String], learned: &LearnedPhantom) -> SessionAudit {
     audit
 }
 
-/// Waits up to `within` for a state satisfying `done`, and returns it.
-fn state_where(
-    states: &Receiver<FollowerState>,
-    within: Duration,
-    what: &str,
-    done: impl Fn(&FollowerState) -> bool,
-) -> FollowerState {
-    let deadline = Instant::now() + within;
-    let mut last = None;
-    while Instant::now() < deadline {
-        if let Ok(s) = states.recv_timeout(Duration::from_millis(100)) {
-            if done(&s) {
-                return s;
-            }
-            last = Some(s);
-        }
-    }
-    panic!("{what}: not within {within:?}; last state {last:?}");
-}
-
 /// The leader killed: the arm holds and says why, nothing engages it again; then a
 /// restarted leader (a new session, counting from 1 again, S3) is taken once the dead
 /// one's commands went stale, engages and drives the arm, and a late command of the
@@ -150,7 +130,7 @@ pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leade
         .wait()
         .unwrap();
     let mut leader = start_leader(dir.path(), &sites.leader_router_at);
-    let first = state_where(&states, Duration::from_secs(20), "the operator has the arm", |s| following(&s.mode));
+    let first = wait_state_within(&states, Duration::from_secs(20), "the operator has the arm", |s| following(&s.mode));
     let dead_session = first.last_applied_session.expect("a command was applied");
     std::thread::sleep(Duration::from_secs(1));
 
@@ -167,11 +147,11 @@ pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leade
         .expect("the dead session's commands were seen");
 
     let mut restarted = start_leader(dir.path(), &sites.leader_router_at);
-    let taken = state_where(&states, Duration::from_secs(20), "the restarted leader has the arm", |s| {
+    let taken = wait_state_within(&states, Duration::from_secs(20), "the restarted leader has the arm", |s| {
         following(&s.mode) && s.last_applied_session.is_some_and(|session| session != dead_session)
     });
     let new_session = taken.last_applied_session.unwrap();
-    let moved = state_where(&states, Duration::from_secs(10), "the restarted leader moves the arm", |s| {
+    let moved = wait_state_within(&states, Duration::from_secs(10), "the restarted leader moves the arm", |s| {
         let d = s.actual.position;
         following(&s.mode)
             && ((d.x - held_at.x).powi(2) + (d.y - held_at.y).powi(2) + (d.z - held_at.z).powi(2)).sqrt() > 0.002
@@ -181,7 +161,7 @@ pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leade
     let late =
         LeaderCommand { seq: dead_command.seq + 1_000_000, stamp_ns: proto::validate::wall_clock_ns(), ..dead_command };
     watcher.put(proto::keys::command("ur5e-1").unwrap(), proto::encode(&late).unwrap()).wait().unwrap();
-    let after = state_where(&states, Duration::from_secs(3), "the dead session's command is refused", |s| {
+    let after = wait_state_within(&states, Duration::from_secs(3), "the dead session's command is refused", |s| {
         s.counters.commands_other_session > refused_before
     });
     assert_eq!(after.last_applied_session, Some(new_session), "the restarted leader keeps the arm");
