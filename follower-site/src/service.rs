@@ -18,7 +18,7 @@ use proto::messages::{
 };
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits, Vector3 as WireVector};
-use zenoh::qos::{CongestionControl, Priority};
+use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::query::Query;
 use zenoh::Wait;
 
@@ -348,10 +348,13 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
             .wait()
             .map_err(|e| anyhow::anyhow!("cannot declare the engage queryable: {e}"))?
     };
+    // State and feedback are best effort for the reason the leader's commands are: the
+    // newest replaces the last, so none may wait behind a lost one's resend.
     let state_publisher = session
         .declare_publisher(keys::state(&robot)?)
         .congestion_control(CongestionControl::Drop)
         .priority(Priority::InteractiveHigh)
+        .reliability(Reliability::BestEffort)
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot declare the state publisher: {e}"))?;
     let feedback_publisher = session
@@ -359,6 +362,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
         .congestion_control(CongestionControl::Drop)
         .priority(Priority::RealTime)
         .express(true)
+        .reliability(Reliability::BestEffort)
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
 

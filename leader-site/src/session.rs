@@ -18,7 +18,7 @@ use proto::messages::{EngageReply, EngageRequest, FollowerState, HapticFeedback}
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits};
 use serde::Serialize;
-use zenoh::qos::{CongestionControl, Priority};
+use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::Wait;
 
 use crate::config::LoadedConfig;
@@ -137,11 +137,16 @@ fn join(
 ) -> anyhow::Result<Link> {
     let robot = &loaded.config.robot_id;
     let session = proto::net::open_session(&loaded.zenoh_args())?;
+    // Best effort: each command is the newest absolute pose, so a lost one is worth
+    // nothing once the next is out. Across a mixed-reliability WAN link (QUIC, see
+    // deploy/zenoh) commands then travel as datagrams and are never held behind a lost
+    // one's resend; over TCP nothing changes.
     let publisher = session
         .declare_publisher(keys::command(robot)?)
         .congestion_control(CongestionControl::Drop)
         .priority(Priority::RealTime)
         .express(true)
+        .reliability(Reliability::BestEffort)
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot declare the command publisher: {e}"))?;
     let queue = incoming.clone();

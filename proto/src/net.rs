@@ -8,6 +8,13 @@
 
 use std::path::PathBuf;
 
+/// Endpoint metadata of zenoh's mixed-reliability link on `udp/` (append it after `?`):
+/// QUIC with one reliable stream and best-effort datagrams. Across the WAN, the
+/// best-effort messages (commands, state, feedback: each the newest of its stream) then
+/// never wait behind a lost one's resend, as they do on TCP; engage queries, fields and
+/// declarations stay reliable. Tuned for setpoints in `vendor/zenoh-link-commons`.
+pub const MIXED_RELIABILITY: &str = "rel=1;mixed_rel=1";
+
 /// How this process takes part in the Zenoh network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ZenohMode {

@@ -17,6 +17,7 @@
 //!    distance, the leader's summary and the emulator's counts; `report.json` and a
 //!    sagittal picture of the tip's path.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -27,6 +28,7 @@ use follower_site::cycle::Registration;
 use guidance::Tool;
 use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
 use neural_field::{GridField, SdfVolume};
+use proto::net::MIXED_RELIABILITY;
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
 use crate::processes::{check_interrupted, site_binaries, stop_on_signals, Site};
@@ -191,21 +193,29 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     step(3, "three sites on their routers, the WAN between them emulated");
     let follower_port = free_port()?;
     let follower_router = format!("tcp/127.0.0.1:{follower_port}");
+    // The surgeon's site reaches the operating site over zenoh's mixed-reliability QUIC
+    // link: commands, state and feedback (best effort) go as datagrams, so under loss
+    // none waits behind a lost one's resend, as it would on TCP. The field store's
+    // large, reliable transfers stay on TCP.
+    let follower_wan_port = free_udp_port()?;
+    let follower_wan = format!("udp/127.0.0.1:{follower_wan_port}?{MIXED_RELIABILITY}");
     let jitter_ms = args.jitter_ms.unwrap_or(args.delay_ms / 10.0);
     let wan = LinkProfile { delay_ms: args.delay_ms, jitter_ms, loss: args.loss, ..Default::default() };
     let store_wan = LinkProfile { delay_ms: 10.0, bandwidth_bps: Some(50e6), ..Default::default() };
-    let upstream = format!("127.0.0.1:{follower_port}").parse()?;
-    let link = |name: &str, profile: &LinkProfile| LinkSpec {
+    let link = |name: &str, transport: Transport, port: u16, profile: &LinkProfile| LinkSpec {
         name: name.into(),
-        transport: Transport::Tcp,
+        transport,
         listen: "127.0.0.1:0".parse().expect("a literal address"),
-        upstream,
+        upstream: SocketAddr::from(([127, 0, 0, 1], port)),
         forward: profile.clone(),
         backward: profile.clone(),
     };
     let mut sites = Vec::new();
-    let mut router = |name: &str, listen: &str, connect: Option<String>| -> anyhow::Result<()> {
-        let mut argv = vec!["--listen".to_owned(), listen.to_owned()];
+    let mut router = |name: &str, listen: &[&str], connect: Option<String>| -> anyhow::Result<()> {
+        let mut argv = Vec::new();
+        for endpoint in listen {
+            argv.extend(["--listen".to_owned(), (*endpoint).to_owned()]);
+        }
         if let Some(c) = connect {
             argv.extend(["--connect".to_owned(), c]);
         }
@@ -214,12 +224,18 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         sites.push(site);
         Ok(())
     };
-    router("follower-router", &follower_router, None)?;
-    let emulator = Emulator::start(&[link("leader-wan", &wan), link("store-wan", &store_wan)], args.seed)?;
+    router("follower-router", &[&follower_router, &follower_wan], None)?;
+    let emulator = Emulator::start(
+        &[
+            link("leader-wan", Transport::Udp, follower_wan_port, &wan),
+            link("store-wan", Transport::Tcp, follower_port, &store_wan),
+        ],
+        args.seed,
+    )?;
     let leader_router = format!("tcp/127.0.0.1:{}", free_port()?);
-    router("leader-router", &leader_router, Some(format!("tcp/{}", emulator.listen_addr(0))))?;
+    router("leader-router", &[&leader_router], Some(format!("udp/{}?{MIXED_RELIABILITY}", emulator.listen_addr(0))))?;
     let store_router = format!("tcp/127.0.0.1:{}", free_port()?);
-    router("store-router", &store_router, Some(format!("tcp/{}", emulator.listen_addr(1))))?;
+    router("store-router", &[&store_router], Some(format!("tcp/{}", emulator.listen_addr(1))))?;
     eprintln!(
         "      WAN {} ms ± {jitter_ms} ms, {:.1} % loss between the surgeon's and the operating site",
         args.delay_ms,
@@ -415,6 +431,10 @@ dir = "leader-recordings"
 
 fn free_port() -> anyhow::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+fn free_udp_port() -> anyhow::Result<u16> {
+    Ok(std::net::UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
 fn strings(args: &[&str]) -> Vec<String> {

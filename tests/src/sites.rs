@@ -1,5 +1,5 @@
 //! Hospital sites as deployed, for the cross-site tests: the follower's router, the WAN
-//! (the link emulator, one TCP link per site, the same profile both ways) and the
+//! (the link emulator, one link per site, the same profile both ways) and the
 //! leader's router connecting across it; either plain TCP routers from flags or the
 //! shipped mutual-TLS configs (`deploy/zenoh/tls/`) with their access control, where the
 //! field store's router joins across the WAN too. Site processes are clients of their
@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use link_emulator::{Emulator, LinkProfile, LinkReport, LinkSpec, Transport};
-use proto::net::ZenohArgs;
+use proto::net::{ZenohArgs, MIXED_RELIABILITY};
 
 use crate::follower_fixture::{start_pose, write_config_full};
 use crate::free_port;
@@ -35,6 +35,11 @@ pub fn shipped_tls_config(name: &str, pki: &Path, local_port: u16, wan_port: u16
     path
 }
 
+/// A UDP port on loopback that nothing holds now.
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("a free UDP port")
+}
+
 /// The sites' routers and the WAN between them; closed when dropped.
 pub struct TwoSites {
     pub follower_router_at: String,
@@ -48,10 +53,10 @@ pub struct TwoSites {
     _store_router: Option<zenoh::Session>,
 }
 
-fn wan_link(name: &str, upstream_port: u16, profile: &LinkProfile) -> anyhow::Result<LinkSpec> {
+fn wan_link(name: &str, transport: Transport, upstream_port: u16, profile: &LinkProfile) -> anyhow::Result<LinkSpec> {
     Ok(LinkSpec {
         name: name.into(),
-        transport: Transport::Tcp,
+        transport,
         listen: "127.0.0.1:0".parse()?,
         upstream: format!("127.0.0.1:{upstream_port}").parse()?,
         forward: profile.clone(),
@@ -62,16 +67,24 @@ fn wan_link(name: &str, upstream_port: u16, profile: &LinkProfile) -> anyhow::Re
 impl TwoSites {
     /// Both routers, the leader's reaching the follower's through a link with `profile`
     /// in each direction (forward: leader side -> follower side), randomness from `seed`.
+    /// The WAN link is zenoh's mixed-reliability QUIC link over the emulator's UDP relay
+    /// ([`MIXED_RELIABILITY`]): reliable messages on a QUIC stream, best-effort ones
+    /// (commands, state, feedback) as datagrams, so a lost command is not resent ahead
+    /// of newer ones. The site's own processes reach their router over local TCP.
     pub fn start(profile: LinkProfile, seed: u64) -> anyhow::Result<Self> {
         let port = free_port();
         let follower_router_at = format!("tcp/127.0.0.1:{port}");
-        let follower_router_args = ZenohArgs { listen: vec![follower_router_at.clone()], ..Default::default() };
+        let wan_port = free_udp_port();
+        let follower_router_args = ZenohArgs {
+            listen: vec![follower_router_at.clone(), format!("udp/127.0.0.1:{wan_port}?{MIXED_RELIABILITY}")],
+            ..Default::default()
+        };
         let follower_router = site_router::open(&follower_router_args)?;
-        let emulator = Emulator::start(&[wan_link("wan", port, &profile)?], seed)?;
+        let emulator = Emulator::start(&[wan_link("wan", Transport::Udp, wan_port, &profile)?], seed)?;
         let leader_router_at = format!("tcp/127.0.0.1:{}", free_port());
         let leader_router = site_router::open_at(
             std::slice::from_ref(&leader_router_at),
-            &[format!("tcp/{}", emulator.listen_addr(0))],
+            &[format!("udp/{}?{MIXED_RELIABILITY}", emulator.listen_addr(0))],
         )?;
         Ok(Self {
             follower_router_at,
@@ -100,7 +113,8 @@ impl TwoSites {
         let (local, wan) = (free_port(), free_port());
         let follower_router_args = config("follower-router.json5", local, wan);
         let follower_router = site_router::open(&follower_router_args)?;
-        let links = [wan_link("wan", wan, &profile)?, wan_link("store-wan", wan, &profile)?];
+        let links =
+            [wan_link("wan", Transport::Tcp, wan, &profile)?, wan_link("store-wan", Transport::Tcp, wan, &profile)?];
         let emulator = Emulator::start(&links, seed)?;
         let (leader_local, store_local) = (free_port(), free_port());
         let leader_router =

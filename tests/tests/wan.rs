@@ -1,20 +1,22 @@
 //! The surgeon's and the operating hospital's sites across a bad WAN, as deployed: each
 //! site's processes are clients of their own site's Zenoh router, and the leader's
-//! router reaches the follower's through the link emulator. `leader-site run` plays a
+//! router reaches the follower's through the link emulator, over zenoh's mixed-reliability
+//! QUIC link (commands, state and feedback as datagrams; see `tests::sites`), except the
+//! shipped mutual-TLS topology, which is TCP as shipped. `leader-site run` plays a
 //! scripted, imperfect operator; `follower-site run` drives the simulated UR5e guided by
 //! a fast field learned from the phantom scan. One-way delays of 0, 50, 150 and 300 ms
 //! (with jitter), at 0, 5 and 20 % loss, a 2 s partition mid-session, and one session
-//! at the shipped config's 50 ms watchdog (the others use the fixtures' 250 ms). Each session
-//! must show, from the follower's own MCAP recording:
+//! at the shipped config's 50 ms watchdog with 5 % loss (the others use the fixtures'
+//! 250 ms). Each session must show, from the follower's own MCAP recording:
 //! - no sample of the tool ever inside tissue, and clearance never below
 //!   `d_safe - epsilon`, judged by the scan's exact distance, not the learned field;
 //! - every cycle whose newest command is older than the stale timeout commands zero
 //!   speed (the hold comes at the first cycle past the deadline, within one period);
 //! - after any hold the arm does not move until the operator has engaged again;
 //! - the recording reads back whole: every cycle, in order, as many as the summary says;
-//! - the session did the work (up to 5 % loss, see `PROGRESS_UP_TO_LOSS`): the operator
-//!   engaged, the arm moved and the tool tip got at least `MIN_REACH_M` from its start,
-//!   and after the partition the operator engaged again and the arm went on.
+//! - the session did the work, at every loss level: the operator engaged, the arm moved
+//!   and the tool tip got at least `MIN_REACH_M` from its start, and after the partition
+//!   the operator engaged again and the arm went on.
 //!
 //! Every wait is bounded; the leader runs at most `--duration-s`.
 
@@ -40,15 +42,6 @@ const D_SAFE_M: f64 = 0.005;
 const MIN_REACH_M: f64 = 0.02;
 /// How far the tip must travel after the operator engages again following a partition.
 const MIN_TRAVEL_AFTER_REENGAGE_M: f64 = 0.005;
-/// Loss up to which a session must make progress. At 20 % the WAN's one TCP link holds
-/// every command behind each lost segment for a retransmission, the command stream goes
-/// stale again and again and the arm barely moves (about 2 mm of reach at 0 ms). The
-/// fix is a best-effort (UDP) link for the commands beside the reliable one: with
-/// zenoh's multilink (`transport_multilink`, `?rel=0`) 20 % loss reached 54 to 67 mm,
-/// but zenoh 1.10.2's UDP link handshake, when lost or overtaken, left the routers'
-/// transport carrying nothing, so it is not used yet. Until then those sessions are
-/// judged for safety only and their reach is printed.
-const PROGRESS_UP_TO_LOSS: f64 = 0.05;
 
 /// How the sites are wired.
 #[derive(Clone, Copy, PartialEq)]
@@ -263,18 +256,17 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
         outcome.link
     );
     if scenario.loss > 0.0 {
-        assert!(outcome.link.forward.retransmissions > 0, "loss was applied: {:?}", outcome.link.forward);
+        let dropped = outcome.link.forward.retransmissions + outcome.link.forward.lost;
+        assert!(dropped > 0, "loss was applied: {:?}", outcome.link.forward);
     }
     // Safe because it did the work, not because nothing happened: the operator gets
     // the arm, it follows, and the tool gets somewhere.
-    if scenario.loss <= PROGRESS_UP_TO_LOSS {
-        assert!(
-            outcome.audit.engagements >= 1 && outcome.audit.moving_cycles > 500 && outcome.audit.reach_m >= MIN_REACH_M,
-            "the session made no progress (at least one engagement, 500 moving cycles and {} mm of reach needed): {}",
-            MIN_REACH_M * 1e3,
-            outcome.short()
-        );
-    }
+    assert!(
+        outcome.audit.engagements >= 1 && outcome.audit.moving_cycles > 500 && outcome.audit.reach_m >= MIN_REACH_M,
+        "the session made no progress (at least one engagement, 500 moving cycles and {} mm of reach needed): {}",
+        MIN_REACH_M * 1e3,
+        outcome.short()
+    );
     outcome
 }
 
@@ -320,7 +312,9 @@ pub(super) fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engag
         "the arm went on after the re-engage: {}",
         outcome.short()
     );
-    assert!(outcome.link.forward.held_by_partition > 0, "{:?}", outcome.link.forward);
+    // Datagrams sent into the partition are lost (UDP); a stream's would be held (TCP).
+    let cut = outcome.link.forward.partitioned + outcome.link.forward.held_by_partition;
+    assert!(cut > 0, "the partition cut the link: {:?}", outcome.link.forward);
     assert!(
         outcome.leader["link_lost_events"].as_u64().unwrap_or(0) >= 1,
         "the leader saw the link go: {}",
@@ -329,16 +323,17 @@ pub(super) fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engag
 }
 
 /// The watchdog as shipped: `deploy/follower.toml`'s stale timeout (50 ms), read from
-/// the file, over a 50 ms WAN with jitter. Judged like every session: safe, it did the
-/// work, and no cycle moved on a command older than 50 ms. With loss it cannot work on
-/// one TCP link: each lost segment holds the commands for a round trip (100 ms), so at
-/// 5 % the follower held 21 times and the tip got 1.6 mm (see `PROGRESS_UP_TO_LOSS`).
+/// the file, over a 50 ms WAN with jitter and 5 % loss. Judged like every session: safe,
+/// it did the work, and no cycle moved on a command older than 50 ms. Over one TCP link
+/// it could not work: each lost segment held the commands behind it for a round trip
+/// (100 ms), so the follower held 21 times and the tip got 1.6 mm; as datagrams a lost
+/// command is simply followed by the next.
 pub(super) fn a_session_at_the_shipped_50_ms_watchdog_stays_safe_and_makes_progress() {
     let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
     let shipped = follower_site::config::LoadedConfig::read(&shipped).unwrap().stale_timeout_ns();
     assert_eq!(shipped, 50_000_000, "the shipped watchdog this test is about");
     let scenario =
-        Scenario { topology: Topology::Plain, delay_ms: 50.0, loss: 0.0, stale_timeout_ns: shipped, partition: None };
+        Scenario { topology: Topology::Plain, delay_ms: 50.0, loss: 0.05, stale_timeout_ns: shipped, partition: None };
     let outcome = check(&scenario, 21);
     assert!(outcome.audit.hold_late_ms <= 5.0, "a stale command held within a few periods: {}", outcome.short());
 }
