@@ -4,7 +4,15 @@
 //! projected on ImageOrientationPatient's row x column), never by file name or
 //! InstanceNumber. Geometry rules, so no slice is ever silently mis-placed:
 //! - every slice must share rows, columns, orientation and pixel spacing;
-//! - a gantry-tilted series (slice positions sheared against the normal) is refused;
+//! - a gantry-tilted series (slice positions sheared against the normal) is resampled
+//!   onto an orthogonal grid, as dcm2niix corrects tilt: the in-plane axes are kept,
+//!   the slice axis becomes the normal, and each slice is shifted within its own plane
+//!   by its offset from the first slice's normal line (bilinear within the slice), so
+//!   every voxel holds the value acquired at its true patient position and the affine is
+//!   exact. Nothing is made up: a voxel whose position no slice acquired (the wedge the
+//!   shear leaves at each end of the field of view) is tissue ([`UNACQUIRED_HU`]), the
+//!   conservative value for a distance field. The tilt and the shift go in the report.
+//!   Slices sheared by different amounts (positions not on one line) are refused;
 //! - two slices at the same position are refused;
 //! - uneven gaps within 1.5x the typical gap are resampled onto a regular grid at the
 //!   typical (median) gap by linear interpolation along the normal, with a note; a gap
@@ -27,8 +35,17 @@ use crate::{CtScan, LoadReport, ScanError};
 /// Transfer syntaxes whose pixel data we read directly.
 const NATIVE_SYNTAXES: [&str; 3] = ["1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.1.99"];
 
-/// Largest tolerated tilt of the slice stack against its normal, degrees.
+/// Tilt of the slice stack against its normal below which the stack counts as straight
+/// (degrees): the shear it leaves over a 300 mm stack is under 0.3 mm.
 const MAX_TILT_DEGREES: f64 = 0.05;
+/// How far (a share of the smaller pixel spacing) a slice may lie off the straight line
+/// through the first and last slice positions: a gantry tilt is one angle for the whole
+/// series, and positions are written to about 0.01 mm.
+const MAX_OFF_LINE_PIXELS: f64 = 0.25;
+/// Hounsfield units given to voxels no slice acquired after the tilt correction: water,
+/// which every air threshold counts as tissue, so the field never sees free space where
+/// the scanner saw nothing.
+pub const UNACQUIRED_HU: f32 = 0.0;
 /// Relative gap deviation below which a series counts as evenly spaced.
 const EVEN_GAP_TOLERANCE: f64 = 0.01;
 /// Gaps beyond this multiple of the typical one mean missing slices.
@@ -287,6 +304,7 @@ fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), 
         files: slices.len(),
         notes: Vec::new(),
         description: String::new(),
+        gantry_tilt_degrees: None,
     };
     let slice_vector = if slices.len() == 1 {
         report.notes.push("single slice: slice thickness taken as the pixel spacing".into());
@@ -296,16 +314,7 @@ fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), 
         if let Some(i) = gaps.iter().position(|&g| g < 1e-3) {
             return Err(ScanError::DuplicateSlices { path: dir.to_owned(), position_mm: along[i] });
         }
-        // Tilt: the stack's displacement that is not along the normal.
-        for w in slices.windows(2) {
-            let d = [0, 1, 2].map(|c| w[1].position[c] - w[0].position[c]);
-            let normal_part = dot(d, normal);
-            let shear = [0, 1, 2].map(|c| d[c] - normal_part * normal[c]);
-            let degrees = dot(shear, shear).sqrt().atan2(normal_part).to_degrees();
-            if degrees > MAX_TILT_DEGREES {
-                return Err(ScanError::GantryTilt { path: dir.to_owned(), degrees });
-            }
-        }
+        report.gantry_tilt_degrees = stack_tilt(dir, &slices, normal, spacing)?;
         let mut sorted = gaps.clone();
         sorted.sort_by(f64::total_cmp);
         let typical = sorted[sorted.len() / 2];
@@ -334,6 +343,17 @@ fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), 
         }
     };
 
+    let slice_vector = match report.gantry_tilt_degrees {
+        Some(degrees) => {
+            let (shifted, largest_mm) = correct_tilt(&mut slices, [row_dir, col_dir, normal], spacing);
+            report.notes.push(format!(
+                "gantry tilt of {degrees:.2} degrees: each slice shifted within its plane (up to {largest_mm:.1} mm, bilinear) onto an orthogonal grid along the slice normal; {shifted} voxels no slice acquired set to tissue ({UNACQUIRED_HU} HU)"
+            ));
+            let step = dot(slice_vector, normal);
+            normal.map(|v| v * step)
+        }
+        None => slice_vector,
+    };
     let dims = [columns, rows, slices.len()];
     check_size(dir, dims)?;
     // LPS millimetres to RAS metres: x and y change sign.
@@ -348,6 +368,95 @@ fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), 
         data.extend_from_slice(&s.hu);
     }
     canonical(Volume { dims, data, affine }, dir, &mut report)
+}
+
+/// The stack's tilt against its normal (degrees), `None` when it is straight: the angle
+/// between the normal and the line from the first slice position to the last. Refused
+/// when some slice lies off that line by more than [`MAX_OFF_LINE_PIXELS`]: not a tilt.
+fn stack_tilt(dir: &Path, slices: &[Slice], normal: [f64; 3], spacing: [f64; 2]) -> Result<Option<f64>, ScanError> {
+    let (first, last) = (slices[0].position, slices[slices.len() - 1].position);
+    let span = [0, 1, 2].map(|c| last[c] - first[c]);
+    let along = dot(span, normal);
+    let shear = in_plane(span, normal);
+    let degrees = dot(shear, shear).sqrt().atan2(along).to_degrees();
+    let angles = slices.windows(2).map(|w| {
+        let d = [0, 1, 2].map(|c| w[1].position[c] - w[0].position[c]);
+        let s = in_plane(d, normal);
+        dot(s, s).sqrt().atan2(dot(d, normal)).to_degrees()
+    });
+    let (min_degrees, max_degrees) = angles.fold((f64::INFINITY, 0.0f64), |(lo, hi), a| (lo.min(a), hi.max(a)));
+    // Each slice's distance from the line through the first and last positions.
+    let limit_mm = MAX_OFF_LINE_PIXELS * spacing[0].min(spacing[1]);
+    for s in slices {
+        let d = [0, 1, 2].map(|c| s.position[c] - first[c]);
+        let t = dot(d, normal) / along;
+        let off = [0, 1, 2].map(|c| d[c] - t * span[c]);
+        let off_mm = dot(off, off).sqrt();
+        if off_mm > limit_mm {
+            return Err(ScanError::IrregularStack {
+                path: dir.to_owned(),
+                min_degrees,
+                max_degrees,
+                detail: format!(
+                    "{} lies {off_mm:.3} mm off the line through the first and last slice positions (at most {limit_mm:.3} mm)",
+                    s.path.display()
+                ),
+            });
+        }
+    }
+    Ok((degrees > MAX_TILT_DEGREES).then_some(degrees))
+}
+
+/// `d` without its component along the unit vector `normal`.
+fn in_plane(d: [f64; 3], normal: [f64; 3]) -> [f64; 3] {
+    let along = dot(d, normal);
+    [0, 1, 2].map(|c| d[c] - along * normal[c])
+}
+
+/// Moves every slice onto the first slice's normal line: slice `k`'s pixel `(i, j)` of
+/// the result is at `p_0 + (along_k - along_0) n + i c + j r` (column and row steps `c`,
+/// `r`), which in slice `k`'s own pixels is `(i - u_k, j - v_k)` for its in-plane offset
+/// `(u_k, v_k)` from that line. Bilinear there; positions outside the slice's pixels
+/// (beyond half a pixel from the edge centres) are [`UNACQUIRED_HU`]. Returns how many
+/// voxels that was and the largest shift, millimetres.
+fn correct_tilt(slices: &mut [Slice], [row_dir, col_dir, normal]: [[f64; 3]; 3], spacing: [f64; 2]) -> (usize, f64) {
+    let origin = slices[0].position;
+    let mut unacquired = 0;
+    let mut largest_mm = 0.0f64;
+    for s in slices.iter_mut() {
+        let d = [0, 1, 2].map(|c| s.position[c] - origin[c]);
+        let offset = in_plane(d, normal);
+        largest_mm = largest_mm.max(dot(offset, offset).sqrt());
+        // The offset in this slice's pixels: columns along the row direction (spacing[1]),
+        // rows along the column direction (spacing[0]).
+        let (u, v) = (dot(offset, row_dir) / spacing[1], dot(offset, col_dir) / spacing[0]);
+        let (columns, rows) = (s.columns, s.rows);
+        let source = std::mem::take(&mut s.hu);
+        let at = |col: usize, row: usize| source[row * columns + col];
+        s.hu = Vec::with_capacity(rows * columns);
+        for j in 0..rows {
+            for i in 0..columns {
+                let (x, y) = (i as f64 - u, j as f64 - v);
+                let inside = |t: f64, n: usize| (-0.5..=n as f64 - 0.5).contains(&t);
+                if !(inside(x, columns) && inside(y, rows)) {
+                    unacquired += 1;
+                    s.hu.push(UNACQUIRED_HU);
+                    continue;
+                }
+                // Within half a pixel of the edge centres the edge pixel's own value.
+                let (x, y) = (x.clamp(0.0, (columns - 1) as f64), y.clamp(0.0, (rows - 1) as f64));
+                let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+                let (x1, y1) = ((x0 + 1).min(columns - 1), (y0 + 1).min(rows - 1));
+                let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+                let top = at(x0, y0) + (at(x1, y0) - at(x0, y0)) * fx;
+                let bottom = at(x0, y1) + (at(x1, y1) - at(x0, y1)) * fx;
+                s.hu.push(top + (bottom - top) * fy);
+            }
+        }
+        let along = dot(d, normal);
+        s.position = [0, 1, 2].map(|c| origin[c] + along * normal[c]);
+    }
+    (unacquired, largest_mm)
 }
 
 /// Linear interpolation of the slice stack onto a regular grid of `step` millimetres

@@ -35,8 +35,8 @@ pub enum ScanError {
     SeriesNotFound { path: PathBuf, uid: String, found: Vec<String> },
     #[error("{path}: slices disagree: {detail}")]
     InconsistentSlices { path: PathBuf, detail: String },
-    #[error("{path}: gantry tilt of {degrees:.2} degrees (slices are sheared against their normal); resample the series to an untilted grid first")]
-    GantryTilt { path: PathBuf, degrees: f64 },
+    #[error("{path}: the slices are sheared against their normal by {min_degrees:.2} to {max_degrees:.2} degrees and do not lie on one line, as a gantry tilt's do ({detail}); not a series that can be put on one grid")]
+    IrregularStack { path: PathBuf, min_degrees: f64, max_degrees: f64, detail: String },
     #[error("{path}: missing slices: gap of {gap_mm:.3} mm between slices at {from_mm:.3} and {to_mm:.3} mm along the normal (typical gap {typical_mm:.3} mm)")]
     MissingSlices { path: PathBuf, gap_mm: f64, from_mm: f64, to_mm: f64, typical_mm: f64 },
     #[error("{path}: two slices at the same position {position_mm:.3} mm along the normal")]

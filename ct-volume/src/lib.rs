@@ -33,6 +33,9 @@ pub struct LoadReport {
     pub notes: Vec<String>,
     /// The file's own description (NIfTI `descrip`), empty when it has none.
     pub description: String,
+    /// A DICOM series' gantry tilt, degrees, when its slices were sheared against their
+    /// normal and were resampled onto an orthogonal grid (see [`dicom`]).
+    pub gantry_tilt_degrees: Option<f64>,
 }
 
 /// Reads a scan: a `.nii` / `.nii.gz` file, or a folder holding one DICOM CT series.

@@ -26,7 +26,13 @@ pub fn read_nifti(path: &Path) -> Result<(CtScan, LoadReport), ScanError> {
     let object = ReaderOptions::new().read_file(path).map_err(|e| nifti_err(e.to_string()))?;
     let header = object.header().clone();
     let description = String::from_utf8_lossy(&header.descrip).trim_end_matches('\0').trim().to_owned();
-    let mut report = LoadReport { source: path.display().to_string(), files: 1, notes: Vec::new(), description };
+    let mut report = LoadReport {
+        source: path.display().to_string(),
+        files: 1,
+        notes: Vec::new(),
+        description,
+        ..Default::default()
+    };
 
     let dim = header.dim;
     let rank = dim[0] as usize;

@@ -79,19 +79,134 @@ fn set_position(obj: &mut dicom_object::DefaultDicomObject, p: [f64; 3]) {
     obj.put(DataElement::new(tags::IMAGE_POSITION_PATIENT, VR::DS, PrimitiveValue::from(text)));
 }
 
+/// HU of the linear test function at a patient position (LPS, mm). Bilinear and linear
+/// interpolation reproduce a linear function exactly, so a corrected voxel must hold
+/// the value at its own position to the storage's rounding.
+fn linear_hu(p: [f64; 3]) -> f64 {
+    2.0 * p[0] + 4.0 * p[1] + p[2]
+}
+
+/// Stored value step of [`linear_series`] (RescaleSlope), HU.
+const LINEAR_SLOPE: f64 = 0.1;
+
+/// The headsq series rewritten so slice `k` sits at `position(k)` (LPS, mm) and holds
+/// [`linear_hu`] at the true position of each of its pixels.
+fn linear_series(position: impl Fn(usize) -> [f64; 3]) -> Option<(tempfile::TempDir, PathBuf)> {
+    derived_series(|k, obj| {
+        let p = position(k);
+        set_position(obj, p);
+        let iop = obj.element(tags::IMAGE_ORIENTATION_PATIENT).unwrap().to_multi_float64().unwrap();
+        let spacing = obj.element(tags::PIXEL_SPACING).unwrap().to_multi_float64().unwrap();
+        let rows = obj.element(tags::ROWS).unwrap().to_int::<usize>().unwrap();
+        let columns = obj.element(tags::COLUMNS).unwrap().to_int::<usize>().unwrap();
+        let mut pixels = Vec::with_capacity(rows * columns);
+        for j in 0..rows {
+            for i in 0..columns {
+                let at = [0, 1, 2].map(|c| p[c] + i as f64 * spacing[1] * iop[c] + j as f64 * spacing[0] * iop[3 + c]);
+                pixels.push((linear_hu(at) / LINEAR_SLOPE).round() as i16);
+            }
+        }
+        obj.put(DataElement::new(tags::PIXEL_REPRESENTATION, VR::US, PrimitiveValue::from(1u16)));
+        obj.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, PrimitiveValue::from(LINEAR_SLOPE.to_string())));
+        obj.put(DataElement::new(tags::RESCALE_INTERCEPT, VR::DS, PrimitiveValue::from("0")));
+        obj.put(DataElement::new(tags::PIXEL_DATA, VR::OW, PrimitiveValue::I16(pixels.into())));
+        true
+    })
+}
+
+/// Checks every voxel of a corrected series against [`linear_hu`] at its own position
+/// (from the volume's affine): equal to the storage's rounding where the slice through
+/// it acquired that position, tissue where no slice did. Returns how many were tissue.
+fn assert_every_voxel_at_its_true_position(
+    scan: &ct_volume::CtScan,
+    acquired: impl Fn([f64; 3]) -> Option<bool>,
+) -> usize {
+    let mut tissue = 0;
+    for k in 0..scan.dims[2] {
+        for j in 0..scan.dims[1] {
+            for i in 0..scan.dims[0] {
+                let ras = scan.affine.to_patient([i as f64, j as f64, k as f64]);
+                // RAS metres to LPS millimetres.
+                let lps = [-ras[0] * 1e3, -ras[1] * 1e3, ras[2] * 1e3];
+                let value = scan.get(i, j, k) as f64;
+                match acquired(lps) {
+                    Some(true) => assert!(
+                        (value - linear_hu(lps)).abs() <= LINEAR_SLOPE,
+                        "voxel {i},{j},{k} at {lps:?} mm holds {value} HU, the scan had {} there",
+                        linear_hu(lps)
+                    ),
+                    Some(false) => {
+                        assert_eq!(value as f32, ct_volume::dicom::UNACQUIRED_HU, "voxel {i},{j},{k} at {lps:?} mm");
+                        tissue += 1;
+                    }
+                    // Within half a pixel of a slice's edge: the edge pixel's value.
+                    None => {}
+                }
+            }
+        }
+    }
+    tissue
+}
+
+/// Whether slice plane `z` (LPS, mm) acquired `lps`, for headsq's axial slices of 64 x 64
+/// pixels of 3.2 mm whose first pixel sits at `(0, y0(z))`: `None` within half a pixel
+/// of the edge.
+fn acquired_by_axial(lps: [f64; 3], y0: f64) -> Option<bool> {
+    let (x, y) = (lps[0] / 3.2, (lps[1] - y0) / 3.2);
+    let inside = |t: f64| (0.0..=63.0).contains(&t);
+    let outside = |t: f64| !(-0.5..=63.5).contains(&t);
+    if inside(x) && inside(y) {
+        Some(true)
+    } else if outside(x) || outside(y) {
+        Some(false)
+    } else {
+        None
+    }
+}
+
 #[test]
-fn a_gantry_tilted_series_is_refused_naming_the_tilt() {
-    // Each slice shifted 0.2 mm along y per 1.5 mm step: a tilt of about 7.6 degrees.
-    let Some((_dir, series)) = derived_series(|k, obj| {
-        set_position(obj, [0.0, 0.2 * k as f64, -1.5 * k as f64]);
+fn a_gantry_tilted_series_is_put_on_an_orthogonal_grid_with_every_voxel_at_its_true_position() {
+    // Each slice 0.2 mm further along y per 1.5 mm step: a tilt of 7.59 degrees, 18.4 mm
+    // of shear over the stack.
+    const SHEAR: f64 = 0.2;
+    let Some((_dir, series)) = linear_series(|k| [0.0, SHEAR * k as f64, -1.5 * k as f64]) else { return };
+    let (scan, report) = read_series(&series, None).unwrap();
+    let degrees = report.gantry_tilt_degrees.expect("the tilt is reported");
+    assert!((degrees - (SHEAR / 1.5f64).atan().to_degrees()).abs() < 1e-3, "{degrees}");
+    assert!(report.notes.iter().any(|n| n.contains("gantry tilt of 7.59 degrees")), "{:?}", report.notes);
+    // The grid is orthogonal: the slice axis is the normal (here -z flipped to +z), at
+    // the slices' spacing along it.
+    let axes = scan.affine.axes;
+    assert!(axes[2][0].abs() < 1e-12 && axes[2][1].abs() < 1e-12 && (axes[2][2] - 0.0015).abs() < 1e-9, "{axes:?}");
+    assert_eq!(scan.dims, [64, 64, 93]);
+    // Slice at z holds y from its own first pixel: y0 = -SHEAR z / 1.5.
+    let tissue = assert_every_voxel_at_its_true_position(&scan, |lps| acquired_by_axial(lps, -SHEAR * lps[2] / 1.5));
+    assert!(tissue > 64 * 93, "the shear's wedges are tissue, not invented scan: {tissue} voxels");
+}
+
+#[test]
+fn a_tilted_series_with_uneven_gaps_is_resampled_and_corrected_together() {
+    // Gaps of 1.3 and 1.7 mm alternating, the same 7.59 degree tilt along the stack.
+    let z = |k: usize| -1.5 * k as f64 - if k % 2 == 1 { 0.2 } else { 0.0 };
+    let Some((_dir, series)) = linear_series(|k| [0.0, -z(k) * 0.2 / 1.5, z(k)]) else { return };
+    let (scan, report) = read_series(&series, None).unwrap();
+    assert!(report.notes.iter().any(|n| n.contains("resampled")), "{:?}", report.notes);
+    assert!(report.gantry_tilt_degrees.is_some_and(|d| (d - 7.595).abs() < 0.01), "{:?}", report.gantry_tilt_degrees);
+    // Linear between slices and bilinear within them: still exact for a linear scan.
+    assert_every_voxel_at_its_true_position(&scan, |lps| acquired_by_axial(lps, -lps[2] * 0.2 / 1.5));
+}
+
+#[test]
+fn slices_sheared_by_different_amounts_are_refused_as_no_tilt() {
+    // Every other slice 1 mm off the line: no single tilt puts these on one grid.
+    let Some(e) = first_error(|k, obj| {
+        set_position(obj, [if k % 2 == 1 { 1.0 } else { 0.0 }, 0.2 * k as f64, -1.5 * k as f64]);
         true
     }) else {
         return;
     };
-    match read_series(&series, None) {
-        Err(ScanError::GantryTilt { degrees, .. }) => assert!((degrees - 7.6).abs() < 0.1, "{degrees}"),
-        other => panic!("expected a gantry-tilt error, got {other:?}"),
-    }
+    let text = e.to_string();
+    assert!(matches!(e, ScanError::IrregularStack { .. }) && text.contains("off the line"), "{text}");
 }
 
 #[test]
