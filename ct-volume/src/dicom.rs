@@ -68,55 +68,261 @@ struct Slice {
     hu: Vec<f32>,
 }
 
-/// Reads the CT series in `dir`. With several series present, `series_uid` picks one;
-/// without it the reader refuses and lists what it found.
+/// Most files a scan folder may hold (an export of a whole study is a few thousand).
+const MAX_FILES: usize = 100_000;
+/// Deepest folder nesting followed (PACS exports nest patient/study/series folders).
+const MAX_DEPTH: usize = 16;
+/// SOP classes of images that are not CT volumes' slices, and of non-image objects:
+/// the media directory (DICOMDIR), structured reports (dose reports among them),
+/// presentation states, key objects, encapsulated documents. Such files are listed,
+/// never read as slices.
+const NOT_SLICES: [&str; 6] = [
+    "1.2.840.10008.1.3.10",         // Media Storage Directory (DICOMDIR)
+    "1.2.840.10008.5.1.4.1.1.88.",  // structured reports (prefix), incl. X-Ray Radiation Dose SR
+    "1.2.840.10008.5.1.4.1.1.11.",  // presentation states (prefix)
+    "1.2.840.10008.5.1.4.1.1.104.", // encapsulated documents (prefix)
+    "1.2.840.10008.5.1.4.1.1.7",    // secondary capture (screenshots, dose pages)
+    "1.2.840.10008.5.1.4.1.1.66",   // raw data
+];
+
+/// One series found in a scan folder, as `field-store series` lists it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeriesSummary {
+    pub uid: String,
+    pub description: String,
+    pub modality: String,
+    pub files: usize,
+    /// Whether this can be a volume: CT image slices, not a localizer.
+    pub volume: bool,
+    /// A localizer (scout): ImageType names LOCALIZER.
+    pub localizer: bool,
+    /// The slices' plane by their normal's largest patient axis: axial, coronal,
+    /// sagittal; empty for non-image objects.
+    pub plane: &'static str,
+    /// Largest tilt of the slice stack against its normal, degrees (0 for one slice).
+    pub tilt_degrees: f64,
+    /// Extent along the rows, the columns and the stack, millimetres.
+    pub size_mm: [f64; 3],
+}
+
+impl std::fmt::Display for SeriesSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kind = if self.localizer { "localizer".to_owned() } else { format!("{} {}", self.modality, self.plane) };
+        write!(f, "{} ({} files, {}, {:?}", self.uid, self.files, kind.trim(), self.description)?;
+        if !self.plane.is_empty() {
+            let [a, b, c] = self.size_mm;
+            write!(f, ", {a:.0} x {b:.0} x {c:.0} mm, tilt {:.2} deg", self.tilt_degrees)?;
+        }
+        write!(f, ")")
+    }
+}
+
+/// The header of one file: what it is and, for image slices, where.
+struct Header {
+    path: PathBuf,
+    series_uid: String,
+    description: String,
+    modality: String,
+    /// Whether it is an image slice (not a report, a directory or a document).
+    image: bool,
+    localizer: bool,
+    orientation: Option<[f64; 6]>,
+    position: Option<[f64; 3]>,
+    spacing: Option<[f64; 2]>,
+    rows_columns: [usize; 2],
+}
+
+/// Every regular file under `dir`, nested folders included (not hidden ones, nor
+/// obvious side files), in path order.
+fn files_under(dir: &Path) -> Result<Vec<PathBuf>, ScanError> {
+    let mut found = Vec::new();
+    let mut pending = vec![(dir.to_owned(), 0usize)];
+    while let Some((folder, depth)) = pending.pop() {
+        for entry in std::fs::read_dir(&folder).map_err(|e| ScanError::io(&folder, e))? {
+            let path = entry.map_err(|e| ScanError::io(&folder, e))?.path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if name.starts_with('.') {
+                continue;
+            }
+            if path.is_dir() {
+                if depth + 1 < MAX_DEPTH {
+                    pending.push((path, depth + 1));
+                }
+            } else if path.is_file() && !(name.ends_with(".txt") || name.ends_with(".md")) {
+                found.push(path);
+                if found.len() > MAX_FILES {
+                    return Err(ScanError::Unsupported {
+                        path: dir.to_owned(),
+                        detail: format!("more than {MAX_FILES} files; point at the study's or the series' folder"),
+                    });
+                }
+            }
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// Whether `path` carries DICOM's part-10 marker (`DICM` after a 128-byte preamble).
+fn has_dicom_marker(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 132];
+    std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && &head[128..] == b"DICM"
+}
+
+/// Reads one file's header (not its pixels). `None`: not a DICOM file at all (no
+/// part-10 marker); a file with the marker that does not parse is an error naming it.
+fn read_header(path: &Path) -> Result<Option<Header>, ScanError> {
+    if !has_dicom_marker(path) {
+        return Ok(None);
+    }
+    let obj = dicom_object::OpenFileOptions::new()
+        .read_until(tags::PIXEL_DATA)
+        .open_file(path)
+        .map_err(|e| dicom_error(path, e))?;
+    let sop_class = obj.meta().media_storage_sop_class_uid().trim_end_matches('\0').to_owned();
+    let not_slice =
+        NOT_SLICES.iter().any(|c| if c.ends_with('.') { sop_class.starts_with(c) } else { sop_class == *c });
+    let modality = text(&obj, path, tags::MODALITY, "Modality (0008,0060)").unwrap_or_default();
+    let series_uid = text(&obj, path, tags::SERIES_INSTANCE_UID, "SeriesInstanceUID (0020,000E)")
+        .unwrap_or_else(|_| if not_slice { format!("({sop_class})") } else { String::new() });
+    if series_uid.is_empty() {
+        return Err(ScanError::MissingTag { path: path.to_owned(), tag: "SeriesInstanceUID (0020,000E)" });
+    }
+    let image_type = text(&obj, path, tags::IMAGE_TYPE, "ImageType (0008,0008)").unwrap_or_default();
+    let image = !not_slice && obj.element(tags::ROWS).is_ok();
+    let geometry = |tag, name| if image { floats::<6>(&obj, path, tag, name).ok() } else { None };
+    Ok(Some(Header {
+        path: path.to_owned(),
+        series_uid,
+        description: text(&obj, path, tags::SERIES_DESCRIPTION, "SeriesDescription").unwrap_or_default(),
+        modality,
+        image,
+        localizer: image_type.split('\\').any(|v| v.trim().eq_ignore_ascii_case("LOCALIZER")),
+        orientation: geometry(tags::IMAGE_ORIENTATION_PATIENT, "ImageOrientationPatient (0020,0037)"),
+        position: image
+            .then(|| floats::<3>(&obj, path, tags::IMAGE_POSITION_PATIENT, "ImagePositionPatient (0020,0032)").ok())
+            .flatten(),
+        spacing: image.then(|| floats::<2>(&obj, path, tags::PIXEL_SPACING, "PixelSpacing (0028,0030)").ok()).flatten(),
+        rows_columns: [tags::ROWS, tags::COLUMNS]
+            .map(|t| obj.element(t).ok().and_then(|e| e.to_int::<usize>().ok()).unwrap_or(0)),
+    }))
+}
+
+/// One series' summary from its files' headers.
+fn summarise(uid: &str, headers: &[&Header]) -> SeriesSummary {
+    let first = headers[0];
+    let image = headers.iter().all(|h| h.image);
+    let (mut plane, mut tilt_degrees, mut size_mm) = ("", 0.0, [0.0; 3]);
+    if let (true, Some(o), Some(sp)) = (image, first.orientation, first.spacing) {
+        let row_dir = normalised([o[0], o[1], o[2]]);
+        let col_dir = normalised([o[3], o[4], o[5]]);
+        let normal = cross(row_dir, col_dir);
+        let axis = (0..3).max_by(|&a, &b| normal[a].abs().total_cmp(&normal[b].abs())).unwrap_or(2);
+        plane = ["sagittal", "coronal", "axial"][axis];
+        let mut positions: Vec<[f64; 3]> = headers.iter().filter_map(|h| h.position).collect();
+        positions.sort_by(|a, b| dot(*a, normal).total_cmp(&dot(*b, normal)));
+        for w in positions.windows(2) {
+            let d = [0, 1, 2].map(|c| w[1][c] - w[0][c]);
+            let s = in_plane(d, normal);
+            tilt_degrees = f64::max(tilt_degrees, dot(s, s).sqrt().atan2(dot(d, normal)).to_degrees());
+        }
+        let span = match (positions.first(), positions.last()) {
+            (Some(a), Some(b)) => dot([0, 1, 2].map(|c| b[c] - a[c]), normal),
+            _ => 0.0,
+        };
+        size_mm = [first.rows_columns[1] as f64 * sp[1], first.rows_columns[0] as f64 * sp[0], span];
+    }
+    SeriesSummary {
+        uid: uid.to_owned(),
+        description: first.description.clone(),
+        modality: first.modality.clone(),
+        files: headers.len(),
+        volume: image && !headers.iter().any(|h| h.localizer) && first.modality == "CT",
+        localizer: headers.iter().any(|h| h.localizer),
+        plane,
+        tilt_degrees,
+        size_mm,
+    }
+}
+
+/// The headers under `dir` by series, and how many files were not DICOM.
+fn headers_by_series(dir: &Path) -> Result<(BTreeMap<String, Vec<Header>>, usize), ScanError> {
+    let mut by_series: BTreeMap<String, Vec<Header>> = BTreeMap::new();
+    let mut not_dicom = 0;
+    for path in files_under(dir)? {
+        match read_header(&path)? {
+            Some(h) => by_series.entry(h.series_uid.clone()).or_default().push(h),
+            None => not_dicom += 1,
+        }
+    }
+    Ok((by_series, not_dicom))
+}
+
+/// Every series under `dir` (nested folders, a DICOMDIR's tree, files without an
+/// extension), volumes or not, from their headers alone.
+pub fn list_series(dir: &Path) -> Result<Vec<SeriesSummary>, ScanError> {
+    let (by_series, _) = headers_by_series(dir)?;
+    Ok(by_series.iter().map(|(uid, h)| summarise(uid, &h.iter().collect::<Vec<_>>())).collect())
+}
+
+/// Reads the CT series in `dir` (its files anywhere below it, among other series and
+/// non-image objects). `series_uid` picks one; without it the only CT volume series
+/// (CT image slices, not a localizer) is taken, or the only axial one among several;
+/// otherwise the reader refuses and lists what it found.
 pub fn read_series(dir: &Path, series_uid: Option<&str>) -> Result<(CtScan, LoadReport), ScanError> {
-    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| ScanError::io(dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file())
-        .collect();
-    entries.sort();
-    // Every regular file must be DICOM, except obvious side files.
-    let candidates: Vec<PathBuf> = entries
-        .into_iter()
-        .filter(|p| {
-            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
-            !(name.starts_with('.')
-                || name.eq_ignore_ascii_case("DICOMDIR")
-                || name.ends_with(".txt")
-                || name.ends_with(".md"))
-        })
-        .collect();
-    if candidates.is_empty() {
+    let (mut by_series, not_dicom) = headers_by_series(dir)?;
+    if by_series.is_empty() {
         return Err(ScanError::NoFiles { path: dir.to_owned() });
     }
-    let mut slices = Vec::with_capacity(candidates.len());
-    for path in &candidates {
-        slices.push(read_slice(path)?);
-    }
-
-    // Group by series.
-    let mut by_series: BTreeMap<String, Vec<Slice>> = BTreeMap::new();
-    for s in slices {
-        by_series.entry(s.series_uid.clone()).or_default().push(s);
-    }
-    let summary = |m: &BTreeMap<String, Vec<Slice>>| -> Vec<String> {
-        m.iter().map(|(uid, s)| format!("{uid} ({} files, {:?})", s.len(), s[0].series_description)).collect()
-    };
-    let slices = match series_uid {
+    let summaries: Vec<SeriesSummary> =
+        by_series.iter().map(|(uid, h)| summarise(uid, &h.iter().collect::<Vec<_>>())).collect();
+    let found = || summaries.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let chosen = match series_uid {
         Some(uid) => {
-            let found = summary(&by_series);
-            by_series.remove(uid).ok_or_else(|| ScanError::SeriesNotFound {
+            let summary = summaries.iter().find(|s| s.uid == uid).ok_or_else(|| ScanError::SeriesNotFound {
                 path: dir.to_owned(),
                 uid: uid.to_owned(),
-                found,
-            })?
+                found: found(),
+            })?;
+            if summary.localizer {
+                return Err(ScanError::Localizer { path: dir.to_owned(), uid: uid.to_owned() });
+            }
+            summary
         }
-        None if by_series.len() == 1 => by_series.into_values().next().unwrap_or_default(),
-        None => return Err(ScanError::MixedSeries { path: dir.to_owned(), series: summary(&by_series) }),
+        None => {
+            let volumes: Vec<&SeriesSummary> = summaries.iter().filter(|s| s.volume).collect();
+            let axial: Vec<&SeriesSummary> = volumes.iter().copied().filter(|s| s.plane == "axial").collect();
+            match (volumes.as_slice(), axial.as_slice()) {
+                ([one], _) | (_, [one]) => *one,
+                ([], _) => match summaries.as_slice() {
+                    // One series that is not CT: say what it is.
+                    [only] if !only.plane.is_empty() && only.modality != "CT" => {
+                        return Err(ScanError::WrongModality {
+                            path: by_series[&only.uid][0].path.clone(),
+                            modality: only.modality.clone(),
+                        })
+                    }
+                    _ => return Err(ScanError::NoCtSeries { path: dir.to_owned(), found: found() }),
+                },
+                _ => return Err(ScanError::MixedSeries { path: dir.to_owned(), series: found() }),
+            }
+        }
     };
-    assemble(dir, slices)
+    let headers = by_series.remove(&chosen.uid).unwrap_or_default();
+    let mut slices = Vec::with_capacity(headers.len());
+    for h in &headers {
+        slices.push(read_slice(&h.path)?);
+    }
+    let (scan, mut report) = assemble(dir, slices)?;
+    let others = summaries.len() - 1;
+    if others > 0 || not_dicom > 0 {
+        report.notes.push(format!(
+            "took series {} ({:?}, {} files); left {others} other series or objects and {not_dicom} non-DICOM files",
+            chosen.uid, chosen.description, chosen.files
+        ));
+    }
+    Ok((scan, report))
 }
 
 fn dicom_error(path: &Path, detail: impl ToString) -> ScanError {

@@ -33,6 +33,10 @@ pub enum ScanError {
     MixedSeries { path: PathBuf, series: Vec<String> },
     #[error("{path}: series {uid} not found; found: {}", .found.join("; "))]
     SeriesNotFound { path: PathBuf, uid: String, found: Vec<String> },
+    #[error("{path}: no CT image series to take as the volume; found: {}", .found.join("; "))]
+    NoCtSeries { path: PathBuf, found: Vec<String> },
+    #[error("{path}: series {uid} is a localizer (scout), never a volume")]
+    Localizer { path: PathBuf, uid: String },
     #[error("{path}: slices disagree: {detail}")]
     InconsistentSlices { path: PathBuf, detail: String },
     #[error("{path}: the slices are sheared against their normal by {min_degrees:.2} to {max_degrees:.2} degrees and do not lie on one line, as a gantry tilt's do ({detail}); not a series that can be put on one grid")]

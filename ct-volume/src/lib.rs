@@ -48,7 +48,7 @@ pub fn load_scan(path: &Path) -> Result<(CtScan, LoadReport), ScanError> {
 }
 
 /// sha256 of a scan's source: the file's bytes, or for a DICOM folder the bytes of its
-/// regular files in name order. It ties a field manifest (and a study) to the scan it
+/// regular files, nested ones included, in path order. It ties a field manifest (and a study) to the scan it
 /// came from.
 pub fn source_sha256(path: &Path) -> std::io::Result<String> {
     use sha2::{Digest, Sha256};
@@ -57,11 +57,23 @@ pub fn source_sha256(path: &Path) -> std::io::Result<String> {
     };
     let mut hasher = Sha256::new();
     if path.is_dir() {
-        let mut files: Vec<_> = std::fs::read_dir(path)
-            .map_err(|e| std::io::Error::new(e.kind(), format!("cannot list {}: {e}", path.display())))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file())
-            .collect();
+        // Nested folders too (a PACS export's patient/study/series tree), by path.
+        let mut files = Vec::new();
+        let mut pending = vec![path.to_owned()];
+        while let Some(folder) = pending.pop() {
+            for entry in std::fs::read_dir(&folder)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("cannot list {}: {e}", folder.display())))?
+            {
+                // The entry's own type: a link is not followed (no cycles).
+                let entry = entry?;
+                let kind = entry.file_type()?;
+                if kind.is_dir() {
+                    pending.push(entry.path());
+                } else if kind.is_file() {
+                    files.push(entry.path());
+                }
+            }
+        }
         files.sort();
         for file in files {
             hasher.update(read(&file)?);

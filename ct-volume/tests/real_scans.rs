@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use ct_volume::dicom::read_series;
+use ct_volume::dicom::{list_series, read_series};
 use ct_volume::nifti_io::read_nifti;
 use ct_volume::sample_data::require;
 use ct_volume::ScanError;
@@ -311,4 +311,90 @@ fn a_truncated_file_is_refused_naming_the_file() {
 fn an_empty_folder_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
     assert!(matches!(read_series(dir.path(), None), Err(ScanError::NoFiles { .. })));
+}
+
+/// A series' files rewritten into `folder` without an extension (as PACS exports name
+/// them), each changed by `edit`.
+fn export_series(
+    source: &std::path::Path,
+    folder: &std::path::Path,
+    edit: impl Fn(&mut dicom_object::DefaultDicomObject),
+) {
+    std::fs::create_dir_all(folder).unwrap();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(source).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    for (n, path) in files.iter().enumerate() {
+        let mut obj = dicom_object::open_file(path).unwrap();
+        edit(&mut obj);
+        obj.write_to_file(folder.join(format!("IM{n:06}"))).unwrap();
+    }
+}
+
+#[test]
+fn a_pacs_export_with_a_dicomdir_nested_folders_and_other_objects_loads_its_one_axial_ct() {
+    let Some(source) = require("headsq-dicom") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let study = root.join("DICOM/ST000001");
+    // The CT, nested, without extensions.
+    export_series(&source, &study.join("SE000001"), |_| {});
+    // A localizer of three slices: CT images too, but never a volume.
+    let scout_uid = "1.2.826.0.1.3680043.8.498.71";
+    let scout = root.join("scout");
+    export_series(&source, &scout, |obj| {
+        obj.put(DataElement::new(tags::SERIES_INSTANCE_UID, VR::UI, PrimitiveValue::from(scout_uid)));
+        obj.put(DataElement::new(tags::IMAGE_TYPE, VR::CS, PrimitiveValue::from("ORIGINAL\\PRIMARY\\LOCALIZER")));
+    });
+    for extra in std::fs::read_dir(&scout).unwrap().map(|e| e.unwrap().path()).collect::<Vec<_>>().iter().skip(3) {
+        std::fs::remove_file(extra).unwrap();
+    }
+    std::fs::rename(&scout, study.join("SE000002")).unwrap();
+    // A radiation dose report (a structured report: no pixels) and the DICOMDIR.
+    let first = std::fs::read_dir(&source).unwrap().map(|e| e.unwrap().path()).min().unwrap();
+    let object = |sop_class: &str, series: Option<&str>| {
+        let mut obj = dicom_object::open_file(&first).unwrap();
+        obj.update_meta(|m| m.media_storage_sop_class_uid = sop_class.into());
+        for tag in [tags::PIXEL_DATA, tags::ROWS, tags::COLUMNS, tags::IMAGE_POSITION_PATIENT] {
+            obj.remove_element(tag);
+        }
+        match series {
+            Some(uid) => {
+                obj.put(DataElement::new(tags::SERIES_INSTANCE_UID, VR::UI, PrimitiveValue::from(uid)));
+            }
+            None => {
+                obj.remove_element(tags::SERIES_INSTANCE_UID);
+            }
+        }
+        obj
+    };
+    std::fs::create_dir_all(study.join("SE000003")).unwrap();
+    let mut dose = object("1.2.840.10008.5.1.4.1.1.88.67", Some("1.2.826.0.1.3680043.8.498.72"));
+    dose.put(DataElement::new(tags::MODALITY, VR::CS, PrimitiveValue::from("SR")));
+    dose.write_to_file(study.join("SE000003/IM000000")).unwrap();
+    object("1.2.840.10008.1.3.10", None).write_to_file(root.join("DICOMDIR")).unwrap();
+    std::fs::write(root.join("LICENSE"), "not DICOM\n").unwrap();
+
+    let listed = list_series(root).unwrap();
+    assert_eq!(listed.len(), 4, "{listed:#?}");
+    let volumes: Vec<_> = listed.iter().filter(|s| s.volume).collect();
+    assert_eq!(volumes.len(), 1, "{listed:#?}");
+    let ct = volumes[0];
+    assert_eq!((ct.files, ct.plane, ct.localizer), (93, "axial", false));
+    assert!((ct.size_mm[0] - 204.8).abs() < 1e-6 && (ct.size_mm[2] - 138.0).abs() < 1e-6, "{:?}", ct.size_mm);
+    let scout_summary = listed.iter().find(|s| s.uid == scout_uid).unwrap();
+    assert!(scout_summary.localizer && !scout_summary.volume && scout_summary.files == 3, "{scout_summary:?}");
+    assert!(listed.iter().any(|s| s.modality == "SR" && !s.volume && s.plane.is_empty()), "{listed:#?}");
+
+    // The one CT volume is taken, identical to the flat folder's.
+    let (scan, report) = read_series(root, None).unwrap();
+    let (flat, _) = read_series(&source, None).unwrap();
+    assert_eq!((scan.dims, &scan.data), (flat.dims, &flat.data));
+    assert_eq!(scan.affine, flat.affine);
+    assert!(
+        report.notes.iter().any(|n| n.contains("left 3 other series or objects and 1 non-DICOM files")),
+        "{:?}",
+        report.notes
+    );
+    // The localizer, asked for by name, is refused as one.
+    assert!(matches!(read_series(root, Some(scout_uid)), Err(ScanError::Localizer { .. })));
 }

@@ -34,6 +34,9 @@ struct Cli {
 enum Command {
     /// Signed distance to the airway wall of a CT scan, as float32 NIfTI in millimetres.
     Sdf(SdfArgs),
+    /// List the series of a DICOM folder (nested folders and DICOMDIR exports included):
+    /// UID, kind, file count, description, size and tilt; `sdf --series UID` takes one.
+    Series(SeriesArgs),
     /// Write the built-in head-and-neck CT phantom as NIfTI (int16 HU).
     Phantom(PhantomArgs),
     /// Fit a field model to a distance volume (or to a scan, running `sdf` first).
@@ -352,8 +355,16 @@ struct QueryArgs {
 }
 
 #[derive(clap::Args)]
+struct SeriesArgs {
+    /// A DICOM folder, e.g. a PACS export with a DICOMDIR.
+    #[arg(long)]
+    ct: PathBuf,
+}
+
+#[derive(clap::Args)]
 struct SdfArgs {
-    /// The scan: a .nii / .nii.gz file or a folder with one DICOM CT series.
+    /// The scan: a .nii / .nii.gz file or a DICOM folder (its only CT volume series,
+    /// or the one `--series` names).
     #[arg(long)]
     ct: PathBuf,
     /// Output NIfTI file (.nii or .nii.gz).
@@ -414,6 +425,7 @@ fn main() -> ExitCode {
     let zenoh = cli.zenoh;
     let result = match cli.command {
         Command::Sdf(args) => sdf(args),
+        Command::Series(args) => series(args),
         Command::Phantom(args) => phantom(args),
         Command::Train(args) => train(args),
         Command::Eval(args) => eval(args),
@@ -595,6 +607,16 @@ fn sign(args: SignArgs) -> anyhow::Result<()> {
     };
     let manifest = field_store::keys::sign_model(&args.model, &args.key, &key_id)?;
     println!("signed   {} with key `{key_id}`", manifest.field);
+    Ok(())
+}
+
+fn series(args: SeriesArgs) -> anyhow::Result<()> {
+    let found = ct_volume::dicom::list_series(&args.ct)?;
+    anyhow::ensure!(!found.is_empty(), "{}: no DICOM files found", args.ct.display());
+    for s in &found {
+        let marker = if s.volume { "volume" } else { "-" };
+        println!("{marker:<7} {s}");
+    }
     Ok(())
 }
 
