@@ -1,4 +1,12 @@
-//! DICOM CT series (a folder of files) through the dicom-rs crates.
+//! DICOM CT series through the dicom-rs crates, from a folder as PACS exports it.
+//!
+//! The folder is walked with its nested folders (a DICOMDIR's patient/study/series
+//! tree, files without an extension) and every file's header is read without its
+//! pixels. Files without DICOM's part-10 marker are skipped; the DICOMDIR, reports
+//! (dose reports among them), presentation states and documents are listed as series
+//! of their own, never read as slices; a localizer (scout) is never the volume. The
+//! series asked for by UID is read, or without one the only CT volume series (or the
+//! only axial one among several); otherwise the reader lists what it found.
 //!
 //! Slices are ordered by their position along the slice normal (ImagePositionPatient
 //! projected on ImageOrientationPatient's row x column), never by file name or

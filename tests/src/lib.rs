@@ -63,10 +63,28 @@ pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-/// A loopback TCP port that was free a moment ago.
+/// A loopback port, free a moment ago for both TCP and UDP, from [`TEST_PORTS`].
 pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("loopback is available")
+    static HANDED_OUT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    // Each process starts at its own place in the range, so processes rarely meet.
+    let start = std::process::id() % u32::from(TEST_PORTS.end - TEST_PORTS.start);
+    let span = u32::from(TEST_PORTS.end - TEST_PORTS.start);
+    for _ in 0..span {
+        let n = HANDED_OUT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let port = TEST_PORTS.start + ((start + n) % span) as u16;
+        if TcpListener::bind(("127.0.0.1", port)).is_ok() && std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
+    panic!("no free loopback port in {TEST_PORTS:?}")
 }
+
+/// Where [`free_port`] looks: below the kernel's ephemeral range (32768 and up), from
+/// which `bind(0)` and every outgoing connection take their ports. A port taken by
+/// `bind(0)` and released could be handed to another test's outgoing connection before
+/// its listener bound it ("Address already in use", seen in the security test); these
+/// never are, and one process never gets the same one twice.
+const TEST_PORTS: std::ops::Range<u16> = 20_000..32_000;
 
 /// A Zenoh peer session that connects to `endpoint` and nothing else.
 pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {

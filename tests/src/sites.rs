@@ -35,11 +35,6 @@ pub fn shipped_tls_config(name: &str, pki: &Path, local_port: u16, wan_port: u16
     path
 }
 
-/// A UDP port on loopback that nothing holds now.
-fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("a free UDP port")
-}
-
 /// The sites' routers and the WAN between them; closed when dropped.
 pub struct TwoSites {
     pub follower_router_at: String,
@@ -74,7 +69,7 @@ impl TwoSites {
     pub fn start(profile: LinkProfile, seed: u64) -> anyhow::Result<Self> {
         let port = free_port();
         let follower_router_at = format!("tcp/127.0.0.1:{port}");
-        let wan_port = free_udp_port();
+        let wan_port = free_port();
         let follower_router_args = ZenohArgs {
             listen: vec![follower_router_at.clone(), format!("udp/127.0.0.1:{wan_port}?{MIXED_RELIABILITY}")],
             ..Default::default()
