@@ -197,7 +197,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     // link: commands, state and feedback (best effort) go as datagrams, so under loss
     // none waits behind a lost one's resend, as it would on TCP. The field store's
     // large, reliable transfers stay on TCP.
-    let follower_wan_port = free_udp_port()?;
+    let follower_wan_port = free_port()?;
     let follower_wan = format!("udp/127.0.0.1:{follower_wan_port}?{MIXED_RELIABILITY}");
     let jitter_ms = args.jitter_ms.unwrap_or(args.delay_ms / 10.0);
     let wan = LinkProfile { delay_ms: args.delay_ms, jitter_ms, loss: args.loss, ..Default::default() };
@@ -430,11 +430,7 @@ dir = "leader-recordings"
 }
 
 fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
-}
-
-fn free_udp_port() -> anyhow::Result<u16> {
-    Ok(std::net::UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
+    Ok(proto::net::free_loopback_port()?)
 }
 
 fn strings(args: &[&str]) -> Vec<String> {

@@ -24,7 +24,6 @@ pub mod leader_fixture;
 pub mod sites;
 
 use std::io::{BufRead, BufReader};
-use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::{mpsc, Mutex};
@@ -63,28 +62,10 @@ pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-/// A loopback port, free a moment ago for both TCP and UDP, from [`TEST_PORTS`].
+/// A loopback port free for TCP and UDP (see [`proto::net::free_loopback_port`]).
 pub fn free_port() -> u16 {
-    static HANDED_OUT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    // Each process starts at its own place in the range, so processes rarely meet.
-    let start = std::process::id() % u32::from(TEST_PORTS.end - TEST_PORTS.start);
-    let span = u32::from(TEST_PORTS.end - TEST_PORTS.start);
-    for _ in 0..span {
-        let n = HANDED_OUT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let port = TEST_PORTS.start + ((start + n) % span) as u16;
-        if TcpListener::bind(("127.0.0.1", port)).is_ok() && std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok() {
-            return port;
-        }
-    }
-    panic!("no free loopback port in {TEST_PORTS:?}")
+    proto::net::free_loopback_port().expect("a free loopback port")
 }
-
-/// Where [`free_port`] looks: below the kernel's ephemeral range (32768 and up), from
-/// which `bind(0)` and every outgoing connection take their ports. A port taken by
-/// `bind(0)` and released could be handed to another test's outgoing connection before
-/// its listener bound it ("Address already in use", seen in the security test); these
-/// never are, and one process never gets the same one twice.
-const TEST_PORTS: std::ops::Range<u16> = 20_000..32_000;
 
 /// A Zenoh peer session that connects to `endpoint` and nothing else.
 pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
