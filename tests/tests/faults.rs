@@ -71,6 +71,11 @@ fn wait_for_state(states: &Receiver<FollowerState>, within: Duration, what: &str
     panic!("{what}: not within {within:?}; last mode {last:?}");
 }
 
+/// Discards the states already queued and returns the newest of them.
+fn drain(states: &Receiver<FollowerState>) -> Option<FollowerState> {
+    states.try_iter().last()
+}
+
 fn following(mode: &Mode) -> bool {
     matches!(mode, Mode::Engaged | Mode::Guided { .. })
 }
@@ -226,14 +231,24 @@ pub(super) fn a_follower_restarted_after_the_field_store_died_uses_its_verified_
     // The store goes; the session goes on, its field already verified.
     store.kill();
     std::thread::sleep(Duration::from_secs(1));
-    wait_for_state(&states, Duration::from_secs(3), "still following without the store", following);
+    drain(&states);
+    let still =
+        wait_state_within(&states, Duration::from_secs(3), "still following without the store", |s| following(&s.mode));
 
-    // The follower host reboots mid-motion.
+    // The follower host reboots mid-motion. The restarted follower is known by its
+    // state numbers, which start again: a state queued before the kill must not pass
+    // for the new process's (one did, and SIGTERM then reached a follower still
+    // starting up, before its signal handler).
     follower.kill();
+    std::thread::sleep(Duration::from_millis(300));
+    let last_before_kill = drain(&states).map_or(still.seq, |s| s.seq);
     let first_log = follower.log_lines();
     audit_recording(&first_log, learned);
     let restarted = start_follower(&config);
-    wait_for_state(&states, Duration::from_secs(20), "the restarted follower runs", |m| !following(m));
+    // Its first state (lower than the dead one's last) ends the dead one's stragglers.
+    wait_state_within(&states, Duration::from_secs(20), "the restarted follower holds", |s| {
+        s.seq < last_before_kill && !following(&s.mode)
+    });
     wait_for_state(&states, Duration::from_secs(20), "the operator engages it again", following);
     let (audit, log) = finish(restarted, learned);
     assert!(
