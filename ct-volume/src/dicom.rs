@@ -27,8 +27,16 @@
 //!   beyond that means slices are missing and is refused.
 //!
 //! DICOM's patient frame is LPS; ours is RAS (as NIfTI), so x and y change sign.
-//! Pixel data must be native (uncompressed) little-endian; compressed transfer syntaxes
-//! are refused by name.
+//! Pixel data may be native (little-endian, also deflated) or compressed as PACS export
+//! it: JPEG Lossless (process 14, and its selection value 1), JPEG 2000 (lossless and
+//! lossy), RLE Lossless, JPEG Baseline and Extended, decoded by dicom-rs's
+//! `dicom-pixeldata` (pure Rust decoders: `jpeg-decoder`, OpenJPEG's Rust port
+//! `openjp2`) to the stored values the uncompressed series holds, then rescaled as
+//! those. Lossy pixel data (a lossy-only syntax, JPEG 2000 not declared lossless, or
+//! LossyImageCompression "01") is read with a warning in the report
+//! ([`crate::LoadReport::lossy_compression`]): its HU are not the acquired ones. JPEG-LS
+//! and big-endian data are refused by name: CharLS, the JPEG-LS decoder dicom-rs uses,
+//! needs CMake to build, which this project does not require.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -42,6 +50,28 @@ use crate::{CtScan, LoadReport, ScanError};
 
 /// Transfer syntaxes whose pixel data we read directly.
 const NATIVE_SYNTAXES: [&str; 3] = ["1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.1.99"];
+
+/// How a compressed syntax's pixel data may have lost information.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Loss {
+    /// Lossless by definition.
+    None,
+    /// Lossy unless the file declares otherwise (LossyImageCompression "00").
+    Possible,
+    /// Lossy by definition.
+    Always,
+}
+
+/// The encapsulated transfer syntaxes decoded here, by UID: name and loss.
+const COMPRESSED_SYNTAXES: [(&str, &str, Loss); 7] = [
+    ("1.2.840.10008.1.2.4.57", "JPEG Lossless (process 14)", Loss::None),
+    ("1.2.840.10008.1.2.4.70", "JPEG Lossless (process 14, selection value 1)", Loss::None),
+    ("1.2.840.10008.1.2.4.90", "JPEG 2000 (lossless only)", Loss::None),
+    ("1.2.840.10008.1.2.4.91", "JPEG 2000", Loss::Possible),
+    ("1.2.840.10008.1.2.5", "RLE Lossless", Loss::None),
+    ("1.2.840.10008.1.2.4.50", "JPEG Baseline (process 1)", Loss::Always),
+    ("1.2.840.10008.1.2.4.51", "JPEG Extended (processes 2 and 4)", Loss::Always),
+];
 
 /// Tilt of the slice stack against its normal below which the stack counts as straight
 /// (degrees): the shear it leaves over a 300 mm stack is under 0.3 mm.
@@ -74,6 +104,8 @@ struct Slice {
     position: [f64; 3],
     /// Hounsfield units, row-major (column index fastest).
     hu: Vec<f32>,
+    /// How its pixel data was compressed with loss, when it was (syntax, ratio, method).
+    lossy: Option<String>,
 }
 
 /// Most files a scan folder may hold (an export of a whole study is a few thousand).
@@ -385,6 +417,43 @@ fn optional_float(
     }
 }
 
+/// Why a transfer syntax is refused, naming it and what to do.
+fn unsupported_syntax(syntax: &str) -> String {
+    match syntax {
+        "1.2.840.10008.1.2.4.80" | "1.2.840.10008.1.2.4.81" => format!(
+            "transfer syntax {syntax} (JPEG-LS) is not decoded by this build; export the series \
+             uncompressed, or as JPEG Lossless or JPEG 2000"
+        ),
+        "1.2.840.10008.1.2.2" => format!("transfer syntax {syntax} (explicit VR big endian) is not read"),
+        _ => format!("transfer syntax {syntax} (compressed pixel data of a kind not decoded here)"),
+    }
+}
+
+/// How a slice's pixel data was compressed with loss, if it was: by its syntax (lossy
+/// by definition, or JPEG 2000 not declared lossless) or by its own declaration
+/// (LossyImageCompression "01", also on data decompressed since), with the ratio and
+/// method it records.
+fn lossy_compression(obj: &DefaultDicomObject, syntax: Option<(&str, Loss)>, declared: Option<&str>) -> Option<String> {
+    let declared = declared.map(str::trim);
+    let lossy = match syntax {
+        Some((_, Loss::Always)) => true,
+        Some((_, Loss::Possible)) => declared != Some("00"),
+        _ => declared == Some("01"),
+    };
+    if !lossy {
+        return None;
+    }
+    let recorded = |tag| obj.element(tag).ok().and_then(|e| e.to_str().ok()).map(|v| v.trim().replace('\\', "/"));
+    let mut what = syntax.map_or("lossy compression declared (LossyImageCompression 01)".to_owned(), |(n, _)| n.into());
+    if let Some(ratio) = recorded(tags::LOSSY_IMAGE_COMPRESSION_RATIO) {
+        what.push_str(&format!(", ratio {ratio}:1"));
+    }
+    if let Some(method) = recorded(tags::LOSSY_IMAGE_COMPRESSION_METHOD) {
+        what.push_str(&format!(", method {method}"));
+    }
+    Some(what)
+}
+
 fn int(obj: &DefaultDicomObject, path: &Path, tag: dicom_core::Tag, name: &'static str) -> Result<i64, ScanError> {
     let element = obj.element(tag).map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: name })?;
     element.to_int::<i64>().map_err(|e| ScanError::BadTag { path: path.to_owned(), tag: name, detail: e.to_string() })
@@ -393,13 +462,9 @@ fn int(obj: &DefaultDicomObject, path: &Path, tag: dicom_core::Tag, name: &'stat
 fn read_slice(path: &Path) -> Result<Slice, ScanError> {
     let obj = open_file(path).map_err(|e| dicom_error(path, e))?;
     let syntax = obj.meta().transfer_syntax().trim_end_matches('\0').to_owned();
-    if !NATIVE_SYNTAXES.contains(&syntax.as_str()) {
-        return Err(ScanError::Unsupported {
-            path: path.to_owned(),
-            detail: format!(
-                "transfer syntax {syntax} (compressed or big-endian pixel data); decompress the series first"
-            ),
-        });
+    let compressed = COMPRESSED_SYNTAXES.iter().find(|(uid, _, _)| *uid == syntax);
+    if !NATIVE_SYNTAXES.contains(&syntax.as_str()) && compressed.is_none() {
+        return Err(ScanError::Unsupported { path: path.to_owned(), detail: unsupported_syntax(&syntax) });
     }
     let modality = text(&obj, path, tags::MODALITY, "Modality (0008,0060)")?;
     if modality != "CT" {
@@ -435,11 +500,30 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
     if slope == 0.0 {
         return Err(bad_tag("RescaleSlope (0028,1053)", "0 maps every pixel to one value".into()));
     }
-    let pixels = obj
+    let element = obj
         .element(tags::PIXEL_DATA)
-        .map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: "PixelData (7FE0,0010)" })?
-        .to_bytes()
-        .map_err(|e| bad_tag("PixelData (7FE0,0010)", e.to_string()))?;
+        .map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: "PixelData (7FE0,0010)" })?;
+    let declared_lossy = obj.element(tags::LOSSY_IMAGE_COMPRESSION).ok().and_then(|e| e.to_str().ok());
+    let lossy = lossy_compression(&obj, compressed.map(|(_, name, loss)| (*name, *loss)), declared_lossy.as_deref());
+    let pixels: std::borrow::Cow<[u8]> = match compressed {
+        None => element.to_bytes().map_err(|e| bad_tag("PixelData (7FE0,0010)", e.to_string()))?,
+        Some((_, name, _)) => {
+            use dicom_pixeldata::PixelDecoder;
+            let frames = int(&obj, path, tags::NUMBER_OF_FRAMES, "NumberOfFrames (0028,0008)").unwrap_or(1);
+            if frames != 1 {
+                return Err(bad_tag("NumberOfFrames (0028,0008)", format!("{frames}; one frame per slice is read")));
+            }
+            let decoded =
+                obj.decode_pixel_data().map_err(|e| bad_tag("PixelData (7FE0,0010)", format!("{name}: {e}")))?;
+            if i64::from(decoded.bits_allocated()) != bits {
+                return Err(bad_tag(
+                    "PixelData (7FE0,0010)",
+                    format!("{name} decoded to {} bits a sample, the header says {bits}", decoded.bits_allocated()),
+                ));
+            }
+            decoded.into_data().into()
+        }
+    };
     let count = (rows * columns) as usize;
     let bytes_per = (bits / 8) as usize;
     if pixels.len() < count * bytes_per {
@@ -467,6 +551,7 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
         pixel_spacing,
         position,
         hu,
+        lossy,
     })
 }
 
@@ -519,7 +604,17 @@ fn assemble(dir: &Path, mut slices: Vec<Slice>) -> Result<(CtScan, LoadReport), 
         notes: Vec::new(),
         description: String::new(),
         gantry_tilt_degrees: None,
+        lossy_compression: None,
     };
+    let lossy = slices.iter().filter(|s| s.lossy.is_some()).count();
+    if let Some(first) = slices.iter().find_map(|s| s.lossy.clone()) {
+        report.notes.push(format!(
+            "WARNING: lossy compressed pixel data in {lossy} of {} slices ({first}): its HU are not the \
+             acquired ones, and the distance field carries that error",
+            slices.len()
+        ));
+        report.lossy_compression = Some(first);
+    }
     let slice_vector = if slices.len() == 1 {
         report.notes.push("single slice: slice thickness taken as the pixel spacing".into());
         normal.map(|v| v * spacing[0])
@@ -695,6 +790,7 @@ fn resample(slices: Vec<Slice>, along: &[f64], step: f64) -> Vec<Slice> {
             path: a.path.clone(),
             series_uid: a.series_uid.clone(),
             series_description: a.series_description.clone(),
+            lossy: a.lossy.clone().or_else(|| b.lossy.clone()),
             ..*a
         });
     }

@@ -36,6 +36,9 @@ pub struct LoadReport {
     /// A DICOM series' gantry tilt, degrees, when its slices were sheared against their
     /// normal and were resampled onto an orthogonal grid (see [`dicom`]).
     pub gantry_tilt_degrees: Option<f64>,
+    /// How a DICOM series' pixel data was compressed with loss (syntax, ratio, method),
+    /// when it was: lossy pixel data is a clinical fact the surgical team must see.
+    pub lossy_compression: Option<String>,
 }
 
 /// Reads a scan: a `.nii` / `.nii.gz` file, or a folder holding one DICOM CT series.

@@ -398,3 +398,61 @@ fn a_pacs_export_with_a_dicomdir_nested_folders_and_other_objects_loads_its_one_
     // The localizer, asked for by name, is refused as one.
     assert!(matches!(read_series(root, Some(scout_uid)), Err(ScanError::Localizer { .. })));
 }
+
+/// Four headsq slices exported as a PACS compresses them (`tests/data/compressed/`,
+/// written by pydicom and GDCM: `make_compressed_series.py`): every lossless syntax,
+/// signed stored values included, decodes to exactly the HU of the uncompressed slices;
+/// the lossy JPEG 2000 ones load with a warning naming the compression and decode as
+/// OpenJPEG (C) decodes them; JPEG-LS is refused by name.
+#[test]
+fn compressed_exports_decode_to_the_uncompressed_hu_and_lossy_pixel_data_is_reported() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/compressed");
+    let load = |kind: &str| read_series(&data.join(kind), None).unwrap_or_else(|e| panic!("{kind}: {e}"));
+    let (reference, report) = load("reference");
+    assert_eq!((reference.dims, report.lossy_compression.as_deref()), ([64, 64, 4], None));
+    // Anatomy, not a flat image: a decoder that loses detail cannot pass by accident.
+    let mut levels: Vec<i32> = reference.data.iter().map(|&v| v as i32).collect();
+    levels.sort_unstable();
+    levels.dedup();
+    assert!(levels.len() > 200, "{} distinct values", levels.len());
+    let first_difference = |a: &[f32], b: &[f32]| a.iter().zip(b).position(|(x, y)| x != y);
+    for kind in [
+        "rle-lossless",
+        "deflated",
+        "j2k-lossless",
+        "jpeg-lossless-sv1",
+        "jpeg-lossless-p14",
+        "signed-reference",
+        "signed-j2k-lossless",
+        "signed-jpeg-lossless-sv1",
+    ] {
+        let (scan, report) = load(kind);
+        assert_eq!((scan.dims, &scan.affine), (reference.dims, &reference.affine), "{kind}");
+        assert_eq!(first_difference(&scan.data, &reference.data), None, "{kind}: first differing voxel");
+        assert_eq!(report.lossy_compression, None, "{kind}");
+        assert!(!report.notes.iter().any(|n| n.contains("lossy")), "{kind}: {:?}", report.notes);
+    }
+
+    let (lossy, report) = load("j2k-lossy");
+    assert_eq!(report.lossy_compression.as_deref(), Some("JPEG 2000, ratio 10.0:1, method ISO_15444_1"));
+    assert!(
+        report.notes.iter().any(|n| n.starts_with("WARNING: lossy compressed pixel data in 4 of 4 slices")),
+        "{:?}",
+        report.notes
+    );
+    assert!(first_difference(&lossy.data, &reference.data).is_some(), "a 10:1 JPEG 2000 is not lossless");
+    // OpenJPEG's decode, stored uncompressed, still declares its lossy past.
+    let (openjpeg, decoded_report) = load("j2k-lossy-decoded-by-openjpeg");
+    assert!(decoded_report.lossy_compression.as_deref().is_some_and(|l| l.starts_with("lossy compression declared")));
+    // The irreversible wavelet is computed in floating point; implementations may round
+    // a sample to the neighbouring stored value, never further.
+    let worst = lossy.data.iter().zip(&openjpeg.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= 1.0, "JPEG 2000 decoded {worst} HU away from OpenJPEG's");
+
+    match read_series(&data.join("jpeg-ls-lossless"), None) {
+        Err(ScanError::Unsupported { detail, .. }) => {
+            assert!(detail.contains("1.2.840.10008.1.2.4.80") && detail.contains("JPEG-LS"), "{detail}")
+        }
+        other => panic!("JPEG-LS must be refused by name: {other:?}"),
+    }
+}
