@@ -505,14 +505,25 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
         .map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: "PixelData (7FE0,0010)" })?;
     let declared_lossy = obj.element(tags::LOSSY_IMAGE_COMPRESSION).ok().and_then(|e| e.to_str().ok());
     let lossy = lossy_compression(&obj, compressed.map(|(_, name, loss)| (*name, *loss)), declared_lossy.as_deref());
+    // A multi-frame object (Enhanced CT) holds a volume in one file, each frame with its
+    // own position in functional groups this reader does not interpret: reading its
+    // first frame as the slice would be silently wrong.
+    let frames = match int(&obj, path, tags::NUMBER_OF_FRAMES, "NumberOfFrames (0028,0008)") {
+        Err(ScanError::MissingTag { .. }) => 1,
+        other => other?,
+    };
+    if frames != 1 {
+        return Err(ScanError::Unsupported {
+            path: path.to_owned(),
+            detail: format!(
+                "a multi-frame object ({frames} frames, as Enhanced CT stores a volume); one slice per file is read"
+            ),
+        });
+    }
     let pixels: std::borrow::Cow<[u8]> = match compressed {
         None => element.to_bytes().map_err(|e| bad_tag("PixelData (7FE0,0010)", e.to_string()))?,
         Some((_, name, _)) => {
             use dicom_pixeldata::PixelDecoder;
-            let frames = int(&obj, path, tags::NUMBER_OF_FRAMES, "NumberOfFrames (0028,0008)").unwrap_or(1);
-            if frames != 1 {
-                return Err(bad_tag("NumberOfFrames (0028,0008)", format!("{frames}; one frame per slice is read")));
-            }
             let decoded =
                 obj.decode_pixel_data().map_err(|e| bad_tag("PixelData (7FE0,0010)", format!("{name}: {e}")))?;
             if i64::from(decoded.bits_allocated()) != bits {

@@ -456,3 +456,22 @@ fn compressed_exports_decode_to_the_uncompressed_hu_and_lossy_pixel_data_is_repo
         other => panic!("JPEG-LS must be refused by name: {other:?}"),
     }
 }
+
+/// A multi-frame object (as Enhanced CT stores a whole volume in one file) is refused
+/// by name, not read as its first frame.
+#[test]
+fn a_multi_frame_object_is_refused_not_read_as_its_first_frame() {
+    let Some(source) = require("headsq-dicom") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    export_series(&source, dir.path(), |obj| {
+        let pixels = obj.element(tags::PIXEL_DATA).unwrap().to_bytes().unwrap().repeat(2);
+        obj.put(DataElement::new(tags::PIXEL_DATA, VR::OW, PrimitiveValue::from(pixels)));
+        obj.put(DataElement::new(tags::NUMBER_OF_FRAMES, VR::IS, PrimitiveValue::from("2")));
+    });
+    match read_series(dir.path(), None) {
+        Err(ScanError::Unsupported { detail, .. }) => {
+            assert!(detail.contains("multi-frame object (2 frames"), "{detail}")
+        }
+        other => panic!("a multi-frame object must be refused: {other:?}"),
+    }
+}
