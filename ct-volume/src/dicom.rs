@@ -36,7 +36,8 @@
 //! LossyImageCompression "01") is read with a warning in the report
 //! ([`crate::LoadReport::lossy_compression`]): its HU are not the acquired ones. JPEG-LS
 //! and big-endian data are refused by name: CharLS, the JPEG-LS decoder dicom-rs uses,
-//! needs CMake to build, which this project does not require.
+//! needs CMake to build, which this project does not require. So is a multi-frame
+//! object (Enhanced CT's whole volume in one file), never read as its first frame.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -444,7 +445,12 @@ fn lossy_compression(obj: &DefaultDicomObject, syntax: Option<(&str, Loss)>, dec
         return None;
     }
     let recorded = |tag| obj.element(tag).ok().and_then(|e| e.to_str().ok()).map(|v| v.trim().replace('\\', "/"));
-    let mut what = syntax.map_or("lossy compression declared (LossyImageCompression 01)".to_owned(), |(n, _)| n.into());
+    // Named by the syntax when the syntax is why, otherwise by the declaration (a
+    // lossless syntax or native data carrying an earlier lossy compression).
+    let mut what = match syntax {
+        Some((name, Loss::Always | Loss::Possible)) => name.to_owned(),
+        _ => "lossy compression declared (LossyImageCompression 01)".to_owned(),
+    };
     if let Some(ratio) = recorded(tags::LOSSY_IMAGE_COMPRESSION_RATIO) {
         what.push_str(&format!(", ratio {ratio}:1"));
     }
