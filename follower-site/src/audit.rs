@@ -51,6 +51,11 @@ pub struct SessionAudit {
     /// Length of the tip's path after the session's last engagement was granted,
     /// metres: what the operator did with the arm after the last re-engage.
     pub travel_after_last_engagement_m: f64,
+    /// Length of the tip's path after the session's last stale hold (its command stream
+    /// lost), from the first engagement granted after it on, metres: whether the arm went
+    /// on once the operator engaged again, whatever engagements came later. 0 without a
+    /// stale hold.
+    pub travel_after_last_stale_hold_m: f64,
     /// The tool tip in `patient`, every cycle.
     pub tip_path: Vec<[f64; 3]>,
 }
@@ -81,7 +86,12 @@ pub fn audit(
     let mut was_fresh = false;
     let (mut tracking_sum, mut tracking_n) = (0.0, 0usize);
     let mut previous_tip: Option<[f64; 3]> = None;
+    // The engagement count when the last stale hold came (it counts in `stale_events`).
+    let mut engaged_before_last_stale: Option<u64> = None;
     for c in cycles {
+        if audit.stale_holds > 0 && c.stale_events == audit.stale_holds && engaged_before_last_stale.is_none() {
+            engaged_before_last_stale = Some(c.engagements);
+        }
         let flange = forward(&c.joints);
         let pose = registration.to_patient(&flange);
         tool.place(pose.translation.into(), quaternion(&pose.rotation), &mut points);
@@ -91,6 +101,11 @@ pub fn audit(
             if let Some(previous) = previous_tip.filter(|_| c.engagements == audit.engagements && audit.engagements > 0)
             {
                 audit.travel_after_last_engagement_m += vec3::norm(vec3::sub(tip, previous));
+            }
+            if let (Some(previous), Some(before)) = (previous_tip, engaged_before_last_stale) {
+                if c.engagements > before {
+                    audit.travel_after_last_stale_hold_m += vec3::norm(vec3::sub(tip, previous));
+                }
             }
             previous_tip = Some(tip);
             audit.tip_path.push(tip);
@@ -261,6 +276,24 @@ mod tests {
             "{} vs {after}",
             a.travel_after_last_engagement_m
         );
+        assert_eq!(a.travel_after_last_stale_hold_m, 0.0, "no stale hold");
+        // A stale hold in cycle 3, a re-engage that moves on, then one more engagement at
+        // the end that does not: the travel after the stale hold counts from the first.
+        let stale_at = |cycle, base, engagements, stale_events| {
+            let mut r = at(cycle, base, engagements);
+            r.stale_events = stale_events;
+            r
+        };
+        let cycles = [stale_at(1, 0.0, 1, 0), stale_at(2, 0.1, 1, 0), stale_at(3, 0.1, 1, 1), stale_at(4, 0.2, 2, 1)];
+        let later = [stale_at(5, 0.25, 2, 1), stale_at(6, 0.25, 3, 1)];
+        let a = audit(&[&cycles[..], &later[..]].concat(), &field, &tool, &identity(), 250_000_000);
+        let after = vec3::norm(vec3::sub(tip(0.2), tip(0.1))) + vec3::norm(vec3::sub(tip(0.25), tip(0.2)));
+        assert!(
+            (a.travel_after_last_stale_hold_m - after).abs() < 1e-12,
+            "{} vs {after}",
+            a.travel_after_last_stale_hold_m
+        );
+        assert_eq!(a.travel_after_last_engagement_m, 0.0, "the last engagement did not move");
         // Standing still reaches nothing.
         let still = audit(&[at(1, 0.0, 1), at(2, 0.0, 1)], &field, &tool, &identity(), 250_000_000);
         assert_eq!((still.reach_m, still.travel_after_last_engagement_m), (0.0, 0.0));

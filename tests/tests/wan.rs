@@ -307,8 +307,11 @@ pub(super) fn a_2_s_partition_mid_session_holds_the_arm_until_the_operator_engag
     );
     assert!(outcome.audit.stale_holds >= 1, "the partition made the follower hold: {}", outcome.short());
     assert!(outcome.audit.engagements >= 2, "the operator engaged again after it: {}", outcome.short());
+    // Counted from the first engagement after the partition's hold: the scripted
+    // operator may engage again later (a CI run saw ten engagements, the last at the
+    // script's end with no motion after it), which says nothing about the re-engage.
     assert!(
-        outcome.audit.travel_after_last_engagement_m >= MIN_TRAVEL_AFTER_REENGAGE_M,
+        outcome.audit.travel_after_last_stale_hold_m >= MIN_TRAVEL_AFTER_REENGAGE_M,
         "the arm went on after the re-engage: {}",
         outcome.short()
     );
