@@ -98,14 +98,12 @@ pub fn audit(
         if let Some(&tip) = points.last() {
             let start = audit.tip_path.first().copied().unwrap_or(tip);
             audit.reach_m = audit.reach_m.max(vec3::norm(vec3::sub(tip, start)));
-            if let Some(previous) = previous_tip.filter(|_| c.engagements == audit.engagements && audit.engagements > 0)
-            {
-                audit.travel_after_last_engagement_m += vec3::norm(vec3::sub(tip, previous));
+            let step = previous_tip.map_or(0.0, |previous| vec3::norm(vec3::sub(tip, previous)));
+            if c.engagements == audit.engagements && audit.engagements > 0 {
+                audit.travel_after_last_engagement_m += step;
             }
-            if let (Some(previous), Some(before)) = (previous_tip, engaged_before_last_stale) {
-                if c.engagements > before {
-                    audit.travel_after_last_stale_hold_m += vec3::norm(vec3::sub(tip, previous));
-                }
+            if engaged_before_last_stale.is_some_and(|before| c.engagements > before) {
+                audit.travel_after_last_stale_hold_m += step;
             }
             previous_tip = Some(tip);
             audit.tip_path.push(tip);
@@ -284,9 +282,15 @@ mod tests {
             r.stale_events = stale_events;
             r
         };
-        let cycles = [stale_at(1, 0.0, 1, 0), stale_at(2, 0.1, 1, 0), stale_at(3, 0.1, 1, 1), stale_at(4, 0.2, 2, 1)];
-        let later = [stale_at(5, 0.25, 2, 1), stale_at(6, 0.25, 3, 1)];
-        let a = audit(&[&cycles[..], &later[..]].concat(), &field, &tool, &identity(), 250_000_000);
+        let cycles = [
+            stale_at(1, 0.0, 1, 0),
+            stale_at(2, 0.1, 1, 0),
+            stale_at(3, 0.1, 1, 1),
+            stale_at(4, 0.2, 2, 1),
+            stale_at(5, 0.25, 2, 1),
+            stale_at(6, 0.25, 3, 1),
+        ];
+        let a = audit(&cycles, &field, &tool, &identity(), 250_000_000);
         let after = vec3::norm(vec3::sub(tip(0.2), tip(0.1))) + vec3::norm(vec3::sub(tip(0.25), tip(0.2)));
         assert!(
             (a.travel_after_last_stale_hold_m - after).abs() < 1e-12,
