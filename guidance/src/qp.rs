@@ -69,7 +69,10 @@
 //! raised to at least 0, so samples inside the margin may not approach any wall further
 //! while the others keep their barrier and the speed limits stay. Zero velocity is
 //! always feasible there, so the operator can always steer out; the solution says
-//! [`SolveMode::Recovery`], and the next cycle tries the normal problem first. A field
+//! [`SolveMode::Recovery`], and the next cycle tries the normal problem first. A row that
+//! asks its sample to move away faster than the speed limits let any point of the tool
+//! move proves the normal problem infeasible without a solver; where it is barely so,
+//! neither solver found a certificate within its cap, and the arm held. A field
 //! error, a non-finite distance, gradient or solution, a solver failure and the time
 //! limit are holds, each with its own outcome. A solution the solver calls solved is
 //! checked against every row and speed limit again, NaN-safely, before it is returned.
@@ -107,6 +110,9 @@ const SHORTEST_GRADIENT: f64 = 1e-6;
 /// within the speed limits (to the solver's and the final check's tolerance, 1e-6) can
 /// reach it.
 const NEVER_BINDING_SLACK: f64 = 1e-3;
+/// A row whose right-hand side lies below minus the most its sample's approach can be
+/// by more than this share (rounding of the bound) proves the problem infeasible.
+const OUTRUN_SLACK: f64 = 1e-9;
 
 /// Which problem a solution answers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -593,7 +599,16 @@ impl GuidanceQp {
         let far = self.tool.farthest_sample();
         self.tip = vec3::sub(self.points[far], p);
 
-        let (x, iterations, answered_by) = match self.solve_rows(v_des, w_des) {
+        // A row no twist within the speed limits can meet is infeasible by plain
+        // arithmetic, whatever the solvers would make of it: barely so (a sample 0.2 %
+        // too deep for v_max to lift it out at eta's rate) left both solvers at their
+        // caps without a certificate, and the arm held instead of recovering.
+        let normal = if self.a_row_outruns_the_speed_limits(p) {
+            Err(Outcome::Infeasible { min_clearance_m })
+        } else {
+            self.solve_rows(v_des, w_des)
+        };
+        let (x, iterations, answered_by) = match normal {
             Ok(answer) => answer,
             Err(Outcome::Infeasible { .. }) => {
                 // S6: samples inside the margin may no longer approach; zero is feasible.
@@ -779,6 +794,31 @@ impl GuidanceQp {
         self.row_sample[i] = sample;
         self.row_count += 1;
         true
+    }
+
+    /// Whether some row asks its sample to move away faster than any twist within the
+    /// speed limits can move it: a proof, in plain arithmetic, that the normal problem is
+    /// infeasible. A sample at lever `r` moves at `v + w x r`; writing `r = t r_tip + e`
+    /// with `t` in [0, 1] the nearest point of the pivot-to-tip segment, that is
+    /// `(1 - t) v + t (v + w x r_tip) + w x e`, so its speed is at most
+    /// `v_max + w_max |e|` by the pivot's, the tip's and the angular balls (`e = 0` on a
+    /// stick). A row `-n . u <= b` with `b < -|n| (v_max + w_max |e|)` cannot hold.
+    fn a_row_outruns_the_speed_limits(&self, p: V3) -> bool {
+        let s = self.settings;
+        let tip = self.tip;
+        let tip_sq = vec3::dot(tip, tip);
+        (0..self.row_count).any(|i| {
+            let row = &self.rows[i];
+            let off_axis_speed = if self.form == Form::Rigid {
+                let lever = vec3::sub(self.points[self.row_sample[i]], p);
+                let t = if tip_sq > 0.0 { (vec3::dot(lever, tip) / tip_sq).clamp(0.0, 1.0) } else { 0.0 };
+                s.w_max_rad_s * vec3::norm(vec3::sub(lever, vec3::scale(tip, t)))
+            } else {
+                0.0
+            };
+            let fastest_approach = (s.v_max_m_s + off_axis_speed) * vec3::norm([row[0], row[1], row[2]]);
+            self.row_b[i] < -fastest_approach * (1.0 + OUTRUN_SLACK)
+        })
     }
 
     /// Solves this cycle's rows with the chosen method. `Err` is the outcome to report

@@ -398,3 +398,35 @@ fn a_tool_that_left_the_fields_bounds_is_not_locked_up_it_can_come_back_the_way_
     assert_eq!(back.mode, SolveMode::Recovery);
     assert!(back.v[0] < -0.015, "{:?}", back.v);
 }
+
+proptest! {
+    // 20,000 such cases failed 570 times (both solvers at their caps, so the arm held)
+    // before infeasibility by the speed limits alone was recognised without a solver.
+    #![proptest_config(ProptestConfig { cases: 500, ..ProptestConfig::default() })]
+
+    /// The edge of S6: a stick uniformly inside its margin by just more, or just less,
+    /// than `v_max` can lift it out at `eta`'s rate (within 0.1 % of the limit), whatever
+    /// its pose and command: the first is the recovery problem, solved; the second the
+    /// normal problem, solved. Neither is a solver failure, which would hold the arm.
+    #[test]
+    fn a_retreat_just_beyond_or_within_the_speed_limit_is_recovery_or_normal_never_a_failure(
+        excess in -1e-3f64..1e-3,
+        g in prop::array::uniform3(-2.0f64..2.0),
+        axis in prop::array::uniform3(-3.0f64..3.0),
+        v_des in prop::array::uniform3(-0.5f64..0.5),
+        w_des in prop::array::uniform3(-2.0f64..2.0),
+        samples in 2usize..40,
+    ) {
+        prop_assume!(vec3::norm(g) > 0.1 && excess.abs() > 1e-6);
+        let mut qp = GuidanceQp::rigid(Tool::stick(0.03, 0.002, samples).unwrap(), relaxed()).unwrap();
+        let s = *qp.settings();
+        // Every row's right-hand side is eta (d - margin) = -v_max (1 + excess).
+        let d = qp.sample_margin_m() - s.v_max_m_s / s.eta_per_s * (1.0 + excess);
+        let out = qp.solve(&Constant(d, g), [0.0; 3], vec3::from_rotation_vector(axis), v_des, w_des);
+        let Outcome::Solved(solution) = out else {
+            return Err(TestCaseError::fail(format!("excess {excess}: {out:?}")));
+        };
+        let expected = if excess > 0.0 { SolveMode::Recovery } else { SolveMode::Normal };
+        prop_assert_eq!(solution.mode, expected, "excess {}", excess);
+    }
+}
