@@ -13,11 +13,11 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::cycle::{GuidedCycle, Registration};
-use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
-use follower_site::kinematics::{solve_pose, SimulatedArm};
+use follower_core::cycle::{GuidedCycle, Registration};
+use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
+use follower_core::kinematics::{solve_pose, SimulatedArm};
+use follower_core::supervisor::{IncomingCommand, Supervisor};
 use follower_site::simulated_session::{patient_pose, SIMULATED_LEADER_SESSION};
-use follower_site::supervisor::{IncomingCommand, Supervisor};
 use guidance::Clock;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, Vector3};
@@ -100,7 +100,7 @@ fn core_around(cycle: GuidedCycle, field: Box<dyn DistanceField>) -> FollowerCor
     supervisor.load_verified_field(field_ref.clone()).unwrap();
     let mut core = FollowerCore::new(supervisor, cycle, field, Default::default());
     let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
-    let target = wire_pose(&follower_site::kinematics::forward(&joints));
+    let target = wire_pose(&follower_core::kinematics::forward(&joints));
     let command =
         ControlInput::Command(IncomingCommand { session: SIMULATED_LEADER_SESSION, seq: 1, target, dead_man: true });
     let engage = ControlInput::Engage {

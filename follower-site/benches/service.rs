@@ -15,9 +15,9 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::control_loop::wire_pose;
-use follower_site::cycle::Registration;
-use follower_site::kinematics::{solve_pose, Pose};
+use follower_core::cycle::Registration;
+use follower_core::follower::wire_pose;
+use follower_core::kinematics::{solve_pose, Pose};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::artifact::ModelInfo;
 use neural_field::fast::FastConfig;

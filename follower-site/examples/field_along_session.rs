@@ -15,9 +15,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Parser;
 use ct_volume::mask::MaskSettings;
+use follower_core::cycle::quaternion;
+use follower_core::kinematics::forward;
 use follower_site::config::LoadedConfig;
-use follower_site::cycle::quaternion;
-use follower_site::kinematics::forward;
 use neural_field::{DistanceField, GridField, SdfVolume};
 
 #[derive(Parser)]

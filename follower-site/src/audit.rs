@@ -5,6 +5,9 @@
 //! closely it tracked. Pure: cycles in, figures out; the WAN tests and `telefield demo`
 //! both report it.
 
+use follower_core::cycle::{quaternion, Registration};
+use follower_core::follower::to_pose;
+use follower_core::kinematics::forward;
 use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::vec3;
 use guidance::Tool;
@@ -12,9 +15,6 @@ use neural_field::DistanceField;
 use proto::messages::Mode;
 use serde::Serialize;
 
-use crate::control_loop::to_pose;
-use crate::cycle::{quaternion, Registration};
-use crate::kinematics::forward;
 use crate::recording::CycleRecord;
 
 /// What the session did, from its recording.
@@ -131,7 +131,7 @@ pub fn audit(
         }
         was_fresh = !stale;
         match &c.mode {
-            Mode::Hold { reason } if crate::supervisor::transient(*reason) => {}
+            Mode::Hold { reason } if follower_core::supervisor::transient(*reason) => {}
             Mode::Hold { .. } | Mode::Fault { .. } => held_at = Some(c.engagements),
             Mode::Guided { .. } | Mode::Recovering { .. } => audit.corrected_cycles += 1,
             Mode::Engaged => {}
@@ -171,7 +171,7 @@ mod tests {
             mode,
             joints,
             qdot: if moving { [0.0, 0.0, 0.01, 0.0, 0.0, 0.0] } else { [0.0; 6] },
-            commanded: Some(crate::control_loop::wire_pose(&forward(&joints))),
+            commanded: Some(follower_core::follower::wire_pose(&forward(&joints))),
             corrected: None,
             min_clearance_m: None,
             force_n: [0.0; 3],

@@ -4,15 +4,18 @@
 
 use std::path::{Path, PathBuf};
 
+use follower_core::cycle::{GuidedCycle, Registration};
+use follower_core::haptics::HapticsSettings;
+use follower_core::kinematics::{within_joint_limits, Joints};
+use follower_core::supervisor::Supervisor;
+use follower_core::FollowerCore;
 use guidance::{GuidanceSettings, Tool};
 use nalgebra::Vector3;
+use neural_field::DistanceField;
 use proto::messages::FieldRef;
 use proto::net::{ZenohArgs, ZenohSection};
 use proto::signing::TrustedKey;
 use serde::Deserialize;
-
-use crate::cycle::Registration;
-use crate::kinematics::{within_joint_limits, Joints};
 
 /// The whole file.
 #[derive(Debug, Clone, Deserialize)]
@@ -34,7 +37,7 @@ pub struct FollowerConfig {
     #[serde(default)]
     pub recording: RecordingSection,
     #[serde(default)]
-    pub haptics: HapticsSection,
+    pub haptics: HapticsSettings,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -127,7 +130,7 @@ pub struct FieldSection {
 }
 
 fn default_state_timeout_ms() -> f64 {
-    crate::rtde_driver::DEFAULT_STATE_TIMEOUT.as_secs_f64() * 1e3
+    ur5e::rtde_driver::DEFAULT_STATE_TIMEOUT.as_secs_f64() * 1e3
 }
 
 fn default_fetch_timeout_s() -> f64 {
@@ -157,25 +160,13 @@ pub struct RecordingSection {
     pub dir: Option<PathBuf>,
 }
 
-/// How the guidance's correction becomes a force for the leader's haptic device.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct HapticsSection {
-    /// Force per unit of velocity correction, N per m/s.
-    pub force_per_m_s: f64,
-    /// Torque per unit of angular velocity correction, N m per rad/s.
-    pub torque_per_rad_s: f64,
-    /// Largest force rendered, N (a Sigma 7 renders about 20 N).
-    pub max_force_n: f64,
-    pub max_torque_nm: f64,
-    /// Corner frequency of the smoothing low-pass, Hz.
-    pub smoothing_hz: f64,
-}
-
-impl Default for HapticsSection {
-    fn default() -> Self {
-        Self { force_per_m_s: 400.0, torque_per_rad_s: 0.5, max_force_n: 20.0, max_torque_nm: 0.4, smoothing_hz: 10.0 }
-    }
+/// Why a config does not give a core.
+#[derive(Debug, thiserror::Error)]
+pub enum CoreConfigError {
+    #[error("the tool: {0}")]
+    Tool(#[from] guidance::tool::ToolError),
+    #[error("the guidance problem: {0}")]
+    Guidance(#[from] guidance::qp::GuidanceError),
 }
 
 /// A config that cannot be used, and which setting is wrong.
@@ -337,8 +328,19 @@ impl LoadedConfig {
     }
 
     pub fn registration(&self) -> Registration {
-        let rotation = crate::cycle::rotation_matrix(self.config.registration.rotation_xyzw);
+        let rotation = follower_core::cycle::rotation_matrix(self.config.registration.rotation_xyzw);
         Registration { rotation, translation: Vector3::from(self.config.registration.translation_m) }
+    }
+
+    /// The core this config describes: its tool, guidance settings (the dense solver
+    /// only: the real-time step never waits for the reference solver), registration,
+    /// rate and haptics, around `supervisor` and `field`. The service and the replay
+    /// build it here, so both run the same follower.
+    pub fn core(&self, supervisor: Supervisor, field: Box<dyn DistanceField>) -> Result<FollowerCore, CoreConfigError> {
+        let mut qp = guidance::GuidanceQp::rigid(self.tool()?, self.guidance_settings())?;
+        qp.set_method(guidance::Method::DenseOnly);
+        let cycle = GuidedCycle { qp, registration: self.registration(), period_s: self.period_s() };
+        Ok(FollowerCore::new(supervisor, cycle, field, self.config.haptics))
     }
 
     pub fn field_ref(&self) -> FieldRef {

@@ -23,34 +23,8 @@ use guidance::MonotonicClock;
 use neural_field::DistanceField;
 use proto::messages::{EngageOutcome, FieldRef};
 
-pub use crate::driver::DriverError;
-pub use crate::follower_core::{to_pose, wire_pose, BindingConstraints, ControlInput, Snapshot, SHOWN_CONSTRAINTS};
-use crate::follower_core::{FieldOffer, FollowerCore};
-use crate::kinematics::{Joints, SimulatedArm};
-
-/// A robot the control thread drives.
-pub trait RobotDriver: Send {
-    /// The measured joint positions.
-    fn joints(&mut self) -> Result<Joints, DriverError>;
-    /// Joint speeds for the next `period_s`.
-    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), DriverError>;
-}
-
-/// The simulated UR5e as a driver: it moves exactly as commanded, within its limits.
-pub struct SimulatedDriver {
-    pub arm: SimulatedArm,
-}
-
-impl RobotDriver for SimulatedDriver {
-    fn joints(&mut self) -> Result<Joints, DriverError> {
-        Ok(self.arm.q)
-    }
-
-    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), DriverError> {
-        self.arm.apply(qdot, period_s);
-        Ok(())
-    }
-}
+use follower_core::driver::RobotDriver;
+use follower_core::follower::{ControlInput, FieldOffer, FollowerCore, Snapshot};
 
 /// The queues shared with the network side.
 #[derive(Clone)]

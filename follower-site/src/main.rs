@@ -30,7 +30,7 @@ enum Command {
         file: std::path::PathBuf,
     },
     /// The simulated UR5e as an RTDE server (what the RTDE driver and ur_rtde talk to).
-    SimUr5e(follower_site::sim_ur5e::SimArgs),
+    SimUr5e(follower_site::sim_command::SimArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -50,7 +50,7 @@ fn main() -> std::process::ExitCode {
                 println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
             })
         }),
-        Command::SimUr5e(args) => follower_site::sim_ur5e::run(args),
+        Command::SimUr5e(args) => follower_site::sim_command::run(args),
         Command::Replay { file } => follower_site::recording::replay_file(file).and_then(|report| {
             println!("{}", serde_json::to_string_pretty(&report).expect("reports serialise"));
             match &report.first_difference {

@@ -28,16 +28,15 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use follower_core::cycle::Registration;
+use follower_core::driver::DriverError;
+use follower_core::follower::{ControlInput, FieldOffer, FollowerCore, ReplayClock, Snapshot};
+use follower_core::kinematics::Joints;
 use mcap::records::MessageHeader;
 use proto::geometry::Pose as WirePose;
 use proto::messages::{FieldRef, FollowerCounters, FollowerState, LeaderCommand, Mode};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
-
-use crate::cycle::Registration;
-use crate::driver::DriverError;
-use crate::follower_core::{ControlInput, FieldOffer, FollowerCore, ReplayClock, Snapshot};
-use crate::kinematics::Joints;
 
 /// How often the open chunk is closed and written out.
 pub const FLUSH_EVERY: Duration = Duration::from_millis(200);
@@ -287,7 +286,7 @@ impl Recorder {
         // The registration is constant; once a second is enough for a late-joining viewer.
         if snapshot.cycle % 500 == 1 {
             let r = self.registration;
-            let q = crate::cycle::quaternion(&r.rotation);
+            let q = follower_core::cycle::quaternion(&r.rotation);
             self.write(
                 self.channels.tf,
                 t,
@@ -571,7 +570,7 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
     let trusted = loaded.trusted_keys()?;
     let max_error_m = loaded.max_field_error_m();
     let field_ref = loaded.field_ref();
-    let mut supervisor = crate::supervisor::Supervisor::new(loaded.stale_timeout_ns());
+    let mut supervisor = follower_core::supervisor::Supervisor::new(loaded.stale_timeout_ns());
     // The service verified the field when it recorded (`signed_by`); it is verified again.
     let field: Box<dyn neural_field::DistanceField> = if meta("signed_by")?.is_empty() {
         supervisor.note_field_refusal("refused when the session was recorded".into());
@@ -583,7 +582,7 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
         Box::new(verified.field)
     };
     let cache = loaded.config.field.dir.parent().map(Path::to_path_buf).unwrap_or_default();
-    let core = FollowerCore::from_config(&loaded, supervisor, field)?;
+    let core = loaded.core(supervisor, field)?;
     let mut load_field = |r: &FieldRef| -> Result<Box<dyn neural_field::DistanceField>, String> {
         let dir = cache.join(format!("{}-{}-v{}", r.patient_id, r.field_id, r.version));
         let verified = crate::field::load_verified(&dir, r, &trusted, max_error_m).map_err(|e| e.to_string())?;
@@ -595,8 +594,8 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control_loop::{BindingConstraints, Snapshot};
     use crate::simulated_session::SIMULATED_LEADER_SESSION;
+    use follower_core::follower::{BindingConstraints, Snapshot};
     use proto::messages::{CycleTimings, FollowerCounters};
 
     fn pose() -> WirePose {
@@ -687,14 +686,14 @@ mod tests {
     /// A core on a plane of tissue 11 cm below the flange's start (1 cm below the tip of
     /// its 10 cm stick, which points down).
     fn plane_core(v_max_m_s: f64) -> (FollowerCore, Joints) {
-        use crate::supervisor::Supervisor;
+        use follower_core::supervisor::Supervisor;
         use guidance::testing::PlaneField;
         let joints = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
-        let start = crate::kinematics::forward(&joints);
+        let start = follower_core::kinematics::forward(&joints);
         let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: start.translation.z - 0.11 };
         let settings = guidance::GuidanceSettings { time_limit_s: 1.0, v_max_m_s, ..Default::default() };
         let qp = guidance::GuidanceQp::rigid(guidance::Tool::stick(0.1, 0.002, 8).unwrap(), settings).unwrap();
-        let cycle = crate::cycle::GuidedCycle { qp, registration: Registration::identity(), period_s: 0.002 };
+        let cycle = follower_core::cycle::GuidedCycle { qp, registration: Registration::identity(), period_s: 0.002 };
         let mut supervisor = Supervisor::new(20_000_000);
         supervisor.load_verified_field(field_ref(1)).unwrap();
         (FollowerCore::new(supervisor, cycle, Box::new(field), Default::default()), joints)
@@ -703,7 +702,7 @@ mod tests {
     /// The session's second field: the plane 2 mm lower.
     fn second_plane() -> Box<dyn neural_field::DistanceField> {
         let (_, joints) = plane_core(0.05);
-        let offset = crate::kinematics::forward(&joints).translation.z - 0.112;
+        let offset = follower_core::kinematics::forward(&joints).translation.z - 0.112;
         Box::new(guidance::testing::PlaneField { normal: [0.0, 0.0, 1.0], offset })
     }
 
@@ -716,9 +715,9 @@ mod tests {
     /// stale hold), a second field is offered while holding (a switch), he engages on
     /// it and moves again, then the driver fails (a fault).
     fn recorded_session(dir: &Path) -> PathBuf {
-        use crate::follower_core::ControlInput;
-        use crate::kinematics::SimulatedArm;
-        use crate::supervisor::IncomingCommand;
+        use follower_core::follower::ControlInput;
+        use follower_core::kinematics::SimulatedArm;
+        use follower_core::supervisor::IncomingCommand;
         use proto::messages::EngageAction;
         let (mut core, joints) = plane_core(0.05);
         let info = SessionInfo {
@@ -735,7 +734,7 @@ mod tests {
         };
         let mut recorder = Recorder::create(dir, &info).unwrap();
         let mut arm = SimulatedArm { q: joints };
-        let start = crate::kinematics::forward(&joints);
+        let start = follower_core::kinematics::forward(&joints);
         let mut clock = guidance::MonotonicClock::starting_now();
         let mut seq = 0;
         for cycle in 1..=400u64 {
@@ -746,7 +745,7 @@ mod tests {
                 seq += 1;
                 let mut target = start;
                 target.translation.z -= 0.0005 * (cycle.min(300) as f64);
-                let target = crate::follower_core::wire_pose(&target);
+                let target = follower_core::follower::wire_pose(&target);
                 inputs.push(ControlInput::Command(IncomingCommand {
                     session: SIMULATED_LEADER_SESSION,
                     seq,

@@ -12,6 +12,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use follower_core::driver::{RobotDriver, SimulatedDriver};
+use follower_core::follower::{ControlInput, Snapshot};
+use follower_core::kinematics::SimulatedArm;
+use follower_core::supervisor::{IncomingCommand, Supervisor};
 use proto::messages::{
     EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback, LeaderCommand,
     RefusalReason,
@@ -23,12 +27,9 @@ use zenoh::query::Query;
 use zenoh::Wait;
 
 use crate::config::{DriverSection, LoadedConfig};
-use crate::control_loop::{self, ControlInput, ControlLinks, Retired, SimulatedDriver, Snapshot};
+use crate::control_loop::{self, ControlLinks, Retired};
 use crate::field::load_verified;
-use crate::follower_core::FollowerCore;
-use crate::kinematics::SimulatedArm;
 use crate::recording::{Recorder, SessionInfo};
-use crate::supervisor::{IncomingCommand, Supervisor};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -211,14 +212,14 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
         None => Box::new(crate::field::NoField),
     };
 
-    let core = FollowerCore::from_config(&loaded, supervisor, field)?;
+    let core = loaded.core(supervisor, field)?;
     let registration = core.cycle.registration;
     let (tool_length_m, tool_radius_m) = (core.cycle.qp.tool().length_m, core.cycle.qp.tool().radius_m);
-    let mut driver: Box<dyn control_loop::RobotDriver> = match &config.driver {
+    let mut driver: Box<dyn RobotDriver> = match &config.driver {
         DriverSection::Simulated { initial_joints_rad } => {
             Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
         }
-        DriverSection::Rtde { address, state_timeout_ms } => Box::new(crate::rtde_driver::RtdeDriver::connect(
+        DriverSection::Rtde { address, state_timeout_ms } => Box::new(ur5e::rtde_driver::RtdeDriver::connect(
             address,
             config.control.rate_hz,
             Duration::from_secs(5),

@@ -7,6 +7,11 @@
 
 use std::sync::Arc;
 
+use follower_core::cycle::{quaternion, rotation_matrix, GuidedCycle, Registration};
+use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
+use follower_core::haptics::HapticsSettings;
+use follower_core::kinematics::{forward, solve_pose, Joints, Pose, SimulatedArm};
+use follower_core::supervisor::{IncomingCommand, Supervisor};
 use guidance::closed_loop::{Followed, Follower};
 use guidance::study::StudyError;
 use guidance::vec3::{Quat, V3};
@@ -14,12 +19,6 @@ use guidance::GuidanceQp;
 use neural_field::DistanceField;
 use proto::messages::{EngageAction, EngageOutcome, FieldRef, Mode};
 use scripted_operator::ScriptedOperator;
-
-use crate::config::HapticsSection;
-use crate::cycle::{quaternion, rotation_matrix, GuidedCycle, Registration};
-use crate::follower_core::{wire_pose, ControlInput, FollowerCore};
-use crate::kinematics::{forward, solve_pose, Joints, Pose, SimulatedArm};
-use crate::supervisor::{IncomingCommand, Supervisor};
 
 /// Where the route's start sits in the UR5e's base frame: in front of the arm, at a
 /// reach where every joint is far from its range's ends and from singularities.
@@ -90,7 +89,7 @@ impl SimulatedFollower {
         supervisor.load_verified_field(field_ref.clone()).map_err(String::from)?;
         let period_s = 1.0 / rate_hz;
         let cycle = GuidedCycle { qp, registration, period_s };
-        let core = FollowerCore::new(supervisor, cycle, Box::new(field), HapticsSection::default());
+        let core = FollowerCore::new(supervisor, cycle, Box::new(field), HapticsSettings::default());
         let mut follower = Self {
             core,
             arm: SimulatedArm { q: q0 },
@@ -137,7 +136,7 @@ impl SimulatedFollower {
     }
 
     /// One cycle of the core on the inputs gathered, then the arm moves for a period.
-    fn step(&mut self, reply: &mut dyn FnMut(u64, EngageOutcome)) -> crate::follower_core::Snapshot {
+    fn step(&mut self, reply: &mut dyn FnMut(u64, EngageOutcome)) -> follower_core::follower::Snapshot {
         self.cycle += 1;
         let now_ns = self.cycle * self.period_ns;
         let snapshot = self.core.step(self.cycle, now_ns, &self.inputs, Ok(self.arm.q), &mut CycleClock(now_ns), reply);

@@ -4,8 +4,8 @@
 //! the driver failing every cycle. A counting global
 //! allocator sees every allocation the test's thread makes.
 
-use follower_site::cycle::{GuidedCycle, Registration};
-use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm};
+use follower_core::cycle::{GuidedCycle, Registration};
+use follower_core::kinematics::{forward, solve_pose, Pose, SimulatedArm};
 use follower_site::simulated_session::SIMULATED_LEADER_SESSION;
 use guidance::testing::{allocations, CountingAllocator, PlaneField};
 use guidance::{GuidanceQp, GuidanceSettings, Method, Tool};
@@ -40,9 +40,9 @@ fn a_guided_cycle_allocates_nothing() {
 
 #[test]
 fn the_followers_step_with_a_command_every_cycle_allocates_nothing() {
-    use follower_site::control_loop::DriverError;
-    use follower_site::follower_core::{wire_pose, ControlInput, FollowerCore};
-    use follower_site::supervisor::{IncomingCommand, Supervisor};
+    use follower_core::driver::DriverError;
+    use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
+    use follower_core::supervisor::{IncomingCommand, Supervisor};
     use proto::messages::{EngageAction, EngageOutcome, FieldRef, Mode};
     let settings = GuidanceSettings { time_limit_s: 1.0, ..Default::default() };
     let mut qp = GuidanceQp::rigid(Tool::stick(0.1, 0.002, 32).unwrap(), settings).unwrap();

@@ -10,8 +10,8 @@
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::cycle::{quaternion, GuidedCycle, Registration};
-use follower_site::kinematics::{forward, solve_pose, Pose, SimulatedArm, JOINT_SPEED_LIMIT_RAD_S};
+use follower_core::cycle::{quaternion, GuidedCycle, Registration};
+use follower_core::kinematics::{forward, solve_pose, Pose, SimulatedArm, JOINT_SPEED_LIMIT_RAD_S};
 use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -22,7 +22,7 @@ use scripted_operator::{ScriptSettings, ScriptedOperator};
 /// IK's 1e-6 delivery tolerance over a period: far below a micrometre.
 const DISCRETISATION_M: f64 = 1e-6;
 
-use follower_site::cycle::rotation_matrix as rotation_of;
+use follower_core::cycle::rotation_matrix as rotation_of;
 
 #[test]
 fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
@@ -82,7 +82,7 @@ fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
 /// leaves recovery by itself once out.
 #[test]
 fn s6_a_pinched_tool_is_not_locked_up_the_operator_retracts_it_through_the_arm() {
-    use follower_site::cycle::Motion;
+    use follower_core::cycle::Motion;
     use guidance::testing::Slit;
     let field = Slit { half_width: 0.006 };
     let tool = Tool::stick(0.04, 0.002, 16).unwrap();
@@ -140,7 +140,7 @@ fn s6_a_pinched_tool_is_not_locked_up_the_operator_retracts_it_through_the_arm()
 /// row and limit, so the arm moves toward the target instead of holding every cycle.
 #[test]
 fn s6_at_a_wrist_singularity_the_arm_still_moves_where_it_safely_can() {
-    use follower_site::kinematics::velocity_ik;
+    use follower_core::kinematics::velocity_ik;
     use guidance::testing::PlaneField;
     let field = PlaneField { normal: [0.0, 0.0, 1.0], offset: -0.9 };
     let tool = Tool::stick(0.04, 0.002, 8).unwrap();

@@ -4,5 +4,4 @@
 mod cli;
 mod control_thread;
 mod guided_arm;
-mod rtde_driver;
 mod study;

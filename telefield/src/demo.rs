@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::cycle::Registration;
+use follower_core::cycle::Registration;
 use guidance::Tool;
 use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
 use neural_field::{GridField, SdfVolume};

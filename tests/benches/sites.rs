@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::kinematics::solve_pose;
+use follower_core::kinematics::solve_pose;
 use neural_field::artifact::ModelInfo;
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};

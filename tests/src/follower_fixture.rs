@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_site::cycle::Registration;
-use follower_site::kinematics::Pose;
+use follower_core::cycle::Registration;
+use follower_core::kinematics::Pose;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::artifact::ModelInfo;
 use neural_field::{AnyField, GridField, SdfVolume};
@@ -124,7 +124,7 @@ dir = "recordings"
 }
 
 pub fn wire(pose: &Pose) -> proto::Pose {
-    follower_site::control_loop::wire_pose(pose)
+    follower_core::follower::wire_pose(pose)
 }
 
 /// The robot's state stream, decoded, while the returned subscriber lives.

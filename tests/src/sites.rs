@@ -162,7 +162,7 @@ impl TwoSites {
 /// simulated UR5e from the fixture's start pose and keeps `d_safe_m`; `field` is the
 /// config's `[field]` body after the field's identity.
 pub fn routed_follower_config(dir: &Path, router: &str, field: &str, d_safe_m: f64) -> PathBuf {
-    let q0 = follower_site::kinematics::solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500)
+    let q0 = follower_core::kinematics::solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500)
         .expect("the start pose is reachable");
     let path = write_config_full(
         dir,

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use follower_site::kinematics::{solve_pose, Pose};
+use follower_core::kinematics::{solve_pose, Pose};
 use nalgebra::Vector3;
 use proto::keys;
 use proto::messages::{

@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use follower_site::kinematics::solve_pose;
+use follower_core::kinematics::solve_pose;
 use proto::messages::{FollowerState, HoldReason, Mode};
 use tests::follower_fixture::*;
 use tests::{binary, free_port, router, session_connecting_to, Process};

@@ -5,12 +5,31 @@
 
 use nalgebra::Vector3;
 
-use crate::config::HapticsSection;
+/// How the guidance's correction becomes a force for the leader's haptic device.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HapticsSettings {
+    /// Force per unit of velocity correction, N per m/s.
+    pub force_per_m_s: f64,
+    /// Torque per unit of angular velocity correction, N m per rad/s.
+    pub torque_per_rad_s: f64,
+    /// Largest force rendered, N (a Sigma 7 renders about 20 N).
+    pub max_force_n: f64,
+    pub max_torque_nm: f64,
+    /// Corner frequency of the smoothing low-pass, Hz.
+    pub smoothing_hz: f64,
+}
+
+impl Default for HapticsSettings {
+    fn default() -> Self {
+        Self { force_per_m_s: 400.0, torque_per_rad_s: 0.5, max_force_n: 20.0, max_torque_nm: 0.4, smoothing_hz: 10.0 }
+    }
+}
 
 /// The smoothing state; one update per control cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HapticFilter {
-    settings: HapticsSection,
+    settings: HapticsSettings,
     force_n: Vector3<f64>,
     torque_nm: Vector3<f64>,
 }
@@ -25,7 +44,7 @@ fn capped(v: Vector3<f64>, max: f64) -> Vector3<f64> {
 }
 
 impl HapticFilter {
-    pub fn new(settings: HapticsSection) -> Self {
+    pub fn new(settings: HapticsSettings) -> Self {
         Self { settings, force_n: Vector3::zeros(), torque_nm: Vector3::zeros() }
     }
 
@@ -58,7 +77,7 @@ mod tests {
 
     #[test]
     fn force_points_along_the_correction_is_capped_and_decays_on_hold() {
-        let mut filter = HapticFilter::new(HapticsSection::default());
+        let mut filter = HapticFilter::new(HapticsSettings::default());
         let push = Some((Vector3::new(0.0, 0.0, 1.0), Vector3::zeros()));
         let mut last = Vector3::zeros();
         for _ in 0..2000 {
@@ -76,7 +95,7 @@ mod tests {
 
     #[test]
     fn smoothing_removes_a_cycle_to_cycle_buzz() {
-        let mut filter = HapticFilter::new(HapticsSection::default());
+        let mut filter = HapticFilter::new(HapticsSettings::default());
         let mut outputs = Vec::new();
         for i in 0..1000 {
             let sign = if i % 2 == 0 { 1.0 } else { -1.0 };

@@ -4,7 +4,7 @@
 //! version, greets the controller's log through the text-message channel, sets up the
 //! output recipe (joints, TCP pose, robot and safety mode, runtime state, the program's
 //! heartbeat echo) at 500 Hz and the input recipe in registers 24.. (see
-//! [`crate::sim_ur5e`] for the register protocol `deploy/telefield.urscript` reads),
+//! [`crate::simulator`] for the register protocol `deploy/telefield.urscript` reads),
 //! starts, and then forwards each state to the control thread and the newest setpoint
 //! back. When the link drops it reconnects and sends the recipes again.
 //!
@@ -29,10 +29,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_queue::ArrayQueue;
+use follower_core::driver::{DriverError, RobotDriver};
+use follower_core::kinematics::Joints;
 
-use crate::control_loop::RobotDriver;
-use crate::driver::DriverError;
-use crate::kinematics::Joints;
 use crate::rtde::{self, DataType, Direction, Package, Value};
 
 /// The newest state may be this old before the driver reports the link lost (25
@@ -116,19 +115,38 @@ pub struct RtdeDriver {
     io: Option<std::thread::JoinHandle<()>>,
 }
 
+/// Why the driver could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ConnectError {
+    #[error("the UR5e streams RTDE at most at {MAX_RTDE_RATE_HZ} Hz; the control rate is {rate_hz} Hz")]
+    Rate { rate_hz: f64 },
+    #[error("RTDE address {address}: {source}")]
+    Address { address: String, source: std::io::Error },
+    #[error("RTDE address {address} resolves to nothing")]
+    NoAddress { address: String },
+    #[error("cannot start the RTDE I/O thread: {0}")]
+    Thread(std::io::Error),
+    #[error("no state from the RTDE controller at {address} within {timeout:?}")]
+    NoState { address: String, timeout: Duration },
+}
+
 impl RtdeDriver {
     /// Starts the I/O thread for the controller at `address`, streaming its state at
     /// `rate_hz` (the control rate), and waits up to `timeout` for the first state.
-    pub fn connect(address: &str, rate_hz: f64, timeout: Duration, state_timeout: Duration) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            rate_hz > 0.0 && rate_hz <= MAX_RTDE_RATE_HZ,
-            "the UR5e streams RTDE at most at {MAX_RTDE_RATE_HZ} Hz; the control rate is {rate_hz} Hz"
-        );
+    pub fn connect(
+        address: &str,
+        rate_hz: f64,
+        timeout: Duration,
+        state_timeout: Duration,
+    ) -> Result<Self, ConnectError> {
+        if !(rate_hz > 0.0 && rate_hz <= MAX_RTDE_RATE_HZ) {
+            return Err(ConnectError::Rate { rate_hz });
+        }
         let addr: SocketAddr = address
             .to_socket_addrs()
-            .map_err(|e| anyhow::anyhow!("RTDE address {address}: {e}"))?
+            .map_err(|source| ConnectError::Address { address: address.to_owned(), source })?
             .next()
-            .ok_or_else(|| anyhow::anyhow!("RTDE address {address} resolves to nothing"))?;
+            .ok_or_else(|| ConnectError::NoAddress { address: address.to_owned() })?;
         let states = Arc::new(ArrayQueue::new(1));
         let setpoints = Arc::new(ArrayQueue::new(1));
         let stop = Arc::new(AtomicBool::new(false));
@@ -138,7 +156,8 @@ impl RtdeDriver {
                 (states.clone(), setpoints.clone(), stop.clone(), connections.clone());
             std::thread::Builder::new()
                 .name("rtde-io".into())
-                .spawn(move || io_loop(addr, rate_hz, &states, &setpoints, &stop, &connections))?
+                .spawn(move || io_loop(addr, rate_hz, &states, &setpoints, &stop, &connections))
+                .map_err(ConnectError::Thread)?
         };
         let mut driver = Self {
             states,
@@ -159,7 +178,7 @@ impl RtdeDriver {
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-        anyhow::bail!("no state from the RTDE controller at {address} within {timeout:?}")
+        Err(ConnectError::NoState { address: address.to_owned(), timeout })
     }
 
     /// The newest state received.

@@ -29,9 +29,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use follower_core::kinematics::{forward, Joints, SimulatedArm};
 use nalgebra::Vector3;
 
-use crate::kinematics::{forward, Joints, SimulatedArm};
 use crate::rtde::{self, DataType, Direction, Package, Value};
 use crate::rtde_vars::{self, FIRST_RTDE_REGISTER, REGISTERS};
 
@@ -41,7 +41,7 @@ pub const WATCHDOG_S: f64 = 0.02;
 pub const ACCELERATION: f64 = 20.0;
 /// `stopj`'s deceleration, rad/s^2 (`deploy/telefield.urscript`), the one the
 /// follower's range check allows for.
-pub const STOP_DECELERATION: f64 = crate::kinematics::STOP_DECELERATION_RAD_S2;
+pub const STOP_DECELERATION: f64 = follower_core::kinematics::STOP_DECELERATION_RAD_S2;
 /// The controller's own cycle, seconds (e-Series: 500 Hz).
 pub const CONTROLLER_PERIOD_S: f64 = 0.002;
 /// The controller version the simulator reports (an e-Series, so clients choose 500 Hz).
@@ -442,16 +442,6 @@ fn client(mut stream: TcpStream, controller: &Mutex<SimController>, stop: &Atomi
     Ok(())
 }
 
-#[derive(Debug, Clone, clap::Args)]
-pub struct SimArgs {
-    /// Address to serve RTDE on (the controller's is port 30004).
-    #[arg(long, default_value = "127.0.0.1:30004")]
-    pub rtde: String,
-    /// Joint positions at start, rad (six, comma-separated).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_value = "0,-1.3,1.6,-1.9,-1.57,0")]
-    pub initial_joints: Vec<f64>,
-}
-
 /// A fault asked for on the simulator's standard input, one per line:
 /// `protective-stop`, `emergency-stop`, `pause`, `stop`, `other-program`,
 /// `speed-scaling FRACTION` or `clear`.
@@ -474,47 +464,6 @@ pub fn parse_fault(line: &str) -> Result<InjectedFault, String> {
         None => Ok(fault),
         Some(extra) => Err(format!("unexpected {extra:?} after the fault")),
     }
-}
-
-/// `follower-site sim-ur5e`: prints one JSON line with the address and the starting
-/// state, then serves until SIGINT / SIGTERM, taking faults to produce on its standard
-/// input ([`parse_fault`]).
-pub fn run(args: &SimArgs) -> anyhow::Result<()> {
-    let q: Joints = args
-        .initial_joints
-        .clone()
-        .try_into()
-        .map_err(|v: Vec<f64>| anyhow::anyhow!("--initial-joints needs 6 values, got {}", v.len()))?;
-    anyhow::ensure!(crate::kinematics::within_joint_limits(&q), "--initial-joints outside +-2 pi");
-    let listener = TcpListener::bind(&args.rtde).map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", args.rtde))?;
-    let controller = Arc::new(Mutex::new(SimController::new(q)));
-    let tcp = match controller.lock().expect("controller").output("actual_TCP_pose", DataType::Vector6d) {
-        Value::Vector6d(v) => v,
-        _ => unreachable!("the TCP pose is a VECTOR6D"),
-    };
-    println!(
-        "{}",
-        serde_json::json!({ "rtde": listener.local_addr()?.to_string(), "actual_q": q, "actual_TCP_pose": tcp })
-    );
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
-    {
-        let controller = controller.clone();
-        std::thread::spawn(move || {
-            for line in std::io::stdin().lines().map_while(Result::ok) {
-                match parse_fault(&line) {
-                    Ok(fault) => {
-                        tracing::info!(?fault, "fault produced on request");
-                        controller.lock().expect("controller").inject(fault);
-                    }
-                    Err(e) => tracing::warn!("{e}"),
-                }
-            }
-        });
-    }
-    serve(listener, controller, stop)?;
-    Ok(())
 }
 
 #[cfg(test)]
@@ -627,7 +576,7 @@ mod tests {
         assert_eq!(c.qd[0], 0.5);
         // The follower holds: where the joint would rest by its model, and where it does.
         let held_at = c.arm.q[0];
-        let modelled = crate::kinematics::rest_after(held_at, c.qd[0], 0.0);
+        let modelled = follower_core::kinematics::rest_after(held_at, c.qd[0], 0.0);
         assert!((modelled - held_at - 0.0125).abs() < 1e-12, "0.5 rad/s at 10 rad/s^2 goes on for 12.5 mrad");
         command(&mut c, 101, false, [0.0; 6]);
         for _ in 0..100 {

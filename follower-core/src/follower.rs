@@ -2,7 +2,7 @@
 //! It owns the motion authority ([`Supervisor`]), the guided cycle (field query, QP, IK,
 //! range check: [`GuidedCycle`]), the haptic filter and the loaded field, does no I/O,
 //! and reads no clock but the one it is given. What it was given is recorded with what
-//! it decided (`recording`), so a session replays through this same code bit for bit.
+//! it decided (follower-site's `recording`), so a session replays through this same code bit for bit.
 //!
 //! Read top to bottom, [`FollowerCore::step`] is what the follower does each cycle:
 //! 1. the inputs the network side left since the last cycle, in arrival order:
@@ -28,10 +28,9 @@ use proto::geometry::Pose as WirePose;
 use proto::messages::{CycleTimings, EngageAction, EngageOutcome, FieldRef, FollowerCounters, Mode};
 use serde::{Deserialize, Serialize};
 
-use crate::config::HapticsSection;
 use crate::cycle::{quaternion, rotation_matrix, GuidedCycle};
 use crate::driver::DriverError;
-use crate::haptics::HapticFilter;
+use crate::haptics::{HapticFilter, HapticsSettings};
 use crate::kinematics::{forward, Joints, Pose};
 use crate::supervisor::{CycleDecision, IncomingCommand, Supervisor};
 
@@ -221,15 +220,6 @@ pub enum FieldOffer {
     NotNow(Box<dyn DistanceField>),
 }
 
-/// Why a config does not give a core.
-#[derive(Debug, thiserror::Error)]
-pub enum CoreConfigError {
-    #[error("the tool: {0}")]
-    Tool(#[from] guidance::tool::ToolError),
-    #[error("the guidance problem: {0}")]
-    Guidance(#[from] guidance::qp::GuidanceError),
-}
-
 /// The follower's state across cycles and its one step.
 pub struct FollowerCore {
     pub supervisor: Supervisor,
@@ -248,24 +238,9 @@ impl FollowerCore {
         supervisor: Supervisor,
         cycle: GuidedCycle,
         field: Box<dyn DistanceField>,
-        haptics: HapticsSection,
+        haptics: HapticsSettings,
     ) -> Self {
         Self { supervisor, cycle, field, haptic: HapticFilter::new(haptics), last_joints: None, field_switched: None }
-    }
-
-    /// The core `loaded` describes: its tool, guidance settings (the dense solver only:
-    /// the real-time step never waits for the reference solver), registration, rate and
-    /// haptics, around `supervisor` and `field`. The service and the replay build it
-    /// here, so both run the same follower.
-    pub fn from_config(
-        loaded: &crate::config::LoadedConfig,
-        supervisor: Supervisor,
-        field: Box<dyn DistanceField>,
-    ) -> Result<Self, CoreConfigError> {
-        let mut qp = guidance::GuidanceQp::rigid(loaded.tool()?, loaded.guidance_settings())?;
-        qp.set_method(guidance::Method::DenseOnly);
-        let cycle = GuidedCycle { qp, registration: loaded.registration(), period_s: loaded.period_s() };
-        Ok(Self::new(supervisor, cycle, field, loaded.config.haptics))
     }
 
     /// The guided cycle and the loaded field together, to run the cycle alone (the

@@ -12,11 +12,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use follower_site::control_loop::DriverError;
-use follower_site::control_loop::RobotDriver;
-use follower_site::kinematics::forward;
-use follower_site::rtde_driver::RtdeDriver;
-use follower_site::sim_ur5e::{rotation_vector, serve, InjectedFault, SimController};
+use follower_core::driver::{DriverError, RobotDriver};
+use follower_core::kinematics::forward;
+use ur5e::rtde_driver::RtdeDriver;
+use ur5e::simulator::{rotation_vector, serve, InjectedFault, SimController};
 
 const Q0: [f64; 6] = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0];
 

@@ -1,6 +1,33 @@
-//! What can stop a robot driver from driving, as plain data: the faults a real UR5e
+//! The robot driver the control thread calls, the simulated arm as one, and what can
+//! stop a driver from driving, as plain data: the faults a real UR5e
 //! controller reports (and the simulated one produces on request), each with its own
 //! reason in the follower's state.
+
+use crate::kinematics::{Joints, SimulatedArm};
+
+/// A robot the control thread drives.
+pub trait RobotDriver: Send {
+    /// The measured joint positions.
+    fn joints(&mut self) -> Result<Joints, DriverError>;
+    /// Joint speeds for the next `period_s`.
+    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), DriverError>;
+}
+
+/// The simulated UR5e as a driver: it moves exactly as commanded, within its limits.
+pub struct SimulatedDriver {
+    pub arm: SimulatedArm,
+}
+
+impl RobotDriver for SimulatedDriver {
+    fn joints(&mut self) -> Result<Joints, DriverError> {
+        Ok(self.arm.q)
+    }
+
+    fn command(&mut self, qdot: &Joints, period_s: f64) -> Result<(), DriverError> {
+        self.arm.apply(qdot, period_s);
+        Ok(())
+    }
+}
 
 /// Why a robot cannot be driven this cycle: each reaches the follower's state as a
 /// fault with its own reason. Plain data (no text to format or copy on the control
