@@ -13,11 +13,11 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_analysis::simulated_session::{patient_pose, SIMULATED_LEADER_SESSION};
 use follower_core::cycle::{GuidedCycle, Registration};
 use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
 use follower_core::kinematics::{solve_pose, SimulatedArm};
 use follower_core::supervisor::{IncomingCommand, Supervisor};
-use follower_site::simulated_session::{patient_pose, SIMULATED_LEADER_SESSION};
 use guidance::Clock;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, Vector3};
@@ -28,7 +28,7 @@ use proto::messages::{EngageAction, FieldRef};
 use scripted_operator::{ScriptSettings, ScriptedOperator};
 
 fn main() {
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
     let grid = GridField::new(volume.clone());
     let settings = TrainSettings { budget: Duration::from_secs(10), target: None, ..Default::default() };

@@ -33,7 +33,7 @@ const BENCH_LEADER_SESSION: u64 = 0xbe7c;
 fn main() -> anyhow::Result<()> {
     let seconds: f64 = std::env::var("SERVICE_BENCH_S").ok().and_then(|s| s.parse().ok()).unwrap_or(60.0);
     let dir = tempfile::tempdir()?;
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06)?;
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06)?;
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
     let settings = TrainSettings { budget: Duration::from_secs(20), target: None, ..Default::default() };
     let config = FastConfig::for_voxel_size(volume.voxel_size());

@@ -3,11 +3,9 @@
 //! (`ur5e`): the fixed-rate control thread ([`control_loop`]), the Zenoh service
 //! ([`service`]), the config and its validation ([`config`]), the verified field load
 //! (fetched from a store by `field-client`), MCAP recording and replay, the simulated
-//! UR5e as a process ([`sim_command`]). Also the command monitor, the recordings' audit
-//! and the offline closed-loop guidance study, whose guided runs are the core on the
-//! simulated arm ([`simulated_session`]).
+//! UR5e as a process ([`sim_command`]), and the command monitor. What is judged offline
+//! (the study, the recordings' audit) is `follower-analysis`.
 
-pub mod audit;
 pub mod config;
 pub mod control_loop;
 pub mod field;
@@ -15,5 +13,3 @@ pub mod monitor;
 pub mod recording;
 pub mod service;
 pub mod sim_command;
-pub mod simulated_session;
-pub mod study;

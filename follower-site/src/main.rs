@@ -17,9 +17,6 @@ struct Cli {
 enum Command {
     /// Print one robot's incoming commands as the follower validates them (JSON lines).
     Monitor(proto::net::MonitorArgs),
-    /// The closed-loop guidance study on a scan or the phantom: study.json, trajectory
-    /// CSVs and pictures in --out.
-    Study(follower_site::study::StudyArgs),
     /// The follower service: guided control of the UR5e from the leader's commands.
     Run(follower_site::service::RunArgs),
     /// Replay a session's recording through the follower's core, rebuilt from the
@@ -58,7 +55,6 @@ fn main() -> std::process::ExitCode {
                 Some(d) => anyhow::bail!("cycle {} differs from the recording in {}", d.cycle, d.fields.join(", ")),
             }
         }),
-        Command::Study(args) => follower_site::study::run(args).map(|path| println!("wrote    {}", path.display())),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -18,6 +18,13 @@
 //!   following freely, orange while guidance corrects, grey while holding; and the
 //!   binding constraints as red arrows along the field's gradient at their samples.
 //!
+//! The view channels (the poses, `/tf` and `/follower/tool`) are decimated to about
+//! [`VIEW_RATE_HZ`] whatever the control rate (every cycle at 50 Hz, every 20th at 1 kHz;
+//! a cycle whose mode changed is always shown), and the registration is written once a
+//! second of cycles: a viewer needs no more, and at 1 kHz writing five JSON views every
+//! cycle was most of the recorder's work. What the replay and the audit read
+//! (`/follower/cycle`, `/follower/input`) keeps every cycle.
+//!
 //! The session's config, field and signer go into a metadata record. Chunks are closed
 //! and flushed every [`FLUSH_EVERY`] so a killed process leaves a file that reads back
 //! up to its last chunk.
@@ -37,6 +44,9 @@ use proto::geometry::Pose as WirePose;
 use proto::messages::{FieldRef, FollowerCounters, FollowerState, LeaderCommand, Mode};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
+
+/// About how many cycles a second the view channels show.
+pub const VIEW_RATE_HZ: f64 = 50.0;
 
 /// How often the open chunk is closed and written out.
 pub const FLUSH_EVERY: Duration = Duration::from_millis(200);
@@ -151,7 +161,21 @@ pub struct Recorder {
     tool_radius_m: f64,
     /// Wall clock at the control loop's monotonic zero, for log times.
     epoch_ns: u64,
+    /// The view channels show every this many cycles, and the registration every
+    /// `registration_every` (both from the control rate).
+    view_every: u64,
+    registration_every: u64,
+    /// The kind of mode of the last cycle shown, so a change is shown at once.
+    viewed_mode: Option<std::mem::Discriminant<Mode>>,
+    /// The cycle whose view last carried the registration.
+    registration_shown_at: Option<u64>,
     pub path: PathBuf,
+}
+
+/// Cycles from one shown to the next at `shown_hz` for a control rate of `rate_hz`
+/// (at least 1).
+fn cycles_per(rate_hz: f64, shown_hz: f64) -> u64 {
+    (rate_hz / shown_hz).round().max(1.0) as u64
 }
 
 fn stamp(ns: u64) -> serde_json::Value {
@@ -178,6 +202,8 @@ pub struct SessionInfo<'a> {
     pub tool_length_m: f64,
     pub tool_radius_m: f64,
     pub epoch_ns: u64,
+    /// The control rate: the view channels' decimation follows it.
+    pub rate_hz: f64,
 }
 
 impl Recorder {
@@ -233,6 +259,10 @@ impl Recorder {
             tool_length_m: info.tool_length_m,
             tool_radius_m: info.tool_radius_m,
             epoch_ns: info.epoch_ns,
+            view_every: cycles_per(info.rate_hz, VIEW_RATE_HZ),
+            registration_every: cycles_per(info.rate_hz, 1.0),
+            viewed_mode: None,
+            registration_shown_at: None,
             path,
         })
     }
@@ -261,10 +291,16 @@ impl Recorder {
         self.write(self.channels.state, state.stamp_ns, state)
     }
 
-    /// Records one control cycle, with its poses and the tool for Foxglove.
+    /// Records one control cycle, and its poses and the tool for Foxglove at the view
+    /// rate.
     pub fn cycle(&mut self, snapshot: &Snapshot) -> anyhow::Result<()> {
         let t = self.epoch_ns + snapshot.now_ns;
         self.write(self.channels.cycle, t, &CycleRecord::from(snapshot))?;
+        let mode = std::mem::discriminant(&snapshot.mode);
+        if self.viewed_mode == Some(mode) && snapshot.cycle % self.view_every != 0 {
+            return Ok(());
+        }
+        self.viewed_mode = Some(mode);
         let in_base = |p: &WirePose| json!({ "timestamp": stamp(t), "frame_id": "base", "pose": pose_json(p) });
         if let Some(p) = &snapshot.commanded {
             self.write(self.channels.commanded, t, &in_base(p))?;
@@ -284,7 +320,8 @@ impl Recorder {
             }),
         )?;
         // The registration is constant; once a second is enough for a late-joining viewer.
-        if snapshot.cycle % 500 == 1 {
+        if self.registration_shown_at.is_none_or(|at| snapshot.cycle >= at + self.registration_every) {
+            self.registration_shown_at = Some(snapshot.cycle);
             let r = self.registration;
             let q = follower_core::cycle::quaternion(&r.rotation);
             self.write(
@@ -594,7 +631,8 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::simulated_session::SIMULATED_LEADER_SESSION;
+    /// The leader session the recorded commands come from.
+    const SIMULATED_LEADER_SESSION: u64 = 0x5111;
     use follower_core::follower::{BindingConstraints, Snapshot};
     use proto::messages::{CycleTimings, FollowerCounters};
 
@@ -602,34 +640,27 @@ mod tests {
         WirePose { position: proto::Vector3::new(0.3, -0.4, 0.3), orientation: proto::Quaternion::IDENTITY }
     }
 
-    #[test]
-    fn binding_constraints_become_arrows_along_the_gradient_in_the_patient_frame() {
-        let dir = tempfile::tempdir().unwrap();
-        let info = SessionInfo {
+    fn session_info(dir: &Path, rate_hz: f64) -> SessionInfo<'_> {
+        SessionInfo {
             robot_id: "r1",
             config_toml: "",
             config_path: Path::new("follower.toml"),
             field: "p/f/v1",
-            field_dir: dir.path(),
+            field_dir: dir,
             signed_by: "k",
-            registration: Registration {
-                rotation: nalgebra::Matrix3::identity(),
-                translation: nalgebra::Vector3::zeros(),
-            },
+            registration: Registration::identity(),
             tool_length_m: 0.1,
             tool_radius_m: 0.002,
             epoch_ns: 1_800_000_000_000_000_000,
-        };
-        let mut recorder = Recorder::create(dir.path(), &info).unwrap();
-        let mut constraints = BindingConstraints { count: 2, ..Default::default() };
-        constraints.points[0] = [0.01, 0.02, 0.03];
-        constraints.gradients[0] = [0.0, 1.0, 0.0];
-        constraints.points[1] = [0.0, 0.0, 0.05];
-        constraints.gradients[1] = [-1.0, 0.0, 0.0];
-        let snapshot = Snapshot {
-            cycle: 1,
-            now_ns: 2_000_000,
-            mode: Mode::Guided { active_constraints: 2 },
+            rate_hz,
+        }
+    }
+
+    fn snapshot(cycle: u64, mode: Mode) -> Snapshot {
+        Snapshot {
+            cycle,
+            now_ns: cycle * 1_000_000,
+            mode,
             joints: [0.0; 6],
             driver_error: None,
             qdot: [0.0; 6],
@@ -648,8 +679,62 @@ mod tests {
             timings: CycleTimings::default(),
             clock: Default::default(),
             records_dropped: 0,
-            constraints,
-        };
+            constraints: BindingConstraints::default(),
+        }
+    }
+
+    /// Messages per topic in a recording.
+    fn topic_counts(path: &Path) -> BTreeMap<String, usize> {
+        let bytes = std::fs::read(path).unwrap();
+        let mut counts = BTreeMap::new();
+        for message in mcap::MessageStream::new(&bytes).unwrap() {
+            *counts.entry(message.unwrap().channel.topic.clone()).or_insert(0) += 1;
+        }
+        counts
+    }
+
+    #[test]
+    fn the_views_follow_the_control_rate_and_every_cycle_is_still_recorded() {
+        // Two seconds of cycles at 1 kHz and at 250 Hz: every cycle on /follower/cycle,
+        // the poses at 50 Hz (the first cycle, then every 20th or 5th), the registration
+        // once a second; a change of mode is shown in its own cycle.
+        for (rate_hz, view_every) in [(1000.0, 20u64), (250.0, 5)] {
+            let dir = tempfile::tempdir().unwrap();
+            let mut recorder = Recorder::create(dir.path(), &session_info(dir.path(), rate_hz)).unwrap();
+            let cycles = 2 * rate_hz as u64;
+            let held_at = view_every / 2 + 1;
+            for cycle in 1..=cycles {
+                let mode = if cycle == held_at {
+                    Mode::Engaged
+                } else {
+                    Mode::Guided { active_constraints: cycle as u32 % 3 }
+                };
+                recorder.cycle(&snapshot(cycle, mode)).unwrap();
+            }
+            let counts = topic_counts(&recorder.finish().unwrap());
+            assert_eq!(counts["/follower/cycle"], cycles as usize, "{rate_hz} Hz");
+            // Cycle 1, the held cycle and the one after it (modes changed), every
+            // view_every-th cycle.
+            let shown = 3 + (cycles / view_every) as usize;
+            for topic in ["/follower/actual", "/follower/commanded", "/follower/corrected", "/follower/tool"] {
+                assert_eq!(counts[topic], shown, "{topic} at {rate_hz} Hz");
+            }
+            // base -> flange with every view, base -> patient once in each second.
+            assert_eq!(counts["/tf"], shown + 2, "/tf at {rate_hz} Hz");
+        }
+    }
+
+    #[test]
+    fn binding_constraints_become_arrows_along_the_gradient_in_the_patient_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let info = session_info(dir.path(), 500.0);
+        let mut recorder = Recorder::create(dir.path(), &info).unwrap();
+        let mut constraints = BindingConstraints { count: 2, ..Default::default() };
+        constraints.points[0] = [0.01, 0.02, 0.03];
+        constraints.gradients[0] = [0.0, 1.0, 0.0];
+        constraints.points[1] = [0.0, 0.0, 0.05];
+        constraints.gradients[1] = [-1.0, 0.0, 0.0];
+        let snapshot = Snapshot { constraints, ..snapshot(1, Mode::Guided { active_constraints: 2 }) };
         recorder.cycle(&snapshot).unwrap();
         let path = recorder.finish().unwrap();
         let bytes = std::fs::read(path).unwrap();
@@ -720,18 +805,7 @@ mod tests {
         use follower_core::supervisor::IncomingCommand;
         use proto::messages::EngageAction;
         let (mut core, joints) = plane_core(0.05);
-        let info = SessionInfo {
-            robot_id: "r1",
-            config_toml: "",
-            config_path: Path::new("follower.toml"),
-            field: "p/f/v1",
-            field_dir: dir,
-            signed_by: "k",
-            registration: Registration::identity(),
-            tool_length_m: 0.1,
-            tool_radius_m: 0.002,
-            epoch_ns: 1_800_000_000_000_000_000,
-        };
+        let info = session_info(dir, 500.0);
         let mut recorder = Recorder::create(dir, &info).unwrap();
         let mut arm = SimulatedArm { q: joints };
         let start = follower_core::kinematics::forward(&joints);

@@ -243,6 +243,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
                 tool_length_m,
                 tool_radius_m,
                 epoch_ns,
+                rate_hz: config.control.rate_hz,
             },
         )?),
         None => None,

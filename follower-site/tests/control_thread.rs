@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_analysis::simulated_session::SIMULATED_LEADER_SESSION;
 use follower_core::cycle::{quaternion, GuidedCycle, Registration};
 use follower_core::driver::SimulatedDriver;
 use follower_core::follower::FollowerCore;
@@ -15,7 +16,6 @@ use follower_core::follower::{ControlInput, Snapshot};
 use follower_core::kinematics::{forward, solve_pose, Pose, SimulatedArm};
 use follower_core::supervisor::{IncomingCommand, Supervisor, DEFAULT_STALE_TIMEOUT_NS};
 use follower_site::control_loop::{run, ControlLinks};
-use follower_site::simulated_session::SIMULATED_LEADER_SESSION;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::{GridField, SdfVolume};
@@ -69,7 +69,7 @@ struct Fixture {
 }
 
 fn fixture() -> Fixture {
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
     let field = GridField::new(volume);
     let registration = Registration { rotation: Matrix3::identity(), translation: Vector3::new(0.3, -0.45, 0.35) };

@@ -4,9 +4,9 @@
 //! the driver failing every cycle. A counting global
 //! allocator sees every allocation the test's thread makes.
 
+use follower_analysis::simulated_session::SIMULATED_LEADER_SESSION;
 use follower_core::cycle::{GuidedCycle, Registration};
 use follower_core::kinematics::{forward, solve_pose, Pose, SimulatedArm};
-use follower_site::simulated_session::SIMULATED_LEADER_SESSION;
 use guidance::testing::{allocations, CountingAllocator, PlaneField};
 use guidance::{GuidanceQp, GuidanceSettings, Method, Tool};
 use nalgebra::{Matrix3, Vector3};

@@ -26,7 +26,7 @@ use follower_core::cycle::rotation_matrix as rotation_of;
 
 #[test]
 fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
     let field = GridField::new(volume.clone());
     let length = 0.04;

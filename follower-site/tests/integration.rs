@@ -4,4 +4,3 @@
 mod cli;
 mod control_thread;
 mod guided_arm;
-mod study;

@@ -5,7 +5,7 @@
 //! (DESIGN.md S8, [`crate::clearance`]).
 //!
 //! The follower is either [`Kinematic`] (guidance, or nothing, turns the command into a
-//! twist that is integrated exactly: the guidance alone) or, in `follower-site study`,
+//! twist that is integrated exactly: the guidance alone) or, in `telefield study`,
 //! the follower's own core on the simulated UR5e (the code that drives the arm).
 //!
 //! Pure: fields, operator and follower in, a trajectory and its metrics out.

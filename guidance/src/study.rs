@@ -3,7 +3,7 @@
 //! learned field (INF), each measured against the scan's exact distance (S8), plus how
 //! much of the air each guidance lets the tool reach. Pure: fields in, runs out; the
 //! follower's `study` command writes them. What carries the guided runs is the caller's
-//! choice ([`MakeFollower`]): [`kinematic`] is the guidance alone; `follower-site study`
+//! choice ([`MakeFollower`]): [`kinematic`] is the guidance alone; `telefield study`
 //! runs them through the follower's own core on the simulated UR5e.
 
 use std::sync::Arc;

@@ -99,7 +99,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         anyhow::ensure!(ct.exists(), "the scan {} does not exist", ct.display());
     }
     if let Some(text) = &args.route_mm {
-        follower_site::study::parse_route(text)?;
+        follower_analysis::study::parse_route(text)?;
     }
     stop_on_signals()?;
     let bin = site_binaries(&["field-store", "follower-site", "leader-site", "site-router"])?;
@@ -119,7 +119,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         }
         None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned()),
     };
-    let scan = follower_site::study::pad_anterior(scan, 0.06)?;
+    let scan = follower_analysis::study::pad_anterior(scan, 0.06)?;
     let scan_path = out.join("scan.nii.gz");
     ct_volume::nifti_io::write_nifti_i16(&scan_path, &scan, "telefield demo scan, HU")?;
     // The truth is the distance of exactly what the field is built from.
@@ -127,7 +127,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
     let d_safe_m = args.d_safe_mm * 1e-3;
     let route = match &args.route_mm {
-        Some(text) => follower_site::study::parse_route(text)?,
+        Some(text) => follower_analysis::study::parse_route(text)?,
         None => guidance::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
             .context("finding the route through the mouth (or give --route-mm)")?,
     };
@@ -250,7 +250,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         &logs,
     )?;
     let start = operator.pose_at(0.0);
-    let (registration, q0) = follower_site::simulated_session::place_at_start(start.position, start.orientation)
+    let (registration, q0) = follower_analysis::simulated_session::place_at_start(start.position, start.orientation)
         .map_err(anyhow::Error::msg)?;
     let follower_toml = out.join("follower.toml");
     std::fs::write(&follower_toml, follower_config(args, &follower_router, version, &registration, &q0))?;
@@ -317,9 +317,16 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     )?;
     let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
     let truth = GridField::new(volume.clone());
-    let audit = follower_site::audit::audit(&cycles, &truth, &tool, &registration, args.stale_timeout_ms * 1_000_000);
+    let audit =
+        follower_analysis::audit::audit(&cycles, &truth, &tool, &registration, args.stale_timeout_ms * 1_000_000);
     let png = out.join("trajectory.png");
-    follower_site::study::write_paths_png(&png, &scan, &volume, &[(&audit.tip_path, [40, 210, 80])], route.pharynx[0])?;
+    follower_analysis::study::write_paths_png(
+        &png,
+        &scan,
+        &volume,
+        &[(&audit.tip_path, [40, 210, 80])],
+        route.pharynx[0],
+    )?;
     let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
     report.scan = scan_name;
     report.field = field_name.clone();

@@ -1,5 +1,6 @@
 //! `telefield`: the system's own commands; `telefield demo` runs everything on one
-//! machine and reports (see the README's Quickstart).
+//! machine and reports (see the README's Quickstart), `telefield study` is the offline
+//! closed-loop study.
 
 use clap::{Parser, Subcommand};
 use telefield::report::Verdict;
@@ -16,6 +17,9 @@ enum Command {
     /// Scan -> signed field in a store -> three sites on their routers across an
     /// emulated WAN -> the scripted operator's session -> a report.
     Demo(telefield::demo::DemoArgs),
+    /// The closed-loop guidance study on a scan or the phantom: study.json, trajectory
+    /// CSVs and pictures in --out.
+    Study(follower_analysis::study::StudyArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -25,9 +29,22 @@ fn main() -> std::process::ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .init();
-    let result = match Cli::parse().command {
-        Command::Demo(args) => telefield::demo::run(&args),
+    let args = match Cli::parse().command {
+        Command::Demo(args) => args,
+        Command::Study(args) => {
+            return match follower_analysis::study::run(&args) {
+                Ok(path) => {
+                    println!("wrote    {}", path.display());
+                    std::process::ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    std::process::ExitCode::from(2)
+                }
+            };
+        }
     };
+    let result = telefield::demo::run(&args);
     // Exit status: 0 safe, 1 not safe, 2 the demo could not run, 3 the session did
     // nothing (never engaged, moved or got anywhere), so it proves nothing.
     match result.map(|report| report.verdict()) {

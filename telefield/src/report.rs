@@ -4,7 +4,7 @@
 
 use serde::Serialize;
 
-use follower_site::audit::SessionAudit;
+use follower_analysis::audit::SessionAudit;
 
 /// The least reach that counts as the session having got somewhere, metres: the tool
 /// tip's farthest distance from where it started. The demo's routes go 4 to 8 cm in.

@@ -24,7 +24,7 @@ use tests::{binary, free_port, router};
 
 fn main() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06)?;
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06)?;
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
     let settings = TrainSettings { budget: Duration::from_secs(20), target: None, ..Default::default() };
     let config = FastConfig::for_voxel_size(volume.voxel_size());

@@ -36,7 +36,7 @@ pub fn field_ref() -> FieldRef {
 
 /// Builds and signs the phantom's grid field in `dir/field`, with its key in `dir/keys`.
 pub fn signed_field(dir: &Path) -> GridField {
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
     let field = AnyField::Grid(GridField::new(volume.clone()));
     // The grid interpolates the very volume these tests judge against: certified exact.
@@ -190,7 +190,7 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         use neural_field::eval::{evaluate, EvalSettings};
         use neural_field::fast::FastConfig;
         use neural_field::train::{train, ModelChoice, TrainSettings};
-        let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+        let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
         let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
         let settings = TrainSettings {
             budget: Duration::from_secs(600),

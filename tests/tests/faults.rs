@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
-use follower_site::audit::{audit, SessionAudit};
+use follower_analysis::audit::{audit, SessionAudit};
 use guidance::Tool;
 use link_emulator::LinkProfile;
 use proto::messages::{FollowerState, HoldReason, LeaderCommand, Mode};

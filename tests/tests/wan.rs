@@ -23,7 +23,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use follower_site::audit::{audit, SessionAudit};
+use follower_analysis::audit::{audit, SessionAudit};
 use guidance::Tool;
 use link_emulator::LinkProfile;
 use proto::messages::Mode;

@@ -1,5 +1,5 @@
 //! The follower's own core on the simulated UR5e, cycle by cycle and with no network:
-//! what carries the guided runs of `follower-site study` ([`guidance::closed_loop::Follower`]),
+//! what carries the guided runs of `telefield study` ([`guidance::closed_loop::Follower`]),
 //! so the study measures the code that drives the arm (frames, supervisor, dense QP with
 //! its recovery problem, velocity IK, joint-range check, holds) and not a model of it.
 //! Also where a session puts the arm: the registration and start joints that place the

@@ -1,4 +1,4 @@
-//! `follower-site study --phantom` as a reader of its output meets it: study.json names
+//! `telefield study --phantom` as a reader of its output meets it: study.json names
 //! every run with its guidance, d_safe and trajectory file; unguided, the script enters
 //! tissue; guided, it does not, and the learned field's run keeps S8 (never below
 //! `min(d_safe, best so far) - epsilon`, epsilon the field's certified error); and the
@@ -15,7 +15,7 @@ use neural_field::{DistanceField, GridField, SdfVolume};
 #[test]
 fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     let out = std::env::temp_dir().join(format!("telefield-study-{}", std::process::id()));
-    let status = Command::new(env!("CARGO_BIN_EXE_follower-site"))
+    let status = Command::new(env!("CARGO_BIN_EXE_telefield"))
         .args(["study", "--phantom", "--d-safe-mm", "5", "--train-steps", "150", "--routes", "given", "--out"])
         .arg(&out)
         .status()
@@ -53,7 +53,7 @@ fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     // Recompute the INF run's clearance from its CSV, with the same padded phantom, every
     // 0.2 mm along the stick's axis.
     let padding = study["scan"]["anterior_air_padding_m"].as_f64().unwrap();
-    let scan = follower_site::study::pad_anterior(head_phantom(&PhantomSettings::small()), padding).unwrap();
+    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), padding).unwrap();
     let truth = GridField::new(SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap());
     let axis_points = (length / 2e-4).round() as usize + 1;
     let tool = Tool::stick(length, radius, axis_points).unwrap();

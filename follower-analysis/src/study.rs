@@ -1,4 +1,4 @@
-//! `follower-site study`: the closed-loop study on a scan or the phantom, written to a
+//! `telefield study`: the closed-loop study on a scan or the phantom, written to a
 //! folder: `study.json` (settings, tool, per-run metrics), one trajectory CSV per run
 //! and, per `d_safe`, the tip paths on a sagittal CT slice (PNG) and clearance versus
 //! time (SVG). The runs themselves are [`guidance::study`]; this is the shell around it.
@@ -240,7 +240,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         },
         "clearance": "whole tool surface against the scan's exact distance (guidance::clearance)",
         "follower": if args.follower == "core" {
-            "the follower's core on the simulated UR5e (follower_site::simulated_session)"
+            "the follower's core on the simulated UR5e (follower_analysis::simulated_session)"
         } else {
             "kinematic: the guidance's twist integrated exactly (guidance::closed_loop::Kinematic)"
         },

@@ -8,14 +8,13 @@
 use follower_core::cycle::{quaternion, Registration};
 use follower_core::follower::to_pose;
 use follower_core::kinematics::forward;
+use follower_site::recording::CycleRecord;
 use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
 use guidance::vec3;
 use guidance::Tool;
 use neural_field::DistanceField;
 use proto::messages::Mode;
 use serde::Serialize;
-
-use crate::recording::CycleRecord;
 
 /// What the session did, from its recording.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
