@@ -49,11 +49,15 @@ pub struct ControlSection {
     pub stale_timeout_ms: f64,
     /// Rate of the state and haptic feedback streams, Hz.
     pub state_rate_hz: f64,
+    /// The control thread's SCHED_FIFO priority, 1..=99 (0: the normal scheduler).
+    /// Where the system refuses it (no CAP_SYS_NICE or RLIMIT_RTPRIO), the thread runs
+    /// at normal priority and the run's summary says so.
+    pub realtime_priority: u8,
 }
 
 impl Default for ControlSection {
     fn default() -> Self {
-        Self { rate_hz: 500.0, stale_timeout_ms: 50.0, state_rate_hz: 50.0 }
+        Self { rate_hz: 500.0, stale_timeout_ms: 50.0, state_rate_hz: 50.0, realtime_priority: 80 }
     }
 }
 
@@ -236,6 +240,7 @@ impl LoadedConfig {
         check("control.rate_hz", range(c.control.rate_hz, 100.0, 1000.0))?;
         check("control.stale_timeout_ms", range(c.control.stale_timeout_ms, 2.0, 1000.0))?;
         check("control.state_rate_hz", range(c.control.state_rate_hz, 1.0, 1000.0))?;
+        check("control.realtime_priority", range(f64::from(c.control.realtime_priority), 0.0, 99.0))?;
         if let Some(problem) = c.zenoh.mode_problem() {
             return Err(self.invalid("zenoh.mode", problem));
         }

@@ -107,6 +107,24 @@ impl ControlLinks {
     }
 }
 
+/// Puts the calling thread under SCHED_FIFO at `priority` (1..=99), so the rest of a
+/// busy machine (the router, the recorder, other processes) cannot delay a cycle by a
+/// time slice, as a real-time control thread on the robot's PREEMPT_RT host must. The
+/// loop sleeps between cycles, so it never starves the rest of the machine. What it
+/// cannot help is a virtual machine's host taking the CPU away: on this project's 2-core
+/// VMs the three-site bench at 1 kHz overran 16 to 59 of about 60,000 cycles with
+/// and without it, each a step stretched to 5 to 13 ms (`tests/benches/sites.rs`).
+pub fn run_at_realtime_priority(priority: u8) -> std::io::Result<()> {
+    let param = libc::sched_param { sched_priority: i32::from(priority) };
+    // SAFETY: pthread_self() is this thread, and `param` lives across the call.
+    let status = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if status == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::from_raw_os_error(status))
+    }
+}
+
 /// Runs `core` at its period until `links.stop` is set; returns the last snapshot. The
 /// thread keeps time, moves the queues and calls the driver; every decision is the
 /// core's ([`FollowerCore::step`]). A field handed over in `links.fields` is offered

@@ -46,6 +46,8 @@ pub struct RunArgs {
 pub struct RunSummary {
     pub cycles: u64,
     pub rate_hz: f64,
+    /// The control thread's SCHED_FIFO priority; absent where it ran at normal priority.
+    pub realtime_priority: Option<u8>,
     pub cycle_overruns: u64,
     /// Control-cycle compute time (field query + QP + IK + driver), seconds.
     pub compute_median_s: f64,
@@ -368,11 +370,19 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
 
+    let priority = config.control.realtime_priority;
+    let realtime = Arc::new(AtomicBool::new(false));
     let control = {
-        let links = links.clone();
-        std::thread::Builder::new()
-            .name("control".into())
-            .spawn(move || control_loop::run(core, driver.as_mut(), &links))?
+        let (links, realtime) = (links.clone(), realtime.clone());
+        std::thread::Builder::new().name("control".into()).spawn(move || {
+            if priority > 0 {
+                match control_loop::run_at_realtime_priority(priority) {
+                    Ok(()) => realtime.store(true, Ordering::Relaxed),
+                    Err(e) => tracing::warn!(priority, "control thread at normal priority: SCHED_FIFO refused: {e}"),
+                }
+            }
+            control_loop::run(core, driver.as_mut(), &links)
+        })?
     };
     tracing::info!(robot = %robot, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
 
@@ -488,6 +498,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
     Ok(RunSummary {
         cycles: last.cycle,
         rate_hz,
+        realtime_priority: realtime.load(Ordering::Relaxed).then_some(priority),
         cycle_overruns: c.cycle_overruns,
         compute_median_s: compute.quantile(0.5),
         compute_p99_s: compute.quantile(0.99),
