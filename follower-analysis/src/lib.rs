@@ -5,7 +5,18 @@
 //! and the multi-site tests), and the simulated session that runs the follower's own
 //! core on the simulated UR5e ([`simulated_session`]), which carries the study's guided
 //! runs.
+//!
+//! The study's parts: [`closed_loop`] (scripted operator, a follower at a fixed rate,
+//! clearance against the scan's ground truth, S8), [`route`] (the operator's route found
+//! in the scan, the deepest anterior approach into enclosed air, and the walls to push
+//! against), [`runs`] (every guidance at every `d_safe` on the same script, with reach)
+//! and [`primitive`] (the source method's baseline, spheres of air fitted to the scan,
+//! behind the same field interface).
 
 pub mod audit;
+pub mod closed_loop;
+pub mod primitive;
+pub mod route;
+pub mod runs;
 pub mod simulated_session;
 pub mod study;

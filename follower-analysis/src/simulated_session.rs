@@ -1,5 +1,5 @@
 //! The follower's own core on the simulated UR5e, cycle by cycle and with no network:
-//! what carries the guided runs of `telefield study` ([`guidance::closed_loop::Follower`]),
+//! what carries the guided runs of `telefield study` ([`crate::closed_loop::Follower`]),
 //! so the study measures the code that drives the arm (frames, supervisor, dense QP with
 //! its recovery problem, velocity IK, joint-range check, holds) and not a model of it.
 //! Also where a session puts the arm: the registration and start joints that place the
@@ -7,13 +7,13 @@
 
 use std::sync::Arc;
 
+use crate::closed_loop::{Followed, Follower};
+use crate::runs::StudyError;
 use follower_core::cycle::{quaternion, rotation_matrix, GuidedCycle, Registration};
 use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
 use follower_core::haptics::HapticsSettings;
 use follower_core::kinematics::{forward, solve_pose, Joints, Pose, SimulatedArm};
 use follower_core::supervisor::{IncomingCommand, Supervisor};
-use guidance::closed_loop::{Followed, Follower};
-use guidance::study::StudyError;
 use guidance::vec3::{Quat, V3};
 use guidance::GuidanceQp;
 use neural_field::DistanceField;
@@ -115,7 +115,7 @@ impl SimulatedFollower {
         Ok(follower)
     }
 
-    /// The study's [`guidance::study::MakeFollower`].
+    /// The study's [`crate::runs::MakeFollower`].
     pub fn for_study(
         qp: GuidanceQp,
         field: Arc<dyn DistanceField>,
@@ -164,7 +164,7 @@ impl Follower for SimulatedFollower {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use guidance::closed_loop::{simulate, Guidance, Kinematic};
+    use crate::closed_loop::{simulate, Guidance, Kinematic};
     use guidance::testing::PlaneField;
     use guidance::{GuidanceSettings, Tool};
     use scripted_operator::{Route, ScriptSettings};

@@ -1,7 +1,7 @@
 //! `telefield study`: the closed-loop study on a scan or the phantom, written to a
 //! folder: `study.json` (settings, tool, per-run metrics), one trajectory CSV per run
 //! and, per `d_safe`, the tip paths on a sagittal CT slice (PNG) and clearance versus
-//! time (SVG). The runs themselves are [`guidance::study`]; this is the shell around it.
+//! time (SVG). The runs themselves are [`crate::runs`]; this is the shell around it.
 //! The guided runs go through the follower's own core on the simulated UR5e
 //! ([`crate::simulated_session`]) unless `--follower kinematic` asks for the guidance alone.
 
@@ -9,15 +9,15 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use crate::primitive::{FitSettings, PrimitiveField};
+use crate::runs::{
+    kinematic, region_voxels, route_region, run_study, tip_path, GuidanceKind, MakeFollower, StudyFields, StudyRun,
+    StudySpec,
+};
 use anyhow::{bail, Context};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use ct_volume::CtScan;
-use guidance::primitive::{FitSettings, PrimitiveField};
-use guidance::study::{
-    kinematic, region_voxels, route_region, run_study, tip_path, GuidanceKind, MakeFollower, StudyFields, StudyRun,
-    StudySpec,
-};
 use guidance::{GuidanceSettings, Tool};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
@@ -73,7 +73,7 @@ pub struct StudyArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Which routes: `given` (the one found or given) or `all` (also its variants that
-    /// push into corners, across the airway and deep: `guidance::route::variants`).
+    /// push into corners, across the airway and deep: `crate::route::variants`).
     #[arg(long, default_value = "all", value_parser = ["given", "all"])]
     pub routes: String,
     /// How far across each sample's normal the ridge probes look, millimetres
@@ -121,12 +121,12 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         Some(text) => parse_route(text)?,
         None => {
             let start_clearance = d_safe_m.iter().cloned().fold(0.0, f64::max) + tool.radius_m + 0.005;
-            guidance::route::find_route(&volume, tool.length_m, tool.radius_m + 0.002, start_clearance)
+            crate::route::find_route(&volume, tool.length_m, tool.radius_m + 0.002, start_clearance)
                 .context("finding the route in the scan (or give --route-mm)")?
         }
     };
     tracing::info!(?route, "route");
-    let mut routes = guidance::route::variants(&route);
+    let mut routes = crate::route::variants(&route);
     if args.routes == "given" {
         routes.truncate(1);
     }
@@ -242,7 +242,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         "follower": if args.follower == "core" {
             "the follower's core on the simulated UR5e (follower_analysis::simulated_session)"
         } else {
-            "kinematic: the guidance's twist integrated exactly (guidance::closed_loop::Kinematic)"
+            "kinematic: the guidance's twist integrated exactly (crate::closed_loop::Kinematic)"
         },
         "rate_hz": args.rate_hz,
         "script": {

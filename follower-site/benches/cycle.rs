@@ -35,7 +35,7 @@ fn main() {
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (fast, _) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {}).unwrap();
     let tool = Tool::stick(0.04, 0.002, 16).unwrap();
-    let route = guidance::route::find_route(&volume, 0.04, 0.004, 0.015).unwrap();
+    let route = follower_analysis::route::find_route(&volume, 0.04, 0.004, 0.015).unwrap();
     let operator = ScriptedOperator::new(route, ScriptSettings::default()).unwrap();
     let registration = Registration {
         rotation: Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0),

@@ -32,7 +32,7 @@ fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
     let length = 0.04;
     let tool = Tool::stick(length, 0.002, 8).unwrap();
     let d_safe = 0.003;
-    let route = guidance::route::find_route(&volume, length, 0.004, 0.015).unwrap();
+    let route = follower_analysis::route::find_route(&volume, length, 0.004, 0.015).unwrap();
     let operator = ScriptedOperator::new(route.clone(), ScriptSettings::default()).unwrap();
     // The patient lies in front of the robot, turned a quarter about the vertical.
     let registration = Registration {

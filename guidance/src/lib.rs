@@ -15,24 +15,17 @@
 //! - [`clearance`]: the whole tool's clearance against a reference distance (S8).
 //! - [`closed_form`]: the point model's exact solution for one constraint, the
 //!   cross-check of the solver.
-//! - [`closed_loop`]: the study's simulation: scripted operator, guidance at a fixed
-//!   rate, kinematic integration, clearance against the scan's ground truth (S8).
-//! - [`route`]: the operator's route found in the scan (the deepest anterior approach
-//!   into enclosed air) and the walls to push against.
-//! - [`study`]: every guidance at every `d_safe` on the same script, with reach.
-//! - [`primitive`]: the baseline of the source method, spheres of air fitted to the
-//!   scan, behind the same field interface.
+//!
+//! What judges guidance offline (the closed-loop study, its routes and the primitive
+//! baseline) lives in `follower-analysis`, so the follower's real-time binary links none
+//! of it.
 
 pub mod clearance;
 pub mod clock;
 pub mod closed_form;
-pub mod closed_loop;
 pub mod dense_ipm;
-pub mod primitive;
 pub mod qp;
-pub mod route;
 pub mod settings;
-pub mod study;
 pub mod testing;
 pub mod tool;
 pub mod vec3;

@@ -1,6 +1,5 @@
 //! guidance's integration tests, one executable (each file a module, so the crate and
 //! its dependencies are linked once).
 
-mod closed_loop_phantom;
 mod qp;
 mod ridge;

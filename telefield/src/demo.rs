@@ -128,7 +128,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let d_safe_m = args.d_safe_mm * 1e-3;
     let route = match &args.route_mm {
         Some(text) => follower_analysis::study::parse_route(text)?,
-        None => guidance::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
+        None => follower_analysis::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
             .context("finding the route through the mouth (or give --route-mm)")?,
     };
     let script = ScriptSettings { seed: args.seed, ..Default::default() };

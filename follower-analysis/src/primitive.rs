@@ -25,7 +25,7 @@
 
 use neural_field::{Bounds, DistanceField, SdfVolume};
 
-use crate::vec3::{self, V3};
+use guidance::vec3::{self, V3};
 
 /// One sphere of air.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -281,12 +281,12 @@ mod tests {
         let region = Bounds { min: [-0.03, -0.03, -0.12], max: [0.03, 0.07, -0.02] };
         let field =
             PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 8, min_radius_m: 0.004, max_boxes: 0 });
-        let settings = crate::GuidanceSettings { d_safe_m: 0.002, time_limit_s: 1.0, ..Default::default() };
-        let mut qp = crate::GuidanceQp::point(0.0, settings).unwrap();
+        let settings = guidance::GuidanceSettings { d_safe_m: 0.002, time_limit_s: 1.0, ..Default::default() };
+        let mut qp = guidance::GuidanceQp::point(0.0, settings).unwrap();
         let s = field.spheres[0];
         // At the centre of the largest sphere, pushing hard along +x: cut to the allowed rate.
         let out = qp.solve(&field, s.centre, [0.0, 0.0, 0.0, 1.0], [0.05, 0.0, 0.0], [0.0; 3]);
-        let crate::Outcome::Solved(sol) = out else { panic!("{out:?}") };
+        let guidance::Outcome::Solved(sol) = out else { panic!("{out:?}") };
         let allowed = settings.eta_per_s * (s.radius_m - settings.d_safe_m);
         assert!(sol.v[0] <= allowed + 1e-5, "{} > {allowed}", sol.v[0]);
     }

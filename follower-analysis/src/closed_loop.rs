@@ -2,7 +2,7 @@
 //! a pose at a fixed rate, a [`Follower`] moves the tool one period toward it, and
 //! clearance is measured along the whole tool against the ground-truth distance of the
 //! scan, never against the model being tested and never only at the QP's samples
-//! (DESIGN.md S8, [`crate::clearance`]).
+//! (DESIGN.md S8, [`guidance::clearance`]).
 //!
 //! The follower is either [`Kinematic`] (guidance, or nothing, turns the command into a
 //! twist that is integrated exactly: the guidance alone) or, in `telefield study`,
@@ -15,10 +15,10 @@ use std::sync::Arc;
 use neural_field::DistanceField;
 use scripted_operator::ScriptedOperator;
 
-use crate::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
-use crate::qp::{desired_velocity, GuidanceQp, Outcome, SolveMode};
-use crate::tool::Tool;
-use crate::vec3::{self, Quat, V3};
+use guidance::clearance::{SurfaceClearance, DEFAULT_SPACING_M};
+use guidance::qp::{desired_velocity, GuidanceQp, Outcome, SolveMode};
+use guidance::tool::Tool;
+use guidance::vec3::{self, Quat, V3};
 
 /// What stands between the operator and the tool in the [`Kinematic`] follower.
 pub enum Guidance {
@@ -219,8 +219,8 @@ fn normalise(q: Quat) -> Quat {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::PlaneField;
-    use crate::GuidanceSettings;
+    use guidance::testing::PlaneField;
+    use guidance::GuidanceSettings;
     use scripted_operator::{Route, ScriptSettings};
 
     /// Tissue below z = 0; the operator starts above and pushes through it.

@@ -12,10 +12,10 @@ use neural_field::{Bounds, DistanceField, SdfVolume};
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
 use crate::closed_loop::{simulate, Follower, Guidance, Kinematic, RunMetrics, Step};
-use crate::qp::{GuidanceError, GuidanceQp};
-use crate::settings::GuidanceSettings;
-use crate::tool::Tool;
-use crate::vec3;
+use guidance::qp::{GuidanceError, GuidanceQp};
+use guidance::settings::GuidanceSettings;
+use guidance::tool::Tool;
+use guidance::vec3;
 
 /// What steers the tool in a run (the names `study.json` uses).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -221,7 +221,7 @@ pub fn tip_path(tool: &Tool, steps: &[Step]) -> Vec<[f64; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::PlaneField;
+    use guidance::testing::PlaneField;
 
     #[test]
     fn reach_counts_only_where_the_truth_has_room() {

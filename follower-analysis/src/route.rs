@@ -11,7 +11,7 @@
 use neural_field::SdfVolume;
 use scripted_operator::Route;
 
-use crate::vec3::{self, V3};
+use guidance::vec3::{self, V3};
 
 /// How far tissue may be, on each side, for air to count as enclosed, metres.
 pub const ENCLOSURE_M: f64 = 0.04;

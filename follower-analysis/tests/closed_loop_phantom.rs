@@ -13,7 +13,7 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use std::sync::Arc;
 
-use guidance::closed_loop::{simulate, Guidance, Kinematic};
+use follower_analysis::closed_loop::{simulate, Guidance, Kinematic};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
