@@ -14,11 +14,12 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context};
 use proto::keys::{self, VersionSelector, PAYLOAD_CHUNK_BYTES};
 use proto::messages::{FieldManifest, FieldRef};
 use proto::{Validate, ValidationContext};
 use zenoh::Wait;
+
+use crate::ClientError;
 
 /// Chunk queries in flight at once, a sliding window: across a link of round trip `rtt`
 /// a fetch moves about `IN_FLIGHT x 64 KiB` per `rtt` (4 MiB; 16 per 200 ms RTT gave
@@ -34,14 +35,14 @@ pub(crate) fn ask(
     session: &zenoh::Session,
     key: &zenoh::key_expr::OwnedKeyExpr,
     timeout: Duration,
-) -> anyhow::Result<Replies> {
+) -> Result<Replies, ClientError> {
     session
         .get(key)
         .target(zenoh::query::QueryTarget::All)
         .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .wait()
-        .map_err(|e| anyhow::anyhow!("query {key}: {e}"))
+        .map_err(|e| ClientError::Query { key: key.to_string(), reason: e.to_string() })
 }
 
 pub(crate) type Replies = zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>;
@@ -51,7 +52,7 @@ pub(crate) fn answer(
     key: &zenoh::key_expr::OwnedKeyExpr,
     replies: Replies,
     timeout: Duration,
-) -> anyhow::Result<Vec<u8>> {
+) -> Result<Vec<u8>, ClientError> {
     let deadline = Instant::now() + timeout + Duration::from_secs(1);
     let mut refusals = Vec::new();
     loop {
@@ -62,8 +63,8 @@ pub(crate) fn answer(
                 Err(e) => refusals.push(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
             },
             // The query ended (every store answered) or its time ran out.
-            _ if refusals.is_empty() => bail!("no field store answered {key} within {timeout:?}"),
-            _ => bail!("the store refused {key}: {}", refusals.join("; ")),
+            _ if refusals.is_empty() => return Err(ClientError::NoAnswer { key: key.to_string(), timeout }),
+            _ => return Err(ClientError::Refused { key: key.to_string(), reasons: refusals.join("; ") }),
         }
     }
 }
@@ -83,34 +84,33 @@ pub fn fetch_field(
     field: &FieldRef,
     dest: &Path,
     timeout: Duration,
-) -> anyhow::Result<Fetched> {
+) -> Result<Fetched, ClientError> {
     let started = Instant::now();
     let key = keys::manifest(&field.patient_id, &field.field_id, VersionSelector::Number(field.version))?;
     let manifest_bytes = answer(&key, ask(session, &key, timeout)?, timeout)?;
-    let manifest: FieldManifest =
-        serde_json::from_slice(&manifest_bytes).context("the store's manifest is not a field manifest")?;
+    let manifest: FieldManifest = serde_json::from_slice(&manifest_bytes).map_err(ClientError::ManifestNotJson)?;
     let ctx = ValidationContext { limits: Default::default(), now_ns: proto::validate::wall_clock_ns() };
-    let manifest = manifest.validate(&ctx).context("the store's manifest")?;
+    let manifest = manifest.validate(&ctx).map_err(ClientError::ManifestInvalid)?;
     if &manifest.field != field {
-        bail!("asked the store for {field}, it sent the manifest of {}", manifest.field);
+        return Err(ClientError::WrongField { asked: field.clone(), sent: manifest.field.clone() });
     }
     let parent = dest.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    std::fs::create_dir_all(parent).map_err(ClientError::io("creating", parent))?;
     let partial = parent.join(format!(".{}.partial", dest.file_name().and_then(|n| n.to_str()).unwrap_or("field")));
     let _ = std::fs::remove_dir_all(&partial);
-    std::fs::create_dir_all(&partial).with_context(|| format!("creating {}", partial.display()))?;
+    std::fs::create_dir_all(&partial).map_err(ClientError::io("creating", &partial))?;
     let (mut bytes, mut chunks) = (0u64, 0u64);
     for payload in &manifest.payloads {
         if payload.size_bytes > MAX_PAYLOAD_BYTES {
-            bail!(
-                "payload {} claims {} bytes, more than the {MAX_PAYLOAD_BYTES} a field may have",
-                payload.name,
-                payload.size_bytes
-            );
+            return Err(ClientError::PayloadTooLarge {
+                name: payload.name.clone(),
+                claimed: payload.size_bytes,
+                limit: MAX_PAYLOAD_BYTES,
+            });
         }
         let count = payload.size_bytes.div_ceil(PAYLOAD_CHUNK_BYTES as u64).max(1) as u32;
         let mut data = Vec::with_capacity(payload.size_bytes as usize);
-        let ask_chunk = |i: u32| -> anyhow::Result<_> {
+        let ask_chunk = |i: u32| -> Result<_, ClientError> {
             let key = keys::payload_chunk(&field.patient_id, &field.field_id, field.version, &payload.name, i)?;
             let replies = ask(session, &key, timeout)?;
             Ok((key, replies))
@@ -125,7 +125,7 @@ pub fn fetch_field(
         while let Some((key, replies)) = window.pop_front() {
             let chunk = answer(&key, replies, timeout)?;
             if data.len() as u64 + chunk.len() as u64 > payload.size_bytes {
-                bail!("payload {} is longer than the manifest's {} bytes", payload.name, payload.size_bytes);
+                return Err(ClientError::PayloadTooLong { name: payload.name.clone(), expected: payload.size_bytes });
             }
             data.extend_from_slice(&chunk);
             chunks += 1;
@@ -136,21 +136,23 @@ pub fn fetch_field(
         }
         let found = ct_volume::sha256_hex(&data);
         if data.len() as u64 != payload.size_bytes || found != payload.sha256 {
-            bail!(
-                "payload {} arrived as {} bytes with sha256 {found}; the manifest says {} bytes with sha256 {}",
-                payload.name,
-                data.len(),
-                payload.size_bytes,
-                payload.sha256
-            );
+            return Err(ClientError::PayloadMismatch {
+                name: payload.name.clone(),
+                bytes: data.len() as u64,
+                sha256: found,
+                expected_bytes: payload.size_bytes,
+                expected_sha256: payload.sha256.clone(),
+            });
         }
         bytes += data.len() as u64;
-        std::fs::write(partial.join(&payload.name), &data)?;
+        let file = partial.join(&payload.name);
+        std::fs::write(&file, &data).map_err(ClientError::io("writing", &file))?;
     }
-    std::fs::write(partial.join(neural_field::artifact::MANIFEST_FILE), &manifest_bytes)?;
+    let file = partial.join(neural_field::artifact::MANIFEST_FILE);
+    std::fs::write(&file, &manifest_bytes).map_err(ClientError::io("writing", &file))?;
     if dest.exists() {
-        std::fs::remove_dir_all(dest).with_context(|| format!("replacing {}", dest.display()))?;
+        std::fs::remove_dir_all(dest).map_err(ClientError::io("replacing", dest))?;
     }
-    std::fs::rename(&partial, dest).with_context(|| format!("moving the fetched field to {}", dest.display()))?;
+    std::fs::rename(&partial, dest).map_err(ClientError::io("moving the fetched field to", dest))?;
     Ok(Fetched { dir: dest.to_owned(), bytes, chunks, seconds: started.elapsed().as_secs_f64() })
 }

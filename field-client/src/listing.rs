@@ -4,8 +4,9 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use proto::keys;
+
+use crate::ClientError;
 
 /// One store's versions of one field.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -22,7 +23,7 @@ pub struct ListedField {
 /// Every field every reachable store lists, one entry per (store, field), gathered until
 /// every store has answered or `timeout` passes. A reply that is not a version list is
 /// an error naming its store: a mirror must not guess.
-pub fn list_versions(session: &zenoh::Session, timeout: Duration) -> anyhow::Result<Vec<ListedField>> {
+pub fn list_versions(session: &zenoh::Session, timeout: Duration) -> Result<Vec<ListedField>, ClientError> {
     let key = keys::all_versions();
     let replies = crate::fetch::ask(session, &key, timeout)?;
     let deadline = Instant::now() + timeout + Duration::from_secs(1);
@@ -32,13 +33,17 @@ pub fn list_versions(session: &zenoh::Session, timeout: Duration) -> anyhow::Res
         let sample = match reply.into_result() {
             Ok(sample) => sample,
             Err(e) => {
-                anyhow::bail!("store {store} refused {key}: {}", String::from_utf8_lossy(&e.payload().to_bytes()))
+                let reasons = format!("store {store}: {}", String::from_utf8_lossy(&e.payload().to_bytes()));
+                return Err(ClientError::Refused { key: key.to_string(), reasons });
             }
         };
-        let (patient, field) = keys::parse_versions(sample.key_expr())
-            .with_context(|| format!("store {store} answered on {}", sample.key_expr()))?;
-        let body: serde_json::Value = serde_json::from_slice(&sample.payload().to_bytes())
-            .with_context(|| format!("store {store}'s list of {patient}/{field} is not JSON"))?;
+        let (patient, field) = match keys::parse_versions(sample.key_expr()) {
+            Ok(names) => names,
+            Err(e) => return Err(ClientError::BadListingKey { store, key: sample.key_expr().to_string(), reason: e }),
+        };
+        let Ok(body) = serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes()) else {
+            return Err(ClientError::BadListing { store, patient, field, what: "not JSON".to_owned() });
+        };
         out.push(parse_listing(&body, patient, field, store)?);
     }
     Ok(out)
@@ -50,8 +55,13 @@ fn parse_listing(
     patient: String,
     field: String,
     store: String,
-) -> anyhow::Result<ListedField> {
-    let bad = |what: &str| anyhow::anyhow!("store {store}'s list of {patient}/{field}: {what}");
+) -> Result<ListedField, ClientError> {
+    let bad = |what: &str| ClientError::BadListing {
+        store: store.clone(),
+        patient: patient.clone(),
+        field: field.clone(),
+        what: what.to_owned(),
+    };
     let mut manifests = BTreeMap::new();
     let listed = body.get("manifests").and_then(|m| m.as_object()).ok_or_else(|| bad("no manifest hashes"))?;
     for (version, sha) in listed {

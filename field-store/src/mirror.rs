@@ -174,7 +174,7 @@ fn pull_one(
         f.version
     ));
     let result = (|| {
-        field_client::fetch_field(session, f, &scratch, timeout).map_err(PullError::Other)?;
+        field_client::fetch_field(session, f, &scratch, timeout).map_err(|e| PullError::Other(e.into()))?;
         let manifest = std::fs::read(scratch.join(neural_field::artifact::MANIFEST_FILE))
             .map_err(|e| PullError::Other(e.into()))?;
         let sha = crate::store::sha256_hex(&manifest);

@@ -268,11 +268,7 @@ mod tests {
         let far = vec3::norm(vec3::sub(tip(0.25), tip(0.0)));
         assert!((a.reach_m - far).abs() < 1e-12 && a.reach_m > 0.05, "{} vs {far}", a.reach_m);
         let after = vec3::norm(vec3::sub(tip(0.15), tip(0.1))) + vec3::norm(vec3::sub(tip(0.25), tip(0.15)));
-        assert!(
-            (a.travel_after_last_engagement_m - after).abs() < 1e-12,
-            "{} vs {after}",
-            a.travel_after_last_engagement_m
-        );
+        assert_same_length(a.travel_after_last_engagement_m, after);
         assert_eq!(a.travel_after_last_stale_hold_m, 0.0, "no stale hold");
         // A stale hold in cycle 3, a re-engage that moves on, then one more engagement at
         // the end that does not: the travel after the stale hold counts from the first.
@@ -291,14 +287,15 @@ mod tests {
         ];
         let a = audit(&cycles, &field, &tool, &identity(), 250_000_000);
         let after = vec3::norm(vec3::sub(tip(0.2), tip(0.1))) + vec3::norm(vec3::sub(tip(0.25), tip(0.2)));
-        assert!(
-            (a.travel_after_last_stale_hold_m - after).abs() < 1e-12,
-            "{} vs {after}",
-            a.travel_after_last_stale_hold_m
-        );
+        assert_same_length(a.travel_after_last_stale_hold_m, after);
         assert_eq!(a.travel_after_last_engagement_m, 0.0, "the last engagement did not move");
         // Standing still reaches nothing.
         let still = audit(&[at(1, 0.0, 1), at(2, 0.0, 1)], &field, &tool, &identity(), 250_000_000);
         assert_eq!((still.reach_m, still.travel_after_last_engagement_m), (0.0, 0.0));
+    }
+
+    /// Two sums of the same segments, to rounding.
+    fn assert_same_length(got_m: f64, want_m: f64) {
+        assert!((got_m - want_m).abs() < 1e-12, "{got_m} vs {want_m}");
     }
 }

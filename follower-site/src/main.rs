@@ -48,13 +48,15 @@ fn main() -> std::process::ExitCode {
             })
         }),
         Command::SimUr5e(args) => follower_site::sim_command::run(args),
-        Command::Replay { file } => follower_site::recording::replay_file(file).and_then(|report| {
-            println!("{}", serde_json::to_string_pretty(&report).expect("reports serialise"));
-            match &report.first_difference {
-                None => Ok(()),
-                Some(d) => anyhow::bail!("cycle {} differs from the recording in {}", d.cycle, d.fields.join(", ")),
-            }
-        }),
+        Command::Replay { file } => {
+            follower_site::recording::replay_file(file).map_err(anyhow::Error::from).and_then(|report| {
+                println!("{}", serde_json::to_string_pretty(&report).expect("reports serialise"));
+                match &report.first_difference {
+                    None => Ok(()),
+                    Some(d) => anyhow::bail!("cycle {} differs from the recording in {}", d.cycle, d.fields.join(", ")),
+                }
+            })
+        }
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -206,20 +206,52 @@ pub struct SessionInfo<'a> {
     pub rate_hz: f64,
 }
 
+/// Why a recording could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{what} {}: {source}", path.display())]
+    Io { what: &'static str, path: PathBuf, source: std::io::Error },
+    #[error("MCAP: {0}")]
+    Mcap(#[from] mcap::McapError),
+    #[error("a record's JSON: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("the recording has no {topic} channel")]
+    NoChannel { topic: &'static str },
+}
+
+/// Why `follower-site replay FILE` could not replay a file, or what it found.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayFileError {
+    #[error("reading {}: {source}", path.display())]
+    Read { path: PathBuf, source: RecordingError },
+    #[error("{}: the session metadata has no `{key}`", path.display())]
+    NoMetadata { path: PathBuf, key: &'static str },
+    #[error("the config recorded in {}: {source}", path.display())]
+    Config { path: PathBuf, source: crate::config::ConfigError },
+    #[error("the session's field {field}: {source}")]
+    Field { field: FieldRef, source: Box<crate::field::FieldRejection> },
+    #[error("the session's field {field}: {why}")]
+    FieldRefused { field: FieldRef, why: &'static str },
+    #[error(transparent)]
+    Core(#[from] crate::config::CoreConfigError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+}
+
 impl Recorder {
     /// Creates `dir/<robot>-<wall clock>.mcap` and writes the session metadata.
-    pub fn create(dir: &Path, info: &SessionInfo<'_>) -> anyhow::Result<Self> {
-        use anyhow::Context;
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    pub fn create(dir: &Path, info: &SessionInfo<'_>) -> Result<Self, RecordingError> {
+        let io = |what, path: &Path| {
+            let path = path.to_owned();
+            move |source| RecordingError::Io { what, path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
         let path = dir.join(format!("{}-{}.mcap", info.robot_id, info.epoch_ns));
-        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-        let mut writer = mcap::WriteOptions::new()
-            .profile("")
-            .chunk_size(Some(1 << 20))
-            .create(BufWriter::new(file))
-            .context("starting the MCAP file")?;
+        let file = File::create(&path).map_err(io("creating", &path))?;
+        let mut writer =
+            mcap::WriteOptions::new().profile("").chunk_size(Some(1 << 20)).create(BufWriter::new(file))?;
         let none = BTreeMap::new();
-        let mut channel = |name: &str, schema: &str, topic: &str| -> anyhow::Result<u16> {
+        let mut channel = |name: &str, schema: &str, topic: &str| -> Result<u16, RecordingError> {
             let schema_id = writer.add_schema(name, "jsonschema", schema.as_bytes())?;
             Ok(writer.add_channel(schema_id, topic, "json", &none)?)
         };
@@ -267,7 +299,7 @@ impl Recorder {
         })
     }
 
-    fn write(&mut self, channel_id: u16, log_time: u64, value: &impl Serialize) -> anyhow::Result<()> {
+    fn write(&mut self, channel_id: u16, log_time: u64, value: &impl Serialize) -> Result<(), RecordingError> {
         self.sequence = self.sequence.wrapping_add(1);
         let header = MessageHeader { channel_id, sequence: self.sequence, log_time, publish_time: log_time };
         self.writer.write_to_known_channel(&header, &serde_json::to_vec(value)?)?;
@@ -275,25 +307,25 @@ impl Recorder {
     }
 
     /// Records one received command at wall-clock `received_ns`.
-    pub fn command(&mut self, command: &LeaderCommand, received_ns: u64) -> anyhow::Result<()> {
+    pub fn command(&mut self, command: &LeaderCommand, received_ns: u64) -> Result<(), RecordingError> {
         self.write(self.channels.command, received_ns, command)
     }
 
     /// Records one input the core was given at `cycle` (logged at that cycle's time,
     /// `now_ns` of the loop's clock).
-    pub fn input(&mut self, cycle: u64, now_ns: u64, input: ControlInput) -> anyhow::Result<()> {
+    pub fn input(&mut self, cycle: u64, now_ns: u64, input: ControlInput) -> Result<(), RecordingError> {
         let record = InputRecord { cycle, input };
         self.write(self.channels.input, self.epoch_ns + now_ns, &record)
     }
 
     /// Records one published state.
-    pub fn state(&mut self, state: &FollowerState) -> anyhow::Result<()> {
+    pub fn state(&mut self, state: &FollowerState) -> Result<(), RecordingError> {
         self.write(self.channels.state, state.stamp_ns, state)
     }
 
     /// Records one control cycle, and its poses and the tool for Foxglove at the view
     /// rate.
-    pub fn cycle(&mut self, snapshot: &Snapshot) -> anyhow::Result<()> {
+    pub fn cycle(&mut self, snapshot: &Snapshot) -> Result<(), RecordingError> {
         let t = self.epoch_ns + snapshot.now_ns;
         self.write(self.channels.cycle, t, &CycleRecord::from(snapshot))?;
         let mode = std::mem::discriminant(&snapshot.mode);
@@ -398,7 +430,7 @@ impl Recorder {
     }
 
     /// Closes the open chunk and writes it out when [`FLUSH_EVERY`] has passed.
-    pub fn maybe_flush(&mut self) -> anyhow::Result<()> {
+    pub fn maybe_flush(&mut self) -> Result<(), RecordingError> {
         if self.last_flush.elapsed() >= FLUSH_EVERY {
             self.writer.flush()?;
             self.last_flush = Instant::now();
@@ -407,7 +439,7 @@ impl Recorder {
     }
 
     /// Writes the summary and footer.
-    pub fn finish(mut self) -> anyhow::Result<PathBuf> {
+    pub fn finish(mut self) -> Result<PathBuf, RecordingError> {
         self.writer.finish()?;
         Ok(self.path)
     }
@@ -415,7 +447,7 @@ impl Recorder {
 
 /// Every `/follower/cycle` record of a recording, in order; a file cut off by a killed
 /// process reads up to its last complete chunk.
-pub fn read_cycles(bytes: &[u8]) -> anyhow::Result<(Vec<CycleRecord>, BTreeMap<String, String>)> {
+pub fn read_cycles(bytes: &[u8]) -> Result<(Vec<CycleRecord>, BTreeMap<String, String>), RecordingError> {
     let recording = read_recording(bytes)?;
     Ok((recording.cycles, recording.metadata))
 }
@@ -430,7 +462,7 @@ pub struct Recording {
 
 /// The cycles, the inputs and the session's metadata of a recording; a file cut off by
 /// a killed process reads up to its last complete chunk.
-pub fn read_recording(bytes: &[u8]) -> anyhow::Result<Recording> {
+pub fn read_recording(bytes: &[u8]) -> Result<Recording, RecordingError> {
     let mut messages = Vec::new();
     let mut metadata = BTreeMap::new();
     for record in mcap::read::LinearReader::new(bytes)? {
@@ -467,7 +499,7 @@ pub fn read_recording(bytes: &[u8]) -> anyhow::Result<Recording> {
     Ok(Recording { cycles, inputs, metadata })
 }
 
-fn channel_id(bytes: &[u8], topic: &str) -> anyhow::Result<u16> {
+fn channel_id(bytes: &[u8], topic: &'static str) -> Result<u16, RecordingError> {
     for record in mcap::read::LinearReader::new(bytes)? {
         let Ok(record) = record else { break };
         let channel = match record {
@@ -486,7 +518,7 @@ fn channel_id(bytes: &[u8], topic: &str) -> anyhow::Result<u16> {
             }
         }
     }
-    anyhow::bail!("the recording has no {topic} channel")
+    Err(RecordingError::NoChannel { topic })
 }
 
 /// The first cycle a replay did not reproduce.
@@ -594,17 +626,18 @@ pub fn replay(
 /// (as recorded in the file) and its verified field, exactly as the service builds it,
 /// then [`replay`]ed. Fields switched to during the session are read and verified from
 /// where the service fetched them (beside the session's field folder).
-pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
-    use anyhow::Context;
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let recording = read_recording(&bytes).with_context(|| format!("reading {}", path.display()))?;
-    let meta = |key: &str| {
-        recording.metadata.get(key).with_context(|| format!("{}: the session metadata has no `{key}`", path.display()))
+pub fn replay_file(path: &Path) -> Result<ReplayReport, ReplayFileError> {
+    let read = |source| ReplayFileError::Read { path: path.to_owned(), source };
+    let bytes = std::fs::read(path)
+        .map_err(|source| read(RecordingError::Io { what: "reading", path: path.to_owned(), source }))?;
+    let recording = read_recording(&bytes).map_err(read)?;
+    let meta = |key: &'static str| {
+        recording.metadata.get(key).ok_or_else(|| ReplayFileError::NoMetadata { path: path.to_owned(), key })
     };
+    let config_error = |source| ReplayFileError::Config { path: path.to_owned(), source };
     let config_path = PathBuf::from(meta("config_path")?);
-    let loaded = crate::config::LoadedConfig::parse(&config_path, meta("config")?)
-        .with_context(|| format!("the config recorded in {}", path.display()))?;
-    let trusted = loaded.trusted_keys()?;
+    let loaded = crate::config::LoadedConfig::parse(&config_path, meta("config")?).map_err(config_error)?;
+    let trusted = loaded.trusted_keys().map_err(config_error)?;
     let max_error_m = loaded.max_field_error_m();
     let field_ref = loaded.field_ref();
     let mut supervisor = follower_core::supervisor::Supervisor::new(loaded.stale_timeout_ns());
@@ -614,8 +647,10 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
         Box::new(crate::field::NoField)
     } else {
         let verified = crate::field::load_verified(&loaded.config.field.dir, &field_ref, &trusted, max_error_m)
-            .with_context(|| format!("the session's field {field_ref}"))?;
-        supervisor.load_verified_field(field_ref.clone()).map_err(anyhow::Error::msg)?;
+            .map_err(|source| ReplayFileError::Field { field: field_ref.clone(), source: Box::new(source) })?;
+        supervisor
+            .load_verified_field(field_ref.clone())
+            .map_err(|why| ReplayFileError::FieldRefused { field: field_ref.clone(), why })?;
         Box::new(verified.field)
     };
     let cache = loaded.config.field.dir.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -631,10 +666,11 @@ pub fn replay_file(path: &Path) -> anyhow::Result<ReplayReport> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    /// The leader session the recorded commands come from.
-    const SIMULATED_LEADER_SESSION: u64 = 0x5111;
     use follower_core::follower::{BindingConstraints, Snapshot};
     use proto::messages::{CycleTimings, FollowerCounters};
+
+    /// The leader session the recorded commands come from.
+    const SIMULATED_LEADER_SESSION: u64 = 0x5111;
 
     fn pose() -> WirePose {
         WirePose { position: proto::Vector3::new(0.3, -0.4, 0.3), orientation: proto::Quaternion::IDENTITY }

@@ -152,6 +152,7 @@ impl Fetcher {
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
             let verified = field_client::fetch_field(&session, &wanted, &dir, timeout)
+                .map_err(anyhow::Error::from)
                 .and_then(|_| load_verified(&dir, &wanted, &trusted, max_error_m).map_err(anyhow::Error::from));
             match verified {
                 Ok(v) => {

@@ -33,6 +33,10 @@ use follower_core::driver::{DriverError, RobotDriver};
 use follower_core::kinematics::Joints;
 
 use crate::rtde::{self, DataType, Direction, Package, Value};
+use crate::rtde_vars::{
+    ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL, SAFETY_MODE_PROTECTIVE_STOP,
+    SAFETY_MODE_ROBOT_EMERGENCY_STOP, SAFETY_MODE_SYSTEM_EMERGENCY_STOP,
+};
 
 /// The newest state may be this old before the driver reports the link lost (25
 /// missed packages at 500 Hz; the controller program's own watchdog stops the arm after
@@ -65,12 +69,6 @@ const INPUTS: [&str; 8] = [
     "input_double_register_28",
     "input_double_register_29",
 ];
-const ROBOT_MODE_RUNNING: i32 = 7;
-const SAFETY_MODE_NORMAL: i32 = 1;
-const SAFETY_MODE_PROTECTIVE_STOP: i32 = 3;
-const SAFETY_MODE_SYSTEM_EMERGENCY_STOP: i32 = 6;
-const SAFETY_MODE_ROBOT_EMERGENCY_STOP: i32 = 7;
-const RUNTIME_PLAYING: u32 = 2;
 
 /// One state the controller streamed.
 #[derive(Debug, Clone, Copy, PartialEq)]

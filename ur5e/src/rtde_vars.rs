@@ -11,6 +11,17 @@ use crate::rtde::DataType;
 pub const FIRST_RTDE_REGISTER: usize = 24;
 pub const REGISTERS: usize = 48;
 
+/// The controller's `robot_mode`, `safety_mode` and `runtime_state` values the driver
+/// checks and the simulator reports (the RTDE guide's tables).
+pub const ROBOT_MODE_RUNNING: i32 = 7;
+pub const SAFETY_MODE_NORMAL: i32 = 1;
+pub const SAFETY_MODE_PROTECTIVE_STOP: i32 = 3;
+pub const SAFETY_MODE_SYSTEM_EMERGENCY_STOP: i32 = 6;
+pub const SAFETY_MODE_ROBOT_EMERGENCY_STOP: i32 = 7;
+pub const RUNTIME_STOPPED: u32 = 1;
+pub const RUNTIME_PLAYING: u32 = 2;
+pub const RUNTIME_PAUSED: u32 = 4;
+
 const OUTPUTS: &[(&str, DataType)] = {
     use DataType::*;
     &[

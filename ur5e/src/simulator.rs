@@ -33,7 +33,10 @@ use follower_core::kinematics::{forward, Joints, SimulatedArm};
 use nalgebra::Vector3;
 
 use crate::rtde::{self, DataType, Direction, Package, Value};
-use crate::rtde_vars::{self, FIRST_RTDE_REGISTER, REGISTERS};
+use crate::rtde_vars::{
+    self, FIRST_RTDE_REGISTER, REGISTERS, ROBOT_MODE_RUNNING, RUNTIME_PAUSED, RUNTIME_PLAYING, RUNTIME_STOPPED,
+    SAFETY_MODE_NORMAL, SAFETY_MODE_PROTECTIVE_STOP, SAFETY_MODE_ROBOT_EMERGENCY_STOP,
+};
 
 /// Heartbeat age after which the controller program stops the arm, seconds.
 pub const WATCHDOG_S: f64 = 0.02;
@@ -46,15 +49,6 @@ pub const STOP_DECELERATION: f64 = follower_core::kinematics::STOP_DECELERATION_
 pub const CONTROLLER_PERIOD_S: f64 = 0.002;
 /// The controller version the simulator reports (an e-Series, so clients choose 500 Hz).
 pub const CONTROLLER_VERSION: (u32, u32, u32, u32) = (5, 15, 0, 0);
-
-/// UR robot mode `ROBOT_MODE_RUNNING`, safety mode `NORMAL`, runtime state `PLAYING`.
-const ROBOT_MODE_RUNNING: i32 = 7;
-const SAFETY_MODE_NORMAL: i32 = 1;
-const SAFETY_MODE_PROTECTIVE_STOP: i32 = 3;
-const SAFETY_MODE_ROBOT_EMERGENCY_STOP: i32 = 7;
-const RUNTIME_PLAYING: u32 = 2;
-const RUNTIME_PAUSED: u32 = 4;
-const RUNTIME_STOPPED: u32 = 1;
 
 /// A fault the simulated controller can be put in, as a real one gets into it.
 #[derive(Debug, Clone, Copy, PartialEq)]
