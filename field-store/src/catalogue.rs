@@ -147,6 +147,9 @@ pub fn show(args: &ShowArgs) -> anyhow::Result<()> {
         if let Some(a) = &manifest.accuracy {
             println!("accuracy     mean {:.3} mm, max {:.3} mm", a.distance_mean_m * 1e3, a.distance_max_m * 1e3);
         }
+        for note in &manifest.scan_notes {
+            println!("scan note    {note}");
+        }
         println!("active       {}", active.map_or("none".to_owned(), |v| format!("v{v}")));
         for h in history {
             println!("  activated  v{} by {} at {} ns", h.version, h.by, h.at_ns);

@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand};
 use ct_volume::mask::{MaskSettings, RegionOfInterest, DEFAULT_AIR_THRESHOLD_HU};
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use distance_transform::stochastic::StochasticParams;
-use field_store::model::{read_points, read_sdf, write_answers};
+use field_store::model::{read_points, read_scan_notes, read_sdf, write_answers, write_scan_report, ScanReport};
 use field_store::picture::{most_interior_air_slice, write_slice_png, Plane};
 use field_store::sdf::{scan_to_sdf, SdfSettings};
 use neural_field::eval::{evaluate, EvalSettings};
@@ -671,9 +671,12 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
     let (min, max) = result.sdf.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &d| (a.min(d), b.max(d)));
     println!("distance {kind} signed EDT, {:.1} to {:.1} mm ({:.2} s)", min * 1e3, max * 1e3, result.distance_seconds);
     let start = Instant::now();
-    let description = format!("{SOURCE_HASH_PREFIX}{}", ct_volume::source_sha256(&args.ct)?);
+    let source_sha256 = ct_volume::source_sha256(&args.ct)?;
+    let description = format!("{SOURCE_HASH_PREFIX}{source_sha256}");
     ct_volume::nifti_io::write_nifti_f32(&args.out, &result.sdf, 1e3, &description)?;
     println!("wrote    {} (float32, millimetres) in {:.2} s", args.out.display(), start.elapsed().as_secs_f64());
+    let report_path = write_scan_report(&args.out, &ScanReport::new(&report, &source_sha256))?;
+    println!("wrote    {} (the scan's report: {} note(s), for train --sdf)", report_path.display(), report.notes.len());
     if args.png {
         let stem = args.out.to_string_lossy().trim_end_matches(".gz").trim_end_matches(".nii").to_owned();
         let axial = most_interior_air_slice(&result.sdf);
@@ -753,15 +756,30 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         "--log2-table-size applies to --model fast only, not --model {}",
         model_name.get_name()
     );
-    let volume = match (&args.sdf, &args.ct) {
-        (Some(path), _) => read_sdf(path)?,
+    // The scan's notes go into the manifest: from the report beside the volume, or
+    // from reading the scan here.
+    let (volume, scan_notes) = match (&args.sdf, &args.ct) {
+        (Some(path), _) => {
+            let volume = read_sdf(path)?;
+            let notes = match &volume.source_scan_sha256 {
+                Some(sha) => read_scan_notes(path, sha)?,
+                None => None,
+            };
+            if notes.is_none() {
+                println!("         no scan report beside {}: the manifest carries no scan notes", path.display());
+            }
+            (volume, notes.unwrap_or_default())
+        }
         (None, Some(ct)) => {
-            let (scan, _) = ct_volume::load_scan(ct)?;
+            let (scan, report) = ct_volume::load_scan(ct)?;
             let result = scan_to_sdf(&scan, &SdfSettings::default())?;
-            SdfVolume::new(result.sdf, Some(ct_volume::source_sha256(ct)?))?
+            (SdfVolume::new(result.sdf, Some(ct_volume::source_sha256(ct)?))?, report.notes)
         }
         (None, None) => unreachable!("clap requires --sdf or --ct"),
     };
+    for note in &scan_notes {
+        println!("scan     note: {note}");
+    }
     anyhow::ensure!(
         args.training.band_mm.is_finite() && args.training.band_mm > 0.0,
         "--band-mm must be a positive number of millimetres, got {}",
@@ -851,8 +869,12 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     }
     let report = evaluate(&field, &volume, &EvalSettings { band_m: settings.band_m, ..Default::default() });
     print!("{}", report.table());
-    let info =
-        neural_field::artifact::ModelInfo { field: field_ref, source_scan_sha256, accuracy: Some(report.accuracy()) };
+    let info = neural_field::artifact::ModelInfo {
+        field: field_ref,
+        source_scan_sha256,
+        scan_notes: proto::validate::manifest_scan_notes(&scan_notes),
+        accuracy: Some(report.accuracy()),
+    };
     let manifest = neural_field::save_model(&args.out, &field, &info)?;
     let eval_path = args.out.join("eval.json");
     std::fs::write(&eval_path, serde_json::to_vec_pretty(&report)?)

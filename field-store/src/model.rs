@@ -1,15 +1,99 @@
-//! The file side of field models: reading the distance volume a
-//! command is given, and the `x,y,z` / `x,y,z,d,gx,gy,gz` point files of `query`.
+//! The file side of field models: reading the distance volume a command is given, the
+//! scan report written beside it, and the `x,y,z` / `x,y,z,d,gx,gy,gz` point files of
+//! `query`.
 
 use std::io::{BufRead, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use ct_volume::LoadReport;
 use neural_field::{DistanceField, SdfVolume};
+use serde::{Deserialize, Serialize};
 
 /// Reads a distance volume written by `field-store sdf`.
 pub fn read_sdf(path: &Path) -> anyhow::Result<SdfVolume> {
     SdfVolume::read_nifti_mm(path).with_context(|| format!("cannot use {} as a distance volume", path.display()))
+}
+
+/// The `format` of a scan report.
+pub const SCAN_REPORT_FORMAT: &str = "telefield-scan-report/1";
+
+/// What `field-store sdf` read and what reading it did or warned about, written beside
+/// the distance volume (`head.nii.gz` -> `head.json`, as dcm2niix writes its BIDS
+/// sidecar beside a NIfTI), so that `train --sdf` carries the notes (a gantry tilt
+/// corrected, slices resampled, lossy pixel data) into the field's signed manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScanReport {
+    pub format: String,
+    /// The file or folder read, and how many files made the volume.
+    pub source: String,
+    pub files: usize,
+    /// The scan's sha256 (`ct_volume::source_sha256`), as the volume's description
+    /// names it: a report is only taken for the volume made from the same scan.
+    pub source_scan_sha256: String,
+    pub gantry_tilt_degrees: Option<f64>,
+    pub lossy_compression: Option<String>,
+    pub notes: Vec<String>,
+}
+
+impl ScanReport {
+    pub fn new(report: &LoadReport, source_scan_sha256: &str) -> Self {
+        ScanReport {
+            format: SCAN_REPORT_FORMAT.to_owned(),
+            source: report.source.clone(),
+            files: report.files,
+            source_scan_sha256: source_scan_sha256.to_owned(),
+            gantry_tilt_degrees: report.gantry_tilt_degrees,
+            lossy_compression: report.lossy_compression.clone(),
+            notes: report.notes.clone(),
+        }
+    }
+}
+
+/// Where the scan report of the distance volume `sdf` lies.
+pub fn scan_report_path(sdf: &Path) -> PathBuf {
+    let name = sdf.file_name().and_then(|n| n.to_str()).unwrap_or("sdf");
+    let stem = name.strip_suffix(".gz").unwrap_or(name);
+    let stem = stem.strip_suffix(".nii").unwrap_or(stem);
+    sdf.with_file_name(format!("{stem}.json"))
+}
+
+/// Writes `report` beside the distance volume `sdf`; returns where.
+pub fn write_scan_report(sdf: &Path, report: &ScanReport) -> anyhow::Result<PathBuf> {
+    let path = scan_report_path(sdf);
+    let mut json = serde_json::to_vec_pretty(report).expect("reports serialise");
+    json.push(b'\n');
+    std::fs::write(&path, json).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+/// The notes of the scan the distance volume `sdf` was made from: its scan report's,
+/// none when it has no report beside it (a volume made elsewhere). A report that is
+/// not one, or is another scan's, is an error: its notes must not be lost or misplaced.
+pub fn read_scan_notes(sdf: &Path, source_scan_sha256: &str) -> anyhow::Result<Option<Vec<String>>> {
+    let path = scan_report_path(sdf);
+    let bytes = match std::fs::read(&path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        other => other.with_context(|| format!("cannot read {}", path.display()))?,
+    };
+    let report: ScanReport = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{} is not a scan report ({SCAN_REPORT_FORMAT})", path.display()))?;
+    anyhow::ensure!(
+        report.format == SCAN_REPORT_FORMAT,
+        "{}: format {:?}, expected {SCAN_REPORT_FORMAT:?}",
+        path.display(),
+        report.format
+    );
+    anyhow::ensure!(
+        report.source_scan_sha256 == source_scan_sha256,
+        "{} reports scan {}, but {} was made from scan {}; remove the stale report or make the volume again",
+        path.display(),
+        &report.source_scan_sha256[..report.source_scan_sha256.len().min(16)],
+        sdf.display(),
+        &source_scan_sha256[..source_scan_sha256.len().min(16)]
+    );
+    Ok(Some(report.notes))
 }
 
 /// Reads `x,y,z` rows (metres, patient frame); a first line that is not numbers is a
@@ -51,6 +135,29 @@ pub fn write_answers(field: &dyn DistanceField, points: &[[f64; 3]], mut out: im
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_scan_report_lies_beside_its_volume_and_only_its_own_scan_s_notes_are_taken() {
+        let dir = tempfile::tempdir().unwrap();
+        let sdf = dir.path().join("head.nii.gz");
+        assert_eq!(scan_report_path(&sdf), dir.path().join("head.json"));
+        assert_eq!(scan_report_path(&dir.path().join("a.b.nii")), dir.path().join("a.b.json"));
+        assert_eq!(read_scan_notes(&sdf, &"ab".repeat(32)).unwrap(), None, "no report, no notes");
+        let load = LoadReport {
+            source: "series/".into(),
+            files: 40,
+            notes: vec!["gantry tilt of 7.59 degrees: resampled".into()],
+            gantry_tilt_degrees: Some(7.59),
+            ..Default::default()
+        };
+        write_scan_report(&sdf, &ScanReport::new(&load, &"ab".repeat(32))).unwrap();
+        assert_eq!(read_scan_notes(&sdf, &"ab".repeat(32)).unwrap(), Some(load.notes.clone()));
+        let other = read_scan_notes(&sdf, &"cd".repeat(32)).unwrap_err().to_string();
+        assert!(other.contains("reports scan abababab") && other.contains("from scan cdcdcdcd"), "{other}");
+        std::fs::write(scan_report_path(&sdf), "{\"notes\": []}").unwrap();
+        let bad = read_scan_notes(&sdf, &"ab".repeat(32)).unwrap_err().to_string();
+        assert!(bad.contains("is not a scan report"), "{bad}");
+    }
 
     #[test]
     fn point_files_take_a_header_and_comments_and_name_bad_lines() {

@@ -473,7 +473,7 @@ mod tests {
         let field = neural_field::AnyField::Grid(neural_field::GridField::new(volume));
         let f = FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version };
         let out = dir.join(format!("model-v{version}"));
-        let info = ModelInfo { field: f, source_scan_sha256: "ab".repeat(32), accuracy: None };
+        let info = ModelInfo { field: f, source_scan_sha256: "ab".repeat(32), scan_notes: Vec::new(), accuracy: None };
         neural_field::save_model(&out, &field, &info).unwrap();
         let mut manifest = neural_field::artifact::read_manifest(&out).unwrap();
         proto::signing::sign_manifest(&mut manifest, "k1", key);

@@ -240,3 +240,43 @@ fn build_runs_the_whole_pipeline_into_the_stores_next_version_and_activates_it()
     assert_eq!(verified.matches("ok       p7/airway/").count(), 2, "{verified}");
     assert!(std::fs::read_dir(dir.path().join("store/objects/tmp")).unwrap().next().is_none(), "no scratch left");
 }
+
+/// What reading a scan warned about reaches the field's signed manifest: `sdf` writes
+/// the scan's report beside the volume, `train --sdf` carries its notes into the
+/// manifest, `train --ct` takes them from the scan itself. The scan here is four headsq
+/// slices compressed near-lossless (JPEG-LS, NEAR 2: ct-volume's test data).
+#[test]
+fn the_scan_s_warnings_go_into_the_field_s_manifest() {
+    let series = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../ct-volume/tests/data/compressed/jpeg-ls-near-lossless");
+    let series = series.to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    let sdf_path = path("sdf.nii.gz");
+    let sdf = field_store(&["sdf", "--ct", series, "--out", &sdf_path]);
+    assert!(sdf.contains("note: WARNING: lossy compressed pixel data") && sdf.contains("sdf.json"), "{sdf}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("sdf.json")).unwrap()).unwrap();
+    assert_eq!(report["format"], "telefield-scan-report/1");
+    assert!(report["lossy_compression"].as_str().unwrap().starts_with("JPEG-LS Near-Lossless, NEAR 2"), "{report}");
+    let train = |from: &[&str], out: &str| {
+        let out = path(out);
+        let mut args = vec!["train", "--out", &out, "--model", "grid", "--patient", "p-007"];
+        args.extend_from_slice(from);
+        let printed = field_store(&args);
+        let manifest: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(std::path::Path::new(&out).join("manifest.json")).unwrap()).unwrap();
+        (printed, manifest)
+    };
+    for (from, out) in [(["--sdf", sdf_path.as_str()], "from-sdf"), (["--ct", series], "from-ct")] {
+        let (printed, manifest) = train(&from, out);
+        let notes: Vec<&str> = manifest["scan_notes"].as_array().unwrap().iter().map(|n| n.as_str().unwrap()).collect();
+        assert!(notes.iter().any(|n| n.starts_with("WARNING: lossy compressed pixel data")), "{out}: {notes:?}");
+        assert!(printed.contains("scan     note: WARNING: lossy"), "{out}: {printed}");
+    }
+    // Without its report the volume's manifest carries no notes, and train says so.
+    std::fs::remove_file(dir.path().join("sdf.json")).unwrap();
+    let (printed, manifest) = train(&["--sdf", &sdf_path], "bare");
+    assert!(manifest.get("scan_notes").is_none(), "{manifest}");
+    assert!(printed.contains("no scan report beside"), "{printed}");
+}

@@ -22,7 +22,7 @@ fn model(dir: &Path, version: u64, secret: &Path) -> PathBuf {
     let field = neural_field::AnyField::Grid(neural_field::GridField::new(volume));
     let out = dir.join(format!("model-v{version}"));
     let f = FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version };
-    let info = ModelInfo { field: f, source_scan_sha256: "cd".repeat(32), accuracy: None };
+    let info = ModelInfo { field: f, source_scan_sha256: "cd".repeat(32), scan_notes: Vec::new(), accuracy: None };
     neural_field::save_model(&out, &field, &info).unwrap();
     field_store::keys::sign_model(&out, secret, "k1").unwrap();
     out

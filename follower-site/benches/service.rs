@@ -42,7 +42,12 @@ fn main() -> anyhow::Result<()> {
     let field_ref = FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 };
     // S4: the follower engages only a field with a certified error.
     let accuracy = neural_field::eval::evaluate(&learned, &volume, &Default::default()).accuracy();
-    let info = ModelInfo { field: field_ref.clone(), source_scan_sha256: "00".repeat(32), accuracy: Some(accuracy) };
+    let info = ModelInfo {
+        field: field_ref.clone(),
+        source_scan_sha256: "00".repeat(32),
+        scan_notes: Vec::new(),
+        accuracy: Some(accuracy),
+    };
     neural_field::save_model(&dir.path().join("field"), &learned, &info)?;
     let key = proto::signing::generate_key();
     std::fs::create_dir_all(dir.path().join("keys"))?;

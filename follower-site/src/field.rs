@@ -114,7 +114,12 @@ mod tests {
             points_evaluated: 1,
             certified_error_m: certified,
         };
-        let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: Some(accuracy) };
+        let info = ModelInfo {
+            field: field_ref(),
+            source_scan_sha256: "ab".repeat(32),
+            scan_notes: Vec::new(),
+            accuracy: Some(accuracy),
+        };
         neural_field::save_model(dir, &AnyField::Grid(GridField::new(volume)), &info).unwrap();
         let key = proto::signing::generate_key();
         let mut manifest = read_manifest(dir).unwrap();

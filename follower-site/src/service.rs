@@ -198,6 +198,9 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
     let verified = match load_verified(&config.field.dir, &field_ref, &trusted, loaded.max_field_error_m()) {
         Ok(v) => {
             tracing::info!(field = %field_ref, key = %v.key_id, kind = ?v.manifest.model.kind, "field verified");
+            for note in &v.manifest.scan_notes {
+                tracing::warn!(field = %field_ref, "the field's scan: {note}");
+            }
             Some(v)
         }
         Err(e) => {

@@ -261,6 +261,8 @@ pub enum ArtifactError {
 pub struct ModelInfo {
     pub field: FieldRef,
     pub source_scan_sha256: String,
+    /// What reading the scan did or warned about ([`FieldManifest::scan_notes`]).
+    pub scan_notes: Vec<String>,
     pub accuracy: Option<FieldAccuracy>,
 }
 
@@ -291,6 +293,7 @@ pub fn save_model(dir: &Path, field: &AnyField, info: &ModelInfo) -> Result<Fiel
         schema_version: proto::validate::MANIFEST_SCHEMA_VERSION,
         field: info.field.clone(),
         source_scan_sha256: info.source_scan_sha256.clone(),
+        scan_notes: info.scan_notes.clone(),
         frame: "patient".into(),
         bounds: field.bounds().to_aabb(),
         model: field.spec(),
@@ -522,6 +525,7 @@ mod tests {
         ModelInfo {
             field: FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 1 },
             source_scan_sha256: "ab".repeat(32),
+            scan_notes: Vec::new(),
             accuracy: None,
         }
     }

@@ -342,6 +342,12 @@ pub struct FieldManifest {
     pub field: FieldRef,
     /// Lower-case hex sha256 of the scan the field was built from.
     pub source_scan_sha256: String,
+    /// What reading that scan did or warned about (a gantry tilt corrected, slices
+    /// resampled, lossy compressed pixel data), as the field store's report printed it:
+    /// clinical facts the surgical team must see wherever the field is used. Left out
+    /// when there are none, so a manifest written before it signs as it did.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scan_notes: Vec<String>,
     /// The frame the model is defined in; always `patient`.
     pub frame: String,
     /// Where the model answers; outside it answers conservatively.

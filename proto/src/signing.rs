@@ -127,6 +127,7 @@ mod tests {
             schema_version: 1,
             field: FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 3 },
             source_scan_sha256: "ab".repeat(32),
+            scan_notes: Vec::new(),
             frame: "patient".into(),
             bounds: Aabb { min: Vector3::new(0.0, 0.0, 0.0), max: Vector3::new(0.1, 0.1, 0.1) },
             model: ModelSpec { kind: ModelKind::Grid, hyper_parameters: Default::default() },
@@ -166,6 +167,28 @@ mod tests {
         let mut other_patient = m.clone();
         other_patient.field.patient_id = "p2".into();
         assert!(verify_manifest(&other_patient, &trusted(&key)).is_err());
+        // The scan's notes are signed: a warning about the scan cannot be removed or
+        // added after signing.
+        let mut noted = m.clone();
+        noted.scan_notes.push("gantry tilt of 12 degrees corrected".into());
+        assert!(verify_manifest(&noted, &trusted(&key)).is_err());
+        let mut with_notes = manifest();
+        with_notes.scan_notes = vec!["WARNING: lossy compressed pixel data".into()];
+        sign_manifest(&mut with_notes, "store-a", &key);
+        let mut stripped = with_notes.clone();
+        stripped.scan_notes.clear();
+        assert!(verify_manifest(&stripped, &trusted(&key)).is_err());
+    }
+
+    #[test]
+    fn a_manifest_without_scan_notes_signs_as_manifests_did_before_them() {
+        // Written before the notes existed: no `scan_notes` key in what is signed, so
+        // the signatures of fields already stored still verify.
+        let bytes = String::from_utf8(signed_bytes(&manifest())).unwrap();
+        assert!(!bytes.contains("scan_notes"), "{bytes}");
+        let mut noted = manifest();
+        noted.scan_notes = vec!["slices resampled".into()];
+        assert!(String::from_utf8(signed_bytes(&noted)).unwrap().contains("\"scan_notes\":[\"slices resampled\"]"));
     }
 
     #[test]

@@ -23,6 +23,31 @@ pub const MAX_ID_LEN: usize = 64;
 pub const MAX_TEXT_LEN: usize = 512;
 /// Most payload files one field may have.
 pub const MAX_PAYLOADS: usize = 32;
+/// Most notes a field manifest may carry about its scan.
+pub const MAX_SCAN_NOTES: usize = 32;
+
+/// A scan's notes as a manifest may carry them: control characters as spaces, each
+/// note cut to [`MAX_TEXT_LEN`] bytes (at a character), and beyond [`MAX_SCAN_NOTES`]
+/// one last note saying how many were left out, never a manifest that fails validation.
+pub fn manifest_scan_notes(notes: &[String]) -> Vec<String> {
+    let fit = |note: &str| {
+        let mut note: String = note.chars().map(|c| if c.is_control() { ' ' } else { c }).collect();
+        if note.len() > MAX_TEXT_LEN {
+            let mut end = MAX_TEXT_LEN;
+            while !note.is_char_boundary(end) {
+                end -= 1;
+            }
+            note.truncate(end);
+        }
+        note
+    };
+    let mut kept: Vec<String> = notes.iter().take(MAX_SCAN_NOTES).map(|n| fit(n)).collect();
+    if notes.len() > MAX_SCAN_NOTES {
+        kept[MAX_SCAN_NOTES - 1] =
+            format!("{} more notes about the scan; see its report", notes.len() - (MAX_SCAN_NOTES - 1));
+    }
+    kept
+}
 /// Most hyper-parameters one model may list.
 pub const MAX_HYPER_PARAMETERS: usize = 64;
 /// The manifest schema this code reads.
@@ -87,6 +112,7 @@ pub enum Problem {
     EmptyBox,
     TooMany { count: usize, max: usize },
     Duplicate { value: String },
+    ControlCharacter,
 }
 
 impl fmt::Display for Problem {
@@ -116,6 +142,7 @@ impl fmt::Display for Problem {
             Problem::EmptyBox => write!(f, "box has min > max on some axis"),
             Problem::TooMany { count, max } => write!(f, "{count} entries, at most {max} allowed"),
             Problem::Duplicate { value } => write!(f, "{value:?} appears more than once"),
+            Problem::ControlCharacter => write!(f, "contains a control character"),
         }
     }
 }
@@ -415,6 +442,17 @@ impl Validate for FieldManifest {
         }
         c.field_ref("field", &self.field)?;
         c.hex("source_scan_sha256", &self.source_scan_sha256, 32)?;
+        if self.scan_notes.len() > MAX_SCAN_NOTES {
+            return c.fail("scan_notes", Problem::TooMany { count: self.scan_notes.len(), max: MAX_SCAN_NOTES });
+        }
+        for (i, note) in self.scan_notes.iter().enumerate() {
+            let field = format!("scan_notes[{i}]");
+            c.text(&field, note)?;
+            // Notes are printed where the field is used: no terminal control sequences.
+            if note.chars().any(char::is_control) {
+                return c.fail(&field, Problem::ControlCharacter);
+            }
+        }
         if self.frame != "patient" {
             return c.fail("frame", Problem::Unsupported { found: self.frame.clone(), expected: "patient".into() });
         }

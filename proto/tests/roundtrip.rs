@@ -184,18 +184,24 @@ fn manifest() -> impl Strategy<Value = FieldManifest> {
     (
         (any::<u32>(), field_ref(), hex(32), vector(), vector()),
         (kind, params, proptest::option::of(accuracy)),
-        (proptest::collection::vec(payload, 0..4), any::<u64>(), proptest::option::of(signature)),
+        (
+            proptest::collection::vec(payload, 0..4),
+            any::<u64>(),
+            proptest::option::of(signature),
+            proptest::collection::vec("[ -~]{0,40}", 0..3),
+        ),
     )
         .prop_map(
             |(
                 (schema_version, field, source_scan_sha256, min, max),
                 (kind, hyper_parameters, accuracy),
-                (payloads, created_ns, signature),
+                (payloads, created_ns, signature, scan_notes),
             )| {
                 FieldManifest {
                     schema_version,
                     field,
                     source_scan_sha256,
+                    scan_notes,
                     frame: "patient".into(),
                     bounds: Aabb { min, max },
                     model: ModelSpec { kind, hyper_parameters: BTreeMap::from_iter(hyper_parameters) },

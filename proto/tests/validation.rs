@@ -35,6 +35,7 @@ fn manifest() -> FieldManifest {
         schema_version: 1,
         field: field(),
         source_scan_sha256: "ab".repeat(32),
+        scan_notes: Vec::new(),
         frame: "patient".into(),
         bounds: Aabb { min: Vector3::new(-0.1, -0.1, -0.1), max: Vector3::new(0.1, 0.1, 0.1) },
         model: ModelSpec { kind: ModelKind::Fast, hyper_parameters: BTreeMap::from([("levels".into(), 16.0)]) },
@@ -262,6 +263,25 @@ fn manifests_check_schema_frame_hashes_bounds_and_payloads() {
     let mut m = manifest();
     m.bounds.max.y = -0.2;
     fails_on(m.validate(&ctx()), "bounds", |p| matches!(p, Problem::EmptyBox));
+    let mut m = manifest();
+    m.scan_notes = vec!["gantry tilt of 7.59 degrees corrected".into(); proto::validate::MAX_SCAN_NOTES];
+    assert!(m.clone().validate(&ctx()).is_ok());
+    m.scan_notes.push("one too many".into());
+    fails_on(m.validate(&ctx()), "scan_notes", |p| matches!(p, Problem::TooMany { .. }));
+    let mut m = manifest();
+    m.scan_notes = vec!["fine".into(), "x".repeat(proto::validate::MAX_TEXT_LEN + 1)];
+    fails_on(m.validate(&ctx()), "scan_notes[1]", |p| matches!(p, Problem::TextTooLong { .. }));
+    let mut m = manifest();
+    m.scan_notes = vec!["\u{1b}[2Jcleared the screen".into()];
+    fails_on(m.validate(&ctx()), "scan_notes[0]", |p| matches!(p, Problem::ControlCharacter));
+    // What a scan's report says, fitted, always validates and keeps what it can.
+    let many: Vec<String> = (0..40).map(|i| format!("note {i}\t{}", "é".repeat(300))).collect();
+    let mut m = manifest();
+    m.scan_notes = proto::validate::manifest_scan_notes(&many);
+    assert_eq!(m.scan_notes.len(), proto::validate::MAX_SCAN_NOTES);
+    assert!(m.scan_notes[0].starts_with("note 0 é") && m.scan_notes[0].len() <= proto::validate::MAX_TEXT_LEN);
+    assert_eq!(m.scan_notes[31], "9 more notes about the scan; see its report");
+    assert!(m.validate(&ctx()).is_ok());
     let mut m = manifest();
     m.payloads.push(m.payloads[0].clone());
     fails_on(m.validate(&ctx()), "payloads[1].name", |p| matches!(p, Problem::Duplicate { .. }));

@@ -33,7 +33,12 @@ fn main() -> anyhow::Result<()> {
     let model = dir.path().join("store/phantom/airway-v1");
     // S4: the follower engages only a field with a certified error.
     let accuracy = neural_field::eval::evaluate(&learned, &volume, &Default::default()).accuracy();
-    let info = ModelInfo { field: field_ref(), source_scan_sha256: "00".repeat(32), accuracy: Some(accuracy) };
+    let info = ModelInfo {
+        field: field_ref(),
+        source_scan_sha256: "00".repeat(32),
+        scan_notes: Vec::new(),
+        accuracy: Some(accuracy),
+    };
     neural_field::save_model(&model, &learned, &info)?;
     let (secret, _) = field_store::keys::generate(&dir.path().join("keys"), "store-a")?;
     field_store::keys::sign_model(&model, &secret, "store-a")?;

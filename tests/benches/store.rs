@@ -27,7 +27,7 @@ fn model(
     let field = neural_field::AnyField::Grid(neural_field::GridField::new(volume));
     let out = dir.join(format!("{patient}-v{version}"));
     let f = FieldRef { patient_id: patient.into(), field_id: "airway".into(), version };
-    let info = ModelInfo { field: f, source_scan_sha256: "ef".repeat(32), accuracy: None };
+    let info = ModelInfo { field: f, source_scan_sha256: "ef".repeat(32), scan_notes: Vec::new(), accuracy: None };
     neural_field::save_model(&out, &field, &info).expect("saved");
     field_store::keys::sign_model(&out, key, "bench").expect("signed");
     out

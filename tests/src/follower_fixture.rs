@@ -51,7 +51,12 @@ pub fn signed_field(dir: &Path) -> GridField {
         points_evaluated: 0,
         certified_error_m: Some(0.0),
     };
-    let info = ModelInfo { field: field_ref(), source_scan_sha256: "ab".repeat(32), accuracy: Some(accuracy) };
+    let info = ModelInfo {
+        field: field_ref(),
+        source_scan_sha256: "ab".repeat(32),
+        scan_notes: Vec::new(),
+        accuracy: Some(accuracy),
+    };
     neural_field::save_model(&dir.join("field"), &field, &info).unwrap();
     let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
     field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
@@ -219,7 +224,12 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
 /// Saves and signs the learned phantom field in `dir/field`, its key in `dir/keys`.
 pub fn signed_learned_field(dir: &Path) -> &'static LearnedPhantom {
     let learned = learned_phantom();
-    let info = ModelInfo { field: field_ref(), source_scan_sha256: "cd".repeat(32), accuracy: Some(learned.accuracy) };
+    let info = ModelInfo {
+        field: field_ref(),
+        source_scan_sha256: "cd".repeat(32),
+        scan_notes: Vec::new(),
+        accuracy: Some(learned.accuracy),
+    };
     neural_field::save_model(&dir.join("field"), &learned.field, &info).unwrap();
     let (secret, _) = field_store::keys::generate(&dir.join("keys"), "store-a").unwrap();
     field_store::keys::sign_model(&dir.join("field"), &secret, "store-a").unwrap();
