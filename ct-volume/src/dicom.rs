@@ -31,13 +31,14 @@
 //! it: JPEG Lossless (process 14, and its selection value 1), JPEG 2000 (lossless and
 //! lossy), RLE Lossless, JPEG Baseline and Extended, decoded by dicom-rs's
 //! `dicom-pixeldata` (pure Rust decoders: `jpeg-decoder`, OpenJPEG's Rust port
-//! `openjp2`) to the stored values the uncompressed series holds, then rescaled as
-//! those. Lossy pixel data (a lossy-only syntax, JPEG 2000 not declared lossless, or
+//! `openjp2`), and JPEG-LS (lossless and near-lossless) by `pure_jpegls` (dicom-rs
+//! decodes JPEG-LS through CharLS, whose build needs CMake), each to the stored values
+//! the uncompressed series holds, then rescaled as those. Lossy pixel data (a
+//! lossy-only syntax, JPEG 2000 or JPEG-LS near-lossless not declared lossless, or
 //! LossyImageCompression "01") is read with a warning in the report
-//! ([`crate::LoadReport::lossy_compression`]): its HU are not the acquired ones. JPEG-LS
-//! and big-endian data are refused by name: CharLS, the JPEG-LS decoder dicom-rs uses,
-//! needs CMake to build, which this project does not require. So is a multi-frame
-//! object (Enhanced CT's whole volume in one file), never read as its first frame.
+//! ([`crate::LoadReport::lossy_compression`]): its HU are not the acquired ones.
+//! Big-endian data is refused by name, and so is a multi-frame object (Enhanced CT's
+//! whole volume in one file), never read as its first frame.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -64,7 +65,7 @@ enum Loss {
 }
 
 /// The encapsulated transfer syntaxes decoded here, by UID: name and loss.
-const COMPRESSED_SYNTAXES: [(&str, &str, Loss); 7] = [
+const COMPRESSED_SYNTAXES: [(&str, &str, Loss); 9] = [
     ("1.2.840.10008.1.2.4.57", "JPEG Lossless (process 14)", Loss::None),
     ("1.2.840.10008.1.2.4.70", "JPEG Lossless (process 14, selection value 1)", Loss::None),
     ("1.2.840.10008.1.2.4.90", "JPEG 2000 (lossless only)", Loss::None),
@@ -72,7 +73,11 @@ const COMPRESSED_SYNTAXES: [(&str, &str, Loss); 7] = [
     ("1.2.840.10008.1.2.5", "RLE Lossless", Loss::None),
     ("1.2.840.10008.1.2.4.50", "JPEG Baseline (process 1)", Loss::Always),
     ("1.2.840.10008.1.2.4.51", "JPEG Extended (processes 2 and 4)", Loss::Always),
+    (JPEG_LS_LOSSLESS, "JPEG-LS Lossless", Loss::None),
+    (JPEG_LS_NEAR_LOSSLESS, "JPEG-LS Near-Lossless", Loss::Possible),
 ];
+const JPEG_LS_LOSSLESS: &str = "1.2.840.10008.1.2.4.80";
+const JPEG_LS_NEAR_LOSSLESS: &str = "1.2.840.10008.1.2.4.81";
 
 /// Tilt of the slice stack against its normal below which the stack counts as straight
 /// (degrees): the shear it leaves over a 300 mm stack is under 0.3 mm.
@@ -421,10 +426,6 @@ fn optional_float(
 /// Why a transfer syntax is refused, naming it and what to do.
 fn unsupported_syntax(syntax: &str) -> String {
     match syntax {
-        "1.2.840.10008.1.2.4.80" | "1.2.840.10008.1.2.4.81" => format!(
-            "transfer syntax {syntax} (JPEG-LS) is not decoded by this build; export the series \
-             uncompressed, or as JPEG Lossless or JPEG 2000"
-        ),
         "1.2.840.10008.1.2.2" => format!("transfer syntax {syntax} (explicit VR big endian) is not read"),
         _ => format!("transfer syntax {syntax} (compressed pixel data of a kind not decoded here)"),
     }
@@ -482,6 +483,10 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
     let columns = int(&obj, path, tags::COLUMNS, "Columns (0028,0011)")?;
     let samples = int(&obj, path, tags::SAMPLES_PER_PIXEL, "SamplesPerPixel (0028,0002)").unwrap_or(1);
     let bits = int(&obj, path, tags::BITS_ALLOCATED, "BitsAllocated (0028,0100)")?;
+    let bits_stored = match int(&obj, path, tags::BITS_STORED, "BitsStored (0028,0101)") {
+        Err(ScanError::MissingTag { .. }) => bits,
+        other => other?,
+    };
     let signed = int(&obj, path, tags::PIXEL_REPRESENTATION, "PixelRepresentation (0028,0103)")? == 1;
     let bad_tag = |tag, detail: String| ScanError::BadTag { path: path.to_owned(), tag, detail };
     if !(1..=crate::nifti_io::MAX_AXIS as i64).contains(&rows)
@@ -494,6 +499,9 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
     }
     if bits != 8 && bits != 16 {
         return Err(bad_tag("BitsAllocated (0028,0100)", format!("{bits}; only 8 and 16 are supported")));
+    }
+    if !(1..=bits).contains(&bits_stored) {
+        return Err(bad_tag("BitsStored (0028,0101)", format!("{bits_stored} of {bits} allocated bits")));
     }
     let orientation = floats::<6>(&obj, path, tags::IMAGE_ORIENTATION_PATIENT, "ImageOrientationPatient (0020,0037)")?;
     let position = floats::<3>(&obj, path, tags::IMAGE_POSITION_PATIENT, "ImagePositionPatient (0020,0032)")?;
@@ -510,7 +518,8 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
         .element(tags::PIXEL_DATA)
         .map_err(|_| ScanError::MissingTag { path: path.to_owned(), tag: "PixelData (7FE0,0010)" })?;
     let declared_lossy = obj.element(tags::LOSSY_IMAGE_COMPRESSION).ok().and_then(|e| e.to_str().ok());
-    let lossy = lossy_compression(&obj, compressed.map(|(_, name, loss)| (*name, *loss)), declared_lossy.as_deref());
+    let mut lossy =
+        lossy_compression(&obj, compressed.map(|(_, name, loss)| (*name, *loss)), declared_lossy.as_deref());
     // A multi-frame object (Enhanced CT) holds a volume in one file, each frame with its
     // own position in functional groups this reader does not interpret: reading its
     // first frame as the slice would be silently wrong.
@@ -528,6 +537,17 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
     }
     let pixels: std::borrow::Cow<[u8]> = match compressed {
         None => element.to_bytes().map_err(|e| bad_tag("PixelData (7FE0,0010)", e.to_string()))?,
+        Some((uid, name, _)) if [JPEG_LS_LOSSLESS, JPEG_LS_NEAR_LOSSLESS].contains(uid) => {
+            let frame = JpegLsFrame { rows: rows as u32, columns: columns as u32, bits, bits_stored, signed };
+            let (pixels, near) =
+                frame.decode(element).map_err(|e| bad_tag("PixelData (7FE0,0010)", format!("{name}: {e}")))?;
+            // The stream says how lossy it is: NEAR bounds every sample's error, and a
+            // near-lossless stream at NEAR 0 is exact.
+            let named = format!("{name}, NEAR {near} (every stored value within {near} of the original)");
+            let syntax = (near > 0).then_some((named.as_str(), Loss::Always));
+            lossy = lossy_compression(&obj, syntax, declared_lossy.as_deref());
+            pixels.into()
+        }
         Some((_, name, _)) => {
             use dicom_pixeldata::PixelDecoder;
             let decoded =
@@ -570,6 +590,66 @@ fn read_slice(path: &Path) -> Result<Slice, ScanError> {
         hu,
         lossy,
     })
+}
+
+/// The shape of one JPEG-LS coded frame, as the header declares it.
+struct JpegLsFrame {
+    rows: u32,
+    columns: u32,
+    bits: i64,
+    bits_stored: i64,
+    signed: bool,
+}
+
+impl JpegLsFrame {
+    /// The frame's stored values as native pixel data (little-endian, `bits` a
+    /// sample): its fragments joined (a frame may span several), decoded by
+    /// `pure_jpegls`, which checks the stream's size against the header's. Signed
+    /// values are coded as their two's complement in BitsStored bits (as GDCM and
+    /// CharLS write them), so each sample is sign-extended from there. With the
+    /// stream's NEAR: 0 is lossless, otherwise every sample is within NEAR of the
+    /// original.
+    fn decode(&self, element: &dicom_object::mem::InMemElement) -> Result<(Vec<u8>, u8), String> {
+        let fragments = element.value().fragments().ok_or("the pixel data is not encapsulated")?;
+        let stream = fragments.concat();
+        let near = jpeg_ls_near(&stream).ok_or("no start of scan (SOS) header")?;
+        let (samples, _, _) = jpegls::decode(&stream, self.columns, self.rows).map_err(|e| e.to_string())?;
+        let count = self.rows as usize * self.columns as usize;
+        if samples.len() != count {
+            return Err(format!("{} samples decoded, {count} expected", samples.len()));
+        }
+        let unused = 16 - self.bits_stored as u32;
+        let value = |s: u16| if self.signed { (((s << unused) as i16) >> unused) as u16 } else { s };
+        let pixels = match self.bits {
+            8 => samples.into_iter().map(|s| value(s) as u8).collect(),
+            _ => samples.into_iter().flat_map(|s| value(s).to_le_bytes()).collect(),
+        };
+        Ok((pixels, near))
+    }
+}
+
+/// A JPEG-LS stream's NEAR parameter, from its start-of-scan header (T.87 C.2.3: marker
+/// FFDA, length, Ns, Ns component and mapping-table pairs, then NEAR), found by walking
+/// the marker segments from the start of image.
+fn jpeg_ls_near(stream: &[u8]) -> Option<u8> {
+    if stream.get(..2)? != [0xFF, 0xD8] {
+        return None;
+    }
+    let mut at = 2;
+    loop {
+        if *stream.get(at)? != 0xFF {
+            return None;
+        }
+        match *stream.get(at + 1)? {
+            // A fill byte before a marker.
+            0xFF => at += 1,
+            0xDA => {
+                let components = *stream.get(at + 4)? as usize;
+                return stream.get(at + 5 + 2 * components).copied();
+            }
+            _ => at += 2 + u16::from_be_bytes([*stream.get(at + 2)?, *stream.get(at + 3)?]) as usize,
+        }
+    }
 }
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {

@@ -403,7 +403,8 @@ fn a_pacs_export_with_a_dicomdir_nested_folders_and_other_objects_loads_its_one_
 /// written by pydicom and GDCM: `make_compressed_series.py`): every lossless syntax,
 /// signed stored values included, decodes to exactly the HU of the uncompressed slices;
 /// the lossy JPEG 2000 ones load with a warning naming the compression and decode as
-/// OpenJPEG (C) decodes them; JPEG-LS is refused by name.
+/// OpenJPEG (C) decodes them; JPEG-LS near-lossless (CharLS through GDCM, NEAR 2) loads
+/// with a warning naming its NEAR, every voxel within 2 HU.
 #[test]
 fn compressed_exports_decode_to_the_uncompressed_hu_and_lossy_pixel_data_is_reported() {
     let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/compressed");
@@ -422,9 +423,11 @@ fn compressed_exports_decode_to_the_uncompressed_hu_and_lossy_pixel_data_is_repo
         "j2k-lossless",
         "jpeg-lossless-sv1",
         "jpeg-lossless-p14",
+        "jpeg-ls-lossless",
         "signed-reference",
         "signed-j2k-lossless",
         "signed-jpeg-lossless-sv1",
+        "signed-jpeg-ls-lossless",
     ] {
         let (scan, report) = load(kind);
         assert_eq!((scan.dims, &scan.affine), (reference.dims, &reference.affine), "{kind}");
@@ -449,12 +452,17 @@ fn compressed_exports_decode_to_the_uncompressed_hu_and_lossy_pixel_data_is_repo
     let worst = lossy.data.iter().zip(&openjpeg.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= 1.0, "JPEG 2000 decoded {worst} HU away from OpenJPEG's");
 
-    match read_series(&data.join("jpeg-ls-lossless"), None) {
-        Err(ScanError::Unsupported { detail, .. }) => {
-            assert!(detail.contains("1.2.840.10008.1.2.4.80") && detail.contains("JPEG-LS"), "{detail}")
-        }
-        other => panic!("JPEG-LS must be refused by name: {other:?}"),
-    }
+    let (near, report) = load("jpeg-ls-near-lossless");
+    assert_eq!(
+        report.lossy_compression.as_deref(),
+        Some("JPEG-LS Near-Lossless, NEAR 2 (every stored value within 2 of the original)")
+    );
+    assert!(report.notes.iter().any(|n| n.starts_with("WARNING: lossy compressed pixel data")), "{:?}", report.notes);
+    let errors: Vec<f32> = near.data.iter().zip(&reference.data).map(|(a, b)| (a - b).abs()).collect();
+    let worst = errors.iter().copied().fold(0.0f32, f32::max);
+    let changed = errors.iter().filter(|&&e| e > 0.0).count();
+    assert!(worst <= 2.0, "NEAR 2 yet a voxel {worst} HU off");
+    assert!(changed > errors.len() / 10, "only {changed} voxels changed: not near-lossless coding");
 }
 
 /// A multi-frame object (as Enhanced CT stores a whole volume in one file) is refused
@@ -473,5 +481,169 @@ fn a_multi_frame_object_is_refused_not_read_as_its_first_frame() {
             assert!(detail.contains("multi-frame object (2 frames"), "{detail}")
         }
         other => panic!("a multi-frame object must be refused: {other:?}"),
+    }
+}
+
+/// The dcm2niix binary: `TELEFIELD_DCM2NIIX`, else `dcm2niix` on the PATH (CI installs
+/// it from PyPI). Missing, the test is skipped, or fails under CI=true.
+fn dcm2niix() -> Option<PathBuf> {
+    let path = std::env::var_os("TELEFIELD_DCM2NIIX").map(PathBuf::from).unwrap_or_else(|| "dcm2niix".into());
+    match std::process::Command::new(&path).arg("-v").output() {
+        Ok(_) => Some(path),
+        Err(e) if std::env::var("CI").is_ok_and(|v| v == "true") => panic!("CI=true and {}: {e}", path.display()),
+        Err(e) => {
+            eprintln!("skipped: {}: {e}", path.display());
+            None
+        }
+    }
+}
+
+/// headsq as a gantry-tilted scanner would have acquired it: slice `k` moved `shear k`
+/// mm along y (LPS) and holding the anatomy at its moved pixels (each row resampled
+/// linearly from the slice's own rows, the edge row repeated beyond it), stored as
+/// signed HU (dcm2niix corrects tilt for signed 16-bit data only), with the tilt in
+/// GantryDetectorTilt as a scanner writes it.
+fn tilted_headsq(shear_mm: f64) -> Option<(tempfile::TempDir, PathBuf)> {
+    derived_series(|k, obj| {
+        let p = obj.element(tags::IMAGE_POSITION_PATIENT).unwrap().to_multi_float64().unwrap();
+        let shift_mm = shear_mm * k as f64;
+        set_position(obj, [p[0], p[1] + shift_mm, p[2]]);
+        let (rows, columns) = (64usize, 64usize);
+        let stored = obj.element(tags::PIXEL_DATA).unwrap().to_bytes().unwrap();
+        let hu = |i: usize, j: usize| {
+            u16::from_le_bytes([stored[2 * (j * columns + i)], stored[2 * (j * columns + i) + 1]]) as f64 - 1024.0
+        };
+        let mut pixels = Vec::with_capacity(rows * columns);
+        for j in 0..rows {
+            let at = (j as f64 + shift_mm / 3.2).clamp(0.0, (rows - 1) as f64);
+            let (below, t) = (at.floor() as usize, at.fract());
+            let above = (below + 1).min(rows - 1);
+            for i in 0..columns {
+                pixels.push(((1.0 - t) * hu(i, below) + t * hu(i, above)).round() as i16);
+            }
+        }
+        obj.put(DataElement::new(tags::PIXEL_REPRESENTATION, VR::US, PrimitiveValue::from(1u16)));
+        obj.put(DataElement::new(tags::RESCALE_INTERCEPT, VR::DS, PrimitiveValue::from("0")));
+        obj.put(DataElement::new(tags::PIXEL_DATA, VR::OW, PrimitiveValue::I16(pixels.into())));
+        let degrees = (shear_mm / 1.5).atan().to_degrees();
+        obj.put(DataElement::new(tags::GANTRY_DETECTOR_TILT, VR::DS, PrimitiveValue::from(format!("{degrees:.5}"))));
+        true
+    })
+}
+
+/// A tilted series corrected here and by dcm2niix (Chris Rorden's converter, what
+/// radiology research corrects tilt with, 1.0.20260724, which says of it "Gantry Tilt
+/// Correction is new: please validate conversions"), at two angles of both signs.
+///
+/// Where the voxels are is checked against the untilted original: at every angle each
+/// corrected voxel holds what the original holds at the same patient position (between
+/// the original rows around it, which the two interpolations mix), and the distance
+/// field agrees with the original's. Against dcm2niix: with the shear positive it widens
+/// the grid after our rows, and on the rows both hold its values are ours, voxel for
+/// voxel, to the storage's rounding. With the shear negative its rows are a fraction of
+/// a row from ours and 5.7 % of the voxels lie outside its values around them (0.2 mm a
+/// slice), so that is not compared. Its affine is not compared either: its `_Tilt_1`
+/// file keeps the uncorrected file's, 18.4 mm (the stack's shear) from where its own
+/// untilted conversion puts the same anatomy.
+#[test]
+fn a_tilted_series_is_corrected_as_dcm2niix_corrects_it() {
+    let Some(tool) = dcm2niix() else { return };
+    let Some(original) = require("headsq-dicom") else { return };
+    let (untilted, _) = read_series(&original, None).unwrap();
+    for shear_mm in [0.2, -0.2, 0.5, -0.5] {
+        let Some((dir, series)) = tilted_headsq(shear_mm) else { return };
+        let (ours, report) = read_series(&series, None).unwrap();
+        let degrees = (shear_mm / 1.5f64).atan().to_degrees();
+        assert!(report.gantry_tilt_degrees.is_some_and(|d| (d.abs() - degrees.abs()).abs() < 1e-3), "{report:?}");
+        let out = dir.path().join("dcm2niix");
+        std::fs::create_dir(&out).unwrap();
+        let run = std::process::Command::new(&tool)
+            .args(["-z", "n", "-f", "tilted", "-o"])
+            .arg(&out)
+            .arg(&series)
+            .output()
+            .unwrap();
+        assert!(run.status.success(), "dcm2niix: {}", String::from_utf8_lossy(&run.stderr));
+        let (theirs, _) = read_nifti(&out.join("tilted_Tilt_1.nii")).unwrap_or_else(|e| {
+            panic!("{e}; dcm2niix said: {}", String::from_utf8_lossy(&run.stdout));
+        });
+        let (rows, padded) = (ours.dims[1], theirs.dims[1]);
+        assert_eq!((theirs.dims[0], theirs.dims[2]), (ours.dims[0], ours.dims[2]), "shear {shear_mm}");
+        assert!(theirs.affine.spacing().iter().zip(ours.affine.spacing()).all(|(a, b)| (a - b).abs() < 1e-9));
+        // Away from the wedges the shear leaves (at most shear x 92 mm at the last slice).
+        let margin = (shear_mm.abs() * 92.0 / 3.2).ceil() as usize + 2;
+        let interior = |visit: &mut dyn FnMut(usize, usize, usize)| {
+            for k in 0..ours.dims[2] {
+                for j in margin..rows - margin {
+                    for i in 0..ours.dims[0] {
+                        visit(i, j, k);
+                    }
+                }
+            }
+        };
+        assert_eq!(padded - rows, (shear_mm.abs() * 92.0 / 3.2).ceil() as usize, "shear {shear_mm}: rows added");
+        let compared = ours.dims[0] * (rows - 2 * margin) * ours.dims[2];
+        assert!(compared >= 64 * 30 * 93, "compared {compared} voxels");
+        if shear_mm > 0.0 {
+            let mut off = 0;
+            interior(&mut |i, j, k| off += usize::from((ours.get(i, j, k) - theirs.get(i, j, k)).abs() > 1.0));
+            assert_eq!(off, 0, "shear {shear_mm}: {off} of {compared} voxels differ from dcm2niix's by more than 1 HU");
+        }
+        interior(&mut |i, j, k| {
+            let value = ours.get(i, j, k);
+            let [ui, uj, uk] = untilted.affine.to_voxel_canonical(ours.affine.to_patient([i, j, k].map(|c| c as f64)));
+            let around = (uj.floor() as isize - 1)..=(uj.ceil() as isize + 1);
+            if *around.start() < 0 || *around.end() > 63 {
+                return;
+            }
+            let truth: Vec<f32> =
+                around.map(|r| untilted.get(ui.round() as usize, r as usize, uk.round() as usize)).collect();
+            let (low, high) = truth.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+            // 1 HU: the derived series was stored rounded to whole HU.
+            assert!(
+                value >= low - 1.0 && value <= high + 1.0,
+                "shear {shear_mm}: voxel {i},{j},{k} holds {value} HU, the untilted scan {truth:?} around it"
+            );
+        });
+        let spacing = ours.affine.spacing();
+        // The distance field made from the corrected series is the untilted one's
+        // within one voxel in the band around the wall (5 mm, nearer the wall than the
+        // compared region's edge, so the wedges' tissue is never the nearest), compared
+        // at the untilted voxel nearest each of ours, so plus the distance between the two
+        // (the field changes by at most that between them), at 99 % of the band's
+        // voxels: at headsq's 3.2 mm a septum or channel one voxel thin can cross the
+        // threshold once interpolated twice (measured: 0.08 to 0.52 % of the band beyond
+        // a voxel, the worst 3.6 voxels off). Every voxel below the threshold is air: a
+        // channel's lost connection to the outside would turn a whole pocket to tissue.
+        let field = |scan: &ct_volume::CtScan| {
+            let settings = ct_volume::mask::MaskSettings { outside_connected_only: false, ..Default::default() };
+            let (mask, _) = ct_volume::mask::air_mask(scan, &settings);
+            let spacing = scan.affine.spacing();
+            distance_transform::signed_distance(&mask.data, mask.dims, spacing, distance_transform::Metric::Boundary)
+                .unwrap()
+        };
+        let (tilted_field, untilted_field) = (field(&ours), field(&untilted));
+        let voxel_m = spacing.iter().copied().fold(0.0, f64::max);
+        let (mut in_band, mut beyond, mut worst) = (0usize, 0usize, 0.0f64);
+        interior(&mut |i, j, k| {
+            let [ui, uj, uk] = untilted.affine.to_voxel_canonical(ours.affine.to_patient([i, j, k].map(|c| c as f64)));
+            if !(0.0..=63.0).contains(&uj.round()) {
+                return;
+            }
+            let apart_m = (uj - uj.round()).abs() * spacing[1];
+            let truth = untilted_field[untilted.index(ui.round() as usize, uj.round() as usize, uk.round() as usize)];
+            if truth.abs() < 0.005 {
+                in_band += 1;
+                let error = (tilted_field[ours.index(i, j, k)] - truth).abs() as f64 - apart_m;
+                beyond += usize::from(error > voxel_m + 1e-6);
+                worst = worst.max(error);
+            }
+        });
+        assert!(in_band > 1000, "shear {shear_mm}: {in_band} band voxels compared");
+        assert!(
+            beyond * 100 <= in_band,
+            "shear {shear_mm}: {beyond} of {in_band} band voxels' fields differ by more than a voxel ({voxel_m} m) \
+             beyond their points' distance, the worst by {worst} m"
+        );
     }
 }

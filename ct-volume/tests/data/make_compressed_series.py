@@ -9,7 +9,11 @@ copy (stored value = HU, intercept 0, pixel representation 1) is written uncompr
 and as JPEG 2000 and JPEG Lossless, whose signed paths differ from the unsigned ones.
 
     python3 -m venv v && v/bin/pip install pydicom==3.0.2 pylibjpeg pylibjpeg-openjpeg python-gdcm numpy
-    v/bin/python ct-volume/tests/data/make_compressed_series.py ../shared/data/ct/headsq-dicom
+    v/bin/python ct-volume/tests/data/make_compressed_series.py ../shared/data/ct/headsq-dicom [KIND...]
+
+Named kinds are (re)written alone, the others left as they are; without, all are.
+JPEG-LS near-lossless is written with GDCM's CharLS at NEAR = 2: every sample within 2
+stored values (2 HU) of the original.
 """
 import os
 import shutil
@@ -32,6 +36,8 @@ SLICES = [f"IM{n:04d}.dcm" for n in range(40, 44)]
 JPEG_LOSSLESS_SV1 = "1.2.840.10008.1.2.4.70"
 JPEG_LOSSLESS_P14 = "1.2.840.10008.1.2.4.57"
 JPEG_LS_LOSSLESS = "1.2.840.10008.1.2.4.80"
+JPEG_LS_NEAR_LOSSLESS = "1.2.840.10008.1.2.4.81"
+JPEG_LS_NEAR = 2
 
 
 def signed(ds):
@@ -45,13 +51,18 @@ def signed(ds):
     return ds
 
 
-def gdcm_transcode(src, dst, syntax):
+def gdcm_transcode(src, dst, syntax, near=None):
     reader = gdcm.ImageReader()
     reader.SetFileName(src)
     assert reader.Read(), src
     change = gdcm.ImageChangeTransferSyntax()
     change.SetTransferSyntax(gdcm.TransferSyntax(gdcm.TransferSyntax.GetTSType(syntax)))
     change.SetInput(reader.GetImage())
+    if near is not None:
+        codec = gdcm.JPEGLSCodec()
+        codec.SetLossless(False)
+        codec.SetLossyError(near)
+        change.SetUserCodec(codec)
     assert change.Change(), f"{src} -> {syntax}"
     writer = gdcm.ImageWriter()
     writer.SetFileName(dst)
@@ -60,9 +71,12 @@ def gdcm_transcode(src, dst, syntax):
     assert writer.Write(), dst
 
 
-def main():
-    shutil.rmtree(OUT, ignore_errors=True)
+def main(only):
+    if not only:
+        shutil.rmtree(OUT, ignore_errors=True)
     for kind in ["reference", "signed-reference"]:
+        if only and kind not in only:
+            continue
         os.makedirs(os.path.join(OUT, kind))
         for name in SLICES:
             ds = pydicom.dcmread(os.path.join(SOURCE, name))
@@ -79,14 +93,20 @@ def main():
         ("jpeg-ls-lossless", "reference", JPEG_LS_LOSSLESS, "gdcm"),
         ("signed-j2k-lossless", "signed-reference", JPEG2000Lossless, "pydicom"),
         ("signed-jpeg-lossless-sv1", "signed-reference", JPEG_LOSSLESS_SV1, "gdcm"),
+        ("signed-jpeg-ls-lossless", "signed-reference", JPEG_LS_LOSSLESS, "gdcm"),
+        ("jpeg-ls-near-lossless", "reference", JPEG_LS_NEAR_LOSSLESS, "gdcm"),
     ]
     for kind, source, syntax, tool in variants:
+        if only and kind not in only:
+            continue
+        shutil.rmtree(os.path.join(OUT, kind), ignore_errors=True)
         os.makedirs(os.path.join(OUT, kind))
         for name in SLICES:
             src = os.path.join(OUT, source, name)
             dst = os.path.join(OUT, kind, name)
             if tool == "gdcm":
-                gdcm_transcode(src, dst, syntax)
+                near = JPEG_LS_NEAR if syntax == JPEG_LS_NEAR_LOSSLESS else None
+                gdcm_transcode(src, dst, syntax, near)
                 continue
             ds = pydicom.dcmread(src)
             if syntax == DeflatedExplicitVRLittleEndian:
@@ -117,4 +137,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(set(sys.argv[2:]))
