@@ -113,8 +113,13 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     step(1, "the scan, its exact distance and the route through the mouth");
     let (scan, scan_name) = match &args.ct {
         Some(path) => {
-            let (scan, _) =
+            let (scan, report) =
                 ct_volume::load_scan(path).with_context(|| format!("cannot read the scan {}", path.display()))?;
+            // What reading it did or warned about (a tilt corrected, lossy pixel data):
+            // the field below is built from the scan as read, so these hold for it too.
+            for note in &report.notes {
+                eprintln!("      note: {note}");
+            }
             (scan, path.display().to_string())
         }
         None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned()),
