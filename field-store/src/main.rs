@@ -772,8 +772,16 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         }
         (None, Some(ct)) => {
             let (scan, report) = ct_volume::load_scan(ct)?;
+            let source_sha256 = ct_volume::source_sha256(ct)?;
+            // A NIfTI written from another scan (the demo's) carries that scan's notes in
+            // a report beside it.
+            let mut notes = match ct.is_file() {
+                true => read_scan_notes(ct, &source_sha256)?.unwrap_or_default(),
+                false => Vec::new(),
+            };
+            notes.extend(report.notes);
             let result = scan_to_sdf(&scan, &SdfSettings::default())?;
-            (SdfVolume::new(result.sdf, Some(ct_volume::source_sha256(ct)?))?, report.notes)
+            (SdfVolume::new(result.sdf, Some(source_sha256))?, notes)
         }
         (None, None) => unreachable!("clap requires --sdf or --ct"),
     };

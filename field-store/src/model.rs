@@ -19,9 +19,11 @@ pub fn read_sdf(path: &Path) -> anyhow::Result<SdfVolume> {
 pub const SCAN_REPORT_FORMAT: &str = "telefield-scan-report/1";
 
 /// What `field-store sdf` read and what reading it did or warned about, written beside
-/// the distance volume (`head.nii.gz` -> `head.json`, as dcm2niix writes its BIDS
-/// sidecar beside a NIfTI), so that `train --sdf` carries the notes (a gantry tilt
-/// corrected, slices resampled, lossy pixel data) into the field's signed manifest.
+/// the distance volume (`head.nii.gz` -> `head.scan-report.json`, as dcm2niix writes its
+/// BIDS sidecar beside a NIfTI, under a name of its own so that sidecar is never taken
+/// for it), so that `train --sdf` carries the notes (a gantry tilt corrected, slices
+/// resampled, lossy pixel data) into the field's signed manifest. A scan rewritten as
+/// NIfTI from another (the demo's) may carry one too, which `train --ct` takes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScanReport {
@@ -56,7 +58,7 @@ pub fn scan_report_path(sdf: &Path) -> PathBuf {
     let name = sdf.file_name().and_then(|n| n.to_str()).unwrap_or("sdf");
     let stem = name.strip_suffix(".gz").unwrap_or(name);
     let stem = stem.strip_suffix(".nii").unwrap_or(stem);
-    sdf.with_file_name(format!("{stem}.json"))
+    sdf.with_file_name(format!("{stem}.scan-report.json"))
 }
 
 /// Writes `report` beside the distance volume `sdf`; returns where.
@@ -140,8 +142,8 @@ mod tests {
     fn a_scan_report_lies_beside_its_volume_and_only_its_own_scan_s_notes_are_taken() {
         let dir = tempfile::tempdir().unwrap();
         let sdf = dir.path().join("head.nii.gz");
-        assert_eq!(scan_report_path(&sdf), dir.path().join("head.json"));
-        assert_eq!(scan_report_path(&dir.path().join("a.b.nii")), dir.path().join("a.b.json"));
+        assert_eq!(scan_report_path(&sdf), dir.path().join("head.scan-report.json"));
+        assert_eq!(scan_report_path(&dir.path().join("a.b.nii")), dir.path().join("a.b.scan-report.json"));
         assert_eq!(read_scan_notes(&sdf, &"ab".repeat(32)).unwrap(), None, "no report, no notes");
         let load = LoadReport {
             source: "series/".into(),

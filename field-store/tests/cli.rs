@@ -254,9 +254,12 @@ fn the_scan_s_warnings_go_into_the_field_s_manifest() {
     let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
     let sdf_path = path("sdf.nii.gz");
     let sdf = field_store(&["sdf", "--ct", series, "--out", &sdf_path]);
-    assert!(sdf.contains("note: WARNING: lossy compressed pixel data") && sdf.contains("sdf.json"), "{sdf}");
+    assert!(
+        sdf.contains("note: WARNING: lossy compressed pixel data") && sdf.contains("sdf.scan-report.json"),
+        "{sdf}"
+    );
     let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.path().join("sdf.json")).unwrap()).unwrap();
+        serde_json::from_slice(&std::fs::read(dir.path().join("sdf.scan-report.json")).unwrap()).unwrap();
     assert_eq!(report["format"], "telefield-scan-report/1");
     assert!(report["lossy_compression"].as_str().unwrap().starts_with("JPEG-LS Near-Lossless, NEAR 2"), "{report}");
     let train = |from: &[&str], out: &str| {
@@ -275,8 +278,27 @@ fn the_scan_s_warnings_go_into_the_field_s_manifest() {
         assert!(printed.contains("scan     note: WARNING: lossy"), "{out}: {printed}");
     }
     // Without its report the volume's manifest carries no notes, and train says so.
-    std::fs::remove_file(dir.path().join("sdf.json")).unwrap();
+    std::fs::remove_file(dir.path().join("sdf.scan-report.json")).unwrap();
     let (printed, manifest) = train(&["--sdf", &sdf_path], "bare");
     assert!(manifest.get("scan_notes").is_none(), "{manifest}");
     assert!(printed.contains("no scan report beside"), "{printed}");
+    // A scan rewritten as NIfTI from another (as the demo does) carries that one's notes
+    // in a report beside it; a report of another scan there is refused, named.
+    let head = path("head.nii.gz");
+    field_store(&["phantom", "--out", &head, "--dims", "40,52,40"]);
+    let sha = ct_volume::source_sha256(std::path::Path::new(&head)).unwrap();
+    let read =
+        ct_volume::LoadReport { notes: vec!["gantry tilt of 7.59 degrees corrected".into()], ..Default::default() };
+    let report = field_store::model::ScanReport::new(&read, &sha);
+    field_store::model::write_scan_report(std::path::Path::new(&head), &report).unwrap();
+    let (_, manifest) = train(&["--ct", &head], "rewritten");
+    assert_eq!(manifest["scan_notes"][0], "gantry tilt of 7.59 degrees corrected", "{manifest}");
+    let other = field_store::model::ScanReport::new(&read, &"ab".repeat(32));
+    field_store::model::write_scan_report(std::path::Path::new(&head), &other).unwrap();
+    let refused = Command::new(env!("CARGO_BIN_EXE_field-store"))
+        .args(["train", "--ct", &head, "--out", &path("refused"), "--model", "grid"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("head.scan-report.json reports scan abababab"), "{stderr}");
 }

@@ -111,7 +111,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let logs = out.join("logs");
 
     step(1, "the scan, its exact distance and the route through the mouth");
-    let (scan, scan_name) = match &args.ct {
+    let (scan, scan_name, read_report) = match &args.ct {
         Some(path) => {
             let (scan, report) =
                 ct_volume::load_scan(path).with_context(|| format!("cannot read the scan {}", path.display()))?;
@@ -120,13 +120,19 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
             for note in &report.notes {
                 eprintln!("      note: {note}");
             }
-            (scan, path.display().to_string())
+            (scan, path.display().to_string(), Some(report))
         }
-        None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned()),
+        None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned(), None),
     };
     let scan = follower_analysis::study::pad_anterior(scan, 0.06)?;
     let scan_path = out.join("scan.nii.gz");
     ct_volume::nifti_io::write_nifti_i16(&scan_path, &scan, "telefield demo scan, HU")?;
+    // The field is built from this rewritten scan: its report beside it carries the
+    // notes of the scan it came from into the field's manifest.
+    if let Some(report) = &read_report {
+        let sha = ct_volume::source_sha256(&scan_path)?;
+        field_store::model::write_scan_report(&scan_path, &field_store::model::ScanReport::new(report, &sha))?;
+    }
     // The truth is the distance of exactly what the field is built from.
     let (scan, _) = ct_volume::load_scan(&scan_path)?;
     let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
