@@ -34,10 +34,16 @@ pub fn require(name: &str) -> Option<PathBuf> {
     });
     match found {
         Ok(path) => Some(path),
-        Err(reason) if std::env::var("CI").is_ok_and(|v| v == "true") => panic!("CI=true and {reason}"),
-        Err(reason) => {
-            eprintln!("skipped: {reason}");
-            None
-        }
+        Err(reason) => unavailable(&reason),
     }
+}
+
+/// What a test does when something it needs (a data set, a tool nobody here wrote) is
+/// not there: `None` after printing why it is skipped, or a panic under `CI=true`.
+pub fn unavailable<T>(reason: &str) -> Option<T> {
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("CI=true and {reason}");
+    }
+    eprintln!("skipped: {reason}");
+    None
 }

@@ -490,11 +490,7 @@ fn dcm2niix() -> Option<PathBuf> {
     let path = std::env::var_os("TELEFIELD_DCM2NIIX").map(PathBuf::from).unwrap_or_else(|| "dcm2niix".into());
     match std::process::Command::new(&path).arg("-v").output() {
         Ok(_) => Some(path),
-        Err(e) if std::env::var("CI").is_ok_and(|v| v == "true") => panic!("CI=true and {}: {e}", path.display()),
-        Err(e) => {
-            eprintln!("skipped: {}: {e}", path.display());
-            None
-        }
+        Err(e) => ct_volume::sample_data::unavailable(&format!("{}: {e}", path.display())),
     }
 }
 

@@ -775,10 +775,8 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             let source_sha256 = ct_volume::source_sha256(ct)?;
             // A NIfTI written from another scan (the demo's) carries that scan's notes in
             // a report beside it.
-            let mut notes = match ct.is_file() {
-                true => read_scan_notes(ct, &source_sha256)?.unwrap_or_default(),
-                false => Vec::new(),
-            };
+            let mut notes =
+                if ct.is_file() { read_scan_notes(ct, &source_sha256)?.unwrap_or_default() } else { Vec::new() };
             notes.extend(report.notes);
             let result = scan_to_sdf(&scan, &SdfSettings::default())?;
             (SdfVolume::new(result.sdf, Some(source_sha256))?, notes)
