@@ -847,6 +847,20 @@ pub fn train(
     settings: &TrainSettings,
     mut progress: impl FnMut(&Progress),
 ) -> Result<(AnyField, TrainSummary), TrainError> {
+    // The training loop takes its progress callback as `dyn`, so it is compiled once, in
+    // this crate and at its opt-level (3), not again in every crate that passes its own
+    // closure: generic, the whole loop was instantiated in each caller (the field
+    // store's binary, the tests, the study) and built at their opt-level 1, which
+    // halved training speed in debug builds and cost CI minutes of compile time.
+    train_with(volume, model, settings, &mut progress)
+}
+
+fn train_with(
+    volume: &SdfVolume,
+    model: &ModelChoice,
+    settings: &TrainSettings,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<(AnyField, TrainSummary), TrainError> {
     settings.validate().map_err(TrainError::Settings)?;
     let bounds = volume.bounds();
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
@@ -905,7 +919,7 @@ pub fn train(
                 (0.99, 1e-15),
                 true,
                 threads,
-                &mut progress,
+                progress,
             )?;
             // The stored model is the one evaluated from here on.
             field.encoding.round_to_table_precision();
@@ -941,7 +955,7 @@ pub fn train(
                 (0.999, 1e-8),
                 false,
                 threads,
-                &mut progress,
+                progress,
             )?;
             Ok((AnyField::Mlp(field), summary))
         }
@@ -1018,7 +1032,7 @@ fn run<L: Learner>(
     (beta2, epsilon): (f32, f32),
     decay: bool,
     threads: usize,
-    progress: &mut impl FnMut(&Progress),
+    progress: &mut dyn FnMut(&Progress),
 ) -> Result<TrainSummary, TrainError> {
     let extent = volume.bounds().extent();
     let gradient = (L::HAS_GRADIENT_TERM && settings.gradient_weight > 0.0).then(|| GradientTerm {
