@@ -8,6 +8,7 @@
 
 pub mod dicom;
 pub mod error;
+pub mod exact;
 pub mod mask;
 pub mod nifti_io;
 pub mod phantom;

@@ -328,15 +328,23 @@ struct EvalArgs {
     /// Model folder.
     #[arg(long)]
     model: PathBuf,
-    /// Distance volume to measure against (NIfTI from `field-store sdf`).
+    /// Distance volume to measure against (NIfTI from `field-store sdf`). With
+    /// `--exact`, the volume the model was trained on: its own trilinear interpolation is
+    /// measured beside the model, how far the voxel distance is from the exact one.
     #[arg(long)]
     sdf: PathBuf,
+    /// Measure against this shape's exact distance instead (the model trained on a scan
+    /// from `phantom --shape`): distance and gradient-angle errors per band of true
+    /// distance, at `--off-grid` random points of the band.
+    #[arg(long, value_enum)]
+    exact: Option<ShapeArg>,
     #[arg(long, default_value_t = 20.0)]
     band_mm: f64,
     /// Random off-grid points to evaluate besides every band voxel.
     #[arg(long, default_value_t = 200_000)]
     off_grid: usize,
-    /// Where to write the table as JSON (default: <model>/eval.json).
+    /// Where to write the table as JSON (default: <model>/eval.json, or
+    /// <model>/eval-exact.json with `--exact`).
     #[arg(long)]
     json: Option<PathBuf>,
 }
@@ -412,6 +420,44 @@ struct PhantomArgs {
     noise_hu: f32,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Instead of the head, a shape whose distance is known exactly (an 80 mm cube of
+    /// soft tissue around an air lumen), for `eval --exact` to judge the pipeline by.
+    #[arg(long, value_enum, conflicts_with = "dims")]
+    shape: Option<ShapeArg>,
+    /// The shape's voxel steps along x, y, z, millimetres.
+    #[arg(long, value_delimiter = ',', default_value = "0.5,0.5,1.25", requires = "shape")]
+    spacing_mm: Vec<f64>,
+}
+
+/// The exact-geometry shapes (`ct_volume::exact`).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum ShapeArg {
+    /// A straight tube, radius 6 mm, along an oblique axis.
+    Tube,
+    /// A 6 mm tube bent through 90 degrees on a 20 mm radius.
+    Bend,
+    /// A 12 mm trunk splitting into two 9 mm branches at a sharp carina.
+    Bifurcation,
+    /// A 3 mm slit between two oblique plates.
+    Slit,
+    /// Two 6 mm slabs of air either side of a 1.5 mm wall (needs no enclosed air).
+    Septum,
+    /// An enclosed spherical cavity, radius 12 mm (read it with `sdf --keep-enclosed-air`).
+    Sphere,
+}
+
+impl ShapeArg {
+    fn shape(self) -> ct_volume::exact::ExactShape {
+        use ct_volume::exact::ExactShape;
+        match self {
+            Self::Tube => ExactShape::Tube,
+            Self::Bend => ExactShape::Bend,
+            Self::Bifurcation => ExactShape::Bifurcation,
+            Self::Slit => ExactShape::Slit,
+            Self::Septum => ExactShape::Septum,
+            Self::Sphere => ExactShape::Sphere,
+        }
+    }
 }
 
 fn main() -> ExitCode {
@@ -696,6 +742,9 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
 }
 
 fn phantom(args: PhantomArgs) -> anyhow::Result<()> {
+    if let Some(shape) = args.shape {
+        return exact_phantom(shape.shape(), &args);
+    }
     let dims = match args.dims {
         Some(d) if d.len() == 3 => [d[0], d[1], d[2]],
         Some(d) => anyhow::bail!("--dims takes 3 numbers (x,y,z), got {}", d.len()),
@@ -718,6 +767,39 @@ fn phantom(args: PhantomArgs) -> anyhow::Result<()> {
         s[2],
         args.seed,
         start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn exact_phantom(shape: ct_volume::exact::ExactShape, args: &PhantomArgs) -> anyhow::Result<()> {
+    let spacing = match args.spacing_mm[..] {
+        [x, y, z] => [x, y, z],
+        _ => anyhow::bail!("--spacing-mm takes 3 numbers (x,y,z), got {}", args.spacing_mm.len()),
+    };
+    anyhow::ensure!(
+        spacing.iter().all(|s| s.is_finite() && (0.1..=4.0).contains(s)),
+        "--spacing-mm must be between 0.1 and 4 mm per axis, got {spacing:?}"
+    );
+    let settings = ct_volume::exact::ScannerSettings {
+        spacing_m: spacing.map(|s| s * 1e-3),
+        noise_hu: args.noise_hu,
+        seed: args.seed,
+    };
+    let start = Instant::now();
+    let scan = ct_volume::exact::scan(shape, &settings);
+    ct_volume::nifti_io::write_nifti_i16(&args.out, &scan, &format!("telefield exact shape {shape}, HU"))?;
+    println!(
+        "wrote {} ({shape}: {} x {} x {} voxels, {:.3} x {:.3} x {:.3} mm, seed {}) in {:.2} s{}",
+        args.out.display(),
+        scan.dims[0],
+        scan.dims[1],
+        scan.dims[2],
+        spacing[0],
+        spacing[1],
+        spacing[2],
+        args.seed,
+        start.elapsed().as_secs_f64(),
+        if shape.is_enclosed() { "; its air is enclosed: read it with sdf --keep-enclosed-air" } else { "" }
     );
     Ok(())
 }
@@ -940,6 +1022,9 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
 }
 
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    if let Some(shape) = args.exact {
+        return eval_exact(shape.shape(), &args);
+    }
     let (field, manifest) = neural_field::load_model(&args.model)?;
     let volume = read_sdf(&args.sdf)?;
     if let Some(hash) = &volume.source_scan_sha256 {
@@ -962,6 +1047,26 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     std::fs::write(&path, serde_json::to_vec_pretty(&report)?)
         .with_context(|| format!("cannot write {}", path.display()))?;
     println!("wrote    {} ({:.1} s)", path.display(), report.seconds);
+    Ok(())
+}
+
+/// `eval --exact`: the model (and the distance volume, when given) against the shape.
+fn eval_exact(shape: ct_volume::exact::ExactShape, args: &EvalArgs) -> anyhow::Result<()> {
+    use neural_field::exact_eval::{evaluate_exact, ExactEvalSettings};
+    anyhow::ensure!(args.band_mm.is_finite() && args.band_mm > 0.0, "--band-mm must be positive, got {}", args.band_mm);
+    let (field, manifest) = neural_field::load_model(&args.model)?;
+    let volume = read_sdf(&args.sdf)?;
+    let settings = ExactEvalSettings { band_m: args.band_mm * 1e-3, points: args.off_grid, ..Default::default() };
+    let model = evaluate_exact(&field, shape, volume.bounds(), volume.spacing, &settings);
+    print!("model {}\n{}", manifest.field, model.table());
+    let (bounds, spacing) = (volume.bounds(), volume.spacing);
+    let grid = evaluate_exact(&neural_field::GridField::new(volume), shape, bounds, spacing, &settings);
+    print!("distance volume {} (trilinear)\n{}", args.sdf.display(), grid.table());
+    let reports = [model, grid];
+    let path = args.json.clone().unwrap_or_else(|| args.model.join("eval-exact.json"));
+    std::fs::write(&path, serde_json::to_vec_pretty(&reports)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    println!("wrote    {}", path.display());
     Ok(())
 }
 

@@ -302,3 +302,63 @@ fn the_scan_s_warnings_go_into_the_field_s_manifest() {
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(!refused.status.success() && stderr.contains("head.scan-report.json reports scan abababab"), "{stderr}");
 }
+
+#[test]
+fn eval_exact_judges_a_field_and_its_distance_volume_against_the_shape_s_exact_distance() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    let wrote = field_store(&["phantom", "--shape", "tube", "--spacing-mm", "2,2,2", "--out", &path("tube.nii.gz")]);
+    assert!(wrote.contains("tube: 40 x 40 x 40 voxels"), "{wrote}");
+    field_store(&["sdf", "--ct", &path("tube.nii.gz"), "--out", &path("sdf.nii.gz")]);
+    // The trilinear grid is the distance volume itself: the two tables must agree.
+    field_store(&["train", "--sdf", &path("sdf.nii.gz"), "--out", &path("grid"), "--model", "grid"]);
+    let report = field_store(&[
+        "eval",
+        "--exact",
+        "tube",
+        "--model",
+        &path("grid"),
+        "--sdf",
+        &path("sdf.nii.gz"),
+        "--off-grid",
+        "20000",
+    ]);
+    for expected in ["exact tube: 2.00 x 2.00 x 2.00 mm voxels", "0-2", "2-5", "5-10", "all", "(trilinear)"] {
+        assert!(report.contains(expected), "report lacks {expected:?}:\n{report}");
+    }
+    let reports: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("grid/eval-exact.json")).unwrap()).unwrap();
+    let mean = |n: usize| reports[n]["all"]["distance_mm"]["mean"].as_f64().unwrap();
+    let max = |n: usize| reports[n]["all"]["distance_mm"]["max"].as_f64().unwrap();
+    assert_eq!(reports[0]["counted"], 20000);
+    assert!((mean(0) - mean(1)).abs() < 1e-6 && (max(0) - max(1)).abs() < 1e-6, "{reports}");
+    // The voxel distance of a 2 mm scan is not the exact one (the measurement sees
+    // that), and its error is bounded by the grid: next to the wall (the first 2 mm,
+    // where guidance acts) within half a voxel's diagonal (1.73 mm), the box convention's
+    // staircase; anywhere in the band within a whole diagonal (3.46 mm), that plus the
+    // interpolation of a 1-Lipschitz distance across one cell.
+    let near_wall_max = reports[1]["bands"][0]["distance_mm"]["max"].as_f64().unwrap();
+    assert!(mean(1) > 0.05, "mean {} mm", mean(1));
+    assert!(near_wall_max < 3f64.sqrt(), "next to the wall: max {near_wall_max} mm");
+    assert!(max(1) < 2.0 * 3f64.sqrt(), "max {} mm", max(1));
+    // Inside a lumen the box convention reads the wall nearer than it is, on average.
+    assert!(reports[1]["all"]["bias_mm"].as_f64().unwrap() < 0.0, "{}", reports[1]["all"]);
+
+    // Judged against another shape, the same field is centimetres off: the table is
+    // the shape's, not the volume's.
+    let wrong = field_store(&[
+        "eval",
+        "--exact",
+        "slit",
+        "--model",
+        &path("grid"),
+        "--sdf",
+        &path("sdf.nii.gz"),
+        "--off-grid",
+        "5000",
+        "--json",
+        &path("wrong.json"),
+    ]);
+    let reports: serde_json::Value = serde_json::from_slice(&std::fs::read(path("wrong.json")).unwrap()).unwrap();
+    assert!(reports[0]["all"]["distance_mm"]["mean"].as_f64().unwrap() > 3.0, "{wrong}");
+}

@@ -13,6 +13,7 @@
 pub mod artifact;
 pub mod encoding;
 pub mod eval;
+pub mod exact_eval;
 pub mod fast;
 pub mod grid;
 pub mod mlp;
