@@ -146,6 +146,19 @@ pub fn show(args: &ShowArgs) -> anyhow::Result<()> {
         println!("published    by {} at {} ns", record.published_by, record.published_ns);
         if let Some(a) = &manifest.accuracy {
             println!("accuracy     mean {:.3} mm, max {:.3} mm", a.distance_mean_m * 1e3, a.distance_max_m * 1e3);
+            if let Some(certified) = a.certified_error_m {
+                let over = match a.certification {
+                    Some(c) => format!(
+                        ": the largest error at {} band voxels and {} random points between them (seed {}), a sampled maximum",
+                        c.band_voxels, c.off_grid_points, c.seed
+                    ),
+                    None => String::new(),
+                };
+                println!("certified    {:.3} mm{over}", certified * 1e3);
+            }
+            if let Some(angle) = a.gradient_angle_p99_deg {
+                println!("gradient     angle p99 {angle:.2} deg against the distance volume's");
+            }
         }
         for note in &manifest.scan_notes {
             println!("scan note    {note}");

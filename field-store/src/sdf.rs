@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use ct_volume::mask::{air_mask, crop_to_region, MaskSettings, MaskStats, RegionOfInterest};
+use ct_volume::mask::{air_mask, crop_to_region, refined_air_mask, MaskSettings, MaskStats, RegionOfInterest};
 use ct_volume::{CtScan, ScanError, Volume};
 use distance_transform::stochastic::{stochastic_signed_distance, StochasticParams};
 use distance_transform::{signed_distance, Metric};
@@ -74,6 +74,106 @@ pub fn scan_to_sdf(scan: &CtScan, settings: &SdfSettings) -> Result<SdfResult, S
     })
 }
 
+/// The signed distance to the threshold isosurface of the scan's trilinear
+/// interpolation, the sub-voxel wall clearance is judged against (issue 33, item 4): the
+/// box-metric distance of [`refined_air_mask`] on a grid `refine` times finer, so it is
+/// within half a fine voxel's diagonal of that isosurface wherever the wall is, rather
+/// than the coarse staircase's half voxel. The volume is on the fine grid, whose voxel
+/// `refine * (i, j, k)` is the scan's voxel `(i, j, k)`. Its size is `refine³` times the
+/// scan's (CThead at 4: 578 M voxels, 2.9 GB with the mask).
+pub fn isosurface_sdf(scan: &CtScan, mask: &MaskSettings, refine: usize) -> Result<Volume<f32>, SdfError> {
+    let fine = refined_air_mask(scan, mask, refine);
+    let air = fine.data.iter().filter(|&&a| a).count();
+    if air == 0 {
+        return Err(SdfError::OneClass("air"));
+    }
+    if air == fine.len() {
+        return Err(SdfError::OneClass("tissue"));
+    }
+    let data = signed_distance(&fine.data, fine.dims, fine.affine.spacing(), Metric::Boundary)
+        .map_err(|e| SdfError::Distance(e.to_string()))?;
+    Ok(Volume { dims: fine.dims, data, affine: fine.affine })
+}
+
+/// How far a voxel convention's distance is from the isosurface distance, over the air
+/// voxels of the band: |convention - isosurface| and the signed mean (bias), metres.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ConventionError {
+    pub voxels: u64,
+    pub mean_m: f64,
+    pub p99_m: f64,
+    pub max_m: f64,
+    /// Mean of convention - isosurface: negative where the convention reads the wall
+    /// nearer than the isosurface is.
+    pub bias_m: f64,
+    /// The largest convention - isosurface (0 if it never reads the wall farther).
+    pub overestimate_max_m: f64,
+}
+
+/// The two voxel conventions of the distance transform against the isosurface distance,
+/// on the scan's own voxels of the air band.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ConventionReport {
+    pub refine: usize,
+    pub band_m: f64,
+    /// To the nearest tissue voxel box ([`Metric::Boundary`], what fields learn).
+    pub boundary: ConventionError,
+    /// To the nearest tissue voxel centre ([`Metric::Centre`], scipy's and `edt`'s).
+    pub centre: ConventionError,
+}
+
+/// Measures both voxel conventions of `scan` against its isosurface distance at
+/// refinement `refine`, on the voxels whose isosurface distance is in `(0, band_m]`.
+pub fn compare_conventions(
+    scan: &CtScan,
+    mask: &MaskSettings,
+    refine: usize,
+    band_m: f64,
+) -> Result<ConventionReport, SdfError> {
+    let truth = isosurface_sdf(scan, mask, refine)?;
+    let (coarse, _) = air_mask(scan, mask);
+    let spacing = scan.affine.spacing();
+    let convention = |metric| {
+        signed_distance(&coarse.data, coarse.dims, spacing, metric).map_err(|e| SdfError::Distance(e.to_string()))
+    };
+    let [nx, ny, nz] = scan.dims;
+    let mut band = Vec::new();
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                let t = truth.get(i * refine, j * refine, k * refine) as f64;
+                if t > 0.0 && t <= band_m {
+                    band.push((i + nx * (j + ny * k), t));
+                }
+            }
+        }
+    }
+    let measure = |values: &[f32]| {
+        let mut errors: Vec<f64> = band.iter().map(|&(v, t)| values[v] as f64 - t).collect();
+        let n = errors.len().max(1) as f64;
+        let bias_m = errors.iter().sum::<f64>() / n;
+        let overestimate_max_m = errors.iter().copied().fold(0.0, f64::max);
+        for e in &mut errors {
+            *e = e.abs();
+        }
+        let max_m = errors.iter().copied().fold(0.0, f64::max);
+        let mean_m = errors.iter().sum::<f64>() / n;
+        let p99_m = if errors.is_empty() {
+            0.0
+        } else {
+            let rank = ((errors.len() as f64 * 0.99).ceil() as usize).clamp(1, errors.len()) - 1;
+            *errors.select_nth_unstable_by(rank, f64::total_cmp).1
+        };
+        ConventionError { voxels: band.len() as u64, mean_m, p99_m, max_m, bias_m, overestimate_max_m }
+    };
+    Ok(ConventionReport {
+        refine,
+        band_m,
+        boundary: measure(&convention(Metric::Boundary)?),
+        centre: measure(&convention(Metric::Centre)?),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -90,6 +190,62 @@ mod tests {
         assert!(at([0.0, 0.045, -0.045]) > 0.0, "oral cavity is air");
         assert!(at([0.0, 0.0, 0.06]) < -0.02, "brain is deep in tissue");
         assert!(result.mask.enclosed_air_removed > 0, "sinuses are removed");
+    }
+
+    #[test]
+    fn the_isosurface_distance_is_the_exact_one_to_within_its_fine_grid_unlike_the_voxel_distance() {
+        use ct_volume::exact::{scan, ExactShape, ScannerSettings};
+        let shape = ExactShape::Tube;
+        let ct = scan(shape, &ScannerSettings { spacing_m: [0.001; 3], noise_hu: 0.0, seed: 1 });
+        let mask = MaskSettings::default();
+        let refine = 4;
+        let truth = isosurface_sdf(&ct, &mask, refine).unwrap();
+        let coarse = scan_to_sdf(&ct, &SdfSettings::default()).unwrap().sdf;
+        assert_eq!(truth.dims, [317, 317, 317]);
+        // Fine and coarse voxels in air whose nearest wall point the scan saw.
+        let lo = truth.affine.origin[0] + 0.002;
+        let hi = lo + 0.076;
+        let seen = |p: [f64; 3]| {
+            let exact = shape.distance(p);
+            let wall = [0, 1, 2].map(|a| p[a] - exact.distance * exact.gradient[a]);
+            (exact.distance > 0.0 && wall.iter().all(|&w| w >= lo && w <= hi)).then_some(exact.distance)
+        };
+        // Every 211th fine voxel (a prime, so the walk spreads over the whole grid), and
+        // every coarse one.
+        let mut fine_errors = Vec::new();
+        for index in (0..truth.len()).step_by(211) {
+            let v = [index % 317, (index / 317) % 317, index / (317 * 317)];
+            if let Some(exact) = seen(truth.affine.to_patient(v.map(|x| x as f64))) {
+                fine_errors.push((truth.data[index] as f64 - exact).abs());
+            }
+        }
+        let mut coarse_errors = Vec::new();
+        for (index, &d) in coarse.data.iter().enumerate() {
+            let v = [index % 80, (index / 80) % 80, index / (80 * 80)];
+            if let Some(exact) = seen(coarse.affine.to_patient(v.map(|x| x as f64))) {
+                coarse_errors.push((d as f64 - exact).abs());
+            }
+        }
+        let max = |e: &[f64]| e.iter().copied().fold(0.0, f64::max);
+        let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len() as f64;
+        // Half a fine voxel's diagonal (0.22 mm) plus where the -400 HU threshold puts the
+        // wall in a partial-volume ramp: 0.077 of the ramp's two voxels (0.15 mm).
+        assert!(max(&fine_errors) < 0.00037, "isosurface distance max error {} mm", max(&fine_errors) * 1e3);
+        assert!(mean(&fine_errors) < 0.0001, "mean {} mm", mean(&fine_errors) * 1e3);
+        // The voxel distance it replaces is off by more than that.
+        assert!(
+            fine_errors.len() > 1000 && coarse_errors.len() > 1000,
+            "{} {}",
+            fine_errors.len(),
+            coarse_errors.len()
+        );
+        assert!(max(&coarse_errors) > 0.0005, "voxel distance max error {} mm", max(&coarse_errors) * 1e3);
+        assert!(mean(&coarse_errors) > 2.0 * mean(&fine_errors));
+
+        let report = compare_conventions(&ct, &mask, refine, 0.02).unwrap();
+        assert!(report.boundary.voxels > 1000);
+        assert!(report.boundary.bias_m < 0.0, "{report:?}");
+        assert!(report.boundary.max_m > 0.0005 && report.centre.max_m > 0.0005, "{report:?}");
     }
 
     #[test]

@@ -78,6 +78,16 @@ fn train_eval_and_query_a_model_from_the_phantom() {
     assert_eq!(manifest["frame"], "patient");
     // 300 steps on a 5 mm phantom: well under two voxels.
     assert!(manifest["accuracy"]["distance_mean_m"].as_f64().unwrap() < 0.01, "{manifest}");
+    // The certified error is the largest found, and the manifest says over what: every
+    // band voxel and the 200,000 random points between them.
+    let accuracy = &manifest["accuracy"];
+    let certified = accuracy["certified_error_m"].as_f64().unwrap();
+    assert!(certified >= accuracy["distance_max_m"].as_f64().unwrap(), "{accuracy}");
+    assert_eq!(accuracy["certification"]["band_voxels"], accuracy["points_evaluated"]);
+    assert_eq!(accuracy["certification"]["off_grid_points"], 200_000);
+    assert_eq!(accuracy["certification"]["method"], "sampled_maximum");
+    let angle = accuracy["gradient_angle_p99_deg"].as_f64().unwrap();
+    assert!(angle > 0.0 && angle < 180.0, "{accuracy}");
     // The manifest names the scan the distance volume came from.
     let scan_hash = ct_volume::sha256_hex(&std::fs::read(dir.path().join("head.nii.gz")).unwrap());
     assert_eq!(manifest["source_scan_sha256"], scan_hash.as_str());

@@ -113,6 +113,8 @@ mod tests {
             gradient_max: 0.0,
             points_evaluated: 1,
             certified_error_m: certified,
+            certification: None,
+            gradient_angle_p99_deg: None,
         };
         let info = ModelInfo {
             field: field_ref(),

@@ -42,6 +42,10 @@ pub struct ErrorStats {
     pub distance_max_voxels: f64,
     pub gradient_mean: f64,
     pub gradient_max: f64,
+    /// 99th percentile of the angle between the field's gradient and the reference's,
+    /// degrees (absent in tables written before it existed).
+    #[serde(default)]
+    pub gradient_angle_p99_deg: f64,
 }
 
 /// The evaluation table of one model.
@@ -56,6 +60,9 @@ pub struct EvalReport {
     pub voxel_size_m: f64,
     pub on_voxels: ErrorStats,
     pub off_grid: ErrorStats,
+    /// Seed of the off-grid points (and of the voxel subset, when one was drawn).
+    #[serde(default)]
+    pub seed: u64,
     pub seconds: f64,
 }
 
@@ -79,6 +86,13 @@ impl EvalReport {
             gradient_max: s.gradient_max,
             points_evaluated: s.points,
             certified_error_m: Some(self.certified_error_m()),
+            certification: Some(proto::Certification {
+                band_voxels: self.on_voxels.points,
+                off_grid_points: self.off_grid.points,
+                seed: self.seed,
+                method: proto::CertificationMethod::SampledMaximum,
+            }),
+            gradient_angle_p99_deg: Some(self.off_grid.gradient_angle_p99_deg),
         }
     }
 
@@ -154,6 +168,7 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
         voxel_size_m: voxel,
         on_voxels,
         off_grid,
+        seed: settings.seed,
         seconds: start.elapsed().as_secs_f64(),
     }
 }
@@ -165,7 +180,7 @@ fn stats<T: Sync>(
     volume: &SdfVolume,
     voxel: f64,
 ) -> ErrorStats {
-    let errors: Vec<(f32, f32)> = points
+    let errors: Vec<(f32, f32, f32)> = points
         .par_chunks(512)
         .flat_map_iter(|chunk| {
             let mut p = [[0.0; 3]; 512];
@@ -183,7 +198,7 @@ fn stats<T: Sync>(
                 .map(|i| {
                     let (dt, gt) = want[i];
                     let ge = ((g[i][0] - gt[0]).powi(2) + (g[i][1] - gt[1]).powi(2) + (g[i][2] - gt[2]).powi(2)).sqrt();
-                    ((d[i] - dt).abs() as f32, ge as f32)
+                    ((d[i] - dt).abs() as f32, ge as f32, angle_deg(g[i], gt) as f32)
                 })
                 .collect::<Vec<_>>()
         })
@@ -200,6 +215,7 @@ fn stats<T: Sync>(
             distance_max_voxels: 0.0,
             gradient_mean: 0.0,
             gradient_max: 0.0,
+            gradient_angle_p99_deg: 0.0,
         };
     }
     let mean = errors.iter().map(|e| e.0 as f64).sum::<f64>() / n as f64;
@@ -210,6 +226,9 @@ fn stats<T: Sync>(
     let rank = ((n as f64 * 0.99).ceil() as usize).clamp(1, n) - 1;
     let (_, p99, _) = distances.select_nth_unstable_by(rank, f32::total_cmp);
     let p99 = *p99 as f64;
+    let mut angles: Vec<f32> = errors.iter().map(|e| e.2).collect();
+    let (_, angle_p99, _) = angles.select_nth_unstable_by(rank, f32::total_cmp);
+    let angle_p99 = *angle_p99 as f64;
     ErrorStats {
         points: n as u64,
         distance_mean_m: mean,
@@ -220,7 +239,18 @@ fn stats<T: Sync>(
         distance_max_voxels: max / voxel,
         gradient_mean: g_mean,
         gradient_max: g_max,
+        gradient_angle_p99_deg: angle_p99,
     }
+}
+
+/// The angle between two vectors, degrees; 90 when either is zero (no direction at all).
+pub(crate) fn angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let na = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    let nb = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt();
+    if na == 0.0 || nb == 0.0 {
+        return 90.0;
+    }
+    ((a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / (na * nb)).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
 #[cfg(test)]

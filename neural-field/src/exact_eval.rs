@@ -16,6 +16,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::eval::angle_deg;
 use crate::{Bounds, DistanceField};
 
 /// The bands of true distance the table is split into, millimetres.
@@ -232,16 +233,6 @@ pub fn evaluate_exact(
         bands: BANDS_MM.iter().filter(|(lo, _)| *lo < band_mm).map(|&(lo, hi)| row(lo, hi.min(band_mm))).collect(),
         all: row(0.0, band_mm),
     }
-}
-
-/// The angle between two vectors, degrees (90 when either is zero: no direction at all).
-fn angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
-    let na = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-    let nb = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt();
-    if na == 0.0 || nb == 0.0 {
-        return 90.0;
-    }
-    ((a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / (na * nb)).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
 #[cfg(test)]

@@ -311,6 +311,37 @@ pub struct FieldAccuracy {
     /// manifests written before it existed, which the follower refuses.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub certified_error_m: Option<f64>,
+    /// What `certified_error_m` is the largest error over, and how it was taken. Absent
+    /// in manifests written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub certification: Option<Certification>,
+    /// 99th percentile of the angle between the field's gradient and the distance
+    /// volume's (its interpolated central differences) at the off-grid points, degrees.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gradient_angle_p99_deg: Option<f64>,
+}
+
+/// How a field's certified error was measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Certification {
+    /// Band voxels measured (every air voxel of the band, unless fewer were sampled).
+    pub band_voxels: u64,
+    /// Random points between them, each within half a voxel of a band voxel.
+    pub off_grid_points: u64,
+    /// Seed of those points, so the measurement can be repeated.
+    pub seed: u64,
+    pub method: CertificationMethod,
+}
+
+/// What kind of bound a certified error is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CertificationMethod {
+    /// The largest |field - volume| found at the sampled points, against the scan's
+    /// distance volume (trilinear between voxels): a measured maximum, not a bound that
+    /// holds between the samples by proof.
+    SampledMaximum,
 }
 
 /// One payload file of a field and its digest.

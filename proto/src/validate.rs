@@ -113,6 +113,7 @@ pub enum Problem {
     TooMany { count: usize, max: usize },
     Duplicate { value: String },
     ControlCharacter,
+    NothingMeasured,
 }
 
 impl fmt::Display for Problem {
@@ -143,6 +144,7 @@ impl fmt::Display for Problem {
             Problem::TooMany { count, max } => write!(f, "{count} entries, at most {max} allowed"),
             Problem::Duplicate { value } => write!(f, "{value:?} appears more than once"),
             Problem::ControlCharacter => write!(f, "contains a control character"),
+            Problem::NothingMeasured => write!(f, "was measured at no point, so it certifies nothing"),
         }
     }
 }
@@ -486,6 +488,14 @@ impl Validate for FieldManifest {
             }
             if let Some(certified) = a.certified_error_m {
                 c.range("accuracy.certified_error_m", certified, 0.0, 1e3)?;
+            }
+            if let Some(angle) = a.gradient_angle_p99_deg {
+                c.range("accuracy.gradient_angle_p99_deg", angle, 0.0, 180.0)?;
+            }
+            if let Some(how) = &a.certification {
+                if how.band_voxels + how.off_grid_points == 0 {
+                    return c.fail("accuracy.certification", Problem::NothingMeasured);
+                }
             }
         }
         if self.payloads.len() > MAX_PAYLOADS {

@@ -166,8 +166,15 @@ fn feedback() -> impl Strategy<Value = HapticFeedback> {
 fn manifest() -> impl Strategy<Value = FieldManifest> {
     let kind = prop_oneof![Just(ModelKind::Fast), Just(ModelKind::Mlp), Just(ModelKind::Grid)];
     let params = proptest::collection::btree_map(id(), real(), 0..6);
-    let accuracy = (real(), real(), real(), real(), real(), real(), real(), any::<u64>(), proptest::option::of(real()))
-        .prop_map(|a| FieldAccuracy {
+    let certification = (any::<u64>(), any::<u64>(), any::<u64>()).prop_map(|(band_voxels, off_grid_points, seed)| {
+        Certification { band_voxels, off_grid_points, seed, method: CertificationMethod::SampledMaximum }
+    });
+    let measured = (proptest::option::of(certification), proptest::option::of(real()));
+    let accuracy = (
+        (real(), real(), real(), real(), real(), real(), real(), any::<u64>(), proptest::option::of(real())),
+        measured,
+    )
+        .prop_map(|(a, (certification, gradient_angle_p99_deg))| FieldAccuracy {
             band_m: a.0,
             voxel_size_m: a.1,
             distance_mean_m: a.2,
@@ -177,6 +184,8 @@ fn manifest() -> impl Strategy<Value = FieldManifest> {
             gradient_max: a.6,
             points_evaluated: a.7,
             certified_error_m: a.8,
+            certification,
+            gradient_angle_p99_deg,
         });
     let payload =
         (id(), hex(32), any::<u64>()).prop_map(|(name, sha256, size_bytes)| PayloadDigest { name, sha256, size_bytes });

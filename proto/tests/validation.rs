@@ -297,6 +297,45 @@ fn manifests_check_schema_frame_hashes_bounds_and_payloads() {
 }
 
 #[test]
+fn a_manifest_s_certification_must_have_measured_something_and_angles_lie_in_0_to_180() {
+    let accuracy = FieldAccuracy {
+        band_m: 0.02,
+        voxel_size_m: 0.001,
+        distance_mean_m: 0.0001,
+        distance_p99_m: 0.0003,
+        distance_max_m: 0.0004,
+        gradient_mean: 0.08,
+        gradient_max: 1.2,
+        points_evaluated: 1000,
+        certified_error_m: Some(0.00043),
+        certification: Some(Certification {
+            band_voxels: 1000,
+            off_grid_points: 200_000,
+            seed: 7,
+            method: CertificationMethod::SampledMaximum,
+        }),
+        gradient_angle_p99_deg: Some(12.5),
+    };
+    let with = |a: FieldAccuracy| FieldManifest { accuracy: Some(a), ..manifest() };
+    assert!(with(accuracy).validate(&ctx()).is_ok());
+    let nothing =
+        Certification { band_voxels: 0, off_grid_points: 0, seed: 7, method: CertificationMethod::SampledMaximum };
+    fails_on(
+        with(FieldAccuracy { certification: Some(nothing), ..accuracy }).validate(&ctx()),
+        "accuracy.certification",
+        |p| matches!(p, Problem::NothingMeasured),
+    );
+    fails_on(
+        with(FieldAccuracy { gradient_angle_p99_deg: Some(181.0), ..accuracy }).validate(&ctx()),
+        "accuracy.gradient_angle_p99_deg",
+        |p| matches!(p, Problem::OutOfRange { .. }),
+    );
+    // The method is named on the wire, so a reader knows what kind of bound it holds.
+    let json = serde_json::to_string(&accuracy).unwrap();
+    assert!(json.contains(r#""method":"sampled_maximum""#), "{json}");
+}
+
+#[test]
 fn announcements_check_their_hash() {
     let a =
         FieldAnnouncement { field: field(), event: FieldEvent::Added, stamp_ns: NOW_NS, manifest_sha256: "zz".into() };

@@ -50,6 +50,8 @@ pub fn signed_field(dir: &Path) -> GridField {
         gradient_max: 0.0,
         points_evaluated: 0,
         certified_error_m: Some(0.0),
+        certification: None,
+        gradient_angle_p99_deg: None,
     };
     let info = ModelInfo {
         field: field_ref(),
