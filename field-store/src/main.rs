@@ -37,16 +37,16 @@ enum Command {
     /// List the series of a DICOM folder (nested folders and DICOMDIR exports included):
     /// UID, kind, file count, description, size and tilt; `sdf --series UID` takes one.
     Series(SeriesArgs),
-    /// Write the built-in head-and-neck CT phantom as NIfTI (int16 HU).
+    /// Write the built-in head-and-neck CT phantom as NIfTI (int16 HU), or with `--shape`
+    /// a shape whose distance is known exactly.
     Phantom(PhantomArgs),
     /// Fit a field model to a distance volume (or to a scan, running `sdf` first).
     Train(TrainArgs),
-    /// Measure a model against a distance volume (Table I), as text and JSON.
+    /// Measure a model against a distance volume (Table I), or with `--exact` against a
+    /// shape's exact distance, as text and JSON.
     Eval(EvalArgs),
     /// Answer distance and gradient for the points of a CSV file.
     Query(QueryArgs),
-    /// Make a signing key pair: NAME.key (secret, owner-only) and NAME.pub.
-    Keygen(KeygenArgs),
     /// Signing keys: list a key folder, generate a pair, rotate (retire the old secret).
     #[command(subcommand)]
     Keys(KeysCommand),
@@ -151,21 +151,11 @@ struct ServeArgs {
 }
 
 #[derive(clap::Args)]
-struct KeygenArgs {
-    /// Folder for the key files.
-    #[arg(long)]
-    out: PathBuf,
-    /// The key's name, which signatures record as their key id.
-    #[arg(long)]
-    name: String,
-}
-
-#[derive(clap::Args)]
 struct SignArgs {
     /// The model folder (manifest.json beside weights.safetensors).
     #[arg(long)]
     model: PathBuf,
-    /// Secret key file written by `keygen`.
+    /// Secret key file written by `keys generate`.
     #[arg(long)]
     key: PathBuf,
     /// Key id to record; defaults to the key file's name without extension.
@@ -303,7 +293,7 @@ struct BuildArgs {
     /// The store to publish into.
     #[arg(long)]
     store: PathBuf,
-    /// The secret key that signs the new version (`keygen`); its public half must be
+    /// The secret key that signs the new version (`keys generate`); its public half must be
     /// trusted by the followers.
     #[arg(long)]
     key: PathBuf,
@@ -476,10 +466,6 @@ fn main() -> ExitCode {
         Command::Train(args) => train(args),
         Command::Eval(args) => eval(args),
         Command::Query(args) => query(args),
-        Command::Keygen(args) => field_store::keys::generate(&args.out, &args.name).map(|(secret, public)| {
-            println!("secret   {}", secret.display());
-            println!("public   {}", public.display());
-        }),
         Command::Keys(command) => keys(command),
         Command::Mirror(args) => mirror(&zenoh, args),
         Command::Numbering(args) => numbering(args),

@@ -214,7 +214,7 @@ fn build_runs_the_whole_pipeline_into_the_stores_next_version_and_activates_it()
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
     field_store(&["phantom", "--out", &path("head.nii.gz"), "--dims", "40,52,40"]);
-    field_store(&["keygen", "--out", &path("keys"), "--name", "site-a"]);
+    field_store(&["keys", "generate", "--dir", &path("keys"), "--name", "site-a"]);
     let (head, store, key) = (path("head.nii.gz"), path("store"), path("keys/site-a.key"));
     let build = |extra: &[&str]| {
         let mut args = vec![
