@@ -87,17 +87,23 @@ fn verdict(r: &ExactReport, spacing_mm: [f64; 3], seconds: f64) -> String {
     let v = r.voxel_m * 1e3;
     let d = r.all.distance_mm;
     let a = r.all.angle_away_deg;
-    let meets = d.mean / v <= 0.1 && d.max / v <= 0.5 && a.mean <= 3.0 && a.p99 <= 10.0;
+    // A shape all of whose band lies within a voxel of its medial axis (the slit at
+    // 2 mm steps) has no angle away from it to judge.
+    let angle_meets = a.count == 0 || (a.mean <= 3.0 && a.p99 <= 10.0);
+    let meets = d.mean / v <= 0.1 && d.max / v <= 0.5 && angle_meets;
+    let angle = if a.count == 0 {
+        "no point away from the medial axis".to_owned()
+    } else {
+        format!("angle {:.2} / {:.2} deg", a.mean, a.p99)
+    };
     format!(
-        "{:<12} {:>4.2} x {:>4.2} x {:>4.2} mm  {seconds:>5.1} s  distance {:.3} / {:.3} voxel  angle {:.2} / {:.2} deg  {}",
+        "{:<12} {:>4.2} x {:>4.2} x {:>4.2} mm  {seconds:>5.1} s  distance {:.3} / {:.3} voxel  {angle}  {}",
         r.shape,
         spacing_mm[0],
         spacing_mm[1],
         spacing_mm[2],
         d.mean / v,
         d.max / v,
-        a.mean,
-        a.p99,
         if meets { "meets" } else { "misses" }
     )
 }
