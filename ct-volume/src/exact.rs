@@ -171,7 +171,7 @@ pub fn scan(shape: ExactShape, settings: &ScannerSettings) -> CtScan {
                     }
                 } else {
                     let mut air = 0;
-                    for (a, b, e) in itertools_product(n) {
+                    for (a, b, e) in sub_grid(n) {
                         let offset = [a, b, e].map(|m| (m as f64 + 0.5) / n as f64 - 0.5);
                         let q = [0, 1, 2].map(|x| c[x] + offset[x] * spacing[x]);
                         air += usize::from(shape.distance(q).distance > 0.0);
@@ -187,7 +187,7 @@ pub fn scan(shape: ExactShape, settings: &ScannerSettings) -> CtScan {
 }
 
 /// The sub-grid's indices, `n³` of them.
-fn itertools_product(n: usize) -> impl Iterator<Item = (usize, usize, usize)> {
+fn sub_grid(n: usize) -> impl Iterator<Item = (usize, usize, usize)> {
     (0..n).flat_map(move |a| (0..n).flat_map(move |b| (0..n).map(move |e| (a, b, e))))
 }
 
@@ -199,8 +199,8 @@ fn tube_along(p: [f64; 3], point: [f64; 3], axis: [f64; 3], radius: f64) -> Exac
     ExactDistance { distance: radius - r, gradient: towards_axis(scale(across, -1.0), r) }
 }
 
-/// `v / len`, or (on the medial axis, `len` 0) a unit vector orthogonal to nothing in
-/// particular: the gradient is undefined there and any direction that meets is as good.
+/// `v / len`, or on the medial axis (`len` 0) +z: the gradient is undefined there, and
+/// the evaluation counts such points apart.
 fn towards_axis(v: [f64; 3], len: f64) -> [f64; 3] {
     if len > 0.0 {
         scale(v, 1.0 / len)

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use ct_volume::exact::ExactShape;
 use ct_volume::mask::{MaskSettings, RegionOfInterest, DEFAULT_AIR_THRESHOLD_HU};
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use distance_transform::stochastic::StochasticParams;
@@ -323,11 +324,11 @@ struct EvalArgs {
     /// measured beside the model, how far the voxel distance is from the exact one.
     #[arg(long)]
     sdf: PathBuf,
-    /// Measure against this shape's exact distance instead (the model trained on a scan
-    /// from `phantom --shape`): distance and gradient-angle errors per band of true
+    /// Measure against this shape's exact distance instead (one of `phantom --shape`'s,
+    /// the model trained on a scan of it): distance and gradient-angle errors per band of true
     /// distance, at `--off-grid` random points of the band.
-    #[arg(long, value_enum)]
-    exact: Option<ShapeArg>,
+    #[arg(long, value_parser = parse_shape)]
+    exact: Option<ExactShape>,
     #[arg(long, default_value_t = 20.0)]
     band_mm: f64,
     /// Random off-grid points to evaluate besides every band voxel.
@@ -411,43 +412,22 @@ struct PhantomArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Instead of the head, a shape whose distance is known exactly (an 80 mm cube of
-    /// soft tissue around an air lumen), for `eval --exact` to judge the pipeline by.
-    #[arg(long, value_enum, conflicts_with = "dims")]
-    shape: Option<ShapeArg>,
+    /// soft tissue around an air lumen), for `eval --exact` to judge the pipeline by:
+    /// tube, bend, bifurcation, slit, septum or sphere (`ct-volume/src/exact.rs`; the
+    /// sphere's air is enclosed, so read it with `sdf --keep-enclosed-air`).
+    #[arg(long, value_parser = parse_shape, conflicts_with = "dims")]
+    shape: Option<ExactShape>,
     /// The shape's voxel steps along x, y, z, millimetres.
     #[arg(long, value_delimiter = ',', default_value = "0.5,0.5,1.25", requires = "shape")]
     spacing_mm: Vec<f64>,
 }
 
-/// The exact-geometry shapes (`ct_volume::exact`).
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-enum ShapeArg {
-    /// A straight tube, radius 6 mm, along an oblique axis.
-    Tube,
-    /// A 6 mm tube bent through 90 degrees on a 20 mm radius.
-    Bend,
-    /// A 12 mm trunk splitting into two 9 mm branches at a sharp carina.
-    Bifurcation,
-    /// A 3 mm slit between two oblique plates.
-    Slit,
-    /// Two 6 mm slabs of air either side of a 1.5 mm wall (needs no enclosed air).
-    Septum,
-    /// An enclosed spherical cavity, radius 12 mm (read it with `sdf --keep-enclosed-air`).
-    Sphere,
-}
-
-impl ShapeArg {
-    fn shape(self) -> ct_volume::exact::ExactShape {
-        use ct_volume::exact::ExactShape;
-        match self {
-            Self::Tube => ExactShape::Tube,
-            Self::Bend => ExactShape::Bend,
-            Self::Bifurcation => ExactShape::Bifurcation,
-            Self::Slit => ExactShape::Slit,
-            Self::Septum => ExactShape::Septum,
-            Self::Sphere => ExactShape::Sphere,
-        }
-    }
+/// An exact-geometry shape by name (`ct_volume::exact::ExactShape`).
+fn parse_shape(name: &str) -> Result<ExactShape, String> {
+    ExactShape::from_name(name).ok_or_else(|| {
+        let names: Vec<&str> = ExactShape::ALL.iter().map(|s| s.name()).collect();
+        format!("no shape {name:?}; the shapes are {}", names.join(", "))
+    })
 }
 
 fn main() -> ExitCode {
@@ -729,7 +709,7 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
 
 fn phantom(args: PhantomArgs) -> anyhow::Result<()> {
     if let Some(shape) = args.shape {
-        return exact_phantom(shape.shape(), &args);
+        return exact_phantom(shape, &args);
     }
     let dims = match args.dims {
         Some(d) if d.len() == 3 => [d[0], d[1], d[2]],
@@ -757,7 +737,7 @@ fn phantom(args: PhantomArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn exact_phantom(shape: ct_volume::exact::ExactShape, args: &PhantomArgs) -> anyhow::Result<()> {
+fn exact_phantom(shape: ExactShape, args: &PhantomArgs) -> anyhow::Result<()> {
     let spacing = match args.spacing_mm[..] {
         [x, y, z] => [x, y, z],
         _ => anyhow::bail!("--spacing-mm takes 3 numbers (x,y,z), got {}", args.spacing_mm.len()),
@@ -1009,7 +989,7 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
 
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
     if let Some(shape) = args.exact {
-        return eval_exact(shape.shape(), &args);
+        return eval_exact(shape, &args);
     }
     let (field, manifest) = neural_field::load_model(&args.model)?;
     let volume = read_sdf(&args.sdf)?;
@@ -1037,7 +1017,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// `eval --exact`: the model (and the distance volume, when given) against the shape.
-fn eval_exact(shape: ct_volume::exact::ExactShape, args: &EvalArgs) -> anyhow::Result<()> {
+fn eval_exact(shape: ExactShape, args: &EvalArgs) -> anyhow::Result<()> {
     use neural_field::exact_eval::{evaluate_exact, ExactEvalSettings};
     anyhow::ensure!(args.band_mm.is_finite() && args.band_mm > 0.0, "--band-mm must be positive, got {}", args.band_mm);
     let (field, manifest) = neural_field::load_model(&args.model)?;

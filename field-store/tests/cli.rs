@@ -371,4 +371,13 @@ fn eval_exact_judges_a_field_and_its_distance_volume_against_the_shape_s_exact_d
     ]);
     let reports: serde_json::Value = serde_json::from_slice(&std::fs::read(path("wrong.json")).unwrap()).unwrap();
     assert!(reports[0]["all"]["distance_mm"]["mean"].as_f64().unwrap() > 3.0, "{wrong}");
+
+    // A shape that does not exist is refused, naming the ones that do.
+    let out = Command::new(env!("CARGO_BIN_EXE_field-store"))
+        .args(["phantom", "--shape", "torus", "--out", &path("torus.nii.gz")])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("the shapes are tube, bend, bifurcation, slit, septum, sphere"), "{stderr}");
 }
