@@ -1023,9 +1023,9 @@ fn eval_exact(shape: ExactShape, args: &EvalArgs) -> anyhow::Result<()> {
     let (field, manifest) = neural_field::load_model(&args.model)?;
     let volume = read_sdf(&args.sdf)?;
     let settings = ExactEvalSettings { band_m: args.band_mm * 1e-3, points: args.off_grid, ..Default::default() };
-    let model = evaluate_exact(&field, shape, volume.bounds(), volume.spacing, &settings);
-    print!("model {}\n{}", manifest.field, model.table());
     let (bounds, spacing) = (volume.bounds(), volume.spacing);
+    let model = evaluate_exact(&field, shape, bounds, spacing, &settings);
+    print!("model {}\n{}", manifest.field, model.table());
     let grid = evaluate_exact(&neural_field::GridField::new(volume), shape, bounds, spacing, &settings);
     print!("distance volume {} (trilinear)\n{}", args.sdf.display(), grid.table());
     let reports = [model, grid];

@@ -8,6 +8,7 @@ use ct_volume::mask::{air_mask, crop_to_region, refined_air_mask, MaskSettings, 
 use ct_volume::{CtScan, ScanError, Volume};
 use distance_transform::stochastic::{stochastic_signed_distance, StochasticParams};
 use distance_transform::{signed_distance, Metric};
+use neural_field::exact_eval::Spread;
 
 /// How a scan becomes a distance field.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -149,22 +150,18 @@ pub fn compare_conventions(
         }
     }
     let measure = |values: &[f32]| {
-        let mut errors: Vec<f64> = band.iter().map(|&(v, t)| values[v] as f64 - t).collect();
-        let n = errors.len().max(1) as f64;
-        let bias_m = errors.iter().sum::<f64>() / n;
-        let overestimate_max_m = errors.iter().copied().fold(0.0, f64::max);
-        for e in &mut errors {
-            *e = e.abs();
+        let signed: Vec<f64> = band.iter().map(|&(v, t)| values[v] as f64 - t).collect();
+        let bias_m = signed.iter().sum::<f64>() / signed.len().max(1) as f64;
+        let overestimate_max_m = signed.iter().copied().fold(0.0, f64::max);
+        let error = Spread::of(&mut signed.iter().map(|e| e.abs()).collect::<Vec<_>>());
+        ConventionError {
+            voxels: band.len() as u64,
+            mean_m: error.mean,
+            p99_m: error.p99,
+            max_m: error.max,
+            bias_m,
+            overestimate_max_m,
         }
-        let max_m = errors.iter().copied().fold(0.0, f64::max);
-        let mean_m = errors.iter().sum::<f64>() / n;
-        let p99_m = if errors.is_empty() {
-            0.0
-        } else {
-            let rank = ((errors.len() as f64 * 0.99).ceil() as usize).clamp(1, errors.len()) - 1;
-            *errors.select_nth_unstable_by(rank, f64::total_cmp).1
-        };
-        ConventionError { voxels: band.len() as u64, mean_m, p99_m, max_m, bias_m, overestimate_max_m }
     };
     Ok(ConventionReport {
         refine,
