@@ -28,10 +28,7 @@ use device::{DeviceChoice, DeviceError, InputDevice};
 pub fn open_device(choice: &DeviceChoice, loaded: &config::LoadedConfig) -> anyhow::Result<Box<dyn InputDevice>> {
     let d = &loaded.config.device;
     Ok(match choice {
-        #[cfg(feature = "sigma7")]
         DeviceChoice::Sigma7 => Box::new(sigma7::open(&d.sigma7.library, d.sigma7.buttons)?),
-        #[cfg(not(feature = "sigma7"))]
-        DeviceChoice::Sigma7 => match sigma7::open(&d.sigma7.library, d.sigma7.buttons)? {},
         DeviceChoice::Scripted => {
             let script = loaded.script().map_err(|e| DeviceError::Unavailable(e.to_string()))?;
             Box::new(automatic::AutomaticOperator::new(script, loaded.operator_timing(1.0)))

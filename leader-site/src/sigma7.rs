@@ -1,5 +1,5 @@
 //! The Force Dimension Sigma 7 through its SDK (`libdhd`, the `dhd` C API), loaded at
-//! run time with `libloading` behind the `sigma7` feature: the SDK is proprietary and
+//! run time with `libloading`: the SDK is proprietary and
 //! installed separately, so the program builds and runs without it and says clearly
 //! when it is missing.
 //!
@@ -79,21 +79,10 @@ pub fn reading_from_sdk(sample: &SdkSample, map: &ButtonMap) -> Result<DeviceRea
 
 /// Opens the first Sigma 7 through the SDK at `library` (a file name the dynamic loader
 /// finds, e.g. `libdhd.so`, or a path).
-#[cfg(feature = "sigma7")]
 pub fn open(library: &str, map: ButtonMap) -> Result<sdk::Sigma7, DeviceError> {
     sdk::Sigma7::open(library, map)
 }
 
-#[cfg(not(feature = "sigma7"))]
-pub fn open(_library: &str, _map: ButtonMap) -> Result<std::convert::Infallible, DeviceError> {
-    Err(DeviceError::Unavailable(
-        "this leader-site was built without the `sigma7` feature; rebuild with `--features sigma7`, \
-         or use one of the other devices: scripted, replay:<file.mcap>"
-            .into(),
-    ))
-}
-
-#[cfg(feature = "sigma7")]
 pub mod sdk {
     //! The `dhd` C API, bound at run time. Every call is checked: the SDK returns a
     //! negative value on error and `dhdErrorGetLastStr` says why.
@@ -293,7 +282,6 @@ mod tests {
         assert!(reading_from_sdk(&s, &ButtonMap::default()).is_err());
     }
 
-    #[cfg(feature = "sigma7")]
     #[test]
     fn a_missing_sdk_is_a_clear_error_naming_the_other_devices() {
         let err = open("/nonexistent/libdhd.so", ButtonMap::default()).err().unwrap().to_string();

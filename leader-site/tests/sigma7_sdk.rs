@@ -1,8 +1,7 @@
-//! The Sigma 7 binding (`sigma7` feature) against a stand-in `libdhd` built here from
+//! The Sigma 7 binding against a stand-in `libdhd` built here from
 //! `tests/fake-dhd/fake_dhd.c` with the system C compiler: the same C ABI the Force
 //! Dimension SDK exports, so the run-time loading, every call's signature, the mapping
 //! of the SDK's values and the error paths are exercised without the proprietary SDK.
-#![cfg(feature = "sigma7")]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
