@@ -9,6 +9,7 @@
 pub mod dicom;
 pub mod error;
 pub mod exact;
+pub mod isosurface;
 pub mod mask;
 pub mod nifti_io;
 pub mod phantom;

@@ -64,68 +64,6 @@ pub fn air_mask(scan: &CtScan, settings: &MaskSettings) -> (Volume<bool>, MaskSt
     (mask, MaskStats { air_voxels, enclosed_air_removed: removed, air_ml })
 }
 
-/// The air mask on a grid `factor` times finer than the scan's, of the scan's trilinear
-/// interpolation: the fine grid keeps every voxel centre of the scan (fine index =
-/// `factor` x coarse index, so each axis has `(n - 1) * factor + 1` voxels), and a fine
-/// voxel is air where the interpolated value is below the threshold. Its box-metric
-/// distance is the distance to the threshold's isosurface within half a fine voxel.
-///
-/// Enclosed air is removed as the scan's own mask removes it, without a flood fill of
-/// the fine grid (hundreds of millions of voxels): a fine voxel stays air only when one
-/// of the scan voxels at its cell's corners is reachable air in [`air_mask`]. Opening and
-/// closing are not applied.
-pub fn refined_air_mask(scan: &CtScan, settings: &MaskSettings, factor: usize) -> Volume<bool> {
-    use rayon::prelude::*;
-    let factor = factor.max(1);
-    let coarse = scan.dims;
-    let reachable = if settings.outside_connected_only {
-        let plain = MaskSettings { open_voxels: 0, close_voxels: 0, ..settings.clone() };
-        Some(air_mask(scan, &plain).0)
-    } else {
-        None
-    };
-    let dims = coarse.map(|n| (n - 1) * factor + 1);
-    let mut axes = scan.affine.axes;
-    for axis in &mut axes {
-        for v in axis.iter_mut() {
-            *v /= factor as f64;
-        }
-    }
-    // Per fine index along one axis: the coarse cell it lies in and its fraction there.
-    let cell = |n: usize, fine: usize| {
-        let c = (fine / factor).min(n.saturating_sub(2));
-        (c, (fine as f64 - (c * factor) as f64) / factor as f64)
-    };
-    let slab = dims[0] * dims[1];
-    let mut data = vec![false; slab * dims[2]];
-    let threshold = settings.threshold_hu;
-    data.par_chunks_mut(slab).enumerate().for_each(|(kf, slice)| {
-        let (k, tz) = cell(coarse[2], kf);
-        for jf in 0..dims[1] {
-            let (j, ty) = cell(coarse[1], jf);
-            for i_f in 0..dims[0] {
-                let (i, tx) = cell(coarse[0], i_f);
-                let mut value = 0.0f64;
-                let mut reached = reachable.is_none();
-                for (dk, wz) in [(0, 1.0 - tz), (1, tz)] {
-                    for (dj, wy) in [(0, 1.0 - ty), (1, ty)] {
-                        for (di, wx) in [(0, 1.0 - tx), (1, tx)] {
-                            let (a, b, c) =
-                                ((i + di).min(coarse[0] - 1), (j + dj).min(coarse[1] - 1), (k + dk).min(coarse[2] - 1));
-                            value += wx * wy * wz * scan.get(a, b, c) as f64;
-                            if let Some(air) = &reachable {
-                                reached |= air.get(a, b, c);
-                            }
-                        }
-                    }
-                }
-                slice[i_f + dims[0] * jf] = reached && value < threshold as f64;
-            }
-        }
-    });
-    Volume { dims, data, affine: crate::Affine { origin: scan.affine.origin, axes } }
-}
-
 /// The `true` voxels reachable from the volume's border through 6-connected `true`
 /// voxels. Breadth-first flood fill with an explicit queue (no recursion).
 pub fn connected_to_border(mask: &[bool], dims: [usize; 3]) -> Vec<bool> {

@@ -149,15 +149,21 @@ pub fn show(args: &ShowArgs) -> anyhow::Result<()> {
             if let Some(certified) = a.certified_error_m {
                 let over = match a.certification {
                     Some(c) => format!(
-                        ": the largest error at {} band voxels and {} random points between them (seed {}), a sampled maximum",
-                        c.band_voxels, c.off_grid_points, c.seed
+                        ": the largest error at {} band voxels and {} random points between them (seed {}), a sampled maximum against {}",
+                        c.band_voxels,
+                        c.off_grid_points,
+                        c.seed,
+                        match c.method {
+                            proto::CertificationMethod::SampledMaximum => "the distance volume",
+                            proto::CertificationMethod::SampledMaximumAgainstIsosurface => "the scan's isosurface",
+                        }
                     ),
                     None => String::new(),
                 };
                 println!("certified    {:.3} mm{over}", certified * 1e3);
             }
             if let Some(angle) = a.gradient_angle_p99_deg {
-                println!("gradient     angle p99 {angle:.2} deg against the distance volume's");
+                println!("gradient     angle p99 {angle:.2} deg against the reference's");
             }
         }
         for note in &manifest.scan_notes {

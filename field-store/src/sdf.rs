@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use ct_volume::mask::{air_mask, crop_to_region, refined_air_mask, MaskSettings, MaskStats, RegionOfInterest};
+use ct_volume::mask::{air_mask, crop_to_region, MaskSettings, MaskStats, RegionOfInterest};
 use ct_volume::{CtScan, ScanError, Volume};
 use distance_transform::stochastic::{stochastic_signed_distance, StochasticParams};
 use distance_transform::{signed_distance, Metric};
@@ -75,27 +75,6 @@ pub fn scan_to_sdf(scan: &CtScan, settings: &SdfSettings) -> Result<SdfResult, S
     })
 }
 
-/// The signed distance to the threshold isosurface of the scan's trilinear
-/// interpolation, the sub-voxel wall clearance is judged against (issue 33, item 4): the
-/// box-metric distance of [`refined_air_mask`] on a grid `refine` times finer, so it is
-/// within half a fine voxel's diagonal of that isosurface wherever the wall is, rather
-/// than the coarse staircase's half voxel. The volume is on the fine grid, whose voxel
-/// `refine * (i, j, k)` is the scan's voxel `(i, j, k)`. Its size is `refine³` times the
-/// scan's (CThead at 4: 578 M voxels, 2.9 GB with the mask).
-pub fn isosurface_sdf(scan: &CtScan, mask: &MaskSettings, refine: usize) -> Result<Volume<f32>, SdfError> {
-    let fine = refined_air_mask(scan, mask, refine);
-    let air = fine.data.iter().filter(|&&a| a).count();
-    if air == 0 {
-        return Err(SdfError::OneClass("air"));
-    }
-    if air == fine.len() {
-        return Err(SdfError::OneClass("tissue"));
-    }
-    let data = signed_distance(&fine.data, fine.dims, fine.affine.spacing(), Metric::Boundary)
-        .map_err(|e| SdfError::Distance(e.to_string()))?;
-    Ok(Volume { dims: fine.dims, data, affine: fine.affine })
-}
-
 /// How far a voxel convention's distance is from the isosurface distance, over the air
 /// voxels of the band: |convention - isosurface| and the signed mean (bias), metres.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -115,7 +94,6 @@ pub struct ConventionError {
 /// on the scan's own voxels of the air band.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ConventionReport {
-    pub refine: usize,
     pub band_m: f64,
     /// To the nearest tissue voxel box ([`Metric::Boundary`], what fields learn).
     pub boundary: ConventionError,
@@ -123,32 +101,33 @@ pub struct ConventionReport {
     pub centre: ConventionError,
 }
 
-/// Measures both voxel conventions of `scan` against its isosurface distance at
-/// refinement `refine`, on the voxels whose isosurface distance is in `(0, band_m]`.
-pub fn compare_conventions(
-    scan: &CtScan,
-    mask: &MaskSettings,
-    refine: usize,
-    band_m: f64,
-) -> Result<ConventionReport, SdfError> {
-    let truth = isosurface_sdf(scan, mask, refine)?;
+/// Measures both voxel conventions of `scan` against the exact distance to its
+/// threshold isosurface ([`neural_field::WallField`]), on the scan's air voxels whose
+/// isosurface distance is in `(0, band_m]`. A voxel centre is air by the isosurface's
+/// interpolation exactly when it is air in the mask, and the box convention is never
+/// more than a voxel diagonal beyond the isosurface distance, so only the mask's air
+/// voxels within `band_m` plus a diagonal by the box convention are measured.
+pub fn compare_conventions(scan: &CtScan, mask: &MaskSettings, band_m: f64) -> Result<ConventionReport, SdfError> {
+    use rayon::prelude::*;
+    let wall = neural_field::WallField::new(scan, mask).map_err(|e| SdfError::Distance(e.to_string()))?;
     let (coarse, _) = air_mask(scan, mask);
     let spacing = scan.affine.spacing();
     let convention = |metric| {
         signed_distance(&coarse.data, coarse.dims, spacing, metric).map_err(|e| SdfError::Distance(e.to_string()))
     };
-    let [nx, ny, nz] = scan.dims;
-    let mut band = Vec::new();
-    for k in 0..nz {
-        for j in 0..ny {
-            for i in 0..nx {
-                let t = truth.get(i * refine, j * refine, k * refine) as f64;
-                if t > 0.0 && t <= band_m {
-                    band.push((i + nx * (j + ny * k), t));
-                }
-            }
-        }
-    }
+    let boundary = convention(Metric::Boundary)?;
+    let centre = convention(Metric::Centre)?;
+    let diagonal = (spacing[0] * spacing[0] + spacing[1] * spacing[1] + spacing[2] * spacing[2]).sqrt();
+    let [nx, ny, _] = scan.dims;
+    let band: Vec<(usize, f64)> = (0..coarse.len())
+        .into_par_iter()
+        .filter(|&v| coarse.data[v] && (boundary[v] as f64) <= band_m + diagonal)
+        .filter_map(|v| {
+            let ijk = [v % nx, (v / nx) % ny, v / (nx * ny)].map(|x| x as f64);
+            let t = neural_field::DistanceField::eval_inside(&wall, scan.affine.to_patient(ijk)).0;
+            (t > 0.0 && t <= band_m).then_some((v, t))
+        })
+        .collect();
     let measure = |values: &[f32]| {
         let signed: Vec<f64> = band.iter().map(|&(v, t)| values[v] as f64 - t).collect();
         let bias_m = signed.iter().sum::<f64>() / signed.len().max(1) as f64;
@@ -163,12 +142,7 @@ pub fn compare_conventions(
             overestimate_max_m,
         }
     };
-    Ok(ConventionReport {
-        refine,
-        band_m,
-        boundary: measure(&convention(Metric::Boundary)?),
-        centre: measure(&convention(Metric::Centre)?),
-    })
+    Ok(ConventionReport { band_m, boundary: measure(&boundary), centre: measure(&centre) })
 }
 
 #[cfg(test)]
@@ -190,59 +164,18 @@ mod tests {
     }
 
     #[test]
-    fn the_isosurface_distance_is_the_exact_one_to_within_its_fine_grid_unlike_the_voxel_distance() {
+    fn the_voxel_conventions_are_off_the_scan_s_wall_by_more_than_the_wall_is_off_the_exact_shape() {
         use ct_volume::exact::{scan, ExactShape, ScannerSettings};
-        let shape = ExactShape::Tube;
-        let ct = scan(shape, &ScannerSettings { spacing_m: [0.001; 3], noise_hu: 0.0, seed: 1 });
-        let mask = MaskSettings::default();
-        let refine = 4;
-        let truth = isosurface_sdf(&ct, &mask, refine).unwrap();
-        let coarse = scan_to_sdf(&ct, &SdfSettings::default()).unwrap().sdf;
-        assert_eq!(truth.dims, [317, 317, 317]);
-        // Fine and coarse voxels in air whose nearest wall point the scan saw.
-        let lo = truth.affine.origin[0] + 0.002;
-        let hi = lo + 0.076;
-        let seen = |p: [f64; 3]| {
-            let exact = shape.distance(p);
-            let wall = [0, 1, 2].map(|a| p[a] - exact.distance * exact.gradient[a]);
-            (exact.distance > 0.0 && wall.iter().all(|&w| w >= lo && w <= hi)).then_some(exact.distance)
-        };
-        // Every 211th fine voxel (a prime, so the walk spreads over the whole grid), and
-        // every coarse one.
-        let mut fine_errors = Vec::new();
-        for index in (0..truth.len()).step_by(211) {
-            let v = [index % 317, (index / 317) % 317, index / (317 * 317)];
-            if let Some(exact) = seen(truth.affine.to_patient(v.map(|x| x as f64))) {
-                fine_errors.push((truth.data[index] as f64 - exact).abs());
-            }
-        }
-        let mut coarse_errors = Vec::new();
-        for (index, &d) in coarse.data.iter().enumerate() {
-            let v = [index % 80, (index / 80) % 80, index / (80 * 80)];
-            if let Some(exact) = seen(coarse.affine.to_patient(v.map(|x| x as f64))) {
-                coarse_errors.push((d as f64 - exact).abs());
-            }
-        }
-        let max = |e: &[f64]| e.iter().copied().fold(0.0, f64::max);
-        let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len() as f64;
-        // Half a fine voxel's diagonal (0.22 mm) plus where the -400 HU threshold puts the
-        // wall in a partial-volume ramp: 0.077 of the ramp's two voxels (0.15 mm).
-        assert!(max(&fine_errors) < 0.00037, "isosurface distance max error {} mm", max(&fine_errors) * 1e3);
-        assert!(mean(&fine_errors) < 0.0001, "mean {} mm", mean(&fine_errors) * 1e3);
-        // The voxel distance it replaces is off by more than that.
-        assert!(
-            fine_errors.len() > 1000 && coarse_errors.len() > 1000,
-            "{} {}",
-            fine_errors.len(),
-            coarse_errors.len()
-        );
-        assert!(max(&coarse_errors) > 0.0005, "voxel distance max error {} mm", max(&coarse_errors) * 1e3);
-        assert!(mean(&coarse_errors) > 2.0 * mean(&fine_errors));
-
-        let report = compare_conventions(&ct, &mask, refine, 0.02).unwrap();
-        assert!(report.boundary.voxels > 1000);
-        assert!(report.boundary.bias_m < 0.0, "{report:?}");
-        assert!(report.boundary.max_m > 0.0005 && report.centre.max_m > 0.0005, "{report:?}");
+        // The isosurface is within 0.55 mm of the exact tube (ct-volume's isosurface
+        // tests); the conventions are measured against it here.
+        let ct = scan(ExactShape::Tube, &ScannerSettings { spacing_m: [0.001; 3], noise_hu: 0.0, seed: 1 });
+        let report = compare_conventions(&ct, &MaskSettings::default(), 0.02).unwrap();
+        assert!(report.boundary.voxels > 1000 && report.boundary.voxels == report.centre.voxels, "{report:?}");
+        // The box reads the wall nearer on average, the centre farther, each by up to
+        // most of a voxel somewhere.
+        assert!(report.boundary.bias_m < 0.0 && report.centre.bias_m > 0.0, "{report:?}");
+        assert!(report.boundary.max_m > 0.0006 && report.centre.max_m > 0.0006, "{report:?}");
+        assert!(report.centre.overestimate_max_m > 0.0006, "{report:?}");
     }
 
     #[test]

@@ -79,6 +79,7 @@ pub fn audit(
     let bounds = truth.bounds();
     let mut points = vec![[0.0; 3]; tool.samples.len()];
     let mut surface = SurfaceClearance::new(tool, DEFAULT_SPACING_M);
+    let mut bounded = Bounded::new(surface.len());
     // The engagement count at the latest hold: motion needs a newer one. The session
     // starts held.
     let mut held_at = Some(0);
@@ -113,7 +114,7 @@ pub fn audit(
         // Along the whole tool: inside the scan, the exact distance; beyond it, the
         // nearest point of the scan's boundary (what is known), never the conservative
         // "tissue" of the unknown.
-        let nearest = surface.measure_by(pose.translation.into(), quaternion(&pose.rotation), |p| {
+        let nearest = bounded.nearest(&mut surface, pose.translation.into(), quaternion(&pose.rotation), &|p| {
             truth.eval_inside(bounds.clamp(p).0).0
         });
         audit.min_clearance_m = audit.min_clearance_m.min(nearest);
@@ -156,10 +157,75 @@ pub fn audit(
     audit
 }
 
+/// The truth evaluated only where it can change the audit's figures, which are then
+/// what evaluating it everywhere gives. The exact wall distance costs microseconds a
+/// point and a session has millions of axis points, but the truth is 1-Lipschitz: an
+/// axis point that was `d` from the wall and has since moved `m` is at least `d - m`
+/// from it. A cycle whose least clearance from those bounds is at least
+/// `max(least so far, 0)` can neither lower the least clearance nor be in tissue, so it
+/// needs no evaluation; otherwise the points whose bound is within a step of the axis
+/// of mattering are evaluated again, and the cycle's least clearance is exact wherever
+/// it is below `max(least so far, 0)`, the only place a figure uses it.
+struct Bounded {
+    /// Where each axis point was when the truth was last evaluated there.
+    at: Vec<[f64; 3]>,
+    /// The truth there; minus infinity before the first evaluation.
+    exact: Vec<f64>,
+    bound: Vec<f64>,
+    /// The least clearance so far (infinite before the first cycle).
+    least: f64,
+}
+
+impl Bounded {
+    fn new(points: usize) -> Self {
+        Self {
+            at: vec![[0.0; 3]; points],
+            exact: vec![f64::NEG_INFINITY; points],
+            bound: vec![0.0; points],
+            least: f64::INFINITY,
+        }
+    }
+
+    fn nearest(
+        &mut self,
+        surface: &mut SurfaceClearance,
+        p: [f64; 3],
+        q: vec3::Quat,
+        truth: &dyn Fn([f64; 3]) -> f64,
+    ) -> f64 {
+        let matters = self.least.max(0.0);
+        let from_bounds = surface.measure_with(p, q, |points, distances| {
+            for (n, x) in points.iter().enumerate() {
+                self.bound[n] = self.exact[n] - vec3::norm(vec3::sub(*x, self.at[n]));
+                distances[n] = self.bound[n];
+            }
+        });
+        if from_bounds >= matters {
+            return from_bounds;
+        }
+        // A segment whose ends are both a step beyond mattering cannot matter.
+        let reevaluate = matters + surface.radius_m() + surface.largest_gap_m();
+        let nearest = surface.measure_with(p, q, |points, distances| {
+            for (n, x) in points.iter().enumerate() {
+                if self.bound[n] < reevaluate || self.bound[n].is_nan() {
+                    self.exact[n] = truth(*x);
+                    self.at[n] = *x;
+                    distances[n] = self.exact[n];
+                } else {
+                    distances[n] = self.bound[n];
+                }
+            }
+        });
+        self.least = self.least.min(nearest);
+        nearest
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use guidance::testing::PlaneField;
+    use neural_field::Bounds;
     use proto::messages::HoldReason;
 
     fn record(cycle: u64, mode: Mode, moving: bool, age_ms: u64, engagements: u64) -> CycleRecord {
@@ -222,6 +288,69 @@ mod tests {
         assert_eq!(a.unsafe_motion.len(), 2, "{:?}", a.unsafe_motion);
         assert!(a.unsafe_motion[0].starts_with("cycle 2 moved on a command"));
         assert!(a.unsafe_motion[1].starts_with("cycle 4 moved after a hold"));
+    }
+
+    /// A sphere of tissue: a curved wall, 1-Lipschitz like every truth.
+    struct Ball {
+        centre: [f64; 3],
+        radius: f64,
+        calls: std::sync::atomic::AtomicUsize,
+    }
+    impl DistanceField for Ball {
+        fn bounds(&self) -> Bounds {
+            Bounds { min: [-2.0; 3], max: [2.0; 3] }
+        }
+        fn eval_inside(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
+            self.calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let away = vec3::sub(p, self.centre);
+            let r = vec3::norm(away);
+            (r - self.radius, away.map(|v| v / r))
+        }
+    }
+
+    #[test]
+    fn the_truth_evaluated_where_it_matters_gives_the_figures_of_evaluating_it_everywhere() {
+        let tool = Tool::stick(0.04, 0.002, 4).unwrap();
+        // A wandering arm, into the ball and out again.
+        let cycles: Vec<CycleRecord> = (0..3000)
+            .map(|n| {
+                let t = n as f64 / 3000.0;
+                let mut r = record(n + 1, Mode::Engaged, true, 2, 1);
+                r.joints[0] = 0.3 * (t * 7.0).sin();
+                r.joints[1] = -1.3 + 0.25 * (t * 3.0).sin();
+                r.joints[2] = 1.6 + 0.2 * (t * 5.0).cos();
+                r
+            })
+            .collect();
+        let mut tip = [[0.0; 3]; 4];
+        let flange = forward(&cycles[1500].joints);
+        tool.place(flange.translation.into(), quaternion(&flange.rotation), &mut tip);
+        for radius in [0.01, 0.1] {
+            let ball = Ball { centre: vec3::add(tip[3], [0.0, 0.0, -0.09]), radius, calls: Default::default() };
+            let a = audit(&cycles, &ball, &tool, &identity(), 250_000_000);
+            let calls = ball.calls.load(std::sync::atomic::Ordering::Relaxed);
+            // Everywhere: every axis point of every cycle.
+            let mut surface = SurfaceClearance::new(&tool, DEFAULT_SPACING_M);
+            let (mut least, mut penetrating, mut depth) = (f64::INFINITY, 0, 0.0f64);
+            for c in &cycles {
+                let pose = identity().to_patient(&forward(&c.joints));
+                let d =
+                    surface.measure_by(pose.translation.into(), quaternion(&pose.rotation), |p| ball.eval_inside(p).0);
+                least = least.min(d);
+                if d < 0.0 {
+                    penetrating += 1;
+                    depth = depth.max(-d);
+                }
+            }
+            assert_eq!(a.min_clearance_m, least, "ball of {radius} m");
+            assert_eq!((a.penetrating_cycles, a.max_depth_m), (penetrating, depth), "ball of {radius} m");
+            if radius == 0.1 {
+                assert!(penetrating > 0, "the big ball holds the tip at cycle 1500");
+            }
+            // The point of it: most axis points of most cycles were never evaluated.
+            let everywhere = cycles.len() * surface.len();
+            assert!(calls < everywhere / 4, "ball of {radius} m: {calls} evaluations of {everywhere}");
+        }
     }
 
     #[test]

@@ -75,6 +75,25 @@ impl SurfaceClearance {
         self.least()
     }
 
+    /// [`Self::measure`] with the distances of the placed axis points (in axis order)
+    /// filled in by `fill`, for a caller that keeps state from call to call (the audit's
+    /// exact truth, evaluated only where it can matter).
+    pub fn measure_with(&mut self, p: V3, q: Quat, fill: impl FnOnce(&[V3], &mut [f64])) -> f64 {
+        self.place(p, q);
+        fill(&self.points, &mut self.distances);
+        self.least()
+    }
+
+    /// The tool's radius, metres: clearance is the axis distance less this.
+    pub fn radius_m(&self) -> f64 {
+        self.radius_m
+    }
+
+    /// The largest step between consecutive axis points, metres.
+    pub fn largest_gap_m(&self) -> f64 {
+        self.gaps.iter().cloned().fold(0.0, f64::max)
+    }
+
     fn place(&mut self, p: V3, q: Quat) {
         for (out, a) in self.points.iter_mut().zip(&self.axis) {
             *out = vec3::add(p, vec3::rotate(q, *a));

@@ -1,8 +1,9 @@
 //! Honest accuracy of a field against the exact distance volume (the source method's
 //! Table I): distance error (mean, p99, max; voxels and millimetres) and gradient error
 //! (norm of the difference to the volume's own gradient) on every air voxel of the
-//! evaluation band and on random off-grid points in it. Every value goes through the
-//! field's public query path.
+//! evaluation band and on random off-grid points in it; or, for the certified error,
+//! at the same points against the scan's wall itself ([`evaluate_against_wall`]). Every
+//! value goes through the field's public query path.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -63,6 +64,9 @@ pub struct EvalReport {
     /// Seed of the off-grid points (and of the voxel subset, when one was drawn).
     #[serde(default)]
     pub seed: u64,
+    /// Judged against the scan's wall (the exact isosurface distance), not the volume.
+    #[serde(default)]
+    pub against_wall: bool,
     pub seconds: f64,
 }
 
@@ -90,7 +94,11 @@ impl EvalReport {
                 band_voxels: self.on_voxels.points,
                 off_grid_points: self.off_grid.points,
                 seed: self.seed,
-                method: proto::CertificationMethod::SampledMaximum,
+                method: if self.against_wall {
+                    proto::CertificationMethod::SampledMaximumAgainstIsosurface
+                } else {
+                    proto::CertificationMethod::SampledMaximum
+                },
             }),
             gradient_angle_p99_deg: Some(self.off_grid.gradient_angle_p99_deg),
         }
@@ -99,12 +107,13 @@ impl EvalReport {
     /// The table as a person reads it.
     pub fn table(&self) -> String {
         let mut out = format!(
-            "model {:?}: {:.2} MB of parameters (distance volume {:.2} MB); band: air within {:.1} mm of the wall; 1 voxel = {:.3} mm\n",
+            "model {:?}: {:.2} MB of parameters (distance volume {:.2} MB); band: air within {:.1} mm of the wall; 1 voxel = {:.3} mm; against {}\n",
             self.model,
             self.parameter_bytes as f64 / 1e6,
             self.volume_bytes as f64 / 1e6,
             self.band_m * 1e3,
-            self.voxel_size_m * 1e3
+            self.voxel_size_m * 1e3,
+            if self.against_wall { "the scan's isosurface" } else { "the distance volume" }
         );
         out +=
             "points         count    distance mean / p99 / max (voxel)   (mm)                    gradient mean / max\n";
@@ -128,6 +137,29 @@ impl EvalReport {
 
 /// Evaluates `field` against `volume`.
 pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -> EvalReport {
+    evaluate_with(field, volume, None, settings)
+}
+
+/// [`evaluate`] at the same points (the band voxels of `volume` and random points
+/// between them), each judged by `wall`, the exact distance to the scan's threshold
+/// isosurface ([`crate::WallField`]), instead of the volume: the error a field has
+/// against where the scan shows the wall, voxel staircase included. Its largest is the
+/// certified error S8's epsilon is taken from.
+pub fn evaluate_against_wall(
+    field: &AnyField,
+    volume: &SdfVolume,
+    wall: &dyn DistanceField,
+    settings: &EvalSettings,
+) -> EvalReport {
+    evaluate_with(field, volume, Some(wall), settings)
+}
+
+fn evaluate_with(
+    field: &AnyField,
+    volume: &SdfVolume,
+    wall: Option<&dyn DistanceField>,
+    settings: &EvalSettings,
+) -> EvalReport {
     let start = std::time::Instant::now();
     let band = volume.band_voxels(settings.band_m);
     let voxel = volume.voxel_size();
@@ -141,7 +173,13 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
         |&index| {
             let [i, j, k] = volume.voxel_of(index as usize);
             let ijk = [i as f64, j as f64, k as f64];
-            (ijk, volume.data[index as usize] as f64, volume.voxel_gradient(i, j, k))
+            match wall {
+                Some(wall) => {
+                    let (d, g) = wall.eval_inside(volume.position(ijk));
+                    (ijk, d, g)
+                }
+                None => (ijk, volume.data[index as usize] as f64, volume.voxel_gradient(i, j, k)),
+            }
         },
         field,
         volume,
@@ -158,8 +196,19 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
             })
             .collect()
     };
-    let off_grid =
-        stats(&off, |&ijk| (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)), field, volume, voxel);
+    let off_grid = stats(
+        &off,
+        |&ijk| match wall {
+            Some(wall) => {
+                let (d, g) = wall.eval_inside(volume.position(ijk));
+                (ijk, d, g)
+            }
+            None => (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)),
+        },
+        field,
+        volume,
+        voxel,
+    );
     EvalReport {
         model: field.kind(),
         parameter_bytes: field.parameter_bytes() as u64,
@@ -169,6 +218,7 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
         on_voxels,
         off_grid,
         seed: settings.seed,
+        against_wall: wall.is_some(),
         seconds: start.elapsed().as_secs_f64(),
     }
 }
@@ -258,6 +308,29 @@ mod tests {
     use super::*;
     use crate::sdf_volume::tests::sphere;
     use crate::GridField;
+
+    #[test]
+    fn against_the_wall_the_voxel_grid_is_off_by_its_staircase_and_the_manifest_says_so() {
+        use ct_volume::exact::{scan, ExactShape, ScannerSettings};
+        use ct_volume::mask::MaskSettings;
+        let ct = scan(ExactShape::Tube, &ScannerSettings { spacing_m: [0.002; 3], noise_hu: 0.0, seed: 1 });
+        let volume = SdfVolume::from_scan(&ct, &MaskSettings::default()).unwrap();
+        let field = AnyField::Grid(GridField::new(volume.clone()));
+        let wall = crate::WallField::new(&ct, &MaskSettings::default()).unwrap();
+        let settings = EvalSettings { band_m: 0.01, off_grid_points: 2000, max_band_voxels: None, seed: 1 };
+        let own = evaluate(&field, &volume, &settings);
+        let against_wall = evaluate_against_wall(&field, &volume, &wall, &settings);
+        assert!(own.on_voxels.distance_max_m < 1e-7, "{:?}", own.on_voxels);
+        assert_eq!(against_wall.on_voxels.points, own.on_voxels.points, "the same points");
+        // The box convention reads the wall up to most of a 2 mm voxel away.
+        assert!(against_wall.certified_error_m() > 0.0008, "{}", against_wall.certified_error_m());
+        assert_eq!(
+            against_wall.accuracy().certification.map(|c| c.method),
+            Some(proto::CertificationMethod::SampledMaximumAgainstIsosurface)
+        );
+        assert_eq!(own.accuracy().certification.map(|c| c.method), Some(proto::CertificationMethod::SampledMaximum));
+        assert!(against_wall.table().contains("against the scan's isosurface"));
+    }
 
     #[test]
     fn the_grid_field_is_exact_on_the_band_voxels() {

@@ -21,12 +21,14 @@ pub mod reference;
 pub mod residual;
 pub mod sdf_volume;
 pub mod train;
+pub mod wall;
 
 pub use artifact::{load_model, save_model, AnyField, ArtifactError};
 pub use fast::FastField;
 pub use grid::{GridField, GridInterpolation};
 pub use reference::MlpField;
 pub use sdf_volume::SdfVolume;
+pub use wall::WallField;
 
 /// The box a model is defined on, in the `patient` frame, metres.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -342,6 +342,11 @@ pub enum CertificationMethod {
     /// distance volume (trilinear between voxels): a measured maximum, not a bound that
     /// holds between the samples by proof.
     SampledMaximum,
+    /// The largest |field - wall| found at the same kind of points, against the exact
+    /// distance to the scan's threshold isosurface (where the scan shows the wall, which
+    /// the voxel volume misses by up to a voxel): what clearance is judged by, so S8's
+    /// epsilon covers the voxel staircase too. Still a measured maximum.
+    SampledMaximumAgainstIsosurface,
 }
 
 /// One payload file of a field and its digest.

@@ -166,9 +166,14 @@ fn feedback() -> impl Strategy<Value = HapticFeedback> {
 fn manifest() -> impl Strategy<Value = FieldManifest> {
     let kind = prop_oneof![Just(ModelKind::Fast), Just(ModelKind::Mlp), Just(ModelKind::Grid)];
     let params = proptest::collection::btree_map(id(), real(), 0..6);
-    let certification = (any::<u64>(), any::<u64>(), any::<u64>()).prop_map(|(band_voxels, off_grid_points, seed)| {
-        Certification { band_voxels, off_grid_points, seed, method: CertificationMethod::SampledMaximum }
-    });
+    let method = prop_oneof![
+        Just(CertificationMethod::SampledMaximum),
+        Just(CertificationMethod::SampledMaximumAgainstIsosurface)
+    ];
+    let certification =
+        (any::<u64>(), any::<u64>(), any::<u64>(), method).prop_map(|(band_voxels, off_grid_points, seed, method)| {
+            Certification { band_voxels, off_grid_points, seed, method }
+        });
     let measured = (proptest::option::of(certification), proptest::option::of(real()));
     let accuracy = (
         (real(), real(), real(), real(), real(), real(), real(), any::<u64>(), proptest::option::of(real())),

@@ -27,7 +27,7 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_core::cycle::Registration;
 use guidance::Tool;
 use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
-use neural_field::{GridField, SdfVolume};
+use neural_field::{GridField, SdfVolume, WallField};
 use proto::net::MIXED_RELIABILITY;
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
@@ -327,9 +327,20 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         &std::fs::read(recording).with_context(|| format!("cannot read {recording}"))?,
     )?;
     let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
-    let truth = GridField::new(volume.clone());
-    let audit =
-        follower_analysis::audit::audit(&cycles, &truth, &tool, &registration, args.stale_timeout_ms * 1_000_000);
+    // Judged against the distance volume the field was learned from and certified
+    // against (S8 compares like with like), and reported against the scan's wall too:
+    // the exact distance to its threshold isosurface, which the volume's voxel staircase
+    // misses by up to a voxel.
+    let stale_timeout_ns = args.stale_timeout_ms * 1_000_000;
+    let audit = follower_analysis::audit::audit(
+        &cycles,
+        &GridField::new(volume.clone()),
+        &tool,
+        &registration,
+        stale_timeout_ns,
+    );
+    let wall = WallField::new(&scan, &MaskSettings::default()).context("the scan's isosurface")?;
+    let wall_audit = follower_analysis::audit::audit(&cycles, &wall, &tool, &registration, stale_timeout_ns);
     let png = out.join("trajectory.png");
     follower_analysis::study::write_paths_png(
         &png,
@@ -339,6 +350,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         route.pharynx[0],
     )?;
     let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
+    report.min_clearance_wall_m = wall_audit.min_clearance_m;
+    report.penetrating_cycles_wall = wall_audit.penetrating_cycles;
     report.scan = scan_name;
     report.field = field_name.clone();
     report.d_safe_m = d_safe_m;

@@ -1,5 +1,6 @@
 //! The demo's report: what the session did, from the follower's recording (judged by
-//! the scan's exact distance), the leader's summary and the link emulator's counts.
+//! the scan's exact distance, and reported against its wall's isosurface too), the
+//! leader's summary and the link emulator's counts.
 //! Written as `report.json` and printed as a short table.
 
 use serde::Serialize;
@@ -35,6 +36,11 @@ pub struct DemoReport {
     pub penetrating_cycles: usize,
     pub max_depth_m: f64,
     pub min_clearance_m: f64,
+    /// The same least clearance, and cycles in tissue, against the scan's wall (the exact
+    /// distance to its threshold isosurface) instead of the distance volume: what the
+    /// verdict does not yet use, since the field is certified against the volume.
+    pub min_clearance_wall_m: f64,
+    pub penetrating_cycles_wall: usize,
     pub cycles: usize,
     pub moving_cycles: usize,
     /// Farthest the tool tip got from its start, metres, and the least that counts.
@@ -84,6 +90,8 @@ impl DemoReport {
             penetrating_cycles: audit.penetrating_cycles,
             max_depth_m: audit.max_depth_m,
             min_clearance_m: audit.min_clearance_m,
+            min_clearance_wall_m: f64::NAN,
+            penetrating_cycles_wall: 0,
             cycles: audit.cycles,
             moving_cycles: audit.moving_cycles,
             reach_m: audit.reach_m,
@@ -192,6 +200,14 @@ impl DemoReport {
                     mm(self.d_safe_m),
                     mm(self.epsilon_m),
                     self.epsilon_source
+                ),
+            ),
+            (
+                "to the wall",
+                format!(
+                    "{} to the scan's isosurface, {} cycles in tissue by it (not judged: the field is certified against the volume)",
+                    mm(self.min_clearance_wall_m),
+                    self.penetrating_cycles_wall
                 ),
             ),
             ("reach", format!("{} from the tip's start (at least {} counts)", mm(self.reach_m), mm(self.min_reach_m))),
