@@ -1,9 +1,9 @@
 //! The exact distance to a scan's air/tissue wall below voxel size: the threshold's
 //! level set of the scan's piecewise-linear interpolation (each voxel cell cut into the
 //! six tetrahedra of its Kuhn triangulation, linear in each), a watertight triangle
-//! surface, and the exact Euclidean distance from any point to it. Clearance is judged
-//! and fields are certified against this (issue 33, item 4), not against a voxel
-//! convention that puts the wall up to a voxel away from where the scan shows it.
+//! surface, and the exact Euclidean distance from any point to it: the reference for
+//! judging clearance and certifying fields (issue 33, item 4) that a voxel convention,
+//! which puts the wall up to a voxel away from where the scan shows it, is not.
 //!
 //! Written here rather than taken from a crate: a marching-cubes crate gives a mesh but
 //! no distance queries, and a mesh-distance crate (parry3d) would hold a copy of a few

@@ -1,7 +1,8 @@
 //! The scan's own wall as a distance field: the exact distance to the threshold
 //! isosurface of the scan's interpolation ([`ct_volume::isosurface`]), behind the same
-//! query interface as the learned fields, so clearance is judged and fields are
-//! certified against where the scan shows the wall, not a voxel convention.
+//! query interface as the learned fields, so clearance can be judged and fields
+//! certified ([`crate::eval::evaluate_against_wall`]) against where the scan shows the
+//! wall rather than a voxel convention.
 
 use ct_volume::isosurface::{Isosurface, IsosurfaceError};
 use ct_volume::mask::MaskSettings;
