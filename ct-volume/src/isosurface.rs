@@ -18,6 +18,7 @@
 //! and closing are not applied.
 
 use crate::mask::{air_mask, MaskSettings};
+use crate::vec3::{add, distance_squared, dot, scale, sub};
 use crate::CtScan;
 
 /// Why a scan has no isosurface to measure against.
@@ -194,19 +195,18 @@ impl Isosurface {
                 // found whatever the rounding of its own distance.
                 best += 1e-9;
             }
-            self.visit_cells(p, u, block, outside, &mut best, |surface, slot, best| {
+            self.visit_cells(p, block, outside, &mut best, |surface, slot, best| {
                 if exact {
                     surface.cell_triangles(surface.cells[slot] as usize, |t| {
                         let q = closest_on_triangle(p, t);
-                        let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
+                        let d = distance_squared(p, q).sqrt();
                         if d <= *best {
                             *best = d;
                             nearest = q;
                         }
                     });
                 } else {
-                    let q = surface.on_wall[slot];
-                    let squared = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                    let squared = distance_squared(p, surface.on_wall[slot]);
                     if squared < *best * *best {
                         *best = squared.sqrt();
                     }
@@ -218,17 +218,17 @@ impl Isosurface {
     }
 
     /// Calls `each` with the slot (in `cells`) of every crossed cell whose box is no
-    /// farther than `best` from the point at voxel index `u` (`outside` metres beyond the
-    /// grid, in block `block`), nearest blocks first, until no block can be nearer.
+    /// farther than `best` from `p` (`outside` metres beyond the grid, nearest to block
+    /// `block`), nearest blocks first, until no block can be nearer.
     fn visit_cells(
         &self,
         p: [f64; 3],
-        u: [f64; 3],
         block: [i32; 3],
         outside: f64,
         best: &mut f64,
         mut each: impl FnMut(&Self, usize, &mut f64),
     ) {
+        let block_size = self.spacing.map(|s| s * BLOCK as f64);
         for &(step, gap) in &self.order {
             // The order's gap is from the block holding the point's nearest grid point;
             // the point is `outside` from that.
@@ -244,30 +244,16 @@ impl Isosurface {
             if range.is_empty() {
                 continue;
             }
-            let lo = [0, 1, 2].map(|a| (b[a] as usize * BLOCK) as f64);
-            if self.box_distance(u, lo, lo.map(|v| v + BLOCK as f64)) > *best {
+            let low = self.position(b.map(|v| v as usize * BLOCK));
+            if box_gap_squared(p, low, block_size) > *best * *best {
                 continue;
             }
             for slot in range {
-                // The cell's box against the best so far, squared: no root, no division.
-                let low = self.cell_low[slot];
-                let mut gap = 0.0;
-                for a in 0..3 {
-                    let below = low[a] - p[a];
-                    let above = p[a] - (low[a] + self.spacing[a]);
-                    let g = below.max(above).max(0.0);
-                    gap += g * g;
-                }
-                if gap <= *best * *best {
+                if box_gap_squared(p, self.cell_low[slot], self.spacing) <= *best * *best {
                     each(self, slot, best);
                 }
             }
         }
-    }
-
-    /// Distance in metres from voxel-index point `u` to the index box `lo..hi`.
-    fn box_distance(&self, u: [f64; 3], lo: [f64; 3], hi: [f64; 3]) -> f64 {
-        (0..3).map(|a| (((lo[a] - u[a]).max(u[a] - hi[a])).max(0.0) * self.spacing[a]).powi(2)).sum::<f64>().sqrt()
     }
 
     fn cell_index(&self, cell: usize) -> [usize; 3] {
@@ -349,12 +335,15 @@ impl Isosurface {
     }
 }
 
+/// The squared distance from `p` to the box from `low` spanning `size` (0 inside).
+fn box_gap_squared(p: [f64; 3], low: [f64; 3], size: [f64; 3]) -> f64 {
+    (0..3).map(|a| (low[a] - p[a]).max(p[a] - (low[a] + size[a])).max(0.0).powi(2)).sum()
+}
+
 /// The point of triangle `t` nearest to `p` (Ericson, Real-Time Collision Detection,
 /// 5.1.5: by the Voronoi region of `p` among the triangle's vertices, edges and face).
 fn closest_on_triangle(p: [f64; 3], t: [[f64; 3]; 3]) -> [f64; 3] {
-    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let along = |a: [f64; 3], d: [f64; 3], s: f64| [a[0] + s * d[0], a[1] + s * d[1], a[2] + s * d[2]];
+    let along = |a: [f64; 3], d: [f64; 3], s: f64| add(a, scale(d, s));
     let [a, b, c] = t;
     let (ab, ac, ap) = (sub(b, a), sub(c, a), sub(p, a));
     let (d1, d2) = (dot(ab, ap), dot(ac, ap));
@@ -388,11 +377,11 @@ fn closest_on_triangle(p: [f64; 3], t: [[f64; 3]; 3]) -> [f64; 3] {
         // A degenerate (zero-area) triangle: its vertices already bound it.
         return [a, b, c]
             .into_iter()
-            .min_by(|x, y| dot(sub(p, *x), sub(p, *x)).total_cmp(&dot(sub(p, *y), sub(p, *y))))
+            .min_by(|x, y| distance_squared(p, *x).total_cmp(&distance_squared(p, *y)))
             .unwrap_or(a);
     }
     let (v, w) = (vb / denom, vc / denom);
-    [0, 1, 2].map(|x| a[x] + ab[x] * v + ac[x] * w)
+    add(a, add(scale(ab, v), scale(ac, w)))
 }
 
 #[cfg(test)]
@@ -405,8 +394,7 @@ mod tests {
         let mut best = f64::INFINITY;
         for &cell in &surface.cells {
             surface.cell_triangles(cell as usize, |t| {
-                let q = closest_on_triangle(p, t);
-                best = best.min(((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt());
+                best = best.min(distance_squared(p, closest_on_triangle(p, t)).sqrt());
             });
         }
         best
@@ -429,8 +417,7 @@ mod tests {
             let found = surface.distance(p);
             let all = brute_force(&surface, p);
             assert!((found.distance.abs() - all).abs() < 1e-12, "at {p:?}: {} against {all}", found.distance);
-            let to_nearest = [0, 1, 2].map(|a| p[a] - found.nearest[a]);
-            assert!((to_nearest.iter().map(|v| v * v).sum::<f64>().sqrt() - all).abs() < 1e-12);
+            assert!((distance_squared(p, found.nearest).sqrt() - all).abs() < 1e-12);
         }
     }
 

@@ -14,6 +14,7 @@ pub mod mask;
 pub mod nifti_io;
 pub mod phantom;
 pub mod sample_data;
+mod vec3;
 pub mod volume;
 
 use std::path::Path;

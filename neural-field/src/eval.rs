@@ -168,16 +168,18 @@ fn evaluate_with(
         Some(n) if n < band.len() => (0..n).map(|_| band[rng.random_range(0..band.len())]).collect(),
         _ => band.clone(),
     };
+    // The wall's distance and gradient at the point of voxel index `ijk`.
+    let at_wall = |wall: &dyn DistanceField, ijk: [f64; 3]| {
+        let (d, g) = wall.eval_inside(volume.position(ijk));
+        (ijk, d, g)
+    };
     let on_voxels = stats(
         &evaluated,
         |&index| {
             let [i, j, k] = volume.voxel_of(index as usize);
             let ijk = [i as f64, j as f64, k as f64];
             match wall {
-                Some(wall) => {
-                    let (d, g) = wall.eval_inside(volume.position(ijk));
-                    (ijk, d, g)
-                }
+                Some(wall) => at_wall(wall, ijk),
                 None => (ijk, volume.data[index as usize] as f64, volume.voxel_gradient(i, j, k)),
             }
         },
@@ -199,10 +201,7 @@ fn evaluate_with(
     let off_grid = stats(
         &off,
         |&ijk| match wall {
-            Some(wall) => {
-                let (d, g) = wall.eval_inside(volume.position(ijk));
-                (ijk, d, g)
-            }
+            Some(wall) => at_wall(wall, ijk),
             None => (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)),
         },
         field,
