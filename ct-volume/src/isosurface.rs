@@ -18,7 +18,7 @@
 //! and closing are not applied.
 
 use crate::mask::{air_mask, MaskSettings};
-use crate::vec3::{add, distance_squared, dot, scale, sub};
+use crate::vec3::{add, cross, distance_squared, dot, norm, scale, sub, unit};
 use crate::CtScan;
 
 /// Why a scan has no isosurface to measure against.
@@ -47,14 +47,36 @@ pub struct Isosurface {
     /// Per block, its range in `cells`: the cells the wall crosses.
     block_start: Vec<u32>,
     cells: Vec<u32>,
+    /// Each of `cells`' triangles, from `triangle_start[slot]` to the next slot's start:
+    /// made once, since every query near a cell reads them.
+    triangle_start: Vec<u32>,
+    triangles: Vec<[[f64; 3]; 3]>,
     /// One point of the wall in each of `cells`: the distance to it bounds the distance
     /// to the wall from above, which lets the search skip most cells' triangles.
     on_wall: Vec<[f64; 3]>,
-    /// Each of `cells`' lowest corner, metres (patient frame): its box, without divisions.
-    cell_low: Vec<[f64; 3]>,
+    /// The box around each of `cells`' triangles (low and high corners, metres).
+    patch_box: Vec<[[f64; 3]; 2]>,
+    /// The box around each block's triangles.
+    block_box: Vec<[[f64; 3]; 2]>,
+    /// A cylinder around each of `cells`' piece of wall: a far tighter lower bound than
+    /// the cell's box where the wall is nearly flat across many cells.
+    patch: Vec<PatchBound>,
     /// Block offsets in order of their least possible distance (metres) from a point of
     /// the first block: the search's visiting order.
     order: Vec<([i32; 3], f64)>,
+}
+
+/// Where [`Isosurface::voxel_distances`] must be exact: voxels within this distance of
+/// the wall, in air and in tissue (metres).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExactBand {
+    pub air_m: f64,
+    pub tissue_m: f64,
+}
+
+impl ExactBand {
+    /// Every voxel.
+    pub const EVERYWHERE: ExactBand = ExactBand { air_m: f64::INFINITY, tissue_m: f64::INFINITY };
 }
 
 /// Where the wall is nearest to a point.
@@ -147,88 +169,207 @@ impl Isosurface {
             blocks,
             block_start,
             cells,
+            triangle_start: Vec::new(),
+            triangles: Vec::new(),
             on_wall: Vec::new(),
-            cell_low: Vec::new(),
+            patch_box: Vec::new(),
+            block_box: Vec::new(),
+            patch: Vec::new(),
             order,
         };
-        surface.cell_low =
-            surface.cells.iter().map(|&cell| surface.position(surface.cell_index(cell as usize))).collect();
-        let on_wall = surface
-            .cells
-            .iter()
-            .map(|&cell| {
-                let mut first = None;
-                surface.cell_triangles(cell as usize, |t| {
-                    first.get_or_insert(t[0]);
-                });
-                // A cell whose corners differ in sign holds some of the wall.
-                first.expect("a crossed cell has a triangle")
+        let per_slot: Vec<Vec<[[f64; 3]; 3]>> = {
+            use rayon::prelude::*;
+            surface
+                .cells
+                .par_iter()
+                .map(|&cell| {
+                    let mut list = Vec::with_capacity(8);
+                    surface.cell_triangles(cell as usize, |t| list.push(t));
+                    // A cell whose corners differ in sign holds some of the wall.
+                    assert!(!list.is_empty(), "a crossed cell has a triangle");
+                    list
+                })
+                .collect()
+        };
+        for list in per_slot {
+            surface.triangle_start.push(surface.triangles.len() as u32);
+            surface.on_wall.push(list[0][0]);
+            surface.triangles.extend(list);
+        }
+        surface.triangle_start.push(surface.triangles.len() as u32);
+        surface.patch_box = (0..surface.cells.len())
+            .map(|slot| {
+                let mut bounds = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+                for v in surface.slot_triangles(slot).iter().flatten() {
+                    grow_box(&mut bounds, [*v, *v]);
+                }
+                bounds
             })
             .collect();
-        surface.on_wall = on_wall;
+        surface.block_box = (0..surface.block_start.len() - 1)
+            .map(|b| {
+                let mut bounds = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+                for slot in surface.block_start[b] as usize..surface.block_start[b + 1] as usize {
+                    grow_box(&mut bounds, surface.patch_box[slot]);
+                }
+                bounds
+            })
+            .collect();
+        surface.patch = (0..surface.cells.len()).map(|slot| surface.patch_bound(slot)).collect();
         Ok(surface)
     }
 
     /// Triangles of the wall (for pictures and counts): cells crossed, triangles.
     pub fn counts(&self) -> (usize, usize) {
-        let mut triangles = 0;
-        for &cell in &self.cells {
-            self.cell_triangles(cell as usize, |_| triangles += 1);
-        }
-        (self.cells.len(), triangles)
+        (self.cells.len(), self.triangles.len())
     }
 
     /// The signed distance from `p` (patient frame, metres) to the wall, and the wall's
     /// nearest point. Outside the scan the sign is that of the scan's nearest point.
     pub fn distance(&self, p: [f64; 3]) -> WallDistance {
+        self.nearest(p).0
+    }
+
+    /// [`Self::distance`], and the slot (in `cells`) of the cell the nearest point lies in.
+    fn nearest(&self, p: [f64; 3]) -> (WallDistance, usize) {
+        // First an upper bound from one wall point per cell, cheaply; then the exact
+        // triangles of only the cells that can hold a nearer point than that.
+        let mut bound = f64::INFINITY;
+        self.visit_cells(p, &mut bound, |surface, slot, best| {
+            let squared = distance_squared(p, surface.on_wall[slot]);
+            if squared < *best * *best {
+                *best = squared.sqrt();
+            }
+        });
+        self.nearest_within(p, bound)
+    }
+
+    /// The nearest point of the wall to `p`, given that some point of the wall lies
+    /// within `bound` of it (the search's only shortcut: no cell farther is opened).
+    fn nearest_within(&self, p: [f64; 3], bound: f64) -> (WallDistance, usize) {
+        // A nanometre of slack, so the triangle the bound's point lies on is found
+        // whatever the rounding of its own distance.
+        let mut best = bound + 1e-9;
+        let mut nearest = (p, 0);
+        self.visit_cells(p, &mut best, |surface, slot, best| {
+            for &t in surface.slot_triangles(slot) {
+                let q = closest_on_triangle(p, t);
+                let d = distance_squared(p, q).sqrt();
+                if d <= *best {
+                    *best = d;
+                    nearest = (q, slot);
+                }
+            }
+        });
+        (WallDistance { distance: if self.is_air(p) { best } else { -best }, nearest: nearest.0 }, nearest.1)
+    }
+
+    /// Whether `p` is air by the interpolated scan (outside the grid: its nearest point's).
+    fn is_air(&self, p: [f64; 3]) -> bool {
+        let inside =
+            [0, 1, 2].map(|a| ((p[a] - self.origin[a]) / self.spacing[a]).clamp(0.0, (self.dims[a] - 1) as f64));
+        self.interpolate(inside) < 0.0
+    }
+
+    /// The signed distance to the wall at every voxel centre (metres, i fastest, as the
+    /// scan's data): what fields are trained on and judged against on the grid. Exact
+    /// (the same search as [`Self::distance`]) wherever it is within `exact_within_m`.
+    ///
+    /// One search per voxel from nothing would cost tens of microseconds far from the
+    /// wall, most of it spent finding a first good bound. So the corners of the crossed
+    /// cells first take their nearest point of those cells' triangles; every other voxel
+    /// then takes the nearest of its 26 neighbours' nearest points, carried across the
+    /// grid by two forward and backward raster passes (closest-point propagation, as in
+    /// Mauch's and Batty's mesh-to-grid transforms). That is the distance to a real
+    /// point of the wall, so a bound on the distance from above, off the exact one by
+    /// a fraction of a voxel at a few voxels in a thousand; within `exact_within_m`
+    /// the search starts from it and opens only the cells that could hold a nearer
+    /// point. Beyond, the propagated distance is kept.
+    pub fn voxel_distances(&self, exact_within_m: ExactBand) -> Vec<f32> {
+        use rayon::prelude::*;
+        const NONE: u32 = u32::MAX;
+        let [nx, ny, _] = self.dims;
+        let voxels = self.offset.len();
+        let voxel_of = |v: usize| [v % nx, (v / nx) % ny, v / (nx * ny)];
+        // Seeds: the corners of every crossed cell, each nearest to that cell's wall.
+        let mut site = vec![NONE; voxels];
+        let mut best = vec![f64::INFINITY; voxels];
+        let mut sites: Vec<[f64; 3]> = Vec::new();
+        for (slot, &cell) in self.cells.iter().enumerate() {
+            let c = self.cell_index(cell as usize);
+            for corner in 0..8 {
+                let ijk = [c[0] + (corner & 1), c[1] + ((corner >> 1) & 1), c[2] + (corner >> 2)];
+                let v = ijk[0] + nx * (ijk[1] + ny * ijk[2]);
+                let p = self.position(ijk);
+                for t in self.slot_triangles(slot) {
+                    let q = closest_on_triangle(p, *t);
+                    let squared = distance_squared(p, q);
+                    if squared < best[v] {
+                        best[v] = squared;
+                        if site[v] == NONE {
+                            site[v] = sites.len() as u32;
+                            sites.push(q);
+                        } else {
+                            sites[site[v] as usize] = q;
+                        }
+                    }
+                }
+            }
+        }
+        // The 13 neighbours before a voxel in raster order (and, negated, after it).
+        let before: Vec<[i64; 3]> = (0..27)
+            .map(|n| [n % 3 - 1, (n / 3) % 3 - 1, n / 9 - 1])
+            .filter(|d| d[0] + nx as i64 * (d[1] + ny as i64 * d[2]) < 0)
+            .collect();
+        for _round in 0..2 {
+            for forward in [true, false] {
+                let sign = if forward { 1 } else { -1 };
+                for step in 0..voxels {
+                    let v = if forward { step } else { voxels - 1 - step };
+                    let ijk = voxel_of(v);
+                    let p = self.position(ijk);
+                    for d in &before {
+                        let u = [0, 1, 2].map(|a| ijk[a] as i64 + sign * d[a]);
+                        if (0..3).any(|a| u[a] < 0 || u[a] >= self.dims[a] as i64) {
+                            continue;
+                        }
+                        let s = site[u[0] as usize + nx * (u[1] as usize + ny * u[2] as usize)];
+                        if s == NONE || s == site[v] {
+                            continue;
+                        }
+                        let squared = distance_squared(p, sites[s as usize]);
+                        if squared < best[v] {
+                            best[v] = squared;
+                            site[v] = s;
+                        }
+                    }
+                }
+            }
+        }
+        // Then, within `exact_within_m`, the exact search, bounded by the propagated
+        // distance: it opens only the cells that could hold a nearer point.
+        best.into_par_iter()
+            .enumerate()
+            .map(|(v, squared)| {
+                let p = self.position(voxel_of(v));
+                let sign = if self.offset[v] < 0.0 { 1.0 } else { -1.0 };
+                let bound = squared.sqrt();
+                if bound > if sign > 0.0 { exact_within_m.air_m } else { exact_within_m.tissue_m } {
+                    return sign * bound as f32;
+                }
+                sign * self.nearest_within(p, bound).0.distance.abs() as f32
+            })
+            .collect()
+    }
+
+    /// Calls `each` with the slot (in `cells`) of every crossed cell whose box and patch
+    /// cylinder are no farther than `best` from `p`, nearest blocks first, until no
+    /// block can be nearer.
+    fn visit_cells(&self, p: [f64; 3], best: &mut f64, mut each: impl FnMut(&Self, usize, &mut f64)) {
         let u = [0, 1, 2].map(|a| (p[a] - self.origin[a]) / self.spacing[a]);
         let inside = [0, 1, 2].map(|a| u[a].clamp(0.0, (self.dims[a] - 1) as f64));
         let outside = (0..3).map(|a| ((u[a] - inside[a]) * self.spacing[a]).powi(2)).sum::<f64>().sqrt();
         let block = [0, 1, 2].map(|a| ((inside[a] as usize) / BLOCK).min(self.blocks[a] - 1) as i32);
-        // First an upper bound from one wall point per cell, cheaply; then the exact
-        // triangles of only the cells that can hold a nearer point than that.
-        let mut best = f64::INFINITY;
-        let mut nearest = p;
-        for exact in [false, true] {
-            if exact {
-                // A nanometre of slack, so the triangle the bound's point lies on is
-                // found whatever the rounding of its own distance.
-                best += 1e-9;
-            }
-            self.visit_cells(p, block, outside, &mut best, |surface, slot, best| {
-                if exact {
-                    surface.cell_triangles(surface.cells[slot] as usize, |t| {
-                        let q = closest_on_triangle(p, t);
-                        let d = distance_squared(p, q).sqrt();
-                        if d <= *best {
-                            *best = d;
-                            nearest = q;
-                        }
-                    });
-                } else {
-                    let squared = distance_squared(p, surface.on_wall[slot]);
-                    if squared < *best * *best {
-                        *best = squared.sqrt();
-                    }
-                }
-            });
-        }
-        let air = self.interpolate(inside) < 0.0;
-        WallDistance { distance: if air { best } else { -best }, nearest }
-    }
-
-    /// Calls `each` with the slot (in `cells`) of every crossed cell whose box is no
-    /// farther than `best` from `p` (`outside` metres beyond the grid, nearest to block
-    /// `block`), nearest blocks first, until no block can be nearer.
-    fn visit_cells(
-        &self,
-        p: [f64; 3],
-        block: [i32; 3],
-        outside: f64,
-        best: &mut f64,
-        mut each: impl FnMut(&Self, usize, &mut f64),
-    ) {
-        let block_size = self.spacing.map(|s| s * BLOCK as f64);
         for &(step, gap) in &self.order {
             // The order's gap is from the block holding the point's nearest grid point;
             // the point is `outside` from that.
@@ -244,16 +385,48 @@ impl Isosurface {
             if range.is_empty() {
                 continue;
             }
-            let low = self.position(b.map(|v| v as usize * BLOCK));
-            if box_gap_squared(p, low, block_size) > *best * *best {
+            if box_gap_squared(p, self.block_box[index]) > *best * *best {
                 continue;
             }
             for slot in range {
-                if box_gap_squared(p, self.cell_low[slot], self.spacing) <= *best * *best {
+                let reach = *best * *best;
+                if box_gap_squared(p, self.patch_box[slot]) <= reach && self.patch[slot].gap_squared(p) <= reach {
                     each(self, slot, best);
                 }
             }
         }
+    }
+
+    /// The cylinder around the wall's triangles in `cell`: its axis along their summed
+    /// normals through their vertices' centroid, as wide and as thick as the farthest
+    /// vertex (the triangles are those vertices' hulls, so lie inside it).
+    fn patch_bound(&self, slot: usize) -> PatchBound {
+        let (mut vertices, mut sum, mut area) = (0.0, [0.0; 3], [0.0; 3]);
+        self.slot_triangles(slot).iter().for_each(|t| {
+            t.iter().for_each(|&v| sum = add(sum, v));
+            vertices += 3.0;
+            let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));
+            // Triangles of one piece of wall can face either way round; add them facing
+            // the first one's side.
+            area = if dot(area, n) < 0.0 { sub(area, n) } else { add(area, n) };
+        });
+        let centre = scale(sum, 1.0 / vertices);
+        let normal = if norm(area) > 0.0 { unit(area) } else { [0.0, 0.0, 1.0] };
+        let (mut half_thickness, mut radius) = (0.0f64, 0.0f64);
+        self.slot_triangles(slot).iter().for_each(|t| {
+            for &v in t {
+                let d = sub(v, centre);
+                let h = dot(d, normal);
+                half_thickness = half_thickness.max(h.abs());
+                radius = radius.max(norm(sub(d, scale(normal, h))));
+            }
+        });
+        // A nanometre of slack for the rounding of the projections.
+        PatchBound { centre, normal, half_thickness: half_thickness + 1e-9, radius: radius + 1e-9 }
+    }
+
+    fn slot_triangles(&self, slot: usize) -> &[[[f64; 3]; 3]] {
+        &self.triangles[self.triangle_start[slot] as usize..self.triangle_start[slot + 1] as usize]
     }
 
     fn cell_index(&self, cell: usize) -> [usize; 3] {
@@ -335,9 +508,41 @@ impl Isosurface {
     }
 }
 
-/// The squared distance from `p` to the box from `low` spanning `size` (0 inside).
-fn box_gap_squared(p: [f64; 3], low: [f64; 3], size: [f64; 3]) -> f64 {
-    (0..3).map(|a| (low[a] - p[a]).max(p[a] - (low[a] + size[a])).max(0.0).powi(2)).sum()
+/// A solid cylinder that holds one cell's piece of wall.
+#[derive(Debug, Clone, Copy)]
+struct PatchBound {
+    centre: [f64; 3],
+    normal: [f64; 3],
+    half_thickness: f64,
+    radius: f64,
+}
+
+impl PatchBound {
+    /// The squared distance from `p` to the cylinder (0 inside): in the plane of its
+    /// axis and `p`, the distance to a rectangle.
+    fn gap_squared(&self, p: [f64; 3]) -> f64 {
+        let d = sub(p, self.centre);
+        let h = dot(d, self.normal);
+        let along = (h.abs() - self.half_thickness).max(0.0);
+        let across = (norm(sub(d, scale(self.normal, h))) - self.radius).max(0.0);
+        along * along + across * across
+    }
+}
+
+/// Grows the box `bounds` (low, high corners) to hold the box `other`.
+fn grow_box(bounds: &mut [[f64; 3]; 2], other: [[f64; 3]; 2]) {
+    for (low, other) in bounds[0].iter_mut().zip(other[0]) {
+        *low = low.min(other);
+    }
+    for (high, other) in bounds[1].iter_mut().zip(other[1]) {
+        *high = high.max(other);
+    }
+}
+
+/// The squared distance from `p` to the box between `corners` (low, high; 0 inside).
+fn box_gap_squared(p: [f64; 3], corners: [[f64; 3]; 2]) -> f64 {
+    let [low, high] = corners;
+    (0..3).map(|a| (low[a] - p[a]).max(p[a] - high[a]).max(0.0).powi(2)).sum()
 }
 
 /// The point of triangle `t` nearest to `p` (Ericson, Real-Time Collision Detection,
@@ -465,6 +670,49 @@ mod tests {
                 assert!(bias_range.contains(&bias), "{name} at {threshold} HU: bias {:.3} mm", bias * 1e3);
                 assert_eq!(wrong_side, 0, "{name} at {threshold} HU");
             }
+        }
+    }
+
+    #[test]
+    fn the_voxel_distances_are_exact_in_their_band_and_never_nearer_than_the_wall_beyond() {
+        let band = ExactBand { air_m: 0.01, tissue_m: 0.004 };
+        for (shape, spacing) in [
+            (ExactShape::Bifurcation, [0.002, 0.002, 0.004]),
+            (ExactShape::Bend, [0.001, 0.001, 0.002]),
+            (ExactShape::Slit, [0.0015; 3]),
+        ] {
+            let ct = scan(shape, &ScannerSettings { spacing_m: spacing, noise_hu: 30.0, seed: 3 });
+            let surface = Isosurface::new(&ct, &MaskSettings::default()).unwrap();
+            let grid = surface.voxel_distances(band);
+            let (mut in_band, mut beyond_worst) = (0, 0.0f64);
+            for (v, &value) in grid.iter().enumerate() {
+                let ijk = [v % ct.dims[0], (v / ct.dims[0]) % ct.dims[1], v / (ct.dims[0] * ct.dims[1])];
+                let exact_band = if value > 0.0 { band.air_m } else { band.tissue_m };
+                if value.abs() as f64 > exact_band && v % 16 != 0 {
+                    continue;
+                }
+                let exact = surface.distance(surface.position(ijk)).distance;
+                let name = shape.name();
+                assert!(value.signum() as f64 == exact.signum() || exact == 0.0, "{name} at {ijk:?}");
+                let error = (value as f64).abs() - exact.abs();
+                if value.abs() as f64 <= exact_band {
+                    assert!(error.abs() < 1e-7, "{name} at {ijk:?}: {value} against {exact}");
+                    in_band += 1;
+                } else {
+                    // The distance to a real point of the wall: never nearer than it is.
+                    assert!(error > -1e-7, "{name} at {ijk:?}: {value} against {exact}");
+                    beyond_worst = beyond_worst.max(error);
+                }
+            }
+            assert!(in_band > 5000, "{} has {in_band} voxels in the band", shape.name());
+            // Beyond the band, the propagated distance is off by a fraction of a voxel.
+            eprintln!("{}: beyond {:.3} mm", shape.name(), beyond_worst * 1e3);
+            assert!(
+                beyond_worst < 0.5 * spacing[0],
+                "{}: {:.3} mm off beyond the band",
+                shape.name(),
+                beyond_worst * 1e3
+            );
         }
     }
 

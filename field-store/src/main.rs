@@ -13,7 +13,7 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use distance_transform::stochastic::StochasticParams;
 use field_store::model::{read_points, read_scan_notes, read_sdf, write_answers, write_scan_report, ScanReport};
 use field_store::picture::{most_interior_air_slice, write_slice_png, Plane};
-use field_store::sdf::{scan_to_sdf, SdfSettings};
+use field_store::sdf::{scan_to_sdf, DistanceReference, SdfSettings};
 use neural_field::eval::{evaluate, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
@@ -360,6 +360,12 @@ struct SeriesArgs {
     ct: PathBuf,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ReferenceArg {
+    Isosurface,
+    VoxelBoxes,
+}
+
 #[derive(clap::Args)]
 struct SdfArgs {
     /// The scan: a .nii / .nii.gz file or a DICOM folder (its only CT volume series,
@@ -387,6 +393,11 @@ struct SdfArgs {
     /// Crop to a box in the patient frame, millimetres: xmin,ymin,zmin,xmax,ymax,zmax.
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     roi_mm: Option<Vec<f64>>,
+    /// What the distance is measured to: the scan's wall (its threshold isosurface,
+    /// exact in the band fields learn), or the tissue voxels' boxes (the wall halfway
+    /// between voxel centres; needed for --stochastic, --open-voxels, --close-voxels).
+    #[arg(long, value_enum, default_value_t = ReferenceArg::Isosurface)]
+    reference: ReferenceArg,
     /// Use the stochastic distance transform with this many realisations.
     #[arg(long)]
     stochastic: Option<usize>,
@@ -664,6 +675,10 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
             close_voxels: args.close_voxels,
         },
         roi,
+        reference: match args.reference {
+            ReferenceArg::Isosurface => DistanceReference::Isosurface,
+            ReferenceArg::VoxelBoxes => DistanceReference::VoxelBoxes,
+        },
         stochastic: args.stochastic.map(|realisations| StochasticParams {
             realisations,
             keep_probability: args.stochastic_keep,
@@ -679,9 +694,17 @@ fn sdf(args: SdfArgs) -> anyhow::Result<()> {
         result.mask.enclosed_air_removed,
         result.mask_seconds
     );
-    let kind = if settings.stochastic.is_some() { "stochastic" } else { "exact" };
+    let kind = match (result.wall_exact, settings.stochastic.is_some()) {
+        (Some(band), _) => format!(
+            "signed distance to the scan's isosurface (exact within {} mm in air, {} mm in tissue)",
+            band.air_m * 1e3,
+            band.tissue_m * 1e3
+        ),
+        (None, true) => "stochastic signed EDT to the tissue voxels' boxes".to_owned(),
+        (None, false) => "exact signed EDT to the tissue voxels' boxes".to_owned(),
+    };
     let (min, max) = result.sdf.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &d| (a.min(d), b.max(d)));
-    println!("distance {kind} signed EDT, {:.1} to {:.1} mm ({:.2} s)", min * 1e3, max * 1e3, result.distance_seconds);
+    println!("distance {kind}, {:.1} to {:.1} mm ({:.2} s)", min * 1e3, max * 1e3, result.distance_seconds);
     let start = Instant::now();
     let source_sha256 = ct_volume::source_sha256(&args.ct)?;
     let description = format!("{SOURCE_HASH_PREFIX}{source_sha256}");
@@ -806,7 +829,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     );
     // The scan's notes go into the manifest: from the report beside the volume, or
     // from reading the scan here.
-    let (volume, scan_notes) = match (&args.sdf, &args.ct) {
+    let (volume, scan_notes, wall) = match (&args.sdf, &args.ct) {
         (Some(path), _) => {
             let volume = read_sdf(path)?;
             let notes = match &volume.source_scan_sha256 {
@@ -816,7 +839,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             if notes.is_none() {
                 println!("         no scan report beside {}: the manifest carries no scan notes", path.display());
             }
-            (volume, notes.unwrap_or_default())
+            (volume, notes.unwrap_or_default(), None)
         }
         (None, Some(ct)) => {
             let (scan, report) = ct_volume::load_scan(ct)?;
@@ -827,7 +850,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
                 if ct.is_file() { read_scan_notes(ct, &source_sha256)?.unwrap_or_default() } else { Vec::new() };
             notes.extend(report.notes);
             let result = scan_to_sdf(&scan, &SdfSettings::default())?;
-            (SdfVolume::new(result.sdf, Some(source_sha256))?, notes)
+            let mut volume = SdfVolume::new(result.sdf, Some(source_sha256))?;
+            volume.wall_exact = result.wall_exact;
+            (volume, notes, result.wall)
         }
         (None, None) => unreachable!("clap requires --sdf or --ct"),
     };
@@ -921,7 +946,13 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(fit) = summary.residual {
         println!("         {}", fit.describe());
     }
-    let report = evaluate(&field, &volume, &EvalSettings { band_m: settings.band_m, ..Default::default() });
+    // Certified against the scan's wall where the scan is at hand (train --ct, build):
+    // a volume read from a file is only its own reference.
+    let eval_settings = EvalSettings { band_m: settings.band_m, ..Default::default() };
+    let report = match &wall {
+        Some(wall) => neural_field::eval::evaluate_against_wall(&field, &volume, wall, &eval_settings),
+        None => evaluate(&field, &volume, &eval_settings),
+    };
     print!("{}", report.table());
     let info = neural_field::artifact::ModelInfo {
         field: field_ref,

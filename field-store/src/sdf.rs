@@ -1,14 +1,30 @@
-//! Scan to signed distance field: the air mask of the scan, then the exact signed
-//! Euclidean distance to the air/tissue wall in metres (positive in air), as a pure
-//! function of the scan and the settings; the CLI wraps it with files.
+//! Scan to signed distance field: the air mask of the scan, then the signed distance
+//! to the air/tissue wall in metres (positive in air): by default to the scan's own
+//! wall, its threshold isosurface (exact in the band fields learn), or by a voxel
+//! convention (the tissue voxels' boxes, exactly or stochastically); a pure function of
+//! the scan and the settings; the CLI wraps it with files.
 
 use std::time::Instant;
 
+use ct_volume::isosurface::ExactBand;
 use ct_volume::mask::{air_mask, crop_to_region, MaskSettings, MaskStats, RegionOfInterest};
 use ct_volume::{CtScan, ScanError, Volume};
 use distance_transform::stochastic::{stochastic_signed_distance, StochasticParams};
 use distance_transform::{signed_distance, Metric};
 use neural_field::exact_eval::Spread;
+
+/// What the distance is measured to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DistanceReference {
+    /// The scan's wall: the threshold isosurface of its interpolation
+    /// ([`neural_field::WallField`]), exact within [`neural_field::sdf_volume::WALL_EXACT_BAND`].
+    #[default]
+    Isosurface,
+    /// The tissue voxels' boxes ([`Metric::Boundary`]): the wall halfway between voxel
+    /// centres, up to most of a voxel from where the scan shows it. Needed for the
+    /// stochastic transform and for a mask that is opened or closed.
+    VoxelBoxes,
+}
 
 /// How a scan becomes a distance field.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -16,7 +32,9 @@ pub struct SdfSettings {
     pub mask: MaskSettings,
     /// Crop to this box (patient frame, metres) before anything else.
     pub roi: Option<RegionOfInterest>,
-    /// Use the stochastic distance transform with these settings instead of the exact one.
+    pub reference: DistanceReference,
+    /// Use the stochastic distance transform with these settings instead of the exact one
+    /// (voxel boxes only).
     pub stochastic: Option<StochasticParams>,
 }
 
@@ -28,6 +46,11 @@ pub struct SdfResult {
     /// The scan after cropping, for pictures.
     pub scan: CtScan,
     pub mask: MaskStats,
+    /// The scan's wall, when the distance was measured to it: what the field made from
+    /// this volume is certified against between voxels.
+    pub wall: Option<neural_field::WallField>,
+    /// Where `sdf` is the wall's exact distance.
+    pub wall_exact: Option<ExactBand>,
     pub mask_seconds: f64,
     pub distance_seconds: f64,
 }
@@ -41,6 +64,10 @@ pub enum SdfError {
     Distance(String),
     #[error("the mask has no {0} voxel, so there is no wall to measure against (check --threshold-hu)")]
     OneClass(&'static str),
+    #[error("{0} changes the air mask but not the scan's isosurface; measure to the voxel boxes instead (--reference voxel-boxes)")]
+    NeedsVoxelBoxes(&'static str),
+    #[error("the scan's wall: {0}")]
+    Wall(#[from] neural_field::sdf_volume::SdfVolumeError),
 }
 
 /// Computes the signed distance field of `scan`.
@@ -60,16 +87,36 @@ pub fn scan_to_sdf(scan: &CtScan, settings: &SdfSettings) -> Result<SdfResult, S
     }
     let start = Instant::now();
     let spacing = scan.affine.spacing();
-    let data = match settings.stochastic {
-        Some(params) => stochastic_signed_distance(&mask.data, mask.dims, spacing, Metric::Boundary, params),
-        None => signed_distance(&mask.data, mask.dims, spacing, Metric::Boundary),
-    }
-    .map_err(|e| SdfError::Distance(e.to_string()))?;
+    let (data, wall, wall_exact) = match settings.reference {
+        DistanceReference::Isosurface => {
+            let refuse = [
+                (settings.stochastic.is_some(), "the stochastic transform"),
+                (settings.mask.open_voxels > 0, "opening the mask"),
+                (settings.mask.close_voxels > 0, "closing the mask"),
+            ];
+            if let Some((_, what)) = refuse.iter().find(|(set, _)| *set) {
+                return Err(SdfError::NeedsVoxelBoxes(what));
+            }
+            let wall = neural_field::WallField::new(&scan, &settings.mask)?;
+            let volume = wall.volume()?;
+            (volume.data, Some(wall), volume.wall_exact)
+        }
+        DistanceReference::VoxelBoxes => {
+            let data = match settings.stochastic {
+                Some(params) => stochastic_signed_distance(&mask.data, mask.dims, spacing, Metric::Boundary, params),
+                None => signed_distance(&mask.data, mask.dims, spacing, Metric::Boundary),
+            }
+            .map_err(|e| SdfError::Distance(e.to_string()))?;
+            (data, None, None)
+        }
+    };
     let distance_seconds = start.elapsed().as_secs_f64();
     Ok(SdfResult {
         sdf: Volume { dims: mask.dims, data, affine: scan.affine },
         scan,
         mask: stats,
+        wall,
+        wall_exact,
         mask_seconds,
         distance_seconds,
     })
@@ -176,6 +223,35 @@ mod tests {
         assert!(report.boundary.bias_m < 0.0 && report.centre.bias_m > 0.0, "{report:?}");
         assert!(report.boundary.max_m > 0.0006 && report.centre.max_m > 0.0006, "{report:?}");
         assert!(report.centre.overestimate_max_m > 0.0006, "{report:?}");
+    }
+
+    #[test]
+    fn the_default_volume_is_the_scan_s_wall_and_a_voxel_convention_is_asked_for_by_name() {
+        use ct_volume::exact::{scan, ExactShape, ScannerSettings};
+        let ct = scan(ExactShape::Slit, &ScannerSettings { spacing_m: [0.0015; 3], noise_hu: 0.0, seed: 1 });
+        let wall = scan_to_sdf(&ct, &SdfSettings::default()).unwrap();
+        let boxes =
+            scan_to_sdf(&ct, &SdfSettings { reference: DistanceReference::VoxelBoxes, ..Default::default() }).unwrap();
+        assert!(wall.wall.is_some() && wall.wall_exact.is_some() && boxes.wall.is_none());
+        // Air voxels next to the wall: the boxes put it half a voxel off along an axis,
+        // the isosurface where the scan shows it, and the two differ.
+        let surface = wall.wall.as_ref().unwrap();
+        let differ = (0..wall.sdf.data.len())
+            .filter(|&v| wall.sdf.data[v] > 0.0 && wall.sdf.data[v] < 0.003)
+            .filter(|&v| (wall.sdf.data[v] - boxes.sdf.data[v]).abs() > 1e-4)
+            .count();
+        assert!(differ > 100, "{differ}");
+        let v = (0..wall.sdf.data.len()).find(|&v| wall.sdf.data[v] > 0.001).unwrap();
+        let ijk = [v % ct.dims[0], (v / ct.dims[0]) % ct.dims[1], v / (ct.dims[0] * ct.dims[1])].map(|x| x as f64);
+        let exact = neural_field::DistanceField::eval_inside(surface, ct.affine.to_patient(ijk)).0;
+        assert!((wall.sdf.data[v] as f64 - exact).abs() < 1e-7);
+        for settings in [
+            SdfSettings { stochastic: Some(Default::default()), ..Default::default() },
+            SdfSettings { mask: MaskSettings { open_voxels: 1, ..Default::default() }, ..Default::default() },
+        ] {
+            let err = scan_to_sdf(&ct, &settings).unwrap_err().to_string();
+            assert!(err.contains("--reference voxel-boxes"), "{err}");
+        }
     }
 
     #[test]

@@ -19,11 +19,25 @@ fn phantom_then_sdf_writes_millimetres_with_the_scans_affine_and_pictures() {
     let head_s = head.to_str().unwrap();
     field_store(&["phantom", "--out", head_s, "--dims", "40,52,40"]);
     let report = field_store(&["sdf", "--ct", head_s, "--out", sdf.to_str().unwrap(), "--png"]);
-    for expected in
-        ["40 x 52 x 40 voxels", "threshold -400 HU", "mL of air", "enclosed air voxels", "signed EDT", "total"]
-    {
+    for expected in [
+        "40 x 52 x 40 voxels",
+        "threshold -400 HU",
+        "mL of air",
+        "enclosed air voxels",
+        "to the scan's isosurface",
+        "total",
+    ] {
         assert!(report.contains(expected), "report lacks {expected:?}:\n{report}");
     }
+    let boxes = dir.path().join("boxes.nii.gz");
+    let report = field_store(&["sdf", "--ct", head_s, "--out", boxes.to_str().unwrap(), "--reference", "voxel-boxes"]);
+    assert!(report.contains("exact signed EDT to the tissue voxels' boxes"), "{report}");
+    let refused = Command::new(env!("CARGO_BIN_EXE_field-store"))
+        .args(["sdf", "--ct", head_s, "--out", boxes.to_str().unwrap(), "--open-voxels", "1"])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--reference voxel-boxes"));
     let (scan, _) = read_nifti(&head).unwrap();
     let (field, _) = read_nifti(&sdf).unwrap();
     assert_eq!(field.dims, scan.dims);

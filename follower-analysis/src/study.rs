@@ -19,7 +19,7 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use ct_volume::CtScan;
 use guidance::{GuidanceSettings, Tool};
-use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::eval::EvalSettings;
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{GridField, SdfVolume};
@@ -114,7 +114,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         bail!("--pad-anterior-mm must be in 0..=200, got {}", args.pad_anterior_mm);
     }
     let scan = pad_anterior(scan, args.pad_anterior_mm * 1e-3)?;
-    let mut volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).context("distance volume of the scan")?;
+    let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).context("the scan's wall")?;
+    let mut volume = wall.volume().context("distance volume of the scan")?;
     volume.source_scan_sha256 = scan_sha256.clone();
     let truth = GridField::new(volume.clone());
     let route = match &args.route_mm {
@@ -142,7 +143,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
     };
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &train_settings, |_| {})?;
-    let accuracy = evaluate(&learned, &volume, &EvalSettings::default());
+    // Certified against the scan's wall, as `field-store build` certifies.
+    let accuracy = neural_field::eval::evaluate_against_wall(&learned, &volume, &wall, &EvalSettings::default());
     let learned: std::sync::Arc<dyn neural_field::DistanceField> = std::sync::Arc::new(learned);
     // S8's epsilon: the learned field's certified error, nothing added.
     let epsilon_m = accuracy.certified_error_m();

@@ -2,8 +2,9 @@
 //! the oral cavity and pushes it into the palate, the tongue and the cheek. Unguided, it
 //! enters tissue; guided by a fast field learned from the scan, no point of the stick's
 //! surface comes closer than `d_safe - epsilon` to tissue, measured along the whole tool
-//! against the exact distance volume. Epsilon is the learned field's certified error,
-//! its largest distance error in the band, on the voxels or at a million off-grid points
+//! against the distance volume of the scan's wall. Epsilon is the learned field's
+//! certified error against that wall, its largest distance error in the band, on the
+//! voxels or at a million off-grid points
 //! (the residual makes the voxels exact where the network is worst, so its largest
 //! errors lie between them), measured here, with nothing added (S8).
 
@@ -15,19 +16,20 @@ use std::sync::Arc;
 
 use follower_analysis::closed_loop::{simulate, Guidance, Kinematic};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
-use neural_field::eval::{evaluate, EvalSettings};
+use neural_field::eval::{evaluate_against_wall, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
-use neural_field::{GridField, SdfVolume};
+use neural_field::{GridField, WallField};
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
-fn phantom_sdf() -> SdfVolume {
-    SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap()
+fn phantom_wall() -> WallField {
+    WallField::new(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap()
 }
 
 #[test]
 fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_tissue() {
-    let volume = phantom_sdf();
+    let wall = phantom_wall();
+    let volume = wall.volume().unwrap();
     let truth = GridField::new(volume.clone());
     let steps = TrainSettings {
         budget: Duration::from_secs(600),
@@ -39,7 +41,12 @@ fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_
     };
     let config = FastConfig::for_voxel_size(volume.voxel_size());
     let (field, _) = train(&volume, &ModelChoice::Fast(config), &steps, |_| {}).unwrap();
-    let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 1_000_000, ..Default::default() });
+    let report = evaluate_against_wall(
+        &field,
+        &volume,
+        &wall,
+        &EvalSettings { off_grid_points: 1_000_000, ..Default::default() },
+    );
     let epsilon = report.certified_error_m();
 
     // The pivot enters along -y through the mouth; the 4 cm stick ahead of it.

@@ -47,7 +47,13 @@ fn s7_s8_the_guided_arm_keeps_d_safe_within_joint_limits_and_still_follows() {
         let pose = operator.pose_at(t);
         registration.to_base(&Pose { rotation: rotation_of(pose.orientation), translation: pose.position.into() })
     };
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &target_at(0.0), 500).expect("start pose reachable");
+    // The damped iteration can circle a wrist singularity from one seed; a few seeds
+    // about the same elbow-up posture find the start.
+    let q0 =
+        [[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], [0.3, -1.2, 1.5, -1.9, -1.57, 0.4], [-0.3, -1.4, 1.7, -1.8, -1.5, -0.3]]
+            .iter()
+            .find_map(|seed| solve_pose(seed, &target_at(0.0), 500))
+            .expect("start pose reachable");
     let mut arm = SimulatedArm { q: q0 };
 
     let mut surface = SurfaceClearance::new(&tool, DEFAULT_SPACING_M);

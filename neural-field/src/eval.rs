@@ -144,7 +144,10 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
 /// between them), each judged by `wall`, the exact distance to the scan's threshold
 /// isosurface ([`crate::WallField`]), instead of the volume: the error a field has
 /// against where the scan shows the wall, voxel staircase included. Its largest is the
-/// certified error S8's epsilon is taken from.
+/// certified error S8's epsilon is taken from. On the voxels of a volume made from
+/// that wall ([`SdfVolume::wall_exact`]) the volume's values are the wall's, and are
+/// read instead of searched (the gradients there are the volume's central
+/// differences, as in [`evaluate`]); `wall` must be the wall of the same scan.
 pub fn evaluate_against_wall(
     field: &AnyField,
     volume: &SdfVolume,
@@ -173,14 +176,18 @@ fn evaluate_with(
         let (d, g) = wall.eval_inside(volume.position(ijk));
         (ijk, d, g)
     };
+    // A volume made from the wall is the wall's exact distance on its voxels in the
+    // band: searching the wall again there would cost tens of seconds on a head and
+    // give the same numbers.
+    let wall_on_voxels = volume.wall_exact.is_some_and(|exact| settings.band_m <= exact.air_m);
     let on_voxels = stats(
         &evaluated,
         |&index| {
             let [i, j, k] = volume.voxel_of(index as usize);
             let ijk = [i as f64, j as f64, k as f64];
             match wall {
-                Some(wall) => at_wall(wall, ijk),
-                None => (ijk, volume.data[index as usize] as f64, volume.voxel_gradient(i, j, k)),
+                Some(wall) if !wall_on_voxels => at_wall(wall, ijk),
+                _ => (ijk, volume.data[index as usize] as f64, volume.voxel_gradient(i, j, k)),
             }
         },
         field,
@@ -313,7 +320,7 @@ mod tests {
         use ct_volume::exact::{scan, ExactShape, ScannerSettings};
         use ct_volume::mask::MaskSettings;
         let ct = scan(ExactShape::Tube, &ScannerSettings { spacing_m: [0.002; 3], noise_hu: 0.0, seed: 1 });
-        let volume = SdfVolume::from_scan(&ct, &MaskSettings::default()).unwrap();
+        let volume = SdfVolume::from_scan_voxel_boxes(&ct, &MaskSettings::default()).unwrap();
         let field = AnyField::Grid(GridField::new(volume.clone()));
         let wall = crate::WallField::new(&ct, &MaskSettings::default()).unwrap();
         let settings = EvalSettings { band_m: 0.01, off_grid_points: 2000, max_band_voxels: None, seed: 1 };
@@ -329,6 +336,38 @@ mod tests {
         );
         assert_eq!(own.accuracy().certification.map(|c| c.method), Some(proto::CertificationMethod::SampledMaximum));
         assert!(against_wall.table().contains("against the scan's isosurface"));
+    }
+
+    #[test]
+    fn a_volume_made_from_the_wall_is_the_wall_on_its_voxels_and_reads_the_same_as_searching_it() {
+        use ct_volume::exact::{scan, ExactShape, ScannerSettings};
+        use ct_volume::mask::MaskSettings;
+        let ct = scan(ExactShape::Bend, &ScannerSettings { spacing_m: [0.002, 0.002, 0.003], noise_hu: 20.0, seed: 2 });
+        let wall = crate::WallField::new(&ct, &MaskSettings::default()).unwrap();
+        let volume = wall.volume().unwrap();
+        let boxes = SdfVolume::from_scan_voxel_boxes(&ct, &MaskSettings::default()).unwrap();
+        let settings = EvalSettings { band_m: 0.01, off_grid_points: 3000, max_band_voxels: None, seed: 4 };
+        let of_wall = evaluate_against_wall(&AnyField::Grid(GridField::new(volume.clone())), &volume, &wall, &settings);
+        let searched = {
+            let mut unmarked = volume.clone();
+            unmarked.wall_exact = None;
+            evaluate_against_wall(&AnyField::Grid(GridField::new(volume.clone())), &unmarked, &wall, &settings)
+        };
+        assert!(of_wall.on_voxels.points > 300, "{}", of_wall.on_voxels.points);
+        assert!(of_wall.on_voxels.distance_max_m < 1e-7, "{:?}", of_wall.on_voxels);
+        assert!(searched.on_voxels.distance_max_m < 1e-7, "the search agrees: {:?}", searched.on_voxels);
+        assert_eq!(of_wall.off_grid, searched.off_grid, "off the grid the wall is searched either way");
+        // The wall volume's interpolation is nearer the wall than the voxel boxes' (on a
+        // 2 x 2 x 3 mm grid both still miss the tube's ridge and bumps between voxels).
+        let of_boxes = evaluate_against_wall(&AnyField::Grid(GridField::new(boxes.clone())), &boxes, &wall, &settings);
+        assert!(of_boxes.on_voxels.distance_max_m > 0.0008, "{:?}", of_boxes.on_voxels);
+        assert!(
+            of_wall.certified_error_m() < of_boxes.certified_error_m()
+                && of_wall.off_grid.distance_mean_m < of_boxes.off_grid.distance_mean_m,
+            "{:.3} mm against {:.3} mm",
+            of_wall.certified_error_m() * 1e3,
+            of_boxes.certified_error_m() * 1e3
+        );
     }
 
     #[test]

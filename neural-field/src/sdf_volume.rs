@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use ct_volume::isosurface::{ExactBand, IsosurfaceError};
 use ct_volume::{ScanError, Volume};
 
 use crate::Bounds;
@@ -24,7 +25,17 @@ pub struct SdfVolume {
     pub spacing: [f64; 3],
     /// sha256 of the scan the distances were computed from, when known.
     pub source_scan_sha256: Option<String>,
+    /// Where the values are the exact distance to the scan's wall (its threshold
+    /// isosurface, [`crate::WallField`]): `None` for a volume read from a file or made
+    /// by a voxel convention.
+    pub wall_exact: Option<ExactBand>,
 }
+
+/// Where a volume made from a scan's wall ([`SdfVolume::from_scan`]) is exact: the
+/// training band (air within 20 mm, tissue within 5 mm) and a millimetre more, for
+/// the jitter of samples around its voxels. Beyond it the values are bounds from
+/// above, a fraction of a voxel off (the closest-point propagation).
+pub const WALL_EXACT_BAND: ExactBand = ExactBand { air_m: 0.021, tissue_m: 0.006 };
 
 /// Why a distance volume cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -41,6 +52,10 @@ pub enum SdfVolumeError {
     NoWall,
     #[error("distance transform: {0}")]
     Distance(String),
+    #[error("the scan's wall: {0}")]
+    Wall(#[from] IsosurfaceError),
+    #[error("opening or closing the air mask moves it off the scan's isosurface; the wall's distance takes the threshold (and the enclosed-air rule) only")]
+    Morphology,
 }
 
 impl SdfVolume {
@@ -58,6 +73,7 @@ impl SdfVolume {
             spacing: [0, 1, 2].map(|a| volume.affine.axes[a][a]),
             data: volume.data,
             source_scan_sha256,
+            wall_exact: None,
         };
         if let Some(at) = v.data.iter().position(|d| !d.is_finite()) {
             return Err(SdfVolumeError::NonFinite(v.voxel_of(at)));
@@ -68,9 +84,20 @@ impl SdfVolume {
         Ok(v)
     }
 
-    /// The exact signed distance of a scan's air mask (the default pipeline of
-    /// `field-store sdf`, without cropping), for tests, benchmarks and the phantom.
+    /// The signed distance to the scan's wall at every voxel, exact within
+    /// [`WALL_EXACT_BAND`] (the default pipeline of `field-store sdf`, without cropping),
+    /// for tests, benchmarks, the study and the demo: see [`crate::WallField::volume`].
     pub fn from_scan(scan: &ct_volume::CtScan, mask: &ct_volume::mask::MaskSettings) -> Result<Self, SdfVolumeError> {
+        crate::WallField::new(scan, mask)?.volume()
+    }
+
+    /// The exact signed distance of a scan's air mask to its tissue voxels' boxes
+    /// ([`distance_transform::Metric::Boundary`]: the wall halfway between voxel
+    /// centres), the voxel convention fields were learned from before the wall.
+    pub fn from_scan_voxel_boxes(
+        scan: &ct_volume::CtScan,
+        mask: &ct_volume::mask::MaskSettings,
+    ) -> Result<Self, SdfVolumeError> {
         let (air, _) = ct_volume::mask::air_mask(scan, mask);
         let data = distance_transform::signed_distance(
             &air.data,

@@ -4,25 +4,40 @@
 //! certified ([`crate::eval::evaluate_against_wall`]) against where the scan shows the
 //! wall rather than a voxel convention.
 
-use ct_volume::isosurface::{Isosurface, IsosurfaceError};
+use ct_volume::isosurface::Isosurface;
 use ct_volume::mask::MaskSettings;
 use ct_volume::CtScan;
 
-use crate::{Bounds, DistanceField};
+use crate::sdf_volume::{SdfVolumeError, WALL_EXACT_BAND};
+use crate::{Bounds, DistanceField, SdfVolume};
 
 /// The isosurface distance of one scan.
 #[derive(Debug, Clone)]
 pub struct WallField {
     surface: Isosurface,
     bounds: Bounds,
+    affine: ct_volume::Affine,
+    dims: [usize; 3],
 }
 
 impl WallField {
-    pub fn new(scan: &CtScan, mask: &MaskSettings) -> Result<Self, IsosurfaceError> {
+    pub fn new(scan: &CtScan, mask: &MaskSettings) -> Result<Self, SdfVolumeError> {
+        if mask.open_voxels > 0 || mask.close_voxels > 0 {
+            return Err(SdfVolumeError::Morphology);
+        }
         let surface = Isosurface::new(scan, mask)?;
         let last = scan.dims.map(|n| (n - 1) as f64);
         let bounds = Bounds { min: scan.affine.origin, max: scan.affine.to_patient(last) };
-        Ok(Self { surface, bounds })
+        Ok(Self { surface, bounds, affine: scan.affine, dims: scan.dims })
+    }
+
+    /// The wall's signed distance at every voxel of the scan, exact within
+    /// [`WALL_EXACT_BAND`] ([`Isosurface::voxel_distances`]): what fields learn from.
+    pub fn volume(&self) -> Result<SdfVolume, SdfVolumeError> {
+        let data = self.surface.voxel_distances(WALL_EXACT_BAND);
+        let mut volume = SdfVolume::new(ct_volume::Volume { dims: self.dims, data, affine: self.affine }, None)?;
+        volume.wall_exact = Some(WALL_EXACT_BAND);
+        Ok(volume)
     }
 
     pub fn surface(&self) -> &Isosurface {

@@ -27,7 +27,7 @@ use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_core::cycle::Registration;
 use guidance::Tool;
 use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
-use neural_field::{GridField, SdfVolume, WallField};
+use neural_field::{GridField, WallField};
 use proto::net::MIXED_RELIABILITY;
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
@@ -135,7 +135,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     }
     // The truth is the distance of exactly what the field is built from.
     let (scan, _) = ct_volume::load_scan(&scan_path)?;
-    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default())?;
+    let wall = WallField::new(&scan, &MaskSettings::default()).context("the scan's isosurface")?;
+    let volume = wall.volume()?;
     let d_safe_m = args.d_safe_mm * 1e-3;
     let route = match &args.route_mm {
         Some(text) => follower_analysis::study::parse_route(text)?,
@@ -327,20 +328,19 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         &std::fs::read(recording).with_context(|| format!("cannot read {recording}"))?,
     )?;
     let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
-    // Judged against the distance volume the field was learned from and certified
-    // against (S8 compares like with like), and reported against the scan's wall too:
-    // the exact distance to its threshold isosurface, which the volume's voxel staircase
-    // misses by up to a voxel.
+    // Judged against the scan's wall, the exact distance to its threshold isosurface:
+    // what the field was learned from (at the voxels) and certified against (at the
+    // voxels and between them), so S8 compares like with like. Reported through the
+    // voxel grid too (the same distances, interpolated between voxels), for comparison.
     let stale_timeout_ns = args.stale_timeout_ms * 1_000_000;
-    let audit = follower_analysis::audit::audit(
+    let audit = follower_analysis::audit::audit(&cycles, &wall, &tool, &registration, stale_timeout_ns);
+    let grid_audit = follower_analysis::audit::audit(
         &cycles,
         &GridField::new(volume.clone()),
         &tool,
         &registration,
         stale_timeout_ns,
     );
-    let wall = WallField::new(&scan, &MaskSettings::default()).context("the scan's isosurface")?;
-    let wall_audit = follower_analysis::audit::audit(&cycles, &wall, &tool, &registration, stale_timeout_ns);
     let png = out.join("trajectory.png");
     follower_analysis::study::write_paths_png(
         &png,
@@ -350,8 +350,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         route.pharynx[0],
     )?;
     let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
-    report.min_clearance_wall_m = wall_audit.min_clearance_m;
-    report.penetrating_cycles_wall = wall_audit.penetrating_cycles;
+    report.min_clearance_grid_m = grid_audit.min_clearance_m;
+    report.penetrating_cycles_grid = grid_audit.penetrating_cycles;
     report.scan = scan_name;
     report.field = field_name.clone();
     report.d_safe_m = d_safe_m;

@@ -1,6 +1,6 @@
 //! The demo's report: what the session did, from the follower's recording (judged by
-//! the scan's exact distance, and reported against its wall's isosurface too), the
-//! leader's summary and the link emulator's counts.
+//! the scan's exact distance, to its wall's isosurface, and reported through the voxel
+//! grid of that distance too), the leader's summary and the link emulator's counts.
 //! Written as `report.json` and printed as a short table.
 
 use serde::Serialize;
@@ -36,11 +36,11 @@ pub struct DemoReport {
     pub penetrating_cycles: usize,
     pub max_depth_m: f64,
     pub min_clearance_m: f64,
-    /// The same least clearance, and cycles in tissue, against the scan's wall (the exact
-    /// distance to its threshold isosurface) instead of the distance volume: what the
-    /// verdict does not yet use, since the field is certified against the volume.
-    pub min_clearance_wall_m: f64,
-    pub penetrating_cycles_wall: usize,
+    /// The same least clearance, and cycles in tissue, through the voxel grid of the
+    /// wall's distance (exact at voxels, trilinear between them) instead of the wall
+    /// itself: not judged, shown for comparison.
+    pub min_clearance_grid_m: f64,
+    pub penetrating_cycles_grid: usize,
     pub cycles: usize,
     pub moving_cycles: usize,
     /// Farthest the tool tip got from its start, metres, and the least that counts.
@@ -90,8 +90,8 @@ impl DemoReport {
             penetrating_cycles: audit.penetrating_cycles,
             max_depth_m: audit.max_depth_m,
             min_clearance_m: audit.min_clearance_m,
-            min_clearance_wall_m: f64::NAN,
-            penetrating_cycles_wall: 0,
+            min_clearance_grid_m: f64::NAN,
+            penetrating_cycles_grid: 0,
             cycles: audit.cycles,
             moving_cycles: audit.moving_cycles,
             reach_m: audit.reach_m,
@@ -195,7 +195,7 @@ impl DemoReport {
             (
                 "min clearance",
                 format!(
-                    "{} along the whole tool (d_safe {}, epsilon {}: {})",
+                    "{} along the whole tool to the scan's wall (d_safe {}, epsilon {}: {})",
                     mm(self.min_clearance_m),
                     mm(self.d_safe_m),
                     mm(self.epsilon_m),
@@ -203,11 +203,11 @@ impl DemoReport {
                 ),
             ),
             (
-                "to the wall",
+                "by the grid",
                 format!(
-                    "{} to the scan's isosurface, {} cycles in tissue by it (not judged: the field is certified against the volume)",
-                    mm(self.min_clearance_wall_m),
-                    self.penetrating_cycles_wall
+                    "{}, {} cycles in tissue, through the voxel grid of the same distance (not judged)",
+                    mm(self.min_clearance_grid_m),
+                    self.penetrating_cycles_grid
                 ),
             ),
             ("reach", format!("{} from the tip's start (at least {} counts)", mm(self.reach_m), mm(self.min_reach_m))),

@@ -194,11 +194,12 @@ pub struct LearnedPhantom {
 pub fn learned_phantom() -> &'static LearnedPhantom {
     static LEARNED: std::sync::OnceLock<LearnedPhantom> = std::sync::OnceLock::new();
     LEARNED.get_or_init(|| {
-        use neural_field::eval::{evaluate, EvalSettings};
+        use neural_field::eval::{evaluate_against_wall, EvalSettings};
         use neural_field::fast::FastConfig;
         use neural_field::train::{train, ModelChoice, TrainSettings};
         let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
-        let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
+        let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).unwrap();
+        let volume = wall.volume().unwrap();
         let settings = TrainSettings {
             budget: Duration::from_secs(600),
             max_steps: Some(800),
@@ -212,7 +213,14 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         // A million off-grid points: the residual makes the voxels exact where the network
         // is worst, so the largest error lies between them (10,000 points found 0.84 mm of
         // the 1.33 mm a million find).
-        let report = evaluate(&field, &volume, &EvalSettings { off_grid_points: 1_000_000, ..Default::default() });
+        // Certified against the scan's wall: exact on the voxels (the volume is the wall's
+        // distance there) and searched between them.
+        let report = evaluate_against_wall(
+            &field,
+            &volume,
+            &wall,
+            &EvalSettings { off_grid_points: 1_000_000, ..Default::default() },
+        );
         let largest = report.certified_error_m();
         eprintln!(
             "learned phantom field: band max {:.3} mm on the voxels, {:.3} mm off the grid",
