@@ -316,24 +316,51 @@ impl Isosurface {
                 }
             }
         }
-        // The 13 neighbours before a voxel in raster order (and, negated, after it).
-        let before: Vec<[i64; 3]> = (0..27)
+        // The 13 neighbours before a voxel in raster order (and, negated, after it),
+        // as index steps and as offsets into the data.
+        let before: Vec<([i64; 3], isize)> = (0..27)
             .map(|n| [n % 3 - 1, (n / 3) % 3 - 1, n / 9 - 1])
-            .filter(|d| d[0] + nx as i64 * (d[1] + ny as i64 * d[2]) < 0)
+            .map(|d| (d, (d[0] + nx as i64 * (d[1] + ny as i64 * d[2])) as isize))
+            .filter(|&(_, linear)| linear < 0)
             .collect();
+        let dims = self.dims.map(|n| n as i64);
         for _round in 0..2 {
             for forward in [true, false] {
-                let sign = if forward { 1 } else { -1 };
+                let sign: i64 = if forward { 1 } else { -1 };
+                let mut ijk = if forward { [0; 3] } else { self.dims.map(|n| n - 1) };
                 for step in 0..voxels {
                     let v = if forward { step } else { voxels - 1 - step };
-                    let ijk = voxel_of(v);
-                    let p = self.position(ijk);
-                    for d in &before {
-                        let u = [0, 1, 2].map(|a| ijk[a] as i64 + sign * d[a]);
-                        if (0..3).any(|a| u[a] < 0 || u[a] >= self.dims[a] as i64) {
-                            continue;
+                    if step > 0 {
+                        // The next voxel in this pass's order, without divisions.
+                        for (index, &n) in ijk.iter_mut().zip(&self.dims) {
+                            if forward {
+                                *index += 1;
+                                if *index < n {
+                                    break;
+                                }
+                                *index = 0;
+                            } else {
+                                if *index > 0 {
+                                    *index -= 1;
+                                    break;
+                                }
+                                *index = n - 1;
+                            }
                         }
-                        let s = site[u[0] as usize + nx * (u[1] as usize + ny * u[2] as usize)];
+                    }
+                    let interior = (0..3).all(|a| ijk[a] > 0 && (ijk[a] as i64) < dims[a] - 1);
+                    let p = self.position(ijk);
+                    for &(d, linear) in &before {
+                        let u = if interior {
+                            (v as isize + sign as isize * linear) as usize
+                        } else {
+                            let u = [0, 1, 2].map(|a| ijk[a] as i64 + sign * d[a]);
+                            if (0..3).any(|a| u[a] < 0 || u[a] >= dims[a]) {
+                                continue;
+                            }
+                            u[0] as usize + nx * (u[1] as usize + ny * u[2] as usize)
+                        };
+                        let s = site[u];
                         if s == NONE || s == site[v] {
                             continue;
                         }
@@ -706,7 +733,6 @@ mod tests {
             }
             assert!(in_band > 5000, "{} has {in_band} voxels in the band", shape.name());
             // Beyond the band, the propagated distance is off by a fraction of a voxel.
-            eprintln!("{}: beyond {:.3} mm", shape.name(), beyond_worst * 1e3);
             assert!(
                 beyond_worst < 0.5 * spacing[0],
                 "{}: {:.3} mm off beyond the band",

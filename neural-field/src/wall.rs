@@ -4,7 +4,7 @@
 //! certified ([`crate::eval::evaluate_against_wall`]) against where the scan shows the
 //! wall rather than a voxel convention.
 
-use ct_volume::isosurface::Isosurface;
+use ct_volume::isosurface::{ExactBand, Isosurface};
 use ct_volume::mask::MaskSettings;
 use ct_volume::CtScan;
 
@@ -34,9 +34,15 @@ impl WallField {
     /// The wall's signed distance at every voxel of the scan, exact within
     /// [`WALL_EXACT_BAND`] ([`Isosurface::voxel_distances`]): what fields learn from.
     pub fn volume(&self) -> Result<SdfVolume, SdfVolumeError> {
-        let data = self.surface.voxel_distances(WALL_EXACT_BAND);
+        self.volume_exact_within(WALL_EXACT_BAND)
+    }
+
+    /// [`Self::volume`], exact only within `band` (the cost is the exact search there):
+    /// for a view of the wall near it, not for training.
+    pub fn volume_exact_within(&self, band: ExactBand) -> Result<SdfVolume, SdfVolumeError> {
+        let data = self.surface.voxel_distances(band);
         let mut volume = SdfVolume::new(ct_volume::Volume { dims: self.dims, data, affine: self.affine }, None)?;
-        volume.wall_exact = Some(WALL_EXACT_BAND);
+        volume.wall_exact = Some(band);
         Ok(volume)
     }
 

@@ -136,8 +136,11 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     // The truth is the distance of exactly what the field is built from.
     let (scan, _) = ct_volume::load_scan(&scan_path)?;
     let wall = WallField::new(&scan, &MaskSettings::default()).context("the scan's isosurface")?;
-    let volume = wall.volume()?;
     let d_safe_m = args.d_safe_mm * 1e-3;
+    // Exact as far as the route's start clearance and the grid's clearance row look;
+    // the field store makes its own volume, exact over the training band.
+    let volume =
+        wall.volume_exact_within(ct_volume::isosurface::ExactBand { air_m: d_safe_m + 0.012, tissue_m: 0.002 })?;
     let route = match &args.route_mm {
         Some(text) => follower_analysis::study::parse_route(text)?,
         None => follower_analysis::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)

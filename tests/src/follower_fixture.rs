@@ -179,13 +179,14 @@ pub fn wait_state_within(
 }
 
 /// The phantom's fast field, learned once per test process (800 steps, so it does not
-/// depend on the machine's speed), the exact distance it is judged against, and S8's
-/// epsilon: its certified error, the largest distance error in the band, on the voxels
-/// or off the grid (its residual corrects the voxels exactly where the network is
-/// worst, so there the off-grid points bound it), with nothing added.
+/// depend on the machine's speed) from the distance to the scan's wall, that wall (the
+/// exact distance sessions are judged against, along the whole tool), and S8's
+/// epsilon: its certified error against the wall, the largest distance error in the
+/// band, on the voxels or off the grid (its residual corrects the voxels exactly where
+/// the network is worst, so there the off-grid points bound it), with nothing added.
 pub struct LearnedPhantom {
     pub field: AnyField,
-    pub truth: GridField,
+    pub truth: neural_field::WallField,
     pub epsilon_m: f64,
     /// The manifest's accuracy record, the certified error included.
     pub accuracy: proto::messages::FieldAccuracy,
@@ -227,7 +228,7 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
             report.on_voxels.distance_max_m * 1e3,
             report.off_grid.distance_max_m * 1e3
         );
-        LearnedPhantom { field, truth: GridField::new(volume), epsilon_m: largest, accuracy: report.accuracy() }
+        LearnedPhantom { field, truth: wall, epsilon_m: largest, accuracy: report.accuracy() }
     })
 }
 
