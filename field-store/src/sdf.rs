@@ -149,11 +149,12 @@ pub struct ConventionReport {
 }
 
 /// Measures both voxel conventions of `scan` against the exact distance to its
-/// threshold isosurface ([`neural_field::WallField`]), on the scan's air voxels whose
-/// isosurface distance is in `(0, band_m]`. A voxel centre is air by the isosurface's
-/// interpolation exactly when it is air in the mask, and the box convention is never
-/// more than a voxel diagonal beyond the isosurface distance, so only the mask's air
-/// voxels within `band_m` plus a diagonal by the box convention are measured.
+/// threshold isosurface ([`neural_field::WallField`], its voxel distances exact within
+/// the band), on the scan's air voxels whose isosurface distance is in `(0, band_m]`.
+/// A voxel centre is air by the isosurface's interpolation exactly when it is air in
+/// the mask, and the box convention is never more than a voxel diagonal beyond the
+/// isosurface distance, so only the mask's air voxels within `band_m` plus a diagonal
+/// by the box convention are measured.
 pub fn compare_conventions(scan: &CtScan, mask: &MaskSettings, band_m: f64) -> Result<ConventionReport, SdfError> {
     use rayon::prelude::*;
     let wall = neural_field::WallField::new(scan, mask).map_err(|e| SdfError::Distance(e.to_string()))?;
@@ -165,15 +166,14 @@ pub fn compare_conventions(scan: &CtScan, mask: &MaskSettings, band_m: f64) -> R
     let boundary = convention(Metric::Boundary)?;
     let centre = convention(Metric::Centre)?;
     let diagonal = (spacing[0] * spacing[0] + spacing[1] * spacing[1] + spacing[2] * spacing[2]).sqrt();
-    let [nx, ny, _] = scan.dims;
+    // Within its exact band the wall's own volume holds the isosurface distance of
+    // every voxel; beyond it each voxel is searched.
+    let exact = wall.volume_exact_within(ExactBand { air_m: band_m + diagonal, tissue_m: 0.0 })?;
     let band: Vec<(usize, f64)> = (0..coarse.len())
         .into_par_iter()
         .filter(|&v| coarse.data[v] && (boundary[v] as f64) <= band_m + diagonal)
-        .filter_map(|v| {
-            let ijk = [v % nx, (v / nx) % ny, v / (nx * ny)].map(|x| x as f64);
-            let t = neural_field::DistanceField::eval_inside(&wall, scan.affine.to_patient(ijk)).0;
-            (t > 0.0 && t <= band_m).then_some((v, t))
-        })
+        .map(|v| (v, exact.data[v] as f64))
+        .filter(|&(_, t)| t > 0.0 && t <= band_m)
         .collect();
     let measure = |values: &[f32]| {
         let signed: Vec<f64> = band.iter().map(|&(v, t)| values[v] as f64 - t).collect();

@@ -1,6 +1,8 @@
-//! The exact signed distance volume a field is learned from and measured against:
-//! trilinear and tricubic values and gradients off the grid, central-difference gradients on it, the
-//! evaluation band, and the NIfTI file the `field-store sdf` command writes.
+//! The signed distance volume a field is learned from and measured against (by
+//! default the exact distance to the scan's wall at every voxel, [`SdfVolume::from_scan`];
+//! or a voxel convention's): trilinear and tricubic values and gradients off the grid,
+//! central-difference gradients on it, the evaluation band, and the NIfTI file the
+//! `field-store sdf` command writes.
 
 use std::path::Path;
 
