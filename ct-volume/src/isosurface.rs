@@ -230,6 +230,17 @@ impl Isosurface {
         self.nearest(p).0
     }
 
+    /// [`Self::distance`], given that some point of the wall lies within `bound` of `p`
+    /// (a distance to a known wall point, or a neighbour's distance plus how far it is):
+    /// the search then opens only the cells that could hold a nearer point. A `bound`
+    /// that holds no wall point costs a second, unbounded search, never a wrong answer.
+    pub fn distance_within(&self, p: [f64; 3], bound: f64) -> WallDistance {
+        match self.nearest_within(p, bound) {
+            (wall, Some(_)) => wall,
+            (_, None) => self.distance(p),
+        }
+    }
+
     /// [`Self::distance`], and the slot (in `cells`) of the cell the nearest point lies in.
     fn nearest(&self, p: [f64; 3]) -> (WallDistance, usize) {
         // First an upper bound from one wall point per cell, cheaply; then the exact
@@ -241,23 +252,24 @@ impl Isosurface {
                 *best = squared.sqrt();
             }
         });
-        self.nearest_within(p, bound)
+        let (wall, slot) = self.nearest_within(p, bound);
+        (wall, slot.expect("the bound is the distance to a wall point"))
     }
 
     /// The nearest point of the wall to `p`, given that some point of the wall lies
     /// within `bound` of it (the search's only shortcut: no cell farther is opened).
-    fn nearest_within(&self, p: [f64; 3], bound: f64) -> (WallDistance, usize) {
+    fn nearest_within(&self, p: [f64; 3], bound: f64) -> (WallDistance, Option<usize>) {
         // A nanometre of slack, so the triangle the bound's point lies on is found
         // whatever the rounding of its own distance.
         let mut best = bound + 1e-9;
-        let mut nearest = (p, 0);
+        let mut nearest = (p, None);
         self.visit_cells(p, &mut best, |surface, slot, best| {
             for &t in surface.slot_triangles(slot) {
                 let q = closest_on_triangle(p, t);
                 let d = distance_squared(p, q).sqrt();
                 if d <= *best {
                     *best = d;
-                    nearest = (q, slot);
+                    nearest = (q, Some(slot));
                 }
             }
         });

@@ -151,7 +151,7 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
 pub fn evaluate_against_wall(
     field: &AnyField,
     volume: &SdfVolume,
-    wall: &dyn DistanceField,
+    wall: &crate::WallField,
     settings: &EvalSettings,
 ) -> EvalReport {
     evaluate_with(field, volume, Some(wall), settings)
@@ -160,7 +160,7 @@ pub fn evaluate_against_wall(
 fn evaluate_with(
     field: &AnyField,
     volume: &SdfVolume,
-    wall: Option<&dyn DistanceField>,
+    wall: Option<&crate::WallField>,
     settings: &EvalSettings,
 ) -> EvalReport {
     let start = std::time::Instant::now();
@@ -172,7 +172,7 @@ fn evaluate_with(
         _ => band.clone(),
     };
     // The wall's distance and gradient at the point of voxel index `ijk`.
-    let at_wall = |wall: &dyn DistanceField, ijk: [f64; 3]| {
+    let at_wall = |wall: &crate::WallField, ijk: [f64; 3]| {
         let (d, g) = wall.eval_inside(volume.position(ijk));
         (ijk, d, g)
     };
@@ -195,19 +195,30 @@ fn evaluate_with(
         voxel,
     );
     let max = volume.dims.map(|n| (n - 1) as f64);
-    let off: Vec<[f64; 3]> = if band.is_empty() {
+    // Each point with the band voxel it was jittered from.
+    let off: Vec<([f64; 3], u32)> = if band.is_empty() {
         Vec::new()
     } else {
         (0..settings.off_grid_points)
             .map(|_| {
-                let v = volume.voxel_of(band[rng.random_range(0..band.len())] as usize);
-                [0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a]))
+                let index = band[rng.random_range(0..band.len())];
+                let v = volume.voxel_of(index as usize);
+                ([0, 1, 2].map(|a| (v[a] as f64 + rng.random_range(-0.5..0.5)).clamp(0.0, max[a])), index)
             })
             .collect()
     };
     let off_grid = stats(
         &off,
-        |&ijk| match wall {
+        |&(ijk, index)| match wall {
+            // The wall is its voxel's distance plus the jitter away at most (the distance
+            // is 1-Lipschitz): the search starts from that bound.
+            Some(wall) if wall_on_voxels => {
+                let p = volume.position(ijk);
+                let v = volume.voxel_of(index as usize).map(|x| x as f64);
+                let jitter = (0..3).map(|a| (p[a] - volume.position(v)[a]).powi(2)).sum::<f64>().sqrt();
+                let (d, g) = wall.eval_within(p, (volume.data[index as usize] as f64).abs() + jitter);
+                (ijk, d, g)
+            }
             Some(wall) => at_wall(wall, ijk),
             None => (ijk, volume.trilinear(ijk).0, volume.interpolated_gradient(ijk)),
         },

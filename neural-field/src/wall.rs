@@ -59,15 +59,28 @@ impl DistanceField for WallField {
     /// The signed distance and its gradient, the unit vector from the wall's nearest
     /// point (away from the wall in air, towards it in tissue).
     fn eval_inside(&self, p: [f64; 3]) -> (f64, [f64; 3]) {
-        let wall = self.surface.distance(p);
-        let away = [0, 1, 2].map(|a| p[a] - wall.nearest[a]);
-        let length = (away[0] * away[0] + away[1] * away[1] + away[2] * away[2]).sqrt();
-        if length == 0.0 {
-            return (0.0, [0.0; 3]);
-        }
-        let sign = wall.distance.signum();
-        (wall.distance, away.map(|v| sign * v / length))
+        with_gradient(p, self.surface.distance(p))
     }
+}
+
+impl WallField {
+    /// [`DistanceField::eval_inside`], given that some point of the wall lies within
+    /// `bound` of `p` ([`Isosurface::distance_within`]): the same answer, sooner.
+    pub fn eval_within(&self, p: [f64; 3], bound: f64) -> (f64, [f64; 3]) {
+        with_gradient(p, self.surface.distance_within(p, bound))
+    }
+}
+
+/// The distance and the unit vector from the wall's nearest point (away from the wall
+/// in air, towards it in tissue).
+fn with_gradient(p: [f64; 3], wall: ct_volume::isosurface::WallDistance) -> (f64, [f64; 3]) {
+    let away = [0, 1, 2].map(|a| p[a] - wall.nearest[a]);
+    let length = (away[0] * away[0] + away[1] * away[1] + away[2] * away[2]).sqrt();
+    if length == 0.0 {
+        return (0.0, [0.0; 3]);
+    }
+    let sign = wall.distance.signum();
+    (wall.distance, away.map(|v| sign * v / length))
 }
 
 #[cfg(test)]
