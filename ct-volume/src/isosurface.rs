@@ -74,11 +74,6 @@ pub struct ExactBand {
     pub tissue_m: f64,
 }
 
-impl ExactBand {
-    /// Every voxel.
-    pub const EVERYWHERE: ExactBand = ExactBand { air_m: f64::INFINITY, tissue_m: f64::INFINITY };
-}
-
 /// Where the wall is nearest to a point.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WallDistance {
@@ -227,22 +222,6 @@ impl Isosurface {
     /// The signed distance from `p` (patient frame, metres) to the wall, and the wall's
     /// nearest point. Outside the scan the sign is that of the scan's nearest point.
     pub fn distance(&self, p: [f64; 3]) -> WallDistance {
-        self.nearest(p).0
-    }
-
-    /// [`Self::distance`], given that some point of the wall lies within `bound` of `p`
-    /// (a distance to a known wall point, or a neighbour's distance plus how far it is):
-    /// the search then opens only the cells that could hold a nearer point. A `bound`
-    /// that holds no wall point costs a second, unbounded search, never a wrong answer.
-    pub fn distance_within(&self, p: [f64; 3], bound: f64) -> WallDistance {
-        match self.nearest_within(p, bound) {
-            (wall, Some(_)) => wall,
-            (_, None) => self.distance(p),
-        }
-    }
-
-    /// [`Self::distance`], and the slot (in `cells`) of the cell the nearest point lies in.
-    fn nearest(&self, p: [f64; 3]) -> (WallDistance, usize) {
         // First an upper bound from one wall point per cell, cheaply; then the exact
         // triangles of only the cells that can hold a nearer point than that.
         let mut bound = f64::INFINITY;
@@ -252,28 +231,35 @@ impl Isosurface {
                 *best = squared.sqrt();
             }
         });
-        let (wall, slot) = self.nearest_within(p, bound);
-        (wall, slot.expect("the bound is the distance to a wall point"))
+        self.nearest_within(p, bound).expect("the bound is the distance to a wall point")
     }
 
-    /// The nearest point of the wall to `p`, given that some point of the wall lies
-    /// within `bound` of it (the search's only shortcut: no cell farther is opened).
-    fn nearest_within(&self, p: [f64; 3], bound: f64) -> (WallDistance, Option<usize>) {
+    /// [`Self::distance`], given that some point of the wall lies within `bound` of `p`
+    /// (a distance to a known wall point, or a neighbour's distance plus how far it is):
+    /// the search then opens only the cells that could hold a nearer point. A `bound`
+    /// that holds no wall point costs a second, unbounded search, never a wrong answer.
+    pub fn distance_within(&self, p: [f64; 3], bound: f64) -> WallDistance {
+        self.nearest_within(p, bound).unwrap_or_else(|| self.distance(p))
+    }
+
+    /// The nearest point of the wall to `p` if one lies within `bound` of it (the
+    /// search's only shortcut: no cell farther is opened); `None` if none does.
+    fn nearest_within(&self, p: [f64; 3], bound: f64) -> Option<WallDistance> {
         // A nanometre of slack, so the triangle the bound's point lies on is found
         // whatever the rounding of its own distance.
         let mut best = bound + 1e-9;
-        let mut nearest = (p, None);
+        let mut nearest = None;
         self.visit_cells(p, &mut best, |surface, slot, best| {
             for &t in surface.slot_triangles(slot) {
                 let q = closest_on_triangle(p, t);
                 let d = distance_squared(p, q).sqrt();
                 if d <= *best {
                     *best = d;
-                    nearest = (q, Some(slot));
+                    nearest = Some(q);
                 }
             }
         });
-        (WallDistance { distance: if self.is_air(p) { best } else { -best }, nearest: nearest.0 }, nearest.1)
+        nearest.map(|nearest| WallDistance { distance: if self.is_air(p) { best } else { -best }, nearest })
     }
 
     /// Whether `p` is air by the interpolated scan (outside the grid: its nearest point's).
@@ -285,7 +271,7 @@ impl Isosurface {
 
     /// The signed distance to the wall at every voxel centre (metres, i fastest, as the
     /// scan's data): what fields are trained on and judged against on the grid. Exact
-    /// (the same search as [`Self::distance`]) wherever it is within `exact_within_m`.
+    /// (the same search as [`Self::distance`]) wherever it is within `exact`.
     ///
     /// One search per voxel from nothing would cost tens of microseconds far from the
     /// wall, most of it spent finding a first good bound. So the corners of the crossed
@@ -293,11 +279,11 @@ impl Isosurface {
     /// then takes the nearest of its 26 neighbours' nearest points, carried across the
     /// grid by two forward and backward raster passes (closest-point propagation, as in
     /// Mauch's and Batty's mesh-to-grid transforms). That is the distance to a real
-    /// point of the wall, so a bound on the distance from above, off the exact one by
-    /// a fraction of a voxel at a few voxels in a thousand; within `exact_within_m`
-    /// the search starts from it and opens only the cells that could hold a nearer
-    /// point. Beyond, the propagated distance is kept.
-    pub fn voxel_distances(&self, exact_within_m: ExactBand) -> Vec<f32> {
+    /// point of the wall, so a bound on the distance from above: exact at most voxels
+    /// near the wall, but off by up to half a voxel at many far from it (tested).
+    /// Within `exact` the search starts from it and opens only the cells that could
+    /// hold a nearer point. Beyond, the propagated distance is kept.
+    pub fn voxel_distances(&self, exact: ExactBand) -> Vec<f32> {
         use rayon::prelude::*;
         const NONE: u32 = u32::MAX;
         let [nx, ny, _] = self.dims;
@@ -385,7 +371,7 @@ impl Isosurface {
                 }
             }
         }
-        // Then, within `exact_within_m`, the exact search, bounded by the propagated
+        // Then, within `exact`, the exact search, bounded by the propagated
         // distance: it opens only the cells that could hold a nearer point.
         best.into_par_iter()
             .enumerate()
@@ -393,10 +379,11 @@ impl Isosurface {
                 let p = self.position(voxel_of(v));
                 let sign = if self.offset[v] < 0.0 { 1.0 } else { -1.0 };
                 let bound = squared.sqrt();
-                if bound > if sign > 0.0 { exact_within_m.air_m } else { exact_within_m.tissue_m } {
+                if bound > if sign > 0.0 { exact.air_m } else { exact.tissue_m } {
                     return sign * bound as f32;
                 }
-                sign * self.nearest_within(p, bound).0.distance.abs() as f32
+                let wall = self.nearest_within(p, bound).expect("the bound is the distance to a wall point");
+                sign * wall.distance.abs() as f32
             })
             .collect()
     }

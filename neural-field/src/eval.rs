@@ -214,8 +214,8 @@ fn evaluate_with(
             // is 1-Lipschitz): the search starts from that bound.
             Some(wall) if wall_on_voxels => {
                 let p = volume.position(ijk);
-                let v = volume.voxel_of(index as usize).map(|x| x as f64);
-                let jitter = (0..3).map(|a| (p[a] - volume.position(v)[a]).powi(2)).sum::<f64>().sqrt();
+                let from = volume.position(volume.voxel_of(index as usize).map(|x| x as f64));
+                let jitter = (0..3).map(|a| (p[a] - from[a]).powi(2)).sum::<f64>().sqrt();
                 let (d, g) = wall.eval_within(p, (volume.data[index as usize] as f64).abs() + jitter);
                 (ijk, d, g)
             }
