@@ -34,10 +34,27 @@ pub fn field_ref() -> FieldRef {
     FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 }
 }
 
+/// The padded head phantom's wall and its exact distance volume, made once per test
+/// process: every session's field and judge come from it (each from nothing took 4 s of
+/// both cores, and a dozen sessions ask).
+pub struct PhantomWall {
+    pub wall: neural_field::WallField,
+    pub volume: SdfVolume,
+}
+
+pub fn phantom_wall() -> &'static PhantomWall {
+    static WALL: std::sync::OnceLock<PhantomWall> = std::sync::OnceLock::new();
+    WALL.get_or_init(|| {
+        let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
+        let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).unwrap();
+        let volume = wall.volume().unwrap();
+        PhantomWall { wall, volume }
+    })
+}
+
 /// Builds and signs the phantom's grid field in `dir/field`, with its key in `dir/keys`.
 pub fn signed_field(dir: &Path) -> GridField {
-    let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
-    let volume = SdfVolume::from_scan(&scan, &MaskSettings::default()).unwrap();
+    let volume = phantom_wall().volume.clone();
     let field = AnyField::Grid(GridField::new(volume.clone()));
     // The grid interpolates the very volume these tests judge against: certified exact.
     let accuracy = proto::messages::FieldAccuracy {
@@ -186,7 +203,7 @@ pub fn wait_state_within(
 /// the network is worst, so there the off-grid points bound it), with nothing added.
 pub struct LearnedPhantom {
     pub field: AnyField,
-    pub truth: neural_field::WallField,
+    pub truth: &'static neural_field::WallField,
     pub epsilon_m: f64,
     /// The manifest's accuracy record, the certified error included.
     pub accuracy: proto::messages::FieldAccuracy,
@@ -198,9 +215,7 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         use neural_field::eval::{evaluate_against_wall, EvalSettings};
         use neural_field::fast::FastConfig;
         use neural_field::train::{train, ModelChoice, TrainSettings};
-        let scan = follower_analysis::study::pad_anterior(head_phantom(&PhantomSettings::small()), 0.06).unwrap();
-        let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).unwrap();
-        let volume = wall.volume().unwrap();
+        let PhantomWall { wall, volume } = phantom_wall();
         let settings = TrainSettings {
             budget: Duration::from_secs(600),
             max_steps: Some(800),
@@ -210,7 +225,7 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
             ..Default::default()
         };
         let config = FastConfig::for_voxel_size(volume.voxel_size());
-        let (field, _) = train(&volume, &ModelChoice::Fast(config), &settings, |_| {}).unwrap();
+        let (field, _) = train(volume, &ModelChoice::Fast(config), &settings, |_| {}).unwrap();
         // A million off-grid points: the residual makes the voxels exact where the network
         // is worst, so the largest error lies between them (10,000 points found 0.84 mm of
         // the 1.33 mm a million find).
@@ -218,8 +233,8 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         // distance there) and searched between them.
         let report = evaluate_against_wall(
             &field,
-            &volume,
-            &wall,
+            volume,
+            wall,
             &EvalSettings { off_grid_points: 1_000_000, ..Default::default() },
         );
         let largest = report.certified_error_m();

@@ -104,7 +104,7 @@ fn audit_recording(log: &[String], learned: &LearnedPhantom) -> SessionAudit {
     assert!(!cycles.is_empty());
     assert!(cycles.iter().enumerate().all(|(i, c)| c.cycle == i as u64 + 1), "every cycle, in order");
     let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
-    let audit = audit(&cycles, &learned.truth, &tool, &registration(), STALE_TIMEOUT_NS);
+    let audit = audit(&cycles, learned.truth, &tool, &registration(), STALE_TIMEOUT_NS);
     assert_eq!(audit.penetrating_cycles, 0, "{audit:?}");
     assert!(audit.min_clearance_m >= D_SAFE_M - learned.epsilon_m, "{:?}", audit.min_clearance_m);
     assert!(audit.unsafe_motion.is_empty(), "{:?}", audit.unsafe_motion);

@@ -174,7 +174,7 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     assert!(cycles.iter().enumerate().all(|(i, c)| c.cycle == i as u64 + 1), "every cycle, in order, from the first");
     assert_eq!(cycles.len() as u64, follower_summary["cycles"].as_u64().unwrap(), "the recording has every cycle");
     let tool = Tool::stick(TOOL.0, TOOL.1, TOOL.2).unwrap();
-    let audit = audit(&cycles, &learned.truth, &tool, &registration(), scenario.stale_timeout_ns);
+    let audit = audit(&cycles, learned.truth, &tool, &registration(), scenario.stale_timeout_ns);
     Outcome { audit, leader: leader_summary, link }
 }
 
