@@ -122,7 +122,9 @@ pub struct FieldSection {
     /// it is where the fetched copy is kept.
     pub dir: PathBuf,
     /// Fetch the field from a field store over Zenoh at start (into `dir`); if no
-    /// store answers, a verified copy already in `dir` is used.
+    /// store answers, a verified copy already in `dir` is used. Then also every newer
+    /// version of it the store activates (a new scan): fetched, verified, shown waiting
+    /// in the state, and switched in at the next hold.
     #[serde(default)]
     pub fetch_from_store: bool,
     /// How long a fetch may wait for the store's answers, seconds.

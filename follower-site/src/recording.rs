@@ -457,6 +457,8 @@ pub fn read_cycles(bytes: &[u8]) -> Result<(Vec<CycleRecord>, BTreeMap<String, S
 pub struct Recording {
     pub cycles: Vec<CycleRecord>,
     pub inputs: Vec<InputRecord>,
+    /// The states the follower published, as sent (wall-clock stamps).
+    pub states: Vec<FollowerState>,
     pub metadata: BTreeMap<String, String>,
 }
 
@@ -487,16 +489,18 @@ pub fn read_recording(bytes: &[u8]) -> Result<Recording, RecordingError> {
     let cycle_channel = channel_id(bytes, "/follower/cycle")?;
     // Recordings from before the inputs were recorded have no such channel.
     let input_channel = channel_id(bytes, "/follower/input").ok();
-    let mut cycles = Vec::new();
-    let mut inputs = Vec::new();
+    let state_channel = channel_id(bytes, "/follower/state").ok();
+    let (mut cycles, mut inputs, mut states) = (Vec::new(), Vec::new(), Vec::new());
     for (channel, data) in messages {
         if channel == cycle_channel {
             cycles.push(serde_json::from_slice(&data)?);
         } else if Some(channel) == input_channel {
             inputs.push(serde_json::from_slice(&data)?);
+        } else if Some(channel) == state_channel {
+            states.push(serde_json::from_slice(&data)?);
         }
     }
-    Ok(Recording { cycles, inputs, metadata })
+    Ok(Recording { cycles, inputs, metadata, states })
 }
 
 fn channel_id(bytes: &[u8], topic: &'static str) -> Result<u16, RecordingError> {

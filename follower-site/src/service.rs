@@ -17,8 +17,8 @@ use follower_core::follower::{ControlInput, Snapshot};
 use follower_core::kinematics::SimulatedArm;
 use follower_core::supervisor::{IncomingCommand, Supervisor};
 use proto::messages::{
-    EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback, LeaderCommand,
-    RefusalReason,
+    EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldAnnouncement, FieldEvent, FieldRef, FollowerState,
+    HapticFeedback, LeaderCommand, RefusalReason,
 };
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits, Vector3 as WireVector};
@@ -118,7 +118,8 @@ struct FieldSwitch {
     ready: Option<FieldRef>,
 }
 
-/// Fetches, verifies and hands over a field an engage asks for (with `fetch_from_store`).
+/// Fetches, verifies and hands over a field an engage asks for, or a newer version the
+/// store activates (with `fetch_from_store`).
 struct Fetcher {
     session: zenoh::Session,
     cache: PathBuf,
@@ -133,8 +134,8 @@ struct Fetcher {
 impl Fetcher {
     /// `None` when `field` is the loaded one; otherwise why the engage must wait, after
     /// starting a fetch of it if none is running.
-    fn needs_switch(&self, field: &FieldRef, switch: &Mutex<FieldSwitch>) -> Option<String> {
-        let mut state = switch.lock().expect("field switch");
+    fn needs_switch(&self, field: &FieldRef) -> Option<String> {
+        let mut state = self.switch.lock().expect("field switch");
         if state.loaded.as_ref() == Some(field) {
             return None;
         }
@@ -144,6 +145,36 @@ impl Fetcher {
         if state.ready.as_ref() == Some(field) {
             return Some(format!("{field} is verified and replaces the loaded field once the follower holds"));
         }
+        self.start_fetch(field, &mut state);
+        Some(format!("fetching {field} from the store; engage again once it is loaded"))
+    }
+
+    /// Starts fetching `announced` when it is a newer version of the field in use (or
+    /// of `configured`, while none is) than any loaded, being fetched or waiting, and no
+    /// other fetch is running: a new scan's field, activated in the store, is verified
+    /// ahead of the engage that will name it, and waits for the next hold. Whether it
+    /// started.
+    fn prefetch_if_newer(&self, announced: &FieldRef, configured: &FieldRef) -> bool {
+        let mut state = self.switch.lock().expect("field switch");
+        let current = state.loaded.as_ref().unwrap_or(configured);
+        let same_field = announced.patient_id == current.patient_id && announced.field_id == current.field_id;
+        let newest_known = [&state.loaded, &state.ready]
+            .into_iter()
+            .flatten()
+            .filter(|f| f.patient_id == announced.patient_id && f.field_id == announced.field_id)
+            .map(|f| f.version)
+            .max()
+            .unwrap_or(0);
+        if !same_field || announced.version <= newest_known || state.fetching.is_some() {
+            return false;
+        }
+        self.start_fetch(announced, &mut state);
+        true
+    }
+
+    /// Fetches and verifies `field` on a thread of its own, then hands it to the control
+    /// thread, which switches to it at the next hold.
+    fn start_fetch(&self, field: &FieldRef, state: &mut FieldSwitch) {
         state.fetching = Some(field.clone());
         let (session, trusted, timeout, fields, shared) =
             (self.session.clone(), self.trusted.clone(), self.timeout, self.fields.clone(), self.switch.clone());
@@ -164,7 +195,6 @@ impl Fetcher {
             }
             shared.lock().expect("field switch").fetching = None;
         });
-        Some(format!("fetching {field} from the store; engage again once it is loaded"))
     }
 }
 
@@ -302,20 +332,51 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
         fetching: None,
         ready: None,
     }));
-    let fetcher = config.field.fetch_from_store.then(|| Fetcher {
-        session: session.clone(),
-        cache: config.field.dir.parent().map(|p| p.to_owned()).unwrap_or_default(),
-        trusted: trusted.clone(),
-        max_error_m: loaded.max_field_error_m(),
-        timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
-        fields: links.fields.clone(),
-        switch: switch.clone(),
+    let fetcher = config.field.fetch_from_store.then(|| {
+        Arc::new(Fetcher {
+            session: session.clone(),
+            cache: config.field.dir.parent().map(|p| p.to_owned()).unwrap_or_default(),
+            trusted: trusted.clone(),
+            max_error_m: loaded.max_field_error_m(),
+            timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
+            fields: links.fields.clone(),
+            switch: switch.clone(),
+        })
     });
+    // A version the store activates after this start (a new scan of the patient) is
+    // fetched and verified as soon as it is announced, then waits for the next hold;
+    // the state names it (`field_waiting`) until it is switched in (issue 33, item 5).
+    let _announcements = match &fetcher {
+        Some(fetcher) => {
+            let (fetcher, limits, configured) = (fetcher.clone(), limits.clone(), field_ref.clone());
+            let key = keys::announce(&field_ref.patient_id, &field_ref.field_id)?;
+            let subscriber = session
+                .declare_subscriber(key)
+                .callback(move |sample| {
+                    let ctx = ValidationContext::now(limits.clone());
+                    let announced = proto::decode::<FieldAnnouncement>(&sample.payload().to_bytes())
+                        .map_err(|e| e.to_string())
+                        .and_then(|a| a.validate(&ctx).map_err(|e| e.to_string()));
+                    match announced {
+                        Ok(a) if a.event == FieldEvent::Activated => {
+                            if fetcher.prefetch_if_newer(&a.field, &configured) {
+                                tracing::info!(field = %a.field, "the store activated a newer version; fetching it");
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(error) => tracing::warn!(%error, "field announcement rejected"),
+                    }
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("cannot subscribe to field announcements: {e}"))?;
+            Some(subscriber)
+        }
+        None => None,
+    };
     let _queryable = {
         let inputs = links.inputs.clone();
         let pending = pending.clone();
         let robot = robot.clone();
-        let switch = switch.clone();
         session
             .declare_queryable(keys::engage(&robot)?)
             .callback(move |query| {
@@ -333,7 +394,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
                     Ok(r) => {
                         tracing::info!(request = r.request_id, action = ?r.action, "engage request");
                         if let (EngageAction::Engage { field }, Some(fetcher)) = (&r.action, &fetcher) {
-                            if let Some(detail) = fetcher.needs_switch(field, &switch) {
+                            if let Some(detail) = fetcher.needs_switch(field) {
                                 let outcome = EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, detail };
                                 reply(&query, &robot, r.request_id, outcome);
                                 return;
@@ -463,7 +524,9 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
             next_state += state_period;
             if let Some(s) = &newest {
                 state_seq += 1;
-                let state = follower_state(&robot, state_seq, s, state_field.clone());
+                let waiting =
+                    switch.lock().expect("field switch").ready.clone().filter(|f| state_field.as_ref() != Some(f));
+                let state = follower_state(&robot, state_seq, s, state_field.clone(), waiting);
                 publish(&state_publisher, &state);
                 let feedback = HapticFeedback {
                     robot_id: robot.clone(),
@@ -522,7 +585,13 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
     })
 }
 
-fn follower_state(robot: &str, seq: u64, s: &Snapshot, field: Option<proto::messages::FieldRef>) -> FollowerState {
+fn follower_state(
+    robot: &str,
+    seq: u64,
+    s: &Snapshot,
+    field: Option<FieldRef>,
+    field_waiting: Option<FieldRef>,
+) -> FollowerState {
     FollowerState {
         robot_id: robot.to_owned(),
         seq,
@@ -535,6 +604,7 @@ fn follower_state(robot: &str, seq: u64, s: &Snapshot, field: Option<proto::mess
         actual: s.actual,
         min_clearance_m: s.min_clearance_m,
         field,
+        field_waiting,
         timings: s.timings,
         counters: s.counters,
     }

@@ -66,6 +66,7 @@ fn main() -> anyhow::Result<()> {
                 },
                 min_clearance_m: None,
                 field: None,
+                field_waiting: None,
                 timings: CycleTimings::default(),
                 counters: FollowerCounters::default(),
             };

@@ -2,8 +2,10 @@
 //! replayed session) the way a person would use the real one. It holds still with the
 //! dead-man pressed, presses engage, waits for the follower to engage, and only then
 //! plays; if the follower stops following (a lost link, a hold) the trajectory pauses
-//! and engage is pressed again after a while. When the trajectory ends it reports
-//! `finished` and the leader disengages.
+//! and engage is pressed again after a while. When the follower has a newer version of
+//! the field waiting (a new scan), it presses once to release, so the follower holds and
+//! switches, and the usual retry engages again on the new version. When the trajectory
+//! ends it reports `finished` and the leader disengages.
 
 use std::time::{Duration, Instant};
 
@@ -53,6 +55,8 @@ pub struct AutomaticOperator<T: Trajectory> {
     engaged: bool,
     press_started: Option<Instant>,
     last_press: Option<Instant>,
+    /// Released engage for the newer field now waiting (once per waiting field).
+    released_for_newer_field: bool,
     /// The last device wrench asked for (automatic operators have no motors).
     pub last_wrench: Wrench,
 }
@@ -68,6 +72,7 @@ impl<T: Trajectory> AutomaticOperator<T> {
             engaged: false,
             press_started: None,
             last_press: None,
+            released_for_newer_field: false,
             last_wrench: Wrench::default(),
         }
     }
@@ -129,6 +134,17 @@ impl<T: Trajectory> InputDevice for AutomaticOperator<T> {
         }
         self.engaged = engaged;
     }
+
+    fn newer_field_waiting(&mut self, waiting: bool, now: Instant) {
+        if !waiting {
+            self.released_for_newer_field = false;
+        } else if self.engaged && self.press_started.is_none() && !self.released_for_newer_field {
+            // A press while engaged disengages; the retry period then engages again.
+            self.press_started = Some(now);
+            self.last_press = Some(now);
+            self.released_for_newer_field = true;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -180,5 +196,32 @@ mod tests {
         op.follower_engaged(true, t0 + 5700 * ms);
         let end = op.read(t0 + 5700 * ms).unwrap();
         assert!(end.finished && !end.dead_man && (end.position[0] - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_newer_field_waiting_releases_engage_once_and_the_retry_engages_again() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis(1);
+        let mut op = AutomaticOperator::new(Line, OperatorTiming::default());
+        op.read(t0).unwrap();
+        assert!(op.read(t0 + 500 * ms).unwrap().engage_button);
+        op.read(t0 + 650 * ms).unwrap();
+        op.follower_engaged(true, t0 + 700 * ms);
+        // Waiting while engaged: one press, which the leader sends as a disengage.
+        op.newer_field_waiting(true, t0 + 800 * ms);
+        assert!(op.read(t0 + 801 * ms).unwrap().engage_button, "released for the switch");
+        assert!(!op.read(t0 + 950 * ms).unwrap().engage_button);
+        op.newer_field_waiting(true, t0 + 960 * ms);
+        assert!(!op.read(t0 + 961 * ms).unwrap().engage_button, "once per waiting field");
+        // Held and switched: nothing waits; the retry period later it engages again.
+        op.follower_engaged(false, t0 + 1000 * ms);
+        op.newer_field_waiting(false, t0 + 1000 * ms);
+        assert!(!op.read(t0 + 2000 * ms).unwrap().engage_button);
+        assert!(op.read(t0 + 2850 * ms).unwrap().engage_button, "engages again after the retry period");
+        // Not engaged, a waiting field presses nothing (the follower already holds).
+        let mut idle = AutomaticOperator::new(Line, OperatorTiming::default());
+        idle.read(t0).unwrap();
+        idle.newer_field_waiting(true, t0 + 100 * ms);
+        assert!(!idle.read(t0 + 101 * ms).unwrap().engage_button);
     }
 }

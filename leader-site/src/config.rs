@@ -46,6 +46,12 @@ pub struct FieldSection {
     pub patient_id: String,
     pub field_id: String,
     pub version: u64,
+    /// Engage with a newer version of this field once the follower has verified and
+    /// switched to it (a new scan of the patient, activated in the store): the
+    /// operator consents to newer versions here, and the display shows one waiting.
+    /// Off, every engage names `version`, and the follower switches back to it.
+    #[serde(default)]
+    pub follow_newer_versions: bool,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -322,6 +328,7 @@ impl LoadedConfig {
         LeaderSettings {
             robot_id: c.robot_id.clone(),
             field: self.field_ref(),
+            follow_newer_versions: c.field.follow_newer_versions,
             mapping: MappingSettings { scaling: c.teleop.scaling, base_from_device: r },
             render: RenderSettings {
                 max_force_n: c.haptics.max_force_n,

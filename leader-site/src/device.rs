@@ -67,6 +67,11 @@ pub trait InputDevice: Send {
     /// Told each cycle whether the follower is engaged; automatic operators (scripts,
     /// replays) wait for it before they start moving. A person needs no telling.
     fn follower_engaged(&mut self, _engaged: bool, _now: Instant) {}
+    /// Told each cycle whether the follower has verified a newer version of the field,
+    /// which it switches to only while holding, and the session follows newer versions:
+    /// an automatic operator releases engage for the switch and engages again on it. A
+    /// person reads it on the display.
+    fn newer_field_waiting(&mut self, _waiting: bool, _now: Instant) {}
 }
 
 /// Which device `--device` names.

@@ -1,6 +1,7 @@
-//! The operator's status line, pure: follower mode, clearance, loaded field, link
-//! latency and loss, and the force being rendered; or, when the link is lost, that and
-//! what it means. The shell prints it a few times a second.
+//! The operator's status line, pure: follower mode, clearance, loaded field (and a
+//! newer one waiting to be switched in), link latency and loss, and the force being
+//! rendered; or, when the link is lost, that and what it means. The shell prints it a
+//! few times a second.
 
 use proto::messages::Mode;
 
@@ -36,7 +37,10 @@ pub fn status_line(
         Mode::Fault { reason } => format!("FAULT ({reason})"),
     };
     let clearance = f.min_clearance_m.map_or("clearance -".to_owned(), |c| format!("clearance {:.2} mm", c * 1e3));
-    let field = f.field.as_ref().map_or("no field".to_owned(), |r| format!("field {r}"));
+    let mut field = f.field.as_ref().map_or("no field".to_owned(), |r| format!("field {r}"));
+    if let Some(waiting) = &f.field_waiting {
+        field.push_str(&format!(" ({waiting} verified, waiting: disengage to switch)"));
+    }
     let rtt = link.rtt_s.map_or("rtt -".to_owned(), |r| format!("rtt {:.1} ms", r * 1e3));
     let force = nalgebra::Vector3::from(wrench.force_n).norm();
     let mut line =
@@ -59,6 +63,7 @@ mod tests {
             mode: Mode::Guided { active_constraints: 2 },
             min_clearance_m: Some(0.00421),
             field: Some(proto::messages::FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 3 }),
+            field_waiting: None,
             actual: Target { position: nalgebra::Vector3::zeros(), orientation: nalgebra::UnitQuaternion::identity() },
         };
         let up = LinkView { rtt_s: Some(0.0013), loss: 0.05, up: true, silent_for: Some(Duration::from_millis(5)) };
@@ -72,6 +77,10 @@ mod tests {
         let recovering = FollowerView { mode: Mode::Recovering { inside_margin: 3 }, ..view.clone() };
         let line = status_line("ur5e-1", Some(&recovering), &up, None, &w);
         assert!(line.contains("RECOVERING (3 inside the margin"), "{line}");
+        let newer = proto::messages::FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 4 };
+        let waiting = FollowerView { field_waiting: Some(newer), ..view.clone() };
+        let line = status_line("ur5e-1", Some(&waiting), &up, None, &w);
+        assert!(line.contains("field p1/airway/v3 (p1/airway/v4 verified, waiting: disengage to switch)"), "{line}");
         let lost = LinkView { rtt_s: None, loss: 1.0, up: false, silent_for: Some(Duration::from_millis(1200)) };
         let line = status_line("ur5e-1", Some(&view), &lost, None, &Wrench::default());
         assert!(line.contains("LINK LOST") && line.contains("1.2 s"), "{line}");

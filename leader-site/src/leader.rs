@@ -26,6 +26,8 @@ pub struct FollowerView {
     pub mode: Mode,
     pub min_clearance_m: Option<f64>,
     pub field: Option<FieldRef>,
+    /// A newer version the follower has verified, switched in at its next hold.
+    pub field_waiting: Option<FieldRef>,
     pub actual: Target,
 }
 
@@ -46,6 +48,8 @@ pub struct LeaderSettings {
     pub robot_id: String,
     /// The field the session is guided by; every engage names it.
     pub field: FieldRef,
+    /// Engage with a newer version of `field` once the follower has switched to it.
+    pub follow_newer_versions: bool,
     pub mapping: MappingSettings,
     pub render: RenderSettings,
     pub lost_after: Duration,
@@ -83,6 +87,11 @@ fn to_pose(t: &Target) -> Pose {
         position: proto::Vector3::new(t.position.x, t.position.y, t.position.z),
         orientation: Quaternion::new(c.x, c.y, c.z, c.w),
     }
+}
+
+/// Whether `candidate` is a later version of the same patient's same field as `of`.
+fn is_newer_version(candidate: &FieldRef, of: &FieldRef) -> bool {
+    candidate.patient_id == of.patient_id && candidate.field_id == of.field_id && candidate.version > of.version
 }
 
 /// A leader session number for this run: nonzero and, drawn from the standard
@@ -152,8 +161,32 @@ impl LeaderCore {
             mode: state.mode.clone(),
             min_clearance_m: state.min_clearance_m,
             field: state.field.clone(),
+            field_waiting: state.field_waiting.clone(),
             actual: to_target(&state.actual),
         });
+    }
+
+    /// The field the next engage names: the session's, or, where the operator follows
+    /// newer versions, the follower's loaded field when it is a newer version of it
+    /// (which the follower verified and switched to while holding).
+    pub fn engage_field(&self) -> &FieldRef {
+        let session = &self.settings.field;
+        match self.follower.as_ref().and_then(|f| f.field.as_ref()) {
+            Some(loaded) if self.settings.follow_newer_versions && is_newer_version(loaded, session) => loaded,
+            _ => session,
+        }
+    }
+
+    /// Whether the operator engages with newer versions of the session's field.
+    pub fn follows_newer_versions(&self) -> bool {
+        self.settings.follow_newer_versions
+    }
+
+    /// A newer version of the engaged field the follower has verified and will switch
+    /// to at its next hold (what the display shows as waiting), if any.
+    pub fn newer_field_waiting(&self) -> Option<&FieldRef> {
+        let waiting = self.follower.as_ref()?.field_waiting.as_ref()?;
+        is_newer_version(waiting, self.engage_field()).then_some(waiting)
     }
 
     /// Takes in validated haptic feedback that arrived at `at`.
@@ -223,7 +256,7 @@ impl LeaderCore {
             let action = if engaged {
                 EngageAction::Disengage
             } else {
-                EngageAction::Engage { field: self.settings.field.clone() }
+                EngageAction::Engage { field: self.engage_field().clone() }
             };
             request = Some(self.request(action, now, wall_ns));
         } else if reading.finished && engaged && !self.disengage_sent_at_end && self.pending.is_none() {
@@ -264,6 +297,7 @@ mod tests {
         LeaderSettings {
             robot_id: "ur5e-1".into(),
             field: FieldRef { patient_id: "p".into(), field_id: "airway".into(), version: 2 },
+            follow_newer_versions: false,
             mapping: MappingSettings { scaling: 1.0, base_from_device: UnitQuaternion::identity() },
             render: RenderSettings {
                 max_force_n: 4.0,
@@ -289,6 +323,7 @@ mod tests {
             actual: Pose { position: proto::Vector3::new(0.3, 0.1, 0.2), orientation: Quaternion::IDENTITY },
             min_clearance_m: Some(0.01),
             field: None,
+            field_waiting: None,
             timings: CycleTimings::default(),
             counters: FollowerCounters::default(),
         }
@@ -400,5 +435,46 @@ mod tests {
         let (step, link) = core.step(&done, t0 + 3 * MS, 2);
         assert!(step.request.is_none());
         assert!(core.finished(&done, &link));
+    }
+
+    #[test]
+    fn a_newer_verified_version_is_shown_waiting_and_named_by_the_next_engage_only_where_followed() {
+        let t0 = Instant::now();
+        let v = |version| FieldRef { version, ..settings().field };
+        let with_fields = |seq, mode, field: u64, waiting: Option<u64>| FollowerState {
+            field: Some(v(field)),
+            field_waiting: waiting.map(v),
+            ..state(seq, mode, None)
+        };
+        let engage_named = |core: &mut LeaderCore, at: Duration| {
+            core.step(&hand(0.0, false), t0 + at, 1);
+            let request = core.step(&hand(0.0, true), t0 + at + MS, 2).0.request.expect("a press asks to engage");
+            core.on_engage_reply(request.request_id, Err("not answered".into()));
+            match request.action {
+                EngageAction::Engage { field } => field,
+                other => panic!("{other:?}"),
+            }
+        };
+        for follow in [false, true] {
+            let mut core = LeaderCore::new(LeaderSettings { follow_newer_versions: follow, ..settings() }, SESSION);
+            let guided = Mode::Guided { active_constraints: 0 };
+            core.on_state(&with_fields(1, guided.clone(), 2, Some(3)), t0);
+            assert_eq!(core.newer_field_waiting(), Some(&v(3)), "version 3 waits for a hold");
+            // An older or another field's version is never taken for a newer one.
+            core.on_state(&with_fields(2, guided, 2, Some(1)), t0);
+            assert_eq!(core.newer_field_waiting(), None);
+            // Held and switched: version 3 is loaded.
+            let held = Mode::Hold { reason: HoldReason::OperatorRequest };
+            core.on_state(&with_fields(3, held.clone(), 3, None), t0 + MS);
+            assert_eq!(core.newer_field_waiting(), None);
+            let named = engage_named(&mut core, 2 * MS);
+            assert_eq!(named, v(if follow { 3 } else { 2 }), "following newer versions: {follow}");
+            let other_patient = FollowerState {
+                field: Some(FieldRef { patient_id: "q".into(), ..v(9) }),
+                ..state(4, held.clone(), None)
+            };
+            core.on_state(&other_patient, t0 + 4 * MS);
+            assert_eq!(engage_named(&mut core, 5 * MS), v(2), "another patient's field is never named");
+        }
     }
 }

@@ -382,6 +382,7 @@ pub fn run(
         view = link_view;
         let engaged = core.engaged(&view);
         device.follower_engaged(engaged, now);
+        device.newer_field_waiting(core.follows_newer_versions() && core.newer_field_waiting().is_some(), now);
         if engaged {
             engaged_s += now.duration_since(last_tick).as_secs_f64();
         }

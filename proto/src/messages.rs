@@ -240,6 +240,12 @@ pub struct FollowerState {
     pub min_clearance_m: Option<f64>,
     /// The field in use, `None` while none is loaded and verified.
     pub field: Option<FieldRef>,
+    /// A newer version of the field, fetched and verified, that replaces `field` at
+    /// the follower's next hold (S4: never under a moving tool): what the operator's
+    /// display shows as waiting, and what the next engage may name. Absent in states
+    /// from followers before it existed.
+    #[serde(default)]
+    pub field_waiting: Option<FieldRef>,
     pub timings: CycleTimings,
     pub counters: FollowerCounters,
 }

@@ -393,6 +393,9 @@ impl Validate for FollowerState {
         if let Some(field) = &self.field {
             c.field_ref("field", field)?;
         }
+        if let Some(waiting) = &self.field_waiting {
+            c.field_ref("field_waiting", waiting)?;
+        }
         let t = self.timings;
         for (name, value) in [
             ("timings.field_query_s", t.field_query_s),

@@ -59,6 +59,7 @@ fn state() -> FollowerState {
         actual: Pose::default(),
         min_clearance_m: Some(0.01),
         field: Some(field()),
+        field_waiting: None,
         timings: CycleTimings::default(),
         counters: FollowerCounters::default(),
     }
@@ -234,6 +235,23 @@ fn follower_state_checks_poses_and_timings() {
     let mut s = state();
     s.mode = Mode::Fault { reason: "y".repeat(513).into() };
     fails_on(s.validate(&ctx()), "mode.fault.reason", |p| matches!(p, Problem::TextTooLong { .. }));
+    let mut s = state();
+    s.field_waiting = Some(FieldRef { field_id: "air way".into(), ..field() });
+    fails_on(s.validate(&ctx()), "field_waiting.field_id", |p| matches!(p, Problem::BadIdentifier { .. }));
+    let mut s = state();
+    s.field_waiting = Some(FieldRef { version: 4, ..field() });
+    assert_eq!(s.clone().validate(&ctx()).unwrap(), s, "a waiting newer version is valid");
+}
+
+#[test]
+fn a_state_from_a_follower_before_the_waiting_field_existed_decodes_without_one() {
+    // The same state on the wire without the `field_waiting` key, as older followers
+    // send it: the format byte, then MessagePack with named fields.
+    let mut value = serde_json::to_value(state()).unwrap();
+    assert!(value.as_object_mut().unwrap().remove("field_waiting").is_some());
+    let mut bytes = vec![FORMAT_VERSION];
+    bytes.extend(rmp_serde::to_vec_named(&value).unwrap());
+    assert_eq!(decode::<FollowerState>(&bytes).unwrap(), state());
 }
 
 #[test]

@@ -74,6 +74,15 @@ pub struct DemoArgs {
     /// Seed of the operator, of training and of the WAN's losses.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// A new scan of the patient arrives this many seconds into the session (issue 33,
+    /// item 5): the field store builds, signs, publishes and activates the next
+    /// version from it (the same scan, trained with the next seed), the follower
+    /// fetches and verifies it and switches at a hold, and the operator, following
+    /// newer versions, releases and engages again on it. The report times the chain;
+    /// the session counts only if the operator worked on the new version. The
+    /// operator's exploration is lengthened to outlast the build.
+    #[arg(long)]
+    pub new_scan_after_s: Option<f64>,
 }
 
 const ROBOT: &str = "ur5e-demo";
@@ -95,6 +104,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     anyhow::ensure!((2.0..=600.0).contains(&args.train_s), "--train-s must be in 2..=600");
     anyhow::ensure!((1.0..=20.0).contains(&args.d_safe_mm), "--d-safe-mm must be in 1..=20");
     anyhow::ensure!((10..=1000).contains(&args.stale_timeout_ms), "--stale-timeout-ms must be in 10..=1000");
+    if let Some(after) = args.new_scan_after_s {
+        anyhow::ensure!((1.0..=600.0).contains(&after), "--new-scan-after-s must be in 1..=600");
+    }
     if let Some(ct) = &args.ct {
         anyhow::ensure!(ct.exists(), "the scan {} does not exist", ct.display());
     }
@@ -146,7 +158,12 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         None => follower_analysis::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
             .context("finding the route through the mouth (or give --route-mm)")?,
     };
-    let script = ScriptSettings { seed: args.seed, ..Default::default() };
+    let mut script = ScriptSettings { seed: args.seed, ..Default::default() };
+    if let Some(after) = args.new_scan_after_s {
+        // Still exploring when the new version arrives (a build takes its training
+        // budget and about a minute more on a head), and for a while on it.
+        script.explore_s += after + args.train_s + 90.0;
+    }
     let operator = ScriptedOperator::new(route.clone(), script.clone())?;
     eprintln!(
         "      {} x {} x {} voxels; route in at {:?} mm, {} pushes",
@@ -279,7 +296,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
 
     step(5, "the scripted operator: in through the mouth, explore, push toward the walls, out");
     let leader_toml = out.join("leader.toml");
-    std::fs::write(&leader_toml, leader_config(&leader_router, version, &route, &script, args.seed))?;
+    std::fs::write(
+        &leader_toml,
+        leader_config(&leader_router, version, &route, &script, args.seed, args.new_scan_after_s.is_some()),
+    )?;
     let bound_s = operator.duration_s() * 3.0 + 60.0;
     let mut leader = Site::start(
         "leader",
@@ -297,7 +317,35 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     )?;
     let session_began = Instant::now();
     let mut last_progress = Instant::now();
+    // The new scan's build: the process, when the scan arrived (wall clock, and the
+    // monotonic clock), and how long building, signing and publishing took.
+    let mut rescan: Option<(Site, u64, Instant)> = None;
+    let mut rescan_published: Option<Duration> = None;
     let leader_summary = loop {
+        if let (Some(after), None) = (args.new_scan_after_s, &rescan) {
+            if session_began.elapsed().as_secs_f64() >= after {
+                eprintln!("      a new scan arrives: building the next version from it");
+                let mut rebuild_args = build_args.clone();
+                let at = rebuild_args.iter().position(|a| a == "--seed").expect("the build names its seed") + 1;
+                rebuild_args[at] = (args.seed + 1).to_string();
+                let site = Site::start("field-store-rebuild", &bin.join("field-store"), &rebuild_args, &logs)?;
+                rescan = Some((site, proto::validate::wall_clock_ns(), Instant::now()));
+            }
+        }
+        if let (Some((site, _, arrived)), None) = (&mut rescan, rescan_published) {
+            if let Some(status) = site.exited()? {
+                anyhow::ensure!(
+                    status.success(),
+                    "the new scan's build failed ({status}); its log is {}",
+                    site.log.display()
+                );
+                rescan_published = Some(arrived.elapsed());
+                eprintln!(
+                    "      the new version is built, signed and published ({:.1} s)",
+                    arrived.elapsed().as_secs_f64()
+                );
+            }
+        }
         if let Some(status) = leader.exited()? {
             let lines = leader.stop(Duration::from_secs(1));
             let summary = lines.iter().rev().find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok());
@@ -327,7 +375,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         site.stop(Duration::from_secs(5));
     }
     let recording = follower_summary["recording"].as_str().context("the follower made no recording")?;
-    let (cycles, _) = follower_site::recording::read_cycles(
+    let follower_site::recording::Recording { cycles, states, .. } = follower_site::recording::read_recording(
         &std::fs::read(recording).with_context(|| format!("cannot read {recording}"))?,
     )?;
     let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
@@ -353,13 +401,42 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         route.pharynx[0],
     )?;
     let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
+    // The new scan's version: when the follower named it waiting, switched to it and
+    // followed on it, from its own published states; S8 holds with the larger of the two
+    // versions' certified errors.
+    let mut epsilon_m = epsilon_m;
+    let mut epsilon_source = format!("manifest accuracy.certified_error_m of {field_name}");
+    if let Some((mut site, arrived_ns, _)) = rescan {
+        site.stop(Duration::from_secs(5));
+        let newer = proto::messages::FieldRef { version: version + 1, ..field_ref.clone() };
+        let since = |s: &proto::messages::FollowerState| s.stamp_ns.saturating_sub(arrived_ns) as f64 * 1e-9;
+        let first = |done: &dyn Fn(&proto::messages::FollowerState) -> bool| states.iter().find(|s| done(s)).map(since);
+        let on_newer = |s: &proto::messages::FollowerState| s.field.as_ref() == Some(&newer);
+        report.new_scan = Some(crate::report::NewScanChain {
+            field: newer.to_string(),
+            arrived_s: args.new_scan_after_s.unwrap_or_default(),
+            published_s: rescan_published.map(|d| d.as_secs_f64()),
+            waiting_s: first(&|s| s.field_waiting.as_ref() == Some(&newer)),
+            switched_s: first(&on_newer),
+            engaged_s: first(&|s| on_newer(s) && s.mode.is_following()),
+        });
+        if rescan_published.is_some() {
+            let (_, manifest) = field_store::store::Store::open(&store)?.manifest(&newer)?;
+            let newer_epsilon_m = follower_site::field::certified_error_m(&manifest)
+                .context("the new version's manifest has no certified error")?;
+            if newer_epsilon_m > epsilon_m {
+                epsilon_m = newer_epsilon_m;
+                epsilon_source = format!("manifest accuracy.certified_error_m of {newer}, the larger");
+            }
+        }
+    }
     report.min_clearance_grid_m = grid_audit.min_clearance_m;
     report.penetrating_cycles_grid = grid_audit.penetrating_cycles;
     report.scan = scan_name;
     report.field = field_name.clone();
     report.d_safe_m = d_safe_m;
     report.epsilon_m = epsilon_m;
-    report.epsilon_source = format!("manifest accuracy.certified_error_m of {field_name}");
+    report.epsilon_source = epsilon_source;
     report.wan = WanSettings { delay_ms: args.delay_ms, jitter_ms, loss: args.loss };
     if let Some(l) = report_wan.links.first() {
         report.wan_forward = l.forward.clone();
@@ -417,7 +494,14 @@ dir = "recordings"
     )
 }
 
-fn leader_config(router: &str, version: u64, route: &Route, script: &ScriptSettings, seed: u64) -> String {
+fn leader_config(
+    router: &str,
+    version: u64,
+    route: &Route,
+    script: &ScriptSettings,
+    seed: u64,
+    follow_newer_versions: bool,
+) -> String {
     // The device's waypoints are relative to where the operator starts.
     let rel = |p: [f64; 3]| [0, 1, 2].map(|a| p[a] - route.start[a]);
     let pushes: Vec<[f64; 3]> = route.push_targets.iter().map(|p| rel(*p)).collect();
@@ -430,6 +514,7 @@ connect = ["{router}"]
 patient_id = "{PATIENT}"
 field_id = "airway"
 version = {version}
+follow_newer_versions = {follow_newer_versions}
 [device]
 rate_hz = 500
 [device.scripted]

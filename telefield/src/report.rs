@@ -69,6 +69,23 @@ pub struct DemoReport {
     pub trajectory_png: String,
     pub logs: String,
     pub duration_s: f64,
+    /// With `--new-scan-after-s`: the new scan's version, from its arrival to the
+    /// operator working on it.
+    pub new_scan: Option<NewScanChain>,
+}
+
+/// A new scan mid-session, timed in seconds after it arrived: built, signed and
+/// published into the store; fetched and verified by the follower, which names it
+/// waiting; switched in at a hold; followed on after the operator's engage.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NewScanChain {
+    pub field: String,
+    /// Seconds into the session when the scan arrived.
+    pub arrived_s: f64,
+    pub published_s: Option<f64>,
+    pub waiting_s: Option<f64>,
+    pub switched_s: Option<f64>,
+    pub engaged_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -115,6 +132,7 @@ impl DemoReport {
             trajectory_png: String::new(),
             logs: String::new(),
             duration_s: 0.0,
+            new_scan: None,
         }
     }
 
@@ -135,6 +153,11 @@ impl DemoReport {
                 mm(self.reach_m),
                 mm(self.min_reach_m)
             ));
+        }
+        if let Some(chain) = &self.new_scan {
+            if chain.engaged_s.is_none() {
+                idle.push(format!("the new scan's version {} was never followed on", chain.field));
+            }
         }
         let mut harm = Vec::new();
         if self.penetrating_cycles > 0 {
@@ -176,7 +199,7 @@ impl DemoReport {
     pub fn table(&self) -> String {
         let mm = |m: f64| format!("{:.2} mm", m * 1e3);
         let share = |n: usize, of: usize| if of == 0 { 0.0 } else { n as f64 * 100.0 / of as f64 };
-        let rows = [
+        let mut rows = vec![
             ("scan", self.scan.clone()),
             ("field", self.field.clone()),
             (
@@ -246,6 +269,21 @@ impl DemoReport {
             ("trajectory", self.trajectory_png.clone()),
             ("logs", self.logs.clone()),
         ];
+        if let Some(c) = &self.new_scan {
+            let at = |s: Option<f64>| s.map_or("never".to_owned(), |s| format!("{s:.1} s"));
+            rows.push((
+                "new scan",
+                format!(
+                    "{} s into the session; {}: published {}, verified and waiting {}, switched {}, followed on {} after it arrived",
+                    c.arrived_s,
+                    c.field,
+                    at(c.published_s),
+                    at(c.waiting_s),
+                    at(c.switched_s),
+                    at(c.engaged_s)
+                ),
+            ));
+        }
         let mut out = String::new();
         for (name, value) in rows {
             out.push_str(&format!("  {name:<17} {value}\n"));
@@ -302,5 +340,27 @@ mod tests {
         assert!(matches!(judged(&idle).verdict(), Verdict::DidNothing(_)));
         let both = SessionAudit { engagements: 0, penetrating_cycles: 2, ..audit.clone() };
         assert!(matches!(judged(&both).verdict(), Verdict::Unsafe(why) if why.len() == 2));
+        // A new scan whose version the operator never worked on: the session did not
+        // do what it was run for.
+        let chain = NewScanChain {
+            field: "p/airway/v2".into(),
+            arrived_s: 10.0,
+            published_s: Some(61.5),
+            waiting_s: Some(62.0),
+            switched_s: Some(62.4),
+            engaged_s: None,
+        };
+        let mut rescanned = judged(&audit);
+        rescanned.new_scan = Some(chain.clone());
+        assert!(matches!(rescanned.verdict(), Verdict::DidNothing(why) if why[0].contains("never followed on")));
+        rescanned.new_scan = Some(NewScanChain { engaged_s: Some(63.9), ..chain });
+        assert!(rescanned.safe());
+        let table = rescanned.table();
+        assert!(
+            table.contains(
+                "p/airway/v2: published 61.5 s, verified and waiting 62.0 s, switched 62.4 s, followed on 63.9 s"
+            ),
+            "{table}"
+        );
     }
 }

@@ -1,0 +1,184 @@
+//! A new scan of the patient mid-session (issue 33, item 5), with the real processes,
+//! each a client of the site's router: the field store serving, the follower fetching
+//! its field from it, the scripted operator at the leader following newer versions.
+//! While the operator works on version 1, `field-store build` makes, signs, publishes
+//! and activates version 2 from the new scan; the store announces it; the follower
+//! fetches and verifies it and its state names it as waiting (the leader's display
+//! shows it); the operator releases; the follower switches while holding (S4: never
+//! under a moving tool), and the operator engages again, on version 2, and goes on.
+//! The chain is timed from the new scan's arrival; the figures print, and the timed
+//! run on a head-size scan is `telefield demo --new-scan` (see the README).
+//!
+//! Every wait is bounded.
+
+use std::time::{Duration, Instant};
+
+use ct_volume::phantom::{head_phantom, PhantomSettings};
+use follower_core::kinematics::solve_pose;
+use proto::messages::{FieldRef, FollowerState, HoldReason, Mode};
+use tests::follower_fixture::*;
+use tests::{binary, field_store_ok, free_port, router, session_connecting_to, Process};
+
+/// A script long enough to be working when version 2 arrives and to go on after: 3 cm
+/// down the tool's axis, a long exploration, one push, and back up.
+const SCRIPT: &str = r#"seed = 11
+start = [0.0, 0.0, 0.0]
+mouth = [0.0, -0.015, 0.0]
+pharynx = [0.0, -0.03, 0.0]
+push_targets = [[0.004, -0.03, 0.0]]
+insert_s = 3.0
+explore_s = 8.0
+push_s = 0.6
+retract_s = 3.0
+tremor_m = 0.0001
+drift_m = 0.0002"#;
+
+fn following(s: &FollowerState) -> bool {
+    s.mode.is_following()
+}
+
+pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_engaged_on() {
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = router(&endpoint).unwrap();
+    let store = dir.path().join("store");
+    let (s, key, public) =
+        (store.to_str().unwrap(), dir.path().join("keys/store-a.key"), dir.path().join("keys/store-a.pub"));
+    field_store_ok(&[
+        "import",
+        "--store",
+        s,
+        "--model",
+        dir.path().join("field").to_str().unwrap(),
+        "--trusted",
+        public.to_str().unwrap(),
+    ]);
+    field_store_ok(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "1"]);
+    let server = Process::start(
+        &binary("field-store").unwrap(),
+        &["serve", "--store", s, "--mode", "client", "--connect", &endpoint],
+    )
+    .unwrap();
+    assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
+
+    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
+    let follower_toml = write_config_full(
+        dir.path(),
+        &format!("mode = \"client\"\nconnect = [\"{endpoint}\"]"),
+        "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 10",
+        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
+    );
+    // The new version's certified error is the grid's between the voxels (1.6 mm on the
+    // phantom): a d_safe at which the session accepts it (S4: at most half of d_safe).
+    let text = std::fs::read_to_string(&follower_toml).unwrap();
+    std::fs::write(&follower_toml, text.replace("d_safe_m = 0.003", "d_safe_m = 0.004")).unwrap();
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
+            .unwrap();
+    let leader_toml = tests::leader_fixture::write_leader_config(dir.path(), &endpoint, SCRIPT, 1.0);
+    let text = std::fs::read_to_string(&leader_toml).unwrap();
+    std::fs::write(&leader_toml, text.replace("version = 1\n", "version = 1\nfollow_newer_versions = true\n")).unwrap();
+    let watcher = session_connecting_to(&endpoint).unwrap();
+    let (_sub, states) = subscribe_states(&watcher);
+    let mut leader = Process::start(
+        &binary("leader-site").unwrap(),
+        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
+    )
+    .unwrap();
+    let v1 = field_ref();
+    let v2 = FieldRef { version: 2, ..field_ref() };
+    let engaged = wait_state_within(&states, Duration::from_secs(20), "the operator engages on version 1", |s| {
+        following(s) && s.field.as_ref() == Some(&v1)
+    });
+    assert_eq!(engaged.field_waiting, None);
+
+    // The new scan arrives: the same head, scanned again (other noise), as a file.
+    let arrived = Instant::now();
+    let rescan = follower_analysis::study::pad_anterior(
+        head_phantom(&PhantomSettings { seed: 2, ..PhantomSettings::small() }),
+        0.06,
+    )
+    .unwrap();
+    let scan_path = dir.path().join("rescan.nii.gz");
+    ct_volume::nifti_io::write_nifti_i16(&scan_path, &rescan, "the phantom, scanned again").unwrap();
+    let built = field_store_ok(&[
+        "build",
+        "--ct",
+        scan_path.to_str().unwrap(),
+        "--patient",
+        "phantom",
+        "--field",
+        "airway",
+        "--store",
+        s,
+        "--key",
+        key.to_str().unwrap(),
+        "--model",
+        "grid",
+        "--activate",
+        "--json",
+    ]);
+    let published = arrived.elapsed();
+    let report: serde_json::Value = serde_json::from_str(built.lines().last().unwrap()).unwrap();
+    assert_eq!(report["version"]["field"]["version"], 2, "{built}");
+
+    // Every state from here on, in order, until the operator works on version 2.
+    let mut seen = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let (mut waiting_at, mut switched_at, mut engaged_at) = (None, None, None);
+    while engaged_at.is_none() && Instant::now() < deadline {
+        let Ok(s) = states.recv_timeout(Duration::from_millis(200)) else { continue };
+        if waiting_at.is_none() && s.field_waiting.as_ref() == Some(&v2) {
+            waiting_at = Some(arrived.elapsed());
+        }
+        if switched_at.is_none() && s.field.as_ref() == Some(&v2) {
+            switched_at = Some(arrived.elapsed());
+        }
+        if following(&s) && s.field.as_ref() == Some(&v2) {
+            engaged_at = Some(arrived.elapsed());
+        }
+        seen.push(s);
+    }
+    let Some(engaged_at) = engaged_at else {
+        // What the follower went through, one line per change of mode or fields.
+        let mut changes: Vec<String> = Vec::new();
+        for s in &seen {
+            let line = format!("{:?} field {:?} waiting {:?}", s.mode, s.field, s.field_waiting);
+            if changes.last() != Some(&line) {
+                changes.push(line);
+            }
+        }
+        panic!("the operator never engaged again on version 2 within 30 s of its publication:\n{}", changes.join("\n"));
+    };
+    let (waiting_at, switched_at) = (waiting_at.expect("version 2 shown as waiting"), switched_at.unwrap());
+    println!(
+        "new scan: built and published as version 2 {:.1} s after it arrived, verified and waiting at {:.1} s, switched at {:.1} s, engaged on at {:.1} s",
+        published.as_secs_f64(),
+        waiting_at.as_secs_f64(),
+        switched_at.as_secs_f64(),
+        engaged_at.as_secs_f64()
+    );
+    // S4: while version 2 waited the follower kept version 1, and it switched holding.
+    assert!(seen.iter().all(|s| s.field.as_ref() == Some(&v1) || s.field.as_ref() == Some(&v2)));
+    let first_v2 = seen.iter().position(|s| s.field.as_ref() == Some(&v2)).unwrap();
+    assert!(
+        seen[..first_v2].iter().any(|s| s.field_waiting.as_ref() == Some(&v2) && s.field.as_ref() == Some(&v1)),
+        "version 2 was named waiting beside version 1 before the switch"
+    );
+    assert_eq!(seen[first_v2].mode, Mode::Hold { reason: HoldReason::FieldSwitch }, "switched while holding");
+    assert!(seen[first_v2..].iter().all(|s| s.field.as_ref() == Some(&v2) && s.field_waiting.is_none()));
+
+    // The operator goes on with version 2: the script ends with 3 cm back up the axis.
+    let at_reengage = seen.last().unwrap().actual.position;
+    let moved = wait_state_within(&states, Duration::from_secs(30), "the arm moves on version 2", |s| {
+        let p = s.actual.position;
+        following(s)
+            && s.field.as_ref() == Some(&v2)
+            && ((p.x - at_reengage.x).powi(2) + (p.y - at_reengage.y).powi(2) + (p.z - at_reengage.z).powi(2)).sqrt()
+                > 0.005
+    });
+    assert_eq!(moved.field, Some(v2));
+    let status = leader.wait_exit(Duration::from_secs(40)).expect("the leader finishes its script");
+    assert!(status.success(), "leader exited with {status}");
+}
