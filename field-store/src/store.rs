@@ -467,9 +467,13 @@ mod tests {
     use super::*;
     use neural_field::artifact::ModelInfo;
 
+    /// A signed grid model of the phantom. The store never reads what the distances
+    /// are, so the voxel-box transform makes them (the wall's exact distance would cost
+    /// 1.6 s a model).
     fn model(dir: &Path, version: u64, key: &ed25519_dalek::SigningKey) -> PathBuf {
         let scan = ct_volume::phantom::head_phantom(&ct_volume::phantom::PhantomSettings::small());
-        let volume = neural_field::SdfVolume::from_scan(&scan, &ct_volume::mask::MaskSettings::default()).unwrap();
+        let volume =
+            neural_field::SdfVolume::from_scan_voxel_boxes(&scan, &ct_volume::mask::MaskSettings::default()).unwrap();
         let field = neural_field::AnyField::Grid(neural_field::GridField::new(volume));
         let f = FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version };
         let out = dir.join(format!("model-v{version}"));

@@ -14,11 +14,14 @@ use proto::messages::FieldRef;
 
 /// A signed grid model of the phantom; each version from another noise seed, so every
 /// version brings its own 5 MB payload (nothing deduplicates) for a kill to interrupt.
+/// What the distances are does not matter here, so the voxel-box transform makes them
+/// (a tenth of a second each; the wall's exact distance takes 1.6 s, ten times over).
 fn model(dir: &Path, version: u64, secret: &Path) -> PathBuf {
     let settings =
         ct_volume::phantom::PhantomSettings { seed: version, ..ct_volume::phantom::PhantomSettings::small() };
     let scan = ct_volume::phantom::head_phantom(&settings);
-    let volume = neural_field::SdfVolume::from_scan(&scan, &ct_volume::mask::MaskSettings::default()).unwrap();
+    let volume =
+        neural_field::SdfVolume::from_scan_voxel_boxes(&scan, &ct_volume::mask::MaskSettings::default()).unwrap();
     let field = neural_field::AnyField::Grid(neural_field::GridField::new(volume));
     let out = dir.join(format!("model-v{version}"));
     let f = FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version };

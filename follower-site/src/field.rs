@@ -100,9 +100,13 @@ mod tests {
         FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 1 }
     }
 
-    /// The phantom's grid saved with `certified` as its certified error, signed.
+    /// The phantom's grid saved with `certified` as its certified error, signed. What
+    /// is checked here is the manifest and its signature, not the distances, so the
+    /// voxel-box transform makes them (a tenth of the wall's exact distance's time).
     fn saved(dir: &Path, certified: Option<f64>) -> Vec<TrustedKey> {
-        let volume = SdfVolume::from_scan(&head_phantom(&PhantomSettings::small()), &MaskSettings::default()).unwrap();
+        let volume =
+            SdfVolume::from_scan_voxel_boxes(&head_phantom(&PhantomSettings::small()), &MaskSettings::default())
+                .unwrap();
         let accuracy = FieldAccuracy {
             band_m: 0.02,
             voxel_size_m: volume.voxel_size(),
