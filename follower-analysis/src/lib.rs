@@ -20,3 +20,7 @@ pub mod route;
 pub mod runs;
 pub mod simulated_session;
 pub mod study;
+
+/// The scripted operator the closed loop plays ([`closed_loop::simulate`] takes its
+/// types), for callers that build its route and script.
+pub use scripted_operator;

@@ -18,6 +18,10 @@
 //!   field versions between stores.
 //! - `security.rs`: the shipped access control, identity by identity, with positive
 //!   controls, and mirrored stores through it.
+//! - `new_scan.rs`: a new scan mid-session, built, published, fetched, verified,
+//!   switched in at a hold and engaged on, timed.
+//! - `closed_loop.rs`: S8 in the follower's closed loop without processes (guided keeps
+//!   `d_safe - epsilon`, unguided enters tissue), on the sessions' learned phantom.
 
 pub mod follower_fixture;
 pub mod leader_fixture;

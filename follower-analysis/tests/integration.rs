@@ -1,4 +1,0 @@
-//! follower-analysis's integration tests, one executable (each file a module, so the
-//! crate and its dependencies are linked once).
-
-mod closed_loop_phantom;
