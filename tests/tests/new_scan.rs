@@ -19,15 +19,17 @@ use proto::messages::{FieldRef, FollowerState, HoldReason, Mode};
 use tests::follower_fixture::*;
 use tests::{binary, field_store_ok, free_port, router, session_connecting_to, Process};
 
-/// A script long enough to be working when version 2 arrives and to go on after: 3 cm
-/// down the tool's axis, a long exploration, one push, and back up.
+/// A script long enough to be working when version 2 arrives, however long a loaded
+/// machine takes to build it (4 s alone, 15 s beside three sessions), and to go on
+/// after: 3 cm down the tool's axis, a long exploration, one push, and back up. The
+/// test stops the leader once the arm has moved on version 2.
 const SCRIPT: &str = r#"seed = 11
 start = [0.0, 0.0, 0.0]
 mouth = [0.0, -0.015, 0.0]
 pharynx = [0.0, -0.03, 0.0]
 push_targets = [[0.004, -0.03, 0.0]]
 insert_s = 3.0
-explore_s = 8.0
+explore_s = 60.0
 push_s = 0.6
 retract_s = 3.0
 tremor_m = 0.0001
@@ -169,16 +171,16 @@ pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_en
     assert_eq!(seen[first_v2].mode, Mode::Hold { reason: HoldReason::FieldSwitch }, "switched while holding");
     assert!(seen[first_v2..].iter().all(|s| s.field.as_ref() == Some(&v2) && s.field_waiting.is_none()));
 
-    // The operator goes on with version 2: the script ends with 3 cm back up the axis.
+    // The operator goes on with version 2, exploring around the route's end.
     let at_reengage = seen.last().unwrap().actual.position;
     let moved = wait_state_within(&states, Duration::from_secs(30), "the arm moves on version 2", |s| {
         let p = s.actual.position;
         following(s)
             && s.field.as_ref() == Some(&v2)
             && ((p.x - at_reengage.x).powi(2) + (p.y - at_reengage.y).powi(2) + (p.z - at_reengage.z).powi(2)).sqrt()
-                > 0.005
+                > 0.002
     });
     assert_eq!(moved.field, Some(v2));
-    let status = leader.wait_exit(Duration::from_secs(40)).expect("the leader finishes its script");
+    let status = leader.terminate(Duration::from_secs(10)).expect("the leader stops when asked");
     assert!(status.success(), "leader exited with {status}");
 }
