@@ -201,22 +201,12 @@ pub fn wait_state_within(
 /// epsilon: its certified error against the wall, the largest distance error in the
 /// band, on the voxels or off the grid (its residual corrects the voxels exactly where
 /// the network is worst, so there the off-grid points bound it), with nothing added.
-///
-/// Training and certifying take 33 s of both cores, so the field and its certified
-/// accuracy are kept in the target folder, keyed by a hash of every source they are
-/// made from (`build.rs`), and a later run of the same sources loads them (its
-/// manifest's payload hash checked) instead; any change to those sources trains afresh.
 pub struct LearnedPhantom {
     pub field: AnyField,
     pub truth: &'static neural_field::WallField,
     pub epsilon_m: f64,
     /// The manifest's accuracy record, the certified error included.
     pub accuracy: proto::messages::FieldAccuracy,
-}
-
-/// Where [`learned_phantom`] keeps the field of this build's sources.
-fn learned_phantom_cache() -> std::path::PathBuf {
-    Path::new(env!("TELEFIELD_TESTS_CACHE")).join(concat!("learned-phantom-", env!("TELEFIELD_LEARNED_PHANTOM_KEY")))
 }
 
 pub fn learned_phantom() -> &'static LearnedPhantom {
@@ -226,18 +216,6 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
         use neural_field::fast::FastConfig;
         use neural_field::train::{train, ModelChoice, TrainSettings};
         let PhantomWall { wall, volume } = phantom_wall();
-        let cache = learned_phantom_cache();
-        if let Ok((field, manifest)) = neural_field::load_model(&cache) {
-            if let Some(accuracy) = manifest.accuracy.filter(|a| a.certified_error_m.is_some()) {
-                let epsilon_m = accuracy.certified_error_m.unwrap_or_default();
-                eprintln!(
-                    "learned phantom field: certified error {:.3} mm, as trained by an earlier run of the same sources ({})",
-                    epsilon_m * 1e3,
-                    cache.display()
-                );
-                return LearnedPhantom { field, truth: wall, epsilon_m, accuracy };
-            }
-        }
         let settings = TrainSettings {
             budget: Duration::from_secs(600),
             max_steps: Some(800),
@@ -265,43 +243,8 @@ pub fn learned_phantom() -> &'static LearnedPhantom {
             report.on_voxels.distance_max_m * 1e3,
             report.off_grid.distance_max_m * 1e3
         );
-        let learned = LearnedPhantom { field, truth: wall, epsilon_m: largest, accuracy: report.accuracy() };
-        keep_learned_phantom(&learned, &cache);
-        learned
+        LearnedPhantom { field, truth: wall, epsilon_m: largest, accuracy: report.accuracy() }
     })
-}
-
-/// Saves `learned` as `cache` for later runs: written beside it, then renamed into
-/// place, so no run reads half a copy; the copies of other sources' keys go. A failure
-/// only costs the next run its training.
-fn keep_learned_phantom(learned: &LearnedPhantom, cache: &Path) {
-    let Some(parent) = cache.parent() else { return };
-    let staging = parent.join(format!("staging-{}", std::process::id()));
-    let info = ModelInfo {
-        field: field_ref(),
-        source_scan_sha256: "cd".repeat(32),
-        scan_notes: Vec::new(),
-        accuracy: Some(learned.accuracy),
-    };
-    let _ = std::fs::remove_dir_all(&staging);
-    let saved = std::fs::create_dir_all(parent)
-        .map_err(|e| e.to_string())
-        .and_then(|_| neural_field::save_model(&staging, &learned.field, &info).map_err(|e| e.to_string()))
-        .and_then(|_| std::fs::rename(&staging, cache).map_err(|e| e.to_string()));
-    match saved {
-        Ok(()) => {
-            for entry in std::fs::read_dir(parent).into_iter().flatten().flatten() {
-                let stale = entry.file_name().to_string_lossy().starts_with("learned-phantom-");
-                if stale && entry.path() != cache {
-                    let _ = std::fs::remove_dir_all(entry.path());
-                }
-            }
-        }
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&staging);
-            eprintln!("learned phantom field: not kept for later runs ({e})");
-        }
-    }
 }
 
 /// Saves and signs the learned phantom field in `dir/field`, its key in `dir/keys`.
