@@ -157,15 +157,13 @@ impl Fetcher {
     fn prefetch_if_newer(&self, announced: &FieldRef, configured: &FieldRef) -> bool {
         let mut state = self.switch.lock().expect("field switch");
         let current = state.loaded.as_ref().unwrap_or(configured);
-        let same_field = announced.patient_id == current.patient_id && announced.field_id == current.field_id;
-        let newest_known = [&state.loaded, &state.ready]
-            .into_iter()
-            .flatten()
-            .filter(|f| f.patient_id == announced.patient_id && f.field_id == announced.field_id)
-            .map(|f| f.version)
-            .max()
-            .unwrap_or(0);
-        if !same_field || announced.version <= newest_known || state.fetching.is_some() {
+        let newer = announced.is_newer_version_of(current)
+            && state
+                .ready
+                .as_ref()
+                .filter(|waiting| waiting.same_field_as(announced))
+                .is_none_or(|w| announced.version > w.version);
+        if !newer || state.fetching.is_some() {
             return false;
         }
         self.start_fetch(announced, &mut state);

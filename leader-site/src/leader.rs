@@ -89,11 +89,6 @@ fn to_pose(t: &Target) -> Pose {
     }
 }
 
-/// Whether `candidate` is a later version of the same patient's same field as `of`.
-fn is_newer_version(candidate: &FieldRef, of: &FieldRef) -> bool {
-    candidate.patient_id == of.patient_id && candidate.field_id == of.field_id && candidate.version > of.version
-}
-
 /// A leader session number for this run: nonzero and, drawn from the standard
 /// library's per-process random hash keys, different for every start of the program, so
 /// a restarted leader is a new session to the follower (S3).
@@ -172,7 +167,7 @@ impl LeaderCore {
     pub fn engage_field(&self) -> &FieldRef {
         let session = &self.settings.field;
         match self.follower.as_ref().and_then(|f| f.field.as_ref()) {
-            Some(loaded) if self.settings.follow_newer_versions && is_newer_version(loaded, session) => loaded,
+            Some(loaded) if self.settings.follow_newer_versions && loaded.is_newer_version_of(session) => loaded,
             _ => session,
         }
     }
@@ -186,7 +181,7 @@ impl LeaderCore {
     /// to at its next hold (what the display shows as waiting), if any.
     pub fn newer_field_waiting(&self) -> Option<&FieldRef> {
         let waiting = self.follower.as_ref()?.field_waiting.as_ref()?;
-        is_newer_version(waiting, self.engage_field()).then_some(waiting)
+        waiting.is_newer_version_of(self.engage_field()).then_some(waiting)
     }
 
     /// Takes in validated haptic feedback that arrived at `at`.

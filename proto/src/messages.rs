@@ -272,6 +272,18 @@ pub struct FieldRef {
     pub version: u64,
 }
 
+impl FieldRef {
+    /// Whether this names the same patient's same field as `other`.
+    pub fn same_field_as(&self, other: &FieldRef) -> bool {
+        self.patient_id == other.patient_id && self.field_id == other.field_id
+    }
+
+    /// Whether this is a later version of the same patient's same field as `other`.
+    pub fn is_newer_version_of(&self, other: &FieldRef) -> bool {
+        self.same_field_as(other) && self.version > other.version
+    }
+}
+
 impl fmt::Display for FieldRef {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}/{}/v{}", self.patient_id, self.field_id, self.version)

@@ -214,7 +214,8 @@ pub(super) fn the_service_drives_the_simulated_ur5e_over_rtde() {
     // at 500 Hz (6 ms) a CI machine running four sessions has starved the simulator's
     // socket thread that long; the check itself is the driver's unit tests'.
     let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(&config, text.replace("rate_hz = 500\n", "rate_hz = 125\n")).unwrap();
+    assert!(text.contains("\nrate_hz = 500\n"), "the fixture's control rate moved: {text}");
+    std::fs::write(&config, text.replace("\nrate_hz = 500\n", "\nrate_hz = 125\n")).unwrap();
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();

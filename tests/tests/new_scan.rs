@@ -74,12 +74,14 @@ pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_en
     // The new version's certified error is the grid's between the voxels (1.6 mm on the
     // phantom): a d_safe at which the session accepts it (S4: at most half of d_safe).
     let text = std::fs::read_to_string(&follower_toml).unwrap();
-    std::fs::write(&follower_toml, text.replace("d_safe_m = 0.003", "d_safe_m = 0.004")).unwrap();
+    assert!(text.contains("d_safe_m = 0.003\n"), "the fixture's d_safe moved: {text}");
+    std::fs::write(&follower_toml, text.replace("d_safe_m = 0.003\n", "d_safe_m = 0.004\n")).unwrap();
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
     let leader_toml = tests::leader_fixture::write_leader_config(dir.path(), &endpoint, SCRIPT, 1.0);
     let text = std::fs::read_to_string(&leader_toml).unwrap();
+    assert_eq!(text.matches("version = 1\n").count(), 1, "the leader fixture's field section moved: {text}");
     std::fs::write(&leader_toml, text.replace("version = 1\n", "version = 1\nfollow_newer_versions = true\n")).unwrap();
     let watcher = session_connecting_to(&endpoint).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
