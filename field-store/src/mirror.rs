@@ -10,15 +10,75 @@
 //! Activations stay per store: each hospital decides which version its sessions use.
 
 use std::collections::BTreeMap;
-use std::path::Path;
-use std::time::Duration;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
-use field_client::ListedField;
+use field_client::{ClientError, ListedField};
 use proto::messages::FieldRef;
 use proto::signing::TrustedKey;
 use serde::Serialize;
 
+use crate::numbering::Numbering;
 use crate::store::{Origin, Published, Store, StoreError};
+
+/// What stops a mirroring pass (a version that fails to pull only fails itself: it is
+/// in the pass's report).
+#[derive(Debug, thiserror::Error)]
+pub enum MirrorError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("listing the stores: {0}")]
+    List(#[from] ClientError),
+    #[error(
+        "{} numbers every version ({numbering}); give each mirrored store its own slot first \
+         (`field-store numbering --store DIR --slot K --of N`)", store.display()
+    )]
+    NotSlotted { store: PathBuf, numbering: String },
+}
+
+/// A mirror's standing settings.
+#[derive(Debug, Clone)]
+pub struct MirrorSettings {
+    /// The store to mirror into.
+    pub store: PathBuf,
+    /// Versions must be signed by one of these.
+    pub trusted: Vec<TrustedKey>,
+    /// Time between passes.
+    pub every: Duration,
+    /// How long a listing or a fetch may take.
+    pub timeout: Duration,
+}
+
+/// The store's numbering, refused unless it numbers a slot of several: a store that
+/// numbers every version would give out the numbers its mirrors give.
+pub fn slotted_numbering(store: &Path) -> Result<Numbering, MirrorError> {
+    let numbering = Store::open(store)?.numbering()?;
+    if numbering.of <= 1 {
+        return Err(MirrorError::NotSlotted { store: store.to_owned(), numbering: numbering.describe() });
+    }
+    Ok(numbering)
+}
+
+/// Mirrors a pass every [`MirrorSettings::every`] until `shutdown` is set, handing each
+/// pass's report to `on_pass`. A pass that cannot list or open the store ends it.
+pub fn run(
+    session: &zenoh::Session,
+    settings: &MirrorSettings,
+    shutdown: &AtomicBool,
+    mut on_pass: impl FnMut(&MirrorReport),
+) -> Result<(), MirrorError> {
+    loop {
+        on_pass(&mirror_once(session, &settings.store, &settings.trusted, settings.timeout)?);
+        let next = Instant::now() + settings.every;
+        while Instant::now() < next {
+            if shutdown.load(Ordering::Relaxed) {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
 
 /// Two versions with one number: this store's (or another store's) and one listed.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -112,7 +172,7 @@ pub fn mirror_once(
     dir: &Path,
     trusted: &[TrustedKey],
     timeout: Duration,
-) -> anyhow::Result<MirrorReport> {
+) -> Result<MirrorReport, MirrorError> {
     let local: BTreeMap<FieldRef, String> = {
         // Held only briefly: a server and the CLI share the store.
         let store = Store::open(dir)?;
@@ -140,8 +200,8 @@ pub fn mirror_once(
                 other_store: pull.store,
             }),
             Err(PullError::Other(e)) => {
-                tracing::warn!(field = %pull.field, from = %pull.store, "not mirrored: {e:#}");
-                report.failed.push((pull.field, format!("{e:#}")));
+                tracing::warn!(field = %pull.field, from = %pull.store, "not mirrored: {e}");
+                report.failed.push((pull.field, e));
             }
         }
     }
@@ -155,7 +215,8 @@ pub fn mirror_once(
 enum PullError {
     /// The store already holds another manifest under that number (its sha256).
     Conflict(String),
-    Other(anyhow::Error),
+    /// Why it could not be pulled, as the report says it.
+    Other(String),
 }
 
 fn pull_one(
@@ -166,26 +227,24 @@ fn pull_one(
     timeout: Duration,
 ) -> Result<Published, PullError> {
     let f = &pull.field;
-    let scratch = dir.join("objects/tmp").join(format!(
-        "mirror-{}-{}-{}-{}",
-        std::process::id(),
-        f.patient_id,
-        f.field_id,
-        f.version
-    ));
+    let other = |e: &dyn std::fmt::Display| PullError::Other(e.to_string());
+    let store = Store::open(dir).map_err(|e| other(&e))?;
+    let scratch = store.scratch_dir(&format!("mirror-{}-{}-{}", f.patient_id, f.field_id, f.version));
+    // Held only briefly: a server and the CLI share the store.
+    drop(store);
     let result = (|| {
-        field_client::fetch_field(session, f, &scratch, timeout).map_err(|e| PullError::Other(e.into()))?;
-        let manifest = std::fs::read(scratch.join(neural_field::artifact::MANIFEST_FILE))
-            .map_err(|e| PullError::Other(e.into()))?;
+        field_client::fetch_field(session, f, &scratch, timeout).map_err(|e| other(&e))?;
+        let manifest_path = scratch.join(neural_field::artifact::MANIFEST_FILE);
+        let manifest =
+            std::fs::read(&manifest_path).map_err(|e| PullError::Other(format!("{}: {e}", manifest_path.display())))?;
         let sha = crate::store::sha256_hex(&manifest);
         if sha != pull.manifest_sha256 {
-            return Err(PullError::Other(anyhow::anyhow!(
+            return Err(PullError::Other(format!(
                 "the fetched manifest hashes to {sha}, store {} listed {}",
-                pull.store,
-                pull.manifest_sha256
+                pull.store, pull.manifest_sha256
             )));
         }
-        let store = Store::open(dir).map_err(|e| PullError::Other(e.into()))?;
+        let store = Store::open(dir).map_err(|e| other(&e))?;
         let origin = Origin::Mirror { from: pull.store.clone() };
         match store.publish_from(&scratch, trusted, "mirror", &origin) {
             Ok((published, _)) => Ok(published),
@@ -193,7 +252,7 @@ fn pull_one(
                 let kept = store.version(&field).ok().flatten().map(|r| r.manifest_sha256).unwrap_or_default();
                 Err(PullError::Conflict(kept))
             }
-            Err(e) => Err(PullError::Other(e.into())),
+            Err(e) => Err(other(&e)),
         }
     })();
     let _ = std::fs::remove_dir_all(&scratch);

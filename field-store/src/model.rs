@@ -5,14 +5,46 @@
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use ct_volume::LoadReport;
-use neural_field::{DistanceField, SdfVolume};
+use neural_field::sdf_volume::SdfVolumeError;
+use neural_field::{DistanceField, QueryError, SdfVolume};
 use serde::{Deserialize, Serialize};
 
+/// What went wrong with a distance volume, a scan report or a point file.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelFileError {
+    #[error("cannot use {} as a distance volume: {source}", path.display())]
+    Volume { path: PathBuf, source: SdfVolumeError },
+    #[error("cannot {doing} {name}: {source}")]
+    Io { doing: &'static str, name: String, source: std::io::Error },
+    #[error("{} is not a scan report ({SCAN_REPORT_FORMAT}): {source}", path.display())]
+    NotAReport { path: PathBuf, source: serde_json::Error },
+    #[error("{}: format {found:?}, expected {SCAN_REPORT_FORMAT:?}", path.display())]
+    ReportFormat { path: PathBuf, found: String },
+    #[error(
+        "{} reports scan {}, but {} was made from scan {}; remove the stale report or make the volume again",
+        report.display(), short(reported), volume.display(), short(actual)
+    )]
+    OtherScan { report: PathBuf, reported: String, volume: PathBuf, actual: String },
+    #[error("{name} line {line}: {problem}")]
+    BadPoint { name: String, line: usize, problem: String },
+    #[error("query: {0}")]
+    Query(#[from] QueryError),
+}
+
+/// The first 16 hex digits of a digest, as messages show it.
+fn short(sha: &str) -> &str {
+    &sha[..sha.len().min(16)]
+}
+
+fn io(doing: &'static str, name: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> ModelFileError {
+    let name = name.to_string();
+    move |source| ModelFileError::Io { doing, name, source }
+}
+
 /// Reads a distance volume written by `field-store sdf`.
-pub fn read_sdf(path: &Path) -> anyhow::Result<SdfVolume> {
-    SdfVolume::read_nifti_mm(path).with_context(|| format!("cannot use {} as a distance volume", path.display()))
+pub fn read_sdf(path: &Path) -> Result<SdfVolume, ModelFileError> {
+    SdfVolume::read_nifti_mm(path).map_err(|source| ModelFileError::Volume { path: path.to_owned(), source })
 }
 
 /// The `format` of a scan report.
@@ -62,48 +94,46 @@ pub fn scan_report_path(sdf: &Path) -> PathBuf {
 }
 
 /// Writes `report` beside the distance volume `sdf`; returns where.
-pub fn write_scan_report(sdf: &Path, report: &ScanReport) -> anyhow::Result<PathBuf> {
+pub fn write_scan_report(sdf: &Path, report: &ScanReport) -> Result<PathBuf, ModelFileError> {
     let path = scan_report_path(sdf);
     let mut json = serde_json::to_vec_pretty(report).expect("reports serialise");
     json.push(b'\n');
-    std::fs::write(&path, json).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, json).map_err(io("write", path.display()))?;
     Ok(path)
 }
 
 /// The notes of the scan the distance volume `sdf` was made from: its scan report's,
 /// none when it has no report beside it (a volume made elsewhere). A report that is
 /// not one, or is another scan's, is an error: its notes must not be lost or misplaced.
-pub fn read_scan_notes(sdf: &Path, source_scan_sha256: &str) -> anyhow::Result<Option<Vec<String>>> {
+pub fn read_scan_notes(sdf: &Path, source_scan_sha256: &str) -> Result<Option<Vec<String>>, ModelFileError> {
     let path = scan_report_path(sdf);
     let bytes = match std::fs::read(&path) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        other => other.with_context(|| format!("cannot read {}", path.display()))?,
+        other => other.map_err(io("read", path.display()))?,
     };
-    let report: ScanReport = serde_json::from_slice(&bytes)
-        .with_context(|| format!("{} is not a scan report ({SCAN_REPORT_FORMAT})", path.display()))?;
-    anyhow::ensure!(
-        report.format == SCAN_REPORT_FORMAT,
-        "{}: format {:?}, expected {SCAN_REPORT_FORMAT:?}",
-        path.display(),
-        report.format
-    );
-    anyhow::ensure!(
-        report.source_scan_sha256 == source_scan_sha256,
-        "{} reports scan {}, but {} was made from scan {}; remove the stale report or make the volume again",
-        path.display(),
-        &report.source_scan_sha256[..report.source_scan_sha256.len().min(16)],
-        sdf.display(),
-        &source_scan_sha256[..source_scan_sha256.len().min(16)]
-    );
+    let report: ScanReport =
+        serde_json::from_slice(&bytes).map_err(|source| ModelFileError::NotAReport { path: path.clone(), source })?;
+    if report.format != SCAN_REPORT_FORMAT {
+        return Err(ModelFileError::ReportFormat { path, found: report.format });
+    }
+    if report.source_scan_sha256 != source_scan_sha256 {
+        return Err(ModelFileError::OtherScan {
+            report: path,
+            reported: report.source_scan_sha256,
+            volume: sdf.to_owned(),
+            actual: source_scan_sha256.to_owned(),
+        });
+    }
     Ok(Some(report.notes))
 }
 
 /// Reads `x,y,z` rows (metres, patient frame); a first line that is not numbers is a
 /// header; blank lines and `#` comments are skipped.
-pub fn read_points(reader: impl BufRead, name: &str) -> anyhow::Result<Vec<[f64; 3]>> {
+pub fn read_points(reader: impl BufRead, name: &str) -> Result<Vec<[f64; 3]>, ModelFileError> {
+    let bad = |n: usize, problem: String| ModelFileError::BadPoint { name: name.to_owned(), line: n + 1, problem };
     let mut points = Vec::new();
     for (n, line) in reader.lines().enumerate() {
-        let line = line.with_context(|| format!("cannot read {name}"))?;
+        let line = line.map_err(io("read", name))?;
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
@@ -112,26 +142,33 @@ pub fn read_points(reader: impl BufRead, name: &str) -> anyhow::Result<Vec<[f64;
         let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
         match parsed {
             Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => points.push([v[0], v[1], v[2]]),
-            Ok(v) if v.len() == 3 => anyhow::bail!("{name} line {}: coordinates must be finite", n + 1),
-            Ok(v) => anyhow::bail!("{name} line {}: expected 3 numbers x,y,z, found {}", n + 1, v.len()),
+            Ok(v) if v.len() == 3 => return Err(bad(n, "coordinates must be finite".into())),
+            Ok(v) => return Err(bad(n, format!("expected 3 numbers x,y,z, found {}", v.len()))),
             Err(_) if points.is_empty() && n == 0 => continue,
-            Err(e) => anyhow::bail!("{name} line {}: {e}: {line:?}", n + 1),
+            Err(e) => return Err(bad(n, format!("{e}: {line:?}"))),
         }
     }
     Ok(points)
 }
 
 /// Answers `points` with `field` and writes `x,y,z,d,gx,gy,gz` rows with a header.
-pub fn write_answers(field: &dyn DistanceField, points: &[[f64; 3]], mut out: impl Write) -> anyhow::Result<()> {
+pub fn write_answers(
+    field: &dyn DistanceField,
+    points: &[[f64; 3]],
+    mut out: impl Write,
+    name: &str,
+) -> Result<(), ModelFileError> {
     let mut d = vec![0.0; points.len()];
     let mut g = vec![[0.0; 3]; points.len()];
     field.query(points, &mut d, &mut g)?;
-    writeln!(out, "x,y,z,d,gx,gy,gz")?;
-    for ((p, d), g) in points.iter().zip(&d).zip(&g) {
-        writeln!(out, "{},{},{},{},{},{},{}", p[0], p[1], p[2], d, g[0], g[1], g[2])?;
-    }
-    out.flush()?;
-    Ok(())
+    let mut write = || -> std::io::Result<()> {
+        writeln!(out, "x,y,z,d,gx,gy,gz")?;
+        for ((p, d), g) in points.iter().zip(&d).zip(&g) {
+            writeln!(out, "{},{},{},{},{},{},{}", p[0], p[1], p[2], d, g[0], g[1], g[2])?;
+        }
+        out.flush()
+    };
+    write().map_err(io("write", name))
 }
 
 #[cfg(test)]

@@ -23,16 +23,106 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, RwLock};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use proto::keys::{self, VersionSelector, PAYLOAD_CHUNK_BYTES};
 use proto::messages::{FieldAnnouncement, FieldEvent};
 use proto::FieldRef;
 use zenoh::Wait;
 
-use crate::store::{sha256_hex, Store};
+use crate::store::{sha256_hex, Store, StoreError};
+
+/// What stops a store from being served.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("reading {}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("no intact model folder below {}", .0.display())]
+    NothingToServe(PathBuf),
+    #[error("cannot declare the {what} queryable: {detail}")]
+    Declare { what: &'static str, detail: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ServeError + '_ {
+    move |source| ServeError::Io { path: path.to_owned(), source }
+}
+
+/// What a server serves: a store (re-read every [`REFRESH`], so versions published or
+/// activated meanwhile are served and announced), or a plain folder of model folders
+/// (read once).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ServeSource {
+    Store(PathBuf),
+    Models(PathBuf),
+}
+
+impl ServeSource {
+    fn load(&self, previous: &Catalogue) -> Result<Catalogue, ServeError> {
+        match self {
+            ServeSource::Store(dir) => Catalogue::from_store(&Store::open(dir)?, previous),
+            ServeSource::Models(dir) => {
+                let catalogue = Catalogue::scan(dir)?;
+                if catalogue.is_empty() {
+                    return Err(ServeError::NothingToServe(dir.clone()));
+                }
+                Ok(catalogue)
+            }
+        }
+    }
+}
+
+/// A store answering over Zenoh: declared by [`Server::start`], kept current by
+/// [`Server::run`] until its shutdown flag is set.
+pub struct Server<'a> {
+    session: &'a zenoh::Session,
+    source: ServeSource,
+    served: Arc<RwLock<Catalogue>>,
+    current: Catalogue,
+    _queryables: Served,
+}
+
+impl<'a> Server<'a> {
+    /// Reads `source` and declares its queryables on `session`; answers from here on.
+    pub fn start(session: &'a zenoh::Session, source: ServeSource) -> Result<Self, ServeError> {
+        let current = source.load(&Catalogue::default())?;
+        let served = Arc::new(RwLock::new(current.clone()));
+        let queryables = declare(session, served.clone())?;
+        Ok(Server { session, source, served, current, _queryables: queryables })
+    }
+
+    /// How many versions are served now.
+    pub fn versions(&self) -> usize {
+        self.current.len()
+    }
+
+    /// Serves until `shutdown` is set, re-reading a store every [`REFRESH`] and
+    /// announcing what changed. A failed refresh keeps serving what was there and says
+    /// why.
+    pub fn run(mut self, shutdown: &AtomicBool) {
+        let mut last_refresh = Instant::now();
+        while !shutdown.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(50));
+            if matches!(self.source, ServeSource::Models(_)) || last_refresh.elapsed() < REFRESH {
+                continue;
+            }
+            last_refresh = Instant::now();
+            match self.source.load(&self.current) {
+                Ok(next) if next != self.current => {
+                    let changes = next.changes_since(&self.current, proto::validate::wall_clock_ns());
+                    *self.served.write().unwrap_or_else(|p| p.into_inner()) = next.clone();
+                    announce(self.session, &changes);
+                    self.current = next;
+                }
+                Ok(_) => {}
+                Err(e) => tracing::warn!("store refresh failed, serving the previous catalogue: {e}"),
+            }
+        }
+    }
+}
 
 /// How often a served store is re-read for new and activated versions.
 pub const REFRESH: Duration = Duration::from_millis(500);
@@ -55,20 +145,20 @@ pub struct Catalogue {
 
 impl Catalogue {
     /// Every intact model folder below `dir`; the newest version of each field is active.
-    pub fn scan(dir: &Path) -> anyhow::Result<Self> {
+    pub fn scan(dir: &Path) -> Result<Self, ServeError> {
         let mut catalogue = Catalogue::default();
         let mut pending = vec![dir.to_owned()];
         while let Some(folder) = pending.pop() {
-            let entries = std::fs::read_dir(&folder).with_context(|| format!("reading {}", folder.display()))?;
+            let entries = std::fs::read_dir(&folder).map_err(io(&folder))?;
             for entry in entries {
-                let path = entry?.path();
+                let path = entry.map_err(io(&folder))?.path();
                 if path.is_dir() {
                     pending.push(path);
                 } else if path.file_name().is_some_and(|n| n == neural_field::artifact::MANIFEST_FILE) {
                     match neural_field::load_model(&folder) {
                         Ok((_, manifest)) => {
                             tracing::info!(field = %manifest.field, dir = %folder.display(), "serving");
-                            let bytes = std::fs::read(&path)?;
+                            let bytes = std::fs::read(&path).map_err(io(&path))?;
                             let version = ServedVersion {
                                 manifest: path.clone(),
                                 manifest_sha256: sha256_hex(&bytes),
@@ -94,7 +184,7 @@ impl Catalogue {
 
     /// Every version in `store` and its active versions. `previous` is reused for the
     /// versions it already holds (versions never change).
-    pub fn from_store(store: &Store, previous: &Catalogue) -> anyhow::Result<Self> {
+    pub fn from_store(store: &Store, previous: &Catalogue) -> Result<Self, ServeError> {
         let mut catalogue = Catalogue::default();
         for record in store.list(None)? {
             let field = record.field.clone();
@@ -226,7 +316,8 @@ fn read(c: &RwLock<Catalogue>) -> std::sync::RwLockReadGuard<'_, Catalogue> {
 }
 
 /// Declares the store's queryables on `session`, answering from `catalogue`.
-pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> anyhow::Result<Served> {
+pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> Result<Served, ServeError> {
+    let failed = |what| move |e: zenoh::Error| ServeError::Declare { what, detail: e.to_string() };
     let manifests = {
         let catalogue = catalogue.clone();
         session
@@ -240,7 +331,7 @@ pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> a
                 reply(&query, answer);
             })
             .wait()
-            .map_err(|e| anyhow::anyhow!("cannot declare the manifest queryable: {e}"))?
+            .map_err(failed("manifest"))?
     };
     let payloads = {
         let catalogue = catalogue.clone();
@@ -259,7 +350,7 @@ pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> a
                 reply(&query, answer);
             })
             .wait()
-            .map_err(|e| anyhow::anyhow!("cannot declare the payload queryable: {e}"))?
+            .map_err(failed("payload"))?
     };
     let versions = session
         .declare_queryable(keys::all_versions())
@@ -274,7 +365,7 @@ pub fn declare(session: &zenoh::Session, catalogue: Arc<RwLock<Catalogue>>) -> a
             reply(&query, answer);
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the versions queryable: {e}"))?;
+        .map_err(failed("versions"))?;
     Ok(Served { _queryables: [manifests, payloads, versions] })
 }
 

@@ -168,6 +168,13 @@ impl Store {
         Ok(Self { dir: dir.to_owned(), db })
     }
 
+    /// A scratch folder inside the store for `label`'s files being made (a build's model,
+    /// a mirror's fetch), unique to this process: what a crash leaves there is garbage
+    /// (`objects/tmp/`), and the publish that follows renames within one file system.
+    pub fn scratch_dir(&self, label: &str) -> PathBuf {
+        self.dir.join("objects/tmp").join(format!("{label}-{}", std::process::id()))
+    }
+
     /// Where the object named `sha` lives (it may not exist).
     pub fn object_path(&self, sha: &str) -> PathBuf {
         self.dir.join("objects").join(&sha[..2]).join(sha)

@@ -1,6 +1,7 @@
-//! The store's command-line verbs (`import`, `list`, `show`, `activate`, `verify`,
-//! `export`): argument blocks and what each prints, readable by a person or, with
-//! `--json`, as one JSON document for scripts. The work is in [`crate::store`].
+//! The store's and the keys' command-line verbs (`import`, `list`, `show`, `activate`,
+//! `verify`, `export`, `numbering`; `keys`, `sign`): argument blocks and what each
+//! prints, readable by a person or, with `--json`, as one JSON document for scripts.
+//! The work is in `field_store::store` and `field_store::keys`.
 
 use std::path::PathBuf;
 
@@ -8,7 +9,7 @@ use anyhow::Context;
 use proto::messages::FieldRef;
 use serde_json::json;
 
-use crate::store::{Published, Store};
+use field_store::store::{Published, Store};
 
 /// The store folder, shared by every verb.
 #[derive(Debug, Clone, clap::Args)]
@@ -47,11 +48,12 @@ pub struct TrustArg {
 
 impl TrustArg {
     pub fn keys(&self) -> anyhow::Result<Vec<proto::signing::TrustedKey>> {
-        self.trusted.iter().map(|p| crate::keys::read_public(p)).collect()
+        Ok(self.trusted.iter().map(|p| field_store::keys::read_public(p)).collect::<Result<_, _>>()?)
     }
 }
 
-fn operator() -> String {
+/// Who runs a command, as the store records it: `$USER`.
+pub fn operator() -> String {
     std::env::var("USER").unwrap_or_else(|_| "unknown".into())
 }
 
@@ -67,6 +69,111 @@ pub struct ImportArgs {
     /// Who publishes it (recorded); defaults to $USER.
     #[arg(long)]
     pub by: Option<String>,
+}
+
+/// Signing keys in a folder.
+#[derive(clap::Subcommand)]
+pub enum KeysCommand {
+    /// Every key pair in a folder: key id, public key, whether it can still sign.
+    List {
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A new key pair NAME.key (owner-only) and NAME.pub.
+    Generate {
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long)]
+        name: String,
+    },
+    /// A new key pair NEW, and OLD's secret key moved to DIR/retired/ (OLD.pub stays, so
+    /// versions it signed still verify; trust NEW.pub at the followers first).
+    Rotate {
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long)]
+        retire: String,
+        #[arg(long)]
+        name: String,
+    },
+}
+
+pub fn keys(command: KeysCommand) -> anyhow::Result<()> {
+    use field_store::keys;
+    match command {
+        KeysCommand::List { dir, json } => {
+            let listed = keys::list(&dir)?;
+            if json {
+                println!("{}", serde_json::to_string(&listed)?);
+            }
+            for k in listed.iter().filter(|_| !json) {
+                let state = if k.can_sign {
+                    "signs"
+                } else if k.retired {
+                    "retired"
+                } else {
+                    "verify only"
+                };
+                println!("{:<24} {:<12} {}", k.name, state, k.public_key_hex);
+            }
+        }
+        KeysCommand::Generate { dir, name } => {
+            let (secret, public) = keys::generate(&dir, &name)?;
+            println!("secret   {}", secret.display());
+            println!("public   {}", public.display());
+        }
+        KeysCommand::Rotate { dir, retire, name } => {
+            let (secret, public) = keys::rotate(&dir, &retire, &name)?;
+            println!("secret   {}", secret.display());
+            println!("public   {} (trust it at every follower and store)", public.display());
+            println!("retired  {} (its .pub stays, for the versions it signed)", retire);
+        }
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct SignArgs {
+    /// The model folder (manifest.json beside weights.safetensors).
+    #[arg(long)]
+    model: PathBuf,
+    /// Secret key file written by `keys generate`.
+    #[arg(long)]
+    key: PathBuf,
+    /// Key id to record; defaults to the key file's name without extension.
+    #[arg(long)]
+    key_id: Option<String>,
+}
+
+pub fn sign(args: SignArgs) -> anyhow::Result<()> {
+    let key_id = args.key_id.unwrap_or_else(|| field_store::keys::default_key_id(&args.key));
+    let manifest = field_store::keys::sign_model(&args.model, &args.key, &key_id)?;
+    println!("signed   {} with key `{key_id}`", manifest.field);
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct NumberingArgs {
+    #[arg(long)]
+    store: PathBuf,
+    /// This store's slot (1..=N); with --of, sets the numbering.
+    #[arg(long, requires = "of")]
+    slot: Option<u64>,
+    /// How many stores mirror each other.
+    #[arg(long, requires = "slot")]
+    of: Option<u64>,
+}
+
+pub fn numbering(args: NumberingArgs) -> anyhow::Result<()> {
+    let store = Store::open(&args.store)?;
+    if let (Some(slot), Some(of)) = (args.slot, args.of) {
+        let numbering = field_store::numbering::Numbering::new(slot, of).map_err(anyhow::Error::msg)?;
+        store.set_numbering(numbering)?;
+    }
+    println!("numbering {}", store.numbering()?.describe());
+    Ok(())
 }
 
 pub fn import(args: &ImportArgs) -> anyhow::Result<()> {
@@ -94,7 +201,7 @@ pub struct ListArgs {
 pub fn list(args: &ListArgs) -> anyhow::Result<()> {
     let store = Store::open(&args.store.store)?;
     let records = store.list(args.patient.as_deref())?;
-    let active = |r: &crate::store::VersionRecord| -> anyhow::Result<bool> {
+    let active = |r: &field_store::store::VersionRecord| -> anyhow::Result<bool> {
         Ok(store.active(&r.field.patient_id, &r.field.field_id)? == Some(r.field.version))
     };
     if args.store.json {
