@@ -16,6 +16,7 @@ use proto::messages::FieldRef;
 use proto::net::{ZenohArgs, ZenohSection};
 use proto::signing::TrustedKey;
 use serde::Deserialize;
+use site_common::config::range;
 
 /// The whole file.
 #[derive(Debug, Clone, Deserialize)]
@@ -175,16 +176,7 @@ pub enum CoreConfigError {
     Guidance(#[from] guidance::qp::GuidanceError),
 }
 
-/// A config that cannot be used, and which setting is wrong.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    #[error("cannot read {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
-    #[error("{path}: {detail}")]
-    Parse { path: PathBuf, detail: String },
-    #[error("{path}: `{setting}` {problem}")]
-    Invalid { path: PathBuf, setting: &'static str, problem: String },
-}
+pub use site_common::config::ConfigError;
 
 /// A loaded, validated config with its paths resolved against the file's folder.
 #[derive(Debug, Clone)]
@@ -193,31 +185,17 @@ pub struct LoadedConfig {
     pub config: FollowerConfig,
 }
 
-fn range(value: f64, min: f64, max: f64) -> Result<(), String> {
-    if value.is_finite() && (min..=max).contains(&value) {
-        Ok(())
-    } else {
-        Err(format!("= {value} is outside {min}..={max}"))
-    }
-}
-
 impl LoadedConfig {
     /// Reads, parses and validates `path`.
     pub fn read(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
-        Self::parse(path, &text)
+        Self::parse(path, &site_common::config::read_text(path)?)
     }
 
     /// Parses and validates `text`, resolving relative paths against `path`'s folder.
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
-        let mut config: FollowerConfig =
-            toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), detail: e.to_string() })?;
+        let mut config: FollowerConfig = site_common::config::parse_toml(path, text)?;
         let base = path.parent().unwrap_or(Path::new("."));
-        let resolve = |p: &mut PathBuf| {
-            if p.is_relative() {
-                *p = base.join(&*p);
-            }
-        };
+        let resolve = |p: &mut PathBuf| site_common::config::resolve_against(base, p);
         resolve(&mut config.field.dir);
         config.field.trusted_keys.iter_mut().for_each(resolve);
         if let Some(dir) = &mut config.recording.dir {

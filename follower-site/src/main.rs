@@ -31,18 +31,15 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        // Colour only on a terminal: journald and the tests read plain lines.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    site_common::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Monitor(args) => {
             follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
         }
-        Command::Run(args) => shutdown_on_signals().and_then(|shutdown| {
+        // SIGINT and SIGTERM stop the service cleanly: the arm holds, the recording is
+        // finished.
+        Command::Run(args) => site_common::shutdown_on_signals().map_err(anyhow::Error::from).and_then(|shutdown| {
             follower_site::service::run(args, shutdown).map(|summary| {
                 println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
             })
@@ -58,20 +55,5 @@ fn main() -> std::process::ExitCode {
             })
         }
     };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
-}
-
-/// A flag SIGINT and SIGTERM set: the service stops cleanly (the arm holds, the
-/// recording is finished) on either.
-fn shutdown_on_signals() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
-    let shutdown = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, shutdown.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, shutdown.clone())?;
-    Ok(shutdown)
+    site_common::exit_code(result)
 }

@@ -22,6 +22,7 @@ use proto::messages::{
 };
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits, Vector3 as WireVector};
+use site_common::histogram::TimeHistogram;
 use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::query::Query;
 use zenoh::Wait;
@@ -66,46 +67,6 @@ pub struct RunSummary {
     pub records_dropped: u64,
     pub recording: Option<PathBuf>,
     pub final_mode: proto::messages::Mode,
-}
-
-/// Cycle times in 0.1 us bins up to 10 ms (one more bin for anything longer): a
-/// session of any length summarises in fixed memory.
-struct TimeHistogram {
-    bins: Vec<u64>,
-    count: u64,
-    max_s: f64,
-}
-
-impl TimeHistogram {
-    const BIN_S: f64 = 1e-7;
-    const BINS: usize = 100_000;
-
-    fn new() -> Self {
-        Self { bins: vec![0; Self::BINS + 1], count: 0, max_s: 0.0 }
-    }
-
-    fn add(&mut self, seconds: f64) {
-        let bin = ((seconds / Self::BIN_S) as usize).min(Self::BINS);
-        self.bins[bin] += 1;
-        self.count += 1;
-        self.max_s = self.max_s.max(seconds);
-    }
-
-    /// The upper edge of the bin holding quantile `q` (0 when empty).
-    fn quantile(&self, q: f64) -> f64 {
-        if self.count == 0 {
-            return 0.0;
-        }
-        let rank = ((self.count - 1) as f64 * q).round() as u64;
-        let mut seen = 0;
-        for (i, n) in self.bins.iter().enumerate() {
-            seen += n;
-            if seen > rank {
-                return if i == Self::BINS { self.max_s } else { ((i + 1) as f64 * Self::BIN_S).min(self.max_s) };
-            }
-        }
-        self.max_s
-    }
 }
 
 type PendingQueries = Arc<Mutex<HashMap<u64, Query>>>;
@@ -454,8 +415,10 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
     let mut next_state = started;
     let mut state_seq = 0u64;
     let mut newest: Option<Snapshot> = None;
-    let mut compute = TimeHistogram::new();
-    let mut guided = TimeHistogram::new();
+    // Cycle times in 0.1 us bins up to 10 ms: a session of any length summarises in
+    // fixed memory.
+    let mut compute = TimeHistogram::new(1e-7, 0.01);
+    let mut guided = TimeHistogram::new(1e-7, 0.01);
     let records = links.records.clone().expect("records queue");
     let input_records = links.input_records.clone().expect("input records queue");
     let mut last_mode = None;
@@ -565,13 +528,13 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
         rate_hz,
         realtime_priority: realtime.load(Ordering::Relaxed).then_some(priority),
         cycle_overruns: c.cycle_overruns,
-        compute_median_s: compute.quantile(0.5),
-        compute_p99_s: compute.quantile(0.99),
-        compute_max_s: compute.max_s,
-        guided_cycles: guided.count,
-        guided_median_s: guided.quantile(0.5),
-        guided_p99_s: guided.quantile(0.99),
-        guided_max_s: guided.max_s,
+        compute_median_s: compute.quantile_s(0.5).unwrap_or(0.0),
+        compute_p99_s: compute.quantile_s(0.99).unwrap_or(0.0),
+        compute_max_s: compute.max_s(),
+        guided_cycles: guided.count(),
+        guided_median_s: guided.quantile_s(0.5).unwrap_or(0.0),
+        guided_p99_s: guided.quantile_s(0.99).unwrap_or(0.0),
+        guided_max_s: guided.max_s(),
         commands_accepted: c.commands_accepted,
         commands_out_of_order: c.commands_out_of_order,
         commands_other_session: c.commands_other_session,
@@ -628,24 +591,5 @@ fn reply(query: &Query, robot: &str, request_id: u64, outcome: EngageOutcome) {
             }
         }
         Err(e) => tracing::error!(error = %e, "cannot encode the engage reply"),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::TimeHistogram;
-
-    #[test]
-    fn the_histogram_gives_quantiles_to_its_bin_width_and_the_exact_max() {
-        let mut h = TimeHistogram::new();
-        for i in 1..=1000 {
-            h.add(i as f64 * 1e-6);
-        }
-        h.add(0.5);
-        assert!((h.quantile(0.5) - 501e-6).abs() <= 2e-7, "{}", h.quantile(0.5));
-        assert!((h.quantile(0.99) - 991e-6).abs() <= 2e-7, "{}", h.quantile(0.99));
-        assert_eq!(h.max_s, 0.5);
-        assert_eq!(h.quantile(1.0), 0.5, "beyond the last bin the max is exact");
-        assert_eq!(TimeHistogram::new().quantile(0.5), 0.0);
     }
 }

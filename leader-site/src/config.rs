@@ -10,6 +10,7 @@ use nalgebra::{Quaternion, UnitQuaternion};
 use proto::messages::FieldRef;
 use proto::net::{ZenohArgs, ZenohSection};
 use serde::Deserialize;
+use site_common::config::range;
 
 use crate::automatic::OperatorTiming;
 use crate::haptics::RenderSettings;
@@ -217,16 +218,7 @@ pub struct RecordingSection {
     pub dir: Option<PathBuf>,
 }
 
-/// A config file could not be used.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    #[error("cannot read {path}: {detail}")]
-    Read { path: PathBuf, detail: String },
-    #[error("{path}: {detail}")]
-    Parse { path: PathBuf, detail: String },
-    #[error("{path}: {setting} {problem}")]
-    Invalid { path: PathBuf, setting: &'static str, problem: String },
-}
+pub use site_common::config::ConfigError;
 
 /// A checked config and where it came from.
 #[derive(Debug, Clone)]
@@ -236,30 +228,17 @@ pub struct LoadedConfig {
     pub config: LeaderConfig,
 }
 
-fn range(value: f64, min: f64, max: f64) -> Result<(), String> {
-    if value.is_finite() && (min..=max).contains(&value) {
-        Ok(())
-    } else {
-        Err(format!("= {value} is outside {min}..={max}"))
-    }
-}
-
 impl LoadedConfig {
     pub fn read(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::Read { path: path.into(), detail: e.to_string() })?;
-        Self::parse(path, &text)
+        Self::parse(path, &site_common::config::read_text(path)?)
     }
 
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
-        let mut config: LeaderConfig =
-            toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), detail: e.to_string() })?;
+        let mut config: LeaderConfig = site_common::config::parse_toml(path, text)?;
         let base = path.parent().unwrap_or(Path::new("."));
         config.zenoh.resolve_paths(base);
         if let Some(dir) = &mut config.recording.dir {
-            if dir.is_relative() {
-                *dir = base.join(&*dir);
-            }
+            site_common::config::resolve_against(base, dir);
         }
         let loaded = Self { path: path.into(), text: text.into(), config };
         loaded.validate()?;

@@ -2,8 +2,6 @@
 //! the library.
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
 use leader_site::device::DeviceChoice;
@@ -44,9 +42,7 @@ struct RunArgs {
 fn run(args: &RunArgs) -> anyhow::Result<()> {
     let loaded = leader_site::config::LoadedConfig::read(&args.config)?;
     let device = leader_site::open_device(&args.device, &loaded)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let stop = site_common::shutdown_on_signals()?;
     let duration = match args.duration_s {
         Some(s) if !(s.is_finite() && s > 0.0) => {
             anyhow::bail!("--duration-s {s} must be a positive number of seconds")
@@ -64,12 +60,7 @@ fn run(args: &RunArgs) -> anyhow::Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        // Colour only on a terminal: journald and the tests read plain lines.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    site_common::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Monitor(args) => {
@@ -77,11 +68,5 @@ fn main() -> std::process::ExitCode {
         }
         Command::Run(args) => run(args),
     };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    site_common::exit_code(result)
 }

@@ -18,6 +18,7 @@ use proto::messages::{EngageReply, EngageRequest, FollowerState, HapticFeedback}
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits};
 use serde::Serialize;
+use site_common::histogram::TimeHistogram;
 use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::Wait;
 
@@ -42,52 +43,15 @@ struct Link {
     requests: mpsc::Sender<EngageRequest>,
 }
 
-/// Fixed-size histogram of intervals, 1 us bins up to 100 ms (the rest in the last bin).
-#[derive(Debug, Clone)]
-pub struct IntervalHistogram {
-    bins: Vec<u32>,
-    count: u64,
-    max_s: f64,
-}
-
-impl Default for IntervalHistogram {
-    fn default() -> Self {
-        Self { bins: vec![0; 100_000], count: 0, max_s: 0.0 }
-    }
-}
-
-impl IntervalHistogram {
-    pub fn add(&mut self, seconds: f64) {
-        let bin = ((seconds * 1e6) as usize).min(self.bins.len() - 1);
-        self.bins[bin] += 1;
-        self.count += 1;
-        self.max_s = self.max_s.max(seconds);
-    }
-
-    /// The `q` quantile in microseconds (bin centre), `None` when empty.
-    pub fn quantile_us(&self, q: f64) -> Option<f64> {
-        if self.count == 0 {
-            return None;
-        }
-        let rank = ((self.count as f64 * q).ceil() as u64).clamp(1, self.count);
-        let mut seen = 0;
-        for (i, &n) in self.bins.iter().enumerate() {
-            seen += n as u64;
-            if seen >= rank {
-                return Some(i as f64 + 0.5);
-            }
-        }
-        None
-    }
-
-    pub fn summary(&self) -> Option<IntervalSummary> {
-        Some(IntervalSummary {
-            count: self.count,
-            median_us: self.quantile_us(0.5)?,
-            p99_us: self.quantile_us(0.99)?,
-            max_us: self.max_s * 1e6,
-        })
-    }
+/// The publish intervals' summary, from a histogram of 1 us bins up to 100 ms (the rest
+/// in the last bin, their maximum exact); `None` when nothing was published twice.
+fn interval_summary(h: &TimeHistogram) -> Option<IntervalSummary> {
+    Some(IntervalSummary {
+        count: h.count(),
+        median_us: h.quantile_s(0.5)? * 1e6,
+        p99_us: h.quantile_s(0.99)? * 1e6,
+        max_us: h.max_s() * 1e6,
+    })
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -337,7 +301,7 @@ pub fn run(
     let refresh = Duration::from_secs_f64(1.0 / c.display.refresh_hz);
     let mut link: Option<Link> = None;
     let mut buffer = Vec::with_capacity(512);
-    let mut intervals = IntervalHistogram::default();
+    let mut intervals = TimeHistogram::new(1e-6, 0.1);
     let mut last_publish: Option<Instant> = None;
     let (mut publish_errors, mut states, mut feedbacks, mut invalid, mut engage_requests) = (0, 0, 0, 0, 0);
     let mut engaged_s = 0.0;
@@ -481,7 +445,7 @@ pub fn run(
         duration_s: start.elapsed().as_secs_f64(),
         commands_published: core.commands_published,
         publish_errors,
-        publish_intervals: intervals.summary(),
+        publish_intervals: interval_summary(&intervals),
         states_received: states,
         feedback_received: feedbacks,
         invalid_messages: invalid,
@@ -503,16 +467,17 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_interval_histogram_gives_quantiles_in_microseconds() {
-        let mut h = IntervalHistogram::default();
-        assert!(h.summary().is_none());
+    fn the_interval_summary_gives_quantiles_in_microseconds() {
+        let mut h = TimeHistogram::new(1e-6, 0.1);
+        assert!(interval_summary(&h).is_none());
         for i in 0..1000 {
-            h.add(if i == 999 { 0.5 } else { 0.001 + (i % 10) as f64 * 1e-6 });
+            h.add(if i == 999 { 0.5 } else { 0.001 + (i % 10) as f64 * 1e-6 + 1e-7 });
         }
-        let s = h.summary().unwrap();
+        let s = interval_summary(&h).unwrap();
         assert_eq!(s.count, 1000);
-        assert!((s.median_us - 1004.5).abs() < 1.0 + 1e-9, "{s:?}");
-        assert!(s.p99_us < 1011.0);
+        // The 501st of 1000 is 1005.1 us: the bin up to 1006 us.
+        assert!((s.median_us - 1006.0).abs() < 1e-6, "{s:?}");
+        assert!((s.p99_us - 1010.0).abs() < 1e-6, "{s:?}");
         assert!((s.max_us - 500_000.0).abs() < 1e-6);
     }
 }

@@ -2,8 +2,7 @@
 //! SIGINT or `--duration-s`), then prints what it did as JSON.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
@@ -39,19 +38,8 @@ fn parse_partition(text: &str) -> Result<(f64, f64), String> {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        // Colour only on a terminal: journald and the tests read plain lines.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
-    match run(&Cli::parse()) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    site_common::init_logging();
+    site_common::exit_code(run(&Cli::parse()))
 }
 
 fn run(cli: &Cli) -> anyhow::Result<()> {
@@ -59,9 +47,7 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     if let Some(d) = cli.duration_s {
         anyhow::ensure!(d > 0.0 && d.is_finite(), "--duration-s must be positive, got {d}");
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let stop = site_common::shutdown_on_signals()?;
     let emulator = Emulator::start(&config.links, config.seed)?;
     for (start, duration) in &cli.partition {
         emulator.partition(Duration::from_secs_f64(*start), Duration::from_secs_f64(*duration));

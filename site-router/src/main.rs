@@ -2,8 +2,7 @@
 //! routers and peers it is connected to whenever that set changes; `site-router pki`
 //! makes the sites' certificates.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use clap::Parser;
@@ -42,12 +41,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        // Colour only on a terminal: journald and the tests read plain lines.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    site_common::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
         Some(Command::Pki { out, names, hosts, years }) => {
@@ -60,19 +54,11 @@ fn main() -> std::process::ExitCode {
         }
         None => run(&cli),
     };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+    site_common::exit_code(result)
 }
 
 fn run(cli: &Cli) -> anyhow::Result<()> {
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let stop = site_common::shutdown_on_signals()?;
     let router = site_router::open(&cli.zenoh)?;
     let zid = router.info().zid().wait().to_string();
     println!("{}", serde_json::json!({"started": "router", "zid": zid}));

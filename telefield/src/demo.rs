@@ -31,7 +31,7 @@ use neural_field::{GridField, WallField};
 use proto::net::MIXED_RELIABILITY;
 use scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 
-use crate::processes::{check_interrupted, site_binaries, stop_on_signals, Site};
+use crate::processes::{check_interrupted, log_of, site_binaries, start_site, stop_on_signals, Site};
 use crate::report::{DemoReport, WanSettings};
 
 #[derive(clap::Args, Debug)]
@@ -200,7 +200,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     if let Some(steps) = args.train_steps {
         build_args.extend(["--max-steps".to_owned(), steps.to_string()]);
     }
-    let mut build = Site::start("field-store-build", &bin.join("field-store"), &build_args, &logs)?;
+    let build = start_site("field-store-build", &bin.join("field-store"), &build_args, &logs)?;
     let mut published = None;
     let deadline = Duration::from_secs_f64(args.train_s + 300.0);
     while published.is_none() {
@@ -251,7 +251,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         if let Some(c) = connect {
             argv.extend(["--connect".to_owned(), c]);
         }
-        let mut site = Site::start(name, &bin.join("site-router"), &argv, &logs)?;
+        let site = start_site(name, &bin.join("site-router"), &argv, &logs)?;
         site.next_line(Duration::from_secs(20))?;
         sites.push(site);
         Ok(())
@@ -275,7 +275,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     );
 
     step(4, "the field store serves; the follower fetches and verifies the active field");
-    let serve = Site::start(
+    let serve = start_site(
         "field-store",
         &bin.join("field-store"),
         &strings(&["serve", "--store", path_str(&store)?, "--mode", "client", "--connect", &store_router]),
@@ -286,7 +286,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         .map_err(anyhow::Error::msg)?;
     let follower_toml = out.join("follower.toml");
     std::fs::write(&follower_toml, follower_config(args, &follower_router, version, &registration, &q0))?;
-    let mut follower = Site::start(
+    let follower = start_site(
         "follower",
         &bin.join("follower-site"),
         &strings(&["run", "--config", path_str(&follower_toml)?]),
@@ -301,7 +301,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         leader_config(&leader_router, version, &route, &script, args.seed, args.new_scan_after_s.is_some()),
     )?;
     let bound_s = operator.duration_s() * 3.0 + 60.0;
-    let mut leader = Site::start(
+    let leader = start_site(
         "leader",
         &bin.join("leader-site"),
         &strings(&[
@@ -328,16 +328,16 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
                 let mut rebuild_args = build_args.clone();
                 let at = rebuild_args.iter().position(|a| a == "--seed").expect("the build names its seed") + 1;
                 rebuild_args[at] = (args.seed + 1).to_string();
-                let site = Site::start("field-store-rebuild", &bin.join("field-store"), &rebuild_args, &logs)?;
+                let site = start_site("field-store-rebuild", &bin.join("field-store"), &rebuild_args, &logs)?;
                 rescan = Some((site, proto::validate::wall_clock_ns(), Instant::now()));
             }
         }
-        if let (Some((site, _, arrived)), None) = (&mut rescan, rescan_published) {
-            if let Some(status) = site.exited()? {
+        if let (Some((site, _, arrived)), None) = (&rescan, rescan_published) {
+            if let Some(status) = site.try_wait()? {
                 anyhow::ensure!(
                     status.success(),
                     "the new scan's build failed ({status}); its log is {}",
-                    site.log.display()
+                    log_of(site)
                 );
                 rescan_published = Some(arrived.elapsed());
                 eprintln!(
@@ -346,17 +346,17 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
                 );
             }
         }
-        if let Some(status) = leader.exited()? {
+        if let Some(status) = leader.try_wait()? {
             let lines = leader.stop(Duration::from_secs(1));
             let summary = lines.iter().rev().find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok());
             match summary {
                 Some(s) if status.success() && s.get("commands_published").is_some() => break s,
-                _ => bail!("the leader failed ({status}); its log is {}", leader.log.display()),
+                _ => bail!("the leader failed ({status}); its log is {}", log_of(&leader)),
             }
         }
         check_interrupted()?;
-        if let Some(status) = follower.exited()? {
-            bail!("the follower stopped ({status}); its log is {}", follower.log.display());
+        if let Some(status) = follower.try_wait()? {
+            bail!("the follower stopped ({status}); its log is {}", log_of(&follower));
         }
         if last_progress.elapsed() >= Duration::from_secs(2) {
             last_progress = Instant::now();
@@ -369,9 +369,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     step(6, "the report");
     let follower_lines = follower.stop(Duration::from_secs(10));
     let follower_summary: serde_json::Value = serde_json::from_str(&follower_lines.join("\n"))
-        .with_context(|| format!("the follower printed no summary; its log is {}", follower.log.display()))?;
+        .with_context(|| format!("the follower printed no summary; its log is {}", log_of(&follower)))?;
     let report_wan = emulator.stop();
-    for site in &mut sites {
+    for site in &sites {
         site.stop(Duration::from_secs(5));
     }
     let recording = follower_summary["recording"].as_str().context("the follower made no recording")?;
@@ -406,7 +406,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     // versions' certified errors.
     let mut epsilon_m = epsilon_m;
     let mut epsilon_source = format!("manifest accuracy.certified_error_m of {field_name}");
-    if let Some((mut site, arrived_ns, _)) = rescan {
+    if let Some((site, arrived_ns, _)) = rescan {
         site.stop(Duration::from_secs(5));
         let newer = proto::messages::FieldRef { version: version + 1, ..field_ref.clone() };
         let since = |s: &proto::messages::FollowerState| s.stamp_ns.saturating_sub(arrived_ns) as f64 * 1e-9;

@@ -1,16 +1,15 @@
-//! The demo's child processes: the sibling binaries of this one, started with their
-//! output captured (stdout lines to the caller, stderr to a log file and the latest line
-//! kept for progress), stopped with SIGTERM and, if that is ignored, killed.
+//! The demo's child processes: the sibling binaries of this one, found and brought up to
+//! date, started as `site_common::process` starts every site (stdout lines to the
+//! caller, stderr to a log file with the latest line kept for progress, stopped with
+//! SIGTERM and, if that is ignored, killed), and given up on when the demo is
+//! interrupted.
 
-use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, Receiver};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
+use site_common::process::{Log, SiteProcess};
 
 /// Set by SIGINT or SIGTERM: every wait gives up, and dropping the [`Site`]s stops them,
 /// so an interrupted demo leaves no site running.
@@ -64,101 +63,21 @@ pub fn site_binaries(names: &[&str]) -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
-/// A running site process.
-pub struct Site {
-    pub name: String,
-    child: Child,
-    lines: Receiver<String>,
-    last_log: Arc<Mutex<String>>,
-    pub log: PathBuf,
+/// A running site: stdout lines to the demo, its log in a file (see [`start_site`]).
+pub type Site = SiteProcess;
+
+/// Starts `binary args` as the site `name`, its stderr logged to `logs/<name>.log` (at
+/// `RUST_LOG`'s levels, `info` by default) with the latest line kept for progress;
+/// every wait on it gives up once the demo is interrupted.
+pub fn start_site(name: &str, binary: &Path, args: &[String], logs: &Path) -> anyhow::Result<Site> {
+    std::fs::create_dir_all(logs).with_context(|| format!("cannot create {}", logs.display()))?;
+    let mut command = Command::new(binary);
+    command.args(args).env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()));
+    let log = Log::File(logs.join(format!("{name}.log")));
+    Ok(SiteProcess::spawn(name, command, log)?.interrupted_by(&INTERRUPTED))
 }
 
-impl Site {
-    /// Starts `binary args`, logging its stderr to `logs/<name>.log`.
-    pub fn start(name: &str, binary: &Path, args: &[String], logs: &Path) -> anyhow::Result<Self> {
-        std::fs::create_dir_all(logs)?;
-        let log = logs.join(format!("{name}.log"));
-        let mut file = std::fs::File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
-        let mut child = Command::new(binary)
-            .args(args)
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()))
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("cannot start {}", binary.display()))?;
-        let stdout = child.stdout.take().context("no stdout")?;
-        let stderr = child.stderr.take().context("no stderr")?;
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        let last_log = Arc::new(Mutex::new(String::new()));
-        let last = last_log.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                let _ = writeln!(file, "{line}");
-                *last.lock().unwrap_or_else(|e| e.into_inner()) = line;
-            }
-        });
-        Ok(Self { name: name.to_owned(), child, lines, last_log, log })
-    }
-
-    /// The next stdout line within `timeout`; an error if the process exited first.
-    pub fn next_line(&mut self, timeout: Duration) -> anyhow::Result<String> {
-        let deadline = Instant::now() + timeout;
-        while Instant::now() < deadline {
-            check_interrupted()?;
-            if let Ok(line) = self.lines.recv_timeout(Duration::from_millis(100)) {
-                return Ok(line);
-            }
-            if let Some(status) = self.child.try_wait()? {
-                bail!("{} exited ({status}); its log is {}:\n{}", self.name, self.log.display(), self.log_tail());
-            }
-        }
-        bail!("{} said nothing within {timeout:?}; its log is {}", self.name, self.log.display())
-    }
-
-    /// The latest line it logged (stderr).
-    pub fn last_log(&self) -> String {
-        self.last_log.lock().unwrap_or_else(|e| e.into_inner()).clone()
-    }
-
-    fn log_tail(&self) -> String {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
-        let lines: Vec<&str> = text.lines().collect();
-        lines[lines.len().saturating_sub(8)..].join("\n")
-    }
-
-    /// Whether it has exited.
-    pub fn exited(&mut self) -> anyhow::Result<Option<std::process::ExitStatus>> {
-        Ok(self.child.try_wait()?)
-    }
-
-    /// SIGTERM, then up to `grace` to exit, then SIGKILL. Returns its remaining stdout.
-    pub fn stop(&mut self, grace: Duration) -> Vec<String> {
-        if self.child.try_wait().ok().flatten().is_none() {
-            // SAFETY: kill(2) with a pid we own; a stale pid only fails with ESRCH.
-            unsafe {
-                libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
-            }
-            let deadline = Instant::now() + grace;
-            while Instant::now() < deadline && self.child.try_wait().ok().flatten().is_none() {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            let _ = self.child.kill();
-        }
-        let _ = self.child.wait();
-        std::iter::from_fn(|| self.lines.recv_timeout(Duration::from_millis(300)).ok()).take(100_000).collect()
-    }
-}
-
-impl Drop for Site {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+/// Where a site's log is, for a message.
+pub fn log_of(site: &Site) -> String {
+    site.log_file().map_or_else(|| "not kept".to_owned(), |p| p.display().to_string())
 }

@@ -27,11 +27,8 @@ pub mod follower_fixture;
 pub mod leader_fixture;
 pub mod sites;
 
-use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::sync::{mpsc, Mutex};
-use std::time::Duration;
+use std::process::Command;
 
 use anyhow::{bail, Context};
 use zenoh::Wait;
@@ -82,130 +79,9 @@ pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
     zenoh::open(config).wait().map_err(|e| anyhow::anyhow!("cannot open session: {e}"))
 }
 
-/// The ids of the children [`Process`] started and has not reaped yet, so that a
-/// harness giving up on a hung test can kill them before it exits (no `Drop` runs then,
-/// and an orphaned follower would keep its ports and the harness's pipes).
-static LIVE_CHILDREN: Mutex<Vec<u32>> = Mutex::new(Vec::new());
-
-fn live_children() -> std::sync::MutexGuard<'static, Vec<u32>> {
-    LIVE_CHILDREN.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-/// Kills (SIGKILL) every child a [`Process`] started that is still running: for a
-/// harness about to exit on a time limit.
-pub fn kill_every_child() {
-    for pid in std::mem::take(&mut *live_children()) {
-        let _ = Command::new("kill").args(["-KILL", &pid.to_string()]).status();
-    }
-}
-
-/// A child process whose stdout lines arrive on a channel; killed when dropped.
-pub struct Process {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-    /// Its stderr (the log) line by line, when started with [`Process::start_logged`].
-    log: Option<mpsc::Receiver<String>>,
-}
-
-impl Process {
-    /// Starts `binary` with `args`, capturing stdout line by line.
-    pub fn start(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
-        Self::spawn(binary, args, false)
-    }
-
-    /// [`Process::start`], also keeping its log (stderr, plain text off a terminal) to
-    /// read with [`Process::log_lines`]; each line is still echoed to the test's stderr.
-    pub fn start_logged(binary: &std::path::Path, args: &[&str]) -> anyhow::Result<Self> {
-        Self::spawn(binary, args, true)
-    }
-
-    fn spawn(binary: &std::path::Path, args: &[&str], keep_log: bool) -> anyhow::Result<Self> {
-        let mut child = Command::new(binary)
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(if keep_log { Stdio::piped() } else { Stdio::inherit() })
-            .spawn()
-            .with_context(|| format!("cannot start {}", binary.display()))?;
-        live_children().push(child.id());
-        let stdout = child.stdout.take().context("no stdout")?;
-        let log = child.stderr.take().map(|stderr| line_channel(stderr, true));
-        Ok(Self { child, lines: line_channel(stdout, false), log })
-    }
-
-    /// Every log line so far (empty unless started with [`Process::start_logged`]).
-    pub fn log_lines(&self) -> Vec<String> {
-        let Some(log) = &self.log else { return Vec::new() };
-        std::iter::from_fn(|| log.recv_timeout(Duration::from_millis(200)).ok()).take(1_000_000).collect()
-    }
-
-    /// Kills the process at once (SIGKILL), as a crash or a pulled plug would.
-    pub fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        self.reaped();
-    }
-
-    /// Forgets the child once it has been waited for: its id may be reused from now on.
-    fn reaped(&self) {
-        let pid = self.child.id();
-        live_children().retain(|&live| live != pid);
-    }
-
-    /// The next stdout line, or an error after `timeout`.
-    pub fn next_line(&self, timeout: Duration) -> anyhow::Result<String> {
-        self.lines.recv_timeout(timeout).context("no output line in time")
-    }
-
-    /// Asks the process to stop (SIGTERM), as systemd would, and waits up to `timeout`.
-    pub fn terminate(&mut self, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
-        let pid = self.child.id().to_string();
-        let sent = Command::new("kill").args(["-TERM", &pid]).status()?;
-        anyhow::ensure!(sent.success(), "kill -TERM {pid} failed");
-        self.wait_exit(timeout)
-    }
-
-    /// Every stdout line so far, waiting at most `quiet` for each next one.
-    pub fn drain_lines(&self, quiet: Duration) -> Vec<String> {
-        std::iter::from_fn(|| self.lines.recv_timeout(quiet).ok()).take(100_000).collect()
-    }
-
-    /// Waits up to `timeout` for the process to exit by itself.
-    pub fn wait_exit(&mut self, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
-        let deadline = std::time::Instant::now() + timeout;
-        while std::time::Instant::now() < deadline {
-            if let Some(status) = self.child.try_wait()? {
-                self.reaped();
-                return Ok(status);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        bail!("process did not exit within {timeout:?}")
-    }
-}
-
-/// The lines of `stream` on a channel, read on a thread of their own.
-fn line_channel(stream: impl std::io::Read + Send + 'static, echo: bool) -> mpsc::Receiver<String> {
-    let (sender, lines) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stream).lines().map_while(Result::ok) {
-            if echo {
-                eprintln!("{line}");
-            }
-            if sender.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    lines
-}
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        self.reaped();
-    }
-}
+/// A child process whose stdout lines arrive on a channel, killed when dropped: every
+/// site a test starts is one (`site_common::process`, which the demo's sites share).
+pub use site_common::process::{kill_every_child, SiteProcess as Process};
 
 /// A Zenoh router in this process, listening on `endpoint` (site processes connect to
 /// it as clients, as at a hospital site). Closed when dropped.

@@ -85,7 +85,7 @@ fn stale(mode: &Mode) -> bool {
 }
 
 /// Stops the follower with SIGTERM, then audits its recording (the path its log gave).
-fn finish(mut follower: Process, learned: &LearnedPhantom) -> (SessionAudit, Vec<String>) {
+fn finish(follower: Process, learned: &LearnedPhantom) -> (SessionAudit, Vec<String>) {
     let status = follower.terminate(Duration::from_secs(10)).unwrap();
     assert!(
         status.success(),
@@ -134,7 +134,7 @@ pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leade
         })
         .wait()
         .unwrap();
-    let mut leader = start_leader(dir.path(), &sites.leader_router_at);
+    let leader = start_leader(dir.path(), &sites.leader_router_at);
     let first = wait_state_within(&states, Duration::from_secs(20), "the operator has the arm", |s| following(&s.mode));
     let dead_session = first.last_applied_session.expect("a command was applied");
     std::thread::sleep(Duration::from_secs(1));
@@ -151,7 +151,7 @@ pub(super) fn killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leade
         .last()
         .expect("the dead session's commands were seen");
 
-    let mut restarted = start_leader(dir.path(), &sites.leader_router_at);
+    let restarted = start_leader(dir.path(), &sites.leader_router_at);
     let taken = wait_state_within(&states, Duration::from_secs(20), "the restarted leader has the arm", |s| {
         following(&s.mode) && s.last_applied_session.is_some_and(|session| session != dead_session)
     });
@@ -207,7 +207,7 @@ pub(super) fn a_follower_restarted_after_the_field_store_died_uses_its_verified_
     let dir = tempfile::tempdir().unwrap();
     let learned = signed_learned_field(dir.path());
     let sites = start_sites();
-    let mut store = Process::start(
+    let store = Process::start(
         &binary("field-store").unwrap(),
         &[
             "serve",
@@ -222,7 +222,7 @@ pub(super) fn a_follower_restarted_after_the_field_store_died_uses_its_verified_
     .unwrap();
     assert!(store.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
     let config = follower_config(dir.path(), &sites.follower_router_at, true);
-    let mut follower = start_follower(&config);
+    let follower = start_follower(&config);
     let watcher = session_connecting_to(&sites.follower_router_at).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
     let _leader = start_leader(dir.path(), &sites.leader_router_at);

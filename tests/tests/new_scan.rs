@@ -85,7 +85,7 @@ pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_en
     std::fs::write(&leader_toml, text.replace("version = 1\n", "version = 1\nfollow_newer_versions = true\n")).unwrap();
     let watcher = session_connecting_to(&endpoint).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
-    let mut leader = Process::start(
+    let leader = Process::start(
         &binary("leader-site").unwrap(),
         &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
     )

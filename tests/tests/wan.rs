@@ -128,14 +128,14 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
         let timeout = format!("stale_timeout_ms = {}", scenario.stale_timeout_ns as f64 * 1e-6);
         std::fs::write(&follower_toml, text.replace("stale_timeout_ms = 250", &timeout)).unwrap();
     }
-    let mut follower =
+    let follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
     let (_sub, states) = subscribe_states(&watcher);
     wait_state(&states, "the follower runs", |_| true);
 
     let leader_toml = leader_config(dir.path(), &leader_router_at);
-    let mut leader = Process::start(
+    let leader = Process::start(
         &binary("leader-site").unwrap(),
         &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted", "--duration-s", "14"],
     )

@@ -8,8 +8,6 @@ mod field;
 mod network;
 mod scan;
 
-use std::process::ExitCode;
-
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -68,13 +66,8 @@ enum Command {
     Numbering(catalogue::NumberingArgs),
 }
 
-fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        // Colour only on a terminal: journald and the tests read plain lines.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+fn main() -> std::process::ExitCode {
+    site_common::init_logging();
     let cli = Cli::parse();
     let zenoh = cli.zenoh;
     let result = match cli.command {
@@ -97,11 +90,5 @@ fn main() -> ExitCode {
         Command::Serve(args) => network::serve(&zenoh, args),
         Command::Mirror(args) => network::mirror(&zenoh, args),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    site_common::exit_code(result)
 }

@@ -1,21 +1,12 @@
 //! The network's commands: `serve` (a store or a folder of models, answering over
-//! Zenoh) and `mirror` (pulling what other stores hold), each until SIGINT or SIGTERM.
+//! Zenoh) and `mirror` (pulling what other stores hold), each until SIGINT or SIGTERM
+//! (`site_common::shutdown_on_signals`).
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use std::time::Duration;
 
 use field_store::mirror::{MirrorReport, MirrorSettings};
 use field_store::serve::{ServeSource, Server};
-
-/// A flag SIGINT and SIGTERM set: what serves or mirrors stops cleanly on either.
-fn shutdown_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
-    let shutdown = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, shutdown.clone())?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, shutdown.clone())?;
-    Ok(shutdown)
-}
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -59,7 +50,7 @@ pub fn serve(zenoh: &proto::net::ZenohArgs, args: ServeArgs) -> anyhow::Result<(
     let session = proto::net::open_session(zenoh)?;
     let server = Server::start(&session, source)?;
     println!("serving  {} field versions", server.versions());
-    server.run(&*shutdown_on_signals()?);
+    server.run(&*site_common::shutdown_on_signals()?);
     Ok(())
 }
 
@@ -82,7 +73,7 @@ pub fn mirror(zenoh: &proto::net::ZenohArgs, args: MirrorArgs) -> anyhow::Result
         anyhow::ensure!(report.clean(), "the mirror pass found conflicts or failed pulls (above)");
         return Ok(());
     }
-    field_store::mirror::run(&session, &settings, &*shutdown_on_signals()?, print)?;
+    field_store::mirror::run(&session, &settings, &*site_common::shutdown_on_signals()?, print)?;
     Ok(())
 }
 
