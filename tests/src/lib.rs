@@ -20,6 +20,8 @@
 //!   controls, and mirrored stores through it.
 //! - `new_scan.rs`: a new scan mid-session, built, published, fetched, verified,
 //!   switched in at a hold and engaged on, timed.
+//! - `deploy.rs`: every file in `deploy/` loads and passes its site's validation; each
+//!   systemd unit starts a workspace binary with options it takes.
 //! - `closed_loop.rs`: S8 in the follower's closed loop without processes (guided keeps
 //!   `d_safe - epsilon`, unguided enters tissue), on the sessions' learned phantom.
 

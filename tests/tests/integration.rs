@@ -21,6 +21,7 @@
 //! running behind a failed run.
 
 mod closed_loop;
+mod deploy;
 mod faults;
 mod field_store_mirror;
 mod field_store_serve;
@@ -132,6 +133,7 @@ fn main() -> ExitCode {
         follower_service::s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold, // 1
         follower_service::the_service_stops_when_its_shutdown_flag_is_set_and_returns_its_summary, // 1
         monitor::follower_monitor_prints_valid_commands_and_names_invalid_fields, // 1
+        deploy::every_file_in_deploy_loads_and_passes_its_sites_validation, // 1
     ];
     std::thread::spawn(keep_time);
     libtest_mimic::run(&args, trials).exit_code()
