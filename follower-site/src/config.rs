@@ -182,6 +182,9 @@ pub use site_common::config::ConfigError;
 #[derive(Debug, Clone)]
 pub struct LoadedConfig {
     pub path: PathBuf,
+    /// The file's text as it was validated: what the recording keeps, so a replay
+    /// rebuilds the core from the config that ran, not from the file as it is later.
+    pub text: String,
     pub config: FollowerConfig,
 }
 
@@ -202,7 +205,7 @@ impl LoadedConfig {
             resolve(dir);
         }
         config.zenoh.resolve_paths(base);
-        let loaded = Self { path: path.into(), config };
+        let loaded = Self { path: path.into(), text: text.into(), config };
         loaded.validate()?;
         Ok(loaded)
     }

@@ -163,7 +163,6 @@ impl Fetcher {
 pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     let loaded = LoadedConfig::read(&args.config)?;
     let config = &loaded.config;
-    let config_text = std::fs::read_to_string(&args.config).unwrap_or_default();
     let robot = config.robot_id.clone();
     let field_ref = loaded.field_ref();
 
@@ -229,7 +228,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
             dir,
             &SessionInfo {
                 robot_id: &robot,
-                config_toml: &config_text,
+                config_toml: &loaded.text,
                 config_path: &args.config,
                 field: &field_ref.to_string(),
                 field_dir: &config.field.dir,
