@@ -228,10 +228,7 @@ fn pull_one(
 ) -> Result<Published, PullError> {
     let f = &pull.field;
     let other = |e: &dyn std::fmt::Display| PullError::Other(e.to_string());
-    let store = Store::open(dir).map_err(|e| other(&e))?;
-    let scratch = store.scratch_dir(&format!("mirror-{}-{}-{}", f.patient_id, f.field_id, f.version));
-    // Held only briefly: a server and the CLI share the store.
-    drop(store);
+    let scratch = Store::scratch_dir(dir, &format!("mirror-{}-{}-{}", f.patient_id, f.field_id, f.version));
     let result = (|| {
         field_client::fetch_field(session, f, &scratch, timeout).map_err(|e| other(&e))?;
         let manifest_path = scratch.join(neural_field::artifact::MANIFEST_FILE);

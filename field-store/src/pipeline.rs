@@ -257,11 +257,8 @@ pub struct Built {
 /// stored changes. The scratch folder is removed whatever happens.
 pub fn build(job: &BuildJob, on_event: &mut dyn FnMut(PipelineEvent)) -> Result<Built, PipelineError> {
     // Held only briefly: a server and the CLI share the store.
-    let (version, scratch) = {
-        let store = Store::open(&job.store)?;
-        let version = store.next_version(&job.patient, &job.field)?;
-        (version, store.scratch_dir(&format!("build-{version}")))
-    };
+    let version = Store::open(&job.store)?.next_version(&job.patient, &job.field)?;
+    let scratch = Store::scratch_dir(&job.store, &format!("build-{version}"));
     let train_job = TrainJob {
         source: FieldSource::Scan(job.scan.clone()),
         model: job.model.clone(),

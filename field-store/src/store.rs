@@ -171,8 +171,10 @@ impl Store {
     /// A scratch folder inside the store for `label`'s files being made (a build's model,
     /// a mirror's fetch), unique to this process: what a crash leaves there is garbage
     /// (`objects/tmp/`), and the publish that follows renames within one file system.
-    pub fn scratch_dir(&self, label: &str) -> PathBuf {
-        self.dir.join("objects/tmp").join(format!("{label}-{}", std::process::id()))
+    /// It is a path in the store folder `dir`, so taking it needs no open store (a server
+    /// or the CLI may hold it).
+    pub fn scratch_dir(dir: &Path, label: &str) -> PathBuf {
+        dir.join("objects/tmp").join(format!("{label}-{}", std::process::id()))
     }
 
     /// Where the object named `sha` lives (it may not exist).
