@@ -6,7 +6,7 @@
 use nalgebra::Vector3;
 
 /// How the guidance's correction becomes a force for the leader's haptic device.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HapticsSettings {
     /// Force per unit of velocity correction, N per m/s.
@@ -23,6 +23,19 @@ pub struct HapticsSettings {
 impl Default for HapticsSettings {
     fn default() -> Self {
         Self { force_per_m_s: 400.0, torque_per_rad_s: 0.5, max_force_n: 20.0, max_torque_nm: 0.4, smoothing_hz: 10.0 }
+    }
+}
+
+impl HapticsSettings {
+    /// Each setting within what a Sigma 7 renders and a smoothing filter can be.
+    pub fn validate(&self) -> Result<(), guidance::settings::SettingsError> {
+        let check = |name, value, unit, range| guidance::settings::within("haptics", name, value, unit, range);
+        check("force_per_m_s", self.force_per_m_s, "N s/m", (0.0, 1e4))?;
+        check("torque_per_rad_s", self.torque_per_rad_s, "N m s/rad", (0.0, 100.0))?;
+        check("max_force_n", self.max_force_n, "N", (0.0, 20.0))?;
+        check("max_torque_nm", self.max_torque_nm, "N m", (0.0, 1.0))?;
+        check("smoothing_hz", self.smoothing_hz, "Hz", (0.1, 100.0))?;
+        Ok(())
     }
 }
 

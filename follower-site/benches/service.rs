@@ -17,13 +17,15 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_core::cycle::Registration;
 use follower_core::follower::wire_pose;
-use follower_core::kinematics::{solve_pose, Pose};
+use follower_core::kinematics::{solve_pose, Joints, Pose};
+use follower_site::config::{DriverSection, FollowerConfig, RegistrationSection, ToolSection};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::artifact::ModelInfo;
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::SdfVolume;
 use proto::messages::{Buttons, EngageAction, EngageRequest, FieldRef, LeaderCommand};
+use proto::net::ZenohSection;
 use proto::validate::wall_clock_ns;
 use zenoh::Wait;
 
@@ -68,10 +70,22 @@ fn main() -> anyhow::Result<()> {
     println!("| rate | cycles | overruns | compute median / p99 / max (us) | guided cycles | guided median / p99 / max (us) |");
     println!("|---|---|---|---|---|---|");
     for rate in [500.0, 1000.0] {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let config = write_config(dir.path(), &endpoint, rate, &q0, &registration);
-        let summary = run_once(&config, &endpoint, seconds, start)?;
+        // This process is the leader's side: a peer on a port the system gives it, which
+        // the follower connects to.
+        let session = proto::net::open_session(&proto::net::ZenohArgs {
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            mode: Some(proto::net::ZenohMode::Peer),
+            ..Default::default()
+        })?;
+        let endpoint = session
+            .info()
+            .locators()
+            .wait()
+            .first()
+            .map(|locator| locator.to_string())
+            .ok_or_else(|| anyhow::anyhow!("the bench's session listens nowhere"))?;
+        let config = write_config(dir.path(), &endpoint, rate, q0, &registration)?;
+        let summary = run_once(&config, &session, seconds, start)?;
         let us = |key: &str| summary[key].as_f64().unwrap_or(0.0) * 1e6;
         println!(
             "| {rate} Hz | {} | {} | {:.1} / {:.1} / {:.1} | {} | {:.1} / {:.1} / {:.1} |",
@@ -89,54 +103,41 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn write_config(dir: &Path, endpoint: &str, rate: f64, q0: &[f64; 6], r: &Registration) -> std::path::PathBuf {
+/// The shipped `deploy/follower.toml` as data, as the bench runs it: a peer of the
+/// bench's session at `endpoint`, at `rate`, with a 4 cm tool of 32 samples, 5 mm of
+/// clearance, the bench's field and key, and the simulated UR5e at `q0`.
+fn write_config(
+    dir: &Path,
+    endpoint: &str,
+    rate: f64,
+    q0: Joints,
+    r: &Registration,
+) -> anyhow::Result<std::path::PathBuf> {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
+    let mut config: FollowerConfig = site_common::config::read_toml(&shipped)?;
+    config.robot_id = "ur5e-bench".into();
+    config.zenoh = ZenohSection { mode: Some("peer".into()), connect: vec![endpoint.into()], ..Default::default() };
+    config.control.rate_hz = rate;
+    config.tool = ToolSection { length_m: 0.04, radius_m: 0.003, samples: 32 };
+    config.guidance.d_safe_m = 0.005;
     let t = r.translation;
-    let text = format!(
-        r#"robot_id = "ur5e-bench"
-[zenoh]
-mode = "peer"
-listen = ["{endpoint}"]
-[control]
-rate_hz = {rate}
-[tool]
-length_m = 0.04
-radius_m = 0.003
-samples = 32
-[guidance]
-d_safe_m = 0.005
-[registration]
-translation_m = [{}, {}, {}]
-rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
-[field]
-patient_id = "phantom"
-field_id = "airway"
-version = 1
-dir = "field"
-trusted_keys = ["keys/bench.pub"]
-[driver]
-kind = "simulated"
-initial_joints_rad = {q0:?}
-"#,
-        t.x, t.y, t.z
-    );
+    config.registration = RegistrationSection { translation_m: [t.x, t.y, t.z], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] };
+    config.field.dir = "field".into();
+    config.field.trusted_keys = vec!["keys/bench.pub".into()];
+    config.driver = DriverSection::Simulated { initial_joints_rad: q0 };
+    config.recording.dir = None;
     let path = dir.join(format!("follower-{rate}.toml"));
-    std::fs::write(&path, text).expect("temporary folder is writable");
-    path
+    site_common::config::write_toml(&path, &config)?;
+    Ok(path)
 }
 
 /// Runs the service for `seconds` while commanding it; returns its JSON summary.
-fn run_once(config: &Path, endpoint: &str, seconds: f64, start: Pose) -> anyhow::Result<serde_json::Value> {
+fn run_once(config: &Path, session: &zenoh::Session, seconds: f64, start: Pose) -> anyhow::Result<serde_json::Value> {
     let child = Command::new(env!("CARGO_BIN_EXE_follower-site"))
         .args(["run", "--config", config.to_str().unwrap_or_default(), "--duration-s", &seconds.to_string()])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()?;
-    let args = proto::net::ZenohArgs {
-        connect: vec![endpoint.into()],
-        mode: Some(proto::net::ZenohMode::Peer),
-        ..Default::default()
-    };
-    let session = proto::net::open_session(&args)?;
     let stop = Arc::new(AtomicBool::new(false));
     let leader = {
         let (session, stop) = (session.clone(), stop.clone());

@@ -15,11 +15,11 @@ use neural_field::DistanceField;
 use proto::messages::FieldRef;
 use proto::net::{ZenohArgs, ZenohSection};
 use proto::signing::TrustedKey;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use site_common::config::range;
 
 /// The whole file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FollowerConfig {
     /// The robot this follower drives; its commands arrive on
@@ -30,8 +30,9 @@ pub struct FollowerConfig {
     #[serde(default)]
     pub control: ControlSection,
     pub tool: ToolSection,
+    /// The guidance library's own settings, with their units, defaults and ranges.
     #[serde(default)]
-    pub guidance: GuidanceSection,
+    pub guidance: GuidanceSettings,
     pub registration: RegistrationSection,
     pub field: FieldSection,
     pub driver: DriverSection,
@@ -41,7 +42,7 @@ pub struct FollowerConfig {
     pub haptics: HapticsSettings,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControlSection {
     /// Control rate, 100..=1000 Hz (500 for the UR5e's RTDE).
@@ -62,7 +63,7 @@ impl Default for ControlSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ToolSection {
     pub length_m: f64,
@@ -71,39 +72,11 @@ pub struct ToolSection {
     pub samples: usize,
 }
 
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct GuidanceSection {
-    pub d_safe_m: f64,
-    pub eta_per_s: f64,
-    pub lambda: f64,
-    pub mu_m2: f64,
-    pub v_max_m_s: f64,
-    pub w_max_rad_s: f64,
-    /// The largest certified field error accepted, as a share of `d_safe` (S4).
-    pub max_field_error_share: f64,
-}
-
 /// The default share of `d_safe` a field's certified error may take (DESIGN.md S4).
-pub const DEFAULT_MAX_FIELD_ERROR_SHARE: f64 = 0.5;
-
-impl Default for GuidanceSection {
-    fn default() -> Self {
-        let d = GuidanceSettings::default();
-        Self {
-            d_safe_m: d.d_safe_m,
-            eta_per_s: d.eta_per_s,
-            lambda: d.lambda,
-            mu_m2: d.mu_m2,
-            v_max_m_s: d.v_max_m_s,
-            w_max_rad_s: d.w_max_rad_s,
-            max_field_error_share: DEFAULT_MAX_FIELD_ERROR_SHARE,
-        }
-    }
-}
+pub const DEFAULT_MAX_ERROR_SHARE: f64 = 0.5;
 
 /// `T_base_patient`: where the patient frame sits in the robot's base frame.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegistrationSection {
     pub translation_m: [f64; 3],
@@ -111,7 +84,7 @@ pub struct RegistrationSection {
     pub rotation_xyzw: [f64; 4],
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FieldSection {
     /// The field the session uses (S4: anything else is refused).
@@ -131,6 +104,11 @@ pub struct FieldSection {
     /// How long a fetch may wait for the store's answers, seconds.
     #[serde(default = "default_fetch_timeout_s")]
     pub fetch_timeout_s: f64,
+    /// S4: the largest certified distance error (the manifest's
+    /// `accuracy.certified_error_m`) a field may have to be engaged, as a share of
+    /// `guidance.d_safe_m`, 0..=1.
+    #[serde(default = "default_max_error_share")]
+    pub max_error_share: f64,
     /// Public key files (`NAME.pub`, one line of hex) of the stores trusted to sign
     /// fields, relative to the config file; the key id is the file's name.
     pub trusted_keys: Vec<PathBuf>,
@@ -144,7 +122,11 @@ fn default_fetch_timeout_s() -> f64 {
     30.0
 }
 
-#[derive(Debug, Clone, Deserialize)]
+fn default_max_error_share() -> f64 {
+    DEFAULT_MAX_ERROR_SHARE
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
 pub enum DriverSection {
     /// The simulated UR5e, starting at these joint positions.
@@ -159,7 +141,7 @@ pub enum DriverSection {
     },
 }
 
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingSection {
     /// Folder for the session's MCAP files, relative to the config file; no recording
@@ -229,7 +211,7 @@ impl LoadedConfig {
         }
         self.tool().map_err(|e| self.invalid("tool", e.to_string()))?;
         self.guidance_settings().validate().map_err(|e| self.invalid("guidance", e.to_string()))?;
-        check("guidance.max_field_error_share", range(c.guidance.max_field_error_share, 0.0, 1.0))?;
+        check("field.max_error_share", range(c.field.max_error_share, 0.0, 1.0))?;
         let q = c.registration.rotation_xyzw;
         let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
         if !norm.is_finite() || (norm - 1.0).abs() > 1e-3 {
@@ -266,12 +248,7 @@ impl LoadedConfig {
                 }
             }
         }
-        let h = &c.haptics;
-        check("haptics.force_per_m_s", range(h.force_per_m_s, 0.0, 1e4))?;
-        check("haptics.torque_per_rad_s", range(h.torque_per_rad_s, 0.0, 100.0))?;
-        check("haptics.max_force_n", range(h.max_force_n, 0.0, 20.0))?;
-        check("haptics.max_torque_nm", range(h.max_torque_nm, 0.0, 1.0))?;
-        check("haptics.smoothing_hz", range(h.smoothing_hz, 0.1, 100.0))?;
+        c.haptics.validate().map_err(|e| self.invalid("haptics", e.to_string()))?;
         Ok(())
     }
 
@@ -287,23 +264,16 @@ impl LoadedConfig {
 
     /// The largest certified field error a field may have to be engaged, metres (S4).
     pub fn max_field_error_m(&self) -> f64 {
-        self.config.guidance.max_field_error_share * self.config.guidance.d_safe_m
+        self.config.field.max_error_share * self.config.guidance.d_safe_m
     }
 
     /// The guidance settings; the time limit is one control period. The between-samples
     /// margin is sized for the largest field error S4 accepts, whichever field is loaded.
     pub fn guidance_settings(&self) -> GuidanceSettings {
-        let g = &self.config.guidance;
         GuidanceSettings {
-            d_safe_m: g.d_safe_m,
-            eta_per_s: g.eta_per_s,
-            lambda: g.lambda,
-            mu_m2: g.mu_m2,
-            v_max_m_s: g.v_max_m_s,
-            w_max_rad_s: g.w_max_rad_s,
             time_limit_s: self.period_s(),
-            field_error_m: g.max_field_error_share * g.d_safe_m,
-            ..GuidanceSettings::default()
+            field_error_m: self.max_field_error_m(),
+            ..self.config.guidance
         }
     }
 
@@ -395,6 +365,38 @@ initial_joints_rad = [0.0, -1.3, 1.6, -1.9, -1.57, 0.0]
         assert_eq!(loaded.tool().unwrap().samples.len(), 32);
         assert!(loaded.config.zenoh.config.as_ref().unwrap().ends_with("zenoh/site-client.json5"));
         loaded.zenoh_args().zenoh_config().unwrap();
+    }
+
+    #[test]
+    fn the_deploy_example_written_as_data_reads_back_and_validates_the_same() {
+        let deploy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+        let shipped: FollowerConfig = site_common::config::read_toml(&deploy.join("follower.toml")).unwrap();
+        let written = tempfile::Builder::new().suffix(".toml").tempfile_in(&deploy).unwrap();
+        site_common::config::write_toml(written.path(), &shipped).unwrap();
+        let back: FollowerConfig = site_common::config::read_toml(written.path()).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{shipped:?}"));
+        // Beside the shipped file, so its relative paths resolve the same way.
+        let loaded = LoadedConfig::read(written.path()).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(loaded.guidance_settings().probe_band_m, GuidanceSettings::default().probe_band_m);
+    }
+
+    #[test]
+    fn the_guidance_and_haptics_tables_are_their_libraries_settings() {
+        let guidance = EXAMPLE.replace("[tool]", "[guidance]\nd_safe_m = 0.004\nprobe_radius_m = 0.002\n[tool]");
+        let loaded = LoadedConfig::parse(Path::new("f.toml"), &guidance).unwrap();
+        let settings = loaded.guidance_settings();
+        assert_eq!((settings.d_safe_m, settings.probe_radius_m), (0.004, 0.002));
+        // Set by the follower, not the file: one control period, and S4's largest error.
+        assert_eq!((settings.time_limit_s, settings.field_error_m), (0.002, 0.002));
+        let err = LoadedConfig::parse(Path::new("f.toml"), &guidance.replace("0.004", "0.2")).unwrap_err().to_string();
+        assert!(err.contains("d_safe_m") && err.contains("0.2 m") && err.contains("0..=0.05"), "{err}");
+        let err = LoadedConfig::parse(Path::new("f.toml"), &guidance.replace("d_safe_m", "time_limit_s"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("time_limit_s"), "the time limit is not the file's: {err}");
+        let haptics = format!("{EXAMPLE}[haptics]\nmax_force_n = 50.0\n");
+        let err = LoadedConfig::parse(Path::new("f.toml"), &haptics).unwrap_err().to_string();
+        assert!(err.contains("haptics") && err.contains("max_force_n") && err.contains("50 N"), "{err}");
     }
 
     #[test]

@@ -28,7 +28,7 @@ pub enum FieldRejection {
     NoCertifiedError(FieldRef),
     #[error(
         "field {field}: its certified distance error {:.3} mm exceeds the {:.3} mm this session accepts \
-         (guidance.max_field_error_share of d_safe)", certified_m * 1e3, allowed_m * 1e3
+         (field.max_error_share of guidance.d_safe_m)", certified_m * 1e3, allowed_m * 1e3
     )]
     TooCoarse { field: FieldRef, certified_m: f64, allowed_m: f64 },
 }

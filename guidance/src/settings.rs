@@ -1,7 +1,12 @@
 //! Guidance settings, their units, defaults and validation.
 
-/// How guidance trades tracking against safety. Every field is SI.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// How guidance trades tracking against safety. Every field is SI. As a settings file's
+/// table (the follower's `[guidance]`), every key is optional, with the defaults below,
+/// and an unknown key is refused; the time limit and the field error are not in it:
+/// whoever runs the guidance sets them (the follower: one control period, and the
+/// largest certified error it accepts).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct GuidanceSettings {
     /// Clearance to keep between the tool's surface and tissue, metres (the source
     /// method sweeps 5 to 20 mm). The tool's radius is added to it per sample point.
@@ -22,9 +27,11 @@ pub struct GuidanceSettings {
     pub w_max_rad_s: f64,
     /// Time a guidance step (field query and solve) may take, seconds; beyond, the
     /// outcome is a time limit.
+    #[serde(skip)]
     pub time_limit_s: f64,
     /// The field's certified largest distance error (its manifest's epsilon), metres:
     /// the between-samples margin is sized so the surface keeps `d_safe` up to it.
+    #[serde(skip)]
     pub field_error_m: f64,
     /// How far across a sample's normal its ridge probes look for other walls, metres:
     /// wider than a learned field's blend across a ridge (about a voxel) and than a
@@ -53,10 +60,12 @@ impl Default for GuidanceSettings {
     }
 }
 
-/// A setting that is out of its range.
+/// A setting that is out of its range, named with its table (`guidance`, `haptics`) and
+/// unit.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("guidance setting `{name}` = {value} {unit} is outside {min}..={max}")]
+#[error("{table} setting `{name}` = {value} {unit} is outside {min}..={max}")]
 pub struct SettingsError {
+    pub table: &'static str,
     pub name: &'static str,
     pub value: f64,
     pub unit: &'static str,
@@ -64,26 +73,36 @@ pub struct SettingsError {
     pub max: f64,
 }
 
+/// `value` is finite and within `min..=max`, or the [`SettingsError`] that says so:
+/// one rule for every settings type the follower's libraries own.
+pub fn within(
+    table: &'static str,
+    name: &'static str,
+    value: f64,
+    unit: &'static str,
+    (min, max): (f64, f64),
+) -> Result<(), SettingsError> {
+    if value.is_finite() && (min..=max).contains(&value) {
+        Ok(())
+    } else {
+        Err(SettingsError { table, name, value, unit, min, max })
+    }
+}
+
 impl GuidanceSettings {
     /// Each setting within its physically sensible range.
     pub fn validate(&self) -> Result<(), SettingsError> {
-        let check = |name, value: f64, unit, min, max| {
-            if value.is_finite() && (min..=max).contains(&value) {
-                Ok(())
-            } else {
-                Err(SettingsError { name, value, unit, min, max })
-            }
-        };
-        check("d_safe_m", self.d_safe_m, "m", 0.0, 0.05)?;
-        check("eta_per_s", self.eta_per_s, "1/s", 1e-3, 1e3)?;
-        check("lambda", self.lambda, "", 0.0, 10.0)?;
-        check("mu_m2", self.mu_m2, "m^2", 1e-6, 10.0)?;
-        check("v_max_m_s", self.v_max_m_s, "m/s", 1e-4, 1.0)?;
-        check("w_max_rad_s", self.w_max_rad_s, "rad/s", 1e-4, 3.2)?;
-        check("time_limit_s", self.time_limit_s, "s", 1e-5, 1.0)?;
-        check("field_error_m", self.field_error_m, "m", 0.0, 0.05)?;
-        check("probe_radius_m", self.probe_radius_m, "m", 1e-4, 0.02)?;
-        check("probe_band_m", self.probe_band_m, "m", 0.0, 0.05)?;
+        let check = |name, value, unit, range| within("guidance", name, value, unit, range);
+        check("d_safe_m", self.d_safe_m, "m", (0.0, 0.05))?;
+        check("eta_per_s", self.eta_per_s, "1/s", (1e-3, 1e3))?;
+        check("lambda", self.lambda, "", (0.0, 10.0))?;
+        check("mu_m2", self.mu_m2, "m^2", (1e-6, 10.0))?;
+        check("v_max_m_s", self.v_max_m_s, "m/s", (1e-4, 1.0))?;
+        check("w_max_rad_s", self.w_max_rad_s, "rad/s", (1e-4, 3.2))?;
+        check("time_limit_s", self.time_limit_s, "s", (1e-5, 1.0))?;
+        check("field_error_m", self.field_error_m, "m", (0.0, 0.05))?;
+        check("probe_radius_m", self.probe_radius_m, "m", (1e-4, 0.02))?;
+        check("probe_band_m", self.probe_band_m, "m", (0.0, 0.05))?;
         Ok(())
     }
 }

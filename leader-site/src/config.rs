@@ -9,7 +9,7 @@ use std::time::Duration;
 use nalgebra::{Quaternion, UnitQuaternion};
 use proto::messages::FieldRef;
 use proto::net::{ZenohArgs, ZenohSection};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use site_common::config::range;
 
 use crate::automatic::OperatorTiming;
@@ -18,7 +18,7 @@ use crate::leader::LeaderSettings;
 use crate::sigma7::ButtonMap;
 use crate::teleop::MappingSettings;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LeaderConfig {
     /// The robot this leader commands.
@@ -41,7 +41,7 @@ pub struct LeaderConfig {
     pub recording: RecordingSection,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FieldSection {
     pub patient_id: String,
@@ -55,7 +55,7 @@ pub struct FieldSection {
     pub follow_newer_versions: bool,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DeviceSection {
     /// Device loop and command rate, Hz (up to 1 kHz).
@@ -78,7 +78,7 @@ impl Default for DeviceSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Sigma7Section {
     /// The SDK library: a name the dynamic loader finds, or a path.
@@ -93,7 +93,7 @@ impl Default for Sigma7Section {
 }
 
 /// The scripted operator's route (device frame, metres) and its hand.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ScriptedSection {
     pub seed: u64,
@@ -129,7 +129,7 @@ impl Default for ScriptedSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReplaySection {
     /// Recorded seconds per second: 1 real time, more is faster.
@@ -143,7 +143,7 @@ impl Default for ReplaySection {
 }
 
 /// How the scripted and replay devices press engage.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AutomaticSection {
     pub lead_in_s: f64,
@@ -156,7 +156,7 @@ impl Default for AutomaticSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TeleopSection {
     /// Tool displacement per hand displacement.
@@ -171,7 +171,7 @@ impl Default for TeleopSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HapticsSection {
     pub max_force_n: f64,
@@ -186,7 +186,7 @@ impl Default for HapticsSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkSection {
     /// No follower state for this long: the link is shown lost and force goes to zero.
@@ -199,7 +199,7 @@ impl Default for LinkSection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DisplaySection {
     pub refresh_hz: f64,
@@ -211,7 +211,7 @@ impl Default for DisplaySection {
     }
 }
 
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RecordingSection {
     /// Where the session's MCAP goes; no recording without it.
@@ -371,6 +371,18 @@ version = 3
         assert!(loaded.config.zenoh.config.as_ref().unwrap().ends_with("zenoh/site-client.json5"));
         loaded.zenoh_args().zenoh_config().unwrap();
         assert!(loaded.config.recording.dir.as_ref().unwrap().is_absolute());
+    }
+
+    #[test]
+    fn the_deploy_example_written_as_data_reads_back_and_validates_the_same() {
+        let deploy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+        let shipped: LeaderConfig = site_common::config::read_toml(&deploy.join("leader.toml")).unwrap();
+        let written = tempfile::Builder::new().suffix(".toml").tempfile_in(&deploy).unwrap();
+        site_common::config::write_toml(written.path(), &shipped).unwrap();
+        let back: LeaderConfig = site_common::config::read_toml(written.path()).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{shipped:?}"));
+        // Beside the shipped file, so its relative paths resolve the same way.
+        LoadedConfig::read(written.path()).unwrap_or_else(|e| panic!("{e}"));
     }
 
     #[test]

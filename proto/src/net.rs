@@ -15,33 +15,6 @@ use std::path::PathBuf;
 /// declarations stay reliable. Tuned for setpoints in `vendor/zenoh-link-commons`.
 pub const MIXED_RELIABILITY: &str = "rel=1;mixed_rel=1";
 
-/// Where [`free_loopback_port`] looks: below the kernel's ephemeral range (32768 and up
-/// on Linux), from which `bind(0)` and every outgoing connection take their ports. A port
-/// taken by `bind(0)` and released can be handed to another process's outgoing
-/// connection before the listener it was meant for binds it ("Address already in use",
-/// seen in the security test); these never are.
-pub const LOOPBACK_PORTS: std::ops::Range<u16> = 20_000..32_000;
-
-/// A loopback port free a moment ago for both TCP and UDP, from [`LOOPBACK_PORTS`],
-/// never the same twice in one process: for the sites one machine runs (the demo, the
-/// tests), whose routers are told their ports before they listen.
-pub fn free_loopback_port() -> std::io::Result<u16> {
-    static HANDED_OUT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let span = u32::from(LOOPBACK_PORTS.end - LOOPBACK_PORTS.start);
-    // Each process starts at its own place in the range, so processes rarely meet.
-    let start = std::process::id() % span;
-    for _ in 0..span {
-        let n = HANDED_OUT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let port = LOOPBACK_PORTS.start + ((start + n) % span) as u16;
-        let free = std::net::TcpListener::bind(("127.0.0.1", port)).is_ok()
-            && std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok();
-        if free {
-            return Ok(port);
-        }
-    }
-    Err(std::io::Error::new(std::io::ErrorKind::AddrInUse, format!("no free loopback port in {LOOPBACK_PORTS:?}")))
-}
-
 /// How this process takes part in the Zenoh network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ZenohMode {
@@ -121,7 +94,7 @@ impl ZenohArgs {
 
 /// The `[zenoh]` table of a site's TOML config file: the same settings as the shared
 /// command-line block, so every site joins the network the same way.
-#[derive(Debug, Clone, Default, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ZenohSection {
     /// A zenoh JSON5 config file, relative to the config file.

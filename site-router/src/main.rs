@@ -61,8 +61,10 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     let stop = site_common::shutdown_on_signals()?;
     let router = site_router::open(&cli.zenoh)?;
     let zid = router.info().zid().wait().to_string();
-    println!("{}", serde_json::json!({"started": "router", "zid": zid}));
-    tracing::info!(%zid, "router running");
+    // Where it listens, as bound: a listener on port 0 shows the port it was given.
+    let listening = site_router::listening(&router);
+    println!("{}", serde_json::json!({"started": "router", "zid": zid, "listening": listening}));
+    tracing::info!(%zid, ?listening, "router running");
     let mut known = (Vec::new(), Vec::new());
     while !stop.load(Ordering::Relaxed) {
         let routers: Vec<String> = router.info().routers_zid().wait().map(|z| z.to_string()).collect();

@@ -23,9 +23,11 @@ fn every_router_config_in_deploy_loads() {
 
 #[test]
 fn clients_of_one_router_hear_each_other() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let _router = site_router::open_at(std::slice::from_ref(&endpoint), &[]).unwrap();
+    // On port 0: the router says where it listens, as bound.
+    let router = site_router::open_at(&["tcp/127.0.0.1:0".to_owned()], &[]).unwrap();
+    let endpoint = site_router::listening_on(&router, "tcp").expect("a tcp listener");
+    let port = site_router::port_of(&endpoint).unwrap();
+    assert!(port != 0 && endpoint == format!("tcp/127.0.0.1:{port}"), "{endpoint}");
     let client = |endpoint: &str| {
         let args =
             ZenohArgs { connect: vec![endpoint.to_owned()], mode: Some(ZenohMode::Client), ..Default::default() };

@@ -99,20 +99,7 @@ fn step(n: usize, what: &str) {
 /// Runs the demo; the report is printed and written whatever it says.
 pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let began = Instant::now();
-    anyhow::ensure!((0.0..=2000.0).contains(&args.delay_ms), "--delay-ms must be in 0..=2000");
-    anyhow::ensure!((0.0..=0.5).contains(&args.loss), "--loss must be in 0..=0.5");
-    anyhow::ensure!((2.0..=600.0).contains(&args.train_s), "--train-s must be in 2..=600");
-    anyhow::ensure!((1.0..=20.0).contains(&args.d_safe_mm), "--d-safe-mm must be in 1..=20");
-    anyhow::ensure!((10..=1000).contains(&args.stale_timeout_ms), "--stale-timeout-ms must be in 10..=1000");
-    if let Some(after) = args.new_scan_after_s {
-        anyhow::ensure!((1.0..=600.0).contains(&after), "--new-scan-after-s must be in 1..=600");
-    }
-    if let Some(ct) = &args.ct {
-        anyhow::ensure!(ct.exists(), "the scan {} does not exist", ct.display());
-    }
-    if let Some(text) = &args.route_mm {
-        follower_analysis::study::parse_route(text)?;
-    }
+    check_args(args)?;
     stop_on_signals()?;
     let bin = site_binaries(&["field-store", "follower-site", "leader-site", "site-router"])?;
     if args.out.exists() {
@@ -123,184 +110,38 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     let logs = out.join("logs");
 
     step(1, "the scan, its exact distance and the route through the mouth");
-    let (scan, scan_name, read_report) = match &args.ct {
-        Some(path) => {
-            let (scan, report) =
-                ct_volume::load_scan(path).with_context(|| format!("cannot read the scan {}", path.display()))?;
-            // What reading it did or warned about (a tilt corrected, lossy pixel data):
-            // the field below is built from the scan as read, so these hold for it too.
-            for note in &report.notes {
-                eprintln!("      note: {note}");
-            }
-            (scan, path.display().to_string(), Some(report))
-        }
-        None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned(), None),
-    };
-    let scan = follower_analysis::study::pad_anterior(scan, 0.06)?;
-    let scan_path = out.join("scan.nii.gz");
-    ct_volume::nifti_io::write_nifti_i16(&scan_path, &scan, "telefield demo scan, HU")?;
-    // The field is built from this rewritten scan: its report beside it carries the
-    // notes of the scan it came from into the field's manifest.
-    if let Some(report) = &read_report {
-        let sha = ct_volume::source_sha256(&scan_path)?;
-        field_store::model::write_scan_report(&scan_path, &field_store::model::ScanReport::new(report, &sha))?;
-    }
-    // The truth is the distance of exactly what the field is built from.
-    let (scan, _) = ct_volume::load_scan(&scan_path)?;
-    let wall = WallField::new(&scan, &MaskSettings::default()).context("the scan's isosurface")?;
-    let d_safe_m = args.d_safe_mm * 1e-3;
-    // Exact as far as the route's start clearance and the grid's clearance row look;
-    // the field store makes its own volume, exact over the training band.
-    let volume =
-        wall.volume_exact_within(ct_volume::isosurface::ExactBand { air_m: d_safe_m + 0.012, tissue_m: 0.002 })?;
-    let route = match &args.route_mm {
-        Some(text) => follower_analysis::study::parse_route(text)?,
-        None => follower_analysis::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
-            .context("finding the route through the mouth (or give --route-mm)")?,
-    };
-    let mut script = ScriptSettings { seed: args.seed, ..Default::default() };
-    if let Some(after) = args.new_scan_after_s {
-        // Still exploring when the new version arrives (a build takes its training
-        // budget and about a minute more on a head), and for a while on it.
-        script.explore_s += after + args.train_s + 90.0;
-    }
-    let operator = ScriptedOperator::new(route.clone(), script.clone())?;
-    eprintln!(
-        "      {} x {} x {} voxels; route in at {:?} mm, {} pushes",
-        volume.dims[0],
-        volume.dims[1],
-        volume.dims[2],
-        route.start.map(|v| (v * 1e3).round()),
-        route.push_targets.len()
-    );
-
+    let scene = Scene::prepare(args, &out)?;
     step(2, "the field: built from the scan, signed and published into the store");
-    let keys = out.join("keys");
-    field_store::keys::generate(&keys, "demo-store")?;
-    let store = out.join("store");
-    let mut build_args = strings(&[
-        "build",
-        "--ct",
-        path_str(&scan_path)?,
-        "--patient",
-        PATIENT,
-        "--field",
-        "airway",
-        "--store",
-        path_str(&store)?,
-        "--key",
-        path_str(&keys.join("demo-store.key"))?,
-        "--activate",
-        "--json",
-        "--budget",
-        &format!("{}s", args.train_s.round() as u64),
-        "--seed",
-        &args.seed.to_string(),
-    ]);
-    if let Some(steps) = args.train_steps {
-        build_args.extend(["--max-steps".to_owned(), steps.to_string()]);
-    }
-    let build = start_site("field-store-build", &bin.join("field-store"), &build_args, &logs)?;
-    let mut published = None;
-    let deadline = Duration::from_secs_f64(args.train_s + 300.0);
-    while published.is_none() {
-        let line = build.next_line(deadline)?;
-        if line.starts_with('{') {
-            published = Some(serde_json::from_str::<serde_json::Value>(&line)?);
-        } else {
-            eprintln!("      {line}");
-        }
-    }
-    let published = published.unwrap_or_default();
-    let version = published["version"]["field"]["version"].as_u64().context("the build printed no version")?;
-    let field_name = format!("{PATIENT}/airway/v{version}");
-    // S8's epsilon: the certified error in the manifest the follower engages, read back
-    // from the store before anything else opens it.
-    let field_ref = proto::messages::FieldRef { patient_id: PATIENT.into(), field_id: "airway".into(), version };
-    let (_, manifest) = field_store::store::Store::open(&store)?.manifest(&field_ref)?;
-    let epsilon_m = follower_site::field::certified_error_m(&manifest)
-        .context("the built field's manifest has no certified error")?;
-    eprintln!("      certified distance error (epsilon) {:.3} mm", epsilon_m * 1e3);
-
+    let field = PublishedField::build(args, &bin, &out, &logs, &scene.scan_path)?;
     step(3, "three sites on their routers, the WAN between them emulated");
-    let follower_port = free_port()?;
-    let follower_router = format!("tcp/127.0.0.1:{follower_port}");
-    // The surgeon's site reaches the operating site over zenoh's mixed-reliability QUIC
-    // link: commands, state and feedback (best effort) go as datagrams, so under loss
-    // none waits behind a lost one's resend, as it would on TCP. The field store's
-    // large, reliable transfers stay on TCP.
-    let follower_wan_port = free_port()?;
-    let follower_wan = format!("udp/127.0.0.1:{follower_wan_port}?{MIXED_RELIABILITY}");
-    let jitter_ms = args.jitter_ms.unwrap_or(args.delay_ms / 10.0);
-    let wan = LinkProfile { delay_ms: args.delay_ms, jitter_ms, loss: args.loss, ..Default::default() };
-    let store_wan = LinkProfile { delay_ms: 10.0, bandwidth_bps: Some(50e6), ..Default::default() };
-    let link = |name: &str, transport: Transport, port: u16, profile: &LinkProfile| LinkSpec {
-        name: name.into(),
-        transport,
-        listen: "127.0.0.1:0".parse().expect("a literal address"),
-        upstream: SocketAddr::from(([127, 0, 0, 1], port)),
-        forward: profile.clone(),
-        backward: profile.clone(),
-    };
-    let mut sites = Vec::new();
-    let mut router = |name: &str, listen: &[&str], connect: Option<String>| -> anyhow::Result<()> {
-        let mut argv = Vec::new();
-        for endpoint in listen {
-            argv.extend(["--listen".to_owned(), (*endpoint).to_owned()]);
-        }
-        if let Some(c) = connect {
-            argv.extend(["--connect".to_owned(), c]);
-        }
-        let site = start_site(name, &bin.join("site-router"), &argv, &logs)?;
-        site.next_line(Duration::from_secs(20))?;
-        sites.push(site);
-        Ok(())
-    };
-    router("follower-router", &[&follower_router, &follower_wan], None)?;
-    let emulator = Emulator::start(
-        &[
-            link("leader-wan", Transport::Udp, follower_wan_port, &wan),
-            link("store-wan", Transport::Tcp, follower_port, &store_wan),
-        ],
-        args.seed,
-    )?;
-    let leader_router = format!("tcp/127.0.0.1:{}", free_port()?);
-    router("leader-router", &[&leader_router], Some(format!("udp/{}?{MIXED_RELIABILITY}", emulator.listen_addr(0))))?;
-    let store_router = format!("tcp/127.0.0.1:{}", free_port()?);
-    router("store-router", &[&store_router], Some(format!("tcp/{}", emulator.listen_addr(1))))?;
-    eprintln!(
-        "      WAN {} ms ± {jitter_ms} ms, {:.1} % loss between the surgeon's and the operating site",
-        args.delay_ms,
-        args.loss * 100.0
-    );
+    let mut wan = Wan::start(args, &bin, &logs)?;
 
     step(4, "the field store serves; the follower fetches and verifies the active field");
     let serve = start_site(
         "field-store",
         &bin.join("field-store"),
-        &strings(&["serve", "--store", path_str(&store)?, "--mode", "client", "--connect", &store_router]),
+        &strings(&["serve", "--store", path_str(&field.store)?, "--mode", "client", "--connect", &wan.store_router]),
         &logs,
     )?;
-    let start = operator.pose_at(0.0);
+    let start = scene.operator.pose_at(0.0);
     let (registration, q0) = follower_analysis::simulated_session::place_at_start(start.position, start.orientation)
         .map_err(anyhow::Error::msg)?;
     let follower_toml = out.join("follower.toml");
-    std::fs::write(&follower_toml, follower_config(args, &follower_router, version, &registration, &q0))?;
+    let follower_settings = follower_config(args, &wan.follower_router, field.version, &registration, q0)?;
+    site_common::config::write_toml(&follower_toml, &follower_settings)?;
     let follower = start_site(
         "follower",
         &bin.join("follower-site"),
         &strings(&["run", "--config", path_str(&follower_toml)?]),
         &logs,
     )?;
-    sites.push(serve);
+    wan.sites.push(serve);
 
     step(5, "the scripted operator: in through the mouth, explore, push toward the walls, out");
     let leader_toml = out.join("leader.toml");
-    std::fs::write(
-        &leader_toml,
-        leader_config(&leader_router, version, &route, &script, args.seed, args.new_scan_after_s.is_some()),
-    )?;
-    let bound_s = operator.duration_s() * 3.0 + 60.0;
+    let leader_settings = leader_config(args, &wan.leader_router, field.version, &scene)?;
+    site_common::config::write_toml(&leader_toml, &leader_settings)?;
+    let bound_s = scene.operator.duration_s() * 3.0 + 60.0;
     let leader = start_site(
         "leader",
         &bin.join("leader-site"),
@@ -315,134 +156,30 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         ]),
         &logs,
     )?;
-    let session_began = Instant::now();
-    let mut last_progress = Instant::now();
-    // The new scan's build: the process, when the scan arrived (wall clock, and the
-    // monotonic clock), and how long building, signing and publishing took.
-    let mut rescan: Option<(Site, u64, Instant)> = None;
-    let mut rescan_published: Option<Duration> = None;
-    let leader_summary = loop {
-        if let (Some(after), None) = (args.new_scan_after_s, &rescan) {
-            if session_began.elapsed().as_secs_f64() >= after {
-                eprintln!("      a new scan arrives: building the next version from it");
-                let mut rebuild_args = build_args.clone();
-                let at = rebuild_args.iter().position(|a| a == "--seed").expect("the build names its seed") + 1;
-                rebuild_args[at] = (args.seed + 1).to_string();
-                let site = start_site("field-store-rebuild", &bin.join("field-store"), &rebuild_args, &logs)?;
-                rescan = Some((site, proto::validate::wall_clock_ns(), Instant::now()));
-            }
-        }
-        if let (Some((site, _, arrived)), None) = (&rescan, rescan_published) {
-            if let Some(status) = site.try_wait()? {
-                anyhow::ensure!(
-                    status.success(),
-                    "the new scan's build failed ({status}); its log is {}",
-                    log_of(site)
-                );
-                rescan_published = Some(arrived.elapsed());
-                eprintln!(
-                    "      the new version is built, signed and published ({:.1} s)",
-                    arrived.elapsed().as_secs_f64()
-                );
-            }
-        }
-        if let Some(status) = leader.try_wait()? {
-            let lines = leader.stop(Duration::from_secs(1));
-            let summary = lines.iter().rev().find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok());
-            match summary {
-                Some(s) if status.success() && s.get("commands_published").is_some() => break s,
-                _ => bail!("the leader failed ({status}); its log is {}", log_of(&leader)),
-            }
-        }
-        check_interrupted()?;
-        if let Some(status) = follower.try_wait()? {
-            bail!("the follower stopped ({status}); its log is {}", log_of(&follower));
-        }
-        if last_progress.elapsed() >= Duration::from_secs(2) {
-            last_progress = Instant::now();
-            let status = leader.last_log();
-            eprintln!("      {:>5.1} s  {}", session_began.elapsed().as_secs_f64(), strip_ansi(&status));
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let session = Session::drive(args, &bin, &logs, &field, &leader, &follower)?;
 
     step(6, "the report");
     let follower_lines = follower.stop(Duration::from_secs(10));
     let follower_summary: serde_json::Value = serde_json::from_str(&follower_lines.join("\n"))
         .with_context(|| format!("the follower printed no summary; its log is {}", log_of(&follower)))?;
-    let report_wan = emulator.stop();
-    for site in &sites {
-        site.stop(Duration::from_secs(5));
-    }
+    let jitter_ms = wan.jitter_ms;
+    let links = wan.stop();
     let recording = follower_summary["recording"].as_str().context("the follower made no recording")?;
-    let follower_site::recording::Recording { cycles, states, .. } = follower_site::recording::read_recording(
+    let recorded = follower_site::recording::read_recording(
         &std::fs::read(recording).with_context(|| format!("cannot read {recording}"))?,
     )?;
-    let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
-    // Judged against the scan's wall, the exact distance to its threshold isosurface:
-    // what the field was learned from (at the voxels) and certified against (at the
-    // voxels and between them), so S8 compares like with like. Reported through the
-    // voxel grid too (the same distances, interpolated between voxels), for comparison.
-    let stale_timeout_ns = args.stale_timeout_ms * 1_000_000;
-    let audit = follower_analysis::audit::audit(&cycles, &wall, &tool, &registration, stale_timeout_ns);
-    let grid_audit = follower_analysis::audit::audit(
-        &cycles,
-        &GridField::new(volume.clone()),
-        &tool,
-        &registration,
-        stale_timeout_ns,
-    );
-    let png = out.join("trajectory.png");
-    follower_analysis::study::write_paths_png(
-        &png,
-        &scan,
-        &volume,
-        &[(&audit.tip_path, [40, 210, 80])],
-        route.pharynx[0],
-    )?;
-    let mut report = DemoReport::from_parts(&audit, &leader_summary, &follower_summary);
-    // The new scan's version: when the follower named it waiting, switched to it and
-    // followed on it, from its own published states; S8 holds with the larger of the two
-    // versions' certified errors.
-    let mut epsilon_m = epsilon_m;
-    let mut epsilon_source = format!("manifest accuracy.certified_error_m of {field_name}");
-    if let Some((site, arrived_ns, _)) = rescan {
-        site.stop(Duration::from_secs(5));
-        let newer = proto::messages::FieldRef { version: version + 1, ..field_ref.clone() };
-        let since = |s: &proto::messages::FollowerState| s.stamp_ns.saturating_sub(arrived_ns) as f64 * 1e-9;
-        let first = |done: &dyn Fn(&proto::messages::FollowerState) -> bool| states.iter().find(|s| done(s)).map(since);
-        let on_newer = |s: &proto::messages::FollowerState| s.field.as_ref() == Some(&newer);
-        report.new_scan = Some(crate::report::NewScanChain {
-            field: newer.to_string(),
-            arrived_s: args.new_scan_after_s.unwrap_or_default(),
-            published_s: rescan_published.map(|d| d.as_secs_f64()),
-            waiting_s: first(&|s| s.field_waiting.as_ref() == Some(&newer)),
-            switched_s: first(&on_newer),
-            engaged_s: first(&|s| on_newer(s) && s.mode.is_following()),
-        });
-        if rescan_published.is_some() {
-            let (_, manifest) = field_store::store::Store::open(&store)?.manifest(&newer)?;
-            let newer_epsilon_m = follower_site::field::certified_error_m(&manifest)
-                .context("the new version's manifest has no certified error")?;
-            if newer_epsilon_m > epsilon_m {
-                epsilon_m = newer_epsilon_m;
-                epsilon_source = format!("manifest accuracy.certified_error_m of {newer}, the larger");
-            }
-        }
+    let mut report = judge(args, &scene, &registration, &recorded.cycles, &out, &session, &follower_summary)?;
+    report.field = field.name.clone();
+    report.epsilon_m = field.epsilon_m;
+    report.epsilon_source = format!("manifest accuracy.certified_error_m of {}", field.name);
+    if let Some(rescan) = session.rescan {
+        rescan.report(args, &field, &recorded.states, &mut report)?;
     }
-    report.min_clearance_grid_m = grid_audit.min_clearance_m;
-    report.penetrating_cycles_grid = grid_audit.penetrating_cycles;
-    report.scan = scan_name;
-    report.field = field_name.clone();
-    report.d_safe_m = d_safe_m;
-    report.epsilon_m = epsilon_m;
-    report.epsilon_source = epsilon_source;
     report.wan = WanSettings { delay_ms: args.delay_ms, jitter_ms, loss: args.loss };
-    if let Some(l) = report_wan.links.first() {
+    if let Some(l) = links.links.first() {
         report.wan_forward = l.forward.clone();
         report.wan_backward = l.backward.clone();
     }
-    report.trajectory_png = png.display().to_string();
     report.logs = logs.display().to_string();
     report.duration_s = began.elapsed().as_secs_f64();
     std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
@@ -452,104 +189,489 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
     Ok(report)
 }
 
-fn follower_config(args: &DemoArgs, router: &str, version: u64, registration: &Registration, q0: &[f64; 6]) -> String {
-    let t = registration.translation;
-    format!(
-        r#"robot_id = "{ROBOT}"
-[zenoh]
-mode = "client"
-connect = ["{router}"]
-[control]
-rate_hz = {RATE_HZ}
-stale_timeout_ms = {stale}
-state_rate_hz = 50
-[tool]
-length_m = {TOOL_LENGTH_M}
-radius_m = {TOOL_RADIUS_M}
-samples = {TOOL_SAMPLES}
-[guidance]
-d_safe_m = {d_safe}
-[registration]
-translation_m = [{}, {}, {}]
-rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
-[field]
-patient_id = "{PATIENT}"
-field_id = "airway"
-version = {version}
-dir = "cache/{PATIENT}-airway-v{version}"
-fetch_from_store = true
-fetch_timeout_s = 60
-trusted_keys = ["keys/demo-store.pub"]
-[driver]
-kind = "simulated"
-initial_joints_rad = {q0:?}
-[recording]
-dir = "recordings"
-"#,
-        t.x,
-        t.y,
-        t.z,
-        stale = args.stale_timeout_ms,
-        d_safe = args.d_safe_mm * 1e-3,
-    )
+/// The options' ranges, and the files they name, before anything starts.
+fn check_args(args: &DemoArgs) -> anyhow::Result<()> {
+    anyhow::ensure!((0.0..=2000.0).contains(&args.delay_ms), "--delay-ms must be in 0..=2000");
+    anyhow::ensure!((0.0..=0.5).contains(&args.loss), "--loss must be in 0..=0.5");
+    anyhow::ensure!((2.0..=600.0).contains(&args.train_s), "--train-s must be in 2..=600");
+    anyhow::ensure!((1.0..=20.0).contains(&args.d_safe_mm), "--d-safe-mm must be in 1..=20");
+    anyhow::ensure!((10..=1000).contains(&args.stale_timeout_ms), "--stale-timeout-ms must be in 10..=1000");
+    if let Some(after) = args.new_scan_after_s {
+        anyhow::ensure!((1.0..=600.0).contains(&after), "--new-scan-after-s must be in 1..=600");
+    }
+    if let Some(ct) = &args.ct {
+        anyhow::ensure!(ct.exists(), "the scan {} does not exist", ct.display());
+    }
+    if let Some(text) = &args.route_mm {
+        follower_analysis::study::parse_route(text)?;
+    }
+    Ok(())
 }
 
-fn leader_config(
+/// Step 1: the scan as the field is built from it, its exact distance (the judge), and
+/// the operator's route through the mouth.
+struct Scene {
+    scan: ct_volume::CtScan,
+    scan_name: String,
+    scan_path: PathBuf,
+    wall: WallField,
+    volume: neural_field::SdfVolume,
+    route: Route,
+    script: ScriptSettings,
+    operator: ScriptedOperator,
+    d_safe_m: f64,
+}
+
+impl Scene {
+    fn prepare(args: &DemoArgs, out: &Path) -> anyhow::Result<Self> {
+        let (scan, scan_name, read_report) = match &args.ct {
+            Some(path) => {
+                let (scan, report) =
+                    ct_volume::load_scan(path).with_context(|| format!("cannot read the scan {}", path.display()))?;
+                // What reading it did or warned about (a tilt corrected, lossy pixel
+                // data): the field below is built from the scan as read, so these hold
+                // for it too.
+                for note in &report.notes {
+                    eprintln!("      note: {note}");
+                }
+                (scan, path.display().to_string(), Some(report))
+            }
+            None => (head_phantom(&PhantomSettings::small()), "the built-in head phantom (small)".to_owned(), None),
+        };
+        let scan = follower_analysis::study::pad_anterior(scan, 0.06)?;
+        let scan_path = out.join("scan.nii.gz");
+        ct_volume::nifti_io::write_nifti_i16(&scan_path, &scan, "telefield demo scan, HU")?;
+        // The field is built from this rewritten scan: its report beside it carries the
+        // notes of the scan it came from into the field's manifest.
+        if let Some(report) = &read_report {
+            let sha = ct_volume::source_sha256(&scan_path)?;
+            field_store::model::write_scan_report(&scan_path, &field_store::model::ScanReport::new(report, &sha))?;
+        }
+        // The truth is the distance of exactly what the field is built from.
+        let (scan, _) = ct_volume::load_scan(&scan_path)?;
+        let wall = WallField::new(&scan, &MaskSettings::default()).context("the scan's isosurface")?;
+        let d_safe_m = args.d_safe_mm * 1e-3;
+        // Exact as far as the route's start clearance and the grid's clearance row look;
+        // the field store makes its own volume, exact over the training band.
+        let volume =
+            wall.volume_exact_within(ct_volume::isosurface::ExactBand { air_m: d_safe_m + 0.012, tissue_m: 0.002 })?;
+        let route = match &args.route_mm {
+            Some(text) => follower_analysis::study::parse_route(text)?,
+            None => {
+                follower_analysis::route::find_route(&volume, TOOL_LENGTH_M, TOOL_RADIUS_M + 0.002, d_safe_m + 0.008)
+                    .context("finding the route through the mouth (or give --route-mm)")?
+            }
+        };
+        let mut script = ScriptSettings { seed: args.seed, ..Default::default() };
+        if let Some(after) = args.new_scan_after_s {
+            // Still exploring when the new version arrives (a build takes its training
+            // budget and about a minute more on a head), and for a while on it.
+            script.explore_s += after + args.train_s + 90.0;
+        }
+        let operator = ScriptedOperator::new(route.clone(), script.clone())?;
+        eprintln!(
+            "      {} x {} x {} voxels; route in at {:?} mm, {} pushes",
+            volume.dims[0],
+            volume.dims[1],
+            volume.dims[2],
+            route.start.map(|v| (v * 1e3).round()),
+            route.push_targets.len()
+        );
+        Ok(Self { scan, scan_name, scan_path, wall, volume, route, script, operator, d_safe_m })
+    }
+}
+
+/// Step 2: the field `field-store build` made, signed and activated, and S8's epsilon
+/// from its manifest.
+struct PublishedField {
+    store: PathBuf,
+    /// The build's command line, which a new scan's build repeats with the next seed.
+    build_args: Vec<String>,
+    version: u64,
+    reference: proto::messages::FieldRef,
+    name: String,
+    epsilon_m: f64,
+}
+
+impl PublishedField {
+    fn build(args: &DemoArgs, bin: &Path, out: &Path, logs: &Path, scan_path: &Path) -> anyhow::Result<Self> {
+        let keys = out.join("keys");
+        field_store::keys::generate(&keys, "demo-store")?;
+        let store = out.join("store");
+        let mut build_args = strings(&[
+            "build",
+            "--ct",
+            path_str(scan_path)?,
+            "--patient",
+            PATIENT,
+            "--field",
+            "airway",
+            "--store",
+            path_str(&store)?,
+            "--key",
+            path_str(&keys.join("demo-store.key"))?,
+            "--activate",
+            "--json",
+            "--budget",
+            &format!("{}s", args.train_s.round() as u64),
+            "--seed",
+            &args.seed.to_string(),
+        ]);
+        if let Some(steps) = args.train_steps {
+            build_args.extend(["--max-steps".to_owned(), steps.to_string()]);
+        }
+        let build = start_site("field-store-build", &bin.join("field-store"), &build_args, logs)?;
+        let deadline = Duration::from_secs_f64(args.train_s + 300.0);
+        let published = loop {
+            let line = build.next_line(deadline)?;
+            if line.starts_with('{') {
+                break serde_json::from_str::<serde_json::Value>(&line)?;
+            }
+            eprintln!("      {line}");
+        };
+        let version = published["version"]["field"]["version"].as_u64().context("the build printed no version")?;
+        let reference = proto::messages::FieldRef { patient_id: PATIENT.into(), field_id: "airway".into(), version };
+        // S8's epsilon: the certified error in the manifest the follower engages, read
+        // back from the store before anything else opens it.
+        let epsilon_m = certified_error_m(&store, &reference)?;
+        eprintln!("      certified distance error (epsilon) {:.3} mm", epsilon_m * 1e3);
+        Ok(Self { store, build_args, version, name: reference.to_string(), reference, epsilon_m })
+    }
+}
+
+/// The certified distance error in the manifest of `field` in `store`.
+fn certified_error_m(store: &Path, field: &proto::messages::FieldRef) -> anyhow::Result<f64> {
+    let (_, manifest) = field_store::store::Store::open(store)?.manifest(field)?;
+    follower_site::field::certified_error_m(&manifest)
+        .with_context(|| format!("the manifest of {field} has no certified error"))
+}
+
+/// Step 3: the three sites' routers (`site-router` processes, each told to listen on
+/// port 0 and saying where it listens) and the emulated WAN between them.
+struct Wan {
+    sites: Vec<Site>,
+    emulator: Emulator,
+    follower_router: String,
+    leader_router: String,
+    store_router: String,
+    jitter_ms: f64,
+}
+
+impl Wan {
+    fn start(args: &DemoArgs, bin: &Path, logs: &Path) -> anyhow::Result<Self> {
+        let mut sites = Vec::new();
+        // The surgeon's site reaches the operating site over zenoh's mixed-reliability
+        // QUIC link: commands, state and feedback (best effort) go as datagrams, so
+        // under loss none waits behind a lost one's resend, as it would on TCP. The
+        // field store's large, reliable transfers stay on TCP.
+        let udp_listener = format!("udp/127.0.0.1:0?{MIXED_RELIABILITY}");
+        let follower =
+            start_router(&mut sites, "follower-router", bin, logs, &["tcp/127.0.0.1:0", &udp_listener], None)?;
+        let follower_router = endpoint_on(&follower, "tcp")?;
+        let follower_port = |protocol| -> anyhow::Result<u16> {
+            let endpoint = endpoint_on(&follower, protocol)?;
+            site_router::port_of(&endpoint).with_context(|| format!("no port in {endpoint}"))
+        };
+        let jitter_ms = args.jitter_ms.unwrap_or(args.delay_ms / 10.0);
+        let wan = LinkProfile { delay_ms: args.delay_ms, jitter_ms, loss: args.loss, ..Default::default() };
+        let store_wan = LinkProfile { delay_ms: 10.0, bandwidth_bps: Some(50e6), ..Default::default() };
+        let link = |name: &str, transport: Transport, port: u16, profile: &LinkProfile| LinkSpec {
+            name: name.into(),
+            transport,
+            listen: "127.0.0.1:0".parse().expect("a literal address"),
+            upstream: SocketAddr::from(([127, 0, 0, 1], port)),
+            forward: profile.clone(),
+            backward: profile.clone(),
+        };
+        let emulator = Emulator::start(
+            &[
+                link("leader-wan", Transport::Udp, follower_port("udp")?, &wan),
+                link("store-wan", Transport::Tcp, follower_port("tcp")?, &store_wan),
+            ],
+            args.seed,
+        )?;
+        let across = format!("udp/{}?{MIXED_RELIABILITY}", emulator.listen_addr(0));
+        let leader = start_router(&mut sites, "leader-router", bin, logs, &["tcp/127.0.0.1:0"], Some(across))?;
+        let across = format!("tcp/{}", emulator.listen_addr(1));
+        let store = start_router(&mut sites, "store-router", bin, logs, &["tcp/127.0.0.1:0"], Some(across))?;
+        eprintln!(
+            "      WAN {} ms ± {jitter_ms} ms, {:.1} % loss between the surgeon's and the operating site",
+            args.delay_ms,
+            args.loss * 100.0
+        );
+        Ok(Self {
+            sites,
+            emulator,
+            follower_router,
+            leader_router: endpoint_on(&leader, "tcp")?,
+            store_router: endpoint_on(&store, "tcp")?,
+            jitter_ms,
+        })
+    }
+
+    /// Stops the WAN and the sites on it; what the links did.
+    fn stop(self) -> link_emulator::Report {
+        let report = self.emulator.stop();
+        for site in &self.sites {
+            site.stop(Duration::from_secs(5));
+        }
+        report
+    }
+}
+
+/// Starts a `site-router` listening on `listen` and connecting to `connect`, kept in
+/// `sites`; where it listens, as bound, from the line it prints once it is up.
+fn start_router(
+    sites: &mut Vec<Site>,
+    name: &str,
+    bin: &Path,
+    logs: &Path,
+    listen: &[&str],
+    connect: Option<String>,
+) -> anyhow::Result<Vec<String>> {
+    let mut argv = Vec::new();
+    for endpoint in listen {
+        argv.extend(["--listen".to_owned(), (*endpoint).to_owned()]);
+    }
+    if let Some(c) = connect {
+        argv.extend(["--connect".to_owned(), c]);
+    }
+    let site = start_site(name, &bin.join("site-router"), &argv, logs)?;
+    let line = site.next_line(Duration::from_secs(20))?;
+    sites.push(site);
+    let started: serde_json::Value =
+        serde_json::from_str(&line).with_context(|| format!("{name} said {line:?}, not where it listens"))?;
+    let listening = started["listening"].as_array().with_context(|| format!("{name} did not say where it listens"))?;
+    Ok(listening.iter().filter_map(|e| e.as_str().map(str::to_owned)).collect())
+}
+
+/// The first of a router's `listening` endpoints on `protocol`.
+fn endpoint_on(listening: &[String], protocol: &str) -> anyhow::Result<String> {
+    site_router::endpoint_on(listening, protocol).with_context(|| format!("no {protocol} listener in {listening:?}"))
+}
+
+/// Step 5: the session, from the leader's start to its summary, with a new scan's build
+/// when one is asked for.
+struct Session {
+    leader_summary: serde_json::Value,
+    rescan: Option<Rescan>,
+}
+
+/// A new scan's build: the process, when the scan arrived (wall clock, and the monotonic
+/// clock), and how long building, signing and publishing took.
+struct Rescan {
+    site: Site,
+    arrived_ns: u64,
+    arrived: Instant,
+    published: Option<Duration>,
+}
+
+impl Session {
+    fn drive(
+        args: &DemoArgs,
+        bin: &Path,
+        logs: &Path,
+        field: &PublishedField,
+        leader: &Site,
+        follower: &Site,
+    ) -> anyhow::Result<Self> {
+        let began = Instant::now();
+        let mut last_progress = Instant::now();
+        let mut rescan: Option<Rescan> = None;
+        loop {
+            if let (Some(after), None) = (args.new_scan_after_s, &rescan) {
+                if began.elapsed().as_secs_f64() >= after {
+                    eprintln!("      a new scan arrives: building the next version from it");
+                    let mut rebuild_args = field.build_args.clone();
+                    let at = rebuild_args.iter().position(|a| a == "--seed").expect("the build names its seed") + 1;
+                    rebuild_args[at] = (args.seed + 1).to_string();
+                    let site = start_site("field-store-rebuild", &bin.join("field-store"), &rebuild_args, logs)?;
+                    let (arrived_ns, arrived) = (proto::validate::wall_clock_ns(), Instant::now());
+                    rescan = Some(Rescan { site, arrived_ns, arrived, published: None });
+                }
+            }
+            if let Some(rescan @ Rescan { published: None, .. }) = &mut rescan {
+                if let Some(status) = rescan.site.try_wait()? {
+                    let log = log_of(&rescan.site);
+                    anyhow::ensure!(status.success(), "the new scan's build failed ({status}); its log is {log}");
+                    let took = rescan.arrived.elapsed();
+                    rescan.published = Some(took);
+                    eprintln!("      the new version is built, signed and published ({:.1} s)", took.as_secs_f64());
+                }
+            }
+            if let Some(status) = leader.try_wait()? {
+                let lines = leader.stop(Duration::from_secs(1));
+                let summary = lines.iter().rev().find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok());
+                match summary {
+                    Some(s) if status.success() && s.get("commands_published").is_some() => {
+                        return Ok(Self { leader_summary: s, rescan });
+                    }
+                    _ => bail!("the leader failed ({status}); its log is {}", log_of(leader)),
+                }
+            }
+            check_interrupted()?;
+            if let Some(status) = follower.try_wait()? {
+                bail!("the follower stopped ({status}); its log is {}", log_of(follower));
+            }
+            if last_progress.elapsed() >= Duration::from_secs(2) {
+                last_progress = Instant::now();
+                let status = leader.last_log();
+                eprintln!("      {:>5.1} s  {}", began.elapsed().as_secs_f64(), strip_ansi(&status));
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Rescan {
+    /// The new scan's version in `report`: when the follower named it waiting, switched
+    /// to it and followed on it, from its own published `states`; S8 holds with the
+    /// larger of the two versions' certified errors.
+    fn report(
+        self,
+        args: &DemoArgs,
+        field: &PublishedField,
+        states: &[proto::messages::FollowerState],
+        report: &mut DemoReport,
+    ) -> anyhow::Result<()> {
+        self.site.stop(Duration::from_secs(5));
+        let newer = proto::messages::FieldRef { version: field.version + 1, ..field.reference.clone() };
+        let since = |s: &proto::messages::FollowerState| s.stamp_ns.saturating_sub(self.arrived_ns) as f64 * 1e-9;
+        let first = |done: &dyn Fn(&proto::messages::FollowerState) -> bool| states.iter().find(|s| done(s)).map(since);
+        let on_newer = |s: &proto::messages::FollowerState| s.field.as_ref() == Some(&newer);
+        report.new_scan = Some(crate::report::NewScanChain {
+            field: newer.to_string(),
+            arrived_s: args.new_scan_after_s.unwrap_or_default(),
+            published_s: self.published.map(|d| d.as_secs_f64()),
+            waiting_s: first(&|s| s.field_waiting.as_ref() == Some(&newer)),
+            switched_s: first(&on_newer),
+            engaged_s: first(&|s| on_newer(s) && s.mode.is_following()),
+        });
+        if self.published.is_some() {
+            let newer_epsilon_m = certified_error_m(&field.store, &newer)?;
+            if newer_epsilon_m > report.epsilon_m {
+                report.epsilon_m = newer_epsilon_m;
+                report.epsilon_source = format!("manifest accuracy.certified_error_m of {newer}, the larger");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Step 6: the session judged from the follower's recorded `cycles` against the scan's
+/// wall, the exact distance to its threshold isosurface: what the field was learned
+/// from (at the voxels) and certified against (at the voxels and between them), so S8
+/// compares like with like; reported through the voxel grid too (the same distances,
+/// interpolated between voxels), for comparison; and the tip's path drawn.
+fn judge(
+    args: &DemoArgs,
+    scene: &Scene,
+    registration: &Registration,
+    cycles: &[follower_site::recording::CycleRecord],
+    out: &Path,
+    session: &Session,
+    follower_summary: &serde_json::Value,
+) -> anyhow::Result<DemoReport> {
+    let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
+    let stale_timeout_ns = args.stale_timeout_ms * 1_000_000;
+    let audit = follower_analysis::audit::audit(cycles, &scene.wall, &tool, registration, stale_timeout_ns);
+    let grid = GridField::new(scene.volume.clone());
+    let grid_audit = follower_analysis::audit::audit(cycles, &grid, &tool, registration, stale_timeout_ns);
+    let png = out.join("trajectory.png");
+    follower_analysis::study::write_paths_png(
+        &png,
+        &scene.scan,
+        &scene.volume,
+        &[(&audit.tip_path, [40, 210, 80])],
+        scene.route.pharynx[0],
+    )?;
+    let mut report = DemoReport::from_parts(&audit, &session.leader_summary, follower_summary);
+    report.min_clearance_grid_m = grid_audit.min_clearance_m;
+    report.penetrating_cycles_grid = grid_audit.penetrating_cycles;
+    report.scan = scene.scan_name.clone();
+    report.d_safe_m = scene.d_safe_m;
+    report.trajectory_png = png.display().to_string();
+    Ok(report)
+}
+
+/// The demo's follower: the shipped `deploy/follower.toml` as data, with what this
+/// installation sets changed: a client of `router`, the demo's robot, rate, watchdog,
+/// tool and clearance, the registration that puts the route's start at the flange, the
+/// active field fetched from the store and signed by the demo's key, the simulated UR5e
+/// at `q0`.
+fn follower_config(
+    args: &DemoArgs,
     router: &str,
     version: u64,
-    route: &Route,
-    script: &ScriptSettings,
-    seed: u64,
-    follow_newer_versions: bool,
-) -> String {
-    // The device's waypoints are relative to where the operator starts.
-    let rel = |p: [f64; 3]| [0, 1, 2].map(|a| p[a] - route.start[a]);
-    let pushes: Vec<[f64; 3]> = route.push_targets.iter().map(|p| rel(*p)).collect();
-    format!(
-        r#"robot_id = "{ROBOT}"
-[zenoh]
-mode = "client"
-connect = ["{router}"]
-[field]
-patient_id = "{PATIENT}"
-field_id = "airway"
-version = {version}
-follow_newer_versions = {follow_newer_versions}
-[device]
-rate_hz = 500
-[device.scripted]
-seed = {seed}
-start = [0.0, 0.0, 0.0]
-mouth = {:?}
-pharynx = {:?}
-push_targets = {pushes:?}
-insert_s = {}
-explore_s = {}
-push_s = {}
-retract_s = {}
-tremor_m = {}
-drift_m = {}
-[device.automatic]
-lead_in_s = 0.5
-retry_s = 1.0
-[teleop]
-scaling = 1.0
-[recording]
-dir = "leader-recordings"
-"#,
-        rel(route.mouth),
-        rel(route.pharynx),
-        script.insert_s,
-        script.explore_s,
-        script.push_s,
-        script.retract_s,
-        script.tremor_m,
-        script.drift_m,
-    )
+    registration: &Registration,
+    q0: follower_core::kinematics::Joints,
+) -> anyhow::Result<follower_site::config::FollowerConfig> {
+    use follower_site::config::{DriverSection, RegistrationSection, ToolSection};
+    let mut config: follower_site::config::FollowerConfig =
+        site_common::config::parse_toml(Path::new("deploy/follower.toml"), SHIPPED_FOLLOWER)?;
+    config.robot_id = ROBOT.into();
+    config.zenoh = client_of(router);
+    config.control.rate_hz = RATE_HZ;
+    config.control.stale_timeout_ms = args.stale_timeout_ms as f64;
+    config.tool = ToolSection { length_m: TOOL_LENGTH_M, radius_m: TOOL_RADIUS_M, samples: TOOL_SAMPLES };
+    config.guidance.d_safe_m = args.d_safe_mm * 1e-3;
+    let t = registration.translation;
+    config.registration = RegistrationSection { translation_m: [t.x, t.y, t.z], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] };
+    let field = &mut config.field;
+    (field.patient_id, field.field_id, field.version) = (PATIENT.into(), "airway".into(), version);
+    field.dir = format!("cache/{PATIENT}-airway-v{version}").into();
+    (field.fetch_from_store, field.fetch_timeout_s) = (true, 60.0);
+    field.trusted_keys = vec!["keys/demo-store.pub".into()];
+    config.driver = DriverSection::Simulated { initial_joints_rad: q0 };
+    config.recording.dir = Some("recordings".into());
+    Ok(config)
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(proto::net::free_loopback_port()?)
+/// The demo's leader: the shipped `deploy/leader.toml` as data, a client of `router`,
+/// its scripted operator on the scene's route (waypoints relative to where the operator
+/// starts), one to one, following a newer version when a new scan is asked for.
+fn leader_config(
+    args: &DemoArgs,
+    router: &str,
+    version: u64,
+    scene: &Scene,
+) -> anyhow::Result<leader_site::config::LeaderConfig> {
+    let mut config: leader_site::config::LeaderConfig =
+        site_common::config::parse_toml(Path::new("deploy/leader.toml"), SHIPPED_LEADER)?;
+    config.robot_id = ROBOT.into();
+    config.zenoh = client_of(router);
+    let field = &mut config.field;
+    (field.patient_id, field.field_id, field.version) = (PATIENT.into(), "airway".into(), version);
+    field.follow_newer_versions = args.new_scan_after_s.is_some();
+    config.device.rate_hz = 500.0;
+    let (route, script) = (&scene.route, &scene.script);
+    let rel = |p: [f64; 3]| [0, 1, 2].map(|a| p[a] - route.start[a]);
+    config.device.scripted = leader_site::config::ScriptedSection {
+        seed: args.seed,
+        start: [0.0, 0.0, 0.0],
+        mouth: rel(route.mouth),
+        pharynx: rel(route.pharynx),
+        push_targets: route.push_targets.iter().map(|p| rel(*p)).collect(),
+        insert_s: script.insert_s,
+        explore_s: script.explore_s,
+        push_s: script.push_s,
+        retract_s: script.retract_s,
+        tremor_m: script.tremor_m,
+        drift_m: script.drift_m,
+    };
+    config.device.automatic.lead_in_s = 0.5;
+    config.device.automatic.retry_s = 1.0;
+    config.teleop.scaling = 1.0;
+    config.recording.dir = Some("leader-recordings".into());
+    Ok(config)
+}
+
+/// The shipped configs the demo's are made from, as they were when this was built.
+const SHIPPED_FOLLOWER: &str = include_str!("../../deploy/follower.toml");
+const SHIPPED_LEADER: &str = include_str!("../../deploy/leader.toml");
+
+fn client_of(router: &str) -> proto::net::ZenohSection {
+    proto::net::ZenohSection { mode: Some("client".into()), connect: vec![router.into()], ..Default::default() }
 }
 
 fn strings(args: &[&str]) -> Vec<String> {

@@ -14,13 +14,15 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_core::kinematics::solve_pose;
+use leader_site::config::{LeaderConfig, ScriptedSection};
 use neural_field::artifact::ModelInfo;
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::SdfVolume;
-use tests::follower_fixture::{field_ref, start_pose, write_config_full};
-use tests::{binary, free_port, router};
+use proto::net::ZenohSection;
+use tests::follower_fixture::{fetched_from_store, field_ref, follower_config, write_follower_config};
+use tests::leader_fixture::{shipped_leader_config, write_leader_config};
+use tests::{binary, Router};
 
 fn main() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
@@ -51,8 +53,8 @@ fn main() -> anyhow::Result<()> {
 
 /// One 60 s session with the follower at `rate`, the field fetched from the store.
 fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = router(&endpoint)?;
+    let router = Router::start()?;
+    let endpoint = router.endpoint.clone();
     let client = ["--mode", "client", "--connect", &endpoint];
     let store_dir = dir.join("store");
     let mut store = Command::new(binary("field-store")?)
@@ -62,19 +64,11 @@ fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
         .stdout(Stdio::null())
         .spawn()?;
 
-    let q0 =
-        solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).ok_or_else(|| anyhow::anyhow!("no IK"))?;
-    let follower_toml = write_config_full(
-        dir,
-        &format!("mode = \"client\"\nconnect = [\"{endpoint}\"]"),
-        "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 20",
-        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
-    );
     // The fixture's tool and stale timeout, with 32 samples, at `rate`.
-    let text = std::fs::read_to_string(&follower_toml)?
-        .replace("samples = 8", "samples = 32")
-        .replace("rate_hz = 500", &format!("rate_hz = {rate}"));
-    std::fs::write(&follower_toml, text)?;
+    let mut follower = fetched_from_store(follower_config(&endpoint), "cache/airway-v1", 20.0);
+    follower.tool.samples = 32;
+    follower.control.rate_hz = rate;
+    let follower_toml = write_follower_config(dir, &follower);
     std::thread::sleep(Duration::from_millis(500));
     anyhow::ensure!(store.try_wait()?.is_none(), "the field store exited at start");
     let began = Instant::now();
@@ -84,8 +78,7 @@ fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
         .stdout(Stdio::piped())
         .spawn()?;
 
-    let leader_toml = dir.join("leader.toml");
-    std::fs::write(&leader_toml, leader_config(&endpoint))?;
+    let leader_toml = write_leader_config(dir, &leader_config(&endpoint));
     let leader = Command::new(binary("leader-site")?)
         // Bounded: the script lasts 60 s once engaged.
         .args([
@@ -145,30 +138,24 @@ fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn leader_config(endpoint: &str) -> String {
-    format!(
-        r#"robot_id = "ur5e-1"
-[zenoh]
-mode = "client"
-connect = ["{endpoint}"]
-[field]
-patient_id = "phantom"
-field_id = "airway"
-version = 1
-[device]
-rate_hz = 1000
-[device.scripted]
-seed = 3
-start = [0.0, 0.0, 0.0]
-mouth = [0.0, -0.015, 0.0]
-pharynx = [0.0, -0.03, 0.0]
-push_targets = [[0.006, -0.03, 0.0], [-0.006, -0.035, 0.0]]
-insert_s = 4.0
-explore_s = 48.0
-push_s = 2.0
-retract_s = 4.0
-[teleop]
-scaling = 1.0
-"#
-    )
+/// The shipped leader (1 kHz) as a client of `endpoint`, one to one, unrecorded, playing
+/// a 60 s script.
+fn leader_config(endpoint: &str) -> LeaderConfig {
+    let mut config = shipped_leader_config();
+    config.zenoh = ZenohSection { mode: Some("client".into()), connect: vec![endpoint.into()], ..Default::default() };
+    config.device.scripted = ScriptedSection {
+        seed: 3,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.015, 0.0],
+        pharynx: [0.0, -0.03, 0.0],
+        push_targets: vec![[0.006, -0.03, 0.0], [-0.006, -0.035, 0.0]],
+        insert_s: 4.0,
+        explore_s: 48.0,
+        push_s: 2.0,
+        retract_s: 4.0,
+        ..ScriptedSection::default()
+    };
+    config.teleop.scaling = 1.0;
+    config.recording.dir = None;
+    config
 }

@@ -116,9 +116,9 @@ fn fetch_through_router(
     delay_ms: f64,
 ) -> anyhow::Result<(usize, f64, u64)> {
     use link_emulator::{Emulator, LinkProfile, LinkSpec, Transport};
-    let port = tests::free_port();
-    let router_at = format!("tcp/127.0.0.1:{port}");
-    let _router = tests::router(&router_at)?;
+    let router = tests::Router::start()?;
+    let router_at = router.endpoint.clone();
+    let port = site_router::port_of(&router_at).ok_or_else(|| anyhow::anyhow!("no port in {router_at}"))?;
     let profile = LinkProfile { delay_ms, ..Default::default() };
     let link = LinkSpec {
         name: "store-wan".into(),

@@ -1,18 +1,21 @@
 //! The follower side of the cross-process tests: a phantom field built and signed in a
-//! temporary folder, a `follower.toml` for it, and helpers to watch the state stream.
+//! temporary folder, a `follower.toml` for it (the shipped one with a test
+//! installation's settings changed, as data), and helpers to watch the state stream.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use follower_core::cycle::Registration;
-use follower_core::kinematics::Pose;
+use follower_core::kinematics::{solve_pose, Joints, Pose};
+use follower_site::config::{DriverSection, FollowerConfig, RegistrationSection, ToolSection};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::artifact::ModelInfo;
 use neural_field::{AnyField, GridField, SdfVolume};
 use proto::keys;
 use proto::messages::{FieldRef, FollowerState};
+use proto::net::ZenohSection;
 use zenoh::Wait;
 
 pub const TOOL: (f64, f64, usize) = (0.04, 0.002, 8);
@@ -99,52 +102,68 @@ pub fn resigned_version(dir: &Path, version: u64) -> std::path::PathBuf {
     out
 }
 
-pub fn write_config(dir: &Path, endpoint: &str, q0: &[f64; 6]) -> std::path::PathBuf {
-    write_config_with_driver(dir, endpoint, &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"))
+/// The fixture's clearance, metres: small against the short tool and the phantom.
+pub const D_SAFE_M: f64 = 0.003;
+
+/// A file of `deploy/`, as shipped.
+pub fn deploy_file(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy").join(name)
 }
 
-pub fn write_config_with_driver(dir: &Path, endpoint: &str, driver: &str) -> std::path::PathBuf {
-    write_config_full(dir, &format!("listen = [\"{endpoint}\"]"), "dir = \"field\"", driver)
+/// `deploy/follower.toml` as shipped, as data (not validated: its paths are an
+/// installation's): what every test's follower config is made from.
+pub fn shipped_follower_config() -> FollowerConfig {
+    site_common::config::read_toml(&deploy_file("follower.toml")).expect("deploy/follower.toml")
 }
 
-pub fn write_config_full(dir: &Path, zenoh: &str, field: &str, driver: &str) -> std::path::PathBuf {
+/// The UR5e's joints at [`start_pose`].
+pub fn start_joints() -> Joints {
+    solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).expect("the start pose is reachable")
+}
+
+/// The tests' follower: the shipped config with what a test installation changes. A
+/// client of `router`; the fixture's short tool, registration and clearance; the
+/// phantom's field from `field/`, signed by `keys/store-a.pub` ([`signed_field`]); the
+/// simulated UR5e at [`start_joints`]; recordings in `recordings/`; and a 250 ms
+/// watchdog instead of the shipped 50 ms, so a loaded test machine pausing the command
+/// thread is not a lost link (the WAN test runs the shipped one too).
+pub fn follower_config(router: &str) -> FollowerConfig {
+    let mut config = shipped_follower_config();
+    config.zenoh = ZenohSection { mode: Some("client".into()), connect: vec![router.into()], ..Default::default() };
+    config.control.stale_timeout_ms = 250.0;
+    config.tool = ToolSection { length_m: TOOL.0, radius_m: TOOL.1, samples: TOOL.2 };
+    config.guidance.d_safe_m = D_SAFE_M;
     let t = registration().translation;
-    // Peer unless the caller names a mode (clients of a router, as at a site).
-    let zenoh = if zenoh.contains("mode") { zenoh.to_owned() } else { format!("mode = \"peer\"\n{zenoh}") };
-    let text = format!(
-        r#"robot_id = "ur5e-1"
-[zenoh]
-{zenoh}
-[control]
-rate_hz = 500
-# Generous, so a loaded test machine pausing the command thread is not a lost link.
-stale_timeout_ms = 250
-state_rate_hz = 50
-[tool]
-length_m = {}
-radius_m = {}
-samples = {}
-[guidance]
-d_safe_m = 0.003
-[registration]
-translation_m = [{}, {}, {}]
-rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
-[field]
-patient_id = "phantom"
-field_id = "airway"
-version = 1
-{field}
-trusted_keys = ["keys/store-a.pub"]
-[driver]
-{driver}
-[recording]
-dir = "recordings"
-"#,
-        TOOL.0, TOOL.1, TOOL.2, t.x, t.y, t.z
-    );
+    config.registration = RegistrationSection { translation_m: [t.x, t.y, t.z], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] };
+    let field = field_ref();
+    (config.field.patient_id, config.field.field_id, config.field.version) =
+        (field.patient_id, field.field_id, field.version);
+    config.field.dir = "field".into();
+    config.field.trusted_keys = vec!["keys/store-a.pub".into()];
+    config.driver = DriverSection::Simulated { initial_joints_rad: start_joints() };
+    config.recording.dir = Some("recordings".into());
+    config
+}
+
+/// `config`'s field fetched from the store at start into `dir` (relative to the config),
+/// waiting up to `timeout_s` for the store's answers.
+pub fn fetched_from_store(mut config: FollowerConfig, dir: &str, timeout_s: f64) -> FollowerConfig {
+    config.field.dir = dir.into();
+    config.field.fetch_from_store = true;
+    config.field.fetch_timeout_s = timeout_s;
+    config
+}
+
+/// `config` written as `dir/follower.toml`.
+pub fn write_follower_config(dir: &Path, config: &FollowerConfig) -> PathBuf {
     let path = dir.join("follower.toml");
-    std::fs::write(&path, text).unwrap();
+    site_common::config::write_toml(&path, config).expect("the follower config is written");
     path
+}
+
+/// The tests' follower of [`follower_config`] written in `dir`.
+pub fn write_config(dir: &Path, router: &str) -> PathBuf {
+    write_follower_config(dir, &follower_config(router))
 }
 
 pub fn wire(pose: &Pose) -> proto::Pose {

@@ -1,6 +1,6 @@
 //! Support for the cross-process integration tests in `tests/tests/`: locating and
-//! starting the workspace's real binaries, picking free loopback ports, and opening
-//! Zenoh sessions that connect only to what a test started.
+//! starting the workspace's real binaries, routers on the ports the system gives them,
+//! and Zenoh sessions that connect only to what a test started.
 //!
 //! Map of the tests:
 //! - `monitor.rs`: a command published over a real Zenoh session reaches a separate
@@ -65,11 +65,6 @@ pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-/// A loopback port free for TCP and UDP (see [`proto::net::free_loopback_port`]).
-pub fn free_port() -> u16 {
-    proto::net::free_loopback_port().expect("a free loopback port")
-}
-
 /// A Zenoh peer session that connects to `endpoint` and nothing else.
 pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
     let args = proto::net::ZenohArgs {
@@ -85,15 +80,36 @@ pub fn session_connecting_to(endpoint: &str) -> anyhow::Result<zenoh::Session> {
 /// site a test starts is one (`site_common::process`, which the demo's sites share).
 pub use site_common::process::{kill_every_child, SiteProcess as Process};
 
-/// A Zenoh router in this process, listening on `endpoint` (site processes connect to
-/// it as clients, as at a hospital site). Closed when dropped.
-pub fn router(endpoint: &str) -> anyhow::Result<zenoh::Session> {
-    let args = proto::net::ZenohArgs {
-        listen: vec![endpoint.to_owned()],
-        mode: Some(proto::net::ZenohMode::Router),
-        ..Default::default()
-    };
-    zenoh::open(args.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("cannot open router: {e}"))
+/// A Zenoh router in this process on a loopback TCP port the system gave it (site
+/// processes connect to it as clients, as at a hospital site). Closed when dropped.
+pub struct Router {
+    session: Option<zenoh::Session>,
+    /// Where its clients connect, `tcp/127.0.0.1:PORT`.
+    pub endpoint: String,
+}
+
+impl Router {
+    /// Listens on port 0 and reads back the port it was given: no port is chosen
+    /// before it is bound, so none can be taken in between.
+    pub fn start() -> anyhow::Result<Self> {
+        let session = site_router::open_at(&["tcp/127.0.0.1:0".to_owned()], &[])?;
+        let endpoint = site_router::listening_on(&session, "tcp").context("the router listens on no tcp endpoint")?;
+        Ok(Self { session: Some(session), endpoint })
+    }
+
+    /// Closes it, as if its host went down; its clients lose their link.
+    pub fn stop(&mut self) {
+        if let Some(session) = self.session.take() {
+            let _ = session.close().wait();
+        }
+    }
+
+    /// Opens it again on the same endpoint, for up to 10 s while the port is released.
+    pub fn restart(&mut self) -> anyhow::Result<()> {
+        let args = proto::net::ZenohArgs { listen: vec![self.endpoint.clone()], ..Default::default() };
+        self.session = Some(site_router::reopen(&args, std::time::Duration::from_secs(10))?);
+        Ok(())
+    }
 }
 
 /// Runs the workspace's `field-store` with `args` and returns what it did.

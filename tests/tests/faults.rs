@@ -13,10 +13,12 @@ use std::time::{Duration, Instant};
 
 use follower_analysis::audit::{audit, SessionAudit};
 use guidance::Tool;
+use leader_site::config::ScriptedSection;
 use link_emulator::LinkProfile;
 use proto::messages::{FollowerState, HoldReason, LeaderCommand, Mode};
 use tests::follower_fixture::*;
-use tests::sites::{routed_follower_config, TwoSites};
+use tests::leader_fixture::{leader_config, write_leader_config};
+use tests::sites::TwoSites;
 use tests::{binary, session_connecting_to, Process};
 use zenoh::Wait;
 
@@ -30,9 +32,12 @@ fn start_sites() -> TwoSites {
 /// A follower config whose field is fetched from the store (`fetch`) or read from the
 /// fixture's folder.
 fn follower_config(dir: &Path, router: &str, fetch: bool) -> PathBuf {
-    let field =
-        if fetch { "dir = \"fetched\"\nfetch_from_store = true\nfetch_timeout_s = 3.0" } else { "dir = \"field\"" };
-    routed_follower_config(dir, router, field, D_SAFE_M)
+    let mut config = tests::follower_fixture::follower_config(router);
+    config.guidance.d_safe_m = D_SAFE_M;
+    if fetch {
+        config = fetched_from_store(config, "fetched", 3.0);
+    }
+    write_follower_config(dir, &config)
 }
 
 fn start_follower(config: &Path) -> Process {
@@ -40,18 +45,20 @@ fn start_follower(config: &Path) -> Process {
 }
 
 fn start_leader(dir: &Path, router: &str) -> Process {
-    let scripted = r#"seed = 9
-start = [0.0, 0.0, 0.0]
-mouth = [0.0, -0.035, -0.005]
-pharynx = [0.0, -0.095, -0.005]
-push_targets = [[0.0, -0.1, 0.025]]
-insert_s = 3.0
-explore_s = 1.5
-push_s = 1.0
-retract_s = 2.0
-tremor_m = 0.0002
-drift_m = 0.0005"#;
-    let config = tests::leader_fixture::write_leader_config(dir, router, scripted, 0.5);
+    let scripted = ScriptedSection {
+        seed: 9,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.035, -0.005],
+        pharynx: [0.0, -0.095, -0.005],
+        push_targets: vec![[0.0, -0.1, 0.025]],
+        insert_s: 3.0,
+        explore_s: 1.5,
+        push_s: 1.0,
+        retract_s: 2.0,
+        tremor_m: 0.0002,
+        drift_m: 0.0005,
+    };
+    let config = write_leader_config(dir, &leader_config(router, scripted, 0.5));
     let args = ["run", "--config", config.to_str().unwrap(), "--device", "scripted", "--duration-s", "40"];
     Process::start(&binary("leader-site").unwrap(), &args).unwrap()
 }

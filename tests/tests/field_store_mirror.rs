@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use field_store::store::Store;
 use proto::messages::FieldRef;
 use tests::follower_fixture::{field_ref, resigned_version, signed_field};
-use tests::{binary, free_port, router, Process};
+use tests::{binary, Process, Router};
 
 use tests::{field_store, field_store_ok as cli};
 
@@ -90,8 +90,8 @@ pub(super) fn two_mirrored_stores_converge_without_sharing_a_number_and_a_taken_
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("publish it as version 5"), "{refused:?}");
 
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = router(&endpoint).unwrap();
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
     let _servers = [serve(&a, &endpoint), serve(&b, &endpoint)];
     let session = tests::session_connecting_to(&endpoint).unwrap();
     wait_served(&session, 2);

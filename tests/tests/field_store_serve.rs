@@ -10,7 +10,7 @@ use std::time::Duration;
 use proto::keys::{self, VersionSelector};
 use proto::messages::{FieldAnnouncement, FieldEvent, FieldManifest, FieldRef};
 use tests::follower_fixture::{field_ref, resigned_version, signed_field};
-use tests::{binary, free_port, session_connecting_to, Process};
+use tests::{binary, session_connecting_to, Process, Router};
 use zenoh::Wait;
 
 fn cli(args: &[&str]) -> String {
@@ -34,10 +34,11 @@ pub(super) fn a_served_store_announces_and_serves_versions_added_and_activated_w
     cli(&["import", "--store", s, "--model", dir.path().join("field").to_str().unwrap(), "--trusted", p]);
     cli(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "1"]);
 
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
     let server = Process::start(
         &binary("field-store").unwrap(),
-        &["serve", "--store", s, "--mode", "peer", "--listen", &endpoint],
+        &["serve", "--store", s, "--mode", "client", "--connect", &endpoint],
     )
     .unwrap();
     assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving  1 field versions"));

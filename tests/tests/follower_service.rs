@@ -11,7 +11,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use follower_core::kinematics::{solve_pose, Pose};
+use follower_core::kinematics::Pose;
+use follower_site::config::DriverSection;
 use nalgebra::Vector3;
 use proto::keys;
 use proto::messages::{
@@ -20,7 +21,7 @@ use proto::messages::{
 };
 use proto::validate::wall_clock_ns as now_ns;
 use tests::follower_fixture::*;
-use tests::{binary, free_port, session_connecting_to, Process};
+use tests::{binary, session_connecting_to, Process, Router};
 use zenoh::Wait;
 
 /// The leader session of this test's commands and engage requests (S3).
@@ -80,9 +81,9 @@ pub(super) fn s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_kill
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let start = start_pose();
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start, 500).unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = write_config(dir.path(), &endpoint, &q0);
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
+    let config = write_config(dir.path(), &endpoint);
     let follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
 
@@ -169,9 +170,9 @@ pub(super) fn s4_a_tampered_field_is_refused_and_the_follower_stays_in_hold() {
     let last = bytes.len() - 1;
     bytes[last] ^= 1;
     std::fs::write(&weights, bytes).unwrap();
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = write_config(dir.path(), &endpoint, &q0);
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
+    let config = write_config(dir.path(), &endpoint);
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
@@ -192,30 +193,28 @@ pub(super) fn the_service_drives_the_simulated_ur5e_over_rtde() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
     let start = start_pose();
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start, 500).unwrap();
-    let rtde = format!("127.0.0.1:{}", free_port());
-    let joints = q0.iter().map(|q| q.to_string()).collect::<Vec<_>>().join(",");
+    let joints = start_joints().iter().map(|q| q.to_string()).collect::<Vec<_>>().join(",");
+    // On port 0: the simulator says where it listens, as bound.
     let sim = Process::start(
         &binary("follower-site").unwrap(),
-        &["sim-ur5e", "--rtde", &rtde, &format!("--initial-joints={joints}")],
+        &["sim-ur5e", "--rtde", "127.0.0.1:0", &format!("--initial-joints={joints}")],
     )
     .unwrap();
-    sim.next_line(Duration::from_secs(10)).expect("the simulator reports its address");
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = write_config_with_driver(
-        dir.path(),
-        &endpoint,
-        &format!(
-            "kind = \"rtde\"\naddress = \"{rtde}\"\n# Generous, as for the command watchdog.\nstate_timeout_ms = 250"
-        ),
-    );
+    let started: serde_json::Value =
+        serde_json::from_str(&sim.next_line(Duration::from_secs(10)).expect("the simulator reports its address"))
+            .unwrap();
+    let rtde = started["rtde"].as_str().expect("the simulator's address").to_owned();
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
+    let mut follower = follower_config(&endpoint);
+    // Generous, as for the command watchdog.
+    follower.driver = DriverSection::Rtde { address: rtde, state_timeout_ms: 250.0 };
     // At 125 Hz (RTDE streams at the control rate): the driver faults a program that
     // has not echoed a setpoint within three control periods of controller time, and
     // at 500 Hz (6 ms) a CI machine running four sessions has starved the simulator's
     // socket thread that long; the check itself is the driver's unit tests'.
-    let text = std::fs::read_to_string(&config).unwrap();
-    assert!(text.contains("\nrate_hz = 500\n"), "the fixture's control rate moved: {text}");
-    std::fs::write(&config, text.replace("\nrate_hz = 500\n", "\nrate_hz = 125\n")).unwrap();
+    follower.control.rate_hz = 125.0;
+    let config = write_follower_config(dir.path(), &follower);
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
@@ -256,23 +255,18 @@ pub(super) fn s4_the_follower_fetches_its_field_from_the_store_switches_versions
     field_store::keys::sign_model(&v2, &dir.path().join("keys/store-a.key"), "store-a").unwrap();
     let field_v2 = FieldRef { version: 2, ..field_ref() };
 
-    let store_endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
     let store = Process::start(
         &binary("field-store").unwrap(),
-        &["--mode", "peer", "--listen", &store_endpoint, "serve", "--models", store_dir.to_str().unwrap()],
+        &["--mode", "client", "--connect", &endpoint, "serve", "--models", store_dir.to_str().unwrap()],
     )
     .unwrap();
     let line = store.next_line(Duration::from_secs(20)).unwrap();
     assert!(line.contains("serving  2 field versions"), "{line}");
 
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = write_config_full(
-        dir.path(),
-        &format!("listen = [\"{endpoint}\"]\nconnect = [\"{store_endpoint}\"]"),
-        "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 10",
-        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
-    );
+    let config =
+        write_follower_config(dir.path(), &fetched_from_store(follower_config(&endpoint), "cache/airway-v1", 10.0));
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
@@ -306,9 +300,9 @@ pub(super) fn s4_the_follower_fetches_its_field_from_the_store_switches_versions
 pub(super) fn the_service_stops_when_its_shutdown_flag_is_set_and_returns_its_summary() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = write_config(dir.path(), &endpoint, &q0);
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
+    let config = write_config(dir.path(), &endpoint);
     let shutdown = Arc::new(AtomicBool::new(false));
     let service = {
         let (args, shutdown) = (follower_site::service::RunArgs { config, duration_s: None }, shutdown.clone());

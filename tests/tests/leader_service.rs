@@ -14,35 +14,31 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use follower_core::kinematics::solve_pose;
+use leader_site::config::ScriptedSection;
 use proto::messages::{FollowerState, HoldReason, Mode};
 use tests::follower_fixture::*;
-use tests::{binary, free_port, router, session_connecting_to, Process};
-use zenoh::Wait;
-
-fn q0() -> [f64; 6] {
-    solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap()
-}
-
-fn follower_config(dir: &Path, router: &str) -> PathBuf {
-    let driver = format!("kind = \"simulated\"\ninitial_joints_rad = {:?}", q0());
-    write_config_full(dir, &format!("mode = \"client\"\nconnect = [\"{router}\"]"), "dir = \"field\"", &driver)
-}
+use tests::leader_fixture::write_leader_config;
+use tests::{binary, session_connecting_to, Process, Router};
 
 /// A short script: 3 cm down along patient -y (the tool's axis) and back.
+fn script() -> ScriptedSection {
+    ScriptedSection {
+        seed: 7,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.015, 0.0],
+        pharynx: [0.0, -0.03, 0.0],
+        push_targets: vec![[0.004, -0.03, 0.0]],
+        insert_s: 2.0,
+        explore_s: 1.0,
+        push_s: 0.6,
+        retract_s: 1.5,
+        tremor_m: 0.0001,
+        drift_m: 0.0002,
+    }
+}
+
 fn leader_config(dir: &Path, router: &str, retry_s: f64) -> PathBuf {
-    let scripted = r#"seed = 7
-start = [0.0, 0.0, 0.0]
-mouth = [0.0, -0.015, 0.0]
-pharynx = [0.0, -0.03, 0.0]
-push_targets = [[0.004, -0.03, 0.0]]
-insert_s = 2.0
-explore_s = 1.0
-push_s = 0.6
-retract_s = 1.5
-tremor_m = 0.0001
-drift_m = 0.0002"#;
-    tests::leader_fixture::write_leader_config(dir, router, scripted, retry_s)
+    write_leader_config(dir, &tests::leader_fixture::leader_config(router, script(), retry_s))
 }
 
 fn summary(leader: &mut Process) -> serde_json::Value {
@@ -65,7 +61,10 @@ fn went_down_the_route(states: &std::sync::mpsc::Receiver<FollowerState>) -> Fol
 pub(super) fn the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_replays() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    // The router is down when the leader starts.
+    let mut router = Router::start().unwrap();
+    router.stop();
+    let endpoint = router.endpoint.clone();
     let leader_toml = leader_config(dir.path(), &endpoint, 1.0);
     let leader_bin = binary("leader-site").unwrap();
     let mut leader =
@@ -73,11 +72,11 @@ pub(super) fn the_scripted_operator_drives_the_follower_through_a_router_and_its
             .unwrap();
     let started: serde_json::Value = serde_json::from_str(&leader.next_line(Duration::from_secs(10)).unwrap()).unwrap();
     assert_eq!(started["started"], "ur5e-1");
-    // No router yet: the leader keeps running and retrying.
+    // No router: the leader keeps running and retrying.
     assert!(leader.wait_exit(Duration::from_millis(1500)).is_err(), "the leader must not exit without a link");
 
-    let _router = router(&endpoint).unwrap();
-    let follower_toml = follower_config(dir.path(), &endpoint);
+    router.restart().unwrap();
+    let follower_toml = write_config(dir.path(), &endpoint);
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
@@ -112,9 +111,9 @@ pub(super) fn the_scripted_operator_drives_the_follower_through_a_router_and_its
 
     // The session replayed (twice as fast) drives the robot the same way again.
     let replay = format!("replay:{}", recording.display());
-    let leader_toml = leader_config(dir.path(), &endpoint, 1.0);
-    std::fs::write(&leader_toml, std::fs::read_to_string(&leader_toml).unwrap() + "[device.replay]\nspeed = 2.0\n")
-        .unwrap();
+    let mut replaying = tests::leader_fixture::leader_config(&endpoint, script(), 1.0);
+    replaying.device.replay.speed = 2.0;
+    let leader_toml = write_leader_config(dir.path(), &replaying);
     let mut again =
         Process::start(&leader_bin, &["run", "--config", leader_toml.to_str().unwrap(), "--device", &replay]).unwrap();
     went_down_the_route(&states);
@@ -126,9 +125,9 @@ pub(super) fn the_scripted_operator_drives_the_follower_through_a_router_and_its
 pub(super) fn a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_again() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = router(&endpoint).unwrap();
-    let follower_toml = follower_config(dir.path(), &endpoint);
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
+    let follower_toml = write_config(dir.path(), &endpoint);
     let follower_bin = binary("follower-site").unwrap();
     let follower = Process::start(&follower_bin, &["run", "--config", follower_toml.to_str().unwrap()]).unwrap();
     let watcher = session_connecting_to(&endpoint).unwrap();
@@ -162,9 +161,9 @@ pub(super) fn a_follower_lost_mid_session_holds_when_restarted_until_the_operato
 pub(super) fn the_leader_outlives_its_router_and_resumes_when_it_returns() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let router_session = router(&endpoint).unwrap();
-    let follower_toml = follower_config(dir.path(), &endpoint);
+    let mut router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
+    let follower_toml = write_config(dir.path(), &endpoint);
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
@@ -181,11 +180,10 @@ pub(super) fn the_leader_outlives_its_router_and_resumes_when_it_returns() {
             matches!(s.mode, Mode::Engaged | Mode::Guided { .. })
         });
     }
-    router_session.close().wait().unwrap();
-    drop(router_session);
+    router.stop();
     std::thread::sleep(Duration::from_millis(1500));
     assert!(leader.wait_exit(Duration::from_millis(100)).is_err(), "the leader keeps running without its router");
-    let _router = router(&endpoint).unwrap();
+    router.restart().unwrap();
     let watcher = session_connecting_to(&endpoint).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
     wait_state(&states, "the follower is back and engaged again", |s| {

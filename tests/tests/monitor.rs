@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use proto::{keys, Buttons, LeaderCommand, Pose, Quaternion, Vector3};
-use tests::{binary, free_port, session_connecting_to, Process};
+use tests::{binary, session_connecting_to, Process, Router};
 use zenoh::Wait;
 
 fn command(seq: u64, orientation_w: f64) -> LeaderCommand {
@@ -25,8 +25,8 @@ fn command(seq: u64, orientation_w: f64) -> LeaderCommand {
 }
 
 pub(super) fn follower_monitor_prints_valid_commands_and_names_invalid_fields() {
-    let port = free_port();
-    let listen = format!("tcp/127.0.0.1:{port}");
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
     let bin = binary("follower-site").unwrap();
     let monitor = Process::start(
         &bin,
@@ -39,16 +39,16 @@ pub(super) fn follower_monitor_prints_valid_commands_and_names_invalid_fields() 
             "--duration-s",
             "30",
             "--mode",
-            "peer",
-            "--listen",
-            &listen,
+            "client",
+            "--connect",
+            &endpoint,
         ],
     )
     .unwrap();
     let first = monitor.next_line(Duration::from_secs(20)).unwrap();
     assert!(first.contains("telefield/robot/ur5e-1/command"), "{first}");
 
-    let session = session_connecting_to(&listen).unwrap();
+    let session = session_connecting_to(&endpoint).unwrap();
     let publisher = session.declare_publisher(keys::command("ur5e-1").unwrap()).wait().unwrap();
     // The connection and the subscription take a moment to propagate: send a good
     // command until the monitor reports one (bounded), then one bad command.

@@ -14,26 +14,31 @@
 use std::time::{Duration, Instant};
 
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use follower_core::kinematics::solve_pose;
+use leader_site::config::ScriptedSection;
 use proto::messages::{FieldRef, FollowerState, HoldReason, Mode};
 use tests::follower_fixture::*;
-use tests::{binary, field_store_ok, free_port, router, session_connecting_to, Process};
+use tests::leader_fixture::{leader_config, write_leader_config};
+use tests::{binary, field_store_ok, session_connecting_to, Process, Router};
 
 /// A script long enough to be working when version 2 arrives, however long a loaded
 /// machine takes to build it (4 s alone, 15 s beside three sessions), and to go on
 /// after: 3 cm down the tool's axis, a long exploration, one push, and back up. The
 /// test stops the leader once the arm has moved on version 2.
-const SCRIPT: &str = r#"seed = 11
-start = [0.0, 0.0, 0.0]
-mouth = [0.0, -0.015, 0.0]
-pharynx = [0.0, -0.03, 0.0]
-push_targets = [[0.004, -0.03, 0.0]]
-insert_s = 3.0
-explore_s = 60.0
-push_s = 0.6
-retract_s = 3.0
-tremor_m = 0.0001
-drift_m = 0.0002"#;
+fn script() -> ScriptedSection {
+    ScriptedSection {
+        seed: 11,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.015, 0.0],
+        pharynx: [0.0, -0.03, 0.0],
+        push_targets: vec![[0.004, -0.03, 0.0]],
+        insert_s: 3.0,
+        explore_s: 60.0,
+        push_s: 0.6,
+        retract_s: 3.0,
+        tremor_m: 0.0001,
+        drift_m: 0.0002,
+    }
+}
 
 fn following(s: &FollowerState) -> bool {
     s.mode.is_following()
@@ -42,8 +47,8 @@ fn following(s: &FollowerState) -> bool {
 pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_engaged_on() {
     let dir = tempfile::tempdir().unwrap();
     signed_field(dir.path());
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let _router = router(&endpoint).unwrap();
+    let router = Router::start().unwrap();
+    let endpoint = router.endpoint.clone();
     let store = dir.path().join("store");
     let (s, key, public) =
         (store.to_str().unwrap(), dir.path().join("keys/store-a.key"), dir.path().join("keys/store-a.pub"));
@@ -64,25 +69,17 @@ pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_en
     .unwrap();
     assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
 
-    let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &start_pose(), 500).unwrap();
-    let follower_toml = write_config_full(
-        dir.path(),
-        &format!("mode = \"client\"\nconnect = [\"{endpoint}\"]"),
-        "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 10",
-        &format!("kind = \"simulated\"\ninitial_joints_rad = {q0:?}"),
-    );
+    let mut follower = fetched_from_store(follower_config(&endpoint), "cache/airway-v1", 10.0);
     // The new version's certified error is the grid's between the voxels (1.6 mm on the
     // phantom): a d_safe at which the session accepts it (S4: at most half of d_safe).
-    let text = std::fs::read_to_string(&follower_toml).unwrap();
-    assert!(text.contains("d_safe_m = 0.003\n"), "the fixture's d_safe moved: {text}");
-    std::fs::write(&follower_toml, text.replace("d_safe_m = 0.003\n", "d_safe_m = 0.004\n")).unwrap();
+    follower.guidance.d_safe_m = 0.004;
+    let follower_toml = write_follower_config(dir.path(), &follower);
     let _follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
-    let leader_toml = tests::leader_fixture::write_leader_config(dir.path(), &endpoint, SCRIPT, 1.0);
-    let text = std::fs::read_to_string(&leader_toml).unwrap();
-    assert_eq!(text.matches("version = 1\n").count(), 1, "the leader fixture's field section moved: {text}");
-    std::fs::write(&leader_toml, text.replace("version = 1\n", "version = 1\nfollow_newer_versions = true\n")).unwrap();
+    let mut leader_settings = leader_config(&endpoint, script(), 1.0);
+    leader_settings.field.follow_newer_versions = true;
+    let leader_toml = write_leader_config(dir.path(), &leader_settings);
     let watcher = session_connecting_to(&endpoint).unwrap();
     let (_sub, states) = subscribe_states(&watcher);
     let leader = Process::start(

@@ -19,8 +19,8 @@ use std::time::{Duration, Instant};
 use proto::net::{ZenohArgs, ZenohMode};
 use site_router::pki::{issue, issue_with, Validity};
 use tests::follower_fixture::{resigned_version, signed_field};
-use tests::sites::{shipped_tls_config, SITE_IDENTITIES};
-use tests::{binary, field_store, field_store_ok as cli, free_port, Process};
+use tests::sites::{shipped_tls_config, SiteRouter, SITE_IDENTITIES};
+use tests::{binary, field_store, field_store_ok as cli, Process};
 use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::Wait;
 
@@ -152,15 +152,14 @@ pub(super) fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_oth
     issue_with(&expired, &["leader-router".into()], &[], current, lapsed).unwrap();
     issue_with(&expired, &["store-router".into()], &[], current, current).unwrap();
 
-    let (local, wan) = (free_port(), free_port());
-    let follower_config = shipped_tls_config("follower-router.json5", &pki, local, wan, dir.path());
-    let follower_router = site_router::open(&ZenohArgs { config: Some(follower_config), ..Default::default() })
+    let follower_router = SiteRouter::open_file(shipped_tls_config("follower-router.json5", &pki, 0, dir.path()))
         .expect("the operating site's router opens from the shipped config");
+    let wan = follower_router.wan_port.expect("the operating site's router listens for the other sites");
 
     // The operating site, on loopback: the follower's subscriptions and its engage
     // queryable (answering "follower"), recording what reaches them.
     let (seen_tx, seen) = mpsc::channel::<(Act, String)>();
-    let site = client_of(&format!("tcp/127.0.0.1:{local}"));
+    let site = client_of(&follower_router.local);
     let _site_commands = record(&site, COMMAND, Act::Command, &seen_tx);
     let _site_fields = record(&site, ANNOUNCE, Act::PublishField, &seen_tx);
     let _site_states = record(&site, STATE, Act::PublishState, &seen_tx);
@@ -177,11 +176,9 @@ pub(super) fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_oth
 
     // The surgeon's site as shipped: its router across the WAN with its certificate,
     // the leader a client of it.
-    let leader_local = free_port();
-    let leader_config = shipped_tls_config("leader-router.json5", &pki, leader_local, wan, dir.path());
-    let _leader_router = site_router::open(&ZenohArgs { config: Some(leader_config), ..Default::default() })
+    let leader_router = SiteRouter::open_file(shipped_tls_config("leader-router.json5", &pki, wan, dir.path()))
         .expect("the surgeon's site's router opens from the shipped config");
-    let leader = Actor::new("leader-router", client_of(&format!("tcp/127.0.0.1:{leader_local}")));
+    let leader = Actor::new("leader-router", client_of(&leader_router.local));
     // The surgeon's display: hears the robot's state and asks it to engage, on a
     // session of its own so nothing reaches it without crossing the operating site's
     // router.
@@ -190,7 +187,7 @@ pub(super) fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_oth
 
     let store = Actor::new("store-router", tls_client(&pki, &pki, Some("store-router"), wan).unwrap());
     let visitor = Actor::new(VISITOR, tls_client(&pki, &pki, Some(VISITOR), wan).expect("a valid certificate"));
-    let router_zid = follower_router.zid();
+    let router_zid = follower_router.session.zid();
     for actor in [&store, &visitor] {
         let routers: Vec<_> = actor.session.info().routers_zid().wait().collect();
         assert!(routers.contains(&router_zid), "{} is connected to the operating site's router", actor.name);
@@ -266,13 +263,12 @@ fn versions(store: &Path) -> Vec<u64> {
 /// A store site across the WAN: the shipped store router under `identity`'s
 /// certificate, and the router's loopback endpoint.
 fn store_site(identity: &str, pki: &Path, wan: u16, dir: &Path) -> (zenoh::Session, String) {
-    let local = free_port();
-    let shipped = shipped_tls_config("store-router.json5", pki, local, wan, dir);
+    let shipped = shipped_tls_config("store-router.json5", pki, wan, dir);
     let text = std::fs::read_to_string(&shipped).unwrap().replace("/store-router.", &format!("/{identity}."));
     let config = dir.join(format!("{identity}.json5"));
     std::fs::write(&config, text).unwrap();
-    let router = site_router::open(&ZenohArgs { config: Some(config), ..Default::default() }).unwrap();
-    (router, format!("tcp/127.0.0.1:{local}"))
+    let router = SiteRouter::open_file(config).unwrap();
+    (router.session, router.local)
 }
 
 pub(super) fn mirrored_stores_pull_each_others_versions_through_the_shipped_acl_and_a_store_without_a_policy_pulls_nothing(
@@ -284,10 +280,9 @@ pub(super) fn mirrored_stores_pull_each_others_versions_through_the_shipped_acl_
     let pki = dir.path().join("pki");
     issue(&pki, &["follower-router".into(), "store-router".into(), "mirror-router".into(), VISITOR.into()], &[], 2)
         .unwrap();
-    let (local, wan) = (free_port(), free_port());
-    let follower_config = shipped_tls_config("follower-router.json5", &pki, local, wan, dir.path());
-    let _follower_router = site_router::open(&ZenohArgs { config: Some(follower_config), ..Default::default() })
+    let follower_router = SiteRouter::open_file(shipped_tls_config("follower-router.json5", &pki, 0, dir.path()))
         .expect("the operating site's router opens from the shipped config");
+    let wan = follower_router.wan_port.expect("the operating site's router listens for the other sites");
 
     // Two hospitals' stores, slots 1 and 2 of 2, each with a version of its own, and a
     // third store whose router has a valid certificate and no policy.

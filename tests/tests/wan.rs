@@ -25,10 +25,12 @@ use std::time::{Duration, Instant};
 
 use follower_analysis::audit::{audit, SessionAudit};
 use guidance::Tool;
+use leader_site::config::ScriptedSection;
 use link_emulator::LinkProfile;
 use proto::messages::Mode;
 use tests::follower_fixture::*;
-use tests::sites::{routed_follower_config, TwoSites};
+use tests::leader_fixture::write_leader_config;
+use tests::sites::TwoSites;
 use tests::{binary, session_connecting_to, Process};
 use zenoh::Wait;
 
@@ -83,21 +85,23 @@ impl Outcome {
 }
 
 fn leader_config(dir: &Path, router: &str) -> std::path::PathBuf {
-    let scripted = r#"seed = 5
-# From the flange's start outside the face (patient y = 0.16) in through the lips to the
-# oral cavity, then pushes of 3 cm up into the palate and down into the tongue: unguided,
-# the stick would enter tissue.
-start = [0.0, 0.0, 0.0]
-mouth = [0.0, -0.035, -0.005]
-pharynx = [0.0, -0.095, -0.005]
-push_targets = [[0.0, -0.1, 0.025], [0.0, -0.1, -0.035]]
-insert_s = 3.0
-explore_s = 1.5
-push_s = 1.0
-retract_s = 2.0
-tremor_m = 0.0002
-drift_m = 0.0005"#;
-    tests::leader_fixture::write_leader_config(dir, router, scripted, 0.5)
+    // From the flange's start outside the face (patient y = 0.16) in through the lips to
+    // the oral cavity, then pushes of 3 cm up into the palate and down into the tongue:
+    // unguided, the stick would enter tissue.
+    let scripted = ScriptedSection {
+        seed: 5,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.035, -0.005],
+        pharynx: [0.0, -0.095, -0.005],
+        push_targets: vec![[0.0, -0.1, 0.025], [0.0, -0.1, -0.035]],
+        insert_s: 3.0,
+        explore_s: 1.5,
+        push_s: 1.0,
+        retract_s: 2.0,
+        tremor_m: 0.0002,
+        drift_m: 0.0005,
+    };
+    write_leader_config(dir, &tests::leader_fixture::leader_config(router, scripted, 0.5))
 }
 
 fn session(scenario: &Scenario, seed: u64) -> Outcome {
@@ -116,18 +120,15 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let (follower_router_at, leader_router_at) = (sites.follower_router_at.clone(), sites.leader_router_at.clone());
     // Watched from the follower's own site, off the WAN.
     let watcher = session_connecting_to(&follower_router_at).unwrap();
-    let (_store, field) = match &sites.store_router_at {
-        Some(store_router_at) => {
-            (Some(serve_from_store_site(dir.path(), store_router_at, &watcher)), FETCHED_FROM_THE_STORE)
-        }
-        None => (None, "dir = \"field\""),
-    };
-    let follower_toml = routed_follower_config(dir.path(), &follower_router_at, field, D_SAFE_M);
-    if scenario.stale_timeout_ns != STALE_TIMEOUT_NS {
-        let text = std::fs::read_to_string(&follower_toml).unwrap();
-        let timeout = format!("stale_timeout_ms = {}", scenario.stale_timeout_ns as f64 * 1e-6);
-        std::fs::write(&follower_toml, text.replace("stale_timeout_ms = 250", &timeout)).unwrap();
-    }
+    let mut follower = follower_config(&follower_router_at);
+    follower.guidance.d_safe_m = D_SAFE_M;
+    follower.control.stale_timeout_ms = scenario.stale_timeout_ns as f64 * 1e-6;
+    // With the field store at its own site, the field comes from it across the WAN.
+    let _store = sites.store_router_at.as_ref().map(|store_router_at| {
+        follower = fetched_from_store(follower.clone(), "cache/airway-v1", 20.0);
+        serve_from_store_site(dir.path(), store_router_at, &watcher)
+    });
+    let follower_toml = write_follower_config(dir.path(), &follower);
     let follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
             .unwrap();
@@ -177,9 +178,6 @@ fn session(scenario: &Scenario, seed: u64) -> Outcome {
     let audit = audit(&cycles, learned.truth, &tool, &registration(), scenario.stale_timeout_ns);
     Outcome { audit, leader: leader_summary, link }
 }
-
-/// The follower's `[field]` when it fetches its field from the store at start.
-const FETCHED_FROM_THE_STORE: &str = "dir = \"cache/airway-v1\"\nfetch_from_store = true\nfetch_timeout_s = 20";
 
 /// The field store's site: the signed field of `dir/field` imported and activated, and
 /// `field-store serve` a client of its site's router, running until dropped. Returns
