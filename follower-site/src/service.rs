@@ -163,369 +163,64 @@ impl Fetcher {
 pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
     let loaded = LoadedConfig::read(&args.config)?;
     let config = &loaded.config;
-    let robot = config.robot_id.clone();
-    let field_ref = loaded.field_ref();
-
     let session = proto::net::open_session(&loaded.zenoh_args())?;
-    if config.field.fetch_from_store {
-        let timeout = Duration::from_secs_f64(config.field.fetch_timeout_s);
-        match field_client::fetch_field(&session, &field_ref, &config.field.dir, timeout) {
-            Ok(f) => {
-                tracing::info!(field = %field_ref, bytes = f.bytes, chunks = f.chunks, seconds = f.seconds, "field fetched")
-            }
-            Err(e) if config.field.dir.join(neural_field::artifact::MANIFEST_FILE).exists() => {
-                tracing::warn!(field = %field_ref, error = %e, "fetch failed; using the copy already in {}", config.field.dir.display());
-            }
-            Err(e) => tracing::error!(field = %field_ref, error = %e, "fetch failed and there is no local copy"),
-        }
-    }
-    // S4: the field is verified before anything can engage; a field that fails is not
-    // loaded, the follower still starts (holding) and every engage says why.
-    let trusted = loaded.trusted_keys()?;
-    let mut supervisor = Supervisor::new(loaded.stale_timeout_ns());
-    let verified = match load_verified(&config.field.dir, &field_ref, &trusted, loaded.max_field_error_m()) {
-        Ok(v) => {
-            tracing::info!(field = %field_ref, key = %v.key_id, kind = ?v.manifest.model.kind, "field verified");
-            for note in &v.manifest.scan_notes {
-                tracing::warn!(field = %field_ref, "the field's scan: {note}");
-            }
-            Some(v)
-        }
-        Err(e) => {
-            tracing::error!(field = %field_ref, error = %e, "field refused; holding, engage will be refused");
-            supervisor.note_field_refusal(e.to_string());
-            None
-        }
-    };
-    let signed_by = verified.as_ref().map(|v| v.key_id.clone()).unwrap_or_default();
-    let field: Box<dyn neural_field::DistanceField> = match verified {
-        Some(v) => {
-            supervisor.load_verified_field(field_ref.clone()).map_err(anyhow::Error::msg)?;
-            Box::new(v.field)
-        }
-        None => Box::new(crate::field::NoField),
-    };
-
-    let core = loaded.core(supervisor, field)?;
-    let registration = core.cycle.registration;
-    let (tool_length_m, tool_radius_m) = (core.cycle.qp.tool().length_m, core.cycle.qp.tool().radius_m);
-    let mut driver: Box<dyn RobotDriver> = match &config.driver {
-        DriverSection::Simulated { initial_joints_rad } => {
-            Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
-        }
-        DriverSection::Rtde { address, state_timeout_ms } => Box::new(ur5e::rtde_driver::RtdeDriver::connect(
-            address,
-            config.control.rate_hz,
-            Duration::from_secs(5),
-            Duration::from_secs_f64(state_timeout_ms / 1e3),
-        )?),
-    };
-
+    let start = StartField::load(&loaded, &session)?;
+    let core = loaded.core(start.supervisor, start.field)?;
+    let driver = connect_driver(&loaded)?;
     let links = ControlLinks::new(1024).with_records(16_384);
-    let epoch_ns = wall_clock_ns();
-    let mut recorder = match &config.recording.dir {
-        Some(dir) => Some(Recorder::create(
-            dir,
-            &SessionInfo {
-                robot_id: &robot,
-                config_toml: &loaded.text,
-                config_path: &args.config,
-                field: &field_ref.to_string(),
-                field_dir: &config.field.dir,
-                signed_by: &signed_by,
-                registration,
-                tool_length_m,
-                tool_radius_m,
-                epoch_ns,
-                rate_hz: config.control.rate_hz,
-            },
-        )?),
-        None => None,
-    };
-    if let Some(r) = &recorder {
-        tracing::info!(path = %r.path.display(), "recording");
-    }
-
-    let limits = ValidationLimits::default();
-    let (command_tx, command_rx) = std::sync::mpsc::sync_channel::<(LeaderCommand, u64)>(4096);
-    let recording_commands = recorder.is_some();
-    let _subscriber = {
-        let limits = limits.clone();
-        let inputs = links.inputs.clone();
-        let robot = robot.clone();
-        session
-            .declare_subscriber(keys::command(&robot)?)
-            .callback(move |sample| {
-                let bytes = sample.payload().to_bytes();
-                let ctx = ValidationContext::now(limits.clone());
-                let checked = proto::decode::<LeaderCommand>(&bytes)
-                    .map_err(|e| e.to_string())
-                    .and_then(|c| c.validate(&ctx).map_err(|e| e.to_string()))
-                    .and_then(|c| {
-                        if c.robot_id == robot {
-                            Ok(c)
-                        } else {
-                            Err(format!("command for robot `{}`", c.robot_id))
-                        }
-                    });
-                match checked {
-                    Ok(command) => {
-                        let _ = inputs.push(ControlInput::Command(IncomingCommand::from(&command)));
-                        if recording_commands {
-                            let _ = command_tx.try_send((command, ctx.now_ns));
-                        }
-                    }
-                    Err(error) => {
-                        tracing::warn!(%error, "command rejected");
-                        let _ = inputs.push(ControlInput::InvalidCommand);
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("cannot subscribe to commands: {e}"))?
-    };
-    let pending: PendingQueries = Arc::default();
-    let switch = Arc::new(Mutex::new(FieldSwitch {
-        loaded: (!signed_by.is_empty()).then(|| field_ref.clone()),
-        fetching: None,
-        ready: None,
-    }));
-    let fetcher = config.field.fetch_from_store.then(|| {
-        Arc::new(Fetcher {
-            session: session.clone(),
-            cache: config.field.dir.parent().map(|p| p.to_owned()).unwrap_or_default(),
-            trusted: trusted.clone(),
-            max_error_m: loaded.max_field_error_m(),
-            timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
-            fields: links.fields.clone(),
-            switch: switch.clone(),
-        })
-    });
-    // A version the store activates after this start (a new scan of the patient) is
-    // fetched and verified as soon as it is announced, then waits for the next hold;
-    // the state names it (`field_waiting`) until it is switched in (issue 33, item 5).
-    let _announcements = match &fetcher {
-        Some(fetcher) => {
-            let (fetcher, limits, configured) = (fetcher.clone(), limits.clone(), field_ref.clone());
-            let key = keys::announce(&field_ref.patient_id, &field_ref.field_id)?;
-            let subscriber = session
-                .declare_subscriber(key)
-                .callback(move |sample| {
-                    let ctx = ValidationContext::now(limits.clone());
-                    let announced = proto::decode::<FieldAnnouncement>(&sample.payload().to_bytes())
-                        .map_err(|e| e.to_string())
-                        .and_then(|a| a.validate(&ctx).map_err(|e| e.to_string()));
-                    match announced {
-                        Ok(a) if a.event == FieldEvent::Activated => {
-                            if fetcher.prefetch_if_newer(&a.field, &configured) {
-                                tracing::info!(field = %a.field, "the store activated a newer version; fetching it");
-                            }
-                        }
-                        Ok(_) => {}
-                        Err(error) => tracing::warn!(%error, "field announcement rejected"),
-                    }
-                })
-                .wait()
-                .map_err(|e| anyhow::anyhow!("cannot subscribe to field announcements: {e}"))?;
-            Some(subscriber)
+    let recorder = match &config.recording.dir {
+        Some(dir) => {
+            let tool = core.cycle.qp.tool();
+            let recorder = Recorder::create(
+                dir,
+                &SessionInfo {
+                    robot_id: &config.robot_id,
+                    config_toml: &loaded.text,
+                    config_path: &args.config,
+                    field: &start.reference.to_string(),
+                    field_dir: &config.field.dir,
+                    signed_by: start.signed_by.as_deref().unwrap_or_default(),
+                    registration: core.cycle.registration,
+                    tool_length_m: tool.length_m,
+                    tool_radius_m: tool.radius_m,
+                    epoch_ns: wall_clock_ns(),
+                    rate_hz: config.control.rate_hz,
+                },
+            )?;
+            tracing::info!(path = %recorder.path.display(), "recording");
+            Some(recorder)
         }
         None => None,
     };
-    let _queryable = {
-        let inputs = links.inputs.clone();
-        let pending = pending.clone();
-        let robot = robot.clone();
-        session
-            .declare_queryable(keys::engage(&robot)?)
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let ctx = ValidationContext::now(limits.clone());
-                let request = proto::decode::<EngageRequest>(&bytes)
-                    .map_err(|e| e.to_string())
-                    .and_then(|r| r.validate(&ctx).map_err(|e| e.to_string()));
-                let refuse = |request_id, detail: String| {
-                    let outcome = EngageOutcome::Refused { reason: RefusalReason::InvalidRequest, detail };
-                    reply(&query, &robot, request_id, outcome);
-                };
-                match request {
-                    Ok(r) if r.robot_id != robot => refuse(r.request_id, format!("request for robot `{}`", r.robot_id)),
-                    Ok(r) => {
-                        tracing::info!(request = r.request_id, action = ?r.action, "engage request");
-                        if let (EngageAction::Engage { field }, Some(fetcher)) = (&r.action, &fetcher) {
-                            if let Some(detail) = fetcher.needs_switch(field) {
-                                let outcome = EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, detail };
-                                reply(&query, &robot, r.request_id, outcome);
-                                return;
-                            }
-                        }
-                        let input =
-                            ControlInput::Engage { request_id: r.request_id, session: r.session, action: r.action };
-                        // Parked before the hand-off, so the answer always finds it.
-                        let mut parked = pending.lock().expect("pending queries");
-                        if inputs.push(input).is_err() {
-                            drop(parked);
-                            refuse(r.request_id, "the follower's input queue is full".into());
-                        } else {
-                            parked.insert(r.request_id, query);
-                        }
-                    }
-                    Err(detail) => refuse(0, detail),
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("cannot declare the engage queryable: {e}"))?
-    };
-    // State and feedback are best effort for the reason the leader's commands are: the
-    // newest replaces the last, so none may wait behind a lost one's resend.
-    let state_publisher = session
-        .declare_publisher(keys::state(&robot)?)
-        .congestion_control(CongestionControl::Drop)
-        .priority(Priority::InteractiveHigh)
-        .reliability(Reliability::BestEffort)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the state publisher: {e}"))?;
-    let feedback_publisher = session
-        .declare_publisher(keys::feedback(&robot)?)
-        .congestion_control(CongestionControl::Drop)
-        .priority(Priority::RealTime)
-        .express(true)
-        .reliability(Reliability::BestEffort)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
-
-    let priority = config.control.realtime_priority;
-    let realtime = Arc::new(AtomicBool::new(false));
-    let control = {
-        let (links, realtime) = (links.clone(), realtime.clone());
-        std::thread::Builder::new().name("control".into()).spawn(move || {
-            if priority > 0 {
-                match control_loop::run_at_realtime_priority(priority) {
-                    Ok(()) => realtime.store(true, Ordering::Relaxed),
-                    Err(e) => tracing::warn!(priority, "control thread at normal priority: SCHED_FIFO refused: {e}"),
-                }
-            }
-            control_loop::run(core, driver.as_mut(), &links)
-        })?
-    };
-    tracing::info!(robot = %robot, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
+    let loaded_field = start.signed_by.is_some().then(|| start.reference.clone());
+    let switch = Arc::new(Mutex::new(FieldSwitch { loaded: loaded_field.clone(), fetching: None, ready: None }));
+    let network = Network::declare(&loaded, &session, &links, &switch, start.trusted, recorder.is_some())?;
+    let control = ControlThread::spawn(core, driver, &links, config.control.realtime_priority)?;
+    tracing::info!(robot = %config.robot_id, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
 
     let started = Instant::now();
-    let state_period = Duration::from_secs_f64(1.0 / config.control.state_rate_hz);
-    let mut next_state = started;
-    let mut state_seq = 0u64;
-    let mut newest: Option<Snapshot> = None;
-    // Cycle times in 0.1 us bins up to 10 ms: a session of any length summarises in
-    // fixed memory.
-    let mut compute = TimeHistogram::new(1e-7, 0.01);
-    let mut guided = TimeHistogram::new(1e-7, 0.01);
-    let records = links.records.clone().expect("records queue");
-    let input_records = links.input_records.clone().expect("input records queue");
-    let mut last_mode = None;
-    let rate_hz = config.control.rate_hz;
-    let mut state_field = (!signed_by.is_empty()).then(|| field_ref.clone());
+    let mut shell = Shell::new(&loaded, &links, network, switch, recorder, loaded_field);
     loop {
         let stop = shutdown.load(Ordering::Relaxed)
             || links.stop.load(Ordering::Relaxed)
             || args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d);
-        while let Some((request_id, outcome)) = links.replies.pop() {
-            if let Some(query) = pending.lock().expect("pending queries").remove(&request_id) {
-                tracing::info!(request = request_id, ?outcome, "engage answered");
-                reply(&query, &robot, request_id, outcome);
-            }
-        }
-        while let Some(retired) = links.retired.pop() {
-            match retired {
-                Retired::Switched { to, old } => {
-                    drop(old);
-                    tracing::info!(field = %to, "switched field (while holding)");
-                    let mut state = switch.lock().expect("field switch");
-                    state.loaded = Some(to.clone());
-                    state.ready = None;
-                    drop(state);
-                    state_field = Some(to);
-                }
-                Retired::Superseded { field_ref, field } => {
-                    drop(field);
-                    tracing::info!(field = %field_ref, "a newer verified field replaced the one waiting to switch");
-                }
-            }
-        }
-        while let Ok((command, received_ns)) = command_rx.try_recv() {
-            if let Some(r) = &mut recorder {
-                r.command(&command, received_ns)?;
-            }
-        }
-        while let Some((cycle, now_ns, input)) = input_records.pop() {
-            if let Some(r) = &mut recorder {
-                r.input(cycle, now_ns, input)?;
-            }
-        }
-        while let Some(snapshot) = records.pop() {
-            compute.add(snapshot.timings.total_s);
-            if snapshot.timings.qp_s > 0.0 {
-                guided.add(snapshot.timings.total_s);
-            }
-            if last_mode.as_ref() != Some(&snapshot.mode) {
-                tracing::info!(mode = ?snapshot.mode, cycle = snapshot.cycle, "mode");
-                last_mode = Some(snapshot.mode.clone());
-            }
-            if let Some(r) = &mut recorder {
-                r.cycle(&snapshot)?;
-            }
-            newest = Some(snapshot);
-        }
-        if let Some(r) = &mut recorder {
-            r.maybe_flush()?;
-        }
-        if let Some(s) = links.snapshot.pop() {
-            newest = Some(s);
-        }
-        if Instant::now() >= next_state {
-            next_state += state_period;
-            if let Some(s) = &newest {
-                state_seq += 1;
-                let waiting =
-                    switch.lock().expect("field switch").ready.clone().filter(|f| state_field.as_ref() != Some(f));
-                let state = follower_state(&robot, state_seq, s, state_field.clone(), waiting);
-                publish(&state_publisher, &state);
-                let feedback = HapticFeedback {
-                    robot_id: robot.clone(),
-                    seq: state_seq,
-                    stamp_ns: state.stamp_ns,
-                    force_n: WireVector { x: s.force_n[0], y: s.force_n[1], z: s.force_n[2] },
-                    torque_nm: WireVector { x: s.torque_nm[0], y: s.torque_nm[1], z: s.torque_nm[2] },
-                };
-                publish(&feedback_publisher, &feedback);
-                if let Some(r) = &mut recorder {
-                    r.state(&state)?;
-                }
-            }
-        }
+        shell.pass()?;
         if stop {
             break;
         }
         std::thread::sleep(Duration::from_millis(1));
     }
     links.stop.store(true, Ordering::Relaxed);
-    let last = control.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
-    while let Some((cycle, now_ns, input)) = input_records.pop() {
-        if let Some(r) = &mut recorder {
-            r.input(cycle, now_ns, input)?;
-        }
-    }
-    while let Some(snapshot) = records.pop() {
-        compute.add(snapshot.timings.total_s);
-        if let Some(r) = &mut recorder {
-            r.cycle(&snapshot)?;
-        }
-    }
-    let recording = recorder.map(Recorder::finish).transpose()?;
+    let (last, realtime_priority) = control.join()?;
+    shell.record_what_is_left()?;
+    let recording = shell.recorder.take().map(Recorder::finish).transpose()?;
     let last = last.context("the control thread ran no cycle")?;
     let c = last.counters;
+    let (compute, guided) = (&shell.compute, &shell.guided);
     Ok(RunSummary {
         cycles: last.cycle,
-        rate_hz,
-        realtime_priority: realtime.load(Ordering::Relaxed).then_some(priority),
+        rate_hz: config.control.rate_hz,
+        realtime_priority,
         cycle_overruns: c.cycle_overruns,
         compute_median_s: compute.quantile_s(0.5).unwrap_or(0.0),
         compute_p99_s: compute.quantile_s(0.99).unwrap_or(0.0),
@@ -543,6 +238,445 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
         recording,
         final_mode: last.mode,
     })
+}
+
+/// The session's field at start: fetched from the store first where the config says so
+/// (a copy already in the folder serves if the store does not answer), then verified
+/// (S4) before anything can engage. A field that fails is not loaded: the follower
+/// still starts, holding, and every engage says why.
+struct StartField {
+    reference: FieldRef,
+    supervisor: Supervisor,
+    field: Box<dyn neural_field::DistanceField>,
+    /// The trusted key that signed it; `None` when it was refused.
+    signed_by: Option<String>,
+    trusted: Vec<proto::signing::TrustedKey>,
+}
+
+impl StartField {
+    fn load(loaded: &LoadedConfig, session: &zenoh::Session) -> anyhow::Result<Self> {
+        let config = &loaded.config;
+        let reference = loaded.field_ref();
+        if config.field.fetch_from_store {
+            let timeout = Duration::from_secs_f64(config.field.fetch_timeout_s);
+            match field_client::fetch_field(session, &reference, &config.field.dir, timeout) {
+                Ok(f) => tracing::info!(
+                    field = %reference, bytes = f.bytes, chunks = f.chunks, seconds = f.seconds, "field fetched"
+                ),
+                Err(e) if config.field.dir.join(neural_field::artifact::MANIFEST_FILE).exists() => {
+                    let dir = config.field.dir.display();
+                    tracing::warn!(field = %reference, error = %e, "fetch failed; using the copy already in {dir}");
+                }
+                Err(e) => tracing::error!(field = %reference, error = %e, "fetch failed and there is no local copy"),
+            }
+        }
+        let trusted = loaded.trusted_keys()?;
+        let mut supervisor = Supervisor::new(loaded.stale_timeout_ns());
+        let (field, signed_by): (Box<dyn neural_field::DistanceField>, _) = match load_verified(
+            &config.field.dir,
+            &reference,
+            &trusted,
+            loaded.max_field_error_m(),
+        ) {
+            Ok(v) => {
+                tracing::info!(field = %reference, key = %v.key_id, kind = ?v.manifest.model.kind, "field verified");
+                for note in &v.manifest.scan_notes {
+                    tracing::warn!(field = %reference, "the field's scan: {note}");
+                }
+                supervisor.load_verified_field(reference.clone()).map_err(anyhow::Error::msg)?;
+                (Box::new(v.field), Some(v.key_id))
+            }
+            Err(e) => {
+                tracing::error!(field = %reference, error = %e, "field refused; holding, engage will be refused");
+                supervisor.note_field_refusal(e.to_string());
+                (Box::new(crate::field::NoField), None)
+            }
+        };
+        Ok(Self { reference, supervisor, field, signed_by, trusted })
+    }
+}
+
+/// The robot the config names: the simulated UR5e, or a UR5e over RTDE.
+fn connect_driver(loaded: &LoadedConfig) -> anyhow::Result<Box<dyn RobotDriver>> {
+    Ok(match &loaded.config.driver {
+        DriverSection::Simulated { initial_joints_rad } => {
+            Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
+        }
+        DriverSection::Rtde { address, state_timeout_ms } => Box::new(ur5e::rtde_driver::RtdeDriver::connect(
+            address,
+            loaded.config.control.rate_hz,
+            Duration::from_secs(5),
+            Duration::from_secs_f64(state_timeout_ms / 1e3),
+        )?),
+    })
+}
+
+/// The control thread, at SCHED_FIFO `priority` where the system allows it.
+struct ControlThread {
+    handle: std::thread::JoinHandle<Option<Snapshot>>,
+    priority: u8,
+    realtime: Arc<AtomicBool>,
+}
+
+impl ControlThread {
+    fn spawn(
+        core: follower_core::FollowerCore,
+        mut driver: Box<dyn RobotDriver>,
+        links: &ControlLinks,
+        priority: u8,
+    ) -> anyhow::Result<Self> {
+        let (links, realtime) = (links.clone(), Arc::new(AtomicBool::new(false)));
+        let at_priority = realtime.clone();
+        let handle = std::thread::Builder::new().name("control".into()).spawn(move || {
+            if priority > 0 {
+                match control_loop::run_at_realtime_priority(priority) {
+                    Ok(()) => at_priority.store(true, Ordering::Relaxed),
+                    Err(e) => tracing::warn!(priority, "control thread at normal priority: SCHED_FIFO refused: {e}"),
+                }
+            }
+            control_loop::run(core, driver.as_mut(), &links)
+        })?;
+        Ok(Self { handle, priority, realtime })
+    }
+
+    /// Its last snapshot once it has stopped, and the priority it ran at (`None`: the
+    /// normal scheduler).
+    fn join(self) -> anyhow::Result<(Option<Snapshot>, Option<u8>)> {
+        let last = self.handle.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+        Ok((last, self.realtime.load(Ordering::Relaxed).then_some(self.priority)))
+    }
+}
+
+/// What the service declared on Zenoh: commands and engage queries in (decoded and
+/// validated on Zenoh's threads, handed to the control thread without blocking), newer
+/// field versions announced, state and haptic feedback out.
+struct Network {
+    _commands: zenoh::pubsub::Subscriber<()>,
+    _announcements: Option<zenoh::pubsub::Subscriber<()>>,
+    _engage: zenoh::query::Queryable<()>,
+    state: zenoh::pubsub::Publisher<'static>,
+    feedback: zenoh::pubsub::Publisher<'static>,
+    /// Engage queries waiting for the control thread's answer, by request id.
+    pending: PendingQueries,
+    /// The accepted commands with their receive time, for the recording.
+    commands: std::sync::mpsc::Receiver<(LeaderCommand, u64)>,
+}
+
+impl Network {
+    fn declare(
+        loaded: &LoadedConfig,
+        session: &zenoh::Session,
+        links: &ControlLinks,
+        switch: &Arc<Mutex<FieldSwitch>>,
+        trusted: Vec<proto::signing::TrustedKey>,
+        recording: bool,
+    ) -> anyhow::Result<Self> {
+        let (config, robot) = (&loaded.config, loaded.config.robot_id.clone());
+        let (command_tx, commands) = std::sync::mpsc::sync_channel::<(LeaderCommand, u64)>(4096);
+        let _commands = subscribe_commands(session, &robot, links, recording.then_some(command_tx))?;
+        let fetcher = config.field.fetch_from_store.then(|| {
+            Arc::new(Fetcher {
+                session: session.clone(),
+                cache: config.field.dir.parent().map(|p| p.to_owned()).unwrap_or_default(),
+                trusted,
+                max_error_m: loaded.max_field_error_m(),
+                timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
+                fields: links.fields.clone(),
+                switch: switch.clone(),
+            })
+        });
+        let _announcements = match &fetcher {
+            Some(fetcher) => Some(subscribe_announcements(session, &loaded.field_ref(), fetcher.clone())?),
+            None => None,
+        };
+        let pending = PendingQueries::default();
+        let _engage = declare_engage(session, &robot, links, &pending, fetcher)?;
+        // State and feedback are best effort for the reason the leader's commands are:
+        // the newest replaces the last, so none may wait behind a lost one's resend.
+        let state = session
+            .declare_publisher(keys::state(&robot)?)
+            .congestion_control(CongestionControl::Drop)
+            .priority(Priority::InteractiveHigh)
+            .reliability(Reliability::BestEffort)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the state publisher: {e}"))?;
+        let feedback = session
+            .declare_publisher(keys::feedback(&robot)?)
+            .congestion_control(CongestionControl::Drop)
+            .priority(Priority::RealTime)
+            .express(true)
+            .reliability(Reliability::BestEffort)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
+        Ok(Self { _commands, _announcements, _engage, state, feedback, pending, commands })
+    }
+}
+
+/// Commands for `robot`, validated, to the control thread; each accepted one also to
+/// `recorded`, when the session records.
+fn subscribe_commands(
+    session: &zenoh::Session,
+    robot: &str,
+    links: &ControlLinks,
+    recorded: Option<std::sync::mpsc::SyncSender<(LeaderCommand, u64)>>,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let (limits, inputs, robot) = (ValidationLimits::default(), links.inputs.clone(), robot.to_owned());
+    session
+        .declare_subscriber(keys::command(&robot)?)
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes();
+            let ctx = ValidationContext::now(limits.clone());
+            let checked =
+                proto::decode::<LeaderCommand>(&bytes)
+                    .map_err(|e| e.to_string())
+                    .and_then(|c| c.validate(&ctx).map_err(|e| e.to_string()))
+                    .and_then(|c| {
+                        if c.robot_id == robot {
+                            Ok(c)
+                        } else {
+                            Err(format!("command for robot `{}`", c.robot_id))
+                        }
+                    });
+            match checked {
+                Ok(command) => {
+                    let _ = inputs.push(ControlInput::Command(IncomingCommand::from(&command)));
+                    if let Some(recorded) = &recorded {
+                        let _ = recorded.try_send((command, ctx.now_ns));
+                    }
+                }
+                Err(error) => {
+                    tracing::warn!(%error, "command rejected");
+                    let _ = inputs.push(ControlInput::InvalidCommand);
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot subscribe to commands: {e}"))
+}
+
+/// A version the store activates after this start (a new scan of the patient) is
+/// fetched and verified as soon as it is announced, then waits for the next hold; the
+/// state names it (`field_waiting`) until it is switched in (issue 33, item 5).
+fn subscribe_announcements(
+    session: &zenoh::Session,
+    configured: &FieldRef,
+    fetcher: Arc<Fetcher>,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let (limits, configured_field) = (ValidationLimits::default(), configured.clone());
+    session
+        .declare_subscriber(keys::announce(&configured.patient_id, &configured.field_id)?)
+        .callback(move |sample| {
+            let ctx = ValidationContext::now(limits.clone());
+            let announced = proto::decode::<FieldAnnouncement>(&sample.payload().to_bytes())
+                .map_err(|e| e.to_string())
+                .and_then(|a| a.validate(&ctx).map_err(|e| e.to_string()));
+            match announced {
+                Ok(a) if a.event == FieldEvent::Activated => {
+                    if fetcher.prefetch_if_newer(&a.field, &configured_field) {
+                        tracing::info!(field = %a.field, "the store activated a newer version; fetching it");
+                    }
+                }
+                Ok(_) => {}
+                Err(error) => tracing::warn!(%error, "field announcement rejected"),
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot subscribe to field announcements: {e}"))
+}
+
+/// Engage queries for `robot`, validated; an engage on a field other than the loaded one
+/// starts its fetch (with a `fetcher`) and is refused until it is loaded. The others go
+/// to the control thread, their query parked in `pending` for its answer.
+fn declare_engage(
+    session: &zenoh::Session,
+    robot: &str,
+    links: &ControlLinks,
+    pending: &PendingQueries,
+    fetcher: Option<Arc<Fetcher>>,
+) -> anyhow::Result<zenoh::query::Queryable<()>> {
+    let (limits, inputs, pending, robot) =
+        (ValidationLimits::default(), links.inputs.clone(), pending.clone(), robot.to_owned());
+    session
+        .declare_queryable(keys::engage(&robot)?)
+        .callback(move |query| {
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let ctx = ValidationContext::now(limits.clone());
+            let request = proto::decode::<EngageRequest>(&bytes)
+                .map_err(|e| e.to_string())
+                .and_then(|r| r.validate(&ctx).map_err(|e| e.to_string()));
+            let refuse = |request_id, detail: String| {
+                let outcome = EngageOutcome::Refused { reason: RefusalReason::InvalidRequest, detail };
+                reply(&query, &robot, request_id, outcome);
+            };
+            match request {
+                Ok(r) if r.robot_id != robot => refuse(r.request_id, format!("request for robot `{}`", r.robot_id)),
+                Ok(r) => {
+                    tracing::info!(request = r.request_id, action = ?r.action, "engage request");
+                    if let (EngageAction::Engage { field }, Some(fetcher)) = (&r.action, &fetcher) {
+                        if let Some(detail) = fetcher.needs_switch(field) {
+                            let outcome = EngageOutcome::Refused { reason: RefusalReason::FieldMismatch, detail };
+                            reply(&query, &robot, r.request_id, outcome);
+                            return;
+                        }
+                    }
+                    let input = ControlInput::Engage { request_id: r.request_id, session: r.session, action: r.action };
+                    // Parked before the hand-off, so the answer always finds it.
+                    let mut parked = pending.lock().expect("pending queries");
+                    if inputs.push(input).is_err() {
+                        drop(parked);
+                        refuse(r.request_id, "the follower's input queue is full".into());
+                    } else {
+                        parked.insert(r.request_id, query);
+                    }
+                }
+                Err(detail) => refuse(0, detail),
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot declare the engage queryable: {e}"))
+}
+
+/// The service's side of the control thread, one pass a millisecond: engage answers
+/// out, retired fields freed, inputs, commands and cycles recorded, cycle times
+/// summarised, state and feedback published at their rate.
+struct Shell<'a> {
+    robot: String,
+    links: &'a ControlLinks,
+    network: Network,
+    switch: Arc<Mutex<FieldSwitch>>,
+    recorder: Option<Recorder>,
+    records: Arc<crossbeam_queue::ArrayQueue<Snapshot>>,
+    input_records: Arc<crossbeam_queue::ArrayQueue<(u64, u64, ControlInput)>>,
+    state_period: Duration,
+    next_state: Instant,
+    state_seq: u64,
+    newest: Option<Snapshot>,
+    /// The field the published state names: the one the control thread has.
+    state_field: Option<FieldRef>,
+    last_mode: Option<proto::messages::Mode>,
+    /// Cycle times in 0.1 us bins up to 10 ms: a session of any length summarises in
+    /// fixed memory.
+    compute: TimeHistogram,
+    guided: TimeHistogram,
+}
+
+impl<'a> Shell<'a> {
+    fn new(
+        loaded: &LoadedConfig,
+        links: &'a ControlLinks,
+        network: Network,
+        switch: Arc<Mutex<FieldSwitch>>,
+        recorder: Option<Recorder>,
+        state_field: Option<FieldRef>,
+    ) -> Self {
+        Self {
+            robot: loaded.config.robot_id.clone(),
+            links,
+            network,
+            switch,
+            recorder,
+            records: links.records.clone().expect("records queue"),
+            input_records: links.input_records.clone().expect("input records queue"),
+            state_period: Duration::from_secs_f64(1.0 / loaded.config.control.state_rate_hz),
+            next_state: Instant::now(),
+            state_seq: 0,
+            newest: None,
+            state_field,
+            last_mode: None,
+            compute: TimeHistogram::new(1e-7, 0.01),
+            guided: TimeHistogram::new(1e-7, 0.01),
+        }
+    }
+
+    fn pass(&mut self) -> anyhow::Result<()> {
+        while let Some((request_id, outcome)) = self.links.replies.pop() {
+            if let Some(query) = self.network.pending.lock().expect("pending queries").remove(&request_id) {
+                tracing::info!(request = request_id, ?outcome, "engage answered");
+                reply(&query, &self.robot, request_id, outcome);
+            }
+        }
+        while let Some(retired) = self.links.retired.pop() {
+            match retired {
+                Retired::Switched { to, old } => {
+                    drop(old);
+                    tracing::info!(field = %to, "switched field (while holding)");
+                    let mut state = self.switch.lock().expect("field switch");
+                    state.loaded = Some(to.clone());
+                    state.ready = None;
+                    drop(state);
+                    self.state_field = Some(to);
+                }
+                Retired::Superseded { field_ref, field } => {
+                    drop(field);
+                    tracing::info!(field = %field_ref, "a newer verified field replaced the one waiting to switch");
+                }
+            }
+        }
+        while let Ok((command, received_ns)) = self.network.commands.try_recv() {
+            if let Some(r) = &mut self.recorder {
+                r.command(&command, received_ns)?;
+            }
+        }
+        self.record_what_is_left()?;
+        if let Some(r) = &mut self.recorder {
+            r.maybe_flush()?;
+        }
+        if let Some(s) = self.links.snapshot.pop() {
+            self.newest = Some(s);
+        }
+        if Instant::now() >= self.next_state {
+            self.next_state += self.state_period;
+            self.publish_state()?;
+        }
+        Ok(())
+    }
+
+    /// The inputs and cycles the control thread has handed over, into the recording
+    /// and the cycle-time summary.
+    fn record_what_is_left(&mut self) -> anyhow::Result<()> {
+        while let Some((cycle, now_ns, input)) = self.input_records.pop() {
+            if let Some(r) = &mut self.recorder {
+                r.input(cycle, now_ns, input)?;
+            }
+        }
+        while let Some(snapshot) = self.records.pop() {
+            self.compute.add(snapshot.timings.total_s);
+            if snapshot.timings.qp_s > 0.0 {
+                self.guided.add(snapshot.timings.total_s);
+            }
+            if self.last_mode.as_ref() != Some(&snapshot.mode) {
+                tracing::info!(mode = ?snapshot.mode, cycle = snapshot.cycle, "mode");
+                self.last_mode = Some(snapshot.mode.clone());
+            }
+            if let Some(r) = &mut self.recorder {
+                r.cycle(&snapshot)?;
+            }
+            self.newest = Some(snapshot);
+        }
+        Ok(())
+    }
+
+    /// The newest snapshot as the state and the haptic feedback, and into the recording.
+    fn publish_state(&mut self) -> anyhow::Result<()> {
+        let Some(s) = &self.newest else { return Ok(()) };
+        self.state_seq += 1;
+        let waiting =
+            self.switch.lock().expect("field switch").ready.clone().filter(|f| self.state_field.as_ref() != Some(f));
+        let state = follower_state(&self.robot, self.state_seq, s, self.state_field.clone(), waiting);
+        publish(&self.network.state, &state);
+        let feedback = HapticFeedback {
+            robot_id: self.robot.clone(),
+            seq: self.state_seq,
+            stamp_ns: state.stamp_ns,
+            force_n: WireVector { x: s.force_n[0], y: s.force_n[1], z: s.force_n[2] },
+            torque_nm: WireVector { x: s.torque_nm[0], y: s.torque_nm[1], z: s.torque_nm[2] },
+        };
+        publish(&self.network.feedback, &feedback);
+        if let Some(r) = &mut self.recorder {
+            r.state(&state)?;
+        }
+        Ok(())
+    }
 }
 
 fn follower_state(
