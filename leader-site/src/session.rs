@@ -45,6 +45,8 @@ struct Link {
 
 /// The publish intervals' summary, from a histogram of 1 us bins up to 100 ms (the rest
 /// in the last bin, their maximum exact); `None` when nothing was published twice.
+/// The publish intervals' summary, from a histogram of 1 us bins up to 100 ms (the rest
+/// in the last bin, their maximum exact); `None` when nothing was published twice.
 fn interval_summary(h: &TimeHistogram) -> Option<IntervalSummary> {
     Some(IntervalSummary {
         count: h.count(),
@@ -201,205 +203,30 @@ fn reduce_timer_slack() {
 /// Runs the leader with `device` until it finishes, `duration` passes or `stop` is set.
 pub fn run(
     loaded: &LoadedConfig,
-    mut device: Box<dyn InputDevice>,
+    device: Box<dyn InputDevice>,
     duration: Option<Duration>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<RunSummary> {
     let c = &loaded.config;
-    let settings = loaded.leader_settings();
-    let lost_after = settings.lost_after;
-    let robot = c.robot_id.clone();
-    let mut core = LeaderCore::new(settings, crate::leader::new_session());
+    let core = LeaderCore::new(loaded.leader_settings(), crate::leader::new_session());
     tracing::info!(session = format!("{:x}", core.session()), "leader session");
     let incoming: Arc<ArrayQueue<Incoming>> = Arc::new(ArrayQueue::new(4096));
     let (reply_tx, replies) = mpsc::channel();
-    let (link_tx, link_rx) = mpsc::channel::<Link>();
-    {
-        let loaded = loaded.clone();
-        let incoming = incoming.clone();
-        let stop = stop.clone();
-        std::thread::Builder::new().name("zenoh-connect".into()).spawn(move || {
-            let mut attempts = 0u64;
-            while !stop.load(Ordering::Relaxed) {
-                attempts += 1;
-                match join(&loaded, &incoming, &reply_tx) {
-                    Ok(link) => {
-                        tracing::info!(attempts, "joined the zenoh network");
-                        let _ = link_tx.send(link);
-                        return;
-                    }
-                    Err(e) => {
-                        if attempts == 1 {
-                            tracing::warn!("cannot join the zenoh network yet, retrying every second: {e:#}");
-                        }
-                        std::thread::sleep(Duration::from_secs(1));
-                    }
-                }
-            }
-        })?;
-    }
-
-    let epoch_ns = wall_clock_ns();
-    let records: Arc<ArrayQueue<Entry>> = Arc::new(ArrayQueue::new(16_384));
-    let recorder_done = Arc::new(AtomicBool::new(false));
+    let links = spawn_connector(loaded, &incoming, reply_tx, &stop)?;
     let recorder = match &c.recording.dir {
-        Some(dir) => {
-            let metadata = [
-                ("robot_id".to_owned(), robot.clone()),
-                ("device".to_owned(), device.describe()),
-                ("field".to_owned(), loaded.field_ref().to_string()),
-                ("config".to_owned(), loaded.text.clone()),
-            ]
-            .into_iter()
-            .collect();
-            let mut recorder = LeaderRecorder::create(dir, &robot, metadata, epoch_ns)?;
-            let queue = records.clone();
-            let done = recorder_done.clone();
-            Some(std::thread::Builder::new().name("recorder".into()).spawn(
-                move || -> anyhow::Result<(String, u64)> {
-                    loop {
-                        let finished = done.load(Ordering::Acquire);
-                        let mut wrote = false;
-                        while let Some(entry) = queue.pop() {
-                            recorder.write(&entry)?;
-                            wrote = true;
-                        }
-                        if finished {
-                            break;
-                        }
-                        if !wrote {
-                            std::thread::sleep(Duration::from_millis(5));
-                        }
-                    }
-                    let written = recorder.written;
-                    Ok((recorder.finish()?.display().to_string(), written))
-                },
-            )?)
-        }
+        Some(dir) => Some(SessionRecorder::start(loaded, dir, &device.describe())?),
         None => None,
     };
-    let mut records_dropped = 0u64;
-    let mut record = |entry: Entry| {
-        if recorder.is_some() && records.push(entry).is_err() {
-            records_dropped += 1;
-        }
-    };
-
-    let (display_tx, display_rx) = mpsc::sync_channel::<String>(1);
-    std::thread::Builder::new().name("display".into()).spawn(move || {
-        use std::io::{IsTerminal, Write};
-        let tty = std::io::stderr().is_terminal();
-        for line in display_rx {
-            let mut err = std::io::stderr().lock();
-            let _ = if tty { write!(err, "\r\x1b[2K{line}") } else { writeln!(err, "{line}") };
-            let _ = err.flush();
-        }
-    })?;
-
+    let display = spawn_display()?;
     let period = Duration::from_secs_f64(1.0 / c.device.rate_hz);
     reduce_timer_slack();
-    let refresh = Duration::from_secs_f64(1.0 / c.display.refresh_hz);
-    let mut link: Option<Link> = None;
-    let mut buffer = Vec::with_capacity(512);
-    let mut intervals = TimeHistogram::new(1e-6, 0.1);
-    let mut last_publish: Option<Instant> = None;
-    let (mut publish_errors, mut states, mut feedbacks, mut invalid, mut engage_requests) = (0, 0, 0, 0, 0);
-    let mut engaged_s = 0.0;
-    let mut max_force = 0.0f64;
-    let mut was_engaged = false;
-    let mut was_up = false;
     let start = Instant::now();
+    let mut leader = DeviceLoop::new(loaded, core, device, incoming, replies, links, recorder, display, start);
     let mut next = start;
-    let mut last_display = start - refresh;
-    let mut last_tick = start;
-    let mut view;
     loop {
         let now = Instant::now();
-        let wall = wall_clock_ns();
-        if link.is_none() {
-            link = link_rx.try_recv().ok();
-        }
-        while let Some(message) = incoming.pop() {
-            match message {
-                Incoming::State(state, at, wall_at) => {
-                    states += 1;
-                    core.on_state(&state, at);
-                    record(Entry::State(wall_at, state));
-                }
-                Incoming::Feedback(feedback, at, wall_at) => {
-                    feedbacks += 1;
-                    core.on_feedback(&feedback, at);
-                    record(Entry::Feedback(wall_at, feedback));
-                }
-                Incoming::Invalid => invalid += 1,
-            }
-        }
-        while let Ok((id, reply)) = replies.try_recv() {
-            match &reply {
-                Ok(r) => tracing::info!(request = id, outcome = ?r.outcome, "engage answered"),
-                Err(e) => tracing::warn!(request = id, "engage request failed: {e}"),
-            }
-            core.on_engage_reply(id, reply);
-        }
-        let reading = device.read(now).with_context(|| format!("device {}", device.describe()))?;
-        let (step, link_view) = core.step(&reading, now, wall);
-        view = link_view;
-        let engaged = core.engaged(&view);
-        device.follower_engaged(engaged, now);
-        device.newer_field_waiting(core.follows_newer_versions() && core.newer_field_waiting().is_some(), now);
-        if engaged {
-            engaged_s += now.duration_since(last_tick).as_secs_f64();
-        }
-        last_tick = now;
-        if engaged != was_engaged {
-            tracing::info!(engaged, "follower {}", if engaged { "engaged" } else { "not following" });
-            was_engaged = engaged;
-        }
-        if view.up != was_up {
-            if view.up {
-                tracing::info!("link up: follower state arriving");
-            } else {
-                tracing::warn!("link lost: no follower state for {lost_after:?}");
-            }
-            was_up = view.up;
-        }
-        if let Some(l) = &link {
-            if step.publish {
-                buffer.clear();
-                proto::encode_into(core.command(), &mut buffer)?;
-                match l.publisher.put(buffer.clone()).wait() {
-                    Ok(()) => {
-                        if let Some(last) = last_publish {
-                            intervals.add(now.duration_since(last).as_secs_f64());
-                        }
-                        last_publish = Some(now);
-                    }
-                    Err(_) => publish_errors += 1,
-                }
-            }
-            if let Some(request) = step.request.clone() {
-                engage_requests += 1;
-                tracing::info!(request = request.request_id, action = ?request.action, "engage request");
-                record(Entry::Engage(wall, request.clone()));
-                let _ = l.requests.send(request);
-            }
-        }
-        device.render(&step.wrench).with_context(|| format!("device {}", device.describe()))?;
-        max_force = max_force.max(nalgebra::Vector3::from(step.wrench.force_n).norm());
-        record(Entry::Device(wall, reading));
-        if step.publish {
-            record(Entry::Command(wall, core.command().clone()));
-        }
-        record(Entry::Wrench(wall, step.wrench));
-        if now.duration_since(last_display) >= refresh {
-            last_display = now;
-            let line = status_line(&robot, core.follower(), &view, core.last_refusal.as_deref(), &step.wrench);
-            let _ = display_tx.try_send(line);
-        }
-        if stop.load(Ordering::Relaxed)
-            || duration.is_some_and(|d| now.duration_since(start) >= d)
-            || core.finished(&reading, &view)
-        {
+        let finished = leader.cycle(now)?;
+        if finished || stop.load(Ordering::Relaxed) || duration.is_some_and(|d| now.duration_since(start) >= d) {
             break;
         }
         // Fixed rate: a cycle that woke a little late is followed at once, keeping the
@@ -413,53 +240,347 @@ pub fn run(
             std::thread::sleep(next - now);
         }
     }
-    // Stopped early while the follower follows: ask it to hold (it would anyway, S2).
-    if let Some(l) = &link {
-        if core.engaged(&view) {
+    let summary = leader.finish(start)?;
+    stop.store(true, Ordering::Relaxed);
+    Ok(summary)
+}
+
+/// Joins Zenoh on a thread of its own, retrying every second until it can or `stop` is
+/// set, so a missing router never stops the device loop; the link arrives on the
+/// returned channel.
+fn spawn_connector(
+    loaded: &LoadedConfig,
+    incoming: &Arc<ArrayQueue<Incoming>>,
+    replies: mpsc::Sender<(u64, Result<EngageReply, String>)>,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<mpsc::Receiver<Link>> {
+    let (link_tx, link_rx) = mpsc::channel::<Link>();
+    let (loaded, incoming, stop) = (loaded.clone(), incoming.clone(), stop.clone());
+    std::thread::Builder::new().name("zenoh-connect".into()).spawn(move || {
+        let mut attempts = 0u64;
+        while !stop.load(Ordering::Relaxed) {
+            attempts += 1;
+            match join(&loaded, &incoming, &replies) {
+                Ok(link) => {
+                    tracing::info!(attempts, "joined the zenoh network");
+                    let _ = link_tx.send(link);
+                    return;
+                }
+                Err(e) => {
+                    if attempts == 1 {
+                        tracing::warn!("cannot join the zenoh network yet, retrying every second: {e:#}");
+                    }
+                    std::thread::sleep(Duration::from_secs(1));
+                }
+            }
+        }
+    })?;
+    Ok(link_rx)
+}
+
+/// The session's MCAP, written on the recorder's thread from a bounded queue the device
+/// loop never waits on (a full queue drops the entry and counts it).
+struct SessionRecorder {
+    queue: Arc<ArrayQueue<Entry>>,
+    done: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<anyhow::Result<String>>,
+    dropped: u64,
+}
+
+impl SessionRecorder {
+    fn start(loaded: &LoadedConfig, dir: &std::path::Path, device: &str) -> anyhow::Result<Self> {
+        let robot = &loaded.config.robot_id;
+        let metadata = [
+            ("robot_id".to_owned(), robot.clone()),
+            ("device".to_owned(), device.to_owned()),
+            ("field".to_owned(), loaded.field_ref().to_string()),
+            ("config".to_owned(), loaded.text.clone()),
+        ]
+        .into_iter()
+        .collect();
+        let mut recorder = LeaderRecorder::create(dir, robot, metadata, wall_clock_ns())?;
+        let queue: Arc<ArrayQueue<Entry>> = Arc::new(ArrayQueue::new(16_384));
+        let done = Arc::new(AtomicBool::new(false));
+        let (entries, finished) = (queue.clone(), done.clone());
+        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || -> anyhow::Result<String> {
+            loop {
+                let last_pass = finished.load(Ordering::Acquire);
+                let mut wrote = false;
+                while let Some(entry) = entries.pop() {
+                    recorder.write(&entry)?;
+                    wrote = true;
+                }
+                if last_pass {
+                    break;
+                }
+                if !wrote {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+            Ok(recorder.finish()?.display().to_string())
+        })?;
+        Ok(Self { queue, done, thread, dropped: 0 })
+    }
+
+    fn record(&mut self, entry: Entry) {
+        if self.queue.push(entry).is_err() {
+            self.dropped += 1;
+        }
+    }
+
+    /// Writes what is queued and the file's end; the file's path.
+    fn finish(self) -> anyhow::Result<String> {
+        self.done.store(true, Ordering::Release);
+        self.thread.join().map_err(|_| anyhow::anyhow!("the recorder thread panicked"))?
+    }
+}
+
+/// The status line's thread: it shows the newest line it was given, rewriting one line
+/// on a terminal.
+fn spawn_display() -> anyhow::Result<mpsc::SyncSender<String>> {
+    let (display_tx, display_rx) = mpsc::sync_channel::<String>(1);
+    std::thread::Builder::new().name("display".into()).spawn(move || {
+        use std::io::{IsTerminal, Write};
+        let tty = std::io::stderr().is_terminal();
+        for line in display_rx {
+            let mut err = std::io::stderr().lock();
+            let _ = if tty { write!(err, "\r\x1b[2K{line}") } else { writeln!(err, "{line}") };
+            let _ = err.flush();
+        }
+    })?;
+    Ok(display_tx)
+}
+
+/// What the run counts, for its summary.
+#[derive(Default)]
+struct Tally {
+    publish_errors: u64,
+    states: u64,
+    feedbacks: u64,
+    invalid: u64,
+    engage_requests: u64,
+    engaged_s: f64,
+    max_force_n: f64,
+}
+
+/// The device loop's state between cycles: the core, the device, what arrives from
+/// Zenoh, the link once joined, the recorder and the display.
+struct DeviceLoop {
+    robot: String,
+    lost_after: Duration,
+    refresh: Duration,
+    core: LeaderCore,
+    device: Box<dyn InputDevice>,
+    incoming: Arc<ArrayQueue<Incoming>>,
+    replies: mpsc::Receiver<(u64, Result<EngageReply, String>)>,
+    links: mpsc::Receiver<Link>,
+    link: Option<Link>,
+    recorder: Option<SessionRecorder>,
+    display: mpsc::SyncSender<String>,
+    /// The encoded command, reused every cycle.
+    buffer: Vec<u8>,
+    intervals: TimeHistogram,
+    last_publish: Option<Instant>,
+    tally: Tally,
+    was_engaged: bool,
+    was_up: bool,
+    last_display: Instant,
+    last_tick: Instant,
+    view: Option<crate::link::LinkView>,
+}
+
+impl DeviceLoop {
+    #[allow(clippy::too_many_arguments)] // the run's parts, each made once by `run`
+    fn new(
+        loaded: &LoadedConfig,
+        core: LeaderCore,
+        device: Box<dyn InputDevice>,
+        incoming: Arc<ArrayQueue<Incoming>>,
+        replies: mpsc::Receiver<(u64, Result<EngageReply, String>)>,
+        links: mpsc::Receiver<Link>,
+        recorder: Option<SessionRecorder>,
+        display: mpsc::SyncSender<String>,
+        start: Instant,
+    ) -> Self {
+        let refresh = Duration::from_secs_f64(1.0 / loaded.config.display.refresh_hz);
+        Self {
+            robot: loaded.config.robot_id.clone(),
+            lost_after: loaded.leader_settings().lost_after,
+            refresh,
+            core,
+            device,
+            incoming,
+            replies,
+            links,
+            link: None,
+            recorder,
+            display,
+            buffer: Vec::with_capacity(512),
+            intervals: TimeHistogram::new(1e-6, 0.1),
+            last_publish: None,
+            tally: Tally::default(),
+            was_engaged: false,
+            was_up: false,
+            last_display: start - refresh,
+            last_tick: start,
+            view: None,
+        }
+    }
+
+    fn record(&mut self, entry: Entry) {
+        if let Some(recorder) = &mut self.recorder {
+            recorder.record(entry);
+        }
+    }
+
+    /// One cycle at `now`: what arrived into the core, the device read, the core's step,
+    /// the command published and any engage request sent, the wrench rendered, all of it
+    /// recorded, the status line refreshed. Whether the device has finished.
+    fn cycle(&mut self, now: Instant) -> anyhow::Result<bool> {
+        let wall = wall_clock_ns();
+        if self.link.is_none() {
+            self.link = self.links.try_recv().ok();
+        }
+        self.take_incoming();
+        let reading = self.device.read(now).with_context(|| format!("device {}", self.device.describe()))?;
+        let (step, view) = self.core.step(&reading, now, wall);
+        let engaged = self.core.engaged(&view);
+        self.device.follower_engaged(engaged, now);
+        let newer_waiting = self.core.follows_newer_versions() && self.core.newer_field_waiting().is_some();
+        self.device.newer_field_waiting(newer_waiting, now);
+        self.note_changes(engaged, &view, now);
+        let mut sent = None;
+        if let Some(l) = &self.link {
+            if step.publish {
+                self.buffer.clear();
+                proto::encode_into(self.core.command(), &mut self.buffer)?;
+                match l.publisher.put(self.buffer.clone()).wait() {
+                    Ok(()) => {
+                        if let Some(last) = self.last_publish {
+                            self.intervals.add(now.duration_since(last).as_secs_f64());
+                        }
+                        self.last_publish = Some(now);
+                    }
+                    Err(_) => self.tally.publish_errors += 1,
+                }
+            }
+            if let Some(request) = step.request.clone() {
+                self.tally.engage_requests += 1;
+                tracing::info!(request = request.request_id, action = ?request.action, "engage request");
+                let _ = l.requests.send(request.clone());
+                sent = Some(request);
+            }
+        }
+        if let Some(request) = sent {
+            self.record(Entry::Engage(wall, request));
+        }
+        self.device.render(&step.wrench).with_context(|| format!("device {}", self.device.describe()))?;
+        self.tally.max_force_n = self.tally.max_force_n.max(nalgebra::Vector3::from(step.wrench.force_n).norm());
+        let finished = self.core.finished(&reading, &view);
+        self.record(Entry::Device(wall, reading));
+        if step.publish {
+            self.record(Entry::Command(wall, self.core.command().clone()));
+        }
+        self.record(Entry::Wrench(wall, step.wrench));
+        if now.duration_since(self.last_display) >= self.refresh {
+            self.last_display = now;
+            let refusal = self.core.last_refusal.as_deref();
+            let line = status_line(&self.robot, self.core.follower(), &view, refusal, &step.wrench);
+            let _ = self.display.try_send(line);
+        }
+        self.view = Some(view);
+        Ok(finished)
+    }
+
+    /// The follower's state and feedback and the engage answers that arrived, into the
+    /// core (and the recording).
+    fn take_incoming(&mut self) {
+        while let Some(message) = self.incoming.pop() {
+            match message {
+                Incoming::State(state, at, wall_at) => {
+                    self.tally.states += 1;
+                    self.core.on_state(&state, at);
+                    self.record(Entry::State(wall_at, state));
+                }
+                Incoming::Feedback(feedback, at, wall_at) => {
+                    self.tally.feedbacks += 1;
+                    self.core.on_feedback(&feedback, at);
+                    self.record(Entry::Feedback(wall_at, feedback));
+                }
+                Incoming::Invalid => self.tally.invalid += 1,
+            }
+        }
+        while let Ok((id, reply)) = self.replies.try_recv() {
+            match &reply {
+                Ok(r) => tracing::info!(request = id, outcome = ?r.outcome, "engage answered"),
+                Err(e) => tracing::warn!(request = id, "engage request failed: {e}"),
+            }
+            self.core.on_engage_reply(id, reply);
+        }
+    }
+
+    /// Engaged time, and a log line when engagement or the link changes.
+    fn note_changes(&mut self, engaged: bool, view: &crate::link::LinkView, now: Instant) {
+        if engaged {
+            self.tally.engaged_s += now.duration_since(self.last_tick).as_secs_f64();
+        }
+        self.last_tick = now;
+        if engaged != self.was_engaged {
+            tracing::info!(engaged, "follower {}", if engaged { "engaged" } else { "not following" });
+            self.was_engaged = engaged;
+        }
+        if view.up != self.was_up {
+            if view.up {
+                tracing::info!("link up: follower state arriving");
+            } else {
+                tracing::warn!("link lost: no follower state for {:?}", self.lost_after);
+            }
+            self.was_up = view.up;
+        }
+    }
+
+    /// Ends the run: a follower still following is asked to hold (it would anyway, S2),
+    /// the device renders no force, the recording is finished; the summary.
+    fn finish(mut self, start: Instant) -> anyhow::Result<RunSummary> {
+        let engaged = self.view.as_ref().is_some_and(|view| self.core.engaged(view));
+        if let (Some(l), true) = (&self.link, engaged) {
             let request = EngageRequest {
-                robot_id: robot.clone(),
+                robot_id: self.robot.clone(),
                 request_id: u64::MAX / 2,
-                session: core.session(),
+                session: self.core.session(),
                 stamp_ns: wall_clock_ns(),
                 action: proto::messages::EngageAction::Disengage,
             };
             let _ = l.requests.send(request);
-            let _ = replies.recv_timeout(Duration::from_secs(3));
+            let _ = self.replies.recv_timeout(Duration::from_secs(3));
         }
+        let _ = self.device.render(&crate::device::Wrench::default());
+        let records_dropped = self.recorder.as_ref().map_or(0, |r| r.dropped);
+        let recording = self.recorder.take().map(SessionRecorder::finish).transpose()?;
+        let (core, tally) = (&self.core, &self.tally);
+        Ok(RunSummary {
+            robot_id: self.robot.clone(),
+            session: core.session(),
+            device: self.device.describe(),
+            duration_s: start.elapsed().as_secs_f64(),
+            commands_published: core.commands_published,
+            publish_errors: tally.publish_errors,
+            publish_intervals: interval_summary(&self.intervals),
+            states_received: tally.states,
+            feedback_received: tally.feedbacks,
+            invalid_messages: tally.invalid,
+            engage_requests: tally.engage_requests,
+            engaged_s: tally.engaged_s,
+            last_refusal: core.last_refusal.clone(),
+            link_lost_events: core.link.lost_events,
+            link_restored_events: core.link.restored_events,
+            rtt_ms: core.link.rtt_median().map(|s| s * 1e3),
+            loss: self.view.as_ref().map_or(0.0, |v| v.loss),
+            max_force_rendered_n: tally.max_force_n,
+            recording,
+            records_dropped,
+        })
     }
-    let _ = device.render(&crate::device::Wrench::default());
-    drop(display_tx);
-    recorder_done.store(true, Ordering::Release);
-    let recording = match recorder {
-        Some(handle) => {
-            let (path, _) = handle.join().map_err(|_| anyhow::anyhow!("the recorder thread panicked"))??;
-            Some(path)
-        }
-        None => None,
-    };
-    stop.store(true, Ordering::Relaxed);
-    Ok(RunSummary {
-        robot_id: robot,
-        session: core.session(),
-        device: device.describe(),
-        duration_s: start.elapsed().as_secs_f64(),
-        commands_published: core.commands_published,
-        publish_errors,
-        publish_intervals: interval_summary(&intervals),
-        states_received: states,
-        feedback_received: feedbacks,
-        invalid_messages: invalid,
-        engage_requests,
-        engaged_s,
-        last_refusal: core.last_refusal.clone(),
-        link_lost_events: core.link.lost_events,
-        link_restored_events: core.link.restored_events,
-        rtt_ms: core.link.rtt_median().map(|s| s * 1e3),
-        loss: view.loss,
-        max_force_rendered_n: max_force,
-        recording,
-        records_dropped,
-    })
 }
 
 #[cfg(test)]
