@@ -93,91 +93,199 @@ pub struct StudyArgs {
 
 /// Runs the study and writes its folder; returns the path of `study.json`.
 pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
-    let d_safe_m = parse_list(&args.d_safe_mm, "--d-safe-mm")?.into_iter().map(|v| v * 1e-3).collect::<Vec<_>>();
-    if d_safe_m.is_empty() {
-        bail!("--d-safe-mm needs at least one value");
-    }
-    if !(50.0..=2000.0).contains(&args.rate_hz) {
-        bail!("--rate-hz must be in 50..=2000, got {}", args.rate_hz);
-    }
-    let tool = Tool::stick(args.tool_length_mm * 1e-3, args.tool_radius_mm * 1e-3, args.tool_samples)
-        .context("the tool (--tool-length-mm, --tool-radius-mm, --tool-samples)")?;
-    let (scan, source, scan_sha256) = match &args.ct {
-        Some(path) => {
-            let (scan, _) = ct_volume::load_scan(path).with_context(|| format!("cannot read {}", path.display()))?;
-            let sha = ct_volume::source_sha256(path)?;
-            (scan, path.display().to_string(), Some(sha))
-        }
-        None => (head_phantom(&PhantomSettings::small()), "phantom (small)".to_string(), None),
-    };
-    if !(0.0..=200.0).contains(&args.pad_anterior_mm) {
-        bail!("--pad-anterior-mm must be in 0..=200, got {}", args.pad_anterior_mm);
-    }
-    let scan = pad_anterior(scan, args.pad_anterior_mm * 1e-3)?;
-    let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).context("the scan's wall")?;
-    let mut volume = wall.volume().context("distance volume of the scan")?;
-    volume.source_scan_sha256 = scan_sha256.clone();
-    let truth = GridField::new(volume.clone());
-    let route = match &args.route_mm {
-        Some(text) => parse_route(text)?,
-        None => {
-            let start_clearance = d_safe_m.iter().cloned().fold(0.0, f64::max) + tool.radius_m + 0.005;
-            crate::route::find_route(&volume, tool.length_m, tool.radius_m + 0.002, start_clearance)
-                .context("finding the route in the scan (or give --route-mm)")?
-        }
-    };
-    tracing::info!(?route, "route");
-    let mut routes = crate::route::variants(&route);
-    if args.routes == "given" {
-        routes.truncate(1);
-    }
-
-    let budget = Duration::from_secs_f64(args.train_s.clamp(1.0, 3600.0));
-    let train_settings = TrainSettings {
-        budget: if args.train_steps.is_some() { Duration::from_secs(3600) } else { budget },
-        max_steps: args.train_steps,
-        target: None,
-        seed: args.seed,
-        report_every: Duration::from_secs(3600),
-        ..Default::default()
-    };
-    let config = FastConfig::for_voxel_size(volume.voxel_size());
-    let (learned, summary) = train(&volume, &ModelChoice::Fast(config), &train_settings, |_| {})?;
-    // Certified against the scan's wall, as `field-store build` certifies.
-    let accuracy = neural_field::eval::evaluate_against_wall(&learned, &volume, &wall, &EvalSettings::default());
-    let learned: std::sync::Arc<dyn neural_field::DistanceField> = std::sync::Arc::new(learned);
-    // S8's epsilon: the learned field's certified error, nothing added.
-    let epsilon_m = accuracy.certified_error_m();
-    tracing::info!(steps = summary.steps, epsilon_m, "learned field");
-
-    let script = ScriptSettings { seed: args.seed, ..Default::default() };
+    let scene = StudyScene::load(args)?;
+    let learned = LearnedField::train(args, &scene)?;
     // Offline: a slow step is never a reason to hold, so the results do not depend on the machine.
     let base = GuidanceSettings {
         time_limit_s: 1.0,
-        field_error_m: epsilon_m,
+        field_error_m: learned.epsilon_m,
         probe_radius_m: args.probe_radius_mm * 1e-3,
         probe_band_m: args.probe_band_mm * 1e-3,
         ..Default::default()
     };
     base.validate().context("--probe-radius-mm / --probe-band-mm")?;
     std::fs::create_dir_all(args.out.join("runs")).with_context(|| format!("cannot create {}", args.out.display()))?;
-    let mut records = Vec::new();
-    let mut pictures = Vec::new();
-    let mut route_records = Vec::new();
-    let mut every_run = Vec::new();
-    for (route_name, route) in &routes {
-        let region = route_region(route, &volume, 0.01);
+    let script = ScriptSettings { seed: args.seed, ..Default::default() };
+    let mut studied = StudiedRoutes::default();
+    for (route_name, route) in &scene.routes {
+        studied.study(args, &scene, &learned, &script, base, route_name, route)?;
+    }
+    let study = json!({
+        "format": STUDY_FORMAT,
+        "scan": {
+            "source": scene.source, "sha256": scene.volume.source_scan_sha256, "dims": scene.volume.dims,
+            "spacing_m": scene.volume.spacing, "anterior_air_padding_m": args.pad_anterior_mm * 1e-3,
+        },
+        "tool": {
+            "kind": "stick", "length_m": scene.tool.length_m, "radius_m": scene.tool.radius_m,
+            "samples": scene.tool.samples.len(),
+        },
+        "guidance_settings": {
+            "eta_per_s": base.eta_per_s, "lambda": base.lambda, "mu_m2": base.mu_m2,
+            "v_max_m_s": base.v_max_m_s, "w_max_rad_s": base.w_max_rad_s,
+            "probe_radius_m": base.probe_radius_m, "probe_band_m": base.probe_band_m,
+        },
+        "clearance": "whole tool surface against the scan's exact distance (guidance::clearance)",
+        "follower": if args.follower == "core" {
+            "the follower's core on the simulated UR5e (follower_analysis::simulated_session)"
+        } else {
+            "kinematic: the guidance's twist integrated exactly (crate::closed_loop::Kinematic)"
+        },
+        "rate_hz": args.rate_hz,
+        "script": {
+            "seed": script.seed,
+            "duration_s": studied.every_run.first().map_or(0.0, |(_, r)| r.steps.len() as f64 / args.rate_hz),
+        },
+        "routes": studied.routes,
+        "learned_field": learned.describe(),
+        "runs": studied.records,
+        "pictures": studied.pictures,
+    });
+    let path = args.out.join("study.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&study)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    println!("learned field: certified error (epsilon) {:.3} mm", learned.epsilon_m * 1e3);
+    print_table(&studied.every_run);
+    Ok(path)
+}
+
+/// What the study runs in: the d_safe sweep, the tool, the scan (padded in front of the
+/// face), its wall and exact distance, and the routes.
+struct StudyScene {
+    d_safe_m: Vec<f64>,
+    tool: Tool,
+    scan: CtScan,
+    source: String,
+    wall: neural_field::WallField,
+    volume: SdfVolume,
+    routes: Vec<(String, Route)>,
+}
+
+impl StudyScene {
+    fn load(args: &StudyArgs) -> anyhow::Result<Self> {
+        let d_safe_m = parse_list(&args.d_safe_mm, "--d-safe-mm")?.into_iter().map(|v| v * 1e-3).collect::<Vec<_>>();
+        if d_safe_m.is_empty() {
+            bail!("--d-safe-mm needs at least one value");
+        }
+        if !(50.0..=2000.0).contains(&args.rate_hz) {
+            bail!("--rate-hz must be in 50..=2000, got {}", args.rate_hz);
+        }
+        let tool = Tool::stick(args.tool_length_mm * 1e-3, args.tool_radius_mm * 1e-3, args.tool_samples)
+            .context("the tool (--tool-length-mm, --tool-radius-mm, --tool-samples)")?;
+        let (scan, source, scan_sha256) = match &args.ct {
+            Some(path) => {
+                let (scan, _) =
+                    ct_volume::load_scan(path).with_context(|| format!("cannot read {}", path.display()))?;
+                let sha = ct_volume::source_sha256(path)?;
+                (scan, path.display().to_string(), Some(sha))
+            }
+            None => (head_phantom(&PhantomSettings::small()), "phantom (small)".to_string(), None),
+        };
+        if !(0.0..=200.0).contains(&args.pad_anterior_mm) {
+            bail!("--pad-anterior-mm must be in 0..=200, got {}", args.pad_anterior_mm);
+        }
+        let scan = pad_anterior(scan, args.pad_anterior_mm * 1e-3)?;
+        let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).context("the scan's wall")?;
+        let mut volume = wall.volume().context("distance volume of the scan")?;
+        volume.source_scan_sha256 = scan_sha256;
+        let route = match &args.route_mm {
+            Some(text) => parse_route(text)?,
+            None => {
+                let start_clearance = d_safe_m.iter().cloned().fold(0.0, f64::max) + tool.radius_m + 0.005;
+                crate::route::find_route(&volume, tool.length_m, tool.radius_m + 0.002, start_clearance)
+                    .context("finding the route in the scan (or give --route-mm)")?
+            }
+        };
+        tracing::info!(?route, "route");
+        let mut routes = crate::route::variants(&route);
+        if args.routes == "given" {
+            routes.truncate(1);
+        }
+        Ok(Self { d_safe_m, tool, scan, source, wall, volume, routes })
+    }
+}
+
+/// The study's learned field, certified against the scan's wall as `field-store build`
+/// certifies; S8's epsilon is its certified error, nothing added.
+struct LearnedField {
+    field: std::sync::Arc<dyn neural_field::DistanceField>,
+    steps: u64,
+    accuracy: neural_field::eval::EvalReport,
+    epsilon_m: f64,
+}
+
+impl LearnedField {
+    fn train(args: &StudyArgs, scene: &StudyScene) -> anyhow::Result<Self> {
+        let budget = Duration::from_secs_f64(args.train_s.clamp(1.0, 3600.0));
+        let settings = TrainSettings {
+            budget: if args.train_steps.is_some() { Duration::from_secs(3600) } else { budget },
+            max_steps: args.train_steps,
+            target: None,
+            seed: args.seed,
+            report_every: Duration::from_secs(3600),
+            ..Default::default()
+        };
+        let config = FastConfig::for_voxel_size(scene.volume.voxel_size());
+        let (learned, summary) = train(&scene.volume, &ModelChoice::Fast(config), &settings, |_| {})?;
+        let accuracy =
+            neural_field::eval::evaluate_against_wall(&learned, &scene.volume, &scene.wall, &EvalSettings::default());
+        let epsilon_m = accuracy.certified_error_m();
+        tracing::info!(steps = summary.steps, epsilon_m, "learned field");
+        Ok(Self { field: std::sync::Arc::new(learned), steps: summary.steps, accuracy, epsilon_m })
+    }
+
+    fn describe(&self) -> serde_json::Value {
+        let a = &self.accuracy;
+        json!({
+            "model": "fast", "training_steps": self.steps,
+            "distance_mean_voxels": a.on_voxels.distance_mean_voxels,
+            "distance_max_voxels": a.on_voxels.distance_max_voxels,
+            "distance_max_m": a.on_voxels.distance_max_m,
+            "off_grid_distance_max_m": a.off_grid.distance_max_m,
+            "certified_error_m": self.epsilon_m,
+            "gradient_mean": a.on_voxels.gradient_mean,
+        })
+    }
+}
+
+/// Every route's runs, pictures and description, as `study.json` lists them.
+#[derive(Default)]
+struct StudiedRoutes {
+    records: Vec<serde_json::Value>,
+    pictures: Vec<serde_json::Value>,
+    routes: Vec<serde_json::Value>,
+    every_run: Vec<(String, StudyRun)>,
+}
+
+impl StudiedRoutes {
+    /// The sweep on one route: each guidance at each d_safe, its trajectory CSV, and per
+    /// d_safe the tip paths (PNG) and clearance over time (SVG).
+    #[allow(clippy::too_many_arguments)] // the study's parts, each made once by `run`
+    fn study(
+        &mut self,
+        args: &StudyArgs,
+        scene: &StudyScene,
+        learned: &LearnedField,
+        script: &ScriptSettings,
+        base: GuidanceSettings,
+        route_name: &str,
+        route: &Route,
+    ) -> anyhow::Result<()> {
+        let volume = &scene.volume;
+        let truth = GridField::new(volume.clone());
+        let region = route_region(route, volume, 0.01);
         let primitive =
-            PrimitiveField::fit(&volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
+            PrimitiveField::fit(volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
         let counts = (primitive.spheres.len(), primitive.capsules.len(), primitive.boxes.len());
-        let fields = StudyFields { truth: &truth, learned: learned.clone(), primitive: std::sync::Arc::new(primitive) };
-        let reach_points = region_voxels(&volume, &region);
+        let fields =
+            StudyFields { truth: &truth, learned: learned.field.clone(), primitive: std::sync::Arc::new(primitive) };
+        let reach_points = region_voxels(volume, &region);
         let spec = StudySpec {
             route: route.clone(),
             script: script.clone(),
-            tool: tool.clone(),
+            tool: scene.tool.clone(),
             base,
-            d_safe_m: d_safe_m.clone(),
+            d_safe_m: scene.d_safe_m.clone(),
             rate_hz: args.rate_hz,
         };
         let follower: &MakeFollower = if args.follower == "core" { &SimulatedFollower::for_study } else { &kinematic };
@@ -186,7 +294,7 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
             let name = format!("runs/{route_name}-{}-d{}mm.csv", run.guidance.name(), (run.d_safe_m * 1e3).round());
             write_trajectory(&args.out.join(&name), run)?;
             let m = &run.metrics;
-            records.push(json!({
+            self.records.push(json!({
                 "route": route_name,
                 "guidance": run.guidance.name(),
                 "d_safe_m": run.d_safe_m,
@@ -204,21 +312,22 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
                 "reach": run.reach,
             }));
         }
-        for &d_safe in &d_safe_m {
+        for &d_safe in &scene.d_safe_m {
             let of = |kind: GuidanceKind| runs.iter().find(|r| r.guidance == kind && r.d_safe_m == d_safe);
             let set: Vec<&StudyRun> = GuidanceKind::ALL.iter().filter_map(|&k| of(k)).collect();
             let mm = (d_safe * 1e3).round();
             let png = format!("trajectory-{route_name}-d{mm}mm.png");
             let svg = format!("clearance-{route_name}-d{mm}mm.svg");
-            let tips: Vec<_> = set.iter().map(|run| (tip_path(&tool, &run.steps), colour(run.guidance).0)).collect();
+            let tips: Vec<_> =
+                set.iter().map(|run| (tip_path(&scene.tool, &run.steps), colour(run.guidance).0)).collect();
             let paths: Vec<_> = tips.iter().map(|(path, c)| (path.as_slice(), *c)).collect();
-            write_paths_png(&args.out.join(&png), &scan, &volume, &paths, route.pharynx[0])?;
+            write_paths_png(&args.out.join(&png), &scene.scan, volume, &paths, route.pharynx[0])?;
             std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe))
                 .with_context(|| format!("cannot write {svg}"))?;
-            pictures
+            self.pictures
                 .push(json!({"route": route_name, "d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
         }
-        route_records.push(json!({
+        self.routes.push(json!({
             "name": route_name,
             "start": route.start, "mouth": route.mouth, "pharynx": route.pharynx, "push_targets": route.push_targets,
             "region": {"min": region.min, "max": region.max, "voxels": reach_points.len()},
@@ -226,50 +335,9 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
                 "spheres": counts.0, "capsules": counts.1, "boxes": counts.2,
             },
         }));
-        every_run.extend(runs.into_iter().map(|r| (route_name.clone(), r)));
+        self.every_run.extend(runs.into_iter().map(|r| (route_name.to_owned(), r)));
+        Ok(())
     }
-    let study = json!({
-        "format": STUDY_FORMAT,
-        "scan": {
-            "source": source, "sha256": scan_sha256, "dims": volume.dims, "spacing_m": volume.spacing,
-            "anterior_air_padding_m": args.pad_anterior_mm * 1e-3,
-        },
-        "tool": {"kind": "stick", "length_m": tool.length_m, "radius_m": tool.radius_m, "samples": tool.samples.len()},
-        "guidance_settings": {
-            "eta_per_s": base.eta_per_s, "lambda": base.lambda, "mu_m2": base.mu_m2,
-            "v_max_m_s": base.v_max_m_s, "w_max_rad_s": base.w_max_rad_s,
-            "probe_radius_m": base.probe_radius_m, "probe_band_m": base.probe_band_m,
-        },
-        "clearance": "whole tool surface against the scan's exact distance (guidance::clearance)",
-        "follower": if args.follower == "core" {
-            "the follower's core on the simulated UR5e (follower_analysis::simulated_session)"
-        } else {
-            "kinematic: the guidance's twist integrated exactly (crate::closed_loop::Kinematic)"
-        },
-        "rate_hz": args.rate_hz,
-        "script": {
-            "seed": script.seed,
-            "duration_s": every_run.first().map_or(0.0, |(_, r)| r.steps.len() as f64 / args.rate_hz),
-        },
-        "routes": route_records,
-        "learned_field": {
-            "model": "fast", "training_steps": summary.steps,
-            "distance_mean_voxels": accuracy.on_voxels.distance_mean_voxels,
-            "distance_max_voxels": accuracy.on_voxels.distance_max_voxels,
-            "distance_max_m": accuracy.on_voxels.distance_max_m,
-            "off_grid_distance_max_m": accuracy.off_grid.distance_max_m,
-            "certified_error_m": epsilon_m,
-            "gradient_mean": accuracy.on_voxels.gradient_mean,
-        },
-        "runs": records,
-        "pictures": pictures,
-    });
-    let path = args.out.join("study.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&study)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    println!("learned field: certified error (epsilon) {:.3} mm", epsilon_m * 1e3);
-    print_table(&every_run);
-    Ok(path)
 }
 
 /// The scan with `metres` of air (-1000 HU) added beyond its anterior (+y) face.

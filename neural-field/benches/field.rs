@@ -351,28 +351,8 @@ fn report(name: &str, field: &AnyField, volume: &SdfVolume, train_s: f64, repeat
     print!("{}", eval.table());
 }
 
-fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
-    let which =
-        args.iter().find(|a| !a.starts_with("--") && a.parse::<f64>().is_err()).cloned().unwrap_or("cthead".into());
-    let budget = args
-        .iter()
-        .position(|a| a == "--budget")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse::<f64>().ok())
-        .unwrap_or(60.0);
-    let skip_mlp = args.iter().any(|a| a == "--skip-mlp");
-    let skip_fast = args.iter().any(|a| a == "--skip-fast");
-    let start = Instant::now();
-    let volume = load(&which);
-    let band = volume.band_voxels(0.02).len();
-    println!(
-        "{which}: {:?} voxels, spacing {:?} mm, {band} band voxels (air within 20 mm); prepared in {:.1} s; {} threads",
-        volume.dims,
-        volume.spacing.map(|s| s * 1e3),
-        start.elapsed().as_secs_f64(),
-        rayon::current_num_threads()
-    );
+/// The training settings: `budget` seconds, and what the `TF_*` variables change.
+fn settings_from_env(budget: f64) -> TrainSettings {
     let mut settings = TrainSettings { budget: Duration::from_secs_f64(budget), ..Default::default() };
     if let Some(b) = env("TF_BATCH") {
         settings.batch = b;
@@ -405,6 +385,76 @@ fn main() {
     if let Some(f) = env("TF_BAND_FRACTION") {
         settings.band_fraction = f;
     }
+    settings
+}
+
+/// Where a fast field's query time goes: per point, the encoding with its Jacobian and
+/// the head with its input gradient; the 32-point batch against the same points one
+/// by one (the trait's default query), in the same run; and with the caches flushed.
+fn fast_query_parts(f: &FastField, fast: &AnyField, volume: &SdfVolume) {
+    let points = stick_points(volume);
+    let n = f.config.encoding.features();
+    let mut feats = vec![0f32; n];
+    let mut jac = vec![[0f32; 3]; n];
+    let t = Instant::now();
+    for r in 0..10_000 {
+        let u = f.bounds.normalise(points[r % 32]);
+        f.encoding.encode_with_jacobian(u, &mut feats, &mut jac);
+        std::hint::black_box(&feats);
+    }
+    let enc = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
+    let mut dfe = vec![0f32; n];
+    let t = Instant::now();
+    for _ in 0..10_000 {
+        std::hint::black_box(f.head.eval_with_input_gradient(std::hint::black_box(&feats), &mut dfe));
+    }
+    let head = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
+    println!("per point: encoding + jacobian {enc:.3} us, head + input gradient {head:.3} us");
+    // The batch query against the same 32 points answered one by one through
+    // eval_inside (the trait's default query), in the same run.
+    let (mut d, mut g) = ([0.0; 32], [[0.0; 3]; 32]);
+    let bounds = f.bounds;
+    let (one_by_one, _) = call_latency(20_000, || {
+        for (i, p) in points.iter().enumerate() {
+            (d[i], g[i]) = conservative(&bounds, *p, |q| f.eval_inside(q));
+        }
+        std::hint::black_box(&d);
+    });
+    let (batch, _) = call_latency(20_000, || {
+        f.query(&points, &mut d, &mut g).unwrap();
+        std::hint::black_box(&d);
+    });
+    println!(
+        "32-point query, median: {batch:.2} us as a batch, {one_by_one:.2} us point by point ({:.2}x)",
+        one_by_one / batch
+    );
+    let (cold_median, cold_p99) = cold_query_latency(fast, &points, 400);
+    println!("32-point query with the caches flushed first: median {cold_median:.2} us, p99 {cold_p99:.2} us");
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let which =
+        args.iter().find(|a| !a.starts_with("--") && a.parse::<f64>().is_err()).cloned().unwrap_or("cthead".into());
+    let budget = args
+        .iter()
+        .position(|a| a == "--budget")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(60.0);
+    let skip_mlp = args.iter().any(|a| a == "--skip-mlp");
+    let skip_fast = args.iter().any(|a| a == "--skip-fast");
+    let start = Instant::now();
+    let volume = load(&which);
+    let band = volume.band_voxels(0.02).len();
+    println!(
+        "{which}: {:?} voxels, spacing {:?} mm, {band} band voxels (air within 20 mm); prepared in {:.1} s; {} threads",
+        volume.dims,
+        volume.spacing.map(|s| s * 1e3),
+        start.elapsed().as_secs_f64(),
+        rayon::current_num_threads()
+    );
+    let settings = settings_from_env(budget);
     let config = fast_config();
     println!("fast model: {config:?}");
     let mut last = 0.0;
@@ -443,44 +493,7 @@ fn main() {
         return;
     }
     if let (false, AnyField::Fast(f)) = (skip_fast, &fast) {
-        let points = stick_points(&volume);
-        let n = f.config.encoding.features();
-        let mut feats = vec![0f32; n];
-        let mut jac = vec![[0f32; 3]; n];
-        let t = Instant::now();
-        for r in 0..10_000 {
-            let u = f.bounds.normalise(points[r % 32]);
-            f.encoding.encode_with_jacobian(u, &mut feats, &mut jac);
-            std::hint::black_box(&feats);
-        }
-        let enc = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
-        let mut dfe = vec![0f32; n];
-        let t = Instant::now();
-        for _ in 0..10_000 {
-            std::hint::black_box(f.head.eval_with_input_gradient(std::hint::black_box(&feats), &mut dfe));
-        }
-        let head = t.elapsed().as_secs_f64() / 10_000.0 * 1e6;
-        println!("per point: encoding + jacobian {enc:.3} us, head + input gradient {head:.3} us");
-        // The batch query against the same 32 points answered one by one through
-        // eval_inside (the trait's default query), in the same run.
-        let (mut d, mut g) = ([0.0; 32], [[0.0; 3]; 32]);
-        let bounds = f.bounds;
-        let (one_by_one, _) = call_latency(20_000, || {
-            for (i, p) in points.iter().enumerate() {
-                (d[i], g[i]) = conservative(&bounds, *p, |q| f.eval_inside(q));
-            }
-            std::hint::black_box(&d);
-        });
-        let (batch, _) = call_latency(20_000, || {
-            f.query(&points, &mut d, &mut g).unwrap();
-            std::hint::black_box(&d);
-        });
-        println!(
-            "32-point query, median: {batch:.2} us as a batch, {one_by_one:.2} us point by point ({:.2}x)",
-            one_by_one / batch
-        );
-        let (cold_median, cold_p99) = cold_query_latency(&fast, &points, 400);
-        println!("32-point query with the caches flushed first: median {cold_median:.2} us, p99 {cold_p99:.2} us");
+        fast_query_parts(f, &fast, &volume);
     }
     if let Some(count) = env::<usize>("TF_WORST") {
         worst_voxels(&fast, &volume, count);

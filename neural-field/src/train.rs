@@ -1111,36 +1111,9 @@ fn run<L: Learner>(
             lr0
         } as f32;
         if let (Some((g, parts)), Some(shared)) = (&sparse, &mut shared) {
-            // The second phase: each part's scatter of every worker's samples (in worker
-            // order, so the sums are the same run to run) and its Adam step. The scatter
-            // reads none of the group's parameters, so they are taken out of the model
-            // meanwhile and their parts handed to the Adam steps.
-            let mut params = std::mem::take(field.groups()[*g]);
-            let c = adams[*g].coefficients(lr, step, true);
-            let Adam { m, v, .. } = &mut adams[*g];
-            let regions = split_parts(parts, [&mut params[..], &mut shared[..], &mut m[..], &mut v[..]]);
-            let model: &L = field;
-            let workers = &workers;
-            parts.par_iter().zip(regions).for_each(|(part, [p, grad, m, v])| {
-                for worker in workers {
-                    model.scatter(part, &worker.samples, &worker.scratch, grad);
-                }
-                adam_update::<true>(p, grad, m, v, c);
-            });
-            *field.groups()[*g] = params;
+            step_sparse_group(field, (*g, parts), shared, &mut adams[*g], &workers, (lr, step));
         }
-        // Sum the workers' dense gradients into worker 0's, in worker order.
-        let (first, rest) = workers.split_at_mut(1);
-        for worker in rest.iter() {
-            for (total, g) in first[0].grads.iter_mut().zip(&worker.grads) {
-                total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
-            }
-        }
-        for (g, (params, adam)) in field.groups().into_iter().zip(adams.iter_mut()).enumerate() {
-            if Some(g) != sparse_group {
-                adam.step(params, &mut first[0].grads[g], lr, step, false);
-            }
-        }
+        step_dense_groups(field, &mut workers, &mut adams, sparse_group, (lr, step));
         let loss_mm2 = sse / (per_worker * threads) as f64 * mm2;
         let now = Instant::now();
         let over = now.duration_since(start) >= settings.budget || settings.max_steps.is_some_and(|m| step >= m);
@@ -1178,6 +1151,54 @@ fn run<L: Learner>(
         threads,
         residual: None,
     })
+}
+
+/// The sparse group's second phase: each part's scatter of every worker's samples (in
+/// worker order, so the sums are the same run to run) and its Adam step. The scatter
+/// reads none of the group's parameters, so they are taken out of the model meanwhile
+/// and their parts handed to the Adam steps.
+fn step_sparse_group<L: Learner>(
+    field: &mut L,
+    (g, parts): (usize, &[SparsePart]),
+    shared: &mut [f32],
+    adam: &mut Adam,
+    workers: &[Worker<L::Scratch>],
+    (lr, step): (f32, u64),
+) {
+    let mut params = std::mem::take(field.groups()[g]);
+    let c = adam.coefficients(lr, step, true);
+    let Adam { m, v, .. } = adam;
+    let regions = split_parts(parts, [&mut params[..], &mut shared[..], &mut m[..], &mut v[..]]);
+    let model: &L = field;
+    parts.par_iter().zip(regions).for_each(|(part, [p, grad, m, v])| {
+        for worker in workers {
+            model.scatter(part, &worker.samples, &worker.scratch, grad);
+        }
+        adam_update::<true>(p, grad, m, v, c);
+    });
+    *field.groups()[g] = params;
+}
+
+/// The workers' dense gradients summed into worker 0's, in worker order (the same sums
+/// run to run), and each dense group's Adam step.
+fn step_dense_groups<L: Learner>(
+    field: &mut L,
+    workers: &mut [Worker<L::Scratch>],
+    adams: &mut [Adam],
+    sparse_group: Option<usize>,
+    (lr, step): (f32, u64),
+) {
+    let (first, rest) = workers.split_at_mut(1);
+    for worker in rest.iter() {
+        for (total, g) in first[0].grads.iter_mut().zip(&worker.grads) {
+            total.par_iter_mut().zip(g.par_iter()).for_each(|(t, v)| *t += v);
+        }
+    }
+    for (g, (params, adam)) in field.groups().into_iter().zip(adams.iter_mut()).enumerate() {
+        if Some(g) != sparse_group {
+            adam.step(params, &mut first[0].grads[g], lr, step, false);
+        }
+    }
 }
 
 /// Each of `slices` (laid out like the sparse group) cut into the parts' parameter
