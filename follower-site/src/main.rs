@@ -35,16 +35,16 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Monitor(args) => {
-            follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
+            follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ()).map_err(Into::into)
         }
         // SIGINT and SIGTERM stop the service cleanly: the arm holds, the recording is
         // finished.
         Command::Run(args) => site_common::shutdown_on_signals().map_err(anyhow::Error::from).and_then(|shutdown| {
-            follower_site::service::run(args, shutdown).map(|summary| {
-                println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
-            })
+            let summary = follower_site::service::run(args, shutdown)?;
+            println!("{}", serde_json::to_string_pretty(&summary).expect("summaries serialise"));
+            Ok(())
         }),
-        Command::SimUr5e(args) => follower_site::sim_command::run(args),
+        Command::SimUr5e(args) => follower_site::sim_command::run(args).map_err(Into::into),
         Command::Replay { file } => {
             follower_site::recording::replay_file(file).map_err(anyhow::Error::from).and_then(|report| {
                 println!("{}", serde_json::to_string_pretty(&report).expect("reports serialise"));

@@ -5,7 +5,11 @@ use proto::net::{MonitorArgs, ZenohArgs};
 use proto::{keys, LeaderCommand, ValidationContext, ValidationLimits};
 
 /// Prints each received command to `out` until `args`' limits are reached.
-pub fn run(zenoh: &ZenohArgs, args: &MonitorArgs, out: &mut impl std::io::Write) -> anyhow::Result<u64> {
+pub fn run(
+    zenoh: &ZenohArgs,
+    args: &MonitorArgs,
+    out: &mut impl std::io::Write,
+) -> Result<u64, proto::net::MonitorError> {
     let key = keys::command(&args.robot)?;
     let session = proto::net::open_session(zenoh)?;
     tracing::info!(%key, "monitoring commands");

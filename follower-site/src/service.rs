@@ -11,7 +11,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use follower_core::driver::{RobotDriver, SimulatedDriver};
 use follower_core::follower::{ControlInput, Snapshot};
 use follower_core::kinematics::SimulatedArm;
@@ -30,7 +29,40 @@ use zenoh::Wait;
 use crate::config::{DriverSection, LoadedConfig};
 use crate::control_loop::{self, ControlLinks, Retired};
 use crate::field::load_verified;
-use crate::recording::{Recorder, SessionInfo};
+use crate::recording::{Recorder, RecordingError, SessionInfo};
+
+/// Why the service did not start, or stopped: each names what failed. Once the
+/// control thread runs, only the recording, the control thread itself or the shutdown
+/// end it; the arm holds whichever it is.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
+    Core(#[from] crate::config::CoreConfigError),
+    #[error(transparent)]
+    Session(#[from] proto::net::SessionError),
+    #[error(transparent)]
+    Key(#[from] proto::keys::KeyError),
+    #[error("cannot {what}: {detail}")]
+    Declare { what: &'static str, detail: String },
+    #[error("the UR5e over RTDE: {0}")]
+    Driver(#[from] ur5e::rtde_driver::ConnectError),
+    #[error("the recording: {0}")]
+    Recording(#[from] RecordingError),
+    #[error("the verified field: {0}")]
+    Field(&'static str),
+    #[error("cannot start the control thread: {0}")]
+    Thread(std::io::Error),
+    #[error("the control thread panicked")]
+    ControlPanicked,
+    #[error("the control thread ran no cycle")]
+    NoCycle,
+}
+
+fn declare(what: &'static str) -> impl FnOnce(zenoh::Error) -> ServiceError {
+    move |e| ServiceError::Declare { what, detail: e.to_string() }
+}
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -142,8 +174,8 @@ impl Fetcher {
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
             let verified = field_client::fetch_field(&session, &wanted, &dir, timeout)
-                .map_err(anyhow::Error::from)
-                .and_then(|_| load_verified(&dir, &wanted, &trusted, max_error_m).map_err(anyhow::Error::from));
+                .map_err(|e| e.to_string())
+                .and_then(|_| load_verified(&dir, &wanted, &trusted, max_error_m).map_err(|e| e.to_string()));
             match verified {
                 Ok(v) => {
                     tracing::info!(field = %wanted, key = %v.key_id, "fetched and verified; switching at the next hold");
@@ -160,7 +192,7 @@ impl Fetcher {
 /// Runs the service until `shutdown` is set (the binary sets it on SIGINT and SIGTERM)
 /// or `args.duration_s` passes, then stops the control thread (the arm holds), writes
 /// the recording's end and returns the summary.
-pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSummary> {
+pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, ServiceError> {
     let loaded = LoadedConfig::read(&args.config)?;
     let config = &loaded.config;
     let session = proto::net::open_session(&loaded.zenoh_args())?;
@@ -214,7 +246,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> anyhow::Result<RunSumma
     let (last, realtime_priority) = control.join()?;
     shell.record_what_is_left()?;
     let recording = shell.recorder.take().map(Recorder::finish).transpose()?;
-    let last = last.context("the control thread ran no cycle")?;
+    let last = last.ok_or(ServiceError::NoCycle)?;
     let c = last.counters;
     let (compute, guided) = (&shell.compute, &shell.guided);
     Ok(RunSummary {
@@ -254,7 +286,7 @@ struct StartField {
 }
 
 impl StartField {
-    fn load(loaded: &LoadedConfig, session: &zenoh::Session) -> anyhow::Result<Self> {
+    fn load(loaded: &LoadedConfig, session: &zenoh::Session) -> Result<Self, ServiceError> {
         let config = &loaded.config;
         let reference = loaded.field_ref();
         if config.field.fetch_from_store {
@@ -283,7 +315,7 @@ impl StartField {
                 for note in &v.manifest.scan_notes {
                     tracing::warn!(field = %reference, "the field's scan: {note}");
                 }
-                supervisor.load_verified_field(reference.clone()).map_err(anyhow::Error::msg)?;
+                supervisor.load_verified_field(reference.clone()).map_err(ServiceError::Field)?;
                 (Box::new(v.field), Some(v.key_id))
             }
             Err(e) => {
@@ -297,7 +329,7 @@ impl StartField {
 }
 
 /// The robot the config names: the simulated UR5e, or a UR5e over RTDE.
-fn connect_driver(loaded: &LoadedConfig) -> anyhow::Result<Box<dyn RobotDriver>> {
+fn connect_driver(loaded: &LoadedConfig) -> Result<Box<dyn RobotDriver>, ServiceError> {
     Ok(match &loaded.config.driver {
         DriverSection::Simulated { initial_joints_rad } => {
             Box::new(SimulatedDriver { arm: SimulatedArm { q: *initial_joints_rad } })
@@ -324,7 +356,7 @@ impl ControlThread {
         mut driver: Box<dyn RobotDriver>,
         links: &ControlLinks,
         priority: u8,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, ServiceError> {
         let (links, realtime) = (links.clone(), Arc::new(AtomicBool::new(false)));
         let at_priority = realtime.clone();
         let handle = std::thread::Builder::new().name("control".into()).spawn(move || {
@@ -335,14 +367,14 @@ impl ControlThread {
                 }
             }
             control_loop::run(core, driver.as_mut(), &links)
-        })?;
-        Ok(Self { handle, priority, realtime })
+        });
+        Ok(Self { handle: handle.map_err(ServiceError::Thread)?, priority, realtime })
     }
 
     /// Its last snapshot once it has stopped, and the priority it ran at (`None`: the
     /// normal scheduler).
-    fn join(self) -> anyhow::Result<(Option<Snapshot>, Option<u8>)> {
-        let last = self.handle.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+    fn join(self) -> Result<(Option<Snapshot>, Option<u8>), ServiceError> {
+        let last = self.handle.join().map_err(|_| ServiceError::ControlPanicked)?;
         Ok((last, self.realtime.load(Ordering::Relaxed).then_some(self.priority)))
     }
 }
@@ -370,7 +402,7 @@ impl Network {
         switch: &Arc<Mutex<FieldSwitch>>,
         trusted: Vec<proto::signing::TrustedKey>,
         recording: bool,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, ServiceError> {
         let (config, robot) = (&loaded.config, loaded.config.robot_id.clone());
         let (command_tx, commands) = std::sync::mpsc::sync_channel::<(LeaderCommand, u64)>(4096);
         let _commands = subscribe_commands(session, &robot, links, recording.then_some(command_tx))?;
@@ -399,7 +431,7 @@ impl Network {
             .priority(Priority::InteractiveHigh)
             .reliability(Reliability::BestEffort)
             .wait()
-            .map_err(|e| anyhow::anyhow!("cannot declare the state publisher: {e}"))?;
+            .map_err(declare("declare the state publisher"))?;
         let feedback = session
             .declare_publisher(keys::feedback(&robot)?)
             .congestion_control(CongestionControl::Drop)
@@ -407,7 +439,7 @@ impl Network {
             .express(true)
             .reliability(Reliability::BestEffort)
             .wait()
-            .map_err(|e| anyhow::anyhow!("cannot declare the feedback publisher: {e}"))?;
+            .map_err(declare("declare the feedback publisher"))?;
         Ok(Self { _commands, _announcements, _engage, state, feedback, pending, commands })
     }
 }
@@ -419,7 +451,7 @@ fn subscribe_commands(
     robot: &str,
     links: &ControlLinks,
     recorded: Option<std::sync::mpsc::SyncSender<(LeaderCommand, u64)>>,
-) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+) -> Result<zenoh::pubsub::Subscriber<()>, ServiceError> {
     let (limits, inputs, robot) = (ValidationLimits::default(), links.inputs.clone(), robot.to_owned());
     session
         .declare_subscriber(keys::command(&robot)?)
@@ -451,7 +483,7 @@ fn subscribe_commands(
             }
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot subscribe to commands: {e}"))
+        .map_err(declare("subscribe to commands"))
 }
 
 /// A version the store activates after this start (a new scan of the patient) is
@@ -461,7 +493,7 @@ fn subscribe_announcements(
     session: &zenoh::Session,
     configured: &FieldRef,
     fetcher: Arc<Fetcher>,
-) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+) -> Result<zenoh::pubsub::Subscriber<()>, ServiceError> {
     let (limits, configured_field) = (ValidationLimits::default(), configured.clone());
     session
         .declare_subscriber(keys::announce(&configured.patient_id, &configured.field_id)?)
@@ -481,7 +513,7 @@ fn subscribe_announcements(
             }
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot subscribe to field announcements: {e}"))
+        .map_err(declare("subscribe to field announcements"))
 }
 
 /// Engage queries for `robot`, validated; an engage on a field other than the loaded one
@@ -493,7 +525,7 @@ fn declare_engage(
     links: &ControlLinks,
     pending: &PendingQueries,
     fetcher: Option<Arc<Fetcher>>,
-) -> anyhow::Result<zenoh::query::Queryable<()>> {
+) -> Result<zenoh::query::Queryable<()>, ServiceError> {
     let (limits, inputs, pending, robot) =
         (ValidationLimits::default(), links.inputs.clone(), pending.clone(), robot.to_owned());
     session
@@ -533,7 +565,7 @@ fn declare_engage(
             }
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the engage queryable: {e}"))
+        .map_err(declare("declare the engage queryable"))
 }
 
 /// The service's side of the control thread, one pass a millisecond: engage answers
@@ -588,7 +620,7 @@ impl<'a> Shell<'a> {
         }
     }
 
-    fn pass(&mut self) -> anyhow::Result<()> {
+    fn pass(&mut self) -> Result<(), RecordingError> {
         while let Some((request_id, outcome)) = self.links.replies.pop() {
             if let Some(query) = self.network.pending.lock().expect("pending queries").remove(&request_id) {
                 tracing::info!(request = request_id, ?outcome, "engage answered");
@@ -633,7 +665,7 @@ impl<'a> Shell<'a> {
 
     /// The inputs and cycles the control thread has handed over, into the recording
     /// and the cycle-time summary.
-    fn record_what_is_left(&mut self) -> anyhow::Result<()> {
+    fn record_what_is_left(&mut self) -> Result<(), RecordingError> {
         while let Some((cycle, now_ns, input)) = self.input_records.pop() {
             if let Some(r) = &mut self.recorder {
                 r.input(cycle, now_ns, input)?;
@@ -657,7 +689,7 @@ impl<'a> Shell<'a> {
     }
 
     /// The newest snapshot as the state and the haptic feedback, and into the recording.
-    fn publish_state(&mut self) -> anyhow::Result<()> {
+    fn publish_state(&mut self) -> Result<(), RecordingError> {
         let Some(s) = &self.newest else { return Ok(()) };
         self.state_seq += 1;
         let waiting =

@@ -82,6 +82,16 @@ pub enum DeviceChoice {
     Replay(std::path::PathBuf),
 }
 
+impl std::fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceChoice::Sigma7 => f.write_str("sigma7"),
+            DeviceChoice::Scripted => f.write_str("scripted"),
+            DeviceChoice::Replay(path) => write!(f, "replay:{}", path.display()),
+        }
+    }
+}
+
 /// The devices this build offers, for error messages.
 pub const AVAILABLE: &str = "sigma7, scripted, replay:<file.mcap>";
 
@@ -111,5 +121,8 @@ mod tests {
         let err = "omega6".parse::<DeviceChoice>().unwrap_err();
         assert!(err.contains("omega6") && err.contains("scripted") && err.contains("replay:"), "{err}");
         assert!("replay:".parse::<DeviceChoice>().is_err());
+        for name in ["sigma7", "scripted", "replay:a/b.mcap"] {
+            assert_eq!(name.parse::<DeviceChoice>().unwrap().to_string(), name, "written as it is named");
+        }
     }
 }

@@ -25,12 +25,16 @@ pub mod teleop;
 use device::{DeviceChoice, DeviceError, InputDevice};
 
 /// Opens the device `--device` names, with its settings from the config.
-pub fn open_device(choice: &DeviceChoice, loaded: &config::LoadedConfig) -> anyhow::Result<Box<dyn InputDevice>> {
+pub fn open_device(
+    choice: &DeviceChoice,
+    loaded: &config::LoadedConfig,
+) -> Result<Box<dyn InputDevice>, session::LeaderError> {
     let d = &loaded.config.device;
+    let unavailable = |source| session::LeaderError::Device { device: choice.to_string(), source };
     Ok(match choice {
-        DeviceChoice::Sigma7 => Box::new(sigma7::open(&d.sigma7.library, d.sigma7.buttons)?),
+        DeviceChoice::Sigma7 => Box::new(sigma7::open(&d.sigma7.library, d.sigma7.buttons).map_err(unavailable)?),
         DeviceChoice::Scripted => {
-            let script = loaded.script().map_err(|e| DeviceError::Unavailable(e.to_string()))?;
+            let script = loaded.script().map_err(|e| unavailable(DeviceError::Unavailable(e.to_string())))?;
             Box::new(automatic::AutomaticOperator::new(script, loaded.operator_timing(1.0)))
         }
         DeviceChoice::Replay(path) => {

@@ -64,7 +64,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Monitor(args) => {
-            leader_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ())
+            leader_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ()).map_err(Into::into)
         }
         Command::Run(args) => run(args),
     };

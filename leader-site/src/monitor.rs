@@ -5,7 +5,11 @@ use proto::net::{MonitorArgs, ZenohArgs};
 use proto::{keys, FollowerState, HapticFeedback, ValidationContext, ValidationLimits};
 
 /// Prints each received state and feedback message to `out` until a limit is reached.
-pub fn run(zenoh: &ZenohArgs, args: &MonitorArgs, out: &mut impl std::io::Write) -> anyhow::Result<u64> {
+pub fn run(
+    zenoh: &ZenohArgs,
+    args: &MonitorArgs,
+    out: &mut impl std::io::Write,
+) -> Result<u64, proto::net::MonitorError> {
     let streams = [keys::state(&args.robot)?, keys::feedback(&args.robot)?];
     let session = proto::net::open_session(zenoh)?;
     tracing::info!(state = %streams[0], feedback = %streams[1], "monitoring follower");

@@ -19,7 +19,6 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use mcap::records::MessageHeader;
 use proto::messages::{EngageRequest, FollowerState, HapticFeedback, LeaderCommand};
 
@@ -28,6 +27,17 @@ use crate::device::{DeviceReading, Wrench};
 pub const FLUSH_EVERY: Duration = Duration::from_millis(200);
 
 const OBJECT_SCHEMA: &str = r#"{"type":"object"}"#;
+
+/// A recording that cannot be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{}: {source}", path.display())]
+    File { path: PathBuf, source: std::io::Error },
+    #[error("MCAP: {0}")]
+    Mcap(#[from] mcap::McapError),
+    #[error("cannot encode a record: {0}")]
+    Encode(#[from] serde_json::Error),
+}
 
 /// One thing to record, with its wall-clock time in nanoseconds.
 #[derive(Debug, Clone)]
@@ -65,15 +75,12 @@ impl LeaderRecorder {
         robot_id: &str,
         metadata: BTreeMap<String, String>,
         epoch_ns: u64,
-    ) -> anyhow::Result<Self> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    ) -> Result<Self, RecordingError> {
+        std::fs::create_dir_all(dir).map_err(|source| RecordingError::File { path: dir.into(), source })?;
         let path = dir.join(format!("leader-{robot_id}-{epoch_ns}.mcap"));
-        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-        let mut writer = mcap::WriteOptions::new()
-            .profile("")
-            .chunk_size(Some(1 << 20))
-            .create(BufWriter::new(file))
-            .context("starting the MCAP file")?;
+        let file = File::create(&path).map_err(|source| RecordingError::File { path: path.clone(), source })?;
+        let mut writer =
+            mcap::WriteOptions::new().profile("").chunk_size(Some(1 << 20)).create(BufWriter::new(file))?;
         let none = BTreeMap::new();
         let mut channels = [0; 6];
         for (slot, (topic, schema)) in channels.iter_mut().zip(TOPICS) {
@@ -85,7 +92,7 @@ impl LeaderRecorder {
         Ok(Self { writer, channels, sequence: 0, last_flush: Instant::now(), path, written: 0 })
     }
 
-    pub fn write(&mut self, entry: &Entry) -> anyhow::Result<()> {
+    pub fn write(&mut self, entry: &Entry) -> Result<(), RecordingError> {
         let (index, t, bytes) = match entry {
             Entry::Device(t, v) => (0, *t, serde_json::to_vec(v)?),
             Entry::Command(t, v) => (1, *t, serde_json::to_vec(v)?),
@@ -106,7 +113,7 @@ impl LeaderRecorder {
         Ok(())
     }
 
-    pub fn finish(mut self) -> anyhow::Result<PathBuf> {
+    pub fn finish(mut self) -> Result<PathBuf, RecordingError> {
         self.writer.finish()?;
         Ok(self.path)
     }
@@ -117,7 +124,7 @@ pub type Messages = BTreeMap<String, Vec<(u64, Vec<u8>)>>;
 
 /// Every message of a recording, by topic, as (log time ns, JSON bytes), in file order.
 /// A file cut off by a killed process reads up to its last complete chunk.
-pub fn read_topics(bytes: &[u8]) -> anyhow::Result<Messages> {
+pub fn read_topics(bytes: &[u8]) -> Result<Messages, RecordingError> {
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
     let mut messages: Vec<(u16, u64, Vec<u8>)> = Vec::new();
     let mut take = |record: mcap::records::Record<'_>, messages: &mut Vec<(u16, u64, Vec<u8>)>| match record {
@@ -129,12 +136,12 @@ pub fn read_topics(bytes: &[u8]) -> anyhow::Result<Messages> {
         }
         _ => {}
     };
-    for record in mcap::read::LinearReader::new(bytes).context("not an MCAP file")? {
+    for record in mcap::read::LinearReader::new(bytes)? {
         let record = match record {
             Ok(r) => r,
             // The tail a kill left unfinished.
             Err(_) if !messages.is_empty() => break,
-            Err(e) => return Err(e).context("reading the MCAP file"),
+            Err(e) => return Err(e.into()),
         };
         if let mcap::records::Record::Chunk { header, data } = record {
             for inner in mcap::read::ChunkReader::new(header, &data)? {

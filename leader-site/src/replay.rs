@@ -7,12 +7,26 @@
 
 use std::path::Path;
 
-use anyhow::Context;
 use proto::messages::LeaderCommand;
 
 use crate::automatic::Trajectory;
 use crate::device::DeviceReading;
-use crate::recording::read_topics;
+use crate::recording::{read_topics, RecordingError};
+
+/// A replay file that cannot be played, named.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("cannot read replay file {}: {source}", path.display())]
+    Read { path: std::path::PathBuf, source: std::io::Error },
+    #[error("replay file {name}: {source}")]
+    Recording { name: String, source: RecordingError },
+    #[error("replay file {name}: a {topic} message does not decode: {source}")]
+    Decode { name: String, topic: &'static str, source: serde_json::Error },
+    #[error("replay file {name} has neither /leader/device nor /leader/command messages")]
+    Empty { name: String },
+    #[error("replay file {name}: a {topic} sample has a non-finite pose or a non-unit quaternion")]
+    BadPose { name: String, topic: &'static str },
+}
 
 pub struct ReplayTrajectory {
     source: String,
@@ -21,26 +35,29 @@ pub struct ReplayTrajectory {
 }
 
 impl ReplayTrajectory {
-    pub fn open(path: &Path) -> anyhow::Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read replay file {}", path.display()))?;
+    pub fn open(path: &Path) -> Result<Self, ReplayError> {
+        let bytes = std::fs::read(path).map_err(|source| ReplayError::Read { path: path.to_owned(), source })?;
         Self::from_bytes(&bytes, &path.display().to_string())
     }
 
-    pub fn from_bytes(bytes: &[u8], name: &str) -> anyhow::Result<Self> {
-        let topics = read_topics(bytes).with_context(|| format!("replay file {name}"))?;
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self, ReplayError> {
+        let topics = read_topics(bytes).map_err(|source| ReplayError::Recording { name: name.to_owned(), source })?;
+        let decode = |topic| move |source| ReplayError::Decode { name: name.to_owned(), topic, source };
         let (topic, raw) = if let Some(device) = topics.get("/leader/device").filter(|v| !v.is_empty()) {
             (
                 "/leader/device",
                 device
                     .iter()
-                    .map(|(t, d)| Ok((*t, serde_json::from_slice::<DeviceReading>(d)?)))
-                    .collect::<anyhow::Result<Vec<_>>>()?,
+                    .map(|(t, d)| {
+                        Ok((*t, serde_json::from_slice::<DeviceReading>(d).map_err(decode("/leader/device"))?))
+                    })
+                    .collect::<Result<Vec<_>, ReplayError>>()?,
             )
         } else if let Some(commands) = topics.get("/leader/command").filter(|v| !v.is_empty()) {
             let readings = commands
                 .iter()
                 .map(|(t, d)| {
-                    let c: LeaderCommand = serde_json::from_slice(d)?;
+                    let c: LeaderCommand = serde_json::from_slice(d).map_err(decode("/leader/command"))?;
                     let p = c.target.position;
                     let q = c.target.orientation;
                     Ok((
@@ -56,10 +73,10 @@ impl ReplayTrajectory {
                         },
                     ))
                 })
-                .collect::<anyhow::Result<Vec<_>>>()?;
+                .collect::<Result<Vec<_>, ReplayError>>()?;
             ("/leader/command", readings)
         } else {
-            anyhow::bail!("replay file {name} has neither /leader/device nor /leader/command messages");
+            return Err(ReplayError::Empty { name: name.to_owned() });
         };
         let mut raw = raw;
         raw.sort_by_key(|(t, _)| *t);
@@ -68,7 +85,7 @@ impl ReplayTrajectory {
             let finite = r.position.iter().chain(r.orientation.iter()).all(|x| x.is_finite());
             let norm = r.orientation.iter().map(|x| x * x).sum::<f64>().sqrt();
             if !finite || (norm - 1.0).abs() > 1e-3 {
-                anyhow::bail!("replay file {name}: a {topic} sample has a non-finite pose or a non-unit quaternion");
+                return Err(ReplayError::BadPose { name: name.to_owned(), topic });
             }
         }
         let samples = raw.into_iter().map(|(t, r)| ((t - t0) as f64 * 1e-9, r)).collect();

@@ -12,7 +12,6 @@ use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use crossbeam_queue::ArrayQueue;
 use proto::messages::{EngageReply, EngageRequest, FollowerState, HapticFeedback};
 use proto::validate::wall_clock_ns;
@@ -23,10 +22,42 @@ use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::Wait;
 
 use crate::config::LoadedConfig;
+use crate::device::DeviceError;
 use crate::device::InputDevice;
 use crate::display::status_line;
 use crate::leader::LeaderCore;
-use crate::recording::{Entry, LeaderRecorder};
+use crate::recording::{Entry, LeaderRecorder, RecordingError};
+
+/// Why the leader could not run, or stopped: each names what failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LeaderError {
+    #[error(transparent)]
+    Session(#[from] proto::net::SessionError),
+    #[error(transparent)]
+    Key(#[from] proto::keys::KeyError),
+    #[error("cannot {what}: {detail}")]
+    Declare { what: &'static str, detail: String },
+    #[error("cannot start the {name} thread: {source}")]
+    Thread { name: &'static str, source: std::io::Error },
+    #[error("the recording: {0}")]
+    Recording(#[from] RecordingError),
+    #[error("the recorder thread panicked")]
+    RecorderPanicked,
+    #[error("device {device}: {source}")]
+    Device { device: String, source: DeviceError },
+    #[error("cannot encode the command: {0}")]
+    Encode(#[from] proto::EncodeError),
+    #[error(transparent)]
+    Replay(#[from] crate::replay::ReplayError),
+}
+
+fn thread(name: &'static str) -> impl FnOnce(std::io::Error) -> LeaderError {
+    move |source| LeaderError::Thread { name, source }
+}
+
+fn declare(what: &'static str) -> impl FnOnce(zenoh::Error) -> LeaderError {
+    move |e| LeaderError::Declare { what, detail: e.to_string() }
+}
 
 /// A message from the follower, validated on Zenoh's thread, with its arrival time.
 enum Incoming {
@@ -100,7 +131,7 @@ fn join(
     loaded: &LoadedConfig,
     incoming: &Arc<ArrayQueue<Incoming>>,
     replies: &mpsc::Sender<(u64, Result<EngageReply, String>)>,
-) -> anyhow::Result<Link> {
+) -> Result<Link, LeaderError> {
     let robot = &loaded.config.robot_id;
     let session = proto::net::open_session(&loaded.zenoh_args())?;
     // Best effort: each command is the newest absolute pose, so a lost one is worth
@@ -114,7 +145,7 @@ fn join(
         .express(true)
         .reliability(Reliability::BestEffort)
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot declare the command publisher: {e}"))?;
+        .map_err(declare("declare the command publisher"))?;
     let queue = incoming.clone();
     let states = session
         .declare_subscriber(keys::state(robot)?)
@@ -129,7 +160,7 @@ fn join(
             let _ = queue.force_push(message);
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot subscribe to the follower state: {e}"))?;
+        .map_err(declare("subscribe to the follower state"))?;
     let queue = incoming.clone();
     let feedback = session
         .declare_subscriber(keys::feedback(robot)?)
@@ -144,20 +175,23 @@ fn join(
             let _ = queue.force_push(message);
         })
         .wait()
-        .map_err(|e| anyhow::anyhow!("cannot subscribe to the haptic feedback: {e}"))?;
+        .map_err(declare("subscribe to the haptic feedback"))?;
     let (requests, pending) = mpsc::channel::<EngageRequest>();
     let worker_session = session.clone();
     let key = keys::engage(robot)?;
     let replies = replies.clone();
-    std::thread::Builder::new().name("engage".into()).spawn(move || {
-        for request in pending {
-            let id = request.request_id;
-            let answer = ask(&worker_session, &key, &request);
-            if replies.send((id, answer)).is_err() {
-                break;
+    std::thread::Builder::new()
+        .name("engage".into())
+        .spawn(move || {
+            for request in pending {
+                let id = request.request_id;
+                let answer = ask(&worker_session, &key, &request);
+                if replies.send((id, answer)).is_err() {
+                    break;
+                }
             }
-        }
-    })?;
+        })
+        .map_err(thread("engage"))?;
     Ok(Link { _session: session, publisher, _subscribers: [states, feedback], requests })
 }
 
@@ -206,7 +240,7 @@ pub fn run(
     device: Box<dyn InputDevice>,
     duration: Option<Duration>,
     stop: Arc<AtomicBool>,
-) -> anyhow::Result<RunSummary> {
+) -> Result<RunSummary, LeaderError> {
     let c = &loaded.config;
     let core = LeaderCore::new(loaded.leader_settings(), crate::leader::new_session());
     tracing::info!(session = format!("{:x}", core.session()), "leader session");
@@ -253,10 +287,10 @@ fn spawn_connector(
     incoming: &Arc<ArrayQueue<Incoming>>,
     replies: mpsc::Sender<(u64, Result<EngageReply, String>)>,
     stop: &Arc<AtomicBool>,
-) -> anyhow::Result<mpsc::Receiver<Link>> {
+) -> Result<mpsc::Receiver<Link>, LeaderError> {
     let (link_tx, link_rx) = mpsc::channel::<Link>();
     let (loaded, incoming, stop) = (loaded.clone(), incoming.clone(), stop.clone());
-    std::thread::Builder::new().name("zenoh-connect".into()).spawn(move || {
+    let connector = move || {
         let mut attempts = 0u64;
         while !stop.load(Ordering::Relaxed) {
             attempts += 1;
@@ -274,7 +308,8 @@ fn spawn_connector(
                 }
             }
         }
-    })?;
+    };
+    std::thread::Builder::new().name("zenoh-connect".into()).spawn(connector).map_err(thread("zenoh-connect"))?;
     Ok(link_rx)
 }
 
@@ -283,12 +318,12 @@ fn spawn_connector(
 struct SessionRecorder {
     queue: Arc<ArrayQueue<Entry>>,
     done: Arc<AtomicBool>,
-    thread: std::thread::JoinHandle<anyhow::Result<String>>,
+    thread: std::thread::JoinHandle<Result<String, RecordingError>>,
     dropped: u64,
 }
 
 impl SessionRecorder {
-    fn start(loaded: &LoadedConfig, dir: &std::path::Path, device: &str) -> anyhow::Result<Self> {
+    fn start(loaded: &LoadedConfig, dir: &std::path::Path, device: &str) -> Result<Self, LeaderError> {
         let robot = &loaded.config.robot_id;
         let metadata = [
             ("robot_id".to_owned(), robot.clone()),
@@ -302,7 +337,7 @@ impl SessionRecorder {
         let queue: Arc<ArrayQueue<Entry>> = Arc::new(ArrayQueue::new(16_384));
         let done = Arc::new(AtomicBool::new(false));
         let (entries, finished) = (queue.clone(), done.clone());
-        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || -> anyhow::Result<String> {
+        let writer = move || -> Result<String, RecordingError> {
             loop {
                 let last_pass = finished.load(Ordering::Acquire);
                 let mut wrote = false;
@@ -318,7 +353,8 @@ impl SessionRecorder {
                 }
             }
             Ok(recorder.finish()?.display().to_string())
-        })?;
+        };
+        let thread = std::thread::Builder::new().name("recorder".into()).spawn(writer).map_err(thread("recorder"))?;
         Ok(Self { queue, done, thread, dropped: 0 })
     }
 
@@ -329,17 +365,17 @@ impl SessionRecorder {
     }
 
     /// Writes what is queued and the file's end; the file's path.
-    fn finish(self) -> anyhow::Result<String> {
+    fn finish(self) -> Result<String, LeaderError> {
         self.done.store(true, Ordering::Release);
-        self.thread.join().map_err(|_| anyhow::anyhow!("the recorder thread panicked"))?
+        Ok(self.thread.join().map_err(|_| LeaderError::RecorderPanicked)??)
     }
 }
 
 /// The status line's thread: it shows the newest line it was given, rewriting one line
 /// on a terminal.
-fn spawn_display() -> anyhow::Result<mpsc::SyncSender<String>> {
+fn spawn_display() -> Result<mpsc::SyncSender<String>, LeaderError> {
     let (display_tx, display_rx) = mpsc::sync_channel::<String>(1);
-    std::thread::Builder::new().name("display".into()).spawn(move || {
+    let display = move || {
         use std::io::{IsTerminal, Write};
         let tty = std::io::stderr().is_terminal();
         for line in display_rx {
@@ -347,7 +383,8 @@ fn spawn_display() -> anyhow::Result<mpsc::SyncSender<String>> {
             let _ = if tty { write!(err, "\r\x1b[2K{line}") } else { writeln!(err, "{line}") };
             let _ = err.flush();
         }
-    })?;
+    };
+    std::thread::Builder::new().name("display".into()).spawn(display).map_err(thread("display"))?;
     Ok(display_tx)
 }
 
@@ -436,13 +473,13 @@ impl DeviceLoop {
     /// One cycle at `now`: what arrived into the core, the device read, the core's step,
     /// the command published and any engage request sent, the wrench rendered, all of it
     /// recorded, the status line refreshed. Whether the device has finished.
-    fn cycle(&mut self, now: Instant) -> anyhow::Result<bool> {
+    fn cycle(&mut self, now: Instant) -> Result<bool, LeaderError> {
         let wall = wall_clock_ns();
         if self.link.is_none() {
             self.link = self.links.try_recv().ok();
         }
         self.take_incoming();
-        let reading = self.device.read(now).with_context(|| format!("device {}", self.device.describe()))?;
+        let reading = self.device.read(now).map_err(|source| self.device_error(source))?;
         let (step, view) = self.core.step(&reading, now, wall);
         let engaged = self.core.engaged(&view);
         self.device.follower_engaged(engaged, now);
@@ -474,7 +511,7 @@ impl DeviceLoop {
         if let Some(request) = sent {
             self.record(Entry::Engage(wall, request));
         }
-        self.device.render(&step.wrench).with_context(|| format!("device {}", self.device.describe()))?;
+        self.device.render(&step.wrench).map_err(|source| self.device_error(source))?;
         self.tally.max_force_n = self.tally.max_force_n.max(nalgebra::Vector3::from(step.wrench.force_n).norm());
         let finished = self.core.finished(&reading, &view);
         self.record(Entry::Device(wall, reading));
@@ -541,7 +578,11 @@ impl DeviceLoop {
 
     /// Ends the run: a follower still following is asked to hold (it would anyway, S2),
     /// the device renders no force, the recording is finished; the summary.
-    fn finish(mut self, start: Instant) -> anyhow::Result<RunSummary> {
+    fn device_error(&self, source: DeviceError) -> LeaderError {
+        LeaderError::Device { device: self.device.describe(), source }
+    }
+
+    fn finish(mut self, start: Instant) -> Result<RunSummary, LeaderError> {
         let engaged = self.view.as_ref().is_some_and(|view| self.core.engaged(view));
         if let (Some(l), true) = (&self.link, engaged) {
             let request = EngageRequest {

@@ -3,10 +3,9 @@
 
 use std::path::Path;
 
-use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-use crate::relay::LinkSpec;
+use crate::relay::{EmulatorError, LinkSpec};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -19,18 +18,27 @@ pub struct EmulatorConfig {
 
 impl EmulatorConfig {
     /// Parses and validates `text`; errors name the file's key or the link and value.
-    pub fn parse(text: &str) -> anyhow::Result<Self> {
-        let config: Self = toml::from_str(text)?;
-        anyhow::ensure!(!config.links.is_empty(), "no [[link]] to relay");
-        for link in &config.links {
-            link.validate().map_err(|e| anyhow::anyhow!("link {}: {e}", link.name))?;
-        }
-        Ok(config)
+    pub fn parse(text: &str) -> Result<Self, EmulatorError> {
+        Self::parse_named(text, "the link emulator config")
     }
 
-    pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        Self::parse(&text).with_context(|| format!("in {}", path.display()))
+    /// Reads, parses and validates the file at `path`; errors name it.
+    pub fn load(path: &Path) -> Result<Self, EmulatorError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| EmulatorError::Read { path: path.to_owned(), source })?;
+        Self::parse_named(&text, &path.display().to_string())
+    }
+
+    fn parse_named(text: &str, file: &str) -> Result<Self, EmulatorError> {
+        let invalid = |detail: String| EmulatorError::Config { file: file.to_owned(), detail };
+        let config: Self = toml::from_str(text).map_err(|e| invalid(e.to_string()))?;
+        if config.links.is_empty() {
+            return Err(invalid(EmulatorError::NoLinks.to_string()));
+        }
+        for link in &config.links {
+            link.validate().map_err(|e| invalid(format!("link {}: {e}", link.name)))?;
+        }
+        Ok(config)
     }
 }
 

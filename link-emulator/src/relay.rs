@@ -22,6 +22,24 @@ const POLL: Duration = Duration::from_millis(50);
 
 /// One relayed link: traffic to `listen` goes to `upstream` ("forward") and the replies
 /// come back ("backward").
+/// Why the emulator did not start: nothing is relayed then.
+#[derive(Debug, thiserror::Error)]
+pub enum EmulatorError {
+    #[error("no [[link]] to relay")]
+    NoLinks,
+    #[error("link {link}: {source}")]
+    Profile { link: String, source: ProfileError },
+    #[error("link {link}: cannot listen on {addr}: {source}")]
+    Socket { link: String, addr: SocketAddr, source: std::io::Error },
+    #[error("cannot start the relay thread {name}: {source}")]
+    Thread { name: String, source: std::io::Error },
+    #[error("cannot read {}: {source}", path.display())]
+    Read { path: std::path::PathBuf, source: std::io::Error },
+    /// A config file (or text) that does not parse or validate, named.
+    #[error("{file}: {detail}")]
+    Config { file: String, detail: String },
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LinkSpec {
@@ -184,9 +202,9 @@ pub struct Emulator {
 impl Emulator {
     /// Binds every link's listening socket and starts relaying. Profiles are validated
     /// first; a bad one is named and nothing starts.
-    pub fn start(specs: &[LinkSpec], seed: u64) -> anyhow::Result<Self> {
+    pub fn start(specs: &[LinkSpec], seed: u64) -> Result<Self, EmulatorError> {
         for spec in specs {
-            spec.validate().map_err(|e| anyhow::anyhow!("link {}: {e}", spec.name))?;
+            spec.validate().map_err(|source| EmulatorError::Profile { link: spec.name.clone(), source })?;
         }
         let shared =
             Arc::new(Shared { started: Instant::now(), stop: AtomicBool::new(false), partitions: RwLock::default() });
@@ -238,17 +256,20 @@ impl Emulator {
         report
     }
 
-    fn spawn(&self, name: &str, body: impl FnOnce() + Send + 'static) -> anyhow::Result<()> {
-        let handle = std::thread::Builder::new().name(name.into()).spawn(body)?;
+    fn spawn(&self, name: &str, body: impl FnOnce() + Send + 'static) -> Result<(), EmulatorError> {
+        let handle = std::thread::Builder::new()
+            .name(name.into())
+            .spawn(body)
+            .map_err(|source| EmulatorError::Thread { name: name.into(), source })?;
         self.threads.lock().unwrap_or_else(|e| e.into_inner()).push(handle);
         Ok(())
     }
 
-    fn start_tcp(&self, spec: &LinkSpec, index: usize, state: Arc<LinkState>) -> anyhow::Result<SocketAddr> {
-        let listener = TcpListener::bind(spec.listen)
-            .map_err(|e| anyhow::anyhow!("link {}: cannot listen on {}: {e}", spec.name, spec.listen))?;
-        listener.set_nonblocking(true)?;
-        let listen = listener.local_addr()?;
+    fn start_tcp(&self, spec: &LinkSpec, index: usize, state: Arc<LinkState>) -> Result<SocketAddr, EmulatorError> {
+        let socket_error = |source| EmulatorError::Socket { link: spec.name.clone(), addr: spec.listen, source };
+        let listener = TcpListener::bind(spec.listen).map_err(socket_error)?;
+        listener.set_nonblocking(true).map_err(socket_error)?;
+        let listen = listener.local_addr().map_err(socket_error)?;
         let (shared, spec, seed, threads) = (self.shared.clone(), spec.clone(), self.seed, self.threads.clone());
         self.spawn(&format!("tcp-accept-{index}"), move || {
             while !shared.stopped() {
@@ -302,11 +323,11 @@ impl Emulator {
         Ok(listen)
     }
 
-    fn start_udp(&self, spec: &LinkSpec, index: usize, state: Arc<LinkState>) -> anyhow::Result<SocketAddr> {
-        let socket = UdpSocket::bind(spec.listen)
-            .map_err(|e| anyhow::anyhow!("link {}: cannot bind {}: {e}", spec.name, spec.listen))?;
-        socket.set_read_timeout(Some(POLL))?;
-        let listen = socket.local_addr()?;
+    fn start_udp(&self, spec: &LinkSpec, index: usize, state: Arc<LinkState>) -> Result<SocketAddr, EmulatorError> {
+        let socket_error = |source| EmulatorError::Socket { link: spec.name.clone(), addr: spec.listen, source };
+        let socket = UdpSocket::bind(spec.listen).map_err(socket_error)?;
+        socket.set_read_timeout(Some(POLL)).map_err(socket_error)?;
+        let listen = socket.local_addr().map_err(socket_error)?;
         let socket = Arc::new(socket);
         let (deliver_tx, deliver_rx) = mpsc::channel::<Delivery>();
         let shared = self.shared.clone();

@@ -322,9 +322,13 @@ pub fn monitor(
     Ok(printed)
 }
 
-/// A monitor could not subscribe or write its output.
+/// A monitor could not join, subscribe or write its output.
 #[derive(Debug, thiserror::Error)]
 pub enum MonitorError {
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    #[error(transparent)]
+    Key(#[from] crate::keys::KeyError),
     #[error("cannot subscribe to {key}: {detail}")]
     Subscribe { key: String, detail: String },
     #[error("cannot write monitor output: {0}")]

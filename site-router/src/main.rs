@@ -44,14 +44,14 @@ fn main() -> std::process::ExitCode {
     site_common::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
-        Some(Command::Pki { out, names, hosts, years }) => {
-            site_router::pki::issue(out, names, hosts, *years).map(|issued| {
+        Some(Command::Pki { out, names, hosts, years }) => site_router::pki::issue(out, names, hosts, *years)
+            .map(|issued| {
                 println!("ca       {}", issued.ca_certificate.display());
                 for (name, cert, key) in issued.identities {
                     println!("{name:<8} {} {}", cert.display(), key.display());
                 }
             })
-        }
+            .map_err(anyhow::Error::from),
         None => run(&cli),
     };
     site_common::exit_code(result)

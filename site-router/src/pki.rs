@@ -5,10 +5,34 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose,
 };
+
+/// Why no certificates were issued (or not all): the request, a file, or rcgen.
+#[derive(Debug, thiserror::Error)]
+pub enum PkiError {
+    #[error("{0}")]
+    Request(String),
+    #[error("{}: {source}", path.display())]
+    File { path: PathBuf, source: std::io::Error },
+    #[error("{} is not a private key: {source}", path.display())]
+    NotAKey { path: PathBuf, source: rcgen::Error },
+    #[error("cannot make a certificate: {0}")]
+    Certificate(#[from] rcgen::Error),
+}
+
+fn file_error(path: &Path) -> impl FnOnce(std::io::Error) -> PkiError + '_ {
+    move |source| PkiError::File { path: path.to_owned(), source }
+}
+
+fn ensure(ok: bool, problem: impl FnOnce() -> String) -> Result<(), PkiError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(PkiError::Request(problem()))
+    }
+}
 
 /// What `pki` wrote.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,8 +62,8 @@ impl Validity {
 /// reused) and, per name, `dir/<name>.pem` and `dir/<name>.key`: valid from the start
 /// of this year for `years`, for `localhost`, 127.0.0.1, ::1 and `hosts`, usable both to
 /// listen and to connect. Keys are written owner-only.
-pub fn issue(dir: &Path, names: &[String], hosts: &[String], years: u32) -> anyhow::Result<Issued> {
-    anyhow::ensure!((1..=30).contains(&years), "validity must be 1..=30 years");
+pub fn issue(dir: &Path, names: &[String], hosts: &[String], years: u32) -> Result<Issued, PkiError> {
+    ensure((1..=30).contains(&years), || "validity must be 1..=30 years".into())?;
     let validity = Validity::years_from_this_year(years);
     issue_with(dir, names, hosts, validity, validity)
 }
@@ -53,19 +77,18 @@ pub fn issue_with(
     hosts: &[String],
     ca_validity: Validity,
     identity_validity: Validity,
-) -> anyhow::Result<Issued> {
-    anyhow::ensure!(!names.is_empty(), "name at least one identity");
+) -> Result<Issued, PkiError> {
+    ensure(!names.is_empty(), || "name at least one identity".into())?;
     for v in [ca_validity, identity_validity] {
-        anyhow::ensure!(v.not_before < v.not_after, "a validity must end after it starts: {v:?}");
+        ensure(v.not_before < v.not_after, || format!("a validity must end after it starts: {v:?}"))?;
     }
     for name in names {
-        anyhow::ensure!(
-            !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.'),
-            "identity {name:?}: use letters, digits, '-' and '.'"
-        );
-        anyhow::ensure!(name != "ca", "\"ca\" names the authority itself");
+        ensure(!name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.'), || {
+            format!("identity {name:?}: use letters, digits, '-' and '.'")
+        })?;
+        ensure(name != "ca", || "\"ca\" names the authority itself".into())?;
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(file_error(dir))?;
     let validity = |params: &mut CertificateParams, v: Validity| {
         params.not_before = rcgen::date_time_ymd(v.not_before.0, v.not_before.1, v.not_before.2);
         params.not_after = rcgen::date_time_ymd(v.not_after.0, v.not_after.1, v.not_after.2);
@@ -73,8 +96,8 @@ pub fn issue_with(
 
     let ca_key_path = dir.join("ca.key");
     let ca_key = if ca_key_path.exists() {
-        let pem = std::fs::read_to_string(&ca_key_path)?;
-        KeyPair::from_pem(&pem).with_context(|| format!("{} is not a private key", ca_key_path.display()))?
+        let pem = std::fs::read_to_string(&ca_key_path).map_err(file_error(&ca_key_path))?;
+        KeyPair::from_pem(&pem).map_err(|source| PkiError::NotAKey { path: ca_key_path.clone(), source })?
     } else {
         let key = KeyPair::generate()?;
         write_secret(&ca_key_path, &key.serialize_pem())?;
@@ -87,7 +110,7 @@ pub fn issue_with(
     ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
     validity(&mut ca, ca_validity);
     let ca_certificate = dir.join("ca.pem");
-    std::fs::write(&ca_certificate, ca.self_signed(&ca_key)?.pem())?;
+    std::fs::write(&ca_certificate, ca.self_signed(&ca_key)?.pem()).map_err(file_error(&ca_certificate))?;
     let issuer = Issuer::new(ca, ca_key);
 
     let mut alt_names = vec!["localhost".to_owned(), "127.0.0.1".to_owned(), "::1".to_owned()];
@@ -104,14 +127,14 @@ pub fn issue_with(
         let key = KeyPair::generate()?;
         let certificate = params.signed_by(&key, &issuer)?;
         let (cert_path, key_path) = (dir.join(format!("{name}.pem")), dir.join(format!("{name}.key")));
-        std::fs::write(&cert_path, certificate.pem())?;
+        std::fs::write(&cert_path, certificate.pem()).map_err(file_error(&cert_path))?;
         write_secret(&key_path, &key.serialize_pem())?;
         identities.push((name.clone(), cert_path, key_path));
     }
     Ok(Issued { ca_certificate, identities })
 }
 
-fn write_secret(path: &Path, text: &str) -> anyhow::Result<()> {
+fn write_secret(path: &Path, text: &str) -> Result<(), PkiError> {
     use std::io::Write;
     use std::os::unix::fs::OpenOptionsExt;
     let mut file = std::fs::OpenOptions::new()
@@ -120,9 +143,8 @@ fn write_secret(path: &Path, text: &str) -> anyhow::Result<()> {
         .truncate(true)
         .mode(0o600)
         .open(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    file.write_all(text.as_bytes())?;
-    Ok(())
+        .map_err(file_error(path))?;
+    file.write_all(text.as_bytes()).map_err(file_error(path))
 }
 
 /// The current year (UTC), from the system clock.

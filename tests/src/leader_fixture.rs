@@ -31,6 +31,43 @@ pub fn leader_config(router: &str, scripted: ScriptedSection, retry_s: f64) -> L
     config
 }
 
+/// In through the lips of the phantom's padded face: from the flange's start outside it
+/// (patient y = 0.16) to the oral cavity, then `push_targets` (device frame, metres);
+/// 3 s in, 1.5 s exploring, 1 s a push, 2 s back out, with a slight tremor and drift.
+pub fn through_the_lips(seed: u64, push_targets: Vec<[f64; 3]>) -> ScriptedSection {
+    ScriptedSection {
+        seed,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.035, -0.005],
+        pharynx: [0.0, -0.095, -0.005],
+        push_targets,
+        insert_s: 3.0,
+        explore_s: 1.5,
+        push_s: 1.0,
+        retract_s: 2.0,
+        tremor_m: 0.0002,
+        drift_m: 0.0005,
+    }
+}
+
+/// 3 cm down along patient -y (the tool's axis) and back, with one 4 mm push: `insert_s`
+/// down, `explore_s` exploring, 0.6 s the push, `retract_s` back up.
+pub fn down_the_tool_axis(seed: u64, insert_s: f64, explore_s: f64, retract_s: f64) -> ScriptedSection {
+    ScriptedSection {
+        seed,
+        start: [0.0, 0.0, 0.0],
+        mouth: [0.0, -0.015, 0.0],
+        pharynx: [0.0, -0.03, 0.0],
+        push_targets: vec![[0.004, -0.03, 0.0]],
+        insert_s,
+        explore_s,
+        push_s: 0.6,
+        retract_s,
+        tremor_m: 0.0001,
+        drift_m: 0.0002,
+    }
+}
+
 /// `config` written as `dir/leader.toml`.
 pub fn write_leader_config(dir: &Path, config: &LeaderConfig) -> PathBuf {
     let path = dir.join("leader.toml");

@@ -13,11 +13,10 @@ use std::time::{Duration, Instant};
 
 use follower_analysis::audit::{audit, SessionAudit};
 use guidance::Tool;
-use leader_site::config::ScriptedSection;
 use link_emulator::LinkProfile;
 use proto::messages::{FollowerState, HoldReason, LeaderCommand, Mode};
 use tests::follower_fixture::*;
-use tests::leader_fixture::{leader_config, write_leader_config};
+use tests::leader_fixture::{leader_config, through_the_lips, write_leader_config};
 use tests::sites::TwoSites;
 use tests::{binary, session_connecting_to, Process};
 use zenoh::Wait;
@@ -45,19 +44,7 @@ fn start_follower(config: &Path) -> Process {
 }
 
 fn start_leader(dir: &Path, router: &str) -> Process {
-    let scripted = ScriptedSection {
-        seed: 9,
-        start: [0.0, 0.0, 0.0],
-        mouth: [0.0, -0.035, -0.005],
-        pharynx: [0.0, -0.095, -0.005],
-        push_targets: vec![[0.0, -0.1, 0.025]],
-        insert_s: 3.0,
-        explore_s: 1.5,
-        push_s: 1.0,
-        retract_s: 2.0,
-        tremor_m: 0.0002,
-        drift_m: 0.0005,
-    };
+    let scripted = through_the_lips(9, vec![[0.0, -0.1, 0.025]]);
     let config = write_leader_config(dir, &leader_config(router, scripted, 0.5));
     let args = ["run", "--config", config.to_str().unwrap(), "--device", "scripted", "--duration-s", "40"];
     Process::start(&binary("leader-site").unwrap(), &args).unwrap()

@@ -22,19 +22,7 @@ use tests::{binary, session_connecting_to, Process, Router};
 
 /// A short script: 3 cm down along patient -y (the tool's axis) and back.
 fn script() -> ScriptedSection {
-    ScriptedSection {
-        seed: 7,
-        start: [0.0, 0.0, 0.0],
-        mouth: [0.0, -0.015, 0.0],
-        pharynx: [0.0, -0.03, 0.0],
-        push_targets: vec![[0.004, -0.03, 0.0]],
-        insert_s: 2.0,
-        explore_s: 1.0,
-        push_s: 0.6,
-        retract_s: 1.5,
-        tremor_m: 0.0001,
-        drift_m: 0.0002,
-    }
+    tests::leader_fixture::down_the_tool_axis(7, 2.0, 1.0, 1.5)
 }
 
 fn leader_config(dir: &Path, router: &str, retry_s: f64) -> PathBuf {

@@ -25,19 +25,7 @@ use tests::{binary, field_store_ok, session_connecting_to, Process, Router};
 /// after: 3 cm down the tool's axis, a long exploration, one push, and back up. The
 /// test stops the leader once the arm has moved on version 2.
 fn script() -> ScriptedSection {
-    ScriptedSection {
-        seed: 11,
-        start: [0.0, 0.0, 0.0],
-        mouth: [0.0, -0.015, 0.0],
-        pharynx: [0.0, -0.03, 0.0],
-        push_targets: vec![[0.004, -0.03, 0.0]],
-        insert_s: 3.0,
-        explore_s: 60.0,
-        push_s: 0.6,
-        retract_s: 3.0,
-        tremor_m: 0.0001,
-        drift_m: 0.0002,
-    }
+    tests::leader_fixture::down_the_tool_axis(11, 3.0, 60.0, 3.0)
 }
 
 fn following(s: &FollowerState) -> bool {

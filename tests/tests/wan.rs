@@ -25,11 +25,10 @@ use std::time::{Duration, Instant};
 
 use follower_analysis::audit::{audit, SessionAudit};
 use guidance::Tool;
-use leader_site::config::ScriptedSection;
 use link_emulator::LinkProfile;
 use proto::messages::Mode;
 use tests::follower_fixture::*;
-use tests::leader_fixture::write_leader_config;
+use tests::leader_fixture::{through_the_lips, write_leader_config};
 use tests::sites::TwoSites;
 use tests::{binary, session_connecting_to, Process};
 use zenoh::Wait;
@@ -85,22 +84,9 @@ impl Outcome {
 }
 
 fn leader_config(dir: &Path, router: &str) -> std::path::PathBuf {
-    // From the flange's start outside the face (patient y = 0.16) in through the lips to
-    // the oral cavity, then pushes of 3 cm up into the palate and down into the tongue:
-    // unguided, the stick would enter tissue.
-    let scripted = ScriptedSection {
-        seed: 5,
-        start: [0.0, 0.0, 0.0],
-        mouth: [0.0, -0.035, -0.005],
-        pharynx: [0.0, -0.095, -0.005],
-        push_targets: vec![[0.0, -0.1, 0.025], [0.0, -0.1, -0.035]],
-        insert_s: 3.0,
-        explore_s: 1.5,
-        push_s: 1.0,
-        retract_s: 2.0,
-        tremor_m: 0.0002,
-        drift_m: 0.0005,
-    };
+    // Pushes of 3 cm up into the palate and down into the tongue: unguided, the stick
+    // would enter tissue.
+    let scripted = through_the_lips(5, vec![[0.0, -0.1, 0.025], [0.0, -0.1, -0.035]]);
     write_leader_config(dir, &tests::leader_fixture::leader_config(router, scripted, 0.5))
 }
 
