@@ -427,7 +427,7 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                 // Models saved before the smoothed ReLU existed had a plain one.
                 relu_smoothing: params.get("relu_smoothing").copied().unwrap_or(0.0) as f32,
             };
-            config.validate()?;
+            config.validate().map_err(|e| e.to_string())?;
             let mut field = FastField::new(config, bounds);
             let per = config.encoding.features_per_level;
             for l in 0..field.encoding.levels.len() {
@@ -467,7 +467,7 @@ pub fn field_from_weights(manifest: &FieldManifest, bytes: &[u8]) -> Result<AnyF
                 hidden_layers: count("hidden_layers")?,
                 output_scale_m: number("output_scale_m")?,
             };
-            config.validate()?;
+            config.validate().map_err(|e| e.to_string())?;
             let mut field = MlpField::new(config, bounds);
             read_mlp("mlp", &mut field.mlp)?;
             Ok(AnyField::Mlp(field))

@@ -11,6 +11,7 @@
 //! for a plain MLP). Here a point's encoding and its Jacobian are a few hundred
 //! multiply-adds on data that stays in cache.
 
+use crate::{invalid, InvalidSetting};
 use std::ops::Range;
 
 #[cfg(target_arch = "x86_64")]
@@ -57,36 +58,54 @@ impl EncodingConfig {
         self.levels * self.features_per_level
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
         if !(1..=MAX_LEVELS).contains(&self.levels) {
-            return Err(format!("levels must be 1..={MAX_LEVELS}, got {}", self.levels));
+            return Err(invalid("levels", format!("levels must be 1..={MAX_LEVELS}, got {}", self.levels)));
         }
         if !(1..=8).contains(&self.features_per_level) {
-            return Err(format!("features per level must be 1..=8, got {}", self.features_per_level));
+            return Err(invalid(
+                "features_per_level",
+                format!("features per level must be 1..=8, got {}", self.features_per_level),
+            ));
         }
         if self.features() > MAX_FEATURES {
-            return Err(format!("levels x features per level must be at most {MAX_FEATURES}, got {}", self.features()));
+            return Err(invalid(
+                "levels",
+                format!("levels x features per level must be at most {MAX_FEATURES}, got {}", self.features()),
+            ));
         }
         if !(10..=24).contains(&self.log2_table_size) {
-            return Err(format!("log2 table size must be 10..=24, got {}", self.log2_table_size));
+            return Err(invalid(
+                "log2_table_size",
+                format!("log2 table size must be 10..=24, got {}", self.log2_table_size),
+            ));
         }
         if self.table_bits != 16 && self.table_bits != 32 {
-            return Err(format!("table entries are stored in 16 or 32 bits, got {}", self.table_bits));
+            return Err(invalid(
+                "table_bits",
+                format!("table entries are stored in 16 or 32 bits, got {}", self.table_bits),
+            ));
         }
         if self.bspline_levels > self.levels {
-            return Err(format!(
-                "B-spline levels must be at most the {} levels, got {}",
-                self.levels, self.bspline_levels
+            return Err(invalid(
+                "bspline_levels",
+                format!("B-spline levels must be at most the {} levels, got {}", self.levels, self.bspline_levels),
             ));
         }
         if !(0.0..1.0).contains(&self.vertex_offset_cells) {
-            return Err(format!("vertex offset must be 0..1 cells, got {}", self.vertex_offset_cells));
+            return Err(invalid(
+                "vertex_offset_cells",
+                format!("vertex offset must be 0..1 cells, got {}", self.vertex_offset_cells),
+            ));
         }
         let ok = |v: f64| v.is_finite() && v > 0.0;
         if !ok(self.coarsest_cell_m) || !ok(self.finest_cell_m) || self.finest_cell_m > self.coarsest_cell_m {
-            return Err(format!(
-                "cell sizes must be positive with finest <= coarsest, got {} m and {} m",
-                self.finest_cell_m, self.coarsest_cell_m
+            return Err(invalid(
+                "finest_cell_m",
+                format!(
+                    "cell sizes must be positive with finest <= coarsest, got {} m and {} m",
+                    self.finest_cell_m, self.coarsest_cell_m
+                ),
             ));
         }
         Ok(())
@@ -846,7 +865,7 @@ mod tests {
         assert_eq!(coarse.levels[0].cells, [7, 8, 6]);
         assert_eq!(coarse.levels[0].entries, 8 * 9 * 7);
         let bad = EncodingConfig { bspline_levels: 5, ..config() }.validate().unwrap_err();
-        assert!(bad.contains("B-spline levels"), "{bad}");
+        assert!(bad.setting == "bspline_levels" && bad.to_string().contains("B-spline levels"), "{bad}");
     }
 
     #[test]

@@ -4,12 +4,13 @@
 //! from one forward pass and one analytic backward pass through the head and the
 //! encoding's Jacobian, all on the stack.
 
-#[cfg(target_arch = "x86_64")]
 use crate::encoding::PreparedPoint;
 use crate::encoding::{Encoding, EncodingConfig, MAX_FEATURES};
 use crate::mlp::Mlp;
 use crate::residual::SparseResidual;
 use crate::{check_batch, conservative, conservative_answer, Bounds, DistanceField, QueryError};
+#[cfg(target_arch = "x86_64")]
+use crate::{invalid, InvalidSetting};
 
 /// Shape of the fast model.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -123,19 +124,28 @@ impl FastConfig {
         c
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
         self.encoding.validate()?;
         if !(1..=64).contains(&self.hidden_width) || self.hidden_layers > 3 {
-            return Err(format!(
-                "the head takes 0..=3 hidden layers of 1..=64 units, got {} x {}",
-                self.hidden_layers, self.hidden_width
+            return Err(invalid(
+                "hidden_width",
+                format!(
+                    "the head takes 0..=3 hidden layers of 1..=64 units, got {} x {}",
+                    self.hidden_layers, self.hidden_width
+                ),
             ));
         }
         if !(self.output_scale_m.is_finite() && self.output_scale_m > 0.0) {
-            return Err(format!("output scale must be positive, got {} m", self.output_scale_m));
+            return Err(invalid(
+                "output_scale_m",
+                format!("output scale must be positive, got {} m", self.output_scale_m),
+            ));
         }
         if !(0.0..=10.0).contains(&self.relu_smoothing) {
-            return Err(format!("the head's ReLU smoothing must be 0..=10, got {}", self.relu_smoothing));
+            return Err(invalid(
+                "relu_smoothing",
+                format!("the head's ReLU smoothing must be 0..=10, got {}", self.relu_smoothing),
+            ));
         }
         Ok(())
     }

@@ -24,6 +24,19 @@ pub mod train;
 pub mod wall;
 
 pub use artifact::{load_model, save_model, AnyField, ArtifactError};
+
+/// A model's or training's setting outside what it may be: which setting (its field's
+/// name) and the sentence that says why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{problem}")]
+pub struct InvalidSetting {
+    pub setting: &'static str,
+    pub problem: String,
+}
+
+pub(crate) fn invalid(setting: &'static str, problem: String) -> InvalidSetting {
+    InvalidSetting { setting, problem }
+}
 pub use fast::FastField;
 pub use grid::{GridField, GridInterpolation};
 pub use reference::MlpField;

@@ -7,6 +7,7 @@
 //! Weights follow PyTorch's `nn.Linear` layout (`[out, in]`, row-major) so a model
 //! trained there loads unchanged.
 
+use crate::{invalid, InvalidSetting};
 use rand::Rng;
 
 #[cfg(target_arch = "x86_64")]
@@ -49,12 +50,18 @@ impl Mlp {
         self
     }
 
-    pub fn validate_shape(inputs: usize, hidden_width: usize, hidden_layers: usize) -> Result<(), String> {
+    pub fn validate_shape(inputs: usize, hidden_width: usize, hidden_layers: usize) -> Result<(), InvalidSetting> {
         if !(1..=MAX_WIDTH).contains(&inputs) || !(1..=MAX_WIDTH).contains(&hidden_width) {
-            return Err(format!("layer widths must be 1..={MAX_WIDTH}, got {inputs} inputs and {hidden_width} hidden"));
+            return Err(invalid(
+                "hidden_width",
+                format!("layer widths must be 1..={MAX_WIDTH}, got {inputs} inputs and {hidden_width} hidden"),
+            ));
         }
         if hidden_layers + 1 > MAX_LAYERS {
-            return Err(format!("at most {} hidden layers, got {hidden_layers}", MAX_LAYERS - 1));
+            return Err(invalid(
+                "hidden_layers",
+                format!("at most {} hidden layers, got {hidden_layers}", MAX_LAYERS - 1),
+            ));
         }
         Ok(())
     }

@@ -4,6 +4,7 @@
 //! metres.
 
 use crate::mlp::Mlp;
+use crate::{invalid, InvalidSetting};
 use crate::{Bounds, DistanceField};
 
 /// Shape of the reference MLP.
@@ -23,10 +24,13 @@ impl Default for MlpConfig {
 }
 
 impl MlpConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
         Mlp::validate_shape(3, self.hidden_width, self.hidden_layers)?;
         if !(self.output_scale_m.is_finite() && self.output_scale_m > 0.0) {
-            return Err(format!("output scale must be positive, got {} m", self.output_scale_m));
+            return Err(invalid(
+                "output_scale_m",
+                format!("output scale must be positive, got {} m", self.output_scale_m),
+            ));
         }
         Ok(())
     }

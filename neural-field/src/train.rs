@@ -6,6 +6,7 @@
 //! seeded by `(seed, s, w)`, so a run is repeated exactly for the same seed and thread
 //! count (the sum of the workers' gradients is taken in a fixed order).
 
+use crate::{invalid, InvalidSetting};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
@@ -153,50 +154,68 @@ impl Default for TrainSettings {
 }
 
 impl TrainSettings {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidSetting> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !(positive(self.band_m) && self.tissue_band_m.is_finite() && self.tissue_band_m >= 0.0) {
-            return Err(format!("band widths must be positive, got {} m and {} m", self.band_m, self.tissue_band_m));
+            return Err(invalid(
+                "band_m",
+                format!("band widths must be positive, got {} m and {} m", self.band_m, self.tissue_band_m),
+            ));
         }
         if !(self.gradient_weight.is_finite() && self.gradient_weight >= 0.0) {
-            return Err(format!("gradient weight must be zero or more, got {}", self.gradient_weight));
+            return Err(invalid(
+                "gradient_weight",
+                format!("gradient weight must be zero or more, got {}", self.gradient_weight),
+            ));
         }
         if !(self.gradient_fraction > 0.0 && self.gradient_fraction <= 1.0) {
-            return Err(format!("gradient fraction must be above 0 and at most 1, got {}", self.gradient_fraction));
+            return Err(invalid(
+                "gradient_fraction",
+                format!("gradient fraction must be above 0 and at most 1, got {}", self.gradient_fraction),
+            ));
         }
         if !(0.0..=1.0).contains(&self.band_fraction) {
-            return Err(format!("band fraction must be 0..=1, got {}", self.band_fraction));
+            return Err(invalid("band_fraction", format!("band fraction must be 0..=1, got {}", self.band_fraction)));
         }
         if !(0.0..=1.0).contains(&self.hard_fraction) {
-            return Err(format!("hard-voxel fraction must be 0..=1, got {}", self.hard_fraction));
+            return Err(invalid(
+                "hard_fraction",
+                format!("hard-voxel fraction must be 0..=1, got {}", self.hard_fraction),
+            ));
         }
         if !(64..=1 << 20).contains(&self.batch) {
-            return Err(format!("batch must be 64..=1048576 samples, got {}", self.batch));
+            return Err(invalid("batch", format!("batch must be 64..=1048576 samples, got {}", self.batch)));
         }
         if !(self.final_learning_rate_fraction > 0.0 && self.final_learning_rate_fraction <= 1.0) {
-            return Err(format!(
-                "the final learning-rate fraction must be above 0 and at most 1, got {}",
-                self.final_learning_rate_fraction
+            return Err(invalid(
+                "final_learning_rate_fraction",
+                format!(
+                    "the final learning-rate fraction must be above 0 and at most 1, got {}",
+                    self.final_learning_rate_fraction
+                ),
             ));
         }
         if let Some(lr) = self.learning_rate {
             if !positive(lr) || lr > 1.0 {
-                return Err(format!("learning rate must be in (0, 1], got {lr}"));
+                return Err(invalid("learning_rate", format!("learning rate must be in (0, 1], got {lr}")));
             }
         }
         if let Some(r) = self.residual {
             if !positive(r.threshold_voxels) || r.max_blocks > 1 << 24 {
-                return Err(format!(
-                    "the residual needs a positive threshold and at most 2^24 blocks, got {} voxel and {}",
-                    r.threshold_voxels, r.max_blocks
+                return Err(invalid(
+                    "residual",
+                    format!(
+                        "the residual needs a positive threshold and at most 2^24 blocks, got {} voxel and {}",
+                        r.threshold_voxels, r.max_blocks
+                    ),
                 ));
             }
         }
         if self.budget.is_zero() {
-            return Err("the training budget must be more than zero".into());
+            return Err(invalid("budget", "the training budget must be more than zero".into()));
         }
         if self.validation_voxels == 0 {
-            return Err("at least one validation voxel is needed".into());
+            return Err(invalid("validation_voxels", "at least one validation voxel is needed".into()));
         }
         Ok(())
     }
@@ -260,9 +279,9 @@ pub struct TrainSummary {
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error("invalid training settings: {0}")]
-    Settings(String),
+    Settings(InvalidSetting),
     #[error("invalid model: {0}")]
-    Model(String),
+    Model(InvalidSetting),
     #[error("the band (air within {band_m} m of the wall) holds no voxel")]
     EmptyBand { band_m: f64 },
 }
@@ -885,10 +904,13 @@ fn train_with(
         ModelChoice::Fast(config) => {
             config.validate().map_err(TrainError::Model)?;
             if settings.gradient_weight > 0.0 && config.hidden_layers > 1 {
-                return Err(TrainError::Model(format!(
-                    "the gradient term (weight {}; 1 by default) needs a head of at most one hidden layer, got {}; \
-                     train with gradient weight 0 (--gradient-weight 0) for a deeper head",
-                    settings.gradient_weight, config.hidden_layers
+                return Err(TrainError::Model(invalid(
+                    "hidden_layers",
+                    format!(
+                        "the gradient term (weight {}; 1 by default) needs a head of at most one hidden layer, got \
+                         {}; train with gradient weight 0 (--gradient-weight 0) for a deeper head",
+                        settings.gradient_weight, config.hidden_layers
+                    ),
                 )));
             }
             let mut field = FastField::new(*config, bounds);
@@ -928,7 +950,7 @@ fn train_with(
                 let network = &field;
                 let (residual, fit) =
                     crate::residual::fit(volume, &band, residual_settings, |p| network.eval_inside(p).0)
-                        .map_err(TrainError::Model)?;
+                        .map_err(|problem| TrainError::Model(invalid("residual", problem)))?;
                 if !residual.blocks().is_empty() {
                     field.residual = Some(Box::new(residual));
                     summary.validation = validate_on(&field, volume, &validation);
