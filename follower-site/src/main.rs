@@ -2,13 +2,10 @@
 //! the library.
 
 use clap::{Parser, Subcommand};
-use proto::net::ZenohArgs;
 
 #[derive(Parser)]
 #[command(version, about = "Telefield follower site: guided control next to the UR5e")]
 struct Cli {
-    #[command(flatten)]
-    zenoh: ZenohArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -16,7 +13,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Print one robot's incoming commands as the follower validates them (JSON lines).
-    Monitor(proto::net::MonitorArgs),
+    Monitor(proto::net::MonitorCommand),
     /// The follower service: guided control of the UR5e from the leader's commands.
     Run(follower_site::service::RunArgs),
     /// Replay a session's recording through the follower's core, rebuilt from the
@@ -34,9 +31,9 @@ fn main() -> std::process::ExitCode {
     site_common::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Monitor(args) => {
-            follower_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ()).map_err(Into::into)
-        }
+        Command::Monitor(m) => follower_site::monitor::run(&m.zenoh, &m.monitor, &mut std::io::stdout().lock())
+            .map(|_| ())
+            .map_err(Into::into),
         // SIGINT and SIGTERM stop the service cleanly: the arm holds, the recording is
         // finished.
         Command::Run(args) => site_common::shutdown_on_signals().map_err(anyhow::Error::from).and_then(|shutdown| {

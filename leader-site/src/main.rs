@@ -5,13 +5,10 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
 use leader_site::device::DeviceChoice;
-use proto::net::ZenohArgs;
 
 #[derive(Parser)]
 #[command(version, about = "Telefield leader site: the surgeon's client")]
 struct Cli {
-    #[command(flatten)]
-    zenoh: ZenohArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -19,7 +16,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Print one robot's follower state and feedback as the leader validates them (JSON lines).
-    Monitor(proto::net::MonitorArgs),
+    Monitor(proto::net::MonitorCommand),
     /// Run the leader: read the device, publish commands, render feedback, show the follower.
     Run(RunArgs),
 }
@@ -63,9 +60,9 @@ fn main() -> std::process::ExitCode {
     site_common::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Monitor(args) => {
-            leader_site::monitor::run(&cli.zenoh, args, &mut std::io::stdout().lock()).map(|_| ()).map_err(Into::into)
-        }
+        Command::Monitor(m) => leader_site::monitor::run(&m.zenoh, &m.monitor, &mut std::io::stdout().lock())
+            .map(|_| ())
+            .map_err(Into::into),
         Command::Run(args) => run(args),
     };
     site_common::exit_code(result)

@@ -6,13 +6,25 @@
 use std::process::Command;
 
 #[test]
-fn help_lists_the_monitor_and_the_shared_zenoh_flags() {
-    let out = Command::new(env!("CARGO_BIN_EXE_leader-site")).arg("--help").output().unwrap();
-    assert!(out.status.success());
-    let text = String::from_utf8_lossy(&out.stdout);
-    for expected in ["monitor", "--zenoh-config", "--connect", "--listen", "--mode"] {
-        assert!(text.contains(expected), "help lacks {expected}:\n{text}");
+fn help_lists_the_monitor_and_only_the_monitor_takes_the_zenoh_flags() {
+    let help = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_leader-site")).args(args).output().unwrap();
+        assert!(out.status.success(), "{args:?}");
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    assert!(help(&["--help"]).contains("monitor"));
+    let monitor = help(&["monitor", "--help"]);
+    for expected in ["--zenoh-config", "--connect", "--listen", "--mode"] {
+        assert!(monitor.contains(expected), "monitor's help lacks {expected}:\n{monitor}");
     }
+    // The service joins the network its config file names: a flag it would ignore is
+    // refused, not silently taken.
+    assert!(!help(&["run", "--help"]).contains("--connect"));
+    let out = Command::new(env!("CARGO_BIN_EXE_leader-site"))
+        .args(["run", "--config", "x.toml", "--mode", "peer"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--mode"));
 }
 
 #[test]

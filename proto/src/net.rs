@@ -261,6 +261,16 @@ mod tests {
     }
 }
 
+/// A `monitor` subcommand's options: the network it joins (the shared Zenoh block,
+/// which only the commands that open a session from flags take) and what it listens to.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MonitorCommand {
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    #[command(flatten)]
+    pub monitor: MonitorArgs,
+}
+
 /// How long a diagnostic monitor runs.
 #[derive(Debug, Clone, clap::Args)]
 pub struct MonitorArgs {
