@@ -242,6 +242,14 @@ impl Isosurface {
         self.nearest_within(p, bound).unwrap_or_else(|| self.distance(p))
     }
 
+    /// [`Self::distance`] if some point of the wall lies within `bound` of `p`, found
+    /// opening only the cells that could hold one; `None` (and no further search) if none
+    /// does: for a caller with a good guess of the distance and a sure bound to fall back
+    /// on.
+    pub fn distance_if_within(&self, p: [f64; 3], bound: f64) -> Option<WallDistance> {
+        self.nearest_within(p, bound)
+    }
+
     /// The nearest point of the wall to `p` if one lies within `bound` of it (the
     /// search's only shortcut: no cell farther is opened); `None` if none does.
     fn nearest_within(&self, p: [f64; 3], bound: f64) -> Option<WallDistance> {

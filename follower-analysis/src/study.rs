@@ -22,7 +22,7 @@ use guidance::{GuidanceSettings, Tool};
 use neural_field::eval::EvalSettings;
 use neural_field::fast::FastConfig;
 use neural_field::train::{train, ModelChoice, TrainSettings};
-use neural_field::{GridField, SdfVolume};
+use neural_field::SdfVolume;
 use scripted_operator::{Route, ScriptSettings};
 use serde_json::json;
 
@@ -125,7 +125,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
             "v_max_m_s": base.v_max_m_s, "w_max_rad_s": base.w_max_rad_s,
             "probe_radius_m": base.probe_radius_m, "probe_band_m": base.probe_band_m,
         },
-        "clearance": "whole tool surface against the scan's exact distance (guidance::clearance)",
+        "clearance": "whole tool surface against the exact distance to the scan's threshold isosurface, \
+            exact up to 5 mm beyond the largest d_safe (neural_field::ExactNearWall; guidance::clearance)",
         "follower": if args.follower == "core" {
             "the follower's core on the simulated UR5e (follower_analysis::simulated_session)"
         } else {
@@ -272,7 +273,10 @@ impl StudiedRoutes {
         route: &Route,
     ) -> anyhow::Result<()> {
         let volume = &scene.volume;
-        let truth = GridField::new(volume.clone());
+        // Judged against the scan's wall, exactly up to 5 mm beyond the largest clearance
+        // kept (where the surface is, the tool's radius on).
+        let largest = scene.d_safe_m.iter().cloned().fold(0.0, f64::max) + scene.tool.radius_m;
+        let truth = neural_field::ExactNearWall::new(&scene.wall, volume.clone(), largest + 0.005)?;
         let region = route_region(route, volume, 0.01);
         let primitive =
             PrimitiveField::fit(volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });

@@ -41,7 +41,7 @@ pub use fast::FastField;
 pub use grid::{GridField, GridInterpolation};
 pub use reference::MlpField;
 pub use sdf_volume::SdfVolume;
-pub use wall::WallField;
+pub use wall::{ExactNearWall, WallField};
 
 /// The box a model is defined on, in the `patient` frame, metres.
 #[derive(Debug, Clone, Copy, PartialEq)]

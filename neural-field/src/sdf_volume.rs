@@ -52,6 +52,8 @@ pub enum SdfVolumeError {
     NonFinite([usize; 3]),
     #[error("the distance volume has no air voxel or no tissue voxel, so it has no wall")]
     NoWall,
+    #[error("the distance volume records no band where it is the wall's exact distance, or one narrower than a voxel diagonal")]
+    NotExact,
     #[error("distance transform: {0}")]
     Distance(String),
     #[error("the scan's wall: {0}")]

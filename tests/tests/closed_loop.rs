@@ -3,11 +3,11 @@
 //! the mouth into the oral cavity and pushes it into the palate, the tongue and the
 //! cheek. Unguided, it enters tissue; guided by the phantom's learned fast field, no point
 //! of the stick's surface comes closer than `d_safe - epsilon` to tissue, measured along
-//! the whole tool against the distance volume of the scan's wall (exact at the voxels,
-//! trilinear between them: the simulation's per-step truth; searching the wall at every
-//! sample of every step took 45 s). Epsilon is the field's certified error against that
-//! wall, its largest distance error in the band, on the voxels or at a million off-grid
-//! points, with nothing added (S8). The field is the sessions' ([`learned_phantom`]),
+//! the whole tool against the exact distance to the scan's wall, its threshold isosurface
+//! (`neural_field::ExactNearWall`: the wall itself wherever the distance is below
+//! `d_safe` + 5 mm, and in tissue to 2.5 mm, found through the voxel grid). Epsilon is the field's certified error against
+//! that wall, its largest distance error in the band, on the voxels or at a million
+//! off-grid points, with nothing added (S8). The field is the sessions' ([`learned_phantom`]),
 //! learnt once.
 
 use std::sync::Arc;
@@ -15,13 +15,15 @@ use std::sync::Arc;
 use follower_analysis::closed_loop::{simulate, Guidance, Kinematic};
 use follower_analysis::scripted_operator::{Route, ScriptSettings, ScriptedOperator};
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
-use neural_field::GridField;
+use neural_field::ExactNearWall;
 use tests::follower_fixture::{learned_phantom, phantom_wall};
 
 pub(super) fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_tissue() {
     let learned = learned_phantom();
     let epsilon = learned.epsilon_m;
-    let truth = GridField::new(phantom_wall().volume.clone());
+    let wall = phantom_wall();
+    let d_safe_m = 0.003;
+    let truth = ExactNearWall::new(&wall.wall, wall.volume.clone(), d_safe_m + 0.005).unwrap();
 
     // The pivot enters along -y through the mouth; the 4 cm stick ahead of it.
     let length = 0.04;
@@ -36,8 +38,7 @@ pub(super) fn s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided
     let script = ScriptSettings { explore_amplitude_m: 0.003, explore_rotation_rad: 0.1, ..Default::default() };
     let operator = ScriptedOperator::new(route, script).unwrap();
     let tool = Tool::stick(length, 0.002, 8).unwrap();
-    let settings =
-        GuidanceSettings { d_safe_m: 0.003, time_limit_s: 1.0, field_error_m: epsilon, ..Default::default() };
+    let settings = GuidanceSettings { d_safe_m, time_limit_s: 1.0, field_error_m: epsilon, ..Default::default() };
 
     let none = Guidance::None { v_max_m_s: settings.v_max_m_s, w_max_rad_s: settings.w_max_rad_s };
     let mut none = Kinematic::new(none, &operator, 500.0);
