@@ -14,7 +14,6 @@ use crate::runs::{
     kinematic, region_voxels, route_region, run_study, tip_path, GuidanceKind, MakeFollower, StudyFields, StudyRun,
     StudySpec,
 };
-use anyhow::{bail, Context};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use ct_volume::CtScan;
@@ -27,6 +26,35 @@ use scripted_operator::{Route, ScriptSettings};
 use serde_json::json;
 
 use crate::simulated_session::SimulatedFollower;
+
+/// Why the study did not run or write its folder: a bad option (named), a step that
+/// failed (named, with its cause), or a run.
+#[derive(Debug, thiserror::Error)]
+pub enum StudyCommandError {
+    #[error("{0}")]
+    Option(String),
+    #[error("{what}: {detail}")]
+    Step { what: String, detail: String },
+    #[error(transparent)]
+    Runs(#[from] crate::runs::StudyError),
+}
+
+/// A failed step's error, named for what the study was doing.
+trait Step<T> {
+    fn step(self, what: impl Into<String>) -> Result<T, StudyCommandError>;
+}
+
+impl<T, E: std::fmt::Display> Step<T> for Result<T, E> {
+    fn step(self, what: impl Into<String>) -> Result<T, StudyCommandError> {
+        self.map_err(|e| StudyCommandError::Step { what: what.into(), detail: e.to_string() })
+    }
+}
+
+impl<T> Step<T> for Option<T> {
+    fn step(self, what: impl Into<String>) -> Result<T, StudyCommandError> {
+        self.ok_or_else(|| StudyCommandError::Option(what.into()))
+    }
+}
 
 /// Format name and version of `study.json`.
 pub const STUDY_FORMAT: &str = "telefield-study/1";
@@ -92,7 +120,7 @@ pub struct StudyArgs {
 }
 
 /// Runs the study and writes its folder; returns the path of `study.json`.
-pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
+pub fn run(args: &StudyArgs) -> Result<PathBuf, StudyCommandError> {
     let scene = StudyScene::load(args)?;
     let learned = LearnedField::train(args, &scene)?;
     // Offline: a slow step is never a reason to hold, so the results do not depend on the machine.
@@ -103,8 +131,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         probe_band_m: args.probe_band_mm * 1e-3,
         ..Default::default()
     };
-    base.validate().context("--probe-radius-mm / --probe-band-mm")?;
-    std::fs::create_dir_all(args.out.join("runs")).with_context(|| format!("cannot create {}", args.out.display()))?;
+    base.validate().step("--probe-radius-mm / --probe-band-mm")?;
+    std::fs::create_dir_all(args.out.join("runs")).step(format!("cannot create {}", args.out.display()))?;
     let script = ScriptSettings { seed: args.seed, ..Default::default() };
     let mut studied = StudiedRoutes::default();
     for (route_name, route) in &scene.routes {
@@ -143,8 +171,8 @@ pub fn run(args: &StudyArgs) -> anyhow::Result<PathBuf> {
         "pictures": studied.pictures,
     });
     let path = args.out.join("study.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&study)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_string_pretty(&study).step("writing study.json")? + "\n")
+        .step(format!("cannot write {}", path.display()))?;
     println!("learned field: certified error (epsilon) {:.3} mm", learned.epsilon_m * 1e3);
     print_table(&studied.every_run);
     Ok(path)
@@ -163,38 +191,40 @@ struct StudyScene {
 }
 
 impl StudyScene {
-    fn load(args: &StudyArgs) -> anyhow::Result<Self> {
+    fn load(args: &StudyArgs) -> Result<Self, StudyCommandError> {
         let d_safe_m = parse_list(&args.d_safe_mm, "--d-safe-mm")?.into_iter().map(|v| v * 1e-3).collect::<Vec<_>>();
         if d_safe_m.is_empty() {
-            bail!("--d-safe-mm needs at least one value");
+            return Err(StudyCommandError::Option("--d-safe-mm needs at least one value".into()));
         }
         if !(50.0..=2000.0).contains(&args.rate_hz) {
-            bail!("--rate-hz must be in 50..=2000, got {}", args.rate_hz);
+            return Err(StudyCommandError::Option(format!("--rate-hz must be in 50..=2000, got {}", args.rate_hz)));
         }
         let tool = Tool::stick(args.tool_length_mm * 1e-3, args.tool_radius_mm * 1e-3, args.tool_samples)
-            .context("the tool (--tool-length-mm, --tool-radius-mm, --tool-samples)")?;
+            .step("the tool (--tool-length-mm, --tool-radius-mm, --tool-samples)")?;
         let (scan, source, scan_sha256) = match &args.ct {
             Some(path) => {
-                let (scan, _) =
-                    ct_volume::load_scan(path).with_context(|| format!("cannot read {}", path.display()))?;
-                let sha = ct_volume::source_sha256(path)?;
+                let (scan, _) = ct_volume::load_scan(path).step(format!("cannot read {}", path.display()))?;
+                let sha = ct_volume::source_sha256(path).step(format!("hashing {}", path.display()))?;
                 (scan, path.display().to_string(), Some(sha))
             }
             None => (head_phantom(&PhantomSettings::small()), "phantom (small)".to_string(), None),
         };
         if !(0.0..=200.0).contains(&args.pad_anterior_mm) {
-            bail!("--pad-anterior-mm must be in 0..=200, got {}", args.pad_anterior_mm);
+            return Err(StudyCommandError::Option(format!(
+                "--pad-anterior-mm must be in 0..=200, got {}",
+                args.pad_anterior_mm
+            )));
         }
         let scan = pad_anterior(scan, args.pad_anterior_mm * 1e-3)?;
-        let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).context("the scan's wall")?;
-        let mut volume = wall.volume().context("distance volume of the scan")?;
+        let wall = neural_field::WallField::new(&scan, &MaskSettings::default()).step("the scan's wall")?;
+        let mut volume = wall.volume().step("distance volume of the scan")?;
         volume.source_scan_sha256 = scan_sha256;
         let route = match &args.route_mm {
             Some(text) => parse_route(text)?,
             None => {
                 let start_clearance = d_safe_m.iter().cloned().fold(0.0, f64::max) + tool.radius_m + 0.005;
                 crate::route::find_route(&volume, tool.length_m, tool.radius_m + 0.002, start_clearance)
-                    .context("finding the route in the scan (or give --route-mm)")?
+                    .step("finding the route in the scan (or give --route-mm)")?
             }
         };
         tracing::info!(?route, "route");
@@ -216,7 +246,7 @@ struct LearnedField {
 }
 
 impl LearnedField {
-    fn train(args: &StudyArgs, scene: &StudyScene) -> anyhow::Result<Self> {
+    fn train(args: &StudyArgs, scene: &StudyScene) -> Result<Self, StudyCommandError> {
         let budget = Duration::from_secs_f64(args.train_s.clamp(1.0, 3600.0));
         let settings = TrainSettings {
             budget: if args.train_steps.is_some() { Duration::from_secs(3600) } else { budget },
@@ -227,7 +257,8 @@ impl LearnedField {
             ..Default::default()
         };
         let config = FastConfig::for_voxel_size(scene.volume.voxel_size());
-        let (learned, summary) = train(&scene.volume, &ModelChoice::Fast(config), &settings, |_| {})?;
+        let (learned, summary) =
+            train(&scene.volume, &ModelChoice::Fast(config), &settings, |_| {}).step("training the field")?;
         let accuracy =
             neural_field::eval::evaluate_against_wall(&learned, &scene.volume, &scene.wall, &EvalSettings::default());
         let epsilon_m = accuracy.certified_error_m();
@@ -271,12 +302,13 @@ impl StudiedRoutes {
         base: GuidanceSettings,
         route_name: &str,
         route: &Route,
-    ) -> anyhow::Result<()> {
+    ) -> Result<(), StudyCommandError> {
         let volume = &scene.volume;
         // Judged against the scan's wall, exactly up to 5 mm beyond the largest clearance
         // kept (where the surface is, the tool's radius on).
         let largest = scene.d_safe_m.iter().cloned().fold(0.0, f64::max) + scene.tool.radius_m;
-        let truth = neural_field::ExactNearWall::new(&scene.wall, volume.clone(), largest + 0.005)?;
+        let truth = neural_field::ExactNearWall::new(&scene.wall, volume.clone(), largest + 0.005)
+            .step("the judge of clearance")?;
         let region = route_region(route, volume, 0.01);
         let primitive =
             PrimitiveField::fit(volume, &FitSettings { region, max_spheres: 64, min_radius_m: 0.002, max_boxes: 8 });
@@ -326,8 +358,7 @@ impl StudiedRoutes {
                 set.iter().map(|run| (tip_path(&scene.tool, &run.steps), colour(run.guidance).0)).collect();
             let paths: Vec<_> = tips.iter().map(|(path, c)| (path.as_slice(), *c)).collect();
             write_paths_png(&args.out.join(&png), &scene.scan, volume, &paths, route.pharynx[0])?;
-            std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe))
-                .with_context(|| format!("cannot write {svg}"))?;
+            std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe)).step(format!("cannot write {svg}"))?;
             self.pictures
                 .push(json!({"route": route_name, "d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
         }
@@ -345,12 +376,14 @@ impl StudiedRoutes {
 }
 
 /// The scan with `metres` of air (-1000 HU) added beyond its anterior (+y) face.
-pub fn pad_anterior(scan: CtScan, metres: f64) -> anyhow::Result<CtScan> {
+pub fn pad_anterior(scan: CtScan, metres: f64) -> Result<CtScan, StudyCommandError> {
     if metres <= 0.0 {
         return Ok(scan);
     }
     if !scan.affine.is_canonical() {
-        bail!("--pad-anterior-mm needs a scan whose voxel axes run along the patient axes (give 0 to skip)");
+        return Err(StudyCommandError::Option(
+            "--pad-anterior-mm needs a scan whose voxel axes run along the patient axes (give 0 to skip)".into(),
+        ));
     }
     let [nx, ny, nz] = scan.dims;
     let extra = (metres / scan.affine.spacing()[1]).ceil() as usize;
@@ -366,12 +399,12 @@ pub fn pad_anterior(scan: CtScan, metres: f64) -> anyhow::Result<CtScan> {
     Ok(CtScan { dims: [nx, rows, nz], data, affine: scan.affine })
 }
 
-fn parse_list(text: &str, what: &str) -> anyhow::Result<Vec<f64>> {
+fn parse_list(text: &str, what: &str) -> Result<Vec<f64>, StudyCommandError> {
     text.split(',')
         .map(|v| {
-            let x: f64 = v.trim().parse().with_context(|| format!("{what}: {v:?} is not a number"))?;
+            let x: f64 = v.trim().parse().step(format!("{what}: {v:?} is not a number"))?;
             if !x.is_finite() || x < 0.0 {
-                bail!("{what}: {v:?} must be finite and not negative");
+                return Err(StudyCommandError::Option(format!("{what}: {v:?} must be finite and not negative")));
             }
             Ok(x)
         })
@@ -381,24 +414,27 @@ fn parse_list(text: &str, what: &str) -> anyhow::Result<Vec<f64>> {
 /// `start;mouth;pharynx[;push...]`, each `x,y,z` in millimetres.
 /// A route written `start;mouth;pharynx[;push...]`, each `x,y,z` in millimetres in the
 /// patient frame (the `--route-mm` of `study` and `telefield demo`).
-pub fn parse_route(text: &str) -> anyhow::Result<Route> {
+pub fn parse_route(text: &str) -> Result<Route, StudyCommandError> {
     let points = text
         .split(';')
         .map(|p| {
             let v = p.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<Vec<_>, _>>();
             match v {
                 Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => Ok([v[0] * 1e-3, v[1] * 1e-3, v[2] * 1e-3]),
-                _ => bail!("--route-mm: {p:?} is not x,y,z in millimetres"),
+                _ => Err(StudyCommandError::Option(format!("--route-mm: {p:?} is not x,y,z in millimetres"))),
             }
         })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .collect::<Result<Vec<_>, StudyCommandError>>()?;
     if points.len() < 3 {
-        bail!("--route-mm needs start;mouth;pharynx and optional push targets, got {} points", points.len());
+        return Err(StudyCommandError::Option(format!(
+            "--route-mm needs start;mouth;pharynx and optional push targets, got {} points",
+            points.len()
+        )));
     }
     Ok(Route { start: points[0], mouth: points[1], pharynx: points[2], push_targets: points[3..].to_vec() })
 }
 
-fn write_trajectory(path: &Path, run: &StudyRun) -> anyhow::Result<()> {
+fn write_trajectory(path: &Path, run: &StudyRun) -> Result<(), StudyCommandError> {
     let mut text = String::from("t,px,py,pz,qx,qy,qz,qw\n");
     for s in &run.steps {
         let (p, q) = (s.position, s.orientation);
@@ -406,9 +442,10 @@ fn write_trajectory(path: &Path, run: &StudyRun) -> anyhow::Result<()> {
             text,
             "{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
             s.t_s, p[0], p[1], p[2], q[0], q[1], q[2], q[3]
-        )?;
+        )
+        .step("formatting a trajectory")?;
     }
-    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+    std::fs::write(path, text).step(format!("cannot write {}", path.display()))
 }
 
 /// Line colours per guidance: none red, primitive orange, INF green.
@@ -429,7 +466,7 @@ pub fn write_paths_png(
     volume: &SdfVolume,
     paths: &[(&[[f64; 3]], [u8; 3])],
     x_m: f64,
-) -> anyhow::Result<()> {
+) -> Result<(), StudyCommandError> {
     let [nx, ny, nz] = volume.dims;
     let i = (volume.voxel_index([x_m, 0.0, 0.0])[0].round().max(0.0) as usize).min(nx - 1);
     let [_, sy, sz] = volume.spacing;
@@ -465,13 +502,12 @@ pub fn write_paths_png(
             draw_line(&mut rgb, width, height, to_pixel(pair[0]), to_pixel(pair[1]), *c);
         }
     }
-    let file = std::io::BufWriter::new(
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
-    );
+    let file = std::io::BufWriter::new(std::fs::File::create(path).step(format!("cannot create {}", path.display()))?);
     let mut encoder = png::Encoder::new(file, width as u32, height as u32);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
-    encoder.write_header()?.write_image_data(&rgb)?;
+    let writing = || format!("writing {}", path.display());
+    encoder.write_header().step(writing())?.write_image_data(&rgb).step(writing())?;
     Ok(())
 }
 
