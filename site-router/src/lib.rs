@@ -17,6 +17,15 @@ pub fn open(args: &ZenohArgs) -> Result<zenoh::Session, SessionError> {
     proto::net::open_session(&ZenohArgs { mode: Some(ZenohMode::Router), ..args.clone() })
 }
 
+/// A router from a zenoh configuration already in hand (a shipped file loaded and
+/// changed as data); its mode is forced to `router`, as [`open`] forces it.
+pub fn open_config(mut config: zenoh::Config) -> Result<zenoh::Session, SessionError> {
+    config
+        .insert_json5("mode", "\"router\"")
+        .map_err(|e| SessionError::Open(format!("cannot make the config a router's: {e}")))?;
+    zenoh::open(config).wait().map_err(|e| SessionError::Open(e.to_string()))
+}
+
 /// A router listening on `listen` and connecting to `connect` (other sites' routers),
 /// without a file: what tests and the one-machine demo start.
 pub fn open_at(listen: &[String], connect: &[String]) -> Result<zenoh::Session, SessionError> {

@@ -6,7 +6,7 @@
 //! own site's router. Every router listens on ports the system gives it (port 0) and is
 //! asked where it listens: no port is chosen before it is bound.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -16,22 +16,37 @@ use proto::net::{ZenohArgs, MIXED_RELIABILITY};
 /// The identities the shipped TLS configs name, one per site's router.
 pub const SITE_IDENTITIES: [&str; 3] = ["leader-router", "follower-router", "store-router"];
 
-/// `deploy/zenoh/tls/<name>` as shipped, written to `out/<name>` with only what each
-/// installation sets changed: the certificate folder (`pki`), every listener on port 0
-/// on loopback (the system gives the ports; [`SiteRouter`] reads them back), and the
-/// operating site's router, where the others connect, at `localhost:wan_port` (a name
-/// the certificates carry, so the name check stays on).
-pub fn shipped_tls_config(name: &str, pki: &Path, wan_port: u16, out: &Path) -> PathBuf {
+/// `deploy/zenoh/tls/<name>` as shipped, loaded as zenoh's configuration and changed as
+/// data where each installation sets its own: the certificates in `pki` (those of
+/// `identity`), every listener on loopback port 0 (the system gives the ports;
+/// [`SiteRouter`] reads them back), and the operating site's router, where the others
+/// connect, at `localhost:wan_port` (a name the certificates carry, so the name check
+/// stays on). A key the shipped file lacks fails here, naming it.
+pub fn shipped_tls_config(name: &str, identity: &str, pki: &Path, wan_port: u16) -> zenoh::Config {
     let source = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/zenoh/tls").join(name);
-    let text = std::fs::read_to_string(&source)
-        .unwrap_or_else(|e| panic!("{}: {e}", source.display()))
-        .replace("/etc/telefield/pki", pki.to_str().expect("a UTF-8 path"))
-        .replace("tcp/127.0.0.1:7447", "tcp/127.0.0.1:0")
-        .replace("tls/0.0.0.0:7448", "tls/127.0.0.1:0")
-        .replace("tls/follower-site.example.org:7448", &format!("tls/localhost:{wan_port}"));
-    let path = out.join(name);
-    std::fs::write(&path, text).unwrap();
-    path
+    let mut config = proto::net::load_zenoh_config(&source).unwrap_or_else(|e| panic!("{e}"));
+    let set = |config: &mut zenoh::Config, key: &str, value: serde_json::Value| {
+        config.insert_json5(key, &value.to_string()).unwrap_or_else(|e| panic!("{name}: {key}: {e}"));
+    };
+    let endpoints = |config: &zenoh::Config, key: &str| -> Vec<String> {
+        let json = config.get_json(key).unwrap_or_else(|e| panic!("{name} has no {key}: {e}"));
+        serde_json::from_str(&json).unwrap_or_else(|e| panic!("{name}: {key}: {e}"))
+    };
+    let listen: Vec<String> = endpoints(&config, "listen/endpoints")
+        .iter()
+        .map(|e| format!("{}/127.0.0.1:0", e.split('/').next().expect("a protocol")))
+        .collect();
+    set(&mut config, "listen/endpoints", listen.into());
+    if !endpoints(&config, "connect/endpoints").is_empty() {
+        set(&mut config, "connect/endpoints", vec![format!("tls/localhost:{wan_port}")].into());
+    }
+    let pem = |file: &str| pki.join(file).to_str().expect("a UTF-8 path").to_owned();
+    set(&mut config, "transport/link/tls/root_ca_certificate", pem("ca.pem").into());
+    for side in ["listen", "connect"] {
+        set(&mut config, &format!("transport/link/tls/{side}_certificate"), pem(&format!("{identity}.pem")).into());
+        set(&mut config, &format!("transport/link/tls/{side}_private_key"), pem(&format!("{identity}.key")).into());
+    }
+    config
 }
 
 /// A site's router in this process and where it listens, as bound.
@@ -47,20 +62,23 @@ pub struct SiteRouter {
 
 impl SiteRouter {
     pub fn open(args: &ZenohArgs) -> anyhow::Result<Self> {
-        let session = site_router::open(args)?;
+        Self::bound(site_router::open(args)?, args.clone())
+    }
+
+    /// A router from a configuration in hand ([`shipped_tls_config`]).
+    pub fn open_config(config: zenoh::Config) -> anyhow::Result<Self> {
+        Self::bound(site_router::open_config(config)?, ZenohArgs::default())
+    }
+
+    fn bound(session: zenoh::Session, args: ZenohArgs) -> anyhow::Result<Self> {
         let local = site_router::listening_on(&session, "tcp").context("the router has no tcp listener")?;
         let wan_port = ["tls", "udp"]
             .iter()
             .find_map(|protocol| site_router::listening_on(&session, protocol))
             .and_then(|endpoint| site_router::port_of(&endpoint));
         // Its listeners as bound (metadata included), so a restart takes the same ports.
-        let again = ZenohArgs { listen: site_router::listening(&session), ..args.clone() };
+        let again = ZenohArgs { listen: site_router::listening(&session), ..args };
         Ok(Self { session, local, wan_port, again })
-    }
-
-    /// A router from a config file.
-    pub fn open_file(config: PathBuf) -> anyhow::Result<Self> {
-        Self::open(&ZenohArgs { config: Some(config), ..Default::default() })
     }
 }
 
@@ -127,18 +145,21 @@ impl TwoSites {
     pub fn start_shipped_tls(profile: LinkProfile, seed: u64, dir: &Path) -> anyhow::Result<Self> {
         let pki = dir.join("pki");
         site_router::pki::issue(&pki, &SITE_IDENTITIES.map(String::from), &[], 2)?;
-        let follower = SiteRouter::open_file(shipped_tls_config("follower-router.json5", &pki, 0, dir))?;
+        let follower =
+            SiteRouter::open_config(shipped_tls_config("follower-router.json5", "follower-router", &pki, 0))?;
         let wan_port = follower.wan_port.context("the follower's router has no tls listener")?;
         let links = [
             wan_link("wan", Transport::Tcp, wan_port, &profile)?,
             wan_link("store-wan", Transport::Tcp, wan_port, &profile)?,
         ];
         let emulator = Emulator::start(&links, seed)?;
-        let across = |name: &str, link: usize| {
-            SiteRouter::open_file(shipped_tls_config(name, &pki, emulator.listen_addr(link).port(), dir))
+        let across = |identity: &str, link: usize| {
+            let config =
+                shipped_tls_config(&format!("{identity}.json5"), identity, &pki, emulator.listen_addr(link).port());
+            SiteRouter::open_config(config)
         };
-        let leader = across("leader-router.json5", 0)?;
-        let store = across("store-router.json5", 1)?;
+        let leader = across("leader-router", 0)?;
+        let store = across("store-router", 1)?;
         Ok(Self {
             follower_router_at: follower.local,
             follower_router_again: follower.again,

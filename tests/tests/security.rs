@@ -152,8 +152,9 @@ pub(super) fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_oth
     issue_with(&expired, &["leader-router".into()], &[], current, lapsed).unwrap();
     issue_with(&expired, &["store-router".into()], &[], current, current).unwrap();
 
-    let follower_router = SiteRouter::open_file(shipped_tls_config("follower-router.json5", &pki, 0, dir.path()))
-        .expect("the operating site's router opens from the shipped config");
+    let follower_router =
+        SiteRouter::open_config(shipped_tls_config("follower-router.json5", "follower-router", &pki, 0))
+            .expect("the operating site's router opens from the shipped config");
     let wan = follower_router.wan_port.expect("the operating site's router listens for the other sites");
 
     // The operating site, on loopback: the follower's subscriptions and its engage
@@ -176,7 +177,7 @@ pub(super) fn each_identity_does_exactly_what_the_shipped_acl_allows_and_the_oth
 
     // The surgeon's site as shipped: its router across the WAN with its certificate,
     // the leader a client of it.
-    let leader_router = SiteRouter::open_file(shipped_tls_config("leader-router.json5", &pki, wan, dir.path()))
+    let leader_router = SiteRouter::open_config(shipped_tls_config("leader-router.json5", "leader-router", &pki, wan))
         .expect("the surgeon's site's router opens from the shipped config");
     let leader = Actor::new("leader-router", client_of(&leader_router.local));
     // The surgeon's display: hears the robot's state and asks it to engage, on a
@@ -262,12 +263,8 @@ fn versions(store: &Path) -> Vec<u64> {
 
 /// A store site across the WAN: the shipped store router under `identity`'s
 /// certificate, and the router's loopback endpoint.
-fn store_site(identity: &str, pki: &Path, wan: u16, dir: &Path) -> (zenoh::Session, String) {
-    let shipped = shipped_tls_config("store-router.json5", pki, wan, dir);
-    let text = std::fs::read_to_string(&shipped).unwrap().replace("/store-router.", &format!("/{identity}."));
-    let config = dir.join(format!("{identity}.json5"));
-    std::fs::write(&config, text).unwrap();
-    let router = SiteRouter::open_file(config).unwrap();
+fn store_site(identity: &str, pki: &Path, wan: u16) -> (zenoh::Session, String) {
+    let router = SiteRouter::open_config(shipped_tls_config("store-router.json5", identity, pki, wan)).unwrap();
     (router.session, router.local)
 }
 
@@ -280,8 +277,9 @@ pub(super) fn mirrored_stores_pull_each_others_versions_through_the_shipped_acl_
     let pki = dir.path().join("pki");
     issue(&pki, &["follower-router".into(), "store-router".into(), "mirror-router".into(), VISITOR.into()], &[], 2)
         .unwrap();
-    let follower_router = SiteRouter::open_file(shipped_tls_config("follower-router.json5", &pki, 0, dir.path()))
-        .expect("the operating site's router opens from the shipped config");
+    let follower_router =
+        SiteRouter::open_config(shipped_tls_config("follower-router.json5", "follower-router", &pki, 0))
+            .expect("the operating site's router opens from the shipped config");
     let wan = follower_router.wan_port.expect("the operating site's router listens for the other sites");
 
     // Two hospitals' stores, slots 1 and 2 of 2, each with a version of its own, and a
@@ -296,7 +294,7 @@ pub(super) fn mirrored_stores_pull_each_others_versions_through_the_shipped_acl_
         cli(&["import", "--store", store.to_str().unwrap(), "--model", model.to_str().unwrap(), "--trusted", p]);
     }
     let sites: Vec<(zenoh::Session, String)> =
-        stores.iter().map(|(identity, _, _)| store_site(identity, &pki, wan, dir.path())).collect();
+        stores.iter().map(|(identity, _, _)| store_site(identity, &pki, wan)).collect();
     let _servers: Vec<Process> = stores[..2]
         .iter()
         .zip(&sites)
