@@ -109,6 +109,11 @@ pub struct ZenohSection {
 }
 
 impl ZenohSection {
+    /// A site process's table: a client of its site's router at `router`, nothing else.
+    pub fn client_of(router: &str) -> Self {
+        Self { mode: Some("client".into()), connect: vec![router.into()], ..Default::default() }
+    }
+
     /// Makes a relative `config` file path relative to `base` (the config file's folder).
     pub fn resolve_paths(&mut self, base: &std::path::Path) {
         if let Some(file) = &mut self.config {

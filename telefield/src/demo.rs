@@ -610,7 +610,7 @@ fn follower_config(
     let mut config: follower_site::config::FollowerConfig =
         site_common::config::parse_toml(Path::new("deploy/follower.toml"), SHIPPED_FOLLOWER)?;
     config.robot_id = ROBOT.into();
-    config.zenoh = client_of(router);
+    config.zenoh = proto::net::ZenohSection::client_of(router);
     config.control.rate_hz = RATE_HZ;
     config.control.stale_timeout_ms = args.stale_timeout_ms as f64;
     config.tool = ToolSection { length_m: TOOL_LENGTH_M, radius_m: TOOL_RADIUS_M, samples: TOOL_SAMPLES };
@@ -639,7 +639,7 @@ fn leader_config(
     let mut config: leader_site::config::LeaderConfig =
         site_common::config::parse_toml(Path::new("deploy/leader.toml"), SHIPPED_LEADER)?;
     config.robot_id = ROBOT.into();
-    config.zenoh = client_of(router);
+    config.zenoh = proto::net::ZenohSection::client_of(router);
     let field = &mut config.field;
     (field.patient_id, field.field_id, field.version) = (PATIENT.into(), "airway".into(), version);
     field.follow_newer_versions = args.new_scan_after_s.is_some();
@@ -669,10 +669,6 @@ fn leader_config(
 /// The shipped configs the demo's are made from, as they were when this was built.
 const SHIPPED_FOLLOWER: &str = include_str!("../../deploy/follower.toml");
 const SHIPPED_LEADER: &str = include_str!("../../deploy/leader.toml");
-
-fn client_of(router: &str) -> proto::net::ZenohSection {
-    proto::net::ZenohSection { mode: Some("client".into()), connect: vec![router.into()], ..Default::default() }
-}
 
 fn strings(args: &[&str]) -> Vec<String> {
     args.iter().map(|s| (*s).to_owned()).collect()

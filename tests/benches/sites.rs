@@ -142,7 +142,7 @@ fn session(dir: &Path, rate: f64) -> anyhow::Result<()> {
 /// a 60 s script.
 fn leader_config(endpoint: &str) -> LeaderConfig {
     let mut config = shipped_leader_config();
-    config.zenoh = ZenohSection { mode: Some("client".into()), connect: vec![endpoint.into()], ..Default::default() };
+    config.zenoh = ZenohSection::client_of(endpoint);
     config.device.scripted = ScriptedSection {
         seed: 3,
         start: [0.0, 0.0, 0.0],

@@ -129,7 +129,7 @@ pub fn start_joints() -> Joints {
 /// thread is not a lost link (the WAN test runs the shipped one too).
 pub fn follower_config(router: &str) -> FollowerConfig {
     let mut config = shipped_follower_config();
-    config.zenoh = ZenohSection { mode: Some("client".into()), connect: vec![router.into()], ..Default::default() };
+    config.zenoh = ZenohSection::client_of(router);
     config.control.stale_timeout_ms = 250.0;
     config.tool = ToolSection { length_m: TOOL.0, radius_m: TOOL.1, samples: TOOL.2 };
     config.guidance.d_safe_m = D_SAFE_M;

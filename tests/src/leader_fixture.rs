@@ -20,7 +20,7 @@ pub fn shipped_leader_config() -> LeaderConfig {
 /// 400 ms of silence, recordings in `leader-recordings/`.
 pub fn leader_config(router: &str, scripted: ScriptedSection, retry_s: f64) -> LeaderConfig {
     let mut config = shipped_leader_config();
-    config.zenoh = ZenohSection { mode: Some("client".into()), connect: vec![router.into()], ..Default::default() };
+    config.zenoh = ZenohSection::client_of(router);
     config.device.rate_hz = 500.0;
     config.device.scripted = scripted;
     config.device.automatic.lead_in_s = 0.2;

@@ -92,9 +92,9 @@ impl Router {
     /// Listens on port 0 and reads back the port it was given: no port is chosen
     /// before it is bound, so none can be taken in between.
     pub fn start() -> anyhow::Result<Self> {
-        let session = site_router::open_at(&["tcp/127.0.0.1:0".to_owned()], &[])?;
-        let endpoint = site_router::listening_on(&session, "tcp").context("the router listens on no tcp endpoint")?;
-        Ok(Self { session: Some(session), endpoint })
+        let listen = proto::net::ZenohArgs { listen: vec!["tcp/127.0.0.1:0".into()], ..Default::default() };
+        let router = sites::SiteRouter::open(&listen)?;
+        Ok(Self { session: Some(router.session), endpoint: router.local })
     }
 
     /// Closes it, as if its host went down; its clients lose their link.
