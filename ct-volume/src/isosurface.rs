@@ -476,50 +476,9 @@ impl Isosurface {
         self.offset[v[0] + self.dims[0] * (v[1] + self.dims[1] * v[2])] as f64
     }
 
-    /// The wall's triangles in one cell: in each of its six tetrahedra (the paths from
-    /// corner (0,0,0) to (1,1,1) one axis at a time), the plane where the linear
-    /// interpolation crosses zero, cut to the tetrahedron.
-    fn cell_triangles(&self, cell: usize, mut each: impl FnMut([[f64; 3]; 3])) {
-        const PATHS: [[usize; 3]; 6] = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
-        let c = self.cell_index(cell);
-        for path in PATHS {
-            let mut corner = c;
-            let mut tet = [(c, 0.0); 4];
-            tet[0].1 = self.value(c);
-            for (n, &axis) in path.iter().enumerate() {
-                corner[axis] += 1;
-                tet[n + 1] = (corner, self.value(corner));
-            }
-            let crossing = |a: ([usize; 3], f64), b: ([usize; 3], f64)| {
-                let (pa, pb) = (self.position(a.0), self.position(b.0));
-                let t = a.1 / (a.1 - b.1);
-                [0, 1, 2].map(|x| pa[x] + t * (pb[x] - pa[x]))
-            };
-            // Corners by side, without allocating: air first, then tissue.
-            let mut sorted = tet;
-            let air_count = tet.iter().filter(|v| v.1 < 0.0).count();
-            let (mut a, mut t) = (0, air_count);
-            for v in tet {
-                if v.1 < 0.0 {
-                    sorted[a] = v;
-                    a += 1;
-                } else {
-                    sorted[t] = v;
-                    t += 1;
-                }
-            }
-            let s = sorted;
-            match air_count {
-                1 => each([crossing(s[0], s[1]), crossing(s[0], s[2]), crossing(s[0], s[3])]),
-                3 => each([crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[2], s[3])]),
-                2 => {
-                    let quad = [crossing(s[0], s[2]), crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[1], s[2])];
-                    each([quad[0], quad[1], quad[2]]);
-                    each([quad[0], quad[2], quad[3]]);
-                }
-                _ => {}
-            }
-        }
+    /// The wall's triangles in one cell ([`cell_level_set`] of the offsets).
+    fn cell_triangles(&self, cell: usize, each: impl FnMut([[f64; 3]; 3])) {
+        cell_level_set(self.cell_index(cell), |v| self.value(v), |v| self.position(v), each);
     }
 
     /// The piecewise-linear interpolation (offset from the threshold) at voxel-index
@@ -540,6 +499,88 @@ impl Isosurface {
         }
         value
     }
+}
+
+/// The zero level set's triangles in one grid cell (its lowest corner `corner_of_cell`)
+/// of a piecewise-linear field: in each of the cell's six tetrahedra (the paths from
+/// corner (0,0,0) to (1,1,1) one axis at a time), the plane where the linear
+/// interpolation of `value` crosses zero, cut to the tetrahedron. Negative values are
+/// one side (air, for a scan's offset from its threshold); zero counts with the other.
+pub fn cell_level_set(
+    corner_of_cell: [usize; 3],
+    value: impl Fn([usize; 3]) -> f64,
+    position: impl Fn([usize; 3]) -> [f64; 3],
+    mut each: impl FnMut([[f64; 3]; 3]),
+) {
+    const PATHS: [[usize; 3]; 6] = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+    let c = corner_of_cell;
+    for path in PATHS {
+        let mut corner = c;
+        let mut tet = [(c, 0.0); 4];
+        tet[0].1 = value(c);
+        for (n, &axis) in path.iter().enumerate() {
+            corner[axis] += 1;
+            tet[n + 1] = (corner, value(corner));
+        }
+        let crossing = |a: ([usize; 3], f64), b: ([usize; 3], f64)| {
+            let (pa, pb) = (position(a.0), position(b.0));
+            let t = a.1 / (a.1 - b.1);
+            [0, 1, 2].map(|x| pa[x] + t * (pb[x] - pa[x]))
+        };
+        // Corners by side, without allocating: air first, then tissue.
+        let mut sorted = tet;
+        let air_count = tet.iter().filter(|v| v.1 < 0.0).count();
+        let (mut a, mut t) = (0, air_count);
+        for v in tet {
+            if v.1 < 0.0 {
+                sorted[a] = v;
+                a += 1;
+            } else {
+                sorted[t] = v;
+                t += 1;
+            }
+        }
+        let s = sorted;
+        match air_count {
+            1 => each([crossing(s[0], s[1]), crossing(s[0], s[2]), crossing(s[0], s[3])]),
+            3 => each([crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[2], s[3])]),
+            2 => {
+                let quad = [crossing(s[0], s[2]), crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[1], s[2])];
+                each([quad[0], quad[1], quad[2]]);
+                each([quad[0], quad[2], quad[3]]);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The zero level set of a sampled field on a regular grid (`values` i fastest, as a
+/// scan's data; `dims` points per axis, the first at `origin`, `spacing` apart): every
+/// crossed cell's [`cell_level_set`] triangles, in the grid's coordinates.
+pub fn grid_level_set(values: &[f32], dims: [usize; 3], origin: [f64; 3], spacing: [f64; 3]) -> Vec<[[f64; 3]; 3]> {
+    assert_eq!(values.len(), dims.iter().product::<usize>(), "one value per grid point");
+    let mut triangles = Vec::new();
+    if dims.iter().any(|&n| n < 2) {
+        return triangles;
+    }
+    let value = |v: [usize; 3]| values[v[0] + dims[0] * (v[1] + dims[1] * v[2])] as f64;
+    let position = |v: [usize; 3]| [0, 1, 2].map(|a| origin[a] + v[a] as f64 * spacing[a]);
+    for k in 0..dims[2] - 1 {
+        for j in 0..dims[1] - 1 {
+            for i in 0..dims[0] - 1 {
+                let (mut below, mut above) = (false, false);
+                for c in 0..8 {
+                    let s = value([i + (c & 1), j + ((c >> 1) & 1), k + (c >> 2)]);
+                    below |= s < 0.0;
+                    above |= s >= 0.0;
+                }
+                if below && above {
+                    cell_level_set([i, j, k], value, position, |t| triangles.push(t));
+                }
+            }
+        }
+    }
+    triangles
 }
 
 /// A solid cylinder that holds one cell's piece of wall.

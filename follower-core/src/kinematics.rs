@@ -93,6 +93,12 @@ fn pose_of(m: &Matrix4<f64>) -> Pose {
     Pose { rotation: m.fixed_view::<3, 3>(0, 0).into_owned(), translation: m.fixed_view::<3, 1>(0, 3).into_owned() }
 }
 
+/// Where each joint's frame is, base to flange (frames `0..=6`, base frame, metres):
+/// the arm as a kinematic skeleton, for pictures.
+pub fn joint_origins(q: &Joints) -> [[f64; 3]; 7] {
+    frames(q).map(|m| [m[(0, 3)], m[(1, 3)], m[(2, 3)]])
+}
+
 /// The flange pose in the base frame.
 pub fn forward(q: &Joints) -> Pose {
     pose_of(&frames(q)[6])

@@ -39,6 +39,8 @@ pub struct FollowerConfig {
     #[serde(default)]
     pub recording: RecordingSection,
     #[serde(default)]
+    pub view: ViewSection,
+    #[serde(default)]
     pub haptics: HapticsSettings,
 }
 
@@ -149,6 +151,26 @@ pub struct RecordingSection {
     pub dir: Option<PathBuf>,
 }
 
+/// The session's live view and its airway picture.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ViewSection {
+    /// Serve the session live over the Foxglove WebSocket protocol on this address
+    /// (read only; port 0: one the system gives, printed at start). Off when absent,
+    /// as on a control machine that should serve nothing.
+    pub live: Option<std::net::SocketAddr>,
+    /// The airway mesh's sampling step of the field, metres (0.5 to 10 mm).
+    pub airway_step_m: f64,
+    /// At most this many triangles in the airway mesh (1 to 1 000 000).
+    pub airway_max_triangles: usize,
+}
+
+impl Default for ViewSection {
+    fn default() -> Self {
+        Self { live: None, airway_step_m: 0.002, airway_max_triangles: 200_000 }
+    }
+}
+
 /// Why a config does not give a core.
 #[derive(Debug, thiserror::Error)]
 pub enum CoreConfigError {
@@ -249,6 +271,8 @@ impl LoadedConfig {
             }
         }
         c.haptics.validate().map_err(|e| self.invalid("haptics", e.to_string()))?;
+        check("view.airway_step_m", range(c.view.airway_step_m, 0.0005, 0.01))?;
+        check("view.airway_max_triangles", range(c.view.airway_max_triangles as f64, 1.0, 1e6))?;
         Ok(())
     }
 

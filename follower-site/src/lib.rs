@@ -13,3 +13,4 @@ pub mod monitor;
 pub mod recording;
 pub mod service;
 pub mod sim_command;
+pub mod view;

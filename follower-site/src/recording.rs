@@ -1,29 +1,35 @@
-//! Session recording to MCAP (the `mcap` crate), readable by Foxglove as it is.
+//! Session recording to MCAP, and the same topics live: one Foxglove context per
+//! session (the `foxglove` SDK, 0.30), whose sinks are Foxglove's own MCAP writer and,
+//! where configured, the live view ([`crate::view::serve_live`]). The scene's messages
+//! use the SDK's `foxglove.*` protobuf types, so each channel's schema in the file and
+//! on the wire is Foxglove's published one; only our own records are JSON with a JSON
+//! schema of ours.
 //!
-//! Channels (JSON messages; Foxglove's well-known schemas where one fits, our own JSON
-//! schemas otherwise):
-//! - `/follower/cycle` (`telefield.Cycle`): every control cycle, exactly what the
+//! Channels ([`TOPICS`]):
+//! - `/follower/cycle` (`telefield.Cycle`, JSON): every control cycle, exactly what the
 //!   core measured and decided (joints or the driver's error, the clock readings,
 //!   target, joint speeds, clearance, mode, counters, timings).
-//! - `/follower/input` (`telefield.Input`): every input the core was given, with its
-//!   cycle. With the cycles' measured joints and clock readings, [`replay`] rebuilds
+//! - `/follower/input` (`telefield.Input`, JSON): every input the core was given, with
+//!   its cycle. With the cycles' measured joints and clock readings, [`replay`] rebuilds
 //!   the whole core from the session's config and requires the same cycles, bit for bit.
-//! - `/leader/command` (`telefield.LeaderCommand`): every command received, as decoded.
-//! - `/follower/state` (`telefield.FollowerState`): the state as published.
+//! - `/leader/command` (`telefield.LeaderCommand`, JSON): every command received.
+//! - `/follower/state` (`telefield.FollowerState`, JSON): the state as published.
 //! - `/follower/commanded`, `/follower/corrected`, `/follower/actual`
 //!   (`foxglove.PoseInFrame`): flange poses in `base`.
-//! - `/tf` (`foxglove.FrameTransform`): `base -> patient` (the registration) and
-//!   `base -> flange`.
+//! - `/tf` (`foxglove.FrameTransforms`): `base -> flange`, and `base -> patient` (the
+//!   registration) once a second.
 //! - `/follower/tool` (`foxglove.SceneUpdate`): the tool as a cylinder, green while
 //!   following freely, orange while guidance corrects, grey while holding; and the
 //!   binding constraints as red arrows along the field's gradient at their samples.
+//! - `/follower/arm` (`foxglove.SceneUpdate`): the UR5e's kinematic skeleton.
+//! - `/follower/airway` (`foxglove.SceneUpdate`): the field's wall as a mesh in
+//!   `patient`, once per field version (and to each live client as it subscribes).
 //!
-//! The view channels (the poses, `/tf` and `/follower/tool`) are decimated to about
+//! The view channels (the poses, `/tf`, the tool and the arm) are decimated to about
 //! [`VIEW_RATE_HZ`] whatever the control rate (every cycle at 50 Hz, every 20th at 1 kHz;
-//! a cycle whose mode changed is always shown), and the registration is written once a
-//! second of cycles: a viewer needs no more, and at 1 kHz writing five JSON views every
-//! cycle was most of the recorder's work. What the replay and the audit read
-//! (`/follower/cycle`, `/follower/input`) keeps every cycle.
+//! a cycle whose mode changed is always shown): a viewer needs no more, and at 1 kHz
+//! writing the views every cycle was most of the recorder's work. What the replay and
+//! the audit read (`/follower/cycle`, `/follower/input`) keeps every cycle.
 //!
 //! The session's config, field and signer go into a metadata record. Chunks are closed
 //! and flushed every [`FLUSH_EVERY`] so a killed process leaves a file that reads back
@@ -32,18 +38,35 @@
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use follower_core::cycle::Registration;
 use follower_core::driver::DriverError;
 use follower_core::follower::{ControlInput, FieldOffer, FollowerCore, ReplayClock, Snapshot};
 use follower_core::kinematics::Joints;
-use mcap::records::MessageHeader;
+use foxglove::schemas::{FrameTransforms, PoseInFrame, SceneUpdate};
+use foxglove::{Channel, Context, McapWriteOptions, McapWriterHandle, PartialMetadata, RawChannel, Schema};
 use proto::geometry::Pose as WirePose;
 use proto::messages::{FieldRef, FollowerCounters, FollowerState, LeaderCommand, Mode};
 use serde::{Deserialize, Serialize};
-use serde_json::json;
+
+/// Every topic a session shows, in the recording and in the live view.
+pub const TOPICS: [&str; 11] = [
+    "/follower/cycle",
+    "/follower/input",
+    "/leader/command",
+    "/follower/state",
+    "/follower/commanded",
+    "/follower/corrected",
+    "/follower/actual",
+    "/tf",
+    "/follower/tool",
+    "/follower/arm",
+    "/follower/airway",
+];
 
 /// About how many cycles a second the view channels show.
 pub const VIEW_RATE_HZ: f64 = 50.0;
@@ -133,28 +156,72 @@ impl From<&Snapshot> for CycleRecord {
     }
 }
 
-const POSE_IN_FRAME_SCHEMA: &str = r#"{"title":"foxglove.PoseInFrame","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"pose":{"type":"object","properties":{"position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}"#;
-const FRAME_TRANSFORM_SCHEMA: &str = r#"{"title":"foxglove.FrameTransform","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"parent_frame_id":{"type":"string"},"child_frame_id":{"type":"string"},"translation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"rotation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}"#;
-const SCENE_UPDATE_SCHEMA: &str = r#"{"title":"foxglove.SceneUpdate","type":"object","properties":{"deletions":{"type":"array"},"entities":{"type":"array"}}}"#;
+/// The JSON schema of the `telefield.*` records: ours, not Foxglove's, so written here;
+/// their fields are the serde types above.
 const OBJECT_SCHEMA: &str = r#"{"type":"object"}"#;
 
+/// The session's channels on its Foxglove context.
 struct Channels {
-    cycle: u16,
-    input: u16,
-    command: u16,
-    state: u16,
-    commanded: u16,
-    corrected: u16,
-    actual: u16,
-    tf: u16,
-    tool: u16,
+    cycle: Arc<RawChannel>,
+    input: Arc<RawChannel>,
+    command: Arc<RawChannel>,
+    state: Arc<RawChannel>,
+    commanded: Channel<PoseInFrame>,
+    corrected: Channel<PoseInFrame>,
+    actual: Channel<PoseInFrame>,
+    tf: Channel<FrameTransforms>,
+    tool: Channel<SceneUpdate>,
+    arm: Channel<SceneUpdate>,
+    airway: Arc<crate::view::Latched>,
 }
 
-/// Writes one session's MCAP file.
+impl Channels {
+    fn declare(context: &Arc<Context>) -> Result<Self, foxglove::FoxgloveError> {
+        let json = |name: &str, topic: &str| {
+            context
+                .channel_builder(topic)
+                .message_encoding("json")
+                .schema(Schema::new(name, "jsonschema", OBJECT_SCHEMA.as_bytes()))
+                .build_raw()
+        };
+        Ok(Self {
+            cycle: json("telefield.Cycle", "/follower/cycle")?,
+            input: json("telefield.Input", "/follower/input")?,
+            command: json("telefield.LeaderCommand", "/leader/command")?,
+            state: json("telefield.FollowerState", "/follower/state")?,
+            commanded: context.channel_builder("/follower/commanded").build(),
+            corrected: context.channel_builder("/follower/corrected").build(),
+            actual: context.channel_builder("/follower/actual").build(),
+            tf: context.channel_builder("/tf").build(),
+            tool: context.channel_builder("/follower/tool").build(),
+            arm: context.channel_builder("/follower/arm").build(),
+            airway: crate::view::Latched::new(
+                context.channel_builder("/follower/airway").build::<SceneUpdate>().into_inner(),
+            ),
+        })
+    }
+}
+
+/// Where a session's view goes: a recording folder, a live view address, or both.
+#[derive(Debug, Clone, Default)]
+pub struct Sinks {
+    pub recording_dir: Option<PathBuf>,
+    pub live_view: Option<SocketAddr>,
+}
+
+impl Sinks {
+    pub fn any(&self) -> bool {
+        self.recording_dir.is_some() || self.live_view.is_some()
+    }
+}
+
+/// Writes one session's topics to its sinks: the MCAP file (Foxglove's MCAP writer)
+/// and the live view, both fed from one Foxglove context.
 pub struct Recorder {
-    writer: mcap::Writer<BufWriter<File>>,
+    context: Arc<Context>,
     channels: Channels,
-    sequence: u32,
+    file: Option<McapWriterHandle<BufWriter<File>>>,
+    live: Option<(foxglove::WebSocketServerHandle, SocketAddr)>,
     last_flush: Instant,
     registration: Registration,
     tool_length_m: f64,
@@ -169,24 +236,14 @@ pub struct Recorder {
     viewed_mode: Option<std::mem::Discriminant<Mode>>,
     /// The cycle whose view last carried the registration.
     registration_shown_at: Option<u64>,
-    pub path: PathBuf,
+    /// The recording's file, when there is one.
+    pub path: Option<PathBuf>,
 }
 
 /// Cycles from one shown to the next at `shown_hz` for a control rate of `rate_hz`
 /// (at least 1).
 fn cycles_per(rate_hz: f64, shown_hz: f64) -> u64 {
     (rate_hz / shown_hz).round().max(1.0) as u64
-}
-
-fn stamp(ns: u64) -> serde_json::Value {
-    json!({ "sec": ns / 1_000_000_000, "nsec": ns % 1_000_000_000 })
-}
-
-fn pose_json(p: &WirePose) -> serde_json::Value {
-    json!({
-        "position": { "x": p.position.x, "y": p.position.y, "z": p.position.z },
-        "orientation": { "x": p.orientation.x, "y": p.orientation.y, "z": p.orientation.z, "w": p.orientation.w },
-    })
 }
 
 /// What the recorder notes about the session in the file's metadata.
@@ -213,6 +270,10 @@ pub enum RecordingError {
     Io { what: &'static str, path: PathBuf, source: std::io::Error },
     #[error("MCAP: {0}")]
     Mcap(#[from] mcap::McapError),
+    #[error("the recording's Foxglove writer: {0}")]
+    Foxglove(#[from] foxglove::FoxgloveError),
+    #[error(transparent)]
+    LiveView(#[from] crate::view::LiveViewError),
     #[error("a record's JSON: {0}")]
     Json(#[from] serde_json::Error),
     #[error("the recording has no {topic} channel")]
@@ -239,53 +300,51 @@ pub enum ReplayFileError {
 }
 
 impl Recorder {
-    /// Creates `dir/<robot>-<wall clock>.mcap` and writes the session metadata.
-    pub fn create(dir: &Path, info: &SessionInfo<'_>) -> Result<Self, RecordingError> {
-        let io = |what, path: &Path| {
-            let path = path.to_owned();
-            move |source| RecordingError::Io { what, path, source }
+    /// Opens the session's sinks: `dir/<robot>-<wall clock>.mcap` with the session
+    /// metadata, and the live view on its address.
+    pub fn create(sinks: &Sinks, info: &SessionInfo<'_>) -> Result<Self, RecordingError> {
+        let context = Context::new();
+        let channels = Channels::declare(&context)?;
+        let (mut file, mut path) = (None, None);
+        if let Some(dir) = &sinks.recording_dir {
+            let io = |what, path: &Path| {
+                let path = path.to_owned();
+                move |source| RecordingError::Io { what, path, source }
+            };
+            std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
+            let file_path = dir.join(format!("{}-{}.mcap", info.robot_id, info.epoch_ns));
+            let created = File::create(&file_path).map_err(io("creating", &file_path))?;
+            let options = McapWriteOptions::new().profile("").chunk_size(Some(1 << 20));
+            let writer = context.mcap_writer_with_options(options).create(BufWriter::new(created))?;
+            writer.write_metadata(
+                "telefield.session",
+                BTreeMap::from([
+                    ("robot_id".into(), info.robot_id.into()),
+                    ("field".into(), info.field.into()),
+                    ("field_dir".into(), info.field_dir.display().to_string()),
+                    ("signed_by".into(), info.signed_by.into()),
+                    ("config".into(), info.config_toml.into()),
+                    ("config_path".into(), info.config_path.display().to_string()),
+                    ("tool_length_m".into(), info.tool_length_m.to_string()),
+                    ("tool_radius_m".into(), info.tool_radius_m.to_string()),
+                    ("epoch_ns".into(), info.epoch_ns.to_string()),
+                ]),
+            )?;
+            writer.flush()?;
+            (file, path) = (Some(writer), Some(file_path));
+        }
+        let live = match sinks.live_view {
+            Some(address) => {
+                let name = format!("telefield follower {}", info.robot_id);
+                Some(crate::view::serve_live(&context, address, &name, vec![channels.airway.clone()])?)
+            }
+            None => None,
         };
-        std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
-        let path = dir.join(format!("{}-{}.mcap", info.robot_id, info.epoch_ns));
-        let file = File::create(&path).map_err(io("creating", &path))?;
-        let mut writer =
-            mcap::WriteOptions::new().profile("").chunk_size(Some(1 << 20)).create(BufWriter::new(file))?;
-        let none = BTreeMap::new();
-        let mut channel = |name: &str, schema: &str, topic: &str| -> Result<u16, RecordingError> {
-            let schema_id = writer.add_schema(name, "jsonschema", schema.as_bytes())?;
-            Ok(writer.add_channel(schema_id, topic, "json", &none)?)
-        };
-        let channels = Channels {
-            cycle: channel("telefield.Cycle", OBJECT_SCHEMA, "/follower/cycle")?,
-            input: channel("telefield.Input", OBJECT_SCHEMA, "/follower/input")?,
-            command: channel("telefield.LeaderCommand", OBJECT_SCHEMA, "/leader/command")?,
-            state: channel("telefield.FollowerState", OBJECT_SCHEMA, "/follower/state")?,
-            commanded: channel("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA, "/follower/commanded")?,
-            corrected: channel("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA, "/follower/corrected")?,
-            actual: channel("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA, "/follower/actual")?,
-            tf: channel("foxglove.FrameTransform", FRAME_TRANSFORM_SCHEMA, "/tf")?,
-            tool: channel("foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA, "/follower/tool")?,
-        };
-        let metadata = mcap::records::Metadata {
-            name: "telefield.session".into(),
-            metadata: BTreeMap::from([
-                ("robot_id".into(), info.robot_id.into()),
-                ("field".into(), info.field.into()),
-                ("field_dir".into(), info.field_dir.display().to_string()),
-                ("signed_by".into(), info.signed_by.into()),
-                ("config".into(), info.config_toml.into()),
-                ("config_path".into(), info.config_path.display().to_string()),
-                ("tool_length_m".into(), info.tool_length_m.to_string()),
-                ("tool_radius_m".into(), info.tool_radius_m.to_string()),
-                ("epoch_ns".into(), info.epoch_ns.to_string()),
-            ]),
-        };
-        writer.write_metadata(&metadata)?;
-        writer.flush()?;
         Ok(Self {
-            writer,
+            context,
             channels,
-            sequence: 0,
+            file,
+            live,
             last_flush: Instant::now(),
             registration: info.registration,
             tool_length_m: info.tool_length_m,
@@ -299,148 +358,100 @@ impl Recorder {
         })
     }
 
-    fn write(&mut self, channel_id: u16, log_time: u64, value: &impl Serialize) -> Result<(), RecordingError> {
-        self.sequence = self.sequence.wrapping_add(1);
-        let header = MessageHeader { channel_id, sequence: self.sequence, log_time, publish_time: log_time };
-        self.writer.write_to_known_channel(&header, &serde_json::to_vec(value)?)?;
+    /// Where the live view listens, when it is on.
+    pub fn live_view(&self) -> Option<SocketAddr> {
+        self.live.as_ref().map(|(_, address)| *address)
+    }
+
+    /// The session's Foxglove context (its channels; a further sink attaches here).
+    pub fn context(&self) -> &Arc<Context> {
+        &self.context
+    }
+
+    fn json(channel: &RawChannel, log_time: u64, value: &impl Serialize) -> Result<(), RecordingError> {
+        channel.log_with_meta(&serde_json::to_vec(value)?, PartialMetadata::with_log_time(log_time));
         Ok(())
     }
 
     /// Records one received command at wall-clock `received_ns`.
     pub fn command(&mut self, command: &LeaderCommand, received_ns: u64) -> Result<(), RecordingError> {
-        self.write(self.channels.command, received_ns, command)
+        Self::json(&self.channels.command, received_ns, command)
     }
 
     /// Records one input the core was given at `cycle` (logged at that cycle's time,
     /// `now_ns` of the loop's clock).
     pub fn input(&mut self, cycle: u64, now_ns: u64, input: ControlInput) -> Result<(), RecordingError> {
         let record = InputRecord { cycle, input };
-        self.write(self.channels.input, self.epoch_ns + now_ns, &record)
+        Self::json(&self.channels.input, self.epoch_ns + now_ns, &record)
     }
 
     /// Records one published state.
     pub fn state(&mut self, state: &FollowerState) -> Result<(), RecordingError> {
-        self.write(self.channels.state, state.stamp_ns, state)
+        Self::json(&self.channels.state, state.stamp_ns, state)
     }
 
-    /// Records one control cycle, and its poses and the tool for Foxglove at the view
-    /// rate.
+    /// Shows a field's wall, once per field version (at wall-clock `ns`); a live client
+    /// that subscribes later gets it too.
+    pub fn airway(&mut self, ns: u64, field: &str, mesh: &neural_field::mesh::WallMesh) {
+        self.channels.airway.log(&crate::view::airway_scene(ns, field, mesh), ns);
+    }
+
+    /// Records one control cycle, and its poses, the arm and the tool for Foxglove at
+    /// the view rate.
     pub fn cycle(&mut self, snapshot: &Snapshot) -> Result<(), RecordingError> {
+        use crate::view::{arm_scene, pose_in_base, tool_scene, transform};
         let t = self.epoch_ns + snapshot.now_ns;
-        self.write(self.channels.cycle, t, &CycleRecord::from(snapshot))?;
+        Self::json(&self.channels.cycle, t, &CycleRecord::from(snapshot))?;
         let mode = std::mem::discriminant(&snapshot.mode);
         if self.viewed_mode == Some(mode) && snapshot.cycle % self.view_every != 0 {
             return Ok(());
         }
         self.viewed_mode = Some(mode);
-        let in_base = |p: &WirePose| json!({ "timestamp": stamp(t), "frame_id": "base", "pose": pose_json(p) });
+        let c = &self.channels;
         if let Some(p) = &snapshot.commanded {
-            self.write(self.channels.commanded, t, &in_base(p))?;
+            c.commanded.log_with_time(&pose_in_base(t, p), t);
         }
         if let Some(p) = &snapshot.corrected {
-            self.write(self.channels.corrected, t, &in_base(p))?;
+            c.corrected.log_with_time(&pose_in_base(t, p), t);
         }
-        self.write(self.channels.actual, t, &in_base(&snapshot.actual))?;
-        let a = &snapshot.actual;
-        self.write(
-            self.channels.tf,
-            t,
-            &json!({
-                "timestamp": stamp(t), "parent_frame_id": "base", "child_frame_id": "flange",
-                "translation": { "x": a.position.x, "y": a.position.y, "z": a.position.z },
-                "rotation": { "x": a.orientation.x, "y": a.orientation.y, "z": a.orientation.z, "w": a.orientation.w },
-            }),
-        )?;
+        c.actual.log_with_time(&pose_in_base(t, &snapshot.actual), t);
+        let mut transforms = vec![transform(t, "base", "flange", &snapshot.actual)];
         // The registration is constant; once a second is enough for a late-joining viewer.
         if self.registration_shown_at.is_none_or(|at| snapshot.cycle >= at + self.registration_every) {
             self.registration_shown_at = Some(snapshot.cycle);
             let r = self.registration;
             let q = follower_core::cycle::quaternion(&r.rotation);
-            self.write(
-                self.channels.tf,
-                t,
-                &json!({
-                    "timestamp": stamp(t), "parent_frame_id": "base", "child_frame_id": "patient",
-                    "translation": { "x": r.translation.x, "y": r.translation.y, "z": r.translation.z },
-                    "rotation": { "x": q[0], "y": q[1], "z": q[2], "w": q[3] },
-                }),
-            )?;
+            let registration = WirePose {
+                position: proto::geometry::Vector3 { x: r.translation.x, y: r.translation.y, z: r.translation.z },
+                orientation: proto::geometry::Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] },
+            };
+            transforms.push(transform(t, "base", "patient", &registration));
         }
-        // Foxglove cylinders are centred on their pose and run along z: the tool runs
-        // from the flange along its +z.
-        let color = match snapshot.mode {
-            Mode::Engaged => json!({ "r": 0.2, "g": 0.8, "b": 0.3, "a": 1.0 }),
-            Mode::Guided { .. } => json!({ "r": 1.0, "g": 0.55, "b": 0.0, "a": 1.0 }),
-            Mode::Recovering { .. } => json!({ "r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0 }),
-            _ => json!({ "r": 0.6, "g": 0.6, "b": 0.6, "a": 1.0 }),
-        };
-        let d = self.tool_radius_m * 2.0;
-        self.write(
-            self.channels.tool,
-            t,
-            &json!({
-                "deletions": [],
-                "entities": [{
-                    "timestamp": stamp(t), "frame_id": "flange", "id": "tool",
-                    "lifetime": { "sec": 0, "nsec": 0 }, "frame_locked": true, "metadata": [],
-                    "arrows": [], "cubes": [], "spheres": [], "lines": [], "triangles": [], "texts": [], "models": [],
-                    "cylinders": [{
-                        "pose": { "position": { "x": 0.0, "y": 0.0, "z": self.tool_length_m / 2.0 },
-                                  "orientation": { "x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0 } },
-                        "size": { "x": d, "y": d, "z": self.tool_length_m },
-                        "bottom_scale": 1.0, "top_scale": 1.0, "color": color,
-                    }],
-                }, self.constraint_arrows(snapshot, t)],
-            }),
-        )?;
+        c.tf.log_with_time(&FrameTransforms { transforms }, t);
+        c.tool.log_with_time(&tool_scene(t, snapshot, self.tool_length_m, self.tool_radius_m), t);
+        c.arm.log_with_time(&arm_scene(t, snapshot), t);
         Ok(())
-    }
-
-    /// The binding constraints as arrows along the field's gradient at their sample
-    /// points, in `patient` (an empty entity when none bind, which clears the last ones).
-    fn constraint_arrows(&self, snapshot: &Snapshot, t: u64) -> serde_json::Value {
-        let arrows: Vec<serde_json::Value> = snapshot
-            .constraints
-            .iter()
-            .map(|(p, g)| {
-                // Foxglove arrows point along their pose's +x.
-                let q =
-                    nalgebra::UnitQuaternion::rotation_between(&nalgebra::Vector3::x(), &nalgebra::Vector3::from(*g))
-                        .unwrap_or_else(|| {
-                            nalgebra::UnitQuaternion::from_axis_angle(
-                                &nalgebra::Vector3::z_axis(),
-                                std::f64::consts::PI,
-                            )
-                        });
-                let c = q.coords;
-                json!({
-                    "pose": { "position": { "x": p[0], "y": p[1], "z": p[2] },
-                              "orientation": { "x": c.x, "y": c.y, "z": c.z, "w": c.w } },
-                    "shaft_length": 0.008, "shaft_diameter": 0.0008, "head_length": 0.003, "head_diameter": 0.002,
-                    "color": { "r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0 },
-                })
-            })
-            .collect();
-        json!({
-            "timestamp": stamp(t), "frame_id": "patient", "id": "constraints",
-            "lifetime": { "sec": 0, "nsec": 0 }, "frame_locked": false, "metadata": [],
-            "arrows": arrows, "cubes": [], "spheres": [], "lines": [], "triangles": [], "texts": [], "models": [],
-            "cylinders": [],
-        })
     }
 
     /// Closes the open chunk and writes it out when [`FLUSH_EVERY`] has passed.
     pub fn maybe_flush(&mut self) -> Result<(), RecordingError> {
         if self.last_flush.elapsed() >= FLUSH_EVERY {
-            self.writer.flush()?;
+            if let Some(file) = &self.file {
+                file.flush()?;
+            }
             self.last_flush = Instant::now();
         }
         Ok(())
     }
 
-    /// Writes the summary and footer.
-    pub fn finish(mut self) -> Result<PathBuf, RecordingError> {
-        self.writer.finish()?;
+    /// Writes the summary and footer; stops the live view.
+    pub fn finish(mut self) -> Result<Option<PathBuf>, RecordingError> {
+        if let Some(file) = self.file.take() {
+            file.close()?;
+        }
+        if let Some((server, _)) = self.live.take() {
+            drop(server.stop());
+        }
         Ok(self.path)
     }
 }
@@ -723,6 +734,10 @@ mod tests {
         }
     }
 
+    fn file_in(dir: &Path) -> Sinks {
+        Sinks { recording_dir: Some(dir.to_owned()), live_view: None }
+    }
+
     /// Messages per topic in a recording.
     fn topic_counts(path: &Path) -> BTreeMap<String, usize> {
         let bytes = std::fs::read(path).unwrap();
@@ -740,7 +755,7 @@ mod tests {
         // once a second; a change of mode is shown in its own cycle.
         for (rate_hz, view_every) in [(1000.0, 20u64), (250.0, 5)] {
             let dir = tempfile::tempdir().unwrap();
-            let mut recorder = Recorder::create(dir.path(), &session_info(dir.path(), rate_hz)).unwrap();
+            let mut recorder = Recorder::create(&file_in(dir.path()), &session_info(dir.path(), rate_hz)).unwrap();
             let cycles = 2 * rate_hz as u64;
             let held_at = view_every / 2 + 1;
             for cycle in 1..=cycles {
@@ -751,16 +766,23 @@ mod tests {
                 };
                 recorder.cycle(&snapshot(cycle, mode)).unwrap();
             }
-            let counts = topic_counts(&recorder.finish().unwrap());
+            let counts = topic_counts(&recorder.finish().unwrap().unwrap());
             assert_eq!(counts["/follower/cycle"], cycles as usize, "{rate_hz} Hz");
             // Cycle 1, the held cycle and the one after it (modes changed), every
             // view_every-th cycle.
             let shown = 3 + (cycles / view_every) as usize;
-            for topic in ["/follower/actual", "/follower/commanded", "/follower/corrected", "/follower/tool"] {
+            // /tf: base -> flange with every view, base -> patient in the same message
+            // once in each second.
+            for topic in [
+                "/follower/actual",
+                "/follower/commanded",
+                "/follower/corrected",
+                "/follower/tool",
+                "/follower/arm",
+                "/tf",
+            ] {
                 assert_eq!(counts[topic], shown, "{topic} at {rate_hz} Hz");
             }
-            // base -> flange with every view, base -> patient once in each second.
-            assert_eq!(counts["/tf"], shown + 2, "/tf at {rate_hz} Hz");
         }
     }
 
@@ -768,7 +790,7 @@ mod tests {
     fn binding_constraints_become_arrows_along_the_gradient_in_the_patient_frame() {
         let dir = tempfile::tempdir().unwrap();
         let info = session_info(dir.path(), 500.0);
-        let mut recorder = Recorder::create(dir.path(), &info).unwrap();
+        let mut recorder = Recorder::create(&file_in(dir.path()), &info).unwrap();
         let mut constraints = BindingConstraints { count: 2, ..Default::default() };
         constraints.points[0] = [0.01, 0.02, 0.03];
         constraints.gradients[0] = [0.0, 1.0, 0.0];
@@ -776,36 +798,29 @@ mod tests {
         constraints.gradients[1] = [-1.0, 0.0, 0.0];
         let snapshot = Snapshot { constraints, ..snapshot(1, Mode::Guided { active_constraints: 2 }) };
         recorder.cycle(&snapshot).unwrap();
-        let path = recorder.finish().unwrap();
+        let path = recorder.finish().unwrap().unwrap();
         let bytes = std::fs::read(path).unwrap();
         let scene = mcap::MessageStream::new(&bytes)
             .unwrap()
             .map(Result::unwrap)
             .find(|m| m.channel.topic == "/follower/tool")
             .expect("a scene update");
-        let scene: serde_json::Value = serde_json::from_slice(&scene.data).unwrap();
-        let entity = &scene["entities"][1];
-        assert_eq!(entity["frame_id"], "patient");
-        let arrows = entity["arrows"].as_array().unwrap();
+        let schema = scene.channel.schema.as_ref().expect("the channel carries its schema");
+        assert_eq!((schema.name.as_str(), schema.encoding.as_str()), ("foxglove.SceneUpdate", "protobuf"));
+        let scene = <SceneUpdate as foxglove::Decode>::decode(&scene.data[..]).unwrap();
+        let entity = &scene.entities[1];
+        assert_eq!(entity.frame_id, "patient");
+        let arrows = &entity.arrows;
         assert_eq!(arrows.len(), 2);
+        let direction = |a: &foxglove::schemas::ArrowPrimitive| {
+            let o = a.pose.as_ref().unwrap().orientation.unwrap();
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(o.w, o.x, o.y, o.z))
+                * nalgebra::Vector3::x()
+        };
         // +x of the first arrow's pose is the gradient +y.
-        let o = &arrows[0]["pose"]["orientation"];
-        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            o["w"].as_f64().unwrap(),
-            o["x"].as_f64().unwrap(),
-            o["y"].as_f64().unwrap(),
-            o["z"].as_f64().unwrap(),
-        ));
-        assert!((q * nalgebra::Vector3::x() - nalgebra::Vector3::y()).norm() < 1e-9);
-        let o = &arrows[1]["pose"]["orientation"];
-        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            o["w"].as_f64().unwrap(),
-            o["x"].as_f64().unwrap(),
-            o["y"].as_f64().unwrap(),
-            o["z"].as_f64().unwrap(),
-        ));
-        assert!((q * nalgebra::Vector3::x() + nalgebra::Vector3::x()).norm() < 1e-9, "the opposite direction too");
-        assert_eq!(arrows[1]["pose"]["position"]["z"], 0.05);
+        assert!((direction(&arrows[0]) - nalgebra::Vector3::y()).norm() < 1e-9);
+        assert!((direction(&arrows[1]) + nalgebra::Vector3::x()).norm() < 1e-9, "the opposite direction too");
+        assert_eq!(arrows[1].pose.as_ref().unwrap().position.unwrap().z, 0.05);
     }
 
     /// A core on a plane of tissue 11 cm below the flange's start (1 cm below the tip of
@@ -846,7 +861,7 @@ mod tests {
         use proto::messages::EngageAction;
         let (mut core, joints) = plane_core(0.05);
         let info = session_info(dir, 500.0);
-        let mut recorder = Recorder::create(dir, &info).unwrap();
+        let mut recorder = Recorder::create(&file_in(dir), &info).unwrap();
         let mut arm = SimulatedArm { q: joints };
         let start = follower_core::kinematics::forward(&joints);
         let mut clock = guidance::MonotonicClock::starting_now();
@@ -894,7 +909,7 @@ mod tests {
             }
             recorder.cycle(&snapshot).unwrap();
         }
-        recorder.finish().unwrap()
+        recorder.finish().unwrap().unwrap()
     }
 
     #[test]

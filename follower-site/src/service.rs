@@ -26,10 +26,12 @@ use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::query::Query;
 use zenoh::Wait;
 
+use crate::config::ViewSection;
 use crate::config::{DriverSection, LoadedConfig};
 use crate::control_loop::{self, ControlLinks, Retired};
 use crate::field::load_verified;
-use crate::recording::{Recorder, RecordingError, SessionInfo};
+use crate::recording::{Recorder, RecordingError, SessionInfo, Sinks};
+use neural_field::mesh::WallMesh;
 
 /// Why the service did not start, or stopped: each names what failed. Once the
 /// control thread runs, only the recording, the control thread itself or the shutdown
@@ -98,6 +100,8 @@ pub struct RunSummary {
     pub stale_events: u64,
     pub records_dropped: u64,
     pub recording: Option<PathBuf>,
+    /// Where the live view listened.
+    pub live_view: Option<std::net::SocketAddr>,
     pub final_mode: proto::messages::Mode,
 }
 
@@ -109,6 +113,28 @@ struct FieldSwitch {
     loaded: Option<FieldRef>,
     fetching: Option<FieldRef>,
     ready: Option<FieldRef>,
+    /// The waiting field's wall as a mesh, for the view (when the session has one).
+    ready_mesh: Option<(FieldRef, WallMesh)>,
+}
+
+/// The airway mesh of a verified field, for the view; `None` (and why, in the log)
+/// where it cannot be made. Off the control thread: at start, or on a fetch's thread.
+fn airway_mesh(field: &dyn neural_field::DistanceField, view: &ViewSection, name: &FieldRef) -> Option<WallMesh> {
+    let started = Instant::now();
+    // Two million samples: about a second of queries, at most once per field version.
+    match neural_field::mesh::wall_mesh(field, view.airway_step_m, 2_000_000, view.airway_max_triangles) {
+        Ok(mesh) => {
+            tracing::info!(
+                field = %name, triangles = mesh.triangles.len(), grid_step_m = mesh.grid_step_m,
+                seconds = started.elapsed().as_secs_f64(), "airway mesh for the view"
+            );
+            Some(mesh)
+        }
+        Err(e) => {
+            tracing::warn!(field = %name, error = %e, "no airway mesh for the view");
+            None
+        }
+    }
 }
 
 /// Fetches, verifies and hands over a field an engage asks for, or a newer version the
@@ -122,6 +148,8 @@ struct Fetcher {
     timeout: Duration,
     fields: Arc<crossbeam_queue::ArrayQueue<(FieldRef, Box<dyn neural_field::DistanceField>)>>,
     switch: Arc<Mutex<FieldSwitch>>,
+    /// The view's settings, when the session has a view: each fetched field's mesh.
+    view: Option<ViewSection>,
 }
 
 impl Fetcher {
@@ -170,6 +198,7 @@ impl Fetcher {
         let (session, trusted, timeout, fields, shared) =
             (self.session.clone(), self.trusted.clone(), self.timeout, self.fields.clone(), self.switch.clone());
         let max_error_m = self.max_error_m;
+        let view = self.view.clone();
         let wanted = field.clone();
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
@@ -179,7 +208,11 @@ impl Fetcher {
             match verified {
                 Ok(v) => {
                     tracing::info!(field = %wanted, key = %v.key_id, "fetched and verified; switching at the next hold");
-                    shared.lock().expect("field switch").ready = Some(wanted.clone());
+                    let mesh = view.as_ref().and_then(|view| airway_mesh(&v.field, view, &wanted));
+                    let mut state = shared.lock().expect("field switch");
+                    state.ready = Some(wanted.clone());
+                    state.ready_mesh = mesh.map(|m| (wanted.clone(), m));
+                    drop(state);
                     let _ = fields.force_push((wanted, Box::new(v.field)));
                 }
                 Err(e) => tracing::error!(field = %wanted, error = %e, "cannot switch to the field"),
@@ -197,14 +230,18 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
     let config = &loaded.config;
     let session = proto::net::open_session(&loaded.zenoh_args())?;
     let start = StartField::load(&loaded, &session)?;
+    let sinks = Sinks { recording_dir: config.recording.dir.clone(), live_view: config.view.live };
+    let start_mesh = (sinks.any() && start.signed_by.is_some())
+        .then(|| airway_mesh(&*start.field, &config.view, &start.reference))
+        .flatten();
     let core = loaded.core(start.supervisor, start.field)?;
     let driver = connect_driver(&loaded)?;
     let links = ControlLinks::new(1024).with_records(16_384);
-    let recorder = match &config.recording.dir {
-        Some(dir) => {
+    let mut recorder = match sinks.any() {
+        true => {
             let tool = core.cycle.qp.tool();
             let recorder = Recorder::create(
-                dir,
+                &sinks,
                 &SessionInfo {
                     robot_id: &config.robot_id,
                     config_toml: &loaded.text,
@@ -219,13 +256,30 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
                     rate_hz: config.control.rate_hz,
                 },
             )?;
-            tracing::info!(path = %recorder.path.display(), "recording");
+            if let Some(path) = &recorder.path {
+                tracing::info!(path = %path.display(), "recording");
+            }
+            if let Some(address) = recorder.live_view() {
+                tracing::info!(%address, "live view (the Foxglove WebSocket protocol, read only)");
+                // The first line says where, for whoever started the service (port 0).
+                println!("{}", serde_json::json!({ "live_view": format!("ws://{address}") }));
+                use std::io::Write;
+                let _ = std::io::stdout().flush();
+            }
             Some(recorder)
         }
-        None => None,
+        false => None,
     };
+    if let (Some(recorder), Some(mesh)) = (&mut recorder, &start_mesh) {
+        recorder.airway(wall_clock_ns(), &start.reference.to_string(), mesh);
+    }
     let loaded_field = start.signed_by.is_some().then(|| start.reference.clone());
-    let switch = Arc::new(Mutex::new(FieldSwitch { loaded: loaded_field.clone(), fetching: None, ready: None }));
+    let switch = Arc::new(Mutex::new(FieldSwitch {
+        loaded: loaded_field.clone(),
+        fetching: None,
+        ready: None,
+        ready_mesh: None,
+    }));
     let network = Network::declare(&loaded, &session, &links, &switch, start.trusted, recorder.is_some())?;
     let control = ControlThread::spawn(core, driver, &links, config.control.realtime_priority)?;
     tracing::info!(robot = %config.robot_id, rate_hz = config.control.rate_hz, "follower running, holding until engaged");
@@ -245,7 +299,8 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
     links.stop.store(true, Ordering::Relaxed);
     let (last, realtime_priority) = control.join()?;
     shell.record_what_is_left()?;
-    let recording = shell.recorder.take().map(Recorder::finish).transpose()?;
+    let live_view = shell.recorder.as_ref().and_then(Recorder::live_view);
+    let recording = shell.recorder.take().map(Recorder::finish).transpose()?.flatten();
     let last = last.ok_or(ServiceError::NoCycle)?;
     let c = last.counters;
     let (compute, guided) = (&shell.compute, &shell.guided);
@@ -268,6 +323,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
         stale_events: c.stale_events,
         records_dropped: last.records_dropped,
         recording,
+        live_view,
         final_mode: last.mode,
     })
 }
@@ -401,11 +457,11 @@ impl Network {
         links: &ControlLinks,
         switch: &Arc<Mutex<FieldSwitch>>,
         trusted: Vec<proto::signing::TrustedKey>,
-        recording: bool,
+        viewing: bool,
     ) -> Result<Self, ServiceError> {
         let (config, robot) = (&loaded.config, loaded.config.robot_id.clone());
         let (command_tx, commands) = std::sync::mpsc::sync_channel::<(LeaderCommand, u64)>(4096);
-        let _commands = subscribe_commands(session, &robot, links, recording.then_some(command_tx))?;
+        let _commands = subscribe_commands(session, &robot, links, viewing.then_some(command_tx))?;
         let fetcher = config.field.fetch_from_store.then(|| {
             Arc::new(Fetcher {
                 session: session.clone(),
@@ -415,6 +471,7 @@ impl Network {
                 timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
                 fields: links.fields.clone(),
                 switch: switch.clone(),
+                view: viewing.then(|| config.view.clone()),
             })
         });
         let _announcements = match &fetcher {
@@ -635,7 +692,11 @@ impl<'a> Shell<'a> {
                     let mut state = self.switch.lock().expect("field switch");
                     state.loaded = Some(to.clone());
                     state.ready = None;
+                    let mesh = state.ready_mesh.take().filter(|(f, _)| *f == to);
                     drop(state);
+                    if let (Some(r), Some((_, mesh))) = (&mut self.recorder, mesh) {
+                        r.airway(wall_clock_ns(), &to.to_string(), &mesh);
+                    }
                     self.state_field = Some(to);
                 }
                 Retired::Superseded { field_ref, field } => {

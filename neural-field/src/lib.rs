@@ -16,6 +16,7 @@ pub mod eval;
 pub mod exact_eval;
 pub mod fast;
 pub mod grid;
+pub mod mesh;
 pub mod mlp;
 pub mod reference;
 pub mod residual;

@@ -22,6 +22,9 @@
 //!   switched in at a hold and engaged on, timed.
 //! - `deploy.rs`: every file in `deploy/` loads and passes its site's validation; each
 //!   systemd unit starts a workspace binary with options it takes.
+//! - `viewer.rs`: what people look at, checked with tools nobody here wrote: the
+//!   recording read by the official MCAP reader, the live view by Foxglove's own
+//!   WebSocket client.
 //! - `closed_loop.rs`: S8 in the follower's closed loop without processes (guided keeps
 //!   `d_safe - epsilon`, unguided enters tissue), on the sessions' learned phantom.
 
@@ -63,6 +66,40 @@ pub fn binary(name: &str) -> anyhow::Result<PathBuf> {
         bail!("building {name} failed ({status})");
     }
     Ok(path)
+}
+
+/// A checking tool that `.ci/run` installs and names in the environment variable `var`
+/// (a path). Missing: under `CI=true` a failure, elsewhere `None` and the test says it
+/// skipped, so a developer without the tool still runs the rest.
+pub fn external_tool(var: &str, what: &str) -> Option<PathBuf> {
+    match std::env::var_os(var).map(PathBuf::from) {
+        Some(path) if path.exists() => Some(path),
+        found => {
+            let why = match found {
+                Some(path) => format!("{var}={} does not exist", path.display()),
+                None => format!("{var} is not set"),
+            };
+            assert!(std::env::var_os("CI").is_none(), "{what} is needed under CI: {why} (.ci/run sets it up)");
+            eprintln!("skipped: {what} is missing ({why}; .ci/run sets it up)");
+            None
+        }
+    }
+}
+
+/// Runs `program args` and returns its stdout, failing with its output on a non-zero
+/// exit.
+pub fn run_checker(program: &std::path::Path, args: &[&std::ffi::OsStr]) -> String {
+    let out =
+        Command::new(program).args(args).output().unwrap_or_else(|e| panic!("cannot run {}: {e}", program.display()));
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{} failed ({}):\n{stdout}{}",
+        program.display(),
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
 }
 
 /// A Zenoh peer session that connects to `endpoint` and nothing else.

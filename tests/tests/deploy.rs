@@ -62,12 +62,42 @@ fn check_unit(unit: &Path, shipped: &[PathBuf]) {
     }
 }
 
+/// The Foxglove layout: a layout (panels by id, the root one named), and every topic a
+/// panel reads is one the follower shows.
+fn check_layout(file: &Path) {
+    let layout: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
+    let panels = layout["configById"].as_object().expect("configById: the panels");
+    let root = layout["layout"].as_str().expect("the root panel");
+    assert!(panels.contains_key(root), "the root panel {root} is not configured");
+    let text = layout.to_string();
+    let mut read = Vec::new();
+    for (at, _) in text.match_indices("\"/") {
+        let rest = &text[at + 1..];
+        let topic = rest.split(['"', '.', '[']).next().unwrap();
+        read.push(topic.to_owned());
+    }
+    assert!(!read.is_empty(), "the layout reads no topic");
+    for topic in &read {
+        assert!(
+            follower_site::recording::TOPICS.contains(&topic.as_str()),
+            "the layout reads {topic}, which nothing shows"
+        );
+    }
+    for shown in ["/follower/airway", "/follower/arm", "/follower/tool", "/follower/cycle", "/follower/state"] {
+        assert!(read.iter().any(|t| t == shown), "the layout does not show {shown}");
+    }
+}
+
 pub(super) fn every_file_in_deploy_loads_and_passes_its_sites_validation() {
     let deploy = deploy_dir();
     let files = files_below(&deploy);
     let mut checked = Vec::new();
     for file in &files {
         let relative = file.strip_prefix(&deploy).unwrap().to_string_lossy().into_owned();
+        if relative.starts_with("foxglove/node_modules/") {
+            // The viewer checks' packages, installed by `npm ci` from the lock file.
+            continue;
+        }
         let extension = file.extension().map(|e| e.to_string_lossy().into_owned()).unwrap_or_default();
         match (relative.as_str(), extension.as_str()) {
             ("follower.toml", _) => {
@@ -88,8 +118,14 @@ pub(super) fn every_file_in_deploy_loads_and_passes_its_sites_validation() {
                 let script = std::fs::read_to_string(file).unwrap();
                 assert!(script.contains("def telefield"), "{relative} defines no telefield program");
             }
-            // Documentation and the ur_rtde check CI runs itself.
-            ("README.md" | "check-ur-rtde.sh", _) => {}
+            ("foxglove/layout.json", _) => check_layout(file),
+            ("foxglove/package.json" | "foxglove/package-lock.json", _) => {
+                let text = std::fs::read_to_string(file).unwrap();
+                serde_json::from_str::<serde_json::Value>(&text).unwrap_or_else(|e| panic!("{relative}: {e}"));
+            }
+            // Documentation, the ur_rtde check CI runs itself, and the viewer test's
+            // checkers (tests/tests/viewer.rs runs them).
+            ("README.md" | "check-ur-rtde.sh" | "foxglove/read_recording.py" | "foxglove/check-live-view.mjs", _) => {}
             _ => panic!("deploy/{relative}: no check knows this file; add one to tests/tests/deploy.rs"),
         }
         checked.push(relative);

@@ -27,7 +27,7 @@ use zenoh::Wait;
 /// The leader session of this test's commands and engage requests (S3).
 const LEADER_SESSION: u64 = 0x7e57;
 
-fn engage(session: &zenoh::Session, robot: &str, request_id: u64, action: EngageAction) -> EngageOutcome {
+pub(super) fn engage(session: &zenoh::Session, robot: &str, request_id: u64, action: EngageAction) -> EngageOutcome {
     let request =
         EngageRequest { robot_id: robot.into(), request_id, session: LEADER_SESSION, stamp_ns: now_ns(), action };
     let replies = session
@@ -44,7 +44,7 @@ fn engage(session: &zenoh::Session, robot: &str, request_id: u64, action: Engage
 }
 
 /// Publishes commands at ~500 Hz towards `goal` until `stop` is set.
-fn command_stream(
+pub(super) fn command_stream(
     session: zenoh::Session,
     robot: String,
     start: Pose,

@@ -1,0 +1,241 @@
+//! The session as Foxglove shows it: the scene's messages, built from the core's
+//! snapshots with the Foxglove SDK's own schema types (`foxglove` 0.30, its protobuf
+//! `foxglove.*` messages, so the schemas a file or a live client gets are Foxglove's
+//! published ones, never strings of ours), and the live view that serves them.
+//!
+//! Pure builders (a snapshot in, a message out) and one shell, [`serve_live`]: the
+//! Foxglove WebSocket server (`foxglove.websocket.v1`) on the session's context, read
+//! only (no client publishing, services or parameters are advertised). It runs on the
+//! SDK's own tokio runtime and is fed by the recorder on the service's shell thread, so
+//! a client never touches the control thread's timing.
+//!
+//! Frames: `base` (the arm's), `flange` (from `/tf`), `patient` (the scan's, from the
+//! registration on `/tf`).
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use follower_core::follower::Snapshot;
+use follower_core::kinematics::joint_origins;
+use foxglove::schemas::{
+    ArrowPrimitive, Color, CylinderPrimitive, Duration, FrameTransform, LinePrimitive, Point3, Pose, PoseInFrame,
+    Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, TriangleListPrimitive, Vector3,
+};
+use neural_field::mesh::WallMesh;
+use proto::geometry::Pose as WirePose;
+use proto::messages::Mode;
+
+/// A Foxglove timestamp from nanoseconds of the wall clock.
+pub fn timestamp(ns: u64) -> Timestamp {
+    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
+
+fn vector(p: [f64; 3]) -> Vector3 {
+    Vector3 { x: p[0], y: p[1], z: p[2] }
+}
+
+fn point(p: [f64; 3]) -> Point3 {
+    Point3 { x: p[0], y: p[1], z: p[2] }
+}
+
+fn identity() -> Quaternion {
+    Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }
+}
+
+fn at(p: [f64; 3], orientation: Quaternion) -> Option<Pose> {
+    Some(Pose { position: Some(vector(p)), orientation: Some(orientation) })
+}
+
+fn rgba(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
+    Some(Color { r, g, b, a })
+}
+
+fn wire(p: &WirePose) -> Pose {
+    let (t, q) = (&p.position, &p.orientation);
+    Pose {
+        position: Some(Vector3 { x: t.x, y: t.y, z: t.z }),
+        orientation: Some(Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
+    }
+}
+
+/// A flange pose in `base`.
+pub fn pose_in_base(ns: u64, pose: &WirePose) -> PoseInFrame {
+    PoseInFrame { timestamp: Some(timestamp(ns)), frame_id: "base".into(), pose: Some(wire(pose)) }
+}
+
+/// `parent -> child` as a transform.
+pub fn transform(ns: u64, parent: &str, child: &str, pose: &WirePose) -> FrameTransform {
+    let p = wire(pose);
+    FrameTransform {
+        timestamp: Some(timestamp(ns)),
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: p.position,
+        rotation: p.orientation,
+    }
+}
+
+fn entity(ns: u64, frame: &str, id: &str) -> SceneEntity {
+    SceneEntity {
+        timestamp: Some(timestamp(ns)),
+        frame_id: frame.into(),
+        id: id.into(),
+        // Zero: shown until replaced.
+        lifetime: Some(Duration::new(0, 0)),
+        ..Default::default()
+    }
+}
+
+/// The mode's colour: green while following freely, orange while guidance corrects,
+/// red while recovering, grey while holding.
+pub fn mode_color(mode: &Mode) -> Option<Color> {
+    match mode {
+        Mode::Engaged => rgba(0.2, 0.8, 0.3, 1.0),
+        Mode::Guided { .. } => rgba(1.0, 0.55, 0.0, 1.0),
+        Mode::Recovering { .. } => rgba(0.9, 0.1, 0.1, 1.0),
+        _ => rgba(0.6, 0.6, 0.6, 1.0),
+    }
+}
+
+/// The tool as a cylinder on the flange in the mode's colour, and the binding
+/// constraints as red arrows along the field's gradient at their samples (`patient`;
+/// an entity without arrows when none bind, which clears the last ones).
+pub fn tool_scene(ns: u64, snapshot: &Snapshot, tool_length_m: f64, tool_radius_m: f64) -> SceneUpdate {
+    let d = tool_radius_m * 2.0;
+    let mut tool = entity(ns, "flange", "tool");
+    tool.frame_locked = true;
+    // Foxglove cylinders are centred on their pose and run along z: the tool runs from
+    // the flange along its +z.
+    tool.cylinders.push(CylinderPrimitive {
+        pose: at([0.0, 0.0, tool_length_m / 2.0], identity()),
+        size: Some(vector([d, d, tool_length_m])),
+        bottom_scale: 1.0,
+        top_scale: 1.0,
+        color: mode_color(&snapshot.mode),
+    });
+    let mut constraints = entity(ns, "patient", "constraints");
+    let c = &snapshot.constraints;
+    for (p, g) in c.points.iter().zip(&c.gradients).take(c.count) {
+        // Foxglove arrows point along their pose's +x.
+        let q = nalgebra::UnitQuaternion::rotation_between(&nalgebra::Vector3::x(), &nalgebra::Vector3::from(*g))
+            .unwrap_or_else(|| {
+                nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), std::f64::consts::PI)
+            });
+        let q = q.coords;
+        constraints.arrows.push(ArrowPrimitive {
+            pose: at(*p, Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
+            shaft_length: 0.008,
+            shaft_diameter: 0.0008,
+            head_length: 0.003,
+            head_diameter: 0.002,
+            color: rgba(0.9, 0.1, 0.1, 1.0),
+        });
+    }
+    SceneUpdate { deletions: Vec::new(), entities: vec![tool, constraints] }
+}
+
+/// The UR5e as a kinematic skeleton from its DH model: a line through its joints'
+/// frames, base to flange, and a sphere at each joint (`base`).
+pub fn arm_scene(ns: u64, snapshot: &Snapshot) -> SceneUpdate {
+    let origins = joint_origins(&snapshot.joints);
+    let mut arm = entity(ns, "base", "ur5e");
+    arm.lines.push(LinePrimitive {
+        r#type: foxglove::schemas::line_primitive::Type::LineStrip as i32,
+        pose: at([0.0; 3], identity()),
+        thickness: 0.02,
+        scale_invariant: false,
+        points: origins.iter().copied().map(point).collect(),
+        color: rgba(0.35, 0.55, 0.8, 0.9),
+        ..Default::default()
+    });
+    for o in origins {
+        arm.spheres.push(SpherePrimitive {
+            pose: at(o, identity()),
+            size: Some(vector([0.035; 3])),
+            color: rgba(0.2, 0.3, 0.45, 1.0),
+        });
+    }
+    SceneUpdate { deletions: Vec::new(), entities: vec![arm] }
+}
+
+/// The field's wall as a translucent mesh in `patient`, named for its version.
+pub fn airway_scene(ns: u64, field: &str, mesh: &WallMesh) -> SceneUpdate {
+    let mut wall = entity(ns, "patient", "airway");
+    wall.metadata.push(foxglove::schemas::KeyValuePair { key: "field".into(), value: field.into() });
+    wall.triangles.push(TriangleListPrimitive {
+        pose: at([0.0; 3], identity()),
+        points: mesh.vertices.iter().map(|v| point(v.map(f64::from))).collect(),
+        color: rgba(0.85, 0.45, 0.45, 0.35),
+        colors: Vec::new(),
+        indices: mesh.triangles.iter().flatten().copied().collect(),
+    });
+    SceneUpdate { deletions: Vec::new(), entities: vec![wall] }
+}
+
+/// The last message of a topic that is shown once (the airway, once per field version),
+/// given again to each live client as it subscribes: a viewer who joins later sees the
+/// anatomy too, and the recording holds it once.
+pub struct Latched {
+    channel: Arc<foxglove::RawChannel>,
+    last: std::sync::Mutex<Option<(Vec<u8>, u64)>>,
+}
+
+impl Latched {
+    pub fn new(channel: Arc<foxglove::RawChannel>) -> Arc<Self> {
+        Arc::new(Self { channel, last: std::sync::Mutex::new(None) })
+    }
+
+    /// Logs `message` at `ns` to every sink and keeps it for later subscribers.
+    pub fn log(&self, message: &impl foxglove::Encode, ns: u64) {
+        let mut bytes = Vec::with_capacity(message.encoded_len().unwrap_or(1024));
+        if let Err(e) = message.encode(&mut bytes) {
+            tracing::warn!(topic = self.channel.topic(), error = %e, "cannot encode the message");
+            return;
+        }
+        self.channel.log_with_meta(&bytes, foxglove::PartialMetadata::with_log_time(ns));
+        *self.last.lock().unwrap_or_else(|e| e.into_inner()) = Some((bytes, ns));
+    }
+}
+
+/// Hands each subscriber of a latched topic its last message.
+struct LatchListener(Vec<Arc<Latched>>);
+
+impl foxglove::websocket::ServerListener for LatchListener {
+    fn on_subscribe(&self, client: foxglove::websocket::Client, channel: foxglove::websocket::ChannelView) {
+        for latched in self.0.iter().filter(|l| l.channel.id() == channel.id()) {
+            if let Some((bytes, ns)) = &*latched.last.lock().unwrap_or_else(|e| e.into_inner()) {
+                let meta = foxglove::PartialMetadata::with_log_time(*ns);
+                latched.channel.log_with_meta_to_sink(bytes, meta, client.sink_id());
+            }
+        }
+    }
+}
+
+/// Why the live view could not start.
+#[derive(Debug, thiserror::Error)]
+#[error("the live view on {address}: {source}")]
+pub struct LiveViewError {
+    pub address: SocketAddr,
+    #[source]
+    pub source: foxglove::FoxgloveError,
+}
+
+/// Serves `context`'s channels live over `foxglove.websocket.v1` on `address` (port 0:
+/// one the system gives), read only, each `latched` topic's last message given to each
+/// new subscriber; the address it listens on.
+pub fn serve_live(
+    context: &Arc<foxglove::Context>,
+    address: SocketAddr,
+    name: &str,
+    latched: Vec<Arc<Latched>>,
+) -> Result<(foxglove::WebSocketServerHandle, SocketAddr), LiveViewError> {
+    let handle = context
+        .websocket_server()
+        .name(name)
+        .listener(Arc::new(LatchListener(latched)))
+        .bind(address.ip().to_string(), address.port())
+        .start_blocking()
+        .map_err(|source| LiveViewError { address, source })?;
+    let bound = SocketAddr::new(address.ip(), handle.port());
+    Ok((handle, bound))
+}
