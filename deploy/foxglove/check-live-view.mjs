@@ -8,7 +8,10 @@
 //
 // Its packages are installed beside it (`npm ci` in deploy/foxglove; .ci/run does).
 //
-//   node deploy/foxglove/check-live-view.mjs ws://127.0.0.1:PORT [--seconds 20] [--require TOPIC]...
+// With --watch it stays connected, decoding everything, for the whole time (the
+// follower's service bench attaches it so).
+//
+//   node deploy/foxglove/check-live-view.mjs ws://127.0.0.1:PORT [--seconds 20] [--watch] [--require TOPIC]...
 // The package is CommonJS: its named exports come through the default one.
 import wsProtocol from "@foxglove/ws-protocol";
 import protobuf from "protobufjs";
@@ -20,11 +23,15 @@ const { FoxgloveClient } = wsProtocol;
 const args = process.argv.slice(2);
 const url = args[0];
 let seconds = 20;
+let watch = false;
 const required = [];
 for (let i = 1; i < args.length; i += 2) {
   if (args[i] === "--seconds") seconds = Number(args[i + 1]);
   else if (args[i] === "--require") required.push(args[i + 1]);
-  else throw new Error(`unknown argument ${args[i]}`);
+  else if (args[i] === "--watch") {
+    watch = true;
+    i -= 1;
+  } else throw new Error(`unknown argument ${args[i]}`);
 }
 
 // The Foxglove SDK's server (0.30) names the protocol foxglove.sdk.v1: the same messages
@@ -101,7 +108,7 @@ client.on("message", ({ subscriptionId, data }) => {
   } catch (e) {
     failures.push(`${sub.channel.topic}: ${e.message}`);
   }
-  if (Object.values(topics).every((t) => t.messages > 0) && required.every((t) => t in topics)) {
+  if (!watch && Object.values(topics).every((t) => t.messages > 0) && required.every((t) => t in topics)) {
     clearTimeout(timer);
     finish();
   }

@@ -3,7 +3,11 @@
 //! Zenoh at 1 kHz by this process acting as the leader, for `SERVICE_BENCH_S` seconds
 //! (default 60) at 500 Hz and then at 1 kHz. Prints the service's own summary: control
 //! cycle compute time (field query + QP + IK + driver) median / p99 / max over all
-//! cycles and over the guided ones, and overruns.
+//! cycles and over the guided ones, and overruns. A third run at 1 kHz serves the live
+//! view with Foxglove's reference client attached the whole time
+//! (`deploy/foxglove/check-live-view.mjs --watch`, where Node and its packages are
+//! installed): what the view adds to the control thread shows as overruns beside the
+//! plain 1 kHz row.
 //!
 //! `cargo bench --workspace --bench service`
 
@@ -69,7 +73,12 @@ fn main() -> anyhow::Result<()> {
 
     println!("| rate | cycles | overruns | compute median / p99 / max (us) | guided cycles | guided median / p99 / max (us) |");
     println!("|---|---|---|---|---|---|");
-    for rate in [500.0, 1000.0] {
+    for (rate, live) in [(500.0, false), (1000.0, false), (1000.0, true)] {
+        let client = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/foxglove/node_modules");
+        if live && !client.exists() {
+            eprintln!("no live-view row: npm ci in deploy/foxglove first");
+            continue;
+        }
         // This process is the leader's side: a peer on a port the system gives it, which
         // the follower connects to.
         let session = proto::net::open_session(&proto::net::ZenohArgs {
@@ -84,11 +93,12 @@ fn main() -> anyhow::Result<()> {
             .first()
             .map(|locator| locator.to_string())
             .ok_or_else(|| anyhow::anyhow!("the bench's session listens nowhere"))?;
-        let config = write_config(dir.path(), &endpoint, rate, q0, &registration)?;
-        let summary = run_once(&config, &session, seconds, start)?;
+        let config = write_config(dir.path(), &endpoint, rate, q0, &registration, live)?;
+        let summary = run_once(&config, &session, seconds, start, live)?;
         let us = |key: &str| summary[key].as_f64().unwrap_or(0.0) * 1e6;
         println!(
-            "| {rate} Hz | {} | {} | {:.1} / {:.1} / {:.1} | {} | {:.1} / {:.1} / {:.1} |",
+            "| {rate} Hz{} | {} | {} | {:.1} / {:.1} / {:.1} | {} | {:.1} / {:.1} / {:.1} |",
+            if live { ", live view + client" } else { "" },
             summary["cycles"],
             summary["cycle_overruns"],
             us("compute_median_s"),
@@ -112,6 +122,7 @@ fn write_config(
     rate: f64,
     q0: Joints,
     r: &Registration,
+    live: bool,
 ) -> anyhow::Result<std::path::PathBuf> {
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/follower.toml");
     let mut config: FollowerConfig = site_common::config::read_toml(&shipped)?;
@@ -126,18 +137,44 @@ fn write_config(
     config.field.trusted_keys = vec!["keys/bench.pub".into()];
     config.driver = DriverSection::Simulated { initial_joints_rad: q0 };
     config.recording.dir = None;
-    let path = dir.join(format!("follower-{rate}.toml"));
+    config.view.live = live.then(|| "127.0.0.1:0".parse().expect("an address"));
+    let path = dir.join(format!("follower-{rate}-{live}.toml"));
     site_common::config::write_toml(&path, &config)?;
     Ok(path)
 }
 
 /// Runs the service for `seconds` while commanding it; returns its JSON summary.
-fn run_once(config: &Path, session: &zenoh::Session, seconds: f64, start: Pose) -> anyhow::Result<serde_json::Value> {
-    let child = Command::new(env!("CARGO_BIN_EXE_follower-site"))
+fn run_once(
+    config: &Path,
+    session: &zenoh::Session,
+    seconds: f64,
+    start: Pose,
+    live: bool,
+) -> anyhow::Result<serde_json::Value> {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_follower-site"))
         .args(["run", "--config", config.to_str().unwrap_or_default(), "--duration-s", &seconds.to_string()])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()?;
+    let mut stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
+    // With the live view, its address first, and the reference client on it for the run.
+    let viewer = match live {
+        true => {
+            let mut line = String::new();
+            std::io::BufRead::read_line(&mut stdout, &mut line)?;
+            let url: serde_json::Value = serde_json::from_str(&line)?;
+            let url = url["live_view"].as_str().ok_or_else(|| anyhow::anyhow!("no live view address: {line}"))?;
+            let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/foxglove/check-live-view.mjs");
+            Some(
+                Command::new("node")
+                    .arg(script)
+                    .args([url, "--watch", "--seconds", &seconds.to_string()])
+                    .stdout(Stdio::piped())
+                    .spawn()?,
+            )
+        }
+        false => None,
+    };
     let stop = Arc::new(AtomicBool::new(false));
     let leader = {
         let (session, stop) = (session.clone(), stop.clone());
@@ -200,9 +237,20 @@ fn run_once(config: &Path, session: &zenoh::Session, seconds: f64, start: Pose) 
         }
     }
     anyhow::ensure!(engaged, "the service did not engage");
-    let output = child.wait_with_output()?;
+    let mut rest = Vec::new();
+    std::io::Read::read_to_end(&mut stdout, &mut rest)?;
+    let status = child.wait()?;
     stop.store(true, Ordering::Relaxed);
     let _ = leader.join();
-    anyhow::ensure!(output.status.success(), "the service failed: {}", output.status);
-    Ok(serde_json::from_slice(&output.stdout)?)
+    anyhow::ensure!(status.success(), "the service failed: {status}");
+    if let Some(viewer) = viewer {
+        let seen: serde_json::Value = serde_json::from_slice(&viewer.wait_with_output()?.stdout)?;
+        let messages: u64 =
+            seen["topics"].as_object().map_or(0, |t| t.values().filter_map(|v| v["messages"].as_u64()).sum());
+        eprintln!(
+            "the live client decoded {messages} messages on {} topics",
+            seen["topics"].as_object().map_or(0, |t| t.len())
+        );
+    }
+    Ok(serde_json::from_slice(&rest)?)
 }
