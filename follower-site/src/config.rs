@@ -163,11 +163,14 @@ pub struct ViewSection {
     pub airway_step_m: f64,
     /// At most this many triangles in the airway mesh (1 to 1 000 000).
     pub airway_max_triangles: usize,
+    /// Show the `d_safe` shell too (the level set at `guidance.d_safe_m`, where the
+    /// tool's surface must stay outside), in the same budget.
+    pub d_safe_shell: bool,
 }
 
 impl Default for ViewSection {
     fn default() -> Self {
-        Self { live: None, airway_step_m: 0.002, airway_max_triangles: 200_000 }
+        Self { live: None, airway_step_m: 0.002, airway_max_triangles: 200_000, d_safe_shell: false }
     }
 }
 

@@ -392,8 +392,8 @@ impl Recorder {
 
     /// Shows a field's wall, once per field version (at wall-clock `ns`); a live client
     /// that subscribes later gets it too.
-    pub fn airway(&mut self, ns: u64, field: &str, mesh: &neural_field::mesh::WallMesh) {
-        self.channels.airway.log(&crate::view::airway_scene(ns, field, mesh), ns);
+    pub fn airway(&mut self, ns: u64, field: &str, airway: &crate::view::Airway) {
+        self.channels.airway.log(&crate::view::airway_scene(ns, field, airway), ns);
     }
 
     /// Records one control cycle, and its poses, the arm and the tool for Foxglove at

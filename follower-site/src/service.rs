@@ -26,12 +26,11 @@ use zenoh::qos::{CongestionControl, Priority, Reliability};
 use zenoh::query::Query;
 use zenoh::Wait;
 
-use crate::config::ViewSection;
 use crate::config::{DriverSection, LoadedConfig};
 use crate::control_loop::{self, ControlLinks, Retired};
 use crate::field::load_verified;
 use crate::recording::{Recorder, RecordingError, SessionInfo, Sinks};
-use neural_field::mesh::WallMesh;
+use crate::view::Airway;
 
 /// Why the service did not start, or stopped: each names what failed. Once the
 /// control thread runs, only the recording, the control thread itself or the shutdown
@@ -114,25 +113,44 @@ struct FieldSwitch {
     fetching: Option<FieldRef>,
     ready: Option<FieldRef>,
     /// The waiting field's wall as a mesh, for the view (when the session has one).
-    ready_mesh: Option<(FieldRef, WallMesh)>,
+    ready_mesh: Option<(FieldRef, Airway)>,
 }
 
 /// The airway mesh of a verified field, for the view; `None` (and why, in the log)
 /// where it cannot be made. Off the control thread: at start, or on a fetch's thread.
-fn airway_mesh(field: &dyn neural_field::DistanceField, view: &ViewSection, name: &FieldRef) -> Option<WallMesh> {
+fn airway_mesh(field: &dyn neural_field::DistanceField, view: &AirwayView, name: &FieldRef) -> Option<Airway> {
     let started = Instant::now();
     // Two million samples: about a second of queries, at most once per field version.
-    match neural_field::mesh::wall_mesh(field, view.airway_step_m, 2_000_000, view.airway_max_triangles) {
-        Ok(mesh) => {
-            tracing::info!(
-                field = %name, triangles = mesh.triangles.len(), grid_step_m = mesh.grid_step_m,
-                seconds = started.elapsed().as_secs_f64(), "airway mesh for the view"
-            );
-            Some(mesh)
-        }
-        Err(e) => {
-            tracing::warn!(field = %name, error = %e, "no airway mesh for the view");
-            None
+    let mesh = |level_m| {
+        neural_field::mesh::level_mesh(field, level_m, view.step_m, 2_000_000, view.max_triangles)
+            .inspect_err(|e| tracing::warn!(field = %name, error = %e, level_m, "no airway mesh for the view"))
+            .ok()
+    };
+    let wall = mesh(0.0)?;
+    let d_safe_shell = view.d_safe_shell_m.and_then(|d| mesh(d).map(|m| (d, m)));
+    tracing::info!(
+        field = %name, triangles = wall.triangles.len(), grid_step_m = wall.grid_step_m,
+        d_safe_shell = d_safe_shell.is_some(), seconds = started.elapsed().as_secs_f64(), "airway mesh for the view"
+    );
+    Some(Airway { wall, d_safe_shell })
+}
+
+/// How the view's airway is made: the mesh's settings and, where shown, the `d_safe`
+/// shell's distance.
+#[derive(Debug, Clone, Copy)]
+struct AirwayView {
+    step_m: f64,
+    max_triangles: usize,
+    d_safe_shell_m: Option<f64>,
+}
+
+impl AirwayView {
+    fn of(loaded: &LoadedConfig) -> Self {
+        let c = &loaded.config;
+        Self {
+            step_m: c.view.airway_step_m,
+            max_triangles: c.view.airway_max_triangles,
+            d_safe_shell_m: c.view.d_safe_shell.then_some(c.guidance.d_safe_m),
         }
     }
 }
@@ -149,7 +167,7 @@ struct Fetcher {
     fields: Arc<crossbeam_queue::ArrayQueue<(FieldRef, Box<dyn neural_field::DistanceField>)>>,
     switch: Arc<Mutex<FieldSwitch>>,
     /// The view's settings, when the session has a view: each fetched field's mesh.
-    view: Option<ViewSection>,
+    view: Option<AirwayView>,
 }
 
 impl Fetcher {
@@ -198,7 +216,7 @@ impl Fetcher {
         let (session, trusted, timeout, fields, shared) =
             (self.session.clone(), self.trusted.clone(), self.timeout, self.fields.clone(), self.switch.clone());
         let max_error_m = self.max_error_m;
-        let view = self.view.clone();
+        let view = self.view;
         let wanted = field.clone();
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
@@ -232,7 +250,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
     let start = StartField::load(&loaded, &session)?;
     let sinks = Sinks { recording_dir: config.recording.dir.clone(), live_view: config.view.live };
     let start_mesh = (sinks.any() && start.signed_by.is_some())
-        .then(|| airway_mesh(&*start.field, &config.view, &start.reference))
+        .then(|| airway_mesh(&*start.field, &AirwayView::of(&loaded), &start.reference))
         .flatten();
     let core = loaded.core(start.supervisor, start.field)?;
     let driver = connect_driver(&loaded)?;
@@ -471,7 +489,7 @@ impl Network {
                 timeout: Duration::from_secs_f64(config.field.fetch_timeout_s),
                 fields: links.fields.clone(),
                 switch: switch.clone(),
-                view: viewing.then(|| config.view.clone()),
+                view: viewing.then(|| AirwayView::of(loaded)),
             })
         });
         let _announcements = match &fetcher {

@@ -158,18 +158,37 @@ pub fn arm_scene(ns: u64, snapshot: &Snapshot) -> SceneUpdate {
     SceneUpdate { deletions: Vec::new(), entities: vec![arm] }
 }
 
-/// The field's wall as a translucent mesh in `patient`, named for its version.
-pub fn airway_scene(ns: u64, field: &str, mesh: &WallMesh) -> SceneUpdate {
-    let mut wall = entity(ns, "patient", "airway");
-    wall.metadata.push(foxglove::schemas::KeyValuePair { key: "field".into(), value: field.into() });
-    wall.triangles.push(TriangleListPrimitive {
+/// What the view shows of a field: its wall, and where configured its `d_safe` shell
+/// (the level set at `d_safe`, metres, which the tool's surface must stay outside).
+#[derive(Debug, Clone)]
+pub struct Airway {
+    pub wall: WallMesh,
+    pub d_safe_shell: Option<(f64, WallMesh)>,
+}
+
+fn mesh_entity(ns: u64, id: &str, field: &str, mesh: &WallMesh, color: Option<Color>) -> SceneEntity {
+    let mut shown = entity(ns, "patient", id);
+    shown.metadata.push(foxglove::schemas::KeyValuePair { key: "field".into(), value: field.into() });
+    shown.triangles.push(TriangleListPrimitive {
         pose: at([0.0; 3], identity()),
         points: mesh.vertices.iter().map(|v| point(v.map(f64::from))).collect(),
-        color: rgba(0.85, 0.45, 0.45, 0.35),
+        color,
         colors: Vec::new(),
         indices: mesh.triangles.iter().flatten().copied().collect(),
     });
-    SceneUpdate { deletions: Vec::new(), entities: vec![wall] }
+    shown
+}
+
+/// The field's wall as a translucent mesh in `patient`, named for its version, and the
+/// `d_safe` shell in faint blue where there is one.
+pub fn airway_scene(ns: u64, field: &str, airway: &Airway) -> SceneUpdate {
+    let mut entities = vec![mesh_entity(ns, "airway", field, &airway.wall, rgba(0.85, 0.45, 0.45, 0.35))];
+    if let Some((d_safe_m, shell)) = &airway.d_safe_shell {
+        let mut entity = mesh_entity(ns, "d_safe", field, shell, rgba(0.3, 0.6, 1.0, 0.15));
+        entity.metadata.push(foxglove::schemas::KeyValuePair { key: "d_safe_m".into(), value: d_safe_m.to_string() });
+        entities.push(entity);
+    }
+    SceneUpdate { deletions: Vec::new(), entities }
 }
 
 /// The last message of a topic that is shown once (the airway, once per field version),
@@ -238,4 +257,32 @@ pub fn serve_live(
         .map_err(|source| LiveViewError { address, source })?;
     let bound = SocketAddr::new(address.ip(), handle.port());
     Ok((handle, bound))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn triangle() -> WallMesh {
+        WallMesh {
+            vertices: vec![[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]],
+            triangles: vec![[0, 1, 2]],
+            grid_step_m: 0.002,
+            cluster_m: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_airway_shows_its_wall_and_the_d_safe_shell_only_when_asked() {
+        let alone = airway_scene(7, "p/f/v1", &Airway { wall: triangle(), d_safe_shell: None });
+        assert_eq!(alone.entities.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), ["airway"]);
+        let both = airway_scene(7, "p/f/v1", &Airway { wall: triangle(), d_safe_shell: Some((0.005, triangle())) });
+        assert_eq!(both.entities.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), ["airway", "d_safe"]);
+        for e in &both.entities {
+            assert_eq!(e.frame_id, "patient");
+            let mesh = &e.triangles[0];
+            assert_eq!((mesh.points.len(), mesh.indices.as_slice()), (3, &[0u32, 1, 2][..]));
+        }
+        assert!(both.entities[1].metadata.iter().any(|kv| kv.key == "d_safe_m" && kv.value == "0.005"));
+    }
 }

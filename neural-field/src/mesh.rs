@@ -43,6 +43,18 @@ pub fn wall_mesh(
     max_samples: usize,
     max_triangles: usize,
 ) -> Result<WallMesh, MeshError> {
+    level_mesh(field, 0.0, step_m, max_samples, max_triangles)
+}
+
+/// [`wall_mesh`] of the level set `distance = level_m` instead: at `d_safe`, the shell
+/// the tool's surface must stay outside of.
+pub fn level_mesh(
+    field: &dyn DistanceField,
+    level_m: f64,
+    step_m: f64,
+    max_samples: usize,
+    max_triangles: usize,
+) -> Result<WallMesh, MeshError> {
     if !(step_m.is_finite() && step_m > 0.0) {
         return Err(MeshError::Step(step_m));
     }
@@ -70,8 +82,8 @@ pub fn wall_mesh(
             field.query(&row, &mut distances, &mut gradients)?;
             let at = dims[0] * (j + dims[1] * k);
             for (v, d) in values[at..at + dims[0]].iter_mut().zip(&distances) {
-                // Air (positive distance) is the level set's negative side.
-                *v = -*d as f32;
+                // Air beyond the level (larger distance) is the level set's negative side.
+                *v = (level_m - *d) as f32;
             }
         }
     }
@@ -171,6 +183,14 @@ mod tests {
         // Each vertex is a mean of wall points within one cube: within a cube's diagonal.
         let worst = small.vertices.iter().map(|v| (radius(v) - 0.03).abs()).fold(0.0, f64::max);
         assert!(worst < small.cluster_m * 3f64.sqrt(), "{worst} m off, cube {} m", small.cluster_m);
+    }
+
+    #[test]
+    fn a_level_mesh_lies_at_that_distance_from_the_wall() {
+        let shell = level_mesh(&Sphere, 0.005, 0.002, 1 << 20, 1 << 20).unwrap();
+        assert!(!shell.triangles.is_empty());
+        let worst = shell.vertices.iter().map(|v| (radius(v) - 0.025).abs()).fold(0.0, f64::max);
+        assert!(worst < 0.2e-3, "a vertex {worst} m off the 5 mm shell");
     }
 
     #[test]

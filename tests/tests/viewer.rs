@@ -58,6 +58,7 @@ pub(super) fn the_live_view_and_the_recording_decode_with_foxglove_s_own_client_
     let router = Router::start().unwrap();
     let mut config = follower_config(&router.endpoint);
     config.view.live = Some("127.0.0.1:0".parse().unwrap());
+    config.view.d_safe_shell = true;
     let config = write_follower_config(dir.path(), &config);
     let follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
