@@ -16,6 +16,7 @@
 pub mod audit;
 pub mod closed_loop;
 pub mod primitive;
+pub mod report;
 pub mod route;
 pub mod runs;
 pub mod simulated_session;

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use crate::primitive::{FitSettings, PrimitiveField};
+use crate::report;
 use crate::runs::{
     kinematic, region_voxels, route_region, run_study, tip_path, GuidanceKind, MakeFollower, StudyFields, StudyRun,
     StudySpec,
@@ -173,7 +174,26 @@ pub fn run(args: &StudyArgs) -> Result<PathBuf, StudyCommandError> {
     let path = args.out.join("study.json");
     std::fs::write(&path, serde_json::to_string_pretty(&study).step("writing study.json")? + "\n")
         .step(format!("cannot write {}", path.display()))?;
+    let html = args.out.join("report.html");
+    let page = report::HtmlReport {
+        title: format!("Telefield study: {}", scene.source),
+        summary: format!(
+            "The closed-loop guidance study: one scripted operator on each route, with no guidance, the primitive \
+             baseline and the implicit neural field, at each d_safe, judged against the scan's exact distance. The \
+             learned field's certified error (epsilon) is {:.3} mm.",
+            learned.epsilon_m * 1e3
+        ),
+        numbers: vec![
+            ("runs".into(), studied.every_run.len().to_string()),
+            ("routes".into(), scene.routes.len().to_string()),
+            ("epsilon".into(), format!("{:.3} mm", learned.epsilon_m * 1e3)),
+            ("rate".into(), format!("{} Hz", args.rate_hz)),
+        ],
+        figures: std::mem::take(&mut studied.figures),
+    };
+    std::fs::write(&html, page.html()).step(format!("cannot write {}", html.display()))?;
     println!("learned field: certified error (epsilon) {:.3} mm", learned.epsilon_m * 1e3);
+    println!("report: {}", html.display());
     print_table(&studied.every_run);
     Ok(path)
 }
@@ -287,6 +307,8 @@ struct StudiedRoutes {
     pictures: Vec<serde_json::Value>,
     routes: Vec<serde_json::Value>,
     every_run: Vec<(String, StudyRun)>,
+    /// The report's figures with their captions.
+    figures: Vec<(String, String)>,
 }
 
 impl StudiedRoutes {
@@ -358,10 +380,33 @@ impl StudiedRoutes {
                 set.iter().map(|run| (tip_path(&scene.tool, &run.steps), colour(run.guidance).0)).collect();
             let paths: Vec<_> = tips.iter().map(|(path, c)| (path.as_slice(), *c)).collect();
             write_paths_png(&args.out.join(&png), &scene.scan, volume, &paths, route.pharynx[0])?;
-            std::fs::write(args.out.join(&svg), clearance_svg(&set, d_safe)).step(format!("cannot write {svg}"))?;
+            let clearance = clearance_figure(&set, d_safe, route_name)?;
+            std::fs::write(args.out.join(&svg), &clearance).step(format!("cannot write {svg}"))?;
             self.pictures
                 .push(json!({"route": route_name, "d_safe_m": d_safe, "trajectory_png": png, "clearance_svg": svg}));
+            let named: Vec<_> = set.iter().zip(&tips).map(|(run, (path, _))| (run.guidance, path.as_slice())).collect();
+            let paths: Vec<_> = named
+                .iter()
+                .map(|(kind, points)| report::TipPath { label: kind.name(), color: figure_colour(*kind), points })
+                .collect();
+            let title = format!("Route {route_name}, d_safe {mm} mm: the tool tip, unguided and guided");
+            self.figures.push((
+                report::tip_paths_svg(&title, volume, route.pharynx, &paths).step("drawing the tip paths")?,
+                format!(
+                    "Route {route_name} at d_safe = {mm} mm: the tool tip's path of the same scripted operator with no \
+                     guidance, the primitive baseline and the implicit neural field (INF), on the sagittal and coronal \
+                     planes through the route's deepest point, over the scan's slices."
+                ),
+            ));
+            self.figures.push((
+                clearance,
+                format!(
+                    "Route {route_name} at d_safe = {mm} mm: the whole tool's least clearance against the scan's \
+                     exact distance over time, per guidance."
+                ),
+            ));
         }
+        self.figures.extend(per_d_safe_figures(route_name, &runs)?);
         self.routes.push(json!({
             "name": route_name,
             "start": route.start, "mouth": route.mouth, "pharynx": route.pharynx, "push_targets": route.push_targets,
@@ -523,67 +568,80 @@ fn draw_line(rgb: &mut [u8], width: usize, height: usize, a: (f64, f64), b: (f64
     }
 }
 
-/// Clearance (mm) versus time (s) for each run, with `d_safe` and the tissue line.
-fn clearance_svg(runs: &[&StudyRun], d_safe_m: f64) -> String {
-    let (w, h, left, bottom) = (800.0, 400.0, 60.0, 40.0);
-    let t_max = runs.iter().filter_map(|r| r.steps.last()).map(|s| s.t_s).fold(1e-3, f64::max);
-    let clearances = runs.iter().flat_map(|r| r.steps.iter().map(|s| s.clearance_m * 1e3));
-    let (lo, hi) = clearances.fold((0.0f64, d_safe_m * 1e3), |(lo, hi), c| (lo.min(c), hi.max(c)));
-    let (lo, hi) = (lo.floor() - 1.0, hi.ceil() + 1.0);
-    let x = |t: f64| left + t / t_max * (w - left - 10.0);
-    let y = |mm: f64| 10.0 + (hi - mm) / (hi - lo) * (h - bottom - 10.0);
-    let mut svg = format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" \
-         font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
-    );
-    let axis_y = y(lo);
-    let _ = writeln!(svg, "<line x1=\"{left}\" y1=\"{axis_y}\" x2=\"{}\" y2=\"{axis_y}\" stroke=\"black\"/>", w - 10.0);
-    let _ = writeln!(svg, "<line x1=\"{left}\" y1=\"10\" x2=\"{left}\" y2=\"{axis_y}\" stroke=\"black\"/>");
-    for (mm, label, dash) in [(0.0, "tissue", "4 2"), (d_safe_m * 1e3, "d_safe", "8 4")] {
-        let yy = y(mm);
-        let _ = writeln!(
-            svg,
-            "<line x1=\"{left}\" y1=\"{yy:.1}\" x2=\"{}\" y2=\"{yy:.1}\" stroke=\"grey\" stroke-dasharray=\"{dash}\"/>\
-             <text x=\"{}\" y=\"{:.1}\" fill=\"grey\">{label}</text>",
-            w - 10.0,
-            w - 60.0,
-            yy - 3.0
-        );
+/// The report's colour of a guidance: none red, primitive orange, INF green, INF one-row
+/// blue.
+fn figure_colour(kind: GuidanceKind) -> report::RgbColor {
+    match kind {
+        GuidanceKind::None => report::colors::NONE,
+        GuidanceKind::Primitive => report::colors::PRIMITIVE,
+        GuidanceKind::Inf => report::colors::INF,
+        GuidanceKind::InfOneRow => report::colors::INF_ONE_ROW,
     }
-    let _ = writeln!(svg, "<text x=\"{}\" y=\"{}\">time (s), 0 to {t_max:.1}</text>", w / 2.0 - 40.0, h - 10.0);
-    let _ = writeln!(
-        svg,
-        "<text x=\"12\" y=\"{}\" transform=\"rotate(-90 12 {})\">clearance (mm)</text>",
-        h / 2.0,
-        h / 2.0
-    );
-    let _ = writeln!(
-        svg,
-        "<text x=\"{}\" y=\"20\">{hi:.0}</text><text x=\"{}\" y=\"{axis_y:.1}\">{lo:.0}</text>",
-        left - 30.0,
-        left - 30.0
-    );
-    for (n, run) in runs.iter().enumerate() {
-        let (_, stroke) = colour(run.guidance);
-        // At most ~2000 vertices per line: every k-th step.
-        let every = (run.steps.len() / 2000).max(1);
-        let points: String = run
-            .steps
+}
+
+/// Clearance (mm) over time (s) for each run, with `d_safe` and the tissue line.
+fn clearance_figure(runs: &[&StudyRun], d_safe_m: f64, route: &str) -> Result<String, StudyCommandError> {
+    let series: Vec<report::Series> = runs
+        .iter()
+        .map(|run| report::Series {
+            label: run.guidance.name().into(),
+            color: figure_colour(run.guidance),
+            points: run.steps.iter().map(|s| (s.t_s, s.clearance_m * 1e3)).collect(),
+            markers: false,
+        })
+        .collect();
+    let references = [
+        report::Reference { label: "d_safe".into(), y: d_safe_m * 1e3, color: report::colors::D_SAFE },
+        report::Reference { label: "tissue".into(), y: 0.0, color: report::colors::NONE },
+    ];
+    let title = format!("Route {route}: clearance at d_safe {:.0} mm", d_safe_m * 1e3);
+    report::time_series_svg(&title, "time (s)", "clearance (mm)", &series, &references).step("drawing the clearance")
+}
+
+/// Per route, over `d_safe`: the share of the reachable air each guidance allows, and
+/// the least clearance each kept, INF against the primitive baseline (and no guidance).
+fn per_d_safe_figures(route: &str, runs: &[StudyRun]) -> Result<Vec<(String, String)>, StudyCommandError> {
+    let mut kinds: Vec<GuidanceKind> = runs.iter().map(|r| r.guidance).collect();
+    kinds.dedup();
+    kinds.sort_by_key(|k| GuidanceKind::ALL.iter().position(|a| a == k));
+    kinds.dedup();
+    let series = |value: &dyn Fn(&StudyRun) -> f64| -> Vec<report::Series> {
+        kinds
             .iter()
-            .step_by(every)
-            .map(|s| format!("{:.1},{:.1} ", x(s.t_s), y(s.clearance_m * 1e3)))
-            .collect();
-        let _ = writeln!(svg, "<polyline fill=\"none\" stroke=\"{stroke}\" stroke-width=\"1.5\" points=\"{points}\"/>");
-        let _ = writeln!(
-            svg,
-            "<text x=\"{}\" y=\"{}\" fill=\"{stroke}\">{}</text>",
-            left + 10.0 + 110.0 * n as f64,
-            24,
-            run.guidance.name()
-        );
-    }
-    svg.push_str("</svg>\n");
-    svg
+            .map(|&kind| {
+                let mut points: Vec<(f64, f64)> =
+                    runs.iter().filter(|r| r.guidance == kind).map(|r| (r.d_safe_m * 1e3, value(r))).collect();
+                points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                report::Series { label: kind.name().into(), color: figure_colour(kind), points, markers: true }
+            })
+            .collect()
+    };
+    let reach = report::time_series_svg(
+        &format!("Route {route}: reach per d_safe"),
+        "d_safe (mm)",
+        "reach (% of the air the scan allows)",
+        &series(&|r| r.reach * 100.0),
+        &[],
+    )
+    .step("drawing the reach")?;
+    let least = report::time_series_svg(
+        &format!("Route {route}: least clearance per d_safe"),
+        "d_safe (mm)",
+        "least clearance (mm)",
+        &series(&|r| r.metrics.min_clearance_m * 1e3),
+        &[report::Reference { label: "tissue".into(), y: 0.0, color: report::colors::NONE }],
+    )
+    .step("drawing the least clearance")?;
+    Ok(vec![
+        (
+            reach,
+            format!(
+                "Route {route}: how much of the air near the route, where the tool's surface may be with d_safe \
+                 clearance by the scan, each guidance's field also allows, per d_safe (no guidance allows it all)."
+            ),
+        ),
+        (least, format!("Route {route}: the least clearance each guidance kept, per d_safe (below 0: in tissue).")),
+    ])
 }
 
 fn print_table(runs: &[(String, StudyRun)]) {

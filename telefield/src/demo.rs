@@ -181,10 +181,25 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         report.wan_backward = l.backward.clone();
     }
     report.logs = logs.display().to_string();
+    let tool = Tool::stick(TOOL_LENGTH_M, TOOL_RADIUS_M, TOOL_SAMPLES)?;
+    let html = crate::figures::write_report_html(
+        &out,
+        &crate::figures::DemoFigures {
+            recorded: &recorded,
+            volume: &scene.volume,
+            registration: &registration,
+            tool: &tool,
+            planes_at: scene.route.pharynx,
+            report: &report,
+            stale_timeout_ms: args.stale_timeout_ms as f64,
+        },
+    )?;
+    report.report_html = html.display().to_string();
     report.duration_s = began.elapsed().as_secs_f64();
     std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     println!("{}", report.table());
     println!("  {:<17} {}", "report", out.join("report.json").display());
+    println!("  {:<17} {}", "pictures", report.report_html);
     println!("  {:<17} {:.0} s", "took", report.duration_s);
     Ok(report)
 }

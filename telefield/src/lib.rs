@@ -2,5 +2,6 @@
 //! they are at hospitals and reports on the session; [`processes`] starts and stops them.
 
 pub mod demo;
+pub mod figures;
 pub mod processes;
 pub mod report;

@@ -67,6 +67,8 @@ pub struct DemoReport {
     pub follower_recording: String,
     pub leader_recording: Option<String>,
     pub trajectory_png: String,
+    /// The self-contained HTML report (figures and numbers).
+    pub report_html: String,
     pub logs: String,
     pub duration_s: f64,
     /// With `--new-scan-after-s`: the new scan's version, from its arrival to the
@@ -130,6 +132,7 @@ impl DemoReport {
             follower_recording: follower["recording"].as_str().unwrap_or_default().to_owned(),
             leader_recording: leader["recording"].as_str().map(str::to_owned),
             trajectory_png: String::new(),
+            report_html: String::new(),
             logs: String::new(),
             duration_s: 0.0,
             new_scan: None,
@@ -191,6 +194,16 @@ impl DemoReport {
     }
 
     /// The session engaged, got somewhere and was safe ([`Self::failures`] is empty).
+    /// "SAFE", or "NOT SAFE: " and every reason.
+    pub fn verdict_text(&self) -> String {
+        let failures = self.failures();
+        if failures.is_empty() {
+            "SAFE".to_owned()
+        } else {
+            format!("NOT SAFE: {}", failures.join("; "))
+        }
+    }
+
     pub fn safe(&self) -> bool {
         self.verdict() == Verdict::Safe
     }
@@ -288,10 +301,7 @@ impl DemoReport {
         for (name, value) in rows {
             out.push_str(&format!("  {name:<17} {value}\n"));
         }
-        let failures = self.failures();
-        let verdict =
-            if failures.is_empty() { "SAFE".to_owned() } else { format!("NOT SAFE: {}", failures.join("; ")) };
-        out.push_str(&format!("  {:<17} {}\n", "verdict", verdict));
+        out.push_str(&format!("  {:<17} {}\n", "verdict", self.verdict_text()));
         out
     }
 }

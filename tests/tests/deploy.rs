@@ -123,9 +123,16 @@ pub(super) fn every_file_in_deploy_loads_and_passes_its_sites_validation() {
                 let text = std::fs::read_to_string(file).unwrap();
                 serde_json::from_str::<serde_json::Value>(&text).unwrap_or_else(|e| panic!("{relative}: {e}"));
             }
-            // Documentation, the ur_rtde check CI runs itself, and the viewer test's
+            // Documentation, the ur_rtde and report checks CI runs itself, and the viewer test's
             // checkers (tests/tests/viewer.rs runs them).
-            ("README.md" | "check-ur-rtde.sh" | "foxglove/read_recording.py" | "foxglove/check-live-view.mjs", _) => {}
+            (
+                "README.md"
+                | "check-ur-rtde.sh"
+                | "check-report.sh"
+                | "foxglove/read_recording.py"
+                | "foxglove/check-live-view.mjs",
+                _,
+            ) => {}
             _ => panic!("deploy/{relative}: no check knows this file; add one to tests/tests/deploy.rs"),
         }
         checked.push(relative);
