@@ -39,6 +39,8 @@ pub struct LeaderConfig {
     pub display: DisplaySection,
     #[serde(default)]
     pub recording: RecordingSection,
+    #[serde(default)]
+    pub view: ViewSection,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -216,6 +218,16 @@ impl Default for DisplaySection {
 pub struct RecordingSection {
     /// Where the session's MCAP goes; no recording without it.
     pub dir: Option<PathBuf>,
+}
+
+/// The surgeon's live view of the session.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ViewSection {
+    /// Serve the session as it arrives through the WAN over the Foxglove WebSocket
+    /// protocol on this address (read only; port 0: one the system gives, printed at
+    /// start). Off when absent.
+    pub live: Option<std::net::SocketAddr>,
 }
 
 pub use site_common::config::ConfigError;

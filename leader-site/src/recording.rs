@@ -1,25 +1,37 @@
-//! The leader's session recording, MCAP (the `mcap` crate) with JSON messages, and the
-//! reader the `replay:` device uses for leader and follower recordings alike.
+//! The leader's session recording and live view: one Foxglove context per session (the
+//! `foxglove` SDK, 0.30) whose sinks are Foxglove's MCAP writer and, with `[view] live`,
+//! a read-only Foxglove WebSocket server: the surgeon's site sees the session as it
+//! arrives through the WAN. Also the reader the `replay:` device uses for leader and
+//! follower recordings alike.
 //!
-//! Channels:
+//! Channels (our records as JSON with a JSON schema of ours; the poses in Foxglove's
+//! own `foxglove.PoseInFrame`):
 //! - `/leader/device` (`telefield.DeviceReading`): every device reading, `device` frame.
 //! - `/leader/command` (`telefield.LeaderCommand`): every command published (the
 //!   follower records the ones it received on the same topic).
 //! - `/leader/wrench` (`telefield.Wrench`): what was rendered on the device.
 //! - `/leader/engage` (`telefield.EngageRequest`): engage and disengage requests sent.
 //! - `/follower/state`, `/follower/feedback`: what arrived from the follower.
+//! - `/follower/actual`, `/follower/commanded`, `/follower/corrected`
+//!   (`foxglove.PoseInFrame`, `base`): the flange poses each arriving state carries.
+//! - `/leader/link` (`telefield.Link`): the WAN as the leader sees it: the round trip
+//!   its commands carry, and the follower's states lost on the way back (gaps in their
+//!   sequence numbers), in all and in the last second.
 //!
 //! Chunks are closed every [`FLUSH_EVERY`], so a killed leader leaves a file that reads
 //! back to its last chunk. Writing happens on the recorder's own thread, fed through a
-//! bounded queue, so a slow disk never delays a command.
+//! bounded queue, so a slow disk or a viewer never delays a command.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use mcap::records::MessageHeader;
+use foxglove::schemas::{Pose, PoseInFrame, Quaternion, Timestamp, Vector3};
+use foxglove::{Channel, Context, McapWriteOptions, McapWriterHandle, PartialMetadata, RawChannel, Schema};
 use proto::messages::{EngageRequest, FollowerState, HapticFeedback, LeaderCommand};
 
 use crate::device::{DeviceReading, Wrench};
@@ -28,13 +40,17 @@ pub const FLUSH_EVERY: Duration = Duration::from_millis(200);
 
 const OBJECT_SCHEMA: &str = r#"{"type":"object"}"#;
 
-/// A recording that cannot be written or read.
+/// A recording that cannot be written or read, or a live view that cannot start.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
     #[error("{}: {source}", path.display())]
     File { path: PathBuf, source: std::io::Error },
     #[error("MCAP: {0}")]
     Mcap(#[from] mcap::McapError),
+    #[error("the recording's Foxglove writer: {0}")]
+    Foxglove(#[from] foxglove::FoxgloveError),
+    #[error("the live view on {address}: {source}")]
+    LiveView { address: SocketAddr, source: foxglove::FoxgloveError },
     #[error("cannot encode a record: {0}")]
     Encode(#[from] serde_json::Error),
 }
@@ -50,46 +66,169 @@ pub enum Entry {
     Feedback(u64, HapticFeedback),
 }
 
-const TOPICS: [(&str, &str); 6] = [
-    ("/leader/device", "telefield.DeviceReading"),
-    ("/leader/command", "telefield.LeaderCommand"),
-    ("/leader/wrench", "telefield.Wrench"),
-    ("/leader/engage", "telefield.EngageRequest"),
-    ("/follower/state", "telefield.FollowerState"),
-    ("/follower/feedback", "telefield.HapticFeedback"),
+/// Every topic the leader shows, its JSON records first.
+pub const TOPICS: [&str; 10] = [
+    "/leader/device",
+    "/leader/command",
+    "/leader/wrench",
+    "/leader/engage",
+    "/follower/state",
+    "/follower/feedback",
+    "/leader/link",
+    "/follower/actual",
+    "/follower/commanded",
+    "/follower/corrected",
 ];
 
+const JSON_SCHEMAS: [&str; 7] = [
+    "telefield.DeviceReading",
+    "telefield.LeaderCommand",
+    "telefield.Wrench",
+    "telefield.EngageRequest",
+    "telefield.FollowerState",
+    "telefield.HapticFeedback",
+    "telefield.Link",
+];
+
+/// The WAN as the leader sees it, on `/leader/link`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct LinkView {
+    /// The round trip the newest command carried, milliseconds.
+    pub rtt_ms: Option<f64>,
+    pub states_received: u64,
+    /// States missing between those received (their sequence numbers' gaps).
+    pub states_lost: u64,
+    /// The share of states lost over the last second.
+    pub state_loss_last_s: f64,
+}
+
+/// Counts the follower's states lost on the way back, in all and per second.
+#[derive(Debug, Default)]
+struct LossCounter {
+    last_seq: Option<u64>,
+    view: LinkView,
+    /// (received, lost) in the second that began at `window_start_ns`.
+    window: (u64, u64),
+    window_start_ns: u64,
+}
+
+impl LossCounter {
+    fn state(&mut self, ns: u64, seq: u64) {
+        let lost = match self.last_seq {
+            Some(last) if seq > last => seq - last - 1,
+            // A restarted follower numbers from 1 again; an old one out of order is no loss.
+            _ => 0,
+        };
+        if self.last_seq.is_none_or(|last| seq > last || seq == 1) {
+            self.last_seq = Some(seq);
+        }
+        self.view.states_received += 1;
+        self.view.states_lost += lost;
+        if ns.saturating_sub(self.window_start_ns) >= 1_000_000_000 {
+            let (received, lost) = self.window;
+            self.view.state_loss_last_s =
+                if received + lost > 0 { lost as f64 / (received + lost) as f64 } else { 0.0 };
+            self.window = (0, 0);
+            self.window_start_ns = ns;
+        }
+        self.window.0 += 1;
+        self.window.1 += lost;
+    }
+}
+
+fn pose_in_base(ns: u64, p: &proto::Pose) -> PoseInFrame {
+    let (t, q) = (&p.position, &p.orientation);
+    PoseInFrame {
+        timestamp: Some(Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)),
+        frame_id: "base".into(),
+        pose: Some(Pose {
+            position: Some(Vector3 { x: t.x, y: t.y, z: t.z }),
+            orientation: Some(Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
+        }),
+    }
+}
+
 pub struct LeaderRecorder {
-    writer: mcap::Writer<BufWriter<File>>,
-    channels: [u16; 6],
-    sequence: u32,
+    /// Held for the session: the channels and sinks live in it.
+    _context: Arc<Context>,
+    json: Vec<Arc<RawChannel>>,
+    poses: [Channel<PoseInFrame>; 3],
+    file: Option<McapWriterHandle<BufWriter<File>>>,
+    live: Option<(foxglove::WebSocketServerHandle, SocketAddr)>,
+    loss: LossCounter,
     last_flush: Instant,
-    pub path: PathBuf,
+    pub path: Option<PathBuf>,
     pub written: u64,
 }
 
 impl LeaderRecorder {
-    /// Creates `dir/leader-<robot>-<wall clock>.mcap` with the session's metadata.
+    /// Creates `dir/leader-<robot>-<wall clock>.mcap` with the session's metadata, where
+    /// there is a `dir`, and serves the live view on `live`, where there is one.
     pub fn create(
-        dir: &Path,
+        dir: Option<&Path>,
+        live: Option<SocketAddr>,
         robot_id: &str,
         metadata: BTreeMap<String, String>,
         epoch_ns: u64,
     ) -> Result<Self, RecordingError> {
-        std::fs::create_dir_all(dir).map_err(|source| RecordingError::File { path: dir.into(), source })?;
-        let path = dir.join(format!("leader-{robot_id}-{epoch_ns}.mcap"));
-        let file = File::create(&path).map_err(|source| RecordingError::File { path: path.clone(), source })?;
-        let mut writer =
-            mcap::WriteOptions::new().profile("").chunk_size(Some(1 << 20)).create(BufWriter::new(file))?;
-        let none = BTreeMap::new();
-        let mut channels = [0; 6];
-        for (slot, (topic, schema)) in channels.iter_mut().zip(TOPICS) {
-            let schema_id = writer.add_schema(schema, "jsonschema", OBJECT_SCHEMA.as_bytes())?;
-            *slot = writer.add_channel(schema_id, topic, "json", &none)?;
+        let context = Context::new();
+        let json = TOPICS
+            .iter()
+            .zip(JSON_SCHEMAS)
+            .map(|(topic, schema)| {
+                context
+                    .channel_builder(*topic)
+                    .message_encoding("json")
+                    .schema(Schema::new(schema, "jsonschema", OBJECT_SCHEMA.as_bytes()))
+                    .build_raw()
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let poses = [TOPICS[7], TOPICS[8], TOPICS[9]].map(|topic| context.channel_builder(topic).build());
+        let (mut file, mut path) = (None, None);
+        if let Some(dir) = dir {
+            std::fs::create_dir_all(dir).map_err(|source| RecordingError::File { path: dir.into(), source })?;
+            let file_path = dir.join(format!("leader-{robot_id}-{epoch_ns}.mcap"));
+            let created =
+                File::create(&file_path).map_err(|source| RecordingError::File { path: file_path.clone(), source })?;
+            let options = McapWriteOptions::new().profile("").chunk_size(Some(1 << 20));
+            let writer = context.mcap_writer_with_options(options).create(BufWriter::new(created))?;
+            writer.write_metadata("telefield.leader", metadata)?;
+            writer.flush()?;
+            (file, path) = (Some(writer), Some(file_path));
         }
-        writer.write_metadata(&mcap::records::Metadata { name: "telefield.leader".into(), metadata })?;
-        writer.flush()?;
-        Ok(Self { writer, channels, sequence: 0, last_flush: Instant::now(), path, written: 0 })
+        let live = match live {
+            Some(address) => {
+                let server = context
+                    .websocket_server()
+                    .name(format!("telefield leader {robot_id}"))
+                    .bind(address.ip().to_string(), address.port())
+                    .start_blocking()
+                    .map_err(|source| RecordingError::LiveView { address, source })?;
+                let bound = SocketAddr::new(address.ip(), server.port());
+                Some((server, bound))
+            }
+            None => None,
+        };
+        Ok(Self {
+            _context: context,
+            json,
+            poses,
+            file,
+            live,
+            loss: LossCounter::default(),
+            last_flush: Instant::now(),
+            path,
+            written: 0,
+        })
+    }
+
+    /// Where the live view listens, when it is on.
+    pub fn live_view(&self) -> Option<SocketAddr> {
+        self.live.as_ref().map(|(_, address)| *address)
+    }
+
+    fn log(&self, index: usize, t: u64, bytes: &[u8]) {
+        self.json[index].log_with_meta(bytes, PartialMetadata::with_log_time(t));
     }
 
     pub fn write(&mut self, entry: &Entry) -> Result<(), RecordingError> {
@@ -101,20 +240,47 @@ impl LeaderRecorder {
             Entry::State(t, v) => (4, *t, serde_json::to_vec(v)?),
             Entry::Feedback(t, v) => (5, *t, serde_json::to_vec(v)?),
         };
-        self.sequence = self.sequence.wrapping_add(1);
-        let header =
-            MessageHeader { channel_id: self.channels[index], sequence: self.sequence, log_time: t, publish_time: t };
-        self.writer.write_to_known_channel(&header, &bytes)?;
+        self.log(index, t, &bytes);
         self.written += 1;
+        match entry {
+            Entry::Command(_, c) => {
+                if let Some(rtt) = c.link_rtt_s {
+                    self.loss.view.rtt_ms = Some(rtt * 1e3);
+                }
+            }
+            Entry::State(t, state) => {
+                self.loss.state(*t, state.seq);
+                let [actual, commanded, corrected] = &self.poses;
+                actual.log_with_time(&pose_in_base(*t, &state.actual), *t);
+                if let Some(p) = &state.commanded {
+                    commanded.log_with_time(&pose_in_base(*t, p), *t);
+                }
+                if let Some(p) = &state.corrected {
+                    corrected.log_with_time(&pose_in_base(*t, p), *t);
+                }
+                let link = serde_json::to_vec(&self.loss.view)?;
+                self.log(6, *t, &link);
+                self.written += 1;
+            }
+            _ => {}
+        }
         if self.last_flush.elapsed() >= FLUSH_EVERY {
-            self.writer.flush()?;
+            if let Some(file) = &self.file {
+                file.flush()?;
+            }
             self.last_flush = Instant::now();
         }
         Ok(())
     }
 
-    pub fn finish(mut self) -> Result<PathBuf, RecordingError> {
-        self.writer.finish()?;
+    /// Writes the file's end and stops the live view; the file's path, if recorded.
+    pub fn finish(mut self) -> Result<Option<PathBuf>, RecordingError> {
+        if let Some(file) = self.file.take() {
+            file.close()?;
+        }
+        if let Some((server, _)) = self.live.take() {
+            drop(server.stop());
+        }
         Ok(self.path)
     }
 }
@@ -158,4 +324,29 @@ pub fn read_topics(bytes: &[u8]) -> Result<Messages, RecordingError> {
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn states_lost_on_the_way_back_are_counted_from_the_gaps_in_their_numbers() {
+        let mut loss = LossCounter::default();
+        let second = 1_000_000_000u64;
+        // Second 0: 1, 2, 5 (3 and 4 lost); second 1: 6..=9 (none lost) closes second 0.
+        for (t, seq) in [(0, 1), (second / 4, 2), (second / 2, 5)] {
+            loss.state(t, seq);
+        }
+        assert_eq!((loss.view.states_received, loss.view.states_lost), (3, 2));
+        for (n, seq) in (6..=9).enumerate() {
+            loss.state(second + n as u64, seq);
+        }
+        assert!((loss.view.state_loss_last_s - 2.0 / 5.0).abs() < 1e-12, "{:?}", loss.view);
+        // A late, reordered state is not a loss; a restarted follower numbers from 1.
+        loss.state(second + 10, 7);
+        loss.state(second + 11, 1);
+        loss.state(second + 12, 2);
+        assert_eq!(loss.view.states_lost, 2);
+    }
 }

@@ -137,11 +137,11 @@ mod tests {
     #[test]
     fn a_leader_recording_replays_its_device_readings_at_their_times() {
         let dir = tempfile::tempdir().unwrap();
-        let mut rec = LeaderRecorder::create(dir.path(), "r1", Default::default(), 7).unwrap();
+        let mut rec = LeaderRecorder::create(Some(dir.path()), None, "r1", Default::default(), 7).unwrap();
         for i in 0..100u64 {
             rec.write(&Entry::Device(1_000_000_000 + i * 10_000_000, reading(i as f64 / 100.0))).unwrap();
         }
-        let path = rec.finish().unwrap();
+        let path = rec.finish().unwrap().unwrap();
         let replay = ReplayTrajectory::open(&path).unwrap();
         assert_eq!(replay.len(), 100);
         assert!((replay.duration_s() - 0.99).abs() < 1e-9);
@@ -156,8 +156,8 @@ mod tests {
         let err = ReplayTrajectory::from_bytes(b"not mcap at all", "x.mcap").err().unwrap();
         assert!(format!("{err:#}").contains("x.mcap"), "{err:#}");
         let dir = tempfile::tempdir().unwrap();
-        let rec = LeaderRecorder::create(dir.path(), "r1", Default::default(), 7).unwrap();
-        let path = rec.finish().unwrap();
+        let rec = LeaderRecorder::create(Some(dir.path()), None, "r1", Default::default(), 7).unwrap();
+        let path = rec.finish().unwrap().unwrap();
         let err = ReplayTrajectory::open(&path).err().unwrap();
         assert!(format!("{err:#}").contains("neither"), "{err:#}");
     }

@@ -247,9 +247,9 @@ pub fn run(
     let incoming: Arc<ArrayQueue<Incoming>> = Arc::new(ArrayQueue::new(4096));
     let (reply_tx, replies) = mpsc::channel();
     let links = spawn_connector(loaded, &incoming, reply_tx, &stop)?;
-    let recorder = match &c.recording.dir {
-        Some(dir) => Some(SessionRecorder::start(loaded, dir, &device.describe())?),
-        None => None,
+    let recorder = match (&c.recording.dir, c.view.live) {
+        (None, None) => None,
+        (dir, live) => Some(SessionRecorder::start(loaded, dir.as_deref(), live, &device.describe())?),
     };
     let display = spawn_display()?;
     let period = Duration::from_secs_f64(1.0 / c.device.rate_hz);
@@ -318,12 +318,17 @@ fn spawn_connector(
 struct SessionRecorder {
     queue: Arc<ArrayQueue<Entry>>,
     done: Arc<AtomicBool>,
-    thread: std::thread::JoinHandle<Result<String, RecordingError>>,
+    thread: std::thread::JoinHandle<Result<Option<String>, RecordingError>>,
     dropped: u64,
 }
 
 impl SessionRecorder {
-    fn start(loaded: &LoadedConfig, dir: &std::path::Path, device: &str) -> Result<Self, LeaderError> {
+    fn start(
+        loaded: &LoadedConfig,
+        dir: Option<&std::path::Path>,
+        live: Option<std::net::SocketAddr>,
+        device: &str,
+    ) -> Result<Self, LeaderError> {
         let robot = &loaded.config.robot_id;
         let metadata = [
             ("robot_id".to_owned(), robot.clone()),
@@ -333,11 +338,18 @@ impl SessionRecorder {
         ]
         .into_iter()
         .collect();
-        let mut recorder = LeaderRecorder::create(dir, robot, metadata, wall_clock_ns())?;
+        let mut recorder = LeaderRecorder::create(dir, live, robot, metadata, wall_clock_ns())?;
+        if let Some(address) = recorder.live_view() {
+            tracing::info!(%address, "live view (the Foxglove WebSocket protocol, read only)");
+            // After the started line, where it serves (for port 0).
+            println!("{}", serde_json::json!({ "live_view": format!("ws://{address}") }));
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+        }
         let queue: Arc<ArrayQueue<Entry>> = Arc::new(ArrayQueue::new(16_384));
         let done = Arc::new(AtomicBool::new(false));
         let (entries, finished) = (queue.clone(), done.clone());
-        let writer = move || -> Result<String, RecordingError> {
+        let writer = move || -> Result<Option<String>, RecordingError> {
             loop {
                 let last_pass = finished.load(Ordering::Acquire);
                 let mut wrote = false;
@@ -352,7 +364,7 @@ impl SessionRecorder {
                     std::thread::sleep(Duration::from_millis(5));
                 }
             }
-            Ok(recorder.finish()?.display().to_string())
+            Ok(recorder.finish()?.map(|p| p.display().to_string()))
         };
         let thread = std::thread::Builder::new().name("recorder".into()).spawn(writer).map_err(thread("recorder"))?;
         Ok(Self { queue, done, thread, dropped: 0 })
@@ -364,8 +376,8 @@ impl SessionRecorder {
         }
     }
 
-    /// Writes what is queued and the file's end; the file's path.
-    fn finish(self) -> Result<String, LeaderError> {
+    /// Writes what is queued and the file's end; the file's path, if recorded.
+    fn finish(self) -> Result<Option<String>, LeaderError> {
         self.done.store(true, Ordering::Release);
         Ok(self.thread.join().map_err(|_| LeaderError::RecorderPanicked)??)
     }
@@ -597,7 +609,7 @@ impl DeviceLoop {
         }
         let _ = self.device.render(&crate::device::Wrench::default());
         let records_dropped = self.recorder.as_ref().map_or(0, |r| r.dropped);
-        let recording = self.recorder.take().map(SessionRecorder::finish).transpose()?;
+        let recording = self.recorder.take().map(SessionRecorder::finish).transpose()?.flatten();
         let (core, tally) = (&self.core, &self.tally);
         Ok(RunSummary {
             robot_id: self.robot.clone(),

@@ -125,6 +125,7 @@ fn main() -> ExitCode {
         leader_service::a_follower_lost_mid_session_holds_when_restarted_until_the_operator_engages_again, // 9
         faults::losing_the_follower_s_router_holds_the_arm_until_the_operator_engages_again, // 7
         closed_loop::s8_guided_by_a_learned_field_the_stick_keeps_d_safe_where_unguided_it_enters_tissue, // 5
+        viewer::the_surgeon_s_live_view_shows_the_session_as_it_arrives_through_the_link, // 5
         viewer::the_live_view_and_the_recording_decode_with_foxglove_s_own_client_and_the_official_mcap_reader, // 5
         follower_service::s1_s2_s4_the_service_engages_follows_holds_on_silence_and_its_killed_recording_replays, // 3
         security::mirrored_stores_pull_each_others_versions_through_the_shipped_acl_and_a_store_without_a_policy_pulls_nothing, // 3

@@ -5,6 +5,9 @@
 //! server advertised; then the follower stops and the official MCAP reader (PyPI
 //! `mcap`, with `mcap-protobuf-support`) decodes every message of the recording with
 //! the schemas the file carries. Both must find every topic, the anatomy included.
+//! Then the surgeon's site: a leader with its live view on drives a follower through a
+//! router, and the same client decodes every topic the leader shows (the follower's
+//! poses as they arrived, the round trip and the states lost on the way back).
 
 use std::ffi::OsStr;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -107,4 +110,52 @@ pub(super) fn the_live_view_and_the_recording_decode_with_foxglove_s_own_client_
     assert_foxglove_schemas(&report, "the recording");
     // The anatomy once (one field version), the arm and the tool at the view rate.
     assert_eq!(report["topics"]["/follower/airway"]["messages"], 1, "{report}");
+}
+
+pub(super) fn the_surgeon_s_live_view_shows_the_session_as_it_arrives_through_the_link() {
+    let Some(_node_modules) = external_tool("TELEFIELD_FOXGLOVE_NODE_MODULES", "Foxglove's WebSocket client (npm)")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    signed_field(dir.path());
+    let router = Router::start().unwrap();
+    let follower_toml = write_config(dir.path(), &router.endpoint);
+    let _follower =
+        Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
+            .unwrap();
+    // Long enough a script that the leader is still sending when the client has looked.
+    let script = tests::leader_fixture::down_the_tool_axis(7, 4.0, 6.0, 4.0);
+    let mut config = tests::leader_fixture::leader_config(&router.endpoint, script, 1.0);
+    config.view.live = Some("127.0.0.1:0".parse().unwrap());
+    let leader_toml = tests::leader_fixture::write_leader_config(dir.path(), &config);
+    let leader = Process::start(
+        &binary("leader-site").unwrap(),
+        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
+    )
+    .unwrap();
+    let started: serde_json::Value = serde_json::from_str(&leader.next_line(Duration::from_secs(10)).unwrap()).unwrap();
+    assert_eq!(started["started"], "ur5e-1");
+    let live: serde_json::Value = serde_json::from_str(&leader.next_line(Duration::from_secs(10)).unwrap()).unwrap();
+    let url = live["live_view"].as_str().expect("a live view address").to_owned();
+    let session = session_connecting_to(&router.endpoint).unwrap();
+    let (_sub, states) = subscribe_states(&session);
+    wait_state(&states, "the leader engaged the follower", |s| s.last_applied_seq.is_some());
+
+    let script = deploy_file("foxglove/check-live-view.mjs");
+    let mut args: Vec<std::ffi::OsString> = vec![script.into(), url.into(), "--seconds".into(), "30".into()];
+    args.extend(require_args(&leader_site::recording::TOPICS));
+    let node = std::process::Command::new("node").args(&args).output().expect("node runs");
+    let stdout = String::from_utf8_lossy(&node.stdout);
+    assert!(node.status.success(), "the leader's live view:\n{stdout}{}", String::from_utf8_lossy(&node.stderr));
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["capabilities"], serde_json::json!([]), "read only: {report}");
+    for topic in ["/follower/actual", "/follower/commanded"] {
+        assert_eq!(report["topics"][topic]["schema"], "foxglove.PoseInFrame", "{topic}: {report}");
+    }
+    // The link record names the round trip and the loss on the way back.
+    let link = &report["topics"]["/leader/link"]["first"];
+    for field in ["rtt_ms", "state_loss_last_s", "states_lost", "states_received"] {
+        assert!(link.as_array().unwrap().iter().any(|f| f == field), "/leader/link has no {field}: {report}");
+    }
 }
