@@ -81,6 +81,39 @@ impl BindingConstraints {
     }
 }
 
+/// How many of the tool's samples a snapshot shows with their clearance.
+pub const SHOWN_SAMPLES: usize = 32;
+
+/// The tool's samples of a cycle's guidance with the field's distance at each, in the
+/// `patient` frame (spread along the tool when it has more than [`SHOWN_SAMPLES`]):
+/// each sample's clearance, for the scene. Fixed size, allocation-free.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SampleClearances {
+    pub count: usize,
+    pub points: [[f32; 3]; SHOWN_SAMPLES],
+    pub distances_m: [f32; SHOWN_SAMPLES],
+}
+
+impl SampleClearances {
+    /// The samples and distances of the QP's last solve.
+    pub fn of(qp: &guidance::GuidanceQp) -> Self {
+        let mut out = Self::default();
+        let (points, distances) = (qp.sample_points(), qp.sample_distances());
+        let every = points.len().div_ceil(SHOWN_SAMPLES).max(1);
+        for (p, d) in points.iter().zip(distances).step_by(every).take(SHOWN_SAMPLES) {
+            out.points[out.count] = p.map(|x| x as f32);
+            out.distances_m[out.count] = *d as f32;
+            out.count += 1;
+        }
+        out
+    }
+
+    /// (point, distance) of each shown sample.
+    pub fn iter(&self) -> impl Iterator<Item = (&[f32; 3], &f32)> {
+        self.points[..self.count].iter().zip(&self.distances_m[..self.count])
+    }
+}
+
 /// How many clock readings one step keeps (it takes seven when it tracks).
 pub const MAX_CLOCK_READINGS: usize = 16;
 
@@ -190,6 +223,8 @@ pub struct Snapshot {
     pub clock: ClockReadings,
     /// The constraints that bound this cycle's guidance (none while holding).
     pub constraints: BindingConstraints,
+    /// The tool's samples with the field's distance at each (none while holding).
+    pub samples: SampleClearances,
     /// Snapshots the recorder missed because it fell behind (the control thread's count).
     pub records_dropped: u64,
 }
@@ -312,6 +347,7 @@ impl FollowerCore {
         let mut correction = None;
         let mut timings = CycleTimings::default();
         let mut constraints = BindingConstraints::default();
+        let mut samples = SampleClearances::default();
         let mut flange = None;
         if let CycleDecision::Track(target) = self.supervisor.cycle(now_ns) {
             let result = self.cycle.track_timed(self.field.as_ref(), &joints, &to_pose(&target), &mut clock);
@@ -322,6 +358,7 @@ impl FollowerCore {
             timings.field_query_s = result.field_query_s;
             timings.qp_s = result.guidance_s;
             timings.ik_s = result.ik_s;
+            samples = SampleClearances::of(&self.cycle.qp);
             if result.verdict.is_ok() {
                 correction = Some((result.v_base - result.v_des_base, result.w_base - result.w_des_base));
                 constraints = BindingConstraints::of(&self.cycle.qp);
@@ -359,6 +396,7 @@ impl FollowerCore {
             timings,
             clock: clock.readings,
             constraints,
+            samples,
             records_dropped: 0,
         }
     }

@@ -226,6 +226,8 @@ pub struct Recorder {
     registration: Registration,
     tool_length_m: f64,
     tool_radius_m: f64,
+    /// The clearance the samples are coloured against.
+    d_safe_m: f64,
     /// Wall clock at the control loop's monotonic zero, for log times.
     epoch_ns: u64,
     /// The view channels show every this many cycles, and the registration every
@@ -258,6 +260,7 @@ pub struct SessionInfo<'a> {
     pub registration: Registration,
     pub tool_length_m: f64,
     pub tool_radius_m: f64,
+    pub d_safe_m: f64,
     pub epoch_ns: u64,
     /// The control rate: the view channels' decimation follows it.
     pub rate_hz: f64,
@@ -349,6 +352,7 @@ impl Recorder {
             registration: info.registration,
             tool_length_m: info.tool_length_m,
             tool_radius_m: info.tool_radius_m,
+            d_safe_m: info.d_safe_m,
             epoch_ns: info.epoch_ns,
             view_every: cycles_per(info.rate_hz, VIEW_RATE_HZ),
             registration_every: cycles_per(info.rate_hz, 1.0),
@@ -428,7 +432,7 @@ impl Recorder {
             transforms.push(transform(t, "base", "patient", &registration));
         }
         c.tf.log_with_time(&FrameTransforms { transforms }, t);
-        c.tool.log_with_time(&tool_scene(t, snapshot, self.tool_length_m, self.tool_radius_m), t);
+        c.tool.log_with_time(&tool_scene(t, snapshot, self.tool_length_m, self.tool_radius_m, self.d_safe_m), t);
         c.arm.log_with_time(&arm_scene(t, snapshot), t);
         Ok(())
     }
@@ -702,6 +706,7 @@ mod tests {
             registration: Registration::identity(),
             tool_length_m: 0.1,
             tool_radius_m: 0.002,
+            d_safe_m: 0.005,
             epoch_ns: 1_800_000_000_000_000_000,
             rate_hz,
         }
@@ -731,6 +736,7 @@ mod tests {
             clock: Default::default(),
             records_dropped: 0,
             constraints: BindingConstraints::default(),
+            samples: Default::default(),
         }
     }
 

@@ -270,6 +270,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
                     registration: core.cycle.registration,
                     tool_length_m: tool.length_m,
                     tool_radius_m: tool.radius_m,
+                    d_safe_m: config.guidance.d_safe_m,
                     epoch_ns: wall_clock_ns(),
                     rate_hz: config.control.rate_hz,
                 },

@@ -97,10 +97,11 @@ pub fn mode_color(mode: &Mode) -> Option<Color> {
     }
 }
 
-/// The tool as a cylinder on the flange in the mode's colour, and the binding
-/// constraints as red arrows along the field's gradient at their samples (`patient`;
-/// an entity without arrows when none bind, which clears the last ones).
-pub fn tool_scene(ns: u64, snapshot: &Snapshot, tool_length_m: f64, tool_radius_m: f64) -> SceneUpdate {
+/// The tool as a cylinder on the flange in the mode's colour, the binding constraints
+/// as red arrows along the field's gradient at their samples, and each sample's
+/// clearance as a sphere coloured against `d_safe_m` (`patient`; empty entities while
+/// holding, which clear the last ones).
+pub fn tool_scene(ns: u64, snapshot: &Snapshot, tool_length_m: f64, tool_radius_m: f64, d_safe_m: f64) -> SceneUpdate {
     let d = tool_radius_m * 2.0;
     let mut tool = entity(ns, "flange", "tool");
     tool.frame_locked = true;
@@ -131,7 +132,24 @@ pub fn tool_scene(ns: u64, snapshot: &Snapshot, tool_length_m: f64, tool_radius_
             color: rgba(0.9, 0.1, 0.1, 1.0),
         });
     }
-    SceneUpdate { deletions: Vec::new(), entities: vec![tool, constraints] }
+    // Each sample's clearance: a sphere on the tool's axis, green at `d_safe` and beyond,
+    // through orange to red at the wall.
+    let mut clearances = entity(ns, "patient", "sample_clearance");
+    for (p, d) in snapshot.samples.iter() {
+        clearances.spheres.push(SpherePrimitive {
+            pose: at(p.map(f64::from), identity()),
+            size: Some(vector([tool_radius_m * 2.4; 3])),
+            color: clearance_color(f64::from(*d), d_safe_m),
+        });
+    }
+    SceneUpdate { deletions: Vec::new(), entities: vec![tool, constraints, clearances] }
+}
+
+/// A sample's colour for its clearance: green at `d_safe` and beyond, through orange,
+/// red at the wall and in tissue.
+pub fn clearance_color(distance_m: f64, d_safe_m: f64) -> Option<Color> {
+    let share = (distance_m / d_safe_m.max(1e-6)).clamp(0.0, 1.0);
+    rgba(1.0 - 0.8 * share, 0.2 + 0.6 * share, 0.2, 0.9)
 }
 
 /// The UR5e as a kinematic skeleton from its DH model: a line through its joints'
@@ -270,6 +288,15 @@ mod tests {
             grid_step_m: 0.002,
             cluster_m: 0.0,
         }
+    }
+
+    #[test]
+    fn a_sample_is_green_at_d_safe_and_red_at_the_wall() {
+        let green = clearance_color(0.006, 0.005).unwrap();
+        let red = clearance_color(-0.001, 0.005).unwrap();
+        let between = clearance_color(0.0025, 0.005).unwrap();
+        assert!(green.g > green.r && red.r > red.g, "{green:?} {red:?}");
+        assert!(between.r > green.r && between.r < red.r, "{between:?}");
     }
 
     #[test]

@@ -149,7 +149,8 @@ pub fn write_report_html(out: &Path, f: &DemoFigures<'_>) -> anyhow::Result<Path
                 paths,
                 "The tool tip's path on the sagittal and coronal planes through the route's deepest point, over the \
                  scan's slices (air dark, tissue grey): what the leader commanded, what guidance corrected it to, and \
-                 where the arm went."
+                 where the arm went (drawn last, so the corrected path shows only where the arm did not \
+                 reach it)."
                     .into(),
             ),
             (
