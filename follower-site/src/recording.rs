@@ -19,8 +19,9 @@
 //! - `/tf` (`foxglove.FrameTransforms`): `base -> flange`, and `base -> patient` (the
 //!   registration) once a second.
 //! - `/follower/tool` (`foxglove.SceneUpdate`): the tool as a cylinder, green while
-//!   following freely, orange while guidance corrects, grey while holding; and the
-//!   binding constraints as red arrows along the field's gradient at their samples.
+//!   following freely, orange while guidance corrects, grey while holding; the
+//!   binding constraints as red arrows along the field's gradient at their samples; and
+//!   each sample's clearance as a sphere, green at `d_safe` through red at the wall.
 //! - `/follower/arm` (`foxglove.SceneUpdate`): the UR5e's kinematic skeleton.
 //! - `/follower/airway` (`foxglove.SceneUpdate`): the field's wall as a mesh in
 //!   `patient`, once per field version (and to each live client as it subscribes).
