@@ -16,6 +16,7 @@
 use std::fmt::Write as _;
 
 use neural_field::SdfVolume;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 /// A figure's colour.
@@ -127,16 +128,25 @@ pub fn time_series_svg(
                 chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled()))).map_err(failed(title))?;
             }
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(160, 160, 160))
-            .draw()
-            .map_err(failed(title))?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight, title)?;
         root.present().map_err(failed(title))?;
     }
     Ok(svg)
+}
+
+/// The legend box every figure uses, at `position`.
+fn draw_legend<'a, 'b: 'a>(
+    chart: &mut ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    position: SeriesLabelPosition,
+    title: &str,
+) -> Result<(), FigureError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(160, 160, 160))
+        .draw()
+        .map_err(failed(title))
 }
 
 /// A path in the patient frame (metres) with its legend and colour.
@@ -218,13 +228,7 @@ pub fn tip_paths_svg(
                 }
             }
             if horizontal == 1 {
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::LowerLeft)
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(RGBColor(160, 160, 160))
-                    .draw()
-                    .map_err(failed(title))?;
+                draw_legend(&mut chart, SeriesLabelPosition::LowerLeft, title)?;
             }
         }
         root.present().map_err(failed(title))?;
