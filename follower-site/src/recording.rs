@@ -219,7 +219,8 @@ impl Sinks {
 /// Writes one session's topics to its sinks: the MCAP file (Foxglove's MCAP writer)
 /// and the live view, both fed from one Foxglove context.
 pub struct Recorder {
-    context: Arc<Context>,
+    /// Held for the session: the channels and sinks live in it (dropped, they go quiet).
+    _context: Arc<Context>,
     channels: Channels,
     file: Option<McapWriterHandle<BufWriter<File>>>,
     live: Option<(foxglove::WebSocketServerHandle, SocketAddr)>,
@@ -345,7 +346,7 @@ impl Recorder {
             None => None,
         };
         Ok(Self {
-            context,
+            _context: context,
             channels,
             file,
             live,
@@ -366,11 +367,6 @@ impl Recorder {
     /// Where the live view listens, when it is on.
     pub fn live_view(&self) -> Option<SocketAddr> {
         self.live.as_ref().map(|(_, address)| *address)
-    }
-
-    /// The session's Foxglove context (its channels; a further sink attaches here).
-    pub fn context(&self) -> &Arc<Context> {
-        &self.context
     }
 
     fn json(channel: &RawChannel, log_time: u64, value: &impl Serialize) -> Result<(), RecordingError> {

@@ -30,6 +30,30 @@ pub struct LinkView {
     pub silent_for: Option<Duration>,
 }
 
+/// The link as the leader's recording and live view show it (`/leader/link`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct LinkRecord {
+    /// Median round trip, milliseconds.
+    pub rtt_ms: Option<f64>,
+    /// The share of states lost over the last full second.
+    pub state_loss_last_s: f64,
+    pub states_received: u64,
+    pub states_lost: u64,
+    pub up: bool,
+}
+
+impl LinkRecord {
+    pub fn of(view: &LinkView, monitor: &LinkMonitor) -> Self {
+        Self {
+            rtt_ms: view.rtt_s.map(|s| s * 1e3),
+            state_loss_last_s: view.loss,
+            states_received: monitor.states_received,
+            states_lost: monitor.states_lost,
+            up: view.up,
+        }
+    }
+}
+
 /// Round-trip, loss and liveness bookkeeping; allocation-free after construction.
 #[derive(Debug, Clone)]
 pub struct LinkMonitor {
@@ -43,6 +67,10 @@ pub struct LinkMonitor {
     window_expected: u64,
     window_received: u64,
     loss: f64,
+    /// States received, and states missing between them (the gaps in their numbers),
+    /// over the whole session.
+    pub states_received: u64,
+    pub states_lost: u64,
     /// Times the link went from up to lost.
     pub lost_events: u64,
     /// Times the link came back after being lost.
@@ -63,6 +91,8 @@ impl LinkMonitor {
             window_expected: 0,
             window_received: 0,
             loss: 0.0,
+            states_received: 0,
+            states_lost: 0,
             lost_events: 0,
             restored_events: 0,
             was_up: false,
@@ -82,12 +112,14 @@ impl LinkMonitor {
             Some((previous, _)) if seq > previous => {
                 self.window_expected += seq - previous;
                 self.window_received += 1;
+                self.states_lost += seq - previous - 1;
             }
             Some(_) | None => {
                 self.window_expected += 1;
                 self.window_received += 1;
             }
         }
+        self.states_received += 1;
         self.last_state = Some((seq, at));
         if let Some(applied) = last_applied {
             if self.last_applied != Some(applied) {
@@ -187,5 +219,30 @@ mod tests {
         link.state_received(1, None, at + 400 * MS);
         assert!(link.view(at + 400 * MS).up);
         assert_eq!(link.restored_events, 1);
+    }
+
+    #[test]
+    fn states_lost_on_the_way_back_are_counted_from_the_gaps_in_their_numbers() {
+        let t0 = Instant::now();
+        let mut link = LinkMonitor::new(Duration::from_secs(1));
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        link.view(at(0));
+        // Second 0: 1, 2, 5 (3 and 4 lost), closed by the view a second on.
+        for (ms, seq) in [(0, 1), (250, 2), (500, 5)] {
+            link.state_received(seq, None, at(ms));
+        }
+        assert_eq!((link.states_received, link.states_lost), (3, 2));
+        let view = link.view(at(1000));
+        assert!((view.loss - 2.0 / 5.0).abs() < 1e-12, "{view:?}");
+        for (n, seq) in (6..=9).enumerate() {
+            link.state_received(seq, None, at(1000 + n as u64));
+        }
+        let record = LinkRecord::of(&link.view(at(1005)), &link);
+        assert_eq!((record.states_received, record.states_lost), (7, 2));
+        // A late, reordered state is not a loss; a restarted follower numbers from 1.
+        link.state_received(7, None, at(1010));
+        link.state_received(1, None, at(1011));
+        link.state_received(2, None, at(1012));
+        assert_eq!(link.states_lost, 2);
     }
 }

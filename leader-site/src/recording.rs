@@ -14,9 +14,9 @@
 //! - `/follower/state`, `/follower/feedback`: what arrived from the follower.
 //! - `/follower/actual`, `/follower/commanded`, `/follower/corrected`
 //!   (`foxglove.PoseInFrame`, `base`): the flange poses each arriving state carries.
-//! - `/leader/link` (`telefield.Link`): the WAN as the leader sees it: the round trip
-//!   its commands carry, and the follower's states lost on the way back (gaps in their
-//!   sequence numbers), in all and in the last second.
+//! - `/leader/link` (`telefield.Link`, [`crate::link::LinkRecord`]): the link monitor's
+//!   view after states arrive: the round trip, and the follower's states lost on the way
+//!   back (gaps in their sequence numbers), in all and over the last second.
 //!
 //! Chunks are closed every [`FLUSH_EVERY`], so a killed leader leaves a file that reads
 //! back to its last chunk. Writing happens on the recorder's own thread, fed through a
@@ -64,6 +64,8 @@ pub enum Entry {
     Engage(u64, EngageRequest),
     State(u64, Box<FollowerState>),
     Feedback(u64, HapticFeedback),
+    /// The link monitor's view, after states arrived.
+    Link(u64, crate::link::LinkRecord),
 }
 
 /// Every topic the leader shows, its JSON records first.
@@ -90,52 +92,6 @@ const JSON_SCHEMAS: [&str; 7] = [
     "telefield.Link",
 ];
 
-/// The WAN as the leader sees it, on `/leader/link`.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
-pub struct LinkView {
-    /// The round trip the newest command carried, milliseconds.
-    pub rtt_ms: Option<f64>,
-    pub states_received: u64,
-    /// States missing between those received (their sequence numbers' gaps).
-    pub states_lost: u64,
-    /// The share of states lost over the last second.
-    pub state_loss_last_s: f64,
-}
-
-/// Counts the follower's states lost on the way back, in all and per second.
-#[derive(Debug, Default)]
-struct LossCounter {
-    last_seq: Option<u64>,
-    view: LinkView,
-    /// (received, lost) in the second that began at `window_start_ns`.
-    window: (u64, u64),
-    window_start_ns: u64,
-}
-
-impl LossCounter {
-    fn state(&mut self, ns: u64, seq: u64) {
-        let lost = match self.last_seq {
-            Some(last) if seq > last => seq - last - 1,
-            // A restarted follower numbers from 1 again; an old one out of order is no loss.
-            _ => 0,
-        };
-        if self.last_seq.is_none_or(|last| seq > last || seq == 1) {
-            self.last_seq = Some(seq);
-        }
-        self.view.states_received += 1;
-        self.view.states_lost += lost;
-        if ns.saturating_sub(self.window_start_ns) >= 1_000_000_000 {
-            let (received, lost) = self.window;
-            self.view.state_loss_last_s =
-                if received + lost > 0 { lost as f64 / (received + lost) as f64 } else { 0.0 };
-            self.window = (0, 0);
-            self.window_start_ns = ns;
-        }
-        self.window.0 += 1;
-        self.window.1 += lost;
-    }
-}
-
 fn pose_in_base(ns: u64, p: &proto::Pose) -> PoseInFrame {
     let (t, q) = (&p.position, &p.orientation);
     PoseInFrame {
@@ -155,7 +111,6 @@ pub struct LeaderRecorder {
     poses: [Channel<PoseInFrame>; 3],
     file: Option<McapWriterHandle<BufWriter<File>>>,
     live: Option<(foxglove::WebSocketServerHandle, SocketAddr)>,
-    loss: LossCounter,
     last_flush: Instant,
     pub path: Option<PathBuf>,
     pub written: u64,
@@ -209,17 +164,7 @@ impl LeaderRecorder {
             }
             None => None,
         };
-        Ok(Self {
-            _context: context,
-            json,
-            poses,
-            file,
-            live,
-            loss: LossCounter::default(),
-            last_flush: Instant::now(),
-            path,
-            written: 0,
-        })
+        Ok(Self { _context: context, json, poses, file, live, last_flush: Instant::now(), path, written: 0 })
     }
 
     /// Where the live view listens, when it is on.
@@ -239,30 +184,19 @@ impl LeaderRecorder {
             Entry::Engage(t, v) => (3, *t, serde_json::to_vec(v)?),
             Entry::State(t, v) => (4, *t, serde_json::to_vec(v)?),
             Entry::Feedback(t, v) => (5, *t, serde_json::to_vec(v)?),
+            Entry::Link(t, v) => (6, *t, serde_json::to_vec(v)?),
         };
         self.log(index, t, &bytes);
         self.written += 1;
-        match entry {
-            Entry::Command(_, c) => {
-                if let Some(rtt) = c.link_rtt_s {
-                    self.loss.view.rtt_ms = Some(rtt * 1e3);
-                }
+        if let Entry::State(t, state) = entry {
+            let [actual, commanded, corrected] = &self.poses;
+            actual.log_with_time(&pose_in_base(*t, &state.actual), *t);
+            if let Some(p) = &state.commanded {
+                commanded.log_with_time(&pose_in_base(*t, p), *t);
             }
-            Entry::State(t, state) => {
-                self.loss.state(*t, state.seq);
-                let [actual, commanded, corrected] = &self.poses;
-                actual.log_with_time(&pose_in_base(*t, &state.actual), *t);
-                if let Some(p) = &state.commanded {
-                    commanded.log_with_time(&pose_in_base(*t, p), *t);
-                }
-                if let Some(p) = &state.corrected {
-                    corrected.log_with_time(&pose_in_base(*t, p), *t);
-                }
-                let link = serde_json::to_vec(&self.loss.view)?;
-                self.log(6, *t, &link);
-                self.written += 1;
+            if let Some(p) = &state.corrected {
+                corrected.log_with_time(&pose_in_base(*t, p), *t);
             }
-            _ => {}
         }
         if self.last_flush.elapsed() >= FLUSH_EVERY {
             if let Some(file) = &self.file {
@@ -324,29 +258,4 @@ pub fn read_topics(bytes: &[u8]) -> Result<Messages, RecordingError> {
         }
     }
     Ok(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn states_lost_on_the_way_back_are_counted_from_the_gaps_in_their_numbers() {
-        let mut loss = LossCounter::default();
-        let second = 1_000_000_000u64;
-        // Second 0: 1, 2, 5 (3 and 4 lost); second 1: 6..=9 (none lost) closes second 0.
-        for (t, seq) in [(0, 1), (second / 4, 2), (second / 2, 5)] {
-            loss.state(t, seq);
-        }
-        assert_eq!((loss.view.states_received, loss.view.states_lost), (3, 2));
-        for (n, seq) in (6..=9).enumerate() {
-            loss.state(second + n as u64, seq);
-        }
-        assert!((loss.view.state_loss_last_s - 2.0 / 5.0).abs() < 1e-12, "{:?}", loss.view);
-        // A late, reordered state is not a loss; a restarted follower numbers from 1.
-        loss.state(second + 10, 7);
-        loss.state(second + 11, 1);
-        loss.state(second + 12, 2);
-        assert_eq!(loss.view.states_lost, 2);
-    }
 }

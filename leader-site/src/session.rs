@@ -436,6 +436,8 @@ struct DeviceLoop {
     last_display: Instant,
     last_tick: Instant,
     view: Option<crate::link::LinkView>,
+    /// States arrived since the link was last recorded.
+    states_arrived: bool,
 }
 
 impl DeviceLoop {
@@ -473,6 +475,7 @@ impl DeviceLoop {
             last_display: start - refresh,
             last_tick: start,
             view: None,
+            states_arrived: false,
         }
     }
 
@@ -493,6 +496,9 @@ impl DeviceLoop {
         self.take_incoming();
         let reading = self.device.read(now).map_err(|source| self.device_error(source))?;
         let (step, view) = self.core.step(&reading, now, wall);
+        if std::mem::take(&mut self.states_arrived) {
+            self.record(Entry::Link(wall, crate::link::LinkRecord::of(&view, &self.core.link)));
+        }
         let engaged = self.core.engaged(&view);
         self.device.follower_engaged(engaged, now);
         let newer_waiting = self.core.follows_newer_versions() && self.core.newer_field_waiting().is_some();
@@ -548,6 +554,7 @@ impl DeviceLoop {
             match message {
                 Incoming::State(state, at, wall_at) => {
                     self.tally.states += 1;
+                    self.states_arrived = true;
                     self.core.on_state(&state, at);
                     self.record(Entry::State(wall_at, state));
                 }
