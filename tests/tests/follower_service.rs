@@ -267,7 +267,7 @@ pub(super) fn s4_the_follower_fetches_its_field_from_the_store_switches_versions
 
     let config =
         write_follower_config(dir.path(), &fetched_from_store(follower_config(&endpoint), "cache/airway-v1", 10.0));
-    let _follower =
+    let follower =
         Process::start(&binary("follower-site").unwrap(), &["run", "--config", config.to_str().unwrap()]).unwrap();
     let session = session_connecting_to(&endpoint).unwrap();
     let (_state_sub, states) = subscribe_states(&session);
@@ -292,6 +292,20 @@ pub(super) fn s4_the_follower_fetches_its_field_from_the_store_switches_versions
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
     assert_eq!(outcome, EngageOutcome::Engaged);
+
+    // The scene showed each version's airway once: v1 at start, v2 once switched to.
+    let summary: serde_json::Value =
+        serde_json::from_str(&follower.stop(Duration::from_secs(10)).join("\n")).expect("the follower's summary");
+    let bytes = std::fs::read(summary["recording"].as_str().expect("a recording")).unwrap();
+    let airways: Vec<Vec<u8>> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(Result::unwrap)
+        .filter(|m| m.channel.topic == "/follower/airway")
+        .map(|m| m.data.into_owned())
+        .collect();
+    let names = |data: &[u8], name: &str| data.windows(name.len()).any(|w| w == name.as_bytes());
+    assert_eq!(airways.len(), 2, "one airway per version");
+    assert!(names(&airways[0], "phantom/airway/v1") && names(&airways[1], "phantom/airway/v2"));
 }
 
 /// `service::run` in this process, as a supervisor embedding it would run it: it stops
