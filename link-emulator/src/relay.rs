@@ -175,6 +175,12 @@ fn add(total: &mut DirectionReport, one: &DirectionReport) {
     total.partitioned += one.partitioned;
     total.held_by_partition += one.held_by_partition;
     total.delay_max_ms = total.delay_max_ms.max(one.delay_max_ms);
+    if total.timeline.len() < one.timeline.len() {
+        total.timeline.resize(one.timeline.len(), Default::default());
+    }
+    for (sum, second) in total.timeline.iter_mut().zip(&one.timeline) {
+        sum.add(second);
+    }
 }
 
 /// SplitMix64's finaliser: spreads seeds so neighbouring ones give unrelated streams.

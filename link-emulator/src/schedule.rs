@@ -65,6 +65,61 @@ pub struct DirectionReport {
     /// Delay applied to delivered traffic (delivery minus arrival), milliseconds.
     pub delay_mean_ms: f64,
     pub delay_max_ms: f64,
+    /// The same counts second by second, by arrival time since the emulator started
+    /// (entry `i` is second `i`), for plots over time; the first [`TIMELINE_SECONDS`]
+    /// only, the totals above count everything.
+    pub timeline: Vec<SecondReport>,
+}
+
+/// Seconds a direction's timeline keeps: an hour, 56 bytes each.
+pub const TIMELINE_SECONDS: usize = 3600;
+
+/// What one direction did in one second (packets by the second they arrived in).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SecondReport {
+    pub packets: u64,
+    pub delivered: u64,
+    pub lost: u64,
+    pub retransmissions: u64,
+    pub partitioned: u64,
+    /// Delay applied to this second's delivered traffic, summed (milliseconds), so
+    /// seconds add up; [`SecondReport::delay_mean_ms`] is the mean.
+    pub delay_sum_ms: f64,
+    pub delay_max_ms: f64,
+}
+
+impl SecondReport {
+    /// Mean delay applied to this second's delivered traffic, milliseconds (0 if none).
+    pub fn delay_mean_ms(&self) -> f64 {
+        if self.delivered == 0 {
+            0.0
+        } else {
+            self.delay_sum_ms / self.delivered as f64
+        }
+    }
+
+    /// Share of this second's transmissions that did not get through, 0..1: UDP
+    /// packets lost or sent into a partition, and TCP segments' lost sends (each
+    /// retransmission is a send that was lost).
+    pub fn loss_share(&self) -> f64 {
+        let sends = self.packets + self.retransmissions;
+        if sends == 0 {
+            0.0
+        } else {
+            (self.lost + self.partitioned + self.retransmissions) as f64 / sends as f64
+        }
+    }
+
+    /// Adds `other`'s counts (another connection's same second).
+    pub fn add(&mut self, other: &SecondReport) {
+        self.packets += other.packets;
+        self.delivered += other.delivered;
+        self.lost += other.lost;
+        self.retransmissions += other.retransmissions;
+        self.partitioned += other.partitioned;
+        self.delay_sum_ms += other.delay_sum_ms;
+        self.delay_max_ms = self.delay_max_ms.max(other.delay_max_ms);
+    }
 }
 
 /// One direction of a link: its profile, its random stream and what is in flight.
@@ -103,6 +158,7 @@ impl Schedule {
     /// start or not) on top of the profile's own. TCP callers pass at most
     /// [`TCP_SEGMENT_BYTES`] at a time.
     pub fn admit(&mut self, arrived: Duration, bytes: usize, extra: &[Partition]) -> Fate {
+        let before = (self.report.lost, self.report.retransmissions, self.report.partitioned);
         self.report.packets += 1;
         self.report.bytes += bytes as u64;
         let p = &self.profile;
@@ -171,6 +227,24 @@ impl Schedule {
             self.delay_sum_s += applied;
             self.report.delay_mean_ms = self.delay_sum_s / self.report.delivered as f64 * 1e3;
             self.report.delay_max_ms = self.report.delay_max_ms.max(applied * 1e3);
+        }
+        let second = arrived.as_secs() as usize;
+        if second < TIMELINE_SECONDS {
+            let timeline = &mut self.report.timeline;
+            if timeline.len() <= second {
+                timeline.resize(second + 1, SecondReport::default());
+            }
+            let bin = &mut timeline[second];
+            bin.packets += 1;
+            bin.lost += self.report.lost - before.0;
+            bin.retransmissions += self.report.retransmissions - before.1;
+            bin.partitioned += self.report.partitioned - before.2;
+            if let Fate::Deliver(at) = fate {
+                let applied_ms = at.saturating_sub(arrived).as_secs_f64() * 1e3;
+                bin.delivered += 1;
+                bin.delay_sum_ms += applied_ms;
+                bin.delay_max_ms = bin.delay_max_ms.max(applied_ms);
+            }
         }
         fate
     }
@@ -246,6 +320,33 @@ mod tests {
         // A partition decided at run time counts the same.
         let mut tcp = Schedule::new(LinkProfile::default(), Transport::Tcp, 1);
         assert_eq!(tcp.admit(ms(1500), 10, &[cut]), Fate::Deliver(ms(3000)));
+    }
+
+    #[test]
+    fn the_timeline_puts_each_packet_in_its_second_and_adds_up_to_the_totals() {
+        // 10 % loss, and a partition over seconds 2 and 3: 100 packets a second for 5 s.
+        let cut = Partition { start_s: 2.0, duration_s: 2.0 };
+        let profile = LinkProfile { delay_ms: 20.0, loss: 0.1, partitions: vec![cut], ..Default::default() };
+        let mut s = Schedule::new(profile, Transport::Udp, 5);
+        for i in 0..500 {
+            s.admit(ms(i * 10), 100, &[]);
+        }
+        let r = s.report();
+        assert_eq!(r.timeline.len(), 5);
+        assert!(r.timeline.iter().all(|second| second.packets == 100));
+        let sum = |f: fn(&SecondReport) -> u64| r.timeline.iter().map(f).sum::<u64>();
+        assert_eq!(sum(|t| t.delivered), r.delivered);
+        assert_eq!(sum(|t| t.lost), r.lost);
+        assert_eq!(sum(|t| t.partitioned), r.partitioned);
+        // Seconds 2 and 3 lie in the partition (the last 20 ms of second 1 would land in it).
+        assert_eq!(r.timeline[2].delivered + r.timeline[3].delivered, 0);
+        assert_eq!(r.timeline[2].loss_share(), 1.0);
+        assert!((0.03..0.2).contains(&r.timeline[0].loss_share()), "{:?}", r.timeline[0]);
+        assert!(r.timeline[4].delivered > 0 && (r.timeline[4].delay_mean_ms() - 20.0).abs() < 1e-9);
+        // Beyond the timeline's hour, packets count in the totals only.
+        s.admit(Duration::from_secs(TIMELINE_SECONDS as u64 + 5), 100, &[]);
+        assert_eq!(s.report().timeline.len(), 5);
+        assert_eq!(s.report().packets, 501);
     }
 
     #[test]

@@ -49,7 +49,8 @@ pub struct DemoArgs {
     /// Jitter around it, milliseconds (default: a tenth of the delay).
     #[arg(long)]
     pub jitter_ms: Option<f64>,
-    /// Share of TCP segments lost on the WAN, each way (0..1).
+    /// Share of packets lost on the WAN between the surgeon's and the operating site,
+    /// each way (0..0.5).
     #[arg(long, default_value_t = 0.0)]
     pub loss: f64,
     /// Training budget of the field, seconds.

@@ -2,10 +2,11 @@
 //! [`follower_analysis::report`] into one self-contained page. The tool tip's path
 //! commanded, corrected and followed on two planes over the scan (the source method's
 //! Fig. 6), the clearance the follower measured with `d_safe` and `d_safe - epsilon`,
-//! the active constraints and the QP's time, and what the WAN did to the commands (the
-//! newest command's age at the follower each cycle). Loss over time is not drawn: the
-//! follower records the commands its loop took, the newest of each cycle's arrivals, so
-//! gaps in their numbers are not losses; the emulator's totals are in `report.json`.
+//! the active constraints and the QP's time, how the commands arrived (the time since
+//! the newest one arrived, each cycle: what the watchdog judges), and the WAN's delay and loss
+//! second by second as the link emulator applied them, each way. Loss comes from the
+//! emulator, not from gaps in the commands' numbers: the follower records the command
+//! its loop took, the newest of each cycle's arrivals, so a gap there is not a loss.
 
 use std::path::{Path, PathBuf};
 
@@ -14,6 +15,7 @@ use follower_core::cycle::{quaternion, Registration};
 use follower_core::follower::to_pose;
 use follower_site::recording::Recording;
 use guidance::Tool;
+use link_emulator::schedule::SecondReport;
 use proto::messages::Mode;
 
 use crate::report::DemoReport;
@@ -113,18 +115,19 @@ pub fn write_report_html(out: &Path, f: &DemoFigures<'_>) -> anyhow::Result<Path
     };
     let timing_svg = time_series_svg("Compute time per cycle", "time (s)", "time (us)", &[cycle, qp], &[])?;
     let age = Series {
-        label: "age of the newest command at the follower".into(),
+        label: "since the newest command arrived".into(),
         color: colors::COMMANDED,
         points: cycles.iter().filter_map(|c| Some((seconds(c.now_ns), c.command_age_ns? as f64 * 1e-6))).collect(),
         markers: false,
     };
     let age_svg = time_series_svg(
-        "The WAN: command delay",
+        "Commands at the follower: time since the newest arrived",
         "time (s)",
-        "age (ms)",
+        "since arrival (ms)",
         &[age],
         &[Reference { label: "watchdog".into(), y: f.stale_timeout_ms, color: colors::NONE }],
     )?;
+    let (wan_delay_svg, wan_loss_svg) = wan_svgs(f.report)?;
     let page = HtmlReport {
         title: format!("Telefield demo: {} with field {}", r.scan, r.field),
         summary: format!(
@@ -164,8 +167,21 @@ pub fn write_report_html(out: &Path, f: &DemoFigures<'_>) -> anyhow::Result<Path
             (timing_svg, "Compute time of each control cycle and of its QP solve.".into()),
             (
                 age_svg,
-                "How old the newest command was at the follower each cycle (the WAN's delay and jitter plus the \
-                 leader's period), against the watchdog's stale timeout."
+                "How long before each cycle the newest command had arrived at the follower (the leader's period, \
+                 and the gaps the WAN's jitter and loss leave), against the watchdog's stale timeout, which judges \
+                 this same age (the sites' clocks differ, so arrival, not sending, is what the follower can time)."
+                    .into(),
+            ),
+            (
+                wan_delay_svg,
+                "The delay the emulated WAN applied, second by second (packets by the second they entered the \
+                 link): mean and largest, towards the follower (commands, engage requests) and back (state, \
+                 haptic feedback), against the configured one-way delay."
+                    .into(),
+            ),
+            (
+                wan_loss_svg,
+                "The share of packets the emulated WAN lost each second, each way, against the configured loss."
                     .into(),
             ),
         ],
@@ -173,4 +189,41 @@ pub fn write_report_html(out: &Path, f: &DemoFigures<'_>) -> anyhow::Result<Path
     let path = out.join("report.html");
     std::fs::write(&path, page.html())?;
     Ok(path)
+}
+
+/// The WAN's delay and loss per second, both ways, from the link emulator's timelines.
+fn wan_svgs(r: &DemoReport) -> anyhow::Result<(String, String)> {
+    // Seconds with traffic for loss, seconds with deliveries for delay (a second wholly
+    // inside a partition has no delay to show).
+    let points = |timeline: &[SecondReport], keep: fn(&SecondReport) -> bool, value: fn(&SecondReport) -> f64| {
+        timeline.iter().enumerate().filter(|(_, s)| keep(s)).map(|(i, s)| (i as f64 + 0.5, value(s))).collect()
+    };
+    let (forward, backward) = (&r.wan_forward.timeline, &r.wan_backward.timeline);
+    let sent = |s: &SecondReport| s.packets > 0;
+    let delivered = |s: &SecondReport| s.delivered > 0;
+    let delay = |timeline, value| points(timeline, delivered, value);
+    let loss = |timeline| points(timeline, sent, |s| s.loss_share() * 100.0);
+    let series = |label: &str, color, points| Series { label: label.into(), color, points, markers: false };
+    let delay_svg = time_series_svg(
+        "The WAN: delay applied, second by second",
+        "time since the link came up (s)",
+        "one-way delay (ms)",
+        &[
+            series("towards the follower, mean", colors::COMMANDED, delay(forward, SecondReport::delay_mean_ms)),
+            series("towards the follower, largest", colors::CORRECTED, delay(forward, |s| s.delay_max_ms)),
+            series("back to the surgeon, mean", colors::ACTUAL, delay(backward, SecondReport::delay_mean_ms)),
+        ],
+        &[Reference { label: "configured".into(), y: r.wan.delay_ms, color: colors::D_SAFE }],
+    )?;
+    let loss_svg = time_series_svg(
+        "The WAN: packets lost, second by second",
+        "time since the link came up (s)",
+        "lost (%)",
+        &[
+            series("towards the follower", colors::COMMANDED, loss(forward)),
+            series("back to the surgeon", colors::ACTUAL, loss(backward)),
+        ],
+        &[Reference { label: "configured".into(), y: r.wan.loss * 100.0, color: colors::D_SAFE }],
+    )?;
+    Ok((delay_svg, loss_svg))
 }

@@ -218,13 +218,16 @@ impl DemoReport {
             (
                 "WAN (one way)",
                 format!(
-                    "{} ms ± {} ms, {:.1} % loss; applied mean {:.1} ms, max {:.1} ms, {} resends",
+                    "{} ms ± {} ms, {:.1} % loss; applied mean {:.1} ms, max {:.1} ms, {} packets lost",
                     self.wan.delay_ms,
                     self.wan.jitter_ms,
                     self.wan.loss * 100.0,
                     self.wan_forward.delay_mean_ms,
                     self.wan_forward.delay_max_ms,
-                    self.wan_forward.retransmissions + self.wan_backward.retransmissions
+                    [&self.wan_forward, &self.wan_backward]
+                        .iter()
+                        .map(|d| d.lost + d.partitioned + d.retransmissions)
+                        .sum::<u64>()
                 ),
             ),
             ("penetrations", format!("{} cycles (deepest {})", self.penetrating_cycles, mm(self.max_depth_m))),
