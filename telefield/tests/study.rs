@@ -3,7 +3,8 @@
 //! tissue; guided, it does not, and the learned field's run keeps S8 (never below
 //! `min(d_safe, best so far) - epsilon`, epsilon the field's certified error); and the
 //! whole tool's clearance recomputed from a trajectory CSV against the scan's exact
-//! distance matches the reported minimum.
+//! distance matches the reported minimum; and its report.html renders every figure in
+//! headless Chromium (`deploy/check-report.sh`) with nothing on the console.
 
 use std::process::Command;
 
@@ -49,6 +50,7 @@ fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     for picture in ["trajectory-given-d5mm.png", "clearance-given-d5mm.svg"] {
         assert!(std::fs::metadata(out.join(picture)).unwrap().len() > 1000, "{picture}");
     }
+    check_report_in_a_browser(&out.join("report.html"));
 
     // Recompute the INF run's clearance from its CSV, with the same padded phantom, every
     // 0.2 mm along the stick's axis.
@@ -79,4 +81,26 @@ fn the_phantom_study_writes_runs_that_can_be_checked_independently() {
     assert!((smallest - reported).abs() < 1e-4, "recomputed {smallest} m, reported {reported} m");
     assert!(smallest > 0.0);
     std::fs::remove_dir_all(&out).ok();
+}
+
+/// `deploy/check-report.sh` on the study's page: every figure the page holds rendered (a
+/// route's four tip-path panels and its clearance, then reach and least clearance), no
+/// console output, a screenshot. Without Chromium it skips, except under CI (where the
+/// script installs it).
+fn check_report_in_a_browser(page: &std::path::Path) {
+    let has_chromium =
+        Command::new("sh").args(["-c", "command -v chromium"]).output().is_ok_and(|o| o.status.success());
+    if !has_chromium && std::env::var_os("CI").is_none() {
+        eprintln!("skipped the browser check: no chromium (deploy/check-report.sh installs it under CI)");
+        return;
+    }
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/check-report.sh");
+    let out = Command::new("bash").arg(script).arg(page).output().unwrap();
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    let html = std::fs::read_to_string(page).unwrap();
+    let figures = html.matches("<figure").count();
+    assert!(figures >= 3, "the study's page has {figures} figures");
+    assert!(said.contains(&format!("rendered {figures} of {figures} figures")), "{said}");
+    assert!(std::fs::metadata(page.with_extension("png")).unwrap().len() > 10_000, "a screenshot");
 }
