@@ -506,6 +506,8 @@ impl Isosurface {
 /// corner (0,0,0) to (1,1,1) one axis at a time), the plane where the linear
 /// interpolation of `value` crosses zero, cut to the tetrahedron. Negative values are
 /// one side (air, for a scan's offset from its threshold); zero counts with the other.
+/// Each triangle is wound so that its normal (right-handed) points to the non-negative
+/// side: a surface that viewers shade and cull consistently.
 pub fn cell_level_set(
     corner_of_cell: [usize; 3],
     value: impl Fn([usize; 3]) -> f64,
@@ -541,15 +543,37 @@ pub fn cell_level_set(
             }
         }
         let s = sorted;
-        match air_count {
-            1 => each([crossing(s[0], s[1]), crossing(s[0], s[2]), crossing(s[0], s[3])]),
-            3 => each([crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[2], s[3])]),
-            2 => {
-                let quad = [crossing(s[0], s[2]), crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[1], s[2])];
-                each([quad[0], quad[1], quad[2]]);
-                each([quad[0], quad[2], quad[3]]);
+        if air_count == 0 || air_count == 4 {
+            continue;
+        }
+        // From the negative corners' centroid to the non-negative ones': the side the
+        // normals face.
+        let centroid = |corners: &[([usize; 3], f64)]| {
+            let sum = corners.iter().fold([0.0; 3], |acc, v| {
+                let p = position(v.0);
+                [acc[0] + p[0], acc[1] + p[1], acc[2] + p[2]]
+            });
+            sum.map(|x| x / corners.len() as f64)
+        };
+        let (negative, positive) = (centroid(&s[..air_count]), centroid(&s[air_count..]));
+        let facing = [0, 1, 2].map(|x| positive[x] - negative[x]);
+        let mut oriented = |[a, b, c]: [[f64; 3]; 3]| {
+            let (u, v) = ([0, 1, 2].map(|x| b[x] - a[x]), [0, 1, 2].map(|x| c[x] - a[x]));
+            let normal = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            if normal[0] * facing[0] + normal[1] * facing[1] + normal[2] * facing[2] < 0.0 {
+                each([a, c, b]);
+            } else {
+                each([a, b, c]);
             }
-            _ => {}
+        };
+        match air_count {
+            1 => oriented([crossing(s[0], s[1]), crossing(s[0], s[2]), crossing(s[0], s[3])]),
+            3 => oriented([crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[2], s[3])]),
+            _ => {
+                let quad = [crossing(s[0], s[2]), crossing(s[0], s[3]), crossing(s[1], s[3]), crossing(s[1], s[2])];
+                oriented([quad[0], quad[1], quad[2]]);
+                oriented([quad[0], quad[2], quad[3]]);
+            }
         }
     }
 }

@@ -171,6 +171,24 @@ mod tests {
             }
         }
         assert!(edges.values().all(|&n| n == 2), "the welded mesh has open or shared edges");
+        // Wound consistently, normals out of the cavity (into the tissue): each edge is
+        // walked once each way, and every triangle faces away from the centre.
+        let mut directed = std::collections::HashSet::new();
+        for t in &mesh.triangles {
+            for (a, b) in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
+                assert!(directed.insert((a, b)), "edge {a}-{b} walked twice the same way: a triangle is flipped");
+            }
+        }
+        assert!(directed.iter().all(|&(a, b)| directed.contains(&(b, a))));
+        for t in &mesh.triangles {
+            let [a, b, c] = t.map(|i| mesh.vertices[i as usize].map(f64::from));
+            let (u, v) = ([0, 1, 2].map(|x| b[x] - a[x]), [0, 1, 2].map(|x| c[x] - a[x]));
+            let normal = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            // (Welding can leave a sliver with two corners at one point: no facing.)
+            let area = normal.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let outward = (0..3).map(|x| normal[x] * (a[x] + b[x] + c[x])).sum::<f64>();
+            assert!(area < 1e-12 || outward > 0.0, "{t:?} faces the air: {a:?} {b:?} {c:?}");
+        }
     }
 
     #[test]

@@ -84,6 +84,12 @@ pub struct DemoArgs {
     /// operator's exploration is lengthened to outlast the build.
     #[arg(long)]
     pub new_scan_after_s: Option<f64>,
+    /// Serve the follower's live view (Foxglove WebSocket, read only) on this address,
+    /// e.g. 127.0.0.1:8765, to watch the session in Foxglove with
+    /// `deploy/foxglove/layout.json` or to take a picture of it
+    /// (`deploy/foxglove/snapshot-live-view.mjs`). Off by default.
+    #[arg(long)]
+    pub live_view: Option<std::net::SocketAddr>,
 }
 
 const ROBOT: &str = "ur5e-demo";
@@ -137,6 +143,16 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<DemoReport> {
         &logs,
     )?;
     wan.sites.push(serve);
+    if args.live_view.is_some() {
+        // With its view on, the follower's first line says where it serves it.
+        let line = follower.next_line(Duration::from_secs(120)).with_context(|| {
+            format!("the follower did not say where its live view is; its log is {}", log_of(&follower))
+        })?;
+        let said: serde_json::Value =
+            serde_json::from_str(&line).with_context(|| format!("the follower said {line:?}"))?;
+        let url = said["live_view"].as_str().with_context(|| format!("the follower said {line:?}"))?;
+        eprintln!("      live view: {url} (Foxglove: open connection, Foxglove WebSocket; layout deploy/foxglove/layout.json)");
+    }
 
     step(5, "the scripted operator: in through the mouth, explore, push toward the walls, out");
     let leader_toml = out.join("leader.toml");
@@ -640,6 +656,7 @@ fn follower_config(
     field.trusted_keys = vec!["keys/demo-store.pub".into()];
     config.driver = DriverSection::Simulated { initial_joints_rad: q0 };
     config.recording.dir = Some("recordings".into());
+    config.view.live = args.live_view;
     Ok(config)
 }
 

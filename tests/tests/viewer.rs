@@ -49,6 +49,41 @@ fn assert_foxglove_schemas(report: &serde_json::Value, who: &str) {
     }
 }
 
+/// The live view drawn: `deploy/foxglove/snapshot-live-view.mjs` (the same reference
+/// client, then three.js in headless Chromium) puts the airway, the arm and the tool in
+/// the patient frame and pictures them; the PNG is kept in the test's target folder.
+/// Without Chromium it skips, except under CI (`.ci/run` installs it).
+fn picture_of_the_live_view(url: &str, node_modules: &std::path::Path) {
+    let has_chromium =
+        std::process::Command::new("sh").args(["-c", "command -v chromium"]).output().is_ok_and(|o| o.status.success());
+    if !has_chromium {
+        assert!(std::env::var_os("CI").is_none(), "Chromium is needed under CI (.ci/run installs it)");
+        eprintln!("skipped the live view's picture: no chromium");
+        return;
+    }
+    let picture = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("live-view.png");
+    std::fs::remove_file(&picture).ok();
+    let node = std::process::Command::new("node")
+        .arg(deploy_file("foxglove/snapshot-live-view.mjs"))
+        .args([url, picture.to_str().unwrap(), "--watch-s", "2", "--seconds", "30"])
+        .env("NODE_PATH", node_modules)
+        .output()
+        .expect("node runs");
+    let stdout = String::from_utf8_lossy(&node.stdout);
+    assert!(
+        node.status.success(),
+        "the live view's picture failed:\n{stdout}{}",
+        String::from_utf8_lossy(&node.stderr)
+    );
+    let drawn: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(drawn["failures"], serde_json::json!([]), "{drawn}");
+    let mode = drawn["status"]["mode"].as_str().unwrap_or_default();
+    assert!(["engaged", "guided"].contains(&mode), "the picture shows the follower following: {drawn}");
+    assert!(drawn["trail_points"]["actual"].as_u64().unwrap_or(0) > 10, "the tip's path: {drawn}");
+    assert!(std::fs::metadata(&picture).unwrap().len() > 10_000, "{}", picture.display());
+    eprintln!("the live view's picture: {}", picture.display());
+}
+
 pub(super) fn the_live_view_and_the_recording_decode_with_foxglove_s_own_client_and_the_official_mcap_reader() {
     // Both tools or neither: a machine without them (not CI) skips the whole session.
     let node_modules = external_tool("TELEFIELD_FOXGLOVE_NODE_MODULES", "Foxglove's WebSocket client (npm)");
@@ -83,7 +118,7 @@ pub(super) fn the_live_view_and_the_recording_decode_with_foxglove_s_own_client_
 
     // The live view, while the arm moves: Foxglove's own client, every channel.
     let script = deploy_file("foxglove/check-live-view.mjs");
-    let mut args: Vec<std::ffi::OsString> = vec![script.into(), url.into(), "--seconds".into(), "30".into()];
+    let mut args: Vec<std::ffi::OsString> = vec![script.into(), (&url).into(), "--seconds".into(), "30".into()];
     args.extend(require_args(&TOPICS));
     let node =
         std::process::Command::new("node").args(&args).env("NODE_PATH", &node_modules).output().expect("node runs");
@@ -92,6 +127,7 @@ pub(super) fn the_live_view_and_the_recording_decode_with_foxglove_s_own_client_
     let live: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_foxglove_schemas(&live, "the live view");
     assert_eq!(live["capabilities"], serde_json::json!([]), "read only: {live}");
+    picture_of_the_live_view(&url, &node_modules);
 
     stop.store(true, Ordering::Relaxed);
     stream.join().unwrap();
@@ -143,7 +179,7 @@ pub(super) fn the_surgeon_s_live_view_shows_the_session_as_it_arrives_through_th
     wait_state(&states, "the leader engaged the follower", |s| s.last_applied_seq.is_some());
 
     let script = deploy_file("foxglove/check-live-view.mjs");
-    let mut args: Vec<std::ffi::OsString> = vec![script.into(), url.into(), "--seconds".into(), "30".into()];
+    let mut args: Vec<std::ffi::OsString> = vec![script.into(), (&url).into(), "--seconds".into(), "30".into()];
     args.extend(require_args(&leader_site::recording::TOPICS));
     let node = std::process::Command::new("node").args(&args).output().expect("node runs");
     let stdout = String::from_utf8_lossy(&node.stdout);
