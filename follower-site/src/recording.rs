@@ -1,6 +1,6 @@
 //! Session recording to MCAP, and the same topics live: one Foxglove context per
 //! session (the `foxglove` SDK, 0.30), whose sinks are Foxglove's own MCAP writer and,
-//! where configured, the live view ([`crate::view::serve_live`]). The scene's messages
+//! where configured, the live view ([`site_view::serve_live`]). The scene's messages
 //! use the SDK's `foxglove.*` protobuf types, so each channel's schema in the file and
 //! on the wire is Foxglove's published one; only our own records are JSON with a JSON
 //! schema of ours.
@@ -49,7 +49,7 @@ use follower_core::driver::DriverError;
 use follower_core::follower::{ControlInput, FieldOffer, FollowerCore, ReplayClock, Snapshot};
 use follower_core::kinematics::Joints;
 use foxglove::schemas::{FrameTransforms, PoseInFrame, SceneUpdate};
-use foxglove::{Channel, Context, McapWriteOptions, McapWriterHandle, PartialMetadata, RawChannel, Schema};
+use foxglove::{Channel, Context, McapWriteOptions, McapWriterHandle, RawChannel};
 use proto::geometry::Pose as WirePose;
 use proto::messages::{FieldRef, FollowerCounters, FollowerState, LeaderCommand, Mode};
 use serde::{Deserialize, Serialize};
@@ -157,10 +157,6 @@ impl From<&Snapshot> for CycleRecord {
     }
 }
 
-/// The JSON schema of the `telefield.*` records: ours, not Foxglove's, so written here;
-/// their fields are the serde types above.
-const OBJECT_SCHEMA: &str = r#"{"type":"object"}"#;
-
 /// The session's channels on its Foxglove context.
 struct Channels {
     cycle: Arc<RawChannel>,
@@ -173,18 +169,13 @@ struct Channels {
     tf: Channel<FrameTransforms>,
     tool: Channel<SceneUpdate>,
     arm: Channel<SceneUpdate>,
-    airway: Arc<crate::view::Latched>,
+    airway: Arc<site_view::Latched>,
 }
 
 impl Channels {
     fn declare(context: &Arc<Context>) -> Result<Self, foxglove::FoxgloveError> {
-        let json = |name: &str, topic: &str| {
-            context
-                .channel_builder(topic)
-                .message_encoding("json")
-                .schema(Schema::new(name, "jsonschema", OBJECT_SCHEMA.as_bytes()))
-                .build_raw()
-        };
+        // Our own records, in JSON (their fields are the serde types above).
+        let json = |schema: &str, topic: &str| site_view::json_channel(context, topic, schema);
         Ok(Self {
             cycle: json("telefield.Cycle", "/follower/cycle")?,
             input: json("telefield.Input", "/follower/input")?,
@@ -196,7 +187,7 @@ impl Channels {
             tf: context.channel_builder("/tf").build(),
             tool: context.channel_builder("/follower/tool").build(),
             arm: context.channel_builder("/follower/arm").build(),
-            airway: crate::view::Latched::new(
+            airway: site_view::Latched::new(
                 context.channel_builder("/follower/airway").build::<SceneUpdate>().into_inner(),
             ),
         })
@@ -278,7 +269,7 @@ pub enum RecordingError {
     #[error("the recording's Foxglove writer: {0}")]
     Foxglove(#[from] foxglove::FoxgloveError),
     #[error(transparent)]
-    LiveView(#[from] crate::view::LiveViewError),
+    LiveView(#[from] site_view::LiveViewError),
     #[error("a record's JSON: {0}")]
     Json(#[from] serde_json::Error),
     #[error("the recording has no {topic} channel")]
@@ -341,7 +332,7 @@ impl Recorder {
         let live = match sinks.live_view {
             Some(address) => {
                 let name = format!("telefield follower {}", info.robot_id);
-                Some(crate::view::serve_live(&context, address, &name, vec![channels.airway.clone()])?)
+                Some(site_view::serve_live(&context, address, &name, vec![channels.airway.clone()])?)
             }
             None => None,
         };
@@ -370,8 +361,7 @@ impl Recorder {
     }
 
     fn json(channel: &RawChannel, log_time: u64, value: &impl Serialize) -> Result<(), RecordingError> {
-        channel.log_with_meta(&serde_json::to_vec(value)?, PartialMetadata::with_log_time(log_time));
-        Ok(())
+        Ok(site_view::log_json(channel, log_time, value)?)
     }
 
     /// Records one received command at wall-clock `received_ns`.
@@ -400,7 +390,8 @@ impl Recorder {
     /// Records one control cycle, and its poses, the arm and the tool for Foxglove at
     /// the view rate.
     pub fn cycle(&mut self, snapshot: &Snapshot) -> Result<(), RecordingError> {
-        use crate::view::{arm_scene, pose_in_base, tool_scene, transform};
+        use crate::view::{arm_scene, tool_scene, transform};
+        use site_view::pose_in_base;
         let t = self.epoch_ns + snapshot.now_ns;
         Self::json(&self.channels.cycle, t, &CycleRecord::from(snapshot))?;
         let mode = std::mem::discriminant(&snapshot.mode);

@@ -279,11 +279,8 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
                 tracing::info!(path = %path.display(), "recording");
             }
             if let Some(address) = recorder.live_view() {
-                tracing::info!(%address, "live view (the Foxglove WebSocket protocol, read only)");
                 // The first line says where, for whoever started the service (port 0).
-                println!("{}", serde_json::json!({ "live_view": format!("ws://{address}") }));
-                use std::io::Write;
-                let _ = std::io::stdout().flush();
+                site_view::announce(address);
             }
             Some(recorder)
         }

@@ -3,32 +3,24 @@
 //! `foxglove.*` messages, so the schemas a file or a live client gets are Foxglove's
 //! published ones, never strings of ours), and the live view that serves them.
 //!
-//! Pure builders (a snapshot in, a message out) and one shell, [`serve_live`]: the
-//! Foxglove WebSocket server (`foxglove.websocket.v1`) on the session's context, read
-//! only (no client publishing, services or parameters are advertised). It runs on the
-//! SDK's own tokio runtime and is fed by the recorder on the service's shell thread, so
-//! a client never touches the control thread's timing.
+//! Pure builders (a snapshot in, a message out). The live view is `site_view`'s
+//! server, shared with the leader: the Foxglove WebSocket server on the session's
+//! context, read only, on the SDK's own tokio runtime and fed by the recorder on the
+//! service's shell thread, so a client never touches the control thread's timing.
 //!
 //! Frames: `base` (the arm's), `flange` (from `/tf`), `patient` (the scan's, from the
 //! registration on `/tf`).
 
-use std::net::SocketAddr;
-use std::sync::Arc;
-
 use follower_core::follower::Snapshot;
 use follower_core::kinematics::joint_origins;
 use foxglove::schemas::{
-    ArrowPrimitive, Color, CylinderPrimitive, Duration, FrameTransform, LinePrimitive, Point3, Pose, PoseInFrame,
-    Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, TriangleListPrimitive, Vector3,
+    ArrowPrimitive, Color, CylinderPrimitive, Duration, FrameTransform, LinePrimitive, Point3, Pose, Quaternion,
+    SceneEntity, SceneUpdate, SpherePrimitive, TriangleListPrimitive, Vector3,
 };
 use neural_field::mesh::WallMesh;
 use proto::geometry::Pose as WirePose;
 use proto::messages::Mode;
-
-/// A Foxglove timestamp from nanoseconds of the wall clock.
-pub fn timestamp(ns: u64) -> Timestamp {
-    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
-}
+use site_view::timestamp;
 
 fn vector(p: [f64; 3]) -> Vector3 {
     Vector3 { x: p[0], y: p[1], z: p[2] }
@@ -50,22 +42,9 @@ fn rgba(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
     Some(Color { r, g, b, a })
 }
 
-fn wire(p: &WirePose) -> Pose {
-    let (t, q) = (&p.position, &p.orientation);
-    Pose {
-        position: Some(Vector3 { x: t.x, y: t.y, z: t.z }),
-        orientation: Some(Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
-    }
-}
-
-/// A flange pose in `base`.
-pub fn pose_in_base(ns: u64, pose: &WirePose) -> PoseInFrame {
-    PoseInFrame { timestamp: Some(timestamp(ns)), frame_id: "base".into(), pose: Some(wire(pose)) }
-}
-
 /// `parent -> child` as a transform.
 pub fn transform(ns: u64, parent: &str, child: &str, pose: &WirePose) -> FrameTransform {
-    let p = wire(pose);
+    let p = site_view::pose(pose);
     FrameTransform {
         timestamp: Some(timestamp(ns)),
         parent_frame_id: parent.into(),
@@ -207,74 +186,6 @@ pub fn airway_scene(ns: u64, field: &str, airway: &Airway) -> SceneUpdate {
         entities.push(entity);
     }
     SceneUpdate { deletions: Vec::new(), entities }
-}
-
-/// The last message of a topic that is shown once (the airway, once per field version),
-/// given again to each live client as it subscribes: a viewer who joins later sees the
-/// anatomy too, and the recording holds it once.
-pub struct Latched {
-    channel: Arc<foxglove::RawChannel>,
-    last: std::sync::Mutex<Option<(Vec<u8>, u64)>>,
-}
-
-impl Latched {
-    pub fn new(channel: Arc<foxglove::RawChannel>) -> Arc<Self> {
-        Arc::new(Self { channel, last: std::sync::Mutex::new(None) })
-    }
-
-    /// Logs `message` at `ns` to every sink and keeps it for later subscribers.
-    pub fn log(&self, message: &impl foxglove::Encode, ns: u64) {
-        let mut bytes = Vec::with_capacity(message.encoded_len().unwrap_or(1024));
-        if let Err(e) = message.encode(&mut bytes) {
-            tracing::warn!(topic = self.channel.topic(), error = %e, "cannot encode the message");
-            return;
-        }
-        self.channel.log_with_meta(&bytes, foxglove::PartialMetadata::with_log_time(ns));
-        *self.last.lock().unwrap_or_else(|e| e.into_inner()) = Some((bytes, ns));
-    }
-}
-
-/// Hands each subscriber of a latched topic its last message.
-struct LatchListener(Vec<Arc<Latched>>);
-
-impl foxglove::websocket::ServerListener for LatchListener {
-    fn on_subscribe(&self, client: foxglove::websocket::Client, channel: foxglove::websocket::ChannelView) {
-        for latched in self.0.iter().filter(|l| l.channel.id() == channel.id()) {
-            if let Some((bytes, ns)) = &*latched.last.lock().unwrap_or_else(|e| e.into_inner()) {
-                let meta = foxglove::PartialMetadata::with_log_time(*ns);
-                latched.channel.log_with_meta_to_sink(bytes, meta, client.sink_id());
-            }
-        }
-    }
-}
-
-/// Why the live view could not start.
-#[derive(Debug, thiserror::Error)]
-#[error("the live view on {address}: {source}")]
-pub struct LiveViewError {
-    pub address: SocketAddr,
-    #[source]
-    pub source: foxglove::FoxgloveError,
-}
-
-/// Serves `context`'s channels live over `foxglove.websocket.v1` on `address` (port 0:
-/// one the system gives), read only, each `latched` topic's last message given to each
-/// new subscriber; the address it listens on.
-pub fn serve_live(
-    context: &Arc<foxglove::Context>,
-    address: SocketAddr,
-    name: &str,
-    latched: Vec<Arc<Latched>>,
-) -> Result<(foxglove::WebSocketServerHandle, SocketAddr), LiveViewError> {
-    let handle = context
-        .websocket_server()
-        .name(name)
-        .listener(Arc::new(LatchListener(latched)))
-        .bind(address.ip().to_string(), address.port())
-        .start_blocking()
-        .map_err(|source| LiveViewError { address, source })?;
-    let bound = SocketAddr::new(address.ip(), handle.port());
-    Ok((handle, bound))
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 //! follower recordings alike.
 //!
 //! Channels (our records as JSON with a JSON schema of ours; the poses in Foxglove's
-//! own `foxglove.PoseInFrame`):
+//! own `foxglove.PoseInFrame`; both made as the follower makes them, by `site_view`):
 //! - `/leader/device` (`telefield.DeviceReading`): every device reading, `device` frame.
 //! - `/leader/command` (`telefield.LeaderCommand`): every command published (the
 //!   follower records the ones it received on the same topic).
@@ -30,15 +30,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use foxglove::schemas::{Pose, PoseInFrame, Quaternion, Timestamp, Vector3};
-use foxglove::{Channel, Context, McapWriteOptions, McapWriterHandle, PartialMetadata, RawChannel, Schema};
+use foxglove::schemas::PoseInFrame;
+use foxglove::{Channel, Context, McapWriteOptions, McapWriterHandle, PartialMetadata, RawChannel};
 use proto::messages::{EngageRequest, FollowerState, HapticFeedback, LeaderCommand};
 
 use crate::device::{DeviceReading, Wrench};
 
 pub const FLUSH_EVERY: Duration = Duration::from_millis(200);
-
-const OBJECT_SCHEMA: &str = r#"{"type":"object"}"#;
 
 /// A recording that cannot be written or read, or a live view that cannot start.
 #[derive(Debug, thiserror::Error)]
@@ -49,8 +47,8 @@ pub enum RecordingError {
     Mcap(#[from] mcap::McapError),
     #[error("the recording's Foxglove writer: {0}")]
     Foxglove(#[from] foxglove::FoxgloveError),
-    #[error("the live view on {address}: {source}")]
-    LiveView { address: SocketAddr, source: foxglove::FoxgloveError },
+    #[error(transparent)]
+    LiveView(#[from] site_view::LiveViewError),
     #[error("cannot encode a record: {0}")]
     Encode(#[from] serde_json::Error),
 }
@@ -92,18 +90,6 @@ const JSON_SCHEMAS: [&str; 7] = [
     "telefield.Link",
 ];
 
-fn pose_in_base(ns: u64, p: &proto::Pose) -> PoseInFrame {
-    let (t, q) = (&p.position, &p.orientation);
-    PoseInFrame {
-        timestamp: Some(Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)),
-        frame_id: "base".into(),
-        pose: Some(Pose {
-            position: Some(Vector3 { x: t.x, y: t.y, z: t.z }),
-            orientation: Some(Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
-        }),
-    }
-}
-
 pub struct LeaderRecorder {
     /// Held for the session: the channels and sinks live in it.
     _context: Arc<Context>,
@@ -130,13 +116,7 @@ impl LeaderRecorder {
         let json = TOPICS
             .iter()
             .zip(JSON_SCHEMAS)
-            .map(|(topic, schema)| {
-                context
-                    .channel_builder(*topic)
-                    .message_encoding("json")
-                    .schema(Schema::new(schema, "jsonschema", OBJECT_SCHEMA.as_bytes()))
-                    .build_raw()
-            })
+            .map(|(topic, schema)| site_view::json_channel(&context, topic, schema))
             .collect::<Result<Vec<_>, _>>()?;
         let poses = [TOPICS[7], TOPICS[8], TOPICS[9]].map(|topic| context.channel_builder(topic).build());
         let (mut file, mut path) = (None, None);
@@ -151,19 +131,8 @@ impl LeaderRecorder {
             writer.flush()?;
             (file, path) = (Some(writer), Some(file_path));
         }
-        let live = match live {
-            Some(address) => {
-                let server = context
-                    .websocket_server()
-                    .name(format!("telefield leader {robot_id}"))
-                    .bind(address.ip().to_string(), address.port())
-                    .start_blocking()
-                    .map_err(|source| RecordingError::LiveView { address, source })?;
-                let bound = SocketAddr::new(address.ip(), server.port());
-                Some((server, bound))
-            }
-            None => None,
-        };
+        let name = format!("telefield leader {robot_id}");
+        let live = live.map(|address| site_view::serve_live(&context, address, &name, Vec::new())).transpose()?;
         Ok(Self { _context: context, json, poses, file, live, last_flush: Instant::now(), path, written: 0 })
     }
 
@@ -190,12 +159,12 @@ impl LeaderRecorder {
         self.written += 1;
         if let Entry::State(t, state) = entry {
             let [actual, commanded, corrected] = &self.poses;
-            actual.log_with_time(&pose_in_base(*t, &state.actual), *t);
+            actual.log_with_time(&site_view::pose_in_base(*t, &state.actual), *t);
             if let Some(p) = &state.commanded {
-                commanded.log_with_time(&pose_in_base(*t, p), *t);
+                commanded.log_with_time(&site_view::pose_in_base(*t, p), *t);
             }
             if let Some(p) = &state.corrected {
-                corrected.log_with_time(&pose_in_base(*t, p), *t);
+                corrected.log_with_time(&site_view::pose_in_base(*t, p), *t);
             }
         }
         if self.last_flush.elapsed() >= FLUSH_EVERY {

@@ -340,11 +340,8 @@ impl SessionRecorder {
         .collect();
         let mut recorder = LeaderRecorder::create(dir, live, robot, metadata, wall_clock_ns())?;
         if let Some(address) = recorder.live_view() {
-            tracing::info!(%address, "live view (the Foxglove WebSocket protocol, read only)");
             // After the started line, where it serves (for port 0).
-            println!("{}", serde_json::json!({ "live_view": format!("ws://{address}") }));
-            use std::io::Write;
-            let _ = std::io::stdout().flush();
+            site_view::announce(address);
         }
         let queue: Arc<ArrayQueue<Entry>> = Arc::new(ArrayQueue::new(16_384));
         let done = Arc::new(AtomicBool::new(false));
