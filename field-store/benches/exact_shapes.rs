@@ -17,9 +17,9 @@ use std::time::{Duration, Instant};
 use ct_volume::exact::{scan, ExactShape, ScannerSettings};
 use ct_volume::mask::MaskSettings;
 use field_store::sdf::{scan_to_sdf, SdfSettings};
-use neural_field::exact_eval::{evaluate_exact, ExactEvalSettings, ExactReport};
+use field_training::exact_eval::{evaluate_exact, ExactEvalSettings, ExactReport};
+use field_training::train::{train, ModelChoice, TrainSettings};
 use neural_field::fast::FastConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{GridField, SdfVolume};
 
 fn main() {

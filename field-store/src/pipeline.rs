@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use ct_volume::ScanError;
+use field_training::eval::{evaluate, evaluate_against_wall, EvalReport, EvalSettings};
+use field_training::train::{ModelChoice, Progress, TrainError, TrainSettings, TrainSummary};
 use neural_field::artifact::{ArtifactError, ModelInfo};
-use neural_field::eval::{evaluate, evaluate_against_wall, EvalReport, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
 use neural_field::sdf_volume::{SdfVolumeError, SOURCE_HASH_PREFIX};
-use neural_field::train::{ModelChoice, Progress, TrainError, TrainSettings, TrainSummary};
 use neural_field::{AnyField, GridInterpolation, SdfVolume, WallField};
 use proto::{FieldManifest, FieldRef};
 
@@ -203,7 +203,7 @@ pub fn train(job: &TrainJob, on_event: &mut dyn FnMut(PipelineEvent)) -> Result<
     });
     let model = job.model.for_volume(volume);
     let (field, summary) =
-        neural_field::train::train(volume, &model, &job.settings, |p| on_event(PipelineEvent::Progress(p)))?;
+        field_training::train::train(volume, &model, &job.settings, |p| on_event(PipelineEvent::Progress(p)))?;
     on_event(PipelineEvent::Trained { field: &field, summary: &summary });
     let eval_settings = EvalSettings { band_m: job.settings.band_m, ..Default::default() };
     let report = match &prepared.wall {

@@ -11,7 +11,7 @@ use ct_volume::mask::{air_mask, crop_to_region, MaskSettings, MaskStats, RegionO
 use ct_volume::{CtScan, ScanError, Volume};
 use distance_transform::stochastic::{stochastic_signed_distance, StochasticParams};
 use distance_transform::{signed_distance, Metric};
-use neural_field::exact_eval::Spread;
+use field_training::exact_eval::Spread;
 
 /// What the distance is measured to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

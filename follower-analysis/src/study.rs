@@ -18,10 +18,10 @@ use crate::runs::{
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use ct_volume::CtScan;
+use field_training::eval::EvalSettings;
+use field_training::train::{train, ModelChoice, TrainSettings};
 use guidance::{GuidanceSettings, Tool};
-use neural_field::eval::EvalSettings;
 use neural_field::fast::FastConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::SdfVolume;
 use scripted_operator::{Route, ScriptSettings};
 use serde_json::json;
@@ -261,7 +261,7 @@ impl StudyScene {
 struct LearnedField {
     field: std::sync::Arc<dyn neural_field::DistanceField>,
     steps: u64,
-    accuracy: neural_field::eval::EvalReport,
+    accuracy: field_training::eval::EvalReport,
     epsilon_m: f64,
 }
 
@@ -280,7 +280,7 @@ impl LearnedField {
         let (learned, summary) =
             train(&scene.volume, &ModelChoice::Fast(config), &settings, |_| {}).step("training the field")?;
         let accuracy =
-            neural_field::eval::evaluate_against_wall(&learned, &scene.volume, &scene.wall, &EvalSettings::default());
+            field_training::eval::evaluate_against_wall(&learned, &scene.volume, &scene.wall, &EvalSettings::default());
         let epsilon_m = accuracy.certified_error_m();
         tracing::info!(steps = summary.steps, epsilon_m, "learned field");
         Ok(Self { field: std::sync::Arc::new(learned), steps: summary.steps, accuracy, epsilon_m })

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use field_training::train::{train, ModelChoice, TrainSettings};
 use follower_analysis::simulated_session::{patient_pose, SIMULATED_LEADER_SESSION};
 use follower_core::cycle::{GuidedCycle, Registration};
 use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
@@ -22,7 +23,6 @@ use guidance::Clock;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
 use nalgebra::{Matrix3, Vector3};
 use neural_field::fast::FastConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, GridField, SdfVolume};
 use proto::messages::{EngageAction, FieldRef};
 use scripted_operator::{ScriptSettings, ScriptedOperator};

@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use field_training::train::{train, ModelChoice, TrainSettings};
 use follower_core::cycle::Registration;
 use follower_core::follower::wire_pose;
 use follower_core::kinematics::{solve_pose, Joints, Pose};
@@ -26,7 +27,6 @@ use follower_site::config::{DriverSection, FollowerConfig, RegistrationSection, 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use neural_field::artifact::ModelInfo;
 use neural_field::fast::FastConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::SdfVolume;
 use proto::messages::{Buttons, EngageAction, EngageRequest, FieldRef, LeaderCommand};
 use proto::net::ZenohSection;
@@ -47,7 +47,7 @@ fn main() -> anyhow::Result<()> {
     eprintln!("trained the phantom's fast field: {} steps", summary.steps);
     let field_ref = FieldRef { patient_id: "phantom".into(), field_id: "airway".into(), version: 1 };
     // S4: the follower engages only a field with a certified error.
-    let accuracy = neural_field::eval::evaluate(&learned, &volume, &Default::default()).accuracy();
+    let accuracy = field_training::eval::evaluate(&learned, &volume, &Default::default()).accuracy();
     let info = ModelInfo {
         field: field_ref.clone(),
         source_scan_sha256: "00".repeat(32),

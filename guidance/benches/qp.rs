@@ -20,11 +20,11 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use field_training::train::{train, ModelChoice, TrainSettings};
 use guidance::testing::PlaneField;
 use guidance::vec3::{self, V3};
 use guidance::{GuidanceQp, GuidanceSettings, Method, Outcome, Tool};
 use neural_field::fast::FastConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
 
 fn phantom() -> SdfVolume {

@@ -616,26 +616,27 @@ mod tests {
     fn a_fast_model_with_a_residual_round_trips_and_a_wrong_block_count_names_the_tensor() {
         let AnyField::Fast(mut f) = fast_field() else { unreachable!() };
         let volume = sphere(10, 0.002, 0.006);
-        let settings = crate::residual::ResidualSettings { threshold_voxels: 0.1, max_blocks: 100 };
+        // Three stored blocks of made-up corrections, exact in half precision (fitting
+        // one to a network is field-training's).
+        let blocks = vec![0u32, 4, 7];
+        let values = (0..blocks.len() * crate::residual::BLOCK_VOXELS)
+            .map(|i| half::f16::from_f32(1e-4 * (i % 7 + 1) as f32).to_f32())
+            .collect();
         let network = f.clone();
-        let band = volume.band_voxels(0.004);
-        let (residual, fit) = crate::residual::fit(&volume, &band, &settings, |p| network.eval_inside(p).0).unwrap();
-        assert!(fit.blocks_stored > 0, "the untrained network is off everywhere: {fit:?}");
-        f.residual = Some(Box::new(residual));
+        f.residual = Some(Box::new(SparseResidual::new(volume.dims, volume.bounds(), blocks, values).unwrap()));
         let field = AnyField::Fast(f);
         let dir = tempfile::tempdir().unwrap();
         let written = save_model(dir.path(), &field, &info()).unwrap();
-        assert_eq!(written.model.hyper_parameters["residual_blocks"], fit.blocks_stored as f64);
+        assert_eq!(written.model.hyper_parameters["residual_blocks"], 3.0);
         let (loaded, _) = load_model(dir.path()).unwrap();
-        // A band voxel of the sphere, now answered exactly (to half precision) by both.
-        let [i, j, k] = volume.voxel_of(band[band.len() / 2] as usize);
-        let p = volume.position([i as f64, j as f64, k as f64]);
+        // Inside block 0: the residual moves the answer, and the loaded model agrees.
+        let p = volume.position([1.0, 1.0, 1.0]);
         assert_eq!(loaded.eval_inside(p), field.eval_inside(p));
-        assert!((field.eval_inside(p).0 - volume.get(i, j, k) as f64).abs() < 1e-6);
+        assert!((field.eval_inside(p).0 - network.eval_inside(p).0).abs() > 1e-5);
         assert_eq!(loaded.parameter_bytes(), field.parameter_bytes());
 
         let mut manifest = written;
-        manifest.model.hyper_parameters.insert("residual_blocks".into(), fit.blocks_stored as f64 + 1.0);
+        manifest.model.hyper_parameters.insert("residual_blocks".into(), 4.0);
         let bytes = std::fs::read(dir.path().join(WEIGHTS_FILE)).unwrap();
         let err = field_from_weights(&manifest, &bytes).unwrap_err();
         assert!(err.contains("residual.blocks"), "{err}");

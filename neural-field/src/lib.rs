@@ -1,8 +1,9 @@
 //! Distance fields of the patient's airway behind one query interface: the fast
 //! multiresolution model (default; a network plus a sparse residual where the network
 //! is furthest off), the source method's coordinate MLP (reference) and
-//! plain trilinear or tricubic interpolation of the distance volume (reference); their training, evaluation
-//! and artifacts.
+//! plain trilinear or tricubic interpolation of the distance volume (reference), their
+//! artifacts and the wall as a mesh. Training and evaluation are `field-training`'s,
+//! so the follower, which only loads and queries, links none of it.
 //!
 //! Every field answers signed distance in metres (positive in air) and its gradient in
 //! the `patient` frame for a batch of points, into caller-provided buffers, without
@@ -12,8 +13,6 @@
 
 pub mod artifact;
 pub mod encoding;
-pub mod eval;
-pub mod exact_eval;
 pub mod fast;
 pub mod grid;
 pub mod mesh;
@@ -21,7 +20,6 @@ pub mod mlp;
 pub mod reference;
 pub mod residual;
 pub mod sdf_volume;
-pub mod train;
 pub mod wall;
 
 pub use artifact::{load_model, save_model, AnyField, ArtifactError};
@@ -35,7 +33,8 @@ pub struct InvalidSetting {
     pub problem: String,
 }
 
-pub(crate) fn invalid(setting: &'static str, problem: String) -> InvalidSetting {
+/// An [`InvalidSetting`] of `setting`, saying `problem`.
+pub fn invalid(setting: &'static str, problem: String) -> InvalidSetting {
     InvalidSetting { setting, problem }
 }
 pub use fast::FastField;

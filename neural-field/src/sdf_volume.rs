@@ -367,13 +367,14 @@ fn catmull_rom(t: f64) -> ([f64; 4], [f64; 4]) {
     )
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
+/// Volumes of known distance for tests and benches, here and in the crates that train
+/// and judge fields.
+pub mod testing {
     use super::*;
 
     /// A sphere of air of radius `r` metres centred in a cube of `n` voxels of `h` metres:
     /// the exact signed distance is `r - |p - c|`.
-    pub(crate) fn sphere(n: usize, h: f64, r: f64) -> SdfVolume {
+    pub fn sphere(n: usize, h: f64, r: f64) -> SdfVolume {
         let c = (n - 1) as f64 * h / 2.0;
         let mut data = Vec::with_capacity(n * n * n);
         for k in 0..n {
@@ -387,6 +388,12 @@ pub(crate) mod tests {
         let volume = Volume { dims: [n; 3], data, affine: ct_volume::Affine::diagonal([h; 3], [-c; 3]) };
         SdfVolume::new(volume, None).unwrap()
     }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    pub(crate) use super::testing::sphere;
+    use super::*;
 
     #[test]
     fn trilinear_is_exact_on_the_grid_and_its_gradient_matches_differences() {

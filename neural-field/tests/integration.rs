@@ -2,4 +2,3 @@
 //! its dependencies are linked once).
 
 mod foreign_artifact;
-mod training;

@@ -14,10 +14,10 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use field_training::train::{train, ModelChoice, TrainSettings};
 use leader_site::config::{LeaderConfig, ScriptedSection};
 use neural_field::artifact::ModelInfo;
 use neural_field::fast::FastConfig;
-use neural_field::train::{train, ModelChoice, TrainSettings};
 use neural_field::SdfVolume;
 use proto::net::ZenohSection;
 use tests::follower_fixture::{fetched_from_store, field_ref, follower_config, write_follower_config};
@@ -34,7 +34,7 @@ fn main() -> anyhow::Result<()> {
     eprintln!("trained the phantom's fast field: {} steps", summary.steps);
     let model = dir.path().join("store/phantom/airway-v1");
     // S4: the follower engages only a field with a certified error.
-    let accuracy = neural_field::eval::evaluate(&learned, &volume, &Default::default()).accuracy();
+    let accuracy = field_training::eval::evaluate(&learned, &volume, &Default::default()).accuracy();
     let info = ModelInfo {
         field: field_ref(),
         source_scan_sha256: "00".repeat(32),

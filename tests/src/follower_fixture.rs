@@ -231,9 +231,9 @@ pub struct LearnedPhantom {
 pub fn learned_phantom() -> &'static LearnedPhantom {
     static LEARNED: std::sync::OnceLock<LearnedPhantom> = std::sync::OnceLock::new();
     LEARNED.get_or_init(|| {
-        use neural_field::eval::{evaluate_against_wall, EvalSettings};
+        use field_training::eval::{evaluate_against_wall, EvalSettings};
+        use field_training::train::{train, ModelChoice, TrainSettings};
         use neural_field::fast::FastConfig;
-        use neural_field::train::{train, ModelChoice, TrainSettings};
         let PhantomWall { wall, volume } = phantom_wall();
         let settings = TrainSettings {
             budget: Duration::from_secs(600),

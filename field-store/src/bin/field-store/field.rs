@@ -9,10 +9,10 @@ use anyhow::Context;
 use ct_volume::exact::ExactShape;
 use field_store::model::{read_points, read_sdf, write_answers};
 use field_store::pipeline::{BuildJob, FieldSource, ModelSpec, PipelineEvent, TrainJob};
-use neural_field::eval::{evaluate, EvalSettings};
+use field_training::eval::{evaluate, EvalSettings};
+use field_training::residual_fit::{ResidualSettings, DEFAULT_RESIDUAL};
+use field_training::train::{AccuracyTarget, StopReason, TrainSettings};
 use neural_field::reference::MlpConfig;
-use neural_field::residual::{ResidualSettings, DEFAULT_RESIDUAL};
-use neural_field::train::{AccuracyTarget, StopReason, TrainSettings};
 use neural_field::GridInterpolation;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -421,7 +421,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 
 /// `eval --exact`: the model (and the distance volume, when given) against the shape.
 fn eval_exact(shape: ExactShape, args: &EvalArgs) -> anyhow::Result<()> {
-    use neural_field::exact_eval::{evaluate_exact, ExactEvalSettings};
+    use field_training::exact_eval::{evaluate_exact, ExactEvalSettings};
     anyhow::ensure!(args.band_mm.is_finite() && args.band_mm > 0.0, "--band-mm must be positive, got {}", args.band_mm);
     let (field, manifest) = neural_field::load_model(&args.model)?;
     let volume = read_sdf(&args.sdf)?;

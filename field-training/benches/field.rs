@@ -2,7 +2,7 @@
 //! 32-point query latency, for the fast model, the reference MLP (same wall-clock
 //! budget) and the grid field (trilinear and tricubic), on CThead and on the large phantom.
 //!
-//! `cargo bench -p neural-field --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
+//! `cargo bench -p field-training --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
 //! `TF_FINE_MM`, `TF_OFFSET`, `TF_BSPLINE`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
 //! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`, `TF_RESIDUAL_BLOCKS` (0: the network alone)
@@ -18,11 +18,12 @@ use std::time::{Duration, Instant};
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
-use neural_field::eval::{evaluate, EvalSettings};
+use field_training::eval::{evaluate, EvalSettings};
+use field_training::residual_fit::ResidualSettings;
+use field_training::train::{train, ModelChoice, TrainSettings};
 use neural_field::fast::{FastConfig, FastField};
 use neural_field::reference::MlpConfig;
-use neural_field::residual::{block_corner, ResidualSettings};
-use neural_field::train::{train, ModelChoice, TrainSettings};
+use neural_field::residual::block_corner;
 use neural_field::{conservative, AnyField, DistanceField, GridInterpolation, SdfVolume};
 
 fn env<T: std::str::FromStr>(name: &str) -> Option<T> {

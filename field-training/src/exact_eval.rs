@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::angle_deg;
-use crate::{Bounds, DistanceField};
+use neural_field::{Bounds, DistanceField};
 
 /// The bands of true distance the table is split into, millimetres.
 pub const BANDS_MM: [(f64, f64); 4] = [(0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, 20.0)];

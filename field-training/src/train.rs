@@ -6,7 +6,7 @@
 //! seeded by `(seed, s, w)`, so a run is repeated exactly for the same seed and thread
 //! count (the sum of the workers' gradients is taken in a fixed order).
 
-use crate::{invalid, InvalidSetting};
+use neural_field::{invalid, InvalidSetting};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
@@ -14,12 +14,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::encoding::MAX_FEATURES;
-use crate::fast::{FastConfig, FastField};
-use crate::mlp::BatchScratch;
-use crate::reference::{MlpConfig, MlpField};
-use crate::residual::{ResidualFit, ResidualSettings, DEFAULT_RESIDUAL};
-use crate::{AnyField, DistanceField, GridField, GridInterpolation, SdfVolume};
+use crate::residual_fit::{ResidualFit, ResidualSettings, DEFAULT_RESIDUAL};
+use neural_field::encoding::MAX_FEATURES;
+use neural_field::fast::{FastConfig, FastField};
+use neural_field::mlp::BatchScratch;
+use neural_field::reference::{MlpConfig, MlpField};
+use neural_field::{AnyField, DistanceField, GridField, GridInterpolation, SdfVolume};
 
 /// Which model to fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -106,7 +106,7 @@ pub struct TrainSettings {
     /// shrinks: the demo's 300 steps on the small head phantom end at 0.135 / 0.523 /
     /// 1.553 voxel (gradient 0.283) against 0.124 / 0.481 / 1.362 (0.257) with 0.1.
     pub final_learning_rate_fraction: f64,
-    /// The fast model's sparse residual ([`crate::residual`]), fitted when the network's
+    /// The fast model's sparse residual ([`neural_field::residual`], fitted by [`crate::residual_fit`]), fitted when the network's
     /// training ends and within the same budget (the network stops early by the fit's
     /// estimated time); `None` stores the network alone.
     pub residual: Option<ResidualSettings>,
@@ -519,7 +519,7 @@ fn squared_error(outputs: &[f32], samples: &[Sample], weight: f32, d_output: &mu
 const CHUNK: usize = 1024;
 
 /// How many samples ahead the fast learner asks for its table rows
-/// ([`crate::encoding::Encoding::prefetch_rows_in`]). CThead, 30 s of training alone
+/// ([`neural_field::encoding::Encoding::prefetch_rows_in`]). CThead, 30 s of training alone
 /// (`TF_TRAIN_ONLY=1`), steps: none 1620 to 2340 (the same binary, run twice), 2 ahead
 /// 4059, 4 ahead 3789 to 3798, 8 ahead 4069 to 4490, 16 ahead 4093.
 const PREFETCH_AHEAD: usize = 8;
@@ -528,7 +528,7 @@ const PREFETCH_AHEAD: usize = 8;
 /// the sample [`PREFETCH_AHEAD`] after sample `r`, if any.
 #[inline(always)]
 fn prefetch_ahead(
-    encoding: &crate::encoding::Encoding,
+    encoding: &neural_field::encoding::Encoding,
     levels: &Range<usize>,
     samples: &[Sample],
     r: usize,
@@ -927,7 +927,7 @@ fn train_with(
             let reserve = settings.residual.map_or(Duration::ZERO, |r| {
                 // The band, the stored blocks' voxels, and the validations ending the
                 // network's training and following the fit.
-                let voxels = band.len() + r.max_blocks * crate::residual::BLOCK_VOXELS + 2 * validation.len();
+                let voxels = band.len() + r.max_blocks * neural_field::residual::BLOCK_VOXELS + 2 * validation.len();
                 residual_fit_time(&field, volume, &band, voxels) + start.elapsed()
             });
             let network_settings =
@@ -949,7 +949,7 @@ fn train_with(
             if let Some(residual_settings) = &settings.residual {
                 let network = &field;
                 let (residual, fit) =
-                    crate::residual::fit(volume, &band, residual_settings, |p| network.eval_inside(p).0)
+                    crate::residual_fit::fit(volume, &band, residual_settings, |p| network.eval_inside(p).0)
                         .map_err(|problem| TrainError::Model(invalid("residual", problem)))?;
                 if !residual.blocks().is_empty() {
                     field.residual = Some(Box::new(residual));
@@ -1246,8 +1246,8 @@ fn split_parts<'a, const N: usize>(parts: &[SparsePart], slices: [&'a mut [f32];
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::encoding::EncodingConfig;
-    use crate::Bounds;
+    use neural_field::encoding::EncodingConfig;
+    use neural_field::Bounds;
 
     /// The fast model's loss for one sample, straight from its definition: squared
     /// distance error plus the weighted squared gradient error, in the learner's units.
@@ -1385,7 +1385,7 @@ mod tests {
 
     #[test]
     fn samples_lie_in_the_bounds_near_the_wall_as_asked_with_interpolated_targets() {
-        let volume = crate::sdf_volume::tests::sphere(24, 0.002, 0.015);
+        let volume = neural_field::sdf_volume::testing::sphere(24, 0.002, 0.015);
         let sampler = Sampler {
             volume: &volume,
             near_wall: volume.voxels_between(-0.001, 0.004, true),
@@ -1431,7 +1431,7 @@ mod tests {
 
     #[test]
     fn the_hard_voxel_pool_keeps_the_worst_voxels_and_draws_by_squared_error() {
-        let truth = crate::sdf_volume::tests::sphere(20, 0.002, 0.015);
+        let truth = neural_field::sdf_volume::testing::sphere(20, 0.002, 0.015);
         let band = truth.band_voxels(0.004);
         // A field exact everywhere but at two band voxels, wrong by 1 mm and 2 mm.
         let (one, two) = (band[band.len() / 3], band[2 * band.len() / 3]);

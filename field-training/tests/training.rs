@@ -7,12 +7,12 @@ use std::time::Duration;
 
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
+use field_training::eval::{evaluate, ErrorStats, EvalSettings};
+use field_training::residual_fit::ResidualSettings;
+use field_training::train::{train, ModelChoice, StopReason, TrainSettings};
 use neural_field::encoding::EncodingConfig;
-use neural_field::eval::{evaluate, ErrorStats, EvalSettings};
 use neural_field::fast::FastConfig;
 use neural_field::reference::MlpConfig;
-use neural_field::residual::ResidualSettings;
-use neural_field::train::{train, ModelChoice, StopReason, TrainSettings};
 use neural_field::{DistanceField, SdfVolume};
 
 fn phantom_sdf() -> SdfVolume {

@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::{AnyField, DistanceField, SdfVolume};
+use neural_field::{AnyField, DistanceField, SdfVolume};
 
 /// What to evaluate on.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,7 +142,7 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
 
 /// [`evaluate`] at the same points (the band voxels of `volume` and random points
 /// between them), each judged by `wall`, the exact distance to the scan's threshold
-/// isosurface ([`crate::WallField`]), instead of the volume: the error a field has
+/// isosurface ([`neural_field::WallField`]), instead of the volume: the error a field has
 /// against where the scan shows the wall, voxel staircase included. Its largest is the
 /// certified error S8's epsilon is taken from. On the voxels of a volume made from
 /// that wall ([`SdfVolume::wall_exact`]) the volume's values are the wall's, and are
@@ -151,7 +151,7 @@ pub fn evaluate(field: &AnyField, volume: &SdfVolume, settings: &EvalSettings) -
 pub fn evaluate_against_wall(
     field: &AnyField,
     volume: &SdfVolume,
-    wall: &crate::WallField,
+    wall: &neural_field::WallField,
     settings: &EvalSettings,
 ) -> EvalReport {
     evaluate_with(field, volume, Some(wall), settings)
@@ -160,7 +160,7 @@ pub fn evaluate_against_wall(
 fn evaluate_with(
     field: &AnyField,
     volume: &SdfVolume,
-    wall: Option<&crate::WallField>,
+    wall: Option<&neural_field::WallField>,
     settings: &EvalSettings,
 ) -> EvalReport {
     let start = std::time::Instant::now();
@@ -172,7 +172,7 @@ fn evaluate_with(
         _ => band.clone(),
     };
     // The wall's distance and gradient at the point of voxel index `ijk`.
-    let at_wall = |wall: &crate::WallField, ijk: [f64; 3]| {
+    let at_wall = |wall: &neural_field::WallField, ijk: [f64; 3]| {
         let (d, g) = wall.eval_inside(volume.position(ijk));
         (ijk, d, g)
     };
@@ -323,8 +323,8 @@ pub(crate) fn angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sdf_volume::tests::sphere;
-    use crate::GridField;
+    use neural_field::sdf_volume::testing::sphere;
+    use neural_field::GridField;
 
     #[test]
     fn against_the_wall_the_voxel_grid_is_off_by_its_staircase_and_the_manifest_says_so() {
@@ -333,7 +333,7 @@ mod tests {
         let ct = scan(ExactShape::Tube, &ScannerSettings { spacing_m: [0.002; 3], noise_hu: 0.0, seed: 1 });
         let volume = SdfVolume::from_scan_voxel_boxes(&ct, &MaskSettings::default()).unwrap();
         let field = AnyField::Grid(GridField::new(volume.clone()));
-        let wall = crate::WallField::new(&ct, &MaskSettings::default()).unwrap();
+        let wall = neural_field::WallField::new(&ct, &MaskSettings::default()).unwrap();
         let settings = EvalSettings { band_m: 0.01, off_grid_points: 2000, max_band_voxels: None, seed: 1 };
         let own = evaluate(&field, &volume, &settings);
         let against_wall = evaluate_against_wall(&field, &volume, &wall, &settings);
@@ -354,7 +354,7 @@ mod tests {
         use ct_volume::exact::{scan, ExactShape, ScannerSettings};
         use ct_volume::mask::MaskSettings;
         let ct = scan(ExactShape::Bend, &ScannerSettings { spacing_m: [0.002, 0.002, 0.003], noise_hu: 20.0, seed: 2 });
-        let wall = crate::WallField::new(&ct, &MaskSettings::default()).unwrap();
+        let wall = neural_field::WallField::new(&ct, &MaskSettings::default()).unwrap();
         let volume = wall.volume().unwrap();
         let boxes = SdfVolume::from_scan_voxel_boxes(&ct, &MaskSettings::default()).unwrap();
         let settings = EvalSettings { band_m: 0.01, off_grid_points: 3000, max_band_voxels: None, seed: 4 };

@@ -1,0 +1,3 @@
+//! field-training's integration tests, one executable (each file a module).
+
+mod training;
