@@ -79,7 +79,11 @@ impl Outcome {
         let SessionAudit { tip_path, .. } = &self.audit;
         let mut audit = self.audit.clone();
         audit.tip_path = Vec::new();
-        format!("{audit:?} ({} tip points); leader {}; {:?}", tip_path.len(), self.leader, self.link)
+        // The link's totals; its second-by-second timeline would drown the message.
+        let mut link = self.link.clone();
+        link.forward.timeline = Vec::new();
+        link.backward.timeline = Vec::new();
+        format!("{audit:?} ({} tip points); leader {}; {link:?}", tip_path.len(), self.leader)
     }
 }
 
@@ -208,7 +212,7 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
     let outcome = session(scenario, seed);
     let epsilon = learned_phantom().epsilon_m;
     println!(
-        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving, {} with the tool partly beyond the scan), reach {:.1} mm ({:.1} mm after the last engagement), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward {:?}",
+        "delay {} ms, loss {} %, partition {:?}: {} cycles ({} moving, {} with the tool partly beyond the scan), reach {:.1} mm ({:.1} mm after the last engagement), min clearance {:.2} mm (d_safe - epsilon = {:.2} mm), {} stale holds (latest {:.2} ms past the deadline), {} engagements; leader: {} commands, rtt {} ms, link lost {} times; WAN forward: {} packets, {} lost, {} partitioned, delay mean {:.1} ms, max {:.1} ms",
         scenario.delay_ms,
         scenario.loss * 100.0,
         scenario.partition,
@@ -225,7 +229,11 @@ fn check(scenario: &Scenario, seed: u64) -> Outcome {
         outcome.leader["commands_published"],
         outcome.leader["rtt_ms"],
         outcome.leader["link_lost_events"],
-        outcome.link.forward,
+        outcome.link.forward.packets,
+        outcome.link.forward.lost,
+        outcome.link.forward.partitioned,
+        outcome.link.forward.delay_mean_ms,
+        outcome.link.forward.delay_max_ms,
     );
     assert_eq!(outcome.audit.penetrating_cycles, 0, "{:?}", outcome.audit.max_depth_m);
     assert!(
