@@ -5,7 +5,8 @@
 //! `cargo bench -p field-training --bench field -- [cthead|phantom|FILE.nii.gz] [--budget S] [--skip-mlp] [--skip-fast]`
 //! Shape overrides for experiments: `TF_LEVELS`, `TF_FEATURES`, `TF_LOG2T`, `TF_COARSE_MM`,
 //! `TF_FINE_MM`, `TF_OFFSET`, `TF_BSPLINE`, `TF_HIDDEN`, `TF_LAYERS`, `TF_BATCH`, `TF_LR`, `TF_LR_FINAL`, `TF_STEPS`, `TF_GRAD_WEIGHT`, `TF_GRAD_FRACTION`,
-//! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`, `TF_RESIDUAL_BLOCKS` (0: the network alone)
+//! `TF_BAND_FRACTION`, `TF_HARD_FRACTION`, `TF_TISSUE_MM`, `TF_RESIDUAL_BLOCKS` (0: the network alone; the cap's floor, see
+//! `TF_RESIDUAL_BAND_VOXELS_PER_BLOCK`, 0: a fixed cap)
 //! with `TF_RESIDUAL_THRESHOLD` (voxels). Diagnostics: `TF_WORST=N` (the worst
 //! voxels, errors by distance, the analytic gradient against the model's own central
 //! differences, also per axis, and the blur floor),
@@ -19,7 +20,7 @@ use std::time::{Duration, Instant};
 use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use field_training::eval::{evaluate, EvalSettings};
-use field_training::residual_fit::ResidualSettings;
+use field_training::residual_fit::{ResidualSettings, DEFAULT_RESIDUAL};
 use field_training::train::{train, ModelChoice, TrainSettings};
 use neural_field::fast::{FastConfig, FastField};
 use neural_field::reference::MlpConfig;
@@ -381,6 +382,8 @@ fn settings_from_env(budget: f64) -> TrainSettings {
         settings.residual = (blocks > 0).then(|| ResidualSettings {
             threshold_voxels: env("TF_RESIDUAL_THRESHOLD").unwrap_or(0.25),
             max_blocks: blocks,
+            band_voxels_per_block: env("TF_RESIDUAL_BAND_VOXELS_PER_BLOCK")
+                .unwrap_or(DEFAULT_RESIDUAL.band_voxels_per_block),
         });
     }
     if let Some(f) = env("TF_BAND_FRACTION") {

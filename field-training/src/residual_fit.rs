@@ -16,8 +16,27 @@ pub struct ResidualSettings {
     /// Store every block holding a band voxel the network misses by more than this,
     /// voxels.
     pub threshold_voxels: f64,
-    /// At most this many blocks (132 bytes each), the worst first.
+    /// At most this many blocks (132 bytes each), the worst first, or one per
+    /// `band_voxels_per_block` band voxels where that is more ([`ResidualSettings::cap`]).
     pub max_blocks: usize,
+    /// Capacity that follows the band: a band of `n` voxels may store up to
+    /// `n / band_voxels_per_block` blocks when that is more than `max_blocks` (0: the cap
+    /// is `max_blocks` whatever the band).
+    pub band_voxels_per_block: usize,
+}
+
+/// The most a residual may follow its band: a block per 64 band voxels, as many as a
+/// block holds (more would store more voxels than the band has).
+pub const MIN_BAND_VOXELS_PER_BLOCK: usize = BLOCK_VOXELS;
+
+impl ResidualSettings {
+    /// How many blocks a band of `band_voxels` voxels may store.
+    pub fn cap(&self, band_voxels: usize) -> usize {
+        match self.band_voxels_per_block {
+            0 => self.max_blocks,
+            per => self.max_blocks.max(band_voxels / per),
+        }
+    }
 }
 
 /// The default: CThead's 60 s network (19266 steps) had 20369 blocks over 0.25 voxel;
@@ -25,7 +44,14 @@ pub struct ResidualSettings {
 /// band's max error 0.545 -> 0.334 voxel and its mean 0.078 -> 0.068, off the grid the
 /// max 0.484, at a band gradient error of 0.168 against 0.164 (a trilinear residual's
 /// gradient is one-sided at the voxel centres).
-pub const DEFAULT_RESIDUAL: ResidualSettings = ResidualSettings { threshold_voxels: 0.25, max_blocks: 4096 };
+///
+/// Beyond CThead's band the cap grows with the band, a block per 2048 band voxels: the
+/// large phantom (512 x 512 x 350, 19.4 M band voxels) had 8216 to 9224 blocks over 0.25
+/// voxel at 60 s, and with 4096 of them stored kept 0.376 voxel where none was, with
+/// all stored 0.25 (the network's own band max was 1.3 voxel). Its cap is 9472 blocks
+/// (1.25 MB, the model under 5 MB of its 12 MB target); CThead's band keeps 4096.
+pub const DEFAULT_RESIDUAL: ResidualSettings =
+    ResidualSettings { threshold_voxels: 0.25, max_blocks: 4096, band_voxels_per_block: 2048 };
 
 /// What fitting a residual found and stored.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -103,8 +129,9 @@ pub fn fit(
     over.dedup_by_key(|e| e.0);
     let blocks_over = over.len();
     over.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-    let unstored_max = over.get(settings.max_blocks).map_or(settings.threshold_voxels.min(network_max), |e| e.1);
-    over.truncate(settings.max_blocks);
+    let cap = settings.cap(band.len());
+    let unstored_max = over.get(cap).map_or(settings.threshold_voxels.min(network_max), |e| e.1);
+    over.truncate(cap);
     let mut blocks: Vec<u32> = over.iter().map(|e| e.0).collect();
     blocks.sort_unstable();
     let values: Vec<f32> = blocks
@@ -148,12 +175,30 @@ mod tests {
     }
 
     #[test]
+    fn the_cap_follows_the_band_above_its_floor() {
+        let settings = ResidualSettings { threshold_voxels: 0.25, max_blocks: 4096, band_voxels_per_block: 2048 };
+        assert_eq!(settings.cap(3_000_000), 4096, "a CThead-size band keeps the floor");
+        assert_eq!(settings.cap(19_398_656), 9472, "the large phantom's band");
+        assert_eq!(ResidualSettings { band_voxels_per_block: 0, ..settings }.cap(19_398_656), 4096);
+        // The sphere's band, a block per half of it: two of its blocks over the threshold
+        // are stored where the floor alone would store one.
+        let volume = sphere(24, 0.002, 0.018);
+        let band = volume.band_voxels(0.01);
+        let network = bumped(&volume, [0.0151, 0.0013, 0.0007], 0.0012);
+        let following =
+            ResidualSettings { threshold_voxels: 0.05, max_blocks: 1, band_voxels_per_block: band.len() / 2 };
+        let (residual, fit) = fit(&volume, &band, &following, &network).unwrap();
+        assert!(fit.blocks_over > 2, "{fit:?}");
+        assert_eq!((residual.blocks().len(), fit.blocks_stored), (2, 2), "{fit:?}");
+    }
+
+    #[test]
     fn a_fitted_residual_brings_every_band_voxel_within_the_threshold() {
         let volume = sphere(24, 0.002, 0.018);
         let band = volume.band_voxels(0.01);
         // A bump of up to 0.6 voxel (1.2 mm) near the wall at +x.
         let network = bumped(&volume, [0.0151, 0.0013, 0.0007], 0.0012);
-        let settings = ResidualSettings { threshold_voxels: 0.05, max_blocks: 1000 };
+        let settings = ResidualSettings { threshold_voxels: 0.05, max_blocks: 1000, band_voxels_per_block: 0 };
         let (residual, fit) = fit(&volume, &band, &settings, &network).unwrap();
         assert!(fit.network_max_voxels > 0.5, "{fit:?}");
         assert!(fit.blocks_stored > 1 && fit.blocks_stored == fit.blocks_over, "{fit:?}");
@@ -174,7 +219,7 @@ mod tests {
         assert_eq!(residual.stored_bytes(), fit.blocks_stored * 132);
 
         // Capped at one block: the worst one is stored, and the fit says what is left.
-        let capped = ResidualSettings { threshold_voxels: 0.05, max_blocks: 1 };
+        let capped = ResidualSettings { threshold_voxels: 0.05, max_blocks: 1, band_voxels_per_block: 0 };
         let (one, fit_one) = super::fit(&volume, &band, &capped, &network).unwrap();
         assert_eq!((one.blocks().len(), fit_one.blocks_over), (1, fit.blocks_over));
         let left = worst_after(&one);

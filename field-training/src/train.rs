@@ -210,6 +210,18 @@ impl TrainSettings {
                     ),
                 ));
             }
+            if r.band_voxels_per_block != 0 && r.band_voxels_per_block < crate::residual_fit::MIN_BAND_VOXELS_PER_BLOCK
+            {
+                return Err(invalid(
+                    "residual",
+                    format!(
+                        "the residual may follow the band at one block per {} band voxels at most (0: not at all), \
+                         got one per {}",
+                        crate::residual_fit::MIN_BAND_VOXELS_PER_BLOCK,
+                        r.band_voxels_per_block
+                    ),
+                ));
+            }
         }
         if self.budget.is_zero() {
             return Err(invalid("budget", "the training budget must be more than zero".into()));
@@ -927,7 +939,8 @@ fn train_with(
             let reserve = settings.residual.map_or(Duration::ZERO, |r| {
                 // The band, the stored blocks' voxels, and the validations ending the
                 // network's training and following the fit.
-                let voxels = band.len() + r.max_blocks * neural_field::residual::BLOCK_VOXELS + 2 * validation.len();
+                let voxels =
+                    band.len() + r.cap(band.len()) * neural_field::residual::BLOCK_VOXELS + 2 * validation.len();
                 residual_fit_time(&field, volume, &band, voxels) + start.elapsed()
             });
             let network_settings =

@@ -162,8 +162,10 @@ fn the_residual_brings_every_band_voxel_within_its_threshold_for_132_bytes_a_blo
     let volume = phantom_sdf();
     let alone = TrainSettings { residual: None, ..steps(300) };
     let threshold_voxels = 0.15;
-    let refined =
-        TrainSettings { residual: Some(ResidualSettings { threshold_voxels, max_blocks: 100_000 }), ..steps(300) };
+    let refined = TrainSettings {
+        residual: Some(ResidualSettings { threshold_voxels, max_blocks: 100_000, band_voxels_per_block: 0 }),
+        ..steps(300)
+    };
     let (network, _) = train(&volume, &ModelChoice::Fast(small_fast()), &alone, |_| {}).unwrap();
     let (field, summary) = train(&volume, &ModelChoice::Fast(small_fast()), &refined, |_| {}).unwrap();
     let fit = summary.residual.expect("a residual was fitted");

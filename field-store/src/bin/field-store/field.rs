@@ -69,9 +69,15 @@ struct TrainingArgs {
     /// Fast model only: blocks of 4 x 4 x 4 voxels (132 bytes each) where the trained
     /// network's error is corrected exactly, the worst first; 0 stores the network
     /// alone. On CThead in 60 s, 4096 blocks (0.54 MB) take the band's largest error
-    /// from 0.545 to 0.334 voxel.
+    /// from 0.545 to 0.334 voxel. A larger band may store more: see
+    /// `--residual-band-voxels-per-block`.
     #[arg(long, default_value_t = DEFAULT_RESIDUAL.max_blocks)]
     residual_blocks: usize,
+    /// Fast model only: the residual's capacity follows the band, a block per this many
+    /// band voxels where that is more than `--residual-blocks` (the large phantom's
+    /// 19.4 M band voxels: 9472 blocks); 0 keeps `--residual-blocks` whatever the band.
+    #[arg(long, default_value_t = DEFAULT_RESIDUAL.band_voxels_per_block)]
+    residual_band_voxels_per_block: usize,
     /// Fast model only: correct the blocks holding a band voxel off by more than this,
     /// voxels.
     #[arg(long, default_value_t = DEFAULT_RESIDUAL.threshold_voxels)]
@@ -268,6 +274,7 @@ impl TrainingArgs {
             residual: (self.residual_blocks > 0).then_some(ResidualSettings {
                 threshold_voxels: self.residual_threshold,
                 max_blocks: self.residual_blocks,
+                band_voxels_per_block: self.residual_band_voxels_per_block,
             }),
             batch: if self.model == ModelArg::Mlp { 4096 } else { TrainSettings::default().batch },
             ..Default::default()
