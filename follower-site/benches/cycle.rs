@@ -15,13 +15,12 @@ use ct_volume::mask::MaskSettings;
 use ct_volume::phantom::{head_phantom, PhantomSettings};
 use field_training::train::{train, ModelChoice, TrainSettings};
 use follower_analysis::simulated_session::{patient_pose, SIMULATED_LEADER_SESSION};
-use follower_core::cycle::{GuidedCycle, Registration};
+use follower_core::cycle::GuidedCycle;
 use follower_core::follower::{wire_pose, ControlInput, FollowerCore};
-use follower_core::kinematics::{solve_pose, SimulatedArm};
+use follower_core::kinematics::SimulatedArm;
 use follower_core::supervisor::{IncomingCommand, Supervisor};
 use guidance::Clock;
 use guidance::{GuidanceQp, GuidanceSettings, Tool};
-use nalgebra::{Matrix3, Vector3};
 use neural_field::fast::FastConfig;
 use neural_field::{DistanceField, GridField, SdfVolume};
 use proto::messages::{EngageAction, FieldRef};
@@ -37,10 +36,11 @@ fn main() {
     let tool = Tool::stick(0.04, 0.002, 16).unwrap();
     let route = follower_analysis::route::find_route(&volume, 0.04, 0.004, 0.015).unwrap();
     let operator = ScriptedOperator::new(route, ScriptSettings::default()).unwrap();
-    let registration = Registration {
-        rotation: Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0),
-        translation: Vector3::new(0.5, 0.1, 0.3),
-    };
+    // The route's start at the arm's working pose, as the demo and the study place it (a
+    // fixed registration left the phantom's route out of the arm's reach).
+    let start = operator.pose_at(0.0);
+    let (registration, start_joints) =
+        follower_analysis::simulated_session::place_at_start(start.position, start.orientation).unwrap();
     println!(
         "{:<14} {:>6} {:>10} {:>10} {:>10} {:>12} {:>12}",
         "field / path", "rate", "median us", "p99 us", "max us", "over 2 ms", "over 1 ms"
@@ -61,7 +61,7 @@ fn main() {
                 let pose = operator.pose_at(t);
                 registration.to_base(&patient_pose(pose.position, pose.orientation))
             };
-            let q0 = solve_pose(&[0.0, -1.3, 1.6, -1.9, -1.57, 0.0], &target_at(0.0), 500).unwrap();
+            let q0 = start_joints;
             let steps = (operator.duration_s() * rate) as usize;
             for path in ["track", "step"] {
                 let mut arm = SimulatedArm { q: q0 };
