@@ -16,8 +16,8 @@ use follower_core::follower::{ControlInput, Snapshot};
 use follower_core::kinematics::SimulatedArm;
 use follower_core::supervisor::{IncomingCommand, Supervisor};
 use proto::messages::{
-    EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldAnnouncement, FieldEvent, FieldRef, FollowerState,
-    HapticFeedback, LeaderCommand, RefusalReason,
+    EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldAnnouncement, FieldEvent, FieldRef, FieldRefusal,
+    FollowerState, HapticFeedback, LeaderCommand, RefusalReason,
 };
 use proto::validate::wall_clock_ns;
 use proto::{keys, Validate, ValidationContext, ValidationLimits, Vector3 as WireVector};
@@ -114,6 +114,47 @@ struct FieldSwitch {
     ready: Option<FieldRef>,
     /// The waiting field's wall as a mesh, for the view (when the session has one).
     ready_mesh: Option<(FieldRef, Airway)>,
+    /// The newest version fetched and refused by verification, and why: shown in the
+    /// state, never fetched again by an announcement, and named to an engage that asks
+    /// for it (a store's versions never change, so a refusal stands).
+    refused: Option<FieldRefusal>,
+}
+
+impl FieldSwitch {
+    /// Whether an announced version should be fetched ahead of its engage: newer than
+    /// the field in use (or `configured`, while none is) and than any waiting, not the
+    /// one refused, and no other fetch running.
+    fn should_prefetch(&self, announced: &FieldRef, configured: &FieldRef) -> bool {
+        let current = self.loaded.as_ref().unwrap_or(configured);
+        let newer = announced.is_newer_version_of(current)
+            && self
+                .ready
+                .as_ref()
+                .filter(|waiting| waiting.same_field_as(announced))
+                .is_none_or(|w| announced.version > w.version);
+        let refused = self.refused.as_ref().is_some_and(|r| &r.field == announced);
+        newer && !refused && self.fetching.is_none()
+    }
+
+    /// Why an engage naming `field` is refused outright: it was fetched and refused.
+    fn refusal_of(&self, field: &FieldRef) -> Option<String> {
+        self.refused.as_ref().filter(|r| &r.field == field).map(|r| format!("{field} was refused: {}", r.reason))
+    }
+
+    /// Notes a refusal of `field`; a later refusal replaces an older one.
+    fn refuse(&mut self, field: &FieldRef, reason: &str) {
+        if self.refused.as_ref().is_none_or(|r| !r.field.same_field_as(field) || field.version >= r.field.version) {
+            self.refused = Some(FieldRefusal::new(field.clone(), reason));
+        }
+    }
+
+    /// The refusal the state shows: one of a version newer than the field in use (an
+    /// older refusal is moot once a newer version is in use).
+    fn shown_refusal(&self, in_use: Option<&FieldRef>) -> Option<FieldRefusal> {
+        self.refused
+            .clone()
+            .filter(|r| in_use.is_none_or(|f| !f.same_field_as(&r.field) || r.field.version > f.version))
+    }
 }
 
 /// The airway mesh of a verified field, for the view; `None` (and why, in the log)
@@ -178,6 +219,9 @@ impl Fetcher {
         if state.loaded.as_ref() == Some(field) {
             return None;
         }
+        if let Some(refused) = state.refusal_of(field) {
+            return Some(refused);
+        }
         if let Some(other) = &state.fetching {
             return Some(format!("fetching {other} from the store; engage again once it is loaded"));
         }
@@ -195,14 +239,7 @@ impl Fetcher {
     /// started.
     fn prefetch_if_newer(&self, announced: &FieldRef, configured: &FieldRef) -> bool {
         let mut state = self.switch.lock().expect("field switch");
-        let current = state.loaded.as_ref().unwrap_or(configured);
-        let newer = announced.is_newer_version_of(current)
-            && state
-                .ready
-                .as_ref()
-                .filter(|waiting| waiting.same_field_as(announced))
-                .is_none_or(|w| announced.version > w.version);
-        if !newer || state.fetching.is_some() {
+        if !state.should_prefetch(announced, configured) {
             return false;
         }
         self.start_fetch(announced, &mut state);
@@ -220,9 +257,16 @@ impl Fetcher {
         let wanted = field.clone();
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
-            let verified = field_client::fetch_field(&session, &wanted, &dir, timeout)
-                .map_err(|e| e.to_string())
-                .and_then(|_| load_verified(&dir, &wanted, &trusted, max_error_m).map_err(|e| e.to_string()));
+            // A failed fetch may be tried again; a failed verification is a refusal.
+            let fetched = field_client::fetch_field(&session, &wanted, &dir, timeout);
+            let verified = match fetched {
+                Err(e) => Err(e.to_string()),
+                Ok(_) => load_verified(&dir, &wanted, &trusted, max_error_m).map_err(|e| {
+                    tracing::error!(field = %wanted, error = %e, "field refused; the operator's display shows why");
+                    shared.lock().expect("field switch").refuse(&wanted, &e.to_string());
+                    e.to_string()
+                }),
+            };
             match verified {
                 Ok(v) => {
                     tracing::info!(field = %wanted, key = %v.key_id, "fetched and verified; switching at the next hold");
@@ -295,6 +339,7 @@ pub fn run(args: &RunArgs, shutdown: Arc<AtomicBool>) -> Result<RunSummary, Serv
         fetching: None,
         ready: None,
         ready_mesh: None,
+        refused: None,
     }));
     let network = Network::declare(&loaded, &session, &links, &switch, start.trusted, recorder.is_some())?;
     let control = ControlThread::spawn(core, driver, &links, config.control.realtime_priority)?;
@@ -769,9 +814,12 @@ impl<'a> Shell<'a> {
     fn publish_state(&mut self) -> Result<(), RecordingError> {
         let Some(s) = &self.newest else { return Ok(()) };
         self.state_seq += 1;
-        let waiting =
-            self.switch.lock().expect("field switch").ready.clone().filter(|f| self.state_field.as_ref() != Some(f));
-        let state = follower_state(&self.robot, self.state_seq, s, self.state_field.clone(), waiting);
+        let (waiting, refused) = {
+            let switch = self.switch.lock().expect("field switch");
+            let waiting = switch.ready.clone().filter(|f| self.state_field.as_ref() != Some(f));
+            (waiting, switch.shown_refusal(self.state_field.as_ref()))
+        };
+        let state = follower_state(&self.robot, self.state_seq, s, self.state_field.clone(), waiting, refused);
         publish(&self.network.state, &state);
         let feedback = HapticFeedback {
             robot_id: self.robot.clone(),
@@ -794,6 +842,7 @@ fn follower_state(
     s: &Snapshot,
     field: Option<FieldRef>,
     field_waiting: Option<FieldRef>,
+    field_refused: Option<FieldRefusal>,
 ) -> FollowerState {
     FollowerState {
         robot_id: robot.to_owned(),
@@ -808,6 +857,7 @@ fn follower_state(
         min_clearance_m: s.min_clearance_m,
         field,
         field_waiting,
+        field_refused,
         timings: s.timings,
         counters: s.counters,
     }
@@ -833,5 +883,70 @@ fn reply(query: &Query, robot: &str, request_id: u64, outcome: EngageOutcome) {
             }
         }
         Err(e) => tracing::error!(error = %e, "cannot encode the engage reply"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn version(v: u64) -> FieldRef {
+        FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: v }
+    }
+
+    fn switch_with(loaded: u64) -> FieldSwitch {
+        FieldSwitch { loaded: Some(version(loaded)), fetching: None, ready: None, ready_mesh: None, refused: None }
+    }
+
+    #[test]
+    fn a_refused_version_is_shown_named_to_its_engage_and_never_fetched_again() {
+        let mut switch = switch_with(1);
+        assert!(switch.should_prefetch(&version(2), &version(1)), "a newer version is fetched ahead");
+        switch.refuse(&version(2), "signed by a key this follower does not trust");
+        assert!(!switch.should_prefetch(&version(2), &version(1)), "a refusal stands: the store's v2 never changes");
+        assert!(switch.should_prefetch(&version(3), &version(1)), "a newer version than the refused one is fetched");
+        let why = switch.refusal_of(&version(2)).expect("an engage naming v2 is told why");
+        assert!(why.contains("p1/airway/v2 was refused: signed by a key"), "{why}");
+        assert_eq!(switch.refusal_of(&version(1)), None);
+        let shown = switch.shown_refusal(Some(&version(1))).expect("the state shows it");
+        assert_eq!(shown.field, version(2));
+        // An older refusal does not replace a newer one; one older than the field in use
+        // is not shown.
+        switch.refuse(&version(1), "too coarse");
+        assert_eq!(switch.refused.as_ref().map(|r| r.field.version), Some(2));
+        assert_eq!(switch.shown_refusal(Some(&version(3))), None);
+    }
+
+    #[test]
+    fn a_refusal_reason_is_cut_to_fit_the_state() {
+        let mut switch = switch_with(1);
+        switch.refuse(&version(2), &"x".repeat(5000));
+        let shown = switch.shown_refusal(Some(&version(1))).unwrap();
+        assert_eq!(shown.reason.len(), proto::validate::MAX_TEXT_LEN);
+        let snapshot_state = FollowerState { field_refused: Some(shown), ..proto_state() };
+        let now_ns = snapshot_state.stamp_ns;
+        snapshot_state
+            .validate(&ValidationContext { limits: ValidationLimits::default(), now_ns })
+            .expect("a valid state");
+    }
+
+    fn proto_state() -> FollowerState {
+        FollowerState {
+            robot_id: "ur5e-1".into(),
+            seq: 1,
+            stamp_ns: wall_clock_ns(),
+            mode: proto::messages::Mode::Engaged,
+            last_applied_seq: None,
+            last_applied_session: None,
+            commanded: None,
+            corrected: None,
+            actual: proto::Pose { position: WireVector::new(0.3, 0.1, 0.4), orientation: proto::Quaternion::default() },
+            min_clearance_m: None,
+            field: Some(version(1)),
+            field_waiting: None,
+            field_refused: None,
+            timings: Default::default(),
+            counters: Default::default(),
+        }
     }
 }

@@ -67,6 +67,7 @@ fn main() -> anyhow::Result<()> {
                 min_clearance_m: None,
                 field: None,
                 field_waiting: None,
+                field_refused: None,
                 timings: CycleTimings::default(),
                 counters: FollowerCounters::default(),
             };

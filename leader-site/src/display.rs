@@ -41,6 +41,9 @@ pub fn status_line(
     if let Some(waiting) = &f.field_waiting {
         field.push_str(&format!(" ({waiting} verified, waiting: disengage to switch)"));
     }
+    if let Some(refused) = &f.field_refused {
+        field.push_str(&format!(" ({} REFUSED by the follower: {})", refused.field, refused.reason));
+    }
     let rtt = link.rtt_s.map_or("rtt -".to_owned(), |r| format!("rtt {:.1} ms", r * 1e3));
     let force = nalgebra::Vector3::from(wrench.force_n).norm();
     let mut line =
@@ -64,6 +67,7 @@ mod tests {
             min_clearance_m: Some(0.00421),
             field: Some(proto::messages::FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 3 }),
             field_waiting: None,
+            field_refused: None,
             actual: Target { position: nalgebra::Vector3::zeros(), orientation: nalgebra::UnitQuaternion::identity() },
         };
         let up = LinkView { rtt_s: Some(0.0013), loss: 0.05, up: true, silent_for: Some(Duration::from_millis(5)) };
@@ -81,6 +85,16 @@ mod tests {
         let waiting = FollowerView { field_waiting: Some(newer), ..view.clone() };
         let line = status_line("ur5e-1", Some(&waiting), &up, None, &w);
         assert!(line.contains("field p1/airway/v3 (p1/airway/v4 verified, waiting: disengage to switch)"), "{line}");
+        let refused = proto::messages::FieldRefusal {
+            field: proto::messages::FieldRef { patient_id: "p1".into(), field_id: "airway".into(), version: 5 },
+            reason: "certified error 3.1 mm is too large for d_safe 5 mm".into(),
+        };
+        let told = FollowerView { field_refused: Some(refused), ..view.clone() };
+        let line = status_line("ur5e-1", Some(&told), &up, None, &w);
+        assert!(
+            line.contains("field p1/airway/v3 (p1/airway/v5 REFUSED by the follower: certified error 3.1 mm"),
+            "{line}"
+        );
         let lost = LinkView { rtt_s: None, loss: 1.0, up: false, silent_for: Some(Duration::from_millis(1200)) };
         let line = status_line("ur5e-1", Some(&view), &lost, None, &Wrench::default());
         assert!(line.contains("LINK LOST") && line.contains("1.2 s"), "{line}");

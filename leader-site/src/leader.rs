@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{UnitQuaternion, Vector3};
 use proto::messages::{
-    Buttons, EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FollowerState, HapticFeedback,
-    LeaderCommand, Mode,
+    Buttons, EngageAction, EngageOutcome, EngageReply, EngageRequest, FieldRef, FieldRefusal, FollowerState,
+    HapticFeedback, LeaderCommand, Mode,
 };
 use proto::{Pose, Quaternion};
 
@@ -28,6 +28,8 @@ pub struct FollowerView {
     pub field: Option<FieldRef>,
     /// A newer version the follower has verified, switched in at its next hold.
     pub field_waiting: Option<FieldRef>,
+    /// A version the follower fetched and refused, and why.
+    pub field_refused: Option<FieldRefusal>,
     pub actual: Target,
 }
 
@@ -157,6 +159,7 @@ impl LeaderCore {
             min_clearance_m: state.min_clearance_m,
             field: state.field.clone(),
             field_waiting: state.field_waiting.clone(),
+            field_refused: state.field_refused.clone(),
             actual: to_target(&state.actual),
         });
     }
@@ -319,6 +322,7 @@ mod tests {
             min_clearance_m: Some(0.01),
             field: None,
             field_waiting: None,
+            field_refused: None,
             timings: CycleTimings::default(),
             counters: FollowerCounters::default(),
         }

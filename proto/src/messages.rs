@@ -246,6 +246,13 @@ pub struct FollowerState {
     /// from followers before it existed.
     #[serde(default)]
     pub field_waiting: Option<FieldRef>,
+    /// The newest version of the field that this follower fetched and refused (its
+    /// signature, manifest, contents or certified error failed verification), and why:
+    /// the operator's display shows it, so a new scan that will not be used is never
+    /// silent. Absent while none was refused, and in states from followers before it
+    /// existed.
+    #[serde(default)]
+    pub field_refused: Option<FieldRefusal>,
     pub timings: CycleTimings,
     pub counters: FollowerCounters,
 }
@@ -287,6 +294,22 @@ impl FieldRef {
 impl fmt::Display for FieldRef {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}/{}/v{}", self.patient_id, self.field_id, self.version)
+    }
+}
+
+/// A field version the follower refused, and why (at most
+/// [`crate::validate::MAX_TEXT_LEN`] bytes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldRefusal {
+    pub field: FieldRef,
+    pub reason: String,
+}
+
+impl FieldRefusal {
+    /// `field` refused for `reason`, cut to fit a message.
+    pub fn new(field: FieldRef, reason: &str) -> Self {
+        Self { field, reason: crate::validate::fit_text(reason) }
     }
 }
 

@@ -26,22 +26,25 @@ pub const MAX_PAYLOADS: usize = 32;
 /// Most notes a field manifest may carry about its scan.
 pub const MAX_SCAN_NOTES: usize = 32;
 
+/// Free text as a message may carry it: control characters as spaces, cut to
+/// [`MAX_TEXT_LEN`] bytes (at a character).
+pub fn fit_text(text: &str) -> String {
+    let mut text: String = text.chars().map(|c| if c.is_control() { ' ' } else { c }).collect();
+    if text.len() > MAX_TEXT_LEN {
+        let mut end = MAX_TEXT_LEN;
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        text.truncate(end);
+    }
+    text
+}
+
 /// A scan's notes as a manifest may carry them: control characters as spaces, each
 /// note cut to [`MAX_TEXT_LEN`] bytes (at a character), and beyond [`MAX_SCAN_NOTES`]
 /// one last note saying how many were left out, never a manifest that fails validation.
 pub fn manifest_scan_notes(notes: &[String]) -> Vec<String> {
-    let fit = |note: &str| {
-        let mut note: String = note.chars().map(|c| if c.is_control() { ' ' } else { c }).collect();
-        if note.len() > MAX_TEXT_LEN {
-            let mut end = MAX_TEXT_LEN;
-            while !note.is_char_boundary(end) {
-                end -= 1;
-            }
-            note.truncate(end);
-        }
-        note
-    };
-    let mut kept: Vec<String> = notes.iter().take(MAX_SCAN_NOTES).map(|n| fit(n)).collect();
+    let mut kept: Vec<String> = notes.iter().take(MAX_SCAN_NOTES).map(|n| fit_text(n)).collect();
     if notes.len() > MAX_SCAN_NOTES {
         kept[MAX_SCAN_NOTES - 1] =
             format!("{} more notes about the scan; see its report", notes.len() - (MAX_SCAN_NOTES - 1));
@@ -395,6 +398,10 @@ impl Validate for FollowerState {
         }
         if let Some(waiting) = &self.field_waiting {
             c.field_ref("field_waiting", waiting)?;
+        }
+        if let Some(refused) = &self.field_refused {
+            c.field_ref("field_refused.field", &refused.field)?;
+            c.text("field_refused.reason", &refused.reason)?;
         }
         let t = self.timings;
         for (name, value) in [

@@ -132,13 +132,19 @@ fn follower_state() -> impl Strategy<Value = FollowerState> {
     (
         (id(), any::<u64>(), any::<u64>(), mode(), proptest::option::of(any::<(u64, u64)>())),
         (proptest::option::of(pose()), proptest::option::of(pose()), pose(), proptest::option::of(real())),
-        (proptest::option::of(field_ref()), proptest::option::of(field_ref()), timings, counters),
+        (
+            proptest::option::of(field_ref()),
+            proptest::option::of(field_ref()),
+            proptest::option::of((field_ref(), "[ -~]{0,80}")),
+            timings,
+            counters,
+        ),
     )
         .prop_map(
             |(
                 (robot_id, seq, stamp_ns, mode, last_applied),
                 (commanded, corrected, actual, min_clearance_m),
-                (field, field_waiting, timings, counters),
+                (field, field_waiting, field_refused, timings, counters),
             )| FollowerState {
                 robot_id,
                 seq,
@@ -152,6 +158,7 @@ fn follower_state() -> impl Strategy<Value = FollowerState> {
                 min_clearance_m,
                 field,
                 field_waiting,
+                field_refused: field_refused.map(|(field, reason)| FieldRefusal { field, reason }),
                 timings,
                 counters,
             },

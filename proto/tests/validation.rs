@@ -60,6 +60,7 @@ fn state() -> FollowerState {
         min_clearance_m: Some(0.01),
         field: Some(field()),
         field_waiting: None,
+        field_refused: None,
         timings: CycleTimings::default(),
         counters: FollowerCounters::default(),
     }
@@ -241,6 +242,16 @@ fn follower_state_checks_poses_and_timings() {
     let mut s = state();
     s.field_waiting = Some(FieldRef { version: 4, ..field() });
     assert_eq!(s.clone().validate(&ctx()).unwrap(), s, "a waiting newer version is valid");
+    let mut s = state();
+    s.field_refused = Some(FieldRefusal { field: FieldRef { version: 5, ..field() }, reason: "z".repeat(513) });
+    fails_on(s.validate(&ctx()), "field_refused.reason", |p| matches!(p, Problem::TextTooLong { .. }));
+    let mut s = state();
+    s.field_refused =
+        Some(FieldRefusal { field: FieldRef { patient_id: "p 1".into(), ..field() }, reason: "x".into() });
+    fails_on(s.validate(&ctx()), "field_refused.field.patient_id", |p| matches!(p, Problem::BadIdentifier { .. }));
+    let mut s = state();
+    s.field_refused = Some(FieldRefusal::new(FieldRef { version: 5, ..field() }, &"w".repeat(600)));
+    assert_eq!(s.clone().validate(&ctx()).unwrap(), s, "a refusal cut to fit is valid");
 }
 
 #[test]
@@ -249,6 +260,7 @@ fn a_state_from_a_follower_before_the_waiting_field_existed_decodes_without_one(
     // send it: the format byte, then MessagePack with named fields.
     let mut value = serde_json::to_value(state()).unwrap();
     assert!(value.as_object_mut().unwrap().remove("field_waiting").is_some());
+    assert!(value.as_object_mut().unwrap().remove("field_refused").is_some());
     let mut bytes = vec![FORMAT_VERSION];
     bytes.extend(rmp_serde::to_vec_named(&value).unwrap());
     assert_eq!(decode::<FollowerState>(&bytes).unwrap(), state());

@@ -114,6 +114,7 @@ fn main() -> ExitCode {
         wan::wan_50_ms_at_0_5_and_20_percent_loss_stays_safe,  // 37
         wan::wan_0_ms_at_0_5_and_20_percent_loss_stays_safe,   // 36
         new_scan::a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_engaged_on, // 25
+        new_scan::a_new_scan_the_follower_refuses_is_shown_to_the_operator_and_the_session_goes_on, // ~15
         leader_service::the_scripted_operator_drives_the_follower_through_a_router_and_its_recording_replays, // 18
         faults::killing_the_leader_mid_session_holds_the_arm_and_a_restarted_leader_takes_over, // 16
         faults::a_follower_restarted_after_the_field_store_died_uses_its_verified_copy_and_holds_until_engaged, // 15

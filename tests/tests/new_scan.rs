@@ -32,85 +32,125 @@ fn following(s: &FollowerState) -> bool {
     s.mode.is_following()
 }
 
-pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_engaged_on() {
-    let dir = tempfile::tempdir().unwrap();
-    signed_field(dir.path());
-    let router = Router::start().unwrap();
-    let endpoint = router.endpoint.clone();
-    let store = dir.path().join("store");
-    let (s, key, public) =
-        (store.to_str().unwrap(), dir.path().join("keys/store-a.key"), dir.path().join("keys/store-a.pub"));
-    field_store_ok(&[
-        "import",
-        "--store",
-        s,
-        "--model",
-        dir.path().join("field").to_str().unwrap(),
-        "--trusted",
-        public.to_str().unwrap(),
-    ]);
-    field_store_ok(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "1"]);
-    let server = Process::start(
-        &binary("field-store").unwrap(),
-        &["serve", "--store", s, "--mode", "client", "--connect", &endpoint],
-    )
-    .unwrap();
-    assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
+/// The session of both tests: the store serving version 1, the follower fetching it
+/// (at `d_safe_m`), the scripted operator engaged on it, and a watcher of the states.
+struct Session {
+    dir: tempfile::TempDir,
+    store: String,
+    key: std::path::PathBuf,
+    _router: Router,
+    _server: Process,
+    _follower: Process,
+    leader: Process,
+    _watcher: zenoh::Session,
+    _sub: zenoh::pubsub::Subscriber<()>,
+    states: std::sync::mpsc::Receiver<FollowerState>,
+}
 
-    let mut follower = fetched_from_store(follower_config(&endpoint), "cache/airway-v1", 10.0);
+impl Session {
+    fn start(d_safe_m: f64) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        signed_field(dir.path());
+        let router = Router::start().unwrap();
+        let endpoint = router.endpoint.clone();
+        let store = dir.path().join("store").to_str().unwrap().to_owned();
+        let (key, public) = (dir.path().join("keys/store-a.key"), dir.path().join("keys/store-a.pub"));
+        let s = store.as_str();
+        field_store_ok(&[
+            "import",
+            "--store",
+            s,
+            "--model",
+            dir.path().join("field").to_str().unwrap(),
+            "--trusted",
+            public.to_str().unwrap(),
+        ]);
+        field_store_ok(&["activate", "--store", s, "--patient", "phantom", "--field", "airway", "--version", "1"]);
+        let server = Process::start(
+            &binary("field-store").unwrap(),
+            &["serve", "--store", s, "--mode", "client", "--connect", &endpoint],
+        )
+        .unwrap();
+        assert!(server.next_line(Duration::from_secs(20)).unwrap().contains("serving"));
+
+        let mut follower = fetched_from_store(follower_config(&endpoint), "cache/airway-v1", 10.0);
+        follower.guidance.d_safe_m = d_safe_m;
+        let follower_toml = write_follower_config(dir.path(), &follower);
+        let follower =
+            Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
+                .unwrap();
+        let mut leader_settings = leader_config(&endpoint, script(), 1.0);
+        leader_settings.field.follow_newer_versions = true;
+        let leader_toml = write_leader_config(dir.path(), &leader_settings);
+        let watcher = session_connecting_to(&endpoint).unwrap();
+        let (sub, states) = subscribe_states(&watcher);
+        let leader = Process::start(
+            &binary("leader-site").unwrap(),
+            &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
+        )
+        .unwrap();
+        let engaged = wait_state_within(&states, Duration::from_secs(20), "the operator engages on version 1", |s| {
+            following(s) && s.field.as_ref() == Some(&field_ref())
+        });
+        assert_eq!((engaged.field_waiting, engaged.field_refused), (None, None));
+        Session {
+            dir,
+            store,
+            key,
+            _router: router,
+            _server: server,
+            _follower: follower,
+            leader,
+            _watcher: watcher,
+            _sub: sub,
+            states,
+        }
+    }
+
+    /// The new scan arrives (the same head, scanned again with other noise, as a file)
+    /// and `field-store build` makes, signs, publishes and activates version 2 from it;
+    /// when it arrived, and how long that took.
+    fn new_scan(&self) -> (Instant, Duration) {
+        let arrived = Instant::now();
+        let rescan = follower_analysis::study::pad_anterior(
+            head_phantom(&PhantomSettings { seed: 2, ..PhantomSettings::small() }),
+            0.06,
+        )
+        .unwrap();
+        let scan_path = self.dir.path().join("rescan.nii.gz");
+        ct_volume::nifti_io::write_nifti_i16(&scan_path, &rescan, "the phantom, scanned again").unwrap();
+        let built = field_store_ok(&[
+            "build",
+            "--ct",
+            scan_path.to_str().unwrap(),
+            "--patient",
+            "phantom",
+            "--field",
+            "airway",
+            "--store",
+            &self.store,
+            "--key",
+            self.key.to_str().unwrap(),
+            "--model",
+            "grid",
+            "--activate",
+            "--json",
+        ]);
+        let published = arrived.elapsed();
+        let report: serde_json::Value = serde_json::from_str(built.lines().last().unwrap()).unwrap();
+        assert_eq!(report["version"]["field"]["version"], 2, "{built}");
+        (arrived, published)
+    }
+}
+
+pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_engaged_on() {
     // The new version's certified error is the grid's between the voxels (1.6 mm on the
     // phantom): a d_safe at which the session accepts it (S4: at most half of d_safe).
-    follower.guidance.d_safe_m = 0.004;
-    let follower_toml = write_follower_config(dir.path(), &follower);
-    let _follower =
-        Process::start(&binary("follower-site").unwrap(), &["run", "--config", follower_toml.to_str().unwrap()])
-            .unwrap();
-    let mut leader_settings = leader_config(&endpoint, script(), 1.0);
-    leader_settings.field.follow_newer_versions = true;
-    let leader_toml = write_leader_config(dir.path(), &leader_settings);
-    let watcher = session_connecting_to(&endpoint).unwrap();
-    let (_sub, states) = subscribe_states(&watcher);
-    let leader = Process::start(
-        &binary("leader-site").unwrap(),
-        &["run", "--config", leader_toml.to_str().unwrap(), "--device", "scripted"],
-    )
-    .unwrap();
+    let session = Session::start(0.004);
+    let states = &session.states;
     let v1 = field_ref();
     let v2 = FieldRef { version: 2, ..field_ref() };
-    let engaged = wait_state_within(&states, Duration::from_secs(20), "the operator engages on version 1", |s| {
-        following(s) && s.field.as_ref() == Some(&v1)
-    });
-    assert_eq!(engaged.field_waiting, None);
-
-    // The new scan arrives: the same head, scanned again (other noise), as a file.
-    let arrived = Instant::now();
-    let rescan = follower_analysis::study::pad_anterior(
-        head_phantom(&PhantomSettings { seed: 2, ..PhantomSettings::small() }),
-        0.06,
-    )
-    .unwrap();
-    let scan_path = dir.path().join("rescan.nii.gz");
-    ct_volume::nifti_io::write_nifti_i16(&scan_path, &rescan, "the phantom, scanned again").unwrap();
-    let built = field_store_ok(&[
-        "build",
-        "--ct",
-        scan_path.to_str().unwrap(),
-        "--patient",
-        "phantom",
-        "--field",
-        "airway",
-        "--store",
-        s,
-        "--key",
-        key.to_str().unwrap(),
-        "--model",
-        "grid",
-        "--activate",
-        "--json",
-    ]);
-    let published = arrived.elapsed();
-    let report: serde_json::Value = serde_json::from_str(built.lines().last().unwrap()).unwrap();
-    assert_eq!(report["version"]["field"]["version"], 2, "{built}");
+    let (arrived, published) = session.new_scan();
 
     // Every state from here on, in order, until the operator works on version 2.
     let mut seen = Vec::new();
@@ -160,7 +200,7 @@ pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_en
 
     // The operator goes on with version 2, exploring around the route's end.
     let at_reengage = seen.last().unwrap().actual.position;
-    let moved = wait_state_within(&states, Duration::from_secs(30), "the arm moves on version 2", |s| {
+    let moved = wait_state_within(states, Duration::from_secs(30), "the arm moves on version 2", |s| {
         let p = s.actual.position;
         following(s)
             && s.field.as_ref() == Some(&v2)
@@ -168,6 +208,35 @@ pub(super) fn a_new_scan_mid_session_is_built_verified_switched_in_a_hold_and_en
                 > 0.002
     });
     assert_eq!(moved.field, Some(v2));
-    let status = leader.terminate(Duration::from_secs(10)).expect("the leader stops when asked");
+    let status = session.leader.terminate(Duration::from_secs(10)).expect("the leader stops when asked");
+    assert!(status.success(), "leader exited with {status}");
+}
+
+/// A new scan whose field this session cannot use (its certified error, 1.6 mm, is more
+/// than S4 allows at d_safe 2.5 mm): the follower fetches it, refuses it, says so in
+/// its state (the operator's display shows it) and goes on with version 1, never
+/// holding for it.
+pub(super) fn a_new_scan_the_follower_refuses_is_shown_to_the_operator_and_the_session_goes_on() {
+    let session = Session::start(0.0025);
+    let states = &session.states;
+    let (v1, v2) = (field_ref(), FieldRef { version: 2, ..field_ref() });
+    let (arrived, _) = session.new_scan();
+    let refused = wait_state_within(states, Duration::from_secs(30), "the follower says it refused version 2", |s| {
+        s.field_refused.as_ref().is_some_and(|r| r.field == v2)
+    });
+    let reason = &refused.field_refused.as_ref().unwrap().reason;
+    assert!(reason.contains("certified"), "{reason}");
+    println!("new scan refused {:.1} s after it arrived: {reason}", arrived.elapsed().as_secs_f64());
+    assert_eq!((refused.field.as_ref(), refused.field_waiting.as_ref()), (Some(&v1), None));
+    // The session goes on with version 1: the arm still follows, and no hold switches.
+    let at = refused.actual.position;
+    let moved = wait_state_within(states, Duration::from_secs(20), "the arm moves on, on version 1", |s| {
+        let p = s.actual.position;
+        assert_ne!(s.mode, Mode::Hold { reason: HoldReason::FieldSwitch }, "no switch to a refused field");
+        following(s) && ((p.x - at.x).powi(2) + (p.y - at.y).powi(2) + (p.z - at.z).powi(2)).sqrt() > 0.002
+    });
+    assert_eq!(moved.field, Some(v1));
+    assert_eq!(moved.field_refused.map(|r| r.field), Some(v2), "the refusal stays shown");
+    let status = session.leader.terminate(Duration::from_secs(10)).expect("the leader stops when asked");
     assert!(status.success(), "leader exited with {status}");
 }
