@@ -412,9 +412,11 @@ impl Encoding {
         features: &mut [f32],
         by_axis: &mut [[f32; MAX_FEATURES]; 3],
     ) {
+        // Without the Jacobian too: the AVX2 kernel's features and derivatives together
+        // (197 ns a point, the default encoding) cost half of the portable features alone
+        // (352 ns), and training encodes every sample that has no gradient term so.
         #[cfg(target_arch = "x86_64")]
         if F == 4
-            && JACOBIAN
             && self.all_bspline4()
             && std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma")
@@ -942,6 +944,10 @@ mod tests {
                     }
                 };
                 close(&features[..n], &expected[..n], "feature");
+                // The features alone come from the same kernel.
+                let mut plain = [0f32; MAX_FEATURES];
+                e.encode(u, &mut plain[..n]);
+                assert_eq!(plain[..n], features[..n], "{u:?}: encode and the Jacobian's features");
                 for a in 0..3 {
                     close(&by_axis[a][..n], &expected_by_axis[a][..n], "derivative");
                 }
