@@ -258,17 +258,10 @@ impl Fetcher {
         let dir = self.cache.join(format!("{}-{}-v{}", field.patient_id, field.field_id, field.version));
         std::thread::spawn(move || {
             // A failed fetch may be tried again; a failed verification is a refusal.
-            let fetched = field_client::fetch_field(&session, &wanted, &dir, timeout);
-            let verified = match fetched {
-                Err(e) => Err(e.to_string()),
-                Ok(_) => load_verified(&dir, &wanted, &trusted, max_error_m).map_err(|e| {
-                    tracing::error!(field = %wanted, error = %e, "field refused; the operator's display shows why");
-                    shared.lock().expect("field switch").refuse(&wanted, &e.to_string());
-                    e.to_string()
-                }),
-            };
-            match verified {
-                Ok(v) => {
+            let outcome = field_client::fetch_field(&session, &wanted, &dir, timeout)
+                .map(|_| load_verified(&dir, &wanted, &trusted, max_error_m));
+            match outcome {
+                Ok(Ok(v)) => {
                     tracing::info!(field = %wanted, key = %v.key_id, "fetched and verified; switching at the next hold");
                     let mesh = view.as_ref().and_then(|view| airway_mesh(&v.field, view, &wanted));
                     let mut state = shared.lock().expect("field switch");
@@ -277,7 +270,11 @@ impl Fetcher {
                     drop(state);
                     let _ = fields.force_push((wanted, Box::new(v.field)));
                 }
-                Err(e) => tracing::error!(field = %wanted, error = %e, "cannot switch to the field"),
+                Ok(Err(refused)) => {
+                    tracing::error!(field = %wanted, error = %refused, "field refused; the operator's display shows why");
+                    shared.lock().expect("field switch").refuse(&wanted, &refused.to_string());
+                }
+                Err(e) => tracing::error!(field = %wanted, error = %e, "cannot fetch the field"),
             }
             shared.lock().expect("field switch").fetching = None;
         });
