@@ -12,13 +12,7 @@
 // follower's service bench attaches it so).
 //
 //   node deploy/foxglove/check-live-view.mjs ws://127.0.0.1:PORT [--seconds 20] [--watch] [--require TOPIC]...
-// The package is CommonJS: its named exports come through the default one.
-import wsProtocol from "@foxglove/ws-protocol";
-import protobuf from "protobufjs";
-import descriptor from "protobufjs/ext/descriptor/index.js";
-import WebSocket from "ws";
-
-const { FoxgloveClient } = wsProtocol;
+import { connect, decoderFor } from "./live-client.mjs";
 
 const args = process.argv.slice(2);
 const url = args[0];
@@ -34,28 +28,11 @@ for (let i = 1; i < args.length; i += 2) {
   } else throw new Error(`unknown argument ${args[i]}`);
 }
 
-// The Foxglove SDK's server (0.30) names the protocol foxglove.sdk.v1: the same messages
-// as foxglove.websocket.v1 (inline schemas), which is what this client speaks and
-// offers first. Which one was agreed is in the output.
-const socket = new WebSocket(url, [FoxgloveClient.SUPPORTED_SUBPROTOCOL, "foxglove.sdk.v1"]);
-const client = new FoxgloveClient({ ws: socket });
+const { socket, client } = connect(url);
 const channels = new Map(); // subscription id -> { channel, decode }
 const topics = {};
 const failures = [];
 let serverInfo = null;
-
-function decoderFor(channel) {
-  if (channel.encoding === "json") {
-    const text = new TextDecoder();
-    return (bytes) => JSON.parse(text.decode(bytes));
-  }
-  if (channel.encoding === "protobuf") {
-    const set = descriptor.FileDescriptorSet.decode(Buffer.from(channel.schema, "base64"));
-    const type = protobuf.Root.fromDescriptor(set).lookupType(channel.schemaName);
-    return (bytes) => type.toObject(type.decode(bytes), { defaults: false });
-  }
-  throw new Error(`${channel.topic}: no decoder for encoding ${channel.encoding}`);
-}
 
 function finish() {
   for (const topic of required) {

@@ -22,12 +22,7 @@ import path from "node:path";
 import os from "node:os";
 import { execFile } from "node:child_process";
 import { fileURLToPath } from "node:url";
-import wsProtocol from "@foxglove/ws-protocol";
-import protobuf from "protobufjs";
-import descriptor from "protobufjs/ext/descriptor/index.js";
-import WebSocket from "ws";
-
-const { FoxgloveClient } = wsProtocol;
+import { connect, decoderFor } from "./live-client.mjs";
 const here = path.dirname(fileURLToPath(import.meta.url));
 
 const args = process.argv.slice(2);
@@ -75,25 +70,13 @@ const tf = {}; // child -> { parent, T }
 const trails = { commanded: [], corrected: [], actual: [] }; // flange poses in base
 let toolSince = null;
 
-function decoderFor(channel) {
-  if (channel.encoding === "json") {
-    const text = new TextDecoder();
-    return (bytes) => JSON.parse(text.decode(bytes));
-  }
-  const set = descriptor.FileDescriptorSet.decode(Buffer.from(channel.schema, "base64"));
-  const type = protobuf.Root.fromDescriptor(set).lookupType(channel.schemaName);
-  // Fields keep the schema's own (snake_case) names.
-  return (bytes) => type.toObject(type.decode(bytes), { defaults: true, longs: Number });
-}
-
 const wanted = ["/tf", "/follower/airway", "/follower/tool", "/follower/arm", "/follower/state", "/follower/commanded", "/follower/corrected"];
-const socket = new WebSocket(url, [FoxgloveClient.SUPPORTED_SUBPROTOCOL, "foxglove.sdk.v1"]);
-const client = new FoxgloveClient({ ws: socket });
+const { client } = connect(url);
 const subscriptions = new Map();
 client.on("advertise", (channels) => {
   for (const channel of channels) {
     if (!wanted.includes(channel.topic) || [...subscriptions.values()].some((s) => s.topic === channel.topic)) continue;
-    subscriptions.set(client.subscribe(channel.id), { topic: channel.topic, decode: decoderFor(channel) });
+    subscriptions.set(client.subscribe(channel.id), { topic: channel.topic, decode: decoderFor(channel, { defaults: true, longs: Number }) });
   }
 });
 client.on("error", (e) => fail(`connection: ${e?.message ?? e}`));

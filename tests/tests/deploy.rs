@@ -131,7 +131,8 @@ pub(super) fn every_file_in_deploy_loads_and_passes_its_sites_validation() {
                 | "check-report.sh"
                 | "foxglove/read_recording.py"
                 | "foxglove/check-live-view.mjs"
-                | "foxglove/snapshot-live-view.mjs",
+                | "foxglove/snapshot-live-view.mjs"
+                | "foxglove/live-client.mjs",
                 _,
             ) => {}
             _ => panic!("deploy/{relative}: no check knows this file; add one to tests/tests/deploy.rs"),
