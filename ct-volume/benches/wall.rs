@@ -1,10 +1,10 @@
 //! How long the scan's wall takes: building the isosurface, its exact distance at every
 //! voxel ([`Isosurface::voxel_distances`], exact within the training band: 21 mm of air,
 //! 6 mm of tissue), and single exact queries at air voxels within 20 mm of the wall, on
-//! CThead and the small head phantom. Run on 2 cores; `cargo test` runs it the same way
-//! in the dev profile (opt-level 3 for this crate):
+//! CThead and the small head phantom, and with `large` on the large phantom (512 x 512 x
+//! 350 voxels, the source method's scale) too. Run on 2 cores:
 //!
-//!     cargo bench -p ct-volume --bench wall
+//!     cargo bench -p ct-volume --bench wall [-- large]
 
 use std::time::Instant;
 
@@ -21,7 +21,12 @@ fn main() {
         "scan              voxels     cells     triangles  build s  voxel distances s  queries  us a query (1 thread)"
     );
     let cthead = require("cthead.nii.gz").map(|path| ct_volume::load_scan(&path).expect("CThead reads").0);
-    for (name, scan) in [("CThead", cthead), ("phantom (small)", Some(head_phantom(&PhantomSettings::small())))] {
+    let large = std::env::args().any(|a| a == "large").then(|| head_phantom(&PhantomSettings::large()));
+    for (name, scan) in [
+        ("CThead", cthead),
+        ("phantom (small)", Some(head_phantom(&PhantomSettings::small()))),
+        ("phantom (large)", large),
+    ] {
         if let Some(scan) = scan {
             measure(name, &scan);
         }

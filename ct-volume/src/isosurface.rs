@@ -8,9 +8,14 @@
 //! Written here rather than taken from a crate: a marching-cubes crate gives a mesh but
 //! no distance queries, and a mesh-distance crate (parry3d) would hold a copy of a few
 //! million triangles in its own BVH; the grid already is the acceleration structure.
-//! Cells are searched block by block, nearest block first, and the search stops when
-//! the next block's lower bound exceeds the best distance found, so the answer is the
-//! exact minimum over every triangle, not an estimate.
+//! Cells are searched superblock by superblock, nearest first, then block by block
+//! within each, and the search stops when the next superblock's lower bound exceeds the
+//! best distance found, so the answer is the exact minimum over every triangle, not an
+//! estimate. The superblocks are there for the far voxels of a fine scan: 20 mm on
+//! 0.39 mm voxels is a ball of some 9,000 blocks, nearly all without wall, and stepping
+//! through them one by one was most of a 512 x 512 x 350 scan's two minutes. Blocks and
+//! cells each have a box and a cylinder around their piece of wall, and a block is
+//! opened only if both are within reach.
 //!
 //! Air is where the interpolated value is below the threshold. Air the scan's own mask
 //! removes as enclosed (no path to the outside, [`MaskSettings::outside_connected_only`])
@@ -32,8 +37,10 @@ pub enum IsosurfaceError {
     NoWall,
 }
 
-/// Cells per block edge: the search's coarse step.
+/// Cells per block edge: the search's middle step.
 const BLOCK: usize = 4;
+/// Blocks per superblock edge: the search's coarse step.
+const SUPER: usize = 4;
 
 /// The threshold level set of a scan, ready for distance queries.
 #[derive(Debug, Clone)]
@@ -43,7 +50,6 @@ pub struct Isosurface {
     spacing: [f64; 3],
     /// Voxel value minus the threshold: negative in air.
     offset: Vec<f32>,
-    blocks: [usize; 3],
     /// Per block, its range in `cells`: the cells the wall crosses.
     block_start: Vec<u32>,
     cells: Vec<u32>,
@@ -61,8 +67,17 @@ pub struct Isosurface {
     /// A cylinder around each of `cells`' piece of wall: a far tighter lower bound than
     /// the cell's box where the wall is nearly flat across many cells.
     patch: Vec<PatchBound>,
-    /// Block offsets in order of their least possible distance (metres) from a point of
-    /// the first block: the search's visiting order.
+    /// The same around each block's wall: most blocks near a far point's nearest wall
+    /// are ruled out by it without opening their cells.
+    block_patch: Vec<PatchBound>,
+    supers: [usize; 3],
+    /// Per superblock, its range in `super_blocks`: its blocks that hold wall.
+    super_start: Vec<u32>,
+    super_blocks: Vec<u32>,
+    /// The box around each superblock's blocks' boxes.
+    super_box: Vec<[[f64; 3]; 2]>,
+    /// Superblock offsets in order of their least possible distance (metres) from a
+    /// point of the first superblock: the search's visiting order.
     order: Vec<([i32; 3], f64)>,
 }
 
@@ -143,14 +158,35 @@ impl Isosurface {
         }
         block_start.push(cells.len() as u32);
         let spacing = scan.affine.spacing();
-        let block_m = spacing.map(|s| s * BLOCK as f64);
+        let supers = blocks.map(|b| b.div_ceil(SUPER));
+        let mut super_start = Vec::with_capacity(supers[0] * supers[1] * supers[2] + 1);
+        let mut super_blocks = Vec::new();
+        for sk in 0..supers[2] {
+            for sj in 0..supers[1] {
+                for si in 0..supers[0] {
+                    super_start.push(super_blocks.len() as u32);
+                    for k in sk * SUPER..((sk + 1) * SUPER).min(blocks[2]) {
+                        for j in sj * SUPER..((sj + 1) * SUPER).min(blocks[1]) {
+                            for i in si * SUPER..((si + 1) * SUPER).min(blocks[0]) {
+                                let b = i + blocks[0] * (j + blocks[1] * k);
+                                if block_start[b] < block_start[b + 1] {
+                                    super_blocks.push(b as u32);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        super_start.push(super_blocks.len() as u32);
+        let super_m = spacing.map(|s| s * (BLOCK * SUPER) as f64);
         let mut order = Vec::new();
-        let span = blocks.map(|b| b as i32 - 1);
+        let span = supers.map(|b| b as i32 - 1);
         for dk in -span[2]..=span[2] {
             for dj in -span[1]..=span[1] {
                 for di in -span[0]..=span[0] {
                     let d = [di, dj, dk];
-                    let gap: f64 = (0..3).map(|a| ((d[a].abs() - 1).max(0) as f64 * block_m[a]).powi(2)).sum::<f64>();
+                    let gap: f64 = (0..3).map(|a| ((d[a].abs() - 1).max(0) as f64 * super_m[a]).powi(2)).sum::<f64>();
                     order.push((d, gap.sqrt()));
                 }
             }
@@ -161,8 +197,11 @@ impl Isosurface {
             origin: scan.affine.origin,
             spacing,
             offset,
-            blocks,
             block_start,
+            supers,
+            super_start,
+            super_blocks,
+            super_box: Vec::new(),
             cells,
             triangle_start: Vec::new(),
             triangles: Vec::new(),
@@ -170,6 +209,7 @@ impl Isosurface {
             patch_box: Vec::new(),
             block_box: Vec::new(),
             patch: Vec::new(),
+            block_patch: Vec::new(),
             order,
         };
         let per_slot: Vec<Vec<[[f64; 3]; 3]>> = {
@@ -210,7 +250,27 @@ impl Isosurface {
                 bounds
             })
             .collect();
-        surface.patch = (0..surface.cells.len()).map(|slot| surface.patch_bound(slot)).collect();
+        surface.super_box = (0..surface.super_start.len() - 1)
+            .map(|s| {
+                let mut bounds = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+                for &b in &surface.super_blocks[surface.super_start[s] as usize..surface.super_start[s + 1] as usize] {
+                    grow_box(&mut bounds, surface.block_box[b as usize]);
+                }
+                bounds
+            })
+            .collect();
+        surface.patch = (0..surface.cells.len()).map(|slot| PatchBound::around(surface.slot_triangles(slot))).collect();
+        surface.block_patch = (0..surface.block_start.len() - 1)
+            .map(|b| {
+                let triangles = surface.block_triangles(b);
+                // A block without wall is never opened; its cylinder is never read.
+                if triangles.is_empty() {
+                    PatchBound { centre: [0.0; 3], normal: [0.0, 0.0, 1.0], half_thickness: 0.0, radius: 0.0 }
+                } else {
+                    PatchBound::around(triangles)
+                }
+            })
+            .collect();
         Ok(surface)
     }
 
@@ -222,9 +282,17 @@ impl Isosurface {
     /// The signed distance from `p` (patient frame, metres) to the wall, and the wall's
     /// nearest point. Outside the scan the sign is that of the scan's nearest point.
     pub fn distance(&self, p: [f64; 3]) -> WallDistance {
-        // First an upper bound from one wall point per cell, cheaply; then the exact
-        // triangles of only the cells that can hold a nearer point than that.
+        // First an upper bound from one wall point per block, then from one per cell,
+        // cheaply; then the exact triangles of only the cells that can hold a nearer
+        // point than that. (The blocks' pass keeps the cells' pass from opening every
+        // cell of the first superblock before it has any bound.)
         let mut bound = f64::INFINITY;
+        self.visit_blocks(p, &mut bound, |surface, block, best| {
+            let squared = distance_squared(p, surface.on_wall[surface.block_start[block] as usize]);
+            if squared < *best * *best {
+                *best = squared.sqrt();
+            }
+        });
         self.visit_cells(p, &mut bound, |surface, slot, best| {
             let squared = distance_squared(p, surface.on_wall[slot]);
             if squared < *best * *best {
@@ -289,8 +357,9 @@ impl Isosurface {
     /// Mauch's and Batty's mesh-to-grid transforms). That is the distance to a real
     /// point of the wall, so a bound on the distance from above: exact at most voxels
     /// near the wall, but off by up to half a voxel at many far from it (tested).
-    /// Within `exact` the search starts from it and opens only the cells that could
-    /// hold a nearer point. Beyond, the propagated distance is kept.
+    /// Within `exact` the search starts from it, or from the distance to the row's
+    /// previous voxel's nearest point where that is less, and opens only the cells that
+    /// could hold a nearer point. Beyond, the propagated distance is kept.
     pub fn voxel_distances(&self, exact: ExactBand) -> Vec<f32> {
         use rayon::prelude::*;
         const NONE: u32 = u32::MAX;
@@ -379,88 +448,87 @@ impl Isosurface {
                 }
             }
         }
-        // Then, within `exact`, the exact search, bounded by the propagated
-        // distance: it opens only the cells that could hold a nearer point.
-        best.into_par_iter()
-            .enumerate()
-            .map(|(v, squared)| {
+        // Then, within `exact`, the exact search, bounded by the propagated distance or
+        // by the distance to the previous voxel's nearest point of the row, whichever is
+        // less (both are real points of the wall; the neighbour's is nearly always the
+        // nearest, so the search opens only the few cells that could beat it).
+        let mut out = vec![0.0f32; voxels];
+        out.par_chunks_mut(nx).enumerate().for_each(|(row, out)| {
+            let mut previous: Option<[f64; 3]> = None;
+            for (i, value) in out.iter_mut().enumerate() {
+                let v = row * nx + i;
                 let p = self.position(voxel_of(v));
                 let sign = if self.offset[v] < 0.0 { 1.0 } else { -1.0 };
-                let bound = squared.sqrt();
-                if bound > if sign > 0.0 { exact.air_m } else { exact.tissue_m } {
-                    return sign * bound as f32;
+                let propagated = best[v].sqrt();
+                if propagated > if sign > 0.0 { exact.air_m } else { exact.tissue_m } {
+                    *value = sign * propagated as f32;
+                    previous = None;
+                    continue;
                 }
+                let bound = previous.map_or(propagated, |q| propagated.min(distance_squared(p, q).sqrt()));
                 let wall = self.nearest_within(p, bound).expect("the bound is the distance to a wall point");
-                sign * wall.distance.abs() as f32
-            })
-            .collect()
+                previous = Some(wall.nearest);
+                *value = sign * wall.distance.abs() as f32;
+            }
+        });
+        out
     }
 
     /// Calls `each` with the slot (in `cells`) of every crossed cell whose box and patch
-    /// cylinder are no farther than `best` from `p`, nearest blocks first, until no
-    /// block can be nearer.
+    /// cylinder are no farther than `best` from `p`, nearest superblocks first, until no
+    /// superblock can be nearer.
     fn visit_cells(&self, p: [f64; 3], best: &mut f64, mut each: impl FnMut(&Self, usize, &mut f64)) {
+        self.visit_blocks(p, best, |surface, block, best| {
+            for slot in surface.block_start[block] as usize..surface.block_start[block + 1] as usize {
+                let reach = *best * *best;
+                if box_gap_squared(p, surface.patch_box[slot]) <= reach && surface.patch[slot].gap_squared(p) <= reach {
+                    each(surface, slot, best);
+                }
+            }
+        });
+    }
+
+    /// Calls `each` with every block holding wall whose box and cylinder are no farther
+    /// than `best` from `p`, nearest superblocks first, until no superblock can be nearer.
+    fn visit_blocks(&self, p: [f64; 3], best: &mut f64, mut each: impl FnMut(&Self, usize, &mut f64)) {
         let u = [0, 1, 2].map(|a| (p[a] - self.origin[a]) / self.spacing[a]);
         let inside = [0, 1, 2].map(|a| u[a].clamp(0.0, (self.dims[a] - 1) as f64));
         let outside = (0..3).map(|a| ((u[a] - inside[a]) * self.spacing[a]).powi(2)).sum::<f64>().sqrt();
-        let block = [0, 1, 2].map(|a| ((inside[a] as usize) / BLOCK).min(self.blocks[a] - 1) as i32);
+        let first = [0, 1, 2].map(|a| ((inside[a] as usize) / (BLOCK * SUPER)).min(self.supers[a] - 1) as i32);
         for &(step, gap) in &self.order {
-            // The order's gap is from the block holding the point's nearest grid point;
-            // the point is `outside` from that.
+            // The order's gap is from the superblock holding the point's nearest grid
+            // point; the point is `outside` from that.
             if gap - outside > *best {
                 break;
             }
-            let b = [0, 1, 2].map(|a| block[a] + step[a]);
-            if (0..3).any(|a| b[a] < 0 || b[a] >= self.blocks[a] as i32) {
+            let s = [0, 1, 2].map(|a| first[a] + step[a]);
+            if (0..3).any(|a| s[a] < 0 || s[a] >= self.supers[a] as i32) {
                 continue;
             }
-            let index = b[0] as usize + self.blocks[0] * (b[1] as usize + self.blocks[1] * b[2] as usize);
-            let range = self.block_start[index] as usize..self.block_start[index + 1] as usize;
-            if range.is_empty() {
+            let index = s[0] as usize + self.supers[0] * (s[1] as usize + self.supers[1] * s[2] as usize);
+            let blocks = &self.super_blocks[self.super_start[index] as usize..self.super_start[index + 1] as usize];
+            if blocks.is_empty() || box_gap_squared(p, self.super_box[index]) > *best * *best {
                 continue;
             }
-            if box_gap_squared(p, self.block_box[index]) > *best * *best {
-                continue;
-            }
-            for slot in range {
+            for &block in blocks {
+                let block = block as usize;
                 let reach = *best * *best;
-                if box_gap_squared(p, self.patch_box[slot]) <= reach && self.patch[slot].gap_squared(p) <= reach {
-                    each(self, slot, best);
+                if box_gap_squared(p, self.block_box[block]) <= reach && self.block_patch[block].gap_squared(p) <= reach
+                {
+                    each(self, block, best);
                 }
             }
         }
     }
 
-    /// The cylinder around the wall's triangles in `cell`: its axis along their summed
-    /// normals through their vertices' centroid, as wide and as thick as the farthest
-    /// vertex (the triangles are those vertices' hulls, so lie inside it).
-    fn patch_bound(&self, slot: usize) -> PatchBound {
-        let (mut vertices, mut sum, mut area) = (0.0, [0.0; 3], [0.0; 3]);
-        self.slot_triangles(slot).iter().for_each(|t| {
-            t.iter().for_each(|&v| sum = add(sum, v));
-            vertices += 3.0;
-            let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));
-            // Triangles of one piece of wall can face either way round; add them facing
-            // the first one's side.
-            area = if dot(area, n) < 0.0 { sub(area, n) } else { add(area, n) };
-        });
-        let centre = scale(sum, 1.0 / vertices);
-        let normal = if norm(area) > 0.0 { unit(area) } else { [0.0, 0.0, 1.0] };
-        let (mut half_thickness, mut radius) = (0.0f64, 0.0f64);
-        self.slot_triangles(slot).iter().for_each(|t| {
-            for &v in t {
-                let d = sub(v, centre);
-                let h = dot(d, normal);
-                half_thickness = half_thickness.max(h.abs());
-                radius = radius.max(norm(sub(d, scale(normal, h))));
-            }
-        });
-        // A nanometre of slack for the rounding of the projections.
-        PatchBound { centre, normal, half_thickness: half_thickness + 1e-9, radius: radius + 1e-9 }
-    }
-
     fn slot_triangles(&self, slot: usize) -> &[[[f64; 3]; 3]] {
         &self.triangles[self.triangle_start[slot] as usize..self.triangle_start[slot + 1] as usize]
+    }
+
+    /// The triangles of every cell of `block` (slots are stored block by block).
+    fn block_triangles(&self, block: usize) -> &[[[f64; 3]; 3]] {
+        let slots = self.block_start[block] as usize..self.block_start[block + 1] as usize;
+        &self.triangles[self.triangle_start[slots.start] as usize..self.triangle_start[slots.end] as usize]
     }
 
     fn cell_index(&self, cell: usize) -> [usize; 3] {
@@ -617,6 +685,34 @@ struct PatchBound {
 }
 
 impl PatchBound {
+    /// The cylinder around `triangles` (one piece of wall): its axis along their summed
+    /// normals through their vertices' centroid, as wide and as thick as the farthest
+    /// vertex (the triangles are those vertices' hulls, so lie inside it).
+    fn around(triangles: &[[[f64; 3]; 3]]) -> Self {
+        let (mut vertices, mut sum, mut area) = (0.0, [0.0; 3], [0.0; 3]);
+        triangles.iter().for_each(|t| {
+            t.iter().for_each(|&v| sum = add(sum, v));
+            vertices += 3.0;
+            let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));
+            // Triangles of one piece of wall can face either way round; add them facing
+            // the first one's side.
+            area = if dot(area, n) < 0.0 { sub(area, n) } else { add(area, n) };
+        });
+        let centre = scale(sum, 1.0 / vertices);
+        let normal = if norm(area) > 0.0 { unit(area) } else { [0.0, 0.0, 1.0] };
+        let (mut half_thickness, mut radius) = (0.0f64, 0.0f64);
+        triangles.iter().for_each(|t| {
+            for &v in t {
+                let d = sub(v, centre);
+                let h = dot(d, normal);
+                half_thickness = half_thickness.max(h.abs());
+                radius = radius.max(norm(sub(d, scale(normal, h))));
+            }
+        });
+        // A nanometre of slack for the rounding of the projections.
+        Self { centre, normal, half_thickness: half_thickness + 1e-9, radius: radius + 1e-9 }
+    }
+
     /// The squared distance from `p` to the cylinder (0 inside): in the plane of its
     /// axis and `p`, the distance to a rectangle.
     fn gap_squared(&self, p: [f64; 3]) -> f64 {
