@@ -586,6 +586,27 @@ impl Encoding {
     /// plain pass (training's hot loop) pays nothing for it.
     #[inline(always)]
     fn backward_impl<const GRADIENT: bool>(&self, levels: Range<usize>, u: [f64; 3], up: Upstream, region: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.all_bspline4()
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            let Upstream { d_features, dy_dfeatures, r } = up;
+            // SAFETY: the CPU has just been seen to support AVX2 and FMA.
+            unsafe { self.backward_bspline4_avx2::<GRADIENT>(levels, u, d_features, dy_dfeatures, r, region) };
+            return;
+        }
+        self.backward_portable::<GRADIENT>(levels, u, up, region);
+    }
+
+    #[inline(always)]
+    fn backward_portable<const GRADIENT: bool>(
+        &self,
+        levels: Range<usize>,
+        u: [f64; 3],
+        up: Upstream,
+        region: &mut [f32],
+    ) {
         match self.config.features_per_level {
             1 => self.backward_f::<1, GRADIENT>(levels, u, up, region),
             2 => self.backward_f::<2, GRADIENT>(levels, u, up, region),
@@ -953,6 +974,45 @@ mod tests {
                 }
                 assert!(features[..n].iter().any(|v| v.abs() > 1e-3), "the test field must vary");
             }
+        }
+    }
+
+    #[test]
+    fn the_avx2_backward_pass_adds_what_the_portable_one_does() {
+        use rand::Rng;
+        if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        // The default encoding (dense and hashed levels), points inside, on the faces
+        // and past them; both passes, and a part of the levels into its own region.
+        let e = Encoding::new(crate::fast::FastConfig::default().encoding, [0.256, 0.256, 0.226]);
+        assert!(e.all_bspline4());
+        let n = e.config.features();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let parts = e.partition_levels(2);
+        let mut points = vec![[0.0; 3], [1.0; 3], [-0.2, 1.3, 0.5]];
+        points.extend((0..100).map(|_| [0, 1, 2].map(|_| rng.random_range(-0.05..1.05))));
+        let (mut fast, mut portable) = (vec![0f32; e.params.len()], vec![0f32; e.params.len()]);
+        for (i, u) in points.into_iter().enumerate() {
+            let d_features: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let dy: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let r = [0, 1, 2].map(|_| rng.random_range(-1.0f32..1.0));
+            let (levels, range) = parts[i % 2].clone();
+            let up = Upstream { d_features: &d_features, dy_dfeatures: &dy, r };
+            if i % 3 == 0 {
+                e.backward_impl::<false>(levels.clone(), u, up, &mut fast[range.clone()]);
+                e.backward_portable::<false>(levels, u, up, &mut portable[range]);
+            } else {
+                e.backward_impl::<true>(levels.clone(), u, up, &mut fast[range.clone()]);
+                e.backward_portable::<true>(levels, u, up, &mut portable[range]);
+            }
+        }
+        let scale = portable.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.1, "the passes must add something");
+        let touched = portable.iter().filter(|v| **v != 0.0).count();
+        assert!(touched > 1000, "{touched} entries touched");
+        for (i, (a, b)) in fast.iter().zip(&portable).enumerate() {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + scale), "entry {i}: {a} vs {b}");
         }
     }
 

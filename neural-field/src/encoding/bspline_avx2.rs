@@ -9,6 +9,13 @@
 //! four points and the AVX2 head (`FastField::query_bspline4_avx2`) the 32-point CThead
 //! query takes 9.2 to 9.6 instead of 18.8 us (the bench's query loop, alternated). No
 //! crate offers this kernel (see `encoding`).
+//!
+//! Training's backward pass into the same levels is here too
+//! ([`Encoding::backward_bspline4_avx2`]): the same stencil, then each of the 27 rows
+//! gains its weight times d loss / d features (and, with the gradient term, its
+//! weight's derivative along `r` times the head's d y / d features) in one or two
+//! 4-lane multiply-adds, where the portable pass worked the stencil out in scalar f64
+//! one axis at a time.
 
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
@@ -88,6 +95,31 @@ impl Encoding {
         }
     }
 
+    /// [`Encoding::backward_in`] (and with `GRADIENT`, [`Encoding::backward_with_gradient_in`])
+    /// of `levels` into `region`, for an encoding of 4-feature B-spline levels (see
+    /// [`Encoding::all_bspline4`]).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn backward_bspline4_avx2<const GRADIENT: bool>(
+        &self,
+        levels: std::ops::Range<usize>,
+        u: [f64; 3],
+        d_features: &[f32],
+        dy_dfeatures: &[f32],
+        r: [f32; 3],
+        region: &mut [f32],
+    ) {
+        debug_assert!(self.all_bspline4());
+        for (l, level, table) in self.level_tables(levels, region, 4) {
+            let df: &[f32; 4] = d_features[l * 4..l * 4 + 4].try_into().expect("4 features a level");
+            let p: &[f32; 4] = if GRADIENT {
+                dy_dfeatures[l * 4..l * 4 + 4].try_into().expect("4 features a level")
+            } else {
+                &[0.0; 4]
+            };
+            level.scatter_avx2::<GRADIENT>(table, &level.prepare_avx2(u), df, p, r);
+        }
+    }
+
     /// Whether every level is a B-spline level of 4 features a vertex, the shape
     /// [`Encoding::encode_bspline4_avx2`] takes.
     pub(crate) fn all_bspline4(&self) -> bool {
@@ -132,6 +164,67 @@ impl Level {
             }
         }
         p
+    }
+
+    /// The backward pass of one level from the prepared stencil `p`: each vertex row
+    /// gains `w * df`, and with `GRADIENT` also `(r . d w / d u) * dy`, as the portable
+    /// pass adds them (the weights' products in the same order).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn scatter_avx2<const GRADIENT: bool>(
+        &self,
+        table: &mut [f32],
+        p: &Prepared,
+        df: &[f32; 4],
+        dy: &[f32; 4],
+        r: [f32; 3],
+    ) {
+        let Prepared { base, w, dw } = p;
+        // Every row is inside the table, as in `gather_avx2`.
+        assert!(table.len() >= self.entries as usize * 4, "a level's table holds 4 features a vertex");
+        if self.dense {
+            let last = self.row_of(base[0] + 2, base[1] + 2, base[2] + 2);
+            assert!(last < self.entries as usize, "the stencil stays inside the dense table");
+        }
+        // SAFETY: 4 floats each.
+        let (df, dy) = unsafe { (_mm_loadu_ps(df.as_ptr()), _mm_loadu_ps(dy.as_ptr())) };
+        let rows = table.as_mut_ptr();
+        // SAFETY: every row is below `entries` (checked above), so its 4 floats are in `table`.
+        let add = |row: usize, weight: f32, k: f32| unsafe {
+            let at = rows.add(row * 4);
+            let mut v = _mm_fmadd_ps(_mm_set1_ps(weight), df, _mm_loadu_ps(at));
+            if GRADIENT {
+                v = _mm_fmadd_ps(_mm_set1_ps(k), dy, v);
+            }
+            _mm_storeu_ps(at, v);
+        };
+        let (nx, nxy) = (self.cells[0] as usize + 1, (self.cells[0] as usize + 1) * (self.cells[1] as usize + 1));
+        let first = base[0] as usize + nx * base[1] as usize + nxy * base[2] as usize;
+        let mask = self.entries - 1;
+        let x = [base[0], base[0] + 1, base[0] + 2];
+        for k in 0..3 {
+            let hz = (base[2] + k as u32).wrapping_mul(805_459_861);
+            for j in 0..3 {
+                let rows = if self.dense {
+                    let r = first + j * nx + k * nxy;
+                    [r, r + 1, r + 2]
+                } else {
+                    let h = (base[1] + j as u32).wrapping_mul(2_654_435_761) ^ hz;
+                    x.map(|x| ((x ^ h) & mask) as usize)
+                };
+                for (i, row) in rows.into_iter().enumerate() {
+                    let weight = w[i][0] * w[j][1] * w[k][2];
+                    let k = if GRADIENT {
+                        r[0] * (dw[i][0] * w[j][1] * w[k][2])
+                            + r[1] * (w[i][0] * dw[j][1] * w[k][2])
+                            + r[2] * (w[i][0] * w[j][1] * dw[k][2])
+                    } else {
+                        0.0
+                    };
+                    add(row, weight, k);
+                }
+            }
+        }
     }
 
     /// What [`Level::encode_bspline`] computes for `F = 4` with the Jacobian, from the
