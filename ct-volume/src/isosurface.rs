@@ -25,6 +25,9 @@
 use crate::mask::{air_mask, MaskSettings};
 use crate::vec3::{add, cross, distance_squared, dot, norm, scale, sub, unit};
 use crate::CtScan;
+use std::sync::atomic::AtomicUsize;
+use std::sync::atomic::Ordering::{Acquire, Relaxed, Release};
+use std::sync::atomic::{AtomicU32, AtomicU64};
 
 /// Why a scan has no isosurface to measure against.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -36,6 +39,22 @@ pub enum IsosurfaceError {
     #[error("the scan has no air or no tissue at the threshold, so it has no wall (check the threshold)")]
     NoWall,
 }
+
+/// The 13 neighbours before a voxel in raster order (i fastest; negated, after it), as
+/// index steps: k lower, or k equal and j lower, or both equal and i lower.
+const BEFORE: [[i64; 3]; 13] = {
+    let mut out = [[0i64; 3]; 13];
+    let (mut n, mut at) = (0, 0);
+    while n < 27 {
+        let d = [n % 3 - 1, (n / 3) % 3 - 1, n / 9 - 1];
+        if d[2] < 0 || (d[2] == 0 && (d[1] < 0 || (d[1] == 0 && d[0] < 0))) {
+            out[at] = d;
+            at += 1;
+        }
+        n += 1;
+    }
+    out
+};
 
 /// Cells per block edge: the search's middle step.
 const BLOCK: usize = 4;
@@ -391,63 +410,16 @@ impl Isosurface {
                 }
             }
         }
-        // The 13 neighbours before a voxel in raster order (and, negated, after it),
-        // as index steps and as offsets into the data.
-        let before: Vec<([i64; 3], isize)> = (0..27)
-            .map(|n| [n % 3 - 1, (n / 3) % 3 - 1, n / 9 - 1])
-            .map(|d| (d, (d[0] + nx as i64 * (d[1] + ny as i64 * d[2])) as isize))
-            .filter(|&(_, linear)| linear < 0)
-            .collect();
-        let dims = self.dims.map(|n| n as i64);
+        // Two rounds of a forward and a backward raster pass: each voxel takes the
+        // nearest of the points its 13 neighbours before it (in the pass's order) hold.
+        let site: Vec<AtomicU32> = site.into_iter().map(AtomicU32::new).collect();
+        let best: Vec<AtomicU64> = best.into_iter().map(|b| AtomicU64::new(b.to_bits())).collect();
         for _round in 0..2 {
             for forward in [true, false] {
-                let sign: i64 = if forward { 1 } else { -1 };
-                let mut ijk = if forward { [0; 3] } else { self.dims.map(|n| n - 1) };
-                for step in 0..voxels {
-                    let v = if forward { step } else { voxels - 1 - step };
-                    if step > 0 {
-                        // The next voxel in this pass's order, without divisions.
-                        for (index, &n) in ijk.iter_mut().zip(&self.dims) {
-                            if forward {
-                                *index += 1;
-                                if *index < n {
-                                    break;
-                                }
-                                *index = 0;
-                            } else {
-                                if *index > 0 {
-                                    *index -= 1;
-                                    break;
-                                }
-                                *index = n - 1;
-                            }
-                        }
-                    }
-                    let interior = (0..3).all(|a| ijk[a] > 0 && (ijk[a] as i64) < dims[a] - 1);
-                    let p = self.position(ijk);
-                    for &(d, linear) in &before {
-                        let u = if interior {
-                            (v as isize + sign as isize * linear) as usize
-                        } else {
-                            let u = [0, 1, 2].map(|a| ijk[a] as i64 + sign * d[a]);
-                            if (0..3).any(|a| u[a] < 0 || u[a] >= dims[a]) {
-                                continue;
-                            }
-                            u[0] as usize + nx * (u[1] as usize + ny * u[2] as usize)
-                        };
-                        let s = site[u];
-                        if s == NONE || s == site[v] {
-                            continue;
-                        }
-                        let squared = distance_squared(p, sites[s as usize]);
-                        if squared < best[v] {
-                            best[v] = squared;
-                            site[v] = s;
-                        }
-                    }
-                }
+                self.propagate_pass(forward, &sites, &site, &best);
             }
         }
+        let best: Vec<f64> = best.into_iter().map(|b| f64::from_bits(b.into_inner())).collect();
         // Then, within `exact`, the exact search, bounded by the propagated distance or
         // by the distance to the previous voxel's nearest point of the row, whichever is
         // less (both are real points of the wall; the neighbour's is nearly always the
@@ -472,6 +444,100 @@ impl Isosurface {
             }
         });
         out
+    }
+
+    /// One raster pass of [`Self::voxel_distances`]' propagation, its slices shared out
+    /// among threads. A row (j, k) reads, of the rows before it, only (j - 1, k) and
+    /// (j - 1..=j + 1, k - 1) (forward; mirrored backward). So slice k's row j may go as
+    /// soon as slice k - 1 has finished row j + 1: each thread sweeps its slices row by
+    /// row a little behind the thread of the slice before, and every voxel reads exactly
+    /// what the single raster pass would have it read (the result is the same to the
+    /// bit). Each slice publishes how many of its rows are done (release), and a slice
+    /// waits for its predecessor's count (acquire) before a row; the data are relaxed
+    /// atomics, plain loads and stores here.
+    fn propagate_pass(&self, forward: bool, sites: &[[f64; 3]], site: &[AtomicU32], best: &[AtomicU64]) {
+        let [_, ny, nz] = self.dims;
+        let done: Vec<AtomicUsize> = (0..nz).map(|_| AtomicUsize::new(0)).collect();
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, nz);
+        std::thread::scope(|scope| {
+            for thread in 0..threads {
+                let done = &done;
+                scope.spawn(move || {
+                    for n in (thread..nz).step_by(threads) {
+                        let k = if forward { n } else { nz - 1 - n };
+                        for m in 0..ny {
+                            let j = if forward { m } else { ny - 1 - m };
+                            if n > 0 {
+                                // Rows up to j + 1 (in this pass's order) of the slice before.
+                                let needed = (m + 2).min(ny);
+                                let mut spins = 0u32;
+                                while done[n - 1].load(Acquire) < needed {
+                                    spins += 1;
+                                    if spins < 64 {
+                                        std::hint::spin_loop();
+                                    } else {
+                                        std::thread::yield_now();
+                                    }
+                                }
+                            }
+                            self.propagate_row(j, k, forward, sites, site, best);
+                            done[n].store(m + 1, Release);
+                        }
+                    }
+                });
+            }
+        });
+    }
+
+    /// One row (`j`, `k`) of a raster pass: each voxel, in the pass's order, takes the
+    /// nearest of the points its 13 neighbours before it hold.
+    fn propagate_row(
+        &self,
+        j: usize,
+        k: usize,
+        forward: bool,
+        sites: &[[f64; 3]],
+        site: &[AtomicU32],
+        best: &[AtomicU64],
+    ) {
+        const NONE: u32 = u32::MAX;
+        let [nx, ny, nz] = self.dims;
+        let sign: i64 = if forward { 1 } else { -1 };
+        let linear = BEFORE.map(|d| (sign * (d[0] + nx as i64 * (d[1] + ny as i64 * d[2]))) as isize);
+        let row = nx * (j + ny * k);
+        let row_interior = j > 0 && j + 1 < ny && k > 0 && k + 1 < nz;
+        for step in 0..nx {
+            let i = if forward { step } else { nx - 1 - step };
+            let v = row + i;
+            let interior = row_interior && i > 0 && i + 1 < nx;
+            let p = self.position([i, j, k]);
+            let (mut mine, mut nearest) = (site[v].load(Relaxed), f64::from_bits(best[v].load(Relaxed)));
+            let before = mine;
+            for (d, linear) in BEFORE.iter().zip(linear) {
+                let u = if interior {
+                    (v as isize + linear) as usize
+                } else {
+                    let u = [i as i64 + sign * d[0], j as i64 + sign * d[1], k as i64 + sign * d[2]];
+                    if (0..3).any(|a| u[a] < 0 || u[a] >= self.dims[a] as i64) {
+                        continue;
+                    }
+                    u[0] as usize + nx * (u[1] as usize + ny * u[2] as usize)
+                };
+                let s = site[u].load(Relaxed);
+                if s == NONE || s == mine {
+                    continue;
+                }
+                let squared = distance_squared(p, sites[s as usize]);
+                if squared < nearest {
+                    nearest = squared;
+                    mine = s;
+                }
+            }
+            if mine != before {
+                site[v].store(mine, Relaxed);
+                best[v].store(nearest.to_bits(), Relaxed);
+            }
+        }
     }
 
     /// Calls `each` with the slot (in `cells`) of every crossed cell whose box and patch
@@ -908,6 +974,45 @@ mod tests {
                 beyond_worst * 1e3
             );
         }
+    }
+
+    #[test]
+    fn the_threads_propagate_exactly_what_one_raster_pass_does() {
+        let ct =
+            scan(ExactShape::Bend, &ScannerSettings { spacing_m: [0.0015, 0.0015, 0.003], noise_hu: 30.0, seed: 4 });
+        let surface = Isosurface::new(&ct, &MaskSettings::default()).unwrap();
+        let [_, ny, nz] = surface.dims;
+        // Seeds as voxel_distances makes them: a few thousand points of the wall.
+        let voxels = surface.offset.len();
+        let (mut seeded, mut sites) = (vec![u32::MAX; voxels], Vec::new());
+        let mut squared = vec![f64::INFINITY; voxels];
+        for (slot, &cell) in surface.cells.iter().enumerate().step_by(7) {
+            let c = surface.cell_index(cell as usize);
+            let v = c[0] + surface.dims[0] * (c[1] + ny * c[2]);
+            let q = surface.slot_triangles(slot)[0][0];
+            seeded[v] = sites.len() as u32;
+            squared[v] = distance_squared(surface.position(c), q);
+            sites.push(q);
+        }
+        let atomics = || {
+            let site: Vec<AtomicU32> = seeded.iter().map(|&s| AtomicU32::new(s)).collect();
+            let best: Vec<AtomicU64> = squared.iter().map(|b| AtomicU64::new(b.to_bits())).collect();
+            (site, best)
+        };
+        let (threaded, threaded_best) = atomics();
+        let (raster, raster_best) = atomics();
+        for forward in [true, false, true] {
+            surface.propagate_pass(forward, &sites, &threaded, &threaded_best);
+            for n in 0..nz {
+                for m in 0..ny {
+                    let (j, k) = if forward { (m, n) } else { (ny - 1 - m, nz - 1 - n) };
+                    surface.propagate_row(j, k, forward, &sites, &raster, &raster_best);
+                }
+            }
+        }
+        let read = |v: &[AtomicU64]| v.iter().map(|b| b.load(Relaxed)).collect::<Vec<_>>();
+        assert_eq!(read(&threaded_best), read(&raster_best));
+        assert!(raster.iter().all(|s| s.load(Relaxed) != u32::MAX), "every voxel reached");
     }
 
     #[test]
