@@ -56,6 +56,9 @@ const BEFORE: [[i64; 3]; 13] = {
     out
 };
 
+/// A voxel that holds no wall point yet, in the propagation's site indices.
+const NO_SITE: u32 = u32::MAX;
+
 /// Cells per block edge: the search's middle step.
 const BLOCK: usize = 4;
 /// Blocks per superblock edge: the search's coarse step.
@@ -381,12 +384,11 @@ impl Isosurface {
     /// could hold a nearer point. Beyond, the propagated distance is kept.
     pub fn voxel_distances(&self, exact: ExactBand) -> Vec<f32> {
         use rayon::prelude::*;
-        const NONE: u32 = u32::MAX;
         let [nx, ny, _] = self.dims;
         let voxels = self.offset.len();
         let voxel_of = |v: usize| [v % nx, (v / nx) % ny, v / (nx * ny)];
         // Seeds: the corners of every crossed cell, each nearest to that cell's wall.
-        let mut site = vec![NONE; voxels];
+        let mut site = vec![NO_SITE; voxels];
         let mut best = vec![f64::INFINITY; voxels];
         let mut sites: Vec<[f64; 3]> = Vec::new();
         for (slot, &cell) in self.cells.iter().enumerate() {
@@ -400,7 +402,7 @@ impl Isosurface {
                     let squared = distance_squared(p, q);
                     if squared < best[v] {
                         best[v] = squared;
-                        if site[v] == NONE {
+                        if site[v] == NO_SITE {
                             site[v] = sites.len() as u32;
                             sites.push(q);
                         } else {
@@ -458,7 +460,8 @@ impl Isosurface {
     fn propagate_pass(&self, forward: bool, sites: &[[f64; 3]], site: &[AtomicU32], best: &[AtomicU64]) {
         let [_, ny, nz] = self.dims;
         let done: Vec<AtomicUsize> = (0..nz).map(|_| AtomicUsize::new(0)).collect();
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, nz);
+        // As many as the exact search after it uses (RAYON_NUM_THREADS=1 runs it alone).
+        let threads = rayon::current_num_threads().clamp(1, nz);
         std::thread::scope(|scope| {
             for thread in 0..threads {
                 let done = &done;
@@ -500,7 +503,6 @@ impl Isosurface {
         site: &[AtomicU32],
         best: &[AtomicU64],
     ) {
-        const NONE: u32 = u32::MAX;
         let [nx, ny, nz] = self.dims;
         let sign: i64 = if forward { 1 } else { -1 };
         let linear = BEFORE.map(|d| (sign * (d[0] + nx as i64 * (d[1] + ny as i64 * d[2]))) as isize);
@@ -524,7 +526,7 @@ impl Isosurface {
                     u[0] as usize + nx * (u[1] as usize + ny * u[2] as usize)
                 };
                 let s = site[u].load(Relaxed);
-                if s == NONE || s == mine {
+                if s == NO_SITE || s == mine {
                     continue;
                 }
                 let squared = distance_squared(p, sites[s as usize]);
@@ -984,7 +986,7 @@ mod tests {
         let [_, ny, nz] = surface.dims;
         // Seeds as voxel_distances makes them: a few thousand points of the wall.
         let voxels = surface.offset.len();
-        let (mut seeded, mut sites) = (vec![u32::MAX; voxels], Vec::new());
+        let (mut seeded, mut sites) = (vec![NO_SITE; voxels], Vec::new());
         let mut squared = vec![f64::INFINITY; voxels];
         for (slot, &cell) in surface.cells.iter().enumerate().step_by(7) {
             let c = surface.cell_index(cell as usize);
@@ -1012,7 +1014,7 @@ mod tests {
         }
         let read = |v: &[AtomicU64]| v.iter().map(|b| b.load(Relaxed)).collect::<Vec<_>>();
         assert_eq!(read(&threaded_best), read(&raster_best));
-        assert!(raster.iter().all(|s| s.load(Relaxed) != u32::MAX), "every voxel reached");
+        assert!(raster.iter().all(|s| s.load(Relaxed) != NO_SITE), "every voxel reached");
     }
 
     #[test]
